@@ -1,0 +1,36 @@
+"""Typed errors of the hardware abstraction layer (cf. python-can's CanError tree)."""
+from __future__ import annotations
+
+
+class RobotError(Exception):
+    """Base of every HAL error."""
+
+
+class CommunicationTimeout(RobotError):
+    """A module or device did not answer within the allowed time (after retries)."""
+
+
+class ModuleError(RobotError):
+    """A module reports a fault.  `module` is its id/name, `flags` its decoded state flags."""
+
+    def __init__(self, module, flags, message: str = ""):
+        self.module = module
+        self.flags = tuple(flags)
+        text = message or "module fault"
+        super().__init__(f"module {module}: {text} [{', '.join(self.flags) or 'no flags'}]")
+
+
+class LimitViolation(RobotError):
+    """A command would take a joint past its position or velocity limit; nothing was sent."""
+
+    def __init__(self, joint, value, lower, upper, what: str = "position"):
+        self.joint, self.value, self.lower, self.upper, self.what = joint, value, lower, upper, what
+        super().__init__(f"joint {joint}: {what} {value:.6g} outside [{lower:.6g}, {upper:.6g}]")
+
+
+class ProtocolError(RobotError):
+    """A frame or message that does not follow the protocol."""
+
+
+class UnknownBackend(RobotError, ValueError):
+    """`open_robot` was asked for a backend name that is not registered."""

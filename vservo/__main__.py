@@ -1,0 +1,5 @@
+import sys
+
+from vservo.cli import main
+
+sys.exit(main())
