@@ -1,0 +1,7 @@
+"""pybullet eye-in-hand simulator backend: URDF from the DH table, scene, `SimRobot` ("sim")."""
+from hal.sim.robot import SimCamera, SimRobot, open_sim
+from hal.sim.scene import DEFAULT_INTRINSICS, DEFAULT_TARGET_POSE, ImageEffects, SimScene
+from hal.sim.urdf import generate_urdf, write_urdf
+
+__all__ = ["DEFAULT_INTRINSICS", "DEFAULT_TARGET_POSE", "ImageEffects", "SimCamera", "SimRobot", "SimScene",
+           "generate_urdf", "open_sim", "write_urdf"]

@@ -1,0 +1,197 @@
+"""`SimRobot`: the pybullet arm of a `SimScene` behind the `hal.Robot` interface.
+
+Motion is driven through a joint reference q_ref(t):
+- `move_to(q, duration)` ramps q_ref linearly from the present angles to q over
+  `duration` s of simulated time (velocity (q − q₀)/duration), then holds q;
+- `set_velocities(qd)` integrates q_ref += qd·Δt while `advance(seconds)` runs, each
+  joint stopping at its limit.
+With `kinematic=True` the joints are set exactly to q_ref at every step (no dynamics);
+otherwise pybullet's POSITION_CONTROL tracks q_ref (target velocity = reference
+velocity, torque capped at the URDF effort) while the physics steps.
+
+Checks, before anything moves: q within [lower, upper] and |q − q₀|/duration (or |qd|)
+within max_velocity, else `LimitViolation`; a halted robot refuses motion
+(`ModuleError`, flags ("halted",)) until `reset()`.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+
+from hal.base import JointState, Robot
+from hal.errors import LimitViolation, ModuleError
+from hal.sim.scene import SimScene
+from vservo.kinematics import HOME
+
+_VELOCITY_TOLERANCE = 1e-9  # relative slack on the velocity limit (float round-off of q/duration)
+
+
+class SimCamera:
+    """The scene's eye-in-hand camera as a HAL camera source."""
+
+    def __init__(self, scene: SimScene):
+        self.scene = scene
+        self.intrinsics = scene.intrinsics
+
+    def grab(self) -> np.ndarray:
+        """uint8 RGB image (H, W, 3) at the present arm configuration."""
+        return self.scene.render()
+
+
+class SimRobot(Robot):
+    """A `hal.Robot` moving the arm of `scene`; closing it closes the scene."""
+
+    def __init__(self, scene: SimScene, *, kinematic: bool = False, position_gain: float = 0.3,
+                 velocity_gain: float = 1.0):
+        self.scene = scene
+        self.camera = SimCamera(scene)
+        self.kinematic = bool(kinematic)
+        self._gains = (float(position_gain), float(velocity_gain))
+        self._forces = [p.getJointInfo(scene.robot_id, j, physicsClientId=scene.client)[10]
+                        for j in scene.joint_indices]
+        self._halted = False
+        self._qd_cmd = np.zeros(7)
+        self._target = scene.configuration()
+        self._drive(self._target, np.zeros(7), step=False)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def limits(self):
+        return self.scene.arm.limits
+
+    def joint_positions(self) -> np.ndarray:
+        return self.scene.configuration()
+
+    def joint_velocities(self) -> np.ndarray:
+        return self._qd_cmd.copy() if self.kinematic else self.scene.joint_velocities()
+
+    def state(self) -> list[JointState]:
+        q, qd = self.joint_positions(), self.joint_velocities()
+        flags = []
+        for j in range(7):
+            f = ("halted",) if self._halted else ()
+            if abs(qd[j]) > 1e-3:
+                f += ("moving",)
+            flags.append(JointState(j + 1, float(q[j]), float(qd[j]), f))
+        return flags
+
+    # ------------------------------------------------------------------ checks
+    def _check_ready(self) -> None:
+        if self._halted:
+            raise ModuleError("sim", ("halted",), "robot halted; call reset() first")
+
+    def _check_velocity(self, qd) -> None:
+        vmax = self.limits.max_velocity
+        over = np.flatnonzero(np.abs(qd) > vmax * (1.0 + _VELOCITY_TOLERANCE))
+        if over.size:
+            j = over[0]
+            raise LimitViolation(j + 1, float(qd[j]), float(-vmax[j]), float(vmax[j]), what="velocity")
+
+    def _check_position(self, q) -> None:
+        bad = np.flatnonzero(self.limits.violations(q))
+        if bad.size:
+            j = bad[0]
+            raise LimitViolation(j + 1, float(q[j]), float(self.limits.lower[j]), float(self.limits.upper[j]))
+
+    @staticmethod
+    def _vector(values, what: str) -> np.ndarray:
+        v = np.asarray(values, dtype=float)
+        if v.shape != (7,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{what} must be 7 finite values, got {values!r}")
+        return v
+
+    # ------------------------------------------------------------------ motion
+    def _drive(self, q_ref, qd_ref, step: bool = True) -> None:
+        """Apply one reference sample, then advance one physics step (if `step`)."""
+        s = self.scene
+        if self.kinematic:
+            s.set_configuration(q_ref)
+            return
+        kp, kd = self._gains
+        p.setJointMotorControlArray(s.robot_id, s.joint_indices, p.POSITION_CONTROL,
+                                    targetPositions=list(q_ref), targetVelocities=list(qd_ref),
+                                    forces=self._forces, positionGains=[kp] * 7, velocityGains=[kd] * 7,
+                                    physicsClientId=s.client)
+        if step:
+            s.step()
+
+    def move_to(self, q, duration: float) -> None:
+        """Ramp to q over `duration` s of simulated time (see the module doc)."""
+        q = self._vector(q, "move_to target")
+        if not duration > 0:
+            raise ValueError(f"move_to duration must be > 0 s, got {duration}")
+        self._check_ready()
+        self._check_position(q)
+        q0 = self.joint_positions()
+        qd = (q - q0) / duration
+        self._check_velocity(qd)
+        self._qd_cmd = np.zeros(7)
+        self._target = q
+        if self.kinematic:
+            self.scene.set_configuration(q)
+            return
+        n = max(1, int(round(duration / self.scene.time_step)))
+        for k in range(1, n + 1):
+            self._drive(q0 + (q - q0) * (k / n), qd if k < n else np.zeros(7))
+
+    def set_velocities(self, qd) -> None:
+        """Command joint velocities; they act while simulated time passes (`advance`)."""
+        qd = self._vector(qd, "joint velocities")
+        self._check_ready()
+        self._check_velocity(qd)
+        self._qd_cmd = qd
+        self._target = self.joint_positions()
+
+    def advance(self, seconds: float) -> None:
+        """Let `seconds` of simulated time pass under the present command."""
+        n = max(1, int(round(seconds / self.scene.time_step)))
+        dt = self.scene.time_step
+        lo, hi = self.limits.lower, self.limits.upper
+        for _ in range(n):
+            if self._qd_cmd.any():
+                nxt = np.clip(self._target + self._qd_cmd * dt, lo, hi)
+                self._qd_cmd = np.where(nxt == self._target, 0.0, self._qd_cmd)  # stopped at a limit
+                self._target = nxt
+            self._drive(self._target, self._qd_cmd)
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Step until the joints settle on the last move_to target (|Δq| < 1e-5 rad, |q̇| < 1e-4 rad/s)
+        or `timeout` s of simulated time (default 2 s) have passed."""
+        if self.kinematic or self._qd_cmd.any():
+            return
+        for _ in range(int(round((2.0 if timeout is None else timeout) / self.scene.time_step))):
+            if (np.abs(self.joint_positions() - self._target).max() < 1e-5
+                    and np.abs(self.scene.joint_velocities()).max() < 1e-4):
+                return
+            self._drive(self._target, np.zeros(7))
+
+    def halt(self) -> None:
+        """Stop every joint where it is; further motion is refused until reset()."""
+        self._qd_cmd = np.zeros(7)
+        self._target = self.joint_positions()
+        self._drive(self._target, np.zeros(7), step=False)
+        if not self.kinematic:
+            for j in self.scene.joint_indices:  # kill the residual motion at once
+                p.resetJointState(self.scene.robot_id, j, float(self._target[j]), 0.0,
+                                  physicsClientId=self.scene.client)
+        self._halted = True
+
+    def reset(self) -> None:
+        self._halted = False
+
+    def home(self) -> None:
+        """Move to `HOME` at 80 % of the velocity limit and wait until settled."""
+        self._check_ready()
+        slowest = float(np.max(np.abs(HOME - self.joint_positions()) / self.limits.max_velocity))
+        self.move_to(HOME, max(slowest / 0.8, self.scene.time_step))
+        self.wait()
+
+    def close(self) -> None:
+        self.scene.close()
+
+
+def open_sim(*, kinematic: bool = False, scene: SimScene | None = None, **scene_kwargs) -> SimRobot:
+    """The "sim" backend of `hal.open_robot`: a SimRobot on `scene`, or on SimScene(**scene_kwargs)."""
+    if scene is not None and scene_kwargs:
+        raise ValueError(f"open_sim: give either scene or scene options, not both ({', '.join(scene_kwargs)})")
+    return SimRobot(scene or SimScene(**scene_kwargs), kinematic=kinematic)

@@ -1,0 +1,372 @@
+"""pybullet scene of the eye-in-hand set-up: the PowerCube arm, a table, a planar target.
+
+Frames: the pybullet world is the arm's base frame.  `T_a_b` is the pose of b in a.
+The target frame sits at the centre of the target's top face (the target plane), z
+along its normal (up, towards the camera), x along the first side of `target_size`.
+
+Camera model (OpenCV axes: x right, y down, z forward).  A point X_c = (X, Y, Z) in
+the camera frame projects to u = f_x X/Z + c_x, v = f_y Y/Z + c_y, with pixel (i, j)
+*centred* on integer (u, v) = (i, j), the convention of OpenCV image moments.  The
+OpenGL matrices given to pybullet implement exactly this:
+
+    view = diag(1, −1, −1, 1) · T_base_camera⁻¹          (OpenCV → OpenGL eye axes)
+    proj = [[2f_x/W, 0, 1 − 2c'_x/W, 0], [0, 2f_y/H, 2c'_y/H − 1, 0],
+            [0, 0, −(f+n)/(f−n), −2fn/(f−n)], [0, 0, −1, 0]],   c'_x = c_x, c'_y = c_y + 1,
+
+which maps X_c to window coordinates (f_x X/Z + c'_x, f_y Y/Z + c'_y).  TinyRenderer
+samples column i at window x = i and, its rows being flipped on output, row j at
+window y = j + 1 (measured: a rectangle's pixel centroid is unbiased over sub-pixel
+shifts with these offsets); so the pixel centres are the OpenCV ones.  Rendering is
+aliased (no anti-aliasing): edges are resolved to whole pixels.
+
+Images are rendered by the CPU TinyRenderer without shadows.  By default the table is
+not rasterised: it is the renderer's white background (the rasteriser's cost is per
+filled pixel, so this makes a 320×240 frame about 4× faster); `table_color` draws it.
+Optional effects (lighting change, blur, noise) are numpy/OpenCV post-processing
+driven by one seeded generator.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+import pybullet as p
+from scipy.spatial.transform import Rotation
+
+from hal.sim.urdf import CAMERA_LINK, FLANGE_LINK, check_transform, generate_urdf
+from vservo.camera import CameraIntrinsics
+from vservo.frames import DEFAULT_HAND_EYE
+from vservo.kinematics import HOME, PowerCube, rotation_log
+
+#: 320×240 camera; the default 6 cm × 4 cm target seen from 10 cm spans 150 × 100 px.
+DEFAULT_INTRINSICS = CameraIntrinsics(fx=250.0, fy=250.0, cx=159.5, cy=119.5, width=320, height=240)
+
+#: Target on the table under the camera at HOME: centre (0.45, 0, 0), long side along base y,
+#: so that `camera_pose_above_target(0.10, 0.0)` is the camera pose at `HOME`.
+DEFAULT_TARGET_POSE = np.array([
+    [0.0, -1.0, 0.0, 0.45],
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+])
+
+TARGET_THICKNESS = 0.001   # m; the target is a thin box whose top face is the target plane
+TABLE_SIZE = (1.6, 1.6, 0.04)
+_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes → OpenGL eye axes
+
+
+@dataclass(frozen=True)
+class ImageEffects:
+    """Post-processing of rendered images, in this order (grey levels 0..255):
+
+    lighting  I ← gain·I + bias + gradient·255·(u/W − ½)   (a global change plus a ramp across the image)
+    blur      Gaussian, standard deviation `blur_sigma` px (0: none)
+    noise     additive Gaussian, standard deviation `noise_std` grey levels (0: none)
+    then clipped to 0..255.
+    """
+
+    noise_std: float = 0.0
+    blur_sigma: float = 0.0
+    gain: float = 1.0
+    bias: float = 0.0
+    gradient: float = 0.0
+
+    def __post_init__(self):
+        for name in ("noise_std", "blur_sigma"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"image effects: {name} must be >= 0, got {getattr(self, name)}")
+        if not self.gain > 0.0:
+            raise ValueError(f"image effects: gain must be > 0, got {self.gain}")
+
+    @property
+    def identity(self) -> bool:
+        return self == ImageEffects()
+
+    def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The processed uint8 copy of an (H, W, 3) uint8 image."""
+        out = image.astype(np.float32)
+        if self.gain != 1.0 or self.bias != 0.0 or self.gradient != 0.0:
+            ramp = self.gradient * 255.0 * (np.arange(out.shape[1], dtype=np.float32) / out.shape[1] - 0.5)
+            out = self.gain * out + (self.bias + ramp)[None, :, None]
+        if self.blur_sigma > 0.0:
+            out = cv2.GaussianBlur(out, (0, 0), self.blur_sigma)
+        if self.noise_std > 0.0:
+            out += rng.normal(0.0, self.noise_std, out.shape).astype(np.float32)
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def projection_matrix(intr: CameraIntrinsics, near: float, far: float) -> np.ndarray:
+    """OpenGL projection (4×4, row-major) of the pinhole intrinsics; see the module doc."""
+    if not 0.0 < near < far:
+        raise ValueError(f"camera clipping planes: need 0 < near < far, got near={near}, far={far}")
+    w, h = float(intr.width), float(intr.height)
+    cx, cy = intr.cx, intr.cy + 1.0  # TinyRenderer's sampling positions, see the module doc
+    return np.array([
+        [2.0 * intr.fx / w, 0.0, 1.0 - 2.0 * cx / w, 0.0],
+        [0.0, 2.0 * intr.fy / h, 2.0 * cy / h - 1.0, 0.0],
+        [0.0, 0.0, -(far + near) / (far - near), -2.0 * far * near / (far - near)],
+        [0.0, 0.0, -1.0, 0.0],
+    ])
+
+
+def _check_intrinsics(intr: CameraIntrinsics) -> CameraIntrinsics:
+    if not isinstance(intr, CameraIntrinsics):
+        raise ValueError(f"camera intrinsics: expected CameraIntrinsics, got {type(intr).__name__}")
+    if not (intr.fx > 0 and intr.fy > 0):
+        raise ValueError(f"camera intrinsics: fx, fy must be > 0, got {intr.fx}, {intr.fy}")
+    if not (int(intr.width) == intr.width > 0 and int(intr.height) == intr.height > 0):
+        raise ValueError(f"camera intrinsics: width, height must be positive integers, got {intr.width}, {intr.height}")
+    return intr
+
+
+def _pose(position, quaternion) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.reshape(p.getMatrixFromQuaternion(quaternion), (3, 3))
+    T[:3, 3] = position
+    return T
+
+
+def _quaternion(R: np.ndarray) -> list[float]:
+    """(x, y, z, w) quaternion of a proper rotation matrix, pybullet's order."""
+    return Rotation.from_matrix(R).as_quat().tolist()
+
+
+class SimScene:
+    """A pybullet client holding the arm, a table, the target and optional distractors.
+
+    DIRECT (headless) by default; `gui=True` opens the pybullet window.  The arm is
+    loaded from `generate_urdf(arm, hand_eye)`, base fixed at the world origin, and
+    put in configuration `q0` (default `HOME`).  The table top is at z = −TARGET_THICKNESS
+    so the default target plane is z = 0; the table collides but is drawn only if
+    `table_color` is given (otherwise it is the white background, see the module doc).
+    `distractors` boxes of random size and colour are strewn on the table (seeded) 10–25 cm
+    from the target centre.
+    """
+
+    def __init__(self, intrinsics: CameraIntrinsics = DEFAULT_INTRINSICS, *, gui: bool = False,
+                 arm: PowerCube | None = None, hand_eye=DEFAULT_HAND_EYE,
+                 target_size=(0.06, 0.04), target_pose=None, target_color=(0.05, 0.05, 0.05),
+                 table_color=None, effects: ImageEffects | None = None, distractors: int = 0,
+                 seed: int = 0, q0=HOME, near: float = 0.01, far: float = 3.0,
+                 light_direction=(0.3, 0.2, 1.0), time_step: float = 1.0 / 240.0, gravity: bool = True):
+        self.arm = arm or PowerCube()
+        self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
+        self.intrinsics = _check_intrinsics(intrinsics)
+        self._proj = projection_matrix(self.intrinsics, near, far).T.ravel().tolist()  # column-major
+        self._light = [float(v) for v in light_direction]
+        self.effects = effects or ImageEffects()
+        self._rng = np.random.default_rng(seed)
+        if not time_step > 0:
+            raise ValueError(f"time_step must be > 0, got {time_step}")
+        self.time_step = float(time_step)
+        size = np.asarray(target_size, dtype=float)
+        if size.shape != (2,) or not np.all(size > 0):
+            raise ValueError(f"target_size must be two positive lengths (m), got {target_size}")
+        self.target_size = size
+
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
+        if self.client < 0:
+            raise OSError("pybullet: could not connect" + (" to a GUI (is a display available?)" if gui else ""))
+        try:
+            self._build(target_pose, target_color, table_color, int(distractors), gravity)
+            self.set_configuration(q0)
+        except Exception:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ building
+    def _build(self, target_pose, target_color, table_color, distractors, gravity):
+        c = self.client
+        p.setTimeStep(self.time_step, physicsClientId=c)
+        p.setGravity(0.0, 0.0, -9.81 if gravity else 0.0, physicsClientId=c)
+        fd, path = tempfile.mkstemp(suffix=".urdf", prefix="vservo-powercube-")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(generate_urdf(self.arm, self.hand_eye))
+            self.robot_id = p.loadURDF(path, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        finally:
+            os.unlink(path)
+        self.joint_indices = list(range(7))
+        half = np.array(TABLE_SIZE) / 2
+        self.table_id = self._static_box(half, (0.4, 0.0, -TARGET_THICKNESS - half[2]), (0, 0, 0, 1), table_color)
+        for link in (-1, 0):  # the base and the first module stand on the table: no contact there
+            p.setCollisionFilterPair(self.robot_id, self.table_id, link, -1, 0, physicsClientId=c)
+        half_t = (self.target_size[0] / 2, self.target_size[1] / 2, TARGET_THICKNESS / 2)
+        self.target_id = self._static_box(half_t, (0, 0, 0), (0, 0, 0, 1), target_color)
+        self.set_target_pose(DEFAULT_TARGET_POSE if target_pose is None else target_pose)
+        self.distractor_ids = [self._distractor() for _ in range(distractors)]
+
+    def _static_box(self, half_extents, position, quaternion, rgb) -> int:
+        """A fixed box; rgb None: collision only, not drawn."""
+        c = self.client
+        vis = -1
+        if rgb is not None:
+            rgba = [*map(float, rgb), 1.0]
+            if len(rgba) != 4 or not all(0.0 <= v <= 1.0 for v in rgba):
+                raise ValueError(f"colour must be three values in [0, 1], got {rgb}")
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=list(half_extents), rgbaColor=rgba, physicsClientId=c)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=c)
+        return p.createMultiBody(0.0, col, vis, list(position), list(quaternion), physicsClientId=c)
+
+    def _distractor(self) -> int:
+        """A box 1–3 cm, coloured, on the table 10–25 cm from the target centre."""
+        r, phi = self._rng.uniform(0.10, 0.25), self._rng.uniform(0.0, 2 * math.pi)
+        half = self._rng.uniform(0.005, 0.015, 3)
+        centre = self._target_pose[:3, 3] + r * np.array([math.cos(phi), math.sin(phi), 0.0])
+        centre[2] = -TARGET_THICKNESS + half[2]
+        yaw = self._rng.uniform(0.0, math.pi)
+        colour = self._rng.uniform(0.3, 1.0, 3) * (self._rng.permutation([1.0, 0.6, 0.2]))
+        return self._static_box(half, centre, (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)), colour)
+
+    # ----------------------------------------------------------------- the arm
+    def configuration(self) -> np.ndarray:
+        """Joint angles (7,), rad."""
+        states = p.getJointStates(self.robot_id, self.joint_indices, physicsClientId=self.client)
+        return np.array([s[0] for s in states])
+
+    def joint_velocities(self) -> np.ndarray:
+        states = p.getJointStates(self.robot_id, self.joint_indices, physicsClientId=self.client)
+        return np.array([s[1] for s in states])
+
+    def set_configuration(self, q) -> None:
+        """Kinematic reset of the 7 joints to q (zero velocity); ValueError if q is outside the limits."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (7,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"configuration must be 7 finite angles, got {q}")
+        bad = np.flatnonzero(self.arm.limits.violations(q))
+        if bad.size:
+            j = bad[0]
+            raise ValueError(f"configuration: joint {j + 1} at {q[j]:.6g} rad is outside "
+                             f"[{self.arm.limits.lower[j]:.6g}, {self.arm.limits.upper[j]:.6g}]")
+        for j, angle in zip(self.joint_indices, q):
+            p.resetJointState(self.robot_id, j, float(angle), 0.0, physicsClientId=self.client)
+
+    def step(self, n: int = 1) -> None:
+        """Advance the physics by n time steps."""
+        for _ in range(n):
+            p.stepSimulation(physicsClientId=self.client)
+
+    def _link_pose(self, link: int) -> np.ndarray:
+        s = p.getLinkState(self.robot_id, link, computeForwardKinematics=True, physicsClientId=self.client)
+        return _pose(s[4], s[5])  # URDF link frame, not the inertial frame
+
+    def flange_pose(self) -> np.ndarray:
+        """T_base_flange (4×4) as simulated."""
+        return self._link_pose(FLANGE_LINK)
+
+    def camera_pose(self) -> np.ndarray:
+        """T_base_camera (4×4) as simulated (OpenCV camera axes)."""
+        return self._link_pose(CAMERA_LINK)
+
+    # ---------------------------------------------------------------- the target
+    def target_pose(self) -> np.ndarray:
+        """T_base_target: centre of the target's top face, z along its normal."""
+        return self._target_pose.copy()
+
+    def set_target_pose(self, T_base_target) -> None:
+        """Move the target so that its top face centre and axes are T_base_target."""
+        T = check_transform(T_base_target, "target pose")
+        centre = T[:3, 3] - T[:3, 2] * (TARGET_THICKNESS / 2)  # box centre below the top face
+        p.resetBasePositionAndOrientation(self.target_id, centre.tolist(), _quaternion(T[:3, :3]),
+                                          physicsClientId=self.client)
+        self._target_pose = T.copy()
+
+    def target_corners(self) -> np.ndarray:
+        """The four top-face corners in the base frame (4, 3), counter-clockwise about the normal."""
+        sx, sy = self.target_size / 2
+        local = np.array([[sx, sy, 0, 1], [-sx, sy, 0, 1], [-sx, -sy, 0, 1], [sx, -sy, 0, 1]])
+        return (local @ self._target_pose.T)[:, :3]
+
+    def camera_pose_above_target(self, height: float = 0.10, yaw: float = 0.0) -> np.ndarray:
+        """T_base_camera `height` m above the target centre, optical axis along −normal.
+
+        At yaw = 0 the camera x axis is the target x axis (so the target's first side is
+        horizontal in the image, α = 0); yaw turns the camera about its optical axis:
+        R = [x_t, −y_t, −z_t] · Rz(yaw).
+        """
+        if not height > 0:
+            raise ValueError(f"height above target must be > 0, got {height}")
+        T_t = self._target_pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        T = np.eye(4)
+        T[:3, :3] = T_t[:3, :3] @ np.diag([1.0, -1.0, -1.0]) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        T[:3, 3] = T_t[:3, 3] + height * T_t[:3, 2]
+        return T
+
+    # ------------------------------------------------------------------ inverse kinematics
+    def configuration_for_camera_pose(self, T_base_camera, q_seed=HOME, tol: float = 1e-9,
+                                      max_iter: int = 300, damping: float = 1e-3) -> np.ndarray:
+        """Joint angles (7,) putting the camera at T_base_camera (full 6-DOF pose, roll by θ7).
+
+        Damped least squares on the flange pose T_d = T_base_camera · T_flange_camera⁻¹:
+        e = [p_d − p; log(R_d Rᵀ)] (base frame), Δq = Jᵀ(JJᵀ + δ²I)⁻¹ e with J the 6×7
+        geometric Jacobian, steps capped at 0.2 rad, clamped to the joint limits.  Starting
+        from q_seed the minimum-norm steps keep the posture near the seed.  Raises
+        ValueError if the pose is not reached to `tol` (m and rad) within the limits.
+        """
+        T_c = check_transform(T_base_camera, "camera pose")
+        T_d = T_c @ np.linalg.inv(self.hand_eye)
+        lim = self.arm.limits
+        q = lim.clamp(np.asarray(q_seed, dtype=float))
+        err = np.inf
+        for _ in range(max_iter):
+            T = self.arm.fk(q)
+            e = np.concatenate([T_d[:3, 3] - T[:3, 3], rotation_log(T_d[:3, :3] @ T[:3, :3].T)])
+            err = float(np.abs(e).max())
+            if err < tol:
+                return q
+            J = self.arm.jacobian(q)
+            dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), e)
+            q = lim.clamp(q + dq * min(1.0, 0.2 / max(np.abs(dq).max(), 1e-12)))
+        raise ValueError(f"camera pose not reachable within the joint limits from the given seed "
+                         f"(residual {err:.3g} after {max_iter} iterations)")
+
+    # ------------------------------------------------------------------ camera
+    def view_matrix(self, T_base_camera=None) -> np.ndarray:
+        """OpenGL view matrix (4×4, row-major) of the camera pose (default: the current one)."""
+        T = self.camera_pose() if T_base_camera is None else T_base_camera
+        return _FLIP @ np.linalg.inv(T)
+
+    def project(self, points_base) -> np.ndarray:
+        """Predicted pixels (N, 2) of base-frame points (N, 3): u = f_x X/Z + c_x, v = f_y Y/Z + c_y."""
+        pts = np.atleast_2d(np.asarray(points_base, dtype=float))
+        T_cb = np.linalg.inv(self.camera_pose())
+        X = pts @ T_cb[:3, :3].T + T_cb[:3, 3]
+        k = self.intrinsics
+        return np.column_stack([k.fx * X[:, 0] / X[:, 2] + k.cx, k.fy * X[:, 1] / X[:, 2] + k.cy])
+
+    def render(self) -> np.ndarray:
+        """uint8 RGB image (H, W, 3) from the eye-in-hand camera, effects applied."""
+        k = self.intrinsics
+        view = self.view_matrix().T.ravel().tolist()  # column-major for OpenGL
+        _, _, rgba, _, _ = p.getCameraImage(k.width, k.height, view, self._proj, shadow=0,
+                                            lightDirection=self._light, renderer=p.ER_TINY_RENDERER,
+                                            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
+        image = np.asarray(rgba, dtype=np.uint8).reshape(k.height, k.width, 4)[:, :, :3]
+        return image if self.effects.identity else self.effects.apply(image, self._rng)
+
+    def set_effects(self, **changes) -> None:
+        """Change image effects, e.g. `set_effects(gain=0.7, noise_std=4)` (see ImageEffects)."""
+        self.effects = replace(self.effects, **changes)
+
+    # ------------------------------------------------------------------ lifetime
+    @property
+    def connected(self) -> bool:
+        return self.client is not None and p.isConnected(physicsClientId=self.client)
+
+    def close(self) -> None:
+        """Disconnect the pybullet client (idempotent)."""
+        if self.connected:
+            p.disconnect(physicsClientId=self.client)
+        self.client = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

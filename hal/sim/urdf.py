@@ -1,0 +1,155 @@
+"""URDF of the PowerCube arm generated from its DH table (`vservo.kinematics.PowerCube`).
+
+Standard DH gives T_0_7 = Π Rz(θ_i)·Tz(d_i)·Rx(α_i) (a_i = 0).  A URDF joint places its
+child at parent · origin · Rot(axis, q), i.e. the variable rotation comes *after* the
+fixed part, so the URDF frame of `link{i}` is taken as the DH frame i−1 turned by θ_i:
+
+    F'_1 = Rz(θ1),    F'_i = F'_{i−1} · [Tz(d_{i−1}) Rx(α_{i−1})] · Rz(θ_i),
+
+joint i has origin Tz(d_{i−1}) Rx(α_{i−1}) (identity for i = 1) and axis z.  Then
+`flange` = F'_7 · Tz(d7) Rx(α7) is exactly the DH flange frame T_0_7, and `camera` =
+flange · T_flange_camera (default `vservo.frames.DEFAULT_HAND_EYE`; OpenCV camera axes:
+x right, y down, z forward).
+
+Geometry (PowerCube-like, visual = collision): a link with d_i > 0 is a rotary module
+(box) at its joint plus a tube of length d_i along its z; a link with d_i = 0 is a pivot
+module, a cylinder along its joint axis.  Masses are of the order of the real modules;
+inertias are those of the solid cylinder/box that carries the mass (about its centre).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from vservo.frames import DEFAULT_HAND_EYE
+from vservo.kinematics import PowerCube
+from vservo.paths import URDF_DIR
+
+DEFAULT_URDF_PATH = URDF_DIR / "powercube.urdf"
+
+#: Link names in URDF (and pybullet link index) order after the base.
+LINK_NAMES = ("link1", "link2", "link3", "link4", "link5", "link6", "link7", "flange", "camera")
+FLANGE_LINK = LINK_NAMES.index("flange")   # pybullet link index 7
+CAMERA_LINK = LINK_NAMES.index("camera")   # pybullet link index 8
+
+# Module sizes (m) and masses (kg), proximal to distal, PowerCube PR/PW-like.
+_MODULE_SIZE = (0.11, 0.11, 0.09, 0.09, 0.07, 0.07, 0.06)
+_TUBE_RADIUS = (0.040, None, 0.035, None, 0.030, None, 0.025)
+_MASS = (3.5, 3.0, 2.5, 2.0, 1.5, 1.2, 0.8)
+_EFFORT = (220.0, 220.0, 110.0, 110.0, 40.0, 40.0, 20.0)  # N·m
+_GRIPPER = dict(radius=0.03, length=0.04, mass=0.4)         # body between flange and camera
+_BASE = dict(radius=0.08, height=0.06, mass=5.0)
+
+_COLOURS = {"module": (0.2, 0.2, 0.22, 1.0), "tube": (0.55, 0.58, 0.62, 1.0)}
+
+
+def _rpy(R: np.ndarray) -> tuple[float, float, float]:
+    """URDF roll-pitch-yaw (R = Rz(yaw) Ry(pitch) Rx(roll)) of a proper rotation."""
+    pitch = math.asin(-max(-1.0, min(1.0, R[2, 0])))
+    if abs(math.cos(pitch)) < 1e-12:  # gimbal lock: put the whole turn in yaw
+        return 0.0, pitch, math.atan2(-R[0, 1], R[1, 1])
+    return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
+
+
+def check_transform(T, what: str) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError(f"{what}: must be a 4x4 homogeneous transform")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+        raise ValueError(f"{what}: rotation must be orthonormal with det = +1")
+    return T
+
+
+def _num(*values) -> str:
+    """Space-separated shortest round-trip decimal forms of the values (exact doubles)."""
+    return " ".join(repr(float(v)) for v in values)
+
+
+def _origin(xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0)) -> str:
+    return f'<origin xyz="{_num(*xyz)}" rpy="{_num(*rpy)}"/>'
+
+
+def _cylinder_inertia(m, r, h):
+    ixx = m * (3 * r * r + h * h) / 12.0
+    return ixx, ixx, m * r * r / 2.0
+
+
+def _inertial(mass, com, diag) -> str:
+    ixx, iyy, izz = diag
+    return (f'<inertial>{_origin(com)}<mass value="{_num(mass)}"/>'
+            f'<inertia ixx="{_num(ixx)}" ixy="0" ixz="0" iyy="{_num(iyy)}" iyz="0" izz="{_num(izz)}"/></inertial>')
+
+
+def _shape(geometry: str, xyz, colour: str) -> str:
+    """The same geometry as visual and collision; colour is a key of _COLOURS."""
+    c = _num(*_COLOURS[colour])
+    return (f"<visual>{_origin(xyz)}<geometry>{geometry}</geometry>"
+            f'<material name="{colour}"><color rgba="{c}"/></material></visual>'
+            f"<collision>{_origin(xyz)}<geometry>{geometry}</geometry></collision>")
+
+
+def _cyl(r, h):
+    return f'<cylinder radius="{_num(r)}" length="{_num(h)}"/>'
+
+
+def _box(sx, sy, sz):
+    return f'<box size="{_num(sx)} {_num(sy)} {_num(sz)}"/>'
+
+
+def _link_body(i: int, d: float) -> tuple[str, str]:
+    """(shapes, inertial) of arm link i (0-based) with DH offset d."""
+    s, m = _MODULE_SIZE[i], _MASS[i]
+    if d > 0.0:  # rotary module at the joint + tube to the next joint
+        r = _TUBE_RADIUS[i]
+        shapes = _shape(_box(s, s, s), (0.0, 0.0, s / 2), "module") + _shape(_cyl(r, d), (0.0, 0.0, d / 2), "tube")
+        return shapes, _inertial(m, (0.0, 0.0, d / 2), _cylinder_inertia(m, r, d))
+    # pivot module: a cylinder along the joint axis, centred on it
+    shapes = _shape(_cyl(s / 2, 1.1 * s), (0.0, 0.0, 0.0), "module")
+    return shapes, _inertial(m, (0.0, 0.0, 0.0), _cylinder_inertia(m, s / 2, 1.1 * s))
+
+
+def generate_urdf(arm: PowerCube | None = None, hand_eye=DEFAULT_HAND_EYE, name: str = "powercube") -> str:
+    """URDF text of `arm` (default `PowerCube()`) with a flange and a camera link (see module doc)."""
+    arm = arm or PowerCube()
+    hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
+    if np.any(arm.a != 0.0):
+        raise ValueError("generate_urdf: only DH tables with a_i = 0 are supported (PowerCube)")
+    lim = arm.limits
+    b = _BASE
+    parts = [f'<?xml version="1.0"?>\n<robot name={quoteattr(name)}>',
+             f'<link name="base_link">{_shape(_cyl(b["radius"], b["height"]), (0.0, 0.0, b["height"] / 2), "module")}'
+             f'{_inertial(b["mass"], (0.0, 0.0, 0.0), _cylinder_inertia(b["mass"], b["radius"], b["height"]))}</link>']
+    parent = "base_link"
+    for i in range(7):
+        shapes, inertial = _link_body(i, float(arm.d[i]))
+        xyz = (0.0, 0.0, float(arm.d[i - 1])) if i else (0.0, 0.0, 0.0)
+        rpy = (float(arm.alpha[i - 1]), 0.0, 0.0) if i else (0.0, 0.0, 0.0)
+        child = LINK_NAMES[i]
+        parts.append(f'<link name="{child}">{shapes}{inertial}</link>')
+        parts.append(f'<joint name="joint{i + 1}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
+                     f'{_origin(xyz, rpy)}<axis xyz="0 0 1"/>'
+                     f'<limit lower="{_num(lim.lower[i])}" upper="{_num(lim.upper[i])}" effort="{_num(_EFFORT[i])}" '
+                     f'velocity="{_num(lim.max_velocity[i])}"/><dynamics damping="0.5" friction="0.0"/></joint>')
+        parent = child
+    g = _GRIPPER
+    parts.append(f'<link name="flange">{_shape(_cyl(g["radius"], g["length"]), (0.0, 0.0, g["length"] / 2), "tube")}'
+                 f'{_inertial(g["mass"], (0.0, 0.0, g["length"] / 2), _cylinder_inertia(g["mass"], g["radius"], g["length"]))}</link>')
+    parts.append(f'<joint name="flange_joint" type="fixed"><parent link="link7"/><child link="flange"/>'
+                 f'{_origin((0.0, 0.0, float(arm.d[6])), (float(arm.alpha[6]), 0.0, 0.0))}</joint>')
+    parts.append(f'<link name="camera">{_inertial(0.05, (0.0, 0.0, 0.0), (1e-5, 1e-5, 1e-5))}</link>')
+    parts.append(f'<joint name="camera_joint" type="fixed"><parent link="flange"/><child link="camera"/>'
+                 f'{_origin(hand_eye[:3, 3], _rpy(hand_eye[:3, :3]))}</joint>')
+    parts.append("</robot>\n")
+    return "\n".join(parts)
+
+
+def write_urdf(path=DEFAULT_URDF_PATH, arm: PowerCube | None = None, hand_eye=DEFAULT_HAND_EYE) -> Path:
+    """Write `generate_urdf(arm, hand_eye)` to path (parent directories created); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(generate_urdf(arm, hand_eye))
+    return path
