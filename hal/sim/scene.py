@@ -95,7 +95,7 @@ class ImageEffects:
         if self.blur_sigma > 0.0:
             out = cv2.GaussianBlur(out, (0, 0), self.blur_sigma)
         if self.noise_std > 0.0:
-            out += rng.normal(0.0, self.noise_std, out.shape).astype(np.float32)
+            out += np.float32(self.noise_std) * rng.standard_normal(out.shape, dtype=np.float32)
         return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
@@ -116,10 +116,9 @@ def projection_matrix(intr: CameraIntrinsics, near: float, far: float) -> np.nda
 def _check_intrinsics(intr: CameraIntrinsics) -> CameraIntrinsics:
     if not isinstance(intr, CameraIntrinsics):
         raise ValueError(f"camera intrinsics: expected CameraIntrinsics, got {type(intr).__name__}")
-    if not (intr.fx > 0 and intr.fy > 0):
-        raise ValueError(f"camera intrinsics: fx, fy must be > 0, got {intr.fx}, {intr.fy}")
-    if not (int(intr.width) == intr.width > 0 and int(intr.height) == intr.height > 0):
-        raise ValueError(f"camera intrinsics: width, height must be positive integers, got {intr.width}, {intr.height}")
+    if intr.dist:
+        raise ValueError(f"camera intrinsics: the simulator renders an ideal pinhole; lens distortion "
+                         f"{intr.dist} is not supported")
     return intr
 
 
@@ -201,14 +200,12 @@ class SimScene:
         self.distractor_ids = [self._distractor() for _ in range(distractors)]
 
     def _static_box(self, half_extents, position, quaternion, rgb) -> int:
-        """A fixed box; rgb None: collision only, not drawn."""
+        """A fixed box of colour rgb; rgb None: fully transparent, which TinyRenderer skips."""
+        rgba = [1.0, 1.0, 1.0, 0.0] if rgb is None else [*map(float, rgb), 1.0]
+        if len(rgba) != 4 or not all(0.0 <= v <= 1.0 for v in rgba):
+            raise ValueError(f"colour must be three values in [0, 1], got {rgb}")
         c = self.client
-        vis = -1
-        if rgb is not None:
-            rgba = [*map(float, rgb), 1.0]
-            if len(rgba) != 4 or not all(0.0 <= v <= 1.0 for v in rgba):
-                raise ValueError(f"colour must be three values in [0, 1], got {rgb}")
-            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=list(half_extents), rgbaColor=rgba, physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=list(half_extents), rgbaColor=rgba, physicsClientId=c)
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=c)
         return p.createMultiBody(0.0, col, vis, list(position), list(quaternion), physicsClientId=c)
 
