@@ -110,19 +110,40 @@ def test_decode_rejects_malformed(fid, data):
 
 
 _KNOWN_FIRST = [*Cmd, *AllCmd]
+_VALID = [_reencode(m) for m in (*_all_requests(), *_all_answers(), Broadcast(AllCmd.HALT_ALL),
+                                 Broadcast(AllCmd.SET_BAUD_ALL, 2))]
 _ids = st.one_of(st.integers(0, 0x7FF), st.sampled_from([0x100, 0x0A1, 0x0BF, 0x0C1, 0x0DF, 0x0E1, 0x0FF]),
                  st.integers(-10, 0x1FFFFFFF))
-_data = st.one_of(
+_random_frames = st.tuples(_ids, st.one_of(
     st.binary(max_size=12),
     st.builds(lambda c, p, rest: bytes([c, p]) + rest, st.sampled_from(_KNOWN_FIRST),
               st.one_of(st.sampled_from([*PARAM_TYPES, *MODE_LAYOUTS]), st.integers(0, 255)), st.binary(max_size=8)),
-)
+))
+
+
+@st.composite
+def _near_valid_frames(draw):
+    """A valid frame with a random payload, then maybe truncated, extended, re-addressed or with a byte changed."""
+    fid, data = draw(st.sampled_from(_VALID))
+    data = data[:2] + draw(st.binary(min_size=max(len(data) - 2, 0), max_size=max(len(data) - 2, 0)))
+    edit = draw(st.sampled_from(["none", "none", "truncate", "extend", "byte", "id"]))
+    if edit == "truncate":
+        data = data[:draw(st.integers(0, len(data)))]
+    elif edit == "extend":
+        data += draw(st.binary(min_size=1, max_size=4))
+    elif edit == "byte" and data:
+        i = draw(st.integers(0, len(data) - 1))
+        data = data[:i] + bytes([draw(st.integers(0, 255))]) + data[i + 1:]
+    elif edit == "id":
+        fid += draw(st.integers(-40, 40))
+    return fid, data
 
 
 @settings(max_examples=3000, deadline=None, derandomize=True)
-@given(_ids, _data)
-def test_fuzz_decode_is_strict_and_invertible(fid, data):
+@given(st.one_of(_random_frames, _near_valid_frames()))
+def test_fuzz_decode_is_strict_and_invertible(frame):
     """Any frame either raises ProtocolError or decodes to a message that re-encodes to the same frame."""
+    fid, data = frame
     try:
         msg = P.decode(fid, data)
     except ProtocolError:

@@ -1,0 +1,229 @@
+"""One emulated PowerCube module: parameters, state word and motion, answering decoded requests.
+
+Behaviour (protocol page, "behaviour worth emulating"):
+- A module with a fault bit (ERROR, HALTED, POWERFAULT/POW_*, BEYOND_SOFT/HARD) answers
+  every command but does not move; Reset clears the fault bits and stops motion.
+- A position target outside [MinPos, MaxPos] stops the module with BEYOND_SOFT; a
+  velocity motion that reaches MinPos/MaxPos stops there with BEYOND_SOFT.
+- Ramps (FRAMP/IRAMP) follow a rest-to-rest trapezoid bounded by min(TargetVel, MaxVel)
+  and min(TargetAcc, MaxAcc), starting from the current position; RAMP_END is set when done.
+- Steps (FSTEP/ISTEP/SetIStep) move linearly to the target in the given time; a step
+  arriving while one runs is queued (FULLBUFFER, a buffer of one: a newer step replaces
+  the queued one) and starts where and when the running step ends.
+- FVEL/IVEL move at the commanded velocity clipped to ±MaxVel; FCUR/ICUR hold position.
+- Home runs a linear move to position 0 lasting `home_duration`, then sets HOME_OK.
+- Integer modes use ticks = rad · DefPulsesPerTurn / 2π.
+
+Parameters are held as float32-rounded values, as they travel on the bus, so limits read
+by a host compare exactly with the module's own checks.
+"""
+from __future__ import annotations
+
+import math
+import struct
+
+from hal.powercube import motion
+from hal.powercube.protocol import (FAULT_BITS, MODE_LAYOUTS, AllCmd, Answer, Cmd,
+                                    CubeState as S, Mode, Param, Request, ShortState)
+
+_F32 = struct.Struct("<f")
+
+#: Parameters a host may write with SetExtended; writes to the others are acknowledged and ignored.
+WRITABLE = frozenset({Param.CONFIG, Param.MOVE_MODE, Param.MAX_DELTA_POS, Param.MIN_POS, Param.MAX_POS,
+                      Param.MAX_VEL, Param.MAX_ACC, Param.MAX_CUR, Param.TARGET_VEL, Param.TARGET_ACC})
+#: Bits Reset clears.
+RESET_CLEARS = FAULT_BITS | S.TOW_ERROR | S.COMM_ERROR | S.CPU_OVERLOAD
+
+_RAMP_PHASE = {"acc": S.RAMP_ACC, "steady": S.RAMP_STEADY, "dec": S.RAMP_DEC, "end": 0}
+_POSITION_KINDS = {Mode.FRAMP: "ramp", Mode.IRAMP: "ramp", Mode.FRAMP_ACK: "ramp", Mode.IRAMP_ACK: "ramp",
+                   Mode.FSTEP: "step", Mode.ISTEP: "step", Mode.FSTEP_ACK: "step", Mode.ISTEP_ACK: "step",
+                   Mode.FVEL: "vel", Mode.IVEL: "vel", Mode.FVEL_ACK: "vel", Mode.IVEL_ACK: "vel",
+                   Mode.FCUR: "cur", Mode.ICUR: "cur", Mode.FCUR_ACK: "cur", Mode.ICUR_ACK: "cur"}
+
+
+def f32(x: float) -> float:
+    """x rounded to IEEE single precision."""
+    return _F32.unpack(_F32.pack(x))[0]
+
+
+class EmulatedModule:
+    """State and behaviour of module `module_id`; `handle(request, t)` returns its Answer."""
+
+    def __init__(self, module_id: int, lower: float, upper: float, max_vel: float, max_acc: float,
+                 position: float = 0.0, *, homed: bool = True, home_duration: float = 0.05,
+                 pulses_per_turn: int = 4096, version: int = 0x0356):
+        self.id = module_id
+        self.home_duration = float(home_duration)
+        self.params: dict[int, float | int] = {
+            Param.DEF_MIN_POS: f32(lower), Param.DEF_MAX_POS: f32(upper), Param.DEF_MAX_VEL: f32(max_vel),
+            Param.DEF_MAX_ACC: f32(max_acc), Param.DEF_CUBE_SERIAL: 10_000 + module_id, Param.DEF_CONFIG: 0,
+            Param.DEF_PULSES_PER_TURN: pulses_per_turn, Param.DEF_CUBE_VERSION: version,
+            Param.DEF_ADDRESS: module_id, Param.CONFIG: 0, Param.MOVE_MODE: 0, Param.MAX_DELTA_POS: f32(0.1),
+            Param.MIN_POS: f32(lower), Param.MAX_POS: f32(upper), Param.MAX_VEL: f32(max_vel),
+            Param.MAX_ACC: f32(max_acc), Param.MAX_CUR: f32(5.0), Param.CUR: 0.0,
+            Param.TARGET_VEL: f32(max_vel), Param.TARGET_ACC: f32(max_acc),
+        }
+        self.flags = int(S.HOME_OK) if homed else 0    # latched bits; motion bits are derived
+        self.segment = motion.Hold(f32(position))
+        self.queued: tuple[float, float] | None = None  # (target, duration) of the buffered step
+        self.dio = 0
+
+    # ------------------------------------------------------------ time evolution
+    def settle(self, t: float) -> None:
+        """Advance the profile chain to time t: start a queued step, latch end-of-motion flags."""
+        seg = self.segment
+        while t >= seg.t_end:
+            end, p = seg.t_end, seg.target
+            if seg.kind == "step" and self.queued is not None:
+                target, duration = self.queued
+                self.queued = None
+                seg = motion.Linear(end, p, target, duration)
+                continue
+            if seg.kind == "ramp":
+                self.flags |= S.RAMP_END
+            elif seg.kind == "home":
+                self.flags |= S.HOME_OK | S.RAMP_END
+            elif seg.kind == "vel":
+                self.flags |= S.BEYOND_SOFT
+            seg = motion.Hold(p)
+        self.segment = seg
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(position, velocity) at time t."""
+        self.settle(t)
+        return self.segment.at(t)
+
+    def state_word(self, t: float) -> int:
+        self.settle(t)
+        seg, word = self.segment, self.flags
+        if seg.kind == "step":
+            word |= S.MOTION | S.INPROGRESS | (S.FULLBUFFER if self.queued is not None else 0)
+        elif seg.kind == "ramp":
+            word |= S.MOTION | _RAMP_PHASE[seg.phase(t)]
+        elif seg.kind == "home" or (seg.kind == "vel" and seg.velocity):
+            word |= S.MOTION
+        return int(word)
+
+    def short_state(self, t: float) -> int:
+        """Short state byte: NOT_OK if faulted or not homed, then switch and motion bits."""
+        w = self.state_word(t)
+        b = ShortState.NOT_OK if (w & FAULT_BITS or not w & S.HOME_OK) else 0
+        for full, short in ((S.SWR, ShortState.SWR), (S.SW1, ShortState.SW1), (S.SW2, ShortState.SW2),
+                            (S.MOTION, ShortState.MOTION), (S.RAMP_END, ShortState.RAMP_END),
+                            (S.INPROGRESS, ShortState.INPROGRESS), (S.FULLBUFFER, ShortState.FULLBUFFER)):
+            if w & full:
+                b |= short
+        return int(b)
+
+    @property
+    def faulted(self) -> bool:
+        return bool(self.flags & FAULT_BITS)
+
+    # ------------------------------------------------------------ actions
+    def freeze(self, t: float, set_flags: int = 0) -> None:
+        """Stop at the current position (dropping any queued step) and latch `set_flags`."""
+        self.segment = motion.Hold(self.at(t)[0])
+        self.queued = None
+        self.flags |= set_flags
+
+    def reset(self, t: float) -> None:
+        self.freeze(t)
+        self.flags &= ~RESET_CLEARS
+
+    def home(self, t: float) -> None:
+        if self.faulted:
+            return
+        p = self.at(t)[0]
+        self.flags &= ~(S.HOME_OK | S.RAMP_END)
+        self.queued = None
+        self.segment = motion.Linear(t, p, 0.0, self.home_duration, kind="home")
+
+    def broadcast(self, command: int, t: float) -> None:
+        if command == AllCmd.RESET_ALL:
+            self.reset(t)
+        elif command == AllCmd.HOME_ALL:
+            self.home(t)
+        elif command == AllCmd.HALT_ALL:
+            self.freeze(t, S.HALTED)
+
+    def _ticks_per_rad(self) -> float:
+        return self.params[Param.DEF_PULSES_PER_TURN] / (2 * math.pi)
+
+    def _move(self, kind: str, value: float, duration: float | None, t: float) -> None:
+        """Start a motion of `kind` (ramp/step/vel/cur) with target or velocity `value`."""
+        if self.faulted:
+            return
+        p = self.params
+        pos = self.at(t)[0]
+        if kind in ("ramp", "step") and not p[Param.MIN_POS] <= value <= p[Param.MAX_POS]:
+            self.freeze(t, S.BEYOND_SOFT)
+            return
+        self.flags &= ~S.RAMP_END
+        if kind == "step":
+            if self.segment.kind == "step":
+                self.queued = (value, duration)
+            else:
+                self.segment = motion.Linear(t, pos, value, duration)
+            return
+        self.queued = None
+        if kind == "ramp":
+            self.segment = motion.Trapezoid(t, pos, value, min(p[Param.TARGET_VEL], p[Param.MAX_VEL]),
+                                            min(p[Param.TARGET_ACC], p[Param.MAX_ACC]))
+        elif kind == "vel":
+            v = max(-p[Param.MAX_VEL], min(p[Param.MAX_VEL], value))
+            self.segment = (motion.Velocity(t, pos, v, p[Param.MIN_POS], p[Param.MAX_POS]) if v
+                            else motion.Hold(pos))
+        else:  # current mode: the emulated joint holds its position
+            self.segment = motion.Hold(pos)
+
+    def read(self, param: int, t: float):
+        """Value of a parameter at time t (derived ones computed from the motion state)."""
+        if param == Param.ACT_POS:
+            return self.at(t)[0]
+        if param == Param.ACT_VEL:
+            return self.at(t)[1]
+        if param == Param.CUBE_STATE:
+            return self.state_word(t)
+        if param == Param.POS_COUNT:
+            return round(self.at(t)[0] * self._ticks_per_rad())
+        if param == Param.TARGET_POS:
+            return self.segment.target
+        if param == Param.DELTA_POS:
+            return 0.0
+        return self.params[param]
+
+    # ------------------------------------------------------------ protocol
+    def handle(self, req: Request, t: float) -> Answer:
+        """Apply a request at time t and return the module's answer."""
+        cmd = req.command
+        if cmd == Cmd.RESET:
+            self.reset(t)
+        elif cmd == Cmd.HOME:
+            self.home(t)
+        elif cmd == Cmd.HALT:
+            self.freeze(t, S.HALTED)
+        elif cmd == Cmd.GET_EXTENDED:
+            return Answer(self.id, cmd, req.param, self.read(req.param, t))
+        elif cmd == Cmd.SET_EXTENDED:
+            if req.param in WRITABLE:
+                self.params[req.param] = req.value
+            return Answer(self.id, cmd, req.param)
+        elif cmd == Cmd.SET_ISTEP:
+            self._move("step", req.value / self._ticks_per_rad(), max(req.time_ms, 1) / 1000.0, t)
+        elif cmd == Cmd.SET_MOTION:
+            return self._set_motion(req, t)
+        return Answer(self.id, cmd)
+
+    def _set_motion(self, req: Request, t: float) -> Answer:
+        lay, kind = MODE_LAYOUTS[req.param], _POSITION_KINDS[req.param]
+        value = req.value if lay.float_position else req.value / self._ticks_per_rad()
+        if kind == "cur":
+            self.params[Param.CUR] = f32(req.value if lay.float_position else float(req.value))
+        duration = max(req.time_ms, 1) / 1000.0 if lay.timed else None
+        self._move(kind, value, duration, t)
+        if not lay.extended:
+            return Answer(self.id, Cmd.SET_MOTION, req.param)
+        pos = self.at(t)[0]
+        position = pos if lay.float_position else round(pos * self._ticks_per_rad())
+        return Answer(self.id, Cmd.SET_MOTION, req.param, position, self.short_state(t), self.dio)
+
