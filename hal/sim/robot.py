@@ -66,14 +66,11 @@ class SimRobot(Robot):
         return self._qd_cmd.copy() if self.kinematic else self.scene.joint_velocities()
 
     def state(self) -> list[JointState]:
+        """Per joint: angle, velocity and flags ("halted" after halt(), "moving" above 1e-3 rad/s)."""
         q, qd = self.joint_positions(), self.joint_velocities()
-        flags = []
-        for j in range(7):
-            f = ("halted",) if self._halted else ()
-            if abs(qd[j]) > 1e-3:
-                f += ("moving",)
-            flags.append(JointState(j + 1, float(q[j]), float(qd[j]), f))
-        return flags
+        halted = ("halted",) if self._halted else ()
+        return [JointState(j + 1, float(q[j]), float(qd[j]), halted + (("moving",) if abs(qd[j]) > 1e-3 else ()))
+                for j in range(7)]
 
     # ------------------------------------------------------------------ checks
     def _check_ready(self) -> None:

@@ -20,8 +20,9 @@ shifts with these offsets); so the pixel centres are the OpenCV ones.  Rendering
 aliased (no anti-aliasing): edges are resolved to whole pixels.
 
 Images are rendered by the CPU TinyRenderer without shadows.  By default the table is
-not rasterised: it is the renderer's white background (the rasteriser's cost is per
-filled pixel, so this makes a 320×240 frame about 4× faster); `table_color` draws it.
+fully transparent, which TinyRenderer skips, so the renderer's white background is the
+light table (the rasteriser's cost is per filled pixel: a 320×240 frame takes about
+2.7 ms instead of 12 ms with a drawn table); `table_color` draws it.
 Optional effects (lighting change, blur, noise) are numpy/OpenCV post-processing
 driven by one seeded generator.
 """
@@ -46,7 +47,8 @@ from vservo.kinematics import HOME, PowerCube, rotation_log
 DEFAULT_INTRINSICS = CameraIntrinsics(fx=250.0, fy=250.0, cx=159.5, cy=119.5, width=320, height=240)
 
 #: Target on the table under the camera at HOME: centre (0.45, 0, 0), long side along base y,
-#: so that `camera_pose_above_target(0.10, 0.0)` is the camera pose at `HOME`.
+#: so that `camera_pose_above_target(0.10, 0.0)` is the camera pose at `HOME` (to 0.02 mm:
+#: HOME is given to 0.01°).
 DEFAULT_TARGET_POSE = np.array([
     [0.0, -1.0, 0.0, 0.45],
     [1.0, 0.0, 0.0, 0.0],
@@ -158,7 +160,7 @@ class SimScene:
         self._proj = projection_matrix(self.intrinsics, near, far).T.ravel().tolist()  # column-major
         self._light = [float(v) for v in light_direction]
         self.effects = effects or ImageEffects()
-        self._rng = np.random.default_rng(seed)
+        self._rng = np.random.default_rng(seed)  # image noise
         if not time_step > 0:
             raise ValueError(f"time_step must be > 0, got {time_step}")
         self.time_step = float(time_step)
@@ -171,14 +173,14 @@ class SimScene:
         if self.client < 0:
             raise OSError("pybullet: could not connect" + (" to a GUI (is a display available?)" if gui else ""))
         try:
-            self._build(target_pose, target_color, table_color, int(distractors), gravity)
+            self._build(target_pose, target_color, table_color, int(distractors), seed, gravity)
             self.set_configuration(q0)
         except Exception:
             self.close()
             raise
 
     # ------------------------------------------------------------------ building
-    def _build(self, target_pose, target_color, table_color, distractors, gravity):
+    def _build(self, target_pose, target_color, table_color, distractors, seed, gravity):
         c = self.client
         p.setTimeStep(self.time_step, physicsClientId=c)
         p.setGravity(0.0, 0.0, -9.81 if gravity else 0.0, physicsClientId=c)
@@ -197,7 +199,8 @@ class SimScene:
         half_t = (self.target_size[0] / 2, self.target_size[1] / 2, TARGET_THICKNESS / 2)
         self.target_id = self._static_box(half_t, (0, 0, 0), (0, 0, 0, 1), target_color)
         self.set_target_pose(DEFAULT_TARGET_POSE if target_pose is None else target_pose)
-        self.distractor_ids = [self._distractor() for _ in range(distractors)]
+        layout = np.random.default_rng((seed, 1))  # its own stream: image noise does not depend on it
+        self.distractor_ids = [self._distractor(layout) for _ in range(distractors)]
 
     def _static_box(self, half_extents, position, quaternion, rgb) -> int:
         """A fixed box of colour rgb; rgb None: fully transparent, which TinyRenderer skips."""
@@ -209,14 +212,14 @@ class SimScene:
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=c)
         return p.createMultiBody(0.0, col, vis, list(position), list(quaternion), physicsClientId=c)
 
-    def _distractor(self) -> int:
+    def _distractor(self, rng: np.random.Generator) -> int:
         """A box 1–3 cm, coloured, on the table 10–25 cm from the target centre."""
-        r, phi = self._rng.uniform(0.10, 0.25), self._rng.uniform(0.0, 2 * math.pi)
-        half = self._rng.uniform(0.005, 0.015, 3)
+        r, phi = rng.uniform(0.10, 0.25), rng.uniform(0.0, 2 * math.pi)
+        half = rng.uniform(0.005, 0.015, 3)
         centre = self._target_pose[:3, 3] + r * np.array([math.cos(phi), math.sin(phi), 0.0])
         centre[2] = -TARGET_THICKNESS + half[2]
-        yaw = self._rng.uniform(0.0, math.pi)
-        colour = self._rng.uniform(0.3, 1.0, 3) * (self._rng.permutation([1.0, 0.6, 0.2]))
+        yaw = rng.uniform(0.0, math.pi)
+        colour = rng.uniform(0.3, 1.0, 3) * (rng.permutation([1.0, 0.6, 0.2]))
         return self._static_box(half, centre, (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)), colour)
 
     # ----------------------------------------------------------------- the arm
