@@ -1,0 +1,122 @@
+"""Feature extraction: rasterised polygons against their analytic (Green's theorem) moments, bad input."""
+import math
+
+import numpy as np
+import pytest
+
+from vservo import synthetic as syn
+from vservo.camera import CameraIntrinsics
+from vservo.features import AlphaTracker, Features, extract_features, normalized_features, wrap_half_pi
+
+INTR = CameraIntrinsics.from_fov(640, 480, 60.0)
+SIZE = (0.08, 0.05)
+
+
+def test_polygon_moments_of_a_rectangle():
+    w, h = 3.0, 2.0
+    m = syn.polygon_moments([[1, 1], [1 + w, 1], [1 + w, 1 + h], [1, 1 + h]][::-1])  # clockwise too
+    assert m["m00"] == pytest.approx(w * h)
+    assert m["m10"] / m["m00"] == pytest.approx(2.5) and m["m01"] / m["m00"] == pytest.approx(2.0)
+    assert m["m20"] - m["m10"] ** 2 / m["m00"] == pytest.approx(w**3 * h / 12)
+    assert m["m30"] == pytest.approx(((1 + w) ** 4 - 1) / 4 * h)  # ∫x³ dx dy
+
+
+def test_rasterised_moments_match_analytic_to_subpixel():
+    """Random poses: centroid within 0.2 px, area within 0.3 px of boundary (|Δm00|/perimeter), α within 0.2°."""
+    rng = np.random.default_rng(0)
+    worst = np.zeros(3)
+    for _ in range(30):
+        T = syn.facing_pose(rng.uniform(0.25, 0.4), x=rng.uniform(-0.03, 0.03), y=rng.uniform(-0.03, 0.03),
+                            yaw=rng.uniform(-1.5, 1.5))
+        f = extract_features(syn.render_target(INTR, T, size=SIZE), INTR)
+        g = syn.target_features(T, SIZE)
+        assert f.valid, f.reason
+        px = syn.target_pixels(INTR, T, SIZE)
+        perimeter = np.linalg.norm(px - np.roll(px, -1, axis=0), axis=1).sum()
+        d_centroid = np.linalg.norm(np.array(f.centroid_px) - INTR.to_pixels([g.xg, g.yg]))
+        d_area = abs(f.a - g.a) * INTR.fx * INTR.fy / perimeter
+        worst = np.maximum(worst, [d_centroid, d_area, math.degrees(abs(wrap_half_pi(f.alpha - g.alpha)))])
+    assert worst[0] < 0.2 and worst[1] < 0.3 and worst[2] < 0.2, worst
+
+
+def test_colour_light_polarity_and_alpha_convention():
+    T = syn.facing_pose(0.3, yaw=0.5)
+    dark = extract_features(syn.render_target(INTR, T, size=SIZE, colour=(30, 40, 50), background=(200, 210, 220)), INTR)
+    light = extract_features(syn.render_target(INTR, T, size=SIZE, colour=230, background=20), INTR, polarity="light")
+    assert dark.valid and light.valid
+    assert dark.alpha == pytest.approx(0.5, abs=0.01) and light.alpha == pytest.approx(dark.alpha, abs=1e-3)
+    wrong = extract_features(syn.render_target(INTR, T, size=SIZE, colour=230, background=20), INTR)
+    assert not wrong.valid and "border" in wrong.reason  # the dark "target" is the background
+
+
+def _two_blobs(second_scale):
+    img = syn.render_target(INTR, syn.facing_pose(0.4, x=-0.06), size=SIZE)
+    other = syn.render_target(INTR, syn.facing_pose(0.4, x=0.07), size=(SIZE[0] * second_scale, SIZE[1]))
+    return np.minimum(img, other)
+
+
+@pytest.mark.parametrize("image, reason", [
+    (np.zeros((480, 640), np.uint8), "uniform"),
+    (np.full((480, 640), 255, np.uint8), "uniform"),
+    (np.full((480, 640), 0.5), "uniform"),
+    (np.full((480, 640), np.nan), "NaN"),
+    (np.zeros((480, 640), np.int32), "dtype"),
+    (np.zeros((240, 320), np.uint8), "intrinsics"),
+    (syn.render_target(INTR, syn.facing_pose(0.3, x=0.16), size=SIZE), "border"),
+    (syn.render_target(INTR, syn.facing_pose(0.3), size=(0.05, 0.05)), "isotropic"),
+    (_two_blobs(0.9), "ambiguous"),
+])
+def test_bad_images_are_invalid_with_reason(image, reason):
+    f = extract_features(image, INTR)
+    assert not f.valid and reason in f.reason
+    assert all(math.isnan(v) for v in f.vector)
+
+
+def test_too_small_target_is_invalid():
+    f = extract_features(syn.render_target(INTR, syn.facing_pose(1.0), size=SIZE), INTR, min_area=2000)
+    assert not f.valid and "too small" in f.reason and f.m00 > 0
+
+
+def test_dominant_blob_is_chosen_over_a_small_one():
+    f = extract_features(_two_blobs(0.3), INTR)
+    g = syn.target_features(syn.facing_pose(0.4, x=-0.06), SIZE)
+    assert f.valid and f.xg == pytest.approx(g.xg, abs=0.5 / INTR.fx)
+
+
+@pytest.mark.parametrize("bad", [None, [[1, 2], [3, 4]], np.zeros((4, 4, 2), np.uint8), np.zeros((0, 5), np.uint8)])
+def test_not_an_image_raises(bad):
+    with pytest.raises(ValueError, match="image"):
+        extract_features(bad, INTR)
+
+
+def test_distorted_camera_undistorts_before_measuring():
+    intr = CameraIntrinsics(INTR.fx, INTR.fy, INTR.cx, INTR.cy, 640, 480, (-0.25, 0.08, 0.0, 0.0))
+    T = syn.facing_pose(0.3, x=0.03, y=0.02, yaw=0.3)
+    f = extract_features(syn.render_target(intr, T, size=SIZE), intr)
+    g = syn.target_features(T, SIZE)
+    assert f.valid and abs(f.xg - g.xg) * INTR.fx < 1.0 and abs(f.yg - g.yg) * INTR.fy < 1.0
+
+
+def test_alpha_tracker_unwraps_modulo_pi():
+    truth = np.linspace(0.0, 4.0, 41)
+    tracker = AlphaTracker()
+    out = [tracker.update(float(wrap_half_pi(a))) for a in truth]
+    np.testing.assert_allclose(out, truth, atol=1e-12)
+    assert math.isnan(tracker.update(float("nan"))) and tracker.update(float(wrap_half_pi(4.05))) == pytest.approx(4.05)
+
+
+def test_wrap_half_pi_range():
+    a = np.array([np.pi / 2, -np.pi / 2, 3 * np.pi / 2, 0.1 + 5 * np.pi])
+    np.testing.assert_allclose(wrap_half_pi(a), [np.pi / 2, np.pi / 2, np.pi / 2, 0.1], atol=1e-12)
+
+
+def test_normalized_features_give_depth():
+    d = syn.target_features(syn.facing_pose(0.3), SIZE)
+    c = syn.target_features(syn.facing_pose(0.45, x=0.02), SIZE)
+    xn, yn, an, _ = normalized_features(c, d.a, 0.3)
+    assert an == pytest.approx(0.45) and xn == pytest.approx(0.02) and yn == pytest.approx(0.0, abs=1e-12)
+
+
+def test_from_values_checks():
+    with pytest.raises(ValueError, match="area"):
+        Features.from_values(0.0, 0.0, -1.0, 0.0)
