@@ -97,8 +97,6 @@ class PowerCube:
         self.alpha = np.radians([-90.0, 90.0, -90.0, 90.0, -90.0, 90.0, 0.0])
         self.limits = limits or JointLimits()
         self._d = tuple(self.d)
-        # sign of sin(α_i) for the lean path (cos α_i = 0 for i < 7).
-        self._sa = tuple(int(round(math.sin(al))) for al in self.alpha)
 
     # ------------------------------------------------------------------ single
     def link_frames(self, q) -> np.ndarray:
@@ -125,40 +123,21 @@ class PowerCube:
     def position_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Flange position x (3,) and the 3×6 position Jacobian ∂x/∂θ1..6.
 
-        The lean path used by every resolver at each step: exploits a_i = 0 and
-        α_i = ±90° so that each link only rotates two axis columns, then
-        J_i = z_{i−1} × (x − p_{i−1}).  Pure float arithmetic, one array built.
+        The lean path of every resolver step (see `_position_chain`): about 3 µs,
+        against about 25 µs for `fk` + `jacobian`.
         """
-        # Rotation columns (x, y, z axes) and origin of frame 0.
-        xa, ya, za = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
-        px = py = pz = 0.0
-        zs, ps = [], []
-        dd, sa = self._d, self._sa
-        for i in range(6):
-            zs.append(za)
-            ps.append((px, py, pz))
-            c, s = math.cos(q[i]), math.sin(q[i])
-            d = dd[i]
-            if d:
-                px += d * za[0]
-                py += d * za[1]
-                pz += d * za[2]
-            # Rz(θ): x' = c x + s y, y' = −s x + c y; then Rx(±90°): y'' = ±z, z'' = ∓y'.
-            nx = (c * xa[0] + s * ya[0], c * xa[1] + s * ya[1], c * xa[2] + s * ya[2])
-            ny = (c * ya[0] - s * xa[0], c * ya[1] - s * xa[1], c * ya[2] - s * xa[2])
-            if sa[i] > 0:
-                xa, ya, za = nx, za, (-ny[0], -ny[1], -ny[2])
-            else:
-                xa, ya, za = nx, (-za[0], -za[1], -za[2]), ny
-        d = dd[6]
-        px += d * za[0]
-        py += d * za[1]
-        pz += d * za[2]
-        jac = []
-        for (zx, zy, zz), (ox, oy, oz) in zip(zs, ps):
-            rx, ry, rz = px - ox, py - oy, pz - oz
-            jac.append((zy * rz - zz * ry, zz * rx - zx * rz, zx * ry - zy * rx))
-        return np.array((px, py, pz)), np.array(jac).T
+        qs = q.tolist() if isinstance(q, np.ndarray) else list(q)
+        x, jac, _ = _position_chain([math.cos(v) for v in qs], [math.sin(v) for v in qs], self._d)
+        return np.array(x), np.array(jac)
+
+    def position_chain(self, q):
+        """x (3,), J_v (3, 6) and the joint axes z_0..z_6 as a (3, 7) array.
+
+        z_6 is the flange (tool-roll) axis; J_ω,i = z_{i−1}.
+        """
+        q = _check_q(q)
+        x, jac, z = _position_chain(np.cos(q), np.sin(q), self._d)
+        return np.array(x), np.array(jac), np.array(z).T
 
     # ----------------------------------------------------------------- batched
     def link_frames_batch(self, q) -> np.ndarray:
@@ -195,15 +174,74 @@ class PowerCube:
         return np.concatenate([jv.transpose(0, 2, 1), z.transpose(0, 2, 1)], axis=1)
 
     def position_jacobian_batch(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """Flange positions (N, 3) and position Jacobians (N, 3, 6)."""
+        """Flange positions (N, 3) and position Jacobians (N, 3, 6) for q of shape (N, ≥6)."""
+        x, jac, _ = self.position_chain_batch(q)
+        return x, jac
+
+    def position_chain_batch(self, q):
+        """Batched `position_chain`: x (N, 3), J_v (N, 3, 6), axes z_0..z_6 (N, 3, 7)."""
         q = np.asarray(q, dtype=float)
-        if q.ndim == 2 and q.shape[1] == 6:
-            q = np.concatenate([q, np.zeros((q.shape[0], 1))], axis=1)
-        frames = self.link_frames_batch(q)
-        z = frames[:, :6, :3, 2]
-        p = frames[:, :6, :3, 3]
-        pe = frames[:, 7, :3, 3]
-        return pe, np.cross(z, pe[:, None, :] - p).transpose(0, 2, 1)
+        if q.ndim != 2 or q.shape[1] < 6:
+            raise ValueError(f"joint batch must have shape (N, 6) or (N, 7), got {q.shape}")
+        qt = q.T
+        x, jac, z = _position_chain(np.cos(qt), np.sin(qt), self._d)
+        n = q.shape[0]
+        x = np.stack(x, axis=-1)
+        jac = np.stack([_columns(row, n) for row in jac], axis=1)
+        z = np.stack([_columns(axis, n) for axis in z], axis=-1)
+        return x, jac, z
+
+
+def _columns(values, n: int) -> np.ndarray:
+    """Stack per-configuration values (arrays of N, or constants) as an (N, k) array."""
+    return np.stack([np.broadcast_to(v, (n,)) for v in values], axis=-1)
+
+
+def _position_chain(cq, sq, d):
+    """Flange position, position Jacobian rows and joint axes, unrolled for Table I.
+
+    With a_i = 0, each link maps the axis columns (x, y, z) of frame i−1 by
+    Rz(θ_i) then Rx(α_i):  x' = c x + s y,  and for α = −90°: y' = −z, z' = c y − s x;
+    for α = +90°: y' = z, z' = s x − c y.  Origins move along z only where d_i ≠ 0:
+    p_1 = p_2 = d1 z_0, p_3 = p_4 = p_2 + d3 z_2, p_5 = p_6 = p_4 + d5 z_4, x = p_6 + d7 z_6.
+    Column i of J_v is z_{i−1} × (x − p_{i−1}).  Works on floats and on
+    arrays of configurations alike: cq, sq are cos θ_i, sin θ_i (floats or arrays).
+    """
+    d1, _, d3, _, d5, _, d7 = d
+    c, s = cq[0], sq[0]
+    x0, x1, x2 = c, s, 0.0
+    y0, y1, y2 = 0.0, 0.0, -1.0
+    z10, z11, z12 = -s, c, 0.0
+    c, s = cq[1], sq[1]                                    # joint 2, α = +90°
+    nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
+    z20, z21, z22 = s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2
+    x0, x1, x2, y0, y1, y2 = nx0, nx1, nx2, z10, z11, z12
+    p30, p31, p32 = d3 * z20, d3 * z21, d1 + d3 * z22
+    c, s = cq[2], sq[2]                                    # joint 3, α = −90°
+    nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
+    z30, z31, z32 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
+    x0, x1, x2, y0, y1, y2 = nx0, nx1, nx2, -z20, -z21, -z22
+    c, s = cq[3], sq[3]                                    # joint 4, α = +90°
+    nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
+    z40, z41, z42 = s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2
+    x0, x1, x2, y0, y1, y2 = nx0, nx1, nx2, z30, z31, z32
+    p50, p51, p52 = p30 + d5 * z40, p31 + d5 * z41, p32 + d5 * z42
+    c, s = cq[4], sq[4]                                    # joint 5, α = −90°
+    nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
+    z50, z51, z52 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
+    x0, x1, x2, y0, y1, y2 = nx0, nx1, nx2, -z40, -z41, -z42
+    c, s = cq[5], sq[5]                                    # joint 6, α = +90°
+    z60, z61, z62 = s * x0 - c * y0, s * x1 - c * y1, s * x2 - c * y2
+    e0, e1, e2 = p50 + d7 * z60, p51 + d7 * z61, p52 + d7 * z62
+    r0, r1, r2 = e0, e1, e2 - d1                                   # x − p_1 (= x − p_2)
+    t0, t1, t2 = e0 - p30, e1 - p31, e2 - p32                      # x − p_3 (= x − p_4)
+    u0, u1, u2 = e0 - p50, e1 - p51, e2 - p52                      # x − p_5
+    jac = ((-e1, z11 * r2 - z12 * r1, z21 * t2 - z22 * t1, z31 * t2 - z32 * t1, z41 * u2 - z42 * u1, z51 * u2 - z52 * u1),
+           (e0, z12 * r0 - z10 * r2, z22 * t0 - z20 * t2, z32 * t0 - z30 * t2, z42 * u0 - z40 * u2, z52 * u0 - z50 * u2),
+           (0.0, z10 * r1 - z11 * r0, z20 * t1 - z21 * t0, z30 * t1 - z31 * t0, z40 * u1 - z41 * u0, z50 * u1 - z51 * u0))
+    axes = ((0.0, 0.0, 1.0), (z10, z11, z12), (z20, z21, z22), (z30, z31, z32),
+            (z40, z41, z42), (z50, z51, z52), (z60, z61, z62))
+    return (e0, e1, e2), jac, axes
 
 
 def _check_q(q) -> np.ndarray:

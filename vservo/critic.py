@@ -1,0 +1,193 @@
+"""The T-S fuzzy critic of the paper (section III): model, Riccati start, save/load.
+
+Rule i:  IF x is F_x^a AND y is F_y^b AND z is F_z^c  THEN  λ̂(k+1) = W_i e(k),
+
+fuzzified on the current flange position x, with Gaussian membership functions
+on an evenly spaced grid over the operating region.  The critic's output is the
+normalised fuzzy average (eq. 12)
+
+    λ̂(k+1) = Σ_i μ̄_i(x) W_i e(k),   μ̄_i = μ_i / Σ_l μ_l,  μ_i = Π_j μ_j^i(x_j),
+
+and the control is u = Δθ = R⁻¹ Jᵀ λ̂ (eq. 13, with B = −J in eq. 7).
+
+For the positioning dynamics e(k+1) = e(k) − J Δθ (A = I, B = −J), the optimal
+linear critic at a fixed Jacobian is eq. (10): W = (I + P B R⁻¹ Bᵀ)⁻¹ P A with P
+from the discrete algebraic Riccati equation; every W_i starts there.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+#: The paper's operating region, metres (section IV).
+PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
+FORMAT_VERSION = 1
+
+
+def riccati_weights(jac: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(W, P) of eq. (10) for e(k+1) = e(k) − J u: W = (I + P J R⁻¹ Jᵀ)⁻¹ P.
+
+    P solves the DARE with A = I, B = −J.  (Training-time only: the control path
+    never forms an inverse.)
+    """
+    m = jac.shape[0]
+    P = solve_discrete_are(np.eye(m), -jac, Q, R)
+    G = jac @ np.linalg.solve(R, jac.T)
+    return np.linalg.solve(np.eye(m) + P @ G, P), P
+
+
+@dataclass
+class FuzzyGrid:
+    """Gaussian membership functions on an evenly spaced grid over a box.
+
+    Zone centres c_j,k = lower_j + k s_j (k = 0..Z_j − 1, s_j the spacing) and width
+    σ_j = width · s_j.  The default width 0.5 makes the two neighbouring zones
+    prominent at each point: midway between two centres both weigh e^{−1/2} ≈ 0.61,
+    the next ones e^{−4.5} ≈ 0.011.
+    """
+
+    lower: np.ndarray = field(default_factory=lambda: np.array(PAPER_REGION[0]))
+    upper: np.ndarray = field(default_factory=lambda: np.array(PAPER_REGION[1]))
+    zones: tuple[int, int, int] = (5, 5, 5)
+    width: float = 0.5
+
+    def __post_init__(self):
+        self.lower = np.asarray(self.lower, float).reshape(3)
+        self.upper = np.asarray(self.upper, float).reshape(3)
+        self.zones = tuple(int(z) for z in np.broadcast_to(self.zones, (3,)))
+        if not np.all(self.upper > self.lower):
+            raise ValueError(f"fuzzy grid: upper {self.upper} must exceed lower {self.lower} on every axis")
+        if min(self.zones) < 2:
+            raise ValueError(f"fuzzy grid: at least 2 zones per axis, got {self.zones}")
+        if not self.width > 0:
+            raise ValueError("fuzzy grid: width must be positive")
+
+    @property
+    def spacing(self) -> np.ndarray:
+        return (self.upper - self.lower) / (np.array(self.zones) - 1)
+
+    @property
+    def sigma(self) -> np.ndarray:
+        return self.width * self.spacing
+
+    @property
+    def n_rules(self) -> int:
+        return int(np.prod(self.zones))
+
+    def centers(self, axis: int) -> np.ndarray:
+        return self.lower[axis] + self.spacing[axis] * np.arange(self.zones[axis])
+
+    def memberships(self, X: np.ndarray) -> np.ndarray:
+        """Normalised rule weights μ̄ for positions X (N, 3): (N, n_rules), rows sum to 1.
+
+        Positions are clipped to the region grown by one spacing (as the
+        compiled single-step path does), so weights never underflow.
+        """
+        X = np.clip(np.atleast_2d(X), self.lower - self.spacing, self.upper + self.spacing)
+        per_axis = []
+        for j in range(3):
+            d = (X[:, j:j + 1] - self.centers(j)) / self.sigma[j]
+            g = np.exp(-0.5 * d * d)
+            per_axis.append(g / g.sum(axis=1, keepdims=True))
+        gx, gy, gz = per_axis
+        return (gx[:, :, None, None] * gy[:, None, :, None] * gz[:, None, None, :]).reshape(len(X), -1)
+
+
+@dataclass
+class FuzzyCritic:
+    """W_i for every rule of a `FuzzyGrid`, with the cost weights Q (m×m) and R = diag(r)."""
+
+    grid: FuzzyGrid
+    weights: np.ndarray          # (n_rules, m, m)
+    Q: np.ndarray                # (m, m)
+    r: np.ndarray                # (n_joints,) diagonal of R
+    settings: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.weights = np.asarray(self.weights, float)
+        self.Q = np.asarray(self.Q, float)
+        self.r = np.asarray(self.r, float)
+        m = self.Q.shape[0]
+        if self.weights.shape != (self.grid.n_rules, m, m):
+            raise ValueError(f"critic weights: shape {self.weights.shape}, expected {(self.grid.n_rules, m, m)}")
+        if not np.all(self.r > 0):
+            raise ValueError("critic: R must be positive definite (every r_i > 0)")
+        for name, value in (("weights", self.weights), ("Q", self.Q), ("R", self.r)):
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"critic: {name} has NaN or infinite entries")
+
+    # ---------------------------------------------------------------- build
+    @classmethod
+    def from_riccati(cls, jac_ref: np.ndarray, grid: FuzzyGrid | None = None, q: float = 10.0,
+                     r: float = 1.0, settings: dict | None = None) -> "FuzzyCritic":
+        """Every W_i = eq. (10)'s W at the reference Jacobian (the paper's initialisation)."""
+        grid = grid or FuzzyGrid()
+        m, n = jac_ref.shape
+        Q, R = q * np.eye(m), r * np.eye(n)
+        W, _ = riccati_weights(jac_ref, Q, R)
+        return cls(grid, np.broadcast_to(W, (grid.n_rules, m, m)).copy(), Q, np.full(n, r), dict(settings or {}))
+
+    # ------------------------------------------------------------- evaluate
+    def costate_batch(self, X: np.ndarray, E: np.ndarray, mu: np.ndarray | None = None) -> np.ndarray:
+        """λ̂ = Σ_i μ̄_i(x) W_i e for N positions X (N, 3) and errors E (N, m)."""
+        mu = self.grid.memberships(X) if mu is None else mu
+        return np.einsum("nij,nj->ni", self.mixed_weights(mu), E)
+
+    def mixed_weights(self, mu: np.ndarray) -> np.ndarray:
+        """Σ_i μ̄_i W_i for membership rows mu (N, n_rules): (N, m, m)."""
+        m = self.Q.shape[0]
+        return (mu @ self.weights.reshape(self.grid.n_rules, m * m)).reshape(-1, m, m)
+
+    def kernel_params(self, guard: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(fuzzy, weights_t) for `vservo.kernels.critic_step` (layout documented there)."""
+        if self.Q.shape[0] != 3 or self.r.shape[0] != 6:
+            raise ValueError("the compiled critic step is for the 3-D positioning task on θ1..θ6")
+        g = self.grid
+        zmax = max(g.zones)
+        fuzzy = np.zeros((4, max(5 + zmax, 7)))
+        s, sig = g.spacing, g.sigma
+        for j in range(3):
+            k = np.arange(g.zones[j])
+            fuzzy[j, :5] = (g.zones[j], g.lower[j], s[j] / sig[j] ** 2, g.lower[j] - s[j], g.upper[j] + s[j])
+            fuzzy[j, 5:5 + g.zones[j]] = np.exp(-(k * s[j]) ** 2 / (2 * sig[j] ** 2))
+        fuzzy[3, 0] = 1.0 if guard else 0.0
+        fuzzy[3, 1:7] = 1.0 / self.r
+        return fuzzy, np.ascontiguousarray(self.weights.reshape(g.n_rules, 9).T)
+
+    # --------------------------------------------------------------- files
+    def save(self, path) -> None:
+        """Write an .npz with everything needed to use the critic (format version 1)."""
+        g = self.grid
+        np.savez(path, format_version=FORMAT_VERSION, kind="vservo-fuzzy-critic",
+                 lower=g.lower, upper=g.upper, zones=np.array(g.zones), width=g.width,
+                 weights=self.weights, Q=self.Q, r=self.r, settings=json.dumps(self.settings))
+
+    @classmethod
+    def load(cls, path) -> "FuzzyCritic":
+        """Read a critic .npz; refuse unknown versions, wrong shapes and non-finite values."""
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                data = {k: f[k] for k in f.files}
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: not a readable critic file ({exc})") from exc
+        required = ("format_version", "kind", "lower", "upper", "zones", "width", "weights", "Q", "r", "settings")
+        missing = [k for k in required if k not in data]
+        if missing:
+            raise ValueError(f"{path}: critic file lacks field(s) {', '.join(missing)}")
+        if str(data["kind"]) != "vservo-fuzzy-critic":
+            raise ValueError(f"{path}: field 'kind' is {data['kind']!r}, not a vservo fuzzy critic")
+        if int(data["format_version"]) != FORMAT_VERSION:
+            raise ValueError(f"{path}: critic format version {int(data['format_version'])} is not supported "
+                             f"(this vservo reads version {FORMAT_VERSION})")
+        zones = data["zones"]
+        if zones.shape != (3,):
+            raise ValueError(f"{path}: field 'zones' must hold 3 counts, has shape {zones.shape}")
+        try:
+            settings = json.loads(str(data["settings"]))
+            grid = FuzzyGrid(data["lower"], data["upper"], tuple(int(z) for z in zones), float(data["width"]))
+            return cls(grid, data["weights"], data["Q"], data["r"], settings)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{path}: {exc}") from exc

@@ -1,0 +1,80 @@
+"""Closed-loop positioning runs: the paper's Fig. 2–5 experiments and many-pair statistics.
+
+A run applies a resolver for `steps` steps, e(k) = x_d − x(θ(k)), θ(k+1) = θ(k) + solve(θ(k), e(k)),
+and records the flange error after every step.  Every resolver is driven through
+its public `solve` on the same pairs, so the figures compare like for like.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from vservo.kinematics import PowerCube
+from vservo.resolver import Resolver
+
+TOLERANCE = 0.5e-3  # the paper's 0.5 mm
+
+
+@dataclass
+class Run:
+    q: np.ndarray          # (steps + 1, 7) joint angles
+    x: np.ndarray          # (steps + 1, 3) flange positions
+    dq: np.ndarray         # (steps, 7) joint steps
+    error: np.ndarray      # (steps + 1,) ‖x_d − x‖, metres
+    violations: int        # joints commanded past a limit (before clamping)
+    solve_seconds: float   # time spent inside resolver.solve
+
+
+def run_to_goal(resolver: Resolver, q_start, x_goal, steps: int = 10, arm: PowerCube | None = None) -> Run:
+    arm = arm or resolver.arm
+    q = np.asarray(q_start, float).copy()
+    x_goal = np.asarray(x_goal, float)
+    qs, xs, dqs, errs = [q.copy()], [], [], []
+    violations, spent = 0, 0.0
+    x, _ = arm.position_jacobian(q)
+    xs.append(x)
+    errs.append(np.linalg.norm(x_goal - x))
+    clock = time.perf_counter
+    for _ in range(steps):
+        t0 = clock()
+        dq = resolver.solve(q, x_goal - x)
+        spent += clock() - t0
+        violations += resolver.last_violations
+        q = q + dq
+        x, _ = arm.position_jacobian(q)
+        qs.append(q.copy())
+        xs.append(x)
+        dqs.append(dq)
+        errs.append(np.linalg.norm(x_goal - x))
+    return Run(np.array(qs), np.array(xs), np.array(dqs), np.array(errs), violations, spent)
+
+
+def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps: int = 10,
+                   progress=None) -> dict:
+    """Statistics over start/goal pairs: fraction within 0.5 mm, median/p99/max error (mm),
+    limit violations, µs per step, and how many runs ever grew past their start error."""
+    final = np.empty(len(goals))
+    grew = 0
+    violations = 0
+    spent = 0.0
+    for i, (q0, xg) in enumerate(zip(q_starts, goals)):
+        run = run_to_goal(resolver, q0, xg, steps)
+        final[i] = run.error[-1]
+        grew += bool(np.any(run.error[1:] > run.error[0] * (1 + 1e-9)))
+        violations += run.violations
+        spent += run.solve_seconds
+        if progress and (i + 1) % 100 == 0:
+            progress(i + 1)
+    mm = final * 1e3
+    return {
+        "pairs": int(len(goals)),
+        "within_0.5mm": float(np.mean(final < TOLERANCE)),
+        "median_mm": float(np.median(mm)),
+        "p99_mm": float(np.percentile(mm, 99)),
+        "max_mm": float(mm.max()),
+        "limit_violations": int(violations),
+        "diverged": int(grew),
+        "us_per_step": spent / (len(goals) * steps) * 1e6,
+    }

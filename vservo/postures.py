@@ -1,0 +1,69 @@
+"""Start postures and start/goal pairs in the operating region, batched.
+
+Two families, because a critic fuzzified on the flange position x alone meets
+several arm postures for one x:
+
+- ``home``: the posture the arm takes when it moves the flange from the home
+  posture (`vservo.kinematics.HOME`) to x, with damped least squares — how a real
+  session reaches a start point;
+- ``random``: joint angles drawn uniformly within the limits, kept when the
+  flange falls inside the region (rejection sampling).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from vservo.kinematics import HOME, PowerCube
+
+FAMILIES = ("home", "random")
+
+
+def uniform_in_box(rng: np.random.Generator, n: int, lower, upper) -> np.ndarray:
+    return rng.uniform(lower, upper, size=(n, 3))
+
+
+def reach_from(arm: PowerCube, goals: np.ndarray, q_start=HOME, iterations: int = 60, damping: float = 1e-3,
+               max_step: float = 0.2, tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+    """Batched damped-least-squares reach: postures (N, 7) and a mask of those within tol.
+
+    Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e per configuration, capped at max_step per joint,
+    clamped to the limits.  Set-up only, not a control path.
+    """
+    goals = np.atleast_2d(goals)
+    q = np.tile(np.asarray(q_start, float), (len(goals), 1))
+    lo, hi = arm.limits.lower[:6], arm.limits.upper[:6]
+    eye = damping ** 2 * np.eye(3)
+    for _ in range(iterations):
+        x, jac = arm.position_jacobian_batch(q)
+        e = goals - x
+        step = np.einsum("nji,nj->ni", jac, np.linalg.solve(jac @ jac.transpose(0, 2, 1) + eye, e[..., None])[..., 0])
+        peak = np.abs(step).max(axis=1, keepdims=True)
+        step *= np.minimum(1.0, max_step / np.maximum(peak, 1e-300))
+        q[:, :6] = np.clip(q[:, :6] + step, lo, hi)
+    x, _ = arm.position_jacobian_batch(q)
+    return q, np.linalg.norm(goals - x, axis=1) < tol
+
+
+def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: str, lower, upper) -> np.ndarray:
+    """n postures (n, 7) whose flange lies in the box [lower, upper], from the given family."""
+    if family not in FAMILIES:
+        raise ValueError(f"posture family {family!r}: choose one of {', '.join(FAMILIES)}")
+    out = []
+    have = 0
+    while have < n:
+        want = n - have
+        if family == "home":
+            q, ok = reach_from(arm, uniform_in_box(rng, want, lower, upper))
+        else:
+            q = rng.uniform(arm.limits.lower, arm.limits.upper, size=(8 * want + 64, 7))
+            q[:, 6] = 0.0
+            x, _ = arm.position_jacobian_batch(q)
+            ok = np.all((x >= lower) & (x <= upper), axis=1)
+        out.append(q[ok][:want])
+        have += len(out[-1])
+    return np.concatenate(out)[:n]
+
+
+def sample_pairs(arm: PowerCube, rng: np.random.Generator, n: int, family: str, lower, upper):
+    """(q_start (n, 7), x_goal (n, 3)): start postures of a family, goals uniform in the box."""
+    return sample_postures(arm, rng, n, family, lower, upper), uniform_in_box(rng, n, lower, upper)

@@ -1,0 +1,136 @@
+"""Cartesian → joint resolvers behind one interface: `solve(q, e) → dq`.
+
+q: 7 joint angles; e: the Cartesian step toward the goal, [Δx, Δy, Δz] in the
+base frame (metres), optionally with a 4th entry Δφ_z, a rotation about the tool
+(flange z) axis (rad).  dq: 7 joint steps.
+
+θ1..θ6 resolve the position step (the paper's positioning task); with a 4-D step
+the wrist roll θ7 makes the tool roll: Δθ7 = Δφ_z − z_6ᵀ J_ω,1..6 Δθ1..6, which
+undoes the roll that θ1..6 cause.  Every resolver then applies the same per-step
+cap (max |Δθ_i| ≤ max_step) and clamps q + dq to the joint limits; `last_violations`
+says how many joints the step would have taken past a limit before clamping, and
+`violations` counts them over the resolver's life.
+
+- `CriticResolver`: Δθ = R⁻¹ Jᵀ λ̂ with the T-S fuzzy critic (eq. 13); no
+  pseudo-inverse, no solve, no inverse on this path.
+- `PinvResolver`: Δθ = J⁺ e.
+- `DLSResolver`: Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e (solved).
+- `LQRResolver`: the exact per-step optimum the critic approximates: the DARE
+  with A = I, B = −J(q) solved at every step, Δθ = (R + Jᵀ P J)⁻¹ Jᵀ P e.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from vservo import kernels
+from vservo.critic import FuzzyCritic
+from vservo.kinematics import PowerCube
+from vservo.paths import CRITIC_DIR
+
+DEFAULT_CRITIC = CRITIC_DIR / "critic.npz"
+DEFAULT_MAX_STEP = 0.2
+
+
+class Resolver:
+    """Base: checks inputs, runs the method's compiled step, keeps limit statistics."""
+
+    name = "resolver"
+
+    def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP):
+        self.arm = arm or PowerCube()
+        if not max_step > 0:
+            raise ValueError("max_step must be positive")
+        self.max_step = float(max_step)
+        self._arm = kernels.pack_arm(self.arm, self.max_step)
+        self.last_violations = 0
+        self.violations = 0
+
+    def solve(self, q, e) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        e = np.asarray(e, dtype=float)
+        if q.shape != (7,) or e.shape not in ((3,), (4,)):
+            raise ValueError(f"{self.name}: q must have 7 entries and e 3 or 4, got {q.shape} and {e.shape}")
+        dq, n = self._step(q, e)
+        self.last_violations = n
+        self.violations += n
+        return dq
+
+    def _step(self, q, e):
+        raise NotImplementedError
+
+
+class CriticResolver(Resolver):
+    """The paper's resolver: Δθ = R⁻¹ Jᵀ λ̂(x, e), λ̂ from the T-S fuzzy critic.
+
+    `guard` (default on) shortens a step to the first-order optimum along itself
+    (see `vservo.kernels.critic_step`) so that the critic cannot overshoot at
+    postures unlike those it was trained on.
+    """
+
+    name = "critic"
+
+    def __init__(self, critic: FuzzyCritic, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP,
+                 guard: bool = True):
+        super().__init__(arm, max_step)
+        self.critic = critic
+        self._fuzzy, self._weights_t = critic.kernel_params(guard)
+
+    @classmethod
+    def default(cls, **kwargs) -> "CriticResolver":
+        """The shipped, trained critic (data/critic/critic.npz)."""
+        return cls(FuzzyCritic.load(DEFAULT_CRITIC), **kwargs)
+
+    def _step(self, q, e):
+        return kernels.critic_step(q, e, self._arm, self._fuzzy, self._weights_t)
+
+
+class PinvResolver(Resolver):
+    name = "pinv"
+
+    def _step(self, q, e):
+        return kernels.pinv_step(q, e, self._arm)
+
+
+class DLSResolver(Resolver):
+    name = "dls"
+
+    def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP, damping: float = 0.01):
+        super().__init__(arm, max_step)
+        self.damping2 = float(damping) ** 2
+
+    def _step(self, q, e):
+        return kernels.dls_step(q, e, self._arm, self.damping2)
+
+
+class LQRResolver(Resolver):
+    name = "lqr"
+
+    def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP, q: float = 10.0,
+                 r: float = 1.0):
+        super().__init__(arm, max_step)
+        self.Q, self.R = q * np.eye(3), r * np.eye(6)
+
+    def _step(self, q, e):
+        _, jac = self.arm.position_jacobian(q)
+        P = solve_discrete_are(np.eye(3), -jac, self.Q, self.R)
+        dq6 = np.linalg.solve(self.R + jac.T @ P @ jac, jac.T @ P @ e[:3])
+        return kernels.finish_step(q, dq6, e, self._arm)
+
+
+RESOLVERS = {"critic": CriticResolver, "pinv": PinvResolver, "dls": DLSResolver, "lqr": LQRResolver}
+
+
+def make_resolver(name: str, critic_path=None, q_weight: float | None = None, **kwargs) -> Resolver:
+    """A resolver by name; the critic from `critic_path` (default: the shipped one).
+
+    The LQR reference takes its Q, R from the critic in use when one is given, so
+    that the two solve the same problem.
+    """
+    if name not in RESOLVERS:
+        raise ValueError(f"unknown resolver {name!r}; choose one of {', '.join(RESOLVERS)}")
+    if name == "critic":
+        return CriticResolver(FuzzyCritic.load(critic_path or DEFAULT_CRITIC), **kwargs)
+    if name == "lqr" and q_weight is not None:
+        kwargs.setdefault("q", q_weight)
+    return RESOLVERS[name](**kwargs)

@@ -1,0 +1,165 @@
+"""SNAC training of the T-S fuzzy critic (paper section III, steps 1–10), batched.
+
+For a batch of operating points, at each step k:
+
+    λ_a(k+1) = Σ_i μ̄_i(x(k)) W_i e(k)                      (step 2, eq. 12)
+    u(k)     = R⁻¹ Jᵀ λ_a(k+1)                              (step 3, eq. 13)
+    e(k+1)   = plant(e(k), u(k))                            (step 4)
+    λ(k+2)   = Σ_i μ̄_i(x(k+1)) W_i e(k+1)                  (step 5)
+    λ_d(k+1) = Q e(k+1) + λ(k+2)                            (step 6, costate eq. 8, A = I)
+
+and every W_i moves towards the target by a normalised least-mean-squares step
+over the batch,
+
+    W_i ← W_i + η · Σ_n μ̄_i,n δ_n e_nᵀ / Σ_n μ̄_i,n ‖e_n‖²,
+    δ_n = (I + (Q + W(x_n)) G_n)⁻¹ (λ_d,n − λ_a,n),   G = J R⁻¹ Jᵀ,
+
+(η the paper's learning rate, 0.5).  The factor (I + (Q + W) G)⁻¹ accounts for
+how the target itself moves with W through e(k+1) (∂λ_d/∂W ∋ −(Q + W) G dW e):
+without it the iteration W ← (Q + W)(I − G W) overshoots and diverges for stiff
+costs (with Q = 10·I, (Q + W) G reaches ≈ 7 at some postures); with it the
+linearised iteration contracts for η ≤ 1.  This is training only: the control
+path (eq. 13) never solves or inverts anything.  Operating zones S_i = {‖e‖ < C_i} grow
+(C_1 < C_2 < …); in each, N_D points run N steps, repeated until the relative
+change of W over a pass is below `tol` (step 9), then the next zone (step 10).
+
+In the linear case (constant J) the fixed point is eq. (10): W = P − Q =
+(I + P J R⁻¹ Jᵀ)⁻¹ P, with P the DARE solution.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from vservo.critic import FuzzyCritic
+from vservo.kinematics import PowerCube
+from vservo.postures import sample_postures, uniform_in_box
+
+
+@dataclass
+class TrainingConfig:
+    points: int = 500_000                      # N_D summed over the zones
+    steps: int = 50                            # N, steps from each point
+    radii: tuple = (0.05, 0.1, 0.2, 0.4, 0.8)  # C_i, metres
+    learning_rate: float = 0.5                 # η
+    batch: int = 5000                          # points simulated together
+    max_passes: int = 3                        # repeats of a zone before moving on regardless
+    tol: float = 1e-3                          # convergence: relative change of W over a pass
+    postures: str = "home"                     # start-posture family (vservo.postures)
+    pool: int = 20_000                         # distinct start postures drawn from the family
+    max_step: float = 0.2                      # per-step joint cap, rad (as the resolver)
+    seed: int = 0
+
+
+class ArmPlant:
+    """The positioning task of the real arm: e(k+1) = x_d − x(θ(k) + Δθ(k)).
+
+    The step is capped and clamped exactly as the resolver does, so that the
+    critic is trained on the motion it will command.
+    """
+
+    def __init__(self, arm: PowerCube, lower, upper, family: str, pool: int, max_step: float,
+                 rng: np.random.Generator):
+        self.arm, self.lower, self.upper, self.max_step = arm, np.asarray(lower), np.asarray(upper), max_step
+        self.pool = sample_postures(arm, rng, pool, family, self.lower, self.upper)
+        self.pool_x, _ = arm.position_jacobian_batch(self.pool)
+
+    def sample(self, rng: np.random.Generator, n: int, radius: float):
+        """Start postures from the pool, goals uniform in the ball ‖x_d − x‖ < radius (kept in the box)."""
+        idx = rng.integers(len(self.pool), size=n)
+        direction = rng.normal(size=(n, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        goal = self.pool_x[idx] + direction * radius * rng.uniform(size=(n, 1)) ** (1 / 3)
+        return self.pool[idx].copy(), np.clip(goal, self.lower, self.upper)
+
+    def observe(self, state):
+        q, goal = state
+        x, jac = self.arm.position_jacobian_batch(q)
+        return x, goal - x, jac
+
+    def apply(self, state, u):
+        q, goal = state
+        peak = np.abs(u).max(axis=1, keepdims=True)
+        u = u * np.minimum(1.0, self.max_step / np.maximum(peak, 1e-300))
+        q = q.copy()
+        q[:, :6] = np.clip(q[:, :6] + u, self.arm.limits.lower[:6], self.arm.limits.upper[:6])
+        return q, goal
+
+
+class LinearPlant:
+    """e(k+1) = e(k) − J u with a constant J: the case where SNAC must give eq. (10)."""
+
+    def __init__(self, jac: np.ndarray, lower, upper):
+        self.jac, self.lower, self.upper = np.asarray(jac, float), np.asarray(lower), np.asarray(upper)
+
+    def sample(self, rng, n, radius):
+        x = uniform_in_box(rng, n, self.lower, self.upper)
+        direction = rng.normal(size=(n, self.jac.shape[0]))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        return x, direction * radius * rng.uniform(0.1, 1.0, size=(n, 1))
+
+    def observe(self, state):
+        x, e = state
+        return x, e, np.broadcast_to(self.jac, (len(x),) + self.jac.shape)
+
+    def apply(self, state, u):
+        x, e = state
+        return x, e - u @ self.jac.T
+
+
+def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> dict:
+    """Run SNAC on `critic` in place; returns a summary (passes, changes, throughput).
+
+    `progress(done_transitions, total_planned, text)` is called after each batch.
+    """
+    rng = np.random.default_rng(config.seed)
+    r_inv = 1.0 / critic.r
+    Q = critic.Q
+    n_rules, m = critic.grid.n_rules, Q.shape[0]
+    per_zone = max(1, config.points // len(config.radii))
+    planned = per_zone * config.steps * len(config.radii)
+    done = 0
+    history = []
+    t0 = time.perf_counter()
+    for zone, radius in enumerate(config.radii):
+        for pass_ in range(config.max_passes):
+            before = critic.weights.copy()
+            left = per_zone
+            while left > 0:
+                n = min(config.batch, left)
+                left -= n
+                state = plant.sample(rng, n, radius)
+                x, e, jac = plant.observe(state)
+                mu = critic.grid.memberships(x)
+                for _ in range(config.steps):
+                    mixed = critic.mixed_weights(mu)
+                    lam_a = np.einsum("nij,nj->ni", mixed, e)
+                    u = np.einsum("nji,nj->ni", jac, lam_a) * r_inv
+                    state = plant.apply(state, u)
+                    x1, e1, jac1 = plant.observe(state)
+                    mu1 = critic.grid.memberships(x1)
+                    lam_d = e1 @ Q.T + critic.costate_batch(x1, e1, mu1)
+                    gram = np.einsum("nij,nkj->nik", jac * r_inv[None, None, :jac.shape[2]], jac)
+                    stiff = np.eye(m) + (Q + mixed) @ gram
+                    delta = np.linalg.solve(stiff, (lam_d - lam_a)[..., None])[..., 0]
+                    num = mu.T @ (delta[:, :, None] * e[:, None, :]).reshape(n, m * m)
+                    den = mu.T @ np.einsum("ni,ni->n", e, e)
+                    critic.weights += config.learning_rate * (num / np.maximum(den, 1e-300)[:, None]).reshape(
+                        n_rules, m, m) * (den > 0)[:, None, None]
+                    x, e, jac, mu = x1, e1, jac1, mu1
+                done += n * config.steps
+                if progress:
+                    progress(done, planned, f"zone {zone + 1}/{len(config.radii)} (C={radius:g} m) pass {pass_ + 1}")
+            change = float(np.linalg.norm(critic.weights - before) / np.linalg.norm(before))
+            history.append({"zone": zone + 1, "radius": radius, "pass": pass_ + 1, "relative_change": change})
+            if not np.all(np.isfinite(critic.weights)):
+                raise FloatingPointError(f"SNAC diverged in zone {zone + 1} (C={radius} m): lower the learning rate")
+            if change < config.tol:
+                break
+    elapsed = time.perf_counter() - t0
+    summary = {"transitions": done, "seconds": elapsed, "transitions_per_s": done / elapsed, "history": history}
+    critic.settings = {**critic.settings, "training": asdict(config), "summary": {
+        k: summary[k] for k in ("transitions", "seconds", "transitions_per_s")}}
+    return summary
