@@ -273,3 +273,13 @@ def test_open_powercube_rejects_bad_log_suffix(tmp_path):
 def test_open_powercube_without_modules_times_out():
     with pytest.raises(CommunicationTimeout, match="no PowerCube module"):
         open_powercube("virtual", f"drv-empty-{next(_channels)}", timeout=0.01)
+
+
+def test_bench_wire_time_of_a_cycle():
+    from vservo.bench import can_cycle
+
+    assert can_cycle.frame_bits(8) == (111, 135) and can_cycle.frame_bits(0) == (47, 55)
+    result, text = can_cycle.run(quick=True)
+    wire = result["wire_1mbit"]
+    assert (wire["frames"], wire["bits"], wire["bits_worst_stuffing"]) == (14, 14 * 111, 14 * 135)
+    assert set(result["cycle_us"]) == {"driver", "bare python-can"} and "wire time" in text

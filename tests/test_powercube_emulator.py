@@ -213,3 +213,35 @@ def test_bad_configuration():
         EmulatedChain({"interface": "virtual", "channel": "emu-bad"}, [1, 2])
     with pytest.raises(ValueError, match="joint 2"):
         EmulatedChain({"interface": "virtual", "channel": "emu-bad"}, range(1, 8), initial_positions=[0, 9, 0, 0, 0, 0, 0])
+
+
+def test_cli_emulator_answers_discovery(capsys):
+    import json
+    import threading
+
+    from hal.powercube import PowerCubeChain
+    from vservo import cli
+
+    channel = f"emu-cli-{next(_channels)}"
+    host = can.Bus(interface="virtual", channel=channel)
+    codes = []
+    runner = threading.Thread(target=lambda: codes.append(cli.main(
+        ["emulate-powercube", "--channel", channel, "--modules", "3", "--duration", "1.0", "--json"])))
+    runner.start()
+    try:
+        found = []
+        while not found and runner.is_alive():
+            found = PowerCubeChain.discover(host, timeout=0.05)
+    finally:
+        runner.join()
+        host.shutdown()
+    assert found == [1, 2, 3] and codes == [0]
+    out = json.loads(capsys.readouterr().out)
+    assert out["modules"] == [1, 2, 3] and out["answers"] >= 3
+
+
+def test_cli_rejects_bad_module_count(capsys):
+    from vservo import cli
+
+    assert cli.main(["emulate-powercube", "--channel", "x", "--modules", "40"]) == 2
+    assert "--modules 40" in capsys.readouterr().err
