@@ -120,3 +120,19 @@ def test_normalized_features_give_depth():
 def test_from_values_checks():
     with pytest.raises(ValueError, match="area"):
         Features.from_values(0.0, 0.0, -1.0, 0.0)
+
+
+def test_cli_features_json_and_plot(tmp_path, capsys):
+    import json
+
+    import cv2
+
+    from vservo.cli import main
+    path, plot = tmp_path / "t.png", tmp_path / "p.png"
+    cv2.imwrite(str(path), syn.render_target(INTR, syn.facing_pose(0.3, yaw=0.4), size=SIZE))
+    assert main(["features", str(path), "--json", "--plot", str(plot)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["features"]["valid"] and out["features"]["alpha_deg"] == pytest.approx(22.9, abs=0.3)
+    assert plot.stat().st_size > 0
+    assert main(["features", str(tmp_path / "missing.png")]) == 2
+    assert main(["features", str(path), "--intrinsics", "1,2,3"]) == 2

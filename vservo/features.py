@@ -160,7 +160,7 @@ class Region:
     reason: str = ""
 
 
-def _check_image(image) -> tuple[np.ndarray | None, str]:
+def check_image(image) -> tuple[np.ndarray | None, str]:
     """(uint8 image, "") or (None, reason) for a usable-but-bad image; ValueError if not an image."""
     if not isinstance(image, np.ndarray):
         raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
@@ -264,7 +264,7 @@ def extract_features(image, intrinsics: CameraIntrinsics, *, polarity: str = "da
     size not matching the intrinsics, uniform, no/ambiguous/cut/too small (< min_area px)/isotropic
     region.  Raises ValueError only if `image` is not an image array at all.
     With lens distortion in `intrinsics` the frame is undistorted first (cv2.remap)."""
-    image, reason = _check_image(image)
+    image, reason = check_image(image)
     if image is None:
         return Features.invalid(reason)
     h, w = image.shape[:2]
