@@ -191,10 +191,13 @@ def test_dropped_answers_within_retries_are_recovered(rig):
     assert chain.faulted is None and HALT_ALL not in rig.heard()
 
 
-def test_late_answer_is_not_mistaken(rig):
+def test_delayed_answer_recovered_by_retry(rig):
     chain = rig.chain()
-    rig.emu.delay_answers(1, delay=TIMEOUT * 1.5, module=1)     # arrives during the retry window
+    rig.heard()
+    rig.emu.delay_answers(1, delay=TIMEOUT * 1.5, module=1)     # misses the first attempt's window
     np.testing.assert_array_equal(chain.joint_positions(), np.zeros(7))
+    asked = [f for f in rig.heard() if f == (P.GET_BASE + 1, b"\x0A\x3C")]
+    assert len(asked) == 2 and chain.faulted is None            # asked twice, no halt
 
 
 def test_halt_and_velocity_mode(rig):
