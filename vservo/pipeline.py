@@ -1,0 +1,213 @@
+"""One eye-in-hand servo iteration, and the loop that runs it live (HAL robot) or offline (frames).
+
+One iteration (`ServoPipeline.step`), the data flow of DESIGN.md:
+
+1. features  s = extract_features(image)                      (normalized moments)
+2. control   v_c = −K L*⁻¹ (s − s*)                           (camera body twist, L at the desired pose)
+3. frames    V_f = Ad(T_flange_camera) v_c                    (flange body twist)
+             V_b = [R v_f; R ω_f], R = R_base_flange(q)       (flange twist in the base frame, FK of q)
+4. resolver  e = [v_b·dt, ω_z,tool·dt],  ω_z,tool = ω_f[2]    (base-frame step + roll about the tool axis)
+             dq = resolver.solve(q, e),  q_target = q + dq
+
+Why e = twist·dt: the resolvers take a Cartesian *step* (metres, radians) and the servo law
+gives a *velocity*; over one control period dt the first-order displacement of the flange is
+V_b·dt, so the step handed to the resolver is exactly the motion the law asks for in one
+period.  The product K·dt (gain × period) is then the fraction of the feature error removed
+per iteration.  The tool roll ω_z,tool = z_flangeᵀ ω_b is the flange-frame z component.
+The camera tilt rates ω_x, ω_y are zero in v_c (the paper's 4-DOF law) and are not part of
+the resolver's step, so they are not commanded: the orientation about those axes is left to
+the resolver's redundancy resolution (see the servo report for the measured drift).
+
+A lost target (invalid features) gives v_c = 0, hence dq = 0 (the arm holds still).
+
+`ServoLoop` runs iterations from a `hal.Robot` (its `.camera`, `joint_positions()` and
+`move_to`) or from a frame source (a `.grab()` object, a callable or an iterable of images)
+with an optional joint-position source, and yields one `IterationRecord` per iteration with
+the time spent per stage: grab (render or camera), features, control, resolver, hal.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vservo.camera import CameraIntrinsics
+from vservo.control import VisualServoLaw
+from vservo.features import Features, extract_features
+from vservo.frames import DEFAULT_HAND_EYE, camera_twist_to_flange, check_transform, flange_twist_to_base
+from vservo.kinematics import PowerCube
+from vservo.resolver import make_resolver
+
+DURATION_SLACK = 1e-3  # s
+STAGES = ("grab", "features", "control", "resolver", "hal")
+DEFAULT_DT = 0.1      # s, control period
+DEFAULT_GAIN = 3.0    # 1/s; K·dt = 0.3 of the error removed per iteration
+
+#: Everything that defines a pipeline besides the camera and s* (JSON-serialisable; recorded with sequences).
+DEFAULT_SETTINGS = {"gain": DEFAULT_GAIN, "dt": DEFAULT_DT, "interaction": "desired", "max_linear": 0.2,
+                    "max_angular": math.pi / 4, "polarity": "dark", "resolver": "critic", "critic": None,
+                    "hand_eye": DEFAULT_HAND_EYE.tolist()}
+
+
+@dataclass
+class IterationRecord:
+    """What one iteration saw and commanded.  Arrays are None where they could not be formed
+    (no q: no base twist, step or joint target)."""
+
+    index: int
+    features: Features
+    valid: bool
+    reason: str
+    error: np.ndarray            # e = s − s* (4,), NaN when lost
+    v_c: np.ndarray              # camera body twist (6,)
+    saturated: bool
+    q: np.ndarray | None = None           # joint angles the step was resolved at (7,)
+    twist_base: np.ndarray | None = None  # flange twist in the base frame (6,)
+    step: np.ndarray | None = None        # resolver input [Δx, Δy, Δz, Δφ_z] (4,)
+    dq: np.ndarray | None = None          # joint step (7,)
+    q_target: np.ndarray | None = None    # q + dq
+    violations: int = 0                   # joints the resolver clamped at a limit
+    timings: dict[str, float] = field(default_factory=dict)  # stage → seconds
+
+
+class ServoPipeline:
+    """image (+ q) → features → v_c → base twist → resolver step → q target (module docstring)."""
+
+    def __init__(self, law: VisualServoLaw, intrinsics: CameraIntrinsics, resolver=None, *, dt: float = DEFAULT_DT,
+                 hand_eye=DEFAULT_HAND_EYE, arm: PowerCube | None = None, polarity: str = "dark"):
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"control period dt must be a positive number of seconds, got {dt}")
+        self.law, self.intrinsics, self.resolver = law, intrinsics, resolver
+        self.dt = float(dt)
+        self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
+        self.arm = arm or (resolver.arm if resolver is not None else PowerCube())
+        self.polarity = polarity
+
+    def step(self, image, q=None) -> IterationRecord:
+        """One iteration on `image`; with q (7,) and a resolver, also the base twist and joint step."""
+        t0 = time.perf_counter()
+        f = extract_features(image, self.intrinsics, polarity=self.polarity)
+        t1 = time.perf_counter()
+        out = self.law.compute(f)
+        rec = IterationRecord(0, f, out.valid, out.reason, out.error, out.v_c, out.saturated)
+        if q is not None:
+            rec.q = np.array(q, dtype=float)
+            if rec.q.shape != (7,):
+                raise ValueError(f"joint positions must have 7 entries, got shape {rec.q.shape}")
+            v_f = camera_twist_to_flange(out.v_c, self.hand_eye)
+            rec.twist_base = flange_twist_to_base(v_f, self.arm.fk(rec.q))
+            rec.step = np.append(rec.twist_base[:3], v_f[5]) * self.dt
+        t2 = time.perf_counter()
+        if rec.step is not None and self.resolver is not None:
+            rec.dq = self.resolver.solve(rec.q, rec.step)
+            rec.violations = int(self.resolver.last_violations)
+            rec.q_target = rec.q + rec.dq
+        t3 = time.perf_counter()
+        rec.timings = {"features": t1 - t0, "control": t2 - t1, "resolver": t3 - t2}
+        return rec
+
+
+def _frame_source(frames) -> Callable[[], object] | Iterator:
+    if hasattr(frames, "grab"):
+        return frames.grab
+    if callable(frames):
+        return frames
+    return iter(frames)
+
+
+class ServoLoop:
+    """Runs `pipeline` iteration after iteration.
+
+    Live: `robot` (a `hal.Robot`) provides the frames (`robot.camera.grab()` unless `frames`
+    is given), the joint positions (`robot.joint_positions()` unless `joints` is given) and
+    executes each joint target with `move_to(q_target, duration)` then `wait()`, where
+    duration = max(`move_duration`, 1.01·max_i |dq_i|/v_max,i + 1 ms) keeps within the velocity limits
+    (the 1 ms covers backends that round durations to milliseconds, as the PowerCube does).
+    Offline (no robot): `frames` yields images, `joints` (optional: a callable or an iterable)
+    the q recorded with each.  `on_iteration(rec, image)` is called after each iteration
+    (recording, progress).
+    """
+
+    def __init__(self, pipeline: ServoPipeline, *, robot=None, frames=None, joints=None,
+                 move_duration: float | None = None, on_iteration=None):
+        if robot is None and frames is None:
+            raise ValueError("ServoLoop needs a robot or a frame source")
+        if frames is None and getattr(robot, "camera", None) is None:
+            raise ValueError("the robot has no camera; give a frame source")
+        self.pipeline, self.robot = pipeline, robot
+        self._frames = _frame_source(frames if frames is not None else robot.camera)
+        if joints is None and robot is not None:
+            joints = robot.joint_positions
+        self._joints = joints if joints is None or callable(joints) else iter(joints)
+        self.move_duration = pipeline.dt if move_duration is None else float(move_duration)
+        if not self.move_duration > 0:
+            raise ValueError(f"move_duration must be > 0 s, got {move_duration}")
+        self.on_iteration = on_iteration
+        self.index = 0
+
+    def _next(self, source):
+        if callable(source):
+            return source()
+        return next(source)  # StopIteration ends an offline run
+
+    def __iter__(self) -> Iterator[IterationRecord]:
+        return self.run()
+
+    def run(self, max_iter: int | None = None) -> Iterator[IterationRecord]:
+        """Yield records until `max_iter` iterations (None: until the frame source ends)."""
+        n = 0
+        while max_iter is None or n < max_iter:
+            t0 = time.perf_counter()
+            try:
+                image = self._next(self._frames)
+                q = None if self._joints is None else self._next(self._joints)
+            except StopIteration:
+                return
+            t1 = time.perf_counter()
+            rec = self.pipeline.step(image, q)
+            rec.index = self.index
+            t2 = time.perf_counter()
+            if self.robot is not None and rec.q_target is not None:
+                self._execute(rec)
+            rec.timings["grab"] = t1 - t0
+            rec.timings["hal"] = time.perf_counter() - t2
+            self.index += 1
+            n += 1
+            if self.on_iteration is not None:
+                self.on_iteration(rec, image)
+            yield rec
+
+    def _execute(self, rec: IterationRecord) -> None:
+        if not np.any(rec.dq):
+            return  # target lost or already there: hold still
+        vmax = self.robot.limits.max_velocity
+        duration = max(self.move_duration, 1.01 * float(np.max(np.abs(rec.dq) / vmax)) + DURATION_SLACK)
+        self.robot.move_to(rec.q_target, duration)
+        self.robot.wait()
+
+
+def build_pipeline(settings: dict, intrinsics: CameraIntrinsics, depth: float, *, desired_image=None,
+                   desired_features: Features | None = None, arm: PowerCube | None = None) -> ServoPipeline:
+    """The pipeline described by `settings` (keys of DEFAULT_SETTINGS; missing ones take the defaults),
+    its s* from `desired_features` or the features of `desired_image`, taken at depth Z* = `depth`.
+
+    The same settings rebuild the same pipeline: `vservo servo --record` stores them in the
+    sequence and `vservo replay` rebuilds from them."""
+    unknown = set(settings) - set(DEFAULT_SETTINGS)
+    if unknown:
+        raise ValueError(f"servo settings: unknown field(s) {', '.join(sorted(unknown))}")
+    cfg = {**DEFAULT_SETTINGS, **settings}
+    if desired_features is None:
+        if desired_image is None:
+            raise ValueError("build_pipeline: give a desired image or desired features")
+        desired_features = extract_features(desired_image, intrinsics, polarity=cfg["polarity"])
+        if not desired_features.valid:
+            raise ValueError(f"desired image: no usable target ({desired_features.reason})")
+    law = VisualServoLaw(desired_features, depth, gain=cfg["gain"], interaction=cfg["interaction"],
+                         max_linear=cfg["max_linear"], max_angular=cfg["max_angular"])
+    resolver = make_resolver(cfg["resolver"], critic_path=cfg["critic"], arm=arm)
+    return ServoPipeline(law, intrinsics, resolver, dt=cfg["dt"], hand_eye=np.array(cfg["hand_eye"], dtype=float),
+                         polarity=cfg["polarity"])
