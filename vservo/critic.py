@@ -17,6 +17,7 @@ from the discrete algebraic Riccati equation; every W_i starts there.
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -171,7 +172,7 @@ class FuzzyCritic:
         try:
             with np.load(path, allow_pickle=False) as f:
                 data = {k: f[k] for k in f.files}
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{path}: not a readable critic file ({exc})") from exc
         required = ("format_version", "kind", "lower", "upper", "zones", "width", "weights", "Q", "r", "settings")
         missing = [k for k in required if k not in data]

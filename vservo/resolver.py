@@ -29,7 +29,7 @@ from vservo.kinematics import PowerCube
 from vservo.paths import CRITIC_DIR
 
 DEFAULT_CRITIC = CRITIC_DIR / "critic.npz"
-DEFAULT_MAX_STEP = 0.2
+DEFAULT_MAX_STEP = 0.5
 
 
 class Resolver:

@@ -8,20 +8,23 @@ For a batch of operating points, at each step k:
     λ(k+2)   = Σ_i μ̄_i(x(k+1)) W_i e(k+1)                  (step 5)
     λ_d(k+1) = Q e(k+1) + λ(k+2)                            (step 6, costate eq. 8, A = I)
 
-and every W_i moves towards the target by a normalised least-mean-squares step
-over the batch,
+Each batch of operating points is run for N steps with the current weights; the
+transitions give targets, and W moves a fraction η (the paper's learning rate,
+0.5) of the way to the least-squares minimiser of ‖λ_d − λ_a‖ over the batch:
 
-    W_i ← W_i + η · Σ_n μ̄_i,n δ_n e_nᵀ / Σ_n μ̄_i,n ‖e_n‖²,
-    δ_n = (I + (Q + W(x_n)) G_n)⁻¹ (λ_d,n − λ_a,n),   G = J R⁻¹ Jᵀ,
+    W ← W + η (W_LS − W),   W_LS = argmin Σ_n ‖λ_t,n − Σ_i μ̄_i,n W_i e_n‖² / ‖e_n‖² + ρ ‖W − W_old‖²,
+    λ_t,n = λ_a,n + (I + (Q + W(x_n)) G_n)⁻¹ (λ_d,n − λ_a,n),   G = J R⁻¹ Jᵀ.
 
-(η the paper's learning rate, 0.5).  The factor (I + (Q + W) G)⁻¹ accounts for
-how the target itself moves with W through e(k+1) (∂λ_d/∂W ∋ −(Q + W) G dW e):
-without it the iteration W ← (Q + W)(I − G W) overshoots and diverges for stiff
-costs (with Q = 10·I, (Q + W) G reaches ≈ 7 at some postures); with it the
-linearised iteration contracts for η ≤ 1.  This is training only: the control
-path (eq. 13) never solves or inverts anything.  Operating zones S_i = {‖e‖ < C_i} grow
-(C_1 < C_2 < …); in each, N_D points run N steps, repeated until the relative
-change of W over a pass is below `tol` (step 9), then the next zone (step 10).
+The fit is joint over all rules (neighbouring zones overlap, so rule-by-rule
+gradient steps leave their differences nearly unidentified and converge very
+slowly); dividing by ‖e_n‖ makes it scale-free (λ is linear in e).  The factor
+(I + (Q + W) G)⁻¹ accounts for the target itself moving with W through e(k+1)
+(∂λ_d ∋ −(Q + W) G dW e): without it the iteration W ← (Q + W)(I − G W)
+overshoots and diverges for stiff costs (with Q = 10·I, (Q + W) G reaches ≈ 7);
+with it, it contracts.  Training only: the control path (eq. 13) never solves
+or inverts anything.  Operating zones S_i = {‖e‖ < C_i} grow (C_1 < C_2 < …);
+each is repeated until the relative change of W over a pass is below `tol`
+(step 9), then the next zone (step 10).
 
 In the linear case (constant J) the fixed point is eq. (10): W = P − Q =
 (I + P J R⁻¹ Jᵀ)⁻¹ P, with P the DARE solution.
@@ -44,12 +47,14 @@ class TrainingConfig:
     steps: int = 50                            # N, steps from each point
     radii: tuple = (0.05, 0.1, 0.2, 0.4, 0.8)  # C_i, metres
     learning_rate: float = 0.5                 # η
-    batch: int = 5000                          # points simulated together
+    batch: int = 10_000                        # points simulated together (one fit each)
     max_passes: int = 3                        # repeats of a zone before moving on regardless
     tol: float = 1e-3                          # convergence: relative change of W over a pass
     postures: str = "home"                     # start-posture family (vservo.postures)
     pool: int = 20_000                         # distinct start postures drawn from the family
-    max_step: float = 0.2                      # per-step joint cap, rad (as the resolver)
+    max_step: float = 0.5                      # per-step joint cap, rad (as the resolver)
+    fit_samples: int = 20_000                  # transitions per least-squares fit (random subset)
+    ridge: float = 1e-6                        # ρ relative to the mean diagonal of the normal matrix
     seed: int = 0
 
 
@@ -130,32 +135,16 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> 
             while left > 0:
                 n = min(config.batch, left)
                 left -= n
-                state = plant.sample(rng, n, radius)
-                x, e, jac = plant.observe(state)
-                mu = critic.grid.memberships(x)
-                for _ in range(config.steps):
-                    mixed = critic.mixed_weights(mu)
-                    lam_a = np.einsum("nij,nj->ni", mixed, e)
-                    u = np.einsum("nji,nj->ni", jac, lam_a) * r_inv
-                    state = plant.apply(state, u)
-                    x1, e1, jac1 = plant.observe(state)
-                    mu1 = critic.grid.memberships(x1)
-                    lam_d = e1 @ Q.T + critic.costate_batch(x1, e1, mu1)
-                    gram = np.einsum("nij,nkj->nik", jac * r_inv[None, None, :jac.shape[2]], jac)
-                    stiff = np.eye(m) + (Q + mixed) @ gram
-                    delta = np.linalg.solve(stiff, (lam_d - lam_a)[..., None])[..., 0]
-                    num = mu.T @ (delta[:, :, None] * e[:, None, :]).reshape(n, m * m)
-                    den = mu.T @ np.einsum("ni,ni->n", e, e)
-                    critic.weights += config.learning_rate * (num / np.maximum(den, 1e-300)[:, None]).reshape(
-                        n_rules, m, m) * (den > 0)[:, None, None]
-                    x, e, jac, mu = x1, e1, jac1, mu1
+                phi, target = _transitions(critic, plant, plant.sample(rng, n, radius), config.steps, Q, r_inv,
+                                           rng, config.fit_samples)
+                _relax_towards_fit(critic, phi, target, config.learning_rate, config.ridge)
                 done += n * config.steps
                 if progress:
                     progress(done, planned, f"zone {zone + 1}/{len(config.radii)} (C={radius:g} m) pass {pass_ + 1}")
-            change = float(np.linalg.norm(critic.weights - before) / np.linalg.norm(before))
-            history.append({"zone": zone + 1, "radius": radius, "pass": pass_ + 1, "relative_change": change})
             if not np.all(np.isfinite(critic.weights)):
                 raise FloatingPointError(f"SNAC diverged in zone {zone + 1} (C={radius} m): lower the learning rate")
+            change = float(np.linalg.norm(critic.weights - before) / np.linalg.norm(before))
+            history.append({"zone": zone + 1, "radius": radius, "pass": pass_ + 1, "relative_change": change})
             if change < config.tol:
                 break
     elapsed = time.perf_counter() - t0
@@ -163,3 +152,48 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> 
     critic.settings = {**critic.settings, "training": asdict(config), "summary": {
         k: summary[k] for k in ("transitions", "seconds", "transitions_per_s")}}
     return summary
+
+
+def _transitions(critic, plant, state, steps, Q, r_inv, rng, fit_samples):
+    """Run `steps` steps (steps 2–8) with the current W; return normalised regressors and targets.
+
+    Returns φ̃ (M, n_rules·m) with φ̃_n = μ̄_n ⊗ e_n/‖e_n‖ and λ̃ (M, m) = λ_t,n/‖e_n‖ for a
+    random subset of the transitions with ‖e_n‖ > 0: fit_samples/steps of every step.
+    """
+    m = Q.shape[0]
+    x, e, jac = plant.observe(state)
+    mu = critic.grid.memberships(x)
+    per_step = max(1, fit_samples // steps)
+    phis, targets = [], []
+    for _ in range(steps):
+        mixed = critic.mixed_weights(mu)
+        lam_a = np.einsum("nij,nj->ni", mixed, e)
+        u = np.einsum("nji,nj->ni", jac, lam_a) * r_inv
+        state = plant.apply(state, u)
+        x1, e1, jac1 = plant.observe(state)
+        mu1 = critic.grid.memberships(x1)
+        norm = np.linalg.norm(e, axis=1)
+        pick = rng.permutation(np.flatnonzero(norm > 1e-12))[:per_step]
+        if len(pick):
+            lam_d = e1[pick] @ Q.T + critic.costate_batch(x1[pick], e1[pick], mu1[pick])
+            jp = jac[pick]
+            gram = np.einsum("nij,nkj->nik", jp * r_inv[:jp.shape[2]], jp)
+            stiff = np.eye(m) + (Q + mixed[pick]) @ gram
+            lam_t = lam_a[pick] + np.linalg.solve(stiff, (lam_d - lam_a[pick])[..., None])[..., 0]
+            scale = 1.0 / norm[pick]
+            phis.append((mu[pick, :, None] * (e[pick] * scale[:, None])[:, None, :]).reshape(len(pick), -1))
+            targets.append(lam_t * scale[:, None])
+        x, e, jac, mu = x1, e1, jac1, mu1
+    return np.concatenate(phis), np.concatenate(targets)
+
+
+def _relax_towards_fit(critic, phi, target, eta, ridge):
+    """W ← W + η (W_LS − W), W_LS the ridge-regularised joint least-squares fit (towards W)."""
+    n_rules, m = critic.grid.n_rules, critic.Q.shape[0]
+    # λ = Xᵀ φ with X[(rule, k), i] = W_rule[i, k].
+    x_old = critic.weights.transpose(0, 2, 1).reshape(n_rules * m, m)
+    gram = phi.T @ phi
+    rho = ridge * np.trace(gram) / len(gram)
+    x_fit = np.linalg.solve(gram + rho * np.eye(len(gram)), phi.T @ target + rho * x_old)
+    x_new = x_old + eta * (x_fit - x_old)
+    critic.weights = x_new.reshape(n_rules, m, m).transpose(0, 2, 1).copy()

@@ -1,0 +1,41 @@
+import numpy as np
+
+from vservo.critic import FuzzyCritic, FuzzyGrid, riccati_weights
+from vservo.evaluation import evaluate_pairs
+from vservo.kinematics import HOME, PowerCube
+from vservo.postures import sample_pairs
+from vservo.resolver import CriticResolver
+from vservo.snac import ArmPlant, LinearPlant, TrainingConfig, train
+
+ARM = PowerCube()
+
+
+def test_linear_plant_converges_to_eq10():
+    """Constant J: SNAC's fixed point is W = (I + P J R⁻¹ Jᵀ)⁻¹ P, reached from another Riccati start."""
+    _, J = ARM.position_jacobian(HOME)
+    W_star, _ = riccati_weights(J, 10 * np.eye(3), np.eye(6))
+    _, J_other = ARM.position_jacobian(HOME + 0.3)
+    grid = FuzzyGrid(zones=(2, 2, 2))
+    critic = FuzzyCritic.from_riccati(J_other, grid, q=10.0)
+    start_error = np.abs(critic.weights - W_star).max() / np.abs(W_star).max()
+    config = TrainingConfig(points=64 * 60, steps=5, radii=(0.1,), batch=64, max_passes=1, seed=1)
+    train(critic, LinearPlant(J, grid.lower, grid.upper), config)
+    error = np.abs(critic.weights - W_star).max() / np.abs(W_star).max()
+    assert start_error > 0.1
+    assert error < 1e-6
+
+
+def test_short_training_lowers_the_evaluation_error():
+    _, J = ARM.position_jacobian(HOME)
+    critic = FuzzyCritic.from_riccati(J)
+    rng = np.random.default_rng(3)
+    q0, goals = sample_pairs(ARM, rng, 60, "home", critic.grid.lower, critic.grid.upper)
+    before = evaluate_pairs(CriticResolver(critic), q0, goals)
+    config = TrainingConfig(points=10_000, steps=20, batch=2_000, pool=1_000, seed=0)
+    plant = ArmPlant(ARM, critic.grid.lower, critic.grid.upper, "home", config.pool, config.max_step,
+                     np.random.default_rng(0))
+    train(critic, plant, config)
+    after = evaluate_pairs(CriticResolver(critic), q0, goals)
+    assert after["median_mm"] < 0.5 * before["median_mm"]
+    assert after["within_0.5mm"] > before["within_0.5mm"]
+    assert critic.settings["training"]["points"] == 10_000

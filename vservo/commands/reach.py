@@ -1,0 +1,51 @@
+"""`vservo reach`: one start → goal run (the paper's Fig. 2/3 experiment)."""
+from __future__ import annotations
+
+import numpy as np
+
+from vservo.cli import add_json_flag
+from vservo.evaluation import run_to_goal
+from vservo.kinematics import HOME, PowerCube
+from vservo.postures import reach_from
+from vservo.resolver import RESOLVERS, make_resolver
+
+
+def _point(text: str) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise ValueError(f"point {text!r}: expected X,Y,Z in metres") from None
+    if values.shape != (3,) or not np.all(np.isfinite(values)):
+        raise ValueError(f"point {text!r}: expected three finite numbers X,Y,Z")
+    return values
+
+
+def register(sub):
+    p = sub.add_parser("reach", help="move the flange from a start to a goal point, printing the error per step")
+    p.add_argument("--start", type=_point, default=_point("0.3,-0.15,0.1"), help="X,Y,Z (m)")
+    p.add_argument("--goal", type=_point, default=_point("0.4,0.1,0.2"), help="X,Y,Z (m); paper: 0.4,0.1,0.2")
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic")
+    p.add_argument("--critic", help="critic .npz (default: the shipped one)")
+    p.add_argument("--plot", help="write the flange path, error, Δθ and θ per step to this PNG")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args):
+    arm = PowerCube()
+    q0, ok = reach_from(arm, args.start[None], HOME)
+    if not ok[0]:
+        raise ValueError(f"start {args.start.tolist()} is not reachable from the home posture")
+    resolver = make_resolver(args.resolver, args.critic)
+    run_ = run_to_goal(resolver, q0[0], args.goal, args.steps)
+    rows = [{"step": k, "error_mm": float(err * 1e3), "x": run_.x[k].tolist(), "q": run_.q[k].tolist()}
+            for k, err in enumerate(run_.error)]
+    if args.plot:
+        from vservo.plots import plot_reach
+        plot_reach(run_, args.goal, args.plot, title=f"{args.resolver}: {args.start.tolist()} → {args.goal.tolist()}")
+    args.text = "\n".join([f"{args.resolver}: start {args.start.tolist()} → goal {args.goal.tolist()}",
+                           *(f"  step {r['step']:2d}  error {r['error_mm']:10.4f} mm" for r in rows),
+                           f"  limit violations (clamped): {run_.violations}"])
+    return {"resolver": args.resolver, "start": args.start, "goal": args.goal, "steps": rows,
+            "final_error_mm": rows[-1]["error_mm"], "limit_violations": run_.violations}

@@ -1,0 +1,49 @@
+"""`vservo train`: SNAC-train the T-S fuzzy critic (paper section III) and save it."""
+from __future__ import annotations
+
+import numpy as np
+from tqdm import tqdm
+
+from vservo.cli import add_json_flag
+from vservo.critic import FuzzyCritic, FuzzyGrid
+from vservo.kinematics import HOME, PowerCube
+from vservo.snac import ArmPlant, TrainingConfig, train
+
+
+def register(sub):
+    p = sub.add_parser("train", help="train the fuzzy critic by SNAC (Riccati start) and save it as .npz")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--points", type=int, default=500_000, help="operating points N_D over all zones")
+    p.add_argument("--steps", type=int, default=50, help="steps N from each point")
+    p.add_argument("--zones", type=int, default=5, help="fuzzy zones per axis")
+    p.add_argument("--q", type=float, default=10.0, help="Q = q·I (metres⁻²); the paper used 1")
+    p.add_argument("--r", type=float, default=1.0, help="R = r·I (rad⁻²)")
+    p.add_argument("--postures", choices=("home", "random"), default="home", help="start-posture family")
+    p.add_argument("--learning-rate", type=float, default=0.5)
+    p.add_argument("--seed", type=int, default=0)
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args):
+    arm = PowerCube()
+    grid = FuzzyGrid(zones=(args.zones,) * 3)
+    _, jac_home = arm.position_jacobian(HOME)
+    critic = FuzzyCritic.from_riccati(jac_home, grid, q=args.q, r=args.r, settings={"reference": "HOME"})
+    config = TrainingConfig(points=args.points, steps=args.steps, postures=args.postures,
+                            learning_rate=args.learning_rate, seed=args.seed)
+    plant = ArmPlant(arm, grid.lower, grid.upper, config.postures, config.pool, config.max_step,
+                     np.random.default_rng(config.seed))
+    with tqdm(total=config.points // len(config.radii) * len(config.radii) * config.steps, unit="tr",
+              unit_scale=True, desc="SNAC", disable=None) as bar:
+        def progress(done, planned, text):
+            bar.total = max(bar.total, done)
+            bar.update(done - bar.n)
+            bar.set_postfix_str(text)
+        summary = train(critic, plant, config, progress)
+    critic.save(args.out)
+    result = {"out": str(args.out), "rules": grid.n_rules, **{k: summary[k] for k in (
+        "transitions", "seconds", "transitions_per_s")}, "passes": summary["history"]}
+    args.text = (f"trained {grid.n_rules} rules on {summary['transitions']:,} transitions in "
+                 f"{summary['seconds']:.1f} s ({summary['transitions_per_s']:,.0f}/s) → {args.out}")
+    return result
