@@ -1,0 +1,93 @@
+"""`vservo replay`: a sequence recorded by `vservo servo --record` replays to the same commands."""
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from vservo.cli import main
+from vservo.commands.replay import CSV_FIELDS, replay
+from vservo.critic import FuzzyCritic
+from vservo.kinematics import HOME, PowerCube
+from vservo.sequence import SequenceWriter, read_sequence
+from vservo.synthetic import facing_pose, render_target
+from vservo.camera import CameraIntrinsics
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rec")
+    critic = root / "riccati.npz"
+    FuzzyCritic.from_riccati(PowerCube().position_jacobian(HOME)[1]).save(critic)
+    assert main(["servo", "--trials", "1", "--seed", "3", "--max-iter", "14", "--scenario", "dropout",
+                 "--critic", str(critic), "--record", str(root / "seq"), "--json"]) == 0
+    return root / "seq"
+
+
+def replay_json(capsys, *argv):
+    assert main(["replay", *argv, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_replay_reproduces_the_recorded_commands_exactly(capsys, recorded):
+    doc = json.loads((recorded / "sequence.json").read_text())
+    r = replay_json(capsys, str(recorded))
+    assert r["frames"] == len(doc["frames"]) == 14 and r["matches_recorded"] is True
+    for frame, row in zip(doc["frames"], r["rows"]):
+        assert row["file"] == frame["file"] and row["valid"] == frame["valid"]
+        assert row["v_c"] == frame["v_c"] and row["dq"] == frame["dq"]  # bit for bit
+    assert replay_json(capsys, str(recorded)) == r
+
+
+def test_lost_frames_are_reported_and_give_zero_velocity(capsys, recorded):
+    r = replay_json(capsys, str(recorded))
+    assert r["lost"] == [f"frame_{i:04d}.png" for i in range(5, 9)] and r["valid"] == 10
+    for row in r["rows"][5:9]:
+        assert not row["valid"] and "target lost" in row["reason"] and row["xg"] is None
+        assert not any(row["v_c"]) and not any(row["dq"])
+    assert all(any(row["v_c"]) for row in r["rows"][:5])
+
+
+def test_tampered_sequence_no_longer_matches(recorded, tmp_path):
+    doc = json.loads((recorded / "sequence.json").read_text())
+    doc["frames"][3]["v_c"][0] += 1e-12
+    for f in recorded.iterdir():
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    (tmp_path / "sequence.json").write_text(json.dumps(doc))
+    assert replay(tmp_path)[0]["matches_recorded"] is False
+
+
+def test_csv_and_plot(capsys, recorded, tmp_path):
+    out, fig = tmp_path / "r.csv", tmp_path / "r.png"
+    assert main(["replay", str(recorded), "--csv", str(out), "--plot", str(fig)]) == 0
+    assert "replayed commands equal the recorded ones" in capsys.readouterr().out
+    rows = list(csv.reader(out.open()))
+    assert tuple(rows[0]) == CSV_FIELDS and len(rows) == 15 and fig.stat().st_size > 10_000
+
+
+def test_sequence_without_q_gives_v_c_only(capsys, tmp_path):
+    intr = CameraIntrinsics(fx=100.0, fy=100.0, cx=39.5, cy=29.5, width=80, height=60)
+    img = lambda x: render_target(intr, facing_pose(0.2, x=x), size=(0.06, 0.04))  # noqa: E731
+    with SequenceWriter(tmp_path, intr, 0.2, desired_image=img(0.0), meta={"servo": {"resolver": "pinv"}}) as w:
+        w.add(img(0.01), 0.0)
+        w.add(img(0.0), 0.1)
+    r = replay_json(capsys, str(tmp_path))
+    assert r["frames"] == 2 and r["has_q"] is False and r["matches_recorded"] is None
+    # target 1 cm right of centre at Z* = 0.2 m: L_xg,vx = −1/Z*, so v_x = K Z* e_x (camera moves towards it)
+    assert "dq" not in r["rows"][0] and r["rows"][0]["v_c"][0] == pytest.approx(3.0 * 0.2 * 0.05, rel=1e-2)
+    np.testing.assert_allclose(r["rows"][1]["v_c"], 0.0, atol=1e-12)
+
+
+def test_bad_sequence_is_a_clean_error(capsys, recorded, tmp_path):
+    for f in recorded.iterdir():
+        (tmp_path / f.name).write_bytes(f.read_bytes())
+    (tmp_path / "frame_0004.png").unlink()
+    assert main(["replay", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "frames[4].file" in err and "frame_0004.png is missing" in err
+
+
+def test_multi_trial_record_writes_one_sequence_per_trial(tmp_path):
+    assert main(["servo", "--trials", "2", "--max-iter", "3", "--kinematic", "--resolver", "pinv",
+                 "--record", str(tmp_path), "--json"]) == 0
+    assert [len(read_sequence(tmp_path / f"trial_{i:03d}")) for i in range(2)] == [3, 3]

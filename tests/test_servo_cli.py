@@ -1,0 +1,72 @@
+"""`vservo servo`: one JSON object, the closed loop converging in sim and over the virtual CAN bus."""
+import json
+
+import pytest
+
+from vservo.cli import main
+from vservo.critic import FuzzyCritic
+from vservo.kinematics import HOME, PowerCube
+from vservo.pipeline import STAGES
+from vservo.resolver import DEFAULT_CRITIC
+
+KEYS = {"trials", "success", "median_iterations", "final_position_error_mm", "final_rotation_error_deg",
+        "iterations_per_s"}
+
+
+@pytest.fixture(scope="module")
+def critic(tmp_path_factory):
+    """The Riccati-initialised critic (independent of the shipped, trained file)."""
+    path = tmp_path_factory.mktemp("critic") / "riccati.npz"
+    FuzzyCritic.from_riccati(PowerCube().position_jacobian(HOME)[1]).save(path)
+    return str(path)
+
+
+def servo_json(capsys, *argv):
+    assert main(["servo", "--json", *argv]) == 0
+    out = capsys.readouterr().out
+    return json.loads(out)  # exactly one JSON document on stdout, or this raises
+
+
+def test_sim_json_summary(capsys, critic, tmp_path):
+    plot = tmp_path / "fig.png"
+    r = servo_json(capsys, "--trials", "2", "--seed", "5", "--kinematic", "--critic", critic,
+                   "--profile", "--plot", str(plot))
+    assert KEYS <= r.keys() and r["trials"] == 2 and r["converged"] == 2
+    assert r["median_iterations"] < 40 and r["iterations_per_s"] > 0
+    assert set(r["profile_ms"]) == set(STAGES) and plot.stat().st_size > 10_000
+    assert [t["trial"] for t in r["per_trial"]] == [0, 1]
+    assert r["success"] == sum(t["converged"] and t["position_error_mm"] < 1 and t["rotation_error_deg"] < 0.5
+                               for t in r["per_trial"])
+
+
+def test_seeded_runs_repeat(capsys, critic):
+    a = servo_json(capsys, "--trials", "1", "--seed", "2", "--kinematic", "--critic", critic)
+    b = servo_json(capsys, "--trials", "1", "--seed", "2", "--kinematic", "--critic", critic)
+    assert a["per_trial"] == b["per_trial"]
+
+
+def test_powercube_virtual_closes_the_loop_over_can(capsys, critic):
+    r = servo_json(capsys, "--backend", "powercube", "--interface", "virtual", "--trials", "1", "--seed", "1",
+                   "--critic", critic, "--resolver", "critic")
+    assert r["backend"] == "powercube" and r["converged"] == 1 and r["median_iterations"] < 40
+
+
+def test_pinv_resolver_option(capsys):
+    r = servo_json(capsys, "--trials", "1", "--kinematic", "--resolver", "pinv")
+    assert r["resolver"] == "pinv" and r["converged"] == 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--backend", "powercube", "--interface", "socketcan"], "only on 'virtual'"),
+    (["--trials", "0"], "--trials must be >= 1"),
+])
+def test_bad_options_are_clean_errors(capsys, argv, message):
+    assert main(["servo", *argv]) == 2
+    captured = capsys.readouterr()
+    assert message in captured.err and captured.out == ""
+
+
+@pytest.mark.skipif(not DEFAULT_CRITIC.exists(), reason="shipped critic not trained yet")
+def test_default_critic_converges(capsys):
+    r = servo_json(capsys, "--trials", "1", "--kinematic")
+    assert r["resolver"] == "critic" and r["converged"] == 1

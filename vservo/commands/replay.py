@@ -1,0 +1,114 @@
+"""`vservo replay DIR`: the servo pipeline run offline, frame by frame, on a recorded sequence.
+
+The pipeline is rebuilt from the sequence: s* from its desired image or features, the
+loop settings from its "servo" field when `vservo servo --record` wrote it (defaults of
+`vservo.pipeline.DEFAULT_SETTINGS` otherwise).  Per frame: features, validity, error
+e = s − s*, v_c, and — when the frame has q — the base-frame twist and the joint step dq
+(resolved at the recorded q).  A frame where the target is lost is reported (valid false,
+reason) and gives zero velocity.  For a sequence recorded by `vservo servo`, the v_c and dq
+recorded live are compared with the replayed ones (`matches_recorded`: exact equality).
+"""
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+
+from vservo.cli import add_json_flag
+from vservo.pipeline import ServoLoop, build_pipeline
+from vservo.sequence import read_sequence
+
+CSV_FIELDS = ("file", "valid", "reason", "xg", "yg", "a", "alpha", "e_xg", "e_yg", "e_a", "e_alpha",
+              *(f"v_c{i}" for i in range(6)), *(f"twist{i}" for i in range(6)), *(f"dq{i + 1}" for i in range(7)))
+
+
+def register(sub):
+    p = sub.add_parser("replay", help="run the servo pipeline on a recorded image sequence")
+    p.add_argument("directory", metavar="DIR", help="sequence directory (holding sequence.json)")
+    p.add_argument("--csv", metavar="F", help="write one row per frame")
+    p.add_argument("--plot", metavar="F.png", help="feature errors and v_c per frame")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def _num(v: float):
+    return None if not math.isfinite(v) else float(v)
+
+
+def replay(directory) -> tuple[dict, list]:
+    """(result dict, records) of replaying the sequence in `directory`."""
+    seq = read_sequence(directory)
+    settings = seq.meta.get("servo", {})
+    if not isinstance(settings, dict):
+        raise ValueError(f"{seq.path / 'sequence.json'}: field 'servo' must be an object")
+    pipeline = build_pipeline(settings, seq.intrinsics, seq.depth, desired_image=seq.desired_image(),
+                              desired_features=seq.desired_features)
+    loop = ServoLoop(pipeline, frames=seq.frames(), joints=seq.joints() if seq.has_q else None)
+    records = list(loop.run())
+    rows, matches = [], []
+    for info, rec in zip(seq.frame_info, records):
+        f = rec.features
+        row = {"file": info.file, "valid": rec.valid, "reason": rec.reason, "xg": _num(f.xg), "yg": _num(f.yg),
+               "a": _num(f.a), "alpha": _num(f.alpha), "error": [_num(v) for v in rec.error],
+               "v_c": rec.v_c.tolist()}
+        if rec.dq is not None:
+            row["twist_base"] = rec.twist_base.tolist()
+            row["dq"] = rec.dq.tolist()
+        rows.append(row)
+        if "v_c" in info.extra:
+            matches.append(info.extra["v_c"] == row["v_c"] and info.extra.get("dq") == row.get("dq"))
+    result = {"directory": str(seq.path), "frames": len(rows), "valid": sum(r["valid"] for r in rows),
+              "lost": [r["file"] for r in rows if not r["valid"]], "has_q": seq.has_q,
+              "matches_recorded": all(matches) if matches else None, "rows": rows}
+    return result, records
+
+
+def write_csv(path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_FIELDS)
+        for r in rows:
+            w.writerow([r["file"], int(r["valid"]), r["reason"], r["xg"], r["yg"], r["a"], r["alpha"],
+                        *r["error"], *r["v_c"], *r.get("twist_base", [None] * 6), *r.get("dq", [None] * 7)])
+
+
+def plot(path, rows: list[dict], intrinsics_fx: float, intrinsics_fy: float) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    k = np.arange(len(rows))
+    err = np.array([[np.nan if v is None else v for v in r["error"]] for r in rows])
+    v = np.array([r["v_c"] for r in rows])
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    ax[0].plot(k, err[:, 0] * intrinsics_fx, label="x_g (px)")
+    ax[0].plot(k, err[:, 1] * intrinsics_fy, label="y_g (px)")
+    ax[0].plot(k, np.degrees(err[:, 3]), label="α (°)")
+    ax[0].set(xlabel="frame", title="feature errors (gaps: target lost)")
+    for i, name in ((0, "v_x"), (1, "v_y"), (2, "v_z")):
+        ax[1].plot(k, v[:, i], label=f"{name} (m/s)")
+    ax[1].plot(k, v[:, 5], label="ω_z (rad/s)")
+    ax[1].set(xlabel="frame", title="camera velocity v_c")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run(args) -> dict:
+    result, _ = replay(args.directory)
+    if args.csv:
+        write_csv(args.csv, result["rows"])
+    if args.plot:
+        seq = read_sequence(args.directory)
+        plot(args.plot, result["rows"], seq.intrinsics.fx, seq.intrinsics.fy)
+    match = {None: "no recorded commands to compare", True: "replayed commands equal the recorded ones",
+             False: "replayed commands DIFFER from the recorded ones"}[result["matches_recorded"]]
+    lines = [f"{result['directory']}: {result['frames']} frames, {result['valid']} with the target",
+             f"  lost: {', '.join(result['lost']) or 'none'}", f"  {match}"]
+    last = result["rows"][-1]
+    lines.append(f"  last frame {last['file']}: v_c = [{', '.join(f'{v:+.4f}' for v in last['v_c'])}]")
+    args.text = "\n".join(lines)
+    return result
