@@ -91,3 +91,19 @@ def test_multi_trial_record_writes_one_sequence_per_trial(tmp_path):
     assert main(["servo", "--trials", "2", "--max-iter", "3", "--kinematic", "--resolver", "pinv",
                  "--record", str(tmp_path), "--json"]) == 0
     assert [len(read_sequence(tmp_path / f"trial_{i:03d}")) for i in range(2)] == [3, 3]
+
+
+SHIPPED = ("clean", "noise_blur_lighting", "target_lost")
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_sequences_replay_to_their_recorded_velocities(name):
+    from vservo.paths import IMAGES_DIR
+    d = IMAGES_DIR / name
+    assert sum(f.stat().st_size for f in d.iterdir()) < 2_000_000
+    result, _ = replay(d)
+    seq = read_sequence(d)
+    # v_c depends on the images only; dq also on the critic, which may be retrained after recording
+    assert [row["v_c"] for row in result["rows"]] == [f.extra["v_c"] for f in seq.frame_info]
+    assert (len(result["lost"]) > 0) == (name == "target_lost")
+    assert seq.meta["scenario"] == {"clean": "clean", "noise_blur_lighting": "effects", "target_lost": "dropout"}[name]

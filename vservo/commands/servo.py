@@ -19,8 +19,8 @@ channel driven by the `PowerCubeChain` driver (`open_powercube`), the emulator's
 angles placed in a `SimScene` used only as the camera.  Frames are rendered RGB and handed
 to the pipeline in grey (what `--record` stores, so a replay sees the same pixels).
 
-Scenarios: `clean`; `effects` (noise σ = 2 grey levels, blur σ = 0.7 px, lighting gain
-1 → 0.75 from iteration 6); `dropout` (the target is taken out of the view for
+Scenarios: `clean`; `effects` (noise σ = 6 grey levels, blur σ = 1 px, lighting gain
+1 → 0.7 from iteration 6); `dropout` (the target is taken out of the view for
 iterations 5–8, which gives zero velocity, then put back).
 """
 from __future__ import annotations
@@ -59,7 +59,7 @@ class Scenario:
 
 
 SCENARIOS = {"clean": Scenario(),
-             "effects": Scenario(noise_std=2.0, blur_sigma=0.7, lighting_change=(6, 0.75)),
+             "effects": Scenario(noise_std=6.0, blur_sigma=1.0, lighting_change=(6, 0.7)),
              "dropout": Scenario(dropout=(5, 8))}
 
 
