@@ -11,7 +11,7 @@ CRITIC = FuzzyCritic.from_riccati(J_HOME)
 
 
 def _all():
-    return [CriticResolver(CRITIC, guard=False), PinvResolver(), DLSResolver(damping=1e-4), LQRResolver()]
+    return [CriticResolver(CRITIC, guard=False, limit_margin=0.0), PinvResolver(), DLSResolver(damping=1e-4), LQRResolver()]
 
 
 def test_small_step_matches_each_formula():
@@ -35,7 +35,7 @@ def test_small_step_matches_each_formula():
 def test_lqr_first_step_equals_critic_at_its_riccati_point():
     """At the reference configuration the Riccati-initialised critic is the exact LQR step (eq. 10 ⇔ DARE)."""
     e = np.array([0.01, 0.02, -0.01])
-    np.testing.assert_allclose(CriticResolver(CRITIC, guard=False).solve(HOME, e), LQRResolver().solve(HOME, e),
+    np.testing.assert_allclose(CriticResolver(CRITIC, guard=False, limit_margin=0.0).solve(HOME, e), LQRResolver().solve(HOME, e),
                                rtol=1e-8, atol=1e-12)
 
 
@@ -48,9 +48,11 @@ def test_tool_roll_step_compensates_theta1_to_6():
             dq = r.solve(q, e)
             w = ARM.jacobian(q)[3:] @ dq      # first-order rotation of the flange
             z = ARM.fk(q)[:3, 2]
-            assert abs(z @ w - 0.02) < 1e-12, r.name
-            # the position part is the same as for the 3-D step
-            np.testing.assert_allclose(dq[:6], r.solve(q, e[:3])[:6], atol=1e-15)
+            # the position part is that of the 3-D step; backtracking (halving) scales both alike
+            d3 = r.solve(q, e[:3])[:6]
+            np.testing.assert_allclose(dq[:6], d3, atol=1e-15)
+            scale = 0.5 ** np.arange(13)
+            assert np.min(np.abs(z @ w - 0.02 * scale)) < 1e-12, r.name
 
 
 def test_never_commands_past_a_limit_and_reports_it():
@@ -103,3 +105,25 @@ def test_shipped_critic_loads_and_steps():
     r = CriticResolver.default()
     dq = r.solve(HOME, np.array([0.01, 0.0, 0.0]))
     assert dq.shape == (7,) and np.all(np.isfinite(dq))
+
+
+def test_no_step_ever_grows_the_true_error_even_from_random_postures():
+    from vservo.critic import PAPER_REGION
+    from vservo.evaluation import evaluate_pairs
+    from vservo.postures import sample_pairs
+    rng = np.random.default_rng(11)
+    q0, goals = sample_pairs(ARM, rng, 40, "random", *PAPER_REGION)
+    wild = FuzzyCritic.from_riccati(J_HOME)
+    wild.weights = wild.weights * 6.0
+    for r in [CriticResolver(wild, guard=False, limit_margin=0.0), PinvResolver(), DLSResolver()]:
+        assert evaluate_pairs(r, q0, goals)["diverged"] == 0, r.name
+
+
+def test_limit_margin_keeps_the_critic_off_the_clamp():
+    rng = np.random.default_rng(2)
+    r = CriticResolver(CRITIC)
+    for _ in range(30):
+        q = rng.uniform(ARM.limits.lower, ARM.limits.upper)
+        dq = r.solve(q, rng.normal(scale=0.2, size=3))
+        assert r.last_violations == 0
+        assert ARM.limits.contains(q + dq)

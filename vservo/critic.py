@@ -142,13 +142,13 @@ class FuzzyCritic:
         m = self.Q.shape[0]
         return (mu @ self.weights.reshape(self.grid.n_rules, m * m)).reshape(-1, m, m)
 
-    def kernel_params(self, guard: bool) -> tuple[np.ndarray, np.ndarray]:
+    def kernel_params(self, guard: bool, limit_margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(fuzzy, weights_t) for `vservo.kernels.critic_step` (layout documented there)."""
         if self.Q.shape[0] != 3 or self.r.shape[0] != 6:
             raise ValueError("the compiled critic step is for the 3-D positioning task on θ1..θ6")
         g = self.grid
         zmax = max(g.zones)
-        fuzzy = np.zeros((4, max(5 + zmax, 7)))
+        fuzzy = np.zeros((4, max(5 + zmax, 8)))
         s, sig = g.spacing, g.sigma
         for j in range(3):
             k = np.arange(g.zones[j])
@@ -156,6 +156,7 @@ class FuzzyCritic:
             fuzzy[j, 5:5 + g.zones[j]] = np.exp(-(k * s[j]) ** 2 / (2 * sig[j] ** 2))
         fuzzy[3, 0] = 1.0 if guard else 0.0
         fuzzy[3, 1:7] = 1.0 / self.r
+        fuzzy[3, 7] = limit_margin
         return fuzzy, np.ascontiguousarray(self.weights.reshape(g.n_rules, 9).T)
 
     # --------------------------------------------------------------- files

@@ -46,12 +46,15 @@ def _rows(jac):
 
 
 @numba.njit(cache=True)
-def _finish(q, dq6, axes, e, arm):
-    """Tool roll, step cap and limit clamp: the tail every resolver shares.
+def _finish(q, dq6, xt, axes, e, arm):
+    """Tool roll, step cap, limit clamp and backtracking: the tail every resolver shares.
 
     With a 4-D step e = [Δx, Δy, Δz, Δφ_z], the wrist roll makes the tool roll
     Δφ_z: Δθ7 = Δφ_z − Σ_i (z_6 · z_{i−1}) Δθ_i (undoing what θ1..6 roll the tool).
     Then the step is scaled so that max|Δθ_i| ≤ max_step, and q + Δθ clamped.
+    Last, the step is halved (up to 12 times, then dropped) until the flange
+    really ends closer to the goal x + e than it starts: ‖x + e − x(q + Δθ)‖ ≤ ‖e‖,
+    so a step never makes the position error grow, whatever the posture.
     """
     dq = np.zeros(7)
     for i in range(6):
@@ -81,6 +84,18 @@ def _finish(q, dq6, axes, e, arm):
         elif target > upper:
             violations += 1
             dq[i] = upper - q[i]
+    start = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
+    trial = np.empty(7)
+    for _ in range(13):
+        for i in range(7):
+            trial[i] = q[i] + dq[i]
+        xn, _, _ = _kinematics(trial, arm)
+        d0, d1, d2 = xt[0] + e[0] - xn[0], xt[1] + e[1] - xn[1], xt[2] + e[2] - xn[2]
+        if d0 * d0 + d1 * d1 + d2 * d2 <= start:
+            return dq, violations
+        for i in range(7):
+            dq[i] *= 0.5
+    dq[:] = 0.0
     return dq, violations
 
 
@@ -94,7 +109,9 @@ def critic_step(q, e, arm, fuzzy, weights_t):
     C_k = exp(−k² s²/(2σ²)): one exponential per axis.  x is clipped to the
     fuzzified region grown by one spacing, so nothing overflows.
     `fuzzy` (see `vservo.critic.FuzzyCritic.kernel_params`): rows 0–2, one per
-    axis, [Z_j, c_0, s/σ², clip_lo, clip_hi, C_0, …]; row 3 [guard, 1/r_1, …, 1/r_6].
+    axis, [Z_j, c_0, s/σ², clip_lo, clip_hi, C_0, …]; row 3 [guard, 1/r_1, …, 1/r_6,
+    limit margin].  With a margin > 0, R grows for joints nearing a limit
+    (`_limit_weighting`) before the guard.
     `weights_t` (9, Z_x Z_y Z_z): the rule matrices W_i, flattened and transposed.
     With guard ≠ 0 the step is shortened to the first-order optimum along itself,
     α = min(1, eᵀv/‖v‖²) with v = J Δθ, and replaced by the Jacobian-transpose
@@ -138,9 +155,30 @@ def critic_step(q, e, arm, fuzzy, weights_t):
     dq6 = np.empty(6)
     for i in range(6):
         dq6[i] = r_inv[i] * (jt[0][i] * lam0 + jt[1][i] * lam1 + jt[2][i] * lam2)
+    if fuzzy[3, 7] > 0.0:
+        _limit_weighting(q, dq6, arm, fuzzy[3, 7])
     if fuzzy[3, 0] != 0.0:
         _guard(dq6, jt, e, r_inv)
-    return _finish(q, dq6, axes, e, arm)
+        if fuzzy[3, 7] > 0.0:  # the guard may have fallen back to Jᵀe
+            _limit_weighting(q, dq6, arm, fuzzy[3, 7])
+    return _finish(q, dq6, xt, axes, e, arm)
+
+
+@numba.njit(cache=True)
+def _limit_weighting(q, dq6, arm, margin):
+    """Joint-limit-aware R, in place: r_i ← r_i · max(1, (margin + |Δθ_i|) / d_i) for a
+    joint moving toward a limit d_i away, so that |Δθ_i| < d_i always: no joint is
+    asked to cover more than its remaining range (one at its limit stays there)."""
+    for i in range(6):
+        if dq6[i] > 0.0:
+            d = arm[14 + i] - q[i]
+        else:
+            d = q[i] - arm[7 + i]
+        reach = margin + abs(dq6[i])
+        if d <= 0.0:
+            dq6[i] = 0.0
+        elif d < reach:
+            dq6[i] *= d / reach
 
 
 @numba.njit(cache=True)
@@ -171,7 +209,7 @@ def pinv_step(q, e, arm):
     """Δθ = J⁺ e with the Moore–Penrose pseudo-inverse (SVD)."""
     xt, jt, axes = _kinematics(q, arm)
     dq6 = np.linalg.pinv(_rows(jt)) @ e[:3]
-    return _finish(q, dq6, axes, e, arm)
+    return _finish(q, dq6, xt, axes, e, arm)
 
 
 @numba.njit(cache=True)
@@ -183,11 +221,11 @@ def dls_step(q, e, arm, damping2):
     for i in range(3):
         a[i, i] += damping2
     dq6 = jac.T @ np.linalg.solve(a, e[:3].copy())
-    return _finish(q, dq6, axes, e, arm)
+    return _finish(q, dq6, xt, axes, e, arm)
 
 
 @numba.njit(cache=True)
 def finish_step(q, dq6, e, arm):
     """The shared tail for a Δθ1..6 computed outside (the LQR reference)."""
     xt, jt, axes = _kinematics(q, arm)
-    return _finish(q, dq6, axes, e, arm)
+    return _finish(q, dq6, xt, axes, e, arm)

@@ -65,16 +65,19 @@ class CriticResolver(Resolver):
 
     `guard` (default on) shortens a step to the first-order optimum along itself
     (see `vservo.kernels.critic_step`) so that the critic cannot overshoot at
-    postures unlike those it was trained on.
+    postures unlike those it was trained on.  `limit_margin` (rad, default 0.1;
+    0 turns it off) makes R grow as r·(margin + |Δθ_i|)/d_i for a joint moving
+    toward a limit d_i away, so the critic never asks a joint for more than its
+    remaining range and steers the others instead of running into the clamp.
     """
 
     name = "critic"
 
     def __init__(self, critic: FuzzyCritic, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP,
-                 guard: bool = True):
+                 guard: bool = True, limit_margin: float = 0.1):
         super().__init__(arm, max_step)
         self.critic = critic
-        self._fuzzy, self._weights_t = critic.kernel_params(guard)
+        self._fuzzy, self._weights_t = critic.kernel_params(guard, limit_margin)
 
     @classmethod
     def default(cls, **kwargs) -> "CriticResolver":
