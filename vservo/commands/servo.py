@@ -167,7 +167,7 @@ class SimBackend:
     """Trials on a pybullet SimRobot; the scene is also the camera."""
 
     def __init__(self, scene, kinematic: bool):
-        from hal.sim.robot import SimRobot
+        from hal.sim.robot import SimRobot  # hal imports are deferred: `vservo` starts without pybullet
         self.scene, self.kinematic, self._robot_cls = scene, kinematic, SimRobot
 
     def trial(self, q0, camera: SceneCamera):
