@@ -35,14 +35,14 @@ def test_kernel_matches_batched_costate():
     rng = np.random.default_rng(1)
     c = FuzzyCritic.from_riccati(J_HOME)
     c.weights = c.weights + rng.normal(scale=0.3, size=c.weights.shape)
-    fuzzy, wt = c.kernel_params(guard=False)
+    params = c.kernel_params(guard=False)
     arm = kernels.pack_arm(ARM, 10.0)
     for _ in range(5):
         q = HOME + rng.normal(scale=0.1, size=7)
         e = rng.normal(scale=0.01, size=3)
         x, J = ARM.position_jacobian(q)
         lam = c.costate_batch(x[None], e[None])[0]
-        dq, violations = kernels.critic_step(q, e, arm, fuzzy, wt)
+        dq, violations = kernels.critic_step(q, e, arm, params)
         assert violations == 0
         np.testing.assert_allclose(dq[:6], J.T @ lam, rtol=1e-10, atol=1e-13)
 

@@ -34,21 +34,25 @@ def desired(scene):
     return T_d, cam.grab()
 
 
-def riccati_resolver():
-    return CriticResolver(FuzzyCritic.from_riccati(ARM.position_jacobian(HOME)[1]))
+def riccati_resolver(task="pose"):
+    """The Riccati-initialised critic of the task (independent of the shipped, trained files)."""
+    jac = ARM.jacobian(HOME) if task == "pose" else ARM.position_jacobian(HOME)[1]
+    return CriticResolver(FuzzyCritic.from_riccati(jac))
 
 
 def make_pipeline(desired_image, **settings):
     pipe = build_pipeline({"resolver": "pinv", **settings}, SMALL, 0.10, desired_image=desired_image)
-    pipe.resolver = riccati_resolver()
+    pipe.resolver = riccati_resolver(pipe.task)
     return pipe
 
 
-def test_step_is_the_flange_motion_of_the_camera_twist(scene, desired):
-    """e[:3] = displacement of the flange origin when the camera moves by exp(v_c·dt) (first order),
-    e[3] = the roll about the flange z axis; dq = q_target − q."""
+@pytest.mark.parametrize("task", ["pose", "position"])
+def test_step_is_the_flange_motion_of_the_camera_twist(scene, desired, task):
+    """e[:3] = displacement of the flange origin when the camera moves by exp(v_c·dt) (first order);
+    pose task: e[3:] = the base-frame rotation (no tilt correction at the first step, which sets the
+    reference); position task: e[3] = the roll about the flange z axis; dq = q_target − q."""
     T_d, image = desired
-    pipe = make_pipeline(image)
+    pipe = make_pipeline(image, task=task)
     q0 = random_start(scene, T_d, np.random.default_rng(3))
     rec = pipe.step(SceneCamera(scene, SCENARIOS["clean"]).grab(), q0)
     assert rec.valid and np.any(rec.v_c)
@@ -57,7 +61,10 @@ def test_step_is_the_flange_motion_of_the_camera_twist(scene, desired):
     T_moved = T_bf @ DEFAULT_HAND_EYE @ se3_exp(rec.v_c * h) @ np.linalg.inv(DEFAULT_HAND_EYE)
     np.testing.assert_allclose(rec.twist_base[:3], (T_moved[:3, 3] - T_bf[:3, 3]) / h, atol=1e-6)
     np.testing.assert_allclose(rec.step[:3], rec.twist_base[:3] * pipe.dt, atol=1e-15)
-    np.testing.assert_allclose(rec.step[3], (T_bf[:3, 2] @ rec.twist_base[3:]) * pipe.dt, atol=1e-15)
+    if task == "pose":
+        np.testing.assert_allclose(rec.step[3:], rec.twist_base[3:] * pipe.dt, atol=1e-15)
+    else:
+        np.testing.assert_allclose(rec.step[3], (T_bf[:3, 2] @ rec.twist_base[3:]) * pipe.dt, atol=1e-15)
     np.testing.assert_array_equal(rec.q_target, q0 + rec.dq)
     assert set(rec.timings) == {"features", "control", "resolver"}
 
@@ -91,16 +98,26 @@ def _servo(pipe, loop, T_d, scene, max_iter=60):
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_closed_loop_converges_in_the_simulator(scene, desired, seed):
+def test_closed_loop_converges_to_the_desired_pose(scene, desired, seed):
+    """Pose task: the features converge and the camera ends within 1 mm and 0.5° of the desired pose."""
     T_d, image = desired
     pipe = make_pipeline(image)
     q0 = random_start(scene, T_d, np.random.default_rng(seed))
     start_pos, _, _ = pose_errors(scene.camera_pose(), T_d)
     loop = ServoLoop(pipe, robot=SimRobot(scene, kinematic=True), frames=SceneCamera(scene, SCENARIOS["clean"]))
     n, (pos, rot, tilt) = _servo(pipe, loop, T_d, scene)
-    assert n < 40
-    # features converged; the camera pose is left off by the uncommanded tilt (few mm, few degrees)
-    assert pos < min(10.0, start_pos) and rot < 5.0 and abs(tilt - rot) < 0.1
+    assert n < 60 and start_pos > 10.0
+    assert pos < 1.0 and rot < 0.5
+
+
+def test_position_task_lets_the_tilt_drift(scene, desired):
+    """The paper's 3-D task + tool roll: features converge, the uncommanded tilt stays (few mm, few °)."""
+    T_d, image = desired
+    pipe = make_pipeline(image, task="position")
+    random_start(scene, T_d, np.random.default_rng(2))
+    loop = ServoLoop(pipe, robot=SimRobot(scene, kinematic=True), frames=SceneCamera(scene, SCENARIOS["clean"]))
+    n, (pos, rot, tilt) = _servo(pipe, loop, T_d, scene)
+    assert rot > 0.5 and abs(tilt - rot) < 0.1
 
 
 def test_loop_records_every_stage_and_holds_still_when_lost(scene, desired):

@@ -18,7 +18,7 @@ from vservo.camera import CameraIntrinsics
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("rec")
     critic = root / "riccati.npz"
-    FuzzyCritic.from_riccati(PowerCube().position_jacobian(HOME)[1]).save(critic)
+    FuzzyCritic.from_riccati(PowerCube().jacobian(HOME)).save(critic)  # pose task
     assert main(["servo", "--trials", "1", "--seed", "3", "--max-iter", "14", "--scenario", "dropout",
                  "--critic", str(critic), "--record", str(root / "seq"), "--json"]) == 0
     return root / "seq"

@@ -7,7 +7,6 @@ from vservo.cli import main
 from vservo.critic import FuzzyCritic
 from vservo.kinematics import HOME, PowerCube
 from vservo.pipeline import STAGES
-from vservo.resolver import DEFAULT_CRITIC
 
 KEYS = {"trials", "success", "median_iterations", "final_position_error_mm", "final_rotation_error_deg",
         "iterations_per_s"}
@@ -17,7 +16,7 @@ KEYS = {"trials", "success", "median_iterations", "final_position_error_mm", "fi
 def critic(tmp_path_factory):
     """The Riccati-initialised critic (independent of the shipped, trained file)."""
     path = tmp_path_factory.mktemp("critic") / "riccati.npz"
-    FuzzyCritic.from_riccati(PowerCube().position_jacobian(HOME)[1]).save(path)
+    FuzzyCritic.from_riccati(PowerCube().jacobian(HOME)).save(path)  # pose task
     return str(path)
 
 
@@ -66,7 +65,7 @@ def test_bad_options_are_clean_errors(capsys, argv, message):
     assert message in captured.err and captured.out == ""
 
 
-@pytest.mark.skipif(not DEFAULT_CRITIC.exists(), reason="shipped critic not trained yet")
 def test_default_critic_converges(capsys):
-    r = servo_json(capsys, "--trials", "1", "--kinematic")
-    assert r["resolver"] == "critic" and r["converged"] == 1
+    """The README's main job: the shipped pose critic reaches the desired pose."""
+    r = servo_json(capsys, "--trials", "2", "--kinematic")
+    assert r["resolver"] == "critic" and r["task"] == "pose" and r["converged"] == 2 and r["success"] == 2

@@ -142,22 +142,23 @@ class FuzzyCritic:
         m = self.Q.shape[0]
         return (mu @ self.weights.reshape(self.grid.n_rules, m * m)).reshape(-1, m, m)
 
-    def kernel_params(self, guard: bool, limit_margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """(fuzzy, weights_t) for `vservo.kernels.critic_step` (layout documented there)."""
-        if self.Q.shape[0] != 3 or self.r.shape[0] != 6:
-            raise ValueError("the compiled critic step is for the 3-D positioning task on θ1..θ6")
+    def kernel_params(self, guard: bool, limit_margin: float = 0.0) -> np.ndarray:
+        """The packed parameter array of `vservo.kernels.critic_step` (layout documented there)."""
+        m, n = self.Q.shape[0], self.r.shape[0]
+        if (m, n) not in ((3, 6), (6, 7)):
+            raise ValueError(f"critic task {m}-D on {n} joints: the compiled step serves the positioning "
+                             "task (3-D on θ1..θ6) and the pose task (6-D on θ1..θ7)")
         g = self.grid
-        zmax = max(g.zones)
-        fuzzy = np.zeros((4, max(5 + zmax, 8)))
+        params = np.zeros((4 + g.n_rules, max(5 + max(g.zones), 3 + n, m * m)))
         s, sig = g.spacing, g.sigma
         for j in range(3):
             k = np.arange(g.zones[j])
-            fuzzy[j, :5] = (g.zones[j], g.lower[j], s[j] / sig[j] ** 2, g.lower[j] - s[j], g.upper[j] + s[j])
-            fuzzy[j, 5:5 + g.zones[j]] = np.exp(-(k * s[j]) ** 2 / (2 * sig[j] ** 2))
-        fuzzy[3, 0] = 1.0 if guard else 0.0
-        fuzzy[3, 1:7] = 1.0 / self.r
-        fuzzy[3, 7] = limit_margin
-        return fuzzy, np.ascontiguousarray(self.weights.reshape(g.n_rules, 9).T)
+            params[j, :5] = (g.zones[j], g.lower[j], s[j] / sig[j] ** 2, g.lower[j] - s[j], g.upper[j] + s[j])
+            params[j, 5:5 + g.zones[j]] = np.exp(-(k * s[j]) ** 2 / (2 * sig[j] ** 2))
+        params[3, :3] = (1.0 if guard else 0.0, limit_margin, m)
+        params[3, 3:3 + n] = 1.0 / self.r
+        params[4:, :m * m] = self.weights.reshape(g.n_rules, m * m)
+        return params
 
     # --------------------------------------------------------------- files
     def save(self, path) -> None:

@@ -254,21 +254,39 @@ def _check_q(q) -> np.ndarray:
 
 
 def rotation_log(R: np.ndarray) -> np.ndarray:
-    """so(3) logarithm: the rotation vector φ (axis·angle, |φ| ≤ π) with exp([φ]×) = R."""
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = math.acos(cos)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * w
-    if math.pi - angle < 1e-6:
-        # Near π: axis from the symmetric part.
-        axis = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
-        i = int(np.argmax(axis))
-        axis = (R[:, i] + R[i, :]) / 2.0
-        axis[i] = axis[i] if axis[i] else 1.0
-        axis /= np.linalg.norm(axis)
-        return angle * axis
-    return angle / (2.0 * math.sin(angle)) * w
+    """so(3) logarithm of rotations R (…, 3, 3): rotation vectors φ (…, 3), |φ| ≤ π, exp([φ]×) = R.
+
+    φ = θ/(2 sin θ) · (R32 − R23, R13 − R31, R21 − R12) with cos θ = (tr R − 1)/2;
+    near θ = π the axis comes from the symmetric part, (R + I)/2 = a aᵀ.
+    """
+    R = np.asarray(R, dtype=float)
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    sin = np.sin(angle)
+    factor = np.where(angle < 1e-6, 0.5 + angle ** 2 / 12.0, angle / (2.0 * np.where(sin > 1e-12, sin, 1.0)))
+    phi = factor[..., None] * w
+    near_pi = np.pi - angle < 1e-4
+    if np.any(near_pi):
+        S = (R[near_pi] + np.eye(3)) / 2.0
+        col = np.argmax(np.diagonal(S, axis1=-2, axis2=-1), axis=-1)
+        axis = S[np.arange(len(S)), :, col] / np.sqrt(np.maximum(S[np.arange(len(S)), col, col], 1e-300))[:, None]
+        sign = np.where(np.einsum("ni,ni->n", axis, w[near_pi]) < 0, -1.0, 1.0)
+        phi[near_pi] = (sign * angle[near_pi])[:, None] * axis
+    return phi
+
+
+def rotation_exp(phi: np.ndarray) -> np.ndarray:
+    """Rodrigues: exp([φ]×) for rotation vectors φ (…, 3) → (…, 3, 3)."""
+    phi = np.asarray(phi, dtype=float)
+    angle = np.linalg.norm(phi, axis=-1)[..., None, None]
+    K = np.zeros(phi.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -phi[..., 2], phi[..., 1], -phi[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    small = angle < 1e-8
+    a = np.where(small, 1.0 - angle ** 2 / 6.0, np.sin(angle) / np.where(small, 1.0, angle))
+    b = np.where(small, 0.5 - angle ** 2 / 24.0, (1.0 - np.cos(angle)) / np.where(small, 1.0, angle ** 2))
+    return np.eye(3) + a * K + b * (K @ K)
 
 
 def reach_posture(arm: PowerCube, x_goal, q_start=HOME, tol=1e-7, max_iter=200, damping=1e-3) -> np.ndarray:

@@ -6,17 +6,24 @@ One iteration (`ServoPipeline.step`), the data flow of DESIGN.md:
 2. control   v_c = −K L*⁻¹ (s − s*)                           (camera body twist, L at the desired pose)
 3. frames    V_f = Ad(T_flange_camera) v_c                    (flange body twist)
              V_b = [R v_f; R ω_f], R = R_base_flange(q)       (flange twist in the base frame, FK of q)
-4. resolver  e = [v_b·dt, ω_z,tool·dt],  ω_z,tool = ω_f[2]    (base-frame step + roll about the tool axis)
+4. resolver  task "pose" (default):  e = [v_b·dt; ω_b·dt + K·dt·φ_tilt]   (6-D base-frame step)
+             task "position":        e = [v_b·dt, ω_z,tool·dt]    (the paper's 3-D task + tool roll)
              dq = resolver.solve(q, e),  q_target = q + dq
 
 Why e = twist·dt: the resolvers take a Cartesian *step* (metres, radians) and the servo law
 gives a *velocity*; over one control period dt the first-order displacement of the flange is
 V_b·dt, so the step handed to the resolver is exactly the motion the law asks for in one
 period.  The product K·dt (gain × period) is then the fraction of the feature error removed
-per iteration.  The tool roll ω_z,tool = z_flangeᵀ ω_b is the flange-frame z component.
-The camera tilt rates ω_x, ω_y are zero in v_c (the paper's 4-DOF law) and are not part of
-the resolver's step, so they are not commanded: the orientation about those axes is left to
-the resolver's redundancy resolution (see the servo report for the measured drift).
+per iteration.  The camera tilt rates ω_x, ω_y are zero in v_c (the paper's 4-DOF law).
+With the pose task that zero is a command: the resolver (the pose-task critic, on all 7
+joints with the 6×7 Jacobian) is asked for no tilt, and a tilt hold keeps the optical
+axis where it was at the start of the run: φ_tilt = angle·(z × z_ref)/|z × z_ref| is the
+rotation taking the current flange axis z back to z_ref (FK of the first q), removed at
+the servo's rotational rate K_ωz·dt.  Without the hold, the tilt that any non-deadbeat resolver
+lets in through its coupling (the critic's J W is not diagonal) would accumulate.  With the position task only the tool roll
+ω_z,tool = ω_f[2] joins the 3-D step and the tilt is left to the redundancy resolution,
+where it drifts (measured: median 1.7°, up to 3.9° over 50 starts, enough to miss a
+0.5° / 1 mm final pose though the features converge).
 
 A lost target (invalid features) gives v_c = 0, hence dq = 0 (the arm holds still).
 
@@ -49,7 +56,8 @@ DEFAULT_GAIN = 3.0    # 1/s; K·dt = 0.3 of the error removed per iteration
 #: Everything that defines a pipeline besides the camera and s* (JSON-serialisable; recorded with sequences).
 DEFAULT_SETTINGS = {"gain": DEFAULT_GAIN, "dt": DEFAULT_DT, "interaction": "desired", "max_linear": 0.2,
                     "max_angular": math.pi / 4, "polarity": "dark", "resolver": "critic", "critic": None,
-                    "hand_eye": DEFAULT_HAND_EYE.tolist()}
+                    "task": "pose", "hand_eye": DEFAULT_HAND_EYE.tolist()}
+TASKS = ("pose", "position")
 
 
 @dataclass
@@ -66,7 +74,7 @@ class IterationRecord:
     saturated: bool
     q: np.ndarray | None = None           # joint angles the step was resolved at (7,)
     twist_base: np.ndarray | None = None  # flange twist in the base frame (6,)
-    step: np.ndarray | None = None        # resolver input [Δx, Δy, Δz, Δφ_z] (4,)
+    step: np.ndarray | None = None        # resolver input: (6,) pose task, (4,) position task
     dq: np.ndarray | None = None          # joint step (7,)
     q_target: np.ndarray | None = None    # q + dq
     violations: int = 0                   # joints the resolver clamped at a limit
@@ -77,7 +85,8 @@ class ServoPipeline:
     """image (+ q) → features → v_c → base twist → resolver step → q target (module docstring)."""
 
     def __init__(self, law: VisualServoLaw, intrinsics: CameraIntrinsics, resolver=None, *, dt: float = DEFAULT_DT,
-                 hand_eye=DEFAULT_HAND_EYE, arm: PowerCube | None = None, polarity: str = "dark"):
+                 hand_eye=DEFAULT_HAND_EYE, arm: PowerCube | None = None, polarity: str = "dark",
+                 task: str = "pose"):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"control period dt must be a positive number of seconds, got {dt}")
         self.law, self.intrinsics, self.resolver = law, intrinsics, resolver
@@ -85,6 +94,24 @@ class ServoPipeline:
         self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
         self.arm = arm or (resolver.arm if resolver is not None else PowerCube())
         self.polarity = polarity
+        if task not in TASKS:
+            raise ValueError(f"servo task {task!r}: choose one of {', '.join(TASKS)}")
+        self.task = task
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new run: the next q with a step sets the tilt-hold reference."""
+        self._axis_reference = None
+
+    def _tilt_correction(self, axis) -> np.ndarray:
+        """φ_tilt: the rotation vector (base frame) taking the flange axis back to its reference."""
+        if self._axis_reference is None:
+            self._axis_reference = axis.copy()
+        cross = np.cross(axis, self._axis_reference)
+        sin = np.linalg.norm(cross)
+        if sin < 1e-15:
+            return np.zeros(3)
+        return math.atan2(sin, float(axis @ self._axis_reference)) / sin * cross
 
     def step(self, image, q=None) -> IterationRecord:
         """One iteration on `image`; with q (7,) and a resolver, also the base twist and joint step."""
@@ -98,8 +125,14 @@ class ServoPipeline:
             if rec.q.shape != (7,):
                 raise ValueError(f"joint positions must have 7 entries, got shape {rec.q.shape}")
             v_f = camera_twist_to_flange(out.v_c, self.hand_eye)
-            rec.twist_base = flange_twist_to_base(v_f, self.arm.fk(rec.q))
-            rec.step = np.append(rec.twist_base[:3], v_f[5]) * self.dt
+            T_base_flange = self.arm.fk(rec.q)
+            rec.twist_base = flange_twist_to_base(v_f, T_base_flange)
+            if self.task == "pose":
+                rec.step = rec.twist_base * self.dt
+                if out.valid:  # a lost target stops the arm, tilt hold included
+                    rec.step[3:] += self.law.gain[3] * self.dt * self._tilt_correction(T_base_flange[:3, 2])
+            else:
+                rec.step = np.append(rec.twist_base[:3], v_f[5]) * self.dt
         t2 = time.perf_counter()
         if rec.step is not None and self.resolver is not None:
             rec.dq = self.resolver.solve(rec.q, rec.step)
@@ -138,6 +171,7 @@ class ServoLoop:
         if frames is None and getattr(robot, "camera", None) is None:
             raise ValueError("the robot has no camera; give a frame source")
         self.pipeline, self.robot = pipeline, robot
+        pipeline.reset()
         self._frames = _frame_source(frames if frames is not None else robot.camera)
         if joints is None and robot is not None:
             joints = robot.joint_positions
@@ -208,6 +242,6 @@ def build_pipeline(settings: dict, intrinsics: CameraIntrinsics, depth: float, *
             raise ValueError(f"desired image: no usable target ({desired_features.reason})")
     law = VisualServoLaw(desired_features, depth, gain=cfg["gain"], interaction=cfg["interaction"],
                          max_linear=cfg["max_linear"], max_angular=cfg["max_angular"])
-    resolver = make_resolver(cfg["resolver"], critic_path=cfg["critic"], arm=arm)
+    resolver = make_resolver(cfg["resolver"], critic_path=cfg["critic"], arm=arm, task=cfg["task"])
     return ServoPipeline(law, intrinsics, resolver, dt=cfg["dt"], hand_eye=np.array(cfg["hand_eye"], dtype=float),
-                         polarity=cfg["polarity"])
+                         polarity=cfg["polarity"], task=cfg["task"])

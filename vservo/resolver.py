@@ -1,12 +1,15 @@
 """Cartesian → joint resolvers behind one interface: `solve(q, e) → dq`.
 
-q: 7 joint angles; e: the Cartesian step toward the goal, [Δx, Δy, Δz] in the
-base frame (metres), optionally with a 4th entry Δφ_z, a rotation about the tool
-(flange z) axis (rad).  dq: 7 joint steps.
-
-θ1..θ6 resolve the position step (the paper's positioning task); with a 4-D step
-the wrist roll θ7 makes the tool roll: Δθ7 = Δφ_z − z_6ᵀ J_ω,1..6 Δθ1..6, which
-undoes the roll that θ1..6 cause.  Every resolver then applies the same per-step
+q: 7 joint angles; e: the Cartesian step toward the goal, one of
+- [Δx, Δy, Δz] in the base frame (metres): the paper's positioning task, on θ1..θ6;
+- [Δx, Δy, Δz, Δφ_z]: the same plus a rotation about the tool (flange z) axis
+  (rad), made by the wrist roll: Δθ7 = Δφ_z − z_6ᵀ J_ω,1..6 Δθ1..6, which undoes the
+  roll that θ1..6 cause (the tool's tilt is left free);
+- [Δx, Δy, Δz, Δφ_x, Δφ_y, Δφ_z]: a pose step (rotation vector in the base frame)
+  on all 7 joints with the 6×7 Jacobian [J_v; J_ω] — what the visual servo uses, so
+  that ω_x = ω_y = 0 really holds the camera's tilt.  The critic then needs a
+  pose-task critic (`CriticResolver.default_pose()`).
+dq: 7 joint steps.  Every resolver then applies the same per-step
 cap (max |Δθ_i| ≤ max_step) and clamps q + dq to the joint limits; `last_violations`
 says how many joints the step would have taken past a limit before clamping, and
 `violations` counts them over the resolver's life.
@@ -29,6 +32,7 @@ from vservo.kinematics import PowerCube
 from vservo.paths import CRITIC_DIR
 
 DEFAULT_CRITIC = CRITIC_DIR / "critic.npz"
+DEFAULT_POSE_CRITIC = CRITIC_DIR / "pose_critic.npz"
 DEFAULT_MAX_STEP = 0.5
 
 
@@ -49,9 +53,11 @@ class Resolver:
     def solve(self, q, e) -> np.ndarray:
         q = np.asarray(q, dtype=float)
         e = np.asarray(e, dtype=float)
-        if q.shape != (7,) or e.shape not in ((3,), (4,)):
-            raise ValueError(f"{self.name}: q must have 7 entries and e 3 or 4, got {q.shape} and {e.shape}")
+        if q.shape != (7,) or e.shape not in ((3,), (4,), (6,)):
+            raise ValueError(f"{self.name}: q must have 7 entries and e 3, 4 or 6, got {q.shape} and {e.shape}")
         dq, n = self._step(q, e)
+        if n < 0:
+            raise ValueError(f"{self.name}: non-finite input or step (q={q}, e={e})")
         self.last_violations = n
         self.violations += n
         return dq
@@ -77,15 +83,25 @@ class CriticResolver(Resolver):
                  guard: bool = True, limit_margin: float = 0.1):
         super().__init__(arm, max_step)
         self.critic = critic
-        self._fuzzy, self._weights_t = critic.kernel_params(guard, limit_margin)
+        self._params = critic.kernel_params(guard, limit_margin)
+
+        self.task_dim = critic.Q.shape[0]
 
     @classmethod
     def default(cls, **kwargs) -> "CriticResolver":
-        """The shipped, trained critic (data/critic/critic.npz)."""
+        """The shipped positioning-task critic (data/critic/critic.npz)."""
         return cls(FuzzyCritic.load(DEFAULT_CRITIC), **kwargs)
 
+    @classmethod
+    def default_pose(cls, **kwargs) -> "CriticResolver":
+        """The shipped pose-task critic (data/critic/pose_critic.npz), for 6-D steps."""
+        return cls(FuzzyCritic.load(DEFAULT_POSE_CRITIC), **kwargs)
+
     def _step(self, q, e):
-        return kernels.critic_step(q, e, self._arm, self._fuzzy, self._weights_t)
+        if kernels.task_dimension(e) != self.task_dim:
+            raise ValueError(f"critic: this critic solves a {self.task_dim}-D task, the step has {len(e)} entries"
+                             f" (3-D/4-D steps need the positioning critic, 6-D steps the pose critic)")
+        return kernels.critic_step(q, e, self._arm, self._params)
 
 
 class PinvResolver(Resolver):
@@ -112,20 +128,24 @@ class LQRResolver(Resolver):
     def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP, q: float = 10.0,
                  r: float = 1.0):
         super().__init__(arm, max_step)
-        self.Q, self.R = q * np.eye(3), r * np.eye(6)
+        self.q_weight, self.r_weight = float(q), float(r)
 
     def _step(self, q, e):
-        _, jac = self.arm.position_jacobian(q)
-        P = solve_discrete_are(np.eye(3), -jac, self.Q, self.R)
-        dq6 = np.linalg.solve(self.R + jac.T @ P @ jac, jac.T @ P @ e[:3])
-        return kernels.finish_step(q, dq6, e, self._arm)
+        m = kernels.task_dimension(e)
+        jac = kernels.task_jacobian(q, self._arm, m)
+        R = self.r_weight * np.eye(jac.shape[1])
+        P = solve_discrete_are(np.eye(m), -jac, self.q_weight * np.eye(m), R)
+        dq = np.linalg.solve(R + jac.T @ P @ jac, jac.T @ P @ e[:m])
+        return kernels.finish_step(q, dq, e, self._arm)
 
 
 RESOLVERS = {"critic": CriticResolver, "pinv": PinvResolver, "dls": DLSResolver, "lqr": LQRResolver}
 
 
-def make_resolver(name: str, critic_path=None, q_weight: float | None = None, **kwargs) -> Resolver:
-    """A resolver by name; the critic from `critic_path` (default: the shipped one).
+def make_resolver(name: str, critic_path=None, q_weight: float | None = None, task: str = "position",
+                  **kwargs) -> Resolver:
+    """A resolver by name; the critic from `critic_path` (default: the shipped one for `task`,
+    "position" or "pose").
 
     The LQR reference takes its Q, R from the critic in use when one is given, so
     that the two solve the same problem.
@@ -133,7 +153,8 @@ def make_resolver(name: str, critic_path=None, q_weight: float | None = None, **
     if name not in RESOLVERS:
         raise ValueError(f"unknown resolver {name!r}; choose one of {', '.join(RESOLVERS)}")
     if name == "critic":
-        return CriticResolver(FuzzyCritic.load(critic_path or DEFAULT_CRITIC), **kwargs)
+        default = DEFAULT_POSE_CRITIC if task == "pose" else DEFAULT_CRITIC
+        return CriticResolver(FuzzyCritic.load(critic_path or default), **kwargs)
     if name == "lqr" and q_weight is not None:
         kwargs.setdefault("q", q_weight)
     return RESOLVERS[name](**kwargs)

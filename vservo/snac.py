@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from vservo.critic import FuzzyCritic
-from vservo.kinematics import PowerCube
+from vservo.kinematics import PowerCube, rotation_exp, rotation_log
 from vservo.postures import sample_postures, uniform_in_box
 
 
@@ -91,6 +91,38 @@ class ArmPlant:
         q = q.copy()
         q[:, :6] = np.clip(q[:, :6] + u, self.arm.limits.lower[:6], self.arm.limits.upper[:6])
         return q, goal
+
+
+class PosePlant(ArmPlant):
+    """The pose task on all 7 joints: e = [x_d − x; log(R_d Rᵀ)], J = [J_v; J_ω] (6×7).
+
+    Goals: a position in the ball of radius C around the start and an orientation
+    turned from the start's by a rotation vector in the ball of radius
+    `rotation_per_metre`·C (rad) — the visual servo's desired poses are near its starts.
+    """
+
+    def __init__(self, *args, rotation_per_metre: float = 2.0, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.rotation_per_metre = rotation_per_metre
+
+    def sample(self, rng, n, radius):
+        q, goal = super().sample(rng, n, radius)
+        turn = rng.normal(size=(n, 3))
+        turn *= (min(np.pi / 2, self.rotation_per_metre * radius) * rng.uniform(size=(n, 1)) ** (1 / 3)
+                 / np.linalg.norm(turn, axis=1, keepdims=True))
+        return q, goal, rotation_exp(turn) @ self.arm.fk_batch(q)[:, :3, :3]
+
+    def observe(self, state):
+        q, goal, rot = state
+        T = self.arm.fk_batch(q)
+        e = np.concatenate([goal - T[:, :3, 3], rotation_log(rot @ np.swapaxes(T[:, :3, :3], 1, 2))], axis=1)
+        return T[:, :3, 3], e, self.arm.jacobian_batch(q)
+
+    def apply(self, state, u):
+        q, goal, rot = state
+        peak = np.abs(u).max(axis=1, keepdims=True)
+        u = u * np.minimum(1.0, self.max_step / np.maximum(peak, 1e-300))
+        return np.clip(q + u, self.arm.limits.lower, self.arm.limits.upper), goal, rot
 
 
 class LinearPlant:

@@ -37,7 +37,7 @@ import numpy as np
 
 from vservo.cli import add_json_flag
 from vservo.kinematics import rotation_log
-from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, STAGES, ServoLoop, build_pipeline
+from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, STAGES, TASKS, ServoLoop, build_pipeline
 from vservo.resolver import RESOLVERS
 from vservo.sequence import SequenceWriter
 
@@ -72,7 +72,10 @@ def register(sub):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iter", type=int, default=100, help="iterations per trial (default 100)")
     p.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic")
-    p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one)")
+    p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
+    p.add_argument("--task", choices=TASKS, default="pose",
+                   help="resolver task: pose (6-D step on 7 joints; holds the camera tilt, default) or "
+                        "position (the paper's 3-D step + tool roll; the tilt drifts)")
     p.add_argument("--scenario", choices=tuple(SCENARIOS), default="clean")
     p.add_argument("--gain", type=float, default=DEFAULT_GAIN, help=f"servo gain K, 1/s (default {DEFAULT_GAIN})")
     p.add_argument("--dt", type=float, default=DEFAULT_DT, help=f"control period, s (default {DEFAULT_DT})")
@@ -223,7 +226,7 @@ def run_experiment(args, progress=None) -> dict:
         if getattr(args, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
     scenario = SCENARIOS[args.scenario]
-    settings = {**DEFAULT_SETTINGS, "gain": args.gain, "dt": args.dt, "resolver": args.resolver,
+    settings = {**DEFAULT_SETTINGS, "gain": args.gain, "dt": args.dt, "resolver": args.resolver, "task": args.task,
                 "critic": None if args.critic is None else str(Path(args.critic).resolve())}
     scene = SimScene(seed=args.seed)
     try:
@@ -296,7 +299,7 @@ def run_experiment(args, progress=None) -> dict:
 def summarize(trials: list[dict], timings: list[dict], loop_time: float, args) -> dict:
     col = lambda k: np.array([t[k] for t in trials], float)  # noqa: E731
     n_iter = int(col("iterations").sum())
-    out = {"backend": args.backend, "resolver": args.resolver, "scenario": args.scenario, "seed": args.seed,
+    out = {"backend": args.backend, "resolver": args.resolver, "task": args.task, "scenario": args.scenario, "seed": args.seed,
            "trials": len(trials), "success": int(sum(t["success"] for t in trials)),
            "converged": int(sum(t["converged"] for t in trials)),
            "median_iterations": float(np.median(col("iterations"))),

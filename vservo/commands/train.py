@@ -7,7 +7,11 @@ from tqdm import tqdm
 from vservo.cli import add_json_flag
 from vservo.critic import FuzzyCritic, FuzzyGrid
 from vservo.kinematics import HOME, PowerCube
-from vservo.snac import ArmPlant, TrainingConfig, train
+from vservo.snac import ArmPlant, PosePlant, TrainingConfig, train
+
+
+#: The visual servo's pose steps are local: zones up to 10 cm (and 0.2 rad, see PosePlant).
+POSE_RADII = (0.02, 0.05, 0.1)
 
 
 def register(sub):
@@ -19,7 +23,11 @@ def register(sub):
     p.add_argument("--q", type=float, default=10.0, help="Q = q·I (metres⁻²); the paper used 1")
     p.add_argument("--r", type=float, default=1.0, help="R = r·I (rad⁻²)")
     p.add_argument("--postures", choices=("home", "random"), default="home", help="start-posture family")
+    p.add_argument("--task", choices=("position", "pose"), default="position",
+                   help="position: the paper's 3-D task on θ1..6; pose: 6-D [x; rotation] on θ1..7 (visual servo)")
     p.add_argument("--learning-rate", type=float, default=0.5)
+    p.add_argument("--radii", help="zone radii C_i, metres, comma-separated (default: 0.05,0.1,0.2,0.4,0.8 for "
+                   "the position task; 0.02,0.05,0.1 for the pose task, whose steps are local)")
     p.add_argument("--seed", type=int, default=0)
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -28,12 +36,15 @@ def register(sub):
 def run(args):
     arm = PowerCube()
     grid = FuzzyGrid(zones=(args.zones,) * 3)
-    _, jac_home = arm.position_jacobian(HOME)
-    critic = FuzzyCritic.from_riccati(jac_home, grid, q=args.q, r=args.r, settings={"reference": "HOME"})
-    config = TrainingConfig(points=args.points, steps=args.steps, postures=args.postures,
+    jac_home = arm.position_jacobian(HOME)[1] if args.task == "position" else arm.jacobian(HOME)
+    critic = FuzzyCritic.from_riccati(jac_home, grid, q=args.q, r=args.r,
+                                      settings={"reference": "HOME", "task": args.task})
+    radii = (tuple(float(v) for v in args.radii.split(",")) if args.radii
+             else POSE_RADII if args.task == "pose" else TrainingConfig.radii)
+    config = TrainingConfig(points=args.points, steps=args.steps, postures=args.postures, radii=radii,
                             learning_rate=args.learning_rate, seed=args.seed)
-    plant = ArmPlant(arm, grid.lower, grid.upper, config.postures, config.pool, config.max_step,
-                     np.random.default_rng(config.seed))
+    plant = (ArmPlant if args.task == "position" else PosePlant)(
+        arm, grid.lower, grid.upper, config.postures, config.pool, config.max_step, np.random.default_rng(config.seed))
     with tqdm(total=config.points // len(config.radii) * len(config.radii) * config.steps, unit="tr",
               unit_scale=True, desc="SNAC", disable=None) as bar:
         def progress(done, planned, text):
