@@ -46,9 +46,10 @@ def _jsonable(obj):
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     args.text = None
+    from hal.errors import RobotError
     try:
         result = args.func(args)
-    except (ValueError, OSError) as exc:  # bad input: a clear message, no traceback
+    except (ValueError, OSError, RobotError) as exc:  # bad input or a HAL fault: a clear message
         print(f"vservo {args.command}: error: {exc}", file=sys.stderr)
         return 2
     if getattr(args, "json", False):

@@ -8,6 +8,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def save_figure(fig, axes, path) -> None:
+    """Grid and legend on each 2-D axis, tight layout, write the PNG, free the figure."""
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def plot_reach(run, goal, path, title: str = "") -> None:
     """The paper's Figs. 2–3: flange path, error, Δθ and θ per step."""
     fig = plt.figure(figsize=(11, 8))

@@ -1,6 +1,8 @@
 """`vservo reach`: one start → goal run (the paper's Fig. 2/3 experiment)."""
 from __future__ import annotations
 
+import argparse
+
 import numpy as np
 
 from vservo.cli import add_json_flag
@@ -14,9 +16,9 @@ def _point(text: str) -> np.ndarray:
     try:
         values = np.array([float(v) for v in text.split(",")])
     except ValueError:
-        raise ValueError(f"point {text!r}: expected X,Y,Z in metres") from None
+        raise argparse.ArgumentTypeError(f"point {text!r}: expected X,Y,Z in metres") from None
     if values.shape != (3,) or not np.all(np.isfinite(values)):
-        raise ValueError(f"point {text!r}: expected three finite numbers X,Y,Z")
+        raise argparse.ArgumentTypeError(f"point {text!r}: expected three finite numbers X,Y,Z")
     return values
 
 

@@ -74,9 +74,7 @@ def write_csv(path, rows: list[dict]) -> None:
 
 
 def plot(path, rows: list[dict], intrinsics_fx: float, intrinsics_fy: float) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from vservo.plots import plt, save_figure
     k = np.arange(len(rows))
     err = np.array([[np.nan if v is None else v for v in r["error"]] for r in rows])
     v = np.array([r["v_c"] for r in rows])
@@ -89,12 +87,7 @@ def plot(path, rows: list[dict], intrinsics_fx: float, intrinsics_fy: float) -> 
         ax[1].plot(k, v[:, i], label=f"{name} (m/s)")
     ax[1].plot(k, v[:, 5], label="ω_z (rad/s)")
     ax[1].set(xlabel="frame", title="camera velocity v_c")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, ax, path)
 
 
 def run(args) -> dict:

@@ -317,9 +317,7 @@ def summarize(trials: list[dict], timings: list[dict], loop_time: float, args) -
 
 def plot_trial(records, desired_area: float, intrinsics, dt: float, path) -> None:
     """The paper's Figs. 6–7 for one trial: feature errors and joint velocities per iteration."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from vservo.plots import plt, save_figure
     k = np.arange(len(records))
     err = np.array([r.error for r in records])
     qd = np.array([r.dq / dt for r in records])
@@ -332,12 +330,7 @@ def plot_trial(records, desired_area: float, intrinsics, dt: float, path) -> Non
     for j in range(7):
         ax[1].plot(k, qd[:, j], label=f"θ{j + 1}")
     ax[1].set(xlabel="iteration", ylabel="rad/s", title="joint velocities Δθ/dt")
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, ax, path)
 
 
 def _progress(t: dict, total: int) -> None:

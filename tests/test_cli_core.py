@@ -1,0 +1,58 @@
+"""`vservo reach | train | evaluate | bench`: one JSON object on stdout, clean errors."""
+import json
+
+import numpy as np
+import pytest
+
+from vservo.cli import main
+from vservo.critic import FuzzyCritic
+
+FIELDS = {"within_0.5mm", "median_mm", "p99_mm", "max_mm", "limit_violations", "us_per_step"}
+
+
+def run_json(capsys, *argv):
+    assert main([*argv, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_reach_paper_goal_within_half_a_millimetre(capsys, tmp_path):
+    plot = tmp_path / "reach.png"
+    r = run_json(capsys, "reach", "--start", "0.3,-0.15,0.1", "--goal", "0.4,0.1,0.2", "--plot", str(plot))
+    assert len(r["steps"]) == 11 and r["steps"][0]["error_mm"] > 100
+    assert r["final_error_mm"] < 0.5 and r["limit_violations"] == 0
+    assert plot.stat().st_size > 10_000
+
+
+def test_reach_refuses_bad_points(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["reach", "--goal", "0.4,0.1"])
+    assert exit_.value.code == 2 and "three finite numbers X,Y,Z" in capsys.readouterr().err
+
+
+def test_train_writes_a_loadable_critic(capsys, tmp_path):
+    out = tmp_path / "c.npz"
+    r = run_json(capsys, "train", "--out", str(out), "--points", "2000", "--steps", "5", "--zones", "3")
+    assert r["rules"] == 27 and r["transitions"] == len(r["passes"]) * (2000 // 5) * 5
+    c = FuzzyCritic.load(out)
+    assert c.grid.zones == (3, 3, 3) and c.settings["training"]["steps"] == 5
+
+
+def test_evaluate_keys_every_resolver(capsys):
+    r = run_json(capsys, "evaluate", "--pairs", "20", "--seed", "3", "--resolvers", "critic,pinv,dls,lqr")
+    assert set(r) == {"critic", "pinv", "dls", "lqr"}
+    for name, stats in r.items():
+        assert FIELDS <= set(stats), name
+        assert stats["diverged"] == 0
+    assert r["pinv"]["within_0.5mm"] == 1.0 and r["critic"]["median_mm"] < 0.5
+
+
+def test_evaluate_both_posture_families(capsys):
+    r = run_json(capsys, "evaluate", "--pairs", "10", "--postures", "both", "--resolvers", "critic")
+    assert set(r) == {"home", "random"} and r["random"]["critic"]["diverged"] == 0
+
+
+def test_bench_quick_resolver_section(capsys):
+    r = run_json(capsys, "bench", "--only", "resolver", "--quick")
+    rows = r["resolver"]
+    assert set(rows) == {"pinv", "critic", "dls", "lqr"} and rows["pinv"]["ratio"] == 1.0
+    assert all(np.isfinite(v["median_us"]) and v["median_us"] > 0 for v in rows.values())
