@@ -97,13 +97,14 @@ SHIPPED = ("clean", "noise_blur_lighting", "target_lost")
 
 
 @pytest.mark.parametrize("name", SHIPPED)
-def test_shipped_sequences_replay_to_their_recorded_velocities(name):
+def test_shipped_sequences_replay_to_their_recorded_commands(name):
     from vservo.paths import IMAGES_DIR
     d = IMAGES_DIR / name
     assert sum(f.stat().st_size for f in d.iterdir()) < 2_000_000
     result, _ = replay(d)
     seq = read_sequence(d)
-    # v_c depends on the images only; dq also on the critic, which may be retrained after recording
+    # v_c depends on the images only; dq also on the shipped pose critic (re-record after retraining it)
     assert [row["v_c"] for row in result["rows"]] == [f.extra["v_c"] for f in seq.frame_info]
+    assert [row["dq"] for row in result["rows"]] == [f.extra["dq"] for f in seq.frame_info]
     assert (len(result["lost"]) > 0) == (name == "target_lost")
     assert seq.meta["scenario"] == {"clean": "clean", "noise_blur_lighting": "effects", "target_lost": "dropout"}[name]
