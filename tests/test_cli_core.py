@@ -53,6 +53,7 @@ def test_evaluate_both_posture_families(capsys):
 
 def test_bench_quick_resolver_section(capsys):
     r = run_json(capsys, "bench", "--only", "resolver", "--quick")
-    rows = r["resolver"]
+    rows = r["resolver"]["position"]
+    assert set(r["resolver"]) == {"position", "pose"}
     assert set(rows) == {"pinv", "critic", "dls", "lqr"} and rows["pinv"]["ratio"] == 1.0
     assert all(np.isfinite(v["median_us"]) and v["median_us"] > 0 for v in rows.values())

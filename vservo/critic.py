@@ -149,7 +149,7 @@ class FuzzyCritic:
             raise ValueError(f"critic task {m}-D on {n} joints: the compiled step serves the positioning "
                              "task (3-D on θ1..θ6) and the pose task (6-D on θ1..θ7)")
         g = self.grid
-        params = np.zeros((4 + g.n_rules, max(5 + max(g.zones), 3 + n, m * m)))
+        params = np.zeros((4 + m * m, max(5 + max(g.zones), 3 + n, g.n_rules)))
         s, sig = g.spacing, g.sigma
         for j in range(3):
             k = np.arange(g.zones[j])
@@ -157,7 +157,7 @@ class FuzzyCritic:
             params[j, 5:5 + g.zones[j]] = np.exp(-(k * s[j]) ** 2 / (2 * sig[j] ** 2))
         params[3, :3] = (1.0 if guard else 0.0, limit_margin, m)
         params[3, 3:3 + n] = 1.0 / self.r
-        params[4:, :m * m] = self.weights.reshape(g.n_rules, m * m)
+        params[4:, :g.n_rules] = self.weights.reshape(g.n_rules, m * m).T
         return params
 
     # --------------------------------------------------------------- files

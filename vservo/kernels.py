@@ -155,7 +155,8 @@ def critic_step(q, e, arm, params):
     mixed first, W̄ = Σ_i μ̄_i W_i, then λ̂ = W̄ e.
     `params` (see `vservo.critic.FuzzyCritic.kernel_params`): rows 0–2, one per
     axis, [Z_j, c_0, s/σ², clip_lo, clip_hi, C_0, …]; row 3 [guard, limit margin, m,
-    1/r_1, …, 1/r_n]; rows 4… the rule matrices W_i flattened row-major, m = 3
+    1/r_1, …, 1/r_n]; row 4 + (m·i + k) holds the entries W_r[i, k] of every rule r
+    (so each mixed entry is one contiguous dot product), m = 3
     (position task, J = J_v, n = 6 joints) or m = 6 (pose task, J = [J_v; J_ω], n = 7).
     With a limit margin > 0, R grows for joints nearing a limit (`_limit_weighting`).
     With guard ≠ 0 the step is shortened to the first-order optimum along itself,
@@ -168,24 +169,29 @@ def critic_step(q, e, arm, params):
     jac = _task_jacobian(jt, axes, m)
     n = jac.shape[1]
     zx, zy, zz = int(params[0, 0]), int(params[1, 0]), int(params[2, 0])
-    scratch = np.zeros(zx + zy + zz + mm + m + n)
+    n_rules = zx * zy * zz
+    scratch = np.empty(zx + zy + zz + n_rules + mm + m + n)
     gx, gy, gz = scratch[:zx], scratch[zx:zx + zy], scratch[zx + zy:zx + zy + zz]
-    mixed = scratch[zx + zy + zz:zx + zy + zz + mm]
-    lam = scratch[zx + zy + zz + mm:zx + zy + zz + mm + m]
-    dq = scratch[zx + zy + zz + mm + m:]
+    mu = scratch[zx + zy + zz:zx + zy + zz + n_rules]
+    mixed = scratch[zx + zy + zz + n_rules:zx + zy + zz + n_rules + mm]
+    lam = scratch[zx + zy + zz + n_rules + mm:zx + zy + zz + n_rules + mm + m]
+    dq = scratch[zx + zy + zz + n_rules + mm + m:]
     _axis_memberships(xt[0], params[0], gx)
     _axis_memberships(xt[1], params[1], gy)
     _axis_memberships(xt[2], params[2], gz)
-    r = 4
+    r = 0
     for a in range(zx):
         for b in range(zy):
             gab = gx[a] * gy[b]
             for c in range(zz):
-                w = gab * gz[c]
-                row = params[r]
-                for k in range(mm):
-                    mixed[k] += w * row[k]
+                mu[r] = gab * gz[c]
                 r += 1
+    for k in range(mm):
+        row = params[4 + k]
+        acc = 0.0
+        for r in range(n_rules):
+            acc += row[r] * mu[r]
+        mixed[k] = acc
     for i in range(m):
         acc = 0.0
         for k in range(m):

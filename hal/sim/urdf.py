@@ -26,9 +26,9 @@ import numpy as np
 
 from vservo.frames import DEFAULT_HAND_EYE
 from vservo.kinematics import PowerCube
-from vservo.paths import URDF_DIR
+from vservo.paths import URDF_FILE
 
-DEFAULT_URDF_PATH = URDF_DIR / "powercube.urdf"
+DEFAULT_URDF_PATH = URDF_FILE
 
 #: Link names in URDF (and pybullet link index) order after the base.
 LINK_NAMES = ("link1", "link2", "link3", "link4", "link5", "link6", "link7", "flange", "camera")

@@ -1,4 +1,8 @@
-"""Bench section "resolver": one resolver step, critic vs pinv vs DLS vs LQR, side by side."""
+"""Bench section "resolver": one resolver step, critic vs pinv vs DLS vs LQR, side by side.
+
+Two tables: the paper's positioning step (3-D, θ1..θ6, the shipped position
+critic) and the visual servo's pose step (6-D, θ1..θ7, the shipped pose critic).
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -10,18 +14,30 @@ from vservo.postures import sample_pairs
 from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
 
 
-def run(quick: bool):
-    arm = PowerCube()
-    q0, goals = sample_pairs(arm, np.random.default_rng(0), 1, "home", *PAPER_REGION)
-    q, e = q0[0], goals[0] - arm.position_jacobian(q0[0])[0]
-    resolvers = {"pinv": PinvResolver(arm), "critic": CriticResolver.default(arm=arm), "dls": DLSResolver(arm),
-                 "lqr": LQRResolver(arm)}
+def _table(resolvers, q, e, quick):
     fast = compare({n: (lambda r=r: r.solve(q, e)) for n, r in resolvers.items() if n != "lqr"},
                    reference="pinv", rounds=10 if quick else 40, number=200 if quick else 2000)
     slow = compare({"pinv": lambda: resolvers["pinv"].solve(q, e), "lqr": lambda: resolvers["lqr"].solve(q, e)},
                    reference="pinv", rounds=5 if quick else 15, number=20 if quick else 100)
-    rows = {**fast, "lqr": {"median_us": slow["lqr"]["median_us"],
+    # LQR is timed in its own (fewer-call) rounds; its ratio is carried over through pinv.
+    return {**fast, "lqr": {"median_us": slow["lqr"]["median_us"],
                             "ratio": slow["lqr"]["ratio"] * slow["pinv"]["median_us"] / fast["pinv"]["median_us"]}}
-    text = format_table("one resolver step (solve(q, e), 3-D step):", rows, "pinv")
-    text += f"\n  critic / dls = {rows['critic']['median_us'] / rows['dls']['median_us']:.2f}"
-    return rows, text
+
+
+def run(quick: bool):
+    arm = PowerCube()
+    q0, goals = sample_pairs(arm, np.random.default_rng(0), 1, "home", *PAPER_REGION)
+    q = q0[0]
+    e3 = goals[0] - arm.position_jacobian(q)[0]
+    e6 = np.r_[0.2 * e3, 0.02, -0.01, 0.05]
+    baselines = {"pinv": PinvResolver(arm), "dls": DLSResolver(arm), "lqr": LQRResolver(arm)}
+    result, texts = {}, []
+    for task, critic, e in (("position", CriticResolver.default(arm=arm), e3),
+                            ("pose", CriticResolver.default_pose(arm=arm), e6)):
+        rows = _table({"pinv": baselines["pinv"], "critic": critic, "dls": baselines["dls"],
+                       "lqr": baselines["lqr"]}, q, e, quick)
+        result[task] = rows
+        texts.append(format_table(f"one resolver step, {task} task ({len(e)}-D step, solve(q, e)):", rows, "pinv")
+                     + f"\n  critic / dls = {rows['critic']['median_us'] / rows['dls']['median_us']:.2f}"
+                     + "   (targets: critic ≤ 0.5 × pinv, < dls)")
+    return result, "\n".join(texts)

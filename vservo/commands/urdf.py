@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import xml.etree.ElementTree as ET
 
-from hal.sim.urdf import DEFAULT_URDF_PATH, write_urdf
 from vservo.cli import add_json_flag
+from vservo.paths import URDF_FILE as DEFAULT_URDF_PATH
 
 
 def register(sub):
@@ -15,6 +15,7 @@ def register(sub):
 
 
 def run(args):
+    from hal.sim.urdf import write_urdf  # hal.sim loads pybullet: only when this command runs
     path = write_urdf(args.out)
     links = len(ET.parse(path).getroot().findall("link"))
     args.text = f"wrote {path} ({links} links)"
