@@ -103,8 +103,10 @@ def test_shipped_sequences_replay_to_their_recorded_commands(name):
     assert sum(f.stat().st_size for f in d.iterdir()) < 2_000_000
     result, _ = replay(d)
     seq = read_sequence(d)
-    # v_c depends on the images only; dq also on the shipped pose critic (re-record after retraining it)
+    # v_c depends on the images only; dq also on the shipped pose critic (re-record after retraining it),
+    # and on the compiled kernel's summation order on this CPU (fastmath), hence a tolerance
     assert [row["v_c"] for row in result["rows"]] == [f.extra["v_c"] for f in seq.frame_info]
-    assert [row["dq"] for row in result["rows"]] == [f.extra["dq"] for f in seq.frame_info]
+    np.testing.assert_allclose([row["dq"] for row in result["rows"]], [f.extra["dq"] for f in seq.frame_info],
+                               rtol=1e-9, atol=1e-15)
     assert (len(result["lost"]) > 0) == (name == "target_lost")
     assert seq.meta["scenario"] == {"clean": "clean", "noise_blur_lighting": "effects", "target_lost": "dropout"}[name]
