@@ -127,3 +127,16 @@ def test_limit_margin_keeps_the_critic_off_the_clamp():
         dq = r.solve(q, rng.normal(scale=0.2, size=3))
         assert r.last_violations == 0
         assert ARM.limits.contains(q + dq)
+
+
+def test_pose_steps_with_a_large_roll_are_taken_not_dropped():
+    """A 6-D step whose rotation dominates its translation still moves the arm toward the goal
+    (the guard's metric and the backtracking test agree)."""
+    rng = np.random.default_rng(26)
+    pose = CriticResolver(FuzzyCritic.from_riccati(ARM.jacobian(HOME)))
+    for _ in range(20):
+        q = HOME + rng.normal(scale=0.1, size=7)
+        e = np.r_[rng.normal(scale=0.004, size=3), 0.0, 0.0, rng.choice([-1, 1]) * 0.04]
+        dq = pose.solve(q, e)
+        v = ARM.jacobian(q) @ dq
+        assert np.any(dq) and np.linalg.norm(e - v) < np.linalg.norm(e)

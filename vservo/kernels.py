@@ -24,8 +24,10 @@ from vservo.kinematics import _position_chain
 
 _chain = numba.njit(cache=True)(_position_chain)
 
-#: ρ², ρ = 0.1 m/rad: how a rotation error weighs against a position error in the backtracking test.
-ROTATION_SCALE2 = 0.01
+#: ρ², ρ = 1 m/rad: how a rotation error weighs against a position error in the backtracking
+#: test — the metric of the critic's guard (eᵀv > 0 on [Δx; Δφ]), so that a step the guard lets
+#: through is a descent direction of the test too and halving it always ends in a decrease.
+ROTATION_SCALE2 = 1.0
 
 
 def pack_arm(arm, max_step: float) -> np.ndarray:
@@ -78,7 +80,7 @@ def _finish(q, dqn, xt, axes, e, arm):
     really ends closer to the goal position x + e_xyz than it starts:
     ‖x + e_xyz − x(q + Δθ)‖ ≤ ‖e_xyz‖, so a step never makes the position error grow.
     For a pose step the rotation joins the test to first order, with a length scale
-    ρ = 0.1 m/rad: ‖x + e_xyz − x(q + Δθ)‖² + ρ²‖e_φ − J_ω Δθ‖² ≤ ‖e_xyz‖² + ρ²‖e_φ‖².
+    ρ = 1 m/rad (`ROTATION_SCALE2`): ‖x + e_xyz − x(q + Δθ)‖² + ρ²‖e_φ − J_ω Δθ‖² ≤ ‖e_xyz‖² + ρ²‖e_φ‖².
     """
     dq = np.zeros(7)
     finite = True
