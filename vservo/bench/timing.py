@@ -33,7 +33,7 @@ def compare(contenders: dict[str, Callable[[], object]], *, reference: str | Non
 
 
 def format_table(title: str, rows: dict[str, dict[str, float]], reference: str) -> str:
-    lines = [title, f"  {'':<24}{'median µs':>12}{'ratio to ' + reference:>22}"]
+    lines = [title, f"  {'':<24}{'median µs':>12}  {'ratio to ' + reference:>28}"]
     for name, r in rows.items():
-        lines.append(f"  {name:<24}{r['median_us']:>12.2f}{r['ratio']:>22.2f}")
+        lines.append(f"  {name:<24}{r['median_us']:>12.2f}  {r['ratio']:>28.2f}")
     return "\n".join(lines)
