@@ -239,6 +239,7 @@ def run_experiment(args, progress=None) -> dict:
         desired_image = camera.grab()
         pipeline = build_pipeline(settings, scene.intrinsics, DESIRED_HEIGHT, desired_image=desired_image)
         a_star = pipeline.law.desired.a
+        pipeline.step(desired_image, scene.configuration())  # compiles the resolver kernel before any timing
         rng = np.random.default_rng(args.seed)
         trials, all_timings, first = [], [], None
         loop_time = 0.0
