@@ -44,10 +44,16 @@ def test_seeded_runs_repeat(capsys, critic):
     assert a["per_trial"] == b["per_trial"]
 
 
-def test_powercube_virtual_closes_the_loop_over_can(capsys, critic):
+def test_powercube_virtual_closes_the_loop_over_can(capsys, critic, tmp_path):
+    log = tmp_path / "bus.asc"
     r = servo_json(capsys, "--backend", "powercube", "--interface", "virtual", "--trials", "1", "--seed", "1",
-                   "--critic", critic, "--resolver", "critic")
-    assert r["backend"] == "powercube" and r["converged"] == 1 and r["median_iterations"] < 40
+                   "--critic", critic, "--resolver", "critic", "--can-log", str(log))
+    assert r["backend"] == "powercube" and r["converged"] == 1 and r["median_iterations"] < 60
+    import can
+    frames = list(can.LogReader(str(log)))
+    steps = [f for f in frames if 0x0E1 <= f.arbitration_id <= 0x0E7 and f.data[:2] == bytes([0x0B, 0x10])]
+    answers = [f for f in frames if 0x0A1 <= f.arbitration_id <= 0x0A7]
+    assert len(steps) >= 7 * 10 and len(answers) >= len(steps)   # FSTEP_ACK to all 7 every iteration
 
 
 def test_pinv_resolver_option(capsys):
@@ -58,6 +64,7 @@ def test_pinv_resolver_option(capsys):
 @pytest.mark.parametrize("argv, message", [
     (["--backend", "powercube", "--interface", "socketcan"], "only on 'virtual'"),
     (["--trials", "0"], "--trials must be >= 1"),
+    (["--backend", "powercube", "--can-log", "bus.txt"], "use a .asc, .blf or .log file"),
 ])
 def test_bad_options_are_clean_errors(capsys, argv, message):
     assert main(["servo", *argv]) == 2

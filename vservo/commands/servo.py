@@ -68,6 +68,8 @@ def register(sub):
     p.add_argument("--backend", choices=("sim", "powercube"), default="sim")
     p.add_argument("--interface", default="virtual", help="python-can interface for --backend powercube "
                    "(only 'virtual': the emulated chain and the simulated camera)")
+    p.add_argument("--can-log", metavar="F.asc|F.blf|F.log", help="--backend powercube: record the bus traffic "
+                   "with python-can's logger (one file per trial, F_trialNNN.ext, when --trials > 1)")
     p.add_argument("--trials", type=int, default=5, help="random starts (default 5)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-iter", type=int, default=100, help="iterations per trial (default 100)")
@@ -181,12 +183,21 @@ class SimBackend:
 class PowerCubeBackend:
     """Trials through the CAN driver and an in-process emulated chain on a virtual channel."""
 
-    def __init__(self, scene, interface: str):
+    def __init__(self, scene, interface: str, can_log: str | None = None, trials: int = 1):
         if interface != "virtual":
             raise ValueError(f"--interface {interface!r}: servo closes the CAN loop only on 'virtual' "
                              "(the emulated chain and the simulated camera)")
-        self.scene = scene
+        if can_log is not None and Path(can_log).suffix.lower() not in (".asc", ".blf", ".log"):
+            raise ValueError(f"--can-log {can_log}: use a .asc, .blf or .log file")
+        self.scene, self.can_log, self.trials = scene, can_log, trials
         self.channel = f"vservo-servo-{os.getpid()}"
+        self.index = 0
+
+    def _log_path(self) -> str | None:
+        if self.can_log is None or self.trials == 1:
+            return self.can_log
+        path = Path(self.can_log)
+        return str(path.with_name(f"{path.stem}_trial{self.index:03d}{path.suffix}"))
 
     def trial(self, q0, camera: SceneCamera):
         from hal.powercube.driver import open_powercube
@@ -194,7 +205,9 @@ class PowerCubeBackend:
         emu = EmulatedChain({"interface": "virtual", "channel": self.channel}, range(1, 8),
                             initial_positions=q0, poll_interval=0.005).start()
         try:
-            chain = open_powercube("virtual", channel=self.channel, module_ids=list(range(1, 8)))
+            chain = open_powercube("virtual", channel=self.channel, module_ids=list(range(1, 8)),
+                                   can_log=self._log_path())
+            self.index += 1
         except BaseException:
             emu.stop()
             raise
@@ -231,7 +244,7 @@ def run_experiment(args, progress=None) -> dict:
     scene = SimScene(seed=args.seed)
     try:
         backend = (SimBackend(scene, args.kinematic) if args.backend == "sim"
-                   else PowerCubeBackend(scene, args.interface))
+                   else PowerCubeBackend(scene, args.interface, args.can_log, args.trials))
         camera = SceneCamera(scene, scenario)
         T_desired = scene.camera_pose_above_target(DESIRED_HEIGHT)
         scene.set_configuration(scene.configuration_for_camera_pose(T_desired))
