@@ -102,7 +102,7 @@ def test_closed_loop_converges_to_the_desired_pose(scene, desired, seed):
     """Pose task: the features converge and the camera ends within 1 mm and 0.5° of the desired pose."""
     T_d, image = desired
     pipe = make_pipeline(image)
-    q0 = random_start(scene, T_d, np.random.default_rng(seed))
+    random_start(scene, T_d, np.random.default_rng(seed))  # places the arm
     start_pos, _, _ = pose_errors(scene.camera_pose(), T_d)
     loop = ServoLoop(pipe, robot=SimRobot(scene, kinematic=True), frames=SceneCamera(scene, SCENARIOS["clean"]))
     n, (pos, rot, tilt) = _servo(pipe, loop, T_d, scene)

@@ -4,7 +4,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from hal.sim.scene import DEFAULT_INTRINSICS, ImageEffects, SimScene, projection_matrix
+from hal.sim.scene import ImageEffects, SimScene, projection_matrix
 from vservo.camera import CameraIntrinsics
 from vservo.kinematics import HOME, PowerCube
 

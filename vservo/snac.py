@@ -154,7 +154,6 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> 
     rng = np.random.default_rng(config.seed)
     r_inv = 1.0 / critic.r
     Q = critic.Q
-    n_rules, m = critic.grid.n_rules, Q.shape[0]
     per_zone = max(1, config.points // len(config.radii))
     planned = per_zone * config.steps * len(config.radii)
     done = 0
