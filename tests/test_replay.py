@@ -110,3 +110,23 @@ def test_shipped_sequences_replay_to_their_recorded_commands(name):
                                rtol=1e-9, atol=1e-15)
     assert (len(result["lost"]) > 0) == (name == "target_lost")
     assert seq.meta["scenario"] == {"clean": "clean", "noise_blur_lighting": "effects", "target_lost": "dropout"}[name]
+
+
+def test_replay_from_a_video_file(capsys, tmp_path):
+    """A video (cv2.VideoCapture) replays like a sequence, without joint angles: features and v_c."""
+    import cv2
+    intr = CameraIntrinsics.from_fov(320, 240, 60.0)
+    desired = render_target(intr, facing_pose(0.10, yaw=0.2))
+    cv2.imwrite(str(tmp_path / "desired.png"), desired)
+    path = tmp_path / "run.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 240), isColor=False)
+    offsets = np.linspace(0.02, 0.0, 6)
+    for dx in offsets:
+        writer.write(render_target(intr, facing_pose(0.10, x=dx, yaw=0.2)))
+    writer.release()
+    r = replay_json(capsys, str(path), "--desired", str(tmp_path / "desired.png"), "--depth", "0.1")
+    assert r["frames"] == 6 and r["valid"] == 6 and r["has_q"] is False
+    speeds = [np.linalg.norm(row["v_c"]) for row in r["rows"]]
+    assert speeds[0] > 10 * speeds[-1] and all("dq" not in row for row in r["rows"])
+    assert main(["replay", str(path)]) == 2
+    assert "needs --desired" in capsys.readouterr().err

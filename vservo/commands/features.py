@@ -29,7 +29,8 @@ def register(sub):
     p.set_defaults(func=run, polarity="dark")
 
 
-def _intrinsics(text: str | None, width: int, height: int) -> CameraIntrinsics:
+def parse_intrinsics(text: str | None, width: int, height: int) -> CameraIntrinsics:
+    """--intrinsics fx,fy,cx,cy for a width×height image (default: 60° horizontal field of view)."""
     if text is None:
         return CameraIntrinsics.from_fov(width, height, DEFAULT_HFOV_DEG)
     try:
@@ -68,7 +69,7 @@ def run(args):
     image = cv2.imread(args.image, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise OSError(f"cannot read image {args.image!r}")
-    intr = _intrinsics(args.intrinsics, image.shape[1], image.shape[0])
+    intr = parse_intrinsics(args.intrinsics, image.shape[1], image.shape[0])
     feats = extract_features(image, intr, polarity=args.polarity)
     if args.plot:
         _plot(args.plot, image, intr, args.polarity, feats)
