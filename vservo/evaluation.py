@@ -55,6 +55,7 @@ def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, 
                    progress=None) -> dict:
     """Statistics over start/goal pairs: fraction within 0.5 mm, median/p99/max error (mm),
     limit violations, µs per step, and how many runs ever grew past their start error."""
+    resolver.solve(q_starts[0], np.zeros(3))  # load/compile the kernel outside the timed steps
     final = np.empty(len(goals))
     grew = 0
     violations = 0
@@ -65,7 +66,7 @@ def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, 
         grew += bool(np.any(run.error[1:] > run.error[0] * (1 + 1e-9)))
         violations += run.violations
         spent += run.solve_seconds
-        if progress and (i + 1) % 100 == 0:
+        if progress and ((i + 1) % 100 == 0 or i + 1 == len(goals)):
             progress(i + 1)
     mm = final * 1e3
     return {

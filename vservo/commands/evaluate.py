@@ -1,9 +1,8 @@
 """`vservo evaluate`: every resolver on the same random start/goal pairs."""
 from __future__ import annotations
 
-import sys
-
 import numpy as np
+from tqdm import tqdm
 
 from vservo.cli import add_json_flag
 from vservo.critic import PAPER_REGION, FuzzyCritic
@@ -41,8 +40,8 @@ def run(args):
         block = {}
         for name in names:
             resolver = make_resolver(name, critic_path, q_weight=q_weight)
-            print(f"evaluate: {family} postures, {name} …", file=sys.stderr)
-            block[name] = evaluate_pairs(resolver, q0, goals, args.steps)
+            with tqdm(total=args.pairs, desc=f"{family}/{name}", unit="pair", disable=None) as bar:
+                block[name] = evaluate_pairs(resolver, q0, goals, args.steps, progress=lambda i: bar.update(i - bar.n))
         result[family] = block
         lines.append(f"{args.pairs} pairs, {args.steps} steps, {family} postures (Q = {q_weight:g}·I, R = I):")
         lines.append(f"  {'resolver':<8}" + "".join(f"{f:>18}" for f in FIELDS))
