@@ -96,21 +96,27 @@ class ArmPlant:
 class PosePlant(ArmPlant):
     """The pose task on all 7 joints: e = [x_d − x; log(R_d Rᵀ)], J = [J_v; J_ω] (6×7).
 
-    Goals: a position in the ball of radius C around the start and an orientation
-    turned from the start's by a rotation vector in the ball of radius
-    `rotation_per_metre`·C (rad) — the visual servo's desired poses are near its starts.
+    Goals: a position in the ball of radius C around the start, and an orientation
+    turned from the start's by a roll about the tool axis, uniform in ±`max_roll`, and a
+    tilt of at most `tilt_per_metre`·C.  That is the visual servo's motion: the camera
+    rolls freely but keeps its tilt, so the arm keeps the postures of its start family
+    (the critic is fuzzified on x alone and cannot tell postures of one x apart; goals
+    that tilt the tool far would average unlike Jacobians into one rule).
     """
 
-    def __init__(self, *args, rotation_per_metre: float = 2.0, **kwargs):
+    def __init__(self, *args, max_roll: float = 0.4, tilt_per_metre: float = 0.5, **kwargs):
         super().__init__(*args, **kwargs)
-        self.rotation_per_metre = rotation_per_metre
+        self.max_roll, self.tilt_per_metre = max_roll, tilt_per_metre
 
     def sample(self, rng, n, radius):
         q, goal = super().sample(rng, n, radius)
-        turn = rng.normal(size=(n, 3))
-        turn *= (min(np.pi / 2, self.rotation_per_metre * radius) * rng.uniform(size=(n, 1)) ** (1 / 3)
-                 / np.linalg.norm(turn, axis=1, keepdims=True))
-        return q, goal, rotation_exp(turn) @ self.arm.fk_batch(q)[:, :3, :3]
+        R = self.arm.fk_batch(q)[:, :3, :3]
+        tilt = rng.normal(size=(n, 3))
+        tilt -= np.einsum("ni,ni->n", tilt, R[:, :, 2])[:, None] * R[:, :, 2]   # ⊥ tool axis
+        tilt *= (self.tilt_per_metre * radius * rng.uniform(size=(n, 1))
+                 / np.maximum(np.linalg.norm(tilt, axis=1, keepdims=True), 1e-12))
+        roll = R[:, :, 2] * rng.uniform(-self.max_roll, self.max_roll, size=(n, 1))
+        return q, goal, rotation_exp(tilt + roll) @ R
 
     def observe(self, state):
         q, goal, rot = state
