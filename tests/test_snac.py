@@ -39,3 +39,36 @@ def test_short_training_lowers_the_evaluation_error():
     assert after["median_mm"] < 0.5 * before["median_mm"]
     assert after["within_0.5mm"] > before["within_0.5mm"]
     assert critic.settings["training"]["points"] == 10_000
+
+
+def test_pose_plant_is_the_pose_task_to_first_order():
+    """e(k+1) − e(k) = −J u + O(u², ‖e‖·u) for e = [x_d − x; log(R_d Rᵀ)] and J = [J_v; J_ω]."""
+    from vservo.critic import PAPER_REGION
+    from vservo.snac import PosePlant
+    rng = np.random.default_rng(0)
+    plant = PosePlant(ARM, *PAPER_REGION, "home", 100, 0.5, rng)
+    state = plant.sample(rng, 20, 0.001)          # goals 1 mm / ≤ 0.4 rad roll away
+    q, goal, rot = state
+    state = (q, goal, ARM.fk_batch(q)[:, :3, :3])  # start at the goal orientation: e_rot = 0
+    x, e, J = plant.observe(state)
+    u = rng.normal(scale=1e-6, size=(20, 7))
+    _, e1, _ = plant.observe(plant.apply(state, u))
+    predicted = -np.einsum("nij,nj->ni", J, u)
+    assert np.abs((e1 - e) - predicted).max() < 1e-3 * np.abs(predicted).max()
+
+
+def test_pose_plant_goals_roll_freely_and_barely_tilt():
+    from vservo.critic import PAPER_REGION
+    from vservo.kinematics import rotation_log
+    from vservo.snac import PosePlant
+    rng = np.random.default_rng(1)
+    plant = PosePlant(ARM, *PAPER_REGION, "home", 200, 0.5, rng, max_roll=0.4, tilt_per_metre=0.5)
+    q, goal, rot = plant.sample(rng, 500, 0.1)
+    R = ARM.fk_batch(q)[:, :3, :3]
+    phi = rotation_log(rot @ np.swapaxes(R, 1, 2))             # base-frame rotation start → goal
+    axis = R[:, :, 2]
+    roll = np.einsum("ni,ni->n", phi, axis)
+    tilt = np.linalg.norm(phi - roll[:, None] * axis, axis=1)
+    assert np.abs(roll).max() <= 0.4 + 1e-9 and np.abs(roll).max() > 0.3
+    assert tilt.max() < 0.06
+    assert np.all(np.linalg.norm(goal - ARM.fk_batch(q)[:, :3, 3], axis=1) <= 0.1 + 1e-12)
