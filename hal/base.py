@@ -11,7 +11,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hal.errors import UnknownBackend
+from hal.errors import LimitViolation, UnknownBackend
+
+
+def joint_vector(values, n: int, what: str) -> np.ndarray:
+    """`values` as a float (n,) array; ValueError naming `what` and the first non-finite joint."""
+    v = np.asarray(values, dtype=float)
+    if v.shape != (n,):
+        raise ValueError(f"{what}: expected {n} joint values ({n} finite numbers), got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{what}: joint {int(np.flatnonzero(~np.isfinite(v))[0]) + 1} is not finite")
+    return v
+
+
+def check_within(values, lower, upper, what: str) -> None:
+    """LimitViolation for the first joint (numbered from 1) whose value lies outside [lower, upper].
+
+    Backends call it before anything is commanded, so a refused command moves nothing."""
+    bad = np.flatnonzero((values < lower) | (values > upper))
+    if bad.size:
+        j = int(bad[0])
+        raise LimitViolation(j + 1, float(values[j]), float(lower[j]), float(upper[j]), what)
 
 
 @dataclass(frozen=True)

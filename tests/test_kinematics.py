@@ -1,7 +1,9 @@
 import numpy as np
 import pytest
 
-from vservo.kinematics import HOME, JointLimits, PowerCube, dh_transform, reach_posture
+from vservo import kernels
+from vservo.kinematics import HOME, JointLimits, PowerCube, dh_transform
+from vservo.postures import reach_from
 
 ARM = PowerCube()
 RNG = np.random.default_rng(42)
@@ -51,8 +53,11 @@ def test_lean_position_chain_equals_full_model():
         x, J = ARM.position_jacobian(q)
         np.testing.assert_allclose(x, ARM.fk(q)[:3, 3], atol=1e-12)
         np.testing.assert_allclose(J, ARM.jacobian(q)[:3, :6], atol=1e-12)
-        _, _, z = ARM.position_chain(q)
-        np.testing.assert_allclose(z, ARM.jacobian(q)[3:], atol=1e-12)
+        packed = kernels.pack_arm(ARM, 1.0)
+        np.testing.assert_allclose(kernels.task_jacobian(q, packed, 3), ARM.jacobian(q)[:3, :6], atol=1e-12)
+        full = ARM.jacobian(q)
+        full[:3, 6] = 0.0  # θ7 does not move the flange origin
+        np.testing.assert_allclose(kernels.task_jacobian(q, packed, 6), full, atol=1e-12)
 
 
 def test_batched_equals_looped():
@@ -84,8 +89,9 @@ def test_limits_validate_and_clamp():
     assert lim.contains(lim.clamp(q))
 
 
-def test_reach_posture_reaches_the_cube():
-    x = np.array([0.6, -0.2, 0.05])
-    q = reach_posture(ARM, x)
-    np.testing.assert_allclose(ARM.fk(q)[:3, 3], x, atol=1e-6)
+def test_reach_from_home_reaches_the_cube():
+    x = np.array([[0.6, -0.2, 0.05], [0.25, 0.2, 0.28]])
+    q, ok = reach_from(ARM, x)
+    assert ok.all()
+    np.testing.assert_allclose(ARM.fk_batch(q)[:, :3, 3], x, atol=1e-6)
     assert ARM.limits.contains(q)

@@ -88,8 +88,6 @@ class JointLimits:
 class PowerCube:
     """The 7-DOF PowerCube arm of the paper: DH model, FK, Jacobians, limits."""
 
-    n_joints = 7
-
     def __init__(self, d=(D1, D3, D5, D7), limits: JointLimits | None = None):
         d1, d3, d5, d7 = (float(v) for v in d)
         self.d = np.array([d1, 0.0, d3, 0.0, d5, 0.0, d7])
@@ -123,21 +121,12 @@ class PowerCube:
     def position_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Flange position x (3,) and the 3×6 position Jacobian ∂x/∂θ1..6.
 
-        The lean path of every resolver step (see `_position_chain`): about 3 µs,
-        against about 25 µs for `fk` + `jacobian`.
+        The lean path (see `_position_chain`): 5 µs, against 52 µs for `fk` + `jacobian`
+        (measured side by side; the resolvers run the same chain compiled, `vservo.kernels`).
         """
         qs = q.tolist() if isinstance(q, np.ndarray) else list(q)
         x, jac, _ = _position_chain([math.cos(v) for v in qs], [math.sin(v) for v in qs], self._d)
         return np.array(x), np.array(jac)
-
-    def position_chain(self, q):
-        """x (3,), J_v (3, 6) and the joint axes z_0..z_6 as a (3, 7) array.
-
-        z_6 is the flange (tool-roll) axis; J_ω,i = z_{i−1}.
-        """
-        q = _check_q(q)
-        x, jac, z = _position_chain(np.cos(q), np.sin(q), self._d)
-        return np.array(x), np.array(jac), np.array(z).T
 
     # ----------------------------------------------------------------- batched
     def link_frames_batch(self, q) -> np.ndarray:
@@ -175,26 +164,14 @@ class PowerCube:
 
     def position_jacobian_batch(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Flange positions (N, 3) and position Jacobians (N, 3, 6) for q of shape (N, ≥6)."""
-        x, jac, _ = self.position_chain_batch(q)
-        return x, jac
-
-    def position_chain_batch(self, q):
-        """Batched `position_chain`: x (N, 3), J_v (N, 3, 6), axes z_0..z_6 (N, 3, 7)."""
         q = np.asarray(q, dtype=float)
         if q.ndim != 2 or q.shape[1] < 6:
             raise ValueError(f"joint batch must have shape (N, 6) or (N, 7), got {q.shape}")
         qt = q.T
-        x, jac, z = _position_chain(np.cos(qt), np.sin(qt), self._d)
+        x, jac, _ = _position_chain(np.cos(qt), np.sin(qt), self._d)
         n = q.shape[0]
-        x = np.stack(x, axis=-1)
-        jac = np.stack([_columns(row, n) for row in jac], axis=1)
-        z = np.stack([_columns(axis, n) for axis in z], axis=-1)
-        return x, jac, z
-
-
-def _columns(values, n: int) -> np.ndarray:
-    """Stack per-configuration values (arrays of N, or constants) as an (N, k) array."""
-    return np.stack([np.broadcast_to(v, (n,)) for v in values], axis=-1)
+        rows = [np.stack([np.broadcast_to(v, (n,)) for v in row], axis=-1) for row in jac]
+        return np.stack(x, axis=-1), np.stack(rows, axis=1)
 
 
 def _position_chain(cq, sq, d):
@@ -287,23 +264,3 @@ def rotation_exp(phi: np.ndarray) -> np.ndarray:
     a = np.where(small, 1.0 - angle ** 2 / 6.0, np.sin(angle) / np.where(small, 1.0, angle))
     b = np.where(small, 0.5 - angle ** 2 / 24.0, (1.0 - np.cos(angle)) / np.where(small, 1.0, angle ** 2))
     return np.eye(3) + a * K + b * (K @ K)
-
-
-def reach_posture(arm: PowerCube, x_goal, q_start=HOME, tol=1e-7, max_iter=200, damping=1e-3) -> np.ndarray:
-    """Posture reached from q_start by moving the flange to x_goal.
-
-    An experiment set-up helper (not a control path): damped least-squares
-    iterations Δθ = Jᵀ(JJᵀ + δ²I)⁻¹ e on θ1..6, within joint limits.  Raises
-    ValueError if x_goal is not reached to tol.
-    """
-    q = np.array(q_start, dtype=float)
-    x_goal = np.asarray(x_goal, dtype=float)
-    for _ in range(max_iter):
-        x, J = arm.position_jacobian(q)
-        e = x_goal - x
-        if np.linalg.norm(e) < tol:
-            return q
-        step = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(3), e)
-        scale = min(1.0, 0.2 / max(np.abs(step).max(), 1e-12))
-        q[:6] = np.clip(q[:6] + scale * step, arm.limits.lower[:6], arm.limits.upper[:6])
-    raise ValueError(f"reach_posture: {x_goal} not reached from the given posture (residual {np.linalg.norm(e):.3g} m)")

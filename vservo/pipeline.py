@@ -44,7 +44,7 @@ import numpy as np
 from vservo.camera import CameraIntrinsics
 from vservo.control import VisualServoLaw
 from vservo.features import Features, extract_features
-from vservo.frames import DEFAULT_HAND_EYE, camera_twist_to_flange, check_transform, flange_twist_to_base
+from vservo.frames import DEFAULT_HAND_EYE, adjoint, check_transform, flange_twist_to_base
 from vservo.kinematics import PowerCube
 from vservo.resolver import make_resolver
 
@@ -92,6 +92,7 @@ class ServoPipeline:
         self.law, self.intrinsics, self.resolver = law, intrinsics, resolver
         self.dt = float(dt)
         self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
+        self._flange_from_camera = adjoint(self.hand_eye)  # Ad(T_flange_camera), constant
         self.arm = arm or (resolver.arm if resolver is not None else PowerCube())
         self.polarity = polarity
         if task not in TASKS:
@@ -124,7 +125,7 @@ class ServoPipeline:
             rec.q = np.array(q, dtype=float)
             if rec.q.shape != (7,):
                 raise ValueError(f"joint positions must have 7 entries, got shape {rec.q.shape}")
-            v_f = camera_twist_to_flange(out.v_c, self.hand_eye)
+            v_f = self._flange_from_camera @ out.v_c      # = camera_twist_to_flange(v_c, hand_eye)
             T_base_flange = self.arm.fk(rec.q)
             rec.twist_base = flange_twist_to_base(v_f, T_base_flange)
             if self.task == "pose":

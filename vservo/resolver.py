@@ -84,7 +84,6 @@ class CriticResolver(Resolver):
         super().__init__(arm, max_step)
         self.critic = critic
         self._params = critic.kernel_params(guard, limit_margin)
-
         self.task_dim = critic.Q.shape[0]
 
     @classmethod
@@ -147,8 +146,8 @@ def make_resolver(name: str, critic_path=None, q_weight: float | None = None, ta
     """A resolver by name; the critic from `critic_path` (default: the shipped one for `task`,
     "position" or "pose").
 
-    The LQR reference takes its Q, R from the critic in use when one is given, so
-    that the two solve the same problem.
+    `q_weight` sets the LQR reference's Q = q·I (`vservo evaluate` passes the critic's, so
+    that the two solve the same problem).
     """
     if name not in RESOLVERS:
         raise ValueError(f"unknown resolver {name!r}; choose one of {', '.join(RESOLVERS)}")

@@ -85,12 +85,14 @@ class ArmPlant:
         return x, goal - x, jac
 
     def apply(self, state, u):
-        q, goal = state
+        """θ ← clamp(θ + Δθ) on the joints u drives (θ1..6 here, all 7 for the pose task), capped."""
+        q, *goal = state
+        n = u.shape[1]
         peak = np.abs(u).max(axis=1, keepdims=True)
         u = u * np.minimum(1.0, self.max_step / np.maximum(peak, 1e-300))
         q = q.copy()
-        q[:, :6] = np.clip(q[:, :6] + u, self.arm.limits.lower[:6], self.arm.limits.upper[:6])
-        return q, goal
+        q[:, :n] = np.clip(q[:, :n] + u, self.arm.limits.lower[:n], self.arm.limits.upper[:n])
+        return (q, *goal)
 
 
 class PosePlant(ArmPlant):
@@ -124,12 +126,6 @@ class PosePlant(ArmPlant):
         e = np.concatenate([goal - T[:, :3, 3], rotation_log(rot @ np.swapaxes(T[:, :3, :3], 1, 2))], axis=1)
         return T[:, :3, 3], e, self.arm.jacobian_batch(q)
 
-    def apply(self, state, u):
-        q, goal, rot = state
-        peak = np.abs(u).max(axis=1, keepdims=True)
-        u = u * np.minimum(1.0, self.max_step / np.maximum(peak, 1e-300))
-        return np.clip(q + u, self.arm.limits.lower, self.arm.limits.upper), goal, rot
-
 
 class LinearPlant:
     """e(k+1) = e(k) − J u with a constant J: the case where SNAC must give eq. (10)."""
@@ -158,8 +154,6 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> 
     `progress(done_transitions, total_planned, text)` is called after each batch.
     """
     rng = np.random.default_rng(config.seed)
-    r_inv = 1.0 / critic.r
-    Q = critic.Q
     per_zone = max(1, config.points // len(config.radii))
     planned = per_zone * config.steps * len(config.radii)
     done = 0
@@ -172,8 +166,8 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> 
             while left > 0:
                 n = min(config.batch, left)
                 left -= n
-                phi, target = _transitions(critic, plant, plant.sample(rng, n, radius), config.steps, Q, r_inv,
-                                           rng, config.fit_samples)
+                phi, target = _transitions(critic, plant, plant.sample(rng, n, radius), config.steps, rng,
+                                           config.fit_samples)
                 _relax_towards_fit(critic, phi, target, config.learning_rate, config.ridge)
                 done += n * config.steps
                 if progress:
@@ -191,12 +185,13 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> 
     return summary
 
 
-def _transitions(critic, plant, state, steps, Q, r_inv, rng, fit_samples):
+def _transitions(critic, plant, state, steps, rng, fit_samples):
     """Run `steps` steps (steps 2–8) with the current W; return normalised regressors and targets.
 
     Returns φ̃ (M, n_rules·m) with φ̃_n = μ̄_n ⊗ e_n/‖e_n‖ and λ̃ (M, m) = λ_t,n/‖e_n‖ for a
     random subset of the transitions with ‖e_n‖ > 0: fit_samples/steps of every step.
     """
+    Q, r_inv = critic.Q, 1.0 / critic.r
     m = Q.shape[0]
     x, e, jac = plant.observe(state)
     mu = critic.grid.memberships(x)
@@ -214,7 +209,7 @@ def _transitions(critic, plant, state, steps, Q, r_inv, rng, fit_samples):
         if len(pick):
             lam_d = e1[pick] @ Q.T + critic.costate_batch(x1[pick], e1[pick], mu1[pick])
             jp = jac[pick]
-            gram = np.einsum("nij,nkj->nik", jp * r_inv[:jp.shape[2]], jp)
+            gram = np.einsum("nij,nkj->nik", jp * r_inv, jp)
             stiff = np.eye(m) + (Q + mixed[pick]) @ gram
             lam_t = lam_a[pick] + np.linalg.solve(stiff, (lam_d - lam_a[pick])[..., None])[..., 0]
             scale = 1.0 / norm[pick]

@@ -27,8 +27,8 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hal.base import JointState, Robot
-from hal.errors import CommunicationTimeout, LimitViolation, ModuleError, ProtocolError
+from hal.base import JointState, Robot, check_within, joint_vector
+from hal.errors import CommunicationTimeout, ModuleError, ProtocolError
 from hal.powercube import protocol as P
 from hal.powercube.link import CanLink
 from hal.powercube.protocol import FAULT_BITS, MOTION_BITS, AllCmd, CubeState, Mode, Param, ShortState
@@ -124,15 +124,15 @@ class PowerCubeChain(Robot):
 
     def move_to(self, q, duration: float) -> None:
         """FSTEP_ACK to every module (reach q in `duration` s, rounded to ms); returns when all acknowledged."""
-        q = self._vector(q, "target")
+        q = joint_vector(q, len(self.module_ids), "target")
         ms = round(float(duration) * 1000.0)
         if not 1 <= ms <= _MAX_STEP_MS:
             raise ValueError(f"move_to: duration {duration!r} s outside 0.001..{_MAX_STEP_MS / 1000} s")
         lim = self._limits
-        self._check(q, lim.lower, lim.upper, "position")
+        check_within(q, lim.lower, lim.upper, "position")
         ref = self._reference if self._reference is not None else self._positions
         vmax = lim.max_velocity
-        self._check((q - ref) * (1000.0 / ms), -vmax, vmax, "step velocity")
+        check_within((q - ref) * (1000.0 / ms), -vmax, vmax, "step velocity")
         self._refuse_if_faulted()
         self._motion({(m, P.Cmd.SET_MOTION, Mode.FSTEP_ACK): P.set_motion(m, Mode.FSTEP_ACK, float(v), ms)
                       for m, v in zip(self.module_ids, q)})
@@ -140,9 +140,9 @@ class PowerCubeChain(Robot):
 
     def set_velocities(self, qd) -> None:
         """FVEL_ACK to every module; |qd| must be within MaxVel."""
-        qd = self._vector(qd, "velocity")
+        qd = joint_vector(qd, len(self.module_ids), "velocity")
         vmax = self._limits.max_velocity
-        self._check(qd, -vmax, vmax, "velocity")
+        check_within(qd, -vmax, vmax, "velocity")
         self._refuse_if_faulted()
         self._motion({(m, P.Cmd.SET_MOTION, Mode.FVEL_ACK): P.set_motion(m, Mode.FVEL_ACK, float(v))
                       for m, v in zip(self.module_ids, qd)})
@@ -213,21 +213,6 @@ class PowerCubeChain(Robot):
         return self._fault
 
     # ------------------------------------------------------------ internals
-    def _vector(self, v, what: str) -> np.ndarray:
-        v = np.asarray(v, dtype=float)
-        if v.shape != (len(self.module_ids),):
-            raise ValueError(f"{what}: expected {len(self.module_ids)} joint values, got shape {v.shape}")
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"{what}: joint {int(np.flatnonzero(~np.isfinite(v))[0]) + 1} is not finite")
-        return v
-
-    @staticmethod
-    def _check(v, lower, upper, what: str) -> None:
-        bad = np.flatnonzero((v < lower) | (v > upper))
-        if bad.size:
-            j = int(bad[0])
-            raise LimitViolation(j + 1, float(v[j]), float(lower[j]), float(upper[j]), what)
-
     def _refuse_if_faulted(self) -> None:
         if self._fault is not None:
             raise ModuleError("chain", ("HALTED",), f"motion refused until reset(): {self._fault}")

@@ -18,8 +18,8 @@ from __future__ import annotations
 import numpy as np
 import pybullet as p
 
-from hal.base import JointState, Robot
-from hal.errors import LimitViolation, ModuleError
+from hal.base import JointState, Robot, check_within, joint_vector
+from hal.errors import ModuleError
 from hal.sim.scene import SimScene
 from vservo.kinematics import HOME
 
@@ -78,24 +78,8 @@ class SimRobot(Robot):
             raise ModuleError("sim", ("halted",), "robot halted; call reset() first")
 
     def _check_velocity(self, qd) -> None:
-        vmax = self.limits.max_velocity
-        over = np.flatnonzero(np.abs(qd) > vmax * (1.0 + _VELOCITY_TOLERANCE))
-        if over.size:
-            j = over[0]
-            raise LimitViolation(j + 1, float(qd[j]), float(-vmax[j]), float(vmax[j]), what="velocity")
-
-    def _check_position(self, q) -> None:
-        bad = np.flatnonzero(self.limits.violations(q))
-        if bad.size:
-            j = bad[0]
-            raise LimitViolation(j + 1, float(q[j]), float(self.limits.lower[j]), float(self.limits.upper[j]))
-
-    @staticmethod
-    def _vector(values, what: str) -> np.ndarray:
-        v = np.asarray(values, dtype=float)
-        if v.shape != (7,) or not np.all(np.isfinite(v)):
-            raise ValueError(f"{what} must be 7 finite values, got {values!r}")
-        return v
+        vmax = self.limits.max_velocity * (1.0 + _VELOCITY_TOLERANCE)
+        check_within(qd, -vmax, vmax, "velocity")
 
     # ------------------------------------------------------------------ motion
     def _drive(self, q_ref, qd_ref, step: bool = True) -> None:
@@ -114,11 +98,11 @@ class SimRobot(Robot):
 
     def move_to(self, q, duration: float) -> None:
         """Ramp to q over `duration` s of simulated time (see the module doc)."""
-        q = self._vector(q, "move_to target")
+        q = joint_vector(q, 7, "move_to target")
         if not duration > 0:
             raise ValueError(f"move_to duration must be > 0 s, got {duration}")
         self._check_ready()
-        self._check_position(q)
+        check_within(q, self.limits.lower, self.limits.upper, "position")
         q0 = self.joint_positions()
         qd = (q - q0) / duration
         self._check_velocity(qd)
@@ -133,7 +117,7 @@ class SimRobot(Robot):
 
     def set_velocities(self, qd) -> None:
         """Command joint velocities; they act while simulated time passes (`advance`)."""
-        qd = self._vector(qd, "joint velocities")
+        qd = joint_vector(qd, 7, "joint velocities")
         self._check_ready()
         self._check_velocity(qd)
         self._qd_cmd = qd

@@ -32,14 +32,14 @@ def run(args):
     names = [n.strip() for n in args.resolvers.split(",") if n.strip()]
     critic_path = args.critic or DEFAULT_CRITIC
     q_weight = float(FuzzyCritic.load(critic_path).Q[0, 0])
+    resolvers = {name: make_resolver(name, critic_path, q_weight=q_weight) for name in names}
     families = FAMILIES if args.postures == "both" else (args.postures,)
     rng = np.random.default_rng(args.seed)
     result, lines = {}, []
     for family in families:
         q0, goals = sample_pairs(arm, rng, args.pairs, family, *PAPER_REGION)
         block = {}
-        for name in names:
-            resolver = make_resolver(name, critic_path, q_weight=q_weight)
+        for name, resolver in resolvers.items():
             with tqdm(total=args.pairs, desc=f"{family}/{name}", unit="pair", disable=None) as bar:
                 block[name] = evaluate_pairs(resolver, q0, goals, args.steps, progress=lambda i: bar.update(i - bar.n))
         result[family] = block

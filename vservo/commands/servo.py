@@ -10,8 +10,8 @@ the image and the pose is reachable (`SimScene.configuration_for_camera_pose`). 
     converged ⇔ ‖(Δx_g f_x, Δy_g f_y)‖ < 1 px,  |Δa|/a* < 1 %,  |Δα| < 0.5°
     success   ⇔ converged and the camera pose is within 1 mm and 0.5° of the desired one
 
-(rotation error = angle of R_dᵀR; "tilt" = angle between the optical axes, the part of it
-the 4-DOF law [v, ω_z] does not command).
+(rotation error = angle of R_dᵀR; "tilt" = angle between the optical axes: the 4-DOF law
+[v, ω_z] does not command it; the pose task holds it, the position task lets it drift).
 
 Backends: `sim` — a pybullet `SimRobot` (joint position control; `--kinematic` sets the
 joints exactly); `powercube --interface virtual` — an `EmulatedChain` on a python-can virtual
@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from vservo.cli import add_json_flag
-from vservo.kinematics import rotation_log
+from vservo.kinematics import rotation_exp, rotation_log
 from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, STAGES, TASKS, ServoLoop, build_pipeline
 from vservo.resolver import RESOLVERS
 from vservo.sequence import SequenceWriter
@@ -122,17 +122,13 @@ class SceneCamera:
         return cv2.cvtColor(self.scene.render(), cv2.COLOR_RGB2GRAY)
 
 
-def _rz(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def random_start(scene, T_desired, rng: np.random.Generator, attempts: int = 200) -> np.ndarray:
     """A start configuration: the desired camera pose offset and turned (module docstring), target in view."""
     k = scene.intrinsics
     for _ in range(attempts):
         T = T_desired.copy()
-        T[:3, :3] = T_desired[:3, :3] @ _rz(math.radians(rng.uniform(-START_YAW_DEG, START_YAW_DEG)))
+        yaw = math.radians(rng.uniform(-START_YAW_DEG, START_YAW_DEG))
+        T[:3, :3] = T_desired[:3, :3] @ rotation_exp(np.array([0.0, 0.0, yaw]))
         T[:3, 3] = T_desired[:3, 3] + T_desired[:3, :3] @ rng.uniform(-START_OFFSET, START_OFFSET, 3)
         try:
             q = scene.configuration_for_camera_pose(T)
