@@ -139,11 +139,17 @@ class EmulatedModule:
         self.segment = motion.Linear(t, p, 0.0, self.home_duration, kind="home")
 
     def broadcast(self, command: int, t: float) -> None:
-        if command == AllCmd.RESET_ALL:
+        """ResetAll, HomeAll and HaltAll act as the module's own Reset, Home and Halt (same codes)."""
+        if command in (AllCmd.RESET_ALL, AllCmd.HOME_ALL, AllCmd.HALT_ALL):
+            self._control(Cmd(command), t)
+
+    def _control(self, cmd: Cmd, t: float) -> None:
+        """Reset, Home or Halt."""
+        if cmd == Cmd.RESET:
             self.reset(t)
-        elif command == AllCmd.HOME_ALL:
+        elif cmd == Cmd.HOME:
             self.home(t)
-        elif command == AllCmd.HALT_ALL:
+        else:
             self.freeze(t, S.HALTED)
 
     def _ticks_per_rad(self) -> float:
@@ -196,12 +202,8 @@ class EmulatedModule:
     def handle(self, req: Request, t: float) -> Answer:
         """Apply a request at time t and return the module's answer."""
         cmd = req.command
-        if cmd == Cmd.RESET:
-            self.reset(t)
-        elif cmd == Cmd.HOME:
-            self.home(t)
-        elif cmd == Cmd.HALT:
-            self.freeze(t, S.HALTED)
+        if cmd in (Cmd.RESET, Cmd.HOME, Cmd.HALT):
+            self._control(cmd, t)
         elif cmd == Cmd.GET_EXTENDED:
             return Answer(self.id, cmd, req.param, self.read(req.param, t))
         elif cmd == Cmd.SET_EXTENDED:
