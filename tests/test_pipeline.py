@@ -164,3 +164,20 @@ def test_pipeline_rejects_a_bad_period(desired):
         ServoPipeline(pipe.law, SMALL, pipe.resolver, dt=0.0)
     with pytest.raises(ValueError, match="robot or a frame source"):
         ServoLoop(pipe)
+
+
+def test_alpha_is_tracked_across_the_axis_wrap():
+    """A target turning through 90° (α defined mod π): the recorded α keeps increasing and the
+    α error stays continuous, so v_c does not flip."""
+    from vservo.synthetic import facing_pose, render_target
+    intr = CameraIntrinsics.from_fov(320, 240, 60.0)
+    desired = render_target(intr, facing_pose(0.10, yaw=math.radians(80)))
+    pipe = build_pipeline({}, intr, 0.10, desired_image=desired)
+    yaws = np.radians(np.arange(80.0, 101.0, 4.0))
+    frames = [render_target(intr, facing_pose(0.10, yaw=y)) for y in yaws]
+    recs = list(ServoLoop(pipe, frames=frames).run())
+    alpha = np.array([r.features.alpha for r in recs])
+    assert np.all(np.diff(alpha) > 0) and alpha[-1] > math.pi / 2
+    np.testing.assert_allclose(np.unwrap(alpha, period=math.pi), alpha)
+    e_alpha = np.array([r.error[3] for r in recs])
+    assert np.all(np.diff(e_alpha) > 0) and abs(e_alpha[-1] - math.radians(20)) < math.radians(1)

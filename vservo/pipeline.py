@@ -37,13 +37,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from vservo.camera import CameraIntrinsics
 from vservo.control import VisualServoLaw
-from vservo.features import Features, extract_features
+from vservo.features import AlphaTracker, Features, extract_features
 from vservo.frames import DEFAULT_HAND_EYE, adjoint, check_transform, flange_twist_to_base
 from vservo.kinematics import PowerCube
 from vservo.resolver import make_resolver
@@ -101,8 +101,9 @@ class ServoPipeline:
         self.reset()
 
     def reset(self) -> None:
-        """Start a new run: the next q with a step sets the tilt-hold reference."""
+        """Start a new run: α is tracked afresh and the next q with a step sets the tilt-hold reference."""
         self._axis_reference = None
+        self._alpha = AlphaTracker()
 
     def _tilt_correction(self, axis) -> np.ndarray:
         """φ_tilt: the rotation vector (base frame) taking the flange axis back to its reference."""
@@ -118,6 +119,8 @@ class ServoPipeline:
         """One iteration on `image`; with q (7,) and a resolver, also the base twist and joint step."""
         t0 = time.perf_counter()
         f = extract_features(image, self.intrinsics, polarity=self.polarity)
+        if f.valid:  # α is an axis (mod π): unwrapped across frames, so records do not jump
+            f = replace(f, alpha=self._alpha.update(f.alpha))
         t1 = time.perf_counter()
         out = self.law.compute(f)
         rec = IterationRecord(0, f, out.valid, out.reason, out.error, out.v_c, out.saturated)
