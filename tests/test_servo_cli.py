@@ -76,3 +76,20 @@ def test_default_critic_converges(capsys):
     """The README's main job: the shipped pose critic reaches the desired pose."""
     r = servo_json(capsys, "--trials", "2", "--kinematic")
     assert r["resolver"] == "critic" and r["task"] == "pose" and r["converged"] == 2 and r["success"] == 2
+
+
+def test_gui_flag_reaches_the_scene(monkeypatch, capsys):
+    """--gui asks pybullet for its GUI (no display here: the scene is recorded, not opened)."""
+    import hal.sim.scene as scene_module
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_scene(*args, **kwargs):
+        seen.update(kwargs)
+        raise Stop
+    monkeypatch.setattr(scene_module, "SimScene", fake_scene)
+    with pytest.raises(Stop):
+        main(["servo", "--gui", "--trials", "1"])
+    assert seen["gui"] is True

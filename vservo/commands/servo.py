@@ -82,6 +82,7 @@ def register(sub):
     p.add_argument("--gain", type=float, default=DEFAULT_GAIN, help=f"servo gain K, 1/s (default {DEFAULT_GAIN})")
     p.add_argument("--dt", type=float, default=DEFAULT_DT, help=f"control period, s (default {DEFAULT_DT})")
     p.add_argument("--kinematic", action="store_true", help="sim: set joint angles exactly (no dynamics)")
+    p.add_argument("--gui", action="store_true", help="show the pybullet GUI (needs a display; default: DIRECT, headless)")
     p.add_argument("--record", metavar="DIR", help="write each trial as a vservo-sequence/1 "
                    "(DIR itself for one trial, DIR/trial_NNN for several)")
     p.add_argument("--plot", metavar="F.png", help="feature errors and joint velocities of the first trial")
@@ -237,7 +238,7 @@ def run_experiment(args, progress=None) -> dict:
     scenario = SCENARIOS[args.scenario]
     settings = {**DEFAULT_SETTINGS, "gain": args.gain, "dt": args.dt, "resolver": args.resolver, "task": args.task,
                 "critic": None if args.critic is None else str(Path(args.critic).resolve())}
-    scene = SimScene(seed=args.seed)
+    scene = SimScene(seed=args.seed, gui=args.gui)
     try:
         backend = (SimBackend(scene, args.kinematic) if args.backend == "sim"
                    else PowerCubeBackend(scene, args.interface, args.can_log, args.trials))
