@@ -1,7 +1,15 @@
-"""Hardware abstraction layer: one `Robot` interface, backends chosen by name."""
-from hal.base import BACKENDS, JointState, Robot, open_robot
-from hal.errors import (CommunicationTimeout, LimitViolation, ModuleError, ProtocolError, RobotError,
-                        UnknownBackend)
+"""Hardware abstraction layer: one `Robot` interface and one `Camera` interface, backends by name.
 
-__all__ = ["BACKENDS", "JointState", "Robot", "open_robot", "CommunicationTimeout", "LimitViolation",
-           "ModuleError", "ProtocolError", "RobotError", "UnknownBackend"]
+`hal` imports nothing from `vservo`; the types it shares with the algorithms (joint
+limits, intrinsics, `Camera`, `Frame`) live in `rigmodel`.
+"""
+from hal.base import BACKENDS, ENTRY_POINT_GROUP, JointState, Robot, backend_names, open_robot
+from hal.cameras import CAMERA_ENTRY_POINT_GROUP, CAMERAS, camera_names, open_camera
+from hal.errors import (BusError, CameraLost, CommunicationTimeout, LimitViolation, ModuleError, ProtocolError,
+                        RobotError, RobotHalted, UnknownBackend)
+from rigmodel.camera import Camera, Frame
+
+__all__ = ["BACKENDS", "CAMERAS", "CAMERA_ENTRY_POINT_GROUP", "ENTRY_POINT_GROUP", "BusError", "Camera",
+           "CameraLost", "CommunicationTimeout", "Frame", "JointState", "LimitViolation", "ModuleError",
+           "ProtocolError", "Robot", "RobotError", "RobotHalted", "UnknownBackend", "backend_names",
+           "camera_names", "open_camera", "open_robot"]

@@ -1,17 +1,36 @@
 """The `Robot` interface every backend implements, and the backend registry.
 
-Modelled on python-can's `BusABC` / `can.Bus(interface=…)`: one abstract class,
-each backend in its own sub-package, chosen by name with `open_robot(name, …)`.
+Modelled on python-can's `BusABC` and `can.Bus(interface=…)`: one abstract class whose
+concrete public methods do the shared work once — as `BusABC.recv` does around
+`_recv_internal` — and call the backend's `_move_to`, `_set_velocities`, `_halt`,
+`_reset`, `_home`; each backend in its own sub-package, chosen by name with
+`open_robot(name, …)` from a registry that the entry-point group `vservo.robots` extends
+(as `can.interface` extends python-can).
+
+Rules every backend gets from here:
+- a joint vector has `n_joints` finite entries, else ValueError naming the joint;
+- a position target lies within `limits` and the step velocity |q − q_start| / duration
+  within `limits.max_velocity`, else `LimitViolation`, before anything is sent;
+  q_start is where the step starts: the last commanded target (a queued step starts
+  there), or the measured position after a reset, a velocity command or a point move;
+- once halted — by `halt()`, or by the backend latching a fault with `_latch(reason)` —
+  every motion raises `RobotHalted` until `reset()` succeeds.
 """
 from __future__ import annotations
 
 import abc
 import importlib
+import importlib.metadata
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from hal.errors import LimitViolation, UnknownBackend
+from hal.errors import LimitViolation, RobotHalted, UnknownBackend
+from rigmodel.kinematics import JointLimits
+
+#: Relative slack on the velocity limit (the float round-off of Δq/duration).
+VELOCITY_TOLERANCE = 1e-9
 
 
 def joint_vector(values, n: int, what: str) -> np.ndarray:
@@ -25,9 +44,7 @@ def joint_vector(values, n: int, what: str) -> np.ndarray:
 
 
 def check_within(values, lower, upper, what: str) -> None:
-    """LimitViolation for the first joint (numbered from 1) whose value lies outside [lower, upper].
-
-    Backends call it before anything is commanded, so a refused command moves nothing."""
+    """LimitViolation for the first joint (numbered from 1) whose value lies outside [lower, upper]."""
     bad = np.flatnonzero((values < lower) | (values > upper))
     if bad.size:
         j = int(bad[0])
@@ -45,50 +62,152 @@ class JointState:
 
 
 class Robot(abc.ABC):
-    """A 7-joint arm.  Use as a context manager; `close()` releases the backend."""
+    """An arm of `n_joints` joints.  Use as a context manager; `close()` releases the backend.
 
-    #: A camera source (an object with `.grab() -> image` and `.intrinsics`), or None.
-    camera = None
+    `realtime` is True for a backend whose motion runs in wall-clock time (a CAN chain, real
+    or emulated): the servo loop then streams one step per control period without waiting.
+    False for the simulator, whose `move_to` advances simulated time itself.
+    """
 
+    name = "robot"
+    realtime = True
+
+    def __init__(self) -> None:
+        self._halt_reason: str | None = None
+        self._commanded: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ backend hooks
     @property
     @abc.abstractmethod
-    def limits(self):
-        """`vservo.kinematics.JointLimits` in force."""
+    def limits(self) -> JointLimits:
+        """`rigmodel.kinematics.JointLimits` in force."""
 
     @abc.abstractmethod
     def joint_positions(self) -> np.ndarray:
-        """Measured joint angles (7,), rad."""
+        """Measured joint angles (n,), rad (may exchange frames with the hardware)."""
 
     @abc.abstractmethod
     def joint_velocities(self) -> np.ndarray:
-        """Measured joint velocities (7,), rad/s."""
-
-    @abc.abstractmethod
-    def move_to(self, q, duration: float) -> None:
-        """Start a move reaching q (7,) in `duration` s; raises LimitViolation before sending."""
-
-    @abc.abstractmethod
-    def set_velocities(self, qd) -> None:
-        """Command joint velocities (7,), rad/s."""
-
-    @abc.abstractmethod
-    def halt(self) -> None:
-        """Emergency stop of every joint."""
-
-    @abc.abstractmethod
-    def reset(self) -> None:
-        """Clear faults and halts where the fault allows."""
-
-    @abc.abstractmethod
-    def home(self) -> None:
-        """Run the homing procedure."""
+        """Measured joint velocities (n,), rad/s."""
 
     @abc.abstractmethod
     def state(self) -> list[JointState]:
         """Per-joint state with decoded flag names."""
 
+    @abc.abstractmethod
+    def _move_to(self, q: np.ndarray, duration: float) -> None:
+        """Send one step reaching the checked target q in exactly `duration` s."""
+
+    @abc.abstractmethod
+    def _set_velocities(self, qd: np.ndarray) -> None:
+        """Command the checked joint velocities."""
+
+    @abc.abstractmethod
+    def _halt(self) -> None:
+        """Stop every joint at once (emergency stop)."""
+
+    @abc.abstractmethod
+    def _reset(self) -> None:
+        """Clear the hardware's faults and halts; raise if a fault remains."""
+
+    @abc.abstractmethod
+    def _home(self) -> None:
+        """Run the homing procedure and wait for it to end."""
+
+    # ------------------------------------------------------------------ shared work
+    @property
+    def n_joints(self) -> int:
+        return len(self.limits.lower)
+
+    @property
+    def halted(self) -> str | None:
+        """Why motion is refused (until `reset()`), or None."""
+        return self._halt_reason
+
+    def feedback_positions(self) -> np.ndarray:
+        """The freshest joint angles available without extra traffic (default: `joint_positions()`;
+        a chain answering each step with its position returns those)."""
+        return self.joint_positions()
+
+    def step_start(self) -> np.ndarray:
+        """Where the next step starts: the last commanded target, or the measured position."""
+        return self._commanded.copy() if self._commanded is not None else self.feedback_positions()
+
+    def _latch(self, reason: str) -> None:
+        """Refuse motion from now on until `reset()` (the first reason is kept)."""
+        if self._halt_reason is None:
+            self._halt_reason = reason
+
+    def _refuse_if_halted(self) -> None:
+        if self._halt_reason is not None:
+            raise RobotHalted(self._halt_reason)
+
+    def move_to(self, q, duration: float) -> None:
+        """One step reaching q (n,) in exactly `duration` s, started after any step in progress.
+
+        Checks (module doc) come first; nothing is sent when one fails."""
+        q = joint_vector(q, self.n_joints, "move_to target")
+        duration = float(duration)
+        if not (math.isfinite(duration) and duration > 0):
+            raise ValueError(f"move_to: duration must be a positive number of seconds, got {duration}")
+        self._refuse_if_halted()
+        lim = self.limits
+        check_within(q, lim.lower, lim.upper, "position")
+        vmax = lim.max_velocity * (1.0 + VELOCITY_TOLERANCE)
+        check_within((q - self.step_start()) / duration, -vmax, vmax, "step velocity")
+        self._move_to(q, duration)
+        self._commanded = q
+
+    def set_velocities(self, qd) -> None:
+        """Command joint velocities (n,), rad/s, each within its limit."""
+        qd = joint_vector(qd, self.n_joints, "joint velocities")
+        self._refuse_if_halted()
+        vmax = self.limits.max_velocity * (1.0 + VELOCITY_TOLERANCE)
+        check_within(qd, -vmax, vmax, "velocity")
+        self._set_velocities(qd)
+        self._commanded = None
+
+    def point_move(self, q, speed: float = 0.5, timeout: float | None = None) -> None:
+        """Move to q at `speed` × the slowest joint's velocity limit and wait until it is there."""
+        if not 0 < speed <= 1:
+            raise ValueError(f"point_move: speed must be in (0, 1], got {speed}")
+        q = joint_vector(q, self.n_joints, "point_move target")
+        start = self.feedback_positions()
+        duration = max(float(np.max(np.abs(q - start) / self.limits.max_velocity)) / speed, 0.01)
+        self._commanded = None
+        self.move_to(q, duration)
+        self.wait(timeout)
+        self._commanded = None
+
+    def halt(self) -> None:
+        """Emergency stop of every joint; motion is refused until `reset()` (latched even if the
+        stop itself fails, which then raises)."""
+        try:
+            self._halt()
+        finally:
+            self._latch("halt() was called")
+
+    def reset(self) -> None:
+        """Clear faults and halts where the hardware allows; motion is allowed again."""
+        self._reset()
+        self._halt_reason = None
+        self._commanded = None
+
+    def home(self) -> None:
+        """Run the homing procedure (refused while halted)."""
+        self._refuse_if_halted()
+        self._home()
+        self._commanded = None
+
     def wait(self, timeout: float | None = None) -> None:
         """Block until the last commanded motion has finished (default: returns at once)."""
+
+    def keep_alive(self) -> None:
+        """Refresh the hardware's watchdog, if it has one (the servo loop calls it every period)."""
+
+    def describe(self) -> dict:
+        """What this robot is, for the operator to confirm before it moves (backend, bus, joints)."""
+        return {"backend": self.name, "joints": self.n_joints, "halted": self.halted}
 
     def close(self) -> None:
         """Release the backend (default: nothing to release)."""
@@ -101,18 +220,37 @@ class Robot(abc.ABC):
         return False
 
 
-#: Backend name → "module:factory".  Factories take keyword arguments.
+# ---------------------------------------------------------------------- registry
+#: Built-in backends: name → "module:factory".  Factories take keyword arguments.
 BACKENDS: dict[str, str] = {
     "powercube": "hal.powercube.driver:open_powercube",
     "sim": "hal.sim.robot:open_sim",
 }
+#: Entry-point group through which other distributions add robot backends.
+ENTRY_POINT_GROUP = "vservo.robots"
+
+
+def _registry(builtin: dict[str, str], group: str) -> dict[str, str]:
+    found = dict(builtin)
+    for ep in importlib.metadata.entry_points(group=group):
+        found.setdefault(ep.name, ep.value)
+    return found
+
+
+def _load(registry: dict[str, str], name: str, what: str):
+    try:
+        target = registry[name]
+    except KeyError:
+        raise UnknownBackend(f"unknown {what} {name!r}; known: {', '.join(sorted(registry))}") from None
+    module_name, factory = target.split(":")
+    return getattr(importlib.import_module(module_name), factory)
+
+
+def backend_names() -> list[str]:
+    """Names `open_robot` accepts: the built-in backends and those of installed entry points."""
+    return sorted(_registry(BACKENDS, ENTRY_POINT_GROUP))
 
 
 def open_robot(backend: str, **kwargs) -> Robot:
     """Open a robot by backend name, e.g. `open_robot("powercube", interface="virtual")`."""
-    try:
-        target = BACKENDS[backend]
-    except KeyError:
-        raise UnknownBackend(f"unknown robot backend {backend!r}; known: {', '.join(sorted(BACKENDS))}") from None
-    module_name, factory = target.split(":")
-    return getattr(importlib.import_module(module_name), factory)(**kwargs)
+    return _load(_registry(BACKENDS, ENTRY_POINT_GROUP), backend, "robot backend")(**kwargs)

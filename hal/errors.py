@@ -10,6 +10,10 @@ class CommunicationTimeout(RobotError):
     """A module or device did not answer within the allowed time (after retries)."""
 
 
+class BusError(RobotError):
+    """The bus itself failed (a send refused, bus-off, an interface error); the chain is halted."""
+
+
 class ModuleError(RobotError):
     """A module reports a fault.  `module` is its id/name, `flags` its decoded state flags."""
 
@@ -18,6 +22,16 @@ class ModuleError(RobotError):
         self.flags = tuple(flags)
         text = message or "module fault"
         super().__init__(f"module {module}: {text} [{', '.join(self.flags) or 'no flags'}]")
+
+
+class RobotHalted(RobotError):
+    """Motion refused: the robot is halted (by `halt()` or after a fault) until `reset()`.
+
+    `reason` says what halted it."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(f"robot halted, motion refused until reset(): {reason}")
 
 
 class LimitViolation(RobotError):
@@ -32,5 +46,9 @@ class ProtocolError(RobotError):
     """A frame or message that does not follow the protocol."""
 
 
+class CameraLost(RobotError):
+    """A camera gave no fresh frame within its timeout, or could not be opened or read."""
+
+
 class UnknownBackend(RobotError, ValueError):
-    """`open_robot` was asked for a backend name that is not registered."""
+    """`open_robot` / `open_camera` was asked for a name that is not registered."""

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 
 
 def test_from_fov_focal_and_centre():

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from vservo import synthetic as syn
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.control import VisualServoLaw
 from vservo.features import Features, extract_features
-from vservo.frames import invert_transform, se3_exp
+from rigmodel.frames import invert_transform, se3_exp
 
 INTR = CameraIntrinsics.from_fov(640, 480, 60.0)
 SIZE = (0.08, 0.05)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from vservo.critic import FuzzyCritic, FuzzyGrid, riccati_weights
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 
 ARM = PowerCube()
 J_HOME = ARM.position_jacobian(HOME)[1]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from vservo import synthetic as syn
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.features import AlphaTracker, Features, extract_features, normalized_features, wrap_half_pi
 
 INTR = CameraIntrinsics.from_fov(640, 480, 60.0)

@@ -5,8 +5,8 @@ import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
-from vservo import frames
-from vservo.frames import DEFAULT_HAND_EYE
+from rigmodel import frames
+from rigmodel.frames import DEFAULT_HAND_EYE
 
 
 def _random_T(rng, offset=0.3):

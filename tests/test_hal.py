@@ -6,7 +6,7 @@ import pytest
 import hal
 from hal.errors import CommunicationTimeout, LimitViolation, ModuleError, ProtocolError, RobotError, UnknownBackend
 from hal.powercube import EmulatedChain, PowerCubeChain
-from vservo.kinematics import JointLimits
+from rigmodel.kinematics import JointLimits
 
 
 def test_unknown_backend_is_a_clear_value_error():

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from vservo import synthetic as syn
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.features import Features, extract_features
-from vservo.frames import invert_transform, se3_exp
+from rigmodel.frames import invert_transform, se3_exp
 from vservo.interaction import (SERVO_COLUMNS, moment_interaction, normalized_interaction,
                                 servo_interaction)
 

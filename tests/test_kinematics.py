@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from vservo import kernels
-from vservo.kinematics import HOME, JointLimits, PowerCube, dh_transform
+from rigmodel.kinematics import HOME, JointLimits, PowerCube, dh_transform
 from vservo.postures import reach_from
 
 ARM = PowerCube()

@@ -8,11 +8,11 @@ import pytest
 from hal.powercube.driver import open_powercube
 from hal.powercube.emulator import EmulatedChain
 from hal.sim import SimRobot, SimScene
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.commands.servo import SCENARIOS, SceneCamera, converged, pose_errors, random_start
 from vservo.critic import FuzzyCritic
-from vservo.frames import DEFAULT_HAND_EYE, se3_exp
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.frames import DEFAULT_HAND_EYE, se3_exp
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.pipeline import DEFAULT_SETTINGS, STAGES, ServoLoop, ServoPipeline, build_pipeline
 from vservo.resolver import CriticResolver
 

@@ -11,7 +11,7 @@ from hal.powercube import EmulatedChain, PowerCubeChain, open_powercube
 from hal.powercube import protocol as P
 from hal.powercube.emulated_module import f32
 from hal.powercube.protocol import AllCmd, CubeState as S
-from vservo.kinematics import JointLimits
+from rigmodel.kinematics import JointLimits
 
 TIMEOUT, RETRIES = 0.05, 2
 _channels = itertools.count()

@@ -10,7 +10,7 @@ from hal.powercube import motion, protocol as P
 from hal.powercube.emulated_module import EmulatedModule, f32
 from hal.powercube.emulator import EmulatedChain
 from hal.powercube.protocol import Cmd, CubeState as S, Mode, Param, Request, ShortState
-from vservo.kinematics import JointLimits
+from rigmodel.kinematics import JointLimits
 
 _channels = itertools.count()
 

@@ -8,10 +8,10 @@ import pytest
 from vservo.cli import main
 from vservo.commands.replay import CSV_FIELDS, replay
 from vservo.critic import FuzzyCritic
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.sequence import SequenceWriter, read_sequence
 from vservo.synthetic import facing_pose, render_target
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from vservo.critic import FuzzyCritic
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver, make_resolver
 
 ARM = PowerCube()

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.features import Features
 from vservo.sequence import SequenceWriter, VideoFrames, load_png, read_sequence
 from vservo.synthetic import facing_pose, render_target

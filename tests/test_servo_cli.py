@@ -5,7 +5,7 @@ import pytest
 
 from vservo.cli import main
 from vservo.critic import FuzzyCritic
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.pipeline import STAGES
 
 KEYS = {"trials", "success", "median_iterations", "final_position_error_mm", "final_rotation_error_deg",

@@ -5,8 +5,8 @@ import pybullet as p
 import pytest
 
 from hal.sim.scene import ImageEffects, SimScene, projection_matrix
-from vservo.camera import CameraIntrinsics
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.camera import CameraIntrinsics
+from rigmodel.kinematics import HOME, PowerCube
 
 #: Deliberately asymmetric: fx ≠ fy, principal point off-centre, so swapped terms show.
 ODD = CameraIntrinsics(fx=170.0, fy=150.0, cx=74.3, cy=66.8, width=160, height=120)

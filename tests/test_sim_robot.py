@@ -5,7 +5,7 @@ import pytest
 
 import hal
 from hal.sim import SimRobot, SimScene, open_sim
-from vservo.kinematics import HOME
+from rigmodel.kinematics import HOME
 
 
 @pytest.fixture

@@ -9,8 +9,8 @@ from scipy.spatial.transform import Rotation
 from hal.sim.scene import SimScene
 from hal.sim.urdf import DEFAULT_URDF_PATH, generate_urdf
 from vservo import cli
-from vservo.frames import DEFAULT_HAND_EYE
-from vservo.kinematics import JointLimits, PowerCube
+from rigmodel.frames import DEFAULT_HAND_EYE
+from rigmodel.kinematics import JointLimits, PowerCube
 
 
 def _random_q(arm, rng, n):

@@ -2,7 +2,7 @@ import numpy as np
 
 from vservo.critic import FuzzyCritic, FuzzyGrid, riccati_weights
 from vservo.evaluation import evaluate_pairs
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.postures import sample_pairs
 from vservo.resolver import CriticResolver
 from vservo.snac import ArmPlant, LinearPlant, TrainingConfig, train
@@ -59,7 +59,7 @@ def test_pose_plant_is_the_pose_task_to_first_order():
 
 def test_pose_plant_goals_roll_freely_and_barely_tilt():
     from vservo.critic import PAPER_REGION
-    from vservo.kinematics import rotation_log
+    from rigmodel.kinematics import rotation_log
     from vservo.snac import PosePlant
     rng = np.random.default_rng(1)
     plant = PosePlant(ARM, *PAPER_REGION, "home", 200, 0.5, rng, max_roll=0.4, tilt_per_metre=0.5)

@@ -14,7 +14,8 @@ import sys
 
 import numpy as np
 
-COMMANDS = ("reach", "train", "evaluate", "bench", "features", "emulate_powercube", "urdf", "servo", "replay")
+COMMANDS = ("reach", "train", "evaluate", "bench", "features", "emulate_powercube", "emulate_cia402", "urdf", "servo",
+            "replay", "calibrate", "capture")
 
 
 def build_parser() -> argparse.ArgumentParser:

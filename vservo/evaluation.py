@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vservo.kinematics import PowerCube
+from rigmodel.kinematics import PowerCube
 from vservo.resolver import Resolver
 
 TOLERANCE = 0.5e-3  # the paper's 0.5 mm

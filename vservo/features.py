@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 
 NAN = float("nan")
 POLARITIES = ("dark", "light")

@@ -2,7 +2,7 @@
 
 At a few microseconds per step the cost of a resolver is numpy's per-call
 overhead, not arithmetic, so the one-configuration path of each resolver is
-compiled: the same position chain (`vservo.kinematics._position_chain`, compiled
+compiled: the same position chain (`rigmodel.kinematics._position_chain`, compiled
 from its own source), the same step cap and joint-limit clamp, and each
 method's own algebra.  Every resolver gets the same treatment, so comparisons
 between them stay like for like.
@@ -20,7 +20,7 @@ import math
 import numba
 import numpy as np
 
-from vservo.kinematics import _position_chain
+from rigmodel.kinematics import _position_chain
 
 _chain = numba.njit(cache=True)(_position_chain)
 

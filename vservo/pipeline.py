@@ -41,11 +41,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.control import VisualServoLaw
 from vservo.features import AlphaTracker, Features, extract_features
-from vservo.frames import DEFAULT_HAND_EYE, adjoint, check_transform, flange_twist_to_base
-from vservo.kinematics import PowerCube
+from rigmodel.frames import DEFAULT_HAND_EYE, adjoint, check_transform, flange_twist_to_base
+from rigmodel.kinematics import PowerCube
 from vservo.resolver import make_resolver
 
 DURATION_SLACK = 1e-3  # s

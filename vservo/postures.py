@@ -4,7 +4,7 @@ Two families, because a critic fuzzified on the flange position x alone meets
 several arm postures for one x:
 
 - ``home``: the posture the arm takes when it moves the flange from the home
-  posture (`vservo.kinematics.HOME`) to x, with damped least squares — how a real
+  posture (`rigmodel.kinematics.HOME`) to x, with damped least squares — how a real
   session reaches a start point;
 - ``random``: joint angles drawn uniformly within the limits, kept when the
   flange falls inside the region (rejection sampling).
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 
 FAMILIES = ("home", "random")
 

@@ -28,7 +28,7 @@ from scipy.linalg import solve_discrete_are
 
 from vservo import kernels
 from vservo.critic import FuzzyCritic
-from vservo.kinematics import PowerCube
+from rigmodel.kinematics import PowerCube
 from vservo.paths import CRITIC_DIR
 
 DEFAULT_CRITIC = CRITIC_DIR / "critic.npz"

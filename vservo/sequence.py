@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.features import Features
 
 FORMAT = "vservo-sequence/1"

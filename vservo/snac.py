@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from vservo.critic import FuzzyCritic
-from vservo.kinematics import PowerCube, rotation_exp, rotation_log
+from rigmodel.kinematics import PowerCube, rotation_exp, rotation_log
 from vservo.postures import sample_postures, uniform_in_box
 
 

@@ -20,9 +20,9 @@ from math import comb
 import cv2
 import numpy as np
 
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.features import Features, features_from_moments
-from vservo.frames import check_transform
+from rigmodel.frames import check_transform
 
 DEFAULT_SIZE = (0.06, 0.04)  # metres: a 3:2 rectangle (a square has no orientation)
 MOMENT_ORDERS = tuple((p, s - p) for s in range(4) for p in range(s, -1, -1))  # (0,0) (1,0) (0,1) (2,0) …

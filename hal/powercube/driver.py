@@ -32,7 +32,7 @@ from hal.errors import CommunicationTimeout, ModuleError, ProtocolError
 from hal.powercube import protocol as P
 from hal.powercube.link import CanLink
 from hal.powercube.protocol import FAULT_BITS, MOTION_BITS, AllCmd, CubeState, Mode, Param, ShortState
-from vservo.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
+from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
 
 LOG_SUFFIXES = (".asc", ".blf", ".log")
 _HALT_ALL = P.broadcast(AllCmd.HALT_ALL)

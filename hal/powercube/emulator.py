@@ -30,7 +30,7 @@ from hal.errors import ProtocolError
 from hal.powercube.emulated_module import EmulatedModule
 from hal.powercube.protocol import (MAX_MODULE, MIN_MODULE, Answer, Broadcast, CubeState, Frame, decode_request,
                                     encode_answer)
-from vservo.kinematics import JointLimits
+from rigmodel.kinematics import JointLimits
 
 
 class _AnswerFault:

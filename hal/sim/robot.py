@@ -9,47 +9,34 @@ With `kinematic=True` the joints are set exactly to q_ref at every step (no dyna
 otherwise pybullet's POSITION_CONTROL tracks q_ref (target velocity = reference
 velocity, torque capped at the URDF effort) while the physics steps.
 
-Checks, before anything moves: q within [lower, upper] and |q − q₀|/duration (or |qd|)
-within max_velocity, else `LimitViolation`; a halted robot refuses motion
-(`ModuleError`, flags ("halted",)) until `reset()`.
+The shared checks of `hal.base.Robot` come first (limits, step velocity from the present
+angles, the halted state → `RobotHalted` until `reset()`).  `realtime` is False: `move_to`
+runs the physics over the step's simulated duration before it returns.
 """
 from __future__ import annotations
 
 import numpy as np
 import pybullet as p
 
-from hal.base import JointState, Robot, check_within, joint_vector
-from hal.errors import ModuleError
+from hal.base import JointState, Robot
 from hal.sim.scene import SimScene
-from vservo.kinematics import HOME
-
-_VELOCITY_TOLERANCE = 1e-9  # relative slack on the velocity limit (float round-off of q/duration)
-
-
-class SimCamera:
-    """The scene's eye-in-hand camera as a HAL camera source."""
-
-    def __init__(self, scene: SimScene):
-        self.scene = scene
-        self.intrinsics = scene.intrinsics
-
-    def grab(self) -> np.ndarray:
-        """uint8 RGB image (H, W, 3) at the present arm configuration."""
-        return self.scene.render()
+from rigmodel.kinematics import HOME
 
 
 class SimRobot(Robot):
     """A `hal.Robot` moving the arm of `scene`; closing it closes the scene."""
 
+    name = "sim"
+    realtime = False
+
     def __init__(self, scene: SimScene, *, kinematic: bool = False, position_gain: float = 0.3,
                  velocity_gain: float = 1.0):
+        super().__init__()
         self.scene = scene
-        self.camera = SimCamera(scene)
         self.kinematic = bool(kinematic)
         self._gains = (float(position_gain), float(velocity_gain))
         self._forces = [p.getJointInfo(scene.robot_id, j, physicsClientId=scene.client)[10]
                         for j in scene.joint_indices]
-        self._halted = False
         self._qd_cmd = np.zeros(7)
         self._target = scene.configuration()
         self._drive(self._target, np.zeros(7), step=False)
@@ -68,18 +55,13 @@ class SimRobot(Robot):
     def state(self) -> list[JointState]:
         """Per joint: angle, velocity and flags ("halted" after halt(), "moving" above 1e-3 rad/s)."""
         q, qd = self.joint_positions(), self.joint_velocities()
-        halted = ("halted",) if self._halted else ()
+        halted = ("halted",) if self.halted else ()
         return [JointState(j + 1, float(q[j]), float(qd[j]), halted + (("moving",) if abs(qd[j]) > 1e-3 else ()))
                 for j in range(7)]
 
-    # ------------------------------------------------------------------ checks
-    def _check_ready(self) -> None:
-        if self._halted:
-            raise ModuleError("sim", ("halted",), "robot halted; call reset() first")
-
-    def _check_velocity(self, qd) -> None:
-        vmax = self.limits.max_velocity * (1.0 + _VELOCITY_TOLERANCE)
-        check_within(qd, -vmax, vmax, "velocity")
+    def step_start(self) -> np.ndarray:
+        """A simulated step ramps from the present angles."""
+        return self.joint_positions()
 
     # ------------------------------------------------------------------ motion
     def _drive(self, q_ref, qd_ref, step: bool = True) -> None:
@@ -96,16 +78,10 @@ class SimRobot(Robot):
         if step:
             s.step()
 
-    def move_to(self, q, duration: float) -> None:
+    def _move_to(self, q: np.ndarray, duration: float) -> None:
         """Ramp to q over `duration` s of simulated time (see the module doc)."""
-        q = joint_vector(q, 7, "move_to target")
-        if not duration > 0:
-            raise ValueError(f"move_to duration must be > 0 s, got {duration}")
-        self._check_ready()
-        check_within(q, self.limits.lower, self.limits.upper, "position")
         q0 = self.joint_positions()
         qd = (q - q0) / duration
-        self._check_velocity(qd)
         self._qd_cmd = np.zeros(7)
         self._target = q
         if self.kinematic:
@@ -115,11 +91,8 @@ class SimRobot(Robot):
         for k in range(1, n + 1):
             self._drive(q0 + (q - q0) * (k / n), qd if k < n else np.zeros(7))
 
-    def set_velocities(self, qd) -> None:
+    def _set_velocities(self, qd: np.ndarray) -> None:
         """Command joint velocities; they act while simulated time passes (`advance`)."""
-        qd = joint_vector(qd, 7, "joint velocities")
-        self._check_ready()
-        self._check_velocity(qd)
         self._qd_cmd = qd
         self._target = self.joint_positions()
 
@@ -146,8 +119,8 @@ class SimRobot(Robot):
                 return
             self._drive(self._target, np.zeros(7))
 
-    def halt(self) -> None:
-        """Stop every joint where it is; further motion is refused until reset()."""
+    def _halt(self) -> None:
+        """Stop every joint where it is."""
         self._qd_cmd = np.zeros(7)
         self._target = self.joint_positions()
         self._drive(self._target, np.zeros(7), step=False)
@@ -155,17 +128,16 @@ class SimRobot(Robot):
             for j in self.scene.joint_indices:  # kill the residual motion at once
                 p.resetJointState(self.scene.robot_id, j, float(self._target[j]), 0.0,
                                   physicsClientId=self.scene.client)
-        self._halted = True
 
-    def reset(self) -> None:
-        self._halted = False
+    def _reset(self) -> None:
+        """Nothing to clear; the joint reference is taken afresh (the scene may have been set meanwhile)."""
+        self._qd_cmd = np.zeros(7)
+        self._target = self.joint_positions()
+        self._drive(self._target, np.zeros(7), step=False)
 
-    def home(self) -> None:
+    def _home(self) -> None:
         """Move to `HOME` at 80 % of the velocity limit and wait until settled."""
-        self._check_ready()
-        slowest = float(np.max(np.abs(HOME - self.joint_positions()) / self.limits.max_velocity))
-        self.move_to(HOME, max(slowest / 0.8, self.scene.time_step))
-        self.wait()
+        self.point_move(HOME, speed=0.8)
 
     def close(self) -> None:
         self.scene.close()

@@ -19,6 +19,20 @@ window y = j + 1 (measured: a rectangle's pixel centroid is unbiased over sub-pi
 shifts with these offsets); so the pixel centres are the OpenCV ones.  Rendering is
 aliased (no anti-aliasing): edges are resolved to whole pixels.
 
+Lens distortion (optional, `distortion=`, OpenCV's model and order (k1, k2, p1, p2[, k3…])):
+the image is the pinhole render resampled.  Output pixel (u_d, v_d) shows the ray of the
+undistorted normalized point (x, y) = undistort((u_d, v_d)) (cv2.undistortPoints, iterated),
+taken from a pinhole render with the same f_x, f_y over a canvas wide enough for every such
+ray (cv2.remap, bilinear; the maps are built once).  `intrinsics` stays the pinhole part (what
+an uncalibrated camera reports); `true_intrinsics` carries the distortion too.
+
+Calibration board (optional, `board_image=`): a plane textured with that image (e.g. a
+chessboard), `board_size` = (width, height) in metres of the whole image.  Its frame
+(`board_pose()`): origin at the image centre on the printed face, x along the image columns,
+y towards the image's top row, z out of the print (towards a camera that sees it); so texel
+(column c, row r) of a W×H image sits at (x, y) = ((c/W − ½)·width, (½ − r/H)·height).  By
+default it lies on the target, lifted `BOARD_LIFT` along the normal (hiding the target).
+
 Images are rendered by the CPU TinyRenderer without shadows.  By default the table is
 fully transparent, which TinyRenderer skips, so the renderer's white background is the
 light table (the rasteriser's cost is per filled pixel: a 320×240 frame takes about
@@ -39,9 +53,9 @@ import pybullet as p
 from scipy.spatial.transform import Rotation
 
 from hal.sim.urdf import CAMERA_LINK, FLANGE_LINK, check_transform, generate_urdf
-from vservo.camera import CameraIntrinsics
-from vservo.frames import DEFAULT_HAND_EYE
-from vservo.kinematics import HOME, PowerCube, rotation_log
+from rigmodel.camera import CameraIntrinsics
+from rigmodel.frames import DEFAULT_HAND_EYE
+from rigmodel.kinematics import HOME, PowerCube
 
 #: 320×240 camera; the default 6 cm × 4 cm target seen from 10 cm spans 150 × 100 px.
 DEFAULT_INTRINSICS = CameraIntrinsics(fx=250.0, fy=250.0, cx=159.5, cy=119.5, width=320, height=240)
@@ -57,6 +71,7 @@ DEFAULT_TARGET_POSE = np.array([
 ])
 
 TARGET_THICKNESS = 0.001   # m; the target is a thin box whose top face is the target plane
+BOARD_LIFT = 0.0005        # m; the default board pose: on the target, this far above its top face
 TABLE_SIZE = (1.6, 1.6, 0.04)
 _FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes → OpenGL eye axes
 
@@ -119,9 +134,35 @@ def _check_intrinsics(intr: CameraIntrinsics) -> CameraIntrinsics:
     if not isinstance(intr, CameraIntrinsics):
         raise ValueError(f"camera intrinsics: expected CameraIntrinsics, got {type(intr).__name__}")
     if intr.dist:
-        raise ValueError(f"camera intrinsics: the simulator renders an ideal pinhole; lens distortion "
-                         f"{intr.dist} is not supported")
+        raise ValueError(f"camera intrinsics: give the pinhole part only; lens distortion {intr.dist} "
+                         f"goes in SimScene(distortion=...)")
     return intr
+
+
+class _Distortion:
+    """The pinhole canvas and the cv2.remap maps that turn its render into the distorted image."""
+
+    MAX_CANVAS = 4  # canvas side at most this many times the image's
+
+    def __init__(self, lens: CameraIntrinsics):
+        w, h = lens.width, lens.height
+        grid = np.stack(np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float)), axis=-1)
+        xy = lens.normalize(grid)                              # undistorted rays of the output pixels
+        uv = xy * (lens.fx, lens.fy) + (lens.cx, lens.cy)      # …as pinhole pixels
+        if not np.all(np.isfinite(uv)):
+            raise ValueError(f"lens distortion {lens.dist}: not invertible over the image")
+        lo = np.floor(uv.reshape(-1, 2).min(axis=0)) - 2
+        hi = np.ceil(uv.reshape(-1, 2).max(axis=0)) + 2
+        size = (hi - lo + 1).astype(int)
+        if np.any(size > self.MAX_CANVAS * np.array([w, h])):
+            raise ValueError(f"lens distortion {lens.dist}: too strong, the undistorted view would need a "
+                             f"{size[0]}×{size[1]} px render for a {w}×{h} image")
+        self.canvas = CameraIntrinsics(lens.fx, lens.fy, lens.cx - lo[0], lens.cy - lo[1], int(size[0]), int(size[1]))
+        self.map_x = (uv[..., 0] - lo[0]).astype(np.float32)
+        self.map_y = (uv[..., 1] - lo[1]).astype(np.float32)
+
+    def apply(self, canvas_image: np.ndarray) -> np.ndarray:
+        return cv2.remap(canvas_image, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _pose(position, quaternion) -> np.ndarray:
@@ -145,7 +186,8 @@ class SimScene:
     so the default target plane is z = 0; the table collides but is drawn only if
     `table_color` is given (otherwise it is the white background, see the module doc).
     `distractors` boxes of random size and colour are strewn on the table (seeded) 10–25 cm
-    from the target centre.
+    from the target centre.  `distortion` (lens) and `board_image`/`board_size`/`board_pose`
+    (a calibration board) are described in the module doc.
     """
 
     def __init__(self, intrinsics: CameraIntrinsics = DEFAULT_INTRINSICS, *, gui: bool = False,
@@ -153,11 +195,16 @@ class SimScene:
                  target_size=(0.06, 0.04), target_pose=None, target_color=(0.05, 0.05, 0.05),
                  table_color=None, effects: ImageEffects | None = None, distractors: int = 0,
                  seed: int = 0, q0=HOME, near: float = 0.01, far: float = 3.0,
-                 light_direction=(0.3, 0.2, 1.0), time_step: float = 1.0 / 240.0, gravity: bool = True):
+                 light_direction=(0.3, 0.2, 1.0), time_step: float = 1.0 / 240.0, gravity: bool = True,
+                 distortion=(), board_image: np.ndarray | None = None, board_size=None, board_pose=None):
         self.arm = arm or PowerCube()
         self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
         self.intrinsics = _check_intrinsics(intrinsics)
-        self._proj = projection_matrix(self.intrinsics, near, far).T.ravel().tolist()  # column-major
+        self.true_intrinsics = replace(self.intrinsics, dist=tuple(distortion))
+        self._distortion = _Distortion(self.true_intrinsics) if self.true_intrinsics.dist else None
+        canvas = self.intrinsics if self._distortion is None else self._distortion.canvas
+        self._canvas_size = (canvas.width, canvas.height)
+        self._proj = projection_matrix(canvas, near, far).T.ravel().tolist()  # column-major
         self._light = [float(v) for v in light_direction]
         self.effects = effects or ImageEffects()
         self._rng = np.random.default_rng(seed)  # image noise
@@ -174,6 +221,7 @@ class SimScene:
             raise OSError("pybullet: could not connect" + (" to a GUI (is a display available?)" if gui else ""))
         try:
             self._build(target_pose, target_color, table_color, int(distractors), seed, gravity)
+            self.board_id = None if board_image is None else self._board(board_image, board_size, board_pose)
             self.set_configuration(q0)
         except Exception:
             self.close()
@@ -212,6 +260,36 @@ class SimScene:
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=c)
         return p.createMultiBody(0.0, col, vis, list(position), list(quaternion), physicsClientId=c)
 
+    def _board(self, image, size, pose) -> int:
+        """The calibration board: a textured quad (two triangles) of `size` metres (module doc)."""
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim not in (2, 3) or min(image.shape[:2]) < 2:
+            raise ValueError(f"board_image must be a uint8 grey or RGB image, got {image.dtype} {image.shape}")
+        size = np.asarray(size if size is not None else (np.nan, np.nan), dtype=float)
+        if size.shape != (2,) or not np.all(size > 0):
+            raise ValueError(f"board_size must be two positive lengths (m) with board_image, got {size.tolist()}")
+        c = self.client
+        fd, path = tempfile.mkstemp(suffix=".png", prefix="vservo-board-")
+        try:
+            os.close(fd)
+            cv2.imwrite(path, image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            texture = p.loadTexture(path, physicsClientId=c)
+        finally:
+            os.unlink(path)
+        hx, hy = size / 2
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=[[-hx, hy, 0], [hx, hy, 0], [hx, -hy, 0], [-hx, -hy, 0]],
+                                  indices=[0, 2, 1, 0, 3, 2], uvs=[[0, 0], [1, 0], [1, 1], [0, 1]],
+                                  normals=[[0, 0, 1]] * 4, physicsClientId=c)
+        body = p.createMultiBody(0.0, -1, vis, [0, 0, 0], [0, 0, 0, 1], physicsClientId=c)
+        p.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
+        self.board_size = size
+        self.board_id = body
+        if pose is None:
+            pose = self._target_pose.copy()
+            pose[:3, 3] += BOARD_LIFT * pose[:3, 2]
+        self.set_board_pose(pose)
+        return body
+
     def _distractor(self, rng: np.random.Generator) -> int:
         """A box 1–3 cm, coloured, on the table 10–25 cm from the target centre."""
         r, phi = rng.uniform(0.10, 0.25), rng.uniform(0.0, 2 * math.pi)
@@ -242,7 +320,7 @@ class SimScene:
             j = bad[0]
             raise ValueError(f"configuration: joint {j + 1} at {q[j]:.6g} rad is outside "
                              f"[{self.arm.limits.lower[j]:.6g}, {self.arm.limits.upper[j]:.6g}]")
-        for j, angle in zip(self.joint_indices, q):
+        for j, angle in zip(self.joint_indices, q, strict=True):
             p.resetJointState(self.robot_id, j, float(angle), 0.0, physicsClientId=self.client)
 
     def step(self, n: int = 1) -> None:
@@ -275,6 +353,23 @@ class SimScene:
                                           physicsClientId=self.client)
         self._target_pose = T.copy()
 
+    def board_pose(self) -> np.ndarray:
+        """T_base_board of the calibration board (module doc); ValueError if the scene has none."""
+        self._need_board()
+        return self._board_pose.copy()
+
+    def set_board_pose(self, T_base_board) -> None:
+        """Move the calibration board so that its frame (module doc) is T_base_board."""
+        self._need_board()
+        T = check_transform(T_base_board, "board pose")
+        p.resetBasePositionAndOrientation(self.board_id, T[:3, 3].tolist(), _quaternion(T[:3, :3]),
+                                          physicsClientId=self.client)
+        self._board_pose = T.copy()
+
+    def _need_board(self) -> None:
+        if self.board_id is None:
+            raise ValueError("this scene has no calibration board (SimScene(board_image=..., board_size=...))")
+
     def target_corners(self) -> np.ndarray:
         """The four top-face corners in the base frame (4, 3), counter-clockwise about the normal."""
         sx, sy = self.target_size / 2
@@ -300,30 +395,14 @@ class SimScene:
     # ------------------------------------------------------------------ inverse kinematics
     def configuration_for_camera_pose(self, T_base_camera, q_seed=HOME, tol: float = 1e-9,
                                       max_iter: int = 300, damping: float = 1e-3) -> np.ndarray:
-        """Joint angles (7,) putting the camera at T_base_camera (full 6-DOF pose, roll by θ7).
-
-        Damped least squares on the flange pose T_d = T_base_camera · T_flange_camera⁻¹:
-        e = [p_d − p; log(R_d Rᵀ)] (base frame), Δq = Jᵀ(JJᵀ + δ²I)⁻¹ e with J the 6×7
-        geometric Jacobian, steps capped at 0.2 rad, clamped to the joint limits.  Starting
-        from q_seed the minimum-norm steps keep the posture near the seed.  Raises
-        ValueError if the pose is not reached to `tol` (m and rad) within the limits.
-        """
+        """Joint angles (7,) putting the camera at T_base_camera (full 6-DOF pose, roll by θ7):
+        `PowerCube.inverse_kinematics` of the flange pose T_base_camera · T_flange_camera⁻¹.
+        Raises ValueError if the pose is not reached to `tol` (m and rad) within the limits."""
         T_c = check_transform(T_base_camera, "camera pose")
-        T_d = T_c @ np.linalg.inv(self.hand_eye)
-        lim = self.arm.limits
-        q = lim.clamp(np.asarray(q_seed, dtype=float))
-        err = np.inf
-        for _ in range(max_iter):
-            T = self.arm.fk(q)
-            e = np.concatenate([T_d[:3, 3] - T[:3, 3], rotation_log(T_d[:3, :3] @ T[:3, :3].T)])
-            err = float(np.abs(e).max())
-            if err < tol:
-                return q
-            J = self.arm.jacobian(q)
-            dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), e)
-            q = lim.clamp(q + dq * min(1.0, 0.2 / max(np.abs(dq).max(), 1e-12)))
-        raise ValueError(f"camera pose not reachable within the joint limits from the given seed "
-                         f"(residual {err:.3g} after {max_iter} iterations)")
+        try:
+            return self.arm.inverse_kinematics(T_c @ np.linalg.inv(self.hand_eye), q_seed, tol, max_iter, damping)
+        except ValueError as exc:
+            raise ValueError(f"camera {exc}") from None
 
     # ------------------------------------------------------------------ camera
     def view_matrix(self, T_base_camera=None) -> np.ndarray:
@@ -332,22 +411,41 @@ class SimScene:
         return _FLIP @ np.linalg.inv(T)
 
     def project(self, points_base) -> np.ndarray:
-        """Predicted pixels (N, 2) of base-frame points (N, 3): u = f_x X/Z + c_x, v = f_y Y/Z + c_y."""
+        """Predicted pixels (N, 2) of base-frame points (N, 3): u = f_x X/Z + c_x, v = f_y Y/Z + c_y,
+        through the lens distortion if the scene has one (`true_intrinsics.to_pixels`)."""
         pts = np.atleast_2d(np.asarray(points_base, dtype=float))
         T_cb = np.linalg.inv(self.camera_pose())
         X = pts @ T_cb[:3, :3].T + T_cb[:3, 3]
+        if self._distortion is not None:
+            return self.true_intrinsics.to_pixels(X[:, :2] / X[:, 2:])
         k = self.intrinsics
         return np.column_stack([k.fx * X[:, 0] / X[:, 2] + k.cx, k.fy * X[:, 1] / X[:, 2] + k.cy])
 
-    def render(self) -> np.ndarray:
-        """uint8 RGB image (H, W, 3) from the eye-in-hand camera, effects applied."""
-        k = self.intrinsics
-        view = self.view_matrix().T.ravel().tolist()  # column-major for OpenGL
-        _, _, rgba, _, _ = p.getCameraImage(k.width, k.height, view, self._proj, shadow=0,
+    def _snapshot(self, width: int, height: int, view: np.ndarray, proj) -> np.ndarray:
+        """RGB uint8 (height, width, 3) rendered by TinyRenderer; matrices column-major."""
+        _, _, rgba, _, _ = p.getCameraImage(width, height, view, proj, shadow=0,
                                             lightDirection=self._light, renderer=p.ER_TINY_RENDERER,
                                             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
-        image = np.asarray(rgba, dtype=np.uint8).reshape(k.height, k.width, 4)[:, :, :3]
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+
+    def render(self) -> np.ndarray:
+        """uint8 RGB image (H, W, 3) from the eye-in-hand camera, lens distortion and effects applied."""
+        view = self.view_matrix().T.ravel().tolist()  # column-major for OpenGL
+        image = self._snapshot(*self._canvas_size, view, self._proj)
+        if self._distortion is not None:
+            image = self._distortion.apply(image)
         return image if self.effects.identity else self.effects.apply(image, self._rng)
+
+    def third_person_view(self, width: int = 320, height: int = 240, *, look_at=(0.25, 0.0, 0.2),
+                          distance: float = 1.3, yaw: float = 50.0, pitch: float = -25.0,
+                          fov: float = 45.0) -> np.ndarray:
+        """The arm seen by an outside pybullet camera, uint8 **BGR** (height, width, 3) (unlike
+        `render`, ready for OpenCV and video).  The camera orbits `look_at` (base frame, m) at
+        `distance` m, `yaw` degrees about the base z axis and `pitch` degrees of elevation; no effects."""
+        view = p.computeViewMatrixFromYawPitchRoll(list(map(float, look_at)), float(distance), float(yaw),
+                                                   float(pitch), 0.0, 2, physicsClientId=self.client)
+        proj = p.computeProjectionMatrixFOV(float(fov), width / height, 0.05, 10.0, physicsClientId=self.client)
+        return cv2.cvtColor(self._snapshot(int(width), int(height), view, proj), cv2.COLOR_RGB2BGR)
 
     def set_effects(self, **changes) -> None:
         """Change image effects, e.g. `set_effects(gain=0.7, noise_std=4)` (see ImageEffects)."""

@@ -1,4 +1,4 @@
-"""URDF of the PowerCube arm generated from its DH table (`vservo.kinematics.PowerCube`).
+"""URDF of the PowerCube arm generated from its DH table (`rigmodel.kinematics.PowerCube`).
 
 Standard DH gives T_0_7 = Π Rz(θ_i)·Tz(d_i)·Rx(α_i) (a_i = 0).  A URDF joint places its
 child at parent · origin · Rot(axis, q), i.e. the variable rotation comes *after* the
@@ -8,7 +8,7 @@ fixed part, so the URDF frame of `link{i}` is taken as the DH frame i−1 turned
 
 joint i has origin Tz(d_{i−1}) Rx(α_{i−1}) (identity for i = 1) and axis z.  Then
 `flange` = F'_7 · Tz(d7) Rx(α7) is exactly the DH flange frame T_0_7, and `camera` =
-flange · T_flange_camera (default `vservo.frames.DEFAULT_HAND_EYE`; OpenCV camera axes:
+flange · T_flange_camera (default `rigmodel.frames.DEFAULT_HAND_EYE`; OpenCV camera axes:
 x right, y down, z forward).
 
 Geometry (PowerCube-like, visual = collision): a link with d_i > 0 is a rotary module
@@ -24,8 +24,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from vservo.frames import DEFAULT_HAND_EYE
-from vservo.kinematics import PowerCube
+from rigmodel.frames import DEFAULT_HAND_EYE
+from rigmodel.kinematics import PowerCube
 from vservo.paths import URDF_FILE
 
 DEFAULT_URDF_PATH = URDF_FILE

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from vservo.bench.timing import compare, format_table
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.control import VisualServoLaw
 from vservo.features import extract_features
 from vservo.synthetic import facing_pose, render_target

@@ -9,7 +9,7 @@ import numpy as np
 
 from vservo.bench.timing import compare, format_table
 from vservo.critic import PAPER_REGION
-from vservo.kinematics import PowerCube
+from rigmodel.kinematics import PowerCube
 from vservo.postures import sample_pairs
 from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
 

@@ -6,7 +6,7 @@ import resource
 import numpy as np
 
 from vservo.critic import FuzzyCritic, FuzzyGrid
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.snac import ArmPlant, TrainingConfig, train
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from hal.powercube.emulator import EmulatedChain
 from vservo.cli import add_json_flag
-from vservo.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
+from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
 
 
 def register(sub):

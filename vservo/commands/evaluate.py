@@ -7,7 +7,7 @@ from tqdm import tqdm
 from vservo.cli import add_json_flag
 from vservo.critic import PAPER_REGION, FuzzyCritic
 from vservo.evaluation import evaluate_pairs
-from vservo.kinematics import PowerCube
+from rigmodel.kinematics import PowerCube
 from vservo.postures import FAMILIES, sample_pairs
 from vservo.resolver import DEFAULT_CRITIC, RESOLVERS, make_resolver
 

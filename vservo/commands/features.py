@@ -10,7 +10,7 @@ import math
 import cv2
 import numpy as np
 
-from vservo.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics
 from vservo.cli import add_json_flag
 from vservo.features import extract_features, find_region, check_image
 

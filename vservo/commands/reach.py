@@ -7,7 +7,7 @@ import numpy as np
 
 from vservo.cli import add_json_flag
 from vservo.evaluation import run_to_goal
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.postures import reach_from
 from vservo.resolver import RESOLVERS, make_resolver
 

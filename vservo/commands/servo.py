@@ -1,337 +1,405 @@
-"""`vservo servo`: the paper's eye-in-hand experiment, closed through the simulator or the CAN bus.
+"""`vservo servo`: closed-loop eye-in-hand servoing — simulator trials, or one live servo.
 
-Desired pose: the camera 10 cm above the target centre, image plane parallel to it; s* is
-taken from an image rendered there.  Each trial starts from a random camera pose — the
-desired one moved by (Δx, Δy, Δz) uniform in ±3 cm (camera frame) and turned about the
-optical axis by ψ uniform in ±20° — redrawn until the whole target lies at least 5 px inside
-the image and the pose is reachable (`SimScene.configuration_for_camera_pose`).  The loop
-(`vservo.pipeline`) then runs until the features converge or `--max-iter` iterations:
+With `--camera sim` (the default) the run is the paper's experiment in the simulator: the
+desired pose is `--depth` above the target (image plane parallel to it), s* is rendered
+there, and each trial starts from a random pose around it (`hal.sim.trials`): ±`--start-offset`
+per camera axis, ±`--start-roll` about the optical axis, tilted up to `--start-tilt`.  The
+robot is the simulator itself (`--backend sim`) or a CAN chain (`--backend powercube|cia402`)
+driven to each start and then servoed, the simulated camera rendering the chain's joint
+angles (hardware in the loop; `--interface virtual` starts an emulated chain in-process).
 
-    converged ⇔ ‖(Δx_g f_x, Δy_g f_y)‖ < 1 px,  |Δa|/a* < 1 %,  |Δα| < 0.5°
-    success   ⇔ converged and the camera pose is within 1 mm and 0.5° of the desired one
+    success ⇔ features converged and the camera within 1 mm and 0.5° of the desired pose
 
-(rotation error = angle of R_dᵀR; "tilt" = angle between the optical axes: the 4-DOF law
-[v, ω_z] does not command it; the pose task holds it, the position task lets it drift).
+With a live camera (`--camera INDEX|PATH|URL`) the run is one servo from wherever the arm
+is, towards s* from `--desired IMAGE` taken at depth `--depth`, until the features converge
+or `--max-iter`; it exits 0 when they converged, 1 when not.
 
-Backends: `sim` — a pybullet `SimRobot` (joint position control; `--kinematic` sets the
-joints exactly); `powercube --interface virtual` — an `EmulatedChain` on a python-can virtual
-channel driven by the `PowerCubeChain` driver (`open_powercube`), the emulator's joint
-angles placed in a `SimScene` used only as the camera.  Frames are rendered RGB and handed
-to the pipeline in grey (what `--record` stores, so a replay sees the same pixels).
-
-Scenarios: `clean`; `effects` (noise σ = 6 grey levels, blur σ = 1 px, lighting gain
-1 → 0.7 from iteration 6); `dropout` (the target is taken out of the view for
-iterations 5–8, which gives zero velocity, then put back).
+Safety: on any interface but `virtual` the arm is shown and confirmation asked unless
+`--yes`; `--dry-run` runs camera, features, law and resolver and logs the joint targets
+without sending one motion command; every way out (Ctrl-C, SIGTERM, an exception, a lost
+camera or bus) halts the arm first, says why, prints the summary so far and exits non-zero
+(130 for SIGINT, 143 for SIGTERM, 1 otherwise); recordings and CAN logs are closed complete.
 """
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
-import os
+import signal
 import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from rigmodel.kinematics import HOME
 from vservo.cli import add_json_flag
-from vservo.kinematics import rotation_exp, rotation_log
-from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, STAGES, TASKS, ServoLoop, build_pipeline
+from vservo.commands.rig import (add_robot_arguments, bus_robot, check_robot_arguments, confirm,
+                                 halting, load_hand_eye_arg)
+from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, STAGES, TASKS, build_pipeline
 from vservo.resolver import RESOLVERS
 from vservo.sequence import SequenceWriter
+from vservo.servo import Interrupted, Servo, ServoConfig, stop_on_signals
 
-DESIRED_HEIGHT = 0.10      # m, camera above the target at the desired pose
-START_OFFSET = 0.03        # m, ± per camera axis
-START_YAW_DEG = 20.0       # ± about the optical axis
-VIEW_MARGIN_PX = 5.0
-TOL_CENTROID_PX, TOL_AREA, TOL_ALPHA_DEG = 1.0, 0.01, 0.5
+logger = logging.getLogger(__name__)
+
 TOL_POSITION_MM, TOL_ROTATION_DEG = 1.0, 0.5
-POWERCUBE_MOVE_S = 0.01    # s, shortest CAN step (longer when the velocity limit needs it)
-
-
-@dataclass(frozen=True)
-class Scenario:
-    noise_std: float = 0.0
-    blur_sigma: float = 0.0
-    lighting_change: tuple[int, float] | None = None   # (from iteration, gain)
-    dropout: tuple[int, int] | None = None              # iterations [first, last] without the target
-
-
-SCENARIOS = {"clean": Scenario(),
-             "effects": Scenario(noise_std=6.0, blur_sigma=1.0, lighting_change=(6, 0.7)),
-             "dropout": Scenario(dropout=(5, 8))}
+DEFAULT_DEPTH = 0.10
+SCENARIO_NAMES = ("clean", "effects", "dropout")
 
 
 def register(sub):
-    p = sub.add_parser("servo", help="closed-loop eye-in-hand servoing from random starts (sim or CAN)")
-    p.add_argument("--backend", choices=("sim", "powercube"), default="sim")
-    p.add_argument("--interface", default="virtual", help="python-can interface for --backend powercube "
-                   "(only 'virtual': the emulated chain and the simulated camera)")
-    p.add_argument("--can-log", metavar="F.asc|F.blf|F.log", help="--backend powercube: record the bus traffic "
-                   "with python-can's logger (one file per trial, F_trialNNN.ext, when --trials > 1)")
-    p.add_argument("--trials", type=int, default=5, help="random starts (default 5)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-iter", type=int, default=100, help="iterations per trial (default 100)")
-    p.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic")
-    p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
-    p.add_argument("--task", choices=TASKS, default="pose",
-                   help="resolver task: pose (6-D step on 7 joints; holds the camera tilt, default) or "
-                        "position (the paper's 3-D step + tool roll; the tilt drifts)")
-    p.add_argument("--scenario", choices=tuple(SCENARIOS), default="clean")
-    p.add_argument("--gain", type=float, default=DEFAULT_GAIN, help=f"servo gain K, 1/s (default {DEFAULT_GAIN})")
-    p.add_argument("--dt", type=float, default=DEFAULT_DT, help=f"control period, s (default {DEFAULT_DT})")
-    p.add_argument("--kinematic", action="store_true", help="sim: set joint angles exactly (no dynamics)")
-    p.add_argument("--gui", action="store_true", help="show the pybullet GUI (needs a display; default: DIRECT, headless)")
-    p.add_argument("--record", metavar="DIR", help="write each trial as a vservo-sequence/1 "
-                   "(DIR itself for one trial, DIR/trial_NNN for several)")
-    p.add_argument("--plot", metavar="F.png", help="feature errors and joint velocities of the first trial")
-    p.add_argument("--profile", action="store_true", help="time per stage of an iteration")
-    add_json_flag(p)
+    p = sub.add_parser("servo", help="closed-loop eye-in-hand servoing (simulator trials or a live camera)")
+    add_robot_arguments(p)
+    c = p.add_argument_group("camera and target")
+    c.add_argument("--camera", default="sim", metavar="sim|INDEX|PATH|URL",
+                   help="sim (default: the simulator's camera, random-start trials), or a live source: "
+                        "device index, video file, stream URL (one servo from the current pose)")
+    c.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy",
+                   help="camera intrinsics: OpenCV FileStorage YAML/XML or ROS camera_info YAML, or fx,fy,cx,cy")
+    c.add_argument("--hand-eye", metavar="FILE", help='JSON {"T_flange_camera": 4×4} (default: the built-in mount)')
+    c.add_argument("--desired", metavar="IMAGE", help="live camera: the image seen at the desired pose (s*)")
+    c.add_argument("--depth", type=float, default=DEFAULT_DEPTH,
+                   help=f"distance of the target at the desired pose, m (default {DEFAULT_DEPTH})")
+    c.add_argument("--camera-timeout", type=float, default=1.0,
+                   help="live camera: seconds without a fresh frame before the camera counts as lost (default 1)")
+    t = p.add_argument_group("simulator trials (--camera sim)")
+    t.add_argument("--trials", type=int, default=5, help="random starts (default 5)")
+    t.add_argument("--seed", type=int, default=0, help="random seed of the starts and image noise (default 0)")
+    t.add_argument("--scenario", choices=SCENARIO_NAMES, default="clean",
+                   help="clean (default); effects: noise, blur, lighting change; dropout: target lost 4 frames")
+    t.add_argument("--start-offset", type=float, default=0.03, metavar="M",
+                   help="start position ± M per camera axis (default 0.03)")
+    t.add_argument("--start-roll", type=float, default=20.0, metavar="DEG",
+                   help="start rotation ± DEG about the optical axis (default 20)")
+    t.add_argument("--start-tilt", type=float, default=0.0, metavar="DEG",
+                   help="start tilt up to DEG about a random axis in the image plane (default 0)")
+    s = p.add_argument_group("servo")
+    s.add_argument("--max-iter", type=int, default=100, help="iterations per run (default 100)")
+    s.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic", help="joint resolver (default critic)")
+    s.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
+    s.add_argument("--task", choices=TASKS, default="pose",
+                   help="pose (6-D step on 7 joints, holds the tilt; default) or position (the paper's 3-D "
+                        "step + tool roll)")
+    s.add_argument("--gain", type=float, default=DEFAULT_GAIN, help=f"servo gain K, 1/s (default {DEFAULT_GAIN})")
+    s.add_argument("--dt", type=float, default=DEFAULT_DT, help=f"control period, s (default {DEFAULT_DT})")
+    s.add_argument("--dry-run", action="store_true",
+                   help="compute and log the joint targets without sending one motion command")
+    o = p.add_argument_group("output")
+    o.add_argument("--record", metavar="DIR", help="write each run as a vservo-sequence/1 "
+                   "(DIR itself for one run, DIR/trial_NNN for several)")
+    o.add_argument("--force", action="store_true", help="overwrite an existing recording")
+    o.add_argument("--plot", metavar="F.png", help="feature errors and joint velocities of the first run")
+    o.add_argument("--profile", action="store_true", help="time per stage of an iteration")
+    add_json_flag(o)
     p.set_defaults(func=run)
 
 
-# ---------------------------------------------------------------------------- camera and starts
-class SceneCamera:
-    """Frame source: renders the scene (after `configuration()` if given, e.g. emulator angles),
-    applies the scenario's events for the iteration, returns the grey image."""
-
-    def __init__(self, scene, scenario: Scenario, configuration=None):
-        self.scene, self.scenario, self.configuration = scene, scenario, configuration
-        self.intrinsics = scene.intrinsics
-        self._target = scene.target_pose()
-        self.index = 0
-
-    def restart(self) -> None:
-        self.index = 0
-        self.scene.set_effects(noise_std=self.scenario.noise_std, blur_sigma=self.scenario.blur_sigma, gain=1.0)
-        self.scene.set_target_pose(self._target)
-
-    def grab(self) -> np.ndarray:
-        sc, k = self.scenario, self.index
-        if self.configuration is not None:
-            self.scene.set_configuration(self.configuration())
-        if sc.lighting_change is not None and k == sc.lighting_change[0]:
-            self.scene.set_effects(gain=sc.lighting_change[1])
-        if sc.dropout is not None and k == sc.dropout[0]:
-            away = self._target.copy()
-            away[2, 3] -= 10.0  # 10 m below the table: out of the view
-            self.scene.set_target_pose(away)
-        if sc.dropout is not None and k == sc.dropout[1] + 1:
-            self.scene.set_target_pose(self._target)
-        self.index += 1
-        return cv2.cvtColor(self.scene.render(), cv2.COLOR_RGB2GRAY)
-
-
-def random_start(scene, T_desired, rng: np.random.Generator, attempts: int = 200) -> np.ndarray:
-    """A start configuration: the desired camera pose offset and turned (module docstring), target in view."""
-    k = scene.intrinsics
-    for _ in range(attempts):
-        T = T_desired.copy()
-        yaw = math.radians(rng.uniform(-START_YAW_DEG, START_YAW_DEG))
-        T[:3, :3] = T_desired[:3, :3] @ rotation_exp(np.array([0.0, 0.0, yaw]))
-        T[:3, 3] = T_desired[:3, 3] + T_desired[:3, :3] @ rng.uniform(-START_OFFSET, START_OFFSET, 3)
-        try:
-            q = scene.configuration_for_camera_pose(T)
-        except ValueError:
-            continue
-        scene.set_configuration(q)
-        uv = scene.project(scene.target_corners())
-        if (uv.min(axis=0) >= VIEW_MARGIN_PX).all() and (uv[:, 0].max() <= k.width - 1 - VIEW_MARGIN_PX
-                                                        and uv[:, 1].max() <= k.height - 1 - VIEW_MARGIN_PX):
-            return q
-    raise RuntimeError(f"no start with the target in view after {attempts} draws")
+# ---------------------------------------------------------------------------- checks
+def check_arguments(args) -> None:
+    """Every option by its meaning, before anything is opened."""
+    check_robot_arguments(args)
+    for name, low, high in (("trials", 1, 10_000), ("max_iter", 1, 100_000)):
+        v = getattr(args, name)
+        if not low <= v <= high:
+            raise ValueError(f"--{name.replace('_', '-')} must be in {low}..{high}, got {v}")
+    for name, low, high in (("gain", 0.0, 1e3), ("dt", 1e-3, 10.0), ("depth", 1e-3, 100.0),
+                            ("camera_timeout", 1e-3, 60.0)):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and low < v <= high):
+            raise ValueError(f"--{name.replace('_', '-')} must be in ({low:g}, {high:g}], got {v}")
+    live = args.camera != "sim"
+    if live:
+        if args.desired is None:
+            raise ValueError("a live camera needs --desired IMAGE (the view at the desired pose) and --depth")
+        defaults = {"trials": 5, "scenario": "clean", "start_offset": 0.03, "start_roll": 20.0, "start_tilt": 0.0}
+        changed = [k for k, v in defaults.items() if getattr(args, k) != v]
+        if changed:
+            raise ValueError(f"--{changed[0].replace('_', '-')} applies to simulator trials (--camera sim) only")
+    elif args.desired is not None:
+        raise ValueError("--desired is for a live camera; the simulator renders s* at the desired pose")
+    if args.record:
+        root = Path(args.record)
+        if not root.parent.is_dir():
+            raise ValueError(f"--record {root}: folder {root.parent} does not exist")
+        if root.exists() and not args.force and any(root.iterdir()):
+            raise ValueError(f"--record {root}: exists and is not empty (--force overwrites)")
+    for flag, path in (("--plot", args.plot),):
+        if path is not None and not Path(path).parent.is_dir():
+            raise ValueError(f"{flag} {path}: folder {Path(path).parent} does not exist")
 
 
-def pose_errors(T, T_desired) -> tuple[float, float, float]:
-    """(position error mm, rotation error deg = |log(R_dᵀR)|, tilt deg = angle between optical axes)."""
-    pos = 1e3 * float(np.linalg.norm(T[:3, 3] - T_desired[:3, 3]))
-    rot = math.degrees(float(np.linalg.norm(rotation_log(T_desired[:3, :3].T @ T[:3, :3]))))
-    tilt = math.degrees(math.acos(float(np.clip(T[:3, 2] @ T_desired[:3, 2], -1.0, 1.0))))
-    return pos, rot, tilt
+def _settings(args, hand_eye) -> dict:
+    return {**DEFAULT_SETTINGS, "gain": args.gain, "dt": args.dt, "resolver": args.resolver, "task": args.task,
+            "critic": None if args.critic is None else str(Path(args.critic).resolve()),
+            **({"hand_eye": hand_eye.tolist()} if hand_eye is not None else {})}
 
 
-def feature_errors(error, desired_area: float, intrinsics) -> tuple[float, float, float]:
-    """(centroid error px, area error fraction, α error deg) of e = s − s*."""
-    return (float(math.hypot(error[0] * intrinsics.fx, error[1] * intrinsics.fy)),
-            float(abs(error[2]) / desired_area), float(abs(math.degrees(error[3]))))
+def _intrinsics_arg(text, width=None, height=None):
+    from rigmodel.calibration_files import intrinsics_arg
+    return intrinsics_arg(text, width, height)
 
 
-def converged(rec, desired_area: float, intrinsics) -> bool:
-    if not rec.valid:
-        return False
-    c, a, al = feature_errors(rec.error, desired_area, intrinsics)
-    return c < TOL_CENTROID_PX and a < TOL_AREA and al < TOL_ALPHA_DEG
+# ---------------------------------------------------------------------------- recording
+class Recorder:
+    """`--record`: one vservo-sequence/1 per run; every run's file is closed complete, whatever happens."""
+
+    def __init__(self, root, runs: int, intrinsics, depth: float, desired_image, meta: dict, force: bool):
+        self.root, self.runs, self.intrinsics, self.depth = Path(root), runs, intrinsics, depth
+        self.desired_image, self.meta, self.force = desired_image, meta, force
+        self.writer = None
+
+    def start(self, i: int) -> None:
+        directory = self.root if self.runs == 1 else self.root / f"trial_{i:03d}"
+        self.writer = SequenceWriter(directory, self.intrinsics, self.depth, desired_image=self.desired_image,
+                                     meta={**self.meta, "trial": i})
+
+    def add(self, rec, frame, dt: float) -> None:
+        self.writer.add(frame.image, rec.index * dt, rec.q, valid=rec.valid, v_c=rec.v_c.tolist(),
+                        dq=None if rec.dq is None else rec.dq.tolist())
+
+    def finish(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
 
 
-# ---------------------------------------------------------------------------- backends
-class SimBackend:
-    """Trials on a pybullet SimRobot; the scene is also the camera."""
-
-    def __init__(self, scene, kinematic: bool):
-        from hal.sim.robot import SimRobot  # hal imports are deferred: `vservo` starts without pybullet
-        self.scene, self.kinematic, self._robot_cls = scene, kinematic, SimRobot
-
-    def trial(self, q0, camera: SceneCamera):
-        self.scene.set_configuration(q0)
-        return _Trial(robot=self._robot_cls(self.scene, kinematic=self.kinematic), frames=camera)
-
-
-class PowerCubeBackend:
-    """Trials through the CAN driver and an in-process emulated chain on a virtual channel."""
-
-    def __init__(self, scene, interface: str, can_log: str | None = None, trials: int = 1):
-        if interface != "virtual":
-            raise ValueError(f"--interface {interface!r}: servo closes the CAN loop only on 'virtual' "
-                             "(the emulated chain and the simulated camera)")
-        if can_log is not None and Path(can_log).suffix.lower() not in (".asc", ".blf", ".log"):
-            raise ValueError(f"--can-log {can_log}: use a .asc, .blf or .log file")
-        self.scene, self.can_log, self.trials = scene, can_log, trials
-        self.channel = f"vservo-servo-{os.getpid()}"
-        self.index = 0
-
-    def _log_path(self) -> str | None:
-        if self.can_log is None or self.trials == 1:
-            return self.can_log
-        path = Path(self.can_log)
-        return str(path.with_name(f"{path.stem}_trial{self.index:03d}{path.suffix}"))
-
-    def trial(self, q0, camera: SceneCamera):
-        from hal.powercube.driver import open_powercube
-        from hal.powercube.emulator import EmulatedChain
-        emu = EmulatedChain({"interface": "virtual", "channel": self.channel}, range(1, 8),
-                            initial_positions=q0, poll_interval=0.005).start()
-        try:
-            chain = open_powercube("virtual", channel=self.channel, module_ids=list(range(1, 8)),
-                                   can_log=self._log_path())
-            self.index += 1
-        except BaseException:
-            emu.stop()
-            raise
-        camera.configuration = emu.positions
-        return _Trial(robot=chain, frames=camera, closers=(chain.close, emu.stop), move_duration=POWERCUBE_MOVE_S)
+# ---------------------------------------------------------------------------- summary
+def _trial_entry(i: int, result, truth: dict | None) -> dict:
+    d = result.to_dict()
+    t = {"trial": i, "iterations": d["iterations"], "converged": d["converged"], "stop_reason": d["stop_reason"],
+         "centroid_error_px": d["centroid_error_px"], "area_error_pct": d["area_error_pct"],
+         "alpha_error_deg": d["alpha_error_deg"], "lost_frames": d["lost_frames"],
+         "limit_clamps": d["limit_clamps"], "scaled_steps": d["scaled_steps"]}
+    if truth is not None:
+        t.update(truth)
+        t["success"] = bool(d["converged"] and truth["position_error_mm"] < TOL_POSITION_MM
+                            and truth["rotation_error_deg"] < TOL_ROTATION_DEG)
+    return t
 
 
-@dataclass
-class _Trial:
-    robot: object
-    frames: SceneCamera
-    closers: tuple = ()
-    move_duration: float | None = None
-
-    def close(self) -> None:
-        for c in self.closers:
-            c()
-
-
-# ---------------------------------------------------------------------------- the experiment
-def _record_dir(root: Path, trials: int, i: int) -> Path:
-    return root if trials == 1 else root / f"trial_{i:03d}"
-
-
-def run_experiment(args, progress=None) -> dict:
-    """Run the trials of `args` (the servo options); return the summary dict (see `run`)."""
-    from hal.sim.scene import SimScene
-    for name, low in (("trials", 1), ("max_iter", 1)):
-        if getattr(args, name) < low:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
-    scenario = SCENARIOS[args.scenario]
-    settings = {**DEFAULT_SETTINGS, "gain": args.gain, "dt": args.dt, "resolver": args.resolver, "task": args.task,
-                "critic": None if args.critic is None else str(Path(args.critic).resolve())}
-    scene = SimScene(seed=args.seed, gui=args.gui)
-    try:
-        backend = (SimBackend(scene, args.kinematic) if args.backend == "sim"
-                   else PowerCubeBackend(scene, args.interface, args.can_log, args.trials))
-        camera = SceneCamera(scene, scenario)
-        T_desired = scene.camera_pose_above_target(DESIRED_HEIGHT)
-        scene.set_configuration(scene.configuration_for_camera_pose(T_desired))
-        camera.restart()
-        desired_image = camera.grab()
-        pipeline = build_pipeline(settings, scene.intrinsics, DESIRED_HEIGHT, desired_image=desired_image)
-        a_star = pipeline.law.desired.a
-        pipeline.step(desired_image, scene.configuration())  # compiles the resolver kernel before any timing
-        rng = np.random.default_rng(args.seed)
-        trials, all_timings, first = [], [], None
-        loop_time = 0.0
-        for i in range(args.trials):
-            q0 = random_start(scene, T_desired, rng)
-            camera.restart()
-            trial = backend.trial(q0, camera)
-            writer = None
-            if args.record:
-                writer = SequenceWriter(_record_dir(Path(args.record), args.trials, i), scene.intrinsics,
-                                        DESIRED_HEIGHT, desired_image=desired_image,
-                                        meta={"servo": settings, "source": f"vservo servo --backend {args.backend}",
-                                              "scenario": args.scenario, "seed": args.seed, "trial": i})
-
-            def record(rec, image, writer=writer):
-                if writer is not None:
-                    writer.add(image, rec.index * settings["dt"], rec.q, valid=rec.valid, v_c=rec.v_c.tolist(),
-                               dq=rec.dq.tolist())
-            records = []
-            try:
-                loop = ServoLoop(pipeline, robot=trial.robot, frames=trial.frames,
-                                 move_duration=trial.move_duration, on_iteration=record)
-                t0 = time.perf_counter()
-                for rec in loop.run(args.max_iter):
-                    records.append(rec)
-                    if converged(rec, a_star, scene.intrinsics):
-                        break
-                loop_time += time.perf_counter() - t0
-                if args.backend == "powercube":
-                    scene.set_configuration(camera.configuration())
-            finally:
-                trial.close()
-                if writer is not None:
-                    writer.close()
-            ok = converged(records[-1], a_star, scene.intrinsics)
-            pos, rot, tilt = pose_errors(scene.camera_pose(), T_desired)
-            c, a, al = feature_errors(records[-1].error, a_star, scene.intrinsics)
-            t = {"trial": i, "iterations": len(records), "converged": ok,
-                 "success": ok and pos < TOL_POSITION_MM and rot < TOL_ROTATION_DEG,
-                 "position_error_mm": pos, "rotation_error_deg": rot, "tilt_deg": tilt,
-                 "centroid_error_px": c, "area_error_pct": 100 * a, "alpha_error_deg": al,
-                 "lost_frames": sum(not r.valid for r in records),
-                 "limit_clamps": sum(r.violations for r in records)}
-            trials.append(t)
-            all_timings += [r.timings for r in records]
-            first = first or records
-            if progress:
-                progress(t, args.trials)
-    finally:
-        scene.close()
-    summary = summarize(trials, all_timings, loop_time, args)
-    if args.plot:
-        plot_trial(first, a_star, scene.intrinsics, settings["dt"], args.plot)
-        summary["plot"] = args.plot
-    return summary
-
-
-def summarize(trials: list[dict], timings: list[dict], loop_time: float, args) -> dict:
+def summarize(args, trials: list[dict], results: list) -> dict:
     col = lambda k: np.array([t[k] for t in trials], float)  # noqa: E731
-    n_iter = int(col("iterations").sum())
-    out = {"backend": args.backend, "resolver": args.resolver, "task": args.task, "scenario": args.scenario, "seed": args.seed,
-           "trials": len(trials), "success": int(sum(t["success"] for t in trials)),
+    loop_time = sum(r.loop_time for r in results)
+    n_iter = sum(r.iterations for r in results)
+    out = {"backend": args.backend, "camera": args.camera, "resolver": args.resolver, "task": args.task,
+           "scenario": args.scenario, "seed": args.seed, "dry_run": args.dry_run, "trials": len(trials),
            "converged": int(sum(t["converged"] for t in trials)),
-           "median_iterations": float(np.median(col("iterations"))),
-           "final_position_error_mm": float(np.median(col("position_error_mm"))),
-           "final_rotation_error_deg": float(np.median(col("rotation_error_deg"))),
-           "max_position_error_mm": float(col("position_error_mm").max()),
-           "max_rotation_error_deg": float(col("rotation_error_deg").max()),
-           "median_tilt_deg": float(np.median(col("tilt_deg"))), "max_tilt_deg": float(col("tilt_deg").max()),
-           "iterations_per_s": n_iter / loop_time if loop_time > 0 else float("nan"),
-           "per_trial": trials}
-    if args.profile:
-        out["profile_ms"] = {s: 1e3 * float(np.median([t[s] for t in timings])) for s in STAGES}
+           "median_iterations": float(np.median(col("iterations"))) if trials else None,
+           "iterations_per_s": n_iter / loop_time if loop_time > 0 else None, "per_trial": trials}
+    if trials and "success" in trials[0]:
+        out.update({"success": int(sum(t["success"] for t in trials)),
+                    "final_position_error_mm": float(np.median(col("position_error_mm"))),
+                    "final_rotation_error_deg": float(np.median(col("rotation_error_deg"))),
+                    "max_position_error_mm": float(col("position_error_mm").max()),
+                    "max_rotation_error_deg": float(col("rotation_error_deg").max()),
+                    "median_tilt_deg": float(np.median(col("tilt_deg"))), "max_tilt_deg": float(col("tilt_deg").max())})
+    else:
+        out["success"] = out["converged"]
+    timings = [t for r in results for t in r.timings]
+    if args.profile and timings:
+        out["profile_ms"] = {s: 1e3 * float(np.median([t.get(s, 0.0) for t in timings])) for s in STAGES}
+    periods = np.concatenate([np.diff(r.command_times) for r in results if len(r.command_times) > 1] or [[]])
+    latencies = [x for r in results for x in r.latencies]
+    if len(periods):
+        out["command_period_ms"] = {"median": 1e3 * float(np.median(periods)),
+                                    "p99_jitter": 1e3 * float(np.percentile(np.abs(periods - args.dt), 99)),
+                                    "n": int(len(periods))}
+    if latencies:
+        out["frame_to_command_ms"] = {"median": 1e3 * float(np.median(latencies)),
+                                      "p99": 1e3 * float(np.percentile(latencies, 99))}
     return out
 
 
-def plot_trial(records, desired_area: float, intrinsics, dt: float, path) -> None:
-    """The paper's Figs. 6–7 for one trial: feature errors and joint velocities per iteration."""
+def render_text(s: dict) -> str:
+    head = (f"vservo servo --backend {s['backend']} --camera {s['camera']} (resolver {s['resolver']}, "
+            f"scenario {s['scenario']}, seed {s['seed']}{', DRY RUN' if s['dry_run'] else ''})")
+    lines = [head]
+    if "final_position_error_mm" in s:
+        lines += [f"  success {s['success']}/{s['trials']}  (features converged {s['converged']}/{s['trials']}; "
+                  f"success = converged and camera within {TOL_POSITION_MM} mm, {TOL_ROTATION_DEG}°)",
+                  f"  median iterations {s['median_iterations']:.0f}",
+                  f"  final camera pose error: position median {s['final_position_error_mm']:.3f} mm "
+                  f"(max {s['max_position_error_mm']:.3f}), rotation median {s['final_rotation_error_deg']:.3f}° "
+                  f"(max {s['max_rotation_error_deg']:.3f}), of which tilt median {s['median_tilt_deg']:.3f}°"]
+    else:
+        for t in s["per_trial"]:
+            lines.append(f"  {'CONVERGED' if t['converged'] else 'not converged'} after {t['iterations']} iterations "
+                         f"({t['stop_reason']}): centroid {t['centroid_error_px']:.3f} px, area "
+                         f"{t['area_error_pct']:.3f} %, α {t['alpha_error_deg']:.3f}°")
+    if s.get("iterations_per_s"):
+        lines.append(f"  {s['iterations_per_s']:.1f} iterations/s")
+    if "command_period_ms" in s:
+        cp, lat = s["command_period_ms"], s.get("frame_to_command_ms", {})
+        lines.append(f"  command period median {cp['median']:.2f} ms (p99 jitter {cp['p99_jitter']:.2f} ms); "
+                     f"frame to command median {lat.get('median', float('nan')):.2f} ms")
+    if "profile_ms" in s:
+        lines.append("  per iteration (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in s["profile_ms"].items()))
+    return "\n".join(lines)
+
+
+def _progress(t: dict, total: int) -> None:
+    truth = ""
+    if "success" in t:
+        truth = (f", camera pose error {t['position_error_mm']:.3f} mm {t['rotation_error_deg']:.3f}° "
+                 f"(tilt {t['tilt_deg']:.3f}°) → {'success' if t['success'] else 'FAIL'}")
+    print(f"run {t['trial'] + 1}/{total}: {t['iterations']:3d} iterations, "
+          f"{'converged' if t['converged'] else 'NOT converged'}{truth}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------- the runs
+class Session:
+    """One `vservo servo` invocation: what ran so far, so that any way out can report it."""
+
+    def __init__(self, args):
+        self.args = args
+        self.trials: list[dict] = []
+        self.results: list = []
+        self.servo: Servo | None = None
+        self.first_records = None
+
+    def _servo(self, pipeline, camera, robot, recorder: Recorder | None) -> Servo:
+        args = self.args
+
+        def on_iteration(rec, frame):
+            if recorder is not None:
+                recorder.add(rec, frame, pipeline.dt)
+        config = ServoConfig(max_iter=args.max_iter, max_speed=args.max_speed, dry_run=args.dry_run)
+        self.servo = Servo(pipeline, camera, robot, config, on_iteration=on_iteration)
+        return self.servo
+
+    def _finish_run(self, i: int, result, truth, recorder) -> None:
+        if recorder is not None:
+            recorder.finish()
+        self.results.append(result)
+        self.trials.append(_trial_entry(i, result, truth))
+        self.first_records = self.first_records or result.records
+        _progress(self.trials[-1], self.args.trials if self.args.camera == "sim" else 1)
+
+    def partial(self) -> None:
+        """Count the run that was cut short (it is judged unsuccessful)."""
+        r = None if self.servo is None else self.servo.result
+        if r is None or not r.iterations or any(r is done for done in self.results):
+            return
+        self.results.append(r)
+        entry = _trial_entry(len(self.trials), r, None)
+        if self.args.camera == "sim":
+            entry.update(success=False, position_error_mm=math.nan, rotation_error_deg=math.nan, tilt_deg=math.nan)
+        self.trials.append(entry)
+
+    # -------------------------------------------------------------- simulator trials
+    def run_trials(self) -> None:
+        from hal.sim.camera import SimCamera
+        from hal.sim.robot import SimRobot
+        from hal.sim.scene import DEFAULT_INTRINSICS, SimScene
+        from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
+        args = self.args
+        starts = StartDistribution(args.start_offset, args.start_roll, args.start_tilt)
+        hand_eye = load_hand_eye_arg(args.hand_eye)
+        intr = DEFAULT_INTRINSICS if args.intrinsics is None else _intrinsics_arg(args.intrinsics, 320, 240)
+        scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": intr,
+                    **({"hand_eye": hand_eye} if hand_eye is not None else {})}
+        with contextlib.ExitStack() as stack:
+            scene = SimScene(**scene_kw)
+            stack.callback(scene.close)
+            sim = args.backend == "sim"
+            camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS[args.scenario])
+            trials = SimTrials(scene, camera, depth=args.depth, starts=starts, seed=args.seed, robot_is_scene=sim)
+            desired = trials.desired_image()
+            pipeline = build_pipeline(_settings(args, hand_eye), intr, args.depth, desired_image=desired.image)
+            pipeline.step(desired.image, trials.desired_configuration)  # compiles the resolver before timing
+            if sim:
+                robot = SimRobot(scene, kinematic=args.kinematic)
+            else:
+                robot = stack.enter_context(bus_robot(args, trials.desired_configuration))
+                camera.camera.joints = robot.joint_positions
+                confirm(robot, args)
+            recorder = self._recorder(intr, desired.image, stack)
+            servo = self._servo(pipeline, camera, robot, recorder)
+            with halting(robot):
+                for i in range(args.trials):
+                    if recorder is not None:
+                        recorder.start(i)
+                    trials.place(robot, trials.draw_start())
+                    result = servo.run()
+                    truth = trials.outcome(robot.joint_positions())
+                    self._finish_run(i, result, truth, recorder)
+
+    # -------------------------------------------------------------- one live servo
+    def run_live(self) -> None:
+        from hal import open_camera
+        from vservo.safe_io import read_image
+        args = self.args
+        hand_eye = load_hand_eye_arg(args.hand_eye)
+        desired_image = read_image(args.desired, what="--desired")
+        intr = _intrinsics_arg(args.intrinsics, desired_image.shape[1], desired_image.shape[0])
+        pipeline = build_pipeline(_settings(args, hand_eye), intr, args.depth, desired_image=desired_image)
+        with contextlib.ExitStack() as stack:
+            if args.backend == "sim":
+                from hal import open_robot
+                robot = open_robot("sim", kinematic=args.kinematic, gui=args.gui, intrinsics=intr,
+                                   **({"hand_eye": hand_eye} if hand_eye is not None else {}))
+                stack.callback(robot.close)
+            else:
+                robot = stack.enter_context(bus_robot(args, HOME))  # an emulated chain starts at HOME
+            camera = open_camera(args.camera, intrinsics=intr, timeout=args.camera_timeout)
+            stack.callback(camera.close)
+            pipeline.step(desired_image, robot.feedback_positions())  # compiles the resolver before timing
+            confirm(robot, args)
+            recorder = self._recorder(intr, desired_image, stack)
+            servo = self._servo(pipeline, camera, robot, recorder)
+            with halting(robot):
+                if recorder is not None:
+                    recorder.start(0)
+                self._finish_run(0, servo.run(), None, recorder)
+
+    def _recorder(self, intr, desired_image, stack) -> Recorder | None:
+        args = self.args
+        if not args.record:
+            return None
+        meta = {"servo": _settings(args, load_hand_eye_arg(args.hand_eye)),
+                "source": f"vservo servo --backend {args.backend} --camera {args.camera}",
+                "scenario": args.scenario, "seed": args.seed}
+        rec = Recorder(args.record, args.trials if args.camera == "sim" else 1, intr, args.depth, desired_image,
+                       meta, args.force)
+        stack.callback(rec.finish)
+        return rec
+
+
+def run(args) -> dict:
+    check_arguments(args)
+    session = Session(args)
+    stopped = None
+    with stop_on_signals():
+        try:
+            session.run_trials() if args.camera == "sim" else session.run_live()
+        except Interrupted as exc:
+            stopped, args.status = f"stopped by {signal.Signals(exc.signum).name}", 128 + exc.signum
+        except Exception as exc:
+            if not session.trials and (session.servo is None or not session.servo.result.iterations):
+                raise  # failed before any motion: reported as an error
+            stopped, args.status = f"stopped by {type(exc).__name__}: {exc}", 1
+    if stopped is not None:
+        session.partial()
+        print(f"vservo servo: {stopped}; the arm was halted", file=sys.stderr, flush=True)
+    summary = summarize(args, session.trials, session.results)
+    if stopped is not None:
+        summary["stopped"] = stopped
+    elif args.camera != "sim":
+        args.status = 0 if summary["converged"] else 1
+    if args.plot and session.first_records:
+        plot_run(session.first_records, session.servo.desired_area, session.servo.pipeline.intrinsics, args.dt,
+                 args.plot)
+        summary["plot"] = args.plot
+    args.text = render_text(summary)
+    return summary
+
+
+def plot_run(records, desired_area: float, intrinsics, dt: float, path) -> None:
+    """The paper's Figs. 6–7 for one run: feature errors and joint velocities per iteration."""
     from vservo.plots import plt, save_figure
     k = np.arange(len(records))
     err = np.array([r.error for r in records])
-    qd = np.array([r.dq / dt for r in records])
+    qd = np.array([r.dq / dt if r.dq is not None else np.zeros(7) for r in records])
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     ax[0].plot(k, err[:, 0] * intrinsics.fx, label="x_g (px)")
     ax[0].plot(k, err[:, 1] * intrinsics.fy, label="y_g (px)")
@@ -343,34 +411,3 @@ def plot_trial(records, desired_area: float, intrinsics, dt: float, path) -> Non
     ax[1].set(xlabel="iteration", ylabel="rad/s", title="joint velocities Δθ/dt")
     save_figure(fig, ax, path)
 
-
-def _progress(t: dict, total: int) -> None:
-    print(f"trial {t['trial'] + 1}/{total}: {t['iterations']:3d} iterations, "
-          f"{'converged' if t['converged'] else 'NOT converged'}, camera pose error {t['position_error_mm']:.3f} mm "
-          f"{t['rotation_error_deg']:.3f}° (tilt {t['tilt_deg']:.3f}°) → {'success' if t['success'] else 'FAIL'}",
-          file=sys.stderr, flush=True)
-
-
-def render_text(s: dict) -> str:
-    lines = [f"vservo servo --backend {s['backend']} (resolver {s['resolver']}, scenario {s['scenario']}, "
-             f"seed {s['seed']})",
-             f"  success {s['success']}/{s['trials']}  (features converged {s['converged']}/{s['trials']}; "
-             f"success = converged and camera within {TOL_POSITION_MM} mm, {TOL_ROTATION_DEG}°)",
-             f"  median iterations {s['median_iterations']:.0f}",
-             f"  final camera pose error: position median {s['final_position_error_mm']:.3f} mm "
-             f"(max {s['max_position_error_mm']:.3f}), rotation median {s['final_rotation_error_deg']:.3f}° "
-             f"(max {s['max_rotation_error_deg']:.3f}), of which tilt median {s['median_tilt_deg']:.3f}°",
-             f"  {s['iterations_per_s']:.0f} iterations/s"]
-    if "profile_ms" in s:
-        lines.append("  per iteration (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in s["profile_ms"].items()))
-    return "\n".join(lines)
-
-
-def run(args) -> dict:
-    from hal.errors import RobotError
-    try:
-        summary = run_experiment(args, progress=_progress)
-    except RobotError as exc:  # a HAL fault is reported like bad input: one clear line
-        raise OSError(f"robot: {type(exc).__name__}: {exc}") from exc
-    args.text = render_text(summary)
-    return summary

@@ -6,7 +6,7 @@ from tqdm import tqdm
 
 from vservo.cli import add_json_flag
 from vservo.critic import FuzzyCritic, FuzzyGrid
-from vservo.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.snac import ArmPlant, PosePlant, TrainingConfig, train
 
 

@@ -1,0 +1,30 @@
+"""Camera sources by name, as robots are (`hal.base`): `open_camera(source, …)`.
+
+`source` is a registered name — "sim" (the pybullet eye-in-hand camera) or one added
+through the entry-point group `vservo.cameras` — or anything OpenCV's `VideoCapture`
+opens: a device index ("0"), a video file, or a stream URL (MJPEG over HTTP, RTSP).
+Every source returns `rigmodel.camera.Frame`s, the latest one on each `grab()`.
+"""
+from __future__ import annotations
+
+from hal.base import _load, _registry
+from rigmodel.camera import Camera
+
+#: Built-in named sources: name → "module:factory".
+CAMERAS: dict[str, str] = {
+    "sim": "hal.sim.camera:open_sim_camera",
+    "opencv": "hal.opencv_camera:open_opencv_camera",
+}
+CAMERA_ENTRY_POINT_GROUP = "vservo.cameras"
+
+
+def camera_names() -> list[str]:
+    return sorted(_registry(CAMERAS, CAMERA_ENTRY_POINT_GROUP))
+
+
+def open_camera(source: str, **kwargs) -> Camera:
+    """A named source with its options, or an OpenCV source (index, file or URL) with `opencv`'s options."""
+    registry = _registry(CAMERAS, CAMERA_ENTRY_POINT_GROUP)
+    if source in registry:
+        return _load(registry, source, "camera")(**kwargs)
+    return _load(registry, "opencv", "camera")(source=source, **kwargs)

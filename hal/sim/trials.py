@@ -1,0 +1,168 @@
+"""Servo trials in the simulator: random starts, scenario events, ground truth.
+
+The desired camera pose is `depth` above the target centre, image plane parallel to the
+target (`SimScene.camera_pose_above_target`).  A start is the desired pose moved by
+(Δx, Δy, Δz) uniform in ±`offset` (camera frame), turned about the optical axis by ψ
+uniform in ±`roll`, then tilted by an angle uniform in [0, `tilt`] about an axis drawn
+uniformly in the image plane:
+
+    R_start = R_d · Rz(ψ) · exp(τ·[cos β, sin β, 0]),   p_start = p_d + R_d·Δ
+
+redrawn until the whole target lies `VIEW_MARGIN_PX` inside the image and the pose is
+reachable within the joint limits (`SimScene.configuration_for_camera_pose`).
+
+Scenarios change what the camera sees during a trial: `effects` (noise σ = 6 grey levels,
+blur σ = 1 px, lighting gain 1 → 0.7 from iteration 6), `dropout` (the target leaves the
+view for iterations 5–8, then comes back).
+
+Ground truth: the camera pose reached, against the desired one,
+position error ‖p − p_d‖, rotation error |log(R_dᵀR)|, tilt = angle between the optical axes.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal.sim.camera import SimCamera
+from hal.sim.scene import SimScene
+from rigmodel.camera import Frame
+from rigmodel.kinematics import rotation_exp, rotation_log
+
+VIEW_MARGIN_PX = 5.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    noise_std: float = 0.0
+    blur_sigma: float = 0.0
+    lighting_change: tuple[int, float] | None = None   # (from iteration, gain)
+    dropout: tuple[int, int] | None = None              # iterations [first, last] without the target
+
+
+SCENARIOS = {"clean": Scenario(),
+             "effects": Scenario(noise_std=6.0, blur_sigma=1.0, lighting_change=(6, 0.7)),
+             "dropout": Scenario(dropout=(5, 8))}
+
+
+@dataclass(frozen=True)
+class StartDistribution:
+    """± `offset` m per camera axis, ± `roll_deg` about the optical axis, tilt up to `tilt_deg`."""
+
+    offset: float = 0.03
+    roll_deg: float = 20.0
+    tilt_deg: float = 0.0
+
+    def __post_init__(self):
+        for name, value, high in (("offset", self.offset, 0.5), ("roll_deg", self.roll_deg, 180.0),
+                                  ("tilt_deg", self.tilt_deg, 60.0)):
+            if not (math.isfinite(value) and 0.0 <= value <= high):
+                raise ValueError(f"start distribution: {name} must be in [0, {high:g}], got {value}")
+
+
+def pose_errors(T, T_desired) -> tuple[float, float, float]:
+    """(position error mm, rotation error deg = |log(R_dᵀR)|, tilt deg = angle between optical axes)."""
+    pos = 1e3 * float(np.linalg.norm(T[:3, 3] - T_desired[:3, 3]))
+    rot = math.degrees(float(np.linalg.norm(rotation_log(T_desired[:3, :3].T @ T[:3, :3]))))
+    tilt = math.degrees(math.acos(float(np.clip(T[:3, 2] @ T_desired[:3, 2], -1.0, 1.0))))
+    return pos, rot, tilt
+
+
+class ScenarioCamera:
+    """A `SimCamera` whose frames follow a scenario: effects from the start, events by frame index."""
+
+    def __init__(self, camera: SimCamera, scenario: Scenario):
+        self.camera, self.scenario = camera, scenario
+        self.scene = camera.scene
+        self.intrinsics = camera.intrinsics
+        self._target = self.scene.target_pose()
+        self.index = 0
+
+    def restart(self) -> None:
+        """Back to frame 0: the scenario's effects at full lighting, the target in place."""
+        self.index = 0
+        self.scene.set_effects(noise_std=self.scenario.noise_std, blur_sigma=self.scenario.blur_sigma, gain=1.0)
+        self.scene.set_target_pose(self._target)
+
+    def grab(self) -> Frame:
+        sc, k = self.scenario, self.index
+        if sc.lighting_change is not None and k == sc.lighting_change[0]:
+            self.scene.set_effects(gain=sc.lighting_change[1])
+        if sc.dropout is not None and k == sc.dropout[0]:
+            away = self._target.copy()
+            away[2, 3] -= 10.0  # 10 m below the table: out of the view
+            self.scene.set_target_pose(away)
+        if sc.dropout is not None and k == sc.dropout[1] + 1:
+            self.scene.set_target_pose(self._target)
+        self.index += 1
+        return self.camera.grab()
+
+    def close(self) -> None:
+        self.camera.close()
+
+
+class SimTrials:
+    """Random starts around the desired pose of `scene`, placed on a robot, and their ground truth.
+
+    `robot_is_scene`: the robot is the scene's own `SimRobot` (a start is set kinematically);
+    otherwise the robot is driven to each start by a point move, and the scene follows its
+    joint angles through the camera.
+    """
+
+    def __init__(self, scene: SimScene, camera: ScenarioCamera, *, depth: float = 0.10,
+                 starts: StartDistribution = StartDistribution(), seed: int = 0, robot_is_scene: bool = True):
+        self.scene, self.camera, self.starts = scene, camera, starts
+        self.desired_pose = scene.camera_pose_above_target(depth)
+        self.desired_configuration = scene.configuration_for_camera_pose(self.desired_pose)
+        self.robot_is_scene = robot_is_scene
+        self._rng = np.random.default_rng(seed)
+
+    def desired_image(self) -> Frame:
+        """The frame seen at the desired pose (scenario at frame 0), for s*."""
+        self.scene.set_configuration(self.desired_configuration)
+        self.camera.restart()
+        joints, self.camera.camera.joints = self.camera.camera.joints, None
+        try:
+            return self.camera.camera.grab()
+        finally:
+            self.camera.camera.joints = joints
+
+    def draw_start(self, attempts: int = 200) -> np.ndarray:
+        """A start configuration (module doc), the whole target in view."""
+        scene, s, rng, k = self.scene, self.starts, self._rng, self.scene.intrinsics
+        T_d = self.desired_pose
+        for _ in range(attempts):
+            roll = math.radians(rng.uniform(-s.roll_deg, s.roll_deg))
+            tilt, beta = 0.0, 0.0
+            if s.tilt_deg > 0:  # drawn only then, so untilted starts keep their random stream
+                tilt, beta = math.radians(rng.uniform(0.0, s.tilt_deg)), rng.uniform(0.0, 2 * math.pi)
+            T = T_d.copy()
+            T[:3, :3] = (T_d[:3, :3] @ rotation_exp(np.array([0.0, 0.0, roll]))
+                         @ rotation_exp(tilt * np.array([math.cos(beta), math.sin(beta), 0.0])))
+            T[:3, 3] = T_d[:3, 3] + T_d[:3, :3] @ rng.uniform(-s.offset, s.offset, 3)
+            try:
+                q = scene.configuration_for_camera_pose(T)
+            except ValueError:
+                continue
+            scene.set_configuration(q)
+            uv = scene.project(scene.target_corners())
+            if (uv.min(axis=0) >= VIEW_MARGIN_PX).all() and (uv[:, 0].max() <= k.width - 1 - VIEW_MARGIN_PX
+                                                            and uv[:, 1].max() <= k.height - 1 - VIEW_MARGIN_PX):
+                return q
+        raise RuntimeError(f"no start with the target in view after {attempts} draws")
+
+    def place(self, robot, q0) -> None:
+        """Put `robot` at q0 and restart the scenario."""
+        if self.robot_is_scene:
+            self.scene.set_configuration(q0)
+            robot.reset()
+        else:
+            robot.point_move(q0)
+        self.camera.restart()
+
+    def outcome(self, q) -> dict:
+        """Ground truth at joint angles q: camera pose errors against the desired pose."""
+        self.scene.set_configuration(q)
+        pos, rot, tilt = pose_errors(self.scene.camera_pose(), self.desired_pose)
+        return {"position_error_mm": pos, "rotation_error_deg": rot, "tilt_deg": tilt}

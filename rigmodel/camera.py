@@ -1,0 +1,148 @@
+"""Pinhole camera intrinsics and pixel ↔ normalized image coordinates.
+
+Normalized coordinates: x = (u − c_x)/f_x, y = (v − c_y)/f_y, with pixel centres at
+integer (u, v) (the OpenCV convention).  Optional lens distortion uses OpenCV's model
+and coefficient order (k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, τx, τy]]]]) — 0, 4, 5, 8
+(rational), 12 (thin prism) or 14 (tilted sensor) coefficients; with distortion,
+`normalize` undistorts (cv2.undistortPoints, iterated to 1e-12) and `to_pixels` distorts (cv2.projectPoints).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+_DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Focal lengths and principal point in pixels, image size in pixels, distortion."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    dist: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, np.number)) or not math.isfinite(value):
+                raise ValueError(f"CameraIntrinsics.{name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        for name in ("fx", "fy"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"CameraIntrinsics.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+                raise ValueError(f"CameraIntrinsics.{name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        dist = tuple(float(c) for c in self.dist)
+        if len(dist) not in _DIST_LENGTHS or not all(math.isfinite(c) for c in dist):
+            raise ValueError(f"CameraIntrinsics.dist must hold 0, 4, 5, 8, 12 or 14 finite coefficients, "
+                             f"got {self.dist!r}")
+        object.__setattr__(self, "dist", dist if any(dist) else ())
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float | None = None) -> "CameraIntrinsics":
+        """Intrinsics from a field of view: f_x = (W/2)/tan(hfov/2), f_y = f_x (square pixels)
+        unless `vfov_deg` is given; principal point at the image centre ((W−1)/2, (H−1)/2)."""
+        for name, fov in (("hfov_deg", hfov_deg), ("vfov_deg", vfov_deg)):
+            if fov is not None and not 0.0 < fov < 180.0:
+                raise ValueError(f"{name} must be in (0, 180) degrees, got {fov}")
+        fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+        fy = fx if vfov_deg is None else (height / 2.0) / math.tan(math.radians(vfov_deg) / 2.0)
+        return cls(fx, fy, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CameraIntrinsics":
+        """From {"fx", "fy", "cx", "cy", "width", "height"[, "dist"]} (the sequence.json layout)."""
+        missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
+        if missing:
+            raise ValueError(f"intrinsics: missing field(s) {', '.join(missing)}")
+        return cls(d["fx"], d["fy"], d["cx"], d["cy"], d["width"], d["height"], tuple(d.get("dist", ())))
+
+    def to_dict(self) -> dict:
+        d = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
+        if self.dist:
+            d["dist"] = list(self.dist)
+        return d
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 3×3 camera matrix K = [[f_x, 0, c_x], [0, f_y, c_y], [0, 0, 1]]."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def normalize(self, uv) -> np.ndarray:
+        """Pixels (…, 2) → normalized (…, 2), undistorting if the camera has distortion."""
+        uv = np.asarray(uv, dtype=float)
+        if uv.shape[-1:] != (2,):
+            raise ValueError(f"normalize: expected points of shape (..., 2), got {uv.shape}")
+        if self.dist:
+            pts = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.matrix, np.array(self.dist), None, None, None,
+                                          _UNDISTORT_CRITERIA)
+            return pts.reshape(uv.shape)
+        return (uv - (self.cx, self.cy)) / (self.fx, self.fy)
+
+    def to_pixels(self, xy) -> np.ndarray:
+        """Normalized (…, 2) → pixels (…, 2), applying distortion if the camera has it."""
+        xy = np.asarray(xy, dtype=float)
+        if xy.shape[-1:] != (2,):
+            raise ValueError(f"to_pixels: expected points of shape (..., 2), got {xy.shape}")
+        if self.dist:
+            pts = np.concatenate([xy.reshape(-1, 2), np.ones((xy.size // 2, 1))], axis=1)
+            uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.matrix, np.array(self.dist))
+            return uv.reshape(xy.shape)
+        return xy * (self.fx, self.fy) + (self.cx, self.cy)
+
+    def undistort_image(self, image: np.ndarray) -> np.ndarray:
+        """The image as an ideal pinhole camera with the same K would see it (cv2.remap)."""
+        if not self.dist:
+            return image
+        map1, map2 = _undistort_maps(self)
+        return cv2.remap(image, map1, map2, cv2.INTER_LINEAR)
+
+
+@lru_cache(maxsize=8)
+def _undistort_maps(intr: CameraIntrinsics):
+    return cv2.initUndistortRectifyMap(intr.matrix, np.array(intr.dist), None, intr.matrix,
+                                       (intr.width, intr.height), cv2.CV_16SC2)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera image with the time it was captured.
+
+    `image` is uint8, (H, W) grey or (H, W, 3) in OpenCV's BGR order: the one colour
+    convention of the project, from every camera source to the feature extractor and the
+    recordings.  `timestamp` is `time.monotonic()` at capture (so its age is
+    `time.monotonic() − timestamp`); `index` counts the frames the source produced.
+    """
+
+    image: np.ndarray
+    timestamp: float
+    index: int
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """A frame source: `grab()` returns the *latest* frame (never a queued, older one).
+
+    A source that has no fresh frame within its timeout raises an error naming it (a lost
+    camera); `close()` releases the device.  `intrinsics` describes the images it returns.
+    """
+
+    intrinsics: CameraIntrinsics
+
+    def grab(self) -> Frame: ...
+
+    def close(self) -> None: ...

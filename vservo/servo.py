@@ -1,0 +1,277 @@
+"""The closed loop as a library object: `Servo` runs a pipeline against a robot and a camera.
+
+One iteration k (control period dt = `pipeline.dt`):
+
+    frame = camera.grab()                  the latest frame (a camera never hands out a queued one)
+    q     = robot.feedback_positions()     angles carried by the last step's acknowledgement, where
+                                           the bus gives them (else a read)
+    rec   = pipeline.step(frame.image, q)  features → v_c → base twist → resolver → q_target
+    send  q_target                         see below
+    robot.keep_alive()                     the hardware watchdog's refresh
+
+Sending: the step is pulled towards its start q₀ = `robot.step_start()` so that
+|q_target − q₀| ≤ max_speed·v_max·T (the same direction, a shorter step), then
+
+- a realtime robot (a CAN chain, real or emulated) gets `move_to(q_target, dt)` without any
+  waiting: the chain queues it behind the running step, and the loop sleeps until the next
+  period boundary t₀ + (k+1)·dt, so commands leave at the period the law assumes (a late
+  iteration is not made up for: the next boundary is taken from now);
+- the simulator gets `move_to(q_target, T)` then `wait()`, T = max(dt, 1.01·max|Δq/v_max| + 1 ms):
+  its motion runs in simulated time.
+
+A lost target (invalid features) gives dq = 0: nothing is sent and the arm finishes the
+step it has, then stands.  `dry_run` computes everything and logs each joint target without
+sending one motion command.
+
+Stopping: any exception leaving an iteration — a lost camera, a bus fault, a signal turned
+into `Interrupted` by `stop_on_signals()` — first halts the robot (HaltAll on a chain), then
+propagates; `result` always holds the summary so far.  Offline (no robot), the run ends
+when the frame source raises `EOFError` (a recording that has ended).
+
+Converged ⇔ ‖(Δx_g f_x, Δy_g f_y)‖ < 1 px, |Δa|/a* < 1 %, |Δα| < 0.5° (`Tolerances`).
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import signal
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vservo.pipeline import STAGES, IterationRecord, ServoPipeline
+
+logger = logging.getLogger(__name__)
+
+DURATION_SLACK = 1e-3  # s: covers backends that round step times to milliseconds (the PowerCube)
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """When the features count as converged (centroid px, area fraction, α degrees)."""
+
+    centroid_px: float = 1.0
+    area: float = 0.01
+    alpha_deg: float = 0.5
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """How one servo run goes.  `max_speed` scales the robot's velocity limits (0, 1]."""
+
+    max_iter: int = 100
+    max_speed: float = 1.0
+    dry_run: bool = False
+    stop_when_converged: bool = True
+    tolerances: Tolerances = Tolerances()
+
+    def __post_init__(self):
+        if not (isinstance(self.max_iter, int) and 1 <= self.max_iter <= 1_000_000):
+            raise ValueError(f"max_iter must be an integer in 1..1000000, got {self.max_iter!r}")
+        if not (math.isfinite(self.max_speed) and 0 < self.max_speed <= 1):
+            raise ValueError(f"max_speed must be in (0, 1], got {self.max_speed}")
+
+
+class Interrupted(BaseException):
+    """A stop signal (SIGINT, SIGTERM) raised in the loop's thread; `signum` says which."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+        super().__init__(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def stop_on_signals(signums=(signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
+    """While active, SIGINT and SIGTERM raise `Interrupted` in the main thread (then restored)."""
+    def handler(signum, _frame):
+        raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in signums}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def feature_errors(error, desired_area: float, intrinsics) -> tuple[float, float, float]:
+    """(centroid error px, area error fraction, α error deg) of e = s − s*."""
+    return (float(math.hypot(error[0] * intrinsics.fx, error[1] * intrinsics.fy)),
+            float(abs(error[2]) / desired_area), float(abs(math.degrees(error[3]))))
+
+
+def _stats_ms(values) -> dict | None:
+    if len(values) == 0:
+        return None
+    v = 1e3 * np.asarray(values, float)
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max()), "n": len(v)}
+
+
+@dataclass
+class ServoResult:
+    """The summary of one run (kept up to date while it runs)."""
+
+    iterations: int = 0
+    converged: bool = False
+    stop_reason: str = "not started"
+    centroid_error_px: float = float("nan")
+    area_error_pct: float = float("nan")
+    alpha_error_deg: float = float("nan")
+    lost_frames: int = 0
+    limit_clamps: int = 0
+    scaled_steps: int = 0
+    records: list[IterationRecord] = field(default_factory=list)
+    timings: list[dict] = field(default_factory=list)
+    command_times: list[float] = field(default_factory=list)
+    latencies: list[float] = field(default_factory=list)
+    loop_time: float = 0.0
+
+    def to_dict(self) -> dict:
+        periods = np.diff(self.command_times) if len(self.command_times) > 1 else []
+        return {"iterations": self.iterations, "converged": self.converged, "stop_reason": self.stop_reason,
+                "centroid_error_px": self.centroid_error_px, "area_error_pct": self.area_error_pct,
+                "alpha_error_deg": self.alpha_error_deg, "lost_frames": self.lost_frames,
+                "limit_clamps": self.limit_clamps, "scaled_steps": self.scaled_steps,
+                "stage_ms": {s: 1e3 * float(np.median([t.get(s, 0.0) for t in self.timings])) for s in STAGES}
+                if self.timings else {},
+                "command_period_ms": _stats_ms(periods), "frame_to_command_ms": _stats_ms(self.latencies),
+                "iterations_per_s": self.iterations / self.loop_time if self.loop_time > 0 else None}
+
+
+class Servo:
+    """Runs `pipeline` with frames from `camera` and commands to `robot` (module doc).
+
+    Without a robot the run is offline: `joints` (a callable, or None) gives the q of each frame.
+    `on_iteration(rec, frame)` is called after each iteration (recording, video, progress).
+    """
+
+    def __init__(self, pipeline: ServoPipeline, camera, robot=None, config: ServoConfig = ServoConfig(), *,
+                 joints: Callable[[], np.ndarray] | None = None, on_iteration=None,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+        self.pipeline, self.camera, self.robot, self.config = pipeline, camera, robot, config
+        self.joints = joints if joints is not None or robot is None else robot.feedback_positions
+        self.on_iteration = on_iteration
+        self._clock, self._sleep = clock, sleep
+        self.desired_area = pipeline.law.desired.a
+        self.result = ServoResult()
+
+    # ------------------------------------------------------------------ one run
+    def converged(self, rec: IterationRecord) -> bool:
+        if not rec.valid:
+            return False
+        tol = self.config.tolerances
+        c, a, al = feature_errors(rec.error, self.desired_area, self.pipeline.intrinsics)
+        return c < tol.centroid_px and a < tol.area and al < tol.alpha_deg
+
+    def run(self) -> ServoResult:
+        """One servo from wherever the arm is, until converged, `max_iter`, or the frames end."""
+        self.result = res = ServoResult(stop_reason="running")
+        self.pipeline.reset()
+        realtime = self.robot is not None and self.robot.realtime
+        dt = self.pipeline.dt
+        t_start = self._clock()
+        boundary = t_start
+        try:
+            for k in range(self.config.max_iter):
+                if realtime:
+                    wait = boundary - self._clock()
+                    if wait > 0:
+                        self._sleep(wait)
+                    boundary = max(boundary, self._clock() - dt) + dt
+                rec, frame = self._iteration(k, realtime)
+                if rec is None:
+                    res.stop_reason = "frames ended"
+                    break
+                if self.converged(rec) and self.config.stop_when_converged:
+                    res.converged, res.stop_reason = True, "converged"
+                    break
+            else:
+                res.stop_reason = "max_iter"
+            if self.robot is not None and not self.config.dry_run:
+                self.robot.wait()
+        except BaseException as exc:
+            res.stop_reason = f"{type(exc).__name__}: {exc}"
+            self._halt(res.stop_reason)
+            raise
+        finally:
+            res.loop_time = self._clock() - t_start
+        return res
+
+    def _iteration(self, k: int, realtime: bool):
+        res = self.result
+        t0 = self._clock()
+        try:
+            frame = self.camera.grab()
+        except EOFError:
+            if self.robot is not None:
+                raise
+            return None, None
+        q = None if self.joints is None else self.joints()
+        t1 = self._clock()
+        rec = self.pipeline.step(frame.image, q)
+        rec.index = k
+        t2 = self._clock()
+        if self.robot is not None and rec.q_target is not None and np.any(rec.dq):
+            self._send(rec, realtime, frame)
+        if self.robot is not None:
+            self.robot.keep_alive()
+        rec.timings["grab"] = t1 - t0
+        rec.timings["hal"] = self._clock() - t2
+        res.records.append(rec)
+        res.timings.append(rec.timings)
+        res.iterations = k + 1
+        res.lost_frames += not rec.valid
+        res.limit_clamps += rec.violations
+        if rec.valid:
+            c, a, al = feature_errors(rec.error, self.desired_area, self.pipeline.intrinsics)
+            res.centroid_error_px, res.area_error_pct, res.alpha_error_deg = c, 100 * a, al
+        if self.on_iteration is not None:
+            self.on_iteration(rec, frame)
+        return rec, frame
+
+    def _send(self, rec: IterationRecord, realtime: bool, frame) -> None:
+        robot, dt = self.robot, self.pipeline.dt
+        vmax = robot.limits.max_velocity * self.config.max_speed
+        start = robot.step_start()
+        step = rec.q_target - start
+        need = float(np.max(np.abs(step) / vmax))
+        if realtime:
+            duration = dt
+            if need > dt:  # the chain would be asked for more than its (scaled) velocity limit
+                step *= dt / need
+                self.result.scaled_steps += 1
+        else:
+            duration = max(dt, 1.01 * need + DURATION_SLACK)
+        target = start + step
+        if self.config.dry_run:
+            logger.info("dry run: iteration %d joint target %s (%.3f s)", rec.index,
+                        np.array2string(target, precision=5), duration)
+            return
+        robot.move_to(target, duration)
+        now = self._clock()
+        self.result.latencies.append(now - frame.timestamp)
+        if realtime:
+            self.result.command_times.append(now)
+        else:
+            robot.wait()
+
+    def _halt(self, reason: str) -> None:
+        if self.robot is None:
+            return
+        try:
+            self.robot.halt()
+            logger.warning("arm halted: %s", reason)
+        except BaseException as exc:  # the original error still propagates
+            logger.error("halting the arm failed (%s: %s) after: %s", type(exc).__name__, exc, reason)
+
+    # ------------------------------------------------------------------ trials (simulator)
+    def run_trials(self, trials, n: int) -> Iterator[tuple[ServoResult, dict]]:
+        """`n` runs from the random starts of `trials` (e.g. `hal.sim.trials.SimTrials`): each start
+        is placed on the robot, servoed from, and judged by `trials.outcome(q)` (ground truth)."""
+        for _ in range(n):
+            trials.place(self.robot, trials.draw_start())
+            result = self.run()
+            yield result, trials.outcome(self.robot.joint_positions())
