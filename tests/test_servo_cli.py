@@ -47,8 +47,9 @@ def test_seeded_runs_repeat(capsys, critic):
 def test_powercube_virtual_closes_the_loop_over_can(capsys, critic, tmp_path):
     log = tmp_path / "bus.asc"
     r = servo_json(capsys, "--backend", "powercube", "--interface", "virtual", "--trials", "1", "--seed", "1",
-                   "--critic", critic, "--resolver", "critic", "--can-log", str(log))
-    assert r["backend"] == "powercube" and r["converged"] == 1 and r["median_iterations"] < 60
+                   "--critic", critic, "--resolver", "critic", "--can-log", str(log), "--dt", "0.04", "--gain", "7.5")
+    assert r["backend"] == "powercube" and r["success"] == 1 and r["median_iterations"] < 60
+    assert abs(r["command_period_ms"]["median"] - 40.0) < 5.0
     import can
     frames = list(can.LogReader(str(log)))
     steps = [f for f in frames if 0x0E1 <= f.arbitration_id <= 0x0E7 and f.data[:2] == bytes([0x0B, 0x10])]
@@ -62,9 +63,16 @@ def test_pinv_resolver_option(capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--backend", "powercube", "--interface", "socketcan"], "only on 'virtual'"),
-    (["--trials", "0"], "--trials must be >= 1"),
-    (["--backend", "powercube", "--can-log", "bus.txt"], "use a .asc, .blf or .log file"),
+    (["--interface", "virtual"], "only for a CAN backend"),
+    (["--can-log", "bus.asc"], "only for a CAN backend"),
+    (["--backend", "powercube", "--nodes", "2,3"], "use --modules"),
+    (["--trials", "0"], "--trials must be in 1..10000"),
+    (["--backend", "powercube", "--can-log", "bus.txt"], "use a .asc, .blf, .log file"),
+    (["--camera", "0"], "needs --desired IMAGE"),
+    (["--camera", "0", "--desired", "d.png", "--start-tilt", "5"], "--start-tilt applies to simulator trials"),
+    (["--desired", "d.png"], "--desired is for a live camera"),
+    (["--dt", "1e9"], "--dt must be in"),
+    (["--record", "/nonexistent/folder/run"], "does not exist"),
 ])
 def test_bad_options_are_clean_errors(capsys, argv, message):
     assert main(["servo", *argv]) == 2
@@ -76,6 +84,13 @@ def test_default_critic_converges(capsys):
     """The README's main job: the shipped pose critic reaches the desired pose."""
     r = servo_json(capsys, "--trials", "2", "--kinematic")
     assert r["resolver"] == "critic" and r["task"] == "pose" and r["converged"] == 2 and r["success"] == 2
+
+
+def test_record_is_not_overwritten_without_force(capsys, tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "sequence.json").write_text("{}")
+    assert main(["servo", "--trials", "1", "--kinematic", "--record", str(tmp_path / "run")]) == 2
+    assert "--force" in capsys.readouterr().err
 
 
 def test_gui_flag_reaches_the_scene(monkeypatch, capsys):
@@ -90,6 +105,7 @@ def test_gui_flag_reaches_the_scene(monkeypatch, capsys):
         seen.update(kwargs)
         raise Stop
     monkeypatch.setattr(scene_module, "SimScene", fake_scene)
+    monkeypatch.setenv("DISPLAY", ":99")
     with pytest.raises(Stop):
         main(["servo", "--gui", "--trials", "1"])
     assert seen["gui"] is True

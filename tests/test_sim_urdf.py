@@ -7,7 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from hal.sim.scene import SimScene
-from hal.sim.urdf import DEFAULT_URDF_PATH, generate_urdf
+from hal.sim.urdf import generate_urdf
+from vservo.paths import URDF_FILE
 from vservo import cli
 from rigmodel.frames import DEFAULT_HAND_EYE
 from rigmodel.kinematics import JointLimits, PowerCube
@@ -24,7 +25,7 @@ def scene():
 
 
 def test_committed_urdf_is_the_generated_one():
-    assert DEFAULT_URDF_PATH.read_text() == generate_urdf()
+    assert URDF_FILE.read_text() == generate_urdf()
 
 
 def test_urdf_joints_carry_the_dh_limits():

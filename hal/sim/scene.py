@@ -278,7 +278,7 @@ class SimScene:
             os.unlink(path)
         hx, hy = size / 2
         vis = p.createVisualShape(p.GEOM_MESH, vertices=[[-hx, hy, 0], [hx, hy, 0], [hx, -hy, 0], [-hx, -hy, 0]],
-                                  indices=[0, 2, 1, 0, 3, 2], uvs=[[0, 0], [1, 0], [1, 1], [0, 1]],
+                                  indices=[0, 2, 1, 0, 3, 2], uvs=[[0, 1], [1, 1], [1, 0], [0, 0]],  # v = 1: the top row
                                   normals=[[0, 0, 1]] * 4, physicsClientId=c)
         body = p.createMultiBody(0.0, -1, vis, [0, 0, 0], [0, 0, 0, 1], physicsClientId=c)
         p.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=c)

@@ -26,9 +26,7 @@ import numpy as np
 
 from rigmodel.frames import DEFAULT_HAND_EYE
 from rigmodel.kinematics import PowerCube
-from vservo.paths import URDF_FILE
 
-DEFAULT_URDF_PATH = URDF_FILE
 
 #: Link names in URDF (and pybullet link index) order after the base.
 LINK_NAMES = ("link1", "link2", "link3", "link4", "link5", "link6", "link7", "flange", "camera")
@@ -147,9 +145,10 @@ def generate_urdf(arm: PowerCube | None = None, hand_eye=DEFAULT_HAND_EYE, name:
     return "\n".join(parts)
 
 
-def write_urdf(path=DEFAULT_URDF_PATH, arm: PowerCube | None = None, hand_eye=DEFAULT_HAND_EYE) -> Path:
-    """Write `generate_urdf(arm, hand_eye)` to path (parent directories created); returns the path."""
+def write_urdf(path, arm: PowerCube | None = None, hand_eye=DEFAULT_HAND_EYE) -> Path:
+    """Write `generate_urdf(arm, hand_eye)` to path (its folder must exist); returns the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.parent.is_dir():
+        raise ValueError(f"{path}: folder {path.parent} does not exist")
     path.write_text(generate_urdf(arm, hand_eye))
     return path

@@ -2,15 +2,17 @@
 
 Runs `vservo servo` trials (seeded random starts, default settings, 320×240 camera) on the
 pybullet simulator (joint position control) and through the virtual CAN bus (driver +
-emulated chain), and reports the median time per stage — grab (render), features,
-control (law + twist transforms), resolver, hal (move_to + wait) — their share of the
-iteration, and closed-loop iterations per second (iterations / wall time of the loops).
-Target: ≥ 30 iterations/s in the simulator.
+emulated chain, streamed at the control period), and reports the median time per stage —
+grab (render), features, control (law + twist transforms), resolver, hal (move_to, and
+in the simulator its wait) — their share of the iteration's work, and closed-loop
+iterations per second (iterations / wall time of the loops; the CAN loop is paced at dt,
+so its rate is 1/dt when the work fits in the period).  Target: ≥ 30 iterations/s in the
+simulator.
 """
 from __future__ import annotations
 
 from vservo.cli import build_parser
-from vservo.commands.servo import run_experiment
+from vservo.commands.servo import run as run_servo
 from vservo.pipeline import STAGES
 
 CASES = {"sim": ["--backend", "sim"], "powercube virtual": ["--backend", "powercube", "--interface", "virtual"]}
@@ -23,7 +25,7 @@ def run(quick: bool):
     lines.append(f"  {'':<20}" + "".join(f"{s:>14}" for s in STAGES) + f"{'iter/s':>10}")
     for name, argv in CASES.items():
         args = build_parser().parse_args(["servo", *argv, "--trials", trials, "--profile"])
-        s = run_experiment(args)
+        s = run_servo(args)
         prof = s["profile_ms"]
         total = sum(prof.values())
         result[name] = {"stages_ms": prof, "iterations_per_s": s["iterations_per_s"],

@@ -21,12 +21,15 @@ import os
 import sys
 import uuid
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 
 from hal import backend_names, open_robot
 
 logger = logging.getLogger(__name__)
+
+LOG_SUFFIXES = (".asc", ".blf", ".log")
 
 #: Backends on a CAN bus, their id option, the ids they take by default on the virtual bus,
 #: and the in-process emulator started for `--interface virtual`.
@@ -108,6 +111,10 @@ def check_robot_arguments(args) -> None:
                  if b != args.backend and getattr(args, f[2:])]
         if other:
             raise ValueError(f"{other[0]} is not an option of --backend {args.backend}; use {bus['flag']}")
+        if args.can_log is not None and Path(args.can_log).suffix.lower() not in LOG_SUFFIXES:
+            raise ValueError(f"--can-log {args.can_log}: use a {', '.join(LOG_SUFFIXES)} file")
+        if args.can_log is not None and not Path(args.can_log).parent.is_dir():
+            raise ValueError(f"--can-log {args.can_log}: folder {Path(args.can_log).parent} does not exist")
         if args.bitrate is not None and not 10_000 <= args.bitrate <= 8_000_000:
             raise ValueError(f"--bitrate {args.bitrate}: must be 10000..8000000 bit/s")
     if args.backend != "sim" and (args.kinematic or args.gui):

@@ -1,0 +1,247 @@
+"""The `Servo` loop: pacing and streaming on a realtime robot, stepping in the simulator, the halt on
+every way out, dry runs, velocity scaling, and the closed loop converging in sim and over CAN."""
+import itertools
+import uuid
+
+import numpy as np
+import pytest
+
+from hal.base import JointState, Robot
+from hal.errors import CameraLost
+from hal.sim import SimCamera, SimRobot, SimScene
+from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
+from rigmodel.camera import CameraIntrinsics, Frame
+from rigmodel.kinematics import HOME, JointLimits, PowerCube
+from vservo.critic import FuzzyCritic
+from vservo.pipeline import STAGES, build_pipeline
+from vservo.resolver import CriticResolver
+from vservo.servo import Interrupted, Servo, ServoConfig
+
+SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
+ARM = PowerCube()
+
+
+@pytest.fixture(scope="module")
+def scene():
+    with SimScene(SMALL) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def desired_image(scene):
+    trials = SimTrials(scene, ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"]))
+    return trials.desired_image().image
+
+
+def make_pipeline(desired_image, **settings):
+    pipe = build_pipeline({"resolver": "pinv", **settings}, SMALL, 0.10, desired_image=desired_image)
+    pipe.resolver = CriticResolver(FuzzyCritic.from_riccati(ARM.jacobian(HOME)))
+    return pipe
+
+
+class FakeClock:
+    """Virtual time: `sleep` advances it; each clock read costs `tick` s (the loop's own work)."""
+
+    def __init__(self, tick=1e-3):
+        self.t, self.tick = 0.0, tick
+
+    def __call__(self):
+        self.t += self.tick
+        return self.t
+
+    def sleep(self, s):
+        self.t += s
+
+
+class FakeChain(Robot):
+    """A realtime robot recording what it is sent; `fail_at` makes the n-th move_to raise."""
+
+    name = "fake"
+
+    def __init__(self, clock, fail_at=None):
+        super().__init__()
+        self.clock, self.fail_at = clock, fail_at
+        self.q = HOME.copy()
+        self.sent, self.halts, self.waits = [], 0, 0
+
+    @property
+    def limits(self):
+        return JointLimits()
+
+    def joint_positions(self):
+        return self.q.copy()
+
+    def joint_velocities(self):
+        return np.zeros(7)
+
+    def state(self):
+        return [JointState(j + 1, float(self.q[j]), 0.0, ()) for j in range(7)]
+
+    def _move_to(self, q, duration):
+        if self.fail_at is not None and len(self.sent) == self.fail_at:
+            raise OSError("bus off")
+        self.sent.append((self.clock.t, q.copy(), duration))
+
+    def _set_velocities(self, qd):
+        pass
+
+    def _halt(self):
+        self.halts += 1
+
+    def _reset(self):
+        pass
+
+    def _home(self):
+        pass
+
+    def wait(self, timeout=None):
+        self.waits += 1
+
+
+class Frames:
+    """A camera over a fixed image list (then EOFError, or `error` if given)."""
+
+    def __init__(self, images, clock, error=None):
+        self.images, self.clock, self.error = list(images), clock, error
+        self.intrinsics, self.index = SMALL, 0
+
+    def grab(self):
+        if self.index >= len(self.images):
+            raise self.error or EOFError("no more frames")
+        self.index += 1
+        return Frame(self.images[self.index - 1], self.clock(), self.index - 1)
+
+    def close(self):
+        pass
+
+
+def shifted(image, dx):
+    return np.roll(image, dx, axis=1)
+
+
+def test_realtime_robot_is_streamed_one_step_per_period(desired_image):
+    """Commands leave at the period boundaries, each a step of exactly dt, with no wait in between."""
+    clock = FakeClock()
+    robot = FakeChain(clock)
+    pipe = make_pipeline(desired_image)
+    images = [shifted(desired_image, 6)] * 8
+    servo = Servo(pipe, Frames(images, clock), robot, ServoConfig(max_iter=8), clock=clock, sleep=clock.sleep)
+    servo.run()
+    times = np.array([t for t, _, _ in robot.sent])
+    assert len(robot.sent) == 8 and all(d == pipe.dt for _, _, d in robot.sent)
+    np.testing.assert_allclose(np.diff(times), pipe.dt, atol=5e-3)
+    assert robot.waits == 1  # only for the last step, after the loop
+    d = servo.result.to_dict()
+    assert abs(d["command_period_ms"]["median"] - 1e3 * pipe.dt) < 5 and d["frame_to_command_ms"]["n"] == 8
+    assert set(d["stage_ms"]) == set(STAGES)
+
+
+def test_steps_beyond_the_velocity_limit_are_shortened(desired_image):
+    clock = FakeClock()
+    robot = FakeChain(clock)
+    pipe = make_pipeline(desired_image, gain=30.0)  # K·dt = 3: asks far more than the arm can do
+    servo = Servo(pipe, Frames([shifted(desired_image, 30)] * 3, clock), robot,
+                  ServoConfig(max_iter=3, max_speed=0.1), clock=clock, sleep=clock.sleep)
+    servo.run()
+    vmax = 0.1 * JointLimits().max_velocity
+    start = HOME
+    for _, q, d in robot.sent:
+        assert np.all(np.abs(q - start) / d <= vmax * (1 + 1e-9))
+        start = q
+    assert servo.result.scaled_steps >= 2
+
+
+@pytest.mark.parametrize("error", [CameraLost("camera 0: no frame for 1.0 s"), Interrupted(15)])
+def test_every_way_out_halts_the_arm(desired_image, error):
+    clock = FakeClock()
+    robot = FakeChain(clock)
+    servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6)] * 3, clock, error=error), robot,
+                  ServoConfig(max_iter=10), clock=clock, sleep=clock.sleep)
+    with pytest.raises(type(error)):
+        servo.run()
+    assert robot.halts == 1 and robot.halted and servo.result.iterations == 3
+    assert type(error).__name__ in servo.result.stop_reason
+
+
+def test_a_bus_fault_halts_the_arm(desired_image):
+    clock = FakeClock()
+    robot = FakeChain(clock, fail_at=2)
+    servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6)] * 5, clock), robot,
+                  ServoConfig(max_iter=5), clock=clock, sleep=clock.sleep)
+    with pytest.raises(OSError, match="bus off"):
+        servo.run()
+    assert robot.halts == 1 and len(robot.sent) == 2
+
+
+def test_dry_run_sends_no_motion(desired_image, caplog):
+    clock = FakeClock()
+    robot = FakeChain(clock)
+    servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6)] * 4, clock), robot,
+                  ServoConfig(max_iter=4, dry_run=True), clock=clock, sleep=clock.sleep)
+    with caplog.at_level("INFO", logger="vservo.servo"):
+        result = servo.run()
+    assert robot.sent == [] and result.iterations == 4 and robot.waits == 0
+    assert sum("dry run" in m for m in caplog.messages) == 4
+
+
+def test_offline_run_ends_with_its_frames(desired_image):
+    clock = FakeClock()
+    servo = Servo(make_pipeline(desired_image), Frames([desired_image] * 3, clock), None,
+                  ServoConfig(max_iter=10, stop_when_converged=False), joints=itertools.repeat(HOME).__next__)
+    result = servo.run()
+    assert result.iterations == 3 and result.stop_reason == "frames ended"
+    assert all(r.dq is not None and not r.dq.any() for r in result.records)
+
+
+def test_lost_target_sends_nothing(desired_image):
+    clock = FakeClock()
+    robot = FakeChain(clock)
+    blank = np.full_like(desired_image, 255)
+    servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6), blank, blank], clock), robot,
+                  ServoConfig(max_iter=3), clock=clock, sleep=clock.sleep)
+    result = servo.run()
+    assert len(robot.sent) == 1 and result.lost_frames == 2
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_sim_trials_converge_to_the_desired_pose(scene, seed):
+    """Random starts placed on the simulator, servoed, judged by ground truth: < 1 mm, < 0.5°."""
+    camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"])
+    trials = SimTrials(scene, camera, seed=seed)
+    pipe = make_pipeline(trials.desired_image().image)
+    servo = Servo(pipe, camera, SimRobot(scene, kinematic=True), ServoConfig(max_iter=60))
+    (result, truth), = servo.run_trials(trials, 1)
+    assert result.converged and result.iterations < 60
+    assert truth["position_error_mm"] < 1.0 and truth["rotation_error_deg"] < 0.5
+
+
+def test_tilted_starts_are_drawn_within_the_bound(scene):
+    camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"])
+    trials = SimTrials(scene, camera, starts=StartDistribution(0.02, 10.0, 8.0), seed=4)
+    tilts = []
+    for _ in range(5):
+        q = trials.draw_start()
+        tilts.append(trials.outcome(q)["tilt_deg"])
+    assert max(tilts) <= 8.0 + 1e-6 and max(tilts) > 1.0
+
+
+def test_closed_loop_streams_over_the_virtual_can_bus(scene):
+    """The PowerCube driver against the emulated chain: the simulated camera renders the bus's joint
+    angles, steps stream at dt without waiting, and the camera ends at the desired pose."""
+    from hal.powercube.driver import open_powercube
+    from hal.powercube.emulator import start_emulated_chain
+    camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"])
+    trials = SimTrials(scene, camera, seed=1, robot_is_scene=False)
+    pipe = make_pipeline(trials.desired_image().image, dt=0.04, gain=7.5)  # K·dt = 0.3, as the default
+    channel = f"test-servo-{uuid.uuid4().hex[:8]}"
+    emulator = start_emulated_chain("virtual", channel, list(range(1, 8)), trials.desired_configuration)
+    try:
+        with open_powercube(interface="virtual", channel=channel, module_ids=list(range(1, 8))) as chain:
+            camera.camera.joints = chain.joint_positions
+            servo = Servo(pipe, camera, chain, ServoConfig(max_iter=80))
+            (result, truth), = servo.run_trials(trials, 1)
+    finally:
+        emulator.stop()
+    d = result.to_dict()
+    assert result.converged and truth["position_error_mm"] < 1.0 and truth["rotation_error_deg"] < 0.5
+    assert abs(d["command_period_ms"]["median"] - 40.0) < 5.0

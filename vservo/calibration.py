@@ -1,0 +1,398 @@
+"""Camera and hand–eye calibration from views of a planar board, on OpenCV's algorithms.
+
+Board (`Pattern`): a chessboard of COLS×ROWS *inner* corners ((COLS+1)×(ROWS+1) squares of
+side `square` m), or a ChArUco board with the same corner grid and ArUco markers of side
+`marker` m in its white squares.  Object frame: origin at the outer corner of the top-left
+square (which is black), x along a row of corners, y down the columns, z = x × y into the
+board; inner corner (i, j) is at ((i+1)·s, (j+1)·s, 0) (OpenCV's ChArUco convention).
+
+Detection (`detect`): chessboard — cv2.findChessboardCorners, then cv2.cornerSubPix (window
+of half the corner spacing, at most 11 px); the order is made canonical, since OpenCV may
+return the grid mirrored or turned by 180°: (1) right-handed in the image, i.e. the cross
+product of the row direction and the column direction is positive in (u right, v down); (2)
+the square diagonally outside the first corner is black.  (2) needs COLS + ROWS odd (else the
+board looks the same turned by 180° and its pose is ambiguous, which `board_poses` refuses).
+ChArUco — cv2.aruco.CharucoDetector; corners carry their ids, so the order is known.
+
+Camera (`calibrate_camera`): cv2.calibrateCameraExtended on every view where the board was
+found: K and distortion (k1, k2, p1, p2, k3; k3 fixed at 0 unless `fix_k3=False`).  Reported:
+the overall RMS reprojection error, each view's RMS and its residual vectors (detected −
+reprojected, px).  A view is flagged an outlier when its RMS exceeds both
+`OUTLIER_FACTOR` × the median view RMS and `OUTLIER_FLOOR_PX`.
+
+Hand–eye, eye-in-hand (`calibrate_hand_eye`): board poses T_camera_board by cv2.solvePnP
+(IPPE for planar targets, then Levenberg–Marquardt refinement), flange poses T_base_flange
+given; cv2.calibrateHandEye solves A X = X B for X = T_flange_camera.  Consistency: the
+board is fixed, so every view predicts the same T_base_board,i = T_base_flange,i · X ·
+T_camera_board,i; its spread about the mean pose (translation mean, rotation = the chordal
+mean, projected on SO(3)) is reported per view in mm and degrees, with the RMS and maximum.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rigmodel.camera import CameraIntrinsics
+from rigmodel.frames import check_transform
+from rigmodel.kinematics import rotation_log
+
+logger = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+MIN_CAMERA_VIEWS = 5
+MIN_HAND_EYE_VIEWS = 3
+MIN_CHARUCO_CORNERS = 6
+OUTLIER_FACTOR = 3.0
+OUTLIER_FLOOR_PX = 0.5
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+
+HAND_EYE_METHODS = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK,
+                    "horaud": cv2.CALIB_HAND_EYE_HORAUD, "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
+                    "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS}
+PATTERN_KINDS = ("chessboard", "charuco")
+_PATTERN_SYNTAX = ("chessboard:COLSxROWS:SQUARE_M or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT] "
+                   "(COLSxROWS inner corners, lengths in metres, DICT an ArUco dictionary such as DICT_4X4_50)")
+
+
+# ---------------------------------------------------------------------------- the board
+@dataclass(frozen=True)
+class Pattern:
+    """A calibration board (module doc).  `cols`, `rows` count inner corners."""
+
+    kind: str
+    cols: int
+    rows: int
+    square: float
+    marker: float | None = None
+    dictionary: str = "DICT_4X4_50"
+
+    def __post_init__(self):
+        if self.kind not in PATTERN_KINDS:
+            raise ValueError(f"pattern kind {self.kind!r}: choose one of {', '.join(PATTERN_KINDS)}")
+        if not (self.cols >= 2 and self.rows >= 2):
+            raise ValueError(f"pattern: need at least 2×2 inner corners, got {self.cols}×{self.rows}")
+        if not (math.isfinite(self.square) and 0 < self.square < 1):
+            raise ValueError(f"pattern: square size must be in (0, 1) m, got {self.square}")
+        if self.kind == "charuco":
+            if self.marker is None or not 0 < self.marker < self.square:
+                raise ValueError(f"charuco pattern: marker size must be in (0, square = {self.square}) m, "
+                                 f"got {self.marker}")
+            if not hasattr(cv2, "aruco") or not hasattr(cv2.aruco, self.dictionary):
+                raise ValueError(f"charuco pattern: ArUco dictionary {self.dictionary!r} is not available "
+                                 f"in this OpenCV ({cv2.__version__})")
+
+    @classmethod
+    def parse(cls, text: str) -> "Pattern":
+        """From "chessboard:9x6:0.025" or "charuco:9x6:0.025:0.018[:DICT_5X5_100]"."""
+        parts = text.split(":")
+        grid = re.fullmatch(r"(\d+)[xX](\d+)", parts[1]) if len(parts) > 1 else None
+        n = {"chessboard": (3,), "charuco": (4, 5)}.get(parts[0])
+        if n is None or len(parts) not in n or grid is None:
+            raise ValueError(f"pattern {text!r}: expected {_PATTERN_SYNTAX}")
+        try:
+            lengths = [float(v) for v in parts[2:4]]
+        except ValueError:
+            raise ValueError(f"pattern {text!r}: sizes must be numbers (metres); expected {_PATTERN_SYNTAX}") from None
+        extra = {"marker": lengths[1]} if parts[0] == "charuco" else {}
+        if len(parts) == 5:
+            extra["dictionary"] = parts[4]
+        return cls(parts[0], int(grid[1]), int(grid[2]), lengths[0], **extra)
+
+    def __str__(self) -> str:
+        text = f"{self.kind}:{self.cols}x{self.rows}:{self.square:g}"
+        return text + (f":{self.marker:g}:{self.dictionary}" if self.kind == "charuco" else "")
+
+    @property
+    def n_corners(self) -> int:
+        return self.cols * self.rows
+
+    @property
+    def object_points(self) -> np.ndarray:
+        """(cols·rows, 3) float32: corner (i, j) at index j·cols + i, at ((i+1)s, (j+1)s, 0)."""
+        j, i = np.mgrid[0:self.rows, 0:self.cols]
+        pts = np.stack([(i.ravel() + 1) * self.square, (j.ravel() + 1) * self.square, np.zeros(i.size)], axis=1)
+        return pts.astype(np.float32)
+
+    @property
+    def unambiguous(self) -> bool:
+        """Whether the board's pose can be told from a view (ChArUco, or a chessboard with COLS + ROWS odd)."""
+        return self.kind == "charuco" or (self.cols + self.rows) % 2 == 1
+
+    def charuco_board(self):
+        return cv2.aruco.CharucoBoard((self.cols + 1, self.rows + 1), self.square, self.marker,
+                                      cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary)))
+
+    def board_image(self, px_per_square: int = 40, margin: float = 1.0) -> np.ndarray:
+        """The printable board, grey uint8: the squares with a white border `margin` squares wide."""
+        m = int(round(margin * px_per_square))
+        w, h = (self.cols + 1) * px_per_square, (self.rows + 1) * px_per_square
+        if self.kind == "charuco":
+            return self.charuco_board().generateImage((w + 2 * m, h + 2 * m), marginSize=m)
+        j, i = np.mgrid[0:h, 0:w] // px_per_square
+        squares = np.where((i + j) % 2 == 0, 0, 255).astype(np.uint8)
+        return cv2.copyMakeBorder(squares, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
+
+    def board_size(self, margin: float = 1.0) -> tuple[float, float]:
+        """(width, height) in metres of `board_image(…, margin)`."""
+        return ((self.cols + 1 + 2 * margin) * self.square, (self.rows + 1 + 2 * margin) * self.square)
+
+    def object_frame_on_board(self, margin: float = 1.0) -> np.ndarray:
+        """T_print_object: the object frame in the frame of the printed sheet `board_image(…, margin)`
+        (origin at the sheet's centre, x along its columns, y towards its top row, z out of the print)."""
+        w, h = self.board_size(margin)
+        T = np.diag([1.0, -1.0, -1.0, 1.0])
+        T[:2, 3] = (-w / 2 + margin * self.square, h / 2 - margin * self.square)
+        return T
+
+
+# ---------------------------------------------------------------------------- images and detection
+def load_images(directory) -> list[tuple[str, np.ndarray]]:
+    """(file name, image) of every image file in `directory`, sorted by file name (grey or BGR uint8)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ValueError(f"image directory {directory} does not exist")
+    files = sorted(f for f in directory.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise ValueError(f"image directory {directory}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    out = []
+    for f in files:
+        image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise ValueError(f"image {f}: OpenCV could not read it")
+        out.append((f.name, image))
+    sizes = {im.shape[:2] for _, im in out}
+    if len(sizes) > 1:
+        raise ValueError(f"image directory {directory}: images of different sizes {sorted(sizes)}")
+    return out
+
+
+@dataclass(frozen=True)
+class Detection:
+    """The board in one view: pixel corners (N, 2) and their object points (N, 3), float32."""
+
+    name: str
+    corners: np.ndarray
+    object_points: np.ndarray
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    if image.dtype != np.uint8:
+        raise ValueError(f"calibration images must be uint8, got {image.dtype}")
+    if image.ndim == 2:
+        return image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+
+
+def _canonical_chessboard(corners: np.ndarray, grey: np.ndarray, pattern: Pattern) -> np.ndarray:
+    """Reorder OpenCV's corner grid (rows × cols) to the canonical order of the module doc."""
+    grid = corners.reshape(pattern.rows, pattern.cols, 2)
+    du, dv = grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0]
+    if du[0] * dv[1] - du[1] * dv[0] < 0:
+        grid = grid[:, ::-1]                     # mirrored: make it right-handed
+    if pattern.unambiguous:
+        du, dv = grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0]
+        u, v = np.rint(grid[0, 0] - 0.5 * (du + dv)).astype(int)  # centre of the square outside the corner
+        inside = 0 <= u < grey.shape[1] and 0 <= v < grey.shape[0]
+        if inside and grey[v, u] > 0.5 * (float(grey.min()) + float(grey.max())):
+            grid = grid[::-1, ::-1]              # white there: the grid is turned by 180°
+    return np.ascontiguousarray(grid.reshape(-1, 2))
+
+
+def detect(image: np.ndarray, pattern: Pattern, name: str = "") -> Detection | None:
+    """The board's corners in `image` (grey or BGR uint8) with sub-pixel refinement, or None if not found."""
+    grey = _grey(image)
+    if pattern.kind == "charuco":
+        corners, ids, _, _ = cv2.aruco.CharucoDetector(pattern.charuco_board()).detectBoard(grey)
+        if ids is None or len(ids) < MIN_CHARUCO_CORNERS:
+            return None
+        ids = ids.ravel()
+        return Detection(name, corners.reshape(-1, 2).astype(np.float32), pattern.object_points[ids])
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, corners = cv2.findChessboardCorners(grey, (pattern.cols, pattern.rows), flags=flags)
+    if not found:
+        return None
+    corners = corners.reshape(-1, 2)
+    spacing = float(np.min(np.linalg.norm(np.diff(corners.reshape(pattern.rows, pattern.cols, 2), axis=1), axis=2)))
+    half = int(np.clip(spacing / 2 - 1, 2, 11))
+    refined = cv2.cornerSubPix(grey, corners.reshape(-1, 1, 2).copy(), (half, half), (-1, -1), _SUBPIX_CRITERIA)
+    return Detection(name, _canonical_chessboard(refined.reshape(-1, 2), grey, pattern), pattern.object_points)
+
+
+def detect_all(images, pattern: Pattern) -> tuple[list[Detection], list[str]]:
+    """(detections in input order, names of the images where the board was not found)."""
+    found, missing = [], []
+    for name, image in images:
+        d = detect(image, pattern, name)
+        if d is None:
+            logger.warning("%s: board %s not found, view skipped", name, pattern)
+            missing.append(name)
+        else:
+            found.append(d)
+    return found, missing
+
+
+def _need_views(detections, missing, minimum: int, what: str) -> None:
+    if len(detections) < minimum:
+        not_found = f"; board not found in {', '.join(missing)}" if missing else ""
+        raise ValueError(f"{what} needs at least {minimum} views with the board found, got {len(detections)}"
+                         f"{not_found}")
+
+
+# ---------------------------------------------------------------------------- camera
+@dataclass
+class ViewError:
+    name: str
+    rms_px: float
+    max_px: float
+    outlier: bool
+    residuals: np.ndarray = field(repr=False)   # (N, 2) detected − reprojected, px
+
+
+@dataclass
+class CameraCalibration:
+    intrinsics: CameraIntrinsics
+    rms_px: float
+    views: list[ViewError]
+    rvecs: list[np.ndarray] = field(repr=False)
+    tvecs: list[np.ndarray] = field(repr=False)
+    fix_k3: bool = True
+
+    @property
+    def outliers(self) -> list[str]:
+        return [v.name for v in self.views if v.outlier]
+
+    def to_dict(self) -> dict:
+        k = self.intrinsics
+        return {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height,
+                "distortion": list(k.dist) or [0.0] * 5, "fix_k3": self.fix_k3, "rms_px": self.rms_px,
+                "views": [{"image": v.name, "rms_px": v.rms_px, "max_px": v.max_px, "outlier": v.outlier}
+                          for v in self.views],
+                "outliers": self.outliers}
+
+
+def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *, fix_k3: bool = True,
+                     missing: list[str] = ()) -> CameraCalibration:
+    """Intrinsics from the board views (module doc); `image_size` = (width, height) px."""
+    _need_views(detections, missing, MIN_CAMERA_VIEWS, "camera calibration")
+    w, h = (int(v) for v in image_size)
+    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    obj = [d.object_points for d in detections]
+    img = [d.corners for d in detections]
+    rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(obj, img, (w, h), None, None,
+                                                                             flags=flags)
+    dist = dist.ravel()[:5]
+    views = []
+    for d, r, t in zip(detections, rvecs, tvecs, strict=True):
+        proj, _ = cv2.projectPoints(d.object_points, r, t, K, dist)
+        res = d.corners - proj.reshape(-1, 2)
+        norms = np.linalg.norm(res, axis=1)
+        views.append(ViewError(d.name, float(np.sqrt(np.mean(norms ** 2))), float(norms.max()), False, res))
+    median = float(np.median([v.rms_px for v in views]))
+    for v in views:
+        v.outlier = v.rms_px > max(OUTLIER_FACTOR * median, OUTLIER_FLOOR_PX)
+        if v.outlier:
+            logger.warning("%s: reprojection RMS %.3g px, an outlier (median %.3g px)", v.name, v.rms_px, median)
+    intr = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h, tuple(float(c) for c in dist))
+    return CameraCalibration(intr, float(rms), views, list(rvecs), list(tvecs), fix_k3)
+
+
+def plot_camera_calibration(calib: CameraCalibration, detections: list[Detection], path) -> None:
+    """PNG: every detected corner over the image area with its residual vector (magnified), and
+    the RMS of each view (outliers in red)."""
+    from vservo.plots import plt
+
+    k = calib.intrinsics
+    res = np.concatenate([v.residuals for v in calib.views])
+    scale = 0.05 * max(k.width, k.height) / max(float(np.percentile(np.linalg.norm(res, axis=1), 95)), 1e-6)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [3, 2]})
+    for d, v in zip(detections, calib.views, strict=True):
+        ax.plot(*d.corners.T, ".", ms=3, color="red" if v.outlier else None)
+        ax.quiver(*d.corners.T, *(scale * v.residuals).T, angles="xy", scale_units="xy", scale=1, width=0.002)
+    ax.set_xlim(-0.5, k.width - 0.5), ax.set_ylim(k.height - 0.5, -0.5), ax.set_aspect("equal")
+    ax.set_xlabel("u (px)"), ax.set_ylabel("v (px)")
+    ax.set_title(f"corners of {len(detections)} views, residuals ×{scale:.3g} (RMS {calib.rms_px:.3f} px)")
+    names = [v.name for v in calib.views]
+    bx.bar(range(len(names)), [v.rms_px for v in calib.views],
+           color=["red" if v.outlier else "tab:blue" for v in calib.views])
+    bx.set_xticks(range(len(names)), names, rotation=90, fontsize=7)
+    bx.set_ylabel("view RMS (px)"), bx.set_title("reprojection error per view (red: outlier)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------- hand–eye
+def _to_transform(rvec, tvec) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=float))[0]
+    T[:3, 3] = np.ravel(tvec)
+    return T
+
+
+def board_pose(detection: Detection, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """T_camera_board of one view: cv2.solvePnP (IPPE, then LM refinement) with the intrinsics' distortion."""
+    K, dist = intrinsics.matrix, np.array(intrinsics.dist or (0.0,) * 4)
+    ok, rvec, tvec = cv2.solvePnP(detection.object_points, detection.corners, K, dist, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        raise ValueError(f"{detection.name}: solvePnP found no board pose")
+    rvec, tvec = cv2.solvePnPRefineLM(detection.object_points, detection.corners, K, dist, rvec, tvec)
+    return _to_transform(rvec, tvec)
+
+
+def mean_pose(poses) -> np.ndarray:
+    """Mean of rigid transforms: mean translation; rotation = the SO(3) projection of the mean matrix."""
+    poses = np.asarray(poses)
+    U, _, Vt = np.linalg.svd(poses[:, :3, :3].mean(axis=0))
+    T = np.eye(4)
+    T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    T[:3, 3] = poses[:, :3, 3].mean(axis=0)
+    return T
+
+
+@dataclass
+class HandEyeCalibration:
+    T_flange_camera: np.ndarray
+    method: str
+    T_base_board: np.ndarray                 # mean board pose in the base frame
+    names: list[str]
+    spread_mm: np.ndarray                    # per view: |t_i − t̄|
+    spread_deg: np.ndarray                   # per view: angle of R̄ᵀR_i
+
+    def to_dict(self) -> dict:
+        rms = lambda a: float(np.sqrt(np.mean(a ** 2)))  # noqa: E731
+        return {"method": self.method, "T_flange_camera": self.T_flange_camera, "T_base_board": self.T_base_board,
+                "views": len(self.names),
+                "consistency": {"rms_mm": rms(self.spread_mm), "max_mm": float(self.spread_mm.max()),
+                                "rms_deg": rms(self.spread_deg), "max_deg": float(self.spread_deg.max()),
+                                "per_view": [{"image": n, "mm": float(a), "deg": float(b)} for n, a, b
+                                             in zip(self.names, self.spread_mm, self.spread_deg, strict=True)]}}
+
+
+def calibrate_hand_eye(T_base_flange, T_camera_board, *, method: str = "tsai", names=None) -> HandEyeCalibration:
+    """X = T_flange_camera from paired flange and board poses (module doc), by cv2.calibrateHandEye."""
+    if method not in HAND_EYE_METHODS:
+        raise ValueError(f"hand-eye method {method!r}: choose one of {', '.join(HAND_EYE_METHODS)}")
+    A = [check_transform(T, f"T_base_flange[{i}]") for i, T in enumerate(T_base_flange)]
+    B = [check_transform(T, f"T_camera_board[{i}]") for i, T in enumerate(T_camera_board)]
+    if len(A) != len(B):
+        raise ValueError(f"hand-eye: {len(A)} flange poses but {len(B)} board poses")
+    if len(A) < MIN_HAND_EYE_VIEWS:
+        raise ValueError(f"hand-eye calibration needs at least {MIN_HAND_EYE_VIEWS} views, got {len(A)}")
+    R, t = cv2.calibrateHandEye([T[:3, :3] for T in A], [T[:3, 3] for T in A],
+                                [T[:3, :3] for T in B], [T[:3, 3] for T in B], method=HAND_EYE_METHODS[method])
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = R, t.ravel()
+    if not np.all(np.isfinite(X)):
+        raise ValueError(f"hand-eye ({method}): no solution; are the views' rotations varied enough?")
+    boards = np.array([a @ X @ b for a, b in zip(A, B, strict=True)])
+    mean = mean_pose(boards)
+    spread_mm = 1e3 * np.linalg.norm(boards[:, :3, 3] - mean[:3, 3], axis=1)
+    spread_deg = np.degrees(np.linalg.norm(rotation_log(mean[:3, :3].T @ boards[:, :3, :3]), axis=-1))
+    names = list(names) if names is not None else [str(i) for i in range(len(A))]
+    return HandEyeCalibration(X, method, mean, names, spread_mm, spread_deg)
