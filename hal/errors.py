@@ -50,5 +50,9 @@ class CameraLost(RobotError):
     """A camera gave no fresh frame within its timeout, or could not be opened or read."""
 
 
+class CameraEnded(CameraLost, EOFError):
+    """A recorded source (a video file) has no more frames: the end of an offline run."""
+
+
 class UnknownBackend(RobotError, ValueError):
     """`open_robot` / `open_camera` was asked for a name that is not registered."""

@@ -52,7 +52,7 @@ class MJPEGServer:
             raise RuntimeError("MJPEGServer: not started")
         return f"http://127.0.0.1:{self._httpd.server_address[1]}/stream.mjpg"
 
-    def start(self) -> "MJPEGServer":
+    def start(self) -> MJPEGServer:
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -132,7 +132,7 @@ class MJPEGServer:
             t.join()
         self._threads = []
 
-    def __enter__(self) -> "MJPEGServer":
+    def __enter__(self) -> MJPEGServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -6,16 +6,22 @@ side `square` m), or a ChArUco board with the same corner grid and ArUco markers
 square (which is black), x along a row of corners, y down the columns, z = x × y into the
 board; inner corner (i, j) is at ((i+1)·s, (j+1)·s, 0) (OpenCV's ChArUco convention).
 
-Detection (`detect`): chessboard — cv2.findChessboardCorners, then cv2.cornerSubPix (window
-of half the corner spacing, at most 11 px); the order is made canonical, since OpenCV may
-return the grid mirrored or turned by 180°: (1) right-handed in the image, i.e. the cross
+Detection (`detect`): chessboard — cv2.findChessboardCorners (cv2.findChessboardCornersSB
+when that fails or gives a misplaced corner, see `_regular_grid`), then cv2.cornerSubPix
+(window half-width 0.4 × the corner spacing, 2..11 px).  (SB's own sub-pixel fit,
+CALIB_CB_ACCURACY, was measured biased on tilted views in sim: f off by 0.8 % where
+cornerSubPix gives 0.1 %.)  The order is made
+canonical, since OpenCV may return the grid mirrored or turned by 180°: (1) right-handed in the image, i.e. the cross
 product of the row direction and the column direction is positive in (u right, v down); (2)
 the square diagonally outside the first corner is black.  (2) needs COLS + ROWS odd (else the
 board looks the same turned by 180° and its pose is ambiguous, which `board_poses` refuses).
 ChArUco — cv2.aruco.CharucoDetector; corners carry their ids, so the order is known.
 
 Camera (`calibrate_camera`): cv2.calibrateCameraExtended on every view where the board was
-found: K and distortion (k1, k2, p1, p2, k3; k3 fixed at 0 unless `fix_k3=False`).  Reported:
+found: K and distortion (k1, k2, p1, p2, k3).  By default only the radial k1, k2 are estimated
+(p1 = p2 = k3 = 0: CALIB_ZERO_TANGENT_DIST | CALIB_FIX_K3); `tangential=True`, `k3=True` free
+them.  Free tangential terms trade off against the principal point: in sim, 15 views with
+0.11 px corner noise put c_x up to 1.5 px off with them free, 0.45 px with them fixed.  Reported:
 the overall RMS reprojection error, each view's RMS and its residual vectors (detected −
 reprojected, px).  A view is flagged an outlier when its RMS exceeds both
 `OUTLIER_FACTOR` × the median view RMS and `OUTLIER_FLOOR_PX`.
@@ -32,6 +38,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -204,6 +211,25 @@ def _canonical_chessboard(corners: np.ndarray, grey: np.ndarray, pattern: Patter
     return np.ascontiguousarray(grid.reshape(-1, 2))
 
 
+def _refined(grey: np.ndarray, corners: np.ndarray, pattern: Pattern) -> np.ndarray:
+    """cv2.cornerSubPix with a window of half-width 0.4 × the smallest corner spacing (2..11 px)."""
+    grid = corners.reshape(pattern.rows, pattern.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(grid, axis=1), axis=2).min(), np.linalg.norm(np.diff(grid, axis=0), axis=2).min())
+    half = int(np.clip(0.4 * spacing, 2, 11))
+    return cv2.cornerSubPix(grey, corners.reshape(-1, 1, 2).astype(np.float32), (half, half), (-1, -1),
+                            _SUBPIX_CRITERIA).reshape(-1, 2)
+
+
+def _regular_grid(corners: np.ndarray, pattern: Pattern, tolerance: float = 0.25) -> bool:
+    """Every interior corner lies within `tolerance` × the local spacing of the midpoint of its
+    neighbours along the row and along the column (perspective and lens bend a grid far less)."""
+    g = corners.reshape(pattern.rows, pattern.cols, 2).astype(float)
+    spacing = np.linalg.norm(np.diff(g, axis=1), axis=2).mean()
+    along_rows = np.linalg.norm(g[:, 1:-1] - 0.5 * (g[:, :-2] + g[:, 2:]), axis=2)
+    along_cols = np.linalg.norm(g[1:-1] - 0.5 * (g[:-2] + g[2:]), axis=2)
+    return bool(max(along_rows.max(initial=0.0), along_cols.max(initial=0.0)) < tolerance * spacing)
+
+
 def detect(image: np.ndarray, pattern: Pattern, name: str = "") -> Detection | None:
     """The board's corners in `image` (grey or BGR uint8) with sub-pixel refinement, or None if not found."""
     grey = _grey(image)
@@ -213,15 +239,22 @@ def detect(image: np.ndarray, pattern: Pattern, name: str = "") -> Detection | N
             return None
         ids = ids.ravel()
         return Detection(name, corners.reshape(-1, 2).astype(np.float32), pattern.object_points[ids])
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    found, corners = cv2.findChessboardCorners(grey, (pattern.cols, pattern.rows), flags=flags)
-    if not found:
-        return None
-    corners = corners.reshape(-1, 2)
-    spacing = float(np.min(np.linalg.norm(np.diff(corners.reshape(pattern.rows, pattern.cols, 2), axis=1), axis=2)))
-    half = int(np.clip(spacing / 2 - 1, 2, 11))
-    refined = cv2.cornerSubPix(grey, corners.reshape(-1, 1, 2).copy(), (half, half), (-1, -1), _SUBPIX_CRITERIA)
-    return Detection(name, _canonical_chessboard(refined.reshape(-1, 2), grey, pattern), pattern.object_points)
+    size = (pattern.cols, pattern.rows)
+    found, corners = cv2.findChessboardCorners(grey, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH
+                                               | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if found:
+        corners = _refined(grey, corners, pattern)
+    if not found or not _regular_grid(corners, pattern):
+        found, corners = cv2.findChessboardCornersSB(grey, size)
+        if not found:
+            return None
+        corners = _refined(grey, corners, pattern)
+        if not _regular_grid(corners, pattern):
+            logger.warning("%s: chessboard corners found but the grid is irregular (a misplaced corner)",
+                           name or "image")
+            return None
+    corners = _canonical_chessboard(corners, grey, pattern)
+    return Detection(name, corners, pattern.object_points)
 
 
 def detect_all(images, pattern: Pattern) -> tuple[list[Detection], list[str]]:
@@ -261,7 +294,7 @@ class CameraCalibration:
     views: list[ViewError]
     rvecs: list[np.ndarray] = field(repr=False)
     tvecs: list[np.ndarray] = field(repr=False)
-    fix_k3: bool = True
+    model: tuple[str, ...] = ("k1", "k2")     # the distortion coefficients estimated
 
     @property
     def outliers(self) -> list[str]:
@@ -270,18 +303,19 @@ class CameraCalibration:
     def to_dict(self) -> dict:
         k = self.intrinsics
         return {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height,
-                "distortion": list(k.dist) or [0.0] * 5, "fix_k3": self.fix_k3, "rms_px": self.rms_px,
+                "distortion": list(k.dist) or [0.0] * 5, "model": list(self.model), "rms_px": self.rms_px,
                 "views": [{"image": v.name, "rms_px": v.rms_px, "max_px": v.max_px, "outlier": v.outlier}
                           for v in self.views],
                 "outliers": self.outliers}
 
 
-def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *, fix_k3: bool = True,
-                     missing: list[str] = ()) -> CameraCalibration:
+def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *, tangential: bool = False,
+                     k3: bool = False, missing: list[str] = ()) -> CameraCalibration:
     """Intrinsics from the board views (module doc); `image_size` = (width, height) px."""
     _need_views(detections, missing, MIN_CAMERA_VIEWS, "camera calibration")
     w, h = (int(v) for v in image_size)
-    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    flags = (0 if tangential else cv2.CALIB_ZERO_TANGENT_DIST) | (0 if k3 else cv2.CALIB_FIX_K3)
+    model = ("k1", "k2") + (("p1", "p2") if tangential else ()) + (("k3",) if k3 else ())
     obj = [d.object_points for d in detections]
     img = [d.corners for d in detections]
     rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(obj, img, (w, h), None, None,
@@ -299,7 +333,7 @@ def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *
         if v.outlier:
             logger.warning("%s: reprojection RMS %.3g px, an outlier (median %.3g px)", v.name, v.rms_px, median)
     intr = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h, tuple(float(c) for c in dist))
-    return CameraCalibration(intr, float(rms), views, list(rvecs), list(tvecs), fix_k3)
+    return CameraCalibration(intr, float(rms), views, list(rvecs), list(tvecs), model)
 
 
 def plot_camera_calibration(calib: CameraCalibration, detections: list[Detection], path) -> None:
@@ -396,3 +430,50 @@ def calibrate_hand_eye(T_base_flange, T_camera_board, *, method: str = "tsai", n
     spread_deg = np.degrees(np.linalg.norm(rotation_log(mean[:3, :3].T @ boards[:, :3, :3]), axis=-1))
     names = list(names) if names is not None else [str(i) for i in range(len(A))]
     return HandEyeCalibration(X, method, mean, names, spread_mm, spread_deg)
+
+
+# ---------------------------------------------------------------------------- views
+def plan_views(T_base_camera, T_camera_board, pattern: Pattern, intrinsics: CameraIntrinsics,
+               rng: np.random.Generator, *, tilt_deg: float = 50.0, roll_deg: float = 30.0,
+               depth_range: tuple[float, float] = (0.85, 1.25), shift: float = 0.2, margin_px: float = 8.0,
+               max_draws: int = 1000) -> Iterator[np.ndarray]:
+    """Camera poses (base frame) for calibration views of a board seen now at `T_camera_board`,
+    each predicted (pinhole `intrinsics`) to show every corner `margin_px` inside the image.
+
+    With P the board's centre and D its distance now, a draw k is tilted by τ ~ U(0.3, 1)·`tilt_deg`
+    about the image-plane axis at azimuth β = 2πk/8 + U(0, 2π/8) (spread all round), rolled by
+    ψ ~ U(±`roll_deg`) about the optical axis, at distance d ~ U(`depth_range`)·D, aimed at P moved
+    by U(±`shift`)·d in the present image plane (so the board also reaches the image corners):
+
+        R = R_0 · exp(τ[cos β, sin β, 0]) · Rz(ψ),   p = P + R_0[Δx, Δy, 0] − d·R e_z
+
+    Yields until `max_draws` draws have been made (the caller stops when it has enough).
+    """
+    T0 = check_transform(T_base_camera, "camera pose")
+    T_cb = check_transform(T_camera_board, "board pose")
+    corners = pattern.object_points.astype(float)
+    centre_board = np.append(corners.mean(axis=0), 1.0)
+    P_cam = (T_cb @ centre_board)[:3]
+    if not P_cam[2] > 0:
+        raise ValueError("plan_views: the board is behind the camera")
+    R0, P, D = T0[:3, :3], T0[:3, :3] @ P_cam + T0[:3, 3], float(np.linalg.norm(P_cam))
+    board_base = corners @ (T0 @ T_cb)[:3, :3].T + (T0 @ T_cb)[:3, 3]
+    for k in range(max_draws):
+        beta = 2 * math.pi * (k + rng.uniform()) / 8
+        tau = math.radians(tilt_deg) * rng.uniform(0.3, 1.0)
+        psi = math.radians(rng.uniform(-roll_deg, roll_deg))
+        d = D * rng.uniform(*depth_range)
+        R = R0 @ _rotation([tau * math.cos(beta), tau * math.sin(beta), 0.0]) @ _rotation([0.0, 0.0, psi])
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = P + R0 @ np.array([*rng.uniform(-shift, shift, 2) * d, 0.0]) - d * R[:, 2]
+        X = (board_base - T[:3, 3]) @ R                      # the corners in the candidate camera frame
+        if np.all(X[:, 2] > 0):
+            uv = intrinsics.matrix[:2, :2] @ (X[:, :2] / X[:, 2:]).T + intrinsics.matrix[:2, 2:]
+            if (uv.min() >= margin_px and np.all(uv[0] <= intrinsics.width - 1 - margin_px)
+                    and np.all(uv[1] <= intrinsics.height - 1 - margin_px)):
+                yield T
+
+
+def _rotation(phi) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(phi, dtype=float))[0]

@@ -17,15 +17,24 @@ from the discrete algebraic Riccati equation; every W_i starts there.
 from __future__ import annotations
 
 import json
-import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
+from vservo.safe_io import load_npz, loads_json
+
 #: The paper's operating region, metres (section IV).
 PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
 FORMAT_VERSION = 1
+#: A fuzzified region lies within ±this many metres of the base (the arm reaches ~1.25 m).
+MAX_REGION = 10.0
+#: The compiled step forms g_k ∝ A^k C_k (`vservo.kernels.critic_step`); its largest exponent is
+#: Z(Z − 1)/w² (Z zones, width w), kept below this so that nothing overflows (e^600 ≈ 1e260).
+MAX_MEMBERSHIP_EXPONENT = 600.0
+#: A critic file holds at most this many bytes (a 12-zone pose critic is 0.5 MB).
+MAX_CRITIC_BYTES = 16 * 1024 * 1024
+CRITIC_FILE = "a vservo critic file (.npz written by `vservo train`)"
 
 
 def riccati_weights(jac: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -56,15 +65,34 @@ class FuzzyGrid:
     width: float = 0.5
 
     def __post_init__(self):
-        self.lower = np.asarray(self.lower, float).reshape(3)
-        self.upper = np.asarray(self.upper, float).reshape(3)
-        self.zones = tuple(int(z) for z in np.broadcast_to(self.zones, (3,)))
+        try:
+            self.lower = np.asarray(self.lower, float).reshape(3)
+            self.upper = np.asarray(self.upper, float).reshape(3)
+            zones = np.broadcast_to(np.asarray(self.zones, float), (3,))
+            self.width = float(self.width)
+        except (TypeError, ValueError):
+            raise ValueError("fuzzy grid: lower and upper must be 3 numbers, zones 1 or 3 integers, "
+                             "width a number") from None
+        for name, v in (("lower", self.lower), ("upper", self.upper)):
+            if not np.all(np.isfinite(v) & (np.abs(v) <= MAX_REGION)):
+                raise ValueError(f"fuzzy grid: {name} {v.tolist()} must be finite, within ±{MAX_REGION} m")
         if not np.all(self.upper > self.lower):
             raise ValueError(f"fuzzy grid: upper {self.upper} must exceed lower {self.lower} on every axis")
-        if min(self.zones) < 2:
-            raise ValueError(f"fuzzy grid: at least 2 zones per axis, got {self.zones}")
-        if not self.width > 0:
-            raise ValueError("fuzzy grid: width must be positive")
+        if not np.all(np.isfinite(zones) & (zones == np.round(zones)) & (zones >= 2)):
+            raise ValueError(f"fuzzy grid: zones must be whole numbers ≥ 2 per axis, got {zones.tolist()}")
+        self.zones = tuple(int(z) for z in zones)
+        if not (np.isfinite(self.width) and 0 < self.width <= 10):
+            raise ValueError(f"fuzzy grid: width must be in (0, 10] spacings, got {self.width}")
+        if max(self.zones) > self.max_zones(self.width):
+            raise ValueError(f"fuzzy grid: {max(self.zones)} zones on an axis with width {self.width:g}: at most "
+                             f"{self.max_zones(self.width)} (Z(Z − 1)/width² ≤ {MAX_MEMBERSHIP_EXPONENT:g}, "
+                             f"so that the compiled memberships cannot overflow)")
+
+    @staticmethod
+    def max_zones(width: float = 0.5) -> int:
+        """The most zones per axis for a membership width: Z(Z − 1)/w² ≤ MAX_MEMBERSHIP_EXPONENT."""
+        bound = MAX_MEMBERSHIP_EXPONENT * width * width
+        return int((1 + np.sqrt(1 + 4 * bound)) / 2)
 
     @property
     def spacing(self) -> np.ndarray:
@@ -108,17 +136,25 @@ class FuzzyCritic:
     settings: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        self.weights = np.asarray(self.weights, float)
-        self.Q = np.asarray(self.Q, float)
-        self.r = np.asarray(self.r, float)
+        try:
+            self.weights = np.asarray(self.weights, float)
+            self.Q = np.asarray(self.Q, float)
+            self.r = np.asarray(self.r, float)
+        except (TypeError, ValueError):
+            raise ValueError("critic: weights, Q and r must be arrays of numbers") from None
+        if self.Q.ndim != 2 or self.Q.shape[0] != self.Q.shape[1] or self.r.ndim != 1:
+            raise ValueError(f"critic: Q must be square and r a vector, got shapes {self.Q.shape} and {self.r.shape}")
         m = self.Q.shape[0]
         if self.weights.shape != (self.grid.n_rules, m, m):
             raise ValueError(f"critic weights: shape {self.weights.shape}, expected {(self.grid.n_rules, m, m)}")
-        if not np.all(self.r > 0):
-            raise ValueError("critic: R must be positive definite (every r_i > 0)")
         for name, value in (("weights", self.weights), ("Q", self.Q), ("R", self.r)):
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"critic: {name} has NaN or infinite entries")
+        if not np.all(self.r > 0):
+            raise ValueError(f"critic: R must be positive definite (every r_i > 0), got r = {self.r.tolist()}")
+        if not np.allclose(self.Q, self.Q.T, rtol=1e-12, atol=0.0) or np.linalg.eigvalsh(self.Q).min() <= 0:
+            raise ValueError(f"critic: Q must be symmetric positive definite, got eigenvalues "
+                             f"{np.round(np.linalg.eigvals(self.Q).real, 6).tolist()}")
 
     # ---------------------------------------------------------------- build
     @classmethod
@@ -170,27 +206,36 @@ class FuzzyCritic:
 
     @classmethod
     def load(cls, path) -> "FuzzyCritic":
-        """Read a critic .npz; refuse unknown versions, wrong shapes and non-finite values."""
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                data = {k: f[k] for k in f.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise ValueError(f"{path}: not a readable critic file ({exc})") from exc
+        """Read a critic .npz (`vservo.safe_io.load_npz`: sizes checked from the headers first);
+        refuse unknown versions, wrong shapes, non-finite values and Q or R not positive definite."""
+        data = load_npz(path, max_file_bytes=MAX_CRITIC_BYTES, max_array_bytes=MAX_CRITIC_BYTES,
+                        what="critic file", expected=CRITIC_FILE)
         required = ("format_version", "kind", "lower", "upper", "zones", "width", "weights", "Q", "r", "settings")
         missing = [k for k in required if k not in data]
         if missing:
-            raise ValueError(f"{path}: critic file lacks field(s) {', '.join(missing)}")
+            raise ValueError(f"{path}: critic file lacks field(s) {', '.join(missing)}; expected {CRITIC_FILE}")
+        for name in ("kind", "settings"):
+            if data[name].shape != () or data[name].dtype.kind != "U":
+                raise ValueError(f"{path}: field {name!r} must be a text scalar")
         if str(data["kind"]) != "vservo-fuzzy-critic":
-            raise ValueError(f"{path}: field 'kind' is {data['kind']!r}, not a vservo fuzzy critic")
-        if int(data["format_version"]) != FORMAT_VERSION:
-            raise ValueError(f"{path}: critic format version {int(data['format_version'])} is not supported "
+            raise ValueError(f"{path}: field 'kind' is {str(data['kind'])!r}, not a vservo fuzzy critic")
+        version = data["format_version"]
+        if version.shape != () or version.dtype.kind not in "iu" or int(version) != FORMAT_VERSION:
+            raise ValueError(f"{path}: critic format version {version.tolist()!r} is not supported "
                              f"(this vservo reads version {FORMAT_VERSION})")
+        for name in ("lower", "upper", "zones", "width", "weights", "Q", "r"):
+            if data[name].dtype.kind not in "iuf":
+                raise ValueError(f"{path}: field {name!r} must hold numbers, has dtype {data[name].dtype}")
         zones = data["zones"]
         if zones.shape != (3,):
             raise ValueError(f"{path}: field 'zones' must hold 3 counts, has shape {zones.shape}")
+        if data["width"].shape != ():
+            raise ValueError(f"{path}: field 'width' must be one number, has shape {data['width'].shape}")
+        settings = loads_json(str(data["settings"]), f"{path}: field 'settings'")
+        if not isinstance(settings, dict):
+            raise ValueError(f"{path}: field 'settings' must be a JSON object")
         try:
-            settings = json.loads(str(data["settings"]))
-            grid = FuzzyGrid(data["lower"], data["upper"], tuple(int(z) for z in zones), float(data["width"]))
+            grid = FuzzyGrid(data["lower"], data["upper"], tuple(zones.tolist()), float(data["width"]))
             return cls(grid, data["weights"], data["Q"], data["r"], settings)
         except (ValueError, TypeError) as exc:
-            raise ValueError(f"{path}: {exc}") from exc
+            raise ValueError(f"{path}: {exc}") from None

@@ -9,12 +9,25 @@ between them stay like for like.
 
 Arguments are packed so that a call costs little to dispatch: `arm` is
 `pack_arm(PowerCube, max_step)` = [d_1..d_7, lower_1..7, upper_1..7, max_step].
-Each kernel returns (dq (7,), n_violations): n_violations counts the joints whose
-commanded position q + dq lay past a limit before it was clamped, or is −1 (and dq
-zero) when q, e or the method's step is not finite.
+Each kernel returns (dq (7,), n): n ≥ 0 counts the joints whose commanded position
+q + dq lay past a limit before it was clamped; n < 0 (dq zero) refuses the input:
+`NON_FINITE_INPUT` (q or e holds NaN/±inf), `OUTSIDE_LIMITS` (a joint of q lies more than
+`POSTURE_TOLERANCE` past a limit) or `NON_FINITE_STEP` (the method's Δθ is not finite).
+
+Safety: every check runs in code compiled *without* fastmath.  LLVM's fast-math flags
+`nnan`/`ninf` let it assume that no value is NaN or infinite, which deletes `isfinite`
+tests — in the function itself and in any check inlined into it or fed by its values —
+so the top-level kernels and the shared tail are compiled exactly (IEEE), and only the
+critic's pure-arithmetic loops get `FAST`: reassociation and contraction (vectorised
+sums, FMA), never nnan/ninf.  Errors use numpy's model (a division by zero gives inf,
+caught by the final finiteness test) rather than raising ZeroDivisionError.
+A Cartesian step longer than `MAX_STEP_NORM` is scaled down to it (only its direction
+means anything past the arm's reach), and the command q + dq always lies within the
+limits exactly: the clamp is corrected by ulps where q + (limit − q) rounds past the limit.
 """
 from __future__ import annotations
 
+import logging
 import math
 
 import numba
@@ -22,7 +35,21 @@ import numpy as np
 
 from rigmodel.kinematics import _position_chain
 
-_chain = numba.njit(cache=True)(_position_chain)
+logger = logging.getLogger(__name__)
+
+#: Fast-math flags of the critic's arithmetic loops: no nnan/ninf (the checks must stay).
+FAST = {"reassoc", "contract", "nsz", "arcp"}
+_EXACT = {"cache": True, "error_model": "numpy"}
+_ARITHMETIC = {"cache": True, "error_model": "numpy", "fastmath": FAST}
+
+NON_FINITE_INPUT, NON_FINITE_STEP, OUTSIDE_LIMITS = -1, -2, -3
+#: rad: how far past a limit a posture may read (encoder overshoot) and still be served; the
+#: command then brings that joint back to its limit.
+POSTURE_TOLERANCE = 0.05
+#: Norm of the longest Cartesian step taken as it is ([m] and [rad] alike); longer ones are scaled to it.
+MAX_STEP_NORM = 10.0
+
+_chain = numba.njit(**_EXACT)(_position_chain)
 
 #: ρ², ρ = 1 m/rad: how a rotation error weighs against a position error in the backtracking
 #: test — the metric of the critic's guard (eᵀv > 0 on [Δx; Δφ]), so that a step the guard lets
@@ -30,18 +57,37 @@ _chain = numba.njit(cache=True)(_position_chain)
 ROTATION_SCALE2 = 1.0
 
 
+_announced: set = set()
+
+
+def announce_compile(*kernels) -> None:
+    """Log, once per kernel and process and before its first call, that it is being compiled
+    when numba's on-disk cache does not hold it for this source (the ~15 s of a first run)."""
+    fresh = [k for k in kernels if k not in _announced]
+    if not fresh:
+        return
+    _announced.update(fresh)
+    try:  # numba internals: an empty index means no compiled code for the current source
+        missing = [k.__name__ for k in fresh if not k.overloads and not k._cache._cache_file._load_index()]
+    except (AttributeError, OSError):
+        missing = [k.__name__ for k in fresh if not k.overloads]
+    if missing:
+        logger.warning("compiling the resolver kernel%s %s with numba: about 15 s, once (cached afterwards)",
+                       "s" if len(missing) > 1 else "", ", ".join(missing))
+
+
 def pack_arm(arm, max_step: float) -> np.ndarray:
     """[d (7), lower (7), upper (7), max_step] for the kernels."""
     return np.concatenate([arm.d, arm.limits.lower, arm.limits.upper, [float(max_step)]])
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
 def _kinematics(q, arm):
     d = (arm[0], arm[1], arm[2], arm[3], arm[4], arm[5], arm[6])
     return _chain(np.cos(q), np.sin(q), d)
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
 def _task_jacobian(jt, axes, m):
     """The task Jacobian: J_v (3×6) for the positioning task, [J_v 0; J_ω] (6×7) for the pose task."""
     if m == 3:
@@ -68,11 +114,57 @@ def task_dimension(e) -> int:
     return 6 if len(e) == 6 else 3
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
+def _admit(q, e, arm):
+    """(0, e′) for a usable posture and step, e′ a fresh copy of e scaled down to `MAX_STEP_NORM`
+    if longer; else (NON_FINITE_INPUT or OUTSIDE_LIMITS, e′).  Compiled exactly: the input check."""
+    n = e.shape[0]
+    out = np.empty(n)
+    for i in range(7):
+        if not math.isfinite(q[i]):
+            return NON_FINITE_INPUT, out
+        if q[i] < arm[7 + i] - POSTURE_TOLERANCE or q[i] > arm[14 + i] + POSTURE_TOLERANCE:
+            return OUTSIDE_LIMITS, out
+    peak = 0.0
+    for i in range(n):
+        if not math.isfinite(e[i]):
+            return NON_FINITE_INPUT, out
+        peak = max(peak, abs(e[i]))
+    scale = 1.0
+    if peak * math.sqrt(n) > MAX_STEP_NORM:
+        acc = 0.0
+        for i in range(n):
+            acc += (e[i] / peak) ** 2
+        norm = peak * math.sqrt(acc)  # no overflow, whatever the entries
+        if norm > MAX_STEP_NORM:
+            scale = MAX_STEP_NORM / norm
+    for i in range(n):
+        out[i] = e[i] * scale
+    return 0, out
+
+
+@numba.njit(**_EXACT)
+def _into_limits(q, dq, arm):
+    """dq_i ← the step that puts q_i + dq_i on the limit it passes, exactly in floating point
+    (fl(q + fl(limit − q)) may round past the limit: corrected by ulps)."""
+    for i in range(7):
+        lower, upper = arm[7 + i], arm[14 + i]
+        if q[i] + dq[i] < lower:
+            dq[i] = lower - q[i]
+            while q[i] + dq[i] < lower:
+                dq[i] = np.nextafter(dq[i], np.inf)
+        elif q[i] + dq[i] > upper:
+            dq[i] = upper - q[i]
+            while q[i] + dq[i] > upper:
+                dq[i] = np.nextafter(dq[i], -np.inf)
+
+
+@numba.njit(**_EXACT)
 def _finish(q, dqn, xt, axes, e, arm):
     """Tool roll, step cap, limit clamp and backtracking: the tail every resolver shares.
 
-    dqn holds Δθ1..6 (positioning task) or Δθ1..7 (pose task).  With a 4-D step
+    q and e have passed `_admit`.  dqn holds Δθ1..6 (positioning task) or Δθ1..7 (pose task);
+    a non-finite one is refused (NON_FINITE_STEP).  With a 4-D step
     e = [Δx, Δy, Δz, Δφ_z], the wrist roll makes the tool roll Δφ_z:
     Δθ7 = Δφ_z − Σ_i (z_6 · z_{i−1}) Δθ_i (undoing what θ1..6 roll the tool).
     Then the step is scaled so that max|Δθ_i| ≤ max_step, and q + Δθ clamped.
@@ -81,19 +173,14 @@ def _finish(q, dqn, xt, axes, e, arm):
     ‖x + e_xyz − x(q + Δθ)‖ ≤ ‖e_xyz‖, so a step never makes the position error grow.
     For a pose step the rotation joins the test to first order, with a length scale
     ρ = 1 m/rad (`ROTATION_SCALE2`): ‖x + e_xyz − x(q + Δθ)‖² + ρ²‖e_φ − J_ω Δθ‖² ≤ ‖e_xyz‖² + ρ²‖e_φ‖².
+    Every returned step passes `_into_limits` (a joint read within the tolerance past its limit
+    is brought back to it, even by a dropped step).
     """
     dq = np.zeros(7)
-    finite = True
-    for i in range(7):
-        finite = finite and math.isfinite(q[i])
-    for i in range(e.shape[0]):
-        finite = finite and math.isfinite(e[i])
     for i in range(dqn.shape[0]):
-        finite = finite and math.isfinite(dqn[i])
+        if not math.isfinite(dqn[i]):
+            return dq, NON_FINITE_STEP
         dq[i] = dqn[i]
-    if not finite:
-        dq[:] = 0.0
-        return dq, -1
     if e.shape[0] == 4:
         z6 = axes[6]
         roll = 0.0
@@ -120,12 +207,13 @@ def _finish(q, dqn, xt, axes, e, arm):
             violations += 1
             dq[i] = upper - q[i]
     start = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
-    turn = np.zeros(3)
+    t0 = t1 = t2 = 0.0  # J_ω Δθ, the first-order turn
     if e.shape[0] == 6:
-        for r in range(3):
-            start += ROTATION_SCALE2 * e[3 + r] * e[3 + r]
-            for i in range(7):
-                turn[r] += axes[i][r] * dq[i]
+        start += ROTATION_SCALE2 * (e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
+        for i in range(7):
+            t0 += axes[i][0] * dq[i]
+            t1 += axes[i][1] * dq[i]
+            t2 += axes[i][2] * dq[i]
     trial = np.empty(7)
     for _ in range(13):
         for i in range(7):
@@ -134,18 +222,19 @@ def _finish(q, dqn, xt, axes, e, arm):
         d0, d1, d2 = xt[0] + e[0] - xn[0], xt[1] + e[1] - xn[1], xt[2] + e[2] - xn[2]
         left = d0 * d0 + d1 * d1 + d2 * d2
         if e.shape[0] == 6:
-            for r in range(3):
-                left += ROTATION_SCALE2 * (e[3 + r] - turn[r]) ** 2
-                turn[r] *= 0.5
+            left += ROTATION_SCALE2 * ((e[3] - t0) ** 2 + (e[4] - t1) ** 2 + (e[5] - t2) ** 2)
+            t0, t1, t2 = 0.5 * t0, 0.5 * t1, 0.5 * t2
         if left <= start:
+            _into_limits(q, dq, arm)
             return dq, violations
         for i in range(7):
             dq[i] *= 0.5
     dq[:] = 0.0
+    _into_limits(q, dq, arm)
     return dq, violations
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(**_EXACT)
 def critic_step(q, e, arm, params):
     """Δθ = R⁻¹ Jᵀ λ̂, λ̂ = Σ_i μ̄_i(x) W_i e (paper eqs. 12–13); no inverse.
 
@@ -154,7 +243,8 @@ def critic_step(q, e, arm, params):
     c_k = c_0 + k s, so g_k ∝ A^k C_k with A = exp((x − c_0) s/σ²) and
     C_k = exp(−k² s²/(2σ²)): one exponential per axis.  x is clipped to the
     fuzzified region grown by one spacing, so nothing overflows.  The rules are
-    mixed first, W̄ = Σ_i μ̄_i W_i, then λ̂ = W̄ e.
+    mixed first, W̄ = Σ_i μ̄_i W_i, then λ̂ = W̄ e.  (`vservo.critic.FuzzyGrid` bounds the
+    zones and width so that A^k C_k stays finite: Z(Z − 1)/w² ≤ `vservo.critic.MAX_MEMBERSHIP_EXPONENT`.)
     `params` (see `vservo.critic.FuzzyCritic.kernel_params`): rows 0–2, one per
     axis, [Z_j, c_0, s/σ², clip_lo, clip_hi, C_0, …]; row 3 [guard, limit margin, m,
     1/r_1, …, 1/r_n]; row 4 + (m·i + k) holds the entries W_r[i, k] of every rule r
@@ -165,6 +255,9 @@ def critic_step(q, e, arm, params):
     α = min(1, eᵀv/‖v‖²) with v = J Δθ, and replaced by the Jacobian-transpose
     direction R⁻¹Jᵀe if it points away from e (eᵀv ≤ 0).
     """
+    code, e = _admit(q, e, arm)
+    if code != 0:
+        return np.zeros(7), code
     xt, jt, axes = _kinematics(q, arm)
     m = int(params[3, 2])
     mm = m * m
@@ -178,9 +271,10 @@ def critic_step(q, e, arm, params):
     mixed = scratch[zx + zy + zz + n_rules:zx + zy + zz + n_rules + mm]
     lam = scratch[zx + zy + zz + n_rules + mm:zx + zy + zz + n_rules + mm + m]
     dq = scratch[zx + zy + zz + n_rules + mm + m:]
-    _axis_memberships(xt[0], params[0], gx)
-    _axis_memberships(xt[1], params[1], gy)
-    _axis_memberships(xt[2], params[2], gz)
+    total = (_axis_memberships(xt[0], params[0], gx) * _axis_memberships(xt[1], params[1], gy)
+             * _axis_memberships(xt[2], params[2], gz))
+    for a in range(zx):  # μ̄ = gx gy gz / (Σgx Σgy Σgz): normalised once
+        gx[a] /= total
     r = 0
     for a in range(zx):
         for b in range(zy):
@@ -188,12 +282,7 @@ def critic_step(q, e, arm, params):
             for c in range(zz):
                 mu[r] = gab * gz[c]
                 r += 1
-    for k in range(mm):
-        row = params[4 + k]
-        acc = 0.0
-        for r in range(n_rules):
-            acc += row[r] * mu[r]
-        mixed[k] = acc
+    _mix(params, mu, mixed)
     for i in range(m):
         acc = 0.0
         for k in range(m):
@@ -215,9 +304,35 @@ def critic_step(q, e, arm, params):
     return _finish(q, dq, xt, axes, e, arm)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(**_ARITHMETIC)
+def _mix(params, mu, mixed):
+    """W̄ entries: mixed[k] = Σ_r params[4 + k, r] μ̄_r — pure arithmetic, reassociated and
+    vectorised; four entries per pass over μ̄ (a quarter of the reductions' overhead)."""
+    m, n = mixed.shape[0], mu.shape[0]
+    k = 0
+    while k + 4 <= m:
+        w0, w1, w2, w3 = params[4 + k], params[5 + k], params[6 + k], params[7 + k]
+        a0 = a1 = a2 = a3 = 0.0
+        for r in range(n):
+            g = mu[r]
+            a0 += w0[r] * g
+            a1 += w1[r] * g
+            a2 += w2[r] * g
+            a3 += w3[r] * g
+        mixed[k], mixed[k + 1], mixed[k + 2], mixed[k + 3] = a0, a1, a2, a3
+        k += 4
+    while k < m:
+        w0 = params[4 + k]
+        acc = 0.0
+        for r in range(n):
+            acc += w0[r] * mu[r]
+        mixed[k] = acc
+        k += 1
+
+
+@numba.njit(**_ARITHMETIC)
 def _axis_memberships(x, row, out):
-    """Normalised memberships ḡ_k of one axis into out (see `critic_step`)."""
+    """Memberships g_k ∝ A^k C_k of one axis into out, unnormalised; returns Σ_k g_k (≥ 1: g_0 = 1)."""
     xj = min(max(x, row[3]), row[4])
     step = math.exp((xj - row[1]) * row[2])
     power, total = 1.0, 0.0
@@ -226,11 +341,10 @@ def _axis_memberships(x, row, out):
         out[k] = v
         total += v
         power *= step
-    for k in range(out.shape[0]):
-        out[k] /= total
+    return total
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
 def _limit_weighting(q, dq, arm, margin):
     """Joint-limit-aware R, in place: r_i ← r_i · max(1, (margin + |Δθ_i|) / d_i) for a
     joint moving toward a limit d_i away, so that |Δθ_i| < d_i always: no joint is
@@ -247,7 +361,7 @@ def _limit_weighting(q, dq, arm, margin):
             dq[i] *= d / reach
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
 def _guard(dq, jac, e, r_inv):
     """Shorten dq in place to α = min(1, eᵀv/‖v‖²), v = J dq; R⁻¹Jᵀe direction if eᵀv ≤ 0."""
     m, n = jac.shape
@@ -274,18 +388,24 @@ def _guard(dq, jac, e, r_inv):
                 dq[i] = r_inv[i] * acc
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
 def pinv_step(q, e, arm):
     """Δθ = J⁺ e with the Moore–Penrose pseudo-inverse (SVD)."""
+    code, e = _admit(q, e, arm)
+    if code != 0:
+        return np.zeros(7), code
     xt, jt, axes = _kinematics(q, arm)
     m = 6 if e.shape[0] == 6 else 3
     dq = np.linalg.pinv(_task_jacobian(jt, axes, m)) @ e[:m]
     return _finish(q, dq, xt, axes, e, arm)
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
 def dls_step(q, e, arm, damping2):
     """Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e, damped least squares (solved, not inverted)."""
+    code, e = _admit(q, e, arm)
+    if code != 0:
+        return np.zeros(7), code
     xt, jt, axes = _kinematics(q, arm)
     m = 6 if e.shape[0] == 6 else 3
     jac = _task_jacobian(jt, axes, m)
@@ -296,14 +416,17 @@ def dls_step(q, e, arm, damping2):
     return _finish(q, dq, xt, axes, e, arm)
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
 def finish_step(q, dqn, e, arm):
-    """The shared tail for a Δθ computed outside (the LQR reference)."""
+    """The shared tail for a Δθ computed outside (the LQR reference, which checks q and e itself)."""
+    code, e = _admit(q, e, arm)
+    if code != 0:
+        return np.zeros(7), code
     xt, jt, axes = _kinematics(q, arm)
     return _finish(q, dqn, xt, axes, e, arm)
 
 
-@numba.njit(cache=True)
+@numba.njit(**_EXACT)
 def task_jacobian(q, arm, m):
     """The task Jacobian at q (3×6 or 6×7), compiled (for the LQR reference)."""
     xt, jt, axes = _kinematics(q, arm)

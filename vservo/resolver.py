@@ -10,9 +10,14 @@ q: 7 joint angles; e: the Cartesian step toward the goal, one of
   that ω_x = ω_y = 0 really holds the camera's tilt.  The critic then needs a
   pose-task critic (`CriticResolver.default_pose()`).
 dq: 7 joint steps.  Every resolver then applies the same per-step
-cap (max |Δθ_i| ≤ max_step) and clamps q + dq to the joint limits; `last_violations`
-says how many joints the step would have taken past a limit before clamping, and
-`violations` counts them over the resolver's life.
+cap (max |Δθ_i| ≤ max_step) and clamps q + dq to the joint limits (exactly: q + dq never
+lies past one); `last_violations` says how many joints the step would have taken past a
+limit before clamping, and `violations` counts them over the resolver's life.
+
+Refused with ValueError, by every resolver and whatever the compiled kernels' history:
+q or e with NaN/±inf entries, a posture more than `kernels.POSTURE_TOLERANCE` past a
+joint limit, and a step the method cannot form finitely.  A step longer than
+`kernels.MAX_STEP_NORM` is scaled down to that length (see `vservo.kernels`).
 
 - `CriticResolver`: Δθ = R⁻¹ Jᵀ λ̂ with the T-S fuzzy critic (eq. 13); no
   pseudo-inverse, no solve, no inverse on this path.
@@ -26,41 +31,72 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
+from rigmodel.kinematics import PowerCube
 from vservo import kernels
 from vservo.critic import FuzzyCritic
-from rigmodel.kinematics import PowerCube
 from vservo.paths import CRITIC_DIR
 
 DEFAULT_CRITIC = CRITIC_DIR / "critic.npz"
 DEFAULT_POSE_CRITIC = CRITIC_DIR / "pose_critic.npz"
 DEFAULT_MAX_STEP = 0.5
+MAX_STEP_CAP = np.pi  # rad: the largest per-step joint cap accepted
+
+
+def _positive(value, name: str, what: str, high: float = np.inf) -> float:
+    """`value` as a float in (0, high]; ValueError naming the resolver and the setting otherwise."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: {name} must be a number, got {value!r}") from None
+    if not (np.isfinite(v) and 0 < v <= high):
+        raise ValueError(f"{what}: {name} must be a finite number in (0, {high:g}], got {value!r}")
+    return v
 
 
 class Resolver:
     """Base: checks inputs, runs the method's compiled step, keeps limit statistics."""
 
     name = "resolver"
+    _kernels: tuple = ()                      # the compiled kernels the method calls
+    _step_shapes = ((3,), (4,), (6,))         # the steps e it accepts
 
     def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP):
         self.arm = arm or PowerCube()
-        if not max_step > 0:
-            raise ValueError("max_step must be positive")
-        self.max_step = float(max_step)
+        self.max_step = _positive(max_step, "max_step", self.name, MAX_STEP_CAP)
         self._arm = kernels.pack_arm(self.arm, self.max_step)
+        kernels.announce_compile(*self._kernels)
         self.last_violations = 0
         self.violations = 0
 
     def solve(self, q, e) -> np.ndarray:
-        q = np.asarray(q, dtype=float)
-        e = np.asarray(e, dtype=float)
-        if q.shape != (7,) or e.shape not in ((3,), (4,), (6,)):
-            raise ValueError(f"{self.name}: q must have 7 entries and e 3, 4 or 6, got {q.shape} and {e.shape}")
+        """dq (7,) for posture q (7,) and Cartesian step e (3, 4 or 6); see the module docstring."""
+        try:
+            q = np.ascontiguousarray(q, dtype=float)
+            e = np.ascontiguousarray(e, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{self.name}: q and e must be arrays of numbers") from None
+        if q.shape != (7,) or e.shape not in self._step_shapes:
+            raise ValueError(self._shape_error(q, e))
         dq, n = self._step(q, e)
         if n < 0:
-            raise ValueError(f"{self.name}: non-finite input or step (q={q}, e={e})")
+            raise ValueError(self._refusal(n, q, e))
         self.last_violations = n
         self.violations += n
         return dq
+
+    def _shape_error(self, q: np.ndarray, e: np.ndarray) -> str:
+        return f"{self.name}: q must have 7 entries and e 3, 4 or 6, got {q.shape} and {e.shape}"
+
+    def _refusal(self, code: int, q: np.ndarray, e: np.ndarray) -> str:
+        if code == kernels.NON_FINITE_INPUT:
+            what, v = ("posture q", q) if not np.all(np.isfinite(q)) else ("step e", e)
+            return f"{self.name}: {what} entry {int(np.flatnonzero(~np.isfinite(v))[0])} is not finite ({v.tolist()})"
+        if code == kernels.OUTSIDE_LIMITS:
+            lo, hi = self.arm.limits.lower, self.arm.limits.upper
+            j = int(np.flatnonzero((q < lo - kernels.POSTURE_TOLERANCE) | (q > hi + kernels.POSTURE_TOLERANCE))[0])
+            return (f"{self.name}: posture joint {j + 1} at {q[j]:.4g} rad lies more than "
+                    f"{kernels.POSTURE_TOLERANCE} rad outside its limits [{lo[j]:.4g}, {hi[j]:.4g}]")
+        return f"{self.name}: the method's joint step is not finite at q={q.tolist()}, e={e.tolist()}"
 
     def _step(self, q, e):
         raise NotImplementedError
@@ -78,13 +114,17 @@ class CriticResolver(Resolver):
     """
 
     name = "critic"
+    _kernels = (kernels.critic_step,)
 
     def __init__(self, critic: FuzzyCritic, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP,
                  guard: bool = True, limit_margin: float = 0.1):
         super().__init__(arm, max_step)
+        if not (np.isfinite(limit_margin) and 0 <= limit_margin <= 1):
+            raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
         self.critic = critic
         self._params = critic.kernel_params(guard, limit_margin)
         self.task_dim = critic.Q.shape[0]
+        self._step_shapes = ((6,),) if self.task_dim == 6 else ((3,), (4,))
 
     @classmethod
     def default(cls, **kwargs) -> "CriticResolver":
@@ -96,15 +136,19 @@ class CriticResolver(Resolver):
         """The shipped pose-task critic (data/critic/pose_critic.npz), for 6-D steps."""
         return cls(FuzzyCritic.load(DEFAULT_POSE_CRITIC), **kwargs)
 
+    def _shape_error(self, q, e):
+        if q.shape == (7,) and e.shape in Resolver._step_shapes:
+            return (f"critic: this critic solves a {self.task_dim}-D task, the step has {len(e)} entries"
+                    f" (3-D/4-D steps need the positioning critic, 6-D steps the pose critic)")
+        return super()._shape_error(q, e)
+
     def _step(self, q, e):
-        if kernels.task_dimension(e) != self.task_dim:
-            raise ValueError(f"critic: this critic solves a {self.task_dim}-D task, the step has {len(e)} entries"
-                             f" (3-D/4-D steps need the positioning critic, 6-D steps the pose critic)")
         return kernels.critic_step(q, e, self._arm, self._params)
 
 
 class PinvResolver(Resolver):
     name = "pinv"
+    _kernels = (kernels.pinv_step,)
 
     def _step(self, q, e):
         return kernels.pinv_step(q, e, self._arm)
@@ -112,10 +156,13 @@ class PinvResolver(Resolver):
 
 class DLSResolver(Resolver):
     name = "dls"
+    _kernels = (kernels.dls_step,)
 
     def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP, damping: float = 0.01):
         super().__init__(arm, max_step)
-        self.damping2 = float(damping) ** 2
+        self.damping2 = _positive(damping, "damping", self.name, 10.0) ** 2
+        if self.damping2 < 1e-12:
+            raise ValueError(f"dls: damping must be ≥ 1e-6 (J Jᵀ + δ² I must stay invertible), got {damping!r}")
 
     def _step(self, q, e):
         return kernels.dls_step(q, e, self._arm, self.damping2)
@@ -123,17 +170,24 @@ class DLSResolver(Resolver):
 
 class LQRResolver(Resolver):
     name = "lqr"
+    _kernels = (kernels.task_jacobian, kernels.finish_step)
 
     def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP, q: float = 10.0,
                  r: float = 1.0):
         super().__init__(arm, max_step)
-        self.q_weight, self.r_weight = float(q), float(r)
+        self.q_weight = _positive(q, "q", self.name, 1e6)
+        self.r_weight = _positive(r, "r", self.name, 1e6)
 
     def _step(self, q, e):
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(e))):
+            return np.zeros(7), kernels.NON_FINITE_INPUT
         m = kernels.task_dimension(e)
         jac = kernels.task_jacobian(q, self._arm, m)
         R = self.r_weight * np.eye(jac.shape[1])
-        P = solve_discrete_are(np.eye(m), -jac, self.q_weight * np.eye(m), R)
+        try:
+            P = solve_discrete_are(np.eye(m), -jac, self.q_weight * np.eye(m), R)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise ValueError(f"lqr: the Riccati equation has no solution at q={q.tolist()} ({exc})") from None
         dq = np.linalg.solve(R + jac.T @ P @ jac, jac.T @ P @ e[:m])
         return kernels.finish_step(q, dq, e, self._arm)
 

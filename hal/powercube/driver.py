@@ -1,115 +1,187 @@
 """`PowerCubeChain`: a `hal.Robot` over a chain of PowerCube modules on any python-can bus.
 
-Init: Reset every module, optionally Home them, then read MinPos/MaxPos/MaxVel/MaxAcc
-(`limits_from_modules`).  A control cycle (`move_to`) is one FSTEP_ACK to every module
-sent first, then the answers collected (see `hal.powercube.link`).
+Start-up, `PowerCubeChain(bus, module_ids)` (module_ids None: discovery, `discover`):
+1. reset every module — up to `reset_attempts` rounds of Reset and a state read, each
+   exchange with its own retries — until none reports a fault bit, else `ModuleError`;
+2. a module without HOME_OK is refused (`ModuleError` naming it) unless `home=True`: those
+   modules are then homed and the chain waits (≤ `home_timeout` s) for their HOME_OK;
+3. `max_velocity=` / `max_acceleration=` (one value, or one per joint) are written
+   (SetExtended MaxVel / MaxAcc), each positive and within the module's DefMaxVel / DefMaxAcc;
+4. MinPos/MaxPos/MaxVel/MaxAcc are read and intersected with the arm model's limits
+   (`model_limits`, default `rigmodel.kinematics.JointLimits()` whose first n joints are the
+   chain's): lower = max, upper = min, both rounded inwards to float32 (the wire type, so
+   any target sent lies within both), velocity limit = min(MaxVel, model) · `max_speed`.
 
-Safety rules:
-- Before any frame goes on the bus, targets are checked against the soft limits and the
-  required step velocity |q − q_ref| / duration against MaxVel (`LimitViolation`); q_ref is
-  the last commanded target (where a queued step starts), or the measured position when no
-  step was commanded since reset or a velocity command.
-- An extended acknowledge with NOT_OK makes the driver read that module's full state word;
-  a state word with ERROR, HALTED, POWERFAULT/POW_*, BEYOND_SOFT or BEYOND_HARD raises
-  `ModuleError`.  That, a `CommunicationTimeout` (after retries) or a `ProtocolError`
-  (malformed answer) first broadcasts HaltAll (0x100, [0x02]); from then on the chain
-  refuses motion (`ModuleError` naming the cause) until `reset()` succeeds.  `halt()`
-  also latches the refusal.
-- Optional watchdog: a thread broadcasting WatchdogRefreshAll every `watchdog_period` s.
+Motion, after the shared checks of `hal.base.Robot`:
+- `move_to(q, T)`: one FSTEP_ACK per module, T rounded to whole ms (1..65535); it returns
+  on the acknowledgements, not at the end of the motion (`wait()` waits).  The step velocity
+  is checked again for the rounded time and for every place the step may start (below).
+  The positions the acknowledgements carry are `feedback_positions()` while at most
+  `feedback_max_age` s old (a read of ActPos otherwise).
+- Step buffer: a module runs one step and holds one more (FULLBUFFER); a step sent while one
+  is queued replaces it.  The chain follows the steps it sent by host time and by the
+  acknowledgements' FULLBUFFER, so `step_start()` is where the next step starts: the running
+  step's target while a step is queued behind it, else the last target sent, else (after a
+  reset, a halt, homing or a velocity command) the measured position.  Within `timeout` s of
+  the running step's end both places are possible, and both are checked.
+- `set_velocities(qd)`: one FVEL_ACK per module.
+
+Faults latch the chain (motion raises `RobotHalted` until `reset()`) and broadcast HaltAll
+(0x100 [0x02]) at once; if the bus refuses that frame too, HaltAll is sent again before
+anything else by the next call that reaches the bus, `reset()` included.  The faults: a send
+or receive failure (`BusError`), an answer missing after retries (`CommunicationTimeout`), a
+malformed or unpairable answer (`ProtocolError`), another master commanding the modules
+(`BusConflict`), and a NOT_OK acknowledgement whose module then reports ERROR, HALTED,
+POWERFAULT/POW_*, BEYOND_SOFT/HARD or has lost HOME_OK (`ModuleError`).
+
+Watchdog (`watchdog=True`): `keep_alive()` — and the polling of `wait()` and homing —
+broadcast WatchdogRefreshAll.  The first refresh arms the modules' watchdog; from then on
+a module halts when refreshes stop (`reset()` clears that).
 """
 from __future__ import annotations
 
-import contextlib
-import threading
+import logging
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import can
 import numpy as np
 
-from hal.base import JointState, Robot, check_within, joint_vector
-from hal.errors import CommunicationTimeout, ModuleError, ProtocolError
+from hal.base import VELOCITY_TOLERANCE, JointState, Robot, check_within
+from hal.errors import BusError, CommunicationTimeout, ModuleError, ProtocolError, RobotError
 from hal.powercube import protocol as P
 from hal.powercube.link import CanLink
-from hal.powercube.protocol import FAULT_BITS, MOTION_BITS, AllCmd, CubeState, Mode, Param, ShortState
-from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
+from hal.powercube.protocol import FAULT_BITS, MOTION_BITS, AllCmd, Cmd, CubeState, Mode, Param, ShortState
+from rigmodel.kinematics import JointLimits
+
+logger = logging.getLogger(__name__)
 
 LOG_SUFFIXES = (".asc", ".blf", ".log")
 _HALT_ALL = P.broadcast(AllCmd.HALT_ALL)
 _WATCHDOG = P.broadcast(AllCmd.WATCHDOG_REFRESH_ALL)
 _MAX_STEP_MS = 0xFFFF
+_POLL = 0.002  # s between state polls while waiting
 
 
 def _get_requests(module_ids, params) -> dict:
-    return {(m, P.Cmd.GET_EXTENDED, p): P.get_extended(m, p) for m in module_ids for p in params}
+    return {(m, Cmd.GET_EXTENDED, p): P.get_extended(m, p) for m in module_ids for p in params}
+
+
+def _discover(link: CanLink, ids, timeout: float) -> list[int]:
+    requests = _get_requests([int(m) for m in ids], [Param.DEF_CUBE_VERSION])
+    return sorted(key[0] for key in link.exchange(requests, timeout, 0, required=False))
+
+
+def _f32_inward(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[lower, upper] shrunk to float32 bounds, so that every float32 between them lies in the original."""
+    lo, hi = lower.astype(np.float32), upper.astype(np.float32)
+    lo = np.where(lo < lower, np.nextafter(lo, np.float32(np.inf)), lo)
+    hi = np.where(hi > upper, np.nextafter(hi, np.float32(-np.inf)), hi)
+    return lo.astype(float), hi.astype(float)
+
+
+def _bus_info(bus: can.BusABC) -> dict:
+    cls = type(bus).__name__
+    interface = next((name for name, (_, c) in can.interfaces.BACKENDS.items() if c == cls), cls)
+    return {"interface": interface, "channel": getattr(bus, "channel_info", None), "bitrate": None}
+
+
+class _Step(NamedTuple):
+    """A step sent: its target and its start and end, in host time (estimates)."""
+
+    target: np.ndarray
+    start: float
+    end: float
 
 
 class PowerCubeChain(Robot):
-    """PowerCube modules `module_ids` (joint 1 first) on `bus`.
+    """PowerCube modules `module_ids` (joint 1 first; None: discover) on `bus` (module doc).
 
-    `timeout` (s) per attempt and `retries` bound every exchange.  `log` is a
-    `can.Listener` recording the traffic; `owns_bus` makes `close()` shut the bus down.
+    `timeout` (s) per attempt and `retries` bound every exchange.  `log` is a python-can writer
+    recording the traffic; `owns_bus` makes `close()` shut the bus down; `bus_info` (interface,
+    channel, bitrate) is what `describe()` reports of the bus (default: read from `bus`).
     """
 
-    def __init__(self, bus: can.BusABC, module_ids, *, timeout: float = 0.05, retries: int = 2,
-                 home: bool = False, watchdog_period: float | None = None, limits_from_modules: bool = True,
-                 log: can.Listener | None = None, owns_bus: bool = False):
+    name = "powercube"
+    realtime = True
+
+    def __init__(self, bus: can.BusABC, module_ids=None, *, timeout: float = 0.05, retries: int = 2,
+                 home: bool = False, home_timeout: float = 60.0, reset_attempts: int = 3, watchdog: bool = False,
+                 model_limits: JointLimits | None = None, max_velocity=None, max_acceleration=None,
+                 max_speed: float = 1.0, feedback_max_age: float = 0.25, log: can.Listener | None = None,
+                 owns_bus: bool = False, bus_info: dict | None = None):
+        super().__init__()
         self.bus = bus
         self._link = CanLink(bus, log)
         self._owns_bus = owns_bus
-        self._watchdog: threading.Thread | None = None
-        self._watchdog_stop = threading.Event()
+        self._limits: JointLimits | None = None
+        self._halt_owed = False
+        self._steps: list[_Step] = []
+        self._last_target: np.ndarray | None = None
+        self._feedback: tuple[np.ndarray, float] | None = None
+        self._velocity_mode = False
+        self._short: list[int] = []
+        self._unhomed: list[int] = []
         try:
+            if not (timeout > 0 and retries >= 0 and reset_attempts >= 1 and home_timeout > 0
+                    and feedback_max_age >= 0):
+                raise ValueError("PowerCubeChain: timeout, home_timeout must be > 0, retries, feedback_max_age >= 0, "
+                                 f"reset_attempts >= 1 (got {timeout}, {home_timeout}, {retries}, "
+                                 f"{feedback_max_age}, {reset_attempts})")
+            if not 0 < max_speed <= 1:
+                raise ValueError(f"PowerCubeChain: max_speed must be in (0, 1], got {max_speed}")
+            self.timeout, self.retries, self.reset_attempts = float(timeout), int(retries), int(reset_attempts)
+            self.home_timeout, self.feedback_max_age = float(home_timeout), float(feedback_max_age)
+            self.max_speed, self.watchdog = float(max_speed), bool(watchdog)
+            self.bus_info = dict(bus_info) if bus_info is not None else _bus_info(bus)
+            if module_ids is None:
+                module_ids = _discover(self._link, range(P.MIN_MODULE, P.MAX_MODULE + 1), self.timeout)
+                if not module_ids:
+                    raise CommunicationTimeout(f"no PowerCube module answered on {self.bus_info['interface']} "
+                                               f"channel {self.bus_info['channel']}")
             self.module_ids = [int(m) for m in module_ids]
             if not self.module_ids or len(set(self.module_ids)) != len(self.module_ids) or not all(
                     P.MIN_MODULE <= m <= P.MAX_MODULE for m in self.module_ids):
                 raise ValueError(f"PowerCubeChain: module ids must be distinct, in 1..31, got {self.module_ids}")
-            if not timeout > 0 or retries < 0:
-                raise ValueError(f"PowerCubeChain: timeout must be > 0 and retries ≥ 0 (got {timeout}, {retries})")
-            self.timeout, self.retries = float(timeout), int(retries)
-            self._init(home, watchdog_period, limits_from_modules)
+            self._link.modules = frozenset(self.module_ids)
+            self._start(home, model_limits, max_velocity, max_acceleration)
         except BaseException:
             self.close()
             raise
 
-    def _init(self, home: bool, watchdog_period: float | None, limits_from_modules: bool) -> None:
-        self._fault: str | None = None
-        self._positions = np.zeros(len(self.module_ids))
-        self._short = [0] * len(self.module_ids)
-        self._reference: np.ndarray | None = None
-        self.reset()
-        if home:
-            self.home()
-        self._limits = self._read_limits() if limits_from_modules else self._default_limits()
-        #: MaxAcc of every module (rad/s²), or None when limits are not read from the modules.
-        self.max_acceleration = self._read(Param.MAX_ACC) if limits_from_modules else None
-        if watchdog_period is not None:
-            self._start_watchdog(float(watchdog_period))
+    def _start(self, home: bool, model_limits, max_velocity, max_acceleration) -> None:
+        words = self._reset()
+        if self._unhomed and not home:
+            m = self._unhomed[0]
+            raise ModuleError(m, P.state_names(words[m]), "not homed (no HOME_OK), so its limits are not valid: "
+                                                          "home the chain first, or open it with home=True")
+        if self._unhomed:
+            self._home_modules(list(self._unhomed))
+        self._write_limits(max_velocity, max_acceleration)
+        self._limits = self._read_limits(model_limits)
 
-    # ------------------------------------------------------------ discovery
     @staticmethod
     def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = 0.02, log: can.Listener | None = None) -> list[int]:
         """Ids of the modules answering GetExtended(DefCubeVersion) within `timeout` s, sorted."""
-        requests = _get_requests([int(m) for m in ids], [Param.DEF_CUBE_VERSION])
-        return sorted(key[0] for key in CanLink(bus, log).exchange(requests, timeout, 0, required=False))
+        return _discover(CanLink(bus, log), ids, timeout)
 
-    # ------------------------------------------------------------ Robot API
+    # ------------------------------------------------------------ Robot: state
     @property
     def limits(self) -> JointLimits:
         return self._limits
 
     @property
-    def acked_positions(self) -> np.ndarray:
-        """Positions from the last extended acknowledge (no bus traffic)."""
-        return self._positions.copy()
-
-    @property
     def acked_states(self) -> list[tuple[str, ...]]:
-        """Short-state flag names per joint from the last extended acknowledge (no bus traffic)."""
+        """Short-state flag names per joint from the last motion acknowledgement (no bus traffic)."""
         return [P.short_state_names(b) for b in self._short]
 
     def joint_positions(self) -> np.ndarray:
-        return self._read(Param.ACT_POS)
+        t = time.monotonic()
+        q = self._read(Param.ACT_POS)
+        if not self._velocity_mode:
+            self._feedback = (q.copy(), t)
+        return q
 
     def joint_velocities(self) -> np.ndarray:
         return self._read(Param.ACT_VEL)
@@ -117,197 +189,336 @@ class PowerCubeChain(Robot):
     def state(self) -> list[JointState]:
         """Per joint (1..n): ActPos, ActVel and the CubeState flag names (reported, not raised)."""
         answers = self._exchange(_get_requests(self.module_ids, (Param.ACT_POS, Param.ACT_VEL, Param.CUBE_STATE)))
-        get = P.Cmd.GET_EXTENDED
+        get = Cmd.GET_EXTENDED
         return [JointState(j + 1, answers[(m, get, Param.ACT_POS)].value, answers[(m, get, Param.ACT_VEL)].value,
                            P.state_names(answers[(m, get, Param.CUBE_STATE)].value))
                 for j, m in enumerate(self.module_ids)]
 
-    def move_to(self, q, duration: float) -> None:
-        """FSTEP_ACK to every module (reach q in `duration` s, rounded to ms); returns when all acknowledged."""
-        q = joint_vector(q, len(self.module_ids), "target")
-        ms = round(float(duration) * 1000.0)
+    def feedback_positions(self) -> np.ndarray:
+        """The angles of the last FSTEP_ACKs (or position read) while ≤ `feedback_max_age` s old, else a read."""
+        fb = self._feedback
+        if fb is not None and time.monotonic() - fb[1] <= self.feedback_max_age:
+            return fb[0].copy()
+        return self.joint_positions()
+
+    def step_start(self) -> np.ndarray:
+        """Where the next step starts (module doc: step buffer)."""
+        return self._starts()[0].copy()
+
+    def describe(self) -> dict:
+        """Backend, bus (interface, channel, bitrate where known), module ids and each module's state flags."""
+        words = self._state_words(self.module_ids)
+        return {**super().describe(), **self.bus_info, "modules": list(self.module_ids),
+                "module_states": {m: list(P.state_names(w)) for m, w in words.items()},
+                "max_velocity": [round(float(v), 6) for v in self._limits.max_velocity],
+                "max_speed": self.max_speed, "watchdog": self.watchdog}
+
+    # ------------------------------------------------------------ Robot: motion hooks
+    def _move_to(self, q: np.ndarray, duration: float) -> None:
+        ms = round(duration * 1000.0)
         if not 1 <= ms <= _MAX_STEP_MS:
             raise ValueError(f"move_to: duration {duration!r} s outside 0.001..{_MAX_STEP_MS / 1000} s")
-        lim = self._limits
-        check_within(q, lim.lower, lim.upper, "position")
-        ref = self._reference if self._reference is not None else self._positions
-        vmax = lim.max_velocity
-        check_within((q - ref) * (1000.0 / ms), -vmax, vmax, "step velocity")
-        self._refuse_if_faulted()
-        self._motion({(m, P.Cmd.SET_MOTION, Mode.FSTEP_ACK): P.set_motion(m, Mode.FSTEP_ACK, float(v), ms)
-                      for m, v in zip(self.module_ids, q)})
-        self._reference = q
+        self._refuse_unhomed()
+        vmax = self._limits.max_velocity * (1.0 + VELOCITY_TOLERANCE)
+        for start in self._starts():
+            check_within((q - start) * (1000.0 / ms), -vmax, vmax, "step velocity")
+        t = time.monotonic()
+        answers = self._motion({(m, Cmd.SET_MOTION, Mode.FSTEP_ACK): P.set_motion(m, Mode.FSTEP_ACK, float(v), ms)
+                                for m, v in zip(self.module_ids, q)})
+        self._velocity_mode = False
+        self._feedback = (np.array([a.value for a in answers], float), t)
+        self._record_step(q, ms / 1000.0, t, any(a.state & ShortState.FULLBUFFER for a in answers))
 
-    def set_velocities(self, qd) -> None:
-        """FVEL_ACK to every module; |qd| must be within MaxVel."""
-        qd = joint_vector(qd, len(self.module_ids), "velocity")
-        vmax = self._limits.max_velocity
-        check_within(qd, -vmax, vmax, "velocity")
-        self._refuse_if_faulted()
-        self._motion({(m, P.Cmd.SET_MOTION, Mode.FVEL_ACK): P.set_motion(m, Mode.FVEL_ACK, float(v))
+    def _set_velocities(self, qd: np.ndarray) -> None:
+        self._refuse_unhomed()
+        self._forget_motion()
+        self._velocity_mode = True
+        self._motion({(m, Cmd.SET_MOTION, Mode.FVEL_ACK): P.set_motion(m, Mode.FVEL_ACK, float(v))
                       for m, v in zip(self.module_ids, qd)})
-        self._reference = None
 
-    def wait(self, timeout: float | None = None, poll: float = 0.002) -> bool:
+    def _halt(self) -> None:
+        self._forget_motion()
+        self._send_halt_all(raise_error=True)
+
+    def _reset(self) -> dict[int, int]:
+        """Reset rounds until no fault bit remains; returns the state words.  Unhomed modules are noted
+        (motion is refused for them), not an error: `home()` must stay possible."""
+        try:
+            self._settle_owed_halt()
+            self._link.drain(lenient=True)  # what the fault left on the bus; pairing restarts here
+        except RobotError as exc:
+            self._fault(exc)
+            raise
+        self._forget_motion()
+        self._velocity_mode = False
+        ids = self.module_ids
+        for _ in range(self.reset_attempts):
+            self._exchange({(m, Cmd.RESET, None): P.reset(m) for m in ids})
+            words = self._state_words(ids)
+            faulty = [m for m in ids if words[m] & FAULT_BITS]
+            if not faulty:
+                break
+            logger.info("modules %s still faulted after Reset: %s", faulty,
+                        {m: P.state_names(words[m]) for m in faulty})
+        else:
+            m = faulty[0]
+            self._raise_fault(ModuleError(m, P.state_names(words[m]),
+                                          f"fault remains after {self.reset_attempts} reset(s)"))
+        self._unhomed = [m for m in ids if not words[m] & CubeState.HOME_OK]
+        return words
+
+    def _home(self) -> None:
+        self._home_modules(self.module_ids)
+
+    def wait(self, timeout: float | None = None) -> bool:
         """Poll the state words until no module is in motion; False if `timeout` s passed first.
 
-        A fault seen while waiting halts the chain and raises `ModuleError`.
-        """
+        A fault seen while waiting halts the chain and raises `ModuleError` (a halted chain waits
+        for its modules to stand without raising)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             words = self._state_words(self.module_ids)
-            self._raise_on_faults(words)
+            if self.halted is None:
+                self._check_words(words)
             if not any(w & MOTION_BITS for w in words.values()):
+                self._steps.clear()
                 return True
             if deadline is not None and time.monotonic() >= deadline:
                 return False
-            time.sleep(poll)
+            self._refresh_watchdog()
+            time.sleep(_POLL)
 
-    def halt(self) -> None:
-        """Broadcast HaltAll; motion is refused until `reset()`."""
-        self._link.send(_HALT_ALL)
-        self._fault = self._fault or "halt() was called"
-
-    def reset(self) -> None:
-        """Reset every module (echo checked), then verify no fault bit remains; clears the motion refusal."""
-        self._exchange({(m, P.Cmd.RESET, None): P.reset(m) for m in self.module_ids})
-        words = self._state_words(self.module_ids)
-        self._fault = None
-        self._raise_on_faults(words)
-        self._positions = self._read(Param.ACT_POS)
-        self._reference = None
-
-    def home(self, timeout: float = 60.0) -> None:
-        """Home every module and wait (≤ `timeout` s) until all report HOME_OK and stand still."""
-        self._refuse_if_faulted()
-        self._exchange({(m, P.Cmd.HOME, None): P.home(m) for m in self.module_ids})
-        deadline = time.monotonic() + timeout
-        while True:
-            words = self._state_words(self.module_ids)
-            self._raise_on_faults(words)
-            if all(w & CubeState.HOME_OK and not w & MOTION_BITS for w in words.values()):
-                break
-            if time.monotonic() >= deadline:
-                self._halt_after(f"homing not finished after {timeout} s")
-                raise CommunicationTimeout(f"homing not finished after {timeout} s")
-            time.sleep(0.002)
-        self._positions = self._read(Param.ACT_POS)
-        self._reference = None
+    def keep_alive(self) -> None:
+        """Read what the bus holds (another master, stray answers) and, with the watchdog, broadcast
+        WatchdogRefreshAll."""
+        try:
+            self._settle_owed_halt()
+            self._link.drain()
+            if self.watchdog:
+                self._link.send(_WATCHDOG)
+        except RobotError as exc:
+            self._fault(exc)
+            raise
 
     def close(self) -> None:
-        """Stop the watchdog, then release the log and (if owned) the bus.  Sends nothing."""
-        if self._watchdog is not None:
-            self._watchdog_stop.set()
-            self._watchdog.join()
-            self._watchdog = None
-        if self._link.log is not None:
-            self._link.log.stop()
-            self._link.log = None
+        """Release the log (its file completed) and, if owned, the bus.  Sends nothing."""
+        self._link.close()
         if self._owns_bus:
             self.bus.shutdown()
             self._owns_bus = False
 
-    @property
-    def faulted(self) -> str | None:
-        """Why motion is refused (until reset), or None."""
-        return self._fault
+    # ------------------------------------------------------------ step buffer
+    def _starts(self) -> list[np.ndarray]:
+        """Where the next step may start, the likeliest first (module doc: step buffer)."""
+        now, margin = time.monotonic(), self.timeout
+        steps = self._steps
+        while steps and steps[0].end + margin < now:
+            steps.pop(0)
+        if len(steps) == 2:
+            running, queued = steps
+            if running.end - margin > now:  # surely still running: the next step replaces the queued one
+                return [running.target]
+            both = [queued.target, running.target]
+            return both if now >= running.end else both[::-1]
+        if self._last_target is not None:
+            return [self._last_target]
+        return [self.feedback_positions()]
 
-    # ------------------------------------------------------------ internals
-    def _refuse_if_faulted(self) -> None:
-        if self._fault is not None:
-            raise ModuleError("chain", ("HALTED",), f"motion refused until reset(): {self._fault}")
+    def _record_step(self, q: np.ndarray, duration: float, t: float, queued: bool) -> None:
+        if not queued:
+            self._steps = [_Step(q, t, t + duration)]
+        else:
+            alive = [s for s in self._steps if s.end > t]
+            last = self._last_target if self._last_target is not None else q
+            running = alive[0] if alive else _Step(last, t, t)
+            self._steps = [running, _Step(q, running.end, running.end + duration)]
+        self._last_target = q
 
-    def _halt_after(self, cause: str) -> None:
-        self._fault = cause
-        with contextlib.suppress(can.CanError, OSError):
-            self._link.send(_HALT_ALL)
+    def _forget_motion(self) -> None:
+        self._steps = []
+        self._last_target = None
+        self._feedback = None
 
-    def _exchange(self, requests: dict) -> dict:
-        """An exchange that halts the chain on timeout or malformed answers."""
+    # ------------------------------------------------------------ faults
+    def _send_halt_all(self, raise_error: bool = False) -> None:
         try:
+            self._link.send(_HALT_ALL)
+            self._halt_owed = False
+        except BusError as exc:
+            self._halt_owed = True
+            logger.error("HaltAll not sent (%s); it goes first at the next call that reaches the bus", exc)
+            if raise_error:
+                raise
+
+    def _settle_owed_halt(self) -> None:
+        if self._halt_owed:
+            self._link.send(_HALT_ALL)
+            self._halt_owed = False
+
+    def _fault(self, exc: RobotError) -> None:
+        """Latch, forget the motion, broadcast HaltAll (owed if the bus refuses it)."""
+        self._latch(f"{type(exc).__name__}: {exc}")
+        self._forget_motion()
+        logger.warning("PowerCube chain halted: %s: %s", type(exc).__name__, exc)
+        self._send_halt_all()
+
+    def _raise_fault(self, exc: RobotError):
+        self._fault(exc)
+        raise exc
+
+    def _refuse_unhomed(self) -> None:
+        if self._unhomed:
+            raise ModuleError(self._unhomed[0], (), "not homed (no HOME_OK): call home() first")
+
+    def _check_words(self, words: dict[int, int]) -> None:
+        for m, w in words.items():
+            if w & FAULT_BITS:
+                self._raise_fault(ModuleError(m, P.state_names(w), "fault reported; chain halted"))
+            if not w & CubeState.HOME_OK and m not in self._unhomed:
+                self._raise_fault(ModuleError(m, P.state_names(w), "lost HOME_OK (its limits are no longer "
+                                                                   "valid); chain halted"))
+
+    # ------------------------------------------------------------ bus work
+    def _exchange(self, requests: dict) -> dict:
+        """A paired exchange (`hal.powercube.link`); any failure latches the chain and sends HaltAll."""
+        try:
+            self._settle_owed_halt()
             return self._link.exchange(requests, self.timeout, self.retries)
-        except (CommunicationTimeout, ProtocolError) as exc:
-            self._halt_after(f"{type(exc).__name__}: {exc}")
+        except RobotError as exc:
+            self._fault(exc)
             raise
 
-    def _motion(self, requests: dict) -> None:
-        """Send one motion command per module, decode the extended acks, halt on any fault."""
+    def _refresh_watchdog(self) -> None:
+        if self.watchdog:
+            try:
+                self._link.send(_WATCHDOG)
+            except BusError as exc:
+                self._fault(exc)
+                raise
+
+    def _motion(self, requests: dict) -> list:
+        """One motion command per module; the extended acks in joint order, NOT_OK ones checked."""
         answers = self._exchange(requests)
-        suspects = []
-        for j, key in enumerate(requests):
-            ans = answers[key]
-            self._positions[j] = ans.value
-            self._short[j] = ans.state
-            if ans.state & ShortState.NOT_OK:
-                suspects.append(key[0])
+        acks = [answers[key] for key in requests]
+        self._short = [a.state for a in acks]
+        suspects = [key[0] for key, a in zip(requests, acks) if a.state & ShortState.NOT_OK]
         if suspects:
-            self._raise_on_faults(self._state_words(suspects))
+            self._check_words(self._state_words(suspects))
+        return acks
 
     def _state_words(self, module_ids) -> dict[int, int]:
         answers = self._exchange(_get_requests(module_ids, (Param.CUBE_STATE,)))
         return {key[0]: a.value for key, a in answers.items()}
 
-    def _raise_on_faults(self, words: dict[int, int]) -> None:
-        for m, w in words.items():
-            if w & FAULT_BITS:
-                names = P.state_names(w)
-                self._halt_after(f"module {m} reported {', '.join(names)}")
-                raise ModuleError(m, names, "fault reported; chain halted")
-
     def _read(self, param: int) -> np.ndarray:
         answers = self._exchange(_get_requests(self.module_ids, (param,)))
-        return np.array([answers[(m, P.Cmd.GET_EXTENDED, param)].value for m in self.module_ids], float)
+        return np.array([answers[(m, Cmd.GET_EXTENDED, param)].value for m in self.module_ids], float)
 
-    def _read_limits(self) -> JointLimits:
-        params = (Param.MIN_POS, Param.MAX_POS, Param.MAX_VEL)
-        answers = self._exchange(_get_requests(self.module_ids, params))
-        lo, hi, vel = (np.array([answers[(m, P.Cmd.GET_EXTENDED, p)].value for m in self.module_ids]) for p in params)
-        for j, m in enumerate(self.module_ids):
-            if not (lo[j] < hi[j] and vel[j] > 0):
-                raise ProtocolError(f"module {m}: inconsistent limits MinPos={lo[j]} MaxPos={hi[j]} MaxVel={vel[j]}")
-        return JointLimits(lo, hi, vel)
+    def _home_modules(self, ids: list[int]) -> None:
+        """Home `ids` and wait (≤ `home_timeout` s) until each reports HOME_OK and stands."""
+        self._forget_motion()
+        self._exchange({(m, Cmd.HOME, None): P.home(m) for m in ids})
+        deadline = time.monotonic() + self.home_timeout
+        while True:
+            words = self._state_words(ids)
+            for m, w in words.items():
+                if w & FAULT_BITS:
+                    self._raise_fault(ModuleError(m, P.state_names(w), "fault while homing; chain halted"))
+            busy = [m for m in ids if not words[m] & CubeState.HOME_OK or words[m] & MOTION_BITS]
+            if not busy:
+                break
+            if time.monotonic() >= deadline:
+                self._raise_fault(ModuleError(busy[0], P.state_names(words[busy[0]]),
+                                              f"homing not finished after {self.home_timeout} s; chain halted"))
+            self._refresh_watchdog()
+            time.sleep(_POLL)
+        self._unhomed = [m for m in self._unhomed if m not in ids]
 
-    def _default_limits(self) -> JointLimits:
-        n = len(self.module_ids)
-        if n > len(DEFAULT_LOWER):
-            raise ValueError(f"PowerCubeChain: no default limits for {n} joints; use limits_from_modules=True")
-        return JointLimits(DEFAULT_LOWER[:n], DEFAULT_UPPER[:n], JointLimits().max_velocity[:n])
+    def _write_limits(self, max_velocity, max_acceleration) -> None:
+        ids, n = self.module_ids, len(self.module_ids)
+        for value, param, factory, what in ((max_velocity, Param.MAX_VEL, Param.DEF_MAX_VEL, "max_velocity"),
+                                            (max_acceleration, Param.MAX_ACC, Param.DEF_MAX_ACC, "max_acceleration")):
+            if value is None:
+                continue
+            v = np.asarray(value, float)
+            if v.shape not in ((), (n,)):
+                raise ValueError(f"{what}: one value or {n} (one per module), got shape {v.shape}")
+            v = np.broadcast_to(v, (n,))
+            bad = np.flatnonzero(~(np.isfinite(v) & (v > 0)))
+            if bad.size:
+                j = int(bad[0])
+                raise ValueError(f"{what}: joint {j + 1} (module {ids[j]}) must be a positive number, got {v[j]}")
+            limit = self._read(factory)
+            over = np.flatnonzero(v > limit)
+            if over.size:
+                j = int(over[0])
+                raise ValueError(f"{what}: joint {j + 1} (module {ids[j]}) {v[j]:.6g} is above the module's "
+                                 f"factory limit {limit[j]:.6g}")
+            self._exchange({(m, Cmd.SET_EXTENDED, param): P.set_extended(m, param, float(x)) for m, x in zip(ids, v)})
 
-    def _start_watchdog(self, period: float) -> None:
-        if not period > 0:
-            raise ValueError(f"watchdog_period must be > 0, got {period}")
+    def _read_limits(self, model_limits: JointLimits | None) -> JointLimits:
+        ids, n = self.module_ids, len(self.module_ids)
+        model = model_limits if model_limits is not None else JointLimits()
+        if len(model.lower) < n or (model_limits is not None and len(model.lower) != n):
+            raise ValueError(f"PowerCubeChain: {n} modules but model limits for {len(model.lower)} joints; "
+                             "pass model_limits= for this chain")
+        params = (Param.MIN_POS, Param.MAX_POS, Param.MAX_VEL, Param.MAX_ACC)
+        answers = self._exchange(_get_requests(ids, params))
+        lo, hi, vel, acc = (np.array([answers[(m, Cmd.GET_EXTENDED, p)].value for m in ids], float) for p in params)
+        for j, m in enumerate(ids):
+            if not (lo[j] < hi[j] and vel[j] > 0 and acc[j] > 0):
+                raise ProtocolError(f"module {m}: inconsistent limits MinPos={lo[j]} MaxPos={hi[j]} MaxVel={vel[j]} "
+                                    f"MaxAcc={acc[j]}")
+        lower, upper = _f32_inward(np.maximum(lo, model.lower[:n]), np.minimum(hi, model.upper[:n]))
+        for j in np.flatnonzero(~(lower < upper)):
+            raise ValueError(f"joint {j + 1} (module {ids[j]}): the module's limits [{lo[j]:.6g}, {hi[j]:.6g}] and "
+                             f"the model's [{model.lower[j]:.6g}, {model.upper[j]:.6g}] do not overlap")
+        #: MaxAcc of every module (rad/s²) and the module's own limits, as read at start-up.
+        self.max_acceleration = acc
+        self.module_limits = JointLimits(lo, hi, vel)
+        return JointLimits(lower, upper, np.minimum(vel, model.max_velocity[:n]) * self.max_speed)
 
-        def refresh():
-            while not self._watchdog_stop.wait(period):
-                with contextlib.suppress(can.CanError, OSError):
-                    self._link.send(_WATCHDOG)
 
-        self._watchdog_stop.clear()
-        self._watchdog = threading.Thread(target=refresh, name="powercube-watchdog", daemon=True)
-        self._watchdog.start()
+def _open_bus(given: dict) -> tuple[can.BusABC, dict]:
+    """`can.Bus(**given)` and the configuration python-can resolves for it (config file, CAN_* variables)."""
+    try:
+        config = can.util.load_config(config=dict(given))
+    except can.CanInterfaceNotImplementedError as exc:
+        raise BusError(f"no usable CAN interface ({exc}): give one, or configure python-can (a config file such "
+                       "as ~/.canrc, or CAN_INTERFACE / CAN_CHANNEL)") from None
+    try:
+        return can.Bus(**given), config
+    except (can.CanError, OSError) as exc:
+        raise BusError(f"cannot open the CAN bus (interface {config.get('interface')}, channel "
+                       f"{config.get('channel')}): {type(exc).__name__}: {exc}") from exc
 
 
-def open_powercube(interface: str = "virtual", channel="vservo", bitrate: int = 1_000_000, module_ids=None,
-                   can_log: str | Path | None = None, **chain_kwargs) -> PowerCubeChain:
-    """Open `can.Bus(interface=…, channel=…, bitrate=…)`, discover modules if `module_ids` is None,
-    and return a `PowerCubeChain` that owns (and closes) the bus and the optional traffic log.
+def open_powercube(interface: str | None = None, channel=None, bitrate: int | None = None, module_ids=None,
+                   bus_options: dict | None = None, can_log: str | Path | None = None, home: bool = False,
+                   watchdog: bool | None = None, max_speed: float = 1.0, **chain_kwargs) -> PowerCubeChain:
+    """Open the bus, discover the modules if `module_ids` is None, and return a `PowerCubeChain` that owns
+    (and closes) the bus and the optional traffic log.
 
-    `can_log`: a .asc, .blf or .log file written with python-can's `can.Logger`, readable by
-    `can.LogReader`.
+    Only the bus settings given (`interface`, `channel`, `bitrate`, `bus_options` — any other
+    `can.Bus` keyword) go to `can.Bus`, so python-can's own configuration supplies the rest as
+    for every python-can tool.  `watchdog` None: on for every interface but the in-process
+    `virtual` one.  `can_log`: a .asc, .blf or .log file written by python-can's `can.Logger`,
+    readable with `can.LogReader`.  Other keywords go to `PowerCubeChain`.
     """
     if can_log is not None and Path(can_log).suffix.lower() not in LOG_SUFFIXES:
         raise ValueError(f"can_log {str(can_log)!r}: suffix must be one of {', '.join(LOG_SUFFIXES)}")
-    bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate)
-    log = None
+    given = {k: v for k, v in (("interface", interface), ("channel", channel), ("bitrate", bitrate)) if v is not None}
+    options = dict(bus_options or {})
+    if given.keys() & options.keys():
+        raise ValueError(f"bus_options: {', '.join(sorted(given.keys() & options.keys()))} given twice")
+    bus, config = _open_bus({**given, **options})
     try:
         log = can.Logger(str(can_log)) if can_log is not None else None
-        if module_ids is None:
-            module_ids = PowerCubeChain.discover(bus, timeout=chain_kwargs.get("timeout", 0.05), log=log)
-            if not module_ids:
-                raise CommunicationTimeout(f"no PowerCube module answered on {interface}:{channel}")
     except BaseException:
-        if log is not None:
-            log.stop()
         bus.shutdown()
         raise
-    return PowerCubeChain(bus, module_ids, log=log, owns_bus=True, **chain_kwargs)  # closes both on failure
+    info = {k: config.get(k) for k in ("interface", "channel", "bitrate")}
+    if watchdog is None:
+        watchdog = info["interface"] != "virtual"
+    return PowerCubeChain(bus, module_ids, home=home, watchdog=watchdog, max_speed=max_speed, log=log,
+                          owns_bus=True, bus_info=info, **chain_kwargs)  # closes both on failure

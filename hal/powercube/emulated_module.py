@@ -12,7 +12,12 @@ Behaviour (protocol page, "behaviour worth emulating"):
   the queued one) and starts where and when the running step ends.
 - FVEL/IVEL move at the commanded velocity clipped to ±MaxVel; FCUR/ICUR hold position.
 - Home runs a linear move to position 0 lasting `home_duration`, then sets HOME_OK.
-- Integer modes use ticks = rad · DefPulsesPerTurn / 2π.
+- Integer modes use ticks = rad · DefPulsesPerTurn / 2π (saturated to int32 on the wire).
+- SetExtended writes take only values a module accepts (`ACCEPTS`: DefMinPos ≤ MinPos < MaxPos ≤
+  DefMaxPos, 0 < MaxVel ≤ DefMaxVel, 0 < MaxAcc ≤ DefMaxAcc, positive TargetVel/TargetAcc/
+  MaxDeltaPos/MaxCur); any other write is acknowledged and leaves the parameter as it was.
+- Watchdog: once a WatchdogRefreshAll has arrived, the module halts (HALTED, motion stopped
+  where it is) `watchdog_timeout` s after the last refresh; it is armed again by the next one.
 
 Parameters are held as float32-rounded values, as they travel on the bus, so limits read
 by a host compare exactly with the module's own checks.
@@ -23,17 +28,28 @@ import math
 import struct
 
 from hal.powercube import motion
-from hal.powercube.protocol import (FAULT_BITS, MODE_LAYOUTS, AllCmd, Answer, Cmd,
+from hal.powercube.protocol import (FAULT_BITS, MODE_LAYOUTS, PARAM_TYPES, AllCmd, Answer, Cmd,
                                     CubeState as S, Mode, Param, Request, ShortState)
 
 _F32 = struct.Struct("<f")
+_INT32 = (-2 ** 31, 2 ** 31 - 1)
 
-#: Parameters a host may write with SetExtended; writes to the others are acknowledged and ignored.
-WRITABLE = frozenset({Param.CONFIG, Param.MOVE_MODE, Param.MAX_DELTA_POS, Param.MIN_POS, Param.MAX_POS,
-                      Param.MAX_VEL, Param.MAX_ACC, Param.MAX_CUR, Param.TARGET_VEL, Param.TARGET_ACC})
 #: Bits Reset clears.
 RESET_CLEARS = FAULT_BITS | S.TOW_ERROR | S.COMM_ERROR | S.CPU_OVERLOAD
 
+#: Writable parameter → the values a module accepts for it, given the parameters `p` it holds.
+ACCEPTS = {
+    Param.MIN_POS: lambda v, p: p[Param.DEF_MIN_POS] <= v < p[Param.MAX_POS],
+    Param.MAX_POS: lambda v, p: p[Param.MIN_POS] < v <= p[Param.DEF_MAX_POS],
+    Param.MAX_VEL: lambda v, p: 0 < v <= p[Param.DEF_MAX_VEL],
+    Param.MAX_ACC: lambda v, p: 0 < v <= p[Param.DEF_MAX_ACC],
+    Param.TARGET_VEL: lambda v, p: v > 0,
+    Param.TARGET_ACC: lambda v, p: v > 0,
+    Param.MAX_DELTA_POS: lambda v, p: v > 0,
+    Param.MAX_CUR: lambda v, p: v > 0,
+    Param.CONFIG: lambda v, p: True,
+    Param.MOVE_MODE: lambda v, p: True,
+}
 _RAMP_PHASE = {"acc": S.RAMP_ACC, "steady": S.RAMP_STEADY, "dec": S.RAMP_DEC, "end": 0}
 _POSITION_KINDS = {Mode.FRAMP: "ramp", Mode.IRAMP: "ramp", Mode.FRAMP_ACK: "ramp", Mode.IRAMP_ACK: "ramp",
                    Mode.FSTEP: "step", Mode.ISTEP: "step", Mode.FSTEP_ACK: "step", Mode.ISTEP_ACK: "step",
@@ -51,9 +67,11 @@ class EmulatedModule:
 
     def __init__(self, module_id: int, lower: float, upper: float, max_vel: float, max_acc: float,
                  position: float = 0.0, *, homed: bool = True, home_duration: float = 0.05,
-                 pulses_per_turn: int = 4096, version: int = 0x0356):
+                 pulses_per_turn: int = 4096, version: int = 0x0356, watchdog_timeout: float | None = None):
         self.id = module_id
         self.home_duration = float(home_duration)
+        self.watchdog_timeout = watchdog_timeout or None
+        self.watchdog_deadline: float | None = None   # armed by the first WatchdogRefreshAll
         self.params: dict[int, float | int] = {
             Param.DEF_MIN_POS: f32(lower), Param.DEF_MAX_POS: f32(upper), Param.DEF_MAX_VEL: f32(max_vel),
             Param.DEF_MAX_ACC: f32(max_acc), Param.DEF_CUBE_SERIAL: 10_000 + module_id, Param.DEF_CONFIG: 0,
@@ -70,6 +88,17 @@ class EmulatedModule:
 
     # ------------------------------------------------------------ time evolution
     def settle(self, t: float) -> None:
+        """Advance to time t: the watchdog's halt if it expired on the way, then the profile chain."""
+        deadline = self.watchdog_deadline
+        if deadline is not None and t >= deadline:
+            self._advance(deadline)
+            self.segment = motion.Hold(self.segment.at(deadline)[0])
+            self.queued = None
+            self.flags |= S.HALTED
+            self.watchdog_deadline = None
+        self._advance(t)
+
+    def _advance(self, t: float) -> None:
         """Advance the profile chain to time t: start a queued step, latch end-of-motion flags."""
         seg = self.segment
         while t >= seg.t_end:
@@ -139,9 +168,13 @@ class EmulatedModule:
         self.segment = motion.Linear(t, p, 0.0, self.home_duration, kind="home")
 
     def broadcast(self, command: int, t: float) -> None:
-        """ResetAll, HomeAll and HaltAll act as the module's own Reset, Home and Halt (same codes)."""
+        """ResetAll, HomeAll and HaltAll act as the module's own Reset, Home and Halt (same codes);
+        WatchdogRefreshAll (re)arms the watchdog."""
         if command in (AllCmd.RESET_ALL, AllCmd.HOME_ALL, AllCmd.HALT_ALL):
             self._control(Cmd(command), t)
+        elif command == AllCmd.WATCHDOG_REFRESH_ALL and self.watchdog_timeout is not None:
+            self.settle(t)
+            self.watchdog_deadline = t + self.watchdog_timeout
 
     def _control(self, cmd: Cmd, t: float) -> None:
         """Reset, Home or Halt."""
@@ -155,13 +188,17 @@ class EmulatedModule:
     def _ticks_per_rad(self) -> float:
         return self.params[Param.DEF_PULSES_PER_TURN] / (2 * math.pi)
 
+    def _ticks(self, position: float) -> int:
+        return min(max(round(position * self._ticks_per_rad()), _INT32[0]), _INT32[1])
+
     def _move(self, kind: str, value: float, duration: float | None, t: float) -> None:
         """Start a motion of `kind` (ramp/step/vel/cur) with target or velocity `value`."""
         if self.faulted:
             return
         p = self.params
         pos = self.at(t)[0]
-        if kind in ("ramp", "step") and not p[Param.MIN_POS] <= value <= p[Param.MAX_POS]:
+        outside = not p[Param.MIN_POS] <= (value if kind in ("ramp", "step") else pos) <= p[Param.MAX_POS]
+        if kind != "cur" and outside:  # a position target (or, for a velocity, the start) beyond the soft limits
             self.freeze(t, S.BEYOND_SOFT)
             return
         self.flags &= ~S.RAMP_END
@@ -191,7 +228,7 @@ class EmulatedModule:
         if param == Param.CUBE_STATE:
             return self.state_word(t)
         if param == Param.POS_COUNT:
-            return round(self.at(t)[0] * self._ticks_per_rad())
+            return self._ticks(self.at(t)[0])
         if param == Param.TARGET_POS:
             return self.segment.target
         if param == Param.DELTA_POS:
@@ -207,7 +244,8 @@ class EmulatedModule:
         elif cmd == Cmd.GET_EXTENDED:
             return Answer(self.id, cmd, req.param, self.read(req.param, t))
         elif cmd == Cmd.SET_EXTENDED:
-            if req.param in WRITABLE:
+            accepts = ACCEPTS.get(req.param)
+            if accepts is not None and accepts(req.value, self.params):
                 self.params[req.param] = req.value
             return Answer(self.id, cmd, req.param)
         elif cmd == Cmd.SET_ISTEP:
@@ -226,6 +264,18 @@ class EmulatedModule:
         if not lay.extended:
             return Answer(self.id, Cmd.SET_MOTION, req.param)
         pos = self.at(t)[0]
-        position = pos if lay.float_position else round(pos * self._ticks_per_rad())
+        position = pos if lay.float_position else self._ticks(pos)
         return Answer(self.id, Cmd.SET_MOTION, req.param, position, self.short_state(t), self.dio)
+
+    def error_answer(self, req: Request, t: float) -> Answer:
+        """The answer to `req` of a module that could not carry it out (it is then in ERROR): the
+        plain acknowledgement, zero for a value, the position and NOT_OK for an extended one."""
+        self.freeze(t, S.ERROR)
+        if req.command == Cmd.GET_EXTENDED:
+            return Answer(self.id, req.command, req.param, 0.0 if PARAM_TYPES[req.param] == "f" else 0)
+        if req.command == Cmd.SET_MOTION and MODE_LAYOUTS[req.param].extended:
+            pos = self.at(t)[0]
+            return Answer(self.id, req.command, req.param, pos if MODE_LAYOUTS[req.param].float_position
+                          else self._ticks(pos), self.short_state(t), self.dio)
+        return Answer(self.id, req.command, req.param if req.command in (Cmd.SET_EXTENDED, Cmd.SET_MOTION) else None)
 

@@ -4,21 +4,38 @@
         ...                      # a driver on its own bus of the same channel talks to it
         emu.positions()          # emulated joint angles now (e.g. for a simulated camera)
 
-Motion is analytic (position as a function of time since the command, see
-`hal.powercube.motion`), so there is no simulation tick.  Frames that do not decode
-are counted in `malformed` and ignored, as a module ignores what it cannot parse.
+`start_emulated_chain(interface, channel, module_ids, initial_positions)` starts one (the
+in-process chain behind `--interface virtual`).  Motion is analytic (position as a function
+of time since the command, `hal.powercube.motion`), so there is no simulation tick.
+
+The emulator never stops answering: a frame on an identifier of its modules (put/get) or the
+broadcast identifier that does not decode — remote frames included — is counted in
+`malformed` and ignored, as a module ignores what it cannot parse; frames on other
+identifiers, error frames and extended identifiers are not for it.  Every well-formed request
+gets its module's answer; should carrying one out fail, the module enters ERROR and still
+answers (`EmulatedModule.error_answer`, counted in `internal_errors`).  Receive and send
+failures of the bus are counted in `bus_errors` and the thread goes on.
+
+Modules start homed (HOME_OK) unless `homed=False`.  Watchdog: after its first
+WatchdogRefreshAll a module halts when no refresh came for `watchdog_timeout` s (default
+1.0 s — the protocol page gives no figure; ten periods of the 0.1 s servo loop; None or 0:
+no watchdog).
 
 Fault injection (each applies to the next matching answers, `module=None` = any module):
-`drop_answers(n)`, `delay_answers(n, seconds)`, `corrupt_answer()` (the answer loses its
-last byte, so it no longer decodes), `silence(module)` (receives and answers nothing),
-`inject_error(module)` (ERROR plus a cause bit, motion stops), `inject_power_fault(module)`
-(POWERFAULT plus a POW_* bit, motion stops).  Reset clears injected error and power faults.
+`drop_answers(n)`, `delay_answers(n, seconds)` (the module's later answers wait behind the
+delayed one: a module answers in order), `duplicate_answers(n)` (sent twice),
+`remote_answers(n)` (a remote frame on the answer identifier instead of the answer),
+`corrupt_answer()` (the answer loses its last byte, so it no longer decodes), `silence(module)`
+(receives and answers nothing), `inject_error(module)` (ERROR plus a cause bit, motion stops),
+`inject_power_fault(module)` (POWERFAULT plus a POW_* bit, motion stops).  Reset clears
+injected error and power faults.
 """
 from __future__ import annotations
 
 import collections
 import heapq
 import itertools
+import logging
 import threading
 import time
 from collections.abc import Mapping
@@ -28,9 +45,21 @@ import numpy as np
 
 from hal.errors import ProtocolError
 from hal.powercube.emulated_module import EmulatedModule
-from hal.powercube.protocol import (MAX_MODULE, MIN_MODULE, Answer, Broadcast, CubeState, Frame, decode_request,
-                                    encode_answer)
-from rigmodel.kinematics import JointLimits
+from hal.powercube.protocol import (ALL_ID, GET_BASE, MAX_MODULE, MIN_MODULE, PUT_BASE, Broadcast, CubeState, Frame,
+                                    Request, decode_request, encode_answer)
+from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
+
+logger = logging.getLogger(__name__)
+
+#: Default watchdog timeout of the emulated modules (s).
+WATCHDOG_TIMEOUT = 1.0
+_FAULT_KINDS = ("drop", "delay", "duplicate", "remote", "corrupt")
+
+
+def default_limits(n: int) -> JointLimits:
+    """The arm model's limits (`JointLimits()`) for n modules, repeated beyond its 7 joints."""
+    model = JointLimits()
+    return JointLimits(np.resize(DEFAULT_LOWER, n), np.resize(DEFAULT_UPPER, n), np.resize(model.max_velocity, n))
 
 
 class _AnswerFault:
@@ -43,19 +72,21 @@ class _AnswerFault:
 class EmulatedChain:
     """Emulated modules `module_ids` on `bus` (a `can.BusABC`, or a dict of `can.Bus` keyword arguments).
 
-    Joint i (in `module_ids` order) gets limits.lower[i]/upper[i]/max_velocity[i], the
-    acceleration limit `max_acceleration` (scalar or per joint, rad/s²) and starts at
-    `initial_positions[i]` (default 0).  A bus given as a config is opened and closed by the chain.
+    Joint i (in `module_ids` order) gets limits.lower[i]/upper[i]/max_velocity[i] (default
+    `default_limits`), the acceleration limit `max_acceleration` (scalar or per joint, rad/s²)
+    and starts at `initial_positions[i]` (default 0).  A bus given as a dict is opened and
+    closed by the chain.
     """
 
     def __init__(self, bus, module_ids=range(1, 8), *, limits: JointLimits | None = None,
                  initial_positions=None, max_acceleration=4.0, homed: bool = True,
-                 home_duration: float = 0.05, poll_interval: float = 0.02):
+                 home_duration: float = 0.05, watchdog_timeout: float | None = WATCHDOG_TIMEOUT,
+                 poll_interval: float = 0.02):
         ids = [int(m) for m in module_ids]
         if not ids or len(set(ids)) != len(ids) or not all(MIN_MODULE <= m <= MAX_MODULE for m in ids):
             raise ValueError(f"emulator: module ids must be distinct and in {MIN_MODULE}..{MAX_MODULE}, got {ids}")
-        limits = limits if limits is not None else JointLimits()
         n = len(ids)
+        limits = limits if limits is not None else default_limits(n)
         if limits.lower.shape != (n,):
             raise ValueError(f"emulator: {n} modules but limits for {limits.lower.shape[0]} joints")
         q0 = np.zeros(n) if initial_positions is None else np.asarray(initial_positions, float)
@@ -65,9 +96,14 @@ class EmulatedChain:
         bad = np.flatnonzero(limits.violations(q0))
         if bad.size:
             raise ValueError(f"emulator: initial position of joint {bad[0] + 1} outside its limits")
+        if watchdog_timeout is not None and not watchdog_timeout >= 0:
+            raise ValueError(f"emulator: watchdog_timeout must be ≥ 0 s (0: none), got {watchdog_timeout}")
+        self.watchdog_timeout = watchdog_timeout or None
         self.modules = {m: EmulatedModule(m, limits.lower[i], limits.upper[i], limits.max_velocity[i], acc[i],
-                                          q0[i], homed=homed, home_duration=home_duration)
+                                          q0[i], homed=homed, home_duration=home_duration,
+                                          watchdog_timeout=self.watchdog_timeout)
                         for i, m in enumerate(ids)}
+        self._addressed = frozenset([ALL_ID, *(PUT_BASE + m for m in ids), *(GET_BASE + m for m in ids)])
         self._owns_bus = isinstance(bus, Mapping)
         self.bus = can.Bus(**bus) if self._owns_bus else bus
         self._poll = float(poll_interval)
@@ -76,15 +112,18 @@ class EmulatedChain:
         self._thread: threading.Thread | None = None
         self._faults: list[_AnswerFault] = []
         self._silent: set[int] = set()
-        self._delayed: list[tuple[float, int, Frame]] = []
+        self._delayed: list[tuple[float, int, can.Message]] = []
+        self._busy_until: dict[int, float] = {}
         self._seq = itertools.count()
         self.malformed = 0
         self.answered = 0
+        self.internal_errors = 0
+        self.bus_errors = 0
         self.broadcasts: collections.Counter = collections.Counter()  # AllCmd → count received
         self.baud_rate: int | None = None
 
     # ------------------------------------------------------------ lifecycle
-    def start(self) -> "EmulatedChain":
+    def start(self) -> EmulatedChain:
         if self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="powercube-emulator", daemon=True)
@@ -111,6 +150,11 @@ class EmulatedChain:
     def module_ids(self) -> list[int]:
         return list(self.modules)
 
+    @property
+    def pending_answers(self) -> int:
+        """Answers held back (delayed) and not sent yet."""
+        return len(self._delayed)
+
     def positions(self) -> np.ndarray:
         """Emulated joint angles now, in module order (rad)."""
         with self._lock:
@@ -129,6 +173,12 @@ class EmulatedChain:
 
     def delay_answers(self, n: int = 1, delay: float = 0.1, module: int | None = None) -> None:
         self._add_fault(_AnswerFault("delay", module, n, float(delay)))
+
+    def duplicate_answers(self, n: int = 1, module: int | None = None) -> None:
+        self._add_fault(_AnswerFault("duplicate", module, n))
+
+    def remote_answers(self, n: int = 1, module: int | None = None) -> None:
+        self._add_fault(_AnswerFault("remote", module, n))
 
     def corrupt_answer(self, module: int | None = None) -> None:
         self._add_fault(_AnswerFault("corrupt", module, 1))
@@ -177,23 +227,36 @@ class EmulatedChain:
 
     # ------------------------------------------------------------ thread
     def _run(self) -> None:
-        recv, clock = self.bus.recv, time.monotonic
+        clock = time.monotonic
         while not self._stop.is_set():
             timeout = self._poll
             if self._delayed:
                 timeout = max(0.0, min(timeout, self._delayed[0][0] - clock()))
-            msg = recv(timeout)
+            try:
+                msg = self.bus.recv(timeout)
+            except (can.CanError, OSError, ValueError) as exc:  # e.g. a datagram that is no CAN message
+                self.bus_errors += 1
+                logger.warning("emulator: receive failed (%s: %s)", type(exc).__name__, exc)
+                self._stop.wait(self._poll)
+                continue
             if self._delayed:
                 self._flush_delayed(clock())
             if msg is not None:
-                self._on_message(msg)
+                try:
+                    self._on_message(msg)
+                except Exception:  # the emulator must keep answering whatever happened to one frame
+                    self.internal_errors += 1
+                    logger.exception("emulator: frame 0x%03X not handled", msg.arbitration_id)
 
     def _flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
             self._send(heapq.heappop(self._delayed)[2])
 
     def _on_message(self, msg: can.Message) -> None:
-        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame or msg.is_extended_id or msg.arbitration_id not in self._addressed:
+            return
+        if msg.is_remote_frame:
+            self.malformed += 1
             return
         try:
             req = decode_request(msg.arbitration_id, msg.data)
@@ -210,25 +273,58 @@ class EmulatedChain:
                     if m not in self._silent:
                         mod.broadcast(req.command, t)
                 return
-            mod = self.modules.get(req.module)
-            if mod is None or req.module in self._silent:
+            if req.module in self._silent:
                 return
-            answer = mod.handle(req, t)
-            fault = self._take_fault(answer.module) if self._faults else None
-        self._emit(answer, fault)
+            frame = self._answer(self.modules[req.module], req, t)
+            fault = self._take_fault(req.module) if self._faults else None
+        self._emit(req.module, frame, fault)
 
-    def _emit(self, answer: Answer, fault: _AnswerFault | None) -> None:
-        frame = encode_answer(answer)
+    def _answer(self, mod: EmulatedModule, req: Request, t: float) -> Frame:
+        try:
+            return encode_answer(mod.handle(req, t))
+        except Exception:
+            self.internal_errors += 1
+            logger.exception("emulator: module %d could not carry out %r; it enters ERROR", mod.id, req)
+            return encode_answer(mod.error_answer(req, t))
+
+    def _emit(self, module: int, frame: Frame, fault: _AnswerFault | None) -> None:
+        msgs = [can.Message(arbitration_id=frame.id, data=frame.data, is_extended_id=False)]
+        now = time.monotonic()
+        due = now
         if fault is not None:
             if fault.kind == "drop":
                 return
             if fault.kind == "corrupt":
-                frame = Frame(frame.id, frame.data[:-1])
+                msgs = [can.Message(arbitration_id=frame.id, data=frame.data[:-1], is_extended_id=False)]
+            elif fault.kind == "remote":
+                msgs = [can.Message(arbitration_id=frame.id, is_remote_frame=True, dlc=len(frame.data),
+                                    is_extended_id=False)]
+            elif fault.kind == "duplicate":
+                msgs = msgs * 2
             elif fault.kind == "delay":
-                heapq.heappush(self._delayed, (time.monotonic() + fault.delay, next(self._seq), frame))
-                return
-        self._send(frame)
+                due = now + fault.delay
+        due = max(due, self._busy_until.get(module, 0.0))
+        if due <= now:
+            for msg in msgs:
+                self._send(msg)
+            return
+        self._busy_until[module] = due
+        for msg in msgs:
+            heapq.heappush(self._delayed, (due, next(self._seq), msg))
 
-    def _send(self, frame: Frame) -> None:
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self.bus_errors += 1
+            logger.warning("emulator: send of 0x%03X failed (%s: %s)", msg.arbitration_id, type(exc).__name__, exc)
+            return
         self.answered += 1
-        self.bus.send(can.Message(arbitration_id=frame.id, data=frame.data, is_extended_id=False))
+
+
+def start_emulated_chain(interface: str, channel, module_ids, initial_positions=None, *,
+                         bus_options: dict | None = None, **kwargs) -> EmulatedChain:
+    """A started `EmulatedChain` of `module_ids` on `can.Bus(interface=…, channel=…, **bus_options)`
+    at `initial_positions` (None: zeros); `stop()` ends it.  Other keywords go to `EmulatedChain`."""
+    config = {"interface": interface, "channel": channel, **(bus_options or {})}
+    return EmulatedChain(config, module_ids, initial_positions=initial_positions, **kwargs).start()

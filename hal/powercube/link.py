@@ -1,79 +1,263 @@
-"""Request/answer exchange with PowerCube modules over one python-can bus.
+"""Request/answer exchanges with PowerCube modules over one python-can bus, and what else the bus carries.
 
-One exchange sends every request first, then collects answers, matching each answer
-to its request by the key (module, command, parameter) — no per-module round trip.
-Requests still unanswered `timeout` seconds after the last send are sent again, at most
-`retries` times; then `CommunicationTimeout` names what is missing.  So an exchange
-takes at most (retries + 1)·timeout plus the send time.
+Exchange: every request is sent first, then the answers are collected, each matched to its
+request by the key (module, command, parameter) — no per-module round trip.  Requests
+still unanswered `timeout` s after the last send are sent again, at most `retries` times;
+then `CommunicationTimeout` names what is missing.  Before anything is sent the frames
+already queued are read (`drain`), so a leftover answer is never taken for a new one.
 
-Frames that are not answers of the modules asked (other identifiers, other devices,
-extended or error frames) are skipped; an answer identifier of a module asked whose
-data does not decode raises `ProtocolError`.  Answers matching no pending request
-(late or duplicate) are dropped.  With a `log` listener (e.g. `can.Logger(path)`)
-every frame sent and received is recorded, sent ones with is_rx=False.
+Pairing (the protocol has no sequence numbers; a module answers in the order it is asked):
+- every request sent is remembered per module, in send order, until answered or `memory` s
+  old; an answer is attributed to the oldest remembered request of its module with its key,
+  and the requests of that module remembered before it (other keys) are then known lost;
+- an exchange takes only answers attributed to its own requests: an answer to an earlier
+  request (a late one, or the second answer after a retry) is dropped;
+- when a module still has a remembered request with a key about to be sent again, which
+  answer is whose would be ambiguous, so the exchange first sends that module a sync
+  request (GetExtended of a read-only parameter it does not use): in module order its
+  answer settles every earlier request before the new ones are answered;
+- an answer that matches no remembered request (a duplicate, or one nobody here asked for)
+  means the pairing is lost: `ProtocolError`.
+
+Other frames: error frames, remote (RTR) frames, extended identifiers and frames of other
+devices are skipped.  A request frame (put 0x0E0+id, get 0x0C0+id) to one of `modules`, or a
+broadcast (0x100), that this link did not send comes from another master: `BusConflict`
+naming the module.  Interfaces that hand a sender its own frames back (udp_multicast does)
+are handled by taking a frame equal to one sent in the last `echo_window` s for its echo;
+so another master's frame identical to one of ours within that window goes unnoticed (its
+first different frame does not).
+
+Bus failures: `bus.send` / `bus.recv` raising (can.CanError, OSError: bus-off, a full
+transmit buffer, the interface gone) become `BusError` naming the frame or the operation.
+
+Log: with `log` (a python-can writer, e.g. `can.Logger(path)`) every frame sent and received
+is recorded on one channel, sent ones with is_rx=False; the file is flushed after every
+exchange and every single send, so it stays readable with `can.LogReader` after an abrupt stop.
 """
 from __future__ import annotations
 
-import threading
+import collections
+import itertools
+import logging
 import time
 
 import can
 
-from hal.errors import CommunicationTimeout
-from hal.powercube.protocol import ACK_BASE, Answer, Frame, decode_answer
+from hal.errors import BusError, CommunicationTimeout, ProtocolError
+from hal.powercube.protocol import (ACK_BASE, ALL_ID, GET_BASE, MAX_MODULE, PUT_BASE, Answer, Cmd, Frame, Param,
+                                    decode_answer, describe_frame, get_extended, key_name)
+
+logger = logging.getLogger(__name__)
+
+#: Read-only parameters a sync request asks for (the first one the exchange does not use).
+SYNC_PARAMS = (Param.DEF_ADDRESS, Param.DEF_CUBE_SERIAL, Param.DEF_PULSES_PER_TURN, Param.DEF_CONFIG)
+
+
+class BusConflict(ProtocolError):
+    """Another master sends requests to this chain's modules; `module` is the one addressed (None: a broadcast)."""
+
+    def __init__(self, module: int | None, message: str):
+        self.module = module
+        super().__init__(message)
+
+
+class _Asked:
+    """A request sent and not yet answered: its key, its exchange and when it was sent."""
+
+    __slots__ = ("key", "xid", "t")
+
+    def __init__(self, key: tuple, xid: int, t: float):
+        self.key, self.xid, self.t = key, xid, t
 
 
 class CanLink:
-    """Sends frames on `bus` and runs matched request/answer exchanges."""
+    """Sends frames on `bus` and runs paired request/answer exchanges (module doc).
 
-    def __init__(self, bus: can.BusABC, log: can.Listener | None = None):
+    `modules`: the ids whose put/get frames only this link may send (set by the chain)."""
+
+    def __init__(self, bus: can.BusABC, log: can.Listener | None = None, *, echo_window: float = 1.0,
+                 memory: float = 5.0):
         self.bus = bus
         self.log = log
-        self._send_lock = threading.Lock()
+        self.modules: frozenset[int] = frozenset()
+        self.echo_window, self.memory = float(echo_window), float(memory)
+        self._asked: dict[int, collections.deque[_Asked]] = {}
+        self._echoes: dict[tuple[int, bytes], collections.deque[int]] = {}
+        self._sent: collections.deque[tuple[float, int, tuple[int, bytes]]] = collections.deque()
+        self._seq = itertools.count()
+        self._xids = itertools.count(1)
 
+    # ------------------------------------------------------------ sending
     def send(self, frame: Frame) -> None:
+        """Send one frame that no answer is awaited for (a broadcast)."""
+        self._send(frame)
+        self.flush_log()
+
+    def _send(self, frame: Frame, key: tuple | None = None, xid: int = 0) -> None:
         msg = can.Message(arbitration_id=frame.id, data=frame.data, is_extended_id=False)
-        if self.log is None:
+        try:
             self.bus.send(msg)
-            return
-        with self._send_lock:
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"sending {describe_frame(frame.id, frame.data)} failed: "
+                           f"{type(exc).__name__}: {exc}") from exc
+        now = time.monotonic()
+        seq = next(self._seq)
+        ident = (frame.id, bytes(frame.data))
+        self._sent.append((now, seq, ident))
+        self._echoes.setdefault(ident, collections.deque()).append(seq)
+        if key is not None:
+            self._asked.setdefault(key[0], collections.deque()).append(_Asked(key, xid, now))
+        if self.log is not None:
             msg.timestamp, msg.is_rx = time.time(), False
-            self.bus.send(msg)
             self.log.on_message_received(msg)
+
+    # ------------------------------------------------------------ receiving
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            msg = self.bus.recv(timeout)
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"receiving from the bus failed: {type(exc).__name__}: {exc}") from exc
+        if msg is not None and self.log is not None:
+            msg.channel = None  # sent frames carry none: one channel for both in the log
+            self.log.on_message_received(msg)
+        return msg
+
+    def _take(self, msg: can.Message, lenient: bool = False) -> tuple[Answer, _Asked | None] | None:
+        """One received frame: (answer, the request it answers) for an answer of a module asked or
+        of `modules`; None for a frame to skip.  Raises BusConflict / ProtocolError (module doc)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return None
+        fid = msg.arbitration_id
+        if ACK_BASE < fid <= ACK_BASE + MAX_MODULE:
+            module = fid - ACK_BASE
+            queue = self._asked.get(module)
+            if not queue and module not in self.modules:
+                return None  # another device's answer
+            answer = decode_answer(fid, msg.data)
+            return answer, self._attribute(answer, queue, lenient)
+        if fid == ALL_ID or (GET_BASE < fid <= GET_BASE + MAX_MODULE and fid - GET_BASE in self.modules) or (
+                PUT_BASE < fid <= PUT_BASE + MAX_MODULE and fid - PUT_BASE in self.modules):
+            self._own_or_conflict(msg)
+        return None
+
+    def _attribute(self, answer: Answer, queue, lenient: bool) -> _Asked | None:
+        key = answer.key
+        for i, asked in enumerate(queue or ()):
+            if asked.key == key:
+                for _ in range(i + 1):  # the ones before it were asked earlier and will not be answered
+                    queue.popleft()
+                return asked
+        problem = (f"{key_name(key)}: an answer no request of this driver waits for (a duplicate, or one to "
+                   f"another master); the request/answer pairing is lost")
+        if lenient:
+            logger.warning("dropped: %s", problem)
+            return None
+        raise ProtocolError(problem)
+
+    def _own_or_conflict(self, msg: can.Message) -> None:
+        ident = (msg.arbitration_id, bytes(msg.data))
+        seqs = self._echoes.get(ident)
+        if seqs:  # the echo of a frame this link sent
+            seqs.popleft()
+            if not seqs:
+                del self._echoes[ident]
+            return
+        fid = msg.arbitration_id
+        module = None if fid == ALL_ID else fid - (PUT_BASE if fid > PUT_BASE else GET_BASE)
+        raise BusConflict(module, f"another master on the bus: {describe_frame(*ident)} to "
+                                  f"{'every module' if module is None else f'module {module}'} was not sent by "
+                                  "this driver (a chain takes commands from one master only)")
+
+    def _expire(self, now: float) -> None:
+        horizon = now - self.echo_window
+        sent = self._sent
+        while sent and sent[0][0] < horizon:
+            _, seq, ident = sent.popleft()
+            seqs = self._echoes.get(ident)
+            if seqs and seqs[0] == seq:
+                seqs.popleft()
+                if not seqs:
+                    del self._echoes[ident]
+        horizon = now - self.memory
+        for module in [m for m, q in self._asked.items() if not q or q[0].t < horizon]:
+            queue = self._asked[module]
+            while queue and queue[0].t < horizon:
+                queue.popleft()
+            if not queue:
+                del self._asked[module]
+
+    def drain(self, lenient: bool = False) -> None:
+        """Read every frame already queued: echoes and late answers are dropped, another master raises
+        `BusConflict`, an unpairable answer `ProtocolError` (with `lenient`, logged and dropped)."""
+        self._expire(time.monotonic())
+        while (msg := self._recv(0)) is not None:
+            self._take(msg, lenient)
+
+    # ------------------------------------------------------------ exchanges
+    def _with_syncs(self, requests: dict[tuple, Frame]) -> dict[tuple, Frame]:
+        syncs = {}
+        for module, queue in self._asked.items():
+            asked = {a.key for a in queue}
+            if asked.isdisjoint(requests):
+                continue
+            used = asked | requests.keys()
+            key = next((k for k in ((module, Cmd.GET_EXTENDED, p) for p in SYNC_PARAMS) if k not in used), None)
+            if key is not None:
+                syncs[key] = get_extended(module, key[2])
+        return {**syncs, **requests}
 
     def exchange(self, requests: dict[tuple, Frame], timeout: float, retries: int,
                  required: bool = True) -> dict[tuple, Answer]:
         """Send `requests` ({answer key: frame}) and return {key: answer}.
 
-        With `required=False` missing answers are not an error (used by discovery).
-        """
-        pending = dict(requests)
-        modules = {key[0] for key in pending}
+        With `required=False` missing answers are not an error (used by discovery)."""
+        self.drain()
+        xid = next(self._xids)
+        pending = self._with_syncs(requests)
+        syncs = pending.keys() - requests.keys()
         answers: dict[tuple, Answer] = {}
-        recv, clock, log = self.bus.recv, time.monotonic, self.log
-        for _ in range(retries + 1):
-            for frame in pending.values():
-                self.send(frame)
-            deadline = clock() + timeout
-            while pending:
-                remaining = deadline - clock()
-                msg = recv(remaining) if remaining > 0 else None
-                if msg is None:
+        clock = time.monotonic
+        try:
+            for _ in range(retries + 1):
+                for key, frame in pending.items():
+                    self._send(frame, key, xid)
+                deadline = clock() + timeout
+                while pending:
+                    remaining = deadline - clock()
+                    msg = self._recv(remaining) if remaining > 0 else None
+                    if msg is None:
+                        break
+                    got = self._take(msg)
+                    if got is not None and got[1] is not None and got[1].xid == xid and got[0].key in pending:
+                        answers[got[0].key] = got[0]
+                        del pending[got[0].key]
+                if not pending:
                     break
-                if log is not None:
-                    with self._send_lock:
-                        log.on_message_received(msg)
-                if (msg.arbitration_id - ACK_BASE) not in modules or msg.is_extended_id or msg.is_error_frame:
-                    continue
-                answer = decode_answer(msg.arbitration_id, msg.data)
-                key = (answer.module, answer.command, answer.param)
-                if key in pending:
-                    del pending[key]
-                    answers[key] = answer
-            if not pending:
-                return answers
-        if required:
-            missing = ", ".join(f"module {k[0]} command 0x{k[1]:02X}" + ("" if k[2] is None else f"/0x{k[2]:02X}")
-                                for k in sorted(pending, key=lambda k: (k[0], k[1], k[2] or 0)))
+        finally:
+            self.flush_log()
+        for key in syncs & answers.keys():
+            if key[2] == Param.DEF_ADDRESS and answers[key].value != key[0]:
+                raise ProtocolError(f"module {key[0]} reports bus address {answers[key].value}")
+        if pending and required:
+            missing = ", ".join(key_name(k) for k in sorted(pending, key=lambda k: (k[0], k[1], k[2] or 0)))
             raise CommunicationTimeout(f"no answer after {retries + 1} attempt(s) of {timeout * 1e3:.0f} ms: {missing}")
-        return answers
+        return {k: a for k, a in answers.items() if k not in syncs}
+
+    # ------------------------------------------------------------ log
+    def flush_log(self) -> None:
+        """Write what the log holds to its file (BLF: close the open container first)."""
+        log = self.log
+        if log is None:
+            return
+        close_container = getattr(log, "_flush", None)  # can.BLFWriter's own container flush (as its stop() does)
+        if close_container is not None:
+            close_container()
+        file = getattr(log, "file", None)
+        if file is not None and not file.closed:
+            file.flush()
+
+    def close(self) -> None:
+        """Stop the log (its file complete); the bus is the owner's to shut down."""
+        if self.log is not None:
+            self.log.stop()
+            self.log = None

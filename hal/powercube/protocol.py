@@ -274,7 +274,6 @@ _MODE_STRUCTS = {m: struct.Struct("<BB" + lay.value + ("H" if lay.timed else "")
 _EXT_ACK_F = struct.Struct("<BBfBB")
 _EXT_ACK_I = struct.Struct("<BBiBB")
 _ISTEP = struct.Struct("<BiH")
-_SIMPLE_ACK = struct.Struct("<BBB")
 
 
 def _module(module) -> int:
@@ -531,3 +530,31 @@ def decode(fid: int, data: bytes) -> Request | Broadcast | Answer:
         return decode_answer(fid, data)
     return decode_request(fid, data)
 
+
+
+# ---------------------------------------------------------------- naming (for messages)
+def _name(kind: type[enum.IntEnum], value: int) -> str:
+    try:
+        return kind(value).name
+    except ValueError:
+        return f"0x{value:02X}"
+
+
+def key_name(key: tuple) -> str:
+    """A matching key (module, command, parameter) in words, e.g. "module 3 GET_EXTENDED ACT_POS"."""
+    module, command, param = key
+    text = f"module {module} {_name(Cmd, command)}"
+    if param is not None:
+        text += " " + _name(Mode if command == Cmd.SET_MOTION else Param, param)
+    return text
+
+
+def describe_frame(fid: int, data: bytes) -> str:
+    """Any frame in words, e.g. "frame 0x0E3 [0b 10 …] (module 3 SET_MOTION FSTEP_ACK)"."""
+    text = f"frame 0x{fid:03X} [{bytes(data).hex(' ')}]"
+    try:
+        msg = decode(fid, data)
+    except ProtocolError:
+        return text
+    what = f"broadcast {_name(AllCmd, msg.command)}" if isinstance(msg, Broadcast) else key_name(msg.key)
+    return f"{text} ({what})"

@@ -17,7 +17,7 @@ which maps X_c to window coordinates (f_x X/Z + c'_x, f_y Y/Z + c'_y).  TinyRend
 samples column i at window x = i and, its rows being flipped on output, row j at
 window y = j + 1 (measured: a rectangle's pixel centroid is unbiased over sub-pixel
 shifts with these offsets); so the pixel centres are the OpenCV ones.  Rendering is
-aliased (no anti-aliasing): edges are resolved to whole pixels.
+aliased by default: edges are resolved to whole pixels (see `supersample` below).
 
 Lens distortion (optional, `distortion=`, OpenCV's model and order (k1, k2, p1, p2[, k3…])):
 the image is the pinhole render resampled.  Output pixel (u_d, v_d) shows the ray of the
@@ -32,6 +32,12 @@ chessboard), `board_size` = (width, height) in metres of the whole image.  Its f
 y towards the image's top row, z out of the print (towards a camera that sees it); so texel
 (column c, row r) of a W×H image sits at (x, y) = ((c/W − ½)·width, (½ − r/H)·height).  By
 default it lies on the target, lifted `BOARD_LIFT` along the normal (hiding the target).
+
+Anti-aliasing (optional, `supersample=s`): the render is made on an s× finer grid
+(`supersampled`) and averaged down (cv2.INTER_AREA over s×s blocks), so an edge is resolved
+to 1/s px and a pixel's value is its coverage, as with a real sensor.  It costs about s² the
+render time; corner detection on an aliased board is biased by up to ½ px along edges nearly
+parallel to the pixel rows or columns.
 
 Images are rendered by the CPU TinyRenderer without shadows.  By default the table is
 fully transparent, which TinyRenderer skips, so the renderer's white background is the
@@ -71,6 +77,7 @@ DEFAULT_TARGET_POSE = np.array([
 ])
 
 TARGET_THICKNESS = 0.001   # m; the target is a thin box whose top face is the target plane
+BOARD_CELLS = 1          # the board quad is split into BOARD_CELLS² cells (see _board)
 BOARD_LIFT = 0.0005        # m; the default board pose: on the target, this far above its top face
 TABLE_SIZE = (1.6, 1.6, 0.04)
 _FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes → OpenGL eye axes
@@ -128,6 +135,13 @@ def projection_matrix(intr: CameraIntrinsics, near: float, far: float) -> np.nda
         [0.0, 0.0, -(far + near) / (far - near), -2.0 * far * near / (far - near)],
         [0.0, 0.0, -1.0, 0.0],
     ])
+
+
+def supersampled(intr: CameraIntrinsics, s: int) -> CameraIntrinsics:
+    """The camera of an s× finer pixel grid whose s×s blocks average to `intr`'s pixels:
+    f' = s·f, c' = s·(c + ½) − ½ (pixel centres at integers in both grids), size s·W × s·H."""
+    return CameraIntrinsics(s * intr.fx, s * intr.fy, s * (intr.cx + 0.5) - 0.5, s * (intr.cy + 0.5) - 0.5,
+                            s * intr.width, s * intr.height)
 
 
 def _check_intrinsics(intr: CameraIntrinsics) -> CameraIntrinsics:
@@ -196,15 +210,19 @@ class SimScene:
                  table_color=None, effects: ImageEffects | None = None, distractors: int = 0,
                  seed: int = 0, q0=HOME, near: float = 0.01, far: float = 3.0,
                  light_direction=(0.3, 0.2, 1.0), time_step: float = 1.0 / 240.0, gravity: bool = True,
-                 distortion=(), board_image: np.ndarray | None = None, board_size=None, board_pose=None):
+                 distortion=(), board_image: np.ndarray | None = None, board_size=None, board_pose=None,
+                 supersample: int = 1):
         self.arm = arm or PowerCube()
         self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
         self.intrinsics = _check_intrinsics(intrinsics)
         self.true_intrinsics = replace(self.intrinsics, dist=tuple(distortion))
         self._distortion = _Distortion(self.true_intrinsics) if self.true_intrinsics.dist else None
         canvas = self.intrinsics if self._distortion is None else self._distortion.canvas
+        if not (isinstance(supersample, int) and 1 <= supersample <= 4):
+            raise ValueError(f"supersample must be an integer in 1..4, got {supersample!r}")
+        self.supersample = supersample
         self._canvas_size = (canvas.width, canvas.height)
-        self._proj = projection_matrix(canvas, near, far).T.ravel().tolist()  # column-major
+        self._proj = projection_matrix(supersampled(canvas, supersample), near, far).T.ravel().tolist()  # column-major
         self._light = [float(v) for v in light_direction]
         self.effects = effects or ImageEffects()
         self._rng = np.random.default_rng(seed)  # image noise
@@ -277,9 +295,14 @@ class SimScene:
         finally:
             os.unlink(path)
         hx, hy = size / 2
-        vis = p.createVisualShape(p.GEOM_MESH, vertices=[[-hx, hy, 0], [hx, hy, 0], [hx, -hy, 0], [-hx, -hy, 0]],
-                                  indices=[0, 2, 1, 0, 3, 2], uvs=[[0, 1], [1, 1], [1, 0], [0, 0]],  # v = 1: the top row
-                                  normals=[[0, 0, 1]] * 4, physicsClientId=c)
+        n = BOARD_CELLS
+        a, b = np.meshgrid(np.linspace(0.0, 1.0, n + 1), np.linspace(0.0, 1.0, n + 1))  # a: columns, b: rows
+        vertices = np.stack([(a.ravel() - 0.5) * 2 * hx, (0.5 - b.ravel()) * 2 * hy, np.zeros(a.size)], axis=1)
+        uvs = np.stack([a.ravel(), 1.0 - b.ravel()], axis=1)  # texture v = 1 is the image's top row
+        k = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()  # top-left vertex of each cell
+        indices = np.stack([k, k + n + 2, k + 1, k, k + n + 1, k + n + 2], axis=1).ravel()  # faces +z
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=vertices.tolist(), indices=indices.tolist(), uvs=uvs.tolist(),
+                                  normals=[[0, 0, 1]] * len(vertices), physicsClientId=c)
         body = p.createMultiBody(0.0, -1, vis, [0, 0, 0], [0, 0, 0, 1], physicsClientId=c)
         p.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
         self.board_size = size
@@ -410,11 +433,12 @@ class SimScene:
         T = self.camera_pose() if T_base_camera is None else T_base_camera
         return _FLIP @ np.linalg.inv(T)
 
-    def project(self, points_base) -> np.ndarray:
+    def project(self, points_base, camera_pose=None) -> np.ndarray:
         """Predicted pixels (N, 2) of base-frame points (N, 3): u = f_x X/Z + c_x, v = f_y Y/Z + c_y,
-        through the lens distortion if the scene has one (`true_intrinsics.to_pixels`)."""
+        through the lens distortion if the scene has one (`true_intrinsics.to_pixels`); seen from
+        the eye-in-hand camera, or from `camera_pose` (T_base_camera) if given."""
         pts = np.atleast_2d(np.asarray(points_base, dtype=float))
-        T_cb = np.linalg.inv(self.camera_pose())
+        T_cb = np.linalg.inv(self.camera_pose() if camera_pose is None else check_transform(camera_pose, "camera pose"))
         X = pts @ T_cb[:3, :3].T + T_cb[:3, 3]
         if self._distortion is not None:
             return self.true_intrinsics.to_pixels(X[:, :2] / X[:, 2:])
@@ -428,10 +452,14 @@ class SimScene:
                                             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
 
-    def render(self) -> np.ndarray:
-        """uint8 RGB image (H, W, 3) from the eye-in-hand camera, lens distortion and effects applied."""
-        view = self.view_matrix().T.ravel().tolist()  # column-major for OpenGL
-        image = self._snapshot(*self._canvas_size, view, self._proj)
+    def render(self, camera_pose=None) -> np.ndarray:
+        """uint8 RGB image (H, W, 3) from the eye-in-hand camera, lens distortion and effects applied;
+        from `camera_pose` (T_base_camera) instead if given, wherever the arm is."""
+        view = self.view_matrix(camera_pose).T.ravel().tolist()  # column-major for OpenGL
+        w, h = self._canvas_size
+        image = self._snapshot(self.supersample * w, self.supersample * h, view, self._proj)
+        if self.supersample > 1:
+            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         if self._distortion is not None:
             image = self._distortion.apply(image)
         return image if self.effects.identity else self.effects.apply(image, self._rng)

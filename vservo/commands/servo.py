@@ -319,7 +319,8 @@ class Session:
                 for i in range(args.trials):
                     if recorder is not None:
                         recorder.start(i)
-                    trials.place(robot, trials.draw_start())
+                    if sim or not args.dry_run:  # a dry run moves nothing: it servos from where the chain is
+                        trials.place(robot, trials.draw_start())
                     result = servo.run()
                     truth = trials.outcome(robot.joint_positions())
                     self._finish_run(i, result, truth, recorder)

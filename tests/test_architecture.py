@@ -1,0 +1,140 @@
+"""The package layering, the backend registries, the shared checks of `hal.Robot`, and a regular
+(non-editable) install that finds its data."""
+import importlib.metadata
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import hal
+from hal.base import JointState, Robot
+from hal.errors import LimitViolation, RobotHalted, UnknownBackend
+from rigmodel.kinematics import HOME, JointLimits
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _modules_loaded_by(code: str) -> set[str]:
+    out = subprocess.run([sys.executable, "-c", code + "\nimport sys; print(' '.join(sys.modules))"],
+                         capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    return set(out.split())
+
+
+def test_hal_imports_nothing_from_vservo():
+    loaded = _modules_loaded_by("import hal, hal.sim, hal.sim.trials, hal.powercube, hal.cameras, hal.opencv_camera")
+    assert not {m for m in loaded if m == "vservo" or m.startswith("vservo.")}
+
+
+def test_rigmodel_imports_neither_package():
+    loaded = _modules_loaded_by("import rigmodel.kinematics, rigmodel.camera, rigmodel.frames")
+    assert not {m for m in loaded if m.split(".")[0] in ("vservo", "hal")}
+
+
+def test_public_names_stay_importable():
+    from vservo.camera import CameraIntrinsics
+    from vservo.kinematics import HOME as home
+    from vservo.kinematics import PowerCube
+    assert PowerCube().fk(home).shape == (4, 4) and CameraIntrinsics.__name__ == "CameraIntrinsics"
+
+
+class Recording(Robot):
+    """The smallest backend: it records what reaches `_move_to`."""
+
+    name = "recording"
+
+    def __init__(self):
+        super().__init__()
+        self.q, self.sent, self.halts = HOME.copy(), [], 0
+
+    @property
+    def limits(self):
+        return JointLimits()
+
+    def joint_positions(self):
+        return self.q.copy()
+
+    def joint_velocities(self):
+        return np.zeros(7)
+
+    def state(self):
+        return [JointState(j + 1, float(self.q[j]), 0.0, ()) for j in range(7)]
+
+    def _move_to(self, q, duration):
+        self.sent.append((q, duration))
+
+    def _set_velocities(self, qd):
+        self.sent.append((qd, None))
+
+    def _halt(self):
+        self.halts += 1
+
+    def _reset(self):
+        pass
+
+    def _home(self):
+        pass
+
+
+def test_move_to_checks_before_the_backend_sees_anything():
+    r = Recording()
+    with pytest.raises(ValueError, match="joint 3 is not finite"):
+        r.move_to(np.where(np.arange(7) == 2, np.nan, HOME), 0.1)
+    with pytest.raises(LimitViolation, match="joint 2: position"):
+        r.move_to(HOME + np.eye(7)[1] * 3.0, 10.0)
+    with pytest.raises(LimitViolation, match="step velocity"):
+        r.move_to(HOME + 0.3, 0.1)  # 3 rad/s against 1.05 rad/s
+    with pytest.raises(ValueError, match="duration"):
+        r.move_to(HOME, 0.0)
+    assert r.sent == []
+    r.move_to(HOME + 0.05, 0.1)
+    r.move_to(HOME + 0.15, 0.1)  # starts where the first step ends: 1 rad/s, allowed
+    with pytest.raises(LimitViolation, match="step velocity"):
+        r.move_to(HOME + 0.3, 0.1)  # 1.5 rad/s from the last target
+    assert len(r.sent) == 2
+
+
+def test_a_halted_robot_refuses_motion_until_reset():
+    r = Recording()
+    r.halt()
+    assert r.halts == 1 and r.halted == "halt() was called"
+    for attempt in (lambda: r.move_to(HOME, 1.0), lambda: r.set_velocities(np.zeros(7)), r.home):
+        with pytest.raises(RobotHalted, match="halt\\(\\) was called"):
+            attempt()
+    r.reset()
+    r.move_to(HOME, 1.0)
+    assert r.halted is None and len(r.sent) == 1
+
+
+def test_a_latched_fault_names_its_cause():
+    r = Recording()
+    r._latch("module 3 reported ERROR")
+    r._latch("a later fault")
+    with pytest.raises(RobotHalted, match="module 3 reported ERROR"):
+        r.move_to(HOME, 1.0)
+
+
+def test_backends_come_from_the_registry_and_entry_points(monkeypatch):
+    ep = importlib.metadata.EntryPoint("recording", f"{__name__}:Recording", hal.ENTRY_POINT_GROUP)
+    real = importlib.metadata.entry_points
+    monkeypatch.setattr(importlib.metadata, "entry_points",
+                        lambda group=None: [ep] if group == hal.ENTRY_POINT_GROUP else real(group=group))
+    assert {"sim", "powercube", "recording"} <= set(hal.backend_names())
+    assert isinstance(hal.open_robot("recording"), Recording)
+    with pytest.raises(UnknownBackend, match="unknown robot backend 'nope'; known: .*powercube"):
+        hal.open_robot("nope")
+
+
+def test_a_regular_install_finds_its_data(tmp_path):
+    """`pip install .` (not -e): critics, URDF and sequences come with the package."""
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                    "--target", str(target), str(ROOT)], check=True, capture_output=True)
+    env = {**os.environ, "PYTHONPATH": str(target)}
+    code = ("import vservo.paths as p, vservo.resolver as r; "
+            "print(p.DATA_DIR, r.CriticResolver.default() is not None, len(list(p.IMAGES_DIR.glob('*/*.png'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env,
+                         cwd=tmp_path).stdout.split()
+    assert out[0].startswith(str(target)) and out[1] == "True" and int(out[2]) > 50

@@ -1,0 +1,165 @@
+"""The real-rig path without the hardware: the servo against emulated chains over `udp_multicast`
+(across processes) and `virtual`, a live MJPEG camera, python-can's own configuration, the
+confirmation, dry runs, and SIGINT/SIGTERM mid-run (the arm halted, the logs readable)."""
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import cv2
+import numpy as np
+import pytest
+
+from hal.powercube.emulator import start_emulated_chain
+from hal.sim import SimCamera, SimScene
+from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
+from mjpeg_server import MJPEGServer
+from vservo.cli import main
+from vservo.sequence import read_sequence
+
+ROOT = Path(__file__).resolve().parent.parent
+IDS = list(range(1, 8))
+HALT_ALL = (0x100, bytes([0x02]))
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def group():
+    """A multicast group and port of this test's own (other runs on the machine use others)."""
+    return f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}", free_udp_port()
+
+
+def udp_args(group):
+    return ["--interface", "udp_multicast", "--channel", group[0], "--bus-option", f"port={group[1]}"]
+
+
+def motion_frames(log: Path) -> list:
+    return [m for m in can.LogReader(str(log)) if 0x0E0 < m.arbitration_id <= 0x0FF and m.data[:1] == b"\x0b"]
+
+
+@pytest.fixture(scope="module")
+def world():
+    """The simulator's desired view and a start pose 2–3 cm away (for the chains to start at)."""
+    with SimScene() as scene:
+        trials = SimTrials(scene, ScenarioCamera(SimCamera(scene), SCENARIOS["clean"]), seed=7)
+        desired = trials.desired_image().image
+        yield {"desired": desired, "start": trials.draw_start(), "goal": trials.desired_configuration,
+               "intrinsics": scene.intrinsics}
+
+
+def servo_json(capsys, argv, status=0):
+    assert main(["servo", "--json", *argv]) == status
+    return json.loads(capsys.readouterr().out)
+
+
+def test_servo_across_processes_over_udp_multicast(capsys, group):
+    """The emulated chain in its own process; this process discovers it, drives it to a random start
+    and servos with the simulated camera rendering the chain's angles."""
+    emu = subprocess.Popen([sys.executable, "-m", "vservo", "emulate-powercube", *udp_args(group),
+                            "--modules", "1-7"], stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        time.sleep(1.5)
+        assert emu.poll() is None, emu.stderr.read()
+        r = servo_json(capsys, ["--backend", "powercube", *udp_args(group), "--yes", "--trials", "1",
+                                "--seed", "3", "--dt", "0.05", "--gain", "6", "--max-iter", "80"])
+    finally:
+        emu.send_signal(signal.SIGTERM)
+        _, err = emu.communicate(timeout=10)
+    assert emu.returncode == 0, err
+    assert r["success"] == 1 and abs(r["command_period_ms"]["median"] - 50.0) < 5.0
+
+
+def test_live_mjpeg_camera_servos_the_chain(capsys, world, group, tmp_path):
+    """A live camera: an MJPEG stream rendering the scene at the chain's joint angles (hardware in the
+    loop); one servo from where the arm is, exit 0 when the features converge."""
+    emu = start_emulated_chain("udp_multicast", group[0], IDS, world["start"], bus_options={"port": group[1]})
+    scene = SimScene()
+    desired = tmp_path / "desired.png"
+    cv2.imwrite(str(desired), world["desired"])
+
+    def render():
+        scene.set_configuration(emu.positions())
+        return cv2.cvtColor(scene.render(), cv2.COLOR_RGB2BGR)
+    k = world["intrinsics"]
+    try:
+        with MJPEGServer(render, fps=40, quality=95) as server:
+            r = servo_json(capsys, ["--backend", "powercube", *udp_args(group), "--yes", "--camera", server.url,
+                                    "--desired", str(desired), "--intrinsics", f"{k.fx},{k.fy},{k.cx},{k.cy}",
+                                    "--dt", "0.05", "--gain", "6", "--max-iter", "80"])
+    finally:
+        emu.stop()
+        scene.close()
+    assert r["converged"] == 1 and r["per_trial"][0]["stop_reason"] == "converged"
+    assert r["frame_to_command_ms"]["median"] < 100.0  # a frame is at most one stream period old when used
+
+
+def test_python_can_configuration_applies_when_no_interface_is_given(capsys, group, tmp_path, monkeypatch):
+    """No --interface/--channel: python-can's config file (~/can.conf) says where the chain is."""
+    emu = start_emulated_chain("udp_multicast", group[0], IDS, None, bus_options={"port": group[1]})
+    (tmp_path / "can.conf").write_text(f"[default]\ninterface = udp_multicast\nchannel = {group[0]}\n"
+                                       f"port = {group[1]}\n")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    try:
+        r = servo_json(capsys, ["--backend", "powercube", "--yes", "--dry-run", "--trials", "1", "--max-iter", "3"])
+    finally:
+        emu.stop()
+    assert r["dry_run"] and r["per_trial"][0]["iterations"] == 3
+
+
+def test_a_real_bus_is_not_moved_without_confirmation(capsys, group, tmp_path, monkeypatch):
+    emu = start_emulated_chain("udp_multicast", group[0], IDS, None, bus_options={"port": group[1]})
+    log = tmp_path / "bus.asc"
+    monkeypatch.setattr(sys, "stdin", open(os.devnull))
+    try:
+        assert main(["servo", "--backend", "powercube", *udp_args(group), "--can-log", str(log)]) == 2
+    finally:
+        emu.stop()
+    captured = capsys.readouterr()
+    assert "not confirmed" in captured.err and "modules" in captured.err
+    assert motion_frames(log) == []
+
+
+def test_dry_run_sends_no_motion_frame(capsys, tmp_path):
+    log = tmp_path / "bus.asc"
+    r = servo_json(capsys, ["--backend", "powercube", "--interface", "virtual", "--dry-run", "--trials", "1",
+                            "--max-iter", "5", "--dt", "0.02", "--can-log", str(log)])
+    assert r["per_trial"][0]["iterations"] == 5
+    frames = list(can.LogReader(str(log)))
+    assert frames and motion_frames(log) == []
+
+
+@pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_mid_run_halts_the_arm_and_keeps_the_logs(tmp_path, signum, status):
+    log, rec = tmp_path / "bus.asc", tmp_path / "rec"
+    proc = subprocess.Popen([sys.executable, "-m", "vservo", "servo", "--backend", "powercube", "--interface",
+                             "virtual", "--trials", "2", "--max-iter", "200", "--can-log", str(log), "--record",
+                             str(rec), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (rec / "trial_000" / "frame_0003.png").exists():
+        time.sleep(0.1)
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == status, err
+    assert f"stopped by {signal.Signals(signum).name}; the arm was halted" in err and "Traceback" not in err
+    summary = json.loads(out)
+    assert summary["stopped"].startswith("stopped by") and summary["trials"] >= 1
+    frames = list(can.LogReader(str(log)))
+    assert any((m.arbitration_id, bytes(m.data)) == HALT_ALL for m in frames)
+    last_motion = max(i for i, m in enumerate(frames) if 0x0E0 < m.arbitration_id <= 0x0FF and m.data[:1] == b"\x0b")
+    halt = max(i for i, m in enumerate(frames) if (m.arbitration_id, bytes(m.data)) == HALT_ALL)
+    assert halt > last_motion  # nothing moved after the halt
+    seq = read_sequence(rec / "trial_000")
+    assert len(seq) >= 4 and np.isfinite(seq.depth)
