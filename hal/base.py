@@ -224,6 +224,7 @@ class Robot(abc.ABC):
 #: Built-in backends: name → "module:factory".  Factories take keyword arguments.
 BACKENDS: dict[str, str] = {
     "powercube": "hal.powercube.driver:open_powercube",
+    "cia402": "hal.cia402.driver:open_cia402",
     "sim": "hal.sim.robot:open_sim",
 }
 #: Entry-point group through which other distributions add robot backends.

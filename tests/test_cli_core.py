@@ -38,7 +38,10 @@ def test_train_writes_a_loadable_critic(capsys, tmp_path):
 
 
 def test_evaluate_keys_every_resolver(capsys):
-    r = run_json(capsys, "evaluate", "--pairs", "20", "--seed", "3", "--resolvers", "critic,pinv,dls,lqr")
+    out = run_json(capsys, "evaluate", "--pairs", "20", "--seed", "3", "--resolvers", "critic,pinv,dls,lqr")
+    assert out["seed"] == 3 and out["pairs"] == 20 and out["postures"] == "home"
+    assert out["critic"].endswith("critic.npz") and out["Q"] == (10 * np.eye(3)).tolist()
+    r = out["results"]["home"]
     assert set(r) == {"critic", "pinv", "dls", "lqr"}
     for name, stats in r.items():
         assert FIELDS <= set(stats), name
@@ -47,13 +50,16 @@ def test_evaluate_keys_every_resolver(capsys):
 
 
 def test_evaluate_both_posture_families(capsys):
-    r = run_json(capsys, "evaluate", "--pairs", "10", "--postures", "both", "--resolvers", "critic")
+    r = run_json(capsys, "evaluate", "--pairs", "10", "--postures", "both", "--resolvers", "critic")["results"]
     assert set(r) == {"home", "random"} and r["random"]["critic"]["diverged"] == 0
 
 
 def test_bench_quick_resolver_section(capsys):
-    r = run_json(capsys, "bench", "--only", "resolver", "--quick")
-    rows = r["resolver"]["position"]
-    assert set(r["resolver"]) == {"position", "pose"}
+    r = run_json(capsys, "bench", "--only", "resolver", "--quick")["resolver"]
+    rows = r["position"]["rows"]
+    assert set(r) == {"position", "pose", "met"}
     assert set(rows) == {"pinv", "critic", "dls", "lqr"} and rows["pinv"]["ratio"] == 1.0
     assert all(np.isfinite(v["median_us"]) and v["median_us"] > 0 for v in rows.values())
+    for task in ("position", "pose"):  # a verdict for each target (its value depends on the machine's load)
+        v = r[task]
+        assert v["meets_half_pinv"] == (v["critic_per_pinv"] <= 0.5) and v["meets_below_dls"] == (v["critic_per_dls"] < 1)

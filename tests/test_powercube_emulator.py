@@ -1,15 +1,20 @@
-"""Emulated PowerCube modules: analytic motion profiles, module behaviour, the bus thread and fault injection."""
+"""Emulated PowerCube modules: analytic motion profiles, module behaviour, the watchdog, the bus thread,
+fault injection, and that no frame — fuzzed or odd — stops it answering."""
 import itertools
 import math
 
 import can
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from hal.powercube import motion, protocol as P
+from hal.powercube import motion
+from hal.powercube import protocol as P
 from hal.powercube.emulated_module import EmulatedModule, f32
-from hal.powercube.emulator import EmulatedChain
-from hal.powercube.protocol import Cmd, CubeState as S, Mode, Param, Request, ShortState
+from hal.powercube.emulator import EmulatedChain, default_limits
+from hal.powercube.protocol import AllCmd, Cmd, Mode, Param, Request, ShortState
+from hal.powercube.protocol import CubeState as S
 from rigmodel.kinematics import JointLimits
 
 _channels = itertools.count()
@@ -210,38 +215,258 @@ def test_bad_configuration():
     with pytest.raises(ValueError, match="distinct"):
         EmulatedChain(can.Bus(interface="virtual", channel="emu-bad"), [1, 1])
     with pytest.raises(ValueError, match="limits for 7"):
-        EmulatedChain({"interface": "virtual", "channel": "emu-bad"}, [1, 2])
+        EmulatedChain({"interface": "virtual", "channel": "emu-bad"}, [1, 2], limits=JointLimits())
+    with pytest.raises(ValueError, match="watchdog_timeout"):
+        EmulatedChain({"interface": "virtual", "channel": "emu-bad"}, [1, 2], watchdog_timeout=-1)
     with pytest.raises(ValueError, match="joint 2"):
-        EmulatedChain({"interface": "virtual", "channel": "emu-bad"}, range(1, 8), initial_positions=[0, 9, 0, 0, 0, 0, 0])
+        EmulatedChain({"interface": "virtual", "channel": "emu-bad"}, range(1, 8),
+                      initial_positions=[0, 9, 0, 0, 0, 0, 0])
 
 
-def test_cli_emulator_answers_discovery(capsys):
-    import json
-    import threading
 
-    from hal.powercube import PowerCubeChain
-    from vservo import cli
 
-    channel = f"emu-cli-{next(_channels)}"
-    host = can.Bus(interface="virtual", channel=channel)
-    codes = []
-    runner = threading.Thread(target=lambda: codes.append(cli.main(
-        ["emulate-powercube", "--channel", channel, "--modules", "3", "--duration", "1.0", "--json"])))
-    runner.start()
+def test_default_limits_follow_the_arm_model():
+    model = JointLimits()
+    np.testing.assert_array_equal(default_limits(7).upper, model.upper)
+    lim = default_limits(9)
+    np.testing.assert_array_equal(lim.lower[7:], model.lower[:2])
+    np.testing.assert_array_equal(lim.max_velocity, np.full(9, model.max_velocity[0]))
+
+
+# ------------------------------------------------------------------ watchdog (explicit times)
+def test_watchdog_halts_where_the_module_was_when_it_expired():
+    mod = _module(watchdog_timeout=0.1)
+    _step(mod, 0.5, 1000, 0.0)                                       # 0.5 rad/s
+    assert not mod.state_word(5.0) & S.HALTED                        # never refreshed: not armed
+    mod = _module(watchdog_timeout=0.1)
+    _step(mod, 0.5, 1000, 0.0)
+    mod.broadcast(AllCmd.WATCHDOG_REFRESH_ALL, 0.05)
+    mod.broadcast(AllCmd.WATCHDOG_REFRESH_ALL, 0.12)                 # in time
+    assert mod.at(0.2) == (pytest.approx(0.1), pytest.approx(0.5)) and not mod.state_word(0.2) & S.HALTED
+    word = mod.state_word(0.5)                                       # the last refresh + 0.1 s passed at 0.22
+    assert word & S.HALTED and not word & S.MOTION and mod.at(0.5)[0] == pytest.approx(0.11)
+    mod.handle(Request(3, Cmd.RESET), 0.6)
+    assert not mod.state_word(10.0) & S.HALTED                       # disarmed until the next refresh
+    mod.broadcast(AllCmd.WATCHDOG_REFRESH_ALL, 10.0)
+    assert mod.state_word(10.2) & S.HALTED
+
+
+def test_late_refresh_does_not_undo_an_expired_watchdog():
+    mod = _module(watchdog_timeout=0.1)
+    mod.broadcast(AllCmd.WATCHDOG_REFRESH_ALL, 0.0)
+    mod.broadcast(AllCmd.WATCHDOG_REFRESH_ALL, 0.3)
+    assert mod.state_word(0.3) & S.HALTED
+
+
+# ------------------------------------------------------------------ odd requests a module must survive
+def test_parameter_writes_take_only_values_a_module_accepts():
+    mod = _module()
+    write = lambda param, v: mod.handle(Request(3, Cmd.SET_EXTENDED, param, v), 0.0)  # noqa: E731
+    for param, value in [(Param.TARGET_VEL, 0.0), (Param.TARGET_ACC, -1.0), (Param.MAX_VEL, 3.0e38),
+                         (Param.MAX_POS, 1.0e30), (Param.MIN_POS, 2.0), (Param.MAX_ACC, 0.0)]:
+        before = mod.read(param, 0.0)
+        assert write(param, value).command == Cmd.SET_EXTENDED                # acknowledged …
+        assert mod.read(param, 0.0) == before                                 # … and left as it was
+    write(Param.MAX_POS, f32(0.5))
+    assert mod.read(Param.MAX_POS, 0.0) == f32(0.5)
+    a = mod.handle(Request(3, Cmd.SET_MOTION, Mode.FRAMP_ACK, 0.4), 0.0)      # a ramp after TargetVel 0
+    assert not a.state & ShortState.NOT_OK and mod.at(5.0)[0] == pytest.approx(0.4)
+
+
+def test_integer_answers_saturate_instead_of_overflowing():
+    mod = EmulatedModule(3, -1.0e7, 1.0e7, 1.0e7, 1.0e7)
+    mod.handle(Request(3, Cmd.SET_MOTION, Mode.ISTEP, 2 ** 31 - 1, 1), 0.0)    # 3.3e6 rad
+    mod.handle(Request(3, Cmd.SET_MOTION, Mode.FSTEP, 9.0e6, 1), 1.0)          # beyond int32 ticks
+    a = mod.handle(Request(3, Cmd.SET_MOTION, Mode.IVEL_ACK, 5), 2.0)
+    assert a.value == 2 ** 31 - 1 and P.encode_answer(a)
+    assert mod.read(Param.POS_COUNT, 2.0) == 2 ** 31 - 1
+
+
+def test_velocity_from_outside_the_soft_limits_stops_the_module():
+    mod = _module(position=0.5)
+    mod.handle(Request(3, Cmd.SET_EXTENDED, Param.MIN_POS, f32(0.6)), 0.0)
+    a = mod.handle(Request(3, Cmd.SET_MOTION, Mode.FVEL_ACK, -1.0), 0.0)
+    assert a.state & ShortState.NOT_OK and mod.state_word(0.0) & S.BEYOND_SOFT and mod.at(1.0)[0] == 0.5
+
+
+# ------------------------------------------------------------------ the bus thread
+def test_a_request_it_cannot_carry_out_puts_the_module_in_error_and_is_still_answered(rig, monkeypatch):
+    emu, host = rig
+
+    def broken(req, t):
+        raise ArithmeticError("emulator bug")
+    monkeypatch.setattr(emu.modules[4], "handle", broken)
+    ans = _ask(host, P.set_motion(4, Mode.FSTEP_ACK, 0.1, 10))
+    assert ans.state & ShortState.NOT_OK and emu.internal_errors == 1
+    assert _ask(host, P.get_extended(4, Param.CUBE_STATE)).value == 0          # the error answer …
+    assert emu.modules[4].flags & S.ERROR                                      # … of a module in ERROR
+    monkeypatch.undo()
+    assert _ask(host, P.get_extended(4, Param.CUBE_STATE)).value & S.ERROR
+    assert _ask(host, P.get_extended(2, Param.DEF_ADDRESS)).value == 2
+
+
+def test_duplicate_remote_and_ordered_delay_faults(rig):
+    emu, host = rig
+    emu.duplicate_answers(1, module=2)
+    host.send(can.Message(arbitration_id=0x0C2, data=b"\x0a\x20", is_extended_id=False))
+    first, second = host.recv(0.5), host.recv(0.5)
+    twice = {(m.arbitration_id, bytes(m.data)) for m in (first, second)}
+    assert twice == {(0x0A2, b"\x0a\x20\x02")}
+    emu.remote_answers(1, module=4)
+    host.send(can.Message(arbitration_id=0x0C4, data=b"\x0a\x20", is_extended_id=False))
+    rtr = host.recv(0.5)
+    assert rtr.is_remote_frame and rtr.arbitration_id == 0x0A4 and rtr.dlc == 3
+    emu.delay_answers(1, delay=0.1, module=6)
+    for param in (Param.DEF_ADDRESS, Param.DEF_CUBE_VERSION):                  # the second is not delayed …
+        host.send(can.Message(arbitration_id=0x0C6, data=bytes([0x0A, param]), is_extended_id=False))
+    got = [P.decode(m.arbitration_id, m.data).param for m in (host.recv(1.0), host.recv(1.0))]
+    assert got == [Param.DEF_ADDRESS, Param.DEF_CUBE_VERSION]                  # … but waits behind the first
+    assert emu.pending_answers == 0
+
+
+def test_frames_not_addressed_to_its_modules_are_not_counted(rig):
+    emu, host = rig
+    for fid, data in ((0x0E3, b"\x77"), (0x0A2, b"\x00"), (0x123, b"\x01\x02"), (0x0C2, b"\x0a\x20")):
+        host.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+    host.send(can.Message(arbitration_id=0x0E2, is_remote_frame=True, dlc=1, is_extended_id=False))
+    assert _ask(host, P.get_extended(2, Param.DEF_ADDRESS)).value == 2       # answer to the 0x0C2 frame
+    assert emu.malformed == 1                                                  # only the RTR to module 2
+
+
+_PARAMS = sorted(P.PARAM_TYPES)
+_MODES = sorted(P.MODE_LAYOUTS)
+_ODD_FLOATS = st.one_of(st.sampled_from([0.0, -0.0, 1e-45, -1e-45, 3.4e38, -3.4e38, 1e30, -1e30]),
+                        st.floats(-1e6, 1e6, width=32))
+
+
+def _value_for(code: str):
+    return {"f": _ODD_FLOATS, "i": st.integers(-2 ** 31, 2 ** 31 - 1), "h": st.integers(-2 ** 15, 2 ** 15 - 1),
+            "I": st.integers(0, 2 ** 32 - 1), "H": st.integers(0, 2 ** 16 - 1), "B": st.integers(0, 255)}[code]
+
+
+@st.composite
+def _odd_request(draw, modules):
+    """A well-formed request with extreme values (a frame every module must answer)."""
+    m = draw(st.sampled_from(modules))
+    kind = draw(st.sampled_from(["get", "set", "motion", "istep", "control"]))
+    if kind == "get":
+        return P.get_extended(m, draw(st.sampled_from(_PARAMS)))
+    if kind == "set":
+        param = draw(st.sampled_from(_PARAMS))
+        return P.set_extended(m, param, draw(_value_for(P.PARAM_TYPES[param])))
+    if kind == "motion":
+        mode = draw(st.sampled_from(_MODES))
+        lay = P.MODE_LAYOUTS[mode]
+        return P.set_motion(m, mode, draw(_value_for(lay.value)), draw(st.integers(0, 0xFFFF)) if lay.timed else None)
+    if kind == "istep":
+        return P.set_istep(m, draw(_value_for("i")), draw(st.integers(0, 0xFFFF)))
+    return P.encode_request(Request(m, draw(st.sampled_from([Cmd.RESET, Cmd.HOME, Cmd.HALT, Cmd.RECALC_PID]))))
+
+
+_RAW = st.builds(P.Frame, st.sampled_from([0x0E2, 0x0C4, 0x0E6, 0x100]), st.binary(max_size=8))
+_FRAMES = st.lists(st.one_of(_odd_request([2, 4, 6]), _RAW,
+                             st.sampled_from([P.broadcast(c) for c in AllCmd if c != AllCmd.SET_BAUD_ALL])),
+                   min_size=1, max_size=12)
+
+
+def _is_malformed(frame) -> bool:
     try:
-        found = []
-        while not found and runner.is_alive():
-            found = PowerCubeChain.discover(host, timeout=0.05)
-    finally:
-        runner.join()
-        host.shutdown()
-    assert found == [1, 2, 3] and codes == [0]
-    out = json.loads(capsys.readouterr().out)
-    assert out["modules"] == [1, 2, 3] and out["answers"] >= 3
+        P.decode_request(frame.id, frame.data)
+    except P.ProtocolError:
+        return True
+    return False
 
 
-def test_cli_rejects_bad_module_count(capsys):
-    from vservo import cli
+def _all_answer(emu, host):
+    """Every module answers DefAddress with its id (after the frames already queued are read)."""
+    while host.recv(0) is not None:
+        pass
+    for m in emu.module_ids:
+        host.send(can.Message(arbitration_id=P.GET_BASE + m, data=bytes([0x0A, Param.DEF_ADDRESS]),
+                              is_extended_id=False))
+        while True:
+            msg = host.recv(2.0)
+            assert msg is not None, f"module {m} no longer answers"
+            ans = P.decode(msg.arbitration_id, msg.data)
+            if ans.key == (m, Cmd.GET_EXTENDED, Param.DEF_ADDRESS):
+                assert ans.value == m
+                break
 
-    assert cli.main(["emulate-powercube", "--channel", "x", "--modules", "40"]) == 2
-    assert "--modules 40" in capsys.readouterr().err
+
+def test_fuzzed_frames_over_the_bus_never_stop_the_emulator(rig):
+    emu, host = rig
+
+    @settings(max_examples=40, derandomize=True, database=None, deadline=None,
+              suppress_health_check=[HealthCheck.too_slow])
+    @given(frames=_FRAMES)
+    def check(frames):
+        before = emu.malformed
+        for frame in frames:
+            host.send(can.Message(arbitration_id=frame.id, data=frame.data, is_extended_id=False))
+        _all_answer(emu, host)
+        assert emu.malformed - before == sum(map(_is_malformed, frames))
+        assert emu.internal_errors == 0 and emu._thread.is_alive()
+
+    check()
+
+
+_EXTREMES = {"f": [0.0, -0.0, 1e-45, -1e-45, 3.4e38, -3.4e38, 1e30, -1e30, 1e-3],
+             "i": [-2 ** 31, 2 ** 31 - 1, 0, -1], "h": [-2 ** 15, 2 ** 15 - 1], "I": [0, 2 ** 32 - 1],
+             "H": [0, 2 ** 16 - 1], "B": [0, 255]}
+
+
+def _odd_value(rng, code: str):
+    if rng.random() < 0.5:
+        return _EXTREMES[code][int(rng.integers(len(_EXTREMES[code])))]
+    if code == "f":
+        return float(rng.uniform(-10.0, 10.0))
+    lo, hi = {"i": (-2 ** 31, 2 ** 31 - 1), "h": (-2 ** 15, 2 ** 15 - 1), "I": (0, 2 ** 32 - 1),
+              "H": (0, 2 ** 16 - 1), "B": (0, 255)}[code]
+    return int(rng.integers(lo, hi, endpoint=True))
+
+
+def _soak_frame(rng, modules):
+    """One frame of the soak: raw bytes on an emulated module's identifier, or a well-formed request
+    with odd values (extremes, zero times, every parameter and motion mode), or a broadcast."""
+    m, r = int(rng.choice(modules)), rng.random()
+    if r < 0.3:
+        fid = int(rng.choice([P.PUT_BASE + m, P.GET_BASE + m, P.ALL_ID]))
+        return P.Frame(fid, rng.bytes(int(rng.integers(0, 9))))
+    if r < 0.45:
+        return P.get_extended(m, _PARAMS[int(rng.integers(len(_PARAMS)))])
+    if r < 0.65:
+        param = _PARAMS[int(rng.integers(len(_PARAMS)))]
+        return P.set_extended(m, param, _odd_value(rng, P.PARAM_TYPES[param]))
+    if r < 0.9:
+        mode = _MODES[int(rng.integers(len(_MODES)))]
+        lay = P.MODE_LAYOUTS[mode]
+        return P.set_motion(m, mode, _odd_value(rng, lay.value), _odd_value(rng, "H") if lay.timed else None)
+    if r < 0.95:
+        return P.set_istep(m, _odd_value(rng, "i"), _odd_value(rng, "H"))
+    if r < 0.98:
+        return P.encode_request(Request(m, [Cmd.RESET, Cmd.HOME, Cmd.HALT, Cmd.RECALC_PID][int(rng.integers(4))]))
+    return [P.broadcast(c) for c in AllCmd if c != AllCmd.SET_BAUD_ALL][int(rng.integers(6))]
+
+
+def test_ten_thousand_odd_and_malformed_frames_leave_every_module_answering(rig):
+    """10⁴ frames: ~30 % malformed (random bytes), 2 % remote frames, the rest well-formed requests with
+    odd values.  Each well-formed request is answered, each malformed one counted, every module answers."""
+    emu, host = rig
+    rng = np.random.default_rng(11)
+    malformed = requests = 0
+    for _ in range(10_000):
+        if rng.random() < 0.02:
+            fid = int(rng.choice([0x0E2, 0x0C4, 0x100]))
+            host.send(can.Message(arbitration_id=fid, is_remote_frame=True, dlc=2, is_extended_id=False))
+            malformed += 1
+            continue
+        frame = _soak_frame(rng, [2, 4, 6])
+        host.send(can.Message(arbitration_id=frame.id, data=frame.data, is_extended_id=False))
+        try:
+            requests += isinstance(P.decode_request(frame.id, frame.data), Request)
+        except P.ProtocolError:
+            malformed += 1
+    _all_answer(emu, host)
+    assert emu.malformed == malformed > 2000 and requests > 5000
+    assert emu.answered == requests + 3                     # every request answered, and the 3 probes
+    assert emu.internal_errors == 0 and emu.bus_errors == 0

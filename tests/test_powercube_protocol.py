@@ -3,12 +3,23 @@ import math
 import struct
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hal.errors import ProtocolError
 from hal.powercube import protocol as P
-from hal.powercube.protocol import (MODE_LAYOUTS, PARAM_TYPES, AllCmd, Answer, Broadcast, Cmd, Frame, Mode,
-                                    Param, Request)
+from hal.powercube.protocol import (
+    MODE_LAYOUTS,
+    PARAM_TYPES,
+    AllCmd,
+    Answer,
+    Broadcast,
+    Cmd,
+    Frame,
+    Mode,
+    Param,
+    Request,
+)
 
 _SAMPLE = {"f": -1.25, "I": 0xDEADBEEF, "H": 0x0356, "B": 17, "i": -123456, "h": -300}
 

@@ -33,6 +33,7 @@ def test_replay_reproduces_the_recorded_commands_exactly(capsys, recorded):
     doc = json.loads((recorded / "sequence.json").read_text())
     r = replay_json(capsys, str(recorded))
     assert r["frames"] == len(doc["frames"]) == 14 and r["matches_recorded"] is True
+    assert r["largest_difference"] == 0.0
     for frame, row in zip(doc["frames"], r["rows"]):
         assert row["file"] == frame["file"] and row["valid"] == frame["valid"]
         assert row["v_c"] == frame["v_c"] and row["dq"] == frame["dq"]  # bit for bit
@@ -50,11 +51,12 @@ def test_lost_frames_are_reported_and_give_zero_velocity(capsys, recorded):
 
 def test_tampered_sequence_no_longer_matches(recorded, tmp_path):
     doc = json.loads((recorded / "sequence.json").read_text())
-    doc["frames"][3]["v_c"][0] += 1e-12
+    doc["frames"][3]["v_c"][0] += 1e-6
     for f in recorded.iterdir():
         (tmp_path / f.name).write_bytes(f.read_bytes())
     (tmp_path / "sequence.json").write_text(json.dumps(doc))
-    assert replay(tmp_path)[0]["matches_recorded"] is False
+    result = replay(tmp_path)[0]
+    assert result["matches_recorded"] is False and result["largest_difference"] == pytest.approx(1e-6, rel=1e-6)
 
 
 def test_csv_and_plot(capsys, recorded, tmp_path):

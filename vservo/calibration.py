@@ -40,7 +40,6 @@ import math
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -51,7 +50,6 @@ from rigmodel.kinematics import rotation_log
 
 logger = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 MIN_CAMERA_VIEWS = 5
 MIN_HAND_EYE_VIEWS = 3
 MIN_CHARUCO_CORNERS = 6
@@ -62,6 +60,9 @@ _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
 HAND_EYE_METHODS = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK,
                     "horaud": cv2.CALIB_HAND_EYE_HORAUD, "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
                     "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS}
+#: Length unit (m) the translations are handed to OpenCV in, where it matters: Andreff's single linear
+#: system mixes unitless rotation rows with translation rows in that unit (module doc).
+_LENGTH_UNIT = {"andreff": 1e-3}
 PATTERN_KINDS = ("chessboard", "charuco")
 _PATTERN_SYNTAX = ("chessboard:COLSxROWS:SQUARE_M or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT] "
                    "(COLSxROWS inner corners, lengths in metres, DICT an ArUco dictionary such as DICT_4X4_50)")
@@ -95,7 +96,7 @@ class Pattern:
                                  f"in this OpenCV ({cv2.__version__})")
 
     @classmethod
-    def parse(cls, text: str) -> "Pattern":
+    def parse(cls, text: str) -> Pattern:
         """From "chessboard:9x6:0.025" or "charuco:9x6:0.025:0.018[:DICT_5X5_100]"."""
         parts = text.split(":")
         grid = re.fullmatch(r"(\d+)[xX](\d+)", parts[1]) if len(parts) > 1 else None
@@ -159,26 +160,6 @@ class Pattern:
 
 
 # ---------------------------------------------------------------------------- images and detection
-def load_images(directory) -> list[tuple[str, np.ndarray]]:
-    """(file name, image) of every image file in `directory`, sorted by file name (grey or BGR uint8)."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise ValueError(f"image directory {directory} does not exist")
-    files = sorted(f for f in directory.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise ValueError(f"image directory {directory}: no images ({', '.join(IMAGE_SUFFIXES)})")
-    out = []
-    for f in files:
-        image = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if image is None:
-            raise ValueError(f"image {f}: OpenCV could not read it")
-        out.append((f.name, image))
-    sizes = {im.shape[:2] for _, im in out}
-    if len(sizes) > 1:
-        raise ValueError(f"image directory {directory}: images of different sizes {sorted(sizes)}")
-    return out
-
-
 @dataclass(frozen=True)
 class Detection:
     """The board in one view: pixel corners (N, 2) and their object points (N, 3), float32."""
@@ -197,24 +178,34 @@ def _grey(image: np.ndarray) -> np.ndarray:
 
 
 def _canonical_chessboard(corners: np.ndarray, grey: np.ndarray, pattern: Pattern) -> np.ndarray:
-    """Reorder OpenCV's corner grid (rows × cols) to the canonical order of the module doc."""
+    """Reorder OpenCV's corner grid (rows × cols) to the canonical order of the module doc.
+
+    The two outer squares compared are located through the homography from grid indices to
+    pixels (so strong perspective does not matter), each sampled as a 3×3 mean."""
     grid = corners.reshape(pattern.rows, pattern.cols, 2)
     du, dv = grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0]
     if du[0] * dv[1] - du[1] * dv[0] < 0:
         grid = grid[:, ::-1]                     # mirrored: make it right-handed
     if pattern.unambiguous:
-        du, dv = grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0]
-        u, v = np.rint(grid[0, 0] - 0.5 * (du + dv)).astype(int)  # centre of the square outside the corner
-        inside = 0 <= u < grey.shape[1] and 0 <= v < grey.shape[0]
-        if inside and grey[v, u] > 0.5 * (float(grey.min()) + float(grey.max())):
-            grid = grid[::-1, ::-1]              # white there: the grid is turned by 180°
+        j, i = np.mgrid[0:pattern.rows, 0:pattern.cols]
+        H, _ = cv2.findHomography(np.stack([i.ravel(), j.ravel()], axis=1).astype(np.float32), grid.reshape(-1, 2))
+        ends = np.array([[[-0.5, -0.5], [pattern.cols - 0.5, pattern.rows - 0.5]]], np.float32)
+        (first, last), = cv2.perspectiveTransform(ends, H)
+        if _patch_mean(grey, first) > _patch_mean(grey, last):
+            grid = grid[::-1, ::-1]              # the square outside the first corner is the white one: turned by 180°
     return np.ascontiguousarray(grid.reshape(-1, 2))
+
+
+def _patch_mean(grey: np.ndarray, uv) -> float:
+    u, v = (int(round(float(c))) for c in uv)
+    patch = grey[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2]
+    return float(patch.mean()) if patch.size else 128.0
 
 
 def _refined(grey: np.ndarray, corners: np.ndarray, pattern: Pattern) -> np.ndarray:
     """cv2.cornerSubPix with a window of half-width 0.4 × the smallest corner spacing (2..11 px)."""
     grid = corners.reshape(pattern.rows, pattern.cols, 2)
-    spacing = min(np.linalg.norm(np.diff(grid, axis=1), axis=2).min(), np.linalg.norm(np.diff(grid, axis=0), axis=2).min())
+    spacing = min(np.linalg.norm(np.diff(grid, axis=axis), axis=2).min() for axis in (0, 1))
     half = int(np.clip(0.4 * spacing, 2, 11))
     return cv2.cornerSubPix(grey, corners.reshape(-1, 1, 2).astype(np.float32), (half, half), (-1, -1),
                             _SUBPIX_CRITERIA).reshape(-1, 2)
@@ -270,7 +261,7 @@ def detect_all(images, pattern: Pattern) -> tuple[list[Detection], list[str]]:
     return found, missing
 
 
-def _need_views(detections, missing, minimum: int, what: str) -> None:
+def require_views(detections, missing, minimum: int, what: str) -> None:
     if len(detections) < minimum:
         not_found = f"; board not found in {', '.join(missing)}" if missing else ""
         raise ValueError(f"{what} needs at least {minimum} views with the board found, got {len(detections)}"
@@ -312,7 +303,7 @@ class CameraCalibration:
 def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *, tangential: bool = False,
                      k3: bool = False, missing: list[str] = ()) -> CameraCalibration:
     """Intrinsics from the board views (module doc); `image_size` = (width, height) px."""
-    _need_views(detections, missing, MIN_CAMERA_VIEWS, "camera calibration")
+    require_views(detections, missing, MIN_CAMERA_VIEWS, "camera calibration")
     w, h = (int(v) for v in image_size)
     flags = (0 if tangential else cv2.CALIB_ZERO_TANGENT_DIST) | (0 if k3 else cv2.CALIB_FIX_K3)
     model = ("k1", "k2") + (("p1", "p2") if tangential else ()) + (("k3",) if k3 else ())
@@ -399,7 +390,7 @@ class HandEyeCalibration:
     spread_deg: np.ndarray                   # per view: angle of R̄ᵀR_i
 
     def to_dict(self) -> dict:
-        rms = lambda a: float(np.sqrt(np.mean(a ** 2)))  # noqa: E731
+        rms = lambda a: float(np.sqrt(np.mean(a ** 2)))
         return {"method": self.method, "T_flange_camera": self.T_flange_camera, "T_base_board": self.T_base_board,
                 "views": len(self.names),
                 "consistency": {"rms_mm": rms(self.spread_mm), "max_mm": float(self.spread_mm.max()),
@@ -418,10 +409,11 @@ def calibrate_hand_eye(T_base_flange, T_camera_board, *, method: str = "tsai", n
         raise ValueError(f"hand-eye: {len(A)} flange poses but {len(B)} board poses")
     if len(A) < MIN_HAND_EYE_VIEWS:
         raise ValueError(f"hand-eye calibration needs at least {MIN_HAND_EYE_VIEWS} views, got {len(A)}")
-    R, t = cv2.calibrateHandEye([T[:3, :3] for T in A], [T[:3, 3] for T in A],
-                                [T[:3, :3] for T in B], [T[:3, 3] for T in B], method=HAND_EYE_METHODS[method])
+    unit = _LENGTH_UNIT.get(method, 1.0)
+    R, t = cv2.calibrateHandEye([T[:3, :3] for T in A], [T[:3, 3] / unit for T in A],
+                                [T[:3, :3] for T in B], [T[:3, 3] / unit for T in B], method=HAND_EYE_METHODS[method])
     X = np.eye(4)
-    X[:3, :3], X[:3, 3] = R, t.ravel()
+    X[:3, :3], X[:3, 3] = R, t.ravel() * unit
     if not np.all(np.isfinite(X)):
         raise ValueError(f"hand-eye ({method}): no solution; are the views' rotations varied enough?")
     boards = np.array([a @ X @ b for a, b in zip(A, B, strict=True)])

@@ -15,6 +15,13 @@ from rigmodel.kinematics import PowerCube
 from vservo.resolver import Resolver
 
 TOLERANCE = 0.5e-3  # the paper's 0.5 mm
+MAX_STEPS = 10_000
+
+
+def _check_steps(steps) -> int:
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= MAX_STEPS:
+        raise ValueError(f"steps must be an integer in 1..{MAX_STEPS}, got {steps!r}")
+    return int(steps)
 
 
 @dataclass
@@ -28,9 +35,13 @@ class Run:
 
 
 def run_to_goal(resolver: Resolver, q_start, x_goal, steps: int = 10, arm: PowerCube | None = None) -> Run:
+    steps = _check_steps(steps)
     arm = arm or resolver.arm
     q = np.asarray(q_start, float).copy()
     x_goal = np.asarray(x_goal, float)
+    if q.shape != (7,) or x_goal.shape != (3,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(x_goal))):
+        raise ValueError(f"run_to_goal: a start posture of 7 and a goal of 3 finite numbers, got shapes "
+                         f"{q.shape} and {x_goal.shape}")
     qs, xs, dqs, errs = [q.copy()], [], [], []
     violations, spent = 0, 0.0
     x, _ = arm.position_jacobian(q)
@@ -55,6 +66,10 @@ def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, 
                    progress=None) -> dict:
     """Statistics over start/goal pairs: fraction within 0.5 mm, median/p99/max error (mm),
     limit violations, µs per step, and how many runs ever grew past their start error."""
+    steps = _check_steps(steps)
+    if len(goals) < 1 or len(q_starts) != len(goals):
+        raise ValueError(f"evaluate_pairs: as many start postures as goals, at least one; got {len(q_starts)} "
+                         f"and {len(goals)}")
     resolver.solve(q_starts[0], np.zeros(3))  # load/compile the kernel outside the timed steps
     final = np.empty(len(goals))
     grew = 0

@@ -115,7 +115,7 @@ def task_dimension(e) -> int:
 
 
 @numba.njit(**_EXACT)
-def _admit(q, e, arm):
+def admit(q, e, arm):
     """(0, e′) for a usable posture and step, e′ a fresh copy of e scaled down to `MAX_STEP_NORM`
     if longer; else (NON_FINITE_INPUT or OUTSIDE_LIMITS, e′).  Compiled exactly: the input check."""
     n = e.shape[0]
@@ -163,7 +163,7 @@ def _into_limits(q, dq, arm):
 def _finish(q, dqn, xt, axes, e, arm):
     """Tool roll, step cap, limit clamp and backtracking: the tail every resolver shares.
 
-    q and e have passed `_admit`.  dqn holds Δθ1..6 (positioning task) or Δθ1..7 (pose task);
+    q and e have passed `admit`.  dqn holds Δθ1..6 (positioning task) or Δθ1..7 (pose task);
     a non-finite one is refused (NON_FINITE_STEP).  With a 4-D step
     e = [Δx, Δy, Δz, Δφ_z], the wrist roll makes the tool roll Δφ_z:
     Δθ7 = Δφ_z − Σ_i (z_6 · z_{i−1}) Δθ_i (undoing what θ1..6 roll the tool).
@@ -255,7 +255,7 @@ def critic_step(q, e, arm, params):
     α = min(1, eᵀv/‖v‖²) with v = J Δθ, and replaced by the Jacobian-transpose
     direction R⁻¹Jᵀe if it points away from e (eᵀv ≤ 0).
     """
-    code, e = _admit(q, e, arm)
+    code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(7), code
     xt, jt, axes = _kinematics(q, arm)
@@ -391,7 +391,7 @@ def _guard(dq, jac, e, r_inv):
 @numba.njit(**_EXACT)
 def pinv_step(q, e, arm):
     """Δθ = J⁺ e with the Moore–Penrose pseudo-inverse (SVD)."""
-    code, e = _admit(q, e, arm)
+    code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(7), code
     xt, jt, axes = _kinematics(q, arm)
@@ -403,7 +403,7 @@ def pinv_step(q, e, arm):
 @numba.njit(**_EXACT)
 def dls_step(q, e, arm, damping2):
     """Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e, damped least squares (solved, not inverted)."""
-    code, e = _admit(q, e, arm)
+    code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(7), code
     xt, jt, axes = _kinematics(q, arm)
@@ -419,7 +419,7 @@ def dls_step(q, e, arm, damping2):
 @numba.njit(**_EXACT)
 def finish_step(q, dqn, e, arm):
     """The shared tail for a Δθ computed outside (the LQR reference, which checks q and e itself)."""
-    code, e = _admit(q, e, arm)
+    code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(7), code
     xt, jt, axes = _kinematics(q, arm)

@@ -19,36 +19,32 @@ With the pose task that zero is a command: the resolver (the pose-task critic, o
 joints with the 6×7 Jacobian) is asked for no tilt, and a tilt hold keeps the optical
 axis where it was at the start of the run: φ_tilt = angle·(z × z_ref)/|z × z_ref| is the
 rotation taking the current flange axis z back to z_ref (FK of the first q), removed at
-the servo's rotational rate K_ωz·dt.  Without the hold, the tilt that any non-deadbeat resolver
-lets in through its coupling (the critic's J W is not diagonal) would accumulate.  With the position task only the tool roll
-ω_z,tool = ω_f[2] joins the 3-D step and the tilt is left to the redundancy resolution,
+the servo's rotational rate K_ωz·dt.  Without the hold, the tilt that any non-deadbeat
+resolver lets in through its coupling (the critic's J W is not diagonal) would accumulate.
+With the position task only the tool roll ω_z,tool = ω_f[2] joins the 3-D step and the tilt is left to the redundancy resolution,
 where it drifts (measured: median 1.7°, up to 3.9° over 50 starts, enough to miss a
 0.5° / 1 mm final pose though the features converge).
 
 A lost target (invalid features) gives v_c = 0, hence dq = 0 (the arm holds still).
 
-`ServoLoop` runs iterations from a `hal.Robot` (its `.camera`, `joint_positions()` and
-`move_to`) or from a frame source (a `.grab()` object, a callable or an iterable of images)
-with an optional joint-position source, and yields one `IterationRecord` per iteration with
-the time spent per stage: grab (render or camera), features, control, resolver, hal.
+`vservo.servo.Servo` runs iterations against a robot and a camera (or offline on recorded
+frames) and adds the time of the stages it owns, grab and hal, to each `IterationRecord`.
 """
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.control import VisualServoLaw
-from vservo.features import AlphaTracker, Features, extract_features
 from rigmodel.frames import DEFAULT_HAND_EYE, adjoint, check_transform, flange_twist_to_base
 from rigmodel.kinematics import PowerCube
+from vservo.control import VisualServoLaw
+from vservo.features import AlphaTracker, Features, extract_features
 from vservo.resolver import make_resolver
 
-DURATION_SLACK = 1e-3  # s
 STAGES = ("grab", "features", "control", "resolver", "hal")
 DEFAULT_DT = 0.1      # s, control period
 DEFAULT_GAIN = 3.0    # 1/s; K·dt = 0.3 of the error removed per iteration
@@ -145,86 +141,6 @@ class ServoPipeline:
         t3 = time.perf_counter()
         rec.timings = {"features": t1 - t0, "control": t2 - t1, "resolver": t3 - t2}
         return rec
-
-
-def _frame_source(frames) -> Callable[[], object] | Iterator:
-    if hasattr(frames, "grab"):
-        return frames.grab
-    if callable(frames):
-        return frames
-    return iter(frames)
-
-
-class ServoLoop:
-    """Runs `pipeline` iteration after iteration.
-
-    Live: `robot` (a `hal.Robot`) provides the frames (`robot.camera.grab()` unless `frames`
-    is given), the joint positions (`robot.joint_positions()` unless `joints` is given) and
-    executes each joint target with `move_to(q_target, duration)` then `wait()`, where
-    duration = max(`move_duration`, 1.01·max_i |dq_i|/v_max,i + 1 ms) keeps within the velocity limits
-    (the 1 ms covers backends that round durations to milliseconds, as the PowerCube does).
-    Offline (no robot): `frames` yields images, `joints` (optional: a callable or an iterable)
-    the q recorded with each.  `on_iteration(rec, image)` is called after each iteration
-    (recording, progress).
-    """
-
-    def __init__(self, pipeline: ServoPipeline, *, robot=None, frames=None, joints=None,
-                 move_duration: float | None = None, on_iteration=None):
-        if robot is None and frames is None:
-            raise ValueError("ServoLoop needs a robot or a frame source")
-        if frames is None and getattr(robot, "camera", None) is None:
-            raise ValueError("the robot has no camera; give a frame source")
-        self.pipeline, self.robot = pipeline, robot
-        pipeline.reset()
-        self._frames = _frame_source(frames if frames is not None else robot.camera)
-        if joints is None and robot is not None:
-            joints = robot.joint_positions
-        self._joints = joints if joints is None or callable(joints) else iter(joints)
-        self.move_duration = pipeline.dt if move_duration is None else float(move_duration)
-        if not self.move_duration > 0:
-            raise ValueError(f"move_duration must be > 0 s, got {move_duration}")
-        self.on_iteration = on_iteration
-        self.index = 0
-
-    def _next(self, source):
-        if callable(source):
-            return source()
-        return next(source)  # StopIteration ends an offline run
-
-    def __iter__(self) -> Iterator[IterationRecord]:
-        return self.run()
-
-    def run(self, max_iter: int | None = None) -> Iterator[IterationRecord]:
-        """Yield records until `max_iter` iterations (None: until the frame source ends)."""
-        n = 0
-        while max_iter is None or n < max_iter:
-            t0 = time.perf_counter()
-            try:
-                image = self._next(self._frames)
-                q = None if self._joints is None else self._next(self._joints)
-            except StopIteration:
-                return
-            t1 = time.perf_counter()
-            rec = self.pipeline.step(image, q)
-            rec.index = self.index
-            t2 = time.perf_counter()
-            if self.robot is not None and rec.q_target is not None:
-                self._execute(rec)
-            rec.timings["grab"] = t1 - t0
-            rec.timings["hal"] = time.perf_counter() - t2
-            self.index += 1
-            n += 1
-            if self.on_iteration is not None:
-                self.on_iteration(rec, image)
-            yield rec
-
-    def _execute(self, rec: IterationRecord) -> None:
-        if not np.any(rec.dq):
-            return  # target lost or already there: hold still
-        vmax = self.robot.limits.max_velocity
-        duration = max(self.move_duration, 1.01 * float(np.max(np.abs(rec.dq) / vmax)) + DURATION_SLACK)
-        self.robot.move_to(rec.q_target, duration)
-        self.robot.wait()
 
 
 def build_pipeline(settings: dict, intrinsics: CameraIntrinsics, depth: float, *, desired_image=None,

@@ -16,6 +16,7 @@ import numpy as np
 from rigmodel.kinematics import HOME, PowerCube
 
 FAMILIES = ("home", "random")
+MAX_ROUNDS = 200  # sampling rounds before a box no posture of the family reaches is refused
 
 
 def uniform_in_box(rng: np.random.Generator, n: int, lower, upper) -> np.ndarray:
@@ -45,12 +46,23 @@ def reach_from(arm: PowerCube, goals: np.ndarray, q_start=HOME, iterations: int 
 
 
 def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: str, lower, upper) -> np.ndarray:
-    """n postures (n, 7) whose flange lies in the box [lower, upper], from the given family."""
+    """n postures (n, 7) whose flange lies in the box [lower, upper], from the given family.
+
+    Sampling runs in rounds (each tries the postures still missing); a box the family reaches
+    too rarely is refused (ValueError) after `MAX_ROUNDS` rounds, or after 3 without one hit."""
     if family not in FAMILIES:
         raise ValueError(f"posture family {family!r}: choose one of {', '.join(FAMILIES)}")
+    if n < 1:
+        raise ValueError(f"{family} postures: ask for at least one, got n = {n}")
     out = []
     have = 0
-    while have < n:
+    for round_ in range(MAX_ROUNDS + 1):
+        if have >= n:
+            break
+        if round_ == MAX_ROUNDS or (round_ >= 3 and have == 0):
+            raise ValueError(f"{family} postures: only {have} of {n} found with the flange in the box "
+                             f"{np.round(lower, 4).tolist()} – {np.round(upper, 4).tolist()} m after {round_} "
+                             f"rounds (is the box within the arm's reach?)")
         want = n - have
         if family == "home":
             q, ok = reach_from(arm, uniform_in_box(rng, want, lower, upper))

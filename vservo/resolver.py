@@ -170,7 +170,7 @@ class DLSResolver(Resolver):
 
 class LQRResolver(Resolver):
     name = "lqr"
-    _kernels = (kernels.task_jacobian, kernels.finish_step)
+    _kernels = (kernels.admit, kernels.task_jacobian, kernels.finish_step)
 
     def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP, q: float = 10.0,
                  r: float = 1.0):
@@ -179,8 +179,9 @@ class LQRResolver(Resolver):
         self.r_weight = _positive(r, "r", self.name, 1e6)
 
     def _step(self, q, e):
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(e))):
-            return np.zeros(7), kernels.NON_FINITE_INPUT
+        code, e = kernels.admit(q, e, self._arm)  # the kernels' input check and step cap, before the DARE
+        if code != 0:
+            return np.zeros(7), code
         m = kernels.task_dimension(e)
         jac = kernels.task_jacobian(q, self._arm, m)
         R = self.r_weight * np.eye(jac.shape[1])

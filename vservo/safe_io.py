@@ -233,6 +233,9 @@ def _webp_size(head: bytes):
     raise ValueError("WebP without a VP8/VP8L/VP8X header")
 
 
+IMAGE_FORMATS = ("PNG", "JPEG", "BMP", "PNM", "WebP")
+
+
 @dataclass(frozen=True)
 class ImageHeader:
     format: str
@@ -241,9 +244,11 @@ class ImageHeader:
     file_bytes: int
 
 
-def image_header(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, what: str = "image") -> ImageHeader:
+def image_header(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, what: str = "image",
+                 formats: tuple[str, ...] | None = None) -> ImageHeader:
     """Format and size of an image file from its header alone, checked against `limits` and
-    the file's byte count (`ImageLimits.max_file_bytes`).  Formats: PNG, JPEG, BMP, PNM, WebP."""
+    the file's byte count (`ImageLimits.max_file_bytes`).  Formats: PNG, JPEG, BMP, PNM, WebP
+    (or only those in `formats`)."""
     size = regular_file(path, what)
     try:
         with open(path, "rb") as fh:
@@ -259,11 +264,15 @@ def image_header(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, what: str = "
             elif head.startswith(b"RIFF") and head[8:12] == b"WEBP":
                 fmt, (w, h) = "WebP", _webp_size(head)
             else:
-                raise ValueError("not a PNG, JPEG, BMP, PNM or WebP file (unknown signature)")
+                fmt = None
     except OSError as exc:
         raise ValueError(f"{path}: {what} cannot be read ({exc.strerror})") from None
     except (ValueError, struct.error) as exc:
         raise ValueError(f"{path}: {what} has an unreadable header: {exc}") from None
+    allowed_formats = formats or IMAGE_FORMATS
+    if fmt not in allowed_formats:
+        raise ValueError(f"{path}: not a {' or '.join(allowed_formats)} {what} "
+                         f"({'a ' + fmt + ' file' if fmt else 'unknown signature'})")
     limits.check(w, h, f"{path}")
     allowed = limits.max_file_bytes(w, h)
     if size > allowed:
@@ -285,11 +294,11 @@ def quiet_opencv():
 
 
 def read_image(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, *, flags: int | None = None,
-               what: str = "image") -> np.ndarray:
+               what: str = "image", formats: tuple[str, ...] | None = None) -> np.ndarray:
     """Decode an image file after `image_header` has passed it (cv2.IMREAD_UNCHANGED unless
     `flags`): the array has the header's size, in OpenCV's order (grey, BGR or BGRA)."""
     import cv2
-    header = image_header(path, limits, what)
+    header = image_header(path, limits, what, formats)
     data = read_bytes(path, header.file_bytes, what)
     with quiet_opencv():
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
@@ -301,11 +310,12 @@ def read_image(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, *, flags: int |
     return image
 
 
-def read_bgr(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, what: str = "image") -> np.ndarray:
+def read_bgr(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, what: str = "image",
+             formats: tuple[str, ...] | None = None) -> np.ndarray:
     """A uint8 image, grey (H, W) or BGR (H, W, 3) — the project's colour convention; alpha
     is dropped, 16-bit samples are refused (ValueError naming the file)."""
     import cv2
-    image = read_image(path, limits, what=what)
+    image = read_image(path, limits, what=what, formats=formats)
     if image.dtype != np.uint8:
         raise ValueError(f"{path}: {what} has {image.dtype} samples; 8-bit grey or colour images are expected")
     if image.ndim == 3 and image.shape[2] == 4:

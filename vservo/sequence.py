@@ -1,4 +1,4 @@
-"""Recorded image sequences (`vservo-sequence/1`, DESIGN.md) and video/camera frame sources.
+"""Recorded image sequences (`vservo-sequence/1`) and video/camera frame sources.
 
 A sequence is a directory with PNG frames and `sequence.json`:
 
@@ -10,19 +10,22 @@ A sequence is a directory with PNG frames and `sequence.json`:
 
 More fields may be present (`vservo servo --record` adds "servo": the loop settings, and
 per frame "v_c", "dq", "valid": the commands issued live); they are kept in `meta` /
-`FrameInfo.extra`.  Frames load as uint8 arrays: grey (H, W) for 1-channel PNGs, RGB
-(H, W, 3) otherwise (PNG files hold RGB; OpenCV's BGR order is undone on read and write).
+`FrameInfo.extra`.  Frames load as uint8 arrays in the project's one colour convention:
+grey (H, W) for 1-channel PNGs, BGR (H, W, 3) otherwise (OpenCV's order, as cameras give it).
 
-Validation is strict (`read_sequence`): every required field present with the right type
-and value, every listed file present and a PNG (signature and IHDR checked at once) whose
-size equals the intrinsics' width × height; a PNG that fails to decode is reported when
-loaded.  Each failure is a ValueError naming the file and the field.
+Validation is strict (`read_sequence`) and defensive (`vservo.safe_io`): the index is at most
+`MAX_INDEX_BYTES` and `MAX_JSON_DEPTH` deep, lists at most `MAX_FRAMES` frames; every
+required field is present with the right type and value; the "servo" settings pass
+`validate_servo_settings`; every listed file resolves inside the sequence folder (absolute
+names, `..` and links leading out are refused, with one message whatever lies outside), is
+present and a PNG whose header (checked at once, against `ImageLimits`) gives the
+intrinsics' width × height, and whose byte count such an image can need; a PNG that fails
+to decode is reported when loaded.  Each failure is a ValueError naming the file and the field.
 """
 from __future__ import annotations
 
 import json
 import math
-import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,13 +33,25 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rigmodel.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics, Frame
 from vservo.features import Features
+from vservo.safe_io import (DEFAULT_IMAGE_LIMITS, ImageLimits, image_header, inside_folder, load_json, quiet_opencv,
+                            read_bgr)
 
 FORMAT = "vservo-sequence/1"
 INDEX = "sequence.json"
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 FEATURE_NAMES = ("xg", "yg", "a", "alpha")
+MAX_INDEX_BYTES = 64 * 1024 * 1024
+MAX_JSON_DEPTH = 16
+MAX_FRAMES = 1_000_000
+_PNG = ("PNG",)
+
+#: Servo settings by meaning: numeric ones as (low, high], the range the CLI accepts.
+SERVO_RANGES = {"gain": (0.0, 1e3), "dt": (1e-3, 10.0), "max_linear": (0.0, 10.0), "max_angular": (0.0, 10.0)}
+
+
+class SequenceEnded(EOFError):
+    """`SequenceCamera.grab()` past the last frame: the end of an offline run (not a fault)."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +73,7 @@ class Sequence:
     desired_file: str | None = None
     desired_features: Features | None = None
     meta: dict = field(default_factory=dict)
+    image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS
 
     def __len__(self) -> int:
         return len(self.frame_info)
@@ -67,8 +83,10 @@ class Sequence:
         return all(f.q is not None for f in self.frame_info)
 
     def load(self, name: str) -> np.ndarray:
-        """Decode one PNG of the sequence (ValueError naming it if corrupt or of the wrong size)."""
-        return load_png(self.path / name, self.intrinsics)
+        """Decode one PNG of the sequence, grey or BGR (ValueError naming it if outside the folder,
+        corrupt or of the wrong size)."""
+        file = inside_folder(self.path, name, f"{self.path / INDEX}: frame file")
+        return load_png(file, self.intrinsics, self.image_limits)
 
     def desired_image(self) -> np.ndarray | None:
         return None if self.desired_file is None else self.load(self.desired_file)
@@ -82,27 +100,37 @@ class Sequence:
             yield f.q
 
 
+class SequenceCamera:
+    """A recorded sequence as a `rigmodel.camera.Camera`: `grab()` returns its frames in order as
+    `Frame(image, t, index)` (t: the recorded time, s) and raises `SequenceEnded` after the last."""
+
+    def __init__(self, sequence: Sequence):
+        self.sequence = sequence
+        self.intrinsics = sequence.intrinsics
+        self.index = 0
+
+    def grab(self) -> Frame:
+        if self.index >= len(self.sequence):
+            raise SequenceEnded(f"{self.sequence.path}: all {len(self.sequence)} frames replayed")
+        info = self.sequence.frame_info[self.index]
+        frame = Frame(self.sequence.load(info.file), info.t, self.index)
+        self.index += 1
+        return frame
+
+    def close(self) -> None:
+        self.index = len(self.sequence)
+
+
 def _where(path: Path, field_name: str) -> str:
     return f"{path}: field {field_name!r}"
 
 
-def _number(value, path: Path, name: str, *, positive: bool = False) -> float:
+def _number(value, path: Path | str, name: str, *, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ValueError(f"{_where(path, name)} must be a finite number, got {value!r}")
     if positive and value <= 0:
         raise ValueError(f"{_where(path, name)} must be > 0, got {value!r}")
     return float(value)
-
-
-def _png_size(file: Path, index: Path, name: str) -> tuple[int, int]:
-    """(width, height) from the PNG signature and IHDR chunk, without decoding."""
-    if not file.is_file():
-        raise ValueError(f"{_where(index, name)}: frame file {file} is missing")
-    with open(file, "rb") as fh:
-        head = fh.read(24)
-    if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
-        raise ValueError(f"{file}: not a PNG file (bad signature or header), listed in {_where(index, name)}")
-    return struct.unpack(">II", head[16:24])
 
 
 def _check_size(size: tuple[int, int], intr: CameraIntrinsics, file: Path) -> None:
@@ -111,29 +139,41 @@ def _check_size(size: tuple[int, int], intr: CameraIntrinsics, file: Path) -> No
                          f"width×height {intr.width}×{intr.height}")
 
 
-def load_png(file: Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
-    """uint8 grey (H, W) or RGB (H, W, 3) image of a PNG file; ValueError if it cannot be decoded."""
+def _listed_png(root: Path, name, index: Path, field_name: str, intr: CameraIntrinsics,
+                limits: ImageLimits) -> None:
+    """Check a file the index lists: a name inside the folder, a PNG of the intrinsics' size."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{_where(index, field_name)} must be a file name, got {name!r}")
+    file = inside_folder(root, name, _where(index, field_name))
+    if not file.is_file():
+        raise ValueError(f"{_where(index, field_name)}: frame file {root / name} is missing")
+    try:
+        header = image_header(file, limits, "image", _PNG)
+    except ValueError as exc:
+        raise ValueError(f"{exc}, listed in {_where(index, field_name)}") from None
+    _check_size((header.width, header.height), intr, root / name)
+
+
+def load_png(file: Path, intrinsics: CameraIntrinsics | None = None,
+             limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -> np.ndarray:
+    """uint8 grey (H, W) or BGR (H, W, 3) image of a PNG file (header and size checked first,
+    `vservo.safe_io.read_bgr`); ValueError naming the file if it cannot be decoded."""
     if not Path(file).is_file():
         raise ValueError(f"{file}: frame file is missing")
-    data = np.fromfile(str(file), dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if image is None or image.dtype != np.uint8:
-        raise ValueError(f"{file}: corrupt or unsupported PNG (could not decode an 8-bit image)")
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    image = read_bgr(file, limits, "frame", _PNG)
     if intrinsics is not None:
         _check_size((image.shape[1], image.shape[0]), intrinsics, Path(file))
     return image
 
 
 def save_png(file: Path, image: np.ndarray) -> None:
-    """Write a uint8 grey or RGB image as PNG (maximum compression)."""
+    """Write a uint8 grey or BGR image as PNG (maximum compression)."""
     image = np.asarray(image)
-    if image.dtype != np.uint8 or image.ndim not in (2, 3):
-        raise ValueError(f"{file}: can only save uint8 grey or RGB images, got {image.dtype} {image.shape}")
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(file), image, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+    if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise ValueError(f"{file}: can only save uint8 grey or BGR images, got {image.dtype} {image.shape}")
+    with quiet_opencv():
+        ok = cv2.imwrite(str(file), image, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
         raise OSError(f"{file}: could not write the PNG")
 
 
@@ -143,16 +183,62 @@ def _q(value, index: Path, name: str) -> np.ndarray:
     return np.array([_number(v, index, f"{name}[{j}]") for j, v in enumerate(value)])
 
 
-def read_sequence(directory) -> Sequence:
+def validate_servo_settings(settings, where: str = "servo settings") -> dict:
+    """The servo loop settings (keys of `vservo.pipeline.DEFAULT_SETTINGS`) checked by meaning, as
+    the CLI checks its flags: ValueError starting with `where` and naming the field otherwise.
+
+    gain: a number or 4 numbers in SERVO_RANGES["gain"]; dt, max_linear, max_angular: numbers in
+    their SERVO_RANGES (low, high]; interaction, polarity, resolver, task: one of their names;
+    critic: null or a file name; hand_eye: a 4×4 rigid transform.  Returns a new dict of the
+    given fields with plain Python values (floats, lists)."""
+    from rigmodel.frames import check_transform
+    from vservo.control import INTERACTIONS
+    from vservo.features import POLARITIES
+    from vservo.pipeline import DEFAULT_SETTINGS, TASKS
+    from vservo.resolver import RESOLVERS
+
+    if not isinstance(settings, dict):
+        raise ValueError(f"{where} must be an object, got {type(settings).__name__}")
+    unknown = sorted(set(settings) - set(DEFAULT_SETTINGS))
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {', '.join(map(str, unknown))} "
+                         f"(known: {', '.join(DEFAULT_SETTINGS)})")
+    choices = {"interaction": INTERACTIONS, "polarity": POLARITIES, "resolver": tuple(RESOLVERS), "task": TASKS}
+    out = {}
+    for name, value in settings.items():
+        field_where = f"{where}.{name}"
+        if name in SERVO_RANGES:
+            low, high = SERVO_RANGES[name]
+            values = value if name == "gain" and isinstance(value, list) and len(value) == 4 else [value]
+            for v in values:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and low < v <= high):
+                    raise ValueError(f"{field_where} must be {'a number or 4 numbers' if name == 'gain' else 'a number'}"
+                                     f" in ({low:g}, {high:g}], got {value!r}")
+            out[name] = [float(v) for v in values] if len(values) == 4 else float(values[0])
+        elif name in choices:
+            if value not in choices[name]:
+                raise ValueError(f"{field_where} must be one of {', '.join(choices[name])}, got {value!r}")
+            out[name] = value
+        elif name == "critic":
+            if value is not None and (not isinstance(value, str) or not value or "\x00" in value):
+                raise ValueError(f"{field_where} must be null or a file name, got {value!r}")
+            out[name] = value
+        else:  # hand_eye
+            if not (isinstance(value, list) and len(value) == 4
+                    and all(isinstance(row, list) and len(row) == 4 for row in value)
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for row in value for v in row)):
+                raise ValueError(f"{field_where} must be a 4×4 list of numbers (T_flange_camera), got {value!r}")
+            out[name] = check_transform(np.array(value, dtype=float), field_where).tolist()
+    return out
+
+
+def read_sequence(directory, image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -> Sequence:
     """Open and validate the sequence in `directory` (see the module docstring)."""
     root = Path(directory)
     index = root / INDEX
     if not index.is_file():
         raise ValueError(f"{index}: missing (not a vservo sequence directory)")
-    try:
-        doc = json.loads(index.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{index}: not valid JSON ({exc})") from None
+    doc = load_json(index, max_bytes=MAX_INDEX_BYTES, max_depth=MAX_JSON_DEPTH, what="sequence index")
     if not isinstance(doc, dict):
         raise ValueError(f"{index}: the top level must be an object")
     for name in ("format", "intrinsics", "depth", "desired", "frames"):
@@ -164,6 +250,7 @@ def read_sequence(directory) -> Sequence:
         raise ValueError(f"{_where(index, 'intrinsics')} must be an object")
     try:
         intr = CameraIntrinsics.from_dict(doc["intrinsics"])
+        image_limits.check(intr.width, intr.height, _where(index, "intrinsics"))
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{_where(index, 'intrinsics')}: {exc}") from None
     depth = _number(doc["depth"], index, "depth", positive=True)
@@ -174,9 +261,7 @@ def read_sequence(directory) -> Sequence:
         raise ValueError(f"{_where(index, 'desired')} must be an object with 'image' or 'features'")
     if "image" in desired:
         desired_file = desired["image"]
-        if not isinstance(desired_file, str) or not desired_file:
-            raise ValueError(f"{_where(index, 'desired.image')} must be a file name, got {desired_file!r}")
-        _check_size(_png_size(root / desired_file, index, "desired.image"), intr, root / desired_file)
+        _listed_png(root, desired_file, index, "desired.image", intr, image_limits)
     else:
         fd = desired["features"]
         if not isinstance(fd, dict):
@@ -193,6 +278,8 @@ def read_sequence(directory) -> Sequence:
     frames = doc["frames"]
     if not isinstance(frames, list) or not frames:
         raise ValueError(f"{_where(index, 'frames')} must be a non-empty list")
+    if len(frames) > MAX_FRAMES:
+        raise ValueError(f"{_where(index, 'frames')} lists {len(frames):,} frames, more than the {MAX_FRAMES:,} allowed")
     infos = []
     for i, fr in enumerate(frames):
         where = f"frames[{i}]"
@@ -201,15 +288,15 @@ def read_sequence(directory) -> Sequence:
         for k in ("file", "t"):
             if k not in fr:
                 raise ValueError(f"{_where(index, f'{where}.{k}')} is missing")
-        if not isinstance(fr["file"], str) or not fr["file"]:
-            raise ValueError(f"{_where(index, f'{where}.file')} must be a file name, got {fr['file']!r}")
         t = _number(fr["t"], index, f"{where}.t")
         q = _q(fr["q"], index, f"{where}.q") if "q" in fr else None
-        _check_size(_png_size(root / fr["file"], index, f"{where}.file"), intr, root / fr["file"])
+        _listed_png(root, fr["file"], index, f"{where}.file", intr, image_limits)
         extra = {k: v for k, v in fr.items() if k not in ("file", "t", "q")}
         infos.append(FrameInfo(fr["file"], t, q, extra))
     meta = {k: v for k, v in doc.items() if k not in ("format", "intrinsics", "depth", "desired", "frames")}
-    return Sequence(root, intr, depth, infos, desired_file, desired_features, meta)
+    if "servo" in meta:
+        meta["servo"] = validate_servo_settings(meta["servo"], _where(index, "servo"))
+    return Sequence(root, intr, depth, infos, desired_file, desired_features, meta, image_limits)
 
 
 class SequenceWriter:
@@ -256,7 +343,7 @@ class SequenceWriter:
 
 
 class VideoFrames:
-    """Frames of a video file or a live camera (cv2.VideoCapture), as RGB uint8 arrays.
+    """Frames of a video file or a live camera (cv2.VideoCapture), as uint8 BGR (or grey) arrays.
 
     `source`: a file path or a camera index.  Iterating yields frames until the stream
     ends; `grab()` returns the next frame or raises OSError.  Frames whose size differs
@@ -266,7 +353,8 @@ class VideoFrames:
         if isinstance(source, (str, Path)) and not Path(source).is_file():
             raise ValueError(f"{source}: video file is missing")
         self.source, self.intrinsics = source, intrinsics
-        self.capture = cv2.VideoCapture(source if isinstance(source, int) else str(source))
+        with quiet_opencv():
+            self.capture = cv2.VideoCapture(source if isinstance(source, int) else str(source))
         if not self.capture.isOpened():
             raise OSError(f"{source}: cv2.VideoCapture could not open it")
 
@@ -276,7 +364,7 @@ class VideoFrames:
             return None
         if self.intrinsics is not None:
             _check_size((frame.shape[1], frame.shape[0]), self.intrinsics, Path(str(self.source)))
-        return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB) if frame.ndim == 3 else frame
+        return frame
 
     def grab(self) -> np.ndarray:
         frame = self._read()

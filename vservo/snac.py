@@ -31,14 +31,33 @@ In the linear case (constant J) the fixed point is eq. (10): W = P − Q =
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from vservo.critic import FuzzyCritic
 from rigmodel.kinematics import PowerCube, rotation_exp, rotation_log
-from vservo.postures import sample_postures, uniform_in_box
+from vservo.critic import FuzzyCritic
+from vservo.postures import FAMILIES, sample_postures, uniform_in_box
+
+MAX_POINTS = 10_000_000          # operating points: 20× the paper's 500 000
+MAX_STEPS = 1_000                # steps from each point
+MAX_TRANSITIONS = 1_000_000_000  # points × steps × passes: hours of training, not weeks
+MAX_RADIUS = 5.0                 # m: a zone radius past the arm's reach means nothing
+MAX_MEMORY_BYTES = 2 * 1024 ** 3  # the least-squares fit's working set (`training_memory_bytes`)
+
+
+def _check_int(name: str, value, low: int, high: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+        raise ValueError(f"training: {name} must be an integer in {low}..{high:,}, got {value!r}")
+
+
+def _check_float(name: str, value, low: float, high: float, *, open_low: bool = False) -> None:
+    ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not (low < value if open_low else low <= value) or value > high:
+        raise ValueError(f"training: {name} must be a finite number in {'(' if open_low else '['}{low:g}, "
+                         f"{high:g}], got {value!r}")
 
 
 @dataclass
@@ -56,6 +75,57 @@ class TrainingConfig:
     fit_samples: int = 20_000                  # transitions per least-squares fit (random subset)
     ridge: float = 1e-6                        # ρ relative to the mean diagonal of the normal matrix
     seed: int = 0
+
+    def __post_init__(self):
+        """Every setting by its meaning (ValueError naming it); sizes bounded so a run ends."""
+        for name, low, high in (("points", 1, MAX_POINTS), ("steps", 1, MAX_STEPS), ("batch", 1, 1_000_000),
+                                ("max_passes", 1, 100), ("pool", 1, 1_000_000), ("fit_samples", 1, 1_000_000),
+                                ("seed", 0, 2 ** 63 - 1)):
+            _check_int(name, getattr(self, name), low, high)
+        try:
+            self.radii = tuple(self.radii)
+        except TypeError:
+            raise ValueError(f"training: radii must be a sequence of numbers, got {self.radii!r}") from None
+        if not 1 <= len(self.radii) <= 20:
+            raise ValueError(f"training: 1 to 20 zone radii, got {len(self.radii)}")
+        for i, c in enumerate(self.radii):
+            _check_float(f"radii[{i}]", c, 1e-4, MAX_RADIUS)
+        _check_float("learning_rate", self.learning_rate, 0.0, 1.0, open_low=True)
+        _check_float("tol", self.tol, 0.0, 1.0)
+        _check_float("max_step", self.max_step, 0.0, math.pi, open_low=True)
+        _check_float("ridge", self.ridge, 0.0, 1.0)
+        if self.postures not in FAMILIES:
+            raise ValueError(f"training: postures {self.postures!r}: choose one of {', '.join(FAMILIES)}")
+        if self.planned_transitions > MAX_TRANSITIONS:
+            raise ValueError(f"training: points × steps × zones × passes = {self.planned_transitions:,} transitions, "
+                             f"more than the {MAX_TRANSITIONS:,} allowed")
+
+    @property
+    def per_zone(self) -> int:
+        return max(1, self.points // len(self.radii))
+
+    @property
+    def planned_transitions(self) -> int:
+        """Transitions if every zone runs all its passes (the most a run can take)."""
+        return self.per_zone * self.steps * len(self.radii) * self.max_passes
+
+
+def training_memory_bytes(critic: FuzzyCritic, config: TrainingConfig) -> int:
+    """Bytes the batched fit holds at its peak: regressors φ (≈ fit_samples × n_rules·m, twice while
+    they are stacked), the normal matrix (n_rules·m)² (twice while solved) and the batch's
+    memberships (3 × batch × n_rules)."""
+    n_rules, m = critic.grid.n_rules, critic.Q.shape[0]
+    rows = min(config.fit_samples + config.steps, config.batch * config.steps)
+    return 8 * (2 * rows * n_rules * m + 2 * (n_rules * m) ** 2 + 3 * config.batch * n_rules)
+
+
+def check_resources(critic: FuzzyCritic, config: TrainingConfig) -> None:
+    """ValueError (saying the bound) if the fit would need more than MAX_MEMORY_BYTES."""
+    need = training_memory_bytes(critic, config)
+    if need > MAX_MEMORY_BYTES:
+        raise ValueError(f"training: {critic.grid.zones} zones on the {critic.Q.shape[0]}-D task need about "
+                         f"{need / 1024 ** 3:.1f} GiB for the least-squares fit, more than the "
+                         f"{MAX_MEMORY_BYTES / 1024 ** 3:.0f} GiB allowed: use fewer zones")
 
 
 class ArmPlant:
@@ -151,11 +221,13 @@ class LinearPlant:
 def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> dict:
     """Run SNAC on `critic` in place; returns a summary (passes, changes, throughput).
 
-    `progress(done_transitions, total_planned, text)` is called after each batch.
+    `progress(done_transitions, total_planned, text)` is called after each batch; the plan counts
+    every pass of every zone and drops the passes a zone skips once it has converged.
     """
+    check_resources(critic, config)
     rng = np.random.default_rng(config.seed)
-    per_zone = max(1, config.points // len(config.radii))
-    planned = per_zone * config.steps * len(config.radii)
+    per_zone = config.per_zone
+    planned = config.planned_transitions
     done = 0
     history = []
     t0 = time.perf_counter()
@@ -177,7 +249,10 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> 
             change = float(np.linalg.norm(critic.weights - before) / np.linalg.norm(before))
             history.append({"zone": zone + 1, "radius": radius, "pass": pass_ + 1, "relative_change": change})
             if change < config.tol:
+                planned -= (config.max_passes - pass_ - 1) * per_zone * config.steps
                 break
+    if progress:
+        progress(done, planned, "done")
     elapsed = time.perf_counter() - t0
     summary = {"transitions": done, "seconds": elapsed, "transitions_per_s": done / elapsed, "history": history}
     critic.settings = {**critic.settings, "training": asdict(config), "summary": {
@@ -216,6 +291,8 @@ def _transitions(critic, plant, state, steps, rng, fit_samples):
             phis.append((mu[pick, :, None] * (e[pick] * scale[:, None])[:, None, :]).reshape(len(pick), -1))
             targets.append(lam_t * scale[:, None])
         x, e, jac, mu = x1, e1, jac1, mu1
+    if not phis:
+        raise ValueError("training: every error of the batch was zero (radii too small to learn from)")
     return np.concatenate(phis), np.concatenate(targets)
 
 

@@ -57,9 +57,21 @@ from canopen.sdo import SdoAbortedError
 
 from hal.cia402 import od as O
 from hal.cia402.codes import register_for
-from hal.cia402.statemachine import (CW_FAULT_RESET, CW_NEW_SETPOINT, CW_RELATIVE, SW_INTERNAL_LIMIT, SW_OMS_12,
-                                     SW_OMS_13, SW_QUICK_STOP, SW_REMOTE, SW_TARGET_REACHED, SW_VOLTAGE_ENABLED,
-                                     State, decode_command, transition)
+from hal.cia402.statemachine import (
+    CW_FAULT_RESET,
+    CW_NEW_SETPOINT,
+    CW_RELATIVE,
+    SW_INTERNAL_LIMIT,
+    SW_OMS_12,
+    SW_OMS_13,
+    SW_QUICK_STOP,
+    SW_REMOTE,
+    SW_TARGET_REACHED,
+    SW_VOLTAGE_ENABLED,
+    State,
+    decode_command,
+    transition,
+)
 from hal.cia402.units import INT32_MAX, INT32_MIN, counts_per_radian
 from hal.powercube.motion import Hold, Linear, Trapezoid, Velocity
 

@@ -23,26 +23,16 @@ import time
 from collections.abc import Mapping
 
 import can
-import canopen
 import numpy as np
 
+from hal.cia402.bus import DEFAULT_NODE_IDS, bus_config, check_node_ids, new_network
 from hal.cia402.emulated_drive import EmulatedDrive
 from hal.cia402.od import load_od
 from hal.cia402.statemachine import State
 
 logger = logging.getLogger(__name__)
 
-#: Node ids of a 7-joint arm, joint 1 first (node 1 is left for the master).
-DEFAULT_NODE_IDS = (2, 3, 4, 5, 6, 7, 8)
 _SYNC, _NMT, _HEARTBEAT = 0x80, 0x000, 0x700
-
-
-def check_node_ids(node_ids, what: str) -> list[int]:
-    """`node_ids` as a list of distinct ints in 1..127 (ValueError naming `what` otherwise)."""
-    ids = [int(n) for n in node_ids]
-    if not ids or len(set(ids)) != len(ids) or not all(1 <= n <= 127 for n in ids):
-        raise ValueError(f"{what}: node ids must be distinct and in 1..127, got {ids}")
-    return ids
 
 
 class EmulatedCia402Chain:
@@ -62,7 +52,7 @@ class EmulatedCia402Chain:
         if not tick > 0:
             raise ValueError(f"emulator: tick must be > 0 s, got {tick}")
         self._config = dict(bus) if isinstance(bus, Mapping) else None
-        self.network = canopen.Network(None if self._config is not None else bus)
+        self.network = new_network(None if self._config is not None else bus)
         self._lock = threading.RLock()
         self._tick = float(tick)
         self.drives = {nid: EmulatedDrive(nid, load_od(eds, nid), q, referenced=referenced, lock=self._lock,
@@ -198,12 +188,13 @@ class EmulatedCia402Chain:
                     drive.update(now)
 
 
-def start_emulated_chain(interface: str | None, channel, node_ids=None, initial_positions=None,
+def start_emulated_chain(interface: str | None, channel, node_ids=None, initial_positions=None, *,
+                         bitrate: int | None = None, bus_options: dict | None = None,
                          **kwargs) -> EmulatedCia402Chain:
-    """Started `EmulatedCia402Chain` on `can.Bus(interface=…, channel=…)` (only what is given is
-    passed; python-can's configuration supplies the rest).  Default node ids 2..8.  `kwargs`
-    go to `EmulatedCia402Chain` (eds, referenced, tick)."""
-    config = {k: v for k, v in (("interface", interface), ("channel", channel)) if v is not None}
+    """Started `EmulatedCia402Chain` on `can.Bus(interface=…, channel=…, bitrate=…, **bus_options)`
+    (only what is given is passed; python-can's configuration supplies the rest).  Default node
+    ids 2..8.  `kwargs` go to `EmulatedCia402Chain` (eds, referenced, tick)."""
+    config = bus_config(interface, channel, bitrate, bus_options)
     chain = EmulatedCia402Chain(config, DEFAULT_NODE_IDS if node_ids is None else node_ids,
                                 initial_positions=initial_positions, **kwargs)
     try:

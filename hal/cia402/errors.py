@@ -7,7 +7,7 @@ from hal.cia402.codes import describe_code, register_names
 from hal.errors import CommunicationTimeout, ModuleError
 
 
-class _NodeError(ModuleError):
+class NodeError(ModuleError):
     """A `ModuleError` whose message says "node N" (CANopen's word) instead of "module N"."""
 
     def __init__(self, node: int, flags, text: str):
@@ -16,7 +16,7 @@ class _NodeError(ModuleError):
         self.args = (f"node {node}: {text} [{', '.join(self.flags) or 'no flags'}]",)
 
 
-class DriveFault(_NodeError):
+class DriveFault(NodeError):
     """A drive reports a fault: its statusword fault bit, or an EMCY message.
 
     `node` is the node id, `error_code` the drive's 0x603F (or None if not read),
@@ -36,7 +36,7 @@ class DriveFault(_NodeError):
         super().__init__(node, flags, "; ".join(parts))
 
 
-class SdoAbort(_NodeError):
+class SdoAbort(NodeError):
     """A node aborted an SDO transfer: `index`, `subindex`, `abort_code` (CiA 301 abort codes)."""
 
     def __init__(self, node: int, index: int, subindex: int, abort_code: int, action: str = "access"):

@@ -9,12 +9,25 @@ increments/s² (the factor group 0x608F/0x6091 gives increments per joint revolu
 """
 from __future__ import annotations
 
+import importlib.metadata
 from pathlib import Path
 
 import canopen
 
+_EDS_NAME = "cia402_drive.eds"
+
+
+def _builtin_eds() -> Path:
+    """data/cia402/ of the source tree (or an editable install), else of the installed distribution
+    (where data/ is the package `vservo.data`; found without importing `vservo`)."""
+    here = Path(__file__).resolve().parents[2] / "data" / "cia402" / _EDS_NAME
+    if here.is_file():
+        return here
+    return Path(str(importlib.metadata.distribution("vservo").locate_file(f"vservo/data/cia402/{_EDS_NAME}")))
+
+
 #: The built-in EDS (shipped in data/cia402/).
-EDS_FILE = Path(__file__).resolve().parents[2] / "data" / "cia402" / "cia402_drive.eds"
+EDS_FILE = _builtin_eds()
 
 # CiA 301 communication objects
 DEVICE_TYPE = 0x1000
@@ -62,8 +75,9 @@ SUPPORTED_DRIVE_MODES = 0x6502
 #: Device type 0x1000: the low 16 bits name the device profile, 402 for drives.
 DRIVE_PROFILE = 402
 
-#: PDO mapping entry: index << 16 | subindex << 8 | length in bits (CiA 301).
+
 def mapping_entry(index: int, subindex: int, bits: int) -> int:
+    """A PDO mapping entry (CiA 301): index << 16 | subindex << 8 | length in bits."""
     return index << 16 | subindex << 8 | bits
 
 

@@ -22,8 +22,8 @@ Motion, after the shared checks of `hal.base.Robot`:
   is queued replaces it.  The chain follows the steps it sent by host time and by the
   acknowledgements' FULLBUFFER, so `step_start()` is where the next step starts: the running
   step's target while a step is queued behind it, else the last target sent, else (after a
-  reset, a halt, homing or a velocity command) the measured position.  Within `timeout` s of
-  the running step's end both places are possible, and both are checked.
+  reset, a halt, homing or a velocity command) the measured position.  Within 10 ms of the
+  running step's end both places are possible, and both are checked.
 - `set_velocities(qd)`: one FVEL_ACK per module.
 
 Faults latch the chain (motion raises `RobotHalted` until `reset()`) and broadcast HaltAll
@@ -34,9 +34,11 @@ malformed or unpairable answer (`ProtocolError`), another master commanding the 
 (`BusConflict`), and a NOT_OK acknowledgement whose module then reports ERROR, HALTED,
 POWERFAULT/POW_*, BEYOND_SOFT/HARD or has lost HOME_OK (`ModuleError`).
 
-Watchdog (`watchdog=True`): `keep_alive()` — and the polling of `wait()` and homing —
-broadcast WatchdogRefreshAll.  The first refresh arms the modules' watchdog; from then on
-a module halts when refreshes stop (`reset()` clears that).
+Watchdog (`watchdog=True`): `keep_alive()` broadcasts WatchdogRefreshAll.  The first refresh
+arms the modules' watchdog; from then on a module halts when refreshes stop (`reset()` clears
+that), and the chain's own waits (`wait()`, homing) refresh it while they poll.  So nothing
+before the control loop's first `keep_alive()` (start-up, a first point move, a long
+computation) can trip it, and any pause of the loop afterwards does.
 """
 from __future__ import annotations
 
@@ -62,6 +64,8 @@ _HALT_ALL = P.broadcast(AllCmd.HALT_ALL)
 _WATCHDOG = P.broadcast(AllCmd.WATCHDOG_REFRESH_ALL)
 _MAX_STEP_MS = 0xFFFF
 _POLL = 0.002  # s between state polls while waiting
+#: s: how far the host's view of a step's start and end may be off the module's (send latency, clocks)
+_START_MARGIN = 0.01
 
 
 def _get_requests(module_ids, params) -> dict:
@@ -121,6 +125,7 @@ class PowerCubeChain(Robot):
         self._last_target: np.ndarray | None = None
         self._feedback: tuple[np.ndarray, float] | None = None
         self._velocity_mode = False
+        self._watchdog_armed = False
         self._short: list[int] = []
         self._unhomed: list[int] = []
         try:
@@ -162,7 +167,8 @@ class PowerCubeChain(Robot):
         self._limits = self._read_limits(model_limits)
 
     @staticmethod
-    def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = 0.02, log: can.Listener | None = None) -> list[int]:
+    def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = 0.02,
+                 log: can.Listener | None = None) -> list[int]:
         """Ids of the modules answering GetExtended(DefCubeVersion) within `timeout` s, sorted."""
         return _discover(CanLink(bus, log), ids, timeout)
 
@@ -290,12 +296,13 @@ class PowerCubeChain(Robot):
 
     def keep_alive(self) -> None:
         """Read what the bus holds (another master, stray answers) and, with the watchdog, broadcast
-        WatchdogRefreshAll."""
+        WatchdogRefreshAll (the first one arms the modules' watchdog)."""
         try:
             self._settle_owed_halt()
             self._link.drain()
             if self.watchdog:
                 self._link.send(_WATCHDOG)
+                self._watchdog_armed = True
         except RobotError as exc:
             self._fault(exc)
             raise
@@ -310,7 +317,7 @@ class PowerCubeChain(Robot):
     # ------------------------------------------------------------ step buffer
     def _starts(self) -> list[np.ndarray]:
         """Where the next step may start, the likeliest first (module doc: step buffer)."""
-        now, margin = time.monotonic(), self.timeout
+        now, margin = time.monotonic(), _START_MARGIN
         steps = self._steps
         while steps and steps[0].end + margin < now:
             steps.pop(0)
@@ -389,7 +396,7 @@ class PowerCubeChain(Robot):
             raise
 
     def _refresh_watchdog(self) -> None:
-        if self.watchdog:
+        if self._watchdog_armed:
             try:
                 self._link.send(_WATCHDOG)
             except BusError as exc:

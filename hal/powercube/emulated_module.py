@@ -2,7 +2,8 @@
 
 Behaviour (protocol page, "behaviour worth emulating"):
 - A module with a fault bit (ERROR, HALTED, POWERFAULT/POW_*, BEYOND_SOFT/HARD) answers
-  every command but does not move; Reset clears the fault bits and stops motion.
+  every command but does not move; Reset clears the fault bits (unless the fault is made
+  to resist it, `resets_resisted`) and stops motion.
 - A position target outside [MinPos, MaxPos] stops the module with BEYOND_SOFT; a
   velocity motion that reaches MinPos/MaxPos stops there with BEYOND_SOFT.
 - Ramps (FRAMP/IRAMP) follow a rest-to-rest trapezoid bounded by min(TargetVel, MaxVel)
@@ -28,8 +29,19 @@ import math
 import struct
 
 from hal.powercube import motion
-from hal.powercube.protocol import (FAULT_BITS, MODE_LAYOUTS, PARAM_TYPES, AllCmd, Answer, Cmd,
-                                    CubeState as S, Mode, Param, Request, ShortState)
+from hal.powercube.protocol import (
+    FAULT_BITS,
+    MODE_LAYOUTS,
+    PARAM_TYPES,
+    AllCmd,
+    Answer,
+    Cmd,
+    Mode,
+    Param,
+    Request,
+    ShortState,
+)
+from hal.powercube.protocol import CubeState as S
 
 _F32 = struct.Struct("<f")
 _INT32 = (-2 ** 31, 2 ** 31 - 1)
@@ -85,6 +97,7 @@ class EmulatedModule:
         self.segment = motion.Hold(f32(position))
         self.queued: tuple[float, float] | None = None  # (target, duration) of the buffered step
         self.dio = 0
+        self.resets_resisted = 0  # how many coming Resets leave the fault bits in place (fault injection)
 
     # ------------------------------------------------------------ time evolution
     def settle(self, t: float) -> None:
@@ -157,6 +170,9 @@ class EmulatedModule:
 
     def reset(self, t: float) -> None:
         self.freeze(t)
+        if self.resets_resisted > 0:
+            self.resets_resisted -= 1
+            return
         self.flags &= ~RESET_CLEARS
 
     def home(self, t: float) -> None:

@@ -28,7 +28,7 @@ delayed one: a module answers in order), `duplicate_answers(n)` (sent twice),
 `corrupt_answer()` (the answer loses its last byte, so it no longer decodes), `silence(module)`
 (receives and answers nothing), `inject_error(module)` (ERROR plus a cause bit, motion stops),
 `inject_power_fault(module)` (POWERFAULT plus a POW_* bit, motion stops).  Reset clears
-injected error and power faults.
+injected error and power faults, unless `resist_resets(module, n)` makes the next n Resets fail.
 """
 from __future__ import annotations
 
@@ -45,8 +45,19 @@ import numpy as np
 
 from hal.errors import ProtocolError
 from hal.powercube.emulated_module import EmulatedModule
-from hal.powercube.protocol import (ALL_ID, GET_BASE, MAX_MODULE, MIN_MODULE, PUT_BASE, Broadcast, CubeState, Frame,
-                                    Request, decode_request, encode_answer)
+from hal.powercube.protocol import (
+    ALL_ID,
+    GET_BASE,
+    MAX_MODULE,
+    MIN_MODULE,
+    PUT_BASE,
+    Broadcast,
+    CubeState,
+    Frame,
+    Request,
+    decode_request,
+    encode_answer,
+)
 from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
 
 logger = logging.getLogger(__name__)
@@ -197,6 +208,12 @@ class EmulatedChain:
         """The module reports POWERFAULT with a POW_* bit and stops."""
         self._latch(module, CubeState.POWERFAULT | kind)
 
+    def resist_resets(self, module: int, resets: int = 1) -> None:
+        """The module's next `resets` Resets leave its fault bits in place (a fault that needs several)."""
+        mod = self._module(module)
+        with self._lock:
+            mod.resets_resisted = int(resets)
+
     def _module(self, module: int) -> EmulatedModule:
         try:
             return self.modules[module]
@@ -290,6 +307,7 @@ class EmulatedChain:
     def _emit(self, module: int, frame: Frame, fault: _AnswerFault | None) -> None:
         msgs = [can.Message(arbitration_id=frame.id, data=frame.data, is_extended_id=False)]
         now = time.monotonic()
+        self._flush_delayed(now)
         due = now
         if fault is not None:
             if fault.kind == "drop":

@@ -22,10 +22,13 @@ Pairing (the protocol has no sequence numbers; a module answers in the order it 
 Other frames: error frames, remote (RTR) frames, extended identifiers and frames of other
 devices are skipped.  A request frame (put 0x0E0+id, get 0x0C0+id) to one of `modules`, or a
 broadcast (0x100), that this link did not send comes from another master: `BusConflict`
-naming the module.  Interfaces that hand a sender its own frames back (udp_multicast does)
-are handled by taking a frame equal to one sent in the last `echo_window` s for its echo;
-so another master's frame identical to one of ours within that window goes unnoticed (its
-first different frame does not).
+naming the module (the answer its request will get is then expected, and dropped).  Some
+interfaces hand a sender its own frames back (udp_multicast does; socketcan with
+receive_own_messages).  A request's echo comes before its answer, so the first answer tells
+(`echoes`): on a bus that echoes, a frame equal to one sent in the last `echo_window` s and
+not yet echoed is taken for that echo (another master's identical frame inside that window
+goes unnoticed, its first different one does not); on a bus that does not, every such frame
+is another master's.
 
 Bus failures: `bus.send` / `bus.recv` raising (can.CanError, OSError: bus-off, a full
 transmit buffer, the interface gone) become `BusError` naming the frame or the operation.
@@ -37,6 +40,7 @@ exchange and every single send, so it stays readable with `can.LogReader` after 
 from __future__ import annotations
 
 import collections
+import contextlib
 import itertools
 import logging
 import time
@@ -44,8 +48,23 @@ import time
 import can
 
 from hal.errors import BusError, CommunicationTimeout, ProtocolError
-from hal.powercube.protocol import (ACK_BASE, ALL_ID, GET_BASE, MAX_MODULE, PUT_BASE, Answer, Cmd, Frame, Param,
-                                    decode_answer, describe_frame, get_extended, key_name)
+from hal.powercube.protocol import (
+    ACK_BASE,
+    ALL_ID,
+    GET_BASE,
+    MAX_MODULE,
+    PUT_BASE,
+    Answer,
+    Cmd,
+    Frame,
+    Param,
+    Request,
+    decode_answer,
+    decode_request,
+    describe_frame,
+    get_extended,
+    key_name,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -62,12 +81,12 @@ class BusConflict(ProtocolError):
 
 
 class _Asked:
-    """A request sent and not yet answered: its key, its exchange and when it was sent."""
+    """A request sent and not yet answered: its key, its exchange, when it was sent, its frame and send number."""
 
-    __slots__ = ("key", "xid", "t")
+    __slots__ = ("key", "xid", "t", "ident", "seq")
 
-    def __init__(self, key: tuple, xid: int, t: float):
-        self.key, self.xid, self.t = key, xid, t
+    def __init__(self, key: tuple, xid: int, t: float, ident: tuple | None = None, seq: int = -1):
+        self.key, self.xid, self.t, self.ident, self.seq = key, xid, t, ident, seq
 
 
 class CanLink:
@@ -84,6 +103,8 @@ class CanLink:
         self._asked: dict[int, collections.deque[_Asked]] = {}
         self._echoes: dict[tuple[int, bytes], collections.deque[int]] = {}
         self._sent: collections.deque[tuple[float, int, tuple[int, bytes]]] = collections.deque()
+        #: Whether the bus hands this link its own frames back: None until the first answer tells.
+        self.echoes: bool | None = None
         self._seq = itertools.count()
         self._xids = itertools.count(1)
 
@@ -103,10 +124,11 @@ class CanLink:
         now = time.monotonic()
         seq = next(self._seq)
         ident = (frame.id, bytes(frame.data))
-        self._sent.append((now, seq, ident))
-        self._echoes.setdefault(ident, collections.deque()).append(seq)
+        if self.echoes is not False:
+            self._sent.append((now, seq, ident))
+            self._echoes.setdefault(ident, collections.deque()).append(seq)
         if key is not None:
-            self._asked.setdefault(key[0], collections.deque()).append(_Asked(key, xid, now))
+            self._asked.setdefault(key[0], collections.deque()).append(_Asked(key, xid, now, ident, seq))
         if self.log is not None:
             msg.timestamp, msg.is_rx = time.time(), False
             self.log.on_message_received(msg)
@@ -135,9 +157,11 @@ class CanLink:
                 return None  # another device's answer
             answer = decode_answer(fid, msg.data)
             return answer, self._attribute(answer, queue, lenient)
-        if fid == ALL_ID or (GET_BASE < fid <= GET_BASE + MAX_MODULE and fid - GET_BASE in self.modules) or (
-                PUT_BASE < fid <= PUT_BASE + MAX_MODULE and fid - PUT_BASE in self.modules):
-            self._own_or_conflict(msg)
+        if (fid == ALL_ID or GET_BASE < fid <= GET_BASE + MAX_MODULE or PUT_BASE < fid <= PUT_BASE + MAX_MODULE) and (
+                not self._own_echo(msg)):
+            module = None if fid == ALL_ID else fid - (PUT_BASE if fid > PUT_BASE else GET_BASE)
+            if self.modules and (module is None or module in self.modules):
+                self._conflict(msg, module)
         return None
 
     def _attribute(self, answer: Answer, queue, lenient: bool) -> _Asked | None:
@@ -146,6 +170,8 @@ class CanLink:
             if asked.key == key:
                 for _ in range(i + 1):  # the ones before it were asked earlier and will not be answered
                     queue.popleft()
+                if self.echoes is None and asked.ident is not None:
+                    self._learn_echoes(asked)
                 return asked
         problem = (f"{key_name(key)}: an answer no request of this driver waits for (a duplicate, or one to "
                    f"another master); the request/answer pairing is lost")
@@ -154,19 +180,35 @@ class CanLink:
             return None
         raise ProtocolError(problem)
 
-    def _own_or_conflict(self, msg: can.Message) -> None:
+    def _own_echo(self, msg: can.Message) -> bool:
+        """Whether `msg` is the echo of a frame this link sent (consumed: one echo per frame)."""
         ident = (msg.arbitration_id, bytes(msg.data))
         seqs = self._echoes.get(ident)
-        if seqs:  # the echo of a frame this link sent
-            seqs.popleft()
-            if not seqs:
-                del self._echoes[ident]
-            return
-        fid = msg.arbitration_id
-        module = None if fid == ALL_ID else fid - (PUT_BASE if fid > PUT_BASE else GET_BASE)
+        if not seqs:
+            return False
+        seqs.popleft()
+        if not seqs:
+            del self._echoes[ident]
+        self.echoes = True
+        return True
+
+    def _conflict(self, msg: can.Message, module: int | None) -> None:
+        ident = (msg.arbitration_id, bytes(msg.data))
+        with contextlib.suppress(ProtocolError):
+            req = decode_request(*ident)
+            if isinstance(req, Request):  # its answer will come: remembered, so that it is dropped as not ours
+                self._asked.setdefault(module, collections.deque()).append(_Asked(req.key, 0, time.monotonic()))
         raise BusConflict(module, f"another master on the bus: {describe_frame(*ident)} to "
                                   f"{'every module' if module is None else f'module {module}'} was not sent by "
                                   "this driver (a chain takes commands from one master only)")
+
+    def _learn_echoes(self, asked: _Asked) -> None:
+        """A request's echo comes before its answer (the module answers what was on the bus): an answer
+        whose request was not echoed shows that this bus hands back nothing, and echo matching stops."""
+        if asked.seq in self._echoes.get(asked.ident, ()):
+            self.echoes = False
+            self._echoes.clear()
+            self._sent.clear()
 
     def _expire(self, now: float) -> None:
         horizon = now - self.echo_window
@@ -190,15 +232,22 @@ class CanLink:
         """Read every frame already queued: echoes and late answers are dropped, another master raises
         `BusConflict`, an unpairable answer `ProtocolError` (with `lenient`, logged and dropped)."""
         self._expire(time.monotonic())
-        while (msg := self._recv(0)) is not None:
-            self._take(msg, lenient)
+        received = False
+        try:
+            while (msg := self._recv(0)) is not None:
+                received = True
+                self._take(msg, lenient)
+        finally:
+            if received:
+                self.flush_log()
 
     # ------------------------------------------------------------ exchanges
     def _with_syncs(self, requests: dict[tuple, Frame]) -> dict[tuple, Frame]:
         syncs = {}
-        for module, queue in self._asked.items():
-            asked = {a.key for a in queue}
-            if asked.isdisjoint(requests):
+        for module in {key[0] for key in requests}:
+            queue = self._asked.get(module)
+            asked = {a.key for a in queue} if queue else ()
+            if not asked or asked.isdisjoint(requests):
                 continue
             used = asked | requests.keys()
             key = next((k for k in ((module, Cmd.GET_EXTENDED, p) for p in SYNC_PARAMS) if k not in used), None)

@@ -464,8 +464,8 @@ class SimScene:
             image = self._distortion.apply(image)
         return image if self.effects.identity else self.effects.apply(image, self._rng)
 
-    def third_person_view(self, width: int = 320, height: int = 240, *, look_at=(0.25, 0.0, 0.2),
-                          distance: float = 1.3, yaw: float = 50.0, pitch: float = -25.0,
+    def third_person_view(self, width: int = 320, height: int = 240, *, look_at=(0.22, 0.0, 0.32),
+                          distance: float = 1.0, yaw: float = 50.0, pitch: float = -20.0,
                           fov: float = 45.0) -> np.ndarray:
         """The arm seen by an outside pybullet camera, uint8 **BGR** (height, width, 3) (unlike
         `render`, ready for OpenCV and video).  The camera orbits `look_at` (base frame, m) at

@@ -1,8 +1,8 @@
 """Bench section "can_cycle": one 7-module FSTEP_ACK cycle through the driver vs a bare python-can loop.
 
 Both contenders talk to the same emulator on the same virtual channel in the same run:
-- driver: `PowerCubeChain.move_to(q, 20 ms)` (limit checks, encode, send all, collect
-  answers matched by key, decode, state check);
+- driver: `PowerCubeChain.move_to(q, 20 ms)` (limit checks, drain of the receive queue,
+  encode, send all, collect answers paired with their requests, decode, state check);
 - bare: struct-packed FSTEP_ACK frames sent with `bus.send`, the 7 answers read with
   `bus.recv` and unpacked with struct.
 
@@ -14,8 +14,8 @@ IDE, r0, DLC, data, CRC, delimiters, ACK, EOF, intermission); bit stuffing appli
 from __future__ import annotations
 
 import itertools
-import os
 import struct
+import uuid
 
 import can
 import numpy as np
@@ -62,7 +62,7 @@ def _bare_cycle(bus: can.BusABC, targets) -> callable:
 
 
 def run(quick: bool):
-    channel = f"bench-can-cycle-{os.getpid()}"
+    channel = f"bench-can-cycle-{uuid.uuid4().hex[:8]}"
     rounds, number = (5, 20) if quick else (25, 60)
     with EmulatedChain({"interface": "virtual", "channel": channel}, range(1, N_MODULES + 1)):
         bus = can.Bus(interface="virtual", channel=channel)
@@ -70,6 +70,7 @@ def run(quick: bool):
             chain = PowerCubeChain(bus, range(1, N_MODULES + 1), timeout=0.2, retries=2)
             q = [np.full(N_MODULES, 0.010), np.full(N_MODULES, 0.011)]
             driver_targets, bare_targets = itertools.cycle(q), itertools.cycle([list(v) for v in q])
+            chain.move_to(next(driver_targets), STEP_MS / 1000)  # the first step reads where the arm stands
             listener = can.Bus(interface="virtual", channel=channel)
             chain.move_to(next(driver_targets), STEP_MS / 1000)
             lengths = []

@@ -2,16 +2,20 @@
 
 Two tables: the paper's positioning step (3-D, θ1..θ6, the shipped position
 critic) and the visual servo's pose step (6-D, θ1..θ7, the shipped pose critic).
+Targets, with a pass/fail verdict per task: critic ≤ 0.5 × pinv and critic < 1 × DLS
+(median µs of `solve(q, e)`, timed interleaved in the same run).
 """
 from __future__ import annotations
 
 import numpy as np
 
+from rigmodel.kinematics import PowerCube
 from vservo.bench.timing import compare, format_table
 from vservo.critic import PAPER_REGION
-from rigmodel.kinematics import PowerCube
 from vservo.postures import sample_pairs
 from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
+
+TARGET_PER_PINV, TARGET_PER_DLS = 0.5, 1.0
 
 
 def _table(resolvers, q, e, quick):
@@ -36,8 +40,15 @@ def run(quick: bool):
                             ("pose", CriticResolver.default_pose(arm=arm), e6)):
         rows = _table({"pinv": baselines["pinv"], "critic": critic, "dls": baselines["dls"],
                        "lqr": baselines["lqr"]}, q, e, quick)
-        result[task] = rows
+        per_pinv = rows["critic"]["ratio"]
+        per_dls = rows["critic"]["median_us"] / rows["dls"]["median_us"]
+        verdict = {"critic_per_pinv": per_pinv, "critic_per_dls": per_dls,
+                   "meets_half_pinv": per_pinv <= TARGET_PER_PINV, "meets_below_dls": per_dls < TARGET_PER_DLS}
+        verdict["met"] = verdict["meets_half_pinv"] and verdict["meets_below_dls"]
+        result[task] = {"rows": rows, **verdict}
         texts.append(format_table(f"one resolver step, {task} task ({len(e)}-D step, solve(q, e)):", rows, "pinv")
-                     + f"\n  critic / dls = {rows['critic']['median_us'] / rows['dls']['median_us']:.2f}"
-                     + "   (targets: critic ≤ 0.5 × pinv, < dls)")
+                     + f"\n  critic / pinv = {per_pinv:.2f} (target ≤ {TARGET_PER_PINV}): "
+                     f"{'pass' if verdict['meets_half_pinv'] else 'FAIL'};  critic / dls = {per_dls:.2f} "
+                     f"(target < {TARGET_PER_DLS:g}): {'pass' if verdict['meets_below_dls'] else 'FAIL'}")
+    result["met"] = all(result[task]["met"] for task in ("position", "pose"))
     return result, "\n".join(texts)

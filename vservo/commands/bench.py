@@ -1,7 +1,8 @@
 """`vservo bench`: every side-by-side benchmark section, in one process.
 
 A section is a module `vservo.bench.<name>` with `run(quick: bool) -> (dict, str)`:
-its result (for --json) and a text table.
+its result (for --json) and a text table.  "fuzz" (minutes: 10⁵ fuzzed calls per resolver in
+fresh processes, every compile order, cold and warm numba cache) runs only when asked for.
 """
 from __future__ import annotations
 
@@ -9,13 +10,18 @@ import importlib
 import sys
 
 from vservo.cli import add_json_flag
+from vservo.cli_types import HelpFormatter
 
 SECTIONS = ("resolver", "training", "frontend", "can_cycle", "loop")
+ON_REQUEST = ("fuzz",)
 
 
 def register(sub):
-    p = sub.add_parser("bench", help="side-by-side timings: resolvers, training, front end, CAN cycle, loop")
-    p.add_argument("--only", choices=SECTIONS, action="append", help="run only these sections (repeatable)")
+    p = sub.add_parser("bench", help="side-by-side timings: resolvers, training, front end, CAN cycle, loop",
+                       formatter_class=HelpFormatter, description=__doc__.splitlines()[0])
+    p.add_argument("--only", choices=SECTIONS + ON_REQUEST, action="append",
+                   help=f"run only these sections (repeatable; default: {', '.join(SECTIONS)}; "
+                        f"{', '.join(ON_REQUEST)} only when named)")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (for a smoke test)")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -30,7 +36,7 @@ def run(args):
             if exc.name == f"vservo.bench.{name}":
                 continue
             raise
-        print(f"bench: {name} …", file=sys.stderr)
+        print(f"bench: {name} …", file=sys.stderr, flush=True)
         result[name], text = module.run(quick=args.quick)
         texts.append(text)
     args.text = "\n\n".join(texts)

@@ -1,59 +1,104 @@
-"""`vservo emulate-powercube`: run emulated PowerCube modules 1..N on a CAN bus until stopped.
+"""`vservo emulate-powercube`: serve emulated PowerCube modules on a CAN bus until SIGINT/SIGTERM.
 
-On `socketcan` (e.g. a `vcan0` created with `ip link add dev vcan0 type vcan`) any
-tool on the host can talk to the modules; python-can's `virtual` interface only
-connects buses of the same process.
+The bus options are python-can's: `--interface/--channel/--bitrate` go to `can.Bus` only when
+given, so python-can's configuration (config file, CAN_* environment variables) supplies the
+rest; `--bus-option KEY=VALUE` passes any other `can.Bus` keyword (e.g. `port=` of
+udp_multicast).  Across processes use `udp_multicast` (channel: the multicast group, e.g.
+239.74.163.2) or `socketcan` (e.g. a `vcan0` made with `ip link add dev vcan0 type vcan`);
+python-can's `virtual` interface only connects buses of one process.
+
+One line on stderr says what is served; at SIGINT/SIGTERM (or after `--duration` s) the
+emulator stops cleanly and the result — answers sent, malformed frames ignored — is printed.
 """
 from __future__ import annotations
 
-import math
+import signal
 import sys
+import threading
 import time
 
 import can
-import numpy as np
 
-from hal.powercube.emulator import EmulatedChain
+from hal.powercube.emulator import WATCHDOG_TIMEOUT, EmulatedChain
 from vservo.cli import add_json_flag
-from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
+from vservo.commands.rig import bus_option, id_list
 
 
 def register(sub):
-    p = sub.add_parser("emulate-powercube", help="emulate a chain of PowerCube modules on a CAN bus")
-    p.add_argument("--interface", choices=("virtual", "socketcan"), default="virtual", help="python-can interface")
-    p.add_argument("--channel", required=True, help="bus channel, e.g. vcan0")
-    p.add_argument("--modules", type=int, default=7, help="emulate module ids 1..N (default 7)")
-    p.add_argument("--bitrate", type=int, default=1_000_000, help="bit/s (default 1000000)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
+    p = sub.add_parser("emulate-powercube", help="serve emulated PowerCube modules on a CAN bus until stopped")
+    p.add_argument("--interface", help="python-can interface, e.g. udp_multicast, socketcan "
+                   "(default: python-can's configuration)")
+    p.add_argument("--channel", help="python-can channel, e.g. 239.74.163.2, vcan0 "
+                   "(default: python-can's configuration)")
+    p.add_argument("--bitrate", type=int, help="bit/s (default: python-can's configuration)")
+    p.add_argument("--bus-option", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
+                   help="another can.Bus keyword (repeatable)")
+    p.add_argument("--modules", type=id_list, default=list(range(1, 8)), metavar="IDS",
+                   help="module ids, e.g. 2,3,4 or 1-7 (default 1-7)")
+    p.add_argument("--unhomed", action="store_true", help="modules start without HOME_OK (a driver must home them)")
+    p.add_argument("--watchdog-timeout", type=float, default=WATCHDOG_TIMEOUT, metavar="S",
+                   help=f"a module halts S s after the last WatchdogRefreshAll, once it has seen one "
+                        f"(default {WATCHDOG_TIMEOUT}; 0: no watchdog)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: at SIGINT/SIGTERM)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
+def _bus_config(args) -> dict:
+    config = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate))
+              if v is not None}
+    twice = config.keys() & dict(args.bus_option).keys()
+    if twice:
+        raise ValueError(f"--bus-option {', '.join(sorted(twice))}: use --{sorted(twice)[0]}")
+    return {**config, **dict(args.bus_option)}
+
+
 def run(args):
-    n = args.modules
-    if not 1 <= n <= 31:
-        raise ValueError(f"--modules {n}: must be 1..31")
+    ids = args.modules
+    bad = [m for m in ids if not 1 <= m <= 31]
+    if bad:
+        raise ValueError(f"--modules: PowerCube module ids are 1..31, got {bad[0]}")
     if args.duration is not None and not args.duration >= 0:
         raise ValueError(f"--duration {args.duration}: must be ≥ 0")
-    default_velocity = JointLimits().max_velocity[0]
-    limits = JointLimits(np.resize(DEFAULT_LOWER, n), np.resize(DEFAULT_UPPER, n), np.full(n, default_velocity))
-    config = {"interface": args.interface, "channel": args.channel, "bitrate": args.bitrate}
+    if not args.watchdog_timeout >= 0:
+        raise ValueError(f"--watchdog-timeout {args.watchdog_timeout}: must be ≥ 0 (0: no watchdog)")
+    config = _bus_config(args)
     try:
-        emu = EmulatedChain(config, range(1, n + 1), limits=limits)
+        resolved = can.util.load_config(config=dict(config))
+    except can.CanInterfaceNotImplementedError as exc:
+        raise ValueError(f"no usable CAN interface ({exc}): give --interface, or configure python-can "
+                         "(a config file such as ~/.canrc, or CAN_INTERFACE / CAN_CHANNEL)") from None
+    where = f"{resolved['interface']} channel {resolved.get('channel')}"
+    try:
+        emu = EmulatedChain(config, ids, homed=not args.unhomed, watchdog_timeout=args.watchdog_timeout)
     except can.CanError as exc:
-        raise OSError(f"cannot open {args.interface}:{args.channel}: {exc}") from None
+        raise OSError(f"cannot open the CAN bus ({where}): {exc}") from None
+    stop, stopped_by = threading.Event(), []
+
+    def on_signal(signum, _frame):
+        stopped_by.append(signal.Signals(signum).name)
+        stop.set()
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     t0 = time.monotonic()
-    deadline = math.inf if args.duration is None else t0 + args.duration
-    with emu:
-        print(f"emulate-powercube: modules 1..{n} on {args.interface}:{args.channel}"
-              f" ({'Ctrl-C to stop' if args.duration is None else f'{args.duration} s'})", file=sys.stderr)
-        try:
-            while (left := deadline - time.monotonic()) > 0:
-                time.sleep(min(0.05, left))
-        except KeyboardInterrupt:
-            pass
-    result = {"interface": args.interface, "channel": args.channel, "modules": list(range(1, n + 1)),
-              "answers": emu.answered, "malformed": emu.malformed, "seconds": round(time.monotonic() - t0, 3)}
-    args.text = (f"emulated modules 1..{n} on {args.interface}:{args.channel} for {result['seconds']} s: "
-                 f"{emu.answered} answers, {emu.malformed} malformed frames ignored")
+    try:
+        with emu:
+            watchdog = f"watchdog {args.watchdog_timeout:g} s" if args.watchdog_timeout else "no watchdog"
+            print(f"emulate-powercube: serving modules {','.join(map(str, ids))} on {where} "
+                  f"({'unhomed' if args.unhomed else 'homed'}, {watchdog}); SIGINT/SIGTERM stops",
+                  file=sys.stderr, flush=True)
+            stop.wait(args.duration)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    result = {"interface": resolved["interface"], "channel": resolved.get("channel"), "modules": ids,
+              "answers": emu.answered, "malformed": emu.malformed, "internal_errors": emu.internal_errors,
+              "bus_errors": emu.bus_errors, "seconds": round(time.monotonic() - t0, 3),
+              "stopped_by": stopped_by[0] if stopped_by else "duration"}
+    args.text = (f"emulated modules {','.join(map(str, ids))} on {where} for {result['seconds']} s "
+                 f"(stopped by {result['stopped_by']}): {emu.answered} answers, {emu.malformed} malformed "
+                 "frames ignored")
     return result

@@ -2,6 +2,8 @@
 
 Without --intrinsics the camera is a 60° horizontal field of view pinhole with square pixels
 and the principal point at the image centre (`CameraIntrinsics.from_fov(W, H, 60)`).
+The image is read defensively (`vservo.safe_io.read_image`): PNG, JPEG, BMP, PNM or WebP,
+its size checked from the header against `--max-image-pixels` before it is decoded.
 """
 from __future__ import annotations
 
@@ -12,40 +14,55 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from vservo.cli import add_json_flag
+from vservo.cli_types import (HelpFormatter, add_force_flag, add_image_limit_argument, check_intrinsics, image_limits,
+                              output_path)
 from vservo.features import extract_features, find_region, check_image
+from vservo.safe_io import read_image
 
 DEFAULT_HFOV_DEG = 60.0
+BORDER_REASON = "touches the image border"
 
 
 def register(sub):
-    p = sub.add_parser("features", help="image-moment features (centroid, area, orientation) of one image")
-    p.add_argument("image", help="image file (any format OpenCV reads)")
-    p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels (default: 60° horizontal field of view)")
+    p = sub.add_parser("features", help="image-moment features (centroid, area, orientation) of one image",
+                       formatter_class=HelpFormatter, description=__doc__.splitlines()[0])
+    p.add_argument("image", help="image file: PNG, JPEG, BMP, PNM or WebP")
+    p.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy",
+                   help="calibration file (OpenCV YAML/XML, ROS camera_info) or fx,fy,cx,cy in pixels "
+                        "(default: 60° horizontal field of view, centred)")
     pol = p.add_mutually_exclusive_group()
-    pol.add_argument("--dark", dest="polarity", action="store_const", const="dark", help="dark target (default)")
-    pol.add_argument("--light", dest="polarity", action="store_const", const="light", help="light target")
-    p.add_argument("--plot", metavar="F.png", help="draw the segmentation, centroid and axis over the image")
+    pol.add_argument("--dark", dest="polarity", action="store_const", const="dark",
+                     help="the target is darker than the background (default)")
+    pol.add_argument("--light", dest="polarity", action="store_const", const="light",
+                     help="the target is lighter than the background")
+    p.add_argument("--plot", type=output_path((".png",)), metavar="F.png",
+                   help="draw the segmentation, centroid and axis over the image")
+    add_force_flag(p)
+    add_image_limit_argument(p)
     add_json_flag(p)
     p.set_defaults(func=run, polarity="dark")
 
 
 def parse_intrinsics(text: str | None, width: int, height: int) -> CameraIntrinsics:
-    """--intrinsics fx,fy,cx,cy for a width×height image (default: 60° horizontal field of view)."""
+    """--intrinsics (a calibration file or fx,fy,cx,cy) for a width×height image, checked by
+    `vservo.cli_types.check_intrinsics`; None: a 60° horizontal field of view, centred."""
     if text is None:
         return CameraIntrinsics.from_fov(width, height, DEFAULT_HFOV_DEG)
+    from rigmodel.calibration_files import parse_intrinsics as parse
     try:
-        fx, fy, cx, cy = (float(v) for v in text.split(","))
-    except ValueError:
-        raise ValueError(f"--intrinsics must be four numbers fx,fy,cx,cy, got {text!r}") from None
-    return CameraIntrinsics(fx, fy, cx, cy, width, height)
+        intr = parse(text, width, height)
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None
+    check_intrinsics(intr, f"--intrinsics {text}")
+    return intr
 
 
-def _plot(path: str, image: np.ndarray, intr: CameraIntrinsics, polarity: str, feats) -> None:
+def _plot(path, image: np.ndarray, intr: CameraIntrinsics, polarity: str, feats) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(intr.width / 100, intr.height / 100), dpi=100)
+    fig, ax = plt.subplots(figsize=(min(intr.width, 4000) / 100, min(intr.height, 4000) / 100), dpi=100)
     shown = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     ax.imshow(shown, cmap="gray", vmin=0, vmax=255)
     checked, _ = check_image(image)
@@ -65,20 +82,31 @@ def _plot(path: str, image: np.ndarray, intr: CameraIntrinsics, polarity: str, f
     plt.close(fig)
 
 
+def _reason(feats, image, intr, polarity: str) -> str:
+    """Why there are no features; when the region touches the border but the other polarity
+    finds a target, the background was taken for the target: say the polarity is probably wrong."""
+    if BORDER_REASON not in feats.reason:
+        return feats.reason
+    other = "light" if polarity == "dark" else "dark"
+    if extract_features(image, intr, polarity=other).valid:
+        return (f"{feats.reason} — with --{other} a target is found: the polarity is probably wrong "
+                f"(the {polarity} region is the background)")
+    return feats.reason
+
+
 def run(args):
-    image = cv2.imread(args.image, cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise OSError(f"cannot read image {args.image!r}")
+    image = read_image(args.image, image_limits(args))
     intr = parse_intrinsics(args.intrinsics, image.shape[1], image.shape[0])
     feats = extract_features(image, intr, polarity=args.polarity)
     if args.plot:
         _plot(args.plot, image, intr, args.polarity, feats)
+    reason = "" if feats.valid else _reason(feats, image, intr, args.polarity)
     result = {"image": args.image, "intrinsics": intr.to_dict(), "polarity": args.polarity,
-              "features": feats.to_dict()}
+              "features": {**feats.to_dict(), "reason": reason}}
     if feats.valid:
         args.text = (f"{args.image}: x_g = {feats.xg:+.5f}, y_g = {feats.yg:+.5f}, a = {feats.a:.6f}, "
                      f"α = {math.degrees(feats.alpha):+.3f}°  (centroid {feats.centroid_px[0]:.2f}, "
                      f"{feats.centroid_px[1]:.2f} px, area {feats.m00:.0f} px)")
     else:
-        args.text = f"{args.image}: no valid features: {feats.reason}"
+        args.text = f"{args.image}: no valid features: {reason}"
     return result

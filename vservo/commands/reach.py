@@ -1,35 +1,32 @@
 """`vservo reach`: one start → goal run (the paper's Fig. 2/3 experiment)."""
 from __future__ import annotations
 
-import argparse
-
-import numpy as np
-
-from vservo.cli import add_json_flag
-from vservo.evaluation import run_to_goal
 from rigmodel.kinematics import HOME, PowerCube
+from vservo.cli import add_json_flag
+from vservo.cli_types import HelpFormatter, add_force_flag, bounded_int, output_path, vector3
+from vservo.evaluation import run_to_goal
 from vservo.postures import reach_from
 from vservo.resolver import RESOLVERS, make_resolver
 
-
-def _point(text: str) -> np.ndarray:
-    try:
-        values = np.array([float(v) for v in text.split(",")])
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"point {text!r}: expected X,Y,Z in metres") from None
-    if values.shape != (3,) or not np.all(np.isfinite(values)):
-        raise argparse.ArgumentTypeError(f"point {text!r}: expected three finite numbers X,Y,Z")
-    return values
+MAX_STEPS = 10_000
+#: m: a point farther than this from the base is beyond any arm of this size (it reaches ~1.25 m)
+MAX_COORDINATE = 5.0
+_point = vector3(MAX_COORDINATE)
 
 
 def register(sub):
-    p = sub.add_parser("reach", help="move the flange from a start to a goal point, printing the error per step")
-    p.add_argument("--start", type=_point, default=_point("0.3,-0.15,0.1"), help="X,Y,Z (m)")
-    p.add_argument("--goal", type=_point, default=_point("0.4,0.1,0.2"), help="X,Y,Z (m); paper: 0.4,0.1,0.2")
-    p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic")
-    p.add_argument("--critic", help="critic .npz (default: the shipped one)")
-    p.add_argument("--plot", help="write the flange path, error, Δθ and θ per step to this PNG")
+    p = sub.add_parser("reach", help="move the flange from a start to a goal point, printing the error per step",
+                       formatter_class=HelpFormatter, description=__doc__.splitlines()[0])
+    p.add_argument("--start", type=_point, default=_point("0.3,-0.15,0.1"), metavar="X,Y,Z",
+                   help="start flange position, m (reached from the home posture); default 0.3,-0.15,0.1")
+    p.add_argument("--goal", type=_point, default=_point("0.4,0.1,0.2"), metavar="X,Y,Z",
+                   help="goal flange position, m; default (the paper's) 0.4,0.1,0.2")
+    p.add_argument("--steps", type=bounded_int(1, MAX_STEPS), default=10, help="resolver steps")
+    p.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic", help="joint resolver")
+    p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped position critic)")
+    p.add_argument("--plot", type=output_path((".png",)), metavar="F.png",
+                   help="write the flange path, error, Δθ and θ per step to this PNG")
+    add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 

@@ -1,43 +1,51 @@
 """`vservo replay SOURCE`: the servo pipeline run offline, frame by frame, on recorded images.
 
-SOURCE is a `vservo-sequence/1` directory, or a video file / camera index read with
-cv2.VideoCapture (then `--desired IMAGE` gives s*, `--depth` Z*, `--intrinsics` the camera,
-and there are no joint angles: features, error and v_c only).
+SOURCE is a `vservo-sequence/1` directory, or a video file / camera index / stream URL read
+through `hal.open_camera` (then `--desired IMAGE` gives s*, `--depth` Z*, `--intrinsics` the
+camera, and there are no joint angles: features, error and v_c only).
 
-The pipeline is rebuilt from the sequence: s* from its desired image or features, the
-loop settings from its "servo" field when `vservo servo --record` wrote it (defaults of
-`vservo.pipeline.DEFAULT_SETTINGS` otherwise).  Per frame: features, validity, error
-e = s − s*, v_c, and — when the frame has q — the base-frame twist and the joint step dq
-(resolved at the recorded q).  A frame where the target is lost is reported (valid false,
-reason) and gives zero velocity.  For a sequence recorded by `vservo servo`, the v_c and dq
-recorded live are compared with the replayed ones (`matches_recorded`: exact equality).
+The pipeline is rebuilt from the sequence: s* from its desired image or features, the loop
+settings from its "servo" field when `vservo servo --record` wrote it (defaults of
+`vservo.pipeline.DEFAULT_SETTINGS` otherwise), and run by the same `vservo.servo.Servo` as a
+live servo, without a robot.  Per frame: features, validity, error e = s − s*, v_c, and —
+when the frame has q — the base-frame twist and the joint step dq (resolved at the recorded
+q).  A frame where the target is lost is reported (valid false, reason) and gives zero
+velocity.  For a sequence recorded by `vservo servo`, the v_c and dq recorded live are
+compared with the replayed ones: they match when the largest difference is within
+`MATCH_TOLERANCE` (the compiled resolver's floating-point summation order may differ
+between CPUs; on the recording machine they agree to the last bit).
 """
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from vservo.cli import add_json_flag
-from vservo.commands.features import parse_intrinsics
-from vservo.pipeline import ServoLoop, build_pipeline
-from vservo.sequence import VideoFrames, read_sequence
+from vservo.pipeline import build_pipeline
+from vservo.sequence import SequenceCamera, read_sequence
+from vservo.servo import Servo, ServoConfig
 
 CSV_FIELDS = ("file", "valid", "reason", "xg", "yg", "a", "alpha", "e_xg", "e_yg", "e_a", "e_alpha",
               *(f"v_c{i}" for i in range(6)), *(f"twist{i}" for i in range(6)), *(f"dq{i + 1}" for i in range(7)))
+MATCH_TOLERANCE = 1e-9  # m/s, rad/s and rad: largest |recorded − replayed| still counted equal
+MAX_FRAMES = 1_000_000
 
 
 def register(sub):
-    p = sub.add_parser("replay", help="run the servo pipeline on a recorded image sequence")
+    p = sub.add_parser("replay", help="run the servo pipeline on a recorded image sequence, a video or a camera")
     p.add_argument("directory", metavar="SOURCE",
-                   help="sequence directory (holding sequence.json), video file, or camera index")
+                   help="sequence directory (holding sequence.json), video file, camera index or stream URL")
     p.add_argument("--desired", metavar="IMAGE", help="video/camera: the image seen at the desired pose")
-    p.add_argument("--depth", type=float, default=0.10, help="video/camera: depth Z* of the desired pose, m")
-    p.add_argument("--intrinsics", help="video/camera: fx,fy,cx,cy in pixels (default: 60° horizontal FOV)")
-    p.add_argument("--max-frames", type=int, help="video/camera: stop after this many frames")
+    p.add_argument("--depth", type=float, default=0.10, help="video/camera: depth Z* of the desired pose, m "
+                   "(default 0.10)")
+    p.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy", help="video/camera: calibration file (OpenCV "
+                   "YAML/XML, ROS camera_info) or fx,fy,cx,cy (default: 60° horizontal FOV)")
+    p.add_argument("--max-frames", type=int, help="video/camera: stop after this many frames (default: the "
+                   "end of the video; a camera needs it)")
     p.add_argument("--csv", metavar="F", help="write one row per frame")
     p.add_argument("--plot", metavar="F.png", help="feature errors and v_c per frame")
     add_json_flag(p)
@@ -48,36 +56,50 @@ def _num(v: float):
     return None if not math.isfinite(v) else float(v)
 
 
+def _largest_difference(recorded, replayed) -> float:
+    a, b = np.asarray(recorded, float), np.asarray(replayed, float)
+    return math.inf if a.shape != b.shape else float(np.max(np.abs(a - b), initial=0.0))
+
+
 def replay(directory) -> tuple[dict, list]:
     """(result dict, records) of replaying the sequence in `directory`."""
+    from vservo.sequence import validate_servo_settings
     seq = read_sequence(directory)
-    settings = seq.meta.get("servo", {})
-    if not isinstance(settings, dict):
-        raise ValueError(f"{seq.path / 'sequence.json'}: field 'servo' must be an object")
+    settings = validate_servo_settings(seq.meta.get("servo", {}), f"{seq.path / 'sequence.json'}: field 'servo'")
     pipeline = build_pipeline(settings, seq.intrinsics, seq.depth, desired_image=seq.desired_image(),
                               desired_features=seq.desired_features)
-    loop = ServoLoop(pipeline, frames=seq.frames(), joints=seq.joints() if seq.has_q else None)
-    records = list(loop.run())
+    joints = iter(seq.joints()).__next__ if seq.has_q else None
+    servo = Servo(pipeline, SequenceCamera(seq), None, ServoConfig(max_iter=max(len(seq), 1),
+                                                                   stop_when_converged=False), joints=joints)
+    records = servo.run().records
     rows = _rows(records, [info.file for info in seq.frame_info])
-    matches = [info.extra["v_c"] == row["v_c"] and info.extra.get("dq") == row.get("dq")
-               for info, row in zip(seq.frame_info, rows) if "v_c" in info.extra]
-    return _result(seq.path, seq.intrinsics, rows, seq.has_q, all(matches) if matches else None), records
+    diffs = [max(_largest_difference(info.extra["v_c"], row["v_c"]),
+                 _largest_difference(info.extra["dq"], row["dq"]) if "dq" in info.extra and "dq" in row else 0.0)
+             for info, row in zip(seq.frame_info, rows) if "v_c" in info.extra]
+    largest = max(diffs) if diffs else None
+    return _result(seq.path, seq.intrinsics, rows, seq.has_q, None if largest is None
+                   else largest <= MATCH_TOLERANCE, largest), records
 
 
 def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | None = None,
                  max_frames: int | None = None) -> tuple[dict, list]:
-    """(result dict, records) of running the pipeline on a video file or camera (no joint angles)."""
+    """(result dict, records) of running the pipeline on a video file, camera or stream (no joint angles)."""
+    from hal import open_camera
+    from rigmodel.calibration_files import intrinsics_arg
+    from vservo.safe_io import read_image
     if desired_image is None:
         raise ValueError(f"{source}: a video or camera source needs --desired IMAGE (the view at the goal)")
-    desired = cv2.imread(str(desired_image), cv2.IMREAD_UNCHANGED)
-    if desired is None:
-        raise OSError(f"{desired_image}: cannot read the desired image")
-    intr = parse_intrinsics(intrinsics, desired.shape[1], desired.shape[0])
+    desired = read_image(desired_image, what="--desired")
+    intr = intrinsics_arg(intrinsics, desired.shape[1], desired.shape[0])
     pipeline = build_pipeline({}, intr, depth, desired_image=desired)
-    with VideoFrames(source, intr) as video:
-        records = list(ServoLoop(pipeline, frames=iter(video)).run(max_frames))
+    camera = open_camera(str(source), intrinsics=functools.partial(intrinsics_arg, intrinsics))
+    try:
+        servo = Servo(pipeline, camera, None, ServoConfig(max_iter=max_frames or MAX_FRAMES, stop_when_converged=False))
+        records = servo.run().records
+    finally:
+        camera.close()
     rows = _rows(records, [f"frame {r.index}" for r in records])
-    return _result(source, intr, rows, False, None), records
+    return _result(source, intr, rows, False, None, None), records
 
 
 def _rows(records, names) -> list[dict]:
@@ -94,11 +116,11 @@ def _rows(records, names) -> list[dict]:
     return rows
 
 
-def _result(source, intrinsics, rows, has_q: bool, matches) -> dict:
+def _result(source, intrinsics, rows, has_q: bool, matches, largest) -> dict:
     return {"directory": str(source), "intrinsics": intrinsics.to_dict(), "frames": len(rows),
             "valid": sum(r["valid"] for r in rows),
             "lost": [r["file"] for r in rows if not r["valid"]], "has_q": has_q,
-            "matches_recorded": matches, "rows": rows}
+            "matches_recorded": matches, "largest_difference": largest, "tolerance": MATCH_TOLERANCE, "rows": rows}
 
 
 def write_csv(path, rows: list[dict]) -> None:
@@ -129,19 +151,34 @@ def plot(path, rows: list[dict], intrinsics_fx: float, intrinsics_fy: float) -> 
 
 def run(args) -> dict:
     source = args.directory
+    if args.max_frames is not None and not 1 <= args.max_frames <= MAX_FRAMES:
+        raise ValueError(f"--max-frames must be in 1..{MAX_FRAMES}, got {args.max_frames}")
+    if not (math.isfinite(args.depth) and 0 < args.depth <= 100):
+        raise ValueError(f"--depth must be in (0, 100] m, got {args.depth}")
+    for flag, path in (("--csv", args.csv), ("--plot", args.plot)):
+        if path is not None and not Path(path).parent.is_dir():
+            raise ValueError(f"{flag} {path}: folder {Path(path).parent} does not exist")
     if Path(source).is_dir():
+        given = [f for f, v in (("--desired", args.desired), ("--intrinsics", args.intrinsics),
+                                ("--max-frames", args.max_frames)) if v is not None]
+        if given:
+            raise ValueError(f"{given[0]}: a sequence brings its own; the option is for a video or camera")
         result, _ = replay(source)
     else:
-        camera = int(source) if source.isdigit() else source
-        result, _ = replay_video(camera, args.desired, args.depth, args.intrinsics, args.max_frames)
+        result, _ = replay_video(source, args.desired, args.depth, args.intrinsics, args.max_frames)
     if not result["rows"]:
         raise ValueError(f"{source}: no frames")
     if args.csv:
         write_csv(args.csv, result["rows"])
     if args.plot:
         plot(args.plot, result["rows"], result["intrinsics"]["fx"], result["intrinsics"]["fy"])
-    match = {None: "no recorded commands to compare", True: "replayed commands equal the recorded ones",
-             False: "replayed commands DIFFER from the recorded ones"}[result["matches_recorded"]]
+    largest = result["largest_difference"]
+    if largest is None:
+        match = "no recorded commands to compare"
+    else:
+        verdict = "equal" if result["matches_recorded"] else "DIFFER from"
+        match = (f"replayed commands {verdict} the recorded ones (largest difference {largest:.2g}, "
+                 f"tolerance {MATCH_TOLERANCE:g})")
     lines = [f"{result['directory']}: {result['frames']} frames, {result['valid']} with the target",
              f"  lost: {', '.join(result['lost']) or 'none'}", f"  {match}"]
     last = result["rows"][-1]

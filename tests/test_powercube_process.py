@@ -1,0 +1,66 @@
+"""`vservo emulate-powercube` in its own process over udp_multicast (kept on this host: hop_limit 0, a
+port of the test's own), driven from this process by a PowerCubeChain, then stopped by a signal."""
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hal.errors import ModuleError
+from hal.powercube import open_powercube
+from hal.powercube.emulated_module import f32
+
+ROOT = Path(__file__).resolve().parent.parent
+IDS = list(range(2, 9))
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("signum, configured", [(signal.SIGTERM, "by options"), (signal.SIGINT, "by python-can")])
+def test_emulator_process_serves_the_chain_until_a_signal(signum, configured):
+    group, port = f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}", free_udp_port()
+    bus = {"port": port, "hop_limit": 0}
+    argv = [sys.executable, "-m", "vservo", "emulate-powercube", "--modules", "2-8", "--unhomed",
+            "--watchdog-timeout", "5", "--json"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    if configured == "by options":
+        argv += ["--interface", "udp_multicast", "--channel", group, "--bus-option", f"port={port}",
+                 "--bus-option", "hop_limit=0"]
+    else:                                                  # no --interface: python-can's CAN_* variables
+        env.update(CAN_INTERFACE="udp_multicast", CAN_CHANNEL=group, CAN_CONFIG=json.dumps(bus))
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+    try:
+        ready = proc.stderr.readline()                     # the one line it logs, once it serves
+        assert f"serving modules 2,3,4,5,6,7,8 on udp_multicast channel {group} (unhomed" in ready, ready
+        with pytest.raises(ModuleError, match="not homed") as info:
+            open_powercube("udp_multicast", group, bus_options=bus, timeout=0.2)
+        assert info.value.module == 2
+        with open_powercube("udp_multicast", group, bus_options=bus, home=True, timeout=0.2) as chain:
+            assert chain.module_ids == IDS and chain.watchdog          # discovered; watchdog on off `virtual`
+            assert chain._link.echoes is True                          # udp_multicast hands our frames back
+            d = chain.describe()
+            assert (d["interface"], d["channel"]) == ("udp_multicast", group)
+            assert all("HOME_OK" in flags for flags in d["module_states"].values())
+            target = np.linspace(-0.05, 0.05, 7)
+            chain.move_to(target, 0.2)
+            chain.keep_alive()
+            assert chain.wait() and chain.halted is None
+            np.testing.assert_array_equal(chain.joint_positions(), [f32(v) for v in target])
+    finally:
+        proc.send_signal(signum)
+        out, err = proc.communicate()
+    assert proc.returncode == 0, err
+    assert err.strip() == "" and "Traceback" not in out        # the ready line was the only one
+    result = json.loads(out)
+    assert result["stopped_by"] == signal.Signals(signum).name and result["modules"] == IDS
+    assert result["malformed"] == 0 and result["internal_errors"] == 0 and result["answers"] > 100

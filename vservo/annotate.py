@@ -1,0 +1,267 @@
+"""Annotated run video: each camera frame with what the servo saw and wanted, written with cv2.VideoWriter.
+
+Per frame (`RunVideo.add(image, record)`, `record` a `vservo.pipeline.IterationRecord` or
+anything with `index`, `features`, `error`, `valid`, `reason`):
+
+- the current target contour (green; the region `vservo.features.find_region` segments, the
+  one the moments came from) and the desired contour (magenta: from the desired image if given,
+  else the desired features' equivalent ellipse, semi-axes 2·sqrt(λ) of the moment covariance);
+- the centroid path so far (yellow), the desired centroid (magenta cross);
+- the major axis through the centroid: direction (cos α, sin α) in normalized coordinates,
+  half-length the equivalent ellipse's semi-major axis 2·sqrt(λ_max), λ_max the larger
+  eigenvalue of [[μ20, μ11], [μ11, μ02]]/a;
+- text: the iteration, the feature errors e = s − s* as Δx_g·f_x, Δy_g·f_y (px), Δa/a* (%),
+  Δα (°), and VALID or LOST with the reason.
+Drawing is in pixels of the undistorted image (what the features are computed on), so a
+camera with lens distortion is shown undistorted.
+
+With `third_person` (a callable returning a BGR image, e.g. `SimScene.third_person_view`)
+that view is put to the right of the camera frame, scaled to its height.  It is the costly
+part (a pybullet render, taken in the caller's thread since it reads the scene's state
+then), so it is refreshed only while the time spent on it stays within
+`third_person_budget` × the time elapsed since the first frame (the run's own pace), else
+the last one is shown again: its cost stays bounded on any machine.
+
+The drawing and the encoding run in a writer thread (OpenCV releases the GIL in both), fed
+through a queue of at most `QUEUE_FRAMES` frames (a full queue makes `add` wait), so on a
+machine with a spare core they barely slow the loop; `background=False` does them in `add`.
+An error in the writer thread is raised by the next `add` or by `close`.
+
+Container and codec by suffix: .mp4 → MPEG-4 Part 2 ('mp4v'), .avi → Motion JPEG ('MJPG').
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rigmodel.camera import CameraIntrinsics
+from vservo.features import Features, find_region
+
+logger = logging.getLogger(__name__)
+
+CODECS = {".mp4": "mp4v", ".avi": "MJPG"}
+QUEUE_FRAMES = 32
+CURRENT, DESIRED, PATH, TEXT, LOST = (0, 220, 0), (255, 0, 255), (0, 220, 255), (255, 255, 255), (0, 0, 255)
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+def _bgr(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    return np.ascontiguousarray(image)
+
+
+def equivalent_ellipse(f: Features) -> tuple[float, float, float] | None:
+    """(semi-major, semi-minor, α) of the region's equivalent ellipse, normalized units; None without moments."""
+    if f.mu is None or not f.a > 0:
+        return None
+    mu20, mu11, mu02 = f.mu[0] / f.a, f.mu[1] / f.a, f.mu[2] / f.a
+    root = math.hypot(mu20 - mu02, 2.0 * mu11)
+    lam_max, lam_min = 0.5 * (mu20 + mu02 + root), max(0.5 * (mu20 + mu02 - root), 0.0)
+    return 2.0 * math.sqrt(lam_max), 2.0 * math.sqrt(lam_min), 0.5 * math.atan2(2.0 * mu11, mu20 - mu02)
+
+
+class RunVideo:
+    """Writes one annotated frame per `add`; `close()` (or the context manager) finishes the file."""
+
+    def __init__(self, path, intrinsics: CameraIntrinsics, desired: Features, *, fps: float = 10.0,
+                 desired_image: np.ndarray | None = None, polarity: str = "dark",
+                 third_person: Callable[[], np.ndarray] | None = None, third_person_budget: float = 0.05,
+                 background: bool = True, clock: Callable[[], float] = time.perf_counter):
+        self.path = Path(path)
+        codec = CODECS.get(self.path.suffix.lower())
+        if codec is None:
+            raise ValueError(f"video {self.path}: use a {' or '.join(CODECS)} file")
+        if not (math.isfinite(fps) and 0 < fps <= 1000):
+            raise ValueError(f"video {self.path}: fps must be in (0, 1000], got {fps}")
+        if not desired.valid:
+            raise ValueError(f"video {self.path}: the desired features are not valid ({desired.reason})")
+        if not 0 <= third_person_budget <= 1:
+            raise ValueError(f"video: third_person_budget must be in [0, 1], got {third_person_budget}")
+        self.intrinsics, self.desired, self.polarity = intrinsics, desired, polarity
+        self._fourcc, self.fps = cv2.VideoWriter_fourcc(*codec), float(fps)
+        self._writer: cv2.VideoWriter | None = None
+        self._third_person, self._budget, self._clock = third_person, float(third_person_budget), clock
+        self._side: np.ndarray | None = None
+        self._side_time = 0.0        # s spent rendering the third-person view
+        self._started: float | None = None
+        self._path_px: list[tuple[float, float]] = []
+        self._desired_contour = self._contour_of_image(desired_image) if desired_image is not None else None
+        self.frames = 0
+        self.third_person_frames = 0
+        self._error: BaseException | None = None
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        if background:
+            self._queue = queue.Queue(QUEUE_FRAMES)
+            self._thread = threading.Thread(target=self._drain, name=f"video {self.path.name}", daemon=True)
+            self._thread.start()
+
+    # ------------------------------------------------------------------ geometry
+    def _px(self, x: float, y: float) -> tuple[float, float]:
+        k = self.intrinsics
+        return k.fx * x + k.cx, k.fy * y + k.cy
+
+    def _contour_of_image(self, image: np.ndarray):
+        image = self.intrinsics.undistort_image(image)
+        region = find_region(image, polarity=self.polarity)
+        if region.mask is None:
+            return None
+        contours, _ = cv2.findContours(region.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE,
+                                       offset=(region.x0, region.y0))
+        return max(contours, key=cv2.contourArea) if contours else None
+
+    def _ellipse_points(self, f: Features) -> np.ndarray | None:
+        axes = equivalent_ellipse(f)
+        if axes is None:
+            return None
+        A, B, alpha = axes
+        t = np.linspace(0.0, 2.0 * math.pi, 48, endpoint=False)
+        c, s = math.cos(alpha), math.sin(alpha)
+        x = f.xg + A * np.cos(t) * c - B * np.sin(t) * s
+        y = f.yg + A * np.cos(t) * s + B * np.sin(t) * c
+        k = self.intrinsics
+        return np.stack([k.fx * x + k.cx, k.fy * y + k.cy], axis=1)
+
+    # ------------------------------------------------------------------ drawing
+    def annotate(self, image: np.ndarray, record) -> np.ndarray:
+        """The annotated BGR copy of one camera frame (no side view)."""
+        out = _bgr(self.intrinsics.undistort_image(image))
+        f: Features = record.features
+        self._draw_desired(out)
+        if f.valid:
+            contour = self._contour_of_image(image)
+            if contour is not None:
+                cv2.drawContours(out, [contour], 0, CURRENT, 1, cv2.LINE_AA)
+            self._path_px.append(self._px(f.xg, f.yg))
+        if len(self._path_px) > 1:
+            pts = np.round(np.array(self._path_px) * 16).astype(np.int32)  # 4 fractional bits
+            cv2.polylines(out, [pts], False, PATH, 1, cv2.LINE_AA, shift=4)
+        if f.valid:
+            self._draw_axis(out, f)
+        self._draw_text(out, record)
+        return out
+
+    def _draw_desired(self, out: np.ndarray) -> None:
+        d = self.desired
+        if self._desired_contour is not None:
+            cv2.drawContours(out, [self._desired_contour], 0, DESIRED, 1, cv2.LINE_AA)
+        else:
+            pts = self._ellipse_points(d)
+            if pts is not None:
+                cv2.polylines(out, [np.round(pts * 16).astype(np.int32)], True, DESIRED, 1, cv2.LINE_AA, shift=4)
+        u, v = self._px(d.xg, d.yg)
+        cv2.drawMarker(out, (int(round(u)), int(round(v))), DESIRED, cv2.MARKER_CROSS, 9, 1)
+
+    def _draw_axis(self, out: np.ndarray, f: Features) -> None:
+        axes = equivalent_ellipse(f)
+        half = axes[0] if axes is not None else math.sqrt(f.a)
+        c, s = math.cos(f.alpha), math.sin(f.alpha)
+        ends = [self._px(f.xg - half * c, f.yg - half * s), self._px(f.xg + half * c, f.yg + half * s)]
+        p0, p1 = (tuple(int(round(16 * v)) for v in e) for e in ends)
+        cv2.line(out, p0, p1, CURRENT, 1, cv2.LINE_AA, shift=4)
+        u, v = self._px(f.xg, f.yg)
+        cv2.circle(out, (int(round(u)), int(round(v))), 2, CURRENT, -1, cv2.LINE_AA)
+
+    def _draw_text(self, out: np.ndarray, record) -> None:
+        e, k = np.asarray(record.error, dtype=float), self.intrinsics
+        state = "VALID" if record.valid else f"LOST: {record.reason}"
+        lines = [f"iter {record.index}  {state}"]
+        if np.all(np.isfinite(e)):
+            lines.append(f"e_x {e[0] * k.fx:+.1f}  e_y {e[1] * k.fy:+.1f} px")
+            lines.append(f"e_a {100 * e[2] / self.desired.a:+.1f}%  e_alpha {math.degrees(e[3]):+.1f} deg")
+        scale = max(0.3, out.shape[1] / 800)
+        y = int(14 * scale / 0.4)
+        for line in lines:
+            colour = TEXT if record.valid else LOST
+            cv2.putText(out, line, (4, y), _FONT, scale, (0, 0, 0), 3, cv2.LINE_AA)
+            cv2.putText(out, line, (4, y), _FONT, scale, colour, 1, cv2.LINE_AA)
+            y += int(16 * scale / 0.4)
+
+    # ------------------------------------------------------------------ the file
+    def _side_view(self, height: int) -> np.ndarray | None:
+        if self._third_person is None:
+            return None
+        now = self._clock()
+        if self._started is None:
+            self._started = now
+        if self._side is None or self._side_time <= self._budget * (now - self._started):
+            side = _bgr(self._third_person())
+            if side.shape[0] != height:
+                side = cv2.resize(side, (round(side.shape[1] * height / side.shape[0]), height),
+                                  interpolation=cv2.INTER_LINEAR)
+            self._side = side
+            self._side_time += self._clock() - now
+            self.third_person_frames += 1
+        return self._side
+
+    def add(self, image: np.ndarray, record) -> None:
+        """Annotate `image` (grey or BGR uint8, the frame the record was computed on) and write it.
+        The image must not be changed afterwards (the writer thread may still be drawing on a copy of it)."""
+        self._raise_pending()
+        side = self._side_view(image.shape[0])
+        if self._queue is None:
+            self._write(image, record, side)
+        else:
+            self._queue.put((image, record, side))
+
+    def _drain(self) -> None:
+        while (item := self._queue.get()) is not None:
+            if self._error is None:
+                try:
+                    self._write(*item)
+                except BaseException as exc:  # noqa: BLE001 — handed to the caller's thread
+                    self._error = exc
+
+    def _raise_pending(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _write(self, image: np.ndarray, record, side: np.ndarray | None) -> None:
+        frame = self.annotate(image, record)
+        if side is not None:
+            frame = np.hstack([frame, side])
+        if self._writer is None:
+            h, w = frame.shape[:2]
+            self._writer = cv2.VideoWriter(str(self.path), self._fourcc, self.fps, (w, h))
+            if not self._writer.isOpened():
+                self._writer = None
+                raise OSError(f"video {self.path}: OpenCV could not open a writer ({w}×{h}, "
+                              f"{self.path.suffix} codec)")
+            self._size = (w, h)
+        elif (frame.shape[1], frame.shape[0]) != self._size:
+            raise ValueError(f"video {self.path}: frame {frame.shape[1]}×{frame.shape[0]} after "
+                             f"{self._size[0]}×{self._size[1]} ones (one size per video)")
+        self._writer.write(frame)
+        self.frames += 1
+
+    def close(self) -> None:
+        """Write what is queued and finish the file (idempotent); raises a writer-thread error."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+            logger.info("video %s: %d frames (%d third-person renders)", self.path, self.frames,
+                        self.third_person_frames)
+        self._raise_pending()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

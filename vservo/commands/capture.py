@@ -1,0 +1,307 @@
+"""`vservo capture`: record calibration views, or the desired image, with a robot and a camera opened by name.
+
+    vservo capture --out DIR --pattern chessboard:COLSxROWS:SQUARE_M [--views 15 | --poses F.json] …
+    vservo capture --desired OUT.png [--target-size W,H] …
+
+Calibration views: from the present pose, where the camera must see the whole board, the
+arm is moved (`Robot.point_move`) to each view, the latest frame is grabbed after
+`--settle` s, and the flange pose T_base_flange = FK(q) of the joint angles read there is
+recorded.  DIR receives `view_000.png`, `view_001.png`, … and `poses.json`
+(`{"T_base_flange": [4×4, …]}`, one per image in file-name order, metres) — what
+`vservo calibrate camera|hand-eye --images DIR` reads — and `capture.json` (the joint angles,
+the pattern and the options, for the record).  The arm returns to its start at the end.
+
+The views are given (`--poses F.json`: `{"q": [[7 angles], …]}`, or `{"T_base_flange": […]}`
+solved by inverse kinematics from the present angles), or planned around the present
+pose (`vservo.calibration.plan_views`): the board is located in the present frame with the
+nominal intrinsics (`--intrinsics`, default the camera's) and mount (`--hand-eye`, default
+the built-in one), and views are drawn at up to `--tilt` degrees about the board, rolled up to
+`--roll`, keeping every corner `VIEW_MARGIN_PX` inside the image; a draw the arm cannot reach
+within its joint limits is dropped.
+
+Desired image: the present frame is written to OUT.png and its moment features printed;
+given the target's size (`--target-size W,H`, metres, a rectangle parallel to the image),
+also the depth estimate Z = sqrt(W·H / a) (a = normalized area: the target's area over Z²).
+
+Simulator (`--backend sim`, or `--camera sim` for a CAN chain in the loop): with `--pattern`
+the scene shows the board (on the target); `--sim-distortion`, `--sim-hand-eye`,
+`--sim-noise`, `--sim-supersample` set what the simulated camera really is, so that the
+calibration has something to find.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rigmodel.calibration_files import intrinsics_arg, load_flange_poses, load_hand_eye, save_flange_poses
+from rigmodel.frames import DEFAULT_HAND_EYE, invert_transform
+from rigmodel.kinematics import PowerCube
+from vservo.calibration import board_pose, detect, plan_views
+from vservo.cli import add_json_flag
+from vservo.cli_types import (
+    add_force_flag,
+    bounded_float,
+    bounded_int,
+    finite_float,
+    float_list,
+    output_path,
+    positive_float,
+    seed,
+)
+from vservo.commands.calibrate import _pattern
+from vservo.commands.rig import add_robot_arguments, bus_robot, check_robot_arguments, confirm, halting
+from vservo.features import extract_features
+from vservo.safe_io import load_json
+
+logger = logging.getLogger(__name__)
+
+VIEW_MARGIN_PX = 8.0
+MAX_VIEWS = 200
+
+
+def register(sub):
+    p = sub.add_parser("capture", help="record calibration views (images + flange poses) or the desired image")
+    add_robot_arguments(p)
+    c = p.add_argument_group("camera")
+    c.add_argument("--camera", default="sim", metavar="sim|INDEX|PATH|URL",
+                   help="sim (the simulator's camera), or a device index, video file or stream URL")
+    c.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy",
+                   help="nominal intrinsics for planning views and for the features (default: the camera's)")
+    c.add_argument("--hand-eye", metavar="FILE", help='nominal mount, JSON {"T_flange_camera": 4×4} '
+                   "(default: the built-in one); used to plan views")
+    c.add_argument("--camera-timeout", type=positive_float(60.0, "s"), default=1.0,
+                   help="a camera without a fresh frame for this long is lost (s)")
+    c.add_argument("--settle", type=bounded_float(0.0, 60.0, unit="s"),
+                   help="wait after each move before grabbing (default 0 in sim, 0.5 s otherwise)")
+    k = p.add_argument_group("calibration views")
+    k.add_argument("--out", metavar="DIR", help="folder for view_NNN.png, poses.json, capture.json (created)")
+    k.add_argument("--pattern", type=_pattern, metavar="chessboard:COLSxROWS:SQUARE_M",
+                   help="the calibration board (inner corners, metres); in sim it is drawn on the target")
+    k.add_argument("--views", type=bounded_int(1, MAX_VIEWS), default=15, help="planned views (default 15)")
+    k.add_argument("--poses", metavar="F.json", help='the views instead of planning them: {"q": [[7 angles], …]} '
+                   'or {"T_base_flange": [4×4, …]}')
+    k.add_argument("--tilt", type=bounded_float(0.0, 80.0, unit="°"), default=50.0,
+                   help="largest tilt of a planned view about the board, degrees (default 50)")
+    k.add_argument("--roll", type=bounded_float(0.0, 180.0, unit="°"), default=30.0,
+                   help="largest roll about the optical axis, degrees (default 30)")
+    k.add_argument("--speed", type=bounded_float(0.0, 1.0, open_low=True), default=0.3,
+                   help="point-to-point speed, fraction of the joint velocity limits (default 0.3)")
+    k.add_argument("--seed", type=seed, default=0, help="random seed of the planned views and sim noise (default 0)")
+    d = p.add_argument_group("desired image")
+    d.add_argument("--desired", type=output_path((".png",)), metavar="OUT.png",
+                   help="grab the desired image at the present pose instead")
+    d.add_argument("--target-size", type=float_list((2, 2), positive_float(10.0, "m")), metavar="W,H",
+                   help="the target rectangle's sides, metres: also estimate the depth")
+    d.add_argument("--polarity", choices=("dark", "light"), default="dark", help="target darker or lighter "
+                   "than the background (default dark)")
+    s = p.add_argument_group("simulated camera (what calibration should find)")
+    s.add_argument("--sim-distortion", type=float_list((1, 5), finite_float), metavar="K1[,K2[,P1,P2[,K3]]]",
+                   help="lens distortion of the simulated camera (OpenCV order)")
+    s.add_argument("--sim-hand-eye", metavar="FILE", help='the simulated mount, JSON {"T_flange_camera": 4×4} '
+                   "(default: the built-in one)")
+    s.add_argument("--sim-noise", type=bounded_float(0.0, 50.0), default=0.0, help="image noise σ, grey levels")
+    s.add_argument("--sim-supersample", type=bounded_int(1, 4), default=2,
+                   help="anti-aliasing: render at N× and average down (default 2)")
+    add_force_flag(p)
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def check_arguments(args) -> None:
+    check_robot_arguments(args)
+    if (args.out is None) == (args.desired is None):
+        raise ValueError("give either --out DIR (calibration views) or --desired OUT.png (the desired image)")
+    if args.out is not None:
+        if args.pattern is None:
+            raise ValueError("--out needs --pattern (the board to look for)")
+        out = Path(args.out)
+        if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.force:
+            raise ValueError(f"--out {out}: exists and is not an empty folder (--force writes into it)")
+        if not out.parent.is_dir():
+            raise ValueError(f"--out {out}: folder {out.parent} does not exist (it is not created)")
+    elif args.pattern is not None or args.poses is not None:
+        raise ValueError("--pattern and --poses are for calibration views (--out), not --desired")
+    sim_camera = args.camera == "sim"
+    given = [f for f, v in (("--sim-distortion", args.sim_distortion), ("--sim-hand-eye", args.sim_hand_eye),
+                            ("--sim-noise", args.sim_noise)) if v]
+    if given and not sim_camera:
+        raise ValueError(f"{', '.join(given)}: only with --camera sim")
+    if args.sim_distortion is not None and len(args.sim_distortion) == 3:
+        raise ValueError("--sim-distortion: give K1, K1,K2, K1,K2,P1,P2 or K1,K2,P1,P2,K3")
+
+
+def _scene_options(args) -> dict:
+    """SimScene keyword arguments of the --sim-* options (and the board of --pattern)."""
+    kw = {"seed": args.seed, "supersample": args.sim_supersample}
+    if args.sim_distortion:
+        dist = tuple(args.sim_distortion)
+        kw["distortion"] = dist + (0.0,) * ((4 if len(dist) <= 4 else 5) - len(dist))
+    if args.sim_hand_eye:
+        kw["hand_eye"] = load_hand_eye(args.sim_hand_eye)
+    if args.out is not None:
+        kw.update(board_image=args.pattern.board_image(), board_size=args.pattern.board_size())
+    return kw
+
+
+@contextlib.contextmanager
+def open_rig(args):
+    """(robot, camera) opened by name, closed on exit."""
+    from hal import open_camera, open_robot
+    from rigmodel.kinematics import HOME
+    scene_kw = _scene_options(args) if args.camera == "sim" else {}
+    with contextlib.ExitStack() as stack:
+        if args.backend == "sim":
+            robot = open_robot("sim", kinematic=args.kinematic, gui=args.gui, **scene_kw)
+            stack.callback(robot.close)
+            if args.sim_noise:
+                robot.scene.set_effects(noise_std=args.sim_noise)
+            camera = open_camera(args.camera, robot=robot) if args.camera == "sim" else None
+        else:
+            robot = stack.enter_context(bus_robot(args, HOME))
+            camera = None
+            if args.camera == "sim":
+                camera = open_camera("sim", robot=robot, **scene_kw)
+                if args.sim_noise:
+                    camera.scene.set_effects(noise_std=args.sim_noise)
+        if camera is None:
+            camera = open_camera(args.camera, intrinsics=functools.partial(intrinsics_arg, args.intrinsics),
+                                 timeout=args.camera_timeout)
+        stack.callback(camera.close)
+        yield robot, camera
+
+
+def _nominal_intrinsics(args, camera):
+    k = camera.intrinsics
+    return intrinsics_arg(args.intrinsics, k.width, k.height) if args.intrinsics else k
+
+
+def run(args) -> dict:
+    check_arguments(args)
+    if args.settle is None:
+        args.settle = 0.0 if args.backend == "sim" else 0.5
+    with open_rig(args) as (robot, camera):
+        result = capture_desired(args, robot, camera) if args.desired else capture_views(args, robot, camera)
+    args.text = _text(result)
+    return result
+
+
+# ---------------------------------------------------------------------------- desired image
+def capture_desired(args, robot, camera) -> dict:
+    image = camera.grab().image
+    intr = _nominal_intrinsics(args, camera)
+    f = extract_features(image, intr, polarity=args.polarity)
+    if not f.valid:
+        raise ValueError(f"no usable target in the present frame ({f.reason}); nothing written")
+    if not cv2.imwrite(str(args.desired), image):
+        raise OSError(f"--desired {args.desired}: could not be written")
+    q = robot.joint_positions()
+    out = {"desired": str(args.desired), "features": f.to_dict(), "q": q, "T_base_flange": PowerCube().fk(q),
+           "intrinsics": intr.to_dict()}
+    if args.target_size is not None:
+        w, h = args.target_size
+        out["target_size_m"] = [w, h]
+        out["depth_m"] = math.sqrt(w * h / f.a)
+    return out
+
+
+# ---------------------------------------------------------------------------- calibration views
+def _given_targets(path, arm: PowerCube, q0: np.ndarray) -> list[np.ndarray]:
+    doc = load_json(path, what="--poses file")
+    if isinstance(doc, dict) and "q" in doc:
+        qs = np.array(doc["q"], dtype=float)
+        if qs.ndim != 2 or qs.shape[1] != 7 or not len(qs) or not np.all(np.isfinite(qs)):
+            raise ValueError(f"--poses {path}: field 'q' must be a non-empty list of 7 finite joint angles (rad)")
+        return list(qs)
+    targets = []
+    for i, T in enumerate(load_flange_poses(path)):
+        try:
+            targets.append(arm.inverse_kinematics(T, q0))
+        except ValueError as exc:
+            raise ValueError(f"--poses {path}: T_base_flange[{i}]: {exc}") from None
+    return targets
+
+
+def _planned_targets(args, image, intr, hand_eye, arm: PowerCube, q0: np.ndarray) -> list[np.ndarray]:
+    found = detect(image, args.pattern, "the present frame")
+    if found is None:
+        raise ValueError(f"board {args.pattern} not found in the present frame: move the arm so that the camera "
+                         "sees the whole board, then capture")
+    T_base_camera = arm.fk(q0) @ hand_eye
+    rng = np.random.default_rng(args.seed)
+    targets = []
+    for T in plan_views(T_base_camera, board_pose(found, intr), args.pattern, intr, rng, tilt_deg=args.tilt,
+                        roll_deg=args.roll, margin_px=VIEW_MARGIN_PX):
+        try:
+            targets.append(arm.inverse_kinematics(T @ invert_transform(hand_eye), q0))
+        except ValueError:
+            continue  # not reachable within the joint limits: draw another
+        if len(targets) == args.views:
+            return targets
+    raise ValueError(f"only {len(targets)} of {args.views} views are reachable around the present pose; "
+                     "lower --tilt or --views, or start nearer the middle of the workspace")
+
+
+def capture_views(args, robot, camera) -> dict:
+    arm = PowerCube()
+    hand_eye = load_hand_eye(args.hand_eye) if args.hand_eye else DEFAULT_HAND_EYE
+    q0 = robot.joint_positions()
+    first = camera.grab().image
+    intr = _nominal_intrinsics(args, camera)
+    targets = (_given_targets(args.poses, arm, q0) if args.poses
+               else _planned_targets(args, first, intr, hand_eye, arm, q0))
+    out = Path(args.out)
+    out.mkdir(exist_ok=True)
+    confirm(robot, args)
+    names, flanges, joints, found = [], [], [], []
+    with halting(robot):
+        for i, q in enumerate(targets):
+            robot.point_move(q, speed=args.speed)
+            if args.settle:
+                time.sleep(args.settle)
+            image = camera.grab().image
+            q_read = robot.joint_positions()
+            name = f"view_{i:03d}.png"
+            if not cv2.imwrite(str(out / name), image):
+                raise OSError(f"{out / name}: could not be written")
+            names.append(name)
+            joints.append(q_read)
+            flanges.append(arm.fk(q_read))
+            found.append(detect(image, args.pattern, name) is not None)
+            logger.info("view %d/%d: %s, board %s", i + 1, len(targets), name, "found" if found[-1] else "NOT found")
+        robot.point_move(q0, speed=args.speed)
+    save_flange_poses(out / "poses.json", flanges)
+    meta = {"format": "vservo-capture/1", "pattern": str(args.pattern), "images": names,
+            "q": [q.tolist() for q in joints], "board_found": found, "start_q": q0.tolist(),
+            "source": f"vservo capture --backend {args.backend} --camera {args.camera}",
+            "planned": args.poses is None, "seed": args.seed}
+    (out / "capture.json").write_text(json.dumps(meta, indent=1) + "\n")
+    return {"out": str(out), "views": len(names), "board_found": int(sum(found)),
+            "not_found": [n for n, ok in zip(names, found) if not ok], "pattern": str(args.pattern),
+            "poses": str(out / "poses.json"), "intrinsics": intr.to_dict()}
+
+
+def _text(r: dict) -> str:
+    if "desired" in r:
+        f = r["features"]
+        lines = [f"desired image written to {r['desired']}",
+                 f"  features: x_g {f['xg']:+.5f}  y_g {f['yg']:+.5f}  a {f['a']:.6f}  α {f['alpha_deg']:+.3f}°  "
+                 f"({f['m00']:.0f} px)"]
+        if "depth_m" in r:
+            w, h = r["target_size_m"]
+            lines.append(f"  depth estimate {r['depth_m']:.4f} m (a {w:g} × {h:g} m target parallel to the image)")
+        return "\n".join(lines)
+    lines = [f"{r['views']} views written to {r['out']} (poses in {r['poses']}); board {r['pattern']} found in "
+             f"{r['board_found']} of them"]
+    if r["not_found"]:
+        lines.append(f"  board not found in: {', '.join(r['not_found'])}")
+    lines.append(f"  next: vservo calibrate camera --images {r['out']} --pattern {r['pattern']} --out camera.yaml")
+    return "\n".join(lines)
+

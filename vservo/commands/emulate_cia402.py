@@ -1,0 +1,86 @@
+"""`vservo emulate-cia402`: serve emulated CiA 402 drives on a CAN bus until stopped.
+
+The drives (`hal.cia402.emulator`) speak CANopen with the CiA 402 profile: a
+`vservo servo --backend cia402` or any CANopen master in another process talks to them
+over `udp_multicast` (or `socketcan`).  python-can gets only the options given; with
+--interface/--channel omitted its own configuration (~/.canrc, CAN_INTERFACE, …) applies.
+SIGINT and SIGTERM stop it cleanly.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+
+from hal.cia402.bus import DEFAULT_NODE_IDS
+from hal.cia402.emulator import start_emulated_chain
+from vservo.cli import add_json_flag
+
+
+def node_list(text: str) -> list[int]:
+    """'2,3,4' → [2, 3, 4] (argparse type)."""
+    try:
+        return [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ValueError(f"--nodes {text!r}: expected comma-separated node ids, e.g. 2,3,4,5,6,7,8") from None
+
+
+def bus_option(text: str) -> tuple[str, object]:
+    """'port=43200' → ('port', 43200): a python-can keyword argument (ints and floats converted)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise ValueError(f"--bus-option {text!r}: expected KEY=VALUE")
+    for kind in (int, float):
+        try:
+            return key, kind(value)
+        except ValueError:
+            pass
+    return key, value
+
+
+def register(sub):
+    p = sub.add_parser("emulate-cia402", help="emulate a chain of CiA 402 drives (CANopen) on a CAN bus")
+    p.add_argument("--interface", default=None, help="python-can interface, e.g. udp_multicast, socketcan, virtual")
+    p.add_argument("--channel", default=None, help="bus channel, e.g. a multicast group 239.74.163.2 or vcan0")
+    p.add_argument("--bitrate", type=int, default=None, help="bit/s (passed to python-can only when given)")
+    p.add_argument("--bus-option", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
+                   help="more python-can bus arguments, e.g. port=43200 for udp_multicast (repeatable)")
+    p.add_argument("--nodes", type=node_list, default=list(DEFAULT_NODE_IDS),
+                   help="node ids in joint order (default 2,3,4,5,6,7,8)")
+    p.add_argument("--eds", default=None, help="EDS file of the drives (default: the built-in one)")
+    p.add_argument("--unreferenced", action="store_true", help="drives start unreferenced (need homing)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: a signal)")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args):
+    if args.duration is not None and not args.duration >= 0:
+        raise ValueError(f"--duration {args.duration}: must be ≥ 0")
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        emu = start_emulated_chain(args.interface, args.channel, args.nodes, bitrate=args.bitrate,
+                                   bus_options=dict(args.bus_option), eds=args.eds, referenced=not args.unreferenced)
+        t0 = time.monotonic()
+        deadline = math.inf if args.duration is None else t0 + args.duration
+        where = f"{args.interface or '(configured interface)'}:{args.channel or '(configured channel)'}"
+        print(f"emulate-cia402: nodes {','.join(map(str, args.nodes))} on {where} "
+              f"({'SIGINT/SIGTERM to stop' if args.duration is None else f'{args.duration} s'})",
+              file=sys.stderr, flush=True)
+        try:
+            while not stop.is_set() and (left := deadline - time.monotonic()) > 0:
+                stop.wait(min(0.1, left))
+        finally:
+            emu.stop()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    result = {"interface": args.interface, "channel": args.channel, "nodes": args.nodes, "syncs": emu.syncs,
+              "states": {str(k): v.name for k, v in emu.states().items()},
+              "seconds": round(time.monotonic() - t0, 3)}
+    args.text = (f"emulated CiA 402 nodes {','.join(map(str, args.nodes))} on {where} for {result['seconds']} s: "
+                 f"{emu.syncs} SYNCs served")
+    return result
