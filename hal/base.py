@@ -71,6 +71,8 @@ class Robot(abc.ABC):
 
     name = "robot"
     realtime = True
+    #: Per-joint acceleration limits (rad/s², (n,)) the backend enforces between steps, or None.
+    max_acceleration: np.ndarray | None = None
 
     def __init__(self) -> None:
         self._halt_reason: str | None = None

@@ -45,13 +45,10 @@ def capture(scene: SimScene, n: int, rng, pattern=PATTERN):
     """n views planned around the camera HEIGHT above the board: [(name, BGR image)], [T_base_camera]."""
     T0 = scene.camera_pose_above_target(HEIGHT, 0.0)
     T_cb = np.linalg.inv(T0) @ object_frame(scene, pattern)
-    images, poses = [], []
-    for T in C.plan_views(T0, T_cb, pattern, scene.intrinsics, rng):
-        images.append((f"view_{len(images):03d}.png", cv2.cvtColor(scene.render(T), cv2.COLOR_RGB2BGR)))
-        poses.append(T)
-        if len(images) == n:
-            return images, poses
-    raise AssertionError("planner ran dry")
+    poses = [T for T, _ in C.plan_views(T0, T_cb, pattern, scene.intrinsics, n, rng)]
+    assert len(poses) == n
+    images = [(f"view_{i:03d}.png", cv2.cvtColor(scene.render(T), cv2.COLOR_RGB2BGR)) for i, T in enumerate(poses)]
+    return images, poses
 
 
 def truth_pixels(scene: SimScene, T_base_camera, pattern=PATTERN) -> np.ndarray:
@@ -124,7 +121,8 @@ def test_a_misplaced_corner_is_refused():
 # ---------------------------------------------------------------------------- accuracy
 @pytest.fixture(scope="module")
 def runs():
-    """Five seeds: 15 planned views each of a distorted camera on a mount ~2°/5 mm off the default."""
+    """Five seeds: 15 planned views each of a distorted camera on a mount ~2°/5 mm off the default;
+    (images, flange poses, true mount, true intrinsics, detections, names not found, calibration)."""
     out = []
     for seed in range(5):
         rng = np.random.default_rng(seed)
@@ -132,16 +130,16 @@ def runs():
         with board_scene(seed, hand_eye=X) as s:
             images, cams = capture(s, 15, rng)
             truth = s.true_intrinsics
-        out.append((images, [T @ np.linalg.inv(X) for T in cams], X, truth))
+        dets, missing = C.detect_all(images, PATTERN)
+        out.append((images, [T @ np.linalg.inv(X) for T in cams], X, truth, dets, missing,
+                    C.calibrate_camera(dets, (320, 240))))
     return out
 
 
 def test_intrinsics_from_15_views_within_the_targets(runs):
     """f_x, f_y within 0.5 %, principal point within 1 px, k1 within 0.02 (truth −0.2), over 5 seeds."""
-    for images, _, _, truth in runs:
-        dets, missing = C.detect_all(images, PATTERN)
+    for _, _, _, truth, _, missing, calib in runs:
         assert not missing
-        calib = C.calibrate_camera(dets, (320, 240))
         k = calib.intrinsics
         assert abs(k.fx / truth.fx - 1) < 0.005 and abs(k.fy / truth.fy - 1) < 0.005
         assert abs(k.cx - truth.cx) < 1.0 and abs(k.cy - truth.cy) < 1.0
@@ -152,10 +150,9 @@ def test_intrinsics_from_15_views_within_the_targets(runs):
 @pytest.mark.parametrize("method", list(C.HAND_EYE_METHODS))
 def test_hand_eye_from_10_poses_within_1mm_and_0_2deg(runs, method):
     """Each OpenCV method, board poses from the calibrated intrinsics, first 10 views, 5 seeds."""
-    for images, flanges, X, _ in runs:
-        dets, _ = C.detect_all(images, PATTERN)
-        intr = C.calibrate_camera(dets, (320, 240)).intrinsics
-        he = C.calibrate_hand_eye(flanges[:10], [C.board_pose(d, intr) for d in dets[:10]], method=method)
+    for _, flanges, X, _, dets, _, calib in runs:
+        he = C.calibrate_hand_eye(flanges[:10], [C.board_pose(d, calib.intrinsics) for d in dets[:10]],
+                                  method=method)
         dX = np.linalg.inv(X) @ he.T_flange_camera
         assert np.linalg.norm(dX[:3, 3]) < 1e-3
         assert np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.2
@@ -187,8 +184,7 @@ def test_consistency_residuals_name_a_bad_pose():
 
 # ---------------------------------------------------------------------------- bad input
 def test_too_few_views_and_mismatched_poses_are_clear_errors(runs):
-    images = runs[0][0]
-    dets, _ = C.detect_all(images[:3], PATTERN)
+    dets = runs[0][4][:3]
     with pytest.raises(ValueError, match=r"at least 5 views.*got 3; board not found in blank.png"):
         C.calibrate_camera(dets, (320, 240), missing=["blank.png"])
     with pytest.raises(ValueError, match="3 flange poses but 2 board poses"):
@@ -200,7 +196,7 @@ def test_too_few_views_and_mismatched_poses_are_clear_errors(runs):
 
 
 def test_an_outlier_view_is_flagged(runs):
-    dets, _ = C.detect_all(runs[1][0], PATTERN)
+    dets = list(runs[1][4])
     noisy = np.random.default_rng(0).normal(0.0, 2.0, dets[6].corners.shape).astype(np.float32)
     dets[6] = C.Detection(dets[6].name, dets[6].corners + noisy, dets[6].object_points)
     calib = C.calibrate_camera(dets, (320, 240))
@@ -229,7 +225,7 @@ def _write(folder, images):
 
 
 def test_calibrate_commands_write_what_intrinsics_and_hand_eye_read(runs, tmp_path, capsys):
-    images, flanges, X, truth = runs[2]
+    images, flanges, X, truth = runs[2][:4]
     views = tmp_path / "views"
     _write(views, images[:12] + [("view_999.png", np.full((240, 320, 3), 255, np.uint8))])
     save_flange_poses(views / "poses.json", flanges[:12] + [flanges[0]])
@@ -252,7 +248,7 @@ def test_calibrate_commands_write_what_intrinsics_and_hand_eye_read(runs, tmp_pa
 
 
 def test_calibrate_command_errors_are_one_clear_line(runs, tmp_path, capsys):
-    images, flanges, _, _ = runs[0]
+    images, flanges = runs[0][:2]
     views = tmp_path / "views"
     _write(views, images[:6])
     save_flange_poses(views / "poses.json", flanges[:5])
@@ -272,3 +268,34 @@ def test_calibrate_command_errors_are_one_clear_line(runs, tmp_path, capsys):
     _write(few, images[:3])
     assert main(["calibrate", "camera", "--images", str(few), "--pattern", "chessboard:8x5:0.01"]) == 2
     assert "at least 5 views with the board found, got 3" in capsys.readouterr().err
+
+
+def test_sim_board_distortion_and_supersample_options_are_checked():
+    img = PATTERN.board_image()
+    with pytest.raises(ValueError, match="board_size"):
+        SimScene(board_image=img)
+    with pytest.raises(ValueError, match="board_image must be a uint8"):
+        SimScene(board_image=img.astype(float), board_size=(0.1, 0.08))
+    with pytest.raises(ValueError, match="too strong"):
+        SimScene(distortion=(-2.0, 0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="supersample"):
+        SimScene(supersample=5)
+    with pytest.raises(ValueError, match="goes in SimScene\\(distortion"):
+        SimScene(DEFAULT_INTRINSICS.__class__(250.0, 250.0, 159.5, 119.5, 320, 240, dist=(0.1, 0, 0, 0)))
+    with SimScene() as s:
+        with pytest.raises(ValueError, match="no calibration board"):
+            s.board_pose()
+        assert s.true_intrinsics == s.intrinsics
+
+
+def test_supersampled_render_keeps_the_pixel_centres():
+    """The target's dark-pixel centroid from a 3× supersampled render is its projected centroid, as
+    in the plain render (pixel centres at integers in both grids)."""
+    for ss in (1, 3):
+        with SimScene(supersample=ss) as s:
+            grey = cv2.cvtColor(s.render(), cv2.COLOR_RGB2GRAY).astype(float)
+            w = (255.0 - grey) / 255.0                        # coverage of each pixel by the dark target
+            v, u = np.mgrid[0:240, 0:320]
+            centroid = np.array([(w * u).sum(), (w * v).sum()]) / w.sum()
+            want = s.project(s.target_corners()).mean(axis=0)
+            np.testing.assert_allclose(centroid, want, atol=0.05 if ss == 3 else 0.5)

@@ -62,4 +62,5 @@ def test_bench_quick_resolver_section(capsys):
     assert all(np.isfinite(v["median_us"]) and v["median_us"] > 0 for v in rows.values())
     for task in ("position", "pose"):  # a verdict for each target (its value depends on the machine's load)
         v = r[task]
-        assert v["meets_half_pinv"] == (v["critic_per_pinv"] <= 0.5) and v["meets_below_dls"] == (v["critic_per_dls"] < 1)
+        assert v["meets_half_pinv"] == (v["critic_per_pinv"] <= 0.5)
+        assert v["meets_below_dls"] == (v["critic_per_dls"] < 1)

@@ -5,10 +5,10 @@ import sys
 import numpy as np
 import pytest
 
+from rigmodel.kinematics import HOME, PowerCube
 from vservo import cli
 from vservo.cli import main
 from vservo.critic import FuzzyCritic
-from rigmodel.kinematics import HOME, PowerCube
 
 BAD_ARGUMENTS = [  # (argv, words the one-line error must contain)
     (["train", "--out", "{tmp}/c.npz", "--steps", "0"], "--steps: 0 is outside 1..1,000"),
@@ -60,10 +60,11 @@ BAD_VALUES = [  # parsed fine, refused by meaning before any work: (argv, words)
 
 @pytest.fixture
 def tmp(tmp_path):
-    from test_safe_io import png_header
-    from vservo.synthetic import facing_pose, render_target
-    from rigmodel.camera import CameraIntrinsics
     import cv2
+    from test_safe_io import png_header
+
+    from rigmodel.camera import CameraIntrinsics
+    from vservo.synthetic import facing_pose, render_target
     intr = CameraIntrinsics(fx=100.0, fy=100.0, cx=39.5, cy=29.5, width=80, height=60)
     cv2.imwrite(str(tmp_path / "img.png"), render_target(intr, facing_pose(0.2), size=(0.06, 0.04)))
     (tmp_path / "text.png").write_text("hello")
@@ -179,3 +180,11 @@ def test_help_shows_defaults(capsys):
         main(["train", "--help"])
     out = capsys.readouterr().out
     assert "(default: 500000)" in out and "(default: 0.5)" in out and "(default: home)" in out
+
+
+def test_features_says_when_the_polarity_is_probably_wrong(capsys, tmp):
+    assert main(["features", str(tmp / "img.png"), "--light"]) == 0  # a dark target on a light background
+    out = capsys.readouterr().out
+    assert "touches the image border" in out and "with --dark a target is found: the polarity is probably wrong" in out
+    assert main(["features", str(tmp / "img.png"), "--json"]) == 0
+    assert '"valid": true' in capsys.readouterr().out

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from vservo.critic import FuzzyCritic, FuzzyGrid, riccati_weights
 from rigmodel.kinematics import HOME, PowerCube
+from vservo.critic import FuzzyCritic, FuzzyGrid, riccati_weights
 
 ARM = PowerCube()
 J_HOME = ARM.position_jacobian(HOME)[1]

@@ -166,7 +166,7 @@ def test_describe_names_the_bus_the_modules_and_their_flags(rig):
 def test_move_to_reaches_targets_and_decodes_extended_ack(rig):
     chain = rig.chain()
     q = np.linspace(-0.03, 0.03, 7)
-    chain.move_to(q, 0.05)
+    chain.move_to(q, 0.5)
     assert all({"MOTION", "INPROGRESS"} <= set(s) for s in chain.acked_states)
     chain.move_to(q * 2, 0.05)                                  # queued behind the running step
     assert all("FULLBUFFER" in s for s in chain.acked_states)

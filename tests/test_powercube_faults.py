@@ -217,6 +217,8 @@ def test_two_drivers_on_one_bus_both_stop(rig):
         with pytest.raises(BusConflict, match="every module"):          # first's HaltAll
             second.move_to(np.full(7, 0.1), 0.1)
         assert first.halted and second.halted
+        while rig.emu.broadcasts[P.AllCmd.HALT_ALL] < 2:                # both HaltAll frames arrived
+            time.sleep(0.001)
         assert all(w & S.HALTED for w in rig.emu.state_words().values())
         second.close()
     finally:

@@ -64,3 +64,52 @@ def test_emulator_process_serves_the_chain_until_a_signal(signum, configured):
     result = json.loads(out)
     assert result["stopped_by"] == signal.Signals(signum).name and result["modules"] == IDS
     assert result["malformed"] == 0 and result["internal_errors"] == 0 and result["answers"] > 100
+
+
+def test_the_command_takes_python_can_configuration_in_process(capsys, monkeypatch):
+    """No --interface/--channel: python-can's CAN_* variables say where to serve (here `virtual`, so the
+    command runs in a thread of this process for --duration s)."""
+    import threading
+
+    import can
+
+    from hal.powercube import PowerCubeChain
+    from vservo import cli
+
+    channel = f"emu-cli-{random.getrandbits(64):x}"
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", channel)
+    host = can.Bus(interface="virtual", channel=channel)
+    codes = []
+    runner = threading.Thread(target=lambda: codes.append(cli.main(
+        ["emulate-powercube", "--modules", "3,5", "--duration", "1.0", "--json"])))
+    runner.start()
+    try:
+        found = []
+        while not found and runner.is_alive():
+            found = PowerCubeChain.discover(host, timeout=0.05)
+    finally:
+        runner.join()
+        host.shutdown()
+    assert found == [3, 5] and codes == [0]
+    out = json.loads(capsys.readouterr().out)
+    assert (out["interface"], out["channel"], out["modules"], out["stopped_by"]) == ("virtual", channel, [3, 5],
+                                                                                     "duration")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--interface", "virtual", "--channel", "x", "--modules", "3,40"], "--modules: PowerCube module ids are 1..31"),
+    (["--interface", "virtual", "--channel", "x", "--watchdog-timeout", "-1"], "--watchdog-timeout -1"),
+    (["--interface", "virtual", "--channel", "x", "--bus-option", "channel=y"], "--bus-option channel: use --channel"),
+    ([], "no usable CAN interface"),
+])
+def test_the_command_refuses_bad_options_in_one_line(capsys, monkeypatch, tmp_path, argv, message):
+    from vservo import cli
+
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["emulate-powercube", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1

@@ -160,3 +160,13 @@ def test_fuzz_decode_is_strict_and_invertible(frame):
     except ProtocolError:
         return
     assert _reencode(msg) == Frame(fid, data)
+
+
+def test_frames_and_keys_in_words():
+    assert P.key_name((3, Cmd.GET_EXTENDED, Param.ACT_POS)) == "module 3 GET_EXTENDED ACT_POS"
+    assert P.key_name((2, Cmd.SET_MOTION, Mode.FSTEP_ACK)) == "module 2 SET_MOTION FSTEP_ACK"
+    assert P.key_name((1, Cmd.RESET, None)) == "module 1 RESET"
+    frame = P.set_motion(3, Mode.FSTEP_ACK, 1.0, 500)
+    assert P.describe_frame(*frame) == "frame 0x0E3 [0b 10 00 00 80 3f f4 01] (module 3 SET_MOTION FSTEP_ACK)"
+    assert P.describe_frame(0x100, b"\x02") == "frame 0x100 [02] (broadcast HALT_ALL)"
+    assert P.describe_frame(0x0E3, b"\x77") == "frame 0x0E3 [77]"                    # not decodable: bytes only

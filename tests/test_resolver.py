@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from vservo.critic import FuzzyCritic
 from rigmodel.kinematics import HOME, PowerCube
+from vservo.critic import FuzzyCritic
 from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver, make_resolver
 
 ARM = PowerCube()
@@ -11,7 +11,8 @@ CRITIC = FuzzyCritic.from_riccati(J_HOME)
 
 
 def _all():
-    return [CriticResolver(CRITIC, guard=False, limit_margin=0.0), PinvResolver(), DLSResolver(damping=1e-4), LQRResolver()]
+    return [CriticResolver(CRITIC, guard=False, limit_margin=0.0), PinvResolver(), DLSResolver(damping=1e-4),
+            LQRResolver()]
 
 
 def test_small_step_matches_each_formula():
@@ -35,7 +36,8 @@ def test_small_step_matches_each_formula():
 def test_lqr_first_step_equals_critic_at_its_riccati_point():
     """At the reference configuration the Riccati-initialised critic is the exact LQR step (eq. 10 ⇔ DARE)."""
     e = np.array([0.01, 0.02, -0.01])
-    np.testing.assert_allclose(CriticResolver(CRITIC, guard=False, limit_margin=0.0).solve(HOME, e), LQRResolver().solve(HOME, e),
+    np.testing.assert_allclose(CriticResolver(CRITIC, guard=False, limit_margin=0.0).solve(HOME, e),
+                               LQRResolver().solve(HOME, e),
                                rtol=1e-8, atol=1e-12)
 
 

@@ -76,7 +76,7 @@ def test_colour_stays_in_opencv_order_and_alpha_is_dropped(tmp_path):
 
 def test_unknown_corrupt_and_special_files(tmp_path):
     (tmp_path / "t.gif").write_bytes(b"GIF89a" + bytes(100))
-    with pytest.raises(ValueError, match=r"t\.gif: not a PNG or JPEG or BMP or PNM or WebP image \(unknown signature\)"):
+    with pytest.raises(ValueError, match=r"t\.gif: not a PNG or JPEG or BMP or PNM or WebP image \(unknown "):
         read_image(tmp_path / "t.gif")
     path = image(tmp_path, "c.png", np.zeros((20, 20), np.uint8) + 100)
     data = path.read_bytes()

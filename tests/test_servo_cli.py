@@ -106,6 +106,11 @@ def test_gui_flag_reaches_the_scene(monkeypatch, capsys):
         raise Stop
     monkeypatch.setattr(scene_module, "SimScene", fake_scene)
     monkeypatch.setenv("DISPLAY", ":99")
-    with pytest.raises(Stop):
-        main(["servo", "--gui", "--trials", "1"])
+    assert main(["servo", "--gui", "--trials", "1"]) != 0  # the fake scene stops the run
     assert seen["gui"] is True
+
+
+def test_gui_without_a_display_is_a_clean_error(monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    assert main(["servo", "--gui", "--trials", "1"]) == 2
+    assert "needs a display" in capsys.readouterr().err

@@ -1,8 +1,11 @@
-import numpy as np
+import re
 
+import numpy as np
+import pytest
+
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.critic import FuzzyCritic, FuzzyGrid, riccati_weights
 from vservo.evaluation import evaluate_pairs
-from rigmodel.kinematics import HOME, PowerCube
 from vservo.postures import sample_pairs
 from vservo.resolver import CriticResolver
 from vservo.snac import ArmPlant, LinearPlant, TrainingConfig, train
@@ -58,8 +61,8 @@ def test_pose_plant_is_the_pose_task_to_first_order():
 
 
 def test_pose_plant_goals_roll_freely_and_barely_tilt():
-    from vservo.critic import PAPER_REGION
     from rigmodel.kinematics import rotation_log
+    from vservo.critic import PAPER_REGION
     from vservo.snac import PosePlant
     rng = np.random.default_rng(1)
     plant = PosePlant(ARM, *PAPER_REGION, "home", 200, 0.5, rng, max_roll=0.4, tilt_per_metre=0.5)
@@ -72,3 +75,41 @@ def test_pose_plant_goals_roll_freely_and_barely_tilt():
     assert np.abs(roll).max() <= 0.4 + 1e-9 and np.abs(roll).max() > 0.3
     assert tilt.max() < 0.06
     assert np.all(np.linalg.norm(goal - ARM.fk_batch(q)[:, :3, 3], axis=1) <= 0.1 + 1e-12)
+
+
+def test_progress_counts_every_pass_and_ends_at_its_total():
+    """3 passes per zone: the plan starts at all of them and drops the passes a converged zone skips."""
+    _, J = ARM.position_jacobian(HOME)
+    _, J_other = ARM.position_jacobian(HOME + 0.3)  # a start away from the fixed point: no zone converges early
+    grid = FuzzyGrid(zones=(2, 2, 2))
+    calls = []
+    config = TrainingConfig(points=2 * 64, steps=4, radii=(0.05, 0.1), batch=64, max_passes=3, tol=1e-12, seed=2)
+    summary = train(FuzzyCritic.from_riccati(J_other, grid), LinearPlant(J, grid.lower, grid.upper), config,
+                    lambda done, planned, text: calls.append((done, planned)))
+    assert calls[0][1] == config.planned_transitions == 64 * 4 * 2 * 3
+    assert calls[-1] == (summary["transitions"], summary["transitions"]) == (64 * 4 * 6, 64 * 4 * 6)
+    assert [d for d, _ in calls] == sorted(d for d, _ in calls)
+    calls.clear()
+    loose = TrainingConfig(points=2 * 64, steps=4, radii=(0.05, 0.1), batch=64, max_passes=3, tol=1.0, seed=2)
+    summary = train(FuzzyCritic.from_riccati(J_other, grid), LinearPlant(J, grid.lower, grid.upper), loose,
+                    lambda done, planned, text: calls.append((done, planned)))
+    assert summary["transitions"] == 64 * 4 * 2 and calls[-1] == (64 * 4 * 2, 64 * 4 * 2)  # one pass per zone
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("points", 0, "points must be an integer in 1..10,000,000"), ("steps", 10 ** 6, "steps must be"),
+    ("learning_rate", float("nan"), "learning_rate must be a finite number in (0, 1]"),
+    ("learning_rate", -0.5, "learning_rate"), ("radii", (0.1, -1.0), "radii[1] must be"), ("radii", (), "1 to 20"),
+    ("postures", "sideways", "choose one of home, random"), ("max_step", 0.0, "max_step"),
+    ("points", 10_000_000, "transitions, more than the 1,000,000,000 allowed"),
+])
+def test_config_is_checked_by_meaning(field, value, words):
+    with pytest.raises(ValueError, match=re.escape(words)):
+        TrainingConfig(**{field: value})
+
+
+def test_too_many_zones_for_the_memory_bound_is_refused_before_training():
+    from vservo.snac import check_resources
+    critic = FuzzyCritic.from_riccati(ARM.jacobian(HOME), FuzzyGrid(zones=(12, 12, 12)))
+    with pytest.raises(ValueError, match=r"GiB for the least-squares fit, more than the 2 GiB allowed"):
+        check_resources(critic, TrainingConfig())

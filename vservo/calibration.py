@@ -8,37 +8,41 @@ board; inner corner (i, j) is at ((i+1)·s, (j+1)·s, 0) (OpenCV's ChArUco conve
 
 Detection (`detect`): chessboard — cv2.findChessboardCorners (cv2.findChessboardCornersSB
 when that fails or gives a misplaced corner, see `_regular_grid`), then cv2.cornerSubPix
-(window half-width 0.4 × the corner spacing, 2..11 px).  (SB's own sub-pixel fit,
-CALIB_CB_ACCURACY, was measured biased on tilted views in sim: f off by 0.8 % where
-cornerSubPix gives 0.1 %.)  The order is made
-canonical, since OpenCV may return the grid mirrored or turned by 180°: (1) right-handed in the image, i.e. the cross
-product of the row direction and the column direction is positive in (u right, v down); (2)
-the square diagonally outside the first corner is black.  (2) needs COLS + ROWS odd (else the
-board looks the same turned by 180° and its pose is ambiguous, which `board_poses` refuses).
+(window half-width 0.4 × the corner spacing, 2..11 px; SB's own sub-pixel fit is not used:
+on strongly tilted views in sim it biased f by almost 1 %).  The order is made canonical,
+since OpenCV may return the grid mirrored or turned by 180°: (1) right-handed in the image
+(the cross product of the row and the column direction is positive in u right, v down);
+(2) the square diagonally outside the first corner is the black one.  (2) needs COLS + ROWS
+odd (else the board looks the same turned by 180° and its pose is ambiguous: `Pattern.unambiguous`).
 ChArUco — cv2.aruco.CharucoDetector; corners carry their ids, so the order is known.
 
 Camera (`calibrate_camera`): cv2.calibrateCameraExtended on every view where the board was
-found: K and distortion (k1, k2, p1, p2, k3).  By default only the radial k1, k2 are estimated
-(p1 = p2 = k3 = 0: CALIB_ZERO_TANGENT_DIST | CALIB_FIX_K3); `tangential=True`, `k3=True` free
-them.  Free tangential terms trade off against the principal point: in sim, 15 views with
-0.11 px corner noise put c_x up to 1.5 px off with them free, 0.45 px with them fixed.  Reported:
-the overall RMS reprojection error, each view's RMS and its residual vectors (detected −
-reprojected, px).  A view is flagged an outlier when its RMS exceeds both
+found: K and distortion (k1, k2, p1, p2, k3) with OpenCV's standard deviations.  By default
+only the radial k1, k2 are estimated (p1 = p2 = k3 = 0: CALIB_ZERO_TANGENT_DIST |
+CALIB_FIX_K3; `tangential=True`, `k3=True` free them): free tangential terms trade off
+against the principal point, and k3 against k1, k2, when the views do not reach far into the
+image corners.  Reported: the RMS reprojection error, each view's RMS and residual vectors
+(detected − reprojected, px); a view is flagged an outlier when its RMS exceeds both
 `OUTLIER_FACTOR` × the median view RMS and `OUTLIER_FLOOR_PX`.
 
 Hand–eye, eye-in-hand (`calibrate_hand_eye`): board poses T_camera_board by cv2.solvePnP
 (IPPE for planar targets, then Levenberg–Marquardt refinement), flange poses T_base_flange
-given; cv2.calibrateHandEye solves A X = X B for X = T_flange_camera.  Consistency: the
-board is fixed, so every view predicts the same T_base_board,i = T_base_flange,i · X ·
-T_camera_board,i; its spread about the mean pose (translation mean, rotation = the chordal
-mean, projected on SO(3)) is reported per view in mm and degrees, with the RMS and maximum.
+given; cv2.calibrateHandEye solves A X = X B for X = T_flange_camera.  Andreff's method solves
+rotation and translation in one linear least-squares system whose translation rows scale
+with the length unit, so its translations are handed over in millimetres (in metres the
+rotation rows swamp them and the translation comes out several times worse in sim).
+Consistency: the board is fixed, so every view predicts the same T_base_board,i =
+T_base_flange,i · X · T_camera_board,i; its spread about the mean pose (translation mean,
+rotation = the SO(3) projection of the mean matrix) is reported per view in mm and degrees.
+
+Views (`plan_views`): poses around the present one that keep the whole board in view.
 """
 from __future__ import annotations
 
 import logging
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -286,6 +290,7 @@ class CameraCalibration:
     rvecs: list[np.ndarray] = field(repr=False)
     tvecs: list[np.ndarray] = field(repr=False)
     model: tuple[str, ...] = ("k1", "k2")     # the distortion coefficients estimated
+    std: dict[str, float] = field(default_factory=dict)  # OpenCV's standard deviations of the estimates
 
     @property
     def outliers(self) -> list[str]:
@@ -294,7 +299,8 @@ class CameraCalibration:
     def to_dict(self) -> dict:
         k = self.intrinsics
         return {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height,
-                "distortion": list(k.dist) or [0.0] * 5, "model": list(self.model), "rms_px": self.rms_px,
+                "distortion": list(k.dist) or [0.0] * 5, "model": list(self.model), "std": self.std,
+                "rms_px": self.rms_px,
                 "views": [{"image": v.name, "rms_px": v.rms_px, "max_px": v.max_px, "outlier": v.outlier}
                           for v in self.views],
                 "outliers": self.outliers}
@@ -309,8 +315,8 @@ def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *
     model = ("k1", "k2") + (("p1", "p2") if tangential else ()) + (("k3",) if k3 else ())
     obj = [d.object_points for d in detections]
     img = [d.corners for d in detections]
-    rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(obj, img, (w, h), None, None,
-                                                                             flags=flags)
+    rms, K, dist, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended(obj, img, (w, h), None, None, flags=flags)
+    std = std.ravel()
     dist = dist.ravel()[:5]
     views = []
     for d, r, t in zip(detections, rvecs, tvecs, strict=True):
@@ -324,7 +330,9 @@ def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *
         if v.outlier:
             logger.warning("%s: reprojection RMS %.3g px, an outlier (median %.3g px)", v.name, v.rms_px, median)
     intr = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h, tuple(float(c) for c in dist))
-    return CameraCalibration(intr, float(rms), views, list(rvecs), list(tvecs), model)
+    std_named = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"), (float(v) for v in std[:9])))
+    return CameraCalibration(intr, float(rms), views, list(rvecs), list(tvecs), model,
+                             {name: std_named[name] for name in ("fx", "fy", "cx", "cy", *model)})
 
 
 def plot_camera_calibration(calib: CameraCalibration, detections: list[Detection], path) -> None:
@@ -345,6 +353,9 @@ def plot_camera_calibration(calib: CameraCalibration, detections: list[Detection
     names = [v.name for v in calib.views]
     bx.bar(range(len(names)), [v.rms_px for v in calib.views],
            color=["red" if v.outlier else "tab:blue" for v in calib.views])
+    median = float(np.median([v.rms_px for v in calib.views]))
+    bx.axhline(max(OUTLIER_FACTOR * median, OUTLIER_FLOOR_PX), color="red", ls="--", lw=1, label="outlier above")
+    bx.legend(fontsize=8)
     bx.set_xticks(range(len(names)), names, rotation=90, fontsize=7)
     bx.set_ylabel("view RMS (px)"), bx.set_title("reprojection error per view (red: outlier)")
     fig.tight_layout()
@@ -425,46 +436,59 @@ def calibrate_hand_eye(T_base_flange, T_camera_board, *, method: str = "tsai", n
 
 
 # ---------------------------------------------------------------------------- views
-def plan_views(T_base_camera, T_camera_board, pattern: Pattern, intrinsics: CameraIntrinsics,
+def plan_views(T_base_camera, T_camera_board, pattern: Pattern, intrinsics: CameraIntrinsics, n: int,
                rng: np.random.Generator, *, tilt_deg: float = 50.0, roll_deg: float = 30.0,
-               depth_range: tuple[float, float] = (0.85, 1.25), shift: float = 0.2, margin_px: float = 8.0,
-               max_draws: int = 1000) -> Iterator[np.ndarray]:
-    """Camera poses (base frame) for calibration views of a board seen now at `T_camera_board`,
-    each predicted (pinhole `intrinsics`) to show every corner `margin_px` inside the image.
+               depth_range: tuple[float, float] = (0.85, 1.25), shift: float = 0.2, margin_px: float = 15.0,
+               accept: Callable[[np.ndarray], object] | None = None,
+               tries: int = 30) -> list[tuple[np.ndarray, object]]:
+    """Up to `n` camera poses (base frame) for calibration views of a board seen now at `T_camera_board`,
+    each predicted (pinhole `intrinsics`) to show every corner `margin_px` inside the image and
+    accepted by `accept(T)` (e.g. reachable by the arm: it returns what to keep, or None to refuse).
 
-    With P the board's centre and D its distance now, a draw k is tilted by τ ~ U(0.3, 1)·`tilt_deg`
-    about the image-plane axis at azimuth β = 2πk/8 + U(0, 2π/8) (spread all round), rolled by
-    ψ ~ U(±`roll_deg`) about the optical axis, at distance d ~ U(`depth_range`)·D, aimed at P moved
-    by U(±`shift`)·d in the present image plane (so the board also reaches the image corners):
+    With P the board's centre and D its distance now, view k turns about the image-plane axis at
+    azimuth β_k = k·137.5° + U(±15°) (the golden angle: any first views are spread all round) by a tilt
+    τ ~ U(½, 1)·`tilt_deg`, rolls by ψ ~ U(±`roll_deg`) about the optical axis, stands at d ~
+    U(`depth_range`)·D from P and aims at P moved by U(±`shift`)·d in the present image plane:
 
         R = R_0 · exp(τ[cos β, sin β, 0]) · Rz(ψ),   p = P + R_0[Δx, Δy, 0] − d·R e_z
 
-    Yields until `max_draws` draws have been made (the caller stops when it has enough).
+    A draw refused is drawn again at the same azimuth with the tilt bound shrunk by 10 %, up to
+    `tries` times, then the azimuth is given up.  Returns [(T_base_camera, accept's value)].
     """
     T0 = check_transform(T_base_camera, "camera pose")
     T_cb = check_transform(T_camera_board, "board pose")
     corners = pattern.object_points.astype(float)
-    centre_board = np.append(corners.mean(axis=0), 1.0)
-    P_cam = (T_cb @ centre_board)[:3]
+    P_cam = (T_cb @ np.append(corners.mean(axis=0), 1.0))[:3]
     if not P_cam[2] > 0:
         raise ValueError("plan_views: the board is behind the camera")
     R0, P, D = T0[:3, :3], T0[:3, :3] @ P_cam + T0[:3, 3], float(np.linalg.norm(P_cam))
     board_base = corners @ (T0 @ T_cb)[:3, :3].T + (T0 @ T_cb)[:3, 3]
-    for k in range(max_draws):
-        beta = 2 * math.pi * (k + rng.uniform()) / 8
-        tau = math.radians(tilt_deg) * rng.uniform(0.3, 1.0)
-        psi = math.radians(rng.uniform(-roll_deg, roll_deg))
-        d = D * rng.uniform(*depth_range)
-        R = R0 @ _rotation([tau * math.cos(beta), tau * math.sin(beta), 0.0]) @ _rotation([0.0, 0.0, psi])
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = P + R0 @ np.array([*rng.uniform(-shift, shift, 2) * d, 0.0]) - d * R[:, 2]
-        X = (board_base - T[:3, 3]) @ R                      # the corners in the candidate camera frame
-        if np.all(X[:, 2] > 0):
-            uv = intrinsics.matrix[:2, :2] @ (X[:, :2] / X[:, 2:]).T + intrinsics.matrix[:2, 2:]
-            if (uv.min() >= margin_px and np.all(uv[0] <= intrinsics.width - 1 - margin_px)
+    K = intrinsics.matrix
+    views = []
+    for k in range(n):
+        beta = math.radians(137.5 * k + rng.uniform(-15.0, 15.0))
+        for attempt in range(tries):
+            tau = math.radians(tilt_deg) * 0.9 ** attempt * rng.uniform(0.5, 1.0)
+            psi = math.radians(rng.uniform(-roll_deg, roll_deg))
+            d = D * rng.uniform(*depth_range)
+            R = R0 @ _rotation([tau * math.cos(beta), tau * math.sin(beta), 0.0]) @ _rotation([0.0, 0.0, psi])
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = P + R0 @ np.array([*rng.uniform(-shift, shift, 2) * d, 0.0]) - d * R[:, 2]
+            X = (board_base - T[:3, 3]) @ R                      # the corners in the candidate camera frame
+            if not np.all(X[:, 2] > 0):
+                continue
+            uv = K[:2, :2] @ (X[:, :2] / X[:, 2:]).T + K[:2, 2:]
+            if not (uv.min() >= margin_px and np.all(uv[0] <= intrinsics.width - 1 - margin_px)
                     and np.all(uv[1] <= intrinsics.height - 1 - margin_px)):
-                yield T
+                continue
+            value = T if accept is None else accept(T)
+            if value is not None:
+                views.append((T, value))
+                break
+        else:
+            logger.info("plan_views: no acceptable view at azimuth %.0f°", math.degrees(beta) % 360)
+    return views
 
 
 def _rotation(phi) -> np.ndarray:

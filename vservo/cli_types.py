@@ -172,14 +172,17 @@ def check_outputs(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
 def add_image_limit_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-image-pixels", type=bounded_int(1, 2_000_000_000),
                         default=DEFAULT_IMAGE_LIMITS.max_pixels, metavar="N",
-                        help=f"refuse images larger than N pixels (and than {DEFAULT_IMAGE_LIMITS.max_width} px a "
-                             "side, unless N is larger), read from the file header before decoding")
+                        help=f"refuse images of more than N pixels, or (unless N exceeds the default) wider or "
+                             f"taller than {DEFAULT_IMAGE_LIMITS.max_width} px; read from the file header "
+                             "before decoding")
 
 
 def image_limits(args: argparse.Namespace) -> ImageLimits:
     """The `ImageLimits` of `--max-image-pixels`."""
     n = getattr(args, "max_image_pixels", DEFAULT_IMAGE_LIMITS.max_pixels)
-    side = max(DEFAULT_IMAGE_LIMITS.max_width, min(n, 1_000_000))
+    if n <= DEFAULT_IMAGE_LIMITS.max_pixels:
+        return ImageLimits(max_pixels=n)
+    side = min(n, 1_000_000)  # raised: only the pixel count bounds the image
     return ImageLimits(max_width=side, max_height=side, max_pixels=n)
 
 

@@ -159,7 +159,7 @@ class FuzzyCritic:
     # ---------------------------------------------------------------- build
     @classmethod
     def from_riccati(cls, jac_ref: np.ndarray, grid: FuzzyGrid | None = None, q: float = 10.0,
-                     r: float = 1.0, settings: dict | None = None) -> "FuzzyCritic":
+                     r: float = 1.0, settings: dict | None = None) -> FuzzyCritic:
         """Every W_i = eq. (10)'s W at the reference Jacobian (the paper's initialisation)."""
         grid = grid or FuzzyGrid()
         m, n = jac_ref.shape
@@ -205,7 +205,7 @@ class FuzzyCritic:
                  weights=self.weights, Q=self.Q, r=self.r, settings=json.dumps(self.settings))
 
     @classmethod
-    def load(cls, path) -> "FuzzyCritic":
+    def load(cls, path) -> FuzzyCritic:
         """Read a critic .npz (`vservo.safe_io.load_npz`: sizes checked from the headers first);
         refuse unknown versions, wrong shapes, non-finite values and Q or R not positive definite."""
         data = load_npz(path, max_file_bytes=MAX_CRITIC_BYTES, max_array_bytes=MAX_CRITIC_BYTES,

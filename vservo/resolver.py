@@ -127,12 +127,12 @@ class CriticResolver(Resolver):
         self._step_shapes = ((6,),) if self.task_dim == 6 else ((3,), (4,))
 
     @classmethod
-    def default(cls, **kwargs) -> "CriticResolver":
+    def default(cls, **kwargs) -> CriticResolver:
         """The shipped positioning-task critic (data/critic/critic.npz)."""
         return cls(FuzzyCritic.load(DEFAULT_CRITIC), **kwargs)
 
     @classmethod
-    def default_pose(cls, **kwargs) -> "CriticResolver":
+    def default_pose(cls, **kwargs) -> CriticResolver:
         """The shipped pose-task critic (data/critic/pose_critic.npz), for 6-D steps."""
         return cls(FuzzyCritic.load(DEFAULT_POSE_CRITIC), **kwargs)
 

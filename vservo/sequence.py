@@ -35,8 +35,15 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics, Frame
 from vservo.features import Features
-from vservo.safe_io import (DEFAULT_IMAGE_LIMITS, ImageLimits, image_header, inside_folder, load_json, quiet_opencv,
-                            read_bgr)
+from vservo.safe_io import (
+    DEFAULT_IMAGE_LIMITS,
+    ImageLimits,
+    image_header,
+    inside_folder,
+    load_json,
+    quiet_opencv,
+    read_bgr,
+)
 
 FORMAT = "vservo-sequence/1"
 INDEX = "sequence.json"
@@ -210,10 +217,10 @@ def validate_servo_settings(settings, where: str = "servo settings") -> dict:
         if name in SERVO_RANGES:
             low, high = SERVO_RANGES[name]
             values = value if name == "gain" and isinstance(value, list) and len(value) == 4 else [value]
+            kind = "a number or 4 numbers" if name == "gain" else "a number"
             for v in values:
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and low < v <= high):
-                    raise ValueError(f"{field_where} must be {'a number or 4 numbers' if name == 'gain' else 'a number'}"
-                                     f" in ({low:g}, {high:g}], got {value!r}")
+                    raise ValueError(f"{field_where} must be {kind} in ({low:g}, {high:g}], got {value!r}")
             out[name] = [float(v) for v in values] if len(values) == 4 else float(values[0])
         elif name in choices:
             if value not in choices[name]:
@@ -250,9 +257,9 @@ def read_sequence(directory, image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -
         raise ValueError(f"{_where(index, 'intrinsics')} must be an object")
     try:
         intr = CameraIntrinsics.from_dict(doc["intrinsics"])
-        image_limits.check(intr.width, intr.height, _where(index, "intrinsics"))
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{_where(index, 'intrinsics')}: {exc}") from None
+    image_limits.check(intr.width, intr.height, _where(index, "intrinsics"))
     depth = _number(doc["depth"], index, "depth", positive=True)
 
     desired = doc["desired"]
@@ -279,7 +286,8 @@ def read_sequence(directory, image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -
     if not isinstance(frames, list) or not frames:
         raise ValueError(f"{_where(index, 'frames')} must be a non-empty list")
     if len(frames) > MAX_FRAMES:
-        raise ValueError(f"{_where(index, 'frames')} lists {len(frames):,} frames, more than the {MAX_FRAMES:,} allowed")
+        raise ValueError(f"{_where(index, 'frames')} lists {len(frames):,} frames, "
+                         f"more than the {MAX_FRAMES:,} allowed")
     infos = []
     for i, fr in enumerate(frames):
         where = f"frames[{i}]"

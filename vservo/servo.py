@@ -9,13 +9,16 @@ One iteration k (control period dt = `pipeline.dt`):
     send  q_target                         see below
     robot.keep_alive()                     the hardware watchdog's refresh
 
-Sending: the step is pulled towards its start q₀ = `robot.step_start()` so that
-|q_target − q₀| ≤ max_speed·v_max·T (the same direction, a shorter step), then
+Sending:
 
-- a realtime robot (a CAN chain, real or emulated) gets `move_to(q_target, dt)` without any
-  waiting: the chain queues it behind the running step, and the loop sleeps until the next
-  period boundary t₀ + (k+1)·dt, so commands leave at the period the law assumes (a late
-  iteration is not made up for: the next boundary is taken from now);
+- a realtime robot (a CAN chain, real or emulated) gets `move_to(q₀ + Δθ, dt)` without any
+  waiting, q₀ = `robot.step_start()` being where the step starts (the running step's
+  target: the chain queues the new one behind it; chaining from the measured q, which lags
+  one step, would undo half of every step).  Δθ/dt is first kept within max_speed·v_max and,
+  where the robot states it (`max_acceleration`), within the acceleration limit from the
+  previous step (`_limited_velocity`).  The loop then sleeps until the next period boundary
+  t₀ + (k+1)·dt, so commands leave at the period the law assumes (a late iteration is not
+  made up for: the next boundary is taken from now);
 - the simulator gets `move_to(q_target, T)` then `wait()`, T = max(dt, 1.01·max|Δq/v_max| + 1 ms):
   its motion runs in simulated time.
 
@@ -157,6 +160,8 @@ class Servo:
         self._clock, self._sleep = clock, sleep
         self.desired_area = pipeline.law.desired.a
         self.result = ServoResult()
+        self._last_velocity: np.ndarray | None = None
+        self._last_send: float | None = None
 
     # ------------------------------------------------------------------ one run
     def converged(self, rec: IterationRecord) -> bool:
@@ -170,6 +175,7 @@ class Servo:
         """One servo from wherever the arm is, until converged, `max_iter`, or the frames end."""
         self.result = res = ServoResult(stop_reason="running")
         self.pipeline.reset()
+        self._last_velocity = self._last_send = None
         realtime = self.robot is not None and self.robot.realtime
         dt = self.pipeline.dt
         t_start = self._clock()
@@ -236,16 +242,12 @@ class Servo:
         robot, dt = self.robot, self.pipeline.dt
         vmax = robot.limits.max_velocity * self.config.max_speed
         start = robot.step_start()
-        step = rec.q_target - start
-        need = float(np.max(np.abs(step) / vmax))
         if realtime:
+            target = start + self._limited_velocity(rec.dq / dt, vmax) * dt
             duration = dt
-            if need > dt:  # the chain would be asked for more than its (scaled) velocity limit
-                step *= dt / need
-                self.result.scaled_steps += 1
         else:
-            duration = max(dt, 1.01 * need + DURATION_SLACK)
-        target = start + step
+            target = rec.q_target
+            duration = max(dt, 1.01 * float(np.max(np.abs(target - start) / vmax)) + DURATION_SLACK)
         if self.config.dry_run:
             logger.info("dry run: iteration %d joint target %s (%.3f s)", rec.index,
                         np.array2string(target, precision=5), duration)
@@ -255,8 +257,34 @@ class Servo:
         self.result.latencies.append(now - frame.timestamp)
         if realtime:
             self.result.command_times.append(now)
+            self._last_velocity, self._last_send = (target - start) / duration, now
         else:
             robot.wait()
+
+    def _limited_velocity(self, v: np.ndarray, vmax: np.ndarray) -> np.ndarray:
+        """The step velocity within the (scaled) velocity limit and, where the robot states one, its
+        acceleration limit from the previous step's velocity (zero once a period has been skipped):
+
+            v ← v / max(1, max_i |v_i| / v_max,i)                     (same direction)
+            v ← v_prev + s (v − v_prev),  s = min(1, min_i a_max,i dt / |v_i − v_prev,i|)
+
+        The second is a convex blend, so the velocity limit still holds."""
+        dt = self.pipeline.dt
+        need = float(np.max(np.abs(v) / vmax))
+        limited = need > 1.0
+        if limited:
+            v = v / need
+        amax = getattr(self.robot, "max_acceleration", None)
+        if amax is not None:
+            recent = self._last_send is not None and self._clock() - self._last_send <= 1.5 * dt
+            v_prev = self._last_velocity if recent else np.zeros_like(v)
+            dv = np.abs(v - v_prev)
+            with np.errstate(divide="ignore"):
+                s = float(np.min(np.where(dv > 0, 0.999 * np.asarray(amax) * dt / dv, np.inf), initial=1.0))
+            if s < 1.0:
+                v, limited = v_prev + s * (v - v_prev), True
+        self.result.scaled_steps += limited
+        return v
 
     def _halt(self, reason: str) -> None:
         if self.robot is None:

@@ -110,7 +110,7 @@ def _sent(fn, what: str):
 
 
 class _BusWatch(can.Listener):
-    """Reports error frames and a failing receive thread."""
+    """Reports error frames (a failing receive thread is seen by the monitor: `Notifier.exception`)."""
 
     def __init__(self, report):
         self._report = report
@@ -118,9 +118,6 @@ class _BusWatch(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             self._report(BusError(f"error frame received (id 0x{msg.arbitration_id:X}, data {bytes(msg.data).hex()})"))
-
-    def on_error(self, exc: Exception) -> None:
-        self._report(BusError(f"CAN receive failed: {exc}"))
 
 
 class Cia402Chain(Robot):
@@ -147,7 +144,7 @@ class Cia402Chain(Robot):
         self._monitor: threading.Thread | None = None
         self._watch: _BusWatch | None = None
         self._wake = threading.Event()
-        self._closing = self._running = False
+        self._closing = self._running = self._receive_failed = False
         self.nodes: list[canopen.RemoteNode] = []
         try:
             self.node_ids = check_node_ids(node_ids, "cia402")
@@ -161,9 +158,9 @@ class Cia402Chain(Robot):
                                ("enable_timeout", enable_timeout), ("homing_timeout", homing_timeout)):
                 if not value > 0:
                     raise ValueError(f"cia402: {key} must be > 0 s, got {value}")
-            if not heartbeat_timeout > heartbeat_period:
-                raise ValueError(f"cia402: heartbeat_timeout ({heartbeat_timeout} s) must exceed heartbeat_period "
-                                 f"({heartbeat_period} s)")
+            if not 0.001 <= heartbeat_period <= 65.535 or not heartbeat_period < heartbeat_timeout <= 65.535:
+                raise ValueError(f"cia402: need 0.001 s ≤ heartbeat_period ({heartbeat_period} s) < heartbeat_timeout "
+                                 f"({heartbeat_timeout} s) ≤ 65.535 s")
             if limits is None:
                 if n > len(DEFAULT_LOWER):
                     raise ValueError(f"cia402: no default limits for {n} joints; pass limits")
@@ -327,8 +324,6 @@ class Cia402Chain(Robot):
         with self._lock:
             self.faults.clear()
             self._start_up()
-            if self.faults:
-                raise self.faults[0]
 
     def _home(self) -> None:
         with self._lock:
@@ -337,7 +332,7 @@ class Cia402Chain(Robot):
             self._set_mode(CSP)
 
     def describe(self) -> dict:
-        return {**super().describe(), "bus": self.bus_info, "nodes": self.identities,
+        return {**super().describe(), "bus": self.bus_info, "nodes": self.identities, "max_speed": self.max_speed,
                 "counts_per_radian": self.units.counts_per_radian.tolist(),
                 "max_acceleration": self.max_acceleration.tolist(),
                 "heartbeat_ms": round(self.heartbeat_period * 1000)}
@@ -355,7 +350,10 @@ class Cia402Chain(Robot):
             self._heartbeat_task = None
         if self._owns_network:
             self._owns_network = False
-            self.network.disconnect()
+            try:
+                self.network.disconnect()
+            except can.CanError as exc:   # canopen re-raises a failure of its receive thread
+                logger.warning("disconnect: %s", exc)
             return
         for node in self.nodes:
             if self.network.nodes.get(node.id) is node:
@@ -391,11 +389,11 @@ class Cia402Chain(Robot):
             if O.CONSUMER_HEARTBEAT in self.nodes[j].object_dictionary:
                 self._sdo(j, O.CONSUMER_HEARTBEAT, 1,
                           value=self.master_id << 16 | round(self.heartbeat_timeout * 1000))
+        started = time.monotonic()
         for node in self.nodes:
             self._send(lambda node=node: node.nmt.send_command(_NMT_START), "NMT start")
-        self._wait_nodes(lambda j: self._hb_state[j] == _NMT_OPERATIONAL, wait,
-                         lambda j: CommunicationTimeout(f"node {self.node_ids[j]}: not OPERATIONAL within "
-                                                        f"{wait * 1e3:.0f} ms after NMT start"))
+        self._wait_nodes(lambda j: self._hb_time[j] > started and self._hb_state[j] == _NMT_OPERATIONAL, wait,
+                         lambda j: self._not_started(j, started, wait))
         positions = [self._sdo(j, O.POSITION_ACTUAL) for j in range(n)]
         statuswords = [self._sdo(j, O.STATUSWORD) for j in range(n)]
         with self._cond:   # never held across bus traffic: the TPDO and heartbeat callbacks take it
@@ -414,7 +412,16 @@ class Cia402Chain(Robot):
         self._set_mode(CSP)
         self._period = None
         self._step_end = -math.inf
+        if self.faults:   # met in the background meanwhile (e.g. an EMCY)
+            raise self.faults[0]
         self._running = True
+
+    def _not_started(self, j: int, started: float, wait: float) -> RobotError:
+        nid = self.node_ids[j]
+        if self._hb_time[j] <= started:
+            return HeartbeatLost(nid, wait, f"node {nid}: no heartbeat within {wait * 1e3:.0f} ms after NMT start")
+        return CommunicationTimeout(f"node {nid}: not OPERATIONAL within {wait * 1e3:.0f} ms after NMT start "
+                                    f"(NMT state {self._hb_state[j]})")
 
     def _identify(self, j: int) -> dict:
         nid = self.node_ids[j]
@@ -584,10 +591,10 @@ class Cia402Chain(Robot):
             for j, node in enumerate(self.nodes):
                 m = node.rpdo.map[1]
                 m.map[0].raw, m.map[1].raw, m.map[2].raw = int(cws[j]), int(targets[j]), int(mode)
-                m.transmit()
+                self._transmit(m.cob_id, m.data)
             with self._cond:
                 self._fresh.clear()
-            self.network.sync.transmit()
+            self._transmit(self.network.sync.cob_id, b"")
 
         _sent(send, "send the cycle")
         with self._cond:
@@ -674,7 +681,8 @@ class Cia402Chain(Robot):
                         self._hb_lost.add(j)
                         self._background_fault(HeartbeatLost(self.node_ids[j], self.heartbeat_timeout))
                 notifier = self.network.notifier
-                if notifier is not None and notifier.exception is not None and not self.halted:
+                if notifier is not None and notifier.exception is not None and not self._receive_failed:
+                    self._receive_failed = True
                     self._background_fault(BusError(f"CAN receive thread failed: {notifier.exception}"))
             if self._quick_stop_due.is_set() and self._running:
                 self._quick_stop_due.clear()
@@ -720,6 +728,13 @@ class Cia402Chain(Robot):
             return _sent(fn, what)
         except BusError as exc:
             raise self._fail(exc) from None
+
+    def _transmit(self, cob_id: int, data) -> None:
+        """A frame canopen encoded, sent as `Network.send_message` does but without re-raising a failure
+        of the receive thread (the monitor reports that), so a quick stop still goes out."""
+        msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+        with self.network.send_lock:
+            self.network.bus.send(msg)
 
     def _sdo_raw(self, j: int, index: int, sub: int | None, value):
         """Read (value None) or write an object by SDO; typed errors, no side effects."""

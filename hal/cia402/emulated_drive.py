@@ -117,12 +117,11 @@ class EmulatedDrive:
     deliver that producer's heartbeats to `heartbeat_received`."""
 
     def __init__(self, node_id: int, od: canopen.ObjectDictionary, initial_position: float = 0.0, *,
-                 referenced: bool = True, lock: threading.RLock | None = None, watch_heartbeat=None, clock=None):
+                 referenced: bool = True, lock: threading.RLock | None = None, watch_heartbeat=None):
         self.node = canopen.LocalNode(node_id, od)
         self.id = node_id
         self._lock = lock if lock is not None else threading.RLock()
         self._watch = watch_heartbeat
-        self._clock = clock or time.monotonic
         self.counts_per_radian = counts_per_radian(
             self._param(O.POSITION_ENCODER_RESOLUTION, 1), self._param(O.POSITION_ENCODER_RESOLUTION, 2),
             self._param(O.GEAR_RATIO, 1), self._param(O.GEAR_RATIO, 2))
@@ -163,6 +162,8 @@ class EmulatedDrive:
         self.node.add_write_callback(self._on_write)
         self._serve_sdo = self.node.sdo.on_request
         self.node.sdo.on_request = self._on_sdo_request   # subscribed when the node joins a network
+        self._start_heartbeat = self.node.nmt.start_heartbeat
+        self.node.nmt.start_heartbeat = self._heartbeat_unless_silenced   # NMT and 0x1017 writes call it
         for m in self.node.rpdo.map.values():
             m.add_callback(self._on_rpdo)
 
@@ -179,7 +180,7 @@ class EmulatedDrive:
         if index not in _LIVE:
             return None
         with self._lock:
-            return self._live(index, self._clock())
+            return self._live(index, time.monotonic())
 
     def _live(self, index: int, now: float) -> int:
         self.update(now)
@@ -208,7 +209,7 @@ class EmulatedDrive:
             if od.max is not None and value > od.max:
                 raise SdoAbortedError(0x06090031)
         with self._lock:
-            now = self._clock()
+            now = time.monotonic()
             if O.RPDO_COMM <= index < O.RPDO_COMM + 0x200 or O.TPDO_COMM <= index < O.TPDO_COMM + 0x200:
                 self._pdo_dirty = True
             elif O.RPDO_MAP <= index < O.RPDO_MAP + 0x200 or O.TPDO_MAP <= index < O.TPDO_MAP + 0x200:
@@ -230,8 +231,6 @@ class EmulatedDrive:
                 self._consumer_last = None
                 if self._consumer is not None and self._watch is not None:
                     self._watch(producer)
-            elif index == O.PRODUCER_HEARTBEAT and self.heartbeat_silenced:
-                self.node.nmt.stop_heartbeat()   # canopen's NMT callback (called first) restarted it
             if not self._in_pdo and (self._pending_cw is not None or self._pending_mode is not None):
                 self._apply(now)
 
@@ -277,12 +276,12 @@ class EmulatedDrive:
     def _load_pdos(self) -> None:
         network = self.node.network
         for pdo in (self.node.rpdo, self.node.tpdo):
-            for m in pdo.map.values():
-                if m.enabled and m.cob_id in network.subscribers and m.on_message in network.subscribers[m.cob_id]:
+            for m in pdo.map.values():   # the previous configuration's subscriptions
+                if m.on_message in network.subscribers.get(m.cob_id, ()):
                     network.unsubscribe(m.cob_id, m.on_message)
             pdo.read()
         for m in self.node.tpdo.map.values():   # a node does not receive its own TPDOs
-            if m.enabled and m.on_message in network.subscribers.get(m.cob_id, ()):
+            if m.on_message in network.subscribers.get(m.cob_id, ()):
                 network.unsubscribe(m.cob_id, m.on_message)
         self._rpdo_pending.clear()
         self._pdo_dirty = False
@@ -294,7 +293,7 @@ class EmulatedDrive:
             if m.trans_type is not None and m.trans_type <= 240:
                 self._rpdo_pending[id(m)] = m
             else:
-                self._apply_rpdo(m, self._clock())
+                self._apply_rpdo(m, time.monotonic())
 
     def _apply_rpdo(self, m, now: float) -> None:
         if len(m.data) < math.ceil(m.length / 8):
@@ -305,7 +304,7 @@ class EmulatedDrive:
             for var in m.map:
                 if var.length:
                     try:
-                        self.node.set_data(var.index, var.subindex, var.get_data())
+                        self.node.set_data(var.index, var.subindex, var.data)
                     except SdoAbortedError as exc:
                         logger.info("node %d: RPDO value for 0x%04X refused (%s)", self.id, var.index, exc)
         finally:
@@ -329,8 +328,8 @@ class EmulatedDrive:
             if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240 and self.syncs % m.trans_type == 0:
                 for var in m.map:
                     if var.length:
-                        var.set_data(self._entry(var.index, var.subindex).encode_raw(
-                            self._live(var.index, now) if var.index in _LIVE else self._param(var.index, var.subindex)))
+                        var.raw = self._live(var.index, now) if var.index in _LIVE else self._param(var.index,
+                                                                                                    var.subindex)
                 m.transmit()
 
     # ------------------------------------------------------------ NMT and heartbeat
@@ -362,8 +361,6 @@ class EmulatedDrive:
         """Boot-up message, then PRE-OPERATIONAL (which starts the heartbeat producer)."""
         self.node.nmt.send_command(_NMT_RESET_COMM)
         self.node.nmt.send_command(0x80)
-        if self.heartbeat_silenced:
-            self.node.nmt.stop_heartbeat()
 
     def heartbeat_received(self, producer: int, now: float) -> None:
         if self._consumer is not None and self._consumer[0] == producer:
@@ -375,7 +372,11 @@ class EmulatedDrive:
         if silent:
             self.node.nmt.stop_heartbeat()
         else:
-            self.node.nmt.start_heartbeat(self._param(O.PRODUCER_HEARTBEAT))
+            self._start_heartbeat(self._param(O.PRODUCER_HEARTBEAT))
+
+    def _heartbeat_unless_silenced(self, heartbeat_time_ms: int) -> None:
+        if not self.heartbeat_silenced:
+            self._start_heartbeat(heartbeat_time_ms)
 
     def stall(self, now: float) -> None:
         """The axis stops where it is and moves no more (a blocked joint) until a fault reset."""
@@ -434,7 +435,7 @@ class EmulatedDrive:
     def fault(self, code: int, now: float | None = None) -> None:
         """Transition 13: brake, then FAULT; EMCY with `code` (kept in 0x603F)."""
         with self._lock:
-            now = self._clock() if now is None else now
+            now = time.monotonic() if now is None else now
             if self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                 return
             logger.info("node %d: fault %04X in %s", self.id, code, self.state.name)

@@ -163,8 +163,9 @@ class _Distortion:
         grid = np.stack(np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float)), axis=-1)
         xy = lens.normalize(grid)                              # undistorted rays of the output pixels
         uv = xy * (lens.fx, lens.fy) + (lens.cx, lens.cy)      # …as pinhole pixels
-        if not np.all(np.isfinite(uv)):
-            raise ValueError(f"lens distortion {lens.dist}: not invertible over the image")
+        back = lens.to_pixels(xy) if np.all(np.isfinite(xy)) else None
+        if back is None or np.abs(back - grid).max() > 0.01:  # the model folds back within the image
+            raise ValueError(f"lens distortion {lens.dist}: not invertible over the image (too strong)")
         lo = np.floor(uv.reshape(-1, 2).min(axis=0)) - 2
         hi = np.ceil(uv.reshape(-1, 2).max(axis=0)) + 2
         size = (hi - lo + 1).astype(int)

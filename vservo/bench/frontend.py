@@ -9,8 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from vservo.bench.timing import compare, format_table
 from rigmodel.camera import CameraIntrinsics
+from vservo.bench.timing import compare, format_table
 from vservo.control import VisualServoLaw
 from vservo.features import extract_features
 from vservo.synthetic import facing_pose, render_target

@@ -54,7 +54,8 @@ def fuzz_cases(rng: np.random.Generator, n: int, lower: np.ndarray, upper: np.nd
             q[j] = (lower[j] if rng.random() < 0.5 else upper[j]) + rng.uniform(-1, 1) * POSTURE_TOLERANCE
         elif kind == 5:  # far past a limit
             j = rng.integers(7)
-            q[j] = (lower[j] - 10.0 ** rng.uniform(-1.2, 300)) if rng.random() < 0.5 else (upper[j] + 10.0 ** rng.uniform(-1.2, 300))
+            past = 10.0 ** rng.uniform(-1.2, 300)
+            q[j] = lower[j] - past if rng.random() < 0.5 else upper[j] + past
         elif kind == 6:  # at the limits, stepping outwards
             at = rng.random(7) < 0.5
             q = np.where(at, lower, upper)

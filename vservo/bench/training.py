@@ -5,8 +5,8 @@ import resource
 
 import numpy as np
 
-from vservo.critic import FuzzyCritic, FuzzyGrid
 from rigmodel.kinematics import HOME, PowerCube
+from vservo.critic import FuzzyCritic, FuzzyGrid
 from vservo.snac import ArmPlant, TrainingConfig, train
 
 

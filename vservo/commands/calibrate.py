@@ -128,7 +128,7 @@ def run_camera(args) -> dict:
 def _camera_text(r: dict) -> str:
     lines = [f"camera calibration from {r['used']} of {r['images']} images ({r['pattern']}, "
              f"{r['width']}×{r['height']} px, distortion model {', '.join(r['model'])})",
-             f"  fx {r['fx']:.3f}  fy {r['fy']:.3f}  cx {r['cx']:.3f}  cy {r['cy']:.3f} px",
+             "  " + "  ".join(f"{n} {r[n]:.3f} ± {r['std'][n]:.3f}" for n in ("fx", "fy", "cx", "cy")) + " px",
              "  distortion (k1, k2, p1, p2, k3) " + ", ".join(f"{c:.5g}" for c in r["distortion"]),
              f"  reprojection RMS {r['rms_px']:.3f} px"]
     for v in r["views"]:

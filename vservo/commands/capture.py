@@ -63,7 +63,7 @@ from vservo.safe_io import load_json
 
 logger = logging.getLogger(__name__)
 
-VIEW_MARGIN_PX = 8.0
+VIEW_MARGIN_PX = 15.0
 MAX_VIEWS = 200
 
 
@@ -235,18 +235,21 @@ def _planned_targets(args, image, intr, hand_eye, arm: PowerCube, q0: np.ndarray
         raise ValueError(f"board {args.pattern} not found in the present frame: move the arm so that the camera "
                          "sees the whole board, then capture")
     T_base_camera = arm.fk(q0) @ hand_eye
-    rng = np.random.default_rng(args.seed)
-    targets = []
-    for T in plan_views(T_base_camera, board_pose(found, intr), args.pattern, intr, rng, tilt_deg=args.tilt,
-                        roll_deg=args.roll, margin_px=VIEW_MARGIN_PX):
+    flange_from_camera = invert_transform(hand_eye)
+
+    def reachable(T):
         try:
-            targets.append(arm.inverse_kinematics(T @ invert_transform(hand_eye), q0))
+            return arm.inverse_kinematics(T @ flange_from_camera, q0)
         except ValueError:
-            continue  # not reachable within the joint limits: draw another
-        if len(targets) == args.views:
-            return targets
-    raise ValueError(f"only {len(targets)} of {args.views} views are reachable around the present pose; "
-                     "lower --tilt or --views, or start nearer the middle of the workspace")
+            return None  # not within the joint limits: plan_views draws again
+
+    views = plan_views(T_base_camera, board_pose(found, intr), args.pattern, intr, args.views,
+                       np.random.default_rng(args.seed), tilt_deg=args.tilt, roll_deg=args.roll,
+                       margin_px=VIEW_MARGIN_PX, accept=reachable)
+    if len(views) < args.views:
+        raise ValueError(f"only {len(views)} of {args.views} views are reachable around the present pose; "
+                         "lower --tilt or --views, or start nearer the middle of the workspace")
+    return [q for _, q in views]
 
 
 def capture_views(args, robot, camera) -> dict:

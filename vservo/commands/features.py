@@ -14,9 +14,15 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from vservo.cli import add_json_flag
-from vservo.cli_types import (HelpFormatter, add_force_flag, add_image_limit_argument, check_intrinsics, image_limits,
-                              output_path)
-from vservo.features import extract_features, find_region, check_image
+from vservo.cli_types import (
+    HelpFormatter,
+    add_force_flag,
+    add_image_limit_argument,
+    check_intrinsics,
+    image_limits,
+    output_path,
+)
+from vservo.features import check_image, extract_features, find_region
 from vservo.safe_io import read_image
 
 DEFAULT_HFOV_DEG = 60.0

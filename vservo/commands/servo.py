@@ -309,8 +309,9 @@ class Session:
             pipeline.step(desired.image, trials.desired_configuration)  # compiles the resolver before timing
             if sim:
                 robot = SimRobot(scene, kinematic=args.kinematic)
-            else:
-                robot = stack.enter_context(bus_robot(args, trials.desired_configuration))
+            else:  # an emulated chain starts at the first start: the first trial (or a dry run) begins there
+                first_start = trials.draw_start()
+                robot = stack.enter_context(bus_robot(args, first_start))
                 camera.camera.joints = robot.joint_positions
                 confirm(robot, args)
             recorder = self._recorder(intr, desired.image, stack)
@@ -320,7 +321,7 @@ class Session:
                     if recorder is not None:
                         recorder.start(i)
                     if sim or not args.dry_run:  # a dry run moves nothing: it servos from where the chain is
-                        trials.place(robot, trials.draw_start())
+                        trials.place(robot, first_start if i == 0 and not sim else trials.draw_start())
                     result = servo.run()
                     truth = trials.outcome(robot.joint_positions())
                     self._finish_run(i, result, truth, recorder)

@@ -12,8 +12,16 @@ from tqdm import tqdm
 
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import add_json_flag
-from vservo.cli_types import (HelpFormatter, add_force_flag, bounded_float, bounded_int, float_list, output_path,
-                              positive_float, seed)
+from vservo.cli_types import (
+    HelpFormatter,
+    add_force_flag,
+    bounded_float,
+    bounded_int,
+    float_list,
+    output_path,
+    positive_float,
+    seed,
+)
 from vservo.critic import FuzzyCritic, FuzzyGrid
 from vservo.snac import MAX_POINTS, MAX_RADIUS, MAX_STEPS, ArmPlant, PosePlant, TrainingConfig, check_resources, train
 

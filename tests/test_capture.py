@@ -1,0 +1,108 @@
+"""`vservo capture` in the simulator: views + flange poses in the layout `vservo calibrate` reads, the
+desired image with its depth estimate, and the whole chain capture → calibrate against the sim's truth."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from hal.sim.scene import DEFAULT_INTRINSICS
+from rigmodel.calibration_files import load_flange_poses, load_hand_eye, load_intrinsics, save_hand_eye
+from rigmodel.frames import DEFAULT_HAND_EYE
+from rigmodel.kinematics import HOME, PowerCube, rotation_exp, rotation_log
+from vservo.cli import main
+
+PATTERN = "chessboard:8x5:0.008"     # 88 × 64 mm with its border: most of the view from HOME (10 cm above)
+
+
+def run_json(argv, capsys) -> dict:
+    assert main([*argv, "--json"]) == 0, capsys.readouterr().err
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.fixture(scope="module")
+def mount(tmp_path_factory):
+    """The simulated camera's true mount: the built-in one turned by ~2°, shifted by ~5 mm."""
+    rng = np.random.default_rng(7)
+    X = DEFAULT_HAND_EYE.copy()
+    X[:3, :3] = X[:3, :3] @ rotation_exp(rng.normal(0.0, 0.03, 3))
+    X[:3, 3] += rng.normal(0.0, 0.005, 3)
+    path = tmp_path_factory.mktemp("mount") / "true_mount.json"
+    save_hand_eye(path, X)
+    return X, path
+
+
+def test_capture_calibrate_chain_finds_the_simulated_camera(mount, tmp_path, capsys):
+    """12 planned views of a distorted camera on an unknown mount, then both calibrations from the files."""
+    X, mount_file = mount
+    views = tmp_path / "views"
+    r = run_json(["capture", "--out", str(views), "--pattern", PATTERN, "--views", "12", "--kinematic",
+                  "--sim-distortion=-0.2,0.05", "--sim-hand-eye", str(mount_file), "--sim-noise", "1"], capsys)
+    assert r["views"] == r["board_found"] == 12 and not r["not_found"]
+    images = sorted(views.glob("view_*.png"))
+    assert [p.name for p in images] == [f"view_{i:03d}.png" for i in range(12)]
+    poses = load_flange_poses(views / "poses.json")
+    meta = json.loads((views / "capture.json").read_text())
+    assert len(poses) == len(meta["q"]) == 12
+    arm = PowerCube()
+    for T, q in zip(poses, meta["q"], strict=True):
+        np.testing.assert_allclose(T, arm.fk(q), atol=1e-12)
+    cam, he = tmp_path / "camera.yaml", tmp_path / "hand_eye.json"
+    r = run_json(["calibrate", "camera", "--images", str(views), "--pattern", PATTERN, "--out", str(cam)], capsys)
+    k = load_intrinsics(cam)
+    assert abs(k.fx / DEFAULT_INTRINSICS.fx - 1) < 0.005 and abs(k.fy / DEFAULT_INTRINSICS.fy - 1) < 0.005
+    assert abs(k.cx - DEFAULT_INTRINSICS.cx) < 1.0 and abs(k.cy - DEFAULT_INTRINSICS.cy) < 1.0
+    assert abs(k.dist[0] + 0.2) < 0.02
+    run_json(["calibrate", "hand-eye", "--images", str(views), "--pattern", PATTERN, "--intrinsics", str(cam),
+              "--out", str(he)], capsys)
+    dX = np.linalg.inv(X) @ load_hand_eye(he)
+    assert np.linalg.norm(dX[:3, 3]) < 1e-3 and np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.2
+
+
+def test_capture_at_given_joint_angles(tmp_path, capsys):
+    qs = [HOME + d for d in (np.zeros(7), np.radians([0, 0, 0, 0, 0, 4, 10]), np.radians([3, 0, -3, 2, 0, 0, -5]))]
+    given = tmp_path / "q.json"
+    given.write_text(json.dumps({"q": [q.tolist() for q in qs]}))
+    views = tmp_path / "views"
+    r = run_json(["capture", "--out", str(views), "--pattern", PATTERN, "--poses", str(given), "--kinematic"],
+                 capsys)
+    assert r["views"] == 3
+    poses = load_flange_poses(views / "poses.json")
+    for T, q in zip(poses, qs, strict=True):
+        np.testing.assert_allclose(T, PowerCube().fk(q), atol=1e-9)
+
+
+def test_desired_image_with_depth_estimate(tmp_path, capsys):
+    """At HOME the camera is 10 cm above the 6 × 4 cm target: Z = sqrt(W·H / a) ≈ 0.100 m."""
+    out = tmp_path / "desired.png"
+    r = run_json(["capture", "--desired", str(out), "--target-size", "0.06,0.04", "--kinematic"], capsys)
+    image = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert image.shape[:2] == (240, 320)
+    assert r["features"]["valid"] and abs(r["features"]["xg"]) < 0.01
+    assert r["depth_m"] == pytest.approx(0.10, abs=0.001)
+    assert main(["capture", "--desired", str(out), "--kinematic"]) == 2     # exists: not overwritten
+    assert "--force" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    ([], "either --out DIR"),
+    (["--out", "{tmp}/v"], "--out needs --pattern"),
+    (["--out", "{tmp}/v", "--desired", "{tmp}/d.png", "--pattern", PATTERN], "either --out DIR"),
+    (["--out", "{tmp}/v", "--pattern", "chessboard:8x5:0.03"], "not found in the present frame"),
+    (["--desired", "{tmp}/d.png", "--camera", "0", "--sim-noise", "2"], "only with --camera sim"),
+    (["--desired", "{tmp}/d.png", "--pattern", PATTERN], "are for calibration views"),
+    (["--out", "{tmp}/v", "--pattern", PATTERN, "--sim-distortion=0.1,0,0"], "--sim-distortion"),
+])
+def test_bad_capture_options_are_one_clear_line(argv, message, tmp_path, capsys):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    assert main(["capture", "--kinematic", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
+def test_capture_does_not_write_into_a_used_folder(tmp_path, capsys):
+    used = tmp_path / "views"
+    used.mkdir()
+    (used / "old.png").write_bytes(b"")
+    assert main(["capture", "--out", str(used), "--pattern", PATTERN, "--kinematic"]) == 2
+    assert "not an empty folder" in capsys.readouterr().err
