@@ -91,7 +91,7 @@ def test_frames_are_written_and_read_back(scene, run_frames, tmp_path):
 
 def test_annotation_draws_path_axis_and_text(scene, run_frames):
     desired_image, desired, frames = run_frames
-    video = RunVideo("unused.mp4", scene.intrinsics, desired, desired_image=desired_image, background=False)
+    video = RunVideo("unused.mp4", scene.intrinsics, desired, desired_image=desired_image)
     for image, rec in frames[:-1]:
         video.annotate(image, rec)
     out = video.annotate(*frames[-1])
@@ -127,7 +127,7 @@ def test_equivalent_ellipse_of_a_rectangle():
 def test_desired_from_values_is_drawn_as_a_marker(scene, run_frames, tmp_path):
     _, desired, frames = run_frames
     by_value = Features.from_values(desired.xg, desired.yg, desired.a, desired.alpha)
-    video = RunVideo(tmp_path / "v.avi", scene.intrinsics, by_value, background=False)
+    video = RunVideo(tmp_path / "v.avi", scene.intrinsics, by_value)
     out = video.annotate(*frames[0])
     k = scene.intrinsics
     u, v = round(k.fx * desired.xg + k.cx), round(k.fy * desired.yg + k.cy)
@@ -163,7 +163,7 @@ def test_third_person_refresh_keeps_within_its_budget(scene, run_frames, tmp_pat
         return np.zeros((240, 320, 3), np.uint8)
 
     video = RunVideo(tmp_path / "b.mp4", scene.intrinsics, desired, third_person=render, third_person_budget=0.05,
-                     background=False, clock=lambda: t[0])
+                     clock=lambda: t[0])
     image, rec = frames[0]
     for _ in range(100):
         video.add(image, rec)
@@ -183,19 +183,19 @@ def test_bad_input_is_refused(scene, run_frames, tmp_path):
         RunVideo(tmp_path / "v.mp4", scene.intrinsics, Features.invalid("nothing"))
     video = RunVideo(tmp_path / "v.mp4", scene.intrinsics, desired)
     video.add(*frames[0])
-    video.add(cv2.resize(frames[1][0], (160, 120)), frames[1][1])
     with pytest.raises(ValueError, match="one size per video"):
-        video.close()
+        video.add(np.zeros((240, 330), np.uint8), frames[1][1])
+    video.close()
 
 
 def test_video_costs_a_fraction_of_a_servo_iteration(scene, run_frames, tmp_path):
-    """Side by side in one process, interleaved: writing one annotated 320×240 frame (in `add`, no
-    writer thread) against one servo iteration (render, features, law, resolver).  Measured about
+    """Side by side in one process, interleaved: writing one annotated 320×240 frame (`add`) against
+    one servo iteration (render, features, law, resolver).  Measured about
     0.55 ms against 4–5 ms; the bound is the issue's 20 %."""
     desired_image, desired, frames = run_frames
     pipeline = build_pipeline({"resolver": "pinv"}, scene.intrinsics, 0.10, desired_image=desired_image)
     pipeline.step(desired_image, HOME)
-    video = RunVideo(tmp_path / "t.mp4", scene.intrinsics, desired, desired_image=desired_image, background=False)
+    video = RunVideo(tmp_path / "t.mp4", scene.intrinsics, desired, desired_image=desired_image)
     loop, add = [], []
     for _ in range(40):
         t0 = time.perf_counter()

@@ -24,7 +24,8 @@ def _modules_loaded_by(code: str) -> set[str]:
 
 
 def test_hal_imports_nothing_from_vservo():
-    loaded = _modules_loaded_by("import hal, hal.sim, hal.sim.trials, hal.powercube, hal.cameras, hal.opencv_camera")
+    loaded = _modules_loaded_by("import hal, hal.sim, hal.sim.trials, hal.powercube, hal.cia402, hal.cameras, "
+                                "hal.opencv_camera")
     assert not {m for m in loaded if m == "vservo" or m.startswith("vservo.")}
 
 

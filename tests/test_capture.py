@@ -1,5 +1,7 @@
 """`vservo capture` in the simulator: views + flange poses in the layout `vservo calibrate` reads, the
 desired image with its depth estimate, and the whole chain capture → calibrate against the sim's truth."""
+import contextlib
+import io
 import json
 
 import cv2
@@ -32,12 +34,27 @@ def mount(tmp_path_factory):
     return X, path
 
 
-def test_capture_calibrate_chain_finds_the_simulated_camera(mount, tmp_path, capsys):
-    """12 planned views of a distorted camera on an unknown mount, then both calibrations from the files."""
+@pytest.fixture(scope="module")
+def calibrated(mount, tmp_path_factory):
+    """capture (12 planned views of a distorted camera on an unknown mount) → calibrate camera → hand-eye."""
     X, mount_file = mount
-    views = tmp_path / "views"
-    r = run_json(["capture", "--out", str(views), "--pattern", PATTERN, "--views", "12", "--kinematic",
-                  "--sim-distortion=-0.2,0.05", "--sim-hand-eye", str(mount_file), "--sim-noise", "1"], capsys)
+    root = tmp_path_factory.mktemp("chain")
+    views, cam, he = root / "views", root / "camera.yaml", root / "hand_eye.json"
+    results = []
+    for argv in (["capture", "--out", str(views), "--pattern", PATTERN, "--views", "12", "--kinematic",
+                  "--sim-distortion=-0.2,0.05", "--sim-hand-eye", str(mount_file), "--sim-noise", "1"],
+                 ["calibrate", "camera", "--images", str(views), "--pattern", PATTERN, "--out", str(cam)],
+                 ["calibrate", "hand-eye", "--images", str(views), "--pattern", PATTERN, "--intrinsics", str(cam),
+                  "--out", str(he)]):
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            assert main([*argv, "--json"]) == 0
+        results.append(json.loads(out.getvalue()))
+    return views, cam, he, results
+
+
+def test_capture_writes_the_layout_calibrate_reads(calibrated):
+    views, _, _, (r, _, _) = calibrated
     assert r["views"] == r["board_found"] == 12 and not r["not_found"]
     images = sorted(views.glob("view_*.png"))
     assert [p.name for p in images] == [f"view_{i:03d}.png" for i in range(12)]
@@ -47,16 +64,40 @@ def test_capture_calibrate_chain_finds_the_simulated_camera(mount, tmp_path, cap
     arm = PowerCube()
     for T, q in zip(poses, meta["q"], strict=True):
         np.testing.assert_allclose(T, arm.fk(q), atol=1e-12)
-    cam, he = tmp_path / "camera.yaml", tmp_path / "hand_eye.json"
-    r = run_json(["calibrate", "camera", "--images", str(views), "--pattern", PATTERN, "--out", str(cam)], capsys)
+
+
+def test_capture_calibrate_chain_finds_the_simulated_camera(mount, calibrated):
+    X, _ = mount
+    _, cam, he, _ = calibrated
     k = load_intrinsics(cam)
     assert abs(k.fx / DEFAULT_INTRINSICS.fx - 1) < 0.005 and abs(k.fy / DEFAULT_INTRINSICS.fy - 1) < 0.005
     assert abs(k.cx - DEFAULT_INTRINSICS.cx) < 1.0 and abs(k.cy - DEFAULT_INTRINSICS.cy) < 1.0
     assert abs(k.dist[0] + 0.2) < 0.02
-    run_json(["calibrate", "hand-eye", "--images", str(views), "--pattern", PATTERN, "--intrinsics", str(cam),
-              "--out", str(he)], capsys)
     dX = np.linalg.inv(X) @ load_hand_eye(he)
     assert np.linalg.norm(dX[:3, 3]) < 1e-3 and np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.2
+
+
+def test_calibration_files_drive_a_servo_on_the_true_camera(mount, calibrated):
+    """The loop closed: the simulated camera as it really is (distorted, on the true mount), the servo
+    pipeline built from the calibrated files only; it reaches the desired pose (ground truth)."""
+    from hal.sim import SimCamera, SimRobot, SimScene
+    from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
+    from vservo.pipeline import build_pipeline
+    from vservo.servo import Servo, ServoConfig
+    X, _ = mount
+    _, cam, he, _ = calibrated
+    with SimScene(distortion=(-0.2, 0.05, 0.0, 0.0), hand_eye=X) as scene:
+        camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"])
+        trials = SimTrials(scene, camera, seed=3)
+        desired = trials.desired_image().image
+        pipeline = build_pipeline({"hand_eye": load_hand_eye(he).tolist()}, load_intrinsics(cam), 0.10,
+                                  desired_image=desired)
+        robot = SimRobot(scene, kinematic=True)
+        trials.place(robot, trials.draw_start())
+        result = Servo(pipeline, camera, robot, ServoConfig(max_iter=80)).run()
+        truth = trials.outcome(robot.joint_positions())
+    assert result.converged
+    assert truth["position_error_mm"] < 1.0 and truth["rotation_error_deg"] < 0.5
 
 
 def test_capture_at_given_joint_angles(tmp_path, capsys):
@@ -70,6 +111,11 @@ def test_capture_at_given_joint_angles(tmp_path, capsys):
     poses = load_flange_poses(views / "poses.json")
     for T, q in zip(poses, qs, strict=True):
         np.testing.assert_allclose(T, PowerCube().fk(q), atol=1e-9)
+    again = tmp_path / "again"                                  # flange poses given: solved by IK, same poses
+    run_json(["capture", "--out", str(again), "--pattern", PATTERN, "--poses", str(views / "poses.json"),
+              "--kinematic"], capsys)
+    for T, U in zip(poses, load_flange_poses(again / "poses.json"), strict=True):
+        np.testing.assert_allclose(U, T, atol=1e-8)
 
 
 def test_desired_image_with_depth_estimate(tmp_path, capsys):

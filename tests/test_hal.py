@@ -10,7 +10,7 @@ from rigmodel.kinematics import JointLimits
 
 
 def test_unknown_backend_is_a_clear_value_error():
-    with pytest.raises(UnknownBackend, match="unknown robot backend 'nope'; known: powercube, sim"):
+    with pytest.raises(UnknownBackend, match="unknown robot backend 'nope'; known: cia402, powercube, sim"):
         hal.open_robot("nope")
     assert issubclass(UnknownBackend, ValueError)
 
@@ -43,16 +43,17 @@ def test_robot_context_manager_closes_on_error():
     closed = []
 
     class Probe(hal.Robot):
-        limits = None
-        joint_positions = joint_velocities = set_velocities = halt = reset = home = state = lambda self, *a: None
+        limits = JointLimits()
+        joint_positions = lambda self: np.zeros(7)  # noqa: E731
+        joint_velocities = _set_velocities = _halt = _reset = _home = state = lambda self, *a: None
 
-        def move_to(self, q, duration):
-            raise LimitViolation(1, 9.0, -1.0, 1.0)
+        def _move_to(self, q, duration):
+            raise AssertionError("the base refuses the target before the backend sees it")
 
         def close(self):
             closed.append(True)
 
     with pytest.raises(LimitViolation):
         with Probe() as robot:
-            robot.move_to(np.zeros(7), 1.0)
+            robot.move_to(np.full(7, 9.0), 100.0)
     assert closed == [True]

@@ -23,8 +23,10 @@ def kin_robot():
 def test_open_robot_sim_gives_a_robot_with_a_camera():
     with hal.open_robot("sim", distractors=2) as r:
         assert isinstance(r, SimRobot) and isinstance(r, hal.Robot)
-        k = r.camera.intrinsics
-        assert r.camera.grab().shape == (k.height, k.width, 3)
+        camera = hal.open_camera("sim", robot=r)
+        k = camera.intrinsics
+        frame = camera.grab()
+        assert frame.image.shape == (k.height, k.width, 3) and frame.image.dtype == np.uint8  # BGR
         np.testing.assert_allclose(r.joint_positions(), HOME, atol=1e-12)
         assert len(r.scene.distractor_ids) == 2
 
@@ -109,7 +111,7 @@ def test_dynamic_velocity_mode_moves_at_the_commanded_rate(robot):
 def test_halt_refuses_motion_until_reset(robot):
     robot.halt()
     assert all("halted" in s.flags for s in robot.state())
-    with pytest.raises(hal.ModuleError, match="halted"):
+    with pytest.raises(hal.RobotHalted, match="halt\\(\\) was called"):
         robot.move_to(HOME, 1.0)
     robot.reset()
     robot.move_to(HOME, 1.0)

@@ -70,7 +70,7 @@ def test_reflection_as_hand_eye_is_refused():
 
 
 def test_urdf_command_writes_file(tmp_path, capsys):
-    out = tmp_path / "sub" / "arm.urdf"
+    out = tmp_path / "arm.urdf"
     assert cli.main(["urdf", "--out", str(out), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result == {"path": str(out), "links": 10}

@@ -3,9 +3,10 @@
 Per frame (`RunVideo.add(image, record)`, `record` a `vservo.pipeline.IterationRecord` or
 anything with `index`, `features`, `error`, `valid`, `reason`):
 
-- the current target contour (green; the region `vservo.features.find_region` segments, the
-  one the moments came from) and the desired contour (magenta: from the desired image if given,
-  else the desired features' equivalent ellipse, semi-axes 2·sqrt(λ) of the moment covariance);
+- the current target contour (green; the outline of the pixels the moments came from: those
+  within the features' bounding box on the target's side of their threshold) and the desired
+  contour (magenta: from the desired image if given, else the desired features' equivalent
+  ellipse, semi-axes 2·sqrt(λ) of the moment covariance);
 - the centroid path so far (yellow), the desired centroid (magenta cross);
 - the major axis through the centroid: direction (cos α, sin α) in normalized coordinates,
   half-length the equivalent ellipse's semi-major axis 2·sqrt(λ_max), λ_max the larger
@@ -17,15 +18,12 @@ camera with lens distortion is shown undistorted.
 
 With `third_person` (a callable returning a BGR image, e.g. `SimScene.third_person_view`)
 that view is put to the right of the camera frame, scaled to its height.  It is the costly
-part (a pybullet render, taken in the caller's thread since it reads the scene's state
-then), so it is refreshed only while the time spent on it stays within
+part (a pybullet render), so it is refreshed only while the time spent on it stays within
 `third_person_budget` × the time elapsed since the first frame (the run's own pace), else
 the last one is shown again: its cost stays bounded on any machine.
 
-The drawing and the encoding run in a writer thread (OpenCV releases the GIL in both), fed
-through a queue of at most `QUEUE_FRAMES` frames (a full queue makes `add` wait), so on a
-machine with a spare core they barely slow the loop; `background=False` does them in `add`.
-An error in the writer thread is raised by the next `add` or by `close`.
+Everything happens in `add`, in the caller's thread (a writer thread was tried: with
+pybullet holding the GIL while it renders, it made simulated runs slower, not faster).
 
 Container and codec by suffix: .mp4 → MPEG-4 Part 2 ('mp4v'), .avi → Motion JPEG ('MJPG').
 """
@@ -33,8 +31,6 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -48,7 +44,6 @@ from vservo.features import Features, find_region
 logger = logging.getLogger(__name__)
 
 CODECS = {".mp4": "mp4v", ".avi": "MJPG"}
-QUEUE_FRAMES = 32
 CURRENT, DESIRED, PATH, TEXT, LOST = (0, 220, 0), (255, 0, 255), (0, 220, 255), (255, 255, 255), (0, 0, 255)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
@@ -76,8 +71,8 @@ class RunVideo:
 
     def __init__(self, path, intrinsics: CameraIntrinsics, desired: Features, *, fps: float = 10.0,
                  desired_image: np.ndarray | None = None, polarity: str = "dark",
-                 third_person: Callable[[], np.ndarray] | None = None, third_person_budget: float = 0.05,
-                 background: bool = True, clock: Callable[[], float] = time.perf_counter):
+                 third_person: Callable[[], np.ndarray] | None = None, third_person_budget: float = 0.03,
+                 clock: Callable[[], float] = time.perf_counter):
         self.path = Path(path)
         codec = CODECS.get(self.path.suffix.lower())
         if codec is None:
@@ -99,13 +94,6 @@ class RunVideo:
         self._desired_contour = self._contour_of_image(desired_image) if desired_image is not None else None
         self.frames = 0
         self.third_person_frames = 0
-        self._error: BaseException | None = None
-        self._queue: queue.Queue | None = None
-        self._thread: threading.Thread | None = None
-        if background:
-            self._queue = queue.Queue(QUEUE_FRAMES)
-            self._thread = threading.Thread(target=self._drain, name=f"video {self.path.name}", daemon=True)
-            self._thread.start()
 
     # ------------------------------------------------------------------ geometry
     def _px(self, x: float, y: float) -> tuple[float, float]:
@@ -119,6 +107,21 @@ class RunVideo:
             return None
         contours, _ = cv2.findContours(region.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE,
                                        offset=(region.x0, region.y0))
+        return max(contours, key=cv2.contourArea) if contours else None
+
+    def _contour_of_region(self, image: np.ndarray, f: Features):
+        """The outline of the pixels the features came from: within their bounding box (2 px margin),
+        those on the target's side of the features' threshold (dark ⇔ value ≤ t, as `find_region`)."""
+        if f.bbox is None or not np.isfinite(f.threshold):
+            return self._contour_of_image(image)
+        x, y, w, h = f.bbox
+        x0, y0 = max(x - 2, 0), max(y - 2, 0)
+        roi = image[y0:y + h + 2, x0:x + w + 2]
+        if roi.ndim == 3:
+            roi = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY if roi.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        kind = cv2.THRESH_BINARY_INV if self.polarity == "dark" else cv2.THRESH_BINARY
+        _, mask = cv2.threshold(roi, f.threshold, 1, kind)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
         return max(contours, key=cv2.contourArea) if contours else None
 
     def _ellipse_points(self, f: Features) -> np.ndarray | None:
@@ -136,11 +139,12 @@ class RunVideo:
     # ------------------------------------------------------------------ drawing
     def annotate(self, image: np.ndarray, record) -> np.ndarray:
         """The annotated BGR copy of one camera frame (no side view)."""
-        out = _bgr(self.intrinsics.undistort_image(image))
+        undistorted = self.intrinsics.undistort_image(image)
+        out = _bgr(undistorted)
         f: Features = record.features
         self._draw_desired(out)
         if f.valid:
-            contour = self._contour_of_image(image)
+            contour = self._contour_of_region(undistorted, f)
             if contour is not None:
                 cv2.drawContours(out, [contour], 0, CURRENT, 1, cv2.LINE_AA)
             self._path_px.append(self._px(f.xg, f.yg))
@@ -181,12 +185,13 @@ class RunVideo:
             lines.append(f"e_x {e[0] * k.fx:+.1f}  e_y {e[1] * k.fy:+.1f} px")
             lines.append(f"e_a {100 * e[2] / self.desired.a:+.1f}%  e_alpha {math.degrees(e[3]):+.1f} deg")
         scale = max(0.3, out.shape[1] / 800)
-        y = int(14 * scale / 0.4)
-        for line in lines:
-            colour = TEXT if record.valid else LOST
-            cv2.putText(out, line, (4, y), _FONT, scale, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(out, line, (4, y), _FONT, scale, colour, 1, cv2.LINE_AA)
-            y += int(16 * scale / 0.4)
+        step = int(16 * scale / 0.4)
+        width = cv2.getTextSize(max(lines, key=len), _FONT, scale, 1)[0][0] + 8
+        band = out[:step * len(lines) + 4, :width]
+        band >>= 1                                            # darkened behind the text
+        colour = TEXT if record.valid else LOST
+        for i, line in enumerate(lines):
+            cv2.putText(out, line, (4, step * (i + 1) - 2), _FONT, scale, colour, 1, cv2.LINE_8)
 
     # ------------------------------------------------------------------ the file
     def _side_view(self, height: int) -> np.ndarray | None:
@@ -206,30 +211,9 @@ class RunVideo:
         return self._side
 
     def add(self, image: np.ndarray, record) -> None:
-        """Annotate `image` (grey or BGR uint8, the frame the record was computed on) and write it.
-        The image must not be changed afterwards (the writer thread may still be drawing on a copy of it)."""
-        self._raise_pending()
-        side = self._side_view(image.shape[0])
-        if self._queue is None:
-            self._write(image, record, side)
-        else:
-            self._queue.put((image, record, side))
-
-    def _drain(self) -> None:
-        while (item := self._queue.get()) is not None:
-            if self._error is None:
-                try:
-                    self._write(*item)
-                except BaseException as exc:  # noqa: BLE001 — handed to the caller's thread
-                    self._error = exc
-
-    def _raise_pending(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise error
-
-    def _write(self, image: np.ndarray, record, side: np.ndarray | None) -> None:
+        """Annotate `image` (grey or BGR uint8, the frame the record was computed on) and write it."""
         frame = self.annotate(image, record)
+        side = self._side_view(frame.shape[0])
         if side is not None:
             frame = np.hstack([frame, side])
         if self._writer is None:
@@ -247,17 +231,12 @@ class RunVideo:
         self.frames += 1
 
     def close(self) -> None:
-        """Write what is queued and finish the file (idempotent); raises a writer-thread error."""
-        if self._thread is not None:
-            self._queue.put(None)
-            self._thread.join()
-            self._thread = None
+        """Finish the file (idempotent)."""
         if self._writer is not None:
             self._writer.release()
             self._writer = None
             logger.info("video %s: %d frames (%d third-person renders)", self.path, self.frames,
                         self.third_person_frames)
-        self._raise_pending()
 
     def __enter__(self):
         return self

@@ -8,6 +8,13 @@ Features, in normalized image coordinates (x = (u − c_x)/f_x, y = (v − c_y)/
 - optionally the normalized set of Tahri & Chaumette: a_n = Z*·sqrt(a*/a),
   x_n = a_n x_g, y_n = a_n y_g (with α), which decouples translation.
 Central moments rescale as μ_pq(normalized) = μ_pq(pixels) / (f_x^(p+1) f_y^(q+1)).
+`mu` holds orders 2–3 (from `cv2.moments`); with `order` > 3, `central` holds every μ_pq,
+p + q ≤ order, summed over the region's mask (the features of `vservo.visual_features` need
+order 4 for their interaction matrices).  With `corners`, the target's 4 corners are found
+(`find_corners`): the mask's outline reduced to 4 vertices (`cv2.approxPolyDP`), each side then
+refitted as a line through the outline points of its middle part (`cv2.fitLine`) and
+the corners taken as the intersections of adjacent sides; ordered so that the shoelace sum
+Σ x_i y_(i+1) − x_(i+1) y_i is positive (clockwise on the screen, y pointing down).
 
 Segmentation (`find_region`), built for < 3× the cost of one full-frame `cv2.moments`:
 1. subsample the frame by an integer factor f (pixel (f·i, f·j)), grey it;
@@ -25,7 +32,8 @@ Blobs closer than ~2f pixels to the target can leak into its mask; keep targets 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from math import comb
 
 import cv2
 import numpy as np
@@ -37,6 +45,7 @@ POLARITIES = ("dark", "light")
 MU_NAMES = ("mu20", "mu11", "mu02", "mu30", "mu21", "mu12", "mu03")
 _MU_ORDERS = tuple((int(n[2]), int(n[3])) for n in MU_NAMES)
 _OPEN_KERNEL = np.ones((3, 3), np.uint8)
+MAX_ORDER = 8
 
 
 @dataclass(frozen=True)
@@ -44,8 +53,10 @@ class Features:
     """Moment features of one image; invalid ones carry NaN values and a reason.
 
     `mu` holds the normalized central moments (MU_NAMES order) when known; the full
-    interaction matrix needs them, the servo law does not.  `m00` (pixel area),
-    `centroid_px` and `bbox` (x, y, w, h in pixels) describe the segmented region."""
+    interaction matrix needs them, the paper's servo law does not.  `central[p, q]` = μ_pq
+    (normalized) for p + q ≤ its order, when computed; `corners` (4, 2) the target's corners in
+    normalized coordinates (module docstring), when found.  `m00` (pixel area), `centroid_px`
+    and `bbox` (x, y, w, h in pixels) describe the segmented region."""
 
     xg: float
     yg: float
@@ -58,6 +69,15 @@ class Features:
     centroid_px: tuple[float, float] = (NAN, NAN)
     bbox: tuple[int, int, int, int] | None = None
     threshold: float = NAN
+    central: np.ndarray | None = field(default=None, compare=False, repr=False)
+    corners: np.ndarray | None = field(default=None, compare=False)
+
+    @property
+    def order(self) -> int:
+        """The highest moment order known: that of `central`, 3 with `mu` only, 1 by value."""
+        if self.central is not None:
+            return len(self.central) - 1
+        return 3 if self.mu is not None else 1
 
     @classmethod
     def invalid(cls, reason: str, **extras) -> "Features":
@@ -81,7 +101,9 @@ class Features:
 
     def to_dict(self) -> dict:
         d = asdict(self)
+        del d["central"]
         d["mu"] = dict(zip(MU_NAMES, self.mu)) if self.mu is not None else None
+        d["corners"] = None if self.corners is None else self.corners.tolist()
         d["alpha_deg"] = math.degrees(self.alpha)
         return d
 
@@ -132,20 +154,38 @@ def features_from_central(xg: float, yg: float, a: float, mu, *, min_anisotropy:
     return Features(xg, yg, a, alpha, mu=tuple(mu), **extras)
 
 
-def features_from_moments(m, **kw) -> Features:
-    """Features from raw moments m00 … m03 (a mapping, in normalized coordinates)."""
-    a = m["m00"]
-    if not a > 0:
-        return Features.invalid(f"region has no area (m00 = {a})")
-    xg, yg = m["m10"] / a, m["m01"] / a
-    mu = (m["m20"] - xg * m["m10"],
-          m["m11"] - xg * m["m01"],
-          m["m02"] - yg * m["m01"],
-          m["m30"] - 3 * xg * m["m20"] + 2 * xg * xg * m["m10"],
-          m["m21"] - 2 * xg * m["m11"] - yg * m["m20"] + 2 * xg * xg * m["m01"],
-          m["m12"] - 2 * yg * m["m11"] - xg * m["m02"] + 2 * yg * yg * m["m10"],
-          m["m03"] - 3 * yg * m["m02"] + 2 * yg * yg * m["m01"])
-    return features_from_central(xg, yg, a, mu, **kw)
+def central_from_raw(raw) -> np.ndarray:
+    """Central moments from raw ones (arrays indexed [p, q], p + q ≤ N):
+    μ_pq = Σ_(k≤p) Σ_(l≤q) C(p, k) C(q, l) (−x_g)^(p−k) (−y_g)^(q−l) m_kl, x_g = m10/m00, y_g = m01/m00."""
+    raw = np.asarray(raw, float)
+    n = len(raw) - 1
+    xg, yg = raw[1, 0] / raw[0, 0], raw[0, 1] / raw[0, 0]
+    mu = np.zeros_like(raw)
+    for p in range(n + 1):
+        for q in range(n + 1 - p):
+            mu[p, q] = sum(comb(p, k) * comb(q, l) * (-xg) ** (p - k) * (-yg) ** (q - l) * raw[k, l]
+                           for k in range(p + 1) for l in range(q + 1))
+    mu[1, 0] = mu[0, 1] = 0.0
+    return mu
+
+
+def mu_tuple(central) -> tuple[float, ...]:
+    """The MU_NAMES entries of a central-moment array."""
+    return tuple(float(central[p, q]) for p, q in _MU_ORDERS)
+
+
+def _mask_central_moments(mask: np.ndarray, x0: int, y0: int, uc: float, vc: float, order: int) -> np.ndarray:
+    """μ_pq (pixels) = Σ_(u,v in mask) (u − u_c)^p (v − v_c)^q for p + q ≤ order, as [p, q] (zero above).
+
+    Separable: rows weighted by (v − v_c)^q, then columns by (u − u_c)^p (two matrix products)."""
+    h, w = mask.shape
+    du = np.vander(np.arange(w) + (x0 - uc), order + 1, increasing=True)   # (w, order+1)
+    dv = np.vander(np.arange(h) + (y0 - vc), order + 1, increasing=True)   # (h, order+1)
+    mu = ((dv.T @ mask.astype(np.float64)) @ du).T                         # [p, q]
+    k = np.arange(order + 1)
+    mu[k[:, None] + k[None, :] > order] = 0.0
+    mu[1, 0] = mu[0, 1] = 0.0
+    return mu
 
 
 @dataclass(frozen=True)
@@ -254,16 +294,62 @@ def find_region(image: np.ndarray, *, polarity: str = "dark", threshold: float |
     return Region(mask, x0, y0, t)
 
 
+def find_corners(region: Region, *, epsilon: float = 0.02, trim: float = 0.15) -> np.ndarray | None:
+    """The 4 corners (pixels, (4, 2)) of the quadrilateral target in `region`, or None when its outline
+    is not a convex quadrilateral (module docstring; `epsilon`: approxPolyDP tolerance as a fraction of
+    the perimeter; `trim`: the fraction of each side left out at either end for the line fit)."""
+    if region.mask is None:
+        return None
+    contours, _ = cv2.findContours(region.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    outline = max(contours, key=cv2.contourArea)
+    quad = cv2.approxPolyDP(outline, epsilon * cv2.arcLength(outline, True), True)
+    if len(quad) != 4 or not cv2.isContourConvex(quad):
+        return None
+    pts = outline[:, 0, :].astype(np.float32)
+    n = len(pts)
+    index = np.abs(pts[:, None, :] - quad[None, :, 0, :]).sum(axis=2).argmin(axis=0).tolist()
+    lines = []  # (a, b, c): a x + b y = c, (a, b) the unit normal
+    for i in range(4):
+        a, b = index[i], index[(i + 1) % 4]
+        span = (b - a) % n
+        cut = int(trim * span)
+        side = pts[(a + np.arange(cut, span - cut + 1)) % n]
+        if len(side) < 2:
+            return None
+        vx, vy, px, py = (float(v) for v in cv2.fitLine(side, cv2.DIST_L2, 0, 0.01, 0.01).ravel())
+        lines.append((-vy, vx, -vy * px + vx * py))
+    corners = []
+    for (a1, b1, c1), (a2, b2, c2) in zip(lines[-1:] + lines[:-1], lines):
+        det = a1 * b2 - a2 * b1  # sine of the angle between adjacent sides
+        if abs(det) < 1e-6:
+            return None
+        corners.append(((c1 * b2 - c2 * b1) / det, (a1 * c2 - a2 * c1) / det))
+    corners = np.array(corners) + (region.x0, region.y0)
+    return corners if shoelace(corners) > 0 else corners[::-1].copy()
+
+
+def shoelace(points) -> float:
+    """Σ x_i y_(i+1) − x_(i+1) y_i over the closed polygon (twice its signed area)."""
+    x, y = np.asarray(points, float).T
+    return float(x @ np.roll(y, -1) - np.roll(x, -1) @ y)
+
+
 def extract_features(image, intrinsics: CameraIntrinsics, *, polarity: str = "dark",
                      threshold: float | None = None, downscale: int | None = None, min_area: float = 30.0,
                      min_contrast: float = 16.0, similar_ratio: float = 0.5,
-                     min_anisotropy: float = 0.02) -> Features:
-    """Moment features [x_g, y_g, a, α] of the planar target in `image` (see the module docstring).
+                     min_anisotropy: float = 0.02, order: int = 3, corners: bool = False) -> Features:
+    """Moment features [x_g, y_g, a, α] of the planar target in `image` (see the module docstring);
+    with `order` > 3 also the central moments up to that order, with `corners` the target's corners
+    (None in the result when its outline is no quadrilateral; the features stay valid).
 
     Returns invalid `Features` (NaN, with a reason) for an unusable image: wrong dtype, NaN,
     size not matching the intrinsics, uniform, no/ambiguous/cut/too small (< min_area px)/isotropic
     region.  Raises ValueError only if `image` is not an image array at all.
     With lens distortion in `intrinsics` the frame is undistorted first (cv2.remap)."""
+    if not (isinstance(order, int) and 3 <= order <= MAX_ORDER):
+        raise ValueError(f"moment order must be an integer in 3..{MAX_ORDER}, got {order!r}")
     image, reason = check_image(image)
     if image is None:
         return Features.invalid(reason)
@@ -285,6 +371,13 @@ def extract_features(image, intrinsics: CameraIntrinsics, *, polarity: str = "da
     if m00 < min_area:
         return Features.invalid(f"target too small: {m00:.0f} px < {min_area:.0f} px", **extras)
     fx, fy = intrinsics.fx, intrinsics.fy
+    if order > 3:
+        k = np.arange(order + 1)
+        scale = fx ** (k[:, None] + 1) * fy ** (k[None, :] + 1)
+        extras["central"] = _mask_central_moments(region.mask, region.x0, region.y0, uc, vc, order) / scale
+    if corners:
+        px = find_corners(region)
+        extras["corners"] = None if px is None else (px - (intrinsics.cx, intrinsics.cy)) / (fx, fy)
     mu = tuple(m[name] / (fx ** (p + 1) * fy ** (q + 1)) for name, (p, q) in zip(MU_NAMES, _MU_ORDERS))
     return features_from_central((uc - intrinsics.cx) / fx, (vc - intrinsics.cy) / fy, m00 / (fx * fy), mu,
                                  min_anisotropy=min_anisotropy, **extras)

@@ -68,26 +68,32 @@ DEFAULT_IMAGE_LIMITS = ImageLimits()
 
 
 # ---------------------------------------------------------------------------- files
-def regular_file(path, what: str = "file") -> int:
-    """The size of `path`, a regular file (symlinks followed); ValueError if missing or not a file."""
+def open_regular(path, what: str = "file", max_bytes: int | None = None):
+    """(binary file object, size) of `path`, a regular file (symlinks followed) of at most max_bytes;
+    ValueError if missing, not a regular file or too large.  Opened non-blocking and checked on the
+    open descriptor, so a FIFO or device never blocks and cannot be swapped in after the check."""
     try:
-        st = os.stat(path)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise ValueError(f"{path}: {what} is missing") from None
     except OSError as exc:
         raise ValueError(f"{path}: {what} cannot be read ({exc.strerror})") from None
+    st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
         raise ValueError(f"{path}: {what} is not a regular file")
-    return st.st_size
+    if max_bytes is not None and st.st_size > max_bytes:
+        os.close(fd)
+        raise ValueError(f"{path}: {what} is {st.st_size:,} bytes, more than the {max_bytes:,} allowed")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb"), st.st_size
 
 
 def read_bytes(path, max_bytes: int, what: str = "file") -> bytes:
     """The whole file, refused unread if larger than max_bytes (and read with a bounded read)."""
-    size = regular_file(path, what)
-    if size > max_bytes:
-        raise ValueError(f"{path}: {what} is {size:,} bytes, more than the {max_bytes:,} allowed")
+    fh, _ = open_regular(path, what, max_bytes)
     try:
-        with open(path, "rb") as fh:
+        with fh:
             data = fh.read(max_bytes + 1)
     except OSError as exc:
         raise ValueError(f"{path}: {what} cannot be read ({exc.strerror})") from None
@@ -249,22 +255,27 @@ def image_header(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, what: str = "
     """Format and size of an image file from its header alone, checked against `limits` and
     the file's byte count (`ImageLimits.max_file_bytes`).  Formats: PNG, JPEG, BMP, PNM, WebP
     (or only those in `formats`)."""
-    size = regular_file(path, what)
+    fh, size = open_regular(path, what)
+    with fh:
+        return _header(fh, size, path, limits, what, formats)
+
+
+def _header(fh, size: int, path, limits: ImageLimits, what: str, formats) -> ImageHeader:
+    """`image_header` on an open file (left open, position moved)."""
     try:
-        with open(path, "rb") as fh:
-            head = fh.read(64)
-            if head.startswith(b"\x89PNG\r\n\x1a\n"):
-                fmt, (w, h) = "PNG", _png_size(head)
-            elif head.startswith(b"\xff\xd8"):
-                fmt, (w, h) = "JPEG", _jpeg_size(fh, size)
-            elif head.startswith(b"BM"):
-                fmt, (w, h) = "BMP", _bmp_size(head)
-            elif head[:1] == b"P" and head[1:2] in b"123456" and len(head) > 2 and head[2:3].isspace():
-                fmt, (w, h) = "PNM", _pnm_size(head)
-            elif head.startswith(b"RIFF") and head[8:12] == b"WEBP":
-                fmt, (w, h) = "WebP", _webp_size(head)
-            else:
-                fmt = None
+        head = fh.read(64)
+        if head.startswith(b"\x89PNG\r\n\x1a\n"):
+            fmt, (w, h) = "PNG", _png_size(head)
+        elif head.startswith(b"\xff\xd8"):
+            fmt, (w, h) = "JPEG", _jpeg_size(fh, size)
+        elif head.startswith(b"BM"):
+            fmt, (w, h) = "BMP", _bmp_size(head)
+        elif head[:1] == b"P" and head[1:2] in b"123456" and len(head) > 2 and head[2:3].isspace():
+            fmt, (w, h) = "PNM", _pnm_size(head)
+        elif head.startswith(b"RIFF") and head[8:12] == b"WEBP":
+            fmt, (w, h) = "WebP", _webp_size(head)
+        else:
+            fmt = None
     except OSError as exc:
         raise ValueError(f"{path}: {what} cannot be read ({exc.strerror})") from None
     except (ValueError, struct.error) as exc:
@@ -298,8 +309,16 @@ def read_image(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, *, flags: int |
     """Decode an image file after `image_header` has passed it (cv2.IMREAD_UNCHANGED unless
     `flags`): the array has the header's size, in OpenCV's order (grey, BGR or BGRA)."""
     import cv2
-    header = image_header(path, limits, what, formats)
-    data = read_bytes(path, header.file_bytes, what)
+    fh, size = open_regular(path, what)
+    with fh:  # the header checked and the bytes decoded come from one open file
+        header = _header(fh, size, path, limits, what, formats)
+        fh.seek(0)
+        try:
+            data = fh.read(header.file_bytes + 1)
+        except OSError as exc:
+            raise ValueError(f"{path}: {what} cannot be read ({exc.strerror})") from None
+    if len(data) != header.file_bytes:
+        raise ValueError(f"{path}: {what} changed size while being read")
     with quiet_opencv():
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
     if image is None:
@@ -349,16 +368,14 @@ def load_npz(path, *, max_file_bytes: int = MAX_NPZ_BYTES, max_array_bytes: int 
 
     Refused: a file that is not a zip archive of .npy members ("`expected`" says what it
     should be), a member whose header says more than max_array_bytes, object arrays."""
-    regular_file(path, what)
-    size = os.stat(path).st_size
-    if size > max_file_bytes:
-        raise ValueError(f"{path}: {what} is {size:,} bytes, more than the {max_file_bytes:,} allowed")
+    fh, _ = open_regular(path, what, max_file_bytes)
     try:
-        archive = zipfile.ZipFile(path)
+        archive = zipfile.ZipFile(fh)
     except (zipfile.BadZipFile, OSError):
+        fh.close()
         raise ValueError(f"{path}: not {expected} (the file is not a zip archive of .npy arrays)") from None
     out = {}
-    with archive:
+    with fh, archive:
         for info in archive.infolist():
             if not info.filename.endswith(".npy"):
                 raise ValueError(f"{path}: member {info.filename!r} is not an .npy array; expected {expected}")

@@ -11,7 +11,9 @@ distortion the edges are subdivided before distorting.
 (Steger 1996): with c_k = x_k y_{k+1} − x_{k+1} y_k,
   m_pq = 1/((p+q+2)(p+q+1)·C(p+q, p)) Σ_k c_k Σ_{i≤p} Σ_{j≤q} C(i+j, i)·C(p+q−i−j, q−j)
          · x_k^i x_{k+1}^(p−i) y_k^j y_{k+1}^(q−j),
-made orientation-independent (m00 > 0).
+made orientation-independent (m00 > 0), for any order p + q ≤ `order`.
+`target_features` turns them into `Features` carrying the central moments up to that order and
+the projected corners, the exact counterpart of `vservo.features.extract_features`.
 """
 from __future__ import annotations
 
@@ -21,11 +23,11 @@ import cv2
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import Features, features_from_moments
 from rigmodel.frames import check_transform
+from vservo.features import Features, central_from_raw, features_from_central, mu_tuple, shoelace
 
 DEFAULT_SIZE = (0.06, 0.04)  # metres: a 3:2 rectangle (a square has no orientation)
-MOMENT_ORDERS = tuple((p, s - p) for s in range(4) for p in range(s, -1, -1))  # (0,0) (1,0) (0,1) (2,0) …
+MAX_ORDER = 8
 
 
 def target_corners(size=DEFAULT_SIZE) -> np.ndarray:
@@ -45,16 +47,24 @@ def project(T_camera_target, points) -> np.ndarray:
     return pc[:, :2] / pc[:, 2:]
 
 
-def polygon_moments(xy) -> dict[str, float]:
-    """Raw moments m_pq, p + q ≤ 3, of the simple polygon with vertices xy (N, 2), by Green's theorem."""
+def moment_orders(order: int) -> tuple[tuple[int, int], ...]:
+    """(p, q) with p + q ≤ order, by total order then decreasing p: (0,0) (1,0) (0,1) (2,0) (1,1) …"""
+    return tuple((p, s - p) for s in range(order + 1) for p in range(s, -1, -1))
+
+
+def polygon_moments(xy, order: int = 3) -> dict[str, float]:
+    """Raw moments m_pq, p + q ≤ order (≤ MAX_ORDER), of the simple polygon with vertices xy (N, 2),
+    by Green's theorem; keys "m{p}{q}"."""
     xy = np.asarray(xy, float)
     if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 3:
         raise ValueError(f"polygon needs (N ≥ 3, 2) vertices, got shape {xy.shape}")
+    if not (isinstance(order, int) and 0 <= order <= MAX_ORDER):
+        raise ValueError(f"moment order must be an integer in 0..{MAX_ORDER}, got {order!r}")
     x0, y0 = xy[:, 0], xy[:, 1]
     x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
     cross = x0 * y1 - x1 * y0
     out = {}
-    for p, q in MOMENT_ORDERS:
+    for p, q in moment_orders(order):
         acc = sum(comb(i + j, i) * comb(p + q - i - j, q - j) * x0**i * x1**(p - i) * y0**j * y1**(q - j)
                   for i in range(p + 1) for j in range(q + 1))
         out[f"m{p}{q}"] = float(cross @ acc) / ((p + q + 2) * (p + q + 1) * comb(p + q, p))
@@ -63,9 +73,24 @@ def polygon_moments(xy) -> dict[str, float]:
     return out
 
 
-def target_features(T_camera_target, size=DEFAULT_SIZE, **kw) -> Features:
-    """Exact features of the projected target (analytic moments in normalized coordinates)."""
-    return features_from_moments(polygon_moments(project(T_camera_target, target_corners(size))), **kw)
+def target_features(T_camera_target, size=DEFAULT_SIZE, *, order: int = 3, **kw) -> Features:
+    """Exact features of the projected target: analytic moments (normalized coordinates) up to
+    `order` ≥ 3 (central moments in `Features.central` when > 3) and the projected corners
+    (`Features.corners`, in the order of `vservo.features.find_corners`: positive shoelace sum)."""
+    if not (isinstance(order, int) and 3 <= order <= MAX_ORDER):
+        raise ValueError(f"moment order must be an integer in 3..{MAX_ORDER}, got {order!r}")
+    corners = project(T_camera_target, target_corners(size))
+    if shoelace(corners) < 0:
+        corners = corners[::-1].copy()
+    m = polygon_moments(corners, order)
+    raw = np.zeros((order + 1, order + 1))
+    for key, v in m.items():
+        raw[int(key[1]), int(key[2])] = v
+    if not raw[0, 0] > 0:
+        return Features.invalid(f"region has no area (m00 = {raw[0, 0]})")
+    mu = central_from_raw(raw)
+    return features_from_central(raw[1, 0] / raw[0, 0], raw[0, 1] / raw[0, 0], raw[0, 0], mu_tuple(mu),
+                                 central=mu if order > 3 else None, corners=corners, **kw)
 
 
 def target_pixels(intrinsics: CameraIntrinsics, T_camera_target, size=DEFAULT_SIZE) -> np.ndarray:

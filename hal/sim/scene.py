@@ -77,7 +77,6 @@ DEFAULT_TARGET_POSE = np.array([
 ])
 
 TARGET_THICKNESS = 0.001   # m; the target is a thin box whose top face is the target plane
-BOARD_CELLS = 1          # the board quad is split into BOARD_CELLS² cells (see _board)
 BOARD_LIFT = 0.0005        # m; the default board pose: on the target, this far above its top face
 TABLE_SIZE = (1.6, 1.6, 0.04)
 _FLIP = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes → OpenGL eye axes
@@ -240,7 +239,9 @@ class SimScene:
             raise OSError("pybullet: could not connect" + (" to a GUI (is a display available?)" if gui else ""))
         try:
             self._build(target_pose, target_color, table_color, int(distractors), seed, gravity)
-            self.board_id = None if board_image is None else self._board(board_image, board_size, board_pose)
+            self.board_id = None
+            if board_image is not None:
+                self._board(board_image, board_size, board_pose)
             self.set_configuration(q0)
         except Exception:
             self.close()
@@ -279,8 +280,10 @@ class SimScene:
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=c)
         return p.createMultiBody(0.0, col, vis, list(position), list(quaternion), physicsClientId=c)
 
-    def _board(self, image, size, pose) -> int:
-        """The calibration board: a textured quad (two triangles) of `size` metres (module doc)."""
+    def _board(self, image, size, pose) -> None:
+        """The calibration board: a textured quad (two triangles) of `size` metres (module doc).
+        (TinyRenderer interpolates texture coordinates perspective-correctly: measured, splitting the
+        quad into 16×16 cells changes no detected corner.)"""
         image = np.asarray(image)
         if image.dtype != np.uint8 or image.ndim not in (2, 3) or min(image.shape[:2]) < 2:
             raise ValueError(f"board_image must be a uint8 grey or RGB image, got {image.dtype} {image.shape}")
@@ -296,23 +299,17 @@ class SimScene:
         finally:
             os.unlink(path)
         hx, hy = size / 2
-        n = BOARD_CELLS
-        a, b = np.meshgrid(np.linspace(0.0, 1.0, n + 1), np.linspace(0.0, 1.0, n + 1))  # a: columns, b: rows
-        vertices = np.stack([(a.ravel() - 0.5) * 2 * hx, (0.5 - b.ravel()) * 2 * hy, np.zeros(a.size)], axis=1)
-        uvs = np.stack([a.ravel(), 1.0 - b.ravel()], axis=1)  # texture v = 1 is the image's top row
-        k = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()  # top-left vertex of each cell
-        indices = np.stack([k, k + n + 2, k + 1, k, k + n + 1, k + n + 2], axis=1).ravel()  # faces +z
-        vis = p.createVisualShape(p.GEOM_MESH, vertices=vertices.tolist(), indices=indices.tolist(), uvs=uvs.tolist(),
-                                  normals=[[0, 0, 1]] * len(vertices), physicsClientId=c)
-        body = p.createMultiBody(0.0, -1, vis, [0, 0, 0], [0, 0, 0, 1], physicsClientId=c)
-        p.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
+        # corners top-left, top-right, bottom-right, bottom-left of the image; texture v = 1 is its top row
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=[[-hx, hy, 0], [hx, hy, 0], [hx, -hy, 0], [-hx, -hy, 0]],
+                                  indices=[0, 2, 1, 0, 3, 2], uvs=[[0, 1], [1, 1], [1, 0], [0, 0]],
+                                  normals=[[0, 0, 1]] * 4, physicsClientId=c)  # both triangles face +z
+        self.board_id = p.createMultiBody(0.0, -1, vis, [0, 0, 0], [0, 0, 0, 1], physicsClientId=c)
+        p.changeVisualShape(self.board_id, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
         self.board_size = size
-        self.board_id = body
         if pose is None:
             pose = self._target_pose.copy()
             pose[:3, 3] += BOARD_LIFT * pose[:3, 2]
         self.set_board_pose(pose)
-        return body
 
     def _distractor(self, rng: np.random.Generator) -> int:
         """A box 1–3 cm, coloured, on the table 10–25 cm from the target centre."""

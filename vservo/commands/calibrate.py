@@ -41,7 +41,8 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".pnm", ".web
 MAX_IMAGES = 1000
 
 
-def _pattern(text: str) -> Pattern:
+def pattern_arg(text: str) -> Pattern:
+    """argparse type of --pattern (`Pattern.parse`)."""
     try:
         return Pattern.parse(text)
     except ValueError as exc:
@@ -77,7 +78,7 @@ def register(sub):
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--images", required=True, metavar="DIR", help="folder of board images (sorted by file name)")
-    p.add_argument("--pattern", required=True, type=_pattern, metavar="chessboard:COLSxROWS:SQUARE_M",
+    p.add_argument("--pattern", required=True, type=pattern_arg, metavar="chessboard:COLSxROWS:SQUARE_M",
                    help="the board: COLSxROWS inner corners, square side in metres "
                         "(or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT])")
     add_image_limit_argument(p)

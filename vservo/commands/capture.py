@@ -56,7 +56,7 @@ from vservo.cli_types import (
     positive_float,
     seed,
 )
-from vservo.commands.calibrate import _pattern
+from vservo.commands.calibrate import pattern_arg
 from vservo.commands.rig import add_robot_arguments, bus_robot, check_robot_arguments, confirm, halting
 from vservo.features import extract_features
 from vservo.safe_io import load_json
@@ -83,7 +83,7 @@ def register(sub):
                    help="wait after each move before grabbing (default 0 in sim, 0.5 s otherwise)")
     k = p.add_argument_group("calibration views")
     k.add_argument("--out", metavar="DIR", help="folder for view_NNN.png, poses.json, capture.json (created)")
-    k.add_argument("--pattern", type=_pattern, metavar="chessboard:COLSxROWS:SQUARE_M",
+    k.add_argument("--pattern", type=pattern_arg, metavar="chessboard:COLSxROWS:SQUARE_M",
                    help="the calibration board (inner corners, metres); in sim it is drawn on the target")
     k.add_argument("--views", type=bounded_int(1, MAX_VIEWS), default=15, help="planned views (default 15)")
     k.add_argument("--poses", metavar="F.json", help='the views instead of planning them: {"q": [[7 angles], …]} '
@@ -104,7 +104,8 @@ def register(sub):
                    "than the background (default dark)")
     s = p.add_argument_group("simulated camera (what calibration should find)")
     s.add_argument("--sim-distortion", type=float_list((1, 5), finite_float), metavar="K1[,K2[,P1,P2[,K3]]]",
-                   help="lens distortion of the simulated camera (OpenCV order)")
+                   help="lens distortion of the simulated camera (OpenCV order; a negative first value "
+                        "needs the = form: --sim-distortion=-0.2,0.05)")
     s.add_argument("--sim-hand-eye", metavar="FILE", help='the simulated mount, JSON {"T_flange_camera": 4×4} '
                    "(default: the built-in one)")
     s.add_argument("--sim-noise", type=bounded_float(0.0, 50.0), default=0.0, help="image noise σ, grey levels")
@@ -161,17 +162,14 @@ def open_rig(args):
         if args.backend == "sim":
             robot = open_robot("sim", kinematic=args.kinematic, gui=args.gui, **scene_kw)
             stack.callback(robot.close)
-            if args.sim_noise:
-                robot.scene.set_effects(noise_std=args.sim_noise)
-            camera = open_camera(args.camera, robot=robot) if args.camera == "sim" else None
+            scene_kw = {}  # the sim camera renders the robot's own scene
         else:
             robot = stack.enter_context(bus_robot(args, HOME))
-            camera = None
-            if args.camera == "sim":
-                camera = open_camera("sim", robot=robot, **scene_kw)
-                if args.sim_noise:
-                    camera.scene.set_effects(noise_std=args.sim_noise)
-        if camera is None:
+        if args.camera == "sim":
+            camera = open_camera("sim", robot=robot, **scene_kw)
+            if args.sim_noise:
+                camera.scene.set_effects(noise_std=args.sim_noise)
+        else:
             camera = open_camera(args.camera, intrinsics=functools.partial(intrinsics_arg, args.intrinsics),
                                  timeout=args.camera_timeout)
         stack.callback(camera.close)
