@@ -48,6 +48,9 @@ def register(sub):
                    "end of the video; a camera needs it)")
     p.add_argument("--csv", metavar="F", help="write one row per frame")
     p.add_argument("--plot", metavar="F.png", help="feature errors and v_c per frame")
+    p.add_argument("--video", metavar="F.mp4", help="annotated video: each frame with the current and desired "
+                   "contours, the centroid path, the major axis and the errors")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --video file")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -61,17 +64,32 @@ def _largest_difference(recorded, replayed) -> float:
     return math.inf if a.shape != b.shape else float(np.max(np.abs(a - b), initial=0.0))
 
 
-def replay(directory) -> tuple[dict, list]:
-    """(result dict, records) of replaying the sequence in `directory`."""
+def _run(pipeline, camera, config: ServoConfig, video_path, joints=None) -> list:
+    """The records of `pipeline` over `camera`'s frames (offline), drawn into `video_path` if given."""
+    video = None
+    if video_path is not None:
+        from vservo.annotate import RunVideo
+        video = RunVideo(video_path, pipeline.intrinsics, pipeline.law.desired, fps=1.0 / pipeline.dt,
+                         polarity=pipeline.polarity)
+    try:
+        servo = Servo(pipeline, camera, None, config, joints=joints,
+                      on_iteration=None if video is None else lambda rec, frame: video.add(frame.image, rec))
+        return servo.run().records
+    finally:
+        if video is not None:
+            video.close()
+
+
+def replay(directory, video: str | None = None) -> tuple[dict, list]:
+    """(result dict, records) of replaying the sequence in `directory` (annotated into `video`)."""
     from vservo.sequence import validate_servo_settings
     seq = read_sequence(directory)
     settings = validate_servo_settings(seq.meta.get("servo", {}), f"{seq.path / 'sequence.json'}: field 'servo'")
     pipeline = build_pipeline(settings, seq.intrinsics, seq.depth, desired_image=seq.desired_image(),
                               desired_features=seq.desired_features)
     joints = iter(seq.joints()).__next__ if seq.has_q else None
-    servo = Servo(pipeline, SequenceCamera(seq), None, ServoConfig(max_iter=max(len(seq), 1),
-                                                                   stop_when_converged=False), joints=joints)
-    records = servo.run().records
+    records = _run(pipeline, SequenceCamera(seq), ServoConfig(max_iter=max(len(seq), 1), stop_when_converged=False),
+                   video, joints)
     rows = _rows(records, [info.file for info in seq.frame_info])
     diffs = [max(_largest_difference(info.extra["v_c"], row["v_c"]),
                  _largest_difference(info.extra["dq"], row["dq"]) if "dq" in info.extra and "dq" in row else 0.0)
@@ -82,7 +100,7 @@ def replay(directory) -> tuple[dict, list]:
 
 
 def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | None = None,
-                 max_frames: int | None = None) -> tuple[dict, list]:
+                 max_frames: int | None = None, video: str | None = None) -> tuple[dict, list]:
     """(result dict, records) of running the pipeline on a video file, camera or stream (no joint angles)."""
     from hal import open_camera
     from rigmodel.calibration_files import intrinsics_arg
@@ -94,8 +112,8 @@ def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | N
     pipeline = build_pipeline({}, intr, depth, desired_image=desired)
     camera = open_camera(str(source), intrinsics=functools.partial(intrinsics_arg, intrinsics))
     try:
-        servo = Servo(pipeline, camera, None, ServoConfig(max_iter=max_frames or MAX_FRAMES, stop_when_converged=False))
-        records = servo.run().records
+        records = _run(pipeline, camera, ServoConfig(max_iter=max_frames or MAX_FRAMES, stop_when_converged=False),
+                       video)
     finally:
         camera.close()
     rows = _rows(records, [f"frame {r.index}" for r in records])
@@ -155,17 +173,19 @@ def run(args) -> dict:
         raise ValueError(f"--max-frames must be in 1..{MAX_FRAMES}, got {args.max_frames}")
     if not (math.isfinite(args.depth) and 0 < args.depth <= 100):
         raise ValueError(f"--depth must be in (0, 100] m, got {args.depth}")
-    for flag, path in (("--csv", args.csv), ("--plot", args.plot)):
+    for flag, path in (("--csv", args.csv), ("--plot", args.plot), ("--video", args.video)):
         if path is not None and not Path(path).parent.is_dir():
             raise ValueError(f"{flag} {path}: folder {Path(path).parent} does not exist")
+    if args.video is not None and Path(args.video).exists() and not args.force:
+        raise ValueError(f"--video {args.video}: exists (--force overwrites)")
     if Path(source).is_dir():
         given = [f for f, v in (("--desired", args.desired), ("--intrinsics", args.intrinsics),
                                 ("--max-frames", args.max_frames)) if v is not None]
         if given:
             raise ValueError(f"{given[0]}: a sequence brings its own; the option is for a video or camera")
-        result, _ = replay(source)
+        result, _ = replay(source, args.video)
     else:
-        result, _ = replay_video(source, args.desired, args.depth, args.intrinsics, args.max_frames)
+        result, _ = replay_video(source, args.desired, args.depth, args.intrinsics, args.max_frames, args.video)
     if not result["rows"]:
         raise ValueError(f"{source}: no frames")
     if args.csv:

@@ -23,6 +23,7 @@ camera or bus) halts the arm first, says why, prints the summary so far and exit
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import signal
@@ -89,6 +90,8 @@ def register(sub):
                    "(DIR itself for one run, DIR/trial_NNN for several)")
     o.add_argument("--force", action="store_true", help="overwrite an existing recording")
     o.add_argument("--plot", metavar="F.png", help="feature errors and joint velocities of the first run")
+    o.add_argument("--video", metavar="F.mp4", help="annotated camera video of every run (contours, centroid path, "
+                   "errors; in the simulator beside a third-person view of the arm)")
     o.add_argument("--profile", action="store_true", help="time per stage of an iteration")
     add_json_flag(o)
     p.set_defaults(func=run)
@@ -123,9 +126,13 @@ def check_arguments(args) -> None:
             raise ValueError(f"--record {root}: folder {root.parent} does not exist")
         if root.exists() and not args.force and any(root.iterdir()):
             raise ValueError(f"--record {root}: exists and is not empty (--force overwrites)")
-    for flag, path in (("--plot", args.plot),):
+    if args.video is not None and Path(args.video).suffix.lower() not in (".mp4", ".avi"):
+        raise ValueError(f"--video {args.video}: use a .mp4 or .avi file")
+    for flag, path in (("--plot", args.plot), ("--video", args.video)):
         if path is not None and not Path(path).parent.is_dir():
             raise ValueError(f"{flag} {path}: folder {Path(path).parent} does not exist")
+        if flag == "--video" and path is not None and Path(path).exists() and not args.force:
+            raise ValueError(f"--video {path}: exists (--force overwrites)")
 
 
 def _settings(args, hand_eye) -> dict:
@@ -257,12 +264,14 @@ class Session:
         self.servo: Servo | None = None
         self.first_records = None
 
-    def _servo(self, pipeline, camera, robot, recorder: Recorder | None) -> Servo:
+    def _servo(self, pipeline, camera, robot, recorder: Recorder | None, video=None) -> Servo:
         args = self.args
 
         def on_iteration(rec, frame):
             if recorder is not None:
                 recorder.add(rec, frame, pipeline.dt)
+            if video is not None:
+                video.add(frame.image, rec)
         config = ServoConfig(max_iter=args.max_iter, max_speed=args.max_speed, dry_run=args.dry_run)
         self.servo = Servo(pipeline, camera, robot, config, on_iteration=on_iteration)
         return self.servo
@@ -296,8 +305,9 @@ class Session:
         starts = StartDistribution(args.start_offset, args.start_roll, args.start_tilt)
         hand_eye = load_hand_eye_arg(args.hand_eye)
         intr = DEFAULT_INTRINSICS if args.intrinsics is None else _intrinsics_arg(args.intrinsics, 320, 240)
-        scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": intr,
-                    **({"hand_eye": hand_eye} if hand_eye is not None else {})}
+        # the simulated camera is the one described (a perfect calibration): its pinhole and its lens
+        scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
+                    "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {})}
         with contextlib.ExitStack() as stack:
             scene = SimScene(**scene_kw)
             stack.callback(scene.close)
@@ -315,7 +325,8 @@ class Session:
                 camera.camera.joints = robot.joint_positions
                 confirm(robot, args)
             recorder = self._recorder(intr, desired.image, stack)
-            servo = self._servo(pipeline, camera, robot, recorder)
+            video = self._video(pipeline, desired.image, stack, lambda: scene.third_person_view(160, 120))
+            servo = self._servo(pipeline, camera, robot, recorder, video)
             with halting(robot):
                 for i in range(args.trials):
                     if recorder is not None:
@@ -348,11 +359,20 @@ class Session:
             pipeline.step(desired_image, robot.feedback_positions())  # compiles the resolver before timing
             confirm(robot, args)
             recorder = self._recorder(intr, desired_image, stack)
-            servo = self._servo(pipeline, camera, robot, recorder)
+            servo = self._servo(pipeline, camera, robot, recorder, self._video(pipeline, desired_image, stack))
             with halting(robot):
                 if recorder is not None:
                     recorder.start(0)
                 self._finish_run(0, servo.run(), None, recorder)
+
+    def _video(self, pipeline, desired_image, stack, third_person=None):
+        if not self.args.video:
+            return None
+        from vservo.annotate import RunVideo
+        video = RunVideo(self.args.video, pipeline.intrinsics, pipeline.law.desired, fps=1.0 / pipeline.dt,
+                         desired_image=desired_image, polarity=pipeline.polarity, third_person=third_person)
+        stack.callback(video.close)
+        return video
 
     def _recorder(self, intr, desired_image, stack) -> Recorder | None:
         args = self.args
