@@ -188,3 +188,9 @@ def test_features_says_when_the_polarity_is_probably_wrong(capsys, tmp):
     assert "touches the image border" in out and "with --dark a target is found: the polarity is probably wrong" in out
     assert main(["features", str(tmp / "img.png"), "--json"]) == 0
     assert '"valid": true' in capsys.readouterr().out
+
+
+def test_outputs_are_write_tested_not_just_permission_checked(capsys):
+    with pytest.raises(SystemExit):  # root passes os.access checks; /proc takes no new files
+        main(["train", "--out", "/proc/c.npz"])
+    assert "--out: /proc/c.npz: folder /proc is not writable" in capsys.readouterr().err

@@ -114,3 +114,26 @@ def test_gui_without_a_display_is_a_clean_error(monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     assert main(["servo", "--gui", "--trials", "1"]) == 2
     assert "needs a display" in capsys.readouterr().err
+
+
+def test_video_of_a_sim_run_and_of_its_replay(capsys, tmp_path):
+    """--video: one annotated frame per iteration, beside the third-person view in the simulator;
+    replay draws the same run from its recording."""
+    import cv2
+    video, rec = tmp_path / "run.mp4", tmp_path / "rec"
+    r = servo_json(capsys, "--trials", "1", "--kinematic", "--resolver", "pinv", "--max-iter", "12",
+                   "--video", str(video), "--record", str(rec))
+    cap = cv2.VideoCapture(str(video))
+    frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, first = cap.read()
+    cap.release()
+    assert ok and frames == r["per_trial"][0]["iterations"] and first.shape[1] > 320  # camera + arm side by side
+    assert video.stat().st_size < 20_000 * frames
+    replayed = tmp_path / "replay.mp4"
+    assert main(["replay", str(rec), "--video", str(replayed), "--json"]) == 0
+    capsys.readouterr()
+    cap = cv2.VideoCapture(str(replayed))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == frames
+    cap.release()
+    assert main(["servo", "--trials", "1", "--video", str(video)]) == 2  # not overwritten without --force
+    assert "--force" in capsys.readouterr().err

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import tempfile
 from pathlib import Path
 
 from vservo.safe_io import DEFAULT_IMAGE_LIMITS, ImageLimits
@@ -146,12 +147,19 @@ class output_path:  # noqa: N801 — used like the other type factories
         parent = path.parent
         if not parent.is_dir():
             raise argparse.ArgumentTypeError(f"{text}: folder {parent} does not exist (it is not created)")
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise argparse.ArgumentTypeError(f"{text}: folder {parent} is not writable")
         if path.is_dir():
             raise argparse.ArgumentTypeError(f"{text}: is a directory, not a file")
-        if path.exists() and not os.access(path, os.W_OK):
-            raise argparse.ArgumentTypeError(f"{text}: exists and is not writable")
+        try:  # a real write test (permission bits say nothing for root, /proc or a read-only mount)
+            if path.exists():
+                with open(path, "ab"):
+                    pass
+            else:
+                fd, probe = tempfile.mkstemp(dir=parent, prefix=".vservo-write-test-")
+                os.close(fd)
+                os.unlink(probe)
+        except OSError as exc:
+            where = f"folder {parent}" if not path.exists() else "the file"
+            raise argparse.ArgumentTypeError(f"{text}: {where} is not writable ({exc.strerror})") from None
         return path
 
 
