@@ -152,9 +152,11 @@ class FuzzyCritic:
                 raise ValueError(f"critic: {name} has NaN or infinite entries")
         if not np.all(self.r > 0):
             raise ValueError(f"critic: R must be positive definite (every r_i > 0), got r = {self.r.tolist()}")
-        if not np.allclose(self.Q, self.Q.T, rtol=1e-12, atol=0.0) or np.linalg.eigvalsh(self.Q).min() <= 0:
+        if not np.allclose(self.Q, self.Q.T, rtol=1e-12, atol=0.0):
+            raise ValueError(f"critic: Q must be symmetric positive definite; it is not symmetric: {self.Q.tolist()}")
+        if np.linalg.eigvalsh(self.Q).min() <= 0:
             raise ValueError(f"critic: Q must be symmetric positive definite, got eigenvalues "
-                             f"{np.round(np.linalg.eigvals(self.Q).real, 6).tolist()}")
+                             f"{np.round(np.linalg.eigvalsh(self.Q), 6).tolist()}")
 
     # ---------------------------------------------------------------- build
     @classmethod

@@ -110,25 +110,41 @@ def worker(order: tuple[str, ...], calls: int, seed: int) -> dict:
     return out
 
 
-def _spawn(order, calls: int, seed: int, cache: str) -> dict:
+def _spawn(order, calls: int, seed: int, cache: str, running: set) -> dict:
     env = {**os.environ, "NUMBA_CACHE_DIR": cache,
            "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    proc = subprocess.run([sys.executable, "-m", "vservo.bench.fuzz", "--order", ",".join(order),
-                           "--calls", str(calls), "--seed", str(seed)], cwd=ROOT, env=env, capture_output=True,
-                          text=True, check=False)
+    proc = subprocess.Popen([sys.executable, "-m", "vservo.bench.fuzz", "--order", ",".join(order),
+                             "--calls", str(calls), "--seed", str(seed)], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    running.add(proc)
+    try:
+        out, err = proc.communicate()
+    finally:
+        running.discard(proc)
     if proc.returncode != 0:
-        raise RuntimeError(f"fuzz worker {','.join(order)} failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
-    return json.loads(proc.stdout)
+        raise RuntimeError(f"fuzz worker {','.join(order)} failed ({proc.returncode}): {err.strip()[-2000:]}")
+    return json.loads(out)
 
 
 def fuzz_orders(orders, calls: int, seed: int = 0, jobs: int = 2) -> dict:
     """{order: {"cold": stats, "warm": stats}}: each order in a fresh process with an empty numba
-    cache, then again with the cache that run left; `jobs` orders at a time."""
+    cache, then again with the cache that run left; `jobs` orders at a time.  Interrupted (Ctrl-C),
+    the workers still running are killed."""
+    running: set = set()
+
     def one(order):
         with tempfile.TemporaryDirectory(prefix="vservo-fuzz-numba-") as cache:
-            return {"cold": _spawn(order, calls, seed, cache), "warm": _spawn(order, calls, seed, cache)}
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
+            return {"cold": _spawn(order, calls, seed, cache, running),
+                    "warm": _spawn(order, calls, seed, cache, running)}
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    try:
         results = list(pool.map(one, orders))
+    except BaseException:
+        for proc in list(running):
+            proc.kill()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return {",".join(o): r for o, r in zip(orders, results)}
 
 

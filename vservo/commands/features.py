@@ -59,6 +59,8 @@ def parse_intrinsics(text: str | None, width: int, height: int) -> CameraIntrins
         intr = parse(text, width, height)
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from None
+    except ValueError as exc:
+        raise ValueError(f"--intrinsics {text}: {exc}") from None
     check_intrinsics(intr, f"--intrinsics {text}")
     return intr
 
