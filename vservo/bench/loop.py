@@ -15,7 +15,8 @@ from vservo.cli import build_parser
 from vservo.commands.servo import run as run_servo
 from vservo.pipeline import STAGES
 
-CASES = {"sim": ["--backend", "sim"], "powercube virtual": ["--backend", "powercube", "--interface", "virtual"]}
+CASES = {"sim": ["--backend", "sim"], "powercube virtual": ["--backend", "powercube", "--interface", "virtual"],
+         "cia402 virtual": ["--backend", "cia402", "--interface", "virtual"]}
 TARGET_IT_S = 30.0
 
 

@@ -12,12 +12,12 @@ import sys
 from vservo.cli import add_json_flag
 from vservo.cli_types import HelpFormatter
 
-SECTIONS = ("resolver", "training", "frontend", "can_cycle", "loop")
+SECTIONS = ("resolver", "training", "frontend", "can_cycle", "bus_budget", "loop")
 ON_REQUEST = ("fuzz",)
 
 
 def register(sub):
-    p = sub.add_parser("bench", help="side-by-side timings: resolvers, training, front end, CAN cycle, loop",
+    p = sub.add_parser("bench", help="side-by-side timings: resolvers, training, front end, CAN cycle, bus budget, loop",
                        formatter_class=HelpFormatter, description=__doc__.splitlines()[0])
     p.add_argument("--only", choices=SECTIONS + ON_REQUEST, action="append",
                    help=f"run only these sections (repeatable; default: {', '.join(SECTIONS)}; "
