@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes import FakeRobot
 
 import hal
-from hal.base import JointState, Robot
 from hal.errors import LimitViolation, RobotHalted, UnknownBackend
-from rigmodel.kinematics import HOME, JointLimits
+from rigmodel.kinematics import HOME
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -41,46 +41,8 @@ def test_public_names_stay_importable():
     assert PowerCube().fk(home).shape == (4, 4) and CameraIntrinsics.__name__ == "CameraIntrinsics"
 
 
-class Recording(Robot):
-    """The smallest backend: it records what reaches `_move_to`."""
-
-    name = "recording"
-
-    def __init__(self):
-        super().__init__()
-        self.q, self.sent, self.halts = HOME.copy(), [], 0
-
-    @property
-    def limits(self):
-        return JointLimits()
-
-    def joint_positions(self):
-        return self.q.copy()
-
-    def joint_velocities(self):
-        return np.zeros(7)
-
-    def state(self):
-        return [JointState(j + 1, float(self.q[j]), 0.0, ()) for j in range(7)]
-
-    def _move_to(self, q, duration):
-        self.sent.append((q, duration))
-
-    def _set_velocities(self, qd):
-        self.sent.append((qd, None))
-
-    def _halt(self):
-        self.halts += 1
-
-    def _reset(self):
-        pass
-
-    def _home(self):
-        pass
-
-
 def test_move_to_checks_before_the_backend_sees_anything():
-    r = Recording()
+    r = FakeRobot()
     with pytest.raises(ValueError, match="joint 3 is not finite"):
         r.move_to(np.where(np.arange(7) == 2, np.nan, HOME), 0.1)
     with pytest.raises(LimitViolation, match="joint 2: position"):
@@ -94,11 +56,11 @@ def test_move_to_checks_before_the_backend_sees_anything():
     r.move_to(HOME + 0.15, 0.1)  # starts where the first step ends: 1 rad/s, allowed
     with pytest.raises(LimitViolation, match="step velocity"):
         r.move_to(HOME + 0.3, 0.1)  # 1.5 rad/s from the last target
-    assert len(r.sent) == 2
+    assert len(r.sent) == 2 and r.velocities == []
 
 
 def test_a_halted_robot_refuses_motion_until_reset():
-    r = Recording()
+    r = FakeRobot()
     r.halt()
     assert r.halts == 1 and r.halted == "halt() was called"
     for attempt in (lambda: r.move_to(HOME, 1.0), lambda: r.set_velocities(np.zeros(7)), r.home):
@@ -110,7 +72,7 @@ def test_a_halted_robot_refuses_motion_until_reset():
 
 
 def test_a_latched_fault_names_its_cause():
-    r = Recording()
+    r = FakeRobot()
     r._latch("module 3 reported ERROR")
     r._latch("a later fault")
     with pytest.raises(RobotHalted, match="module 3 reported ERROR"):
@@ -118,12 +80,12 @@ def test_a_latched_fault_names_its_cause():
 
 
 def test_backends_come_from_the_registry_and_entry_points(monkeypatch):
-    ep = importlib.metadata.EntryPoint("recording", f"{__name__}:Recording", hal.ENTRY_POINT_GROUP)
+    ep = importlib.metadata.EntryPoint("recording", "fakes:FakeRobot", hal.ENTRY_POINT_GROUP)
     real = importlib.metadata.entry_points
     monkeypatch.setattr(importlib.metadata, "entry_points",
                         lambda group=None: [ep] if group == hal.ENTRY_POINT_GROUP else real(group=group))
     assert {"sim", "powercube", "recording"} <= set(hal.backend_names())
-    assert isinstance(hal.open_robot("recording"), Recording)
+    assert isinstance(hal.open_robot("recording"), FakeRobot)
     with pytest.raises(UnknownBackend, match="unknown robot backend 'nope'; known: .*powercube"):
         hal.open_robot("nope")
 

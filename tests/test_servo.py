@@ -5,8 +5,8 @@ import uuid
 
 import numpy as np
 import pytest
+from fakes import FakeRobot
 
-from hal.base import JointState, Robot
 from hal.errors import CameraLost
 from hal.sim import SimCamera, SimRobot, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
@@ -53,51 +53,6 @@ class FakeClock:
         self.t += s
 
 
-class FakeChain(Robot):
-    """A realtime robot recording what it is sent; `fail_at` makes the n-th move_to raise."""
-
-    name = "fake"
-
-    def __init__(self, clock, fail_at=None):
-        super().__init__()
-        self.clock, self.fail_at = clock, fail_at
-        self.q = HOME.copy()
-        self.sent, self.halts, self.waits = [], 0, 0
-
-    @property
-    def limits(self):
-        return JointLimits()
-
-    def joint_positions(self):
-        return self.q.copy()
-
-    def joint_velocities(self):
-        return np.zeros(7)
-
-    def state(self):
-        return [JointState(j + 1, float(self.q[j]), 0.0, ()) for j in range(7)]
-
-    def _move_to(self, q, duration):
-        if self.fail_at is not None and len(self.sent) == self.fail_at:
-            raise OSError("bus off")
-        self.sent.append((self.clock.t, q.copy(), duration))
-
-    def _set_velocities(self, qd):
-        pass
-
-    def _halt(self):
-        self.halts += 1
-
-    def _reset(self):
-        pass
-
-    def _home(self):
-        pass
-
-    def wait(self, timeout=None):
-        self.waits += 1
-
-
 class Frames:
     """A camera over a fixed image list (then EOFError, or `error` if given)."""
 
@@ -122,7 +77,7 @@ def shifted(image, dx):
 def test_realtime_robot_is_streamed_one_step_per_period(desired_image):
     """Commands leave at the period boundaries, each a step of exactly dt, with no wait in between."""
     clock = FakeClock()
-    robot = FakeChain(clock)
+    robot = FakeRobot(clock)
     pipe = make_pipeline(desired_image)
     images = [shifted(desired_image, 6)] * 8
     servo = Servo(pipe, Frames(images, clock), robot, ServoConfig(max_iter=8), clock=clock, sleep=clock.sleep)
@@ -138,7 +93,7 @@ def test_realtime_robot_is_streamed_one_step_per_period(desired_image):
 
 def test_steps_beyond_the_velocity_limit_are_shortened(desired_image):
     clock = FakeClock()
-    robot = FakeChain(clock)
+    robot = FakeRobot(clock)
     pipe = make_pipeline(desired_image, gain=30.0)  # K·dt = 3: asks far more than the arm can do
     servo = Servo(pipe, Frames([shifted(desired_image, 30)] * 3, clock), robot,
                   ServoConfig(max_iter=3, max_speed=0.1), clock=clock, sleep=clock.sleep)
@@ -154,7 +109,7 @@ def test_steps_beyond_the_velocity_limit_are_shortened(desired_image):
 @pytest.mark.parametrize("error", [CameraLost("camera 0: no frame for 1.0 s"), Interrupted(15)])
 def test_every_way_out_halts_the_arm(desired_image, error):
     clock = FakeClock()
-    robot = FakeChain(clock)
+    robot = FakeRobot(clock)
     servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6)] * 3, clock, error=error), robot,
                   ServoConfig(max_iter=10), clock=clock, sleep=clock.sleep)
     with pytest.raises(type(error)):
@@ -165,7 +120,7 @@ def test_every_way_out_halts_the_arm(desired_image, error):
 
 def test_a_bus_fault_halts_the_arm(desired_image):
     clock = FakeClock()
-    robot = FakeChain(clock, fail_at=2)
+    robot = FakeRobot(clock, fail_at=2)
     servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6)] * 5, clock), robot,
                   ServoConfig(max_iter=5), clock=clock, sleep=clock.sleep)
     with pytest.raises(OSError, match="bus off"):
@@ -175,7 +130,7 @@ def test_a_bus_fault_halts_the_arm(desired_image):
 
 def test_dry_run_sends_no_motion(desired_image, caplog):
     clock = FakeClock()
-    robot = FakeChain(clock)
+    robot = FakeRobot(clock)
     servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6)] * 4, clock), robot,
                   ServoConfig(max_iter=4, dry_run=True), clock=clock, sleep=clock.sleep)
     with caplog.at_level("INFO", logger="vservo.servo"):
@@ -195,7 +150,7 @@ def test_offline_run_ends_with_its_frames(desired_image):
 
 def test_lost_target_sends_nothing(desired_image):
     clock = FakeClock()
-    robot = FakeChain(clock)
+    robot = FakeRobot(clock)
     blank = np.full_like(desired_image, 255)
     servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6), blank, blank], clock), robot,
                   ServoConfig(max_iter=3), clock=clock, sleep=clock.sleep)
