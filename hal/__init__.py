@@ -5,8 +5,17 @@ limits, intrinsics, `Camera`, `Frame`) live in `rigmodel`.
 """
 from hal.base import BACKENDS, ENTRY_POINT_GROUP, JointState, Robot, backend_names, open_robot
 from hal.cameras import CAMERA_ENTRY_POINT_GROUP, CAMERAS, camera_names, open_camera
-from hal.errors import (BusError, CameraLost, CommunicationTimeout, LimitViolation, ModuleError, ProtocolError,
-                        RobotError, RobotHalted, UnknownBackend)
+from hal.errors import (
+                        BusError,
+                        CameraLost,
+                        CommunicationTimeout,
+                        LimitViolation,
+                        ModuleError,
+                        ProtocolError,
+                        RobotError,
+                        RobotHalted,
+                        UnknownBackend,
+)
 from rigmodel.camera import Camera, Frame
 
 __all__ = ["BACKENDS", "CAMERAS", "CAMERA_ENTRY_POINT_GROUP", "ENTRY_POINT_GROUP", "BusError", "Camera",

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 from functools import lru_cache
+from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -53,7 +53,7 @@ class CameraIntrinsics:
         object.__setattr__(self, "dist", dist if any(dist) else ())
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float | None = None) -> "CameraIntrinsics":
+    def from_fov(cls, width: int, height: int, hfov_deg: float, vfov_deg: float | None = None) -> CameraIntrinsics:
         """Intrinsics from a field of view: f_x = (W/2)/tan(hfov/2), f_y = f_x (square pixels)
         unless `vfov_deg` is given; principal point at the image centre ((W−1)/2, (H−1)/2)."""
         for name, fov in (("hfov_deg", hfov_deg), ("vfov_deg", vfov_deg)):
@@ -64,7 +64,7 @@ class CameraIntrinsics:
         return cls(fx, fy, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CameraIntrinsics":
+    def from_dict(cls, d: dict) -> CameraIntrinsics:
         """From {"fx", "fy", "cx", "cy", "width", "height"[, "dist"]} (the sequence.json layout)."""
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
         if missing:

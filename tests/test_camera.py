@@ -1,4 +1,5 @@
 """CameraIntrinsics: validation, FOV constructor, pixel ↔ normalized round trips (with distortion)."""
+import dataclasses
 import math
 
 import numpy as np
@@ -17,7 +18,7 @@ def test_from_fov_focal_and_centre():
 
 def test_positional_order_frozen_and_matrix():
     intr = CameraIntrinsics(500.0, 510.0, 320.0, 240.0, 640, 480)
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         intr.fx = 1.0
     np.testing.assert_array_equal(intr.matrix, [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from vservo import kernels
 from rigmodel.kinematics import HOME, JointLimits, PowerCube, dh_transform
+from vservo import kernels
 from vservo.postures import reach_from
 
 ARM = PowerCube()

@@ -15,11 +15,11 @@ import can
 import cv2
 import numpy as np
 import pytest
+from mjpeg_server import MJPEGServer
 
 from hal.powercube.emulator import start_emulated_chain
 from hal.sim import SimCamera, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
-from mjpeg_server import MJPEGServer
 from vservo.cli import main
 from vservo.sequence import read_sequence
 

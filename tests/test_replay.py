@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 
+from rigmodel.camera import CameraIntrinsics
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import main
 from vservo.commands.replay import CSV_FIELDS, replay
 from vservo.critic import FuzzyCritic
-from rigmodel.kinematics import HOME, PowerCube
 from vservo.sequence import SequenceWriter, read_sequence
 from vservo.synthetic import facing_pose, render_target
-from rigmodel.camera import CameraIntrinsics
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,9 @@ import json
 
 import pytest
 
+from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import main
 from vservo.critic import FuzzyCritic
-from rigmodel.kinematics import HOME, PowerCube
 from vservo.pipeline import STAGES
 
 KEYS = {"trials", "success", "median_iterations", "final_position_error_mm", "final_rotation_error_deg",

@@ -8,10 +8,10 @@ from scipy.spatial.transform import Rotation
 
 from hal.sim.scene import SimScene
 from hal.sim.urdf import generate_urdf
-from vservo.paths import URDF_FILE
-from vservo import cli
 from rigmodel.frames import DEFAULT_HAND_EYE
 from rigmodel.kinematics import JointLimits, PowerCube
+from vservo import cli
+from vservo.paths import URDF_FILE
 
 
 def _random_q(arm, rng, n):
@@ -39,7 +39,7 @@ def test_urdf_joints_carry_the_dh_limits():
     np.testing.assert_array_equal(lo, limits.lower)
     np.testing.assert_array_equal(hi, limits.upper)
     np.testing.assert_array_equal(vel, limits.max_velocity)
-    assert [l.get("name") for l in root.findall("link")][-2:] == ["flange", "camera"]
+    assert [link.get("name") for link in root.findall("link")][-2:] == ["flange", "camera"]
 
 
 def test_flange_and_camera_poses_match_forward_kinematics(scene):

@@ -27,7 +27,6 @@ import numpy as np
 from rigmodel.frames import DEFAULT_HAND_EYE
 from rigmodel.kinematics import PowerCube
 
-
 #: Link names in URDF (and pybullet link index) order after the base.
 LINK_NAMES = ("link1", "link2", "link3", "link4", "link5", "link6", "link7", "flange", "camera")
 FLANGE_LINK = LINK_NAMES.index("flange")   # pybullet link index 7
@@ -134,8 +133,10 @@ def generate_urdf(arm: PowerCube | None = None, hand_eye=DEFAULT_HAND_EYE, name:
                      f'velocity="{_num(lim.max_velocity[i])}"/><dynamics damping="0.5" friction="0.0"/></joint>')
         parent = child
     g = _GRIPPER
-    parts.append(f'<link name="flange">{_shape(_cyl(g["radius"], g["length"]), (0.0, 0.0, g["length"] / 2), "tube")}'
-                 f'{_inertial(g["mass"], (0.0, 0.0, g["length"] / 2), _cylinder_inertia(g["mass"], g["radius"], g["length"]))}</link>')
+    centre = (0.0, 0.0, g["length"] / 2)
+    inertia = _cylinder_inertia(g["mass"], g["radius"], g["length"])
+    parts.append(f'<link name="flange">{_shape(_cyl(g["radius"], g["length"]), centre, "tube")}'
+                 f'{_inertial(g["mass"], centre, inertia)}</link>')
     parts.append(f'<joint name="flange_joint" type="fixed"><parent link="link7"/><child link="flange"/>'
                  f'{_origin((0.0, 0.0, float(arm.d[6])), (float(arm.alpha[6]), 0.0, 0.0))}</joint>')
     parts.append(f'<link name="camera">{_inertial(0.05, (0.0, 0.0, 0.0), (1e-5, 1e-5, 1e-5))}</link>')

@@ -34,8 +34,14 @@ import numpy as np
 
 from rigmodel.kinematics import HOME
 from vservo.cli import add_json_flag
-from vservo.commands.rig import (add_robot_arguments, bus_robot, check_robot_arguments, confirm,
-                                 halting, load_hand_eye_arg)
+from vservo.commands.rig import (
+    add_robot_arguments,
+    bus_robot,
+    check_robot_arguments,
+    confirm,
+    halting,
+    load_hand_eye_arg,
+)
 from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, STAGES, TASKS, build_pipeline
 from vservo.resolver import RESOLVERS
 from vservo.sequence import SequenceWriter
