@@ -95,8 +95,9 @@ def test_emulate_cia402_for_a_duration(capsys):
 
 
 def test_emulate_cia402_refuses_bad_nodes(capsys):
-    assert main(["emulate-cia402", "--interface", "virtual", "--channel", "cli-bad", "--nodes", "2,0"]) == 2
-    assert "node ids must be distinct and in 1..127" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:  # argparse: the subcommand's usage and the reason
+        main(["emulate-cia402", "--interface", "virtual", "--channel", "cli-bad", "--nodes", "2,0"])
+    assert exit_info.value.code == 2 and "ids must be distinct, in 1..127" in capsys.readouterr().err
 
 
 def test_bus_budget_counts_frames_and_bits_per_period():

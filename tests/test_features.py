@@ -4,9 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from vservo import synthetic as syn
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import AlphaTracker, Features, extract_features, normalized_features, wrap_half_pi
+from rigmodel.frames import invert_transform, se3_exp
+from vservo import synthetic as syn
+from vservo.features import AlphaTracker, Features, coverage_weights, extract_features, wrap_half_pi
 
 INTR = CameraIntrinsics.from_fov(640, 480, 60.0)
 SIZE = (0.08, 0.05)
@@ -41,7 +42,8 @@ def test_rasterised_moments_match_analytic_to_subpixel():
 
 def test_colour_light_polarity_and_alpha_convention():
     T = syn.facing_pose(0.3, yaw=0.5)
-    dark = extract_features(syn.render_target(INTR, T, size=SIZE, colour=(30, 40, 50), background=(200, 210, 220)), INTR)
+    dark = extract_features(syn.render_target(INTR, T, size=SIZE, colour=(30, 40, 50), background=(200, 210, 220)),
+                            INTR)
     light = extract_features(syn.render_target(INTR, T, size=SIZE, colour=230, background=20), INTR, polarity="light")
     assert dark.valid and light.valid
     assert dark.alpha == pytest.approx(0.5, abs=0.01) and light.alpha == pytest.approx(dark.alpha, abs=1e-3)
@@ -110,11 +112,67 @@ def test_wrap_half_pi_range():
     np.testing.assert_allclose(wrap_half_pi(a), [np.pi / 2, np.pi / 2, np.pi / 2, 0.1], atol=1e-12)
 
 
-def test_normalized_features_give_depth():
-    d = syn.target_features(syn.facing_pose(0.3), SIZE)
-    c = syn.target_features(syn.facing_pose(0.45, x=0.02), SIZE)
-    xn, yn, an, _ = normalized_features(c, d.a, 0.3)
-    assert an == pytest.approx(0.45) and xn == pytest.approx(0.02) and yn == pytest.approx(0.0, abs=1e-12)
+def test_polygon_moments_of_higher_order():
+    w, h = 3.0, 2.0
+    m = syn.polygon_moments([[1, 1], [1 + w, 1], [1 + w, 1 + h], [1, 1 + h]], order=5)
+    assert m["m40"] == pytest.approx(((1 + w) ** 5 - 1) / 5 * h)  # ∫x⁴ dx dy
+    assert m["m23"] == pytest.approx(((1 + w) ** 3 - 1) / 3 * ((1 + h) ** 4 - 1) / 4)
+    assert len(m) == 21
+    with pytest.raises(ValueError, match="order"):
+        syn.polygon_moments([[0, 0], [1, 0], [0, 1]], order=9)
+
+
+def _tilted_pose(rng):
+    """A view tilted up to 0.2 rad, the target well inside the 640×480 image."""
+    return (invert_transform(se3_exp([0.0, 0.0, 0.0, *rng.uniform(-0.2, 0.2, 2), 0.0]))
+            @ syn.facing_pose(rng.uniform(0.3, 0.36), x=rng.uniform(-0.01, 0.01), y=rng.uniform(-0.01, 0.01),
+                              yaw=rng.uniform(-1.5, 1.5)))
+
+
+def test_order_4_moments_and_corners_against_analytic():
+    """Anti-aliased renders of tilted views, coverage weights: central moments up to order 4 within 3 % of
+    a·r^(p+q) (r the radius of gyration; the rasteriser's polygon fill is ~⅛ px generous), corners within
+    0.5 px."""
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        T = _tilted_pose(rng)
+        f = extract_features(syn.render_target(INTR, T, size=SIZE), INTR, order=4, corners=True, weights="coverage")
+        g = syn.target_features(T, SIZE, order=4)
+        assert f.valid and f.central.shape == (5, 5) and f.order == 4
+        r = math.sqrt((g.central[2, 0] + g.central[0, 2]) / g.a)  # the region's radius of gyration
+        for p, q in [(p, s - p) for s in range(2, 5) for p in range(s + 1)]:
+            assert abs(f.central[p, q] - g.central[p, q]) < 0.03 * g.a * r ** (p + q), (p, q)
+        px, truth = INTR.to_pixels(f.corners), INTR.to_pixels(g.corners)
+        assert min(np.abs(np.roll(px, -k, axis=0) - truth).max() for k in range(4)) < 0.5
+
+
+def test_coverage_weights_follow_the_edge_below_a_pixel():
+    """Parallel views of the rectangle (true c30 = 0) at random sub-pixel offsets, rendered at 1/8 px: the tilt
+    the third-order invariants s_x, s_y stand for scatters several times less with coverage weights
+    than with the binary mask (which rounds every edge pixel); on a two-level image they are the mask."""
+    from vservo.visual_features import TiltInvariants
+    intr = CameraIntrinsics(fx=250.0, fy=250.0, cx=159.5, cy=119.5, width=320, height=240)
+    size = (0.06, 0.04)
+    tilt = TiltInvariants(syn.target_features(syn.facing_pose(0.1, yaw=1.5), size, order=4), 0.1)
+    C_inv = np.linalg.inv(tilt.L_star[:, 3:5])
+    rng = np.random.default_rng(5)
+    seen = {"binary": [], "coverage": []}
+    for _ in range(20):
+        T = syn.facing_pose(rng.uniform(0.097, 0.103), x=rng.uniform(-2e-3, 2e-3), y=rng.uniform(-2e-3, 2e-3),
+                            yaw=1.5 + rng.uniform(-0.05, 0.05))
+        image = syn.render_target(intr, T, size=size, supersample=8)
+        for w in seen:
+            seen[w].append(np.degrees(np.linalg.norm(C_inv @ tilt.value(extract_features(image, intr, order=4,
+                                                                                         weights=w)))))
+    assert np.max(seen["coverage"]) < 0.5 * np.max(seen["binary"]), seen
+    assert np.median(seen["coverage"]) < 0.2 * np.median(seen["binary"]), seen
+    mask = (syn.render_target(INTR, syn.facing_pose(0.3), size=SIZE, supersample=1) < 128).astype(np.uint8)
+    grey = np.where(mask > 0, 40, 210).astype(np.uint8)
+    np.testing.assert_array_equal(coverage_weights(grey, mask), mask)
+    with pytest.raises(ValueError, match="weights"):
+        extract_features(grey, INTR, weights="grey")
+    with pytest.raises(ValueError, match="order"):
+        extract_features(grey, INTR, order=2)
 
 
 def test_from_values_checks():

@@ -1,14 +1,14 @@
 """Interaction matrices against finite differences of the features of a moved camera:
-exact (analytic polygon moments) and through the whole rasteriser + extractor."""
+exact (analytic polygon moments, central moments up to order 4, points) and through the whole
+rasteriser + extractor."""
 import numpy as np
 import pytest
 
-from vservo import synthetic as syn
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import Features, extract_features
 from rigmodel.frames import invert_transform, se3_exp
-from vservo.interaction import (SERVO_COLUMNS, moment_interaction, normalized_interaction,
-                                servo_interaction)
+from vservo import synthetic as syn
+from vservo.features import Features, extract_features
+from vservo.interaction import central_array, central_moment_row, moment_interaction, point_rows
 
 INTR = CameraIntrinsics.from_fov(640, 480, 60.0)
 SIZE = (0.12, 0.08)
@@ -71,34 +71,41 @@ def test_closed_forms_of_chaumette():
     np.testing.assert_allclose(L[3, [0, 1, 2, 5]], [0, 0, 0, -1], atol=1e-12)
 
 
-def test_servo_interaction_is_the_column_subset():
+@pytest.mark.parametrize("yaw", [0.35, 1.4])
+def test_central_moment_rows_up_to_order_4(yaw):
+    """L_μij (Chaumette's closed form, A = B = 0) against finite differences of exact moments, i + j ≤ 4."""
+    pose = syn.facing_pose(Z, x=-0.01, y=0.015, yaw=yaw)
+    f = syn.target_features(pose, SIZE, order=5)
+    mu = central_array(f, 5)
+    for i, j in [(i, s - i) for s in range(2, 5) for i in range(s + 1)]:
+        L = central_moment_row(mu, f.xg, f.yg, Z, i, j)
+        fd = np.array([(syn.target_features(_moved(pose, k, 1e-6), SIZE, order=5).central[i, j]
+                        - syn.target_features(_moved(pose, k, -1e-6), SIZE, order=5).central[i, j]) / 2e-6
+                       for k in range(6)])
+        np.testing.assert_allclose(L, fd, atol=1e-6 * np.abs(L).max(), err_msg=f"mu{i}{j}")
+
+
+def test_point_rows_at_a_tilted_pose():
+    """The point interaction is exact at any pose given each point's depth."""
+    pose = invert_transform(se3_exp([0.01, -0.02, 0.0, 0.3, -0.2, 0.1])) @ POSE
+    corners = syn.target_corners(SIZE)
+    depths = (corners @ pose[:3, :3].T + pose[:3, 3])[:, 2]
+    L = point_rows(syn.project(pose, corners), depths)
+    fd = np.column_stack([(syn.project(_moved(pose, k, 1e-6), corners) - syn.project(_moved(pose, k, -1e-6), corners)
+                           ).ravel() / 2e-6 for k in range(6)])
+    np.testing.assert_allclose(L, fd, atol=1e-6 * np.abs(L).max())
+    with pytest.raises(ValueError, match="depths"):
+        point_rows(np.zeros((4, 2)), [0.1, 0.1, -0.1, 0.1])
+
+
+def test_features_by_value_have_unknown_tilt_columns():
     f = syn.target_features(POSE, SIZE)
-    d = syn.target_features(syn.facing_pose(Z), SIZE)
-    np.testing.assert_allclose(servo_interaction(f, Z), moment_interaction(f, Z)[:, SERVO_COLUMNS], atol=1e-12)
-    Ln = normalized_interaction(f, Z, desired_area=d.a, desired_depth=Z)
-    np.testing.assert_allclose(servo_interaction(f, Z, "normalized", desired_area=d.a, desired_depth=Z),
-                               Ln[:, SERVO_COLUMNS], atol=1e-12)
-    # by-value features (no central moments) still give the servo matrix
     byval = Features.from_values(f.xg, f.yg, f.a, f.alpha)
-    np.testing.assert_allclose(servo_interaction(byval, Z), servo_interaction(f, Z))
-    with pytest.raises(ValueError, match="central moments"):
-        moment_interaction(byval, Z)
-
-
-def test_normalized_set_finite_differences_and_decoupling():
-    d = syn.target_features(syn.facing_pose(Z), SIZE)
-    f = syn.target_features(POSE, SIZE)
-    L = normalized_interaction(f, Z, desired_area=d.a, desired_depth=Z)
-
-    def s_n(T):
-        g = syn.target_features(T, SIZE)
-        an = Z * np.sqrt(d.a / g.a)
-        return np.array([an * g.xg, an * g.yg, an, g.alpha])
-
-    fd = np.column_stack([_fd(s_n, k, 1e-6) for k in range(6)])
-    np.testing.assert_allclose(fd, L, atol=1e-6 * np.abs(L).max())
-    # translation block is −I at a parallel pose: x_n, y_n, a_n move only with v_x, v_y, v_z
-    np.testing.assert_allclose(L[:3, :3], -np.eye(3), atol=1e-9)
+    L, L_full = moment_interaction(byval, Z), moment_interaction(f, Z)
+    assert np.isnan(L[[0, 1, 3]][:, [3, 4]]).all()
+    cols = [0, 1, 2, 5]
+    np.testing.assert_array_equal(L[:, cols], L_full[:, cols])
+    np.testing.assert_array_equal(L[2], L_full[2])  # the area needs no central moments
 
 
 def test_bad_depth_and_invalid_features():
@@ -106,4 +113,6 @@ def test_bad_depth_and_invalid_features():
     with pytest.raises(ValueError, match="depth"):
         moment_interaction(f, -1.0)
     with pytest.raises(ValueError, match="invalid"):
-        servo_interaction(Features.invalid("lost"), Z)
+        moment_interaction(Features.invalid("lost"), Z)
+    with pytest.raises(ValueError, match="order 4"):
+        central_array(f, 4)

@@ -1,16 +1,18 @@
-"""The servo pipeline: one iteration against independent kinematics, lost targets, α tracking."""
+"""The servo pipeline: one iteration against independent kinematics, lost targets, α tracking, the
+feature sets (tilt hold for the paper's only, the position task refused for the 6-DOF ones), the
+records and their convergence, the recorded-settings default, and the run figure."""
 import math
 
 import numpy as np
 import pytest
 
 from hal.sim import SimCamera, SimScene
-from hal.sim.trials import SimTrials, ScenarioCamera, SCENARIOS
+from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
 from rigmodel.camera import CameraIntrinsics
-from vservo.critic import FuzzyCritic
 from rigmodel.frames import DEFAULT_HAND_EYE, se3_exp
 from rigmodel.kinematics import HOME, PowerCube
-from vservo.pipeline import DEFAULT_SETTINGS, ServoPipeline, build_pipeline
+from vservo.critic import FuzzyCritic
+from vservo.pipeline import DEFAULT_SETTINGS, ServoPipeline, build_pipeline, recorded_settings
 from vservo.resolver import CriticResolver
 
 SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
@@ -51,7 +53,7 @@ def test_step_is_the_flange_motion_of_the_camera_twist(trials, desired, task):
     pose task: e[3:] = the base-frame rotation (no tilt correction at the first step, which sets the
     reference); position task: e[3] = the roll about the flange z axis; dq = q_target − q."""
     T_d, image = desired
-    pipe = make_pipeline(image, task=task)
+    pipe = make_pipeline(image, task=task, features="paper" if task == "position" else "moments")
     q0 = trials.draw_start()
     rec = pipe.step(trials.camera.grab().image, q0)
     assert rec.valid and np.any(rec.v_c)
@@ -110,3 +112,66 @@ def test_alpha_is_tracked_across_the_axis_wrap():
     np.testing.assert_allclose(np.unwrap(alpha, period=math.pi), alpha)
     e_alpha = np.array([r.error[3] for r in recs])
     assert np.all(np.diff(e_alpha) > 0) and abs(e_alpha[-1] - math.radians(20)) < math.radians(1)
+
+
+def test_feature_settings(desired):
+    assert DEFAULT_SETTINGS["features"] == "paper"
+    pipe = make_pipeline(desired[1], features="moments")
+    assert pipe.law.feature_set == "moments" and not pipe.law.tilt_hold
+    assert make_pipeline(desired[1]).law.tilt_hold
+    with pytest.raises(ValueError, match="features must be one of moments, paper, points"):
+        build_pipeline({"features": "sift"}, SMALL, 0.1, desired_image=desired[1])
+    with pytest.raises(ValueError, match="position task cannot execute"):
+        build_pipeline({"features": "points", "task": "position", "resolver": "pinv"}, SMALL, 0.1,
+                       desired_image=desired[1])
+    assert recorded_settings({"gain": 2.0}) == {"features": "paper", "gain": 2.0}
+    assert recorded_settings({"features": "points"})["features"] == "points"
+
+
+@pytest.mark.parametrize("features", ["paper", "moments", "points"])
+def test_tilt_hold_only_for_the_paper_set(trials, desired, features):
+    """From a tilted start, the second step of the paper's set adds the tilt hold's rotation; the 6-DOF
+    sets' steps are exactly the base twist × dt (their ω_x, ω_y come from the law)."""
+    pipe = make_pipeline(desired[1], features=features)
+    tilted = SimTrials(trials.scene, trials.camera, starts=StartDistribution(0.01, 5.0, 6.0), seed=7)
+    q = tilted.draw_start()
+    image = tilted.camera.grab().image
+    pipe.step(image, q)
+    rec = pipe.step(image, q + 0.01)  # a moved flange: the hold's reference is the first q
+    assert rec.valid and rec.error.shape == (4,) and rec.feature_error.shape == (len(pipe.law.features.names),)
+    held = not np.allclose(rec.step[3:], rec.twist_base[3:] * pipe.dt, rtol=0, atol=1e-15)
+    assert held == (features == "paper")
+    assert (abs(rec.v_c[3]) + abs(rec.v_c[4]) > 0) == (features != "paper")
+
+
+@pytest.mark.parametrize("features", ["paper", "moments", "points"])
+def test_the_desired_view_commands_exactly_nothing(desired, features):
+    """s = s* to the bit at the desired image, whatever the α branch and corner matching: no motion."""
+    rec = make_pipeline(desired[1], features=features).step(desired[1], HOME)
+    assert rec.valid and not rec.feature_error.any() and not rec.v_c.any() and not rec.dq.any()
+
+
+def test_converged_by_the_set_criterion(trials, desired):
+    from vservo.servo import Tolerances
+    pipe = make_pipeline(desired[1])
+    at_goal = pipe.step(desired[1], trials.desired_configuration)
+    assert pipe.converged(at_goal, Tolerances()) and not at_goal.ambiguous
+    pipe.reset()
+    q = trials.draw_start()
+    assert not pipe.converged(pipe.step(trials.camera.grab().image, q), Tolerances())
+
+
+def test_plot_servo_run(tmp_path, trials, desired):
+    from vservo.servo_plots import plot_servo_run
+    pipe = make_pipeline(desired[1])
+    q = trials.draw_start()
+    image = trials.camera.grab().image
+    records = [pipe.step(image, q), pipe.step(np.full_like(image, 255), q), pipe.step(desired[1], q)]
+    path = tmp_path / "run.png"
+    plot_servo_run(records, pipe.law.desired, SMALL, path, pose_errors=[[3.0, 2.0, 1.0], [2.0, 1.0, 0.5],
+                                                                        [0.1, 0.05, 0.0]],
+                   feature_names=pipe.law.features.names)
+    assert path.stat().st_size > 10_000
+    plot_servo_run(records, pipe.law.desired, SMALL, tmp_path / "twist.png")
+    with pytest.raises(ValueError, match="one row"):
+        plot_servo_run(records, pipe.law.desired, SMALL, path, pose_errors=[[1.0, 1.0]])

@@ -1,13 +1,16 @@
-"""Camera-velocity law of image-based visual servoing (the paper's section V; ViSP conventions).
+"""Camera-velocity law of image-based visual servoing over a stacked feature set (ViSP's vpServo).
 
-e = s − s* (the α component wrapped into (−π/2, π/2]), and on the columns
-[v_x, v_y, v_z, ω_z] (ω_x = ω_y = 0, as the paper):  v = −K·L̂⁻¹ e, computed by a linear solve,
-with L̂ the 4×4 interaction matrix at the desired pose (the paper's choice, constant), at the
-current pose, or their mean ½(L + L*) (ViSP's three options).  The depth for the current pose
-is estimated from the area, Z = Z*·sqrt(a*/a) (exact for a target parallel to the image).
-K is a scalar or one gain per axis [v_x, v_y, v_z, ω_z] (1/s).  Saturation scales the whole
-twist by min(1, max_linear/‖v‖, max_angular/|ω_z|), keeping its direction.
-A lost target (invalid features) gives zero velocity, valid=False and the reason.
+e = s − s* for the set's features (`vservo.visual_features`), and on the set's controlled twist
+axes (all six, or the paper's [v_x, v_y, v_z, ω_z] with ω_x = ω_y = 0):
+
+    v = −K · L̂⁻¹ e   (a square L̂: a linear solve),   v = −K · L̂⁺ e   (more rows: least squares),
+
+with L̂ the interaction matrix at the desired pose (constant, the paper's choice), at the
+current pose, or their mean ½(L + L*) (ViSP's three options).  K is a scalar, four gains
+[v_x, v_y, v_z, ω_z] (ω_x, ω_y then take ω_z's), or six, one per twist axis (1/s).
+Saturation scales the whole twist by min(1, max_linear/‖v‖, max_angular/‖ω‖), keeping its
+direction.  A lost target (invalid features, or no corners for a set that needs them) gives
+zero velocity, valid=False and the reason.  `reset()` starts a new run (α branch, corner matching).
 """
 from __future__ import annotations
 
@@ -16,72 +19,99 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vservo.features import Features, normalized_features, wrap_half_pi
-from vservo.interaction import FEATURE_SETS, SERVO_COLUMNS, servo_interaction
+from vservo.features import Features
+from vservo.visual_features import INTERACTIONS, make_feature_set
 
-INTERACTIONS = ("desired", "current", "mean")
+__all__ = ["INTERACTIONS", "ControlOutput", "VisualServoLaw"]
 
 
 @dataclass(frozen=True)
 class ControlOutput:
-    """v_c: camera body twist [v_x, v_y, v_z, ω_x, ω_y, ω_z] (ω_x = ω_y = 0); error: e = s − s* (NaN if lost)."""
+    """v_c: camera body twist [v_x, v_y, v_z, ω_x, ω_y, ω_z]; error: the set's e = s − s*, and
+    moment_error: [Δx_g, Δy_g, Δa, Δα] (both NaN when lost)."""
 
     v_c: np.ndarray
     error: np.ndarray
     valid: bool
     reason: str = ""
     saturated: bool = False
+    moment_error: np.ndarray | None = None
+
+
+def _gains(gain) -> np.ndarray:
+    g = np.asarray(gain, float)
+    if g.ndim == 0:
+        g = np.full(6, float(g))
+    elif g.shape == (4,):
+        g = np.array([g[0], g[1], g[2], g[3], g[3], g[3]])
+    if g.shape != (6,) or not np.all(np.isfinite(g)) or np.any(g <= 0):
+        raise ValueError(f"gain must be a positive scalar, 4 positive gains [vx, vy, vz, wz] or 6 (one per "
+                         f"twist axis), got {gain}")
+    return g
 
 
 class VisualServoLaw:
-    """v_c = −K L̂⁻¹ (s − s*) for the moment features (see the module docstring)."""
+    """v_c = −K L̂⁻¹ (s − s*) for the feature set `feature_set` (module docstring)."""
 
     def __init__(self, desired: Features, depth: float, *, gain=0.5, interaction: str = "desired",
-                 max_linear: float = 0.1, max_angular: float = math.pi / 4, feature_set: str = "moments"):
+                 max_linear: float = 0.1, max_angular: float = math.pi / 4, feature_set: str = "paper"):
         if not desired.valid:
             raise ValueError(f"desired features are invalid: {desired.reason}")
         if not (math.isfinite(depth) and depth > 0):
             raise ValueError(f"desired depth must be a finite positive number of metres, got {depth}")
         if interaction not in INTERACTIONS:
             raise ValueError(f"interaction must be one of {INTERACTIONS}, got {interaction!r}")
-        if feature_set not in FEATURE_SETS:
-            raise ValueError(f"feature_set must be one of {FEATURE_SETS}, got {feature_set!r}")
-        gain = np.broadcast_to(np.asarray(gain, float), (4,)) if np.ndim(gain) == 0 else np.asarray(gain, float)
-        if gain.shape != (4,) or not np.all(np.isfinite(gain)) or np.any(gain <= 0):
-            raise ValueError(f"gain must be a positive scalar or 4 positive gains [vx, vy, vz, wz], got {gain}")
         for name, limit in (("max_linear", max_linear), ("max_angular", max_angular)):
             if not limit > 0:
                 raise ValueError(f"{name} must be > 0 (use math.inf for no limit), got {limit}")
-        self.desired, self.depth, self.gain = desired, float(depth), gain.copy()
+        self.features = make_feature_set(feature_set, desired, depth)
+        self.desired, self.depth, self.gain = desired, float(depth), _gains(gain)
         self.interaction, self.feature_set = interaction, feature_set
         self.max_linear, self.max_angular = float(max_linear), float(max_angular)
-        self.s_star = self.feature_vector(desired)
-        self.L_star = self._interaction_at(desired, self.depth)
+        self.columns = list(self.features.columns)
+        L_star = self.features.interaction(desired, "desired")
+        if not np.all(np.isfinite(L_star)):
+            raise ValueError(f"feature set {feature_set!r}: the desired interaction matrix is not finite")
+        sv = np.linalg.svd(L_star, compute_uv=False)
+        self.condition = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+        if not self.condition < 1e8:
+            raise ValueError(f"feature set {feature_set!r}: the desired interaction matrix is singular "
+                             f"(condition {self.condition:.3g}); the desired view cannot fix all controlled axes")
 
-    def feature_vector(self, f: Features) -> np.ndarray:
-        """s for the selected feature set: [x_g, y_g, a, α] or [x_n, y_n, a_n, α]."""
-        if self.feature_set == "moments":
-            return f.vector
-        return normalized_features(f, self.desired.a, self.depth)
+    @property
+    def order(self) -> int:
+        """The moment order the law needs from `extract_features`."""
+        return self.features.order
 
-    def _interaction_at(self, f: Features, depth: float) -> np.ndarray:
-        return servo_interaction(f, depth, self.feature_set, desired_area=self.desired.a, desired_depth=self.depth)
+    @property
+    def weights(self) -> str:
+        """The moment weights the law's features are extracted with ("binary" or "coverage")."""
+        return self.features.weights
+
+    @property
+    def tilt_hold(self) -> bool:
+        """True when ω_x, ω_y are not controlled (the paper's set): the pipeline holds the tilt."""
+        return self.features.tilt_hold
+
+    def reset(self) -> None:
+        self.features.reset()
+
+    def converged(self, out: ControlOutput, tolerances, intrinsics) -> bool:
+        """`out` within `tolerances` (centroid_px, area, alpha_deg) and the set's own criterion."""
+        return out.valid and self.features.converged(out.moment_error, out.error, tolerances, intrinsics)
 
     def compute(self, current: Features) -> ControlOutput:
         """One step of the law for the current features."""
-        if not current.valid:
-            return ControlOutput(np.zeros(6), np.full(4, np.nan), False, f"target lost: {current.reason}")
-        e = self.feature_vector(current) - self.s_star
-        e[3] = wrap_half_pi(e[3])
-        if self.interaction == "desired":
-            L = self.L_star
-        else:
-            L = self._interaction_at(current, self.depth * math.sqrt(self.desired.a / current.a))
-            if self.interaction == "mean":
-                L = 0.5 * (L + self.L_star)
-        v = -self.gain * np.linalg.solve(L, e)
-        scale = min(1.0, self.max_linear / max(float(np.linalg.norm(v[:3])), 1e-300),
-                    self.max_angular / max(abs(float(v[3])), 1e-300))
+        reason = current.reason if not current.valid else self.features.missing(current)
+        if reason:
+            return ControlOutput(np.zeros(6), np.full(len(self.features.names), np.nan), False,
+                                 f"target lost: {reason}", moment_error=np.full(4, np.nan))
+        e = self.features.error(current)
+        L = self.features.interaction(current, self.interaction)
+        g = self.gain[self.columns]
+        v = -g * (np.linalg.solve(L, e) if L.shape[0] == L.shape[1] else np.linalg.lstsq(L, e, rcond=None)[0])
         v_c = np.zeros(6)
-        v_c[list(SERVO_COLUMNS)] = v * scale
-        return ControlOutput(v_c, e, True, "", scale < 1.0)
+        v_c[self.columns] = v
+        scale = min(1.0, self.max_linear / max(float(np.linalg.norm(v_c[:3])), 1e-300),
+                    self.max_angular / max(float(np.linalg.norm(v_c[3:])), 1e-300))
+        return ControlOutput(v_c * scale, e, True, "", scale < 1.0, self.features.moment_error(current))

@@ -5,16 +5,16 @@ Features, in normalized image coordinates (x = (u − c_x)/f_x, y = (v − c_y)/
 - area a = m00 in normalized units (= pixel area / (f_x f_y));
 - orientation α = ½·atan2(2μ11, μ20 − μ02) ∈ (−π/2, π/2], defined modulo π
   (`AlphaTracker` unwraps it across frames);
-- optionally the normalized set of Tahri & Chaumette: a_n = Z*·sqrt(a*/a),
-  x_n = a_n x_g, y_n = a_n y_g (with α), which decouples translation.
+- and what the features of `vservo.visual_features` are computed from (Tahri & Chaumette's
+  normalized set and tilt invariants, the corners).
 Central moments rescale as μ_pq(normalized) = μ_pq(pixels) / (f_x^(p+1) f_y^(q+1)).
 `mu` holds orders 2–3 (from `cv2.moments`); with `order` > 3, `central` holds every μ_pq,
-p + q ≤ order, summed over the region's mask (the features of `vservo.visual_features` need
-order 4 for their interaction matrices).  With `corners`, the target's 4 corners are found
-(`find_corners`): the mask's outline reduced to 4 vertices (`cv2.approxPolyDP`), each side then
-refitted as a line through the outline points of its middle part (`cv2.fitLine`) and
-the corners taken as the intersections of adjacent sides; ordered so that the shoelace sum
-Σ x_i y_(i+1) − x_(i+1) y_i is positive (clockwise on the screen, y pointing down).
+p + q ≤ order, summed over the region's mask, or over its coverage (`coverage_weights`, sub-pixel
+edges; the features of `vservo.visual_features` use it and need order 4).  With `corners`, the
+target's 4 corners are found (`find_corners`): the mask's outline reduced to 4 vertices
+(`cv2.approxPolyDP`), each side then refitted as a line through the outline points of its middle
+part (`cv2.fitLine`) and the corners taken as the intersections of adjacent sides; ordered so
+that the shoelace sum Σ x_i y_(i+1) − x_(i+1) y_i is positive (clockwise on the screen, y down).
 
 Segmentation (`find_region`), built for < 3× the cost of one full-frame `cv2.moments`:
 1. subsample the frame by an integer factor f (pixel (f·i, f·j)), grey it;
@@ -46,6 +46,8 @@ MU_NAMES = ("mu20", "mu11", "mu02", "mu30", "mu21", "mu12", "mu03")
 _MU_ORDERS = tuple((int(n[2]), int(n[3])) for n in MU_NAMES)
 _OPEN_KERNEL = np.ones((3, 3), np.uint8)
 MAX_ORDER = 8
+WEIGHTS = ("binary", "coverage")
+_BAND_KERNEL = np.ones((5, 5), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -80,11 +82,11 @@ class Features:
         return 3 if self.mu is not None else 1
 
     @classmethod
-    def invalid(cls, reason: str, **extras) -> "Features":
+    def invalid(cls, reason: str, **extras) -> Features:
         return cls(NAN, NAN, NAN, NAN, valid=False, reason=reason, **extras)
 
     @classmethod
-    def from_values(cls, xg: float, yg: float, a: float, alpha: float) -> "Features":
+    def from_values(cls, xg: float, yg: float, a: float, alpha: float) -> Features:
         """Features given by value (e.g. a desired set from a file); checked finite with a > 0."""
         vals = {"xg": xg, "yg": yg, "a": a, "alpha": alpha}
         for name, v in vals.items():
@@ -132,13 +134,6 @@ class AlphaTracker:
         return alpha
 
 
-def normalized_features(features: Features, desired_area: float, desired_depth: float) -> np.ndarray:
-    """s_n = [x_n, y_n, a_n, α], a_n = Z*·sqrt(a*/a), x_n = a_n x_g, y_n = a_n y_g (Tahri & Chaumette 2005).
-    For a target parallel to the image a_n equals the current depth Z."""
-    an = desired_depth * math.sqrt(desired_area / features.a)
-    return np.array([an * features.xg, an * features.yg, an, features.alpha])
-
-
 def features_from_central(xg: float, yg: float, a: float, mu, *, min_anisotropy: float = 0.02,
                           **extras) -> Features:
     """Features from the centroid, area and normalized central moments (MU_NAMES order).
@@ -163,8 +158,8 @@ def central_from_raw(raw) -> np.ndarray:
     mu = np.zeros_like(raw)
     for p in range(n + 1):
         for q in range(n + 1 - p):
-            mu[p, q] = sum(comb(p, k) * comb(q, l) * (-xg) ** (p - k) * (-yg) ** (q - l) * raw[k, l]
-                           for k in range(p + 1) for l in range(q + 1))
+            mu[p, q] = sum(comb(p, k) * comb(q, j) * (-xg) ** (p - k) * (-yg) ** (q - j) * raw[k, j]
+                           for k in range(p + 1) for j in range(q + 1))
     mu[1, 0] = mu[0, 1] = 0.0
     return mu
 
@@ -274,7 +269,8 @@ def find_region(image: np.ndarray, *, polarity: str = "dark", threshold: float |
         return Region(None, threshold=t, reason=f"no {polarity} target region found (threshold {t:.0f})")
     if len(areas) > 1 and areas[1][0] >= similar_ratio * areas[0][0]:
         return Region(None, threshold=t, reason=f"ambiguous target: {len(areas)} regions, the two largest of "
-                                                f"similar size ({areas[0][0] * f * f:.0f} and {areas[1][0] * f * f:.0f} px)")
+                                                f"similar size ({areas[0][0] * f * f:.0f} and "
+                                                f"{areas[1][0] * f * f:.0f} px)")
     contour = contours[areas[0][1]]
     bx, by, bw, bh = cv2.boundingRect(contour)
     # ROI in small pixels with a 2-pixel margin, then its full-resolution extent
@@ -294,10 +290,36 @@ def find_region(image: np.ndarray, *, polarity: str = "dark", threshold: float |
     return Region(mask, x0, y0, t)
 
 
-def find_corners(region: Region, *, epsilon: float = 0.02, trim: float = 0.15) -> np.ndarray | None:
+def coverage_weights(grey: np.ndarray, mask: np.ndarray, polarity: str = "dark") -> np.ndarray:
+    """Per-pixel target coverage (float32) of the ROI `grey` whose segmented 0/1 `mask` is given:
+    1 inside the mask eroded by 2 px, 0 outside it dilated by 2 px, and in that edge band
+    w = clip((I − b)/(t − b), 0, 1), t and b the mean levels of the target (the eroded mask) and of
+    the background (outside the dilated mask).  An edge pixel that a real sensor (or an
+    anti-aliased render) shows partly covered counts by its coverage, so the moments follow the
+    edge to a fraction of a pixel; on an aliased two-level image the weights are the mask."""
+    inner = cv2.erode(mask, _BAND_KERNEL)
+    outer = cv2.dilate(mask, _BAND_KERNEL)
+    if not inner.any() or outer.all():
+        return mask.astype(np.float32)
+    t = cv2.mean(grey, inner)[0]
+    b = cv2.mean(grey, 1 - outer)[0]
+    if abs(t - b) < 1.0 or (t < b) != (polarity == "dark"):
+        return mask.astype(np.float32)
+    w = np.clip((grey.astype(np.float32) - b) / (t - b), 0.0, 1.0)
+    return np.where(inner > 0, np.float32(1.0), w * outer).astype(np.float32)
+
+
+def find_corners(region: Region, density: np.ndarray | None = None, *, epsilon: float = 0.02,
+                 trim: float = 0.15) -> np.ndarray | None:
     """The 4 corners (pixels, (4, 2)) of the quadrilateral target in `region`, or None when its outline
     is not a convex quadrilateral (module docstring; `epsilon`: approxPolyDP tolerance as a fraction of
-    the perimeter; `trim`: the fraction of each side left out at either end for the line fit)."""
+    the perimeter; `trim`: the fraction of each side left out at either end for the line fit).
+
+    Each outline point p (a boundary pixel centre of the mask) is moved to where the target's
+    coverage (`density`, the ROI's weights; the mask if None) crosses ½ on the way to its
+    neighbour q one pixel outward (the axis step nearest the side's outward normal):
+    p + t (q − p), t = (w_p − ½)/(w_p − w_q) clipped to [0, 1] (t = ½ on a two-level image: the pixel
+    border).  The side's line is fitted to those points."""
     if region.mask is None:
         return None
     contours, _ = cv2.findContours(region.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -307,18 +329,31 @@ def find_corners(region: Region, *, epsilon: float = 0.02, trim: float = 0.15) -
     quad = cv2.approxPolyDP(outline, epsilon * cv2.arcLength(outline, True), True)
     if len(quad) != 4 or not cv2.isContourConvex(quad):
         return None
-    pts = outline[:, 0, :].astype(np.float32)
+    w = region.mask.astype(np.float32) if density is None else density
+    h, wd = w.shape
+    pts = outline[:, 0, :]
     n = len(pts)
-    index = np.abs(pts[:, None, :] - quad[None, :, 0, :]).sum(axis=2).argmin(axis=0).tolist()
+    index = np.abs(pts[:, None, :] - quad[None, :, 0, :]).sum(axis=2).argmin(axis=0)
+    vertices = quad[:, 0, :].astype(float)
+    normals = (np.roll(vertices, -1, axis=0) - vertices) @ np.array([[0.0, -1.0], [1.0, 0.0]])
+    normals *= np.sign(np.sum(normals * (vertices - vertices.mean(axis=0)), axis=1))[:, None]  # outward
+    x_step = np.abs(normals[:, 0]) >= np.abs(normals[:, 1])
+    steps = np.where(x_step[:, None], [[1, 0]], [[0, 1]]) * np.sign(np.where(x_step, normals[:, 0], normals[:, 1]))[:, None]
+    spans = (np.roll(index, -1) - index) % n
+    sides = [(index[i] + np.arange(int(trim * spans[i]), spans[i] - int(trim * spans[i]) + 1)) % n for i in range(4)]
+    if min(len(side) for side in sides) < 2:
+        return None
+    side_of = np.concatenate([np.full(len(side), i) for i, side in enumerate(sides)])
+    p = pts[np.concatenate(sides)]
+    step = steps[side_of].astype(p.dtype)
+    q = p + step
+    inside = (q[:, 0] >= 0) & (q[:, 0] < wd) & (q[:, 1] >= 0) & (q[:, 1] < h)
+    wp = w[p[:, 1], p[:, 0]]
+    wq = np.where(inside, w[np.clip(q[:, 1], 0, h - 1), np.clip(q[:, 0], 0, wd - 1)], 0.0)
+    edge = (p + np.clip((wp - 0.5) / np.maximum(wp - wq, 1e-6), 0.0, 1.0)[:, None] * step).astype(np.float32)
     lines = []  # (a, b, c): a x + b y = c, (a, b) the unit normal
     for i in range(4):
-        a, b = index[i], index[(i + 1) % 4]
-        span = (b - a) % n
-        cut = int(trim * span)
-        side = pts[(a + np.arange(cut, span - cut + 1)) % n]
-        if len(side) < 2:
-            return None
-        vx, vy, px, py = (float(v) for v in cv2.fitLine(side, cv2.DIST_L2, 0, 0.01, 0.01).ravel())
+        vx, vy, px, py = (float(v) for v in cv2.fitLine(edge[side_of == i], cv2.DIST_L2, 0, 0.01, 0.01).ravel())
         lines.append((-vy, vx, -vy * px + vx * py))
     corners = []
     for (a1, b1, c1), (a2, b2, c2) in zip(lines[-1:] + lines[:-1], lines):
@@ -339,10 +374,12 @@ def shoelace(points) -> float:
 def extract_features(image, intrinsics: CameraIntrinsics, *, polarity: str = "dark",
                      threshold: float | None = None, downscale: int | None = None, min_area: float = 30.0,
                      min_contrast: float = 16.0, similar_ratio: float = 0.5,
-                     min_anisotropy: float = 0.02, order: int = 3, corners: bool = False) -> Features:
+                     min_anisotropy: float = 0.02, order: int = 3, corners: bool = False,
+                     weights: str = "binary") -> Features:
     """Moment features [x_g, y_g, a, α] of the planar target in `image` (see the module docstring);
     with `order` > 3 also the central moments up to that order, with `corners` the target's corners
-    (None in the result when its outline is no quadrilateral; the features stay valid).
+    (None in the result when its outline is no quadrilateral; the features stay valid); `weights`
+    "binary" (the mask, the paper's) or "coverage" (`coverage_weights`: sub-pixel edges).
 
     Returns invalid `Features` (NaN, with a reason) for an unusable image: wrong dtype, NaN,
     size not matching the intrinsics, uniform, no/ambiguous/cut/too small (< min_area px)/isotropic
@@ -350,6 +387,8 @@ def extract_features(image, intrinsics: CameraIntrinsics, *, polarity: str = "da
     With lens distortion in `intrinsics` the frame is undistorted first (cv2.remap)."""
     if not (isinstance(order, int) and 3 <= order <= MAX_ORDER):
         raise ValueError(f"moment order must be an integer in 3..{MAX_ORDER}, got {order!r}")
+    if weights not in WEIGHTS:
+        raise ValueError(f"moment weights must be one of {WEIGHTS}, got {weights!r}")
     image, reason = check_image(image)
     if image is None:
         return Features.invalid(reason)
@@ -362,7 +401,12 @@ def extract_features(image, intrinsics: CameraIntrinsics, *, polarity: str = "da
                          min_contrast=min_contrast, similar_ratio=similar_ratio)
     if region.mask is None:
         return Features.invalid(region.reason, threshold=region.threshold)
-    m = cv2.moments(region.mask)
+    density = region.mask
+    if weights == "coverage":
+        mh, mw = region.mask.shape
+        grey = _grey(image[region.y0:region.y0 + mh, region.x0:region.x0 + mw])
+        density = coverage_weights(grey, region.mask, polarity)
+    m = cv2.moments(density)
     m00 = m["m00"]
     uc, vc = m["m10"] / m00 + region.x0, m["m01"] / m00 + region.y0
     bx, by, bw, bh = cv2.boundingRect(region.mask)
@@ -374,9 +418,9 @@ def extract_features(image, intrinsics: CameraIntrinsics, *, polarity: str = "da
     if order > 3:
         k = np.arange(order + 1)
         scale = fx ** (k[:, None] + 1) * fy ** (k[None, :] + 1)
-        extras["central"] = _mask_central_moments(region.mask, region.x0, region.y0, uc, vc, order) / scale
+        extras["central"] = _mask_central_moments(density, region.x0, region.y0, uc, vc, order) / scale
     if corners:
-        px = find_corners(region)
+        px = find_corners(region, density if weights == "coverage" else None)
         extras["corners"] = None if px is None else (px - (intrinsics.cx, intrinsics.cy)) / (fx, fy)
     mu = tuple(m[name] / (fx ** (p + 1) * fy ** (q + 1)) for name, (p, q) in zip(MU_NAMES, _MU_ORDERS))
     return features_from_central((uc - intrinsics.cx) / fx, (vc - intrinsics.cy) / fy, m00 / (fx * fy), mu,

@@ -2,8 +2,9 @@
 
 One iteration (`ServoPipeline.step`), the data flow of DESIGN.md:
 
-1. features  s = extract_features(image)                      (normalized moments)
-2. control   v_c = −K L*⁻¹ (s − s*)                           (camera body twist, L at the desired pose)
+1. features  extract_features(image)                         (normalized moments, corners)
+2. control   v_c = −K L̂⁻¹ (s − s*)                           (camera body twist, `vservo.control`,
+                                                               for the set `settings["features"]`)
 3. frames    V_f = Ad(T_flange_camera) v_c                    (flange body twist)
              V_b = [R v_f; R ω_f], R = R_base_flange(q)       (flange twist in the base frame, FK of q)
 4. resolver  task "pose" (default):  e = [v_b·dt; ω_b·dt + K·dt·φ_tilt]   (6-D base-frame step)
@@ -14,24 +15,36 @@ Why e = twist·dt: the resolvers take a Cartesian *step* (metres, radians) and t
 gives a *velocity*; over one control period dt the first-order displacement of the flange is
 V_b·dt, so the step handed to the resolver is exactly the motion the law asks for in one
 period.  The product K·dt (gain × period) is then the fraction of the feature error removed
-per iteration.  The camera tilt rates ω_x, ω_y are zero in v_c (the paper's 4-DOF law).
-With the pose task that zero is a command: the resolver (the pose-task critic, on all 7
-joints with the 6×7 Jacobian) is asked for no tilt, and a tilt hold keeps the optical
-axis where it was at the start of the run: φ_tilt = angle·(z × z_ref)/|z × z_ref| is the
-rotation taking the current flange axis z back to z_ref (FK of the first q), removed at
-the servo's rotational rate K_ωz·dt.  Without the hold, the tilt that any non-deadbeat
-resolver lets in through its coupling (the critic's J W is not diagonal) would accumulate.
-With the position task only the tool roll ω_z,tool = ω_f[2] joins the 3-D step and the tilt is left to the redundancy resolution,
+per iteration.
+
+Feature sets (`vservo.visual_features`): "moments" (default, Tahri & Chaumette's
+[x_n, y_n, a_n, s_x, s_y, α]) and "points" (the 4 corners) control all six axes, so ω_x, ω_y
+come from the law and the camera's tilt is servoed away; they need the pose task (the
+position task cannot execute ω_x, ω_y).  "paper" ([x_g, y_g, a, α], the paper's 4-DOF law)
+has ω_x = ω_y = 0 in v_c.  With the pose task that zero is a command: the resolver (the
+pose-task critic, on all 7 joints with the 6×7 Jacobian) is asked for no tilt, and, for this
+set only, a tilt hold keeps the optical axis where it was at the start of the run:
+φ_tilt = angle·(z × z_ref)/|z × z_ref| is the rotation taking the current flange axis z back
+to z_ref (FK of the first q), removed at the servo's rotational rate K_ωz·dt.  Without the
+hold, the tilt that any non-deadbeat resolver lets in through its coupling (the critic's
+J W is not diagonal) would accumulate.  With the position task only the tool roll
+ω_z,tool = ω_f[2] joins the 3-D step and the tilt is left to the redundancy resolution,
 where it drifts (measured: median 1.7°, up to 3.9° over 50 starts, enough to miss a
 0.5° / 1 mm final pose though the features converge).
 
 A lost target (invalid features) gives v_c = 0, hence dq = 0 (the arm holds still).
+
+Records: `error` is [Δx_g, Δy_g, Δa, Δα] for every set (what `converged` and the recordings'
+fields mean), `feature_error` the set's own e = s − s*.  `converged(rec, tolerances)` judges
+a record by the set's criterion (`FeatureSet.converged`).  A sequence that records no
+feature set was made with the paper's (`recorded_settings`).
 
 `vservo.servo.Servo` runs iterations against a robot and a camera (or offline on recorded
 frames) and adds the time of the stages it owns, grab and hal, to each `IterationRecord`.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -44,6 +57,9 @@ from rigmodel.kinematics import PowerCube
 from vservo.control import VisualServoLaw
 from vservo.features import AlphaTracker, Features, extract_features
 from vservo.resolver import make_resolver
+from vservo.visual_features import DEFAULT_FEATURE_SET, EXTRACTION, FEATURE_SETS
+
+logger = logging.getLogger(__name__)
 
 STAGES = ("grab", "features", "control", "resolver", "hal")
 DEFAULT_DT = 0.1      # s, control period
@@ -52,8 +68,15 @@ DEFAULT_GAIN = 3.0    # 1/s; K·dt = 0.3 of the error removed per iteration
 #: Everything that defines a pipeline besides the camera and s* (JSON-serialisable; recorded with sequences).
 DEFAULT_SETTINGS = {"gain": DEFAULT_GAIN, "dt": DEFAULT_DT, "interaction": "desired", "max_linear": 0.2,
                     "max_angular": math.pi / 4, "polarity": "dark", "resolver": "critic", "critic": None,
-                    "task": "pose", "hand_eye": DEFAULT_HAND_EYE.tolist()}
+                    "task": "pose", "hand_eye": DEFAULT_HAND_EYE.tolist(), "features": DEFAULT_FEATURE_SET}
 TASKS = ("pose", "position")
+MOMENT_ORDER = 4  # of the desired view: enough for every feature set's interaction matrix
+RECORDED_DEFAULT_FEATURES = "paper"  # the feature set of a sequence that records none
+
+
+def recorded_settings(settings: dict) -> dict:
+    """The settings a recording was made with: its own, the paper's feature set if it names none."""
+    return {"features": RECORDED_DEFAULT_FEATURES, **settings}
 
 
 @dataclass
@@ -65,9 +88,11 @@ class IterationRecord:
     features: Features
     valid: bool
     reason: str
-    error: np.ndarray            # e = s − s* (4,), NaN when lost
+    error: np.ndarray            # [Δx_g, Δy_g, Δa, Δα] (4,), NaN when lost
     v_c: np.ndarray              # camera body twist (6,)
     saturated: bool
+    feature_error: np.ndarray | None = None  # the feature set's e = s − s*, NaN when lost
+    ambiguous: bool = False               # the run's start was a near half turn (visual_features)
     q: np.ndarray | None = None           # joint angles the step was resolved at (7,)
     twist_base: np.ndarray | None = None  # flange twist in the base frame (6,)
     step: np.ndarray | None = None        # resolver input: (6,) pose task, (4,) position task
@@ -93,13 +118,23 @@ class ServoPipeline:
         self.polarity = polarity
         if task not in TASKS:
             raise ValueError(f"servo task {task!r}: choose one of {', '.join(TASKS)}")
+        if task == "position" and not law.tilt_hold:
+            raise ValueError(f"feature set {law.feature_set!r} commands ω_x, ω_y, which the position task "
+                             f"cannot execute: use task 'pose' (or the feature set 'paper')")
         self.task = task
         self.reset()
 
     def reset(self) -> None:
-        """Start a new run: α is tracked afresh and the next q with a step sets the tilt-hold reference."""
+        """Start a new run: α is tracked afresh, the law's α branch and corner matching are set by the
+        next valid frame, and the next q with a step sets the tilt-hold reference."""
         self._axis_reference = None
         self._alpha = AlphaTracker()
+        self.law.reset()
+        self._warned = False
+
+    def converged(self, rec: IterationRecord, tolerances) -> bool:
+        """The record within `tolerances` (centroid_px, area, alpha_deg) by the feature set's criterion."""
+        return rec.valid and self.law.features.converged(rec.error, rec.feature_error, tolerances, self.intrinsics)
 
     def _tilt_correction(self, axis) -> np.ndarray:
         """φ_tilt: the rotation vector (base frame) taking the flange axis back to its reference."""
@@ -114,12 +149,20 @@ class ServoPipeline:
     def step(self, image, q=None) -> IterationRecord:
         """One iteration on `image`; with q (7,) and a resolver, also the base twist and joint step."""
         t0 = time.perf_counter()
-        f = extract_features(image, self.intrinsics, polarity=self.polarity)
+        f = extract_features(image, self.intrinsics, polarity=self.polarity, order=self.law.order, corners=True,
+                             weights=self.law.weights)
         if f.valid:  # α is an axis (mod π): unwrapped across frames, so records do not jump
             f = replace(f, alpha=self._alpha.update(f.alpha))
         t1 = time.perf_counter()
         out = self.law.compute(f)
-        rec = IterationRecord(0, f, out.valid, out.reason, out.error, out.v_c, out.saturated)
+        roll = self.law.features.roll
+        rec = IterationRecord(0, f, out.valid, out.reason, out.moment_error, out.v_c, out.saturated,
+                              feature_error=out.error, ambiguous=roll is not None and roll.ambiguous)
+        if rec.ambiguous and not self._warned:
+            logger.warning("the start is nearly a half turn about the optical axis from the desired pose "
+                           "(camera roll %.1f°): servoing to the nearer of the two symmetric poses",
+                           math.degrees(roll.phi))
+            self._warned = True
         if q is not None:
             rec.q = np.array(q, dtype=float)
             if rec.q.shape != (7,):
@@ -129,8 +172,8 @@ class ServoPipeline:
             rec.twist_base = flange_twist_to_base(v_f, T_base_flange)
             if self.task == "pose":
                 rec.step = rec.twist_base * self.dt
-                if out.valid:  # a lost target stops the arm, tilt hold included
-                    rec.step[3:] += self.law.gain[3] * self.dt * self._tilt_correction(T_base_flange[:3, 2])
+                if out.valid and self.law.tilt_hold:  # a lost target stops the arm, tilt hold included
+                    rec.step[3:] += self.law.gain[5] * self.dt * self._tilt_correction(T_base_flange[:3, 2])
             else:
                 rec.step = np.append(rec.twist_base[:3], v_f[5]) * self.dt
         t2 = time.perf_counter()
@@ -149,19 +192,23 @@ def build_pipeline(settings: dict, intrinsics: CameraIntrinsics, depth: float, *
     its s* from `desired_features` or the features of `desired_image`, taken at depth Z* = `depth`.
 
     The same settings rebuild the same pipeline: `vservo servo --record` stores them in the
-    sequence and `vservo replay` rebuilds from them."""
+    sequence and `vservo replay` rebuilds from them (through `recorded_settings`)."""
     unknown = set(settings) - set(DEFAULT_SETTINGS)
     if unknown:
         raise ValueError(f"servo settings: unknown field(s) {', '.join(sorted(unknown))}")
     cfg = {**DEFAULT_SETTINGS, **settings}
+    if cfg["features"] not in FEATURE_SETS:
+        raise ValueError(f"servo settings: features must be one of {', '.join(FEATURE_SETS)}, "
+                         f"got {cfg['features']!r}")
     if desired_features is None:
         if desired_image is None:
             raise ValueError("build_pipeline: give a desired image or desired features")
-        desired_features = extract_features(desired_image, intrinsics, polarity=cfg["polarity"])
+        desired_features = extract_features(desired_image, intrinsics, polarity=cfg["polarity"], order=MOMENT_ORDER,
+                                            corners=True, weights=EXTRACTION[cfg["features"]]["weights"])
         if not desired_features.valid:
             raise ValueError(f"desired image: no usable target ({desired_features.reason})")
     law = VisualServoLaw(desired_features, depth, gain=cfg["gain"], interaction=cfg["interaction"],
-                         max_linear=cfg["max_linear"], max_angular=cfg["max_angular"])
+                         max_linear=cfg["max_linear"], max_angular=cfg["max_angular"], feature_set=cfg["features"])
     resolver = make_resolver(cfg["resolver"], critic_path=cfg["critic"], arm=arm, task=cfg["task"])
     return ServoPipeline(law, intrinsics, resolver, dt=cfg["dt"], hand_eye=np.array(cfg["hand_eye"], dtype=float),
                          polarity=cfg["polarity"], task=cfg["task"])

@@ -203,6 +203,7 @@ def validate_servo_settings(settings, where: str = "servo settings") -> dict:
     from vservo.features import POLARITIES
     from vservo.pipeline import DEFAULT_SETTINGS, TASKS
     from vservo.resolver import RESOLVERS
+    from vservo.visual_features import FEATURE_SETS
 
     if not isinstance(settings, dict):
         raise ValueError(f"{where} must be an object, got {type(settings).__name__}")
@@ -210,7 +211,8 @@ def validate_servo_settings(settings, where: str = "servo settings") -> dict:
     if unknown:
         raise ValueError(f"{where}: unknown field(s) {', '.join(map(str, unknown))} "
                          f"(known: {', '.join(DEFAULT_SETTINGS)})")
-    choices = {"interaction": INTERACTIONS, "polarity": POLARITIES, "resolver": tuple(RESOLVERS), "task": TASKS}
+    choices = {"interaction": INTERACTIONS, "polarity": POLARITIES, "resolver": tuple(RESOLVERS), "task": TASKS,
+               "features": FEATURE_SETS}
     out = {}
     for name, value in settings.items():
         field_where = f"{where}.{name}"

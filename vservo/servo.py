@@ -165,11 +165,8 @@ class Servo:
 
     # ------------------------------------------------------------------ one run
     def converged(self, rec: IterationRecord) -> bool:
-        if not rec.valid:
-            return False
-        tol = self.config.tolerances
-        c, a, al = feature_errors(rec.error, self.desired_area, self.pipeline.intrinsics)
-        return c < tol.centroid_px and a < tol.area and al < tol.alpha_deg
+        """The pipeline's feature set decides (every feature of the set within the tolerances)."""
+        return self.pipeline.converged(rec, self.config.tolerances)
 
     def run(self) -> ServoResult:
         """One servo from wherever the arm is, until converged, `max_iter`, or the frames end."""

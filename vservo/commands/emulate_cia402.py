@@ -17,27 +17,7 @@ import time
 from hal.cia402.bus import DEFAULT_NODE_IDS
 from hal.cia402.emulator import start_emulated_chain
 from vservo.cli import add_json_flag
-
-
-def node_list(text: str) -> list[int]:
-    """'2,3,4' → [2, 3, 4] (argparse type)."""
-    try:
-        return [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise ValueError(f"--nodes {text!r}: expected comma-separated node ids, e.g. 2,3,4,5,6,7,8") from None
-
-
-def bus_option(text: str) -> tuple[str, object]:
-    """'port=43200' → ('port', 43200): a python-can keyword argument (ints and floats converted)."""
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise ValueError(f"--bus-option {text!r}: expected KEY=VALUE")
-    for kind in (int, float):
-        try:
-            return key, kind(value)
-        except ValueError:
-            pass
-    return key, value
+from vservo.commands.rig import bus_option, id_list
 
 
 def register(sub):
@@ -47,7 +27,7 @@ def register(sub):
     p.add_argument("--bitrate", type=int, default=None, help="bit/s (passed to python-can only when given)")
     p.add_argument("--bus-option", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
                    help="more python-can bus arguments, e.g. port=43200 for udp_multicast (repeatable)")
-    p.add_argument("--nodes", type=node_list, default=list(DEFAULT_NODE_IDS),
+    p.add_argument("--nodes", type=id_list, default=list(DEFAULT_NODE_IDS),
                    help="node ids in joint order (default 2,3,4,5,6,7,8)")
     p.add_argument("--eds", default=None, help="EDS file of the drives (default: the built-in one)")
     p.add_argument("--unreferenced", action="store_true", help="drives start unreferenced (need homing)")

@@ -25,9 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from vservo.cli import add_json_flag
-from vservo.pipeline import build_pipeline
+from vservo.pipeline import build_pipeline, recorded_settings
 from vservo.sequence import SequenceCamera, read_sequence
 from vservo.servo import Servo, ServoConfig
+from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
 
 CSV_FIELDS = ("file", "valid", "reason", "xg", "yg", "a", "alpha", "e_xg", "e_yg", "e_a", "e_alpha",
               *(f"v_c{i}" for i in range(6)), *(f"twist{i}" for i in range(6)), *(f"dq{i + 1}" for i in range(7)))
@@ -44,6 +45,8 @@ def register(sub):
                    "(default 0.10)")
     p.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy", help="video/camera: calibration file (OpenCV "
                    "YAML/XML, ROS camera_info) or fx,fy,cx,cy (default: 60° horizontal FOV)")
+    p.add_argument("--features", choices=FEATURE_SETS, default=DEFAULT_FEATURE_SET,
+                   help=f"video/camera: the visual feature set (default {DEFAULT_FEATURE_SET}; a sequence brings its own)")
     p.add_argument("--max-frames", type=int, help="video/camera: stop after this many frames (default: the "
                    "end of the video; a camera needs it)")
     p.add_argument("--csv", metavar="F", help="write one row per frame")
@@ -84,7 +87,8 @@ def replay(directory, video: str | None = None) -> tuple[dict, list]:
     """(result dict, records) of replaying the sequence in `directory` (annotated into `video`)."""
     from vservo.sequence import validate_servo_settings
     seq = read_sequence(directory)
-    settings = validate_servo_settings(seq.meta.get("servo", {}), f"{seq.path / 'sequence.json'}: field 'servo'")
+    settings = recorded_settings(validate_servo_settings(seq.meta.get("servo", {}),
+                                                         f"{seq.path / 'sequence.json'}: field 'servo'"))
     pipeline = build_pipeline(settings, seq.intrinsics, seq.depth, desired_image=seq.desired_image(),
                               desired_features=seq.desired_features)
     joints = iter(seq.joints()).__next__ if seq.has_q else None
@@ -100,7 +104,8 @@ def replay(directory, video: str | None = None) -> tuple[dict, list]:
 
 
 def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | None = None,
-                 max_frames: int | None = None, video: str | None = None) -> tuple[dict, list]:
+                 max_frames: int | None = None, video: str | None = None,
+                 features: str = DEFAULT_FEATURE_SET) -> tuple[dict, list]:
     """(result dict, records) of running the pipeline on a video file, camera or stream (no joint angles)."""
     from hal import open_camera
     from rigmodel.calibration_files import intrinsics_arg
@@ -109,7 +114,7 @@ def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | N
         raise ValueError(f"{source}: a video or camera source needs --desired IMAGE (the view at the goal)")
     desired = read_image(desired_image, what="--desired")
     intr = intrinsics_arg(intrinsics, desired.shape[1], desired.shape[0])
-    pipeline = build_pipeline({}, intr, depth, desired_image=desired)
+    pipeline = build_pipeline({"features": features}, intr, depth, desired_image=desired)
     camera = open_camera(str(source), intrinsics=functools.partial(intrinsics_arg, intrinsics))
     try:
         records = _run(pipeline, camera, ServoConfig(max_iter=max_frames or MAX_FRAMES, stop_when_converged=False),
@@ -185,7 +190,8 @@ def run(args) -> dict:
             raise ValueError(f"{given[0]}: a sequence brings its own; the option is for a video or camera")
         result, _ = replay(source, args.video)
     else:
-        result, _ = replay_video(source, args.desired, args.depth, args.intrinsics, args.max_frames, args.video)
+        result, _ = replay_video(source, args.desired, args.depth, args.intrinsics, args.max_frames, args.video,
+                                 args.features)
     if not result["rows"]:
         raise ValueError(f"{source}: no frames")
     if args.csv:

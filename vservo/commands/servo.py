@@ -46,12 +46,14 @@ from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, STAGES, 
 from vservo.resolver import RESOLVERS
 from vservo.sequence import SequenceWriter
 from vservo.servo import Interrupted, Servo, ServoConfig, stop_on_signals
+from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
 
 logger = logging.getLogger(__name__)
 
 TOL_POSITION_MM, TOL_ROTATION_DEG = 1.0, 0.5
 DEFAULT_DEPTH = 0.10
 SCENARIO_NAMES = ("clean", "effects", "dropout")
+SIX_DOF_SUPERSAMPLE = 4
 
 
 def register(sub):
@@ -87,6 +89,9 @@ def register(sub):
     s.add_argument("--task", choices=TASKS, default="pose",
                    help="pose (6-D step on 7 joints, holds the tilt; default) or position (the paper's 3-D "
                         "step + tool roll)")
+    s.add_argument("--features", choices=FEATURE_SETS, default=DEFAULT_FEATURE_SET,
+                   help="visual features: paper (x_g, y_g, a, α with the tilt hold; default), moments (Tahri & "
+                        "Chaumette's 6-DOF set; the simulator then renders anti-aliased), points (4-corner IBVS)")
     s.add_argument("--gain", type=float, default=DEFAULT_GAIN, help=f"servo gain K, 1/s (default {DEFAULT_GAIN})")
     s.add_argument("--dt", type=float, default=DEFAULT_DT, help=f"control period, s (default {DEFAULT_DT})")
     s.add_argument("--dry-run", action="store_true",
@@ -116,6 +121,8 @@ def check_arguments(args) -> None:
         v = getattr(args, name)
         if not (math.isfinite(v) and low < v <= high):
             raise ValueError(f"--{name.replace('_', '-')} must be in ({low:g}, {high:g}], got {v}")
+    if args.task == "position" and args.features != "paper":
+        raise ValueError("--task position is the paper's 4-DOF law: use it with --features paper")
     live = args.camera != "sim"
     if live:
         if args.desired is None:
@@ -143,6 +150,7 @@ def check_arguments(args) -> None:
 
 def _settings(args, hand_eye) -> dict:
     return {**DEFAULT_SETTINGS, "gain": args.gain, "dt": args.dt, "resolver": args.resolver, "task": args.task,
+            "features": args.features,
             "critic": None if args.critic is None else str(Path(args.critic).resolve()),
             **({"hand_eye": hand_eye.tolist()} if hand_eye is not None else {})}
 
@@ -313,7 +321,9 @@ class Session:
         intr = DEFAULT_INTRINSICS if args.intrinsics is None else _intrinsics_arg(args.intrinsics, 320, 240)
         # the simulated camera is the one described (a perfect calibration): its pinhole and its lens
         scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
-                    "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {})}
+                    "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {}),
+                    # the 6-DOF sets see a 1° tilt only through edge pixels: an aliased render hides it
+                    "supersample": 1 if args.features == "paper" else SIX_DOF_SUPERSAMPLE}
         with contextlib.ExitStack() as stack:
             scene = SimScene(**scene_kw)
             stack.callback(scene.close)
