@@ -135,6 +135,11 @@ class Robot(abc.ABC):
         """Where the next step starts: the last commanded target, or the measured position."""
         return self._commanded.copy() if self._commanded is not None else self.feedback_positions()
 
+    def step_starts(self) -> list[np.ndarray]:
+        """Every place the next step may start, the likeliest (`step_start()`) first; a backend that
+        cannot tell which of several it will be checks a step against all of them."""
+        return [self.step_start()]
+
     def _latch(self, reason: str) -> None:
         """Refuse motion from now on until `reset()` (the first reason is kept)."""
         if self._halt_reason is None:

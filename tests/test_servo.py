@@ -15,7 +15,7 @@ from rigmodel.kinematics import HOME, JointLimits, PowerCube
 from vservo.critic import FuzzyCritic
 from vservo.pipeline import STAGES, build_pipeline
 from vservo.resolver import CriticResolver
-from vservo.servo import Interrupted, Servo, ServoConfig
+from vservo.servo import Interrupted, Servo, ServoConfig, Tolerances
 
 SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
 ARM = PowerCube()
@@ -193,7 +193,8 @@ def test_closed_loop_streams_over_the_virtual_can_bus(scene):
     try:
         with open_powercube(interface="virtual", channel=channel, module_ids=list(range(1, 8))) as chain:
             camera.camera.joints = chain.joint_positions
-            servo = Servo(pipe, camera, chain, ServoConfig(max_iter=80))
+            # half the default centroid tolerance: 1 px is 0.8 mm at this 160×120 camera's 10 cm
+            servo = Servo(pipe, camera, chain, ServoConfig(max_iter=80, tolerances=Tolerances(centroid_px=0.5)))
             (result, truth), = servo.run_trials(trials, 1)
     finally:
         emulator.stop()

@@ -144,6 +144,19 @@ class ServoResult:
                 "iterations_per_s": self.iterations / self.loop_time if self.loop_time > 0 else None}
 
 
+def _fit_starts(step: np.ndarray, start: np.ndarray, others: list[np.ndarray], bound: np.ndarray) -> np.ndarray:
+    """The step s·Δ from `start`, s ∈ [0, 1] largest, such that from every other possible start c the
+    move stays within `bound` per joint too:  |start + s·Δ − c| ≤ bound  (s = 0 satisfies it whenever
+    the previous step did)."""
+    s = 1.0
+    for c in others:
+        offset = start - c
+        for j in np.flatnonzero(step):
+            lo, hi = sorted(((-bound[j] - offset[j]) / step[j], (bound[j] - offset[j]) / step[j]))
+            s = min(s, max(0.0, hi)) if lo <= s else 0.0
+    return s * step
+
+
 class Servo:
     """Runs `pipeline` with frames from `camera` and commands to `robot` (module doc).
 
@@ -240,8 +253,10 @@ class Servo:
         vmax = robot.limits.max_velocity * self.config.max_speed
         start = robot.step_start()
         if realtime:
-            target = start + self._limited_velocity(rec.dq / dt, vmax) * dt
-            duration = dt
+            velocity = self._limited_velocity(rec.dq / dt, vmax)
+            # where the step starts can change meanwhile (the running step ends): read it again last
+            start, *others = robot.step_starts()
+            target, duration = start + _fit_starts(velocity * dt, start, others, vmax * dt), dt
         else:
             target = rec.q_target
             duration = max(dt, 1.01 * float(np.max(np.abs(target - start) / vmax)) + DURATION_SLACK)

@@ -209,7 +209,7 @@ class PowerCubeChain(Robot):
 
     def step_start(self) -> np.ndarray:
         """Where the next step starts (module doc: step buffer)."""
-        return self._starts()[0].copy()
+        return self.step_starts()[0].copy()
 
     def describe(self) -> dict:
         """Backend, bus (interface, channel, bitrate where known), module ids and each module's state flags."""
@@ -226,7 +226,7 @@ class PowerCubeChain(Robot):
             raise ValueError(f"move_to: duration {duration!r} s outside 0.001..{_MAX_STEP_MS / 1000} s")
         self._refuse_unhomed()
         vmax = self._limits.max_velocity * (1.0 + VELOCITY_TOLERANCE)
-        for start in self._starts():
+        for start in self.step_starts():
             check_within((q - start) * (1000.0 / ms), -vmax, vmax, "step velocity")
         t = time.monotonic()
         answers = self._motion({(m, Cmd.SET_MOTION, Mode.FSTEP_ACK): P.set_motion(m, Mode.FSTEP_ACK, float(v), ms)
@@ -315,8 +315,9 @@ class PowerCubeChain(Robot):
             self._owns_bus = False
 
     # ------------------------------------------------------------ step buffer
-    def _starts(self) -> list[np.ndarray]:
-        """Where the next step may start, the likeliest first (module doc: step buffer)."""
+    def step_starts(self) -> list[np.ndarray]:
+        """Where the next step may start, the likeliest first (module doc: step buffer): near the end
+        of a running step with one queued, either target; a step must keep the limits from both."""
         now, margin = time.monotonic(), _START_MARGIN
         steps = self._steps
         while steps and steps[0].end + margin < now:

@@ -405,6 +405,8 @@ class Session:
 
 def run(args) -> dict:
     check_arguments(args)
+    if args.dry_run:  # the joint targets are the point of a dry run: shown without -v
+        logging.getLogger("vservo.servo").setLevel(logging.INFO)
     session = Session(args)
     stopped = None
     with stop_on_signals():
