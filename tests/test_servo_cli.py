@@ -66,6 +66,7 @@ def test_pinv_resolver_option(capsys):
     (["--interface", "virtual"], "only for a CAN backend"),
     (["--can-log", "bus.asc"], "only for a CAN backend"),
     (["--backend", "powercube", "--nodes", "2,3"], "use --modules"),
+    (["--backend", "cia402", "--interface", "virtual", "--can-log", "bus.asc"], "PowerCube driver only"),
     (["--trials", "0"], "--trials must be in 1..10000"),
     (["--backend", "powercube", "--can-log", "bus.txt"], "use a .asc, .blf, .log file"),
     (["--camera", "0"], "needs --desired IMAGE"),

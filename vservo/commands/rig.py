@@ -111,6 +111,8 @@ def check_robot_arguments(args) -> None:
                  if b != args.backend and getattr(args, f[2:])]
         if other:
             raise ValueError(f"{other[0]} is not an option of --backend {args.backend}; use {bus['flag']}")
+        if args.can_log is not None and args.backend != "powercube":
+            raise ValueError(f"--can-log: the bus log is recorded by the PowerCube driver only, not --backend {args.backend}")
         if args.can_log is not None and Path(args.can_log).suffix.lower() not in LOG_SUFFIXES:
             raise ValueError(f"--can-log {args.can_log}: use a {', '.join(LOG_SUFFIXES)} file")
         if args.can_log is not None and not Path(args.can_log).parent.is_dir():
