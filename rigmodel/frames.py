@@ -42,7 +42,7 @@ def check_rotation(R, name: str = "rotation") -> np.ndarray:
     if err > _TOL:
         raise ValueError(f"{name}: not orthonormal (max |RᵀR − I| = {err:.3g})")
     if np.linalg.det(R) < 0:
-        raise ValueError(f"{name}: det = −1, a reflection, not a proper rotation")
+        raise ValueError(f"{name}: det = −1, a reflection, not a proper rotation (det = +1)")
     return R
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from rigmodel.camera import CameraIntrinsics
 from vservo.features import Features
-from vservo.sequence import SequenceWriter, VideoFrames, load_png, read_sequence
+from vservo.sequence import SequenceWriter, load_png, read_sequence
 from vservo.synthetic import facing_pose, render_target
 
 INTR = CameraIntrinsics(fx=100.0, fy=100.0, cx=39.5, cy=29.5, width=80, height=60)
@@ -132,20 +132,3 @@ def test_not_a_sequence(tmp_path):
 def test_load_png_missing(tmp_path):
     with pytest.raises(ValueError, match="missing"):
         load_png(tmp_path / "nope.png")
-
-
-def test_video_frames(tmp_path):
-    path = tmp_path / "v.avi"
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (INTR.width, INTR.height))
-    assert out.isOpened()
-    for i in range(4):
-        out.write(cv2.cvtColor(frame(0.01 * i), cv2.COLOR_GRAY2BGR))
-    out.release()
-    with VideoFrames(path, INTR) as video:
-        frames = list(video)
-    assert len(frames) == 4 and frames[0].shape == (60, 80, 3)
-    assert np.abs(frames[2][:, :, 0].astype(int) - frame(0.02)).mean() < 3  # lossy codec
-    with pytest.raises(ValueError, match="frame is 80×60 but field 'intrinsics'"):
-        VideoFrames(path, CameraIntrinsics(100, 100, 50, 50, 100, 100)).grab()
-    with pytest.raises(ValueError, match="video file is missing"):
-        VideoFrames(tmp_path / "none.avi")

@@ -106,11 +106,18 @@ def feature_errors(error, desired_area: float, intrinsics) -> tuple[float, float
             float(abs(error[2]) / desired_area), float(abs(math.degrees(error[3]))))
 
 
-def _stats_ms(values) -> dict | None:
-    if len(values) == 0:
-        return None
-    v = 1e3 * np.asarray(values, float)
-    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max()), "n": len(v)}
+def timing_summary(results, dt: float) -> dict:
+    """Timings pooled over runs (ms): the median of each stage, the command period against dt
+    (median, p99 of |period − dt|, only where steps were streamed) and the frame-to-command latency."""
+    timings = [t for r in results for t in r.timings]
+    periods = 1e3 * np.concatenate([np.diff(r.command_times) for r in results] or [[]])
+    latencies = 1e3 * np.array([x for r in results for x in r.latencies])
+    return {"stage_ms": {s: float(np.median([t.get(s, 0.0) for t in timings])) * 1e3 for s in STAGES} if timings else {},
+            "command_period_ms": {"median": float(np.median(periods)),
+                                  "p99_jitter": float(np.percentile(np.abs(periods - 1e3 * dt), 99)),
+                                  "max": float(periods.max()), "n": len(periods)} if len(periods) else None,
+            "frame_to_command_ms": {"median": float(np.median(latencies)), "p99": float(np.percentile(latencies, 99)),
+                                    "n": len(latencies)} if len(latencies) else None}
 
 
 @dataclass
@@ -131,16 +138,14 @@ class ServoResult:
     command_times: list[float] = field(default_factory=list)
     latencies: list[float] = field(default_factory=list)
     loop_time: float = 0.0
+    dt: float = 0.1  # the control period the run was paced at
 
     def to_dict(self) -> dict:
-        periods = np.diff(self.command_times) if len(self.command_times) > 1 else []
         return {"iterations": self.iterations, "converged": self.converged, "stop_reason": self.stop_reason,
                 "centroid_error_px": self.centroid_error_px, "area_error_pct": self.area_error_pct,
                 "alpha_error_deg": self.alpha_error_deg, "lost_frames": self.lost_frames,
                 "limit_clamps": self.limit_clamps, "scaled_steps": self.scaled_steps,
-                "stage_ms": {s: 1e3 * float(np.median([t.get(s, 0.0) for t in self.timings])) for s in STAGES}
-                if self.timings else {},
-                "command_period_ms": _stats_ms(periods), "frame_to_command_ms": _stats_ms(self.latencies),
+                **timing_summary([self], self.dt),
                 "iterations_per_s": self.iterations / self.loop_time if self.loop_time > 0 else None}
 
 
@@ -183,7 +188,7 @@ class Servo:
 
     def run(self) -> ServoResult:
         """One servo from wherever the arm is, until converged, `max_iter`, or the frames end."""
-        self.result = res = ServoResult(stop_reason="running")
+        self.result = res = ServoResult(stop_reason="running", dt=self.pipeline.dt)
         self.pipeline.reset()
         self._last_velocity = self._last_send = None
         realtime = self.robot is not None and self.robot.realtime
@@ -251,14 +256,12 @@ class Servo:
     def _send(self, rec: IterationRecord, realtime: bool, frame) -> None:
         robot, dt = self.robot, self.pipeline.dt
         vmax = robot.limits.max_velocity * self.config.max_speed
-        start = robot.step_start()
         if realtime:
             velocity = self._limited_velocity(rec.dq / dt, vmax)
-            # where the step starts can change meanwhile (the running step ends): read it again last
-            start, *others = robot.step_starts()
+            start, *others = robot.step_starts()  # read last: it changes when the running step ends
             target, duration = start + _fit_starts(velocity * dt, start, others, vmax * dt), dt
         else:
-            target = rec.q_target
+            start, target = robot.step_start(), rec.q_target
             duration = max(dt, 1.01 * float(np.max(np.abs(target - start) / vmax)) + DURATION_SLACK)
         if self.config.dry_run:
             logger.info("dry run: iteration %d joint target %s (%.3f s)", rec.index,

@@ -58,9 +58,9 @@ import numpy as np
 import pybullet as p
 from scipy.spatial.transform import Rotation
 
-from hal.sim.urdf import CAMERA_LINK, FLANGE_LINK, check_transform, generate_urdf
+from hal.sim.urdf import CAMERA_LINK, FLANGE_LINK, generate_urdf
 from rigmodel.camera import CameraIntrinsics
-from rigmodel.frames import DEFAULT_HAND_EYE
+from rigmodel.frames import DEFAULT_HAND_EYE, check_transform
 from rigmodel.kinematics import HOME, PowerCube
 
 #: 320×240 camera; the default 6 cm × 4 cm target seen from 10 cm spans 150 × 100 px.

@@ -24,7 +24,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from rigmodel.frames import DEFAULT_HAND_EYE
+from rigmodel.frames import DEFAULT_HAND_EYE, check_transform
 from rigmodel.kinematics import PowerCube
 
 #: Link names in URDF (and pybullet link index) order after the base.
@@ -49,16 +49,6 @@ def _rpy(R: np.ndarray) -> tuple[float, float, float]:
     if abs(math.cos(pitch)) < 1e-12:  # gimbal lock: put the whole turn in yaw
         return 0.0, pitch, math.atan2(-R[0, 1], R[1, 1])
     return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
-
-
-def check_transform(T, what: str) -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise ValueError(f"{what}: must be a 4x4 homogeneous transform")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
-        raise ValueError(f"{what}: rotation must be orthonormal with det = +1")
-    return T
 
 
 def _num(*values) -> str:

@@ -42,10 +42,10 @@ from vservo.commands.rig import (
     halting,
     load_hand_eye_arg,
 )
-from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, STAGES, TASKS, build_pipeline
+from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, TASKS, build_pipeline
 from vservo.resolver import RESOLVERS
 from vservo.sequence import SequenceWriter
-from vservo.servo import Interrupted, Servo, ServoConfig, stop_on_signals
+from vservo.servo import Interrupted, Servo, ServoConfig, stop_on_signals, timing_summary
 from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
 
 logger = logging.getLogger(__name__)
@@ -216,18 +216,10 @@ def summarize(args, trials: list[dict], results: list) -> dict:
                     "median_tilt_deg": float(np.median(col("tilt_deg"))), "max_tilt_deg": float(col("tilt_deg").max())})
     else:
         out["success"] = out["converged"]
-    timings = [t for r in results for t in r.timings]
-    if args.profile and timings:
-        out["profile_ms"] = {s: 1e3 * float(np.median([t.get(s, 0.0) for t in timings])) for s in STAGES}
-    periods = np.concatenate([np.diff(r.command_times) for r in results if len(r.command_times) > 1] or [[]])
-    latencies = [x for r in results for x in r.latencies]
-    if len(periods):
-        out["command_period_ms"] = {"median": 1e3 * float(np.median(periods)),
-                                    "p99_jitter": 1e3 * float(np.percentile(np.abs(periods - args.dt), 99)),
-                                    "n": int(len(periods))}
-    if latencies:
-        out["frame_to_command_ms"] = {"median": 1e3 * float(np.median(latencies)),
-                                      "p99": 1e3 * float(np.percentile(latencies, 99))}
+    timing = timing_summary(results, args.dt)
+    if args.profile and timing["stage_ms"]:
+        out["profile_ms"] = timing["stage_ms"]
+    out.update({k: timing[k] for k in ("command_period_ms", "frame_to_command_ms") if timing[k] is not None})
     return out
 
 
@@ -277,6 +269,7 @@ class Session:
         self.results: list = []
         self.servo: Servo | None = None
         self.first_records = None
+        self.hand_eye = load_hand_eye_arg(args.hand_eye)
 
     def _servo(self, pipeline, camera, robot, recorder: Recorder | None, video=None) -> Servo:
         args = self.args
@@ -317,7 +310,7 @@ class Session:
         from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
         args = self.args
         starts = StartDistribution(args.start_offset, args.start_roll, args.start_tilt)
-        hand_eye = load_hand_eye_arg(args.hand_eye)
+        hand_eye = self.hand_eye
         intr = DEFAULT_INTRINSICS if args.intrinsics is None else _intrinsics_arg(args.intrinsics, 320, 240)
         # the simulated camera is the one described (a perfect calibration): its pinhole and its lens
         scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
@@ -358,7 +351,7 @@ class Session:
         from hal import open_camera
         from vservo.safe_io import read_image
         args = self.args
-        hand_eye = load_hand_eye_arg(args.hand_eye)
+        hand_eye = self.hand_eye
         desired_image = read_image(args.desired, what="--desired")
         intr = _intrinsics_arg(args.intrinsics, desired_image.shape[1], desired_image.shape[0])
         pipeline = build_pipeline(_settings(args, hand_eye), intr, args.depth, desired_image=desired_image)
@@ -394,7 +387,7 @@ class Session:
         args = self.args
         if not args.record:
             return None
-        meta = {"servo": _settings(args, load_hand_eye_arg(args.hand_eye)),
+        meta = {"servo": _settings(args, self.hand_eye),
                 "source": f"vservo servo --backend {args.backend} --camera {args.camera}",
                 "scenario": args.scenario, "seed": args.seed}
         rec = Recorder(args.record, args.trials if args.camera == "sim" else 1, intr, args.depth, desired_image,
