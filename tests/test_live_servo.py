@@ -148,7 +148,8 @@ def test_a_signal_mid_run_halts_the_arm_and_keeps_the_logs(tmp_path, signum, sta
                              "virtual", "--trials", "2", "--max-iter", "200", "--can-log", str(log), "--record",
                              str(rec), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (rec / "trial_000" / "frame_0003.png").exists():
+    # frame_0004.png on disk means frames 0-3 are in the index (a signal may land between a PNG and its entry)
+    while time.monotonic() < deadline and not (rec / "trial_000" / "frame_0004.png").exists():
         time.sleep(0.1)
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=60)
