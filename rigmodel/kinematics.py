@@ -15,16 +15,20 @@ z_{i−1} through origin p_{i−1} (both of frame i−1),
 θ7 rolls the tool about the flange z axis, so it does not move the flange origin:
 the positioning task uses the 3×6 block J_v[:, :6] (paper eq. 1).
 
-Three forms are provided: `fk`/`jacobian` (one configuration, 4×4 and 6×7),
-`position_jacobian` (the lean single-step path of every resolver), and
-`fk_batch`/`jacobian_batch`/`position_jacobian_batch` (N configurations at once,
-for training and evaluation).
+Three forms are provided: `fk`/`jacobian`/`fk_jacobian` (one configuration, 4×4 and
+6×7), `position_jacobian` (x and the 3×6 J_v of the positioning task), and
+`fk_batch`/`jacobian_batch`/`fk_jacobian_batch`/`position_jacobian_batch` (N configurations
+at once, for training and evaluation).  Each is one pass of the unrolled chain
+`_position_chain`, compiled with numba (cached on disk, exact IEEE arithmetic: no fastmath).
+`link_frames`/`link_frames_batch` with `jacobian_from_frames` are the plain numpy DH product,
+kept as the independent reference.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 #: Link offsets of the PowerCube arm in Table I, metres.
@@ -94,7 +98,7 @@ class PowerCube:
         self.a = np.zeros(7)
         self.alpha = np.radians([-90.0, 90.0, -90.0, 90.0, -90.0, 90.0, 0.0])
         self.limits = limits or JointLimits()
-        self._d = tuple(self.d)
+        self._d = self.d.copy()  # the compiled chain's offsets (a = 0 and α of Table I are built in)
 
     # ------------------------------------------------------------------ single
     def link_frames(self, q) -> np.ndarray:
@@ -108,25 +112,31 @@ class PowerCube:
 
     def fk(self, q) -> np.ndarray:
         """4×4 flange pose T_0_7(q) in the base frame."""
-        return self.link_frames(q)[-1]
+        T = np.empty((4, 4))
+        _pose(q, self._d, T, _NO_JACOBIAN)
+        return T
 
     def jacobian(self, q) -> np.ndarray:
         """6×7 geometric Jacobian [J_v; J_ω] of the flange in the base frame."""
-        frames = self.link_frames(q)
-        z = frames[:7, :3, 2]
-        p = frames[:7, :3, 3]
-        pe = frames[7, :3, 3]
-        return np.vstack([np.cross(z, pe - p).T, z.T])
+        J = np.empty((6, 7))
+        _pose(q, self._d, _NO_POSE, J)
+        return J
+
+    def fk_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """(`fk(q)`, `jacobian(q)`) from one pass of the chain."""
+        T, J = np.empty((4, 4)), np.empty((6, 7))
+        _pose(q, self._d, T, J)
+        return T, J
 
     def position_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """Flange position x (3,) and the 3×6 position Jacobian ∂x/∂θ1..6.
-
-        The lean path (see `_position_chain`): 5 µs, against 52 µs for `fk` + `jacobian`
-        (measured side by side; the resolvers run the same chain compiled, `vservo.kernels`).
-        """
-        qs = q.tolist() if isinstance(q, np.ndarray) else list(q)
-        x, jac, _ = _position_chain([math.cos(v) for v in qs], [math.sin(v) for v in qs], self._d)
-        return np.array(x), np.array(jac)
+        """Flange position x (3,) and the 3×6 position Jacobian ∂x/∂θ1..6, for q of 6 or 7 entries."""
+        v = np.ascontiguousarray(q, dtype=float)
+        if v.shape != (7,) and v.shape != (6,):
+            raise ValueError(f"joint vector must have 6 or 7 entries, got shape {np.shape(q)}")
+        x, jac = np.empty(3), np.empty((3, 6))
+        if not _position_into(v, self._d, x, jac):
+            raise ValueError(f"joint vector has non-finite entries: {v}")
+        return x, jac
 
     def inverse_kinematics(self, T_base_flange, q_seed=HOME, tol: float = 1e-9, max_iter: int = 300,
                            damping: float = 1e-3) -> np.ndarray:
@@ -178,27 +188,42 @@ class PowerCube:
 
     def fk_batch(self, q) -> np.ndarray:
         """Flange poses for N configurations: (N, 4, 4)."""
-        return self.link_frames_batch(q)[:, -1]
+        return self._pose_batch(q, True, False)[0]
 
     def jacobian_batch(self, q) -> np.ndarray:
         """Geometric Jacobians for N configurations: (N, 6, 7)."""
-        frames = self.link_frames_batch(q)
-        z = frames[:, :7, :3, 2]
-        p = frames[:, :7, :3, 3]
-        pe = frames[:, 7:8, :3, 3]
-        jv = np.cross(z, pe - p)
-        return np.concatenate([jv.transpose(0, 2, 1), z.transpose(0, 2, 1)], axis=1)
+        return self._pose_batch(q, False, True)[1]
+
+    def fk_jacobian_batch(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """(`fk_batch(q)`, `jacobian_batch(q)`) from one pass of the chain per configuration."""
+        return self._pose_batch(q, True, True)
+
+    def _pose_batch(self, q, pose: bool, jacobian: bool) -> tuple[np.ndarray, np.ndarray]:
+        q = np.asarray(q, dtype=float)
+        if q.ndim != 2 or q.shape[1] != 7:
+            raise ValueError(f"joint batch must have shape (N, 7), got {q.shape}")
+        n = q.shape[0]
+        T, J = np.empty((n if pose else 0, 4, 4)), np.empty((n if jacobian else 0, 6, 7))
+        _pose_batch_into(np.ascontiguousarray(q), self._d, T, J)
+        return T, J
 
     def position_jacobian_batch(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Flange positions (N, 3) and position Jacobians (N, 3, 6) for q of shape (N, ≥6)."""
         q = np.asarray(q, dtype=float)
         if q.ndim != 2 or q.shape[1] < 6:
             raise ValueError(f"joint batch must have shape (N, 6) or (N, 7), got {q.shape}")
-        qt = q.T
-        x, jac, _ = _position_chain(np.cos(qt), np.sin(qt), self._d)
-        n = q.shape[0]
-        rows = [np.stack([np.broadcast_to(v, (n,)) for v in row], axis=-1) for row in jac]
-        return np.stack(x, axis=-1), np.stack(rows, axis=1)
+        x, jac = np.empty((q.shape[0], 3)), np.empty((q.shape[0], 3, 6))
+        _position_batch_into(np.ascontiguousarray(q), self._d, x, jac)
+        return x, jac
+
+
+def jacobian_from_frames(frames: np.ndarray) -> np.ndarray:
+    """Geometric Jacobians (…, 6, 7) from link frames T_0_0..T_0_7 (…, 8, 4, 4) (`link_frames`):
+    column i is [z_{i−1} × (p_7 − p_{i−1}); z_{i−1}] (the numpy reference of the compiled chain)."""
+    z = frames[..., :7, :3, 2]
+    p = frames[..., :7, :3, 3]
+    jv = np.cross(z, frames[..., 7:8, :3, 3] - p)
+    return np.concatenate([np.swapaxes(jv, -1, -2), np.swapaxes(z, -1, -2)], axis=-2)
 
 
 def _position_chain(cq, sq, d):
@@ -246,6 +271,111 @@ def _position_chain(cq, sq, d):
     axes = ((0.0, 0.0, 1.0), (z10, z11, z12), (z20, z21, z22), (z30, z31, z32),
             (z40, z41, z42), (z50, z51, z52), (z60, z61, z62))
     return (e0, e1, e2), jac, axes
+
+
+#: Options of every compiled kinematics kernel: cached on disk, exact IEEE arithmetic (no fastmath).
+#: `vservo.kernels` compiles `_position_chain` with the same options (the two share its disk cache).
+_JIT = {"cache": True, "error_model": "numpy"}
+_chain = numba.njit(**_JIT)(_position_chain)
+#: Zero-size stand-ins for an output a caller does not want (`_pose_row` skips them).
+_NO_POSE, _NO_JACOBIAN = np.empty((0, 4)), np.empty((0, 7))
+
+
+@numba.njit(**_JIT)
+def _finite(q) -> bool:
+    for v in q:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@numba.njit(**_JIT)
+def _chain_at(q, d):
+    """`_position_chain` at θ1..θ6 = q[0..5] with the offsets d (7,)."""
+    c = (math.cos(q[0]), math.cos(q[1]), math.cos(q[2]), math.cos(q[3]), math.cos(q[4]), math.cos(q[5]))
+    s = (math.sin(q[0]), math.sin(q[1]), math.sin(q[2]), math.sin(q[3]), math.sin(q[4]), math.sin(q[5]))
+    return _chain(c, s, (d[0], d[1], d[2], d[3], d[4], d[5], d[6]))
+
+
+@numba.njit(**_JIT)
+def _pose_row(q, d, T, J):
+    """T ← T_0_7(q) (4×4) and J ← [J_v; J_ω] (6×7) from one pass; a zero-size T or J is skipped.
+
+    The chain gives p_7, the J_v columns 1..6 and the joint axes z_0..z_6.  The flange axes follow
+    from the last two: α6 = +90° makes y_6 = z_5, so x_6 = y_6 × z_6, and joint 7 (α7 = 0) turns
+    them about z_7 = z_6: x_7 = c7 x_6 + s7 y_6, y_7 = c7 y_6 − s7 x_6.  θ7 does not move the
+    flange origin: column 7 of J_v is z_6 × (p_7 − p_6) = z_6 × d7 z_6 = 0.
+    """
+    p, jv, axes = _chain_at(q, d)
+    if T.shape[0]:
+        y, z = axes[5], axes[6]
+        x = (y[1] * z[2] - y[2] * z[1], y[2] * z[0] - y[0] * z[2], y[0] * z[1] - y[1] * z[0])
+        c, s = math.cos(q[6]), math.sin(q[6])
+        for r in range(3):
+            T[r, 0] = c * x[r] + s * y[r]
+            T[r, 1] = c * y[r] - s * x[r]
+            T[r, 2] = z[r]
+            T[r, 3] = p[r]
+            T[3, r] = 0.0
+        T[3, 3] = 1.0
+    if J.shape[0]:
+        for r in range(3):
+            for i in range(6):
+                J[r, i] = jv[r][i]
+            J[r, 6] = 0.0
+            for i in range(7):
+                J[3 + r, i] = axes[i][r]
+
+
+@numba.njit(**_JIT)
+def _pose_into(q, d, T, J) -> bool:
+    """`_pose_row` for one configuration q (7,); False (nothing written) if q is not finite."""
+    if not _finite(q):
+        return False
+    _pose_row(q, d, T, J)
+    return True
+
+
+@numba.njit(**_JIT)
+def _pose_batch_into(q, d, T, J):
+    """`_pose_row` for each row of q (N, 7) into T (N or 0, 4, 4) and J (N or 0, 6, 7)."""
+    no_pose, no_jacobian = np.empty((0, 4)), np.empty((0, 7))
+    for k in range(q.shape[0]):
+        _pose_row(q[k], d, T[k] if T.shape[0] else no_pose, J[k] if J.shape[0] else no_jacobian)
+
+
+@numba.njit(**_JIT)
+def _position_row(q, d, x, jac):
+    """x ← flange position (3,), jac ← J_v[:, :6] (3×6) at θ1..θ6 = q[0..5]."""
+    p, jv, _ = _chain_at(q, d)
+    for r in range(3):
+        x[r] = p[r]
+        for i in range(6):
+            jac[r, i] = jv[r][i]
+
+
+@numba.njit(**_JIT)
+def _position_into(q, d, x, jac) -> bool:
+    """`_position_row` for one configuration q (6 or 7 entries); False if q is not finite."""
+    if not _finite(q):
+        return False
+    _position_row(q, d, x, jac)
+    return True
+
+
+@numba.njit(**_JIT)
+def _position_batch_into(q, d, x, jac):
+    for k in range(q.shape[0]):
+        _position_row(q[k], d, x[k], jac[k])
+
+
+def _pose(q, d, T, J) -> None:
+    """`_pose_into` for q checked here (7 entries, as a C-contiguous float vector) and there (finite)."""
+    v = np.ascontiguousarray(q, dtype=float)
+    if v.shape != (7,):
+        raise ValueError(f"joint vector must have 7 entries, got shape {np.shape(q)}")
+    if not _pose_into(v, d, T, J):
+        raise ValueError(f"joint vector has non-finite entries: {v}")
 
 
 def _check_q(q) -> np.ndarray:

@@ -1,13 +1,20 @@
 import numpy as np
 import pytest
 
-from rigmodel.kinematics import HOME, JointLimits, PowerCube, dh_transform
+from rigmodel.kinematics import HOME, JointLimits, PowerCube, dh_transform, jacobian_from_frames
 from vservo import kernels
 from vservo.postures import reach_from
 
 ARM = PowerCube()
 RNG = np.random.default_rng(42)
 QS = RNG.uniform(ARM.limits.lower, ARM.limits.upper, size=(20, 7))
+WIDE = RNG.uniform(-2 * np.pi, 2 * np.pi, size=(50, 7))  # past the limits too: the model has none
+
+
+def reference(arm, q):
+    """Flange pose and Jacobian from the plain numpy DH product."""
+    frames = arm.link_frames(q)
+    return frames[-1], jacobian_from_frames(frames)
 
 
 def test_home_is_above_the_workspace_pointing_down():
@@ -41,6 +48,71 @@ def test_jacobian_matches_finite_differences(q):
         np.testing.assert_allclose([dR[2, 1], dR[0, 2], dR[1, 0]], J[3:, i], atol=1e-8)
 
 
+@pytest.mark.parametrize("arm", [ARM, PowerCube(d=(0.25, 0.4, 0.2, 0.1))], ids=["table-1", "other-offsets"])
+def test_compiled_kinematics_equal_the_numpy_dh_product(arm):
+    for q in np.vstack([WIDE, np.zeros(7), HOME]):
+        T_ref, J_ref = reference(arm, q)
+        np.testing.assert_allclose(arm.fk(q), T_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(arm.jacobian(q), J_ref, rtol=0, atol=1e-12)
+        T, J = arm.fk_jacobian(q)
+        np.testing.assert_array_equal(T, arm.fk(q))
+        np.testing.assert_array_equal(J, arm.jacobian(q))
+        x, Jp = arm.position_jacobian(q)
+        np.testing.assert_allclose(x, T_ref[:3, 3], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Jp, J_ref[:3, :6], rtol=0, atol=1e-12)
+    frames = arm.link_frames_batch(WIDE)
+    T, J = arm.fk_jacobian_batch(WIDE)
+    np.testing.assert_allclose(T, frames[:, -1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(J, jacobian_from_frames(frames), rtol=0, atol=1e-12)
+
+
+def test_flange_pose_is_a_rigid_transform():
+    T = ARM.fk_batch(WIDE)
+    R = T[:, :3, :3]
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    np.testing.assert_array_equal(T[:, 3], np.broadcast_to([0.0, 0.0, 0.0, 1.0], (len(T), 4)))
+
+
+def test_batched_jacobian_matches_finite_differences():
+    h = 1e-6
+    T0, J = ARM.fk_jacobian_batch(WIDE)
+    for i in range(7):
+        dq = np.zeros(7)
+        dq[i] = h
+        Tp, Tm = ARM.fk_batch(WIDE + dq), ARM.fk_batch(WIDE - dq)
+        np.testing.assert_allclose((Tp[:, :3, 3] - Tm[:, :3, 3]) / (2 * h), J[:, :3, i], atol=1e-8)
+        W = (Tp[:, :3, :3] - Tm[:, :3, :3]) / (2 * h) @ T0[:, :3, :3].transpose(0, 2, 1)   # = [ω]×
+        np.testing.assert_allclose(np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1), J[:, 3:, i], atol=1e-8)
+
+
+def test_any_array_like_joint_vector_gives_the_same_result():
+    q = WIDE[3]
+    wide = np.tile(q, (3, 1)).T                      # q is a strided column of it
+    frozen = q.copy()
+    frozen.flags.writeable = False
+    for variant in (q.tolist(), tuple(q), wide[:, 1], frozen):
+        np.testing.assert_array_equal(ARM.fk(variant), ARM.fk(q))
+        np.testing.assert_array_equal(ARM.jacobian(variant), ARM.jacobian(q))
+    np.testing.assert_array_equal(ARM.fk([1, 0, 0, 0, 0, 0, 0]), ARM.fk(np.array([1.0, 0, 0, 0, 0, 0, 0])))
+    np.testing.assert_array_equal(ARM.fk_batch(np.asfortranarray(WIDE)), ARM.fk_batch(WIDE))
+    np.testing.assert_array_equal(ARM.position_jacobian_batch(np.hstack([WIDE, WIDE])[:, :7])[1],
+                                  ARM.position_jacobian_batch(WIDE)[1])
+
+
+def test_pinocchio_agrees_on_the_flange_pose_and_jacobian():
+    pytest.importorskip("pinocchio")
+    from vservo.bench.kinematics import pinocchio_kinematics
+
+    one_pass, separate = pinocchio_kinematics(ARM)
+    for q in WIDE[:20]:
+        T, J = ARM.fk_jacobian(q)
+        for pin_fk_jacobian in (one_pass, separate):
+            T_pin, J_pin = pin_fk_jacobian(q)
+            np.testing.assert_allclose(T_pin, T, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(J_pin, J, rtol=0, atol=1e-12)
+
+
 def test_theta7_does_not_move_the_flange_origin():
     q = QS[0].copy()
     p0 = ARM.fk(q)[:3, 3]
@@ -69,6 +141,20 @@ def test_batched_equals_looped():
         np.testing.assert_allclose(J[k], ARM.jacobian(q), atol=1e-12)
         np.testing.assert_allclose(x[k], ARM.fk(q)[:3, 3], atol=1e-12)
         np.testing.assert_allclose(Jp[k], ARM.jacobian(q)[:3, :6], atol=1e-12)
+    Tb, Jb = ARM.fk_jacobian_batch(QS)
+    np.testing.assert_array_equal(Tb, T)
+    np.testing.assert_array_equal(Jb, J)
+    x6, Jp6 = ARM.position_jacobian_batch(QS[:, :6])   # θ7 is not needed for the position
+    np.testing.assert_array_equal(x6, x)
+    np.testing.assert_array_equal(Jp6, Jp)
+    np.testing.assert_array_equal(ARM.position_jacobian(QS[0, :6])[1], Jp[0])
+
+
+def test_empty_batches_have_the_right_shapes():
+    none = np.zeros((0, 7))
+    assert ARM.fk_batch(none).shape == (0, 4, 4) and ARM.jacobian_batch(none).shape == (0, 6, 7)
+    x, Jp = ARM.position_jacobian_batch(none)
+    assert x.shape == (0, 3) and Jp.shape == (0, 3, 6)
 
 
 def test_bad_joint_vectors_are_refused():
@@ -78,6 +164,21 @@ def test_bad_joint_vectors_are_refused():
         ARM.fk(np.array([0, 0, np.nan, 0, 0, 0, 0.0]))
     with pytest.raises(ValueError, match="shape"):
         ARM.fk_batch(np.zeros(7))
+    bad = np.array([0, 0, 0, 0, 0, np.inf, 0.0])
+    for call in (ARM.fk, ARM.jacobian, ARM.fk_jacobian, ARM.position_jacobian):
+        with pytest.raises(ValueError, match="non-finite"):
+            call(bad)
+        with pytest.raises(ValueError, match=r"entries, got shape \(2, 7\)"):
+            call(np.zeros((2, 7)))
+        with pytest.raises(ValueError, match=r"got shape \(\)"):
+            call(0.5)
+    with pytest.raises(ValueError, match="6 or 7 entries"):
+        ARM.position_jacobian(np.zeros(5))
+    for call in (ARM.fk_batch, ARM.jacobian_batch, ARM.fk_jacobian_batch):
+        with pytest.raises(ValueError, match=r"\(N, 7\), got \(3, 6\)"):
+            call(np.zeros((3, 6)))
+    with pytest.raises(ValueError, match=r"got \(3, 5\)"):
+        ARM.position_jacobian_batch(np.zeros((3, 5)))
 
 
 def test_limits_validate_and_clamp():

@@ -12,8 +12,8 @@ import sys
 from vservo.cli import add_json_flag
 from vservo.cli_types import HelpFormatter
 
-SECTIONS = ("resolver", "training", "frontend", "can_cycle", "bus_budget", "loop")
-ON_REQUEST = ("fuzz",)
+SECTIONS = ("resolver", "kinematics", "training", "frontend", "can_cycle", "bus_budget", "loop")
+ON_REQUEST = ("fuzz", "scaleout")
 
 
 def register(sub):
