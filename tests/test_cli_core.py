@@ -31,10 +31,20 @@ def test_reach_refuses_bad_points(capsys):
 
 def test_train_writes_a_loadable_critic(capsys, tmp_path):
     out = tmp_path / "c.npz"
-    r = run_json(capsys, "train", "--out", str(out), "--points", "2000", "--steps", "5", "--zones", "3")
+    r = run_json(capsys, "train", "--out", str(out), "--points", "2000", "--steps", "5", "--zones", "3",
+                 "--premises", "position")
     assert r["rules"] == 27 and r["transitions"] == len(r["passes"]) * (2000 // 5) * 5
     c = FuzzyCritic.load(out)
     assert c.grid.zones == (3, 3, 3) and c.settings["training"]["steps"] == 5
+
+
+def test_train_writes_a_posture_critic_by_default(capsys, tmp_path):
+    out = tmp_path / "p.npz"
+    r = run_json(capsys, "train", "--out", str(out), "--points", "1000", "--steps", "5", "--zones", "2,3,2,3,2",
+                 "--fit-postures", "500", "--validation", "50")
+    assert r["premises"] == "posture" and r["rules"] == 72 and r["q"] == 1000.0 and 0 < r["riccati_fit_residual"] < 1
+    c = FuzzyCritic.load(out)
+    assert c.grid.premises == "posture" and c.grid.zones == (2, 3, 2, 3, 2) and c.settings["riccati_fit"]["postures"] == 500
 
 
 def test_evaluate_keys_every_resolver(capsys):

@@ -15,7 +15,7 @@ BAD_ARGUMENTS = [  # (argv, words the one-line error must contain)
     (["train", "--out", "{tmp}/c.npz", "--points", "0"], "--points: 0 is outside 1..10,000,000"),
     (["train", "--out", "{tmp}/c.npz", "--points", "1e12"], "--points: 1e12 is outside 1..10,000,000"),
     (["train", "--out", "{tmp}/c.npz", "--points", "2.5"], "--points: '2.5' is not an integer"),
-    (["train", "--out", "{tmp}/c.npz", "--zones", "1000"], "--zones: 1000 is outside 2..12"),
+    (["train", "--out", "{tmp}/c.npz", "--zones", "1000"], "--zones: 1000 is outside 2..40"),
     (["train", "--out", "{tmp}/c.npz", "--learning-rate", "nan"], "--learning-rate: 'nan' is not a finite number"),
     (["train", "--out", "{tmp}/c.npz", "--learning-rate", "-0.5"], "--learning-rate: -0.5 is outside (0, 1]"),
     (["train", "--out", "{tmp}/c.npz", "--learning-rate", "1.5"], "--learning-rate: 1.5 is outside (0, 1]"),
@@ -134,7 +134,7 @@ def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(capsys, mo
     assert "Traceback" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command, patch", [(["evaluate", "--pairs", "2"], "vservo.commands.evaluate.evaluate_pairs"),
+@pytest.mark.parametrize("command, patch", [(["evaluate", "--pairs", "2"], "vservo.commands.evaluate.evaluate_job"),
                                             (["train", "--out", "{tmp}/t.npz"], "vservo.commands.train.train"),
                                             (["bench", "--only", "resolver"], "vservo.bench.resolver.compare")])
 def test_ctrl_c_is_one_line_and_status_130(capsys, monkeypatch, tmp, command, patch):
@@ -179,7 +179,7 @@ def test_help_shows_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     out = capsys.readouterr().out
-    assert "(default: 500000)" in out and "(default: 0.5)" in out and "(default: home)" in out
+    assert "(default: 500000)" in out and "(default: 0.5)" in out and "(default: 40000)" in out
 
 
 def test_features_says_when_the_polarity_is_probably_wrong(capsys, tmp):

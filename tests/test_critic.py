@@ -41,8 +41,8 @@ def test_kernel_matches_batched_costate():
         q = HOME + rng.normal(scale=0.1, size=7)
         e = rng.normal(scale=0.01, size=3)
         x, J = ARM.position_jacobian(q)
-        lam = c.costate_batch(x[None], e[None])[0]
-        dq, violations = kernels.critic_step(q, e, arm, params)
+        lam = c.costate_batch(q[None], x[None], e[None])[0]
+        dq, violations = kernels.critic_step(q, e, arm, *params)
         assert violations == 0
         np.testing.assert_allclose(dq[:6], J.T @ lam, rtol=1e-10, atol=1e-13)
 

@@ -21,7 +21,7 @@ def test_linear_plant_converges_to_eq10():
     grid = FuzzyGrid(zones=(2, 2, 2))
     critic = FuzzyCritic.from_riccati(J_other, grid, q=10.0)
     start_error = np.abs(critic.weights - W_star).max() / np.abs(W_star).max()
-    config = TrainingConfig(points=64 * 60, steps=5, radii=(0.1,), batch=64, max_passes=1, seed=1)
+    config = TrainingConfig(points=64 * 60, steps=5, radii=(0.1,), batch=64, max_passes=1, seed=1, validation=0)
     train(critic, LinearPlant(J, grid.lower, grid.upper), config)
     error = np.abs(critic.weights - W_star).max() / np.abs(W_star).max()
     assert start_error > 0.1
@@ -53,9 +53,9 @@ def test_pose_plant_is_the_pose_task_to_first_order():
     state = plant.sample(rng, 20, 0.001)          # goals 1 mm / ≤ 0.4 rad roll away
     q, goal, rot = state
     state = (q, goal, ARM.fk_batch(q)[:, :3, :3])  # start at the goal orientation: e_rot = 0
-    x, e, J = plant.observe(state)
+    _, x, e, J = plant.observe(state)
     u = rng.normal(scale=1e-6, size=(20, 7))
-    _, e1, _ = plant.observe(plant.apply(state, u))
+    _, _, e1, _ = plant.observe(plant.apply(state, u)[0])
     predicted = -np.einsum("nij,nj->ni", J, u)
     assert np.abs((e1 - e) - predicted).max() < 1e-3 * np.abs(predicted).max()
 

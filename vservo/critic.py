@@ -1,18 +1,26 @@
 """The T-S fuzzy critic of the paper (section III): model, Riccati start, save/load.
 
-Rule i:  IF x is F_x^a AND y is F_y^b AND z is F_z^c  THEN  λ̂(k+1) = W_i e(k),
+Two premise spaces, one consequent form (a local linear costate per rule):
 
-fuzzified on the current flange position x, with Gaussian membership functions
-on an evenly spaced grid over the operating region.  The critic's output is the
-normalised fuzzy average (eq. 12)
+- the paper's (`FuzzyGrid`): IF x is F_x^a AND y is F_y^b AND z is F_z^c THEN λ̂(k+1) = W_i e(k),
+  fuzzified on the current flange position x with Gaussian membership functions on an evenly
+  spaced grid over the operating region;
+- posture-aware (`PostureGrid`): IF θ2 is F^a AND … AND θ6 is F^e THEN λ̂_s(k+1) = W_i e_s(k),
+  fuzzified on the arm's configuration with triangular memberships (2^D rules fire), the
+  consequents in the shoulder frame that turns with θ1 (e_s = R_z(θ1)ᵀ e, λ̂ = R_z(θ1) λ̂_s):
+  J(θ) = R_z(θ1) J(0, θ2, …), so one rule serves every base rotation.  Unlike postures at one
+  flange position get their own rules.
 
-    λ̂(k+1) = Σ_i μ̄_i(x) W_i e(k),   μ̄_i = μ_i / Σ_l μ_l,  μ_i = Π_j μ_j^i(x_j),
+The critic's output is the normalised fuzzy average (eq. 12)
+
+    λ̂(k+1) = Σ_i μ̄_i W_i e(k),   μ̄_i = μ_i / Σ_l μ_l,  μ_i = Π_j μ_j^i,
 
 and the control is u = Δθ = R⁻¹ Jᵀ λ̂ (eq. 13, with B = −J in eq. 7).
 
 For the positioning dynamics e(k+1) = e(k) − J Δθ (A = I, B = −J), the optimal
 linear critic at a fixed Jacobian is eq. (10): W = (I + P B R⁻¹ Bᵀ)⁻¹ P A with P
-from the discrete algebraic Riccati equation; every W_i starts there.
+from the discrete algebraic Riccati equation.  The paper's critic starts every W_i there at
+one reference Jacobian; a posture critic starts each W_i there at its own rule's posture.
 """
 from __future__ import annotations
 
@@ -20,13 +28,14 @@ import json
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import sparse
 from scipy.linalg import solve_discrete_are
 
 from vservo.safe_io import load_npz, loads_json
 
 #: The paper's operating region, metres (section IV).
 PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2               # 2 adds the posture premises; version 1 files (position premises) still load
 #: A fuzzified region lies within ±this many metres of the base (the arm reaches ~1.25 m).
 MAX_REGION = 10.0
 #: The compiled step forms g_k ∝ A^k C_k (`vservo.kernels.critic_step`); its largest exponent is
@@ -49,6 +58,30 @@ def riccati_weights(jac: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.n
     return np.linalg.solve(np.eye(m) + P @ G, P), P
 
 
+def isotropic_riccati_weights(jac: np.ndarray, q: float, r: float, g_floor: float = 1e-3) -> np.ndarray:
+    """Eq. (10)'s W for Jacobians (N, m, n) with Q = q·I and R = r·I, in closed form: (N, m, m).
+
+    With A = I these weights make the DARE diagonal in the eigenbasis of G = J Jᵀ/r = U diag(g) Uᵀ:
+    each p solves p = q + p − p²g/(1 + pg), i.e. g p² − q g p − q = 0, so
+    p = (q g + √(q²g² + 4 q g))/(2g) and W = U diag(p/(1 + p g)) Uᵀ.  The eigenvalues are floored at
+    `g_floor` (m²/rad²), where J loses rank and the exact W grows as √(q/g): the start stays bounded.
+    """
+    g, U = np.linalg.eigh(jac @ np.swapaxes(jac, -1, -2) / r)
+    g = np.maximum(g, g_floor)
+    p = (q * g + np.sqrt(q * q * g * g + 4.0 * q * g)) / (2.0 * g)
+    return (U * (p / (1.0 + p * g))[..., None, :]) @ np.swapaxes(U, -1, -2)
+
+
+def shoulder_rotations(theta1: np.ndarray, m: int) -> np.ndarray:
+    """R_z(θ1) per posture (N, m, m): block-diagonal for a pose task (m = 6) [position; rotation]."""
+    c, s = np.cos(theta1), np.sin(theta1)
+    out = np.zeros((len(theta1), m, m))
+    for b in range(0, m, 3):
+        out[:, b, b], out[:, b, b + 1], out[:, b + 1, b], out[:, b + 1, b + 1] = c, -s, s, c
+        out[:, b + 2, b + 2] = 1.0
+    return out
+
+
 @dataclass
 class FuzzyGrid:
     """Gaussian membership functions on an evenly spaced grid over a box.
@@ -63,6 +96,8 @@ class FuzzyGrid:
     upper: np.ndarray = field(default_factory=lambda: np.array(PAPER_REGION[1]))
     zones: tuple[int, int, int] = (5, 5, 5)
     width: float = 0.5
+    premises = "position"
+    shoulder_frame = False
 
     def __post_init__(self):
         try:
@@ -124,12 +159,97 @@ class FuzzyGrid:
         gx, gy, gz = per_axis
         return (gx[:, :, None, None] * gy[:, None, :, None] * gz[:, None, None, :]).reshape(len(X), -1)
 
+    def active(self, q: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The firing rules and their weights (idx, μ̄), both (N, K): every rule fires here (K = n_rules)."""
+        mu = self.memberships(x)
+        return np.broadcast_to(np.arange(self.n_rules), mu.shape), mu
+
+
+#: The posture premises by default: θ2..θ6 (θ1 is the shoulder frame, θ7 does not move the flange).
+POSTURE_JOINTS = (1, 2, 3, 4, 5)
+#: Zones per premise joint by default: the pivots θ2, θ4, θ6 (±115°) 5, the rolls θ3, θ5 (±160°) 7.
+POSTURE_ZONES = (5, 7, 5, 7, 5)
+MAX_POSTURE_RULES = 200_000
+
+
+@dataclass
+class PostureGrid:
+    """Triangular memberships over selected joint angles: a fuzzy partition with 2^D rules firing.
+
+    Axis j has knots t_0 < … < t_{Z−1} (Z ≥ 2) over joint `joints[j]`;
+    μ_k(θ) = max(0, 1 − |θ − t_k| / (t_{k±1} − t_k)) on the side θ lies, so Σ_k μ_k = 1
+    (Ruspini) and μ̄ = Π_j μ_j needs no normalisation.  θ is clipped to [t_0, t_{Z−1}].
+    Rule r = Σ_j k_j · stride_j (row-major over the axes).
+    """
+
+    knots: tuple
+    joints: tuple = POSTURE_JOINTS
+    premises = "posture"
+    shoulder_frame = True
+
+    def __post_init__(self):
+        try:
+            self.joints = tuple(int(j) for j in self.joints)
+            self.knots = tuple(np.asarray(k, float).reshape(-1) for k in self.knots)
+        except (TypeError, ValueError):
+            raise ValueError("posture grid: joints must be integers and knots sequences of numbers") from None
+        if not 1 <= len(self.joints) <= 6 or len(self.knots) != len(self.joints):
+            raise ValueError(f"posture grid: 1 to 6 premise joints, one knot vector each; got joints "
+                             f"{list(self.joints)} and {len(self.knots)} knot vectors")
+        if sorted(set(self.joints)) != list(self.joints) or not all(1 <= j <= 6 for j in self.joints):
+            raise ValueError(f"posture grid: premise joints must be distinct, increasing, among θ2..θ7 "
+                             f"(indices 1..6), got {list(self.joints)}")
+        for j, k in zip(self.joints, self.knots):
+            if len(k) < 2 or not np.all(np.isfinite(k)) or not np.all(np.diff(k) > 0) or np.abs(k).max() > 2 * np.pi:
+                raise ValueError(f"posture grid: knots of θ{j + 1} must be ≥ 2 finite, increasing angles within "
+                                 f"±2π rad, got {np.round(k, 4).tolist()}")
+        if self.n_rules > MAX_POSTURE_RULES:
+            raise ValueError(f"posture grid: {self.n_rules:,} rules, more than the {MAX_POSTURE_RULES:,} allowed")
+
+    @classmethod
+    def uniform(cls, lower, upper, zones=POSTURE_ZONES, joints=POSTURE_JOINTS) -> PostureGrid:
+        """Evenly spaced knots over [lower_j, upper_j] (usually the joint limits) of each premise joint."""
+        zones = np.broadcast_to(np.asarray(zones), (len(joints),))
+        if not np.all((zones == np.round(zones)) & (zones >= 2)):
+            raise ValueError(f"posture grid: zones must be whole numbers ≥ 2 per axis, got {zones.tolist()}")
+        lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+        return cls(tuple(np.linspace(lower[j], upper[j], int(z)) for j, z in zip(joints, zones)), joints)
+
+    @property
+    def zones(self) -> tuple:
+        return tuple(len(k) for k in self.knots)
+
+    @property
+    def n_rules(self) -> int:
+        return int(np.prod(self.zones))
+
+    @property
+    def strides(self) -> np.ndarray:
+        return np.cumprod((1,) + self.zones[:0:-1])[::-1]
+
+    def centers(self) -> np.ndarray:
+        """Each rule's premise point (n_rules, D): the knots it peaks at."""
+        return np.stack(np.meshgrid(*self.knots, indexing="ij"), axis=-1).reshape(-1, len(self.knots))
+
+    def active(self, q: np.ndarray, x: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The 2^D firing rules (idx) and weights μ̄ for postures q (N, 7), both (N, 2^D); rows of μ̄ sum to 1."""
+        q = np.atleast_2d(q)
+        idx = np.zeros((len(q), 1), dtype=np.int64)
+        w = np.ones((len(q), 1))
+        for knots, joint, stride in zip(self.knots, self.joints, self.strides):
+            theta = np.clip(q[:, joint], knots[0], knots[-1])
+            k = np.clip(np.searchsorted(knots, theta, side="right") - 1, 0, len(knots) - 2)
+            t = ((theta - knots[k]) / (knots[k + 1] - knots[k]))[:, None]
+            idx = np.concatenate([idx + (k * stride)[:, None], idx + ((k + 1) * stride)[:, None]], axis=1)
+            w = np.concatenate([w * (1.0 - t), w * t], axis=1)
+        return idx, w
+
 
 @dataclass
 class FuzzyCritic:
-    """W_i for every rule of a `FuzzyGrid`, with the cost weights Q (m×m) and R = diag(r)."""
+    """W_i for every rule of a `FuzzyGrid` or `PostureGrid`, with the cost weights Q (m×m) and R = diag(r)."""
 
-    grid: FuzzyGrid
+    grid: FuzzyGrid | PostureGrid
     weights: np.ndarray          # (n_rules, m, m)
     Q: np.ndarray                # (m, m)
     r: np.ndarray                # (n_joints,) diagonal of R
@@ -169,24 +289,93 @@ class FuzzyCritic:
         W, _ = riccati_weights(jac_ref, Q, R)
         return cls(grid, np.broadcast_to(W, (grid.n_rules, m, m)).copy(), Q, np.full(n, r), dict(settings or {}))
 
-    # ------------------------------------------------------------- evaluate
-    def costate_batch(self, X: np.ndarray, E: np.ndarray, mu: np.ndarray | None = None) -> np.ndarray:
-        """λ̂ = Σ_i μ̄_i(x) W_i e for N positions X (N, 3) and errors E (N, m)."""
-        mu = self.grid.memberships(X) if mu is None else mu
-        return np.einsum("nij,nj->ni", self.mixed_weights(mu), E)
+    @classmethod
+    def from_riccati_nodes(cls, arm, grid: PostureGrid, task: str = "position", q: float = 1000.0,
+                           r: float = 1.0, settings: dict | None = None) -> FuzzyCritic:
+        """A posture critic whose every W_i is eq. (10)'s W at its own rule's posture (θ1 = 0, so the
+        shoulder frame is the base frame there; joints that are not premises at 0), in closed form
+        (`isotropic_riccati_weights`)."""
+        postures = np.zeros((grid.n_rules, 7))
+        postures[:, list(grid.joints)] = grid.centers()
+        if task == "position":
+            jac = arm.position_jacobian_batch(postures)[1]
+        elif task == "pose":
+            jac = arm.jacobian_batch(postures)
+        else:
+            raise ValueError(f"critic task {task!r}: choose position or pose")
+        m, n = jac.shape[1:]
+        W = isotropic_riccati_weights(jac, q, r)
+        return cls(grid, W, q * np.eye(m), np.full(n, float(r)), {"task": task, **(settings or {})})
 
-    def mixed_weights(self, mu: np.ndarray) -> np.ndarray:
-        """Σ_i μ̄_i W_i for membership rows mu (N, n_rules): (N, m, m)."""
+    def fit_riccati(self, arm, postures: np.ndarray, iterations: int = 60, ridge: float = 1e-4) -> float:
+        """Project eq. (10) onto the posture critic in the metric of the step it makes: over `postures`
+        (N, 7), min Σ_n ‖G_n (W̄_n − W*_n)‖²_F with G = J_s R⁻¹ J_sᵀ and W* = eq. (10)'s W at J_s, J_s the
+        Jacobian in the shoulder frame (θ1 = 0), so the one-step error e(k+1) = (I − G W̄) e(k) of the
+        fitted critic is that of the Riccati solution's as nearly as the rules allow; ridge-regularised
+        towards the current weights (`vservo.sparse_fit.ridge_step`).  In place; returns the relative
+        residual ‖G (W̄ − W*)‖/‖G W*‖ over the postures."""
+        from vservo.sparse_fit import ridge_step
+        if self.grid.premises != "posture":
+            raise ValueError("fit_riccati: a posture critic only (the paper's critic starts at one Jacobian)")
         m = self.Q.shape[0]
-        return (mu @ self.weights.reshape(self.grid.n_rules, m * m)).reshape(-1, m, m)
+        q0 = np.array(postures, dtype=float)
+        q0[:, 0] = 0.0
+        jac = arm.position_jacobian_batch(q0)[1] if m == 3 else arm.jacobian_batch(q0)
+        if not (np.allclose(self.Q, self.Q[0, 0] * np.eye(m)) and np.allclose(self.r, self.r[0])):
+            raise ValueError("fit_riccati: the closed-form Riccati solution needs Q = q·I and R = r·I")
+        target_w = isotropic_riccati_weights(jac, float(self.Q[0, 0]), float(self.r[0]))
+        gram = jac @ np.swapaxes(jac, 1, 2) / self.r[0]
+        target = (gram @ target_w).reshape(-1, m)                       # rows (posture, a), columns c
+        idx, mu = self.grid.active(q0)
+        count, firing = idx.shape
+        cols = (idx[:, None, :, None] * m + np.arange(m)).repeat(m, axis=1).reshape(-1)
+        vals = (mu[:, None, :, None] * gram[:, :, None, :]).reshape(-1)
+        width = firing * m
+        phi = sparse.csr_matrix((vals, cols, np.arange(0, count * m * width + 1, width)),
+                                shape=(count * m, self.grid.n_rules * m))
+        x_old = self.weights.reshape(self.grid.n_rules * m, m)            # rows (rule, b), columns c
+        x_new = x_old + ridge_step(phi, target - phi @ x_old, ridge, iterations)
+        self.weights = x_new.reshape(self.grid.n_rules, m, m).copy()
+        return float(np.linalg.norm(phi @ x_new - target) / np.linalg.norm(target))
 
-    def kernel_params(self, guard: bool, limit_margin: float = 0.0) -> np.ndarray:
-        """The packed parameter array of `vservo.kernels.critic_step` (layout documented there)."""
+    # ------------------------------------------------------------- evaluate
+    def mixed_weights(self, idx: np.ndarray, mu: np.ndarray) -> np.ndarray:
+        """W̄ = Σ_i μ̄_i W_i over the firing rules (`grid.active`): (N, m, m), in the consequents' frame."""
+        m = self.Q.shape[0]
+        if self.grid.premises == "position":
+            return (mu @ self.weights.reshape(self.grid.n_rules, m * m)).reshape(-1, m, m)
+        return np.einsum("nk,nkij->nij", mu, self.weights[idx])
+
+    def base_weights(self, q: np.ndarray, active: tuple) -> np.ndarray:
+        """W̄ in the base frame (N, m, m): R_z(θ1) W̄_s R_z(θ1)ᵀ for shoulder-frame consequents."""
+        mixed = self.mixed_weights(*active)
+        if not self.grid.shoulder_frame:
+            return mixed
+        rot = shoulder_rotations(np.atleast_2d(q)[:, 0], self.Q.shape[0])
+        return rot @ mixed @ np.swapaxes(rot, 1, 2)
+
+    def costate_batch(self, q: np.ndarray, x: np.ndarray, E: np.ndarray, active: tuple | None = None) -> np.ndarray:
+        """λ̂ = Σ_i μ̄_i W_i e (base frame) for N postures q (N, 7), flange positions x (N, 3) and errors E (N, m)."""
+        active = self.grid.active(q, x) if active is None else active
+        return np.einsum("nij,nj->ni", self.base_weights(q, active), E)
+
+    def kernel_params(self, guard: bool, limit_margin: float = 0.0) -> tuple:
+        """The packed arguments of the compiled step: (params,) for `vservo.kernels.critic_step` (paper
+        grid), (head, weights) for `vservo.kernels.posture_critic_step` (layouts documented there)."""
         m, n = self.Q.shape[0], self.r.shape[0]
         if (m, n) not in ((3, 6), (6, 7)):
             raise ValueError(f"critic task {m}-D on {n} joints: the compiled step serves the positioning "
                              "task (3-D on θ1..θ6) and the pose task (6-D on θ1..θ7)")
         g = self.grid
+        if g.premises == "posture":
+            d = len(g.joints)
+            head = np.zeros((d + 1, max(3 + max(g.zones), 4 + n)))
+            for j, (knots, joint, stride) in enumerate(zip(g.knots, g.joints, g.strides)):
+                head[j, :3] = (len(knots), joint, stride)
+                head[j, 3:3 + len(knots)] = knots
+            head[d, :4] = (1.0 if guard else 0.0, limit_margin, m, d)
+            head[d, 4:4 + n] = 1.0 / self.r
+            return head, np.ascontiguousarray(self.weights.reshape(g.n_rules, m * m))
         params = np.zeros((4 + m * m, max(5 + max(g.zones), 3 + n, g.n_rules)))
         s, sig = g.spacing, g.sigma
         for j in range(3):
@@ -196,48 +385,73 @@ class FuzzyCritic:
         params[3, :3] = (1.0 if guard else 0.0, limit_margin, m)
         params[3, 3:3 + n] = 1.0 / self.r
         params[4:, :g.n_rules] = self.weights.reshape(g.n_rules, m * m).T
-        return params
+        return (params,)
 
     # --------------------------------------------------------------- files
     def save(self, path) -> None:
-        """Write an .npz with everything needed to use the critic (format version 1)."""
+        """Write an .npz with everything needed to use the critic (format version 2: the premises are
+        "position" — lower, upper, zones, width — or "posture" — joints, zones, knots padded to the
+        longest axis)."""
         g = self.grid
-        np.savez(path, format_version=FORMAT_VERSION, kind="vservo-fuzzy-critic",
-                 lower=g.lower, upper=g.upper, zones=np.array(g.zones), width=g.width,
-                 weights=self.weights, Q=self.Q, r=self.r, settings=json.dumps(self.settings))
+        common = dict(format_version=FORMAT_VERSION, kind="vservo-fuzzy-critic", premises=g.premises,
+                      zones=np.array(g.zones), weights=self.weights, Q=self.Q, r=self.r,
+                      settings=json.dumps(self.settings))
+        if g.premises == "posture":
+            knots = np.zeros((len(g.knots), max(g.zones)))
+            for j, k in enumerate(g.knots):
+                knots[j, :len(k)] = k
+            np.savez(path, joints=np.array(g.joints), knots=knots, **common)
+        else:
+            np.savez(path, lower=g.lower, upper=g.upper, width=g.width, **common)
 
     @classmethod
     def load(cls, path) -> FuzzyCritic:
         """Read a critic .npz (`vservo.safe_io.load_npz`: sizes checked from the headers first);
-        refuse unknown versions, wrong shapes, non-finite values and Q or R not positive definite."""
+        refuse unknown versions, wrong shapes, non-finite values and Q or R not positive definite.
+        A version 1 file (it names no premises) is a position-premise critic."""
         data = load_npz(path, max_file_bytes=MAX_CRITIC_BYTES, max_array_bytes=MAX_CRITIC_BYTES,
                         what="critic file", expected=CRITIC_FILE)
-        required = ("format_version", "kind", "lower", "upper", "zones", "width", "weights", "Q", "r", "settings")
+        required = ("format_version", "kind", "zones", "weights", "Q", "r", "settings")
         missing = [k for k in required if k not in data]
         if missing:
             raise ValueError(f"{path}: critic file lacks field(s) {', '.join(missing)}; expected {CRITIC_FILE}")
-        for name in ("kind", "settings"):
+        for name in ("kind", "settings") + (("premises",) if "premises" in data else ()):
             if data[name].shape != () or data[name].dtype.kind != "U":
                 raise ValueError(f"{path}: field {name!r} must be a text scalar")
         if str(data["kind"]) != "vservo-fuzzy-critic":
             raise ValueError(f"{path}: field 'kind' is {str(data['kind'])!r}, not a vservo fuzzy critic")
         version = data["format_version"]
-        if version.shape != () or version.dtype.kind not in "iu" or int(version) != FORMAT_VERSION:
+        if version.shape != () or version.dtype.kind not in "iu" or int(version) not in (1, FORMAT_VERSION):
             raise ValueError(f"{path}: critic format version {version.tolist()!r} is not supported "
-                             f"(this vservo reads version {FORMAT_VERSION})")
-        for name in ("lower", "upper", "zones", "width", "weights", "Q", "r"):
+                             f"(this vservo reads versions 1 and {FORMAT_VERSION})")
+        premises = str(data["premises"]) if "premises" in data and int(version) >= 2 else "position"
+        fields = {"position": ("lower", "upper", "width"), "posture": ("joints", "knots")}.get(premises)
+        if fields is None:
+            raise ValueError(f"{path}: field 'premises' is {premises!r}; expected position or posture")
+        missing = [k for k in fields if k not in data]
+        if missing:
+            raise ValueError(f"{path}: a {premises}-premise critic file lacks field(s) {', '.join(missing)}")
+        for name in ("zones", "weights", "Q", "r") + fields:
             if data[name].dtype.kind not in "iuf":
                 raise ValueError(f"{path}: field {name!r} must hold numbers, has dtype {data[name].dtype}")
         zones = data["zones"]
-        if zones.shape != (3,):
-            raise ValueError(f"{path}: field 'zones' must hold 3 counts, has shape {zones.shape}")
-        if data["width"].shape != ():
-            raise ValueError(f"{path}: field 'width' must be one number, has shape {data['width'].shape}")
         settings = loads_json(str(data["settings"]), f"{path}: field 'settings'")
         if not isinstance(settings, dict):
             raise ValueError(f"{path}: field 'settings' must be a JSON object")
         try:
-            grid = FuzzyGrid(data["lower"], data["upper"], tuple(zones.tolist()), float(data["width"]))
+            if premises == "posture":
+                joints, knots = data["joints"], data["knots"]
+                if zones.ndim != 1 or np.any(zones < 2) or joints.shape != zones.shape or \
+                        knots.shape != (len(zones), zones.max(initial=0)):
+                    raise ValueError(f"fields 'joints' {joints.shape}, 'zones' {zones.shape} and 'knots' "
+                                     f"{knots.shape} do not match (one joint and one padded knot row per axis)")
+                grid = PostureGrid(tuple(k[:z] for k, z in zip(knots, zones.astype(int))), tuple(joints.tolist()))
+            else:
+                if zones.shape != (3,):
+                    raise ValueError(f"field 'zones' must hold 3 counts, has shape {zones.shape}")
+                if data["width"].shape != ():
+                    raise ValueError(f"field 'width' must be one number, has shape {data['width'].shape}")
+                grid = FuzzyGrid(data["lower"], data["upper"], tuple(zones.tolist()), float(data["width"]))
             return cls(grid, data["weights"], data["Q"], data["r"], settings)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: {exc}") from None

@@ -288,20 +288,101 @@ def critic_step(q, e, arm, params):
         for k in range(m):
             acc += mixed[m * i + k] * e[k]
         lam[i] = acc
-    r_inv = params[3, 3:3 + n]
+    return _critic_tail(q, e, lam, jac, xt, axes, arm, params[3, 3:3 + n], params[3, 1], params[3, 0] != 0.0, dq)
+
+
+@numba.njit(**_EXACT)
+def _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, margin, guard, dq):
+    """Δθ = R⁻¹ Jᵀ λ̂ into dq, then the limit-aware R, the guard and the shared tail (`_finish`)."""
+    m, n = jac.shape
     for i in range(n):
         acc = 0.0
         for k in range(m):
             acc += jac[k, i] * lam[k]
         dq[i] = r_inv[i] * acc
-    margin = params[3, 1]
     if margin > 0.0:
         _limit_weighting(q, dq, arm, margin)
-    if params[3, 0] != 0.0:
+    if guard:
         _guard(dq, jac, e, r_inv)
         if margin > 0.0:  # the guard may have fallen back to Jᵀe
             _limit_weighting(q, dq, arm, margin)
     return _finish(q, dq, xt, axes, e, arm)
+
+
+@numba.njit(**_EXACT)
+def posture_critic_step(q, e, arm, head, weights):
+    """Δθ = R⁻¹ Jᵀ λ̂ with posture premises (`vservo.critic.PostureGrid`); no inverse.
+
+    λ̂ = R_z(θ1) W̄ R_z(θ1)ᵀ e,  W̄ = Σ_r μ̄_r W_r over the 2^D firing rules (`firing_rules`).
+    `head` rows 0..D−1: [Z_j, joint_j, stride_j, t_0 … t_{Z−1}]; row D: [guard, limit margin, m, D,
+    1/r_1, …, 1/r_n]; `weights` (n_rules, m·m) row r = W_r row-major.  Then as `critic_step`:
+    limit-aware R, guard, shared tail.
+    """
+    code, e = admit(q, e, arm)
+    if code != 0:
+        return np.zeros(7), code
+    xt, jt, axes = _kinematics(q, arm)
+    last = head.shape[0] - 1
+    m, d = int(head[last, 2]), int(head[last, 3])
+    jac = _task_jacobian(jt, axes, m)
+    n = jac.shape[1]
+    scratch = np.empty(m * m + 2 * m + n)
+    mixed = scratch[:m * m]
+    rotated, lam = scratch[m * m:m * m + m], scratch[m * m + m:m * m + 2 * m]
+    dq = scratch[m * m + 2 * m:]
+    rules, weights_of = np.empty(1 << d, np.int64), np.empty(1 << d)
+    firing_rules(q, head, d, rules, weights_of)
+    mixed[:] = 0.0
+    for k in range(1 << d):
+        if weights_of[k] != 0.0:
+            _accumulate(mixed, weights[rules[k]], weights_of[k])
+    c1, s1 = math.cos(q[0]), math.sin(q[0])
+    for b in range(0, m, 3):  # e_s = R_z(θ1)ᵀ e, blockwise
+        rotated[b], rotated[b + 1], rotated[b + 2] = c1 * e[b] + s1 * e[b + 1], c1 * e[b + 1] - s1 * e[b], e[b + 2]
+    for i in range(m):
+        acc = 0.0
+        for k in range(m):
+            acc += mixed[m * i + k] * rotated[k]
+        lam[i] = acc
+    for b in range(0, m, 3):  # λ̂ = R_z(θ1) λ̂_s
+        lam[b], lam[b + 1] = c1 * lam[b] - s1 * lam[b + 1], s1 * lam[b] + c1 * lam[b + 1]
+    return _critic_tail(q, e, lam, jac, xt, axes, arm, head[last, 4:4 + n], head[last, 1], head[last, 0] != 0.0, dq)
+
+
+@numba.njit(**_EXACT)
+def firing_rules(q, head, d, rules, weights):
+    """The 2^D firing rules of a posture grid and their weights, into rules and weights (2^D,).
+
+    On premise axis j (joint θ_j, clipped to the knots, in knot interval k_j at fraction t_j) the
+    two neighbouring knots weigh 1 − t_j and t_j, so the rule r = Σ_j (k_j + c_j) stride_j of corner
+    c ∈ {0, 1}^D weighs Π_j (c_j ? t_j : 1 − t_j).  `head` as in `posture_critic_step`."""
+    base = 0
+    for corner in range(1 << d):
+        weights[corner] = 1.0
+    for j in range(d):
+        row = head[j]
+        z, stride = int(row[0]), int(row[2])
+        theta = min(max(q[int(row[1])], row[3]), row[2 + z])
+        k = 0
+        while k < z - 2 and theta >= row[4 + k]:
+            k += 1
+        t = (theta - row[3 + k]) / (row[4 + k] - row[3 + k])
+        base += k * stride
+        for corner in range(1 << d):
+            weights[corner] *= t if (corner >> j) & 1 else 1.0 - t
+    for corner in range(1 << d):
+        rule = base
+        for j in range(d):
+            if (corner >> j) & 1:
+                rule += int(head[j, 2])
+        rules[corner] = rule
+
+
+@numba.njit(**_ARITHMETIC)
+def _accumulate(mixed, row, weight):
+    """mixed += weight · row (pure arithmetic, vectorised)."""
+    for k in range(mixed.shape[0]):
+        mixed[k] += weight * row[k]
 
 
 @numba.njit(**_ARITHMETIC)

@@ -7,7 +7,9 @@ several arm postures for one x:
   posture (`rigmodel.kinematics.HOME`) to x, with damped least squares — how a real
   session reaches a start point;
 - ``random``: joint angles drawn uniformly within the limits, kept when the
-  flange falls inside the region (rejection sampling).
+  flange falls inside the region (rejection sampling);
+- ``mixed`` (for training a posture critic on what an arm meets): a quarter home-reached, the
+  rest random.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import numpy as np
 from rigmodel.kinematics import HOME, PowerCube
 
 FAMILIES = ("home", "random")
+TRAINING_FAMILIES = FAMILIES + ("mixed",)
 MAX_ROUNDS = 200  # sampling rounds before a box no posture of the family reaches is refused
 
 
@@ -50,10 +53,15 @@ def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: st
 
     Sampling runs in rounds (each tries the postures still missing); a box the family reaches
     too rarely is refused (ValueError) after `MAX_ROUNDS` rounds, or after 3 without one hit."""
-    if family not in FAMILIES:
-        raise ValueError(f"posture family {family!r}: choose one of {', '.join(FAMILIES)}")
+    if family not in TRAINING_FAMILIES:
+        raise ValueError(f"posture family {family!r}: choose one of {', '.join(TRAINING_FAMILIES)}")
     if n < 1:
         raise ValueError(f"{family} postures: ask for at least one, got n = {n}")
+    if family == "mixed":
+        home = max(1, n // 4)
+        return np.concatenate([sample_postures(arm, rng, home, "home", lower, upper),
+                               sample_postures(arm, rng, n - home, "random", lower, upper)]) if n > home else \
+            sample_postures(arm, rng, n, "home", lower, upper)
     out = []
     have = 0
     for round_ in range(MAX_ROUNDS + 1):

@@ -114,10 +114,11 @@ class CriticResolver(Resolver):
     """
 
     name = "critic"
-    _kernels = (kernels.critic_step,)
 
     def __init__(self, critic: FuzzyCritic, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP,
                  guard: bool = True, limit_margin: float = 0.1):
+        self._kernel = kernels.posture_critic_step if critic.grid.premises == "posture" else kernels.critic_step
+        self._kernels = (self._kernel,)
         super().__init__(arm, max_step)
         if not (np.isfinite(limit_margin) and 0 <= limit_margin <= 1):
             raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
@@ -143,7 +144,7 @@ class CriticResolver(Resolver):
         return super()._shape_error(q, e)
 
     def _step(self, q, e):
-        return kernels.critic_step(q, e, self._arm, self._params)
+        return self._kernel(q, e, self._arm, *self._params)
 
 
 class PinvResolver(Resolver):

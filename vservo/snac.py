@@ -36,10 +36,13 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy import sparse
 
 from rigmodel.kinematics import PowerCube, rotation_exp, rotation_log
-from vservo.critic import FuzzyCritic
-from vservo.postures import FAMILIES, sample_postures, uniform_in_box
+from vservo.critic import FuzzyCritic, shoulder_rotations
+from vservo.postures import TRAINING_FAMILIES, sample_postures, uniform_in_box
+from vservo.snac_kernels import posture_transitions
+from vservo.sparse_fit import ridge_step
 
 MAX_POINTS = 10_000_000          # operating points: 20× the paper's 500 000
 MAX_STEPS = 1_000                # steps from each point
@@ -72,7 +75,9 @@ class TrainingConfig:
     postures: str = "home"                     # start-posture family (vservo.postures)
     pool: int = 20_000                         # distinct start postures drawn from the family
     max_step: float = 0.5                      # per-step joint cap, rad (as the resolver)
-    fit_samples: int = 20_000                  # transitions per least-squares fit (random subset)
+    fit_samples: int = 20_000                  # transitions per batch that enter the fit (random subset)
+    fit_batches: int = 1                       # batches simulated with one W and fitted together
+    validation: int = 1_000                    # pairs per zone that safeguard each fit (0: plain SNAC)
     ridge: float = 1e-6                        # ρ relative to the mean diagonal of the normal matrix
     seed: int = 0
 
@@ -80,6 +85,7 @@ class TrainingConfig:
         """Every setting by its meaning (ValueError naming it); sizes bounded so a run ends."""
         for name, low, high in (("points", 1, MAX_POINTS), ("steps", 1, MAX_STEPS), ("batch", 1, 1_000_000),
                                 ("max_passes", 1, 100), ("pool", 1, 1_000_000), ("fit_samples", 1, 1_000_000),
+                                ("fit_batches", 1, 1_000), ("validation", 0, 1_000_000),
                                 ("seed", 0, 2 ** 63 - 1)):
             _check_int(name, getattr(self, name), low, high)
         try:
@@ -94,8 +100,8 @@ class TrainingConfig:
         _check_float("tol", self.tol, 0.0, 1.0)
         _check_float("max_step", self.max_step, 0.0, math.pi, open_low=True)
         _check_float("ridge", self.ridge, 0.0, 1.0)
-        if self.postures not in FAMILIES:
-            raise ValueError(f"training: postures {self.postures!r}: choose one of {', '.join(FAMILIES)}")
+        if self.postures not in TRAINING_FAMILIES:
+            raise ValueError(f"training: postures {self.postures!r}: choose one of {', '.join(TRAINING_FAMILIES)}")
         if self.planned_transitions > MAX_TRANSITIONS:
             raise ValueError(f"training: points × steps × zones × passes = {self.planned_transitions:,} transitions, "
                              f"more than the {MAX_TRANSITIONS:,} allowed")
@@ -111,12 +117,15 @@ class TrainingConfig:
 
 
 def training_memory_bytes(critic: FuzzyCritic, config: TrainingConfig) -> int:
-    """Bytes the batched fit holds at its peak: regressors φ (≈ fit_samples × n_rules·m, twice while
-    they are stacked), the normal matrix (n_rules·m)² (twice while solved) and the batch's
-    memberships (3 × batch × n_rules)."""
-    n_rules, m = critic.grid.n_rules, critic.Q.shape[0]
-    rows = min(config.fit_samples + config.steps, config.batch * config.steps)
-    return 8 * (2 * rows * n_rules * m + 2 * (n_rules * m) ** 2 + 3 * config.batch * n_rules)
+    """Bytes the fit holds at its peak, about: the sparse regressors φ of a round (rows × firing
+    rules × m entries, value and index), the normal matrix (each rule meets its neighbours: all
+    rules on the paper grid, 3^D on a posture grid; m² entries each, held three times while
+    summed and factorised) and a batch's firing rules (three steps' worth)."""
+    g, m = critic.grid, critic.Q.shape[0]
+    firing = g.n_rules if g.premises == "position" else 2 ** len(g.joints)
+    neighbours = g.n_rules if g.premises == "position" else min(g.n_rules, 3 ** len(g.joints))
+    rows = min(config.fit_samples + config.steps, config.batch * config.steps) * config.fit_batches
+    return 16 * rows * firing * m + 48 * g.n_rules * neighbours * m * m + 48 * config.batch * firing
 
 
 def check_resources(critic: FuzzyCritic, config: TrainingConfig) -> None:
@@ -150,19 +159,22 @@ class ArmPlant:
         return self.pool[idx].copy(), np.clip(goal, self.lower, self.upper)
 
     def observe(self, state):
+        """(q, x, e, J): postures, flange positions, errors and task Jacobians of a batch."""
         q, goal = state
         x, jac = self.arm.position_jacobian_batch(q)
-        return x, goal - x, jac
+        return q, x, goal - x, jac
 
     def apply(self, state, u):
-        """θ ← clamp(θ + Δθ) on the joints u drives (θ1..6 here, all 7 for the pose task), capped."""
+        """θ ← clamp(θ + s Δθ) on the joints u drives (θ1..6 here, all 7 for the pose task), with the cap's
+        scale s ≤ 1; returns the new state and, per joint, the scale it really moved by (0 if clamped)."""
         q, *goal = state
         n = u.shape[1]
         peak = np.abs(u).max(axis=1, keepdims=True)
-        u = u * np.minimum(1.0, self.max_step / np.maximum(peak, 1e-300))
+        scale = np.minimum(1.0, self.max_step / np.maximum(peak, 1e-300))
+        wanted = q[:, :n] + u * scale
         q = q.copy()
-        q[:, :n] = np.clip(q[:, :n] + u, self.arm.limits.lower[:n], self.arm.limits.upper[:n])
-        return (q, *goal)
+        q[:, :n] = np.clip(wanted, self.arm.limits.lower[:n], self.arm.limits.upper[:n])
+        return (q, *goal), np.where(q[:, :n] == wanted, scale, 0.0)
 
 
 class PosePlant(ArmPlant):
@@ -194,7 +206,7 @@ class PosePlant(ArmPlant):
         q, goal, rot = state
         T = self.arm.fk_batch(q)
         e = np.concatenate([goal - T[:, :3, 3], rotation_log(rot @ np.swapaxes(T[:, :3, :3], 1, 2))], axis=1)
-        return T[:, :3, 3], e, self.arm.jacobian_batch(q)
+        return q, T[:, :3, 3], e, self.arm.jacobian_batch(q)
 
 
 class LinearPlant:
@@ -211,37 +223,53 @@ class LinearPlant:
 
     def observe(self, state):
         x, e = state
-        return x, e, np.broadcast_to(self.jac, (len(x),) + self.jac.shape)
+        return np.zeros((len(x), 7)), x, e, np.broadcast_to(self.jac, (len(x),) + self.jac.shape)
 
     def apply(self, state, u):
         x, e = state
-        return x, e - u @ self.jac.T
+        return (x, e - u @ self.jac.T), np.ones_like(u)
 
 
-def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> dict:
+def batch_seeds(config: TrainingConfig, zone: int, pass_: int, batches: int) -> list:
+    """One independent random stream per batch, derived from (seed, zone, pass, batch): the samples
+    a batch draws do not depend on which worker runs it, nor in which order."""
+    return [np.random.SeedSequence([config.seed, zone, pass_, b]) for b in range(batches)]
+
+
+def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None, executor=None) -> dict:
     """Run SNAC on `critic` in place; returns a summary (passes, changes, throughput).
 
-    `progress(done_transitions, total_planned, text)` is called after each batch; the plan counts
+    Each pass of a zone runs its batches in rounds of `config.fit_batches`: every batch of a
+    round is simulated with the same W (in parallel on `executor`, a `vservo.parallel` executor,
+    if given), and their samples make one least-squares fit.  The result depends on the seed and
+    this partition only, not on the executor or its worker count.  Each fit is safeguarded on a
+    validation set of the zone (`_safe_update`) unless `config.validation` is 0.
+    `progress(done_transitions, total_planned, text)` is called after each round; the plan counts
     every pass of every zone and drops the passes a zone skips once it has converged.
     """
     check_resources(critic, config)
-    rng = np.random.default_rng(config.seed)
     per_zone = config.per_zone
     planned = config.planned_transitions
     done = 0
     history = []
     t0 = time.perf_counter()
+    sizes = [min(config.batch, per_zone - start) for start in range(0, per_zone, config.batch)]
+    rejected = 0
     for zone, radius in enumerate(config.radii):
+        validation = plant.sample(np.random.default_rng([config.seed, zone, 2 ** 32]), config.validation, radius) \
+            if config.validation else None
         for pass_ in range(config.max_passes):
             before = critic.weights.copy()
-            left = per_zone
-            while left > 0:
-                n = min(config.batch, left)
-                left -= n
-                phi, target = _transitions(critic, plant, plant.sample(rng, n, radius), config.steps, rng,
-                                           config.fit_samples)
-                _relax_towards_fit(critic, phi, target, config.learning_rate, config.ridge)
-                done += n * config.steps
+            seeds = batch_seeds(config, zone, pass_, len(sizes))
+            for first in range(0, len(sizes), config.fit_batches):
+                jobs = [(seed, n, radius) for seed, n in zip(seeds[first:first + config.fit_batches],
+                                                             sizes[first:first + config.fit_batches])]
+                shared = (critic, plant, config.steps, config.fit_samples)
+                results = executor.map(simulate_batch, jobs, shared=shared) if executor else \
+                    [simulate_batch(shared, job) for job in jobs]
+                accepted = _safe_update(critic, plant, config, [r[0] for r in results], validation)
+                rejected += accepted == 0.0
+                done += sum(n for _, n, _ in jobs) * config.steps
                 if progress:
                     progress(done, planned, f"zone {zone + 1}/{len(config.radii)} (C={radius:g} m) pass {pass_ + 1}")
             if not np.all(np.isfinite(critic.weights)):
@@ -254,55 +282,149 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None) -> 
     if progress:
         progress(done, planned, "done")
     elapsed = time.perf_counter() - t0
-    summary = {"transitions": done, "seconds": elapsed, "transitions_per_s": done / elapsed, "history": history}
+    summary = {"transitions": done, "seconds": elapsed, "transitions_per_s": done / elapsed, "history": history,
+               "rejected_fits": int(rejected)}
     critic.settings = {**critic.settings, "training": asdict(config), "summary": {
         k: summary[k] for k in ("transitions", "seconds", "transitions_per_s")}}
     return summary
 
 
-def _transitions(critic, plant, state, steps, rng, fit_samples):
-    """Run `steps` steps (steps 2–8) with the current W; return normalised regressors and targets.
+def simulate_batch(shared, job):
+    """One batch: draw its start/goal pairs from its own seed and run the steps (`transitions`)."""
+    critic, plant, steps, fit_samples = shared
+    seed, n, radius = job
+    rng = np.random.default_rng(seed)
+    return transitions(critic, plant, plant.sample(rng, n, radius), steps, rng, fit_samples)
 
-    Returns φ̃ (M, n_rules·m) with φ̃_n = μ̄_n ⊗ e_n/‖e_n‖ and λ̃ (M, m) = λ_t,n/‖e_n‖ for a
-    random subset of the transitions with ‖e_n‖ > 0: fit_samples/steps of every step.
+
+def transitions(critic, plant, state, steps, rng, fit_samples):
+    """Run `steps` steps (steps 2–8) with the current W; return the fit samples of a random subset
+    and the run's cost.
+
+    Returns ((idx, μ̄, ẽ, λ̃), cost): for fit_samples/steps transitions of every step (drawn before the
+    run, those with ‖e_n‖ > 0 kept) the firing rules and weights, ẽ_n = e_n/‖e_n‖ and
+    λ̃_n = λ_t,n/‖e_n‖, both in the consequents' frame (the shoulder frame for a posture critic), so
+    that the regressor is φ_n = μ̄_n ⊗ ẽ_n; and the cost Σ_n Σ_k e(k)ᵀQe(k) + ΔθᵀRΔθ (the joint
+    steps the clamp left free).  A posture critic on the arm runs compiled (`vservo.snac_kernels`,
+    the same arithmetic); the numpy loop is the reference.
     """
+    n = len(state[0])
+    per_step = min(fit_samples // steps if fit_samples else 0, n)
+    if fit_samples:
+        per_step = max(1, per_step)
+    picks = [rng.choice(n, size=per_step, replace=False) for _ in range(steps)]
+    if critic.grid.premises == "posture" and isinstance(plant, ArmPlant):
+        return _compiled_transitions(critic, plant, state, steps, picks)
+    return _numpy_transitions(critic, plant, state, steps, picks)
+
+
+def _compiled_transitions(critic, plant, state, steps, picks):
+    q, goal, *rot = state
+    n = len(q)
+    slots = np.full((steps, n), -1, dtype=np.int64)
+    rows = 0
+    for k, pick in enumerate(picks):
+        slots[k, pick] = np.arange(rows, rows + len(pick))
+        rows += len(pick)
+    m, firing = critic.Q.shape[0], 2 ** len(critic.grid.joints)
+    head, weights = critic.kernel_params(guard=False)
+    out = (np.zeros((rows, firing), np.int64), np.zeros((rows, firing)), np.zeros((rows, m)), np.zeros((rows, m)),
+           np.zeros(rows, bool))
+    cost = np.zeros(n)
+    goal_rot = rot[0] if rot else np.zeros((n, 3, 3))
+    lim = plant.arm.limits
+    posture_transitions(np.ascontiguousarray(q), np.ascontiguousarray(goal), np.ascontiguousarray(goal_rot), steps,
+                        slots, plant.arm.d, lim.lower, lim.upper, plant.max_step, head, weights, critic.Q,
+                        1.0 / critic.r, *out, cost)
+    ok = out[4]
+    return tuple(part[ok] for part in out[:4]), float(cost.sum())
+
+
+def _numpy_transitions(critic, plant, state, steps, picks):
     Q, r_inv = critic.Q, 1.0 / critic.r
     m = Q.shape[0]
-    x, e, jac = plant.observe(state)
-    mu = critic.grid.memberships(x)
-    per_step = max(1, fit_samples // steps)
-    phis, targets = [], []
-    for _ in range(steps):
-        mixed = critic.mixed_weights(mu)
+    q, x, e, jac = plant.observe(state)
+    active = critic.grid.active(q, x)
+    picked = []
+    cost = 0.0
+    for pick in picks:
+        mixed = critic.base_weights(q, active)
         lam_a = np.einsum("nij,nj->ni", mixed, e)
         u = np.einsum("nji,nj->ni", jac, lam_a) * r_inv
-        state = plant.apply(state, u)
-        x1, e1, jac1 = plant.observe(state)
-        mu1 = critic.grid.memberships(x1)
+        state, free = plant.apply(state, u)
+        cost += float(np.einsum("ni,ij,nj->", e, Q, e) + np.sum((u * free) ** 2 * critic.r))
+        q1, x1, e1, jac1 = plant.observe(state)
+        active1 = critic.grid.active(q1, x1)
         norm = np.linalg.norm(e, axis=1)
-        pick = rng.permutation(np.flatnonzero(norm > 1e-12))[:per_step]
+        pick = pick[norm[pick] > 1e-12]
         if len(pick):
-            lam_d = e1[pick] @ Q.T + critic.costate_batch(x1[pick], e1[pick], mu1[pick])
+            lam_d = e1[pick] @ Q.T + critic.costate_batch(q1[pick], x1[pick], e1[pick],
+                                                          (active1[0][pick], active1[1][pick]))
             jp = jac[pick]
-            gram = np.einsum("nij,nkj->nik", jp * r_inv, jp)
+            gram = np.einsum("nij,nkj->nik", jp * (r_inv * free[pick])[:, None, :], jp)
             stiff = np.eye(m) + (Q + mixed[pick]) @ gram
             lam_t = lam_a[pick] + np.linalg.solve(stiff, (lam_d - lam_a[pick])[..., None])[..., 0]
             scale = 1.0 / norm[pick]
-            phis.append((mu[pick, :, None] * (e[pick] * scale[:, None])[:, None, :]).reshape(len(pick), -1))
-            targets.append(lam_t * scale[:, None])
-        x, e, jac, mu = x1, e1, jac1, mu1
-    if not phis:
+            e_n, lam_n = e[pick] * scale[:, None], lam_t * scale[:, None]
+            if critic.grid.shoulder_frame:
+                rot = shoulder_rotations(q[pick, 0], m)
+                e_n, lam_n = np.einsum("nji,nj->ni", rot, e_n), np.einsum("nji,nj->ni", rot, lam_n)
+            picked.append((active[0][pick], active[1][pick], e_n, lam_n))
+        q, x, e, jac, active = q1, x1, e1, jac1, active1
+    if not picked:
+        return (np.zeros((0, 1), np.int64), np.zeros((0, 1)), np.zeros((0, m)), np.zeros((0, m))), cost
+    return tuple(np.concatenate(part) for part in zip(*picked)), cost
+
+
+def regressor(critic, samples) -> sparse.csr_matrix:
+    """φ of one batch's samples, sparse: row n holds μ̄_n,k ẽ_n,c at column rule_k·m + c."""
+    idx, mu, e, _ = samples
+    rows, firing = idx.shape
+    m = critic.Q.shape[0]
+    width = firing * m
+    cols = (idx[:, :, None] * m + np.arange(m)).reshape(-1)
+    vals = (mu[:, :, None] * e[:, None, :]).reshape(-1)
+    return sparse.csr_matrix((vals, cols, np.arange(0, rows * width + 1, width)),
+                             shape=(rows, critic.grid.n_rules * m))
+
+
+def _safe_update(critic, plant, config, batches, validation) -> float:
+    """W ← W + η δ with δ the least-squares step (`fit_step`); returns the η taken.
+
+    With a validation set (`config.validation` start/goal pairs of the zone, fixed for the zone),
+    the update is safeguarded: η is halved (up to 4 times) until the validation run's cost
+    Σ eᵀQe + ΔθᵀRΔθ is no higher than before, else the fit is dropped (η = 0).  A fit made from
+    transitions the model describes badly (clamps, large steps) then cannot make the critic worse
+    on the zone it trains."""
+    batches = [b for b in batches if len(b[0])]
+    if not batches:
         raise ValueError("training: every error of the batch was zero (radii too small to learn from)")
-    return np.concatenate(phis), np.concatenate(targets)
+    delta = fit_step(critic, batches, config.ridge)
+    old = critic.weights
+    if validation is None:
+        critic.weights = old + config.learning_rate * delta
+        return config.learning_rate
+    rng = np.random.default_rng(0)
+    baseline = transitions(critic, plant, validation, config.steps, rng, 0)[1]
+    eta = config.learning_rate
+    for _ in range(5):
+        critic.weights = old + eta * delta
+        if transitions(critic, plant, validation, config.steps, rng, 0)[1] <= baseline:
+            return eta
+        eta /= 2
+    critic.weights = old
+    return 0.0
 
 
-def _relax_towards_fit(critic, phi, target, eta, ridge):
-    """W ← W + η (W_LS − W), W_LS the ridge-regularised joint least-squares fit (towards W)."""
+def fit_step(critic, batches, ridge: float, iterations: int = 30) -> np.ndarray:
+    """δ = W_LS − W (n_rules, m, m), W_LS the ridge-regularised joint least-squares fit over the samples
+    of every batch (stacked in batch order): δ minimises ‖φ δ − (λ̃ − φ X_old)‖² + ρ‖δ‖²
+    (`vservo.sparse_fit.ridge_step`).  A rule only meets the rules of neighbouring cells, so φ is
+    sparse and φᵀφ is never formed."""
     n_rules, m = critic.grid.n_rules, critic.Q.shape[0]
+    phi = sparse.vstack([regressor(critic, b) for b in batches], format="csr")
+    target = np.concatenate([b[3] for b in batches])
     # λ = Xᵀ φ with X[(rule, k), i] = W_rule[i, k].
     x_old = critic.weights.transpose(0, 2, 1).reshape(n_rules * m, m)
-    gram = phi.T @ phi
-    rho = ridge * np.trace(gram) / len(gram)
-    x_fit = np.linalg.solve(gram + rho * np.eye(len(gram)), phi.T @ target + rho * x_old)
-    x_new = x_old + eta * (x_fit - x_old)
-    critic.weights = x_new.reshape(n_rules, m, m).transpose(0, 2, 1).copy()
+    delta = ridge_step(phi, target - phi @ x_old, ridge, iterations)
+    return delta.reshape(n_rules, m, m).transpose(0, 2, 1)

@@ -1,5 +1,10 @@
 """`vservo train`: SNAC-train the T-S fuzzy critic (paper section III) and save it.
 
+The default is the posture-aware critic (premises θ2..θ6, consequents in the shoulder frame): its
+rules start at eq. (10) at their own postures, are Riccati-fitted over the postures an arm takes,
+then SNAC refines them, each fit safeguarded on a validation set.  `--premises position` trains
+the paper's critic (fuzzified on the flange position, every rule starting at home's eq. (10)).
+
 Everything is checked before the training starts — the flags by meaning, the output file
 (its folder must exist; an existing file needs --force) and the memory the fit will need —
 so a bad input fails at once, not after the training.  Ctrl-C stops it with one line and
@@ -22,11 +27,19 @@ from vservo.cli_types import (
     positive_float,
     seed,
 )
-from vservo.critic import FuzzyCritic, FuzzyGrid
+from vservo.critic import PAPER_REGION, POSTURE_JOINTS, POSTURE_ZONES, FuzzyCritic, FuzzyGrid, PostureGrid
+from vservo.parallel import add_scaleout_flags, open_executor
+from vservo.postures import TRAINING_FAMILIES, sample_postures
 from vservo.snac import MAX_POINTS, MAX_RADIUS, MAX_STEPS, ArmPlant, PosePlant, TrainingConfig, check_resources, train
+
+MAX_ZONES = 40
 
 #: The visual servo's pose steps are local: zones up to 10 cm (and 0.2 rad, see PosePlant).
 POSE_RADII = (0.02, 0.05, 0.1)
+#: Q = q·I by premises: the paper's critic keeps this project's q = 10 (the paper used 1); the posture
+#: critic is near dead-beat (q = 1000: 10 steps reach 0.5 mm from anywhere in the workspace).
+DEFAULT_Q = {"position": 10.0, "posture": 1000.0}
+MAX_FIT_POSTURES = 1_000_000
 
 
 def register(sub):
@@ -35,13 +48,27 @@ def register(sub):
     p.add_argument("--out", required=True, type=output_path((".npz",)), metavar="F.npz",
                    help="output critic file (its folder must exist)")
     add_force_flag(p)
+    p.add_argument("--premises", choices=("posture", "position"), default="posture",
+                   help="posture: fuzzified on θ2..θ6, Riccati-fitted start (default); position: the paper's "
+                        "critic, fuzzified on the flange position, Riccati start at home (fidelity runs)")
     p.add_argument("--points", type=bounded_int(1, MAX_POINTS), default=500_000,
                    help="operating points N_D over all zones")
     p.add_argument("--steps", type=bounded_int(1, MAX_STEPS), default=50, help="steps N from each point")
-    p.add_argument("--zones", type=bounded_int(2, FuzzyGrid.max_zones()), default=5, help="fuzzy zones per axis")
-    p.add_argument("--q", type=positive_float(1e6), default=10.0, help="Q = q·I (metres⁻²); the paper used 1")
+    p.add_argument("--zones", type=float_list((1, len(POSTURE_JOINTS)), bounded_int(2, MAX_ZONES)),
+                   help=f"fuzzy zones: one count per axis of x, y, z (position premises, default 5) or per premise "
+                        f"joint θ2..θ6 (posture premises, default {','.join(map(str, POSTURE_ZONES))}); one number "
+                        "is used for every axis")
+    p.add_argument("--q", type=positive_float(1e6), help="Q = q·I (metres⁻²; default 1000 for posture premises, "
+                   "10 for position premises; the paper used 1)")
     p.add_argument("--r", type=positive_float(1e6), default=1.0, help="R = r·I (rad⁻²)")
-    p.add_argument("--postures", choices=("home", "random"), default="home", help="start-posture family")
+    p.add_argument("--postures", choices=TRAINING_FAMILIES,
+                   help="start-posture family (default: mixed for posture premises, home for position premises)")
+    p.add_argument("--fit-postures", type=bounded_int(1, MAX_FIT_POSTURES), default=40_000,
+                   help="postures (three quarters random, a quarter home-reached) the Riccati start of a posture "
+                        "critic is fitted on")
+    p.add_argument("--validation", type=bounded_int(0, 1_000_000), default=1_000,
+                   help="start/goal pairs per zone that safeguard each SNAC fit (a fit that raises their cost is "
+                        "shortened or dropped); 0: the paper's plain SNAC")
     p.add_argument("--task", choices=("position", "pose"), default="position",
                    help="position: the paper's 3-D task on θ1..6; pose: 6-D [x; rotation] on θ1..7 (visual servo)")
     p.add_argument("--learning-rate", type=bounded_float(0.0, 1.0, open_low=True), default=0.5,
@@ -50,31 +77,61 @@ def register(sub):
                    help="zone radii C_i, metres, comma-separated (default: 0.05,0.1,0.2,0.4,0.8 for "
                    "the position task; 0.02,0.05,0.1 for the pose task, whose steps are local)")
     p.add_argument("--seed", type=seed, default=0, help="random seed")
+    add_scaleout_flags(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
+def build_critic(arm: PowerCube, premises: str, task: str, zones, q: float, r: float, fit_postures: int,
+                 seed_: int) -> tuple[FuzzyCritic, dict]:
+    """The untrained critic: the paper's (every W_i eq. (10)'s at home) or a posture critic whose
+    rules start at eq. (10) at their own postures and are then Riccati-fitted (`fit_riccati`)."""
+    if premises == "position":
+        grid = FuzzyGrid(zones=tuple(zones or (5,)) * (3 if len(zones or (5,)) == 1 else 1))
+        jac_home = arm.position_jacobian(HOME)[1] if task == "position" else arm.jacobian(HOME)
+        return FuzzyCritic.from_riccati(jac_home, grid, q=q, r=r, settings={"reference": "HOME", "task": task}), {}
+    zones = tuple(zones or POSTURE_ZONES)
+    grid = PostureGrid.uniform(arm.limits.lower, arm.limits.upper,
+                               zones * len(POSTURE_JOINTS) if len(zones) == 1 else zones)
+    critic = FuzzyCritic.from_riccati_nodes(arm, grid, task, q=q, r=r)
+    rng = np.random.default_rng([seed_, 1])
+    lower, upper = np.array(PAPER_REGION[0]) - 0.1, np.array(PAPER_REGION[1]) + 0.1
+    postures = sample_postures(arm, rng, fit_postures, "mixed", lower, upper)
+    residual = critic.fit_riccati(arm, postures)
+    critic.settings["riccati_fit"] = {"postures": fit_postures, "relative_residual": residual}
+    return critic, {"riccati_fit_residual": residual}
+
+
 def run(args):
     arm = PowerCube()
-    grid = FuzzyGrid(zones=(args.zones,) * 3)
-    jac_home = arm.position_jacobian(HOME)[1] if args.task == "position" else arm.jacobian(HOME)
-    critic = FuzzyCritic.from_riccati(jac_home, grid, q=args.q, r=args.r,
-                                      settings={"reference": "HOME", "task": args.task})
+    if args.zones and args.premises == "position" and len(args.zones) not in (1, 3):
+        raise ValueError(f"--zones {','.join(map(str, args.zones))}: position premises take 1 or 3 counts (x, y, z)")
+    if args.zones and args.premises == "posture" and len(args.zones) not in (1, len(POSTURE_JOINTS)):
+        raise ValueError(f"--zones {','.join(map(str, args.zones))}: posture premises take 1 or "
+                         f"{len(POSTURE_JOINTS)} counts (θ2..θ6)")
+    q = args.q if args.q is not None else DEFAULT_Q[args.premises]
     radii = args.radii or (POSE_RADII if args.task == "pose" else TrainingConfig.radii)
-    config = TrainingConfig(points=args.points, steps=args.steps, postures=args.postures, radii=radii,
-                            learning_rate=args.learning_rate, seed=args.seed)
+    postures = args.postures or ("mixed" if args.premises == "posture" else "home")
+    config = TrainingConfig(points=args.points, steps=args.steps, postures=postures, radii=radii,
+                            learning_rate=args.learning_rate, validation=args.validation, seed=args.seed)
+    critic, start = build_critic(arm, args.premises, args.task, args.zones, q, args.r, args.fit_postures, args.seed)
     check_resources(critic, config)
     plant = (ArmPlant if args.task == "position" else PosePlant)(
-        arm, grid.lower, grid.upper, config.postures, config.pool, config.max_step, np.random.default_rng(config.seed))
-    with tqdm(total=config.planned_transitions, unit="tr", unit_scale=True, desc="SNAC", disable=None) as bar:
+        arm, np.array(PAPER_REGION[0]), np.array(PAPER_REGION[1]), config.postures, config.pool, config.max_step,
+        np.random.default_rng(config.seed))
+    with tqdm(total=config.planned_transitions, unit="tr", unit_scale=True, desc="SNAC", disable=None) as bar, \
+            open_executor(args.workers, args.ray) as executor:
         def progress(done, planned, text):
             bar.total = planned
             bar.update(done - bar.n)
             bar.set_postfix_str(text)
-        summary = train(critic, plant, config, progress)
+        summary = train(critic, plant, config, progress, executor)
     critic.save(args.out)
-    result = {"out": str(args.out), "rules": grid.n_rules, "task": args.task, "seed": args.seed,
-              **{k: summary[k] for k in ("transitions", "seconds", "transitions_per_s")}, "passes": summary["history"]}
-    args.text = (f"trained {grid.n_rules} rules on {summary['transitions']:,} transitions in "
-                 f"{summary['seconds']:.1f} s ({summary['transitions_per_s']:,.0f}/s) → {args.out}")
+    n_rules = critic.grid.n_rules
+    result = {"out": str(args.out), "premises": args.premises, "rules": n_rules, "task": args.task, "seed": args.seed,
+              "q": q, **start, **{k: summary[k] for k in ("transitions", "seconds", "transitions_per_s", "rejected_fits")},
+              "passes": summary["history"]}
+    args.text = (f"trained {n_rules} rules ({args.premises} premises) on {summary['transitions']:,} transitions in "
+                 f"{summary['seconds']:.1f} s ({summary['transitions_per_s']:,.0f}/s; "
+                 f"{summary['rejected_fits']} fits dropped by the safeguard) → {args.out}")
     return result

@@ -1,0 +1,41 @@
+"""Ridge least squares on a sparse regressor by preconditioned CGLS, in a fixed order.
+
+    δ = argmin ‖φ δ − r‖² + ρ ‖δ‖²,   ρ = ridge · mean diag(φᵀφ),
+
+one column of δ per column of r.  CGLS (conjugate gradients on the normal equations without
+forming φᵀφ) from δ = 0, preconditioned by the column scaling 1/√(diag(φᵀφ) + ρ), for at most
+`iterations` steps or until the normal residual falls by 10⁶.  Every product runs in scipy's
+sparse kernels and numpy's sums, single-threaded, in a fixed order, so the result does not depend
+on a BLAS thread count.  The fits of SNAC (`vservo.snac`) and of a posture critic's Riccati start
+(`vservo.critic`) use it.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+
+
+def ridge_step(phi: sparse.csr_matrix, residual: np.ndarray, ridge: float, iterations: int = 30) -> np.ndarray:
+    """δ (columns, k) minimising ‖φ δ − residual‖² + ρ‖δ‖² (see the module docstring)."""
+    phi_t = phi.T.tocsr()
+    column2 = np.asarray(phi.multiply(phi).sum(axis=0)).reshape(-1)
+    rho = ridge * column2.mean()
+    scale = (1.0 / np.sqrt(column2 + max(rho, 1e-300)))[:, None]
+    residual = np.array(residual, dtype=float)
+    delta = np.zeros((phi.shape[1], residual.shape[1]))
+    s = (phi_t @ residual) * scale
+    p = s.copy()
+    gamma = np.einsum("ij,ij->j", s, s)
+    stop = 1e-12 * gamma
+    for _ in range(iterations):
+        if np.all(gamma <= stop):
+            break
+        sp = p * scale
+        q = phi @ sp
+        alpha = gamma / np.maximum(np.einsum("ij,ij->j", q, q) + rho * np.einsum("ij,ij->j", sp, sp), 1e-300)
+        delta += alpha * sp
+        residual -= alpha * q
+        s = (phi_t @ residual - rho * delta) * scale
+        gamma, previous = np.einsum("ij,ij->j", s, s), gamma
+        p = s + (gamma / np.maximum(previous, 1e-300)) * p
+    return delta
