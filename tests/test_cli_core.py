@@ -50,7 +50,7 @@ def test_train_writes_a_posture_critic_by_default(capsys, tmp_path):
 def test_evaluate_keys_every_resolver(capsys):
     out = run_json(capsys, "evaluate", "--pairs", "20", "--seed", "3", "--resolvers", "critic,pinv,dls,lqr")
     assert out["seed"] == 3 and out["pairs"] == 20 and out["postures"] == "home"
-    assert out["critic"].endswith("critic.npz") and out["Q"] == (10 * np.eye(3)).tolist()
+    assert out["critic"].endswith("posture_critic.npz") and out["Q"] == (1000 * np.eye(3)).tolist()
     r = out["results"]["home"]
     assert set(r) == {"critic", "pinv", "dls", "lqr"}
     for name, stats in r.items():

@@ -36,7 +36,10 @@ from vservo import kernels
 from vservo.critic import FuzzyCritic
 from vservo.paths import CRITIC_DIR
 
-DEFAULT_CRITIC = CRITIC_DIR / "critic.npz"
+#: The positioning task's critic: posture premises (`vservo train`'s default, seed 0).
+DEFAULT_CRITIC = CRITIC_DIR / "posture_critic.npz"
+#: The paper's critic, fuzzified on the flange position (`vservo train --premises position`), for fidelity runs.
+PAPER_CRITIC = CRITIC_DIR / "critic.npz"
 DEFAULT_POSE_CRITIC = CRITIC_DIR / "pose_critic.npz"
 DEFAULT_MAX_STEP = 0.5
 MAX_STEP_CAP = np.pi  # rad: the largest per-step joint cap accepted
@@ -129,7 +132,7 @@ class CriticResolver(Resolver):
 
     @classmethod
     def default(cls, **kwargs) -> CriticResolver:
-        """The shipped positioning-task critic (data/critic/critic.npz)."""
+        """The shipped positioning-task critic (data/critic/posture_critic.npz, posture premises)."""
         return cls(FuzzyCritic.load(DEFAULT_CRITIC), **kwargs)
 
     @classmethod

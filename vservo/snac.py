@@ -117,15 +117,14 @@ class TrainingConfig:
 
 
 def training_memory_bytes(critic: FuzzyCritic, config: TrainingConfig) -> int:
-    """Bytes the fit holds at its peak, about: the sparse regressors φ of a round (rows × firing
-    rules × m entries, value and index), the normal matrix (each rule meets its neighbours: all
-    rules on the paper grid, 3^D on a posture grid; m² entries each, held three times while
-    summed and factorised) and a batch's firing rules (three steps' worth)."""
+    """Bytes the fit holds at its peak, about: the sparse regressor φ of a round (rows × firing rules
+    × m entries, value and index, held three times: the batches', stacked, transposed), the CGLS
+    vectors (a handful of n_rules·m × m arrays) and a batch's firing rules (three steps' worth).
+    φᵀφ is never formed (`vservo.sparse_fit`)."""
     g, m = critic.grid, critic.Q.shape[0]
     firing = g.n_rules if g.premises == "position" else 2 ** len(g.joints)
-    neighbours = g.n_rules if g.premises == "position" else min(g.n_rules, 3 ** len(g.joints))
     rows = min(config.fit_samples + config.steps, config.batch * config.steps) * config.fit_batches
-    return 16 * rows * firing * m + 48 * g.n_rules * neighbours * m * m + 48 * config.batch * firing
+    return 48 * rows * firing * m + 8 * 8 * g.n_rules * m * m + 48 * config.batch * firing
 
 
 def check_resources(critic: FuzzyCritic, config: TrainingConfig) -> None:
