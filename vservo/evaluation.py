@@ -3,6 +3,10 @@
 A run applies a resolver for `steps` steps, e(k) = x_d − x(θ(k)), θ(k+1) = θ(k) + solve(θ(k), e(k)),
 and records the flange error after every step.  Every resolver is driven through
 its public `solve` on the same pairs, so the figures compare like for like.
+
+Many pairs: `run_pairs` keeps the raw outcome (`PairResults`: final errors in pair order, counts,
+solve time), parts of it merge exactly, and the statistics are taken of the whole; `PairsJob` cuts
+every resolver × family into fixed chunks of pairs that run anywhere (`vservo.parallel`).
 """
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rigmodel.kinematics import PowerCube
-from vservo.resolver import Resolver
+from vservo.resolver import Resolver, make_resolver
 
 TOLERANCE = 0.5e-3  # the paper's 0.5 mm
 MAX_STEPS = 10_000
@@ -62,10 +66,45 @@ def run_to_goal(resolver: Resolver, q_start, x_goal, steps: int = 10, arm: Power
     return Run(np.array(qs), np.array(xs), np.array(dqs), np.array(errs), violations, spent)
 
 
-def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps: int = 10,
-                   progress=None) -> dict:
-    """Statistics over start/goal pairs: fraction within 0.5 mm, median/p99/max error (mm),
-    limit violations, µs per step, and how many runs ever grew past their start error."""
+@dataclass
+class PairResults:
+    """The raw outcome of runs over start/goal pairs, kept so that parts merge exactly: the
+    statistics are taken only of the merged whole (`statistics`), from the same final errors in the
+    same order as one serial run would have them."""
+
+    final: np.ndarray      # (n,) ‖x_d − x‖ after the last step, metres, in pair order
+    violations: int        # joints commanded past a limit, summed over the runs
+    diverged: int          # runs whose error ever grew past their start error
+    solve_seconds: float   # time spent inside resolver.solve
+    steps: int
+
+    @classmethod
+    def merge(cls, parts) -> PairResults:
+        """The parts of consecutive pair ranges, in order, as one."""
+        parts = list(parts)
+        if not parts or len({p.steps for p in parts}) != 1:
+            raise ValueError("PairResults.merge: at least one part, all of the same number of steps")
+        return cls(np.concatenate([p.final for p in parts]), sum(p.violations for p in parts),
+                   sum(p.diverged for p in parts), sum(p.solve_seconds for p in parts), parts[0].steps)
+
+    def statistics(self) -> dict:
+        """Fraction within 0.5 mm, median/p99/max error (mm), limit violations, runs that diverged, µs per step."""
+        mm = self.final * 1e3
+        return {
+            "pairs": int(len(self.final)),
+            "within_0.5mm": float(np.mean(self.final < TOLERANCE)),
+            "median_mm": float(np.median(mm)),
+            "p99_mm": float(np.percentile(mm, 99)),
+            "max_mm": float(mm.max()),
+            "limit_violations": int(self.violations),
+            "diverged": int(self.diverged),
+            "us_per_step": self.solve_seconds / (len(self.final) * self.steps) * 1e6,
+        }
+
+
+def run_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps: int = 10,
+              progress=None) -> PairResults:
+    """`run_to_goal` from every start to its goal; `progress(done)` every 100 pairs and at the end."""
     steps = _check_steps(steps)
     if len(goals) < 1 or len(q_starts) != len(goals):
         raise ValueError(f"evaluate_pairs: as many start postures as goals, at least one; got {len(q_starts)} "
@@ -83,14 +122,72 @@ def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, 
         spent += run.solve_seconds
         if progress and ((i + 1) % 100 == 0 or i + 1 == len(goals)):
             progress(i + 1)
-    mm = final * 1e3
-    return {
-        "pairs": int(len(goals)),
-        "within_0.5mm": float(np.mean(final < TOLERANCE)),
-        "median_mm": float(np.median(mm)),
-        "p99_mm": float(np.percentile(mm, 99)),
-        "max_mm": float(mm.max()),
-        "limit_violations": int(violations),
-        "diverged": int(grew),
-        "us_per_step": spent / (len(goals) * steps) * 1e6,
-    }
+    return PairResults(final, violations, grew, spent, steps)
+
+
+def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps: int = 10,
+                   progress=None) -> dict:
+    """Statistics over start/goal pairs (`PairResults.statistics`)."""
+    return run_pairs(resolver, q_starts, goals, steps, progress).statistics()
+
+
+# ---------------------------------------------------------------------------- scale-out
+CHUNK_PAIRS = 100  # pairs per task: fixed, so that the chunks (and the results) do not depend on the workers
+
+
+@dataclass
+class PairsJob:
+    """Every resolver on the pairs of every posture family, as tasks for `vservo.parallel` executors.
+
+    Shipped once to each worker, which builds its own resolvers from their names and the critic
+    file on first use (compiled kernels are never pickled).  Each pair's run depends on the pair
+    and the resolver only, so chunks evaluated anywhere, merged in pair order, give the serial
+    statistics exactly (`us_per_step`, a timing, aside)."""
+
+    pairs: dict          # posture family → (q_starts (n, 7), goals (n, 3))
+    resolvers: tuple     # resolver names
+    critic: str          # critic file (an absolute path: workers may run elsewhere)
+    q_weight: float      # the LQR reference's Q = q·I
+    steps: int = 10
+
+    def __post_init__(self):
+        self._built = {}
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_built"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._built = {}
+
+    def resolver(self, name: str) -> Resolver:
+        """The resolver `name`, built in this process on first use."""
+        if name not in self._built:
+            self._built[name] = make_resolver(name, self.critic, q_weight=self.q_weight)
+        return self._built[name]
+
+    def chunks(self, size: int = CHUNK_PAIRS) -> list[tuple[str, str, int, int]]:
+        """(family, resolver, first pair, end) of every task, family by family, resolver by resolver."""
+        return [(family, name, lo, min(lo + size, len(goals)))
+                for family, (_, goals) in self.pairs.items() for name in self.resolvers
+                for lo in range(0, len(goals), size)]
+
+
+def run_chunk(job: PairsJob, chunk: tuple[str, str, int, int]) -> PairResults:
+    """One task: a resolver on a range of one family's pairs."""
+    family, name, lo, hi = chunk
+    q_starts, goals = job.pairs[family]
+    return run_pairs(job.resolver(name), q_starts[lo:hi], goals[lo:hi], job.steps)
+
+
+def evaluate_job(job: PairsJob, executor, progress=None, chunk: int = CHUNK_PAIRS) -> dict:
+    """{family: {resolver: statistics}} of `job` run on `executor` (a `vservo.parallel` executor);
+    `progress(family, resolver, pairs)` after every finished chunk (they finish in order)."""
+    tasks = job.chunks(chunk)
+    parts: dict = {}
+    for (family, name, lo, hi), part in zip(tasks, executor.imap(run_chunk, tasks, shared=job)):
+        parts.setdefault((family, name), []).append(part)
+        if progress:
+            progress(family, name, hi - lo)
+    return {family: {name: PairResults.merge(parts[family, name]).statistics() for name in job.resolvers}
+            for family in job.pairs}

@@ -473,6 +473,10 @@ class SimScene:
         proj = p.computeProjectionMatrixFOV(float(fov), width / height, 0.05, 10.0, physicsClientId=self.client)
         return cv2.cvtColor(self._snapshot(int(width), int(height), view, proj), cv2.COLOR_RGB2BGR)
 
+    def seed_noise(self, seed) -> None:
+        """Restart the image-noise stream from `seed` (anything `numpy.random.default_rng` takes)."""
+        self._rng = np.random.default_rng(seed)
+
     def set_effects(self, **changes) -> None:
         """Change image effects, e.g. `set_effects(gain=0.7, noise_std=4)` (see ImageEffects)."""
         self.effects = replace(self.effects, **changes)

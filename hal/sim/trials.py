@@ -11,6 +11,10 @@ uniformly in the image plane:
 redrawn until the whole target lies `VIEW_MARGIN_PX` inside the image and the pose is
 reachable within the joint limits (`SimScene.configuration_for_camera_pose`).
 
+Trial i (`SimTrials.begin(i)`) draws its start and its image noise from streams of its own,
+seeded by (seed, i) (`numpy.random.SeedSequence(seed, spawn_key=(i, stream))`): a trial is the same
+whichever trials ran before it, in whichever process — so trials can run side by side.
+
 Scenarios change what the camera sees during a trial: `effects` (noise σ = 6 grey levels,
 blur σ = 1 px, lighting gain 1 → 0.7 from iteration 6), `dropout` (the target leaves the
 view for iterations 5–8, then comes back).
@@ -116,7 +120,15 @@ class SimTrials:
         self.desired_pose = scene.camera_pose_above_target(depth)
         self.desired_configuration = scene.configuration_for_camera_pose(self.desired_pose)
         self.robot_is_scene = robot_is_scene
+        self.seed = seed
         self._rng = np.random.default_rng(seed)
+
+    def begin(self, trial: int) -> None:
+        """Trial number `trial` from here on: its start draws and its image noise from its own streams (module doc)."""
+        if isinstance(trial, bool) or not isinstance(trial, (int, np.integer)) or trial < 0:
+            raise ValueError(f"trial must be an integer >= 0, got {trial!r}")
+        self._rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(int(trial), 0)))
+        self.scene.seed_noise(np.random.SeedSequence(self.seed, spawn_key=(int(trial), 1)))
 
     def desired_image(self) -> Frame:
         """The frame seen at the desired pose (scenario at frame 0), for s*."""

@@ -1,9 +1,13 @@
 """`vservo evaluate`: every resolver on the same random start/goal pairs.
 
 The JSON result records how it was made — seed, pairs, steps, posture family, critic file,
-Q and R — beside the statistics per posture family and resolver ("results").
+Q and R — beside the statistics per posture family and resolver ("results").  `--workers N`
+and `--ray ADDRESS` run fixed chunks of pairs in worker processes (`vservo.evaluation.PairsJob`):
+the results are those of the serial run, the timing `us_per_step` aside.
 """
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -12,9 +16,10 @@ from rigmodel.kinematics import PowerCube
 from vservo.cli import add_json_flag
 from vservo.cli_types import HelpFormatter, bounded_int, seed
 from vservo.critic import PAPER_REGION, FuzzyCritic
-from vservo.evaluation import evaluate_pairs
+from vservo.evaluation import PairsJob, evaluate_job
+from vservo.parallel import add_scaleout_flags, open_executor
 from vservo.postures import FAMILIES, sample_pairs
-from vservo.resolver import DEFAULT_CRITIC, RESOLVERS, make_resolver
+from vservo.resolver import DEFAULT_CRITIC, RESOLVERS
 
 FIELDS = ("within_0.5mm", "median_mm", "p99_mm", "max_mm", "limit_violations", "diverged", "us_per_step")
 MAX_PAIRS = 100_000
@@ -40,31 +45,57 @@ def register(sub):
     p.add_argument("--postures", choices=FAMILIES + ("both",), default="home",
                    help="start postures: reached from home, drawn at random within limits, or both")
     p.add_argument("--resolvers", type=_resolver_names, default=tuple(RESOLVERS), help="comma-separated subset")
+    add_scaleout_flags(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
-def run(args):
-    arm = PowerCube()
-    critic_path = args.critic or DEFAULT_CRITIC
+class _Bars:
+    """One tqdm bar per family/resolver block on stderr, advanced per finished chunk (chunks finish in order)."""
+
+    def __init__(self, pairs: int):
+        self.pairs, self.block, self.bar = pairs, None, None
+
+    def __call__(self, family: str, name: str, done: int) -> None:
+        if (family, name) != self.block:
+            self.close()
+            self.block = (family, name)
+            self.bar = tqdm(total=self.pairs, desc=f"{family}/{name}", unit="pair", disable=None)
+        self.bar.update(done)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def build_job(critic_path, postures: str, pairs: int, steps: int, seed: int, resolvers) -> tuple[PairsJob, FuzzyCritic]:
+    """The pairs of every posture family (`postures`: a family or "both"), drawn in order from one seeded
+    generator, and the job of evaluating `resolvers` on them; also the critic (its Q and R are reported)."""
     critic = FuzzyCritic.load(critic_path)
     if critic.Q.shape[0] != 3:
         raise ValueError(f"--critic {critic_path}: a {critic.Q.shape[0]}-D (pose) critic; evaluate runs the "
                          "positioning task and needs a 3-D (position) critic")
-    q_weight = float(critic.Q[0, 0])
-    resolvers = {name: make_resolver(name, critic_path, q_weight=q_weight) for name in args.resolvers}
-    families = FAMILIES if args.postures == "both" else (args.postures,)
-    rng = np.random.default_rng(args.seed)
-    results, lines = {}, []
-    for family in families:
-        q0, goals = sample_pairs(arm, rng, args.pairs, family, *PAPER_REGION)
-        block = {}
-        for name, resolver in resolvers.items():
-            with tqdm(total=args.pairs, desc=f"{family}/{name}", unit="pair", disable=None) as bar:
-                block[name] = evaluate_pairs(resolver, q0, goals, args.steps, progress=lambda i: bar.update(i - bar.n))
-        results[family] = block
+    arm = PowerCube()
+    rng = np.random.default_rng(seed)
+    families = FAMILIES if postures == "both" else (postures,)
+    drawn = {family: sample_pairs(arm, rng, pairs, family, *PAPER_REGION) for family in families}
+    return PairsJob(drawn, tuple(resolvers), str(Path(critic_path).resolve()), float(critic.Q[0, 0]), steps), critic
+
+
+def run(args):
+    critic_path = args.critic or DEFAULT_CRITIC
+    job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers)
+    bars = _Bars(args.pairs)
+    try:
+        with open_executor(args.workers, args.ray) as executor:
+            results = evaluate_job(job, executor, progress=bars)
+    finally:
+        bars.close()
+    lines = []
+    for family, block in results.items():
         lines.append(f"{args.pairs} pairs, {args.steps} steps, {family} postures, seed {args.seed} "
-                     f"(critic {critic_path}, Q = {q_weight:g}·I, R = {float(critic.r[0]):g}·I):")
+                     f"(critic {critic_path}, Q = {job.q_weight:g}·I, R = {float(critic.r[0]):g}·I):")
         lines.append(f"  {'resolver':<8}" + "".join(f"{f:>18}" for f in FIELDS))
         for name, r in block.items():
             lines.append(f"  {name:<8}" + "".join(f"{r[f]:>18.4g}" for f in FIELDS))

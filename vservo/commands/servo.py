@@ -19,9 +19,17 @@ Safety: on any interface but `virtual` the arm is shown and confirmation asked u
 without sending one motion command; every way out (Ctrl-C, SIGTERM, an exception, a lost
 camera or bus) halts the arm first, says why, prints the summary so far and exits non-zero
 (130 for SIGINT, 143 for SIGTERM, 1 otherwise); recordings and CAN logs are closed complete.
+
+Scale-out (`--workers N`, `--ray ADDRESS`; simulator trials only — a real arm is one arm): trial i
+runs in a worker process with its own DIRECT scene (`SimTrialJob`), and since every trial draws its
+start and image noise from streams seeded by (seed, i) (`hal.sim.trials`), the per-trial results and
+the summary are those of the serial run (timings aside).  `--record DIR` is written by the workers
+(DIR/trial_NNN each); `--video`, `--plot` and `--gui` show the runs from this process and are
+refused with workers.  A stop signal ends the workers.
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
 import logging
@@ -42,6 +50,7 @@ from vservo.commands.rig import (
     halting,
     load_hand_eye_arg,
 )
+from vservo.parallel import add_scaleout_flags, open_executor
 from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, TASKS, build_pipeline
 from vservo.resolver import RESOLVERS
 from vservo.sequence import SequenceWriter
@@ -82,6 +91,7 @@ def register(sub):
                    help="start rotation ± DEG about the optical axis (default 20)")
     t.add_argument("--start-tilt", type=float, default=0.0, metavar="DEG",
                    help="start tilt up to DEG about a random axis in the image plane (default 0)")
+    add_scaleout_flags(p)
     s = p.add_argument_group("servo")
     s.add_argument("--max-iter", type=int, default=100, help="iterations per run (default 100)")
     s.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic", help="joint resolver (default critic)")
@@ -133,6 +143,15 @@ def check_arguments(args) -> None:
             raise ValueError(f"--{changed[0].replace('_', '-')} applies to simulator trials (--camera sim) only")
     elif args.desired is not None:
         raise ValueError("--desired is for a live camera; the simulator renders s* at the desired pose")
+    if args.workers > 1 or args.ray is not None:
+        if args.backend != "sim":
+            raise ValueError(f"--workers/--ray run simulator trials side by side (--backend sim); --backend "
+                             f"{args.backend} drives one arm: run it without them")
+        if live:
+            raise ValueError("--workers/--ray run simulator trials (--camera sim), not a live servo")
+        shown = [f for f, v in (("--video", args.video), ("--plot", args.plot), ("--gui", args.gui)) if v]
+        if shown:
+            raise ValueError(f"{shown[0]} shows the runs from this process: run it without --workers/--ray")
     if args.record:
         root = Path(args.record)
         if not root.parent.is_dir():
@@ -304,31 +323,19 @@ class Session:
 
     # -------------------------------------------------------------- simulator trials
     def run_trials(self) -> None:
-        from hal.sim.camera import SimCamera
         from hal.sim.robot import SimRobot
-        from hal.sim.scene import DEFAULT_INTRINSICS, SimScene
-        from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
         args = self.args
-        starts = StartDistribution(args.start_offset, args.start_roll, args.start_tilt)
+        if args.workers > 1 or args.ray is not None:
+            return self._run_trials_scaled_out()
         hand_eye = self.hand_eye
-        intr = DEFAULT_INTRINSICS if args.intrinsics is None else _intrinsics_arg(args.intrinsics, 320, 240)
-        # the simulated camera is the one described (a perfect calibration): its pinhole and its lens
-        scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
-                    "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {}),
-                    # the 6-DOF sets see a 1° tilt only through edge pixels: an aliased render hides it
-                    "supersample": 1 if args.features == "paper" else SIX_DOF_SUPERSAMPLE}
+        intr = _sim_intrinsics(args)
         with contextlib.ExitStack() as stack:
-            scene = SimScene(**scene_kw)
-            stack.callback(scene.close)
             sim = args.backend == "sim"
-            camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS[args.scenario])
-            trials = SimTrials(scene, camera, depth=args.depth, starts=starts, seed=args.seed, robot_is_scene=sim)
-            desired = trials.desired_image()
-            pipeline = build_pipeline(_settings(args, hand_eye), intr, args.depth, desired_image=desired.image)
-            pipeline.step(desired.image, trials.desired_configuration)  # compiles the resolver before timing
+            scene, camera, trials, desired, pipeline = _sim_setup(args, hand_eye, intr, stack)
             if sim:
                 robot = SimRobot(scene, kinematic=args.kinematic)
             else:  # an emulated chain starts at the first start: the first trial (or a dry run) begins there
+                trials.begin(0)
                 first_start = trials.draw_start()
                 robot = stack.enter_context(bus_robot(args, first_start))
                 camera.camera.joints = robot.joint_positions
@@ -338,6 +345,7 @@ class Session:
             servo = self._servo(pipeline, camera, robot, recorder, video)
             with halting(robot):
                 for i in range(args.trials):
+                    trials.begin(i)
                     if recorder is not None:
                         recorder.start(i)
                     if sim or not args.dry_run:  # a dry run moves nothing: it servos from where the chain is
@@ -345,6 +353,17 @@ class Session:
                     result = servo.run()
                     truth = trials.outcome(robot.joint_positions())
                     self._finish_run(i, result, truth, recorder)
+
+    def _run_trials_scaled_out(self) -> None:
+        """--workers/--ray: trial i in a worker (`SimTrialJob`), reported here in trial order as they finish."""
+        args = argparse.Namespace(**vars(self.args))
+        for name in ("critic", "record", "hand_eye"):  # files named as the workers will find them
+            if getattr(args, name) is not None:
+                setattr(args, name, str(Path(getattr(args, name)).resolve()))
+        job = SimTrialJob(args, _sim_intrinsics(args))
+        with open_executor(args.workers, args.ray) as executor:
+            for i, (result, truth) in enumerate(executor.imap(run_sim_trial, range(args.trials), shared=job)):
+                self._finish_run(i, result, truth, None)
 
     # -------------------------------------------------------------- one live servo
     def run_live(self) -> None:
@@ -394,6 +413,77 @@ class Session:
                        meta, args.force)
         stack.callback(rec.finish)
         return rec
+
+
+def _sim_intrinsics(args):
+    from hal.sim.scene import DEFAULT_INTRINSICS
+    return DEFAULT_INTRINSICS if args.intrinsics is None else _intrinsics_arg(args.intrinsics, 320, 240)
+
+
+def _sim_setup(args, hand_eye, intr, stack: contextlib.ExitStack):
+    """(scene, scenario camera, trials, s* frame, pipeline) of the simulator trials; the scene closed by `stack`,
+    the resolver compiled before timing."""
+    from hal.sim.camera import SimCamera
+    from hal.sim.scene import SimScene
+    from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
+    starts = StartDistribution(args.start_offset, args.start_roll, args.start_tilt)
+    # the simulated camera is the one described (a perfect calibration): its pinhole and its lens
+    scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
+                "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {}),
+                # the 6-DOF sets see a 1° tilt only through edge pixels: an aliased render hides it
+                "supersample": 1 if args.features == "paper" else SIX_DOF_SUPERSAMPLE}
+    scene = SimScene(**scene_kw)
+    stack.callback(scene.close)
+    camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS[args.scenario])
+    trials = SimTrials(scene, camera, depth=args.depth, starts=starts, seed=args.seed,
+                       robot_is_scene=args.backend == "sim")
+    desired = trials.desired_image()
+    pipeline = build_pipeline(_settings(args, hand_eye), intr, args.depth, desired_image=desired.image)
+    pipeline.step(desired.image, trials.desired_configuration)  # compiles the resolver before timing
+    return scene, camera, trials, desired, pipeline
+
+
+class SimTrialJob:
+    """Simulator trials in worker processes (`vservo.parallel`): each process builds its own DIRECT scene,
+    pipeline, robot and recorder on its first trial and keeps them for the next (never pickled);
+    `run(i)` is trial i of the serial loop, recorded in its own trial_NNN folder."""
+
+    def __init__(self, args, intrinsics):
+        self.args, self.intrinsics = args, intrinsics
+        self._built = None
+
+    def __getstate__(self):
+        return {"args": self.args, "intrinsics": self.intrinsics, "_built": None}
+
+    def _build(self):
+        from hal.sim.robot import SimRobot
+        stack = contextlib.ExitStack()  # lives as long as the worker process
+        session = Session(self.args)
+        scene, camera, trials, desired, pipeline = _sim_setup(self.args, session.hand_eye, self.intrinsics, stack)
+        robot = SimRobot(scene, kinematic=self.args.kinematic)
+        recorder = session._recorder(self.intrinsics, desired.image, stack)
+        return stack, trials, robot, recorder, session._servo(pipeline, camera, robot, recorder)
+
+    def run(self, i: int):
+        """(ServoResult, ground truth) of trial i."""
+        if self._built is None:
+            self._built = self._build()
+        _, trials, robot, recorder, servo = self._built
+        trials.begin(i)
+        if recorder is not None:
+            recorder.start(i)
+        try:
+            trials.place(robot, trials.draw_start())
+            result = servo.run()
+        finally:
+            if recorder is not None:
+                recorder.finish()
+        return result, trials.outcome(robot.joint_positions())
+
+
+def run_sim_trial(job: SimTrialJob, i: int):
+    """One worker task: trial i of `job`."""
+    return job.run(i)
 
 
 def run(args) -> dict:
