@@ -28,6 +28,8 @@ joint limit, and a step the method cannot form finitely.  A step longer than
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
@@ -40,6 +42,7 @@ from vservo.paths import CRITIC_DIR
 DEFAULT_CRITIC = CRITIC_DIR / "posture_critic.npz"
 #: The paper's critic, fuzzified on the flange position (`vservo train --premises position`), for fidelity runs.
 PAPER_CRITIC = CRITIC_DIR / "critic.npz"
+#: The visual servo's pose-task critic: eq. (10) at home with Q = 1000·I (near dead-beat).
 DEFAULT_POSE_CRITIC = CRITIC_DIR / "pose_critic.npz"
 DEFAULT_MAX_STEP = 0.5
 MAX_STEP_CAP = np.pi  # rad: the largest per-step joint cap accepted
@@ -197,6 +200,15 @@ class LQRResolver(Resolver):
         return kernels.finish_step(q, dq, e, self._arm)
 
 
+def shipped_critic(path) -> Path:
+    """`path` itself, or for a bare file name that is not a file here, the shipped critic of that name
+    (data/critic/, e.g. "pose_critic_q10.npz", which the shipped sequences were recorded with)."""
+    path = Path(path)
+    if not path.exists() and path.name == str(path) and (CRITIC_DIR / path.name).is_file():
+        return CRITIC_DIR / path.name
+    return path
+
+
 RESOLVERS = {"critic": CriticResolver, "pinv": PinvResolver, "dls": DLSResolver, "lqr": LQRResolver}
 
 
@@ -212,7 +224,7 @@ def make_resolver(name: str, critic_path=None, q_weight: float | None = None, ta
         raise ValueError(f"unknown resolver {name!r}; choose one of {', '.join(RESOLVERS)}")
     if name == "critic":
         default = DEFAULT_POSE_CRITIC if task == "pose" else DEFAULT_CRITIC
-        return CriticResolver(FuzzyCritic.load(critic_path or default), **kwargs)
+        return CriticResolver(FuzzyCritic.load(shipped_critic(critic_path) if critic_path else default), **kwargs)
     if name == "lqr" and q_weight is not None:
         kwargs.setdefault("q", q_weight)
     return RESOLVERS[name](**kwargs)

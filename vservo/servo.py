@@ -133,6 +133,7 @@ class ServoResult:
     lost_frames: int = 0
     limit_clamps: int = 0
     scaled_steps: int = 0
+    joint_motion_rad: float = 0.0   # Σ_k Σ_i |Δθ_i(k)|: the joint travel the resolver commanded
     records: list[IterationRecord] = field(default_factory=list)
     timings: list[dict] = field(default_factory=list)
     command_times: list[float] = field(default_factory=list)
@@ -145,7 +146,7 @@ class ServoResult:
                 "centroid_error_px": self.centroid_error_px, "area_error_pct": self.area_error_pct,
                 "alpha_error_deg": self.alpha_error_deg, "lost_frames": self.lost_frames,
                 "limit_clamps": self.limit_clamps, "scaled_steps": self.scaled_steps,
-                **timing_summary([self], self.dt),
+                "joint_motion_rad": self.joint_motion_rad, **timing_summary([self], self.dt),
                 "iterations_per_s": self.iterations / self.loop_time if self.loop_time > 0 else None}
 
 
@@ -246,6 +247,8 @@ class Servo:
         res.iterations = k + 1
         res.lost_frames += not rec.valid
         res.limit_clamps += rec.violations
+        if rec.dq is not None:
+            res.joint_motion_rad += float(np.abs(rec.dq).sum())
         if rec.valid:
             c, a, al = feature_errors(rec.error, self.desired_area, self.pipeline.intrinsics)
             res.centroid_error_px, res.area_error_pct, res.alpha_error_deg = c, 100 * a, al

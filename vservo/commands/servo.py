@@ -209,7 +209,8 @@ def _trial_entry(i: int, result, truth: dict | None) -> dict:
     t = {"trial": i, "iterations": d["iterations"], "converged": d["converged"], "stop_reason": d["stop_reason"],
          "centroid_error_px": d["centroid_error_px"], "area_error_pct": d["area_error_pct"],
          "alpha_error_deg": d["alpha_error_deg"], "lost_frames": d["lost_frames"],
-         "limit_clamps": d["limit_clamps"], "scaled_steps": d["scaled_steps"]}
+         "limit_clamps": d["limit_clamps"], "scaled_steps": d["scaled_steps"],
+         "joint_motion_rad": d["joint_motion_rad"]}
     if truth is not None:
         t.update(truth)
         t["success"] = bool(d["converged"] and truth["position_error_mm"] < TOL_POSITION_MM
@@ -225,6 +226,7 @@ def summarize(args, trials: list[dict], results: list) -> dict:
            "scenario": args.scenario, "seed": args.seed, "dry_run": args.dry_run, "trials": len(trials),
            "converged": int(sum(t["converged"] for t in trials)),
            "median_iterations": float(np.median(col("iterations"))) if trials else None,
+           "median_joint_motion_rad": float(np.median(col("joint_motion_rad"))) if trials else None,
            "iterations_per_s": n_iter / loop_time if loop_time > 0 else None, "per_trial": trials}
     if trials and "success" in trials[0]:
         out.update({"success": int(sum(t["success"] for t in trials)),
