@@ -179,7 +179,7 @@ def test_help_shows_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     out = capsys.readouterr().out
-    assert "(default: 500000)" in out and "(default: 0.5)" in out and "(default: 40000)" in out
+    assert "(default: 500000)" in out and "(default: 0.5)" in out and "(default: 80000)" in out
 
 
 def test_features_says_when_the_polarity_is_probably_wrong(capsys, tmp):

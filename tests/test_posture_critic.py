@@ -163,3 +163,31 @@ def test_training_on_two_workers_gives_the_inline_critic_bit_for_bit():
         snac.train(pooled, plant, config, executor=executor)
     assert not np.array_equal(inline.weights, FuzzyCritic.from_riccati_nodes(ARM, SMALL, "position").weights)
     np.testing.assert_array_equal(pooled.weights, inline.weights)
+
+
+def test_the_residual_sweep_is_the_critic_applied_to_the_error_its_step_leaves():
+    """refine: λ̂ = λ₁ + W̄(e − G λ₁), λ₁ = W̄ e — the one-step error (I − G W̄) e becomes (I − G W̄)² e."""
+    grid = PostureGrid.uniform(ARM.limits.lower, ARM.limits.upper, 4)  # interior knots ±1/3 of the range
+    c = FuzzyCritic.from_riccati_nodes(ARM, grid, "position")
+    arm = kernels.pack_arm(ARM, 10.0)
+    rng = np.random.default_rng(8)
+    checked = 0
+    for _ in range(12):  # at an interior rule's posture W̄ is eq. (10)'s W there, a near dead-beat step
+        q = rng.uniform(-1.0, 1.0, size=7)
+        q[list(grid.joints)] = [k[rng.integers(1, 3)] for k in grid.knots]
+        e = rng.normal(scale=1e-5, size=3)
+        x, J = ARM.position_jacobian(q)
+        G = J @ J.T / c.r[0]
+        lam1 = c.costate_batch(q[None], x[None], e[None])[0]
+        lam = lam1 + c.costate_batch(q[None], x[None], (e - G @ lam1)[None])[0]
+        dq, violations = kernels.posture_critic_step(q, e, arm, *c.kernel_params(guard=False, refine=True))
+        if violations or not np.any(dq) or not np.allclose(dq[:6], J.T @ lam / c.r, rtol=1e-9, atol=1e-15):
+            continue  # clamped or halved by the tail
+        one_step = e - J @ (J.T @ lam1 / c.r)
+        np.testing.assert_allclose(e - J @ dq[:6], (np.eye(3) - G @ c.base_weights(q[None], grid.active(q[None]))[0])
+                                   @ one_step, rtol=1e-8, atol=1e-18)
+        assert np.linalg.norm(e - J @ dq[:6]) < np.linalg.norm(one_step) < np.linalg.norm(e)
+        checked += 1
+    assert checked >= 8
+    with pytest.raises(ValueError, match="posture critic"):
+        CriticResolver(FuzzyCritic.from_riccati(ARM.position_jacobian(HOME)[1]), refine=True)

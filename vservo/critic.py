@@ -167,8 +167,10 @@ class FuzzyGrid:
 
 #: The posture premises by default: θ2..θ6 (θ1 is the shoulder frame, θ7 does not move the flange).
 POSTURE_JOINTS = (1, 2, 3, 4, 5)
-#: Zones per premise joint by default: the pivots θ2, θ4, θ6 (±115°) 5, the rolls θ3, θ5 (±160°) 7.
-POSTURE_ZONES = (5, 7, 5, 7, 5)
+#: Zones per premise joint by default: 5 for the shoulder and wrist pivots θ2, θ6 (±115°), 7 for the
+#: rolls θ3, θ5 (±160°) and the elbow θ4 (measured: 76.1 % of random-posture pairs within 0.5 mm against
+#: 74.5 % with 5 elbow zones, on the same 2 000 pairs).
+POSTURE_ZONES = (5, 7, 7, 7, 5)
 MAX_POSTURE_RULES = 200_000
 
 
@@ -214,6 +216,19 @@ class PostureGrid:
             raise ValueError(f"posture grid: zones must be whole numbers ≥ 2 per axis, got {zones.tolist()}")
         lower, upper = np.asarray(lower, float), np.asarray(upper, float)
         return cls(tuple(np.linspace(lower[j], upper[j], int(z)) for j, z in zip(joints, zones)), joints)
+
+    @classmethod
+    def from_postures(cls, postures, lower, upper, zones=POSTURE_ZONES, joints=POSTURE_JOINTS) -> PostureGrid:
+        """Knots placed where the postures are: the inner knots of each premise joint at the quantiles
+        k/(Z − 1) of its angles over `postures`, the outer ones at [lower_j, upper_j] (the joint limits)."""
+        zones = np.broadcast_to(np.asarray(zones), (len(joints),))
+        postures, lower, upper = np.atleast_2d(postures), np.asarray(lower, float), np.asarray(upper, float)
+        knots = []
+        for j, z in zip(joints, zones):
+            k = np.quantile(np.clip(postures[:, j], lower[j], upper[j]), np.linspace(0.0, 1.0, int(z)))
+            k[0], k[-1] = lower[j], upper[j]
+            knots.append(k)
+        return cls(tuple(knots), joints)
 
     @property
     def zones(self) -> tuple:
@@ -359,7 +374,7 @@ class FuzzyCritic:
         active = self.grid.active(q, x) if active is None else active
         return np.einsum("nij,nj->ni", self.base_weights(q, active), E)
 
-    def kernel_params(self, guard: bool, limit_margin: float = 0.0) -> tuple:
+    def kernel_params(self, guard: bool, limit_margin: float = 0.0, refine: bool = False) -> tuple:
         """The packed arguments of the compiled step: (params,) for `vservo.kernels.critic_step` (paper
         grid), (head, weights) for `vservo.kernels.posture_critic_step` (layouts documented there)."""
         m, n = self.Q.shape[0], self.r.shape[0]
@@ -369,12 +384,12 @@ class FuzzyCritic:
         g = self.grid
         if g.premises == "posture":
             d = len(g.joints)
-            head = np.zeros((d + 1, max(3 + max(g.zones), 4 + n)))
+            head = np.zeros((d + 1, max(3 + max(g.zones), 5 + n)))
             for j, (knots, joint, stride) in enumerate(zip(g.knots, g.joints, g.strides)):
                 head[j, :3] = (len(knots), joint, stride)
                 head[j, 3:3 + len(knots)] = knots
-            head[d, :4] = (1.0 if guard else 0.0, limit_margin, m, d)
-            head[d, 4:4 + n] = 1.0 / self.r
+            head[d, :5] = (1.0 if guard else 0.0, limit_margin, m, d, 1.0 if refine else 0.0)
+            head[d, 5:5 + n] = 1.0 / self.r
             return head, np.ascontiguousarray(self.weights.reshape(g.n_rules, m * m))
         params = np.zeros((4 + m * m, max(5 + max(g.zones), 3 + n, g.n_rules)))
         s, sig = g.spacing, g.sigma

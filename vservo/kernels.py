@@ -314,9 +314,12 @@ def posture_critic_step(q, e, arm, head, weights):
     """Δθ = R⁻¹ Jᵀ λ̂ with posture premises (`vservo.critic.PostureGrid`); no inverse.
 
     λ̂ = R_z(θ1) W̄ R_z(θ1)ᵀ e,  W̄ = Σ_r μ̄_r W_r over the 2^D firing rules (`firing_rules`).
+    With `refine`, one residual sweep: λ̂ ← λ̂ + R_z W̄ R_zᵀ (e − G λ̂), G = J R⁻¹ Jᵀ — the critic applied
+    to the error its own step leaves by the plant model e(k+1) = e − J Δθ (a two-step look-ahead,
+    still products only: if the one-step error is I − G W̄ = ε, it becomes ε²).
     `head` rows 0..D−1: [Z_j, joint_j, stride_j, t_0 … t_{Z−1}]; row D: [guard, limit margin, m, D,
-    1/r_1, …, 1/r_n]; `weights` (n_rules, m·m) row r = W_r row-major.  Then as `critic_step`:
-    limit-aware R, guard, shared tail.
+    refine, 1/r_1, …, 1/r_n]; `weights` (n_rules, m·m) row r = W_r row-major.  Then as
+    `critic_step`: limit-aware R, guard, shared tail.
     """
     code, e = admit(q, e, arm)
     if code != 0:
@@ -326,27 +329,51 @@ def posture_critic_step(q, e, arm, head, weights):
     m, d = int(head[last, 2]), int(head[last, 3])
     jac = _task_jacobian(jt, axes, m)
     n = jac.shape[1]
-    scratch = np.empty(m * m + 2 * m + n)
+    firing = 1 << d
+    scratch = np.empty(m * m + 4 * m + n + firing)
     mixed = scratch[:m * m]
     rotated, lam = scratch[m * m:m * m + m], scratch[m * m + m:m * m + 2 * m]
-    dq = scratch[m * m + 2 * m:]
-    rules, weights_of = np.empty(1 << d, np.int64), np.empty(1 << d)
+    residual, correction = scratch[m * m + 2 * m:m * m + 3 * m], scratch[m * m + 3 * m:m * m + 4 * m]
+    dq = scratch[m * m + 4 * m:m * m + 4 * m + n]
+    weights_of = scratch[m * m + 4 * m + n:]
+    rules = np.empty(firing, np.int64)
     firing_rules(q, head, d, rules, weights_of)
     mixed[:] = 0.0
-    for k in range(1 << d):
+    for k in range(firing):
         if weights_of[k] != 0.0:
             _accumulate(mixed, weights[rules[k]], weights_of[k])
     c1, s1 = math.cos(q[0]), math.sin(q[0])
-    for b in range(0, m, 3):  # e_s = R_z(θ1)ᵀ e, blockwise
-        rotated[b], rotated[b + 1], rotated[b + 2] = c1 * e[b] + s1 * e[b + 1], c1 * e[b + 1] - s1 * e[b], e[b + 2]
+    r_inv = head[last, 5:5 + n]
+    _shoulder_costate(mixed, c1, s1, e, rotated, lam)
+    if head[last, 4] != 0.0:  # one residual sweep: λ̂ ← λ̂ + W̄ (e − G λ̂), G = J R⁻¹ Jᵀ
+        for r in range(m):
+            residual[r] = e[r]
+        for i in range(n):
+            acc = 0.0
+            for k in range(m):
+                acc += jac[k, i] * lam[k]
+            acc *= r_inv[i]
+            for r in range(m):
+                residual[r] -= jac[r, i] * acc
+        _shoulder_costate(mixed, c1, s1, residual, rotated, correction)
+        for r in range(m):
+            lam[r] += correction[r]
+    return _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, head[last, 1], head[last, 0] != 0.0, dq)
+
+
+@numba.njit(**_EXACT)
+def _shoulder_costate(mixed, c1, s1, x, rotated, out):
+    """out ← R_z(θ1) W̄ R_z(θ1)ᵀ x (blockwise rotations for a pose task), W̄ = mixed (m·m, row-major)."""
+    m = out.shape[0]
+    for b in range(0, m, 3):
+        rotated[b], rotated[b + 1], rotated[b + 2] = c1 * x[b] + s1 * x[b + 1], c1 * x[b + 1] - s1 * x[b], x[b + 2]
     for i in range(m):
         acc = 0.0
         for k in range(m):
             acc += mixed[m * i + k] * rotated[k]
-        lam[i] = acc
-    for b in range(0, m, 3):  # λ̂ = R_z(θ1) λ̂_s
-        lam[b], lam[b + 1] = c1 * lam[b] - s1 * lam[b + 1], s1 * lam[b] + c1 * lam[b + 1]
-    return _critic_tail(q, e, lam, jac, xt, axes, arm, head[last, 4:4 + n], head[last, 1], head[last, 0] != 0.0, dq)
+        out[i] = acc
+    for b in range(0, m, 3):
+        out[b], out[b + 1] = c1 * out[b] - s1 * out[b + 1], s1 * out[b] + c1 * out[b + 1]
 
 
 @numba.njit(**_EXACT)
@@ -356,10 +383,10 @@ def firing_rules(q, head, d, rules, weights):
     On premise axis j (joint θ_j, clipped to the knots, in knot interval k_j at fraction t_j) the
     two neighbouring knots weigh 1 − t_j and t_j, so the rule r = Σ_j (k_j + c_j) stride_j of corner
     c ∈ {0, 1}^D weighs Π_j (c_j ? t_j : 1 − t_j).  `head` as in `posture_critic_step`."""
-    base = 0
-    for corner in range(1 << d):
-        weights[corner] = 1.0
-    for j in range(d):
+    weights[0] = 1.0
+    rules[0] = 0
+    filled = 1
+    for j in range(d):  # doubling: the corners with c_j = 1 are those with c_j = 0, one knot on
         row = head[j]
         z, stride = int(row[0]), int(row[2])
         theta = min(max(q[int(row[1])], row[3]), row[2 + z])
@@ -367,15 +394,11 @@ def firing_rules(q, head, d, rules, weights):
         while k < z - 2 and theta >= row[4 + k]:
             k += 1
         t = (theta - row[3 + k]) / (row[4 + k] - row[3 + k])
-        base += k * stride
-        for corner in range(1 << d):
-            weights[corner] *= t if (corner >> j) & 1 else 1.0 - t
-    for corner in range(1 << d):
-        rule = base
-        for j in range(d):
-            if (corner >> j) & 1:
-                rule += int(head[j, 2])
-        rules[corner] = rule
+        for c in range(filled):
+            w, r = weights[c], rules[c] + k * stride
+            weights[c], rules[c] = w * (1.0 - t), r
+            weights[c + filled], rules[c + filled] = w * t, r + stride
+        filled *= 2
 
 
 @numba.njit(**_ARITHMETIC)

@@ -117,19 +117,25 @@ class CriticResolver(Resolver):
     0 turns it off) makes R grow as r·(margin + |Δθ_i|)/d_i for a joint moving
     toward a limit d_i away, so the critic never asks a joint for more than its
     remaining range and steers the others instead of running into the clamp.
+    `refine` (a posture critic's default) adds one residual sweep of the critic on the error its own
+    step leaves by the plant model (`vservo.kernels.posture_critic_step`).
     """
 
     name = "critic"
 
     def __init__(self, critic: FuzzyCritic, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP,
-                 guard: bool = True, limit_margin: float = 0.1):
+                 guard: bool = True, limit_margin: float = 0.1, refine: bool | None = None):
         self._kernel = kernels.posture_critic_step if critic.grid.premises == "posture" else kernels.critic_step
         self._kernels = (self._kernel,)
         super().__init__(arm, max_step)
         if not (np.isfinite(limit_margin) and 0 <= limit_margin <= 1):
             raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
         self.critic = critic
-        self._params = critic.kernel_params(guard, limit_margin)
+        posture = critic.grid.premises == "posture"
+        if refine and not posture:
+            raise ValueError("critic: refine (the residual sweep) needs a posture critic")
+        self.refine = posture if refine is None else bool(refine)
+        self._params = critic.kernel_params(guard, limit_margin, **({"refine": self.refine} if posture else {}))
         self.task_dim = critic.Q.shape[0]
         self._step_shapes = ((6,),) if self.task_dim == 6 else ((3,), (4,))
 

@@ -63,7 +63,7 @@ def register(sub):
     p.add_argument("--r", type=positive_float(1e6), default=1.0, help="R = r·I (rad⁻²)")
     p.add_argument("--postures", choices=TRAINING_FAMILIES,
                    help="start-posture family (default: mixed for posture premises, home for position premises)")
-    p.add_argument("--fit-postures", type=bounded_int(1, MAX_FIT_POSTURES), default=40_000,
+    p.add_argument("--fit-postures", type=bounded_int(1, MAX_FIT_POSTURES), default=80_000,
                    help="postures (three quarters random, a quarter home-reached) the Riccati start of a posture "
                         "critic is fitted on")
     p.add_argument("--validation", type=bounded_int(0, 1_000_000), default=1_000,
@@ -84,19 +84,20 @@ def register(sub):
 
 def build_critic(arm: PowerCube, premises: str, task: str, zones, q: float, r: float, fit_postures: int,
                  seed_: int) -> tuple[FuzzyCritic, dict]:
-    """The untrained critic: the paper's (every W_i eq. (10)'s at home) or a posture critic whose
-    rules start at eq. (10) at their own postures and are then Riccati-fitted (`fit_riccati`)."""
+    """The untrained critic: the paper's (every W_i eq. (10)'s at home) or a posture critic whose knots
+    sit at the quantiles of the fit postures, whose rules start at eq. (10) at their own postures and
+    are then Riccati-fitted over those postures (`fit_riccati`)."""
     if premises == "position":
         grid = FuzzyGrid(zones=tuple(zones or (5,)) * (3 if len(zones or (5,)) == 1 else 1))
         jac_home = arm.position_jacobian(HOME)[1] if task == "position" else arm.jacobian(HOME)
         return FuzzyCritic.from_riccati(jac_home, grid, q=q, r=r, settings={"reference": "HOME", "task": task}), {}
     zones = tuple(zones or POSTURE_ZONES)
-    grid = PostureGrid.uniform(arm.limits.lower, arm.limits.upper,
-                               zones * len(POSTURE_JOINTS) if len(zones) == 1 else zones)
-    critic = FuzzyCritic.from_riccati_nodes(arm, grid, task, q=q, r=r)
     rng = np.random.default_rng([seed_, 1])
     lower, upper = np.array(PAPER_REGION[0]) - 0.1, np.array(PAPER_REGION[1]) + 0.1
     postures = sample_postures(arm, rng, fit_postures, "mixed", lower, upper)
+    grid = PostureGrid.from_postures(postures, arm.limits.lower, arm.limits.upper,
+                                     zones * len(POSTURE_JOINTS) if len(zones) == 1 else zones)
+    critic = FuzzyCritic.from_riccati_nodes(arm, grid, task, q=q, r=r)
     residual = critic.fit_riccati(arm, postures)
     critic.settings["riccati_fit"] = {"postures": fit_postures, "relative_residual": residual}
     return critic, {"riccati_fit_residual": residual}
