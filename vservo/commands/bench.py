@@ -13,7 +13,7 @@ from vservo.cli import add_json_flag
 from vservo.cli_types import HelpFormatter
 
 SECTIONS = ("resolver", "kinematics", "training", "frontend", "can_cycle", "bus_budget", "loop")
-ON_REQUEST = ("fuzz", "scaleout", "servo_tradeoff")
+ON_REQUEST = ("fuzz", "scaleout", "servo_tradeoff", "online")
 
 
 def register(sub):

@@ -1,0 +1,57 @@
+"""Bench section "online" (on request): what bounded online SNAC updates (`vservo.online`) buy.
+
+Two disjoint sets of random-posture start/goal pairs (10 steps each, the shipped posture critic):
+the critic adapts while it runs the first set, then is measured frozen on the second, beside the
+untouched critic on both sets.  Fractions within 0.5 mm after 10 steps.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from rigmodel.kinematics import PowerCube
+from vservo.critic import PAPER_REGION, FuzzyCritic
+from vservo.evaluation import TOLERANCE
+from vservo.online import OnlineCritic
+from vservo.postures import sample_pairs
+from vservo.resolver import DEFAULT_CRITIC, CriticResolver
+
+SETTINGS = ((0.2, 0.25), (0.05, 0.1), (0.02, 0.05))  # (learning rate, trust radius)
+
+
+def _run(arm, solver, adapt: bool, starts, goals) -> float:
+    reached = 0
+    for q, goal in zip(starts, goals):
+        q = q.copy()
+        e = goal - arm.position_jacobian(q)[0]
+        for _ in range(10):
+            dq = solver.solve(q, e)
+            q_next = q + dq
+            e_next = goal - arm.position_jacobian(q_next)[0]
+            if adapt:
+                solver.adapt(q, e, dq, q_next, e_next)
+            q, e = q_next, e_next
+        reached += np.linalg.norm(e) < TOLERANCE
+    return reached / len(goals)
+
+
+def run(quick: bool):
+    arm = PowerCube()
+    pairs = 200 if quick else 1000
+    rng = np.random.default_rng(0)
+    lower, upper = np.array(PAPER_REGION[0]), np.array(PAPER_REGION[1])
+    learn, test = sample_pairs(arm, rng, pairs, "random", lower, upper), sample_pairs(arm, rng, pairs, "random",
+                                                                                      lower, upper)
+    fresh = lambda: CriticResolver(FuzzyCritic.load(DEFAULT_CRITIC))  # noqa: E731
+    result = {"frozen": {"learn_set": _run(arm, fresh(), False, *learn), "test_set": _run(arm, fresh(), False, *test)}}
+    lines = [f"online SNAC, {pairs} random-posture pairs to learn on and {pairs} others to test on:",
+             f"  frozen critic              learn set {result['frozen']['learn_set']:.3f}   test set "
+             f"{result['frozen']['test_set']:.3f}"]
+    for eta, trust in SETTINGS:
+        online = OnlineCritic(fresh(), learning_rate=eta, trust=trust)
+        during = _run(arm, online, True, *learn)
+        after = _run(arm, online.resolver, False, *test)
+        result[f"eta={eta:g},trust={trust:g}"] = {"learn_set_while_adapting": during, "test_set_after": after,
+                                                   "updates": online.updates, "skipped": online.skipped}
+        lines.append(f"  η = {eta:<5g} trust = {trust:<5g} learn set {during:.3f}   test set {after:.3f}   "
+                     f"({online.updates} updates, {online.skipped} transitions skipped)")
+    return result, "\n".join(lines)
