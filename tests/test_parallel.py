@@ -212,3 +212,20 @@ def test_ray_maps_in_order_with_a_shared_object_and_returns_errors_as_they_were(
 def test_evaluate_on_ray_equals_the_serial_run(capsys, critic, serial, ray_cluster):
     on_ray = run_json(capsys, *EVALUATE, "--critic", critic, "--ray", "local")
     assert without_timings(on_ray) == without_timings(serial["evaluate"])
+
+
+def test_training_on_ray_gives_the_local_critic_exactly(ray_cluster):
+    """SNAC's batches of a round run as Ray tasks; the fit sums them in batch order: the same critic."""
+    from rigmodel.kinematics import PowerCube
+    from vservo import snac
+    from vservo.critic import PAPER_REGION, FuzzyCritic, PostureGrid
+    arm = PowerCube()
+    grid = PostureGrid.uniform(arm.limits.lower, arm.limits.upper, (3, 4, 3, 4, 3))
+    config = snac.TrainingConfig(points=400, steps=4, radii=(0.05,), batch=100, pool=100, fit_samples=200,
+                                 fit_batches=2, validation=0, max_passes=1, postures="mixed", seed=3)
+    plant = snac.ArmPlant(arm, *PAPER_REGION, "mixed", config.pool, config.max_step, np.random.default_rng(0))
+    local, remote = (FuzzyCritic.from_riccati_nodes(arm, grid, "position") for _ in range(2))
+    snac.train(local, plant, config)
+    with open_executor(2, "local") as ex:
+        snac.train(remote, plant, config, executor=ex)
+    np.testing.assert_array_equal(remote.weights, local.weights)

@@ -67,8 +67,10 @@ logger = logging.getLogger(__name__)
 
 MAX_WORKERS = 64
 RAY_MISSING = "--ray needs the optional dependency ray: pip install 'vservo[ray]'"
+# Not NUMBA_NUM_THREADS: numba re-reads it, and a value that differs from its launched pool's (Ray resets a
+# worker's environment between tasks) is an error; `numba.set_num_threads` limits the pool instead.
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
-                     "NUMEXPR_NUM_THREADS", "NUMBA_NUM_THREADS")
+                     "NUMEXPR_NUM_THREADS")
 _KEEP_SHARED = 4  # shared objects a worker process keeps (the most recently used)
 _PR_SET_PDEATHSIG = 1  # prctl(2)
 CONNECT_TIMEOUT = 5.0  # s: a host:port that does not answer is an error (Ray itself retries for minutes)
@@ -99,8 +101,8 @@ def pin_threads() -> None:
         os.environ[name] = "1"
     from threadpoolctl import threadpool_limits
     threadpool_limits(1)
-    if "numba" in sys.modules:
-        sys.modules["numba"].set_num_threads(1)
+    import numba
+    numba.set_num_threads(1)
 
 
 # ---------------------------------------------------------------------------- shared objects
