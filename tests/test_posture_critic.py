@@ -189,5 +189,10 @@ def test_the_residual_sweep_is_the_critic_applied_to_the_error_its_step_leaves()
         assert np.linalg.norm(e - J @ dq[:6]) < np.linalg.norm(one_step) < np.linalg.norm(e)
         checked += 1
     assert checked >= 8
-    with pytest.raises(ValueError, match="posture critic"):
-        CriticResolver(FuzzyCritic.from_riccati(ARM.position_jacobian(HOME)[1]), refine=True)
+    paper = FuzzyCritic.from_riccati(ARM.position_jacobian(HOME)[1], q=1000.0)  # the sweep on the paper's critic
+    e = np.array([2e-5, -1e-5, 1e-5])
+    x, J = ARM.position_jacobian(HOME)
+    lam1 = paper.costate_batch(HOME[None], x[None], e[None])[0]
+    lam = lam1 + paper.costate_batch(HOME[None], x[None], (e - J @ J.T @ lam1)[None])[0]
+    dq, _ = kernels.critic_step(HOME, e, arm, *paper.kernel_params(guard=False, refine=True))
+    np.testing.assert_allclose(dq[:6], J.T @ lam, rtol=1e-9)

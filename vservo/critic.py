@@ -391,7 +391,7 @@ class FuzzyCritic:
             head[d, :5] = (1.0 if guard else 0.0, limit_margin, m, d, 1.0 if refine else 0.0)
             head[d, 5:5 + n] = 1.0 / self.r
             return head, np.ascontiguousarray(self.weights.reshape(g.n_rules, m * m))
-        params = np.zeros((4 + m * m, max(5 + max(g.zones), 3 + n, g.n_rules)))
+        params = np.zeros((4 + m * m, max(5 + max(g.zones), 4 + n, g.n_rules)))
         s, sig = g.spacing, g.sigma
         for j in range(3):
             k = np.arange(g.zones[j])
@@ -399,6 +399,7 @@ class FuzzyCritic:
             params[j, 5:5 + g.zones[j]] = np.exp(-(k * s[j]) ** 2 / (2 * sig[j] ** 2))
         params[3, :3] = (1.0 if guard else 0.0, limit_margin, m)
         params[3, 3:3 + n] = 1.0 / self.r
+        params[3, 3 + n] = 1.0 if refine else 0.0
         params[4:, :g.n_rules] = self.weights.reshape(g.n_rules, m * m).T
         return (params,)
 

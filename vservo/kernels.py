@@ -265,12 +265,13 @@ def critic_step(q, e, arm, params):
     n = jac.shape[1]
     zx, zy, zz = int(params[0, 0]), int(params[1, 0]), int(params[2, 0])
     n_rules = zx * zy * zz
-    scratch = np.empty(zx + zy + zz + n_rules + mm + m + n)
+    scratch = np.empty(zx + zy + zz + n_rules + mm + 4 * m + n)
     gx, gy, gz = scratch[:zx], scratch[zx:zx + zy], scratch[zx + zy:zx + zy + zz]
     mu = scratch[zx + zy + zz:zx + zy + zz + n_rules]
     mixed = scratch[zx + zy + zz + n_rules:zx + zy + zz + n_rules + mm]
     lam = scratch[zx + zy + zz + n_rules + mm:zx + zy + zz + n_rules + mm + m]
-    dq = scratch[zx + zy + zz + n_rules + mm + m:]
+    sweep = scratch[zx + zy + zz + n_rules + mm + m:zx + zy + zz + n_rules + mm + 4 * m]
+    dq = scratch[zx + zy + zz + n_rules + mm + 4 * m:]
     total = (_axis_memberships(xt[0], params[0], gx) * _axis_memberships(xt[1], params[1], gy)
              * _axis_memberships(xt[2], params[2], gz))
     for a in range(zx):  # μ̄ = gx gy gz / (Σgx Σgy Σgz): normalised once
@@ -283,12 +284,35 @@ def critic_step(q, e, arm, params):
                 mu[r] = gab * gz[c]
                 r += 1
     _mix(params, mu, mixed)
+    r_inv = params[3, 3:3 + n]
     for i in range(m):
         acc = 0.0
         for k in range(m):
             acc += mixed[m * i + k] * e[k]
         lam[i] = acc
-    return _critic_tail(q, e, lam, jac, xt, axes, arm, params[3, 3:3 + n], params[3, 1], params[3, 0] != 0.0, dq)
+    if params[3, 3 + n] != 0.0:  # base-frame consequents: the sweep without a turn
+        _residual_sweep(mixed, 1.0, 0.0, e, jac, r_inv, lam, sweep)
+    return _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, params[3, 1], params[3, 0] != 0.0, dq)
+
+
+@numba.njit(**_EXACT)
+def _residual_sweep(mixed, c1, s1, e, jac, r_inv, lam, scratch):
+    """λ̂ ← λ̂ + R_z W̄ R_zᵀ (e − G λ̂), G = J R⁻¹ Jᵀ: the critic applied to the error its own step leaves
+    by the plant model e(k+1) = e − J Δθ (a one-step error I − G W̄ = ε becomes ε²).  scratch ≥ 3m."""
+    m, n = jac.shape
+    residual, rotated, correction = scratch[:m], scratch[m:2 * m], scratch[2 * m:3 * m]
+    for r in range(m):
+        residual[r] = e[r]
+    for i in range(n):
+        acc = 0.0
+        for k in range(m):
+            acc += jac[k, i] * lam[k]
+        acc *= r_inv[i]
+        for r in range(m):
+            residual[r] -= jac[r, i] * acc
+    _shoulder_costate(mixed, c1, s1, residual, rotated, correction)
+    for r in range(m):
+        lam[r] += correction[r]
 
 
 @numba.njit(**_EXACT)
@@ -330,12 +354,12 @@ def posture_critic_step(q, e, arm, head, weights):
     jac = _task_jacobian(jt, axes, m)
     n = jac.shape[1]
     firing = 1 << d
-    scratch = np.empty(m * m + 4 * m + n + firing)
+    scratch = np.empty(m * m + 5 * m + n + firing)
     mixed = scratch[:m * m]
     rotated, lam = scratch[m * m:m * m + m], scratch[m * m + m:m * m + 2 * m]
-    residual, correction = scratch[m * m + 2 * m:m * m + 3 * m], scratch[m * m + 3 * m:m * m + 4 * m]
-    dq = scratch[m * m + 4 * m:m * m + 4 * m + n]
-    weights_of = scratch[m * m + 4 * m + n:]
+    sweep = scratch[m * m + 2 * m:m * m + 5 * m]
+    dq = scratch[m * m + 5 * m:m * m + 5 * m + n]
+    weights_of = scratch[m * m + 5 * m + n:]
     rules = np.empty(firing, np.int64)
     firing_rules(q, head, d, rules, weights_of)
     mixed[:] = 0.0
@@ -345,19 +369,8 @@ def posture_critic_step(q, e, arm, head, weights):
     c1, s1 = math.cos(q[0]), math.sin(q[0])
     r_inv = head[last, 5:5 + n]
     _shoulder_costate(mixed, c1, s1, e, rotated, lam)
-    if head[last, 4] != 0.0:  # one residual sweep: λ̂ ← λ̂ + W̄ (e − G λ̂), G = J R⁻¹ Jᵀ
-        for r in range(m):
-            residual[r] = e[r]
-        for i in range(n):
-            acc = 0.0
-            for k in range(m):
-                acc += jac[k, i] * lam[k]
-            acc *= r_inv[i]
-            for r in range(m):
-                residual[r] -= jac[r, i] * acc
-        _shoulder_costate(mixed, c1, s1, residual, rotated, correction)
-        for r in range(m):
-            lam[r] += correction[r]
+    if head[last, 4] != 0.0:
+        _residual_sweep(mixed, c1, s1, e, jac, r_inv, lam, sweep)
     return _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, head[last, 1], head[last, 0] != 0.0, dq)
 
 

@@ -117,8 +117,8 @@ class CriticResolver(Resolver):
     0 turns it off) makes R grow as r·(margin + |Δθ_i|)/d_i for a joint moving
     toward a limit d_i away, so the critic never asks a joint for more than its
     remaining range and steers the others instead of running into the clamp.
-    `refine` (a posture critic's default) adds one residual sweep of the critic on the error its own
-    step leaves by the plant model (`vservo.kernels.posture_critic_step`).
+    `refine` (default: on for a posture critic, off for the paper's) adds one residual sweep of the
+    critic on the error its own step leaves by the plant model (`vservo.kernels._residual_sweep`).
     """
 
     name = "critic"
@@ -131,11 +131,8 @@ class CriticResolver(Resolver):
         if not (np.isfinite(limit_margin) and 0 <= limit_margin <= 1):
             raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
         self.critic = critic
-        posture = critic.grid.premises == "posture"
-        if refine and not posture:
-            raise ValueError("critic: refine (the residual sweep) needs a posture critic")
-        self.refine = posture if refine is None else bool(refine)
-        self._params = critic.kernel_params(guard, limit_margin, **({"refine": self.refine} if posture else {}))
+        self.refine = critic.grid.premises == "posture" if refine is None else bool(refine)
+        self._params = critic.kernel_params(guard, limit_margin, self.refine)
         self.task_dim = critic.Q.shape[0]
         self._step_shapes = ((6,),) if self.task_dim == 6 else ((3,), (4,))
 
