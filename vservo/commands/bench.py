@@ -1,8 +1,10 @@
 """`vservo bench`: every side-by-side benchmark section, in one process.
 
 A section is a module `vservo.bench.<name>` with `run(quick: bool) -> (dict, str)`:
-its result (for --json) and a text table.  "fuzz" (minutes: 10⁵ fuzzed calls per resolver in
-fresh processes, every compile order, cold and warm numba cache) runs only when asked for.
+its result (for --json) and a text table.  The long ones run only when asked for: "fuzz" (minutes:
+10⁵ fuzzed calls per resolver in fresh processes, every compile order, cold and warm numba cache),
+"scaleout" (serial against a process pool and a local Ray cluster), "servo_tradeoff" (the pose
+critic's Q against servo iterations) and "online" (what online SNAC updates buy).
 """
 from __future__ import annotations
 
@@ -17,7 +19,8 @@ ON_REQUEST = ("fuzz", "scaleout", "servo_tradeoff", "online")
 
 
 def register(sub):
-    p = sub.add_parser("bench", help="side-by-side timings: resolvers, training, front end, CAN cycle, bus budget, loop",
+    p = sub.add_parser("bench", help="side-by-side timings: resolvers, kinematics, training, front end, CAN cycle, "
+                                     "bus budget, loop",
                        formatter_class=HelpFormatter, description=__doc__.splitlines()[0])
     p.add_argument("--only", choices=SECTIONS + ON_REQUEST, action="append",
                    help=f"run only these sections (repeatable; default: {', '.join(SECTIONS)}; "
