@@ -1,4 +1,7 @@
-"""A `hal.Robot` for tests: records every command that passes the base class's checks."""
+"""Shared test helpers: a `hal.Robot` that records every command passing the base class's checks, and
+`until`, a bounded wait for a condition."""
+import time
+
 import numpy as np
 
 from hal.base import JointState, Robot
@@ -49,3 +52,11 @@ class FakeRobot(Robot):
 
     def wait(self, timeout=None):
         self.waits += 1
+
+
+def until(condition, what: str, limit: float = 5.0, poll: float = 0.002) -> None:
+    """Wait for condition() to hold; fail the test naming `what` if it does not within `limit` seconds."""
+    deadline = time.monotonic() + limit
+    while not condition():
+        assert time.monotonic() < deadline, f"{what} did not happen"
+        time.sleep(poll)

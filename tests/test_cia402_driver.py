@@ -9,6 +9,7 @@ import time
 import can
 import numpy as np
 import pytest
+from fakes import until
 
 import hal
 from hal.cia402 import DriveFault, EmulatedCia402Chain, HeartbeatLost, NodeError, SdoAbort
@@ -58,19 +59,18 @@ class Rig:
         self.listener.shutdown()
         self.emu.stop()
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
 
 @pytest.fixture
 def rig():
     r = Rig()
     yield r
     r.close()
-
-
-def until(condition, what: str, limit: float = 5.0):
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"{what} did not happen"
-        time.sleep(0.005)
 
 
 def local(rig, nid, index, sub=None):
@@ -150,8 +150,7 @@ def test_one_cycle_on_the_wire(rig):
 
 
 def test_csp_streaming_tracks_a_trajectory_in_0_1_s_steps():
-    rig = Rig(node_ids=range(2, 9))
-    try:
+    with Rig(node_ids=range(2, 9)) as rig:
         robot, T, steps = rig.robot, 0.1, 12
         q0 = robot.feedback_positions()
         amplitude = np.linspace(0.02, 0.14, 7)      # peak velocity 2π·0.14/1.2 s ≈ 0.73 rad/s < 1.05
@@ -169,8 +168,6 @@ def test_csp_streaming_tracks_a_trajectory_in_0_1_s_steps():
         np.testing.assert_allclose(rig.emu.positions(), samples[-1], atol=1e-6)
         np.testing.assert_allclose(robot.joint_positions(), samples[-1], atol=1e-6)
         assert robot.halted is None and robot.faults == []
-    finally:
-        rig.close()
 
 
 def test_point_move_in_profile_position_then_back_to_csp(rig):
@@ -236,13 +233,10 @@ def test_unreferenced_drives_refused_unless_home():
     emu_kw = {"initial_positions": [0.05, -0.03, 0.02], "referenced": False}
     with pytest.raises(NodeError, match="node 2: is not referenced.*home=True"):
         Rig(emu_kw=emu_kw)
-    rig = Rig(emu_kw=emu_kw, home=True)
-    try:
+    with Rig(emu_kw=emu_kw, home=True) as rig:
         np.testing.assert_allclose(rig.emu.positions(), 0.0, atol=1e-9)     # at the index marks
         np.testing.assert_allclose(rig.robot.feedback_positions(), 0.0, atol=1e-9)
         assert all(rig.emu.drive(n).referenced for n in rig.node_ids)
-    finally:
-        rig.close()
 
 
 # ---------------------------------------------------------------- faults
@@ -287,11 +281,8 @@ def test_following_error_quick_stops_every_node(rig):
 
 
 def test_heartbeat_loss_quick_stops_every_node():
-    rig = Rig(heartbeat_timeout=0.3)
-    try:
+    with Rig(heartbeat_timeout=0.3) as rig:
         _heartbeat_loss(rig)
-    finally:
-        rig.close()
 
 
 def _heartbeat_loss(rig):
@@ -363,11 +354,8 @@ def test_missing_tpdo_is_a_communication_timeout(rig, monkeypatch):
 
 
 def test_close_sends_nothing_and_the_drives_stop_on_their_own():
-    rig = Rig(heartbeat_timeout=0.2)
-    try:
+    with Rig(heartbeat_timeout=0.2) as rig:
         _close(rig)
-    finally:
-        rig.close()
 
 
 def _close(rig):
@@ -405,8 +393,7 @@ MILLIDEGREES = {   # 360 000 increments per turn through a 1:1 gear; limits in m
 
 def test_drives_with_an_eds_the_driver_has_not_seen(tmp_path):
     path = foreign_eds(tmp_path / "other.eds", **MILLIDEGREES)
-    rig = Rig(emu_kw={"eds": str(path), "initial_positions": np.radians([10.0, -20.0, 30.0])})
-    try:
+    with Rig(emu_kw={"eds": str(path), "initial_positions": np.radians([10.0, -20.0, 30.0])}) as rig:
         robot = rig.robot
         np.testing.assert_allclose(robot.units.counts_per_radian, 360000 / (2 * math.pi))
         np.testing.assert_allclose(robot.feedback_positions(), np.radians([10.0, -20.0, 30.0]), atol=1e-5)
@@ -421,8 +408,6 @@ def test_drives_with_an_eds_the_driver_has_not_seen(tmp_path):
         np.testing.assert_allclose(rig.emu.positions(), q, atol=1e-5)
         robot.point_move(np.radians([12.0, -18.0, 28.0]), speed=1.0)
         np.testing.assert_allclose(rig.emu.positions(), np.radians([12.0, -18.0, 28.0]), atol=1e-5)
-    finally:
-        rig.close()
 
 
 def test_a_drive_of_another_profile_is_refused(tmp_path):

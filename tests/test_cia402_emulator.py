@@ -7,6 +7,7 @@ import time
 import canopen
 import pytest
 from canopen.sdo import SdoAbortedError
+from fakes import until
 
 from hal.cia402 import od as O
 from hal.cia402.bus import new_network
@@ -50,13 +51,6 @@ def master():
     m.close()
 
 
-def _until(condition, what: str, limit: float = 5.0):
-    deadline = time.monotonic() + limit
-    while not condition():
-        assert time.monotonic() < deadline, f"{what} did not happen"
-        time.sleep(0.002)
-
-
 def _enable(m: Master, nid: int) -> None:
     """Shutdown, switch on, enable operation (transitions 2, 3, 4) by SDO."""
     for word in (0x06, 0x07, 0x0F):
@@ -85,7 +79,7 @@ def test_quick_stop_option_2_ends_in_switch_on_disabled(master):
     master.nodes[2].sdo[O.QUICK_STOP_OPTION].raw = 2
     _enable(master, 2)
     master.cw(2, 0x02)
-    _until(lambda: decode_state(master.sw(2)) is State.SWITCH_ON_DISABLED, "transition 12 after the stop")
+    until(lambda: decode_state(master.sw(2)) is State.SWITCH_ON_DISABLED, "transition 12 after the stop")
 
 
 def test_unsupported_mode_is_refused(master):
@@ -147,10 +141,10 @@ def test_emcy_on_injected_fault_and_error_reset(master):
     master.emu.inject_emcy(2, 0x4310)
     emcy = node.emcy.wait(0x4310, timeout=2.0)
     assert emcy is not None and emcy.register == 0b1001     # generic + temperature
-    _until(lambda: decode_state(master.sw(2)) is State.FAULT, "fault")
+    until(lambda: decode_state(master.sw(2)) is State.FAULT, "fault")
     assert node.sdo[O.ERROR_CODE].raw == 0x4310 and node.sdo[O.ERROR_REGISTER].raw == 0b1001
     master.cw(2, 0x80)
-    _until(lambda: node.emcy.log[-1].code == 0x0000, "EMCY error reset")
+    until(lambda: node.emcy.log[-1].code == 0x0000, "EMCY error reset")
     assert decode_state(master.sw(2)) is State.SWITCH_ON_DISABLED and node.sdo[O.ERROR_CODE].raw == 0
 
 
@@ -179,7 +173,7 @@ def test_synchronous_rpdo_acts_at_sync_then_tpdo_reports():
         for word in (0x06, 0x07, 0x0F):
             node.sdo[O.CONTROLWORD].raw = word
         node.nmt.state = "OPERATIONAL"
-        _until(lambda: node.nmt.state == "OPERATIONAL", "OPERATIONAL", 1.0)
+        until(lambda: node.nmt.state == "OPERATIONAL", "OPERATIONAL", 1.0)
         time.sleep(0.02)
         rpdo, tpdo = node.rpdo.map[1], node.tpdo.map[1]
         heard = threading.Event()

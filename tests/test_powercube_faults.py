@@ -153,28 +153,22 @@ def test_a_duplicated_answer_breaks_the_pairing_and_halts(rig):
 
 def test_an_answer_nobody_asked_for_halts(rig):
     chain = rig.chain()
-    intruder = can.Bus(interface="virtual", channel=rig.channel)
-    try:
+    with can.Bus(interface="virtual", channel=rig.channel) as intruder:
         send(intruder, P.extended_value(2, Param.ACT_POS, 0.5))          # a stale position, out of nowhere
         with pytest.raises(ProtocolError, match="module 2 GET_EXTENDED ACT_POS: an answer no request"):
             chain.joint_positions()
-    finally:
-        intruder.shutdown()
     assert_latched_then_recovers(rig, chain)
 
 
 def test_remote_and_error_frames_are_ignored(rig):
     chain = rig.chain()
-    intruder = can.Bus(interface="virtual", channel=rig.channel)
-    try:
+    with can.Bus(interface="virtual", channel=rig.channel) as intruder:
         for fid in (P.PUT_BASE + 3, P.GET_BASE + 3, P.ACK_BASE + 3, P.ALL_ID):
             intruder.send(can.Message(arbitration_id=fid, is_remote_frame=True, dlc=2, is_extended_id=False))
         intruder.send(can.Message(arbitration_id=0x20000080, is_error_frame=True, dlc=8, data=bytes(8)))
         chain.move_to(np.full(7, 0.02), 0.05)
         chain.keep_alive()
         assert chain.wait()
-    finally:
-        intruder.shutdown()
     assert chain.halted is None
     np.testing.assert_array_equal(chain.joint_positions(), np.full(7, f32(0.02)))
     assert rig.emu.malformed == 3                      # the RTR frames on its put, get and broadcast ids
@@ -190,13 +184,10 @@ def test_a_second_master_halts_the_chain_naming_the_module(rig, frame, module, v
     chain = rig.chain()
     chain.move_to(np.full(7, 0.01), 0.05)
     rig.heard()
-    intruder = can.Bus(interface="virtual", channel=rig.channel)
-    try:
+    with can.Bus(interface="virtual", channel=rig.channel) as intruder:
         send(intruder, frame)
         with pytest.raises(BusConflict, match="another master") as info:
             chain.move_to(np.full(7, 0.02), 0.05) if via == "move_to" else chain.keep_alive()
-    finally:
-        intruder.shutdown()
     assert info.value.module == module
     assert (f"module {module}" if module else "every module") in str(info.value)
     heard = rig.heard()

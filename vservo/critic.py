@@ -32,6 +32,7 @@ from scipy import sparse
 from scipy.linalg import solve_discrete_are
 
 from vservo.safe_io import load_npz, loads_json
+from vservo.sparse_fit import ridge_step
 
 #: The paper's operating region, metres (section IV).
 PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
@@ -329,7 +330,6 @@ class FuzzyCritic:
         fitted critic is that of the Riccati solution's as nearly as the rules allow; ridge-regularised
         towards the current weights (`vservo.sparse_fit.ridge_step`).  In place; returns the relative
         residual ‖G (W̄ − W*)‖/‖G W*‖ over the postures."""
-        from vservo.sparse_fit import ridge_step
         if self.grid.premises != "posture":
             raise ValueError("fit_riccati: a posture critic only (the paper's critic starts at one Jacobian)")
         m = self.Q.shape[0]

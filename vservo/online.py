@@ -60,8 +60,10 @@ class OnlineCritic:
             self.skipped += 1
             return False
         arm = self.resolver.arm
-        jac = arm.position_jacobian(q)[1] if m == 3 else arm.jacobian(q)
-        x, x_next = arm.position_jacobian(q)[0], arm.position_jacobian(q_next)[0]
+        x, jac = arm.position_jacobian(q)
+        if m == 6:
+            jac = arm.jacobian(q)
+        x_next = arm.position_jacobian(q_next)[0]
         active = critic.grid.active(q[None])
         lam_a = critic.costate_batch(q[None], x[None], e[None], active)[0]
         gram = (jac / critic.r) @ jac.T

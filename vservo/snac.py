@@ -253,6 +253,9 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None, exe
     history = []
     t0 = time.perf_counter()
     sizes = [min(config.batch, per_zone - start) for start in range(0, per_zone, config.batch)]
+    shared = (plant, config.steps, config.fit_samples)   # shipped once per worker; the critic goes with each job
+    if executor:
+        shared = executor.share(shared)
     rejected = 0
     for zone, radius in enumerate(config.radii):
         validation = plant.sample(np.random.default_rng([config.seed, zone, 2 ** 32]), config.validation, radius) \
@@ -261,14 +264,13 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None, exe
             before = critic.weights.copy()
             seeds = batch_seeds(config, zone, pass_, len(sizes))
             for first in range(0, len(sizes), config.fit_batches):
-                jobs = [(seed, n, radius) for seed, n in zip(seeds[first:first + config.fit_batches],
-                                                             sizes[first:first + config.fit_batches])]
-                shared = (critic, plant, config.steps, config.fit_samples)
+                jobs = [(critic, seed, n, radius) for seed, n in zip(seeds[first:first + config.fit_batches],
+                                                                     sizes[first:first + config.fit_batches])]
                 results = executor.map(simulate_batch, jobs, shared=shared) if executor else \
                     [simulate_batch(shared, job) for job in jobs]
                 accepted = _safe_update(critic, plant, config, [r[0] for r in results], validation)
                 rejected += accepted == 0.0
-                done += sum(n for _, n, _ in jobs) * config.steps
+                done += sum(n for _, _, n, _ in jobs) * config.steps
                 if progress:
                     progress(done, planned, f"zone {zone + 1}/{len(config.radii)} (C={radius:g} m) pass {pass_ + 1}")
             if not np.all(np.isfinite(critic.weights)):
@@ -290,8 +292,8 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None, exe
 
 def simulate_batch(shared, job):
     """One batch: draw its start/goal pairs from its own seed and run the steps (`transitions`)."""
-    critic, plant, steps, fit_samples = shared
-    seed, n, radius = job
+    plant, steps, fit_samples = shared
+    critic, seed, n, radius = job
     rng = np.random.default_rng(seed)
     return transitions(critic, plant, plant.sample(rng, n, radius), steps, rng, fit_samples)
 

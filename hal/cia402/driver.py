@@ -75,8 +75,9 @@ from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
 
 logger = logging.getLogger(__name__)
 
-PP, PV, HM, CSP = 1, 3, 6, 8
-_REQUIRED_MODES = {"profile position": 0, "homing": 5, "cyclic synchronous position": 7}   # 0x6502 bits
+PP, PV, HM, CSP = O.PP, O.PV, O.HM, O.CSP
+_REQUIRED_MODES = {"profile position": O.MODE_BITS[PP], "homing": O.MODE_BITS[HM],
+                   "cyclic synchronous position": O.MODE_BITS[CSP]}   # 0x6502 bits
 _ENABLE = Command.ENABLE_OPERATION.word
 _QUICK_STOP = Command.QUICK_STOP.word
 _RPDO1 = ((O.CONTROLWORD, 0, 16), (O.TARGET_POSITION, 0, 32), (O.MODES_OF_OPERATION, 0, 8))

@@ -77,9 +77,7 @@ from hal.powercube.motion import Hold, Linear, Trapezoid, Velocity
 
 logger = logging.getLogger(__name__)
 
-PP, PV, HM, CSP = 1, 3, 6, 8
-#: 0x6502 bit of each mode of operation (CiA 402-2): mode m ↦ bit m − 1.
-MODE_BITS = {1: 0, 2: 1, 3: 2, 4: 3, 6: 5, 7: 6, 8: 7, 9: 8, 10: 9}
+PP, PV, HM, CSP = O.PP, O.PV, O.HM, O.CSP
 #: Relative slack of the CSP velocity and acceleration limits (rounding of targets to increments).
 LIMIT_SLACK = 1e-3
 _LIVE = {O.STATUSWORD, O.MODES_DISPLAY, O.POSITION_ACTUAL, O.VELOCITY_ACTUAL, O.POSITION_DEMAND,
@@ -218,7 +216,7 @@ class EmulatedDrive:
             elif index == O.CONTROLWORD:
                 self._pending_cw = value
             elif index == O.MODES_OF_OPERATION:
-                if value and not self._param(O.SUPPORTED_DRIVE_MODES) >> MODE_BITS.get(value, 31) & 1:
+                if value and not self._param(O.SUPPORTED_DRIVE_MODES) >> O.MODE_BITS.get(value, 31) & 1:
                     raise SdoAbortedError(0x06090030)
                 self._pending_mode = value
             elif index == O.TARGET_VELOCITY and self.state is State.OPERATION_ENABLED and self.mode == PV:

@@ -72,6 +72,11 @@ FOLLOWING_ERROR_ACTUAL = 0x60F4
 TARGET_VELOCITY = 0x60FF
 SUPPORTED_DRIVE_MODES = 0x6502
 
+#: Modes of operation (0x6060 values): profile position, profile velocity, homing, cyclic synchronous position.
+PP, PV, HM, CSP = 1, 3, 6, 8
+#: 0x6502 bit of each mode of operation (CiA 402-2): mode m ↦ bit m − 1.
+MODE_BITS = {1: 0, 2: 1, 3: 2, 4: 3, 6: 5, 7: 6, 8: 7, 9: 8, 10: 9}
+
 #: Device type 0x1000: the low 16 bits name the device profile, 402 for drives.
 DRIVE_PROFILE = 402
 
