@@ -19,7 +19,7 @@ from vservo.critic import PAPER_REGION, FuzzyCritic
 from vservo.evaluation import PairsJob, evaluate_job
 from vservo.parallel import add_scaleout_flags, open_executor
 from vservo.postures import FAMILIES, sample_pairs
-from vservo.resolver import DEFAULT_CRITIC, RESOLVERS
+from vservo.resolver import DEFAULT_CRITIC, RESOLVERS, shipped_critic
 
 FIELDS = ("within_0.5mm", "median_mm", "p99_mm", "max_mm", "limit_violations", "diverged", "us_per_step")
 MAX_PAIRS = 100_000
@@ -84,7 +84,7 @@ def build_job(critic_path, postures: str, pairs: int, steps: int, seed: int, res
 
 
 def run(args):
-    critic_path = args.critic or DEFAULT_CRITIC
+    critic_path = shipped_critic(args.critic) if args.critic else DEFAULT_CRITIC
     job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers)
     bars = _Bars(args.pairs)
     try:
