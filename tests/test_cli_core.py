@@ -47,6 +47,16 @@ def test_train_writes_a_posture_critic_by_default(capsys, tmp_path):
     assert c.grid.premises == "posture" and c.grid.zones == (2, 3, 2, 3, 2) and c.settings["riccati_fit"]["postures"] == 500
 
 
+def test_train_pose_task_fits_a_posture_critic_over_the_pose_envelope(capsys, tmp_path):
+    out = tmp_path / "pose.npz"
+    r = run_json(capsys, "train", "--task", "pose", "--out", str(out), "--points", "600", "--steps", "4",
+                 "--zones", "2,3,2,3,2", "--fit-postures", "400", "--validation", "20")
+    assert r["task"] == "pose" and r["premises"] == "posture" and 0 < r["riccati_fit_residual"] < 1
+    c = FuzzyCritic.load(out)
+    assert c.Q.shape == (6, 6) and c.settings["riccati_fit"]["family"] == "envelope"
+    assert c.settings["training"]["postures"] == "envelope"
+
+
 def test_evaluate_keys_every_resolver(capsys):
     out = run_json(capsys, "evaluate", "--pairs", "20", "--seed", "3", "--resolvers", "critic,pinv,dls,lqr")
     assert out["seed"] == 3 and out["pairs"] == 20 and out["postures"] == "home"

@@ -115,10 +115,10 @@ def test_alpha_is_tracked_across_the_axis_wrap():
 
 
 def test_feature_settings(desired):
-    assert DEFAULT_SETTINGS["features"] == "paper"
-    pipe = make_pipeline(desired[1], features="moments")
+    assert DEFAULT_SETTINGS["features"] == "moments"
+    pipe = make_pipeline(desired[1])
     assert pipe.law.feature_set == "moments" and not pipe.law.tilt_hold
-    assert make_pipeline(desired[1]).law.tilt_hold
+    assert make_pipeline(desired[1], features="paper").law.tilt_hold
     with pytest.raises(ValueError, match="features must be one of moments, paper, points"):
         build_pipeline({"features": "sift"}, SMALL, 0.1, desired_image=desired[1])
     with pytest.raises(ValueError, match="position task cannot execute"):

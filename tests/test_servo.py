@@ -34,7 +34,10 @@ def desired_image(scene):
 
 
 def make_pipeline(desired_image, **settings):
-    pipe = build_pipeline({"resolver": "pinv", **settings}, SMALL, 0.10, desired_image=desired_image)
+    """The loop's tests run the paper's feature set: it converges on this aliased 160×120 render (the
+    6-DOF sets need an anti-aliased one and are servoed in test_six_dof)."""
+    pipe = build_pipeline({"resolver": "pinv", "features": "paper", **settings}, SMALL, 0.10,
+                          desired_image=desired_image)
     pipe.resolver = CriticResolver(FuzzyCritic.from_riccati(ARM.jacobian(HOME)))
     return pipe
 

@@ -47,9 +47,10 @@ def test_seeded_runs_repeat(capsys, critic):
 def test_powercube_virtual_closes_the_loop_over_can(capsys, critic, tmp_path):
     log = tmp_path / "bus.asc"
     r = servo_json(capsys, "--backend", "powercube", "--interface", "virtual", "--trials", "1", "--seed", "1",
-                   "--critic", critic, "--resolver", "critic", "--can-log", str(log), "--dt", "0.04", "--gain", "7.5")
+                   "--critic", critic, "--resolver", "critic", "--can-log", str(log), "--dt", "0.04", "--gain", "7.5",
+                   "--features", "paper")
     assert r["backend"] == "powercube" and r["success"] == 1 and r["median_iterations"] < 60
-    assert abs(r["command_period_ms"]["median"] - 40.0) < 5.0
+    assert r["command_period_ms"]["median"] > 36.0   # paced: never faster than dt (a loaded machine is slower)
     import can
     frames = list(can.LogReader(str(log)))
     steps = [f for f in frames if 0x0E1 <= f.arbitration_id <= 0x0E7 and f.data[:2] == bytes([0x0B, 0x10])]

@@ -9,16 +9,23 @@ several arm postures for one x:
 - ``random``: joint angles drawn uniformly within the limits, kept when the
   flange falls inside the region (rejection sampling);
 - ``mixed`` (for training a posture critic on what an arm meets): a quarter home-reached, the
-  rest random.
+  rest random;
+- ``envelope`` (the pose task's): the postures the arm takes when it moves the flange from home
+  to a *pose*: a position in the box, home's tool orientation turned about the tool axis by up to
+  ±`ENVELOPE_ROLL` and tilted by up to `ENVELOPE_TILT` about an axis across it — small and large
+  rotations, as an eye-in-hand camera's starts have (rolls are wrist rolls, tilts move every joint).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME, PowerCube, rotation_exp, rotation_log
 
 FAMILIES = ("home", "random")
-TRAINING_FAMILIES = FAMILIES + ("mixed",)
+TRAINING_FAMILIES = FAMILIES + ("mixed", "envelope")
+ENVELOPE_OFFSET = 0.15              # m per base axis about home's flange position (`envelope_box`)
+ENVELOPE_ROLL = np.pi               # rad about the tool axis
+ENVELOPE_TILT = np.radians(35.0)    # rad, the largest tilt of the tool axis from home's
 MAX_ROUNDS = 200  # sampling rounds before a box no posture of the family reaches is refused
 
 
@@ -48,6 +55,51 @@ def reach_from(arm: PowerCube, goals: np.ndarray, q_start=HOME, iterations: int 
     return q, np.linalg.norm(goals - x, axis=1) < tol
 
 
+def reach_pose_from(arm: PowerCube, T_goals: np.ndarray, q_start=HOME, iterations: int = 100,
+                    damping: float = 1e-3, max_step: float = 0.2, tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+    """Batched damped-least-squares reach of flange poses T_goals (N, 4, 4): postures (N, 7) and a mask
+    of those within tol (m and rad).
+
+    e = [p_d − p; log(R_d Rᵀ)], Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e with the 6×7 Jacobian, as
+    `PowerCube.inverse_kinematics` does one at a time.  Set-up only, not a control path.
+    """
+    q = np.tile(np.asarray(q_start, float), (len(T_goals), 1))
+    lo, hi = arm.limits.lower, arm.limits.upper
+    eye = damping ** 2 * np.eye(6)
+
+    def error(q):
+        T, jac = arm.fk_jacobian_batch(q)
+        rot = rotation_log(T_goals[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2))
+        return np.concatenate([T_goals[:, :3, 3] - T[:, :3, 3], rot], axis=1), jac
+    for _ in range(iterations):
+        e, jac = error(q)
+        step = np.einsum("nji,nj->ni", jac, np.linalg.solve(jac @ jac.transpose(0, 2, 1) + eye, e[..., None])[..., 0])
+        peak = np.abs(step).max(axis=1, keepdims=True)
+        q = np.clip(q + step * np.minimum(1.0, max_step / np.maximum(peak, 1e-300)), lo, hi)
+    return q, np.abs(error(q)[0]).max(axis=1) < tol
+
+
+def envelope_box(arm: PowerCube, offset: float = ENVELOPE_OFFSET) -> tuple[np.ndarray, np.ndarray]:
+    """The box of the ``envelope`` family's flange positions: home's ± `offset` per base axis."""
+    x_home = arm.fk(HOME)[:3, 3]
+    return x_home - offset, x_home + offset
+
+
+def envelope_goals(arm: PowerCube, rng: np.random.Generator, n: int, lower, upper) -> np.ndarray:
+    """Flange poses (n, 4, 4) of the ``envelope`` family: positions uniform in the box, home's
+    orientation R_h turned as exp(τ [cos β, sin β, 0]_h) exp(ψ z_h) R_h, ψ uniform in ±ENVELOPE_ROLL, the tilt
+    τ with the density of a uniform direction within ENVELOPE_TILT of the tool axis, β uniform."""
+    R_home = arm.fk(HOME)[:3, :3]
+    roll = rng.uniform(-ENVELOPE_ROLL, ENVELOPE_ROLL, size=n)
+    tilt = np.arccos(rng.uniform(np.cos(ENVELOPE_TILT), 1.0, size=n))
+    beta = rng.uniform(0.0, 2 * np.pi, size=n)
+    axis = np.stack([np.cos(beta), np.sin(beta), np.zeros(n)], axis=1) @ R_home.T
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = rotation_exp(tilt[:, None] * axis) @ rotation_exp(roll[:, None] * R_home[:, 2]) @ R_home
+    T[:, :3, 3] = uniform_in_box(rng, n, lower, upper)
+    return T
+
+
 def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: str, lower, upper) -> np.ndarray:
     """n postures (n, 7) whose flange lies in the box [lower, upper], from the given family.
 
@@ -74,6 +126,8 @@ def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: st
         want = n - have
         if family == "home":
             q, ok = reach_from(arm, uniform_in_box(rng, want, lower, upper))
+        elif family == "envelope":
+            q, ok = reach_pose_from(arm, envelope_goals(arm, rng, want, lower, upper))
         else:
             q = rng.uniform(arm.limits.lower, arm.limits.upper, size=(8 * want + 64, 7))
             q[:, 6] = 0.0

@@ -42,8 +42,11 @@ from vservo.paths import CRITIC_DIR
 DEFAULT_CRITIC = CRITIC_DIR / "posture_critic.npz"
 #: The paper's critic, fuzzified on the flange position (`vservo train --premises position`), for fidelity runs.
 PAPER_CRITIC = CRITIC_DIR / "critic.npz"
-#: The visual servo's pose-task critic: eq. (10) at home with Q = 1000·I (near dead-beat).
+#: The visual servo's pose-task critic: posture premises, Riccati-fitted over the pose envelope
+#: (`vservo train --task pose`; Q = 1000·I, near dead-beat).
 DEFAULT_POSE_CRITIC = CRITIC_DIR / "pose_critic.npz"
+#: The paper-premise pose critic (eq. (10) at home, every rule alike), for fidelity runs.
+PAPER_POSE_CRITIC = CRITIC_DIR / "paper_pose_critic.npz"
 DEFAULT_MAX_STEP = 0.5
 MAX_STEP_CAP = np.pi  # rad: the largest per-step joint cap accepted
 
@@ -143,7 +146,7 @@ class CriticResolver(Resolver):
 
     @classmethod
     def default_pose(cls, **kwargs) -> CriticResolver:
-        """The shipped pose-task critic (data/critic/pose_critic.npz), for 6-D steps."""
+        """The shipped pose-task critic (data/critic/pose_critic.npz, posture premises), for 6-D steps."""
         return cls(FuzzyCritic.load(DEFAULT_POSE_CRITIC), **kwargs)
 
     def _shape_error(self, q, e):

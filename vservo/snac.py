@@ -127,6 +127,35 @@ def training_memory_bytes(critic: FuzzyCritic, config: TrainingConfig) -> int:
     return 48 * rows * firing * m + 8 * 8 * g.n_rules * m * m + 48 * config.batch * firing
 
 
+#: Arithmetic of one pass of the unrolled chain (`rigmodel.kinematics._position_chain`: ~18 per joint for
+#: its axes, the origins, 9 per Jacobian column; the pose task adds the flange frame), sines excluded.
+CHAIN_FLOPS = {3: 170, 6: 230}
+FIT_ITERATIONS = 30  # CGLS iterations of each fit (`fit_step`)
+
+
+def flops_per_transition(critic: FuzzyCritic, config: TrainingConfig) -> float:
+    """The floating-point operations one training transition costs, counted from the arithmetic of the
+    kernels (m the task's dimension, n the joints, F the rules firing at a point, D the premises):
+
+    - simulating it: the chain, the memberships (6D + 2F), W̄ = Σ μ̄_i W_i (2Fm²), λ̂ = W̄e and its
+      shoulder-frame turns (6m²), Δθ = R⁻¹Jᵀλ̂ (2mn + n), the cap and clamp (3n), the cost (2m + 3n);
+      the validation runs that safeguard a fit (baseline and one try: 2 × validation × steps per round
+      of batch × fit_batches points) repeat it;
+    - fitting: the fit_samples/(batch × steps) transitions that enter a fit each cost their target
+      (G = JR⁻¹Jᵀ: 2m²n, (Q + W̄)G: 2m³, the m×m solve: ~m³, Qe: 2m²) and FIT_ITERATIONS CGLS
+      iterations over a regressor row of F·m non-zeros times m columns, φx and φᵀr: 4Fm².
+    """
+    g, m, n = critic.grid, critic.Q.shape[0], critic.r.shape[0]
+    firing = g.n_rules if g.premises == "position" else 2 ** len(g.joints)
+    premises = 3 if g.premises == "position" else len(g.joints)
+    simulate = (CHAIN_FLOPS[m] + 6 * premises + 2 * firing + 2 * firing * m * m + 6 * m * m + 2 * m * n + n
+                + 3 * n + 2 * m + 3 * n)
+    validation = 2.0 * config.validation / (config.batch * config.fit_batches)
+    sampled = min(1.0, config.fit_samples / (config.batch * config.steps))
+    fit = 2 * m * m * n + 3 * m ** 3 + 2 * m * m + FIT_ITERATIONS * 4 * firing * m * m
+    return simulate * (1.0 + validation) + sampled * fit
+
+
 def check_resources(critic: FuzzyCritic, config: TrainingConfig) -> None:
     """ValueError (saying the bound) if the fit would need more than MAX_MEMORY_BYTES."""
     need = training_memory_bytes(critic, config)
@@ -417,7 +446,7 @@ def _safe_update(critic, plant, config, batches, validation) -> float:
     return 0.0
 
 
-def fit_step(critic, batches, ridge: float, iterations: int = 30) -> np.ndarray:
+def fit_step(critic, batches, ridge: float, iterations: int = FIT_ITERATIONS) -> np.ndarray:
     """δ = W_LS − W (n_rules, m, m), W_LS the ridge-regularised joint least-squares fit over the samples
     of every batch (stacked in batch order): δ minimises ‖φ δ − (λ̃ − φ X_old)‖² + ρ‖δ‖²
     (`vservo.sparse_fit.ridge_step`).  A rule only meets the rules of neighbouring cells, so φ is

@@ -71,7 +71,7 @@ from vservo.interaction import (
 )
 
 FEATURE_SETS = ("moments", "paper", "points")
-DEFAULT_FEATURE_SET = "paper"  # the 6-DOF "moments" set needs an anti-aliased render to reach 0.5° (see README)
+DEFAULT_FEATURE_SET = "moments"  # Tahri & Chaumette's 6-DOF set; "paper" for fidelity runs
 #: How each set's features are extracted (`vservo.features.extract_features` options): the paper's
 #: set keeps the binary mask it was built on; the others weigh edge pixels by their coverage.
 EXTRACTION = {"moments": {"order": 4, "weights": "coverage"}, "paper": {"order": 3, "weights": "binary"},

@@ -29,7 +29,7 @@ from vservo.cli_types import (
 )
 from vservo.critic import PAPER_REGION, POSTURE_JOINTS, POSTURE_ZONES, FuzzyCritic, FuzzyGrid, PostureGrid
 from vservo.parallel import add_scaleout_flags, open_executor
-from vservo.postures import TRAINING_FAMILIES, sample_postures
+from vservo.postures import TRAINING_FAMILIES, envelope_box, sample_postures
 from vservo.snac import MAX_POINTS, MAX_RADIUS, MAX_STEPS, ArmPlant, PosePlant, TrainingConfig, check_resources, train
 
 MAX_ZONES = 40
@@ -40,6 +40,25 @@ POSE_RADII = (0.02, 0.05, 0.1)
 #: critic is near dead-beat (q = 1000: 10 steps reach 0.5 mm from anywhere in the workspace).
 DEFAULT_Q = {"position": 10.0, "posture": 1000.0}
 MAX_FIT_POSTURES = 1_000_000
+#: Zones per premise joint of the pose task's posture critic (its envelope is narrower than the
+#: positioning task's workspace; measured: 20/20 wide servo starts at pinv's median iterations).
+POSE_ZONES = (5, 5, 5, 5, 5)
+
+
+def operating_box(arm: PowerCube, family: str, grow: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Where the family's flanges are: the pose envelope's box, or the paper's operating region grown by
+    `grow` m."""
+    if family == "envelope":
+        return envelope_box(arm)
+    return np.array(PAPER_REGION[0]) - grow, np.array(PAPER_REGION[1]) + grow
+
+
+def default_family(premises: str, task: str) -> str:
+    """The start-posture family: home-reached for the paper's critic; for a posture critic, mixed
+    (positioning) or the pose envelope (pose task: home-reached poses with small and large rotations)."""
+    if premises == "position":
+        return "home"
+    return "envelope" if task == "pose" else "mixed"
 
 
 def register(sub):
@@ -83,23 +102,24 @@ def register(sub):
 
 
 def build_critic(arm: PowerCube, premises: str, task: str, zones, q: float, r: float, fit_postures: int,
-                 seed_: int) -> tuple[FuzzyCritic, dict]:
+                 seed_: int, family: str = "mixed") -> tuple[FuzzyCritic, dict]:
     """The untrained critic: the paper's (every W_i eq. (10)'s at home) or a posture critic whose knots
     sit at the quantiles of the fit postures, whose rules start at eq. (10) at their own postures and
-    are then Riccati-fitted over those postures (`fit_riccati`)."""
+    are then Riccati-fitted over those postures (`fit_riccati`).  The fit postures are the pose envelope's
+    when `family` is "envelope", else the mixed family's over the operating region grown by 0.1 m."""
     if premises == "position":
         grid = FuzzyGrid(zones=tuple(zones or (5,)) * (3 if len(zones or (5,)) == 1 else 1))
         jac_home = arm.position_jacobian(HOME)[1] if task == "position" else arm.jacobian(HOME)
         return FuzzyCritic.from_riccati(jac_home, grid, q=q, r=r, settings={"reference": "HOME", "task": task}), {}
-    zones = tuple(zones or POSTURE_ZONES)
+    zones = tuple(zones or (POSE_ZONES if task == "pose" else POSTURE_ZONES))
     rng = np.random.default_rng([seed_, 1])
-    lower, upper = np.array(PAPER_REGION[0]) - 0.1, np.array(PAPER_REGION[1]) + 0.1
-    postures = sample_postures(arm, rng, fit_postures, "mixed", lower, upper)
+    fit_family = "envelope" if family == "envelope" else "mixed"
+    postures = sample_postures(arm, rng, fit_postures, fit_family, *operating_box(arm, fit_family, grow=0.1))
     grid = PostureGrid.from_postures(postures, arm.limits.lower, arm.limits.upper,
                                      zones * len(POSTURE_JOINTS) if len(zones) == 1 else zones)
     critic = FuzzyCritic.from_riccati_nodes(arm, grid, task, q=q, r=r)
     residual = critic.fit_riccati(arm, postures)
-    critic.settings["riccati_fit"] = {"postures": fit_postures, "relative_residual": residual}
+    critic.settings["riccati_fit"] = {"postures": fit_postures, "family": fit_family, "relative_residual": residual}
     return critic, {"riccati_fit_residual": residual}
 
 
@@ -112,13 +132,14 @@ def run(args):
                          f"{len(POSTURE_JOINTS)} counts (θ2..θ6)")
     q = args.q if args.q is not None else DEFAULT_Q[args.premises]
     radii = args.radii or (POSE_RADII if args.task == "pose" else TrainingConfig.radii)
-    postures = args.postures or ("mixed" if args.premises == "posture" else "home")
+    postures = args.postures or default_family(args.premises, args.task)
     config = TrainingConfig(points=args.points, steps=args.steps, postures=postures, radii=radii,
                             learning_rate=args.learning_rate, validation=args.validation, seed=args.seed)
-    critic, start = build_critic(arm, args.premises, args.task, args.zones, q, args.r, args.fit_postures, args.seed)
+    critic, start = build_critic(arm, args.premises, args.task, args.zones, q, args.r, args.fit_postures, args.seed,
+                                 postures)
     check_resources(critic, config)
     plant = (ArmPlant if args.task == "position" else PosePlant)(
-        arm, np.array(PAPER_REGION[0]), np.array(PAPER_REGION[1]), config.postures, config.pool, config.max_step,
+        arm, *operating_box(arm, config.postures), config.postures, config.pool, config.max_step,
         np.random.default_rng(config.seed))
     with tqdm(total=config.planned_transitions, unit="tr", unit_scale=True, desc="SNAC", disable=None) as bar, \
             open_executor(args.workers, args.ray) as executor:
