@@ -383,7 +383,7 @@ def test_can_log_is_readable_while_open_and_after_close(tmp_path, suffix):
     assert [P.decode(f[0], f[1]).value for f in steps] == [f32(0.01), f32(0.02), f32(0.03)]
     assert sorted(P.decode(f[0], f[1]).module for f in acks) == [1, 2, 3]
     discovery = [f for f in frames if P.GET_BASE < f[0] < P.PUT_BASE and f[1] == b"\x0A\x1D"]
-    assert len(discovery) == 31
+    assert len(discovery) == 31 + 28                              # every id asked, the 28 silent ones twice
     if suffix != ".log":                                           # the canutils format has no direction
         assert all(not f[2] for f in steps) and all(f[2] for f in acks)
 

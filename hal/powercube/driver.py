@@ -72,9 +72,14 @@ def _get_requests(module_ids, params) -> dict:
     return {(m, Cmd.GET_EXTENDED, p): P.get_extended(m, p) for m in module_ids for p in params}
 
 
+#: Discovery listens at least this long per round, twice (a loaded host answers late; it runs once).
+DISCOVERY_TIMEOUT = 0.25
+
+
 def _discover(link: CanLink, ids, timeout: float) -> list[int]:
+    """The ids that answer a DEF_CUBE_VERSION read within max(timeout, DISCOVERY_TIMEOUT), asked twice."""
     requests = _get_requests([int(m) for m in ids], [Param.DEF_CUBE_VERSION])
-    return sorted(key[0] for key in link.exchange(requests, timeout, 0, required=False))
+    return sorted(key[0] for key in link.exchange(requests, max(timeout, DISCOVERY_TIMEOUT), 1, required=False))
 
 
 def _f32_inward(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -169,7 +174,7 @@ class PowerCubeChain(Robot):
     @staticmethod
     def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = 0.02,
                  log: can.Listener | None = None) -> list[int]:
-        """Ids of the modules answering GetExtended(DefCubeVersion) within `timeout` s, sorted."""
+        """Ids of the modules answering GetExtended(DefCubeVersion), sorted (`_discover`: the silent ones asked twice)."""
         return _discover(CanLink(bus, log), ids, timeout)
 
     # ------------------------------------------------------------ Robot: state

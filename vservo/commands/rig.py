@@ -26,10 +26,12 @@ from pathlib import Path
 import numpy as np
 
 from hal import backend_names, open_robot
+from rigmodel.kinematics import HOME
 
 logger = logging.getLogger(__name__)
 
 LOG_SUFFIXES = (".asc", ".blf", ".log")
+ARM_JOINTS = len(HOME)  # the PowerCube model's 7
 
 #: Backends on a CAN bus, their id option, the ids they take by default on the virtual bus,
 #: and the in-process emulator started for `--interface virtual`.
@@ -150,6 +152,9 @@ def bus_robot(args, initial_positions) -> Iterator:
         robot = open_robot(args.backend, **{spec["ids"]: ids}, home=args.home, max_speed=args.max_speed,
                            **({"can_log": args.can_log} if args.can_log else {}), **kwargs)
         stack.callback(robot.close)
+        if robot.n_joints != ARM_JOINTS:  # e.g. a discovery that missed modules
+            raise ValueError(f"{args.backend}: {robot.n_joints} joints answered, the arm model has {ARM_JOINTS}: "
+                             f"check the chain, or give its ids in joint order with {spec['flag']}")
         robot.emulated = emulator is not None
         yield robot
 
