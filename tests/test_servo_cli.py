@@ -88,6 +88,15 @@ def test_default_critic_converges(capsys):
     assert r["resolver"] == "critic" and r["task"] == "pose" and r["converged"] == 2 and r["success"] == 2
 
 
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_bare_shipped_critic_name_is_found_here_and_on_workers(capsys, tmp_path, monkeypatch, workers):
+    """`--critic paper_pose_critic.npz` from a folder without that file: the shipped critic of that name."""
+    monkeypatch.chdir(tmp_path)
+    r = servo_json(capsys, "--trials", "2", "--kinematic", "--features", "paper", "--max-iter", "5",
+                   "--critic", "paper_pose_critic.npz", "--workers", workers)
+    assert r["trials"] == 2 and all(t["iterations"] == 5 or t["converged"] for t in r["per_trial"])
+
+
 def test_record_is_not_overwritten_without_force(capsys, tmp_path):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "sequence.json").write_text("{}")

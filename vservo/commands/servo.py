@@ -52,7 +52,7 @@ from vservo.commands.rig import (
 )
 from vservo.parallel import add_scaleout_flags, open_executor
 from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, TASKS, build_pipeline
-from vservo.resolver import RESOLVERS
+from vservo.resolver import RESOLVERS, shipped_critic
 from vservo.sequence import SequenceWriter
 from vservo.servo import Interrupted, Servo, ServoConfig, stop_on_signals, timing_summary
 from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
@@ -170,7 +170,7 @@ def check_arguments(args) -> None:
 def _settings(args, hand_eye) -> dict:
     return {**DEFAULT_SETTINGS, "gain": args.gain, "dt": args.dt, "resolver": args.resolver, "task": args.task,
             "features": args.features,
-            "critic": None if args.critic is None else str(Path(args.critic).resolve()),
+            "critic": None if args.critic is None else str(shipped_critic(args.critic).resolve()),
             **({"hand_eye": hand_eye.tolist()} if hand_eye is not None else {})}
 
 
@@ -361,7 +361,8 @@ class Session:
         args = argparse.Namespace(**vars(self.args))
         for name in ("critic", "record", "hand_eye"):  # files named as the workers will find them
             if getattr(args, name) is not None:
-                setattr(args, name, str(Path(getattr(args, name)).resolve()))
+                path = shipped_critic(args.critic) if name == "critic" else Path(getattr(args, name))
+                setattr(args, name, str(path.resolve()))
         job = SimTrialJob(args, _sim_intrinsics(args))
         with open_executor(args.workers, args.ray) as executor:
             for i, (result, truth) in enumerate(executor.imap(run_sim_trial, range(args.trials), shared=job)):
