@@ -15,12 +15,12 @@ import can
 import cv2
 import numpy as np
 import pytest
+from live_tilt_figures import STARTS, one_run, write_desired
 from mjpeg_server import MJPEGServer
 
 from hal.powercube.emulator import start_emulated_chain
 from hal.sim import SimCamera, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
-from rigmodel.kinematics import rotation_exp
 from vservo.cli import main
 from vservo.sequence import read_sequence
 
@@ -106,38 +106,16 @@ def test_live_mjpeg_camera_servos_the_chain(capsys, world, group, tmp_path):
     assert r["frame_to_command_ms"]["median"] < 100.0  # a frame is at most one stream period old when used
 
 
-def test_live_camera_servos_a_start_tilted_15_degrees_away(capsys, group, tmp_path):
+def test_live_camera_servos_a_start_tilted_15_degrees_away(tmp_path):
     """The 6-DOF moment set through a live camera (an MJPEG stream of the anti-aliased scene at the
     chain's joint angles): a start tilted 15° about the image x axis ends, by ground truth, within
-    1 mm and 0.5° of the desired pose."""
-    scene = SimScene(supersample=4)
-    trials = SimTrials(scene, ScenarioCamera(SimCamera(scene), SCENARIOS["clean"]))
-    desired = tmp_path / "desired.png"
-    # s* seen through the same stream, as `vservo capture --desired` takes it on a rig
-    cv2.imwrite(str(desired), cv2.imdecode(cv2.imencode(".jpg", trials.desired_image().image,
-                                                        [cv2.IMWRITE_JPEG_QUALITY, 100])[1], cv2.IMREAD_UNCHANGED))
-    start = trials.desired_pose.copy()
-    start[:3, :3] = start[:3, :3] @ rotation_exp(np.radians([15.0, 0.0, 0.0]))
-    start[:3, 3] += start[:3, :3] @ np.array([0.0, 0.02, 0.0])        # the target kept in view
-    q0 = scene.configuration_for_camera_pose(start)
-    assert trials.outcome(q0)["tilt_deg"] == pytest.approx(15.0, abs=1e-6)
-    emu = start_emulated_chain("udp_multicast", group[0], IDS, q0, bus_options={"port": group[1]})
-
-    def render():
-        scene.set_configuration(emu.positions())
-        return cv2.cvtColor(scene.render(), cv2.COLOR_RGB2BGR)
-    k = scene.intrinsics
-    try:
-        with MJPEGServer(render, fps=20, quality=100) as server:
-            r = servo_json(capsys, ["--backend", "powercube", *udp_args(group), "--yes", "--camera", server.url,
-                                    "--desired", str(desired), "--intrinsics", f"{k.fx},{k.fy},{k.cx},{k.cy}",
-                                    "--features", "moments", "--max-iter", "80"])
-        truth = trials.outcome(emu.positions())
-    finally:
-        emu.stop()
-        scene.close()
-    assert r["converged"] == 1
-    assert truth["position_error_mm"] < 1.0 and truth["rotation_error_deg"] < 0.5, truth
+    1 mm and 0.5° of the desired pose (one run of `live_tilt_figures.py`)."""
+    with SimScene(supersample=4) as scene:
+        trials = SimTrials(scene, ScenarioCamera(SimCamera(scene), SCENARIOS["clean"]))
+        axis, shift = STARTS[0]
+        r = one_run(scene, trials, write_desired(trials, tmp_path / "desired.png"), axis, shift, 15.0)
+    assert r["start_tilt_deg"] == pytest.approx(15.0, abs=1e-6) and r["converged"]
+    assert r["position_error_mm"] < 1.0 and r["rotation_error_deg"] < 0.5, r
 
 
 def test_a_chain_shorter_than_the_arm_model_is_refused_before_motion(capsys, group):
