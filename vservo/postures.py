@@ -33,39 +33,38 @@ def uniform_in_box(rng: np.random.Generator, n: int, lower, upper) -> np.ndarray
     return rng.uniform(lower, upper, size=(n, 3))
 
 
+def damped_step(jac: np.ndarray, e: np.ndarray, damping: float, max_step: float) -> np.ndarray:
+    """Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e per configuration (jac (N, m, n), e (N, m)), scaled down so that no
+    joint moves more than max_step."""
+    eye = damping ** 2 * np.eye(jac.shape[1])
+    step = np.einsum("nji,nj->ni", jac, np.linalg.solve(jac @ jac.transpose(0, 2, 1) + eye, e[..., None])[..., 0])
+    peak = np.abs(step).max(axis=1, keepdims=True)
+    return step * np.minimum(1.0, max_step / np.maximum(peak, 1e-300))
+
+
 def reach_from(arm: PowerCube, goals: np.ndarray, q_start=HOME, iterations: int = 60, damping: float = 1e-3,
                max_step: float = 0.2, tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
-    """Batched damped-least-squares reach: postures (N, 7) and a mask of those within tol.
-
-    Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e per configuration, capped at max_step per joint,
-    clamped to the limits.  Set-up only, not a control path.
-    """
+    """Batched damped-least-squares reach of flange positions goals (N, 3) on θ1..θ6 (`damped_step`,
+    clamped to the limits): postures (N, 7) and a mask of those within tol.  Set-up only, not a control
+    path."""
     goals = np.atleast_2d(goals)
     q = np.tile(np.asarray(q_start, float), (len(goals), 1))
     lo, hi = arm.limits.lower[:6], arm.limits.upper[:6]
-    eye = damping ** 2 * np.eye(3)
     for _ in range(iterations):
         x, jac = arm.position_jacobian_batch(q)
-        e = goals - x
-        step = np.einsum("nji,nj->ni", jac, np.linalg.solve(jac @ jac.transpose(0, 2, 1) + eye, e[..., None])[..., 0])
-        peak = np.abs(step).max(axis=1, keepdims=True)
-        step *= np.minimum(1.0, max_step / np.maximum(peak, 1e-300))
-        q[:, :6] = np.clip(q[:, :6] + step, lo, hi)
+        q[:, :6] = np.clip(q[:, :6] + damped_step(jac, goals - x, damping, max_step), lo, hi)
     x, _ = arm.position_jacobian_batch(q)
     return q, np.linalg.norm(goals - x, axis=1) < tol
 
 
 def reach_pose_from(arm: PowerCube, T_goals: np.ndarray, q_start=HOME, iterations: int = 100,
                     damping: float = 1e-3, max_step: float = 0.2, tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
-    """Batched damped-least-squares reach of flange poses T_goals (N, 4, 4): postures (N, 7) and a mask
-    of those within tol (m and rad).
-
-    e = [p_d − p; log(R_d Rᵀ)], Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e with the 6×7 Jacobian, as
-    `PowerCube.inverse_kinematics` does one at a time.  Set-up only, not a control path.
-    """
+    """Batched damped-least-squares reach of flange poses T_goals (N, 4, 4) on all 7 joints, with
+    e = [p_d − p; log(R_d Rᵀ)] and the 6×7 Jacobian (`damped_step`, clamped to the limits), as
+    `PowerCube.inverse_kinematics` does one at a time: postures (N, 7) and a mask of those within tol
+    (m and rad).  Set-up only, not a control path."""
     q = np.tile(np.asarray(q_start, float), (len(T_goals), 1))
     lo, hi = arm.limits.lower, arm.limits.upper
-    eye = damping ** 2 * np.eye(6)
 
     def error(q):
         T, jac = arm.fk_jacobian_batch(q)
@@ -73,9 +72,7 @@ def reach_pose_from(arm: PowerCube, T_goals: np.ndarray, q_start=HOME, iteration
         return np.concatenate([T_goals[:, :3, 3] - T[:, :3, 3], rot], axis=1), jac
     for _ in range(iterations):
         e, jac = error(q)
-        step = np.einsum("nji,nj->ni", jac, np.linalg.solve(jac @ jac.transpose(0, 2, 1) + eye, e[..., None])[..., 0])
-        peak = np.abs(step).max(axis=1, keepdims=True)
-        q = np.clip(q + step * np.minimum(1.0, max_step / np.maximum(peak, 1e-300)), lo, hi)
+        q = np.clip(q + damped_step(jac, e, damping, max_step), lo, hi)
     return q, np.abs(error(q)[0]).max(axis=1) < tol
 
 

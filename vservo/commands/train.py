@@ -2,8 +2,10 @@
 
 The default is the posture-aware critic (premises θ2..θ6, consequents in the shoulder frame): its
 rules start at eq. (10) at their own postures, are Riccati-fitted over the postures an arm takes,
-then SNAC refines them, each fit safeguarded on a validation set.  `--premises position` trains
-the paper's critic (fuzzified on the flange position, every rule starting at home's eq. (10)).
+then SNAC refines them, each fit safeguarded on a validation set.  With `--task pose` (the visual
+servo's 6-D step) the fit postures and the SNAC starts are the pose envelope's (`vservo.postures`:
+home-reached poses with small and large rotations).  `--premises position` trains the paper's critic
+(fuzzified on the flange position, every rule starting at home's eq. (10)).
 
 Everything is checked before the training starts — the flags by meaning, the output file
 (its folder must exist; an existing file needs --force) and the memory the fit will need —
@@ -41,7 +43,8 @@ POSE_RADII = (0.02, 0.05, 0.1)
 DEFAULT_Q = {"position": 10.0, "posture": 1000.0}
 MAX_FIT_POSTURES = 1_000_000
 #: Zones per premise joint of the pose task's posture critic (its envelope is narrower than the
-#: positioning task's workspace; measured: 20/20 wide servo starts at pinv's median iterations).
+#: positioning task's workspace; measured: 99/100 wide 6-DOF servo starts at pinv's median iterations,
+#: and 7 zones each servoed no better).
 POSE_ZONES = (5, 5, 5, 5, 5)
 
 
@@ -75,16 +78,18 @@ def register(sub):
     p.add_argument("--steps", type=bounded_int(1, MAX_STEPS), default=50, help="steps N from each point")
     p.add_argument("--zones", type=float_list((1, len(POSTURE_JOINTS)), bounded_int(2, MAX_ZONES)),
                    help=f"fuzzy zones: one count per axis of x, y, z (position premises, default 5) or per premise "
-                        f"joint θ2..θ6 (posture premises, default {','.join(map(str, POSTURE_ZONES))}); one number "
+                        f"joint θ2..θ6 (posture premises, default {','.join(map(str, POSTURE_ZONES))}, for the pose task "
+                        f"{','.join(map(str, POSE_ZONES))}); one number "
                         "is used for every axis")
     p.add_argument("--q", type=positive_float(1e6), help="Q = q·I (metres⁻²; default 1000 for posture premises, "
                    "10 for position premises; the paper used 1)")
     p.add_argument("--r", type=positive_float(1e6), default=1.0, help="R = r·I (rad⁻²)")
     p.add_argument("--postures", choices=TRAINING_FAMILIES,
-                   help="start-posture family (default: mixed for posture premises, home for position premises)")
+                   help="start-posture family (default: mixed for posture premises, envelope for them on the pose "
+                        "task, home for position premises)")
     p.add_argument("--fit-postures", type=bounded_int(1, MAX_FIT_POSTURES), default=80_000,
-                   help="postures (three quarters random, a quarter home-reached) the Riccati start of a posture "
-                        "critic is fitted on")
+                   help="postures the Riccati start of a posture critic is fitted on (mixed: three quarters random, "
+                        "a quarter home-reached; the pose task: the envelope's)")
     p.add_argument("--validation", type=bounded_int(0, 1_000_000), default=1_000,
                    help="start/goal pairs per zone that safeguard each SNAC fit (a fit that raises their cost is "
                         "shortened or dropped); 0: the paper's plain SNAC")
