@@ -58,6 +58,15 @@ def test_powercube_virtual_closes_the_loop_over_can(capsys, critic, tmp_path):
     assert len(steps) >= 7 * 10 and len(answers) >= len(steps)   # FSTEP_ACK to all 7 every iteration
 
 
+def test_wide_tilted_starts_servo_with_each_6dof_set(capsys):
+    """The start options reach the trials (a start tilted up to 12°, rolled up to 60°) and the 6-DOF sets
+    servo it away: ground truth within 1 mm and 0.5°, tilt included."""
+    for features in ("moments", "points"):
+        r = servo_json(capsys, "--trials", "1", "--kinematic", "--features", features, "--seed", "5",
+                       "--start-offset", "0.05", "--start-roll", "60", "--start-tilt", "12")
+        assert r["success"] == 1 and r["max_tilt_deg"] < 0.5, (features, r["per_trial"])
+
+
 def test_pinv_resolver_option(capsys):
     r = servo_json(capsys, "--trials", "1", "--kinematic", "--resolver", "pinv")
     assert r["resolver"] == "pinv" and r["converged"] == 1
@@ -75,6 +84,10 @@ def test_pinv_resolver_option(capsys):
     (["--desired", "d.png"], "--desired is for a live camera"),
     (["--dt", "1e9"], "--dt must be in"),
     (["--record", "/nonexistent/folder/run"], "does not exist"),
+    (["--start-tilt", "61"], "--start-tilt must be in [0, 60] °, got 61.0"),
+    (["--start-roll", "nan"], "--start-roll must be in [0, 180] °, got nan"),
+    (["--start-offset", "-0.01"], "--start-offset must be in [0, 0.5] m, got -0.01"),
+    (["--features", "points", "--task", "position"], "--task position is the paper's 4-DOF law"),
 ])
 def test_bad_options_are_clean_errors(capsys, argv, message):
     assert main(["servo", *argv]) == 2

@@ -50,6 +50,10 @@ SCENARIOS = {"clean": Scenario(),
              "dropout": Scenario(dropout=(5, 8))}
 
 
+#: The largest start distribution drawn: offset m, roll and tilt degrees.
+START_BOUNDS = {"offset": 0.5, "roll_deg": 180.0, "tilt_deg": 60.0}
+
+
 @dataclass(frozen=True)
 class StartDistribution:
     """± `offset` m per camera axis, ± `roll_deg` about the optical axis, tilt up to `tilt_deg`."""
@@ -59,8 +63,8 @@ class StartDistribution:
     tilt_deg: float = 0.0
 
     def __post_init__(self):
-        for name, value, high in (("offset", self.offset, 0.5), ("roll_deg", self.roll_deg, 180.0),
-                                  ("tilt_deg", self.tilt_deg, 60.0)):
+        for name, high in START_BOUNDS.items():
+            value = getattr(self, name)
             if not (math.isfinite(value) and 0.0 <= value <= high):
                 raise ValueError(f"start distribution: {name} must be in [0, {high:g}], got {value}")
 

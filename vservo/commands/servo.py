@@ -131,6 +131,12 @@ def check_arguments(args) -> None:
         v = getattr(args, name)
         if not (math.isfinite(v) and low < v <= high):
             raise ValueError(f"--{name.replace('_', '-')} must be in ({low:g}, {high:g}], got {v}")
+    from hal.sim.trials import START_BOUNDS
+    for flag, name, unit in (("--start-offset", "offset", "m"), ("--start-roll", "roll_deg", "°"),
+                             ("--start-tilt", "tilt_deg", "°")):
+        v = getattr(args, "start_" + name.removesuffix("_deg"))
+        if not (math.isfinite(v) and 0.0 <= v <= START_BOUNDS[name]):
+            raise ValueError(f"{flag} must be in [0, {START_BOUNDS[name]:g}] {unit}, got {v}")
     if args.task == "position" and args.features != "paper":
         raise ValueError("--task position is the paper's 4-DOF law: use it with --features paper")
     live = args.camera != "sim"
