@@ -98,7 +98,8 @@ def test_bad_options_are_clean_errors(capsys, argv, message):
 def test_default_critic_converges(capsys):
     """The README's main job: the shipped pose critic reaches the desired pose."""
     r = servo_json(capsys, "--trials", "2", "--kinematic")
-    assert r["resolver"] == "critic" and r["task"] == "pose" and r["converged"] == 2 and r["success"] == 2
+    assert r["resolver"] == "critic" and r["task"] == "pose" and r["features"] == "moments"
+    assert r["converged"] == 2 and r["success"] == 2
 
 
 @pytest.mark.parametrize("workers", ["1", "2"])

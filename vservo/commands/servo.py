@@ -229,7 +229,8 @@ def summarize(args, trials: list[dict], results: list) -> dict:
     loop_time = sum(r.loop_time for r in results)
     n_iter = sum(r.iterations for r in results)
     out = {"backend": args.backend, "camera": args.camera, "resolver": args.resolver, "task": args.task,
-           "scenario": args.scenario, "seed": args.seed, "dry_run": args.dry_run, "trials": len(trials),
+           "features": args.features, "scenario": args.scenario, "seed": args.seed, "dry_run": args.dry_run,
+           "trials": len(trials),
            "converged": int(sum(t["converged"] for t in trials)),
            "median_iterations": float(np.median(col("iterations"))) if trials else None,
            "median_joint_motion_rad": float(np.median(col("joint_motion_rad"))) if trials else None,
@@ -251,8 +252,8 @@ def summarize(args, trials: list[dict], results: list) -> dict:
 
 
 def render_text(s: dict) -> str:
-    head = (f"vservo servo --backend {s['backend']} --camera {s['camera']} (resolver {s['resolver']}, "
-            f"scenario {s['scenario']}, seed {s['seed']}{', DRY RUN' if s['dry_run'] else ''})")
+    head = (f"vservo servo --backend {s['backend']} --camera {s['camera']} (features {s['features']}, resolver "
+            f"{s['resolver']}, scenario {s['scenario']}, seed {s['seed']}{', DRY RUN' if s['dry_run'] else ''})")
     lines = [head]
     if "final_position_error_mm" in s:
         lines += [f"  success {s['success']}/{s['trials']}  (features converged {s['converged']}/{s['trials']}; "
