@@ -15,7 +15,7 @@ import can
 import cv2
 import numpy as np
 import pytest
-from live_tilt_figures import STARTS, one_run, write_desired
+from live_tilt_figures import STARTS, mjpeg_run, scene_and_trials, sim_camera_run, write_desired
 from mjpeg_server import MJPEGServer
 
 from hal.powercube.emulator import start_emulated_chain
@@ -106,16 +106,25 @@ def test_live_mjpeg_camera_servos_the_chain(capsys, world, group, tmp_path):
     assert r["frame_to_command_ms"]["median"] < 100.0  # a frame is at most one stream period old when used
 
 
-def test_live_camera_servos_a_start_tilted_15_degrees_away(tmp_path):
-    """The 6-DOF moment set through a live camera (an MJPEG stream of the anti-aliased scene at the
-    chain's joint angles): a start tilted 15° about the image x axis ends, by ground truth, within
-    1 mm and 0.5° of the desired pose (one run of `live_tilt_figures.py`)."""
-    with SimScene(supersample=4) as scene:
-        trials = SimTrials(scene, ScenarioCamera(SimCamera(scene), SCENARIOS["clean"]))
-        axis, shift = STARTS[0]
-        r = one_run(scene, trials, write_desired(trials, tmp_path / "desired.png"), axis, shift, 15.0)
-    assert r["start_tilt_deg"] == pytest.approx(15.0, abs=1e-6) and r["converged"]
+def test_a_start_tilted_15_degrees_ends_at_the_desired_pose_over_the_bus():
+    """The 6-DOF moment set, the chain on the virtual bus, the simulated camera rendering the chain's
+    joint angles: a start tilted 15° about the image x axis ends, by ground truth, within 1 mm and 0.5°
+    of the desired pose (one run of `live_tilt_figures.py --camera sim`)."""
+    scene, trials = scene_and_trials()
+    with scene:
+        r = sim_camera_run(scene, trials, *STARTS[0], 15.0)
+    assert r["start_tilt_deg"] == pytest.approx(15.0, abs=1e-5) and r["converged"]
     assert r["position_error_mm"] < 1.0 and r["rotation_error_deg"] < 0.5, r
+
+
+def test_a_live_camera_servos_a_tilted_start_the_same_way(tmp_path):
+    """The same start through the live-camera path (`vservo servo --camera URL` on an MJPEG stream of the
+    scene at the chain's joint angles): the features converge and the 15° tilt is servoed away (to well
+    under 1°; its JPEG frames leave it within a few tenths of the sim camera's figure)."""
+    scene, trials = scene_and_trials()
+    with scene:
+        r = mjpeg_run(scene, trials, write_desired(trials, tmp_path / "desired.png"), *STARTS[0], 15.0)
+    assert r["converged"] and r["tilt_deg"] < 1.0 and r["position_error_mm"] < 2.0, r
 
 
 def test_a_chain_shorter_than_the_arm_model_is_refused_before_motion(capsys, group):

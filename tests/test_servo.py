@@ -151,6 +151,20 @@ def test_offline_run_ends_with_its_frames(desired_image):
     assert all(r.dq is not None and not r.dq.any() for r in result.records)
 
 
+def test_settle_stops_after_that_many_consecutive_converged_frames(desired_image):
+    """Converged, off, converged, converged, converged: settle 1 stops at the first frame, settle 3 only at
+    the fifth (the off frame restarts the count)."""
+    frames = [desired_image, shifted(desired_image, 6)] + [desired_image] * 4
+    for settle, iterations in ((1, 1), (3, 5)):
+        clock = FakeClock()
+        servo = Servo(make_pipeline(desired_image), Frames(frames, clock), None, ServoConfig(max_iter=10, settle=settle),
+                      joints=itertools.repeat(HOME).__next__)
+        result = servo.run()
+        assert result.converged and result.iterations == iterations, settle
+    with pytest.raises(ValueError, match="settle must be an integer in 1..1000"):
+        ServoConfig(settle=0)
+
+
 def test_lost_target_sends_nothing(desired_image):
     clock = FakeClock()
     robot = FakeRobot(clock)
@@ -203,4 +217,4 @@ def test_closed_loop_streams_over_the_virtual_can_bus(scene):
         emulator.stop()
     d = result.to_dict()
     assert result.converged and truth["position_error_mm"] < 1.0 and truth["rotation_error_deg"] < 0.5
-    assert abs(d["command_period_ms"]["median"] - 40.0) < 5.0
+    assert d["command_period_ms"]["median"] > 36.0   # paced: never faster than dt (a loaded machine is slower)

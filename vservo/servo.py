@@ -63,17 +63,22 @@ class Tolerances:
 
 @dataclass(frozen=True)
 class ServoConfig:
-    """How one servo run goes.  `max_speed` scales the robot's velocity limits (0, 1]."""
+    """How one servo run goes.  `max_speed` scales the robot's velocity limits (0, 1]; the run stops
+    once `settle` consecutive frames are converged (more than one rides out a noisy live camera,
+    and the servo keeps closing the error meanwhile)."""
 
     max_iter: int = 100
     max_speed: float = 1.0
     dry_run: bool = False
     stop_when_converged: bool = True
     tolerances: Tolerances = Tolerances()
+    settle: int = 1
 
     def __post_init__(self):
-        if not (isinstance(self.max_iter, int) and 1 <= self.max_iter <= 1_000_000):
-            raise ValueError(f"max_iter must be an integer in 1..1000000, got {self.max_iter!r}")
+        for name, high in (("max_iter", 1_000_000), ("settle", 1_000)):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and 1 <= value <= high):
+                raise ValueError(f"{name} must be an integer in 1..{high}, got {value!r}")
         if not (math.isfinite(self.max_speed) and 0 < self.max_speed <= 1):
             raise ValueError(f"max_speed must be in (0, 1], got {self.max_speed}")
 
@@ -197,6 +202,7 @@ class Servo:
         t_start = self._clock()
         boundary = t_start
         try:
+            streak = 0
             for k in range(self.config.max_iter):
                 if realtime:
                     wait = boundary - self._clock()
@@ -207,7 +213,8 @@ class Servo:
                 if rec is None:
                     res.stop_reason = "frames ended"
                     break
-                if self.converged(rec) and self.config.stop_when_converged:
+                streak = streak + 1 if self.converged(rec) else 0
+                if streak >= self.config.settle and self.config.stop_when_converged:
                     res.converged, res.stop_reason = True, "converged"
                     break
             else:

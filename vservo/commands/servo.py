@@ -94,6 +94,8 @@ def register(sub):
     add_scaleout_flags(p)
     s = p.add_argument_group("servo")
     s.add_argument("--max-iter", type=int, default=100, help="iterations per run (default 100)")
+    s.add_argument("--settle", type=int, default=1, metavar="N",
+                   help="stop after N consecutive converged frames (default 1; 3 rides out a noisy live camera)")
     s.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic", help="joint resolver (default critic)")
     s.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
     s.add_argument("--task", choices=TASKS, default="pose",
@@ -122,7 +124,7 @@ def register(sub):
 def check_arguments(args) -> None:
     """Every option by its meaning, before anything is opened."""
     check_robot_arguments(args)
-    for name, low, high in (("trials", 1, 10_000), ("max_iter", 1, 100_000)):
+    for name, low, high in (("trials", 1, 10_000), ("max_iter", 1, 100_000), ("settle", 1, 1_000)):
         v = getattr(args, name)
         if not low <= v <= high:
             raise ValueError(f"--{name.replace('_', '-')} must be in {low}..{high}, got {v}")
@@ -307,7 +309,8 @@ class Session:
                 recorder.add(rec, frame, pipeline.dt)
             if video is not None:
                 video.add(frame.image, rec)
-        config = ServoConfig(max_iter=args.max_iter, max_speed=args.max_speed, dry_run=args.dry_run)
+        config = ServoConfig(max_iter=args.max_iter, max_speed=args.max_speed, dry_run=args.dry_run,
+                             settle=args.settle)
         self.servo = Servo(pipeline, camera, robot, config, on_iteration=on_iteration)
         return self.servo
 
