@@ -84,6 +84,7 @@ def test_pinv_resolver_option(capsys):
     (["--desired", "d.png"], "--desired is for a live camera"),
     (["--dt", "1e9"], "--dt must be in"),
     (["--record", "/nonexistent/folder/run"], "does not exist"),
+    (["--settle", "0"], "--settle must be in 1..1000, got 0"),
     (["--start-tilt", "61"], "--start-tilt must be in [0, 60] °, got 61.0"),
     (["--start-roll", "nan"], "--start-roll must be in [0, 180] °, got nan"),
     (["--start-offset", "-0.01"], "--start-offset must be in [0, 0.5] m, got -0.01"),
