@@ -88,8 +88,8 @@ def register(sub):
                    help="start-posture family (default: mixed for posture premises, envelope for them on the pose "
                         "task, home for position premises)")
     p.add_argument("--fit-postures", type=bounded_int(1, MAX_FIT_POSTURES), default=80_000,
-                   help="postures the Riccati start of a posture critic is fitted on (mixed: three quarters random, "
-                        "a quarter home-reached; the pose task: the envelope's)")
+                   help="postures a posture critic's Riccati start is fitted on: mixed ones (¾ random, ¼ "
+                        "home-reached), for the pose task the envelope's")
     p.add_argument("--validation", type=bounded_int(0, 1_000_000), default=1_000,
                    help="start/goal pairs per zone that safeguard each SNAC fit (a fit that raises their cost is "
                         "shortened or dropped); 0: the paper's plain SNAC")
