@@ -67,6 +67,16 @@ def test_wide_tilted_starts_servo_with_each_6dof_set(capsys):
         assert r["success"] == 1 and r["max_tilt_deg"] < 0.5, (features, r["per_trial"])
 
 
+def test_settle_defaults_to_one_frame_in_the_simulator_and_three_on_a_live_camera():
+    from vservo.cli import build_parser
+    from vservo.commands.servo import check_arguments
+    for argv, settle in ((["servo"], 1), (["servo", "--camera", "0", "--desired", "d.png"], 3),
+                         (["servo", "--camera", "0", "--desired", "d.png", "--settle", "1"], 1)):
+        args = build_parser().parse_args(argv)
+        check_arguments(args)
+        assert args.settle == settle, argv
+
+
 def test_pinv_resolver_option(capsys):
     r = servo_json(capsys, "--trials", "1", "--kinematic", "--resolver", "pinv")
     assert r["resolver"] == "pinv" and r["converged"] == 1

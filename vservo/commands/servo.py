@@ -63,6 +63,8 @@ TOL_POSITION_MM, TOL_ROTATION_DEG = 1.0, 0.5
 DEFAULT_DEPTH = 0.10
 SCENARIO_NAMES = ("clean", "effects", "dropout")
 SIX_DOF_SUPERSAMPLE = 4
+#: Consecutive converged frames that end a run: the paper's one in the simulator, three on a live camera.
+SIM_SETTLE, LIVE_SETTLE = 1, 3
 
 
 def register(sub):
@@ -94,8 +96,9 @@ def register(sub):
     add_scaleout_flags(p)
     s = p.add_argument_group("servo")
     s.add_argument("--max-iter", type=int, default=100, help="iterations per run (default 100)")
-    s.add_argument("--settle", type=int, default=1, metavar="N",
-                   help="stop after N consecutive converged frames (default 1; 3 rides out a noisy live camera)")
+    s.add_argument("--settle", type=int, metavar="N",
+                   help=f"stop after N consecutive converged frames (default {SIM_SETTLE} for simulator trials, "
+                        f"{LIVE_SETTLE} for a live camera, whose noise can make one frame look converged)")
     s.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic", help="joint resolver (default critic)")
     s.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
     s.add_argument("--task", choices=TASKS, default="pose",
@@ -122,8 +125,11 @@ def register(sub):
 
 # ---------------------------------------------------------------------------- checks
 def check_arguments(args) -> None:
-    """Every option by its meaning, before anything is opened."""
+    """Every option by its meaning, before anything is opened; fills the default that depends on the
+    camera (--settle)."""
     check_robot_arguments(args)
+    if args.settle is None:
+        args.settle = SIM_SETTLE if args.camera == "sim" else LIVE_SETTLE
     for name, low, high in (("trials", 1, 10_000), ("max_iter", 1, 100_000), ("settle", 1, 1_000)):
         v = getattr(args, name)
         if not low <= v <= high:
