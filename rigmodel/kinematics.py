@@ -130,12 +130,8 @@ class PowerCube:
 
     def position_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Flange position x (3,) and the 3×6 position Jacobian ∂x/∂θ1..6, for q of 6 or 7 entries."""
-        v = np.ascontiguousarray(q, dtype=float)
-        if v.shape != (7,) and v.shape != (6,):
-            raise ValueError(f"joint vector must have 6 or 7 entries, got shape {np.shape(q)}")
         x, jac = np.empty(3), np.empty((3, 6))
-        if not _position_into(v, self._d, x, jac):
-            raise ValueError(f"joint vector has non-finite entries: {v}")
+        _checked(_position_into, q, ((6,), (7,)), self._d, x, jac)
         return x, jac
 
     def inverse_kinematics(self, T_base_flange, q_seed=HOME, tol: float = 1e-9, max_iter: int = 300,
@@ -274,7 +270,7 @@ def _position_chain(cq, sq, d):
 
 
 #: Options of every compiled kinematics kernel: cached on disk, exact IEEE arithmetic (no fastmath).
-#: `vservo.kernels` compiles `_position_chain` with the same options (the two share its disk cache).
+#: `vservo.kernels` uses these options and this compiled `_chain` too.
 _JIT = {"cache": True, "error_model": "numpy"}
 _chain = numba.njit(**_JIT)(_position_chain)
 #: Zero-size stand-ins for an output a caller does not want (`_pose_row` skips them).
@@ -369,13 +365,20 @@ def _position_batch_into(q, d, x, jac):
         _position_row(q[k], d, x[k], jac[k])
 
 
-def _pose(q, d, T, J) -> None:
-    """`_pose_into` for q checked here (7 entries, as a C-contiguous float vector) and there (finite)."""
+def _checked(into, q, shapes, d, out1, out2) -> None:
+    """`into(q, d, out1, out2)` (a compiled wrapper returning False for a non-finite q) for q checked here
+    (one of `shapes`, as a C-contiguous float vector) and there (finite)."""
     v = np.ascontiguousarray(q, dtype=float)
-    if v.shape != (7,):
-        raise ValueError(f"joint vector must have 7 entries, got shape {np.shape(q)}")
-    if not _pose_into(v, d, T, J):
+    if v.shape not in shapes:
+        raise ValueError(f"joint vector must have {' or '.join(str(s[0]) for s in shapes)} entries, "
+                         f"got shape {np.shape(q)}")
+    if not into(v, d, out1, out2):
         raise ValueError(f"joint vector has non-finite entries: {v}")
+
+
+def _pose(q, d, T, J) -> None:
+    """`_pose_into` for a checked q of 7 entries (`_checked`)."""
+    _checked(_pose_into, q, ((7,),), d, T, J)
 
 
 def _check_q(q) -> np.ndarray:

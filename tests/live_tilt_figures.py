@@ -38,6 +38,7 @@ from hal.sim import SimCamera, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
 from rigmodel.kinematics import rotation_exp
 from vservo.cli import main
+from vservo.commands.servo import TOL_POSITION_MM, TOL_ROTATION_DEG
 from vservo.pipeline import build_pipeline
 from vservo.servo import Servo, ServoConfig
 
@@ -50,10 +51,12 @@ SETTLE = 3  # consecutive converged frames: a JPEG stream's noise can make one f
 MAX_ITER = 80
 
 
-def free_port() -> int:
+def multicast_group() -> tuple[str, int]:
+    """A multicast group and a free UDP port of this run's own (other runs on the machine use others)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("", 0))
-        return s.getsockname()[1]
+        port = s.getsockname()[1]
+    return f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}", port
 
 
 def scene_and_trials() -> tuple[SimScene, SimTrials]:
@@ -73,12 +76,13 @@ def tilted_start(scene, trials, axis, shift, tilt_deg: float) -> np.ndarray:
 def _outcome(trials, q0, q_end, converged: bool, iterations: int) -> dict:
     truth = trials.outcome(q_end)
     return {"start_tilt_deg": trials.outcome(q0)["tilt_deg"], "converged": converged, "iterations": iterations,
-            **truth, "success": converged and truth["position_error_mm"] < 1.0 and truth["rotation_error_deg"] < 0.5}
+            **truth, "success": converged and truth["position_error_mm"] < TOL_POSITION_MM
+            and truth["rotation_error_deg"] < TOL_ROTATION_DEG}
 
 
-def sim_camera_run(scene, trials, axis, shift, tilt_deg: float) -> dict:
-    """One start on the virtual bus, the simulated camera rendering the chain's joint angles."""
-    desired = trials.desired_image().image
+def sim_camera_run(scene, trials, desired, axis, shift, tilt_deg: float) -> dict:
+    """One start on the virtual bus, the simulated camera rendering the chain's joint angles; s* from
+    `desired` (the image at the desired pose)."""
     q0 = tilted_start(scene, trials, axis, shift, tilt_deg)
     channel = f"tilt-{uuid.uuid4().hex[:8]}"
     emu = start_emulated_chain("virtual", channel, IDS, q0)
@@ -103,7 +107,7 @@ def write_desired(trials, path: Path) -> Path:
 def mjpeg_run(scene, trials, desired: Path, axis, shift, tilt_deg: float) -> dict:
     """One start through the live-camera path: `vservo servo --camera URL` on an MJPEG stream."""
     q0 = tilted_start(scene, trials, axis, shift, tilt_deg)
-    group, port = f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}", free_port()
+    group, port = multicast_group()
     emu = start_emulated_chain("udp_multicast", group, IDS, q0, bus_options={"port": port})
 
     def render():
@@ -132,11 +136,12 @@ def main_figures(argv=None) -> None:
     runs = []
     scene, trials = scene_and_trials()
     with scene, tempfile.TemporaryDirectory() as tmp:
-        desired = write_desired(trials, Path(tmp) / "desired.png")
+        desired = write_desired(trials, Path(tmp) / "desired.png")   # through the stream's JPEG
+        desired_image = trials.desired_image().image                  # as the sim camera sees it
         for _ in range(args.runs):
             for axis, shift in STARTS:
-                runs.append(sim_camera_run(scene, trials, axis, shift, args.tilt) if args.camera == "sim" else
-                            mjpeg_run(scene, trials, desired, axis, shift, args.tilt))
+                runs.append(sim_camera_run(scene, trials, desired_image, axis, shift, args.tilt)
+                            if args.camera == "sim" else mjpeg_run(scene, trials, desired, axis, shift, args.tilt))
                 print(json.dumps(runs[-1]))
     pos = [r["position_error_mm"] for r in runs]
     rot = [r["rotation_error_deg"] for r in runs]

@@ -3,9 +3,7 @@
 confirmation, dry runs, and SIGINT/SIGTERM mid-run (the arm halted, the logs readable)."""
 import json
 import os
-import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,7 +13,7 @@ import can
 import cv2
 import numpy as np
 import pytest
-from live_tilt_figures import STARTS, mjpeg_run, scene_and_trials, sim_camera_run, write_desired
+from live_tilt_figures import STARTS, mjpeg_run, multicast_group, scene_and_trials, sim_camera_run, write_desired
 from mjpeg_server import MJPEGServer
 
 from hal.powercube.emulator import start_emulated_chain
@@ -29,16 +27,12 @@ IDS = list(range(1, 8))
 HALT_ALL = (0x100, bytes([0x02]))
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
 def group():
     """A multicast group and port of this test's own (other runs on the machine use others)."""
-    return f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}", free_udp_port()
+    return multicast_group()
 
 
 def udp_args(group):
@@ -112,7 +106,7 @@ def test_a_start_tilted_15_degrees_ends_at_the_desired_pose_over_the_bus():
     of the desired pose (one run of `live_tilt_figures.py --camera sim`)."""
     scene, trials = scene_and_trials()
     with scene:
-        r = sim_camera_run(scene, trials, *STARTS[0], 15.0)
+        r = sim_camera_run(scene, trials, trials.desired_image().image, *STARTS[0], 15.0)
     assert r["start_tilt_deg"] == pytest.approx(15.0, abs=1e-5) and r["converged"]
     assert r["position_error_mm"] < 1.0 and r["rotation_error_deg"] < 0.5, r
 

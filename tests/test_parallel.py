@@ -3,6 +3,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import sys
 import time
 
@@ -128,7 +129,7 @@ def test_workers_are_checked(workers):
                                               ("auto", "--workers 2 sizes a local cluster (--ray local)")])
 def test_ray_addresses_are_checked_before_ray_is_imported(monkeypatch, address, message):
     monkeypatch.setitem(sys.modules, "ray", None)
-    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ValueError, match=re.escape(message)):
         with open_executor(2, address):
             pass
 
@@ -216,9 +217,8 @@ def test_evaluate_on_ray_equals_the_serial_run(capsys, critic, serial, ray_clust
 
 def test_training_on_ray_gives_the_local_critic_exactly(ray_cluster):
     """SNAC's batches of a round run as Ray tasks; the fit sums them in batch order: the same critic."""
-    from rigmodel.kinematics import PowerCube
     from vservo import snac
-    from vservo.critic import PAPER_REGION, FuzzyCritic, PostureGrid
+    from vservo.critic import PAPER_REGION, PostureGrid
     arm = PowerCube()
     grid = PostureGrid.uniform(arm.limits.lower, arm.limits.upper, (3, 4, 3, 4, 3))
     config = snac.TrainingConfig(points=400, steps=4, radii=(0.05,), batch=100, pool=100, fit_samples=200,

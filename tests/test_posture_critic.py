@@ -140,14 +140,11 @@ def test_safeguarded_training_never_raises_the_validation_cost():
     config = snac.TrainingConfig(points=1200, steps=10, radii=(0.05, 0.2), batch=300, pool=300, fit_samples=2000,
                                  validation=100, postures="mixed", seed=5)
     plant = snac.ArmPlant(ARM, LOWER, UPPER, "mixed", config.pool, config.max_step, np.random.default_rng(0))
-    costs = []
-    for zone, radius in enumerate(config.radii):
-        val = plant.sample(np.random.default_rng([config.seed, zone, 2 ** 32]), config.validation, radius)
-        costs.append(snac.transitions(c, plant, val, config.steps, np.random.default_rng(0), 0)[1])
+    zone = len(config.radii) - 1  # the last zone's validation set: what the last fits were safeguarded on
+    val = plant.sample(np.random.default_rng([config.seed, zone, 2 ** 32]), config.validation, config.radii[zone])
+    before = snac.transitions(c, plant, val, config.steps, np.random.default_rng(0), 0)[1]
     summary = snac.train(c, plant, config)
-    for zone, radius in enumerate(config.radii[-1:], start=len(config.radii) - 1):
-        val = plant.sample(np.random.default_rng([config.seed, zone, 2 ** 32]), config.validation, radius)
-        assert snac.transitions(c, plant, val, config.steps, np.random.default_rng(0), 0)[1] <= costs[zone] + 1e-9
+    assert snac.transitions(c, plant, val, config.steps, np.random.default_rng(0), 0)[1] <= before + 1e-9
     assert summary["rejected_fits"] >= 0 and np.all(np.isfinite(c.weights))
 
 

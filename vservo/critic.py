@@ -28,11 +28,10 @@ import json
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import sparse
 from scipy.linalg import solve_discrete_are
 
 from vservo.safe_io import load_npz, loads_json
-from vservo.sparse_fit import ridge_step
+from vservo.sparse_fit import fuzzy_regressor, ridge_step
 
 #: The paper's operating region, metres (section IV).
 PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
@@ -142,6 +141,13 @@ class FuzzyGrid:
     def n_rules(self) -> int:
         return int(np.prod(self.zones))
 
+    @property
+    def firing(self) -> int:
+        """Rules that fire at a point: every one (Gaussian memberships)."""
+        return self.n_rules
+
+    n_premises = 3  # x, y, z
+
     def centers(self, axis: int) -> np.ndarray:
         return self.lower[axis] + self.spacing[axis] * np.arange(self.zones[axis])
 
@@ -238,6 +244,15 @@ class PostureGrid:
     @property
     def n_rules(self) -> int:
         return int(np.prod(self.zones))
+
+    @property
+    def firing(self) -> int:
+        """Rules that fire at a point: 2^D (two triangles per premise)."""
+        return 2 ** len(self.joints)
+
+    @property
+    def n_premises(self) -> int:
+        return len(self.joints)
 
     @property
     def strides(self) -> np.ndarray:
@@ -341,13 +356,9 @@ class FuzzyCritic:
         target_w = isotropic_riccati_weights(jac, float(self.Q[0, 0]), float(self.r[0]))
         gram = jac @ np.swapaxes(jac, 1, 2) / self.r[0]
         target = (gram @ target_w).reshape(-1, m)                       # rows (posture, a), columns c
-        idx, mu = self.grid.active(q0)
-        count, firing = idx.shape
-        cols = (idx[:, None, :, None] * m + np.arange(m)).repeat(m, axis=1).reshape(-1)
-        vals = (mu[:, None, :, None] * gram[:, :, None, :]).reshape(-1)
-        width = firing * m
-        phi = sparse.csr_matrix((vals, cols, np.arange(0, count * m * width + 1, width)),
-                                shape=(count * m, self.grid.n_rules * m))
+        idx, mu = self.grid.active(q0)          # row (posture, a): μ̄_k G[a, c] at column rule_k·m + c
+        phi = fuzzy_regressor(np.repeat(idx, m, axis=0), np.repeat(mu, m, axis=0), gram.reshape(-1, m),
+                              self.grid.n_rules)
         x_old = self.weights.reshape(self.grid.n_rules * m, m)            # rows (rule, b), columns c
         x_new = x_old + ridge_step(phi, target - phi @ x_old, ridge, iterations)
         self.weights = x_new.reshape(self.grid.n_rules, m, m).copy()
@@ -370,7 +381,8 @@ class FuzzyCritic:
         return rot @ mixed @ np.swapaxes(rot, 1, 2)
 
     def costate_batch(self, q: np.ndarray, x: np.ndarray, E: np.ndarray, active: tuple | None = None) -> np.ndarray:
-        """λ̂ = Σ_i μ̄_i W_i e (base frame) for N postures q (N, 7), flange positions x (N, 3) and errors E (N, m)."""
+        """λ̂ = Σ_i μ̄_i W_i e (base frame) for N postures q (N, 7), flange positions x (N, 3; a posture critic
+        ignores them: None will do) and errors E (N, m)."""
         active = self.grid.active(q, x) if active is None else active
         return np.einsum("nij,nj->ni", self.base_weights(q, active), E)
 

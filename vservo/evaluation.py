@@ -5,18 +5,21 @@ and records the flange error after every step.  Every resolver is driven through
 its public `solve` on the same pairs, so the figures compare like for like.
 
 Many pairs: `run_pairs` keeps the raw outcome (`PairResults`: final errors in pair order, counts,
-solve time), parts of it merge exactly, and the statistics are taken of the whole; `PairsJob` cuts
-every resolver × family into fixed chunks of pairs that run anywhere (`vservo.parallel`).
+solve time), parts of it merge exactly, and the statistics are taken of the whole; `PairsJob` (drawn by
+`build_job`) cuts every resolver × family into fixed chunks of pairs that run anywhere (`vservo.parallel`).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from rigmodel.kinematics import PowerCube
-from vservo.resolver import Resolver, make_resolver
+from vservo.critic import PAPER_REGION, FuzzyCritic
+from vservo.postures import FAMILIES, sample_pairs
+from vservo.resolver import Resolver, load_critic, make_resolver
 
 TOLERANCE = 0.5e-3  # the paper's 0.5 mm
 MAX_STEPS = 10_000
@@ -102,12 +105,11 @@ class PairResults:
         }
 
 
-def run_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps: int = 10,
-              progress=None) -> PairResults:
-    """`run_to_goal` from every start to its goal; `progress(done)` every 100 pairs and at the end."""
+def run_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps: int = 10) -> PairResults:
+    """`run_to_goal` from every start to its goal."""
     steps = _check_steps(steps)
     if len(goals) < 1 or len(q_starts) != len(goals):
-        raise ValueError(f"evaluate_pairs: as many start postures as goals, at least one; got {len(q_starts)} "
+        raise ValueError(f"run_pairs: as many start postures as goals, at least one; got {len(q_starts)} "
                          f"and {len(goals)}")
     resolver.solve(q_starts[0], np.zeros(3))  # load/compile the kernel outside the timed steps
     final = np.empty(len(goals))
@@ -120,15 +122,12 @@ def run_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps
         grew += bool(np.any(run.error[1:] > run.error[0] * (1 + 1e-9)))
         violations += run.violations
         spent += run.solve_seconds
-        if progress and ((i + 1) % 100 == 0 or i + 1 == len(goals)):
-            progress(i + 1)
     return PairResults(final, violations, grew, spent, steps)
 
 
-def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps: int = 10,
-                   progress=None) -> dict:
+def evaluate_pairs(resolver: Resolver, q_starts: np.ndarray, goals: np.ndarray, steps: int = 10) -> dict:
     """Statistics over start/goal pairs (`PairResults.statistics`)."""
-    return run_pairs(resolver, q_starts, goals, steps, progress).statistics()
+    return run_pairs(resolver, q_starts, goals, steps).statistics()
 
 
 # ---------------------------------------------------------------------------- scale-out
@@ -154,11 +153,7 @@ class PairsJob:
         self._built = {}
 
     def __getstate__(self):
-        return {k: v for k, v in self.__dict__.items() if k != "_built"}
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._built = {}
+        return {**self.__dict__, "_built": {}}
 
     def resolver(self, name: str) -> Resolver:
         """The resolver `name`, built in this process on first use."""
@@ -171,6 +166,17 @@ class PairsJob:
         return [(family, name, lo, min(lo + size, len(goals)))
                 for family, (_, goals) in self.pairs.items() for name in self.resolvers
                 for lo in range(0, len(goals), size)]
+
+
+def build_job(critic_path, postures: str, pairs: int, steps: int, seed: int, resolvers) -> tuple[PairsJob, FuzzyCritic]:
+    """The pairs of every posture family (`postures`: a family or "both"), drawn in order from one seeded
+    generator, and the job of evaluating `resolvers` on them; also the critic (its Q and R are reported)."""
+    critic = load_critic(critic_path, "position")
+    arm = PowerCube()
+    rng = np.random.default_rng(seed)
+    families = FAMILIES if postures == "both" else (postures,)
+    drawn = {family: sample_pairs(arm, rng, pairs, family, *PAPER_REGION) for family in families}
+    return PairsJob(drawn, tuple(resolvers), str(Path(critic_path).resolve()), float(critic.Q[0, 0]), steps), critic
 
 
 def run_chunk(job: PairsJob, chunk: tuple[str, str, int, int]) -> PairResults:

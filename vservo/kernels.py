@@ -33,13 +33,13 @@ import math
 import numba
 import numpy as np
 
-from rigmodel.kinematics import _position_chain
+from rigmodel.kinematics import _JIT as _EXACT
+from rigmodel.kinematics import _chain
 
 logger = logging.getLogger(__name__)
 
 #: Fast-math flags of the critic's arithmetic loops: no nnan/ninf (the checks must stay).
 FAST = {"reassoc", "contract", "nsz", "arcp"}
-_EXACT = {"cache": True, "error_model": "numpy"}
 _ARITHMETIC = {"cache": True, "error_model": "numpy", "fastmath": FAST}
 
 NON_FINITE_INPUT, NON_FINITE_STEP, OUTSIDE_LIMITS = -1, -2, -3
@@ -48,8 +48,6 @@ NON_FINITE_INPUT, NON_FINITE_STEP, OUTSIDE_LIMITS = -1, -2, -3
 POSTURE_TOLERANCE = 0.05
 #: Norm of the longest Cartesian step taken as it is ([m] and [rad] alike); longer ones are scaled to it.
 MAX_STEP_NORM = 10.0
-
-_chain = numba.njit(**_EXACT)(_position_chain)
 
 #: ρ², ρ = 1 m/rad: how a rotation error weighs against a position error in the backtracking
 #: test — the metric of the critic's guard (eᵀv > 0 on [Δx; Δφ]), so that a step the guard lets
@@ -247,13 +245,14 @@ def critic_step(q, e, arm, params):
     zones and width so that A^k C_k stays finite: Z(Z − 1)/w² ≤ `vservo.critic.MAX_MEMBERSHIP_EXPONENT`.)
     `params` (see `vservo.critic.FuzzyCritic.kernel_params`): rows 0–2, one per
     axis, [Z_j, c_0, s/σ², clip_lo, clip_hi, C_0, …]; row 3 [guard, limit margin, m,
-    1/r_1, …, 1/r_n]; row 4 + (m·i + k) holds the entries W_r[i, k] of every rule r
+    1/r_1, …, 1/r_n, refine]; row 4 + (m·i + k) holds the entries W_r[i, k] of every rule r
     (so each mixed entry is one contiguous dot product), m = 3
     (position task, J = J_v, n = 6 joints) or m = 6 (pose task, J = [J_v; J_ω], n = 7).
     With a limit margin > 0, R grows for joints nearing a limit (`_limit_weighting`).
     With guard ≠ 0 the step is shortened to the first-order optimum along itself,
     α = min(1, eᵀv/‖v‖²) with v = J Δθ, and replaced by the Jacobian-transpose
-    direction R⁻¹Jᵀe if it points away from e (eᵀv ≤ 0).
+    direction R⁻¹Jᵀe if it points away from e (eᵀv ≤ 0).  With refine ≠ 0, one residual sweep
+    λ̂ ← λ̂ + W̄ (e − G λ̂) first, as `posture_critic_step` does.
     """
     code, e = admit(q, e, arm)
     if code != 0:

@@ -60,24 +60,21 @@ class OnlineCritic:
             self.skipped += 1
             return False
         arm = self.resolver.arm
-        x, jac = arm.position_jacobian(q)
-        if m == 6:
-            jac = arm.jacobian(q)
-        x_next = arm.position_jacobian(q_next)[0]
-        active = critic.grid.active(q[None])
-        lam_a = critic.costate_batch(q[None], x[None], e[None], active)[0]
+        jac = arm.jacobian(q) if m == 6 else arm.position_jacobian(q)[1]
+        active = critic.grid.active(q[None])        # posture premises: no flange position needed
+        mixed = critic.base_weights(q[None], active)  # W̄ in the base frame (1, m, m)
+        lam_a = np.einsum("nij,nj->ni", mixed, e[None])[0]
         gram = (jac / critic.r) @ jac.T
         if self.resolver.refine:  # the costate the step followed: with the residual sweep
-            lam_a = lam_a + critic.costate_batch(q[None], x[None], (e - gram @ lam_a)[None], active)[0]
+            lam_a = lam_a + np.einsum("nij,nj->ni", mixed, (e - gram @ lam_a)[None])[0]
         n = jac.shape[1]
         step = jac.T @ lam_a / critic.r
         ratio = dq[:n] @ step / max(step @ step, 1e-300)
         if not 0.999 < ratio < 1.001 or np.linalg.norm(dq[:n] - step) > 1e-6 * np.linalg.norm(step) + 1e-15:
             self.skipped += 1                                 # the step was shortened or replaced: no model
             return False
-        lam_d = critic.Q @ e_next + critic.costate_batch(q_next[None], x_next[None], e_next[None])[0]
-        mixed = critic.base_weights(q[None], active)[0]
-        lam_t = lam_a + np.linalg.solve(np.eye(m) + (critic.Q + mixed) @ gram, lam_d - lam_a)
+        lam_d = critic.Q @ e_next + critic.costate_batch(q_next[None], None, e_next[None])[0]
+        lam_t = lam_a + np.linalg.solve(np.eye(m) + (critic.Q + mixed[0]) @ gram, lam_d - lam_a)
         rot = shoulder_rotations(q[:1], m)[0]
         e_s, error_s = rot.T @ e, rot.T @ (lam_t - lam_a)
         idx, mu = active[0][0], active[1][0]

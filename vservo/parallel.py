@@ -122,7 +122,7 @@ _cache: OrderedDict[str, object] = OrderedDict()  # token → object, in each wo
 def _load(handle: Shared):
     value = _cache.pop(handle.token, _cache)
     if value is _cache:
-        if isinstance(handle.payload, (str, Path)):
+        if isinstance(handle.payload, str):
             value = pickle.loads(Path(handle.payload).read_bytes())
         else:
             import ray
@@ -159,13 +159,14 @@ def _ray_call(fn: Callable, handle: Shared | None, item):
 
 # ---------------------------------------------------------------------------- executors
 class Executor:
-    """The common part: `map` is `list(imap(…))`.  `imap` starts the tasks (a pool or Ray: at once) and
-    returns an iterator of their results in item order, each as soon as it and those before it are done."""
+    """The common part: `map` is `list(imap(…))`.  `imap` starts the tasks (a pool or Ray: at once,
+    through the backend's `_submit`) and returns an iterator of their results in item order (`_result`),
+    each as soon as it and those before it are done."""
 
     backend = ""
 
-    def __init__(self, workers: int):
-        self.workers = workers
+    def __init__(self):
+        self._pending: set = set()  # every submitted task not yet collected
 
     def share(self, obj) -> Shared:
         """A handle to `obj` for `map(…, shared=handle)`, shipped to each worker once (module doc)."""
@@ -174,8 +175,25 @@ class Executor:
     def _handle(self, shared) -> Shared | None:
         return shared if shared is None or isinstance(shared, Shared) else self.share(shared)
 
-    def imap(self, fn: Callable, items: Iterable, shared=None) -> Iterator:
+    def _submit(self, fn: Callable, handle: Shared | None, item):
+        """Start `_call(fn, handle, item)` in a worker; the task (a future, an ObjectRef)."""
         raise NotImplementedError
+
+    def _result(self, task):
+        """The task's result, or its exception raised as the original type and message."""
+        raise NotImplementedError
+
+    def imap(self, fn: Callable, items: Iterable, shared=None) -> Iterator:
+        handle = self._handle(shared)
+        tasks = [self._submit(fn, handle, item) for item in items]
+        self._pending.update(tasks)
+        return self._collect(tasks)
+
+    def _collect(self, tasks) -> Iterator:
+        for task in tasks:
+            result = self._result(task)
+            self._pending.discard(task)
+            yield result
 
     def map(self, fn: Callable, items: Iterable, shared=None) -> list:
         """[fn(item) …] or, with `shared`, [fn(shared, item) …], in item order (module doc)."""
@@ -192,7 +210,7 @@ class InlineExecutor(Executor):
     backend = "inline"
 
     def __init__(self):
-        super().__init__(1)
+        super().__init__()
         from threadpoolctl import threadpool_limits
         self._limits = threadpool_limits(1)
 
@@ -209,11 +227,11 @@ class ProcessExecutor(Executor):
     backend = "processes"
 
     def __init__(self, workers: int):
-        super().__init__(workers)
+        super().__init__()
+        self.workers = workers
         self._folder = tempfile.TemporaryDirectory(prefix="vservo-shared-")
         self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                          initializer=_init_process_worker)
-        self._futures: set = set()
 
     def share(self, obj) -> Shared:
         token = uuid.uuid4().hex
@@ -221,21 +239,15 @@ class ProcessExecutor(Executor):
         path.write_bytes(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
         return Shared(token, str(path))
 
-    def imap(self, fn: Callable, items: Iterable, shared=None) -> Iterator:
-        handle = self._handle(shared)
-        futures = [self._pool.submit(_call, fn, handle, item) for item in items]
-        self._futures.update(futures)
-        return self._collect(futures)
+    def _submit(self, fn: Callable, handle: Shared | None, item):
+        return self._pool.submit(_call, fn, handle, item)
 
-    def _collect(self, futures) -> Iterator:
-        for future in futures:
-            result = future.result()
-            self._futures.discard(future)
-            yield result
+    def _result(self, task):
+        return task.result()
 
     def close(self, failed: bool = False) -> None:
         if failed:
-            for future in self._futures:
+            for future in self._pending:
                 future.cancel()
             # the tasks that run cannot be cancelled: their processes are ended (public from Python 3.14)
             terminate = getattr(self._pool, "terminate_workers", None)
@@ -255,49 +267,39 @@ class RayExecutor(Executor):
     backend = "ray"
 
     def __init__(self, workers: int, address: str):
-        super().__init__(workers)
+        """`workers` > 1 only with address "local" (`open_executor` refuses the rest): the cluster's CPUs."""
+        super().__init__()
         try:
             import ray
         except ImportError:
             raise ValueError(RAY_MISSING) from None
         self._ray = ray
         self._owner = not ray.is_initialized()
-        if self._owner and address not in ("local", "auto"):
-            _check_reachable(address)
         if self._owner:
-            local = address == "local"
+            if address not in ("local", "auto"):
+                _check_reachable(address)
             handlers = _signal_handlers()
-            ray.init(address=address, num_cpus=workers if local and workers > 1 else None,
+            ray.init(address=address, num_cpus=workers if workers > 1 else None,
                      include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
             for signum, handler in handlers.items():  # Ray's own SIGTERM handler would end the process unasked
                 signal.signal(signum, handler)
         self.address = address
         self._remote = ray.remote(_ray_call)
-        self._pending: set = set()  # every submitted task not yet collected
 
     def share(self, obj) -> Shared:
         return Shared(uuid.uuid4().hex, [self._ray.put(obj)])
 
-    def _get(self, ref):
+    def _submit(self, fn: Callable, handle: Shared | None, item):
+        return self._remote.remote(fn, handle, item)
+
+    def _result(self, task):
         try:
-            return self._ray.get(ref)
+            return self._ray.get(task)
         except self._ray.exceptions.RayTaskError as exc:
             cause = getattr(exc, "cause", None)
             if isinstance(cause, Exception):
                 raise cause from exc
             raise
-
-    def imap(self, fn: Callable, items: Iterable, shared=None) -> Iterator:
-        handle = self._handle(shared)
-        refs = [self._remote.remote(fn, handle, item) for item in items]
-        self._pending.update(refs)
-        return self._collect(refs)
-
-    def _collect(self, refs) -> Iterator:
-        for ref in refs:
-            result = self._get(ref)
-            self._pending.discard(ref)
-            yield result
 
     def close(self, failed: bool = False) -> None:
         if failed:
@@ -336,13 +338,14 @@ def _check_reachable(address: str) -> None:
 def open_executor(workers: int = 1, ray_address: str | None = None) -> Iterator[Executor]:
     """The executor of `workers` and `ray_address` (module doc); its workers stopped on the way out."""
     workers = check_workers(workers)
-    if ray_address is not None and (not isinstance(ray_address, str) or not ray_address.strip()):
-        raise ValueError(f"--ray: expected local, auto, host:port or ray://host:port, got {ray_address!r}")
-    if ray_address is not None and ray_address.strip() != "local" and workers > 1:
-        raise ValueError(f"--workers {workers} sizes a local cluster (--ray local); the cluster at --ray "
-                         f"{ray_address.strip()} runs as many tasks at a time as it has CPUs")
     if ray_address is not None:
-        executor = RayExecutor(workers, ray_address.strip())
+        if not isinstance(ray_address, str) or not ray_address.strip():
+            raise ValueError(f"--ray: expected local, auto, host:port or ray://host:port, got {ray_address!r}")
+        ray_address = ray_address.strip()
+        if ray_address != "local" and workers > 1:
+            raise ValueError(f"--workers {workers} sizes a local cluster (--ray local); the cluster at --ray "
+                             f"{ray_address} runs as many tasks at a time as it has CPUs")
+        executor = RayExecutor(workers, ray_address)
     elif workers > 1:
         executor = ProcessExecutor(workers)
     else:

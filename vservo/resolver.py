@@ -216,6 +216,22 @@ def shipped_critic(path) -> Path:
 
 
 RESOLVERS = {"critic": CriticResolver, "pinv": PinvResolver, "dls": DLSResolver, "lqr": LQRResolver}
+#: The step each task hands the critic: 3-D positions (the paper's), 6-D poses (the visual servo's).
+TASK_DIMENSIONS = {"position": 3, "pose": 6}
+
+
+def load_critic(path=None, task: str = "position") -> FuzzyCritic:
+    """The critic at `path` (a bare shipped name as `shipped_critic` finds it; None: the shipped one for
+    `task`), refused with a ValueError naming the file unless it solves that task's step."""
+    if task not in TASK_DIMENSIONS:
+        raise ValueError(f"critic task {task!r}: choose one of {', '.join(TASK_DIMENSIONS)}")
+    path = shipped_critic(path) if path else (DEFAULT_POSE_CRITIC if task == "pose" else DEFAULT_CRITIC)
+    critic = FuzzyCritic.load(path)
+    m, need = critic.Q.shape[0], TASK_DIMENSIONS[task]
+    if m != need:
+        kind = next((k for k, v in TASK_DIMENSIONS.items() if v == m), "other")
+        raise ValueError(f"{path}: a {m}-D ({kind}) critic; the {task} task needs a {need}-D ({task}) critic")
+    return critic
 
 
 def make_resolver(name: str, critic_path=None, q_weight: float | None = None, task: str = "position",
@@ -229,8 +245,7 @@ def make_resolver(name: str, critic_path=None, q_weight: float | None = None, ta
     if name not in RESOLVERS:
         raise ValueError(f"unknown resolver {name!r}; choose one of {', '.join(RESOLVERS)}")
     if name == "critic":
-        default = DEFAULT_POSE_CRITIC if task == "pose" else DEFAULT_CRITIC
-        return CriticResolver(FuzzyCritic.load(shipped_critic(critic_path) if critic_path else default), **kwargs)
+        return CriticResolver(load_critic(critic_path, task), **kwargs)
     if name == "lqr" and q_weight is not None:
         kwargs.setdefault("q", q_weight)
     return RESOLVERS[name](**kwargs)

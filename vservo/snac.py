@@ -42,7 +42,7 @@ from rigmodel.kinematics import PowerCube, rotation_exp, rotation_log
 from vservo.critic import FuzzyCritic, shoulder_rotations
 from vservo.postures import TRAINING_FAMILIES, sample_postures, uniform_in_box
 from vservo.snac_kernels import posture_transitions
-from vservo.sparse_fit import ridge_step
+from vservo.sparse_fit import fuzzy_regressor, ridge_step
 
 MAX_POINTS = 10_000_000          # operating points: 20× the paper's 500 000
 MAX_STEPS = 1_000                # steps from each point
@@ -122,7 +122,7 @@ def training_memory_bytes(critic: FuzzyCritic, config: TrainingConfig) -> int:
     vectors (a handful of n_rules·m × m arrays) and a batch's firing rules (three steps' worth).
     φᵀφ is never formed (`vservo.sparse_fit`)."""
     g, m = critic.grid, critic.Q.shape[0]
-    firing = g.n_rules if g.premises == "position" else 2 ** len(g.joints)
+    firing = g.firing
     rows = min(config.fit_samples + config.steps, config.batch * config.steps) * config.fit_batches
     return 48 * rows * firing * m + 8 * 8 * g.n_rules * m * m + 48 * config.batch * firing
 
@@ -139,18 +139,17 @@ def flops_per_transition(critic: FuzzyCritic, config: TrainingConfig) -> float:
 
     - simulating it: the chain, the memberships (6D + 2F), W̄ = Σ μ̄_i W_i (2Fm²), λ̂ = W̄e and its
       shoulder-frame turns (6m²), Δθ = R⁻¹Jᵀλ̂ (2mn + n), the cap and clamp (3n), the cost (2m + 3n);
-      the validation runs that safeguard a fit (baseline and one try: 2 × validation × steps per round
-      of batch × fit_batches points) repeat it;
+      the validation runs that safeguard a fit (at least one try per round of batch × fit_batches
+      points: validation × steps; the baseline runs once per zone) repeat it;
     - fitting: the fit_samples/(batch × steps) transitions that enter a fit each cost their target
       (G = JR⁻¹Jᵀ: 2m²n, (Q + W̄)G: 2m³, the m×m solve: ~m³, Qe: 2m²) and FIT_ITERATIONS CGLS
       iterations over a regressor row of F·m non-zeros times m columns, φx and φᵀr: 4Fm².
     """
     g, m, n = critic.grid, critic.Q.shape[0], critic.r.shape[0]
-    firing = g.n_rules if g.premises == "position" else 2 ** len(g.joints)
-    premises = 3 if g.premises == "position" else len(g.joints)
-    simulate = (CHAIN_FLOPS[m] + 6 * premises + 2 * firing + 2 * firing * m * m + 6 * m * m + 2 * m * n + n
+    firing = g.firing
+    simulate = (CHAIN_FLOPS[m] + 6 * g.n_premises + 2 * firing + 2 * firing * m * m + 6 * m * m + 2 * m * n + n
                 + 3 * n + 2 * m + 3 * n)
-    validation = 2.0 * config.validation / (config.batch * config.fit_batches)
+    validation = config.validation / (config.batch * config.fit_batches)
     sampled = min(1.0, config.fit_samples / (config.batch * config.steps))
     fit = 2 * m * m * n + 3 * m ** 3 + 2 * m * m + FIT_ITERATIONS * 4 * firing * m * m
     return simulate * (1.0 + validation) + sampled * fit
@@ -289,6 +288,7 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None, exe
     for zone, radius in enumerate(config.radii):
         validation = plant.sample(np.random.default_rng([config.seed, zone, 2 ** 32]), config.validation, radius) \
             if config.validation else None
+        cost = None  # the validation cost of the current weights, once known
         for pass_ in range(config.max_passes):
             before = critic.weights.copy()
             seeds = batch_seeds(config, zone, pass_, len(sizes))
@@ -297,7 +297,7 @@ def train(critic: FuzzyCritic, plant, config: TrainingConfig, progress=None, exe
                                                                      sizes[first:first + config.fit_batches])]
                 results = executor.map(simulate_batch, jobs, shared=shared) if executor else \
                     [simulate_batch(shared, job) for job in jobs]
-                accepted = _safe_update(critic, plant, config, [r[0] for r in results], validation)
+                accepted, cost = _safe_update(critic, plant, config, [r[0] for r in results], validation, cost)
                 rejected += accepted == 0.0
                 done += sum(n for _, _, n, _ in jobs) * config.steps
                 if progress:
@@ -356,7 +356,7 @@ def _compiled_transitions(critic, plant, state, steps, picks):
     for k, pick in enumerate(picks):
         slots[k, pick] = np.arange(rows, rows + len(pick))
         rows += len(pick)
-    m, firing = critic.Q.shape[0], 2 ** len(critic.grid.joints)
+    m, firing = critic.Q.shape[0], critic.grid.firing
     head, weights = critic.kernel_params(guard=False)
     out = (np.zeros((rows, firing), np.int64), np.zeros((rows, firing)), np.zeros((rows, m)), np.zeros((rows, m)),
            np.zeros(rows, bool))
@@ -407,25 +407,22 @@ def _numpy_transitions(critic, plant, state, steps, picks):
 
 
 def regressor(critic, samples) -> sparse.csr_matrix:
-    """φ of one batch's samples, sparse: row n holds μ̄_n,k ẽ_n,c at column rule_k·m + c."""
+    """φ of one batch's samples (`vservo.sparse_fit.fuzzy_regressor`): row n holds μ̄_n,k ẽ_n,c at
+    column rule_k·m + c."""
     idx, mu, e, _ = samples
-    rows, firing = idx.shape
-    m = critic.Q.shape[0]
-    width = firing * m
-    cols = (idx[:, :, None] * m + np.arange(m)).reshape(-1)
-    vals = (mu[:, :, None] * e[:, None, :]).reshape(-1)
-    return sparse.csr_matrix((vals, cols, np.arange(0, rows * width + 1, width)),
-                             shape=(rows, critic.grid.n_rules * m))
+    return fuzzy_regressor(idx, mu, e, critic.grid.n_rules)
 
 
-def _safe_update(critic, plant, config, batches, validation) -> float:
-    """W ← W + η δ with δ the least-squares step (`fit_step`); returns the η taken.
+def _safe_update(critic, plant, config, batches, validation, baseline=None) -> tuple[float, float | None]:
+    """W ← W + η δ with δ the least-squares step (`fit_step`); returns the η taken and the validation
+    cost of the weights it leaves (None without a validation set).
 
     With a validation set (`config.validation` start/goal pairs of the zone, fixed for the zone),
     the update is safeguarded: η is halved (up to 4 times) until the validation run's cost
     Σ eᵀQe + ΔθᵀRΔθ is no higher than before, else the fit is dropped (η = 0).  A fit made from
     transitions the model describes badly (clamps, large steps) then cannot make the critic worse
-    on the zone it trains."""
+    on the zone it trains.  `baseline` is that cost of the current weights when the previous round
+    left it (the run is deterministic), else it is run here."""
     batches = [b for b in batches if len(b[0])]
     if not batches:
         raise ValueError("training: every error of the batch was zero (radii too small to learn from)")
@@ -433,24 +430,27 @@ def _safe_update(critic, plant, config, batches, validation) -> float:
     old = critic.weights
     if validation is None:
         critic.weights = old + config.learning_rate * delta
-        return config.learning_rate
+        return config.learning_rate, None
     rng = np.random.default_rng(0)
-    baseline = transitions(critic, plant, validation, config.steps, rng, 0)[1]
+    if baseline is None:
+        baseline = transitions(critic, plant, validation, config.steps, rng, 0)[1]
     eta = config.learning_rate
     for _ in range(5):
         critic.weights = old + eta * delta
-        if transitions(critic, plant, validation, config.steps, rng, 0)[1] <= baseline:
-            return eta
+        cost = transitions(critic, plant, validation, config.steps, rng, 0)[1]
+        if cost <= baseline:
+            return eta, cost
         eta /= 2
     critic.weights = old
-    return 0.0
+    return 0.0, baseline
 
 
 def fit_step(critic, batches, ridge: float, iterations: int = FIT_ITERATIONS) -> np.ndarray:
     """δ = W_LS − W (n_rules, m, m), W_LS the ridge-regularised joint least-squares fit over the samples
     of every batch (stacked in batch order): δ minimises ‖φ δ − (λ̃ − φ X_old)‖² + ρ‖δ‖²
-    (`vservo.sparse_fit.ridge_step`).  A rule only meets the rules of neighbouring cells, so φ is
-    sparse and φᵀφ is never formed."""
+    (`vservo.sparse_fit.ridge_step`).  For a posture critic a rule only meets the rules of
+    neighbouring cells, so φ is sparse (the paper's grid fires every rule: φ is dense, stored sparse);
+    φᵀφ is never formed."""
     n_rules, m = critic.grid.n_rules, critic.Q.shape[0]
     phi = sparse.vstack([regressor(critic, b) for b in batches], format="csr")
     target = np.concatenate([b[3] for b in batches])

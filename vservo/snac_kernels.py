@@ -1,7 +1,8 @@
 """SNAC transitions of a posture critic on the arm, compiled: every step of every point in one pass.
 
 `vservo.snac.transitions` states the algorithm in numpy (and runs it for the paper's grid and the
-linear plant); this kernel does the same arithmetic per point, fused, without temporaries: the
+linear plant); this kernel does the same arithmetic per point, fused in one loop (small m×m
+working arrays per step, no batch-sized temporaries): the
 chain and Jacobian (`rigmodel.kinematics._pose_row`), the firing rules (`vservo.kernels.firing_rules`),
 λ_a = W̄ e, u = R⁻¹Jᵀλ_a, the capped and clamped step, and for the transitions picked for the fit
 λ_d = Q e(k+1) + W̄(k+1) e(k+1) and λ_t = λ_a + (I + (Q + W̄) G)⁻¹ (λ_d − λ_a), where

@@ -15,6 +15,18 @@ import numpy as np
 from scipy import sparse
 
 
+def fuzzy_regressor(idx: np.ndarray, mu: np.ndarray, v: np.ndarray, n_rules: int) -> sparse.csr_matrix:
+    """The regressor of a T-S critic's linear consequents, λ = Σ_k μ̄_k W_k v: row n holds μ̄_n,k v_n,c at
+    column idx_n,k·m + c (idx, mu (N, K) the firing rules and their weights, v (N, m)), so that
+    φ X with X[(rule, c), i] = W_rule[i, c] is row n's λ."""
+    rows, firing = idx.shape
+    m = v.shape[1]
+    width = firing * m
+    cols = (idx[:, :, None] * m + np.arange(m)).reshape(-1)
+    vals = (mu[:, :, None] * v[:, None, :]).reshape(-1)
+    return sparse.csr_matrix((vals, cols, np.arange(0, rows * width + 1, width)), shape=(rows, n_rules * m))
+
+
 def ridge_step(phi: sparse.csr_matrix, residual: np.ndarray, ridge: float, iterations: int = 30) -> np.ndarray:
     """δ (columns, k) minimising ‖φ δ − residual‖² + ρ‖δ‖² (see the module docstring)."""
     phi_t = phi.T.tocsr()

@@ -172,9 +172,10 @@ class PowerCubeChain(Robot):
         self._limits = self._read_limits(model_limits)
 
     @staticmethod
-    def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = 0.02,
+    def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = DISCOVERY_TIMEOUT,
                  log: can.Listener | None = None) -> list[int]:
-        """Ids of the modules answering GetExtended(DefCubeVersion), sorted (`_discover`: the silent ones asked twice)."""
+        """Ids of the modules answering GetExtended(DefCubeVersion), sorted (`_discover`: each round listens
+        max(timeout, DISCOVERY_TIMEOUT) s, the silent ones are asked twice)."""
         return _discover(CanLink(bus, log), ids, timeout)
 
     # ------------------------------------------------------------ Robot: state

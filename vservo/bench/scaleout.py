@@ -4,10 +4,12 @@
 The evaluation is `vservo evaluate --postures random` (every resolver, 10 steps, the shipped critic;
 2 000 pairs, 300 with --quick), cut into the command's fixed chunks.  All three executors are open
 at once and the evaluation runs round-robin over them (1 round with --quick, 2 otherwise; the median
-is reported).  Per backend: start-up (processes or cluster started, then a small warm-up job that
-builds the resolvers in every worker), seconds per evaluation, speed-up against serial, the
-overhead per task (wall time of a map of trivial tasks, divided by their number) and whether the
-results equal the serial ones (every field but the timing us_per_step).
+is reported).  Per backend: start-up (processes or cluster started, then a small warm-up job of
+many small tasks, so that every worker has started, imported vservo and loaded the compiled kernels
+(compiling them if numba's cache lacks them); the timed evaluations still ship their job and build
+their resolvers anew in each worker), seconds per evaluation, speed-up against serial, the overhead
+per task (wall time of a map of trivial tasks, divided by their number) and whether the results
+equal the serial ones (every field but the timing us_per_step).
 """
 from __future__ import annotations
 
@@ -16,8 +18,7 @@ import os
 import statistics
 import time
 
-from vservo.commands.evaluate import build_job
-from vservo.evaluation import evaluate_job
+from vservo.evaluation import build_job, evaluate_job
 from vservo.parallel import RAY_MISSING, open_executor
 from vservo.resolver import DEFAULT_CRITIC, RESOLVERS
 

@@ -3,32 +3,27 @@
 The visual servo's step is e(k+1) ≈ (I − G W̄) e(k) per resolver call: with Q = q·I, R = I the Riccati
 critic (eq. (10) at home, the paper's initialisation) moves from a cautious step (small q: a fraction
 of the error per step) to a dead-beat one (large q: W̄ → G⁻¹, as pinv).  Each q is run on the same
-seeded sim trials (`vservo servo --backend sim`), beside pinv, so the curve is like for like: success,
+seeded sim trials (`vservo servo --backend sim --features paper`), beside pinv, so the curve is like for like: success,
 median iterations (and the ratio to pinv's), median joint travel Σ|Δθ| and the final pose error.
 """
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 
 from rigmodel.kinematics import HOME, PowerCube
+from vservo.cli import build_parser
+from vservo.commands.servo import run as run_servo
 from vservo.critic import FuzzyCritic
 
 Q_VALUES = (10.0, 100.0, 1000.0, 10000.0)
 
 
 def _servo(extra: list, trials: int) -> dict:
-    import contextlib
-    import io
-
-    from vservo.cli import main
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        status = main(["servo", "--backend", "sim", "--trials", str(trials), "--json", *extra])
-    if status:
-        raise RuntimeError(f"servo {' '.join(extra)} ended with status {status}")
-    return json.loads(out.getvalue())
+    """The `vservo servo` summary of `trials` sim trials with the paper's feature set (as measured)."""
+    args = build_parser().parse_args(["servo", "--backend", "sim", "--features", "paper", "--trials", str(trials),
+                                      *extra])
+    return run_servo(args)
 
 
 def run(quick: bool):

@@ -7,18 +7,16 @@ the results are those of the serial run, the timing `us_per_step` aside.
 """
 from __future__ import annotations
 
-from pathlib import Path
+import contextlib
 
 import numpy as np
 from tqdm import tqdm
 
-from rigmodel.kinematics import PowerCube
 from vservo.cli import add_json_flag
 from vservo.cli_types import HelpFormatter, bounded_int, seed
-from vservo.critic import PAPER_REGION, FuzzyCritic
-from vservo.evaluation import PairsJob, evaluate_job
+from vservo.evaluation import build_job, evaluate_job
 from vservo.parallel import add_scaleout_flags, open_executor
-from vservo.postures import FAMILIES, sample_pairs
+from vservo.postures import FAMILIES
 from vservo.resolver import DEFAULT_CRITIC, RESOLVERS, shipped_critic
 
 FIELDS = ("within_0.5mm", "median_mm", "p99_mm", "max_mm", "limit_violations", "diverged", "us_per_step")
@@ -69,29 +67,11 @@ class _Bars:
             self.bar = None
 
 
-def build_job(critic_path, postures: str, pairs: int, steps: int, seed: int, resolvers) -> tuple[PairsJob, FuzzyCritic]:
-    """The pairs of every posture family (`postures`: a family or "both"), drawn in order from one seeded
-    generator, and the job of evaluating `resolvers` on them; also the critic (its Q and R are reported)."""
-    critic = FuzzyCritic.load(critic_path)
-    if critic.Q.shape[0] != 3:
-        raise ValueError(f"--critic {critic_path}: a {critic.Q.shape[0]}-D (pose) critic; evaluate runs the "
-                         "positioning task and needs a 3-D (position) critic")
-    arm = PowerCube()
-    rng = np.random.default_rng(seed)
-    families = FAMILIES if postures == "both" else (postures,)
-    drawn = {family: sample_pairs(arm, rng, pairs, family, *PAPER_REGION) for family in families}
-    return PairsJob(drawn, tuple(resolvers), str(Path(critic_path).resolve()), float(critic.Q[0, 0]), steps), critic
-
-
 def run(args):
     critic_path = shipped_critic(args.critic) if args.critic else DEFAULT_CRITIC
     job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers)
-    bars = _Bars(args.pairs)
-    try:
-        with open_executor(args.workers, args.ray) as executor:
-            results = evaluate_job(job, executor, progress=bars)
-    finally:
-        bars.close()
+    with contextlib.closing(_Bars(args.pairs)) as bars, open_executor(args.workers, args.ray) as executor:
+        results = evaluate_job(job, executor, progress=bars)
     lines = []
     for family, block in results.items():
         lines.append(f"{args.pairs} pairs, {args.steps} steps, {family} postures, seed {args.seed} "

@@ -113,6 +113,10 @@ def check_robot_arguments(args) -> None:
                  if b != args.backend and getattr(args, f[2:])]
         if other:
             raise ValueError(f"{other[0]} is not an option of --backend {args.backend}; use {bus['flag']}")
+        ids = _ids(args)
+        if ids is not None and len(ids) != ARM_JOINTS:
+            raise ValueError(f"{bus['flag']} {','.join(map(str, ids))}: {len(ids)} ids, the arm model has "
+                             f"{ARM_JOINTS} joints (one id per joint, in joint order)")
         if args.can_log is not None and args.backend != "powercube":
             raise ValueError(f"--can-log: the bus log is recorded by the PowerCube driver only, not --backend {args.backend}")
         if args.can_log is not None and Path(args.can_log).suffix.lower() not in LOG_SUFFIXES:

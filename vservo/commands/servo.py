@@ -52,7 +52,7 @@ from vservo.commands.rig import (
 )
 from vservo.parallel import add_scaleout_flags, open_executor
 from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, TASKS, build_pipeline
-from vservo.resolver import RESOLVERS, shipped_critic
+from vservo.resolver import RESOLVERS, load_critic, shipped_critic
 from vservo.sequence import SequenceWriter
 from vservo.servo import Interrupted, Servo, ServoConfig, stop_on_signals, timing_summary
 from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
@@ -139,12 +139,8 @@ def check_arguments(args) -> None:
         v = getattr(args, name)
         if not (math.isfinite(v) and low < v <= high):
             raise ValueError(f"--{name.replace('_', '-')} must be in ({low:g}, {high:g}], got {v}")
-    from hal.sim.trials import START_BOUNDS
-    for flag, name, unit in (("--start-offset", "offset", "m"), ("--start-roll", "roll_deg", "°"),
-                             ("--start-tilt", "tilt_deg", "°")):
-        v = getattr(args, "start_" + name.removesuffix("_deg"))
-        if not (math.isfinite(v) and 0.0 <= v <= START_BOUNDS[name]):
-            raise ValueError(f"{flag} must be in [0, {START_BOUNDS[name]:g}] {unit}, got {v}")
+    if args.resolver == "critic":
+        load_critic(args.critic, args.task)  # the file exists, is a critic, and solves the task's step
     if args.task == "position" and args.features != "paper":
         raise ValueError("--task position is the paper's 4-DOF law: use it with --features paper")
     live = args.camera != "sim"
@@ -157,6 +153,13 @@ def check_arguments(args) -> None:
             raise ValueError(f"--{changed[0].replace('_', '-')} applies to simulator trials (--camera sim) only")
     elif args.desired is not None:
         raise ValueError("--desired is for a live camera; the simulator renders s* at the desired pose")
+    else:
+        from hal.sim.trials import START_BOUNDS  # the simulator's (pybullet), only for its trials
+        for flag, value, name, unit in (("--start-offset", args.start_offset, "offset", "m"),
+                                        ("--start-roll", args.start_roll, "roll_deg", "°"),
+                                        ("--start-tilt", args.start_tilt, "tilt_deg", "°")):
+            if not (math.isfinite(value) and 0.0 <= value <= START_BOUNDS[name]):
+                raise ValueError(f"{flag} must be in [0, {START_BOUNDS[name]:g}] {unit}, got {value}")
     if args.workers > 1 or args.ray is not None:
         if args.backend != "sim":
             raise ValueError(f"--workers/--ray run simulator trials side by side (--backend sim); --backend "
@@ -362,23 +365,18 @@ class Session:
             video = self._video(pipeline, desired.image, stack, lambda: scene.third_person_view(160, 120))
             servo = self._servo(pipeline, camera, robot, recorder, video)
             with halting(robot):
-                for i in range(args.trials):
-                    trials.begin(i)
-                    if recorder is not None:
-                        recorder.start(i)
-                    if sim or not args.dry_run:  # a dry run moves nothing: it servos from where the chain is
-                        trials.place(robot, first_start if i == 0 and not sim else trials.draw_start())
-                    result = servo.run()
-                    truth = trials.outcome(robot.joint_positions())
-                    self._finish_run(i, result, truth, recorder)
+                for i in range(args.trials):  # a dry run moves nothing: it servos from where the chain is
+                    result, truth = run_trial(i, trials, robot, servo, recorder, place=sim or not args.dry_run,
+                                              start=first_start if i == 0 and not sim else None)
+                    self._finish_run(i, result, truth, None)
 
     def _run_trials_scaled_out(self) -> None:
         """--workers/--ray: trial i in a worker (`SimTrialJob`), reported here in trial order as they finish."""
-        args = argparse.Namespace(**vars(self.args))
-        for name in ("critic", "record", "hand_eye"):  # files named as the workers will find them
+        args = argparse.Namespace(**vars(self.args))  # files named as the workers will find them
+        args.critic = args.critic and str(shipped_critic(args.critic).resolve())
+        for name in ("record", "hand_eye"):
             if getattr(args, name) is not None:
-                path = shipped_critic(args.critic) if name == "critic" else Path(getattr(args, name))
-                setattr(args, name, str(path.resolve()))
+                setattr(args, name, str(Path(getattr(args, name)).resolve()))
         job = SimTrialJob(args, _sim_intrinsics(args))
         with open_executor(args.workers, args.ray) as executor:
             for i, (result, truth) in enumerate(executor.imap(run_sim_trial, range(args.trials), shared=job)):
@@ -488,16 +486,24 @@ class SimTrialJob:
         if self._built is None:
             self._built = self._build()
         _, trials, robot, recorder, servo = self._built
-        trials.begin(i)
+        return run_trial(i, trials, robot, servo, recorder)
+
+
+def run_trial(i: int, trials, robot, servo: Servo, recorder: Recorder | None, *, place: bool = True, start=None):
+    """(ServoResult, ground truth) of trial i: its own random streams (`SimTrials.begin`), its own
+    recording, its start placed on the robot (`start`, else one drawn; none when `place` is False),
+    one servo, ground truth at the joint angles it ends at."""
+    trials.begin(i)
+    if recorder is not None:
+        recorder.start(i)
+    try:
+        if place:
+            trials.place(robot, trials.draw_start() if start is None else start)
+        result = servo.run()
+    finally:
         if recorder is not None:
-            recorder.start(i)
-        try:
-            trials.place(robot, trials.draw_start())
-            result = servo.run()
-        finally:
-            if recorder is not None:
-                recorder.finish()
-        return result, trials.outcome(robot.joint_positions())
+            recorder.finish()
+    return result, trials.outcome(robot.joint_positions())
 
 
 def run_sim_trial(job: SimTrialJob, i: int):

@@ -113,15 +113,14 @@ def build_critic(arm: PowerCube, premises: str, task: str, zones, q: float, r: f
     are then Riccati-fitted over those postures (`fit_riccati`).  The fit postures are the pose envelope's
     when `family` is "envelope", else the mixed family's over the operating region grown by 0.1 m."""
     if premises == "position":
-        grid = FuzzyGrid(zones=tuple(zones or (5,)) * (3 if len(zones or (5,)) == 1 else 1))
+        grid = FuzzyGrid(zones=tuple(zones or (5,)))
         jac_home = arm.position_jacobian(HOME)[1] if task == "position" else arm.jacobian(HOME)
         return FuzzyCritic.from_riccati(jac_home, grid, q=q, r=r, settings={"reference": "HOME", "task": task}), {}
     zones = tuple(zones or (POSE_ZONES if task == "pose" else POSTURE_ZONES))
     rng = np.random.default_rng([seed_, 1])
     fit_family = "envelope" if family == "envelope" else "mixed"
     postures = sample_postures(arm, rng, fit_postures, fit_family, *operating_box(arm, fit_family, grow=0.1))
-    grid = PostureGrid.from_postures(postures, arm.limits.lower, arm.limits.upper,
-                                     zones * len(POSTURE_JOINTS) if len(zones) == 1 else zones)
+    grid = PostureGrid.from_postures(postures, arm.limits.lower, arm.limits.upper, zones)
     critic = FuzzyCritic.from_riccati_nodes(arm, grid, task, q=q, r=r)
     residual = critic.fit_riccati(arm, postures)
     critic.settings["riccati_fit"] = {"postures": fit_postures, "family": fit_family, "relative_residual": residual}
@@ -130,11 +129,10 @@ def build_critic(arm: PowerCube, premises: str, task: str, zones, q: float, r: f
 
 def run(args):
     arm = PowerCube()
-    if args.zones and args.premises == "position" and len(args.zones) not in (1, 3):
-        raise ValueError(f"--zones {','.join(map(str, args.zones))}: position premises take 1 or 3 counts (x, y, z)")
-    if args.zones and args.premises == "posture" and len(args.zones) not in (1, len(POSTURE_JOINTS)):
-        raise ValueError(f"--zones {','.join(map(str, args.zones))}: posture premises take 1 or "
-                         f"{len(POSTURE_JOINTS)} counts (θ2..θ6)")
+    counts, axes = (3, "x, y, z") if args.premises == "position" else (len(POSTURE_JOINTS), "θ2..θ6")
+    if args.zones and len(args.zones) not in (1, counts):
+        raise ValueError(f"--zones {','.join(map(str, args.zones))}: {args.premises} premises take 1 or {counts} "
+                         f"counts ({axes})")
     q = args.q if args.q is not None else DEFAULT_Q[args.premises]
     radii = args.radii or (POSE_RADII if args.task == "pose" else TrainingConfig.radii)
     postures = args.postures or default_family(args.premises, args.task)
