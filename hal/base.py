@@ -14,7 +14,19 @@ Rules every backend gets from here:
   q_start is where the step starts: the last commanded target (a queued step starts
   there), or the measured position after a reset, a velocity command or a point move;
 - once halted — by `halt()`, or by the backend latching a fault with `_latch(reason)` —
-  every motion raises `RobotHalted` until `reset()` succeeds.
+  every motion raises `RobotHalted` until `reset()` succeeds;
+- after `close()` every call raises `RobotError("… is closed")`.
+
+Start-up is in two steps, so that an operator sees the arm before anything changes it:
+1. opening (`open_robot(name, …, enable=False)`, a backend's constructor with `enable=False`)
+   only *reads*: ids, identities, positions, limits, state flags.  Nothing that changes a joint's
+   state (a reset or fault reset, homing, a limit or configuration write, an enable, motion) is
+   sent.  `describe()` and `needs_reset()` say what was found;
+2. `enable(reset=…, home=…)`, once confirmed, makes it ready: it clears a halted or faulted arm
+   only when `reset=True` (else `RobotHalted` saying why), homes unreferenced joints only when
+   `home=True` (else `RobotError` naming them), writes limits, configures and enables.  Motion
+   before `enable()` raises `RobotError`.  A constructor's default `enable=True` runs both steps
+   with `reset=False`, so a library user never clears an emergency stop by opening a chain.
 """
 from __future__ import annotations
 
@@ -34,13 +46,29 @@ VELOCITY_TOLERANCE = 1e-9
 
 
 def joint_vector(values, n: int, what: str) -> np.ndarray:
-    """`values` as a float (n,) array; ValueError naming `what` and the first non-finite joint."""
-    v = np.asarray(values, dtype=float)
+    """`values` as a float (n,) array of real numbers (not text, not complex, not bool); ValueError naming
+    `what` and the first non-finite joint."""
+    raw = np.asarray(values)
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"{what}: expected {n} real numbers (radians), got {raw.dtype.name} values")
+    v = raw.astype(float)
     if v.shape != (n,):
         raise ValueError(f"{what}: expected {n} joint values ({n} finite numbers), got shape {v.shape}")
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{what}: joint {int(np.flatnonzero(~np.isfinite(v))[0]) + 1} is not finite")
     return v
+
+
+def check_timeout(timeout, what: str) -> float | None:
+    """`timeout` in seconds as a float (None: no bound); ValueError naming `what` unless a positive finite number."""
+    if timeout is None:
+        return None
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{what}: timeout must be a number of seconds or None, got {timeout!r}")
+    t = float(timeout)
+    if not (math.isfinite(t) and t > 0):
+        raise ValueError(f"{what}: timeout must be a positive number of seconds, got {timeout!r}")
+    return t
 
 
 def check_within(values, lower, upper, what: str) -> None:
@@ -71,6 +99,8 @@ class Robot(abc.ABC):
 
     name = "robot"
     realtime = True
+    #: False between an `enable=False` opening and `enable()` (module doc: start-up).
+    enabled = True
     #: Per-joint acceleration limits (rad/s², (n,)) the backend enforces between steps, or None.
     max_acceleration: np.ndarray | None = None
 
@@ -212,9 +242,37 @@ class Robot(abc.ABC):
     def keep_alive(self) -> None:
         """Refresh the hardware's watchdog, if it has one (the servo loop calls it every period)."""
 
+    def needs_reset(self) -> str | None:
+        """Why the arm must be reset before it may move, read from the hardware without changing it:
+        the halted or faulted joints by bus id with their state and the reason where known (a latched
+        halt, a power-on state that needs a reset); None when it may move as it is."""
+        return self.halted
+
+    def enable(self, reset: bool = False, home: bool = False) -> None:
+        """Make the arm ready to move after the operator's yes (module doc: start-up); idempotent.
+        Default (a backend with nothing to enable): clear a latched halt only with `reset=True`."""
+        why = self.needs_reset()
+        if why is not None:
+            if not reset:
+                raise RobotHalted(why)
+            self.reset()
+        self.enabled = True
+
     def describe(self) -> dict:
-        """What this robot is, for the operator to confirm before it moves (backend, bus, joints)."""
-        return {"backend": self.name, "joints": self.n_joints, "halted": self.halted}
+        """What this robot is and how it stands, in a person's units, for the operator to confirm before
+        it moves.  Every backend gives the same keys (values JSON-able, unknowns left out):
+        `backend`; `bus` {interface, channel, bitrate} (bus backends); `halted` (`needs_reset()`);
+        `joints`: one dict per joint {joint (1-based), id (bus id, bus backends), position_deg,
+        lower_deg, upper_deg, max_velocity_deg_s, state (one word: ready, halted, fault, unreferenced,
+        disabled), flags (the hardware's own flag or state names)}."""
+        q, lim = self.joint_positions(), self.limits
+        return {"backend": self.name, "halted": self.needs_reset(),
+                "joints": [{"joint": j + 1, "position_deg": round(float(np.degrees(q[j])), 3),
+                            "lower_deg": round(float(np.degrees(lim.lower[j])), 3),
+                            "upper_deg": round(float(np.degrees(lim.upper[j])), 3),
+                            "max_velocity_deg_s": round(float(np.degrees(lim.max_velocity[j])), 3),
+                            "state": "halted" if self.halted else "ready", "flags": []}
+                           for j in range(self.n_joints)]}
 
     def close(self) -> None:
         """Release the backend (default: nothing to release)."""

@@ -17,7 +17,7 @@ import time
 from hal.cia402.bus import DEFAULT_NODE_IDS
 from hal.cia402.emulator import start_emulated_chain
 from vservo.cli import add_json_flag
-from vservo.commands.rig import bus_option, id_list
+from vservo.commands.rig_options import bus_option, id_list
 
 
 def register(sub):

@@ -21,7 +21,7 @@ import can
 
 from hal.powercube.emulator import WATCHDOG_TIMEOUT, EmulatedChain
 from vservo.cli import add_json_flag
-from vservo.commands.rig import bus_option, id_list
+from vservo.commands.rig_options import bus_option, id_list
 
 
 def register(sub):
