@@ -76,6 +76,8 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--home", action="store_true", help="home modules that are not referenced")
     g.add_argument("--can-log", metavar="F.asc|F.blf|F.log", help="record the bus traffic with python-can's logger")
     g.add_argument("--yes", action="store_true", help="do not ask before moving a real arm")
+    g.add_argument("--reset", action="store_true",
+                   help="with --yes: clear a halted or faulted chain (without --yes the prompt asks)")
     p.add_argument("--max-speed", type=speed_fraction, default=1.0, metavar="F",
                    help="scale the joint velocity limits by F in (0, 1] (default 1)")
     s = p.add_argument_group("simulator")
@@ -90,7 +92,7 @@ def check_robot_arguments(args) -> None:
         given = [f for f, v in (("--interface", args.interface), ("--channel", args.channel),
                                 ("--bitrate", args.bitrate), ("--bus-option", args.bus_option),
                                 ("--modules", args.modules), ("--nodes", args.nodes), ("--can-log", args.can_log),
-                                ("--home", args.home)) if v]
+                                ("--home", args.home), ("--reset", args.reset)) if v]
         if given:
             raise ValueError(f"{', '.join(given)}: only for a CAN backend ({', '.join(BUS_BACKENDS)}), "
                              f"not --backend {args.backend}")
