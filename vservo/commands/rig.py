@@ -4,9 +4,15 @@ Shared by every command that moves or watches an arm (`servo`, `capture`); the o
 themselves are `vservo.commands.rig_options`.  On the `virtual` interface an emulated chain is
 started in this process first, so the command runs with no hardware.
 
-Safety: `confirm()` shows what will move and asks, unless `--yes` (or the bus is the
-in-process `virtual` one); `halting(robot)` halts the arm on every way out of its block
-(an exception, a signal turned into `vservo.servo.Interrupted`).
+Safety, in two steps (`hal.base`: start-up): `bus_robot` opens the chain with `enable=False`,
+which only reads it; `confirm()` shows it as it is (`describe()`: each joint's angle, limits and
+state; `needs_reset()`: why it is halted or faulted) and asks — "Move it?", or "The chain is
+halted (…). Reset it and move?" — and only after a yes calls `robot.enable(reset=…, home=--home)`.
+A no sends nothing: the chain is left exactly as it was found.  `--yes` (and the in-process
+`virtual` bus, whose emulated chain nobody can watch) skips the question, but a chain that
+needs a reset is reset only with `--reset`: a script that skips the question does not clear an
+emergency stop.  `halting(robot)` halts the arm on every way out of its block (an exception, a
+signal turned into `vservo.servo.Interrupted`).
 """
 from __future__ import annotations
 
@@ -36,13 +42,16 @@ logger = logging.getLogger(__name__)
 
 @contextlib.contextmanager
 def bus_robot(args, initial_positions) -> Iterator:
-    """The CAN robot of `args`; on `--interface virtual` first an emulated chain at `initial_positions`."""
+    """The CAN robot of `args`, opened without changing it (`enable=False`: `confirm()` enables it);
+    on `--interface virtual` first an emulated chain at `initial_positions`."""
     spec = BUS_BACKENDS[args.backend]
     ids = _ids(args)
     kwargs = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate))
               if v is not None}
     if args.bus_option:
         kwargs["bus_options"] = dict(args.bus_option)
+    options = {k: v for k, v in (("can_log", args.can_log), ("eds", getattr(args, "eds", None)),
+                                 ("heartbeat_timeout", getattr(args, "heartbeat_timeout", None))) if v is not None}
     emulator = None
     with contextlib.ExitStack() as stack:
         if args.interface == "virtual":
@@ -52,8 +61,7 @@ def bus_robot(args, initial_positions) -> Iterator:
             start = getattr(importlib.import_module(module), factory)
             emulator = start("virtual", kwargs["channel"], ids, initial_positions)
             stack.callback(emulator.stop)
-        robot = open_robot(args.backend, **{spec["ids"]: ids}, home=args.home, max_speed=args.max_speed,
-                           **({"can_log": args.can_log} if args.can_log else {}), **kwargs)
+        robot = open_robot(args.backend, **{spec["ids"]: ids}, enable=False, **options, **kwargs)
         stack.callback(robot.close)
         if robot.n_joints != ARM_JOINTS:  # e.g. a discovery that missed modules
             raise ValueError(f"{args.backend}: {robot.n_joints} joints answered, the arm model has {ARM_JOINTS}: "
@@ -63,19 +71,70 @@ def bus_robot(args, initial_positions) -> Iterator:
 
 
 def confirm(robot, args, stream_in=None, stream_out=None) -> None:
-    """Show what will move and ask; ValueError unless answered yes (skipped with --yes or on the
-    in-process virtual bus)."""
-    if args.yes or getattr(robot, "emulated", False) or args.backend == "sim":
+    """Show the arm as it is and ask; after a yes, `robot.enable(reset=<it needs one>, home=--home)`.
+
+    Rules (module doc): a no (or no answer) is a ValueError ("not confirmed") and nothing is sent;
+    with `--yes` or on the in-process virtual bus nothing is asked, and a chain that needs a reset is
+    refused (ValueError naming why) unless `--reset`.  The simulator is not asked about."""
+    if args.backend == "sim":
         return
-    stream_in = stream_in or sys.stdin
-    stream_out = stream_out or sys.stderr
-    print("vservo: about to move this arm:", file=stream_out)
-    for key, value in robot.describe().items():
-        print(f"  {key}: {value}", file=stream_out)
-    print("Move it? [y/N] ", end="", file=stream_out, flush=True)
-    answer = stream_in.readline() if stream_in is not None and not stream_in.closed else ""
-    if answer.strip().lower() not in ("y", "yes"):
-        raise ValueError("not confirmed: nothing was moved (answer y, or pass --yes)")
+    why = robot.needs_reset()
+    if args.yes or getattr(robot, "emulated", False):
+        if why is not None and not args.reset:
+            raise ValueError(f"{args.backend}: the chain is {_condition(robot.describe())} ({why}): not reset "
+                             "without --reset (pass --yes --reset to clear it, or answer the prompt without --yes)")
+    else:
+        stream_in = stream_in or sys.stdin
+        stream_out = stream_out or sys.stderr
+        description = robot.describe()
+        print(render_description(description), file=stream_out)
+        question = "Move it?" if why is None else f"The chain is {_condition(description)} ({why}). Reset it and move?"
+        print(f"{question} [y/N] ", end="", file=stream_out, flush=True)
+        answer = stream_in.readline() if stream_in is not None and not stream_in.closed else ""
+        if answer.strip().lower() not in ("y", "yes"):
+            raise ValueError("not confirmed: nothing was sent, the chain is as it was found "
+                             "(answer y, or pass --yes)")
+    robot.enable(reset=why is not None, home=args.home)
+
+
+#: Column heads of the joint table and the describe() keys they show.
+_COLUMNS = (("joint", "joint", "{}"), ("id", "id", "{}"), ("position °", "position_deg", "{:.2f}"),
+            ("lower °", "lower_deg", "{:.2f}"), ("upper °", "upper_deg", "{:.2f}"),
+            ("max °/s", "max_velocity_deg_s", "{:.2f}"), ("state", "state", "{}"))
+
+
+def render_description(d: dict) -> str:
+    """`Robot.describe()` for a person: the backend and its bus on one line (only what is known), a
+    table of the joints (id, angle, limits and velocity limit in degrees, state with the hardware's
+    flags where it is not ready), and why it must be reset, if it must."""
+    bus = d.get("bus") or {}
+    where = ", ".join(text.format(bus[key]) for key, text in (("interface", "interface {}"), ("channel", "channel {}"),
+                                                               ("bitrate", "{} bit/s")) if bus.get(key) is not None)
+    lines = [f"vservo: about to move this arm: {d.get('backend', 'robot')}" + (f" on {where}" if where else "")]
+    columns = [c for c in _COLUMNS if any(c[1] in j for j in d["joints"])]
+    rows = [[c[0] for c in columns]] + [[_cell(j, key, fmt) for _, key, fmt in columns] for j in d["joints"]]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(columns))]
+    for r in rows:
+        lines.append("  " + "  ".join(cell.ljust(w) if i == len(r) - 1 else cell.rjust(w)
+                                      for i, (cell, w) in enumerate(zip(r, widths))).rstrip())
+    if d.get("halted"):
+        lines.append(f"  needs a reset: {d['halted']}")
+    return "\n".join(lines)
+
+
+def _cell(joint: dict, key: str, fmt: str) -> str:
+    value = joint.get(key)
+    if value is None:
+        return "?"
+    text = fmt.format(value)
+    if key == "state" and value != "ready" and joint.get("flags"):
+        text += f" ({', '.join(map(str, joint['flags']))})"
+    return text
+
+
+def _condition(d: dict) -> str:
+    """"faulted" if a joint is in fault, else "halted"."""
+    return "faulted" if any(j.get("state") == "fault" for j in d["joints"]) else "halted"
 
 
 @contextlib.contextmanager

@@ -1,0 +1,140 @@
+"""The confirmation before a bus arm moves (`vservo.commands.rig.confirm`): the chain shown as it is,
+asked before a reset, left as found after a no; `--yes` resets only with `--reset`; the prompt's
+rendering of `describe()` in a person's units.  Against a recording fake here, and against the
+emulated PowerCube and CiA 402 chains through the CLI in `test_rig_bus.py`."""
+import argparse
+import io
+
+import pytest
+from fakes import FakeRobot
+
+from vservo.commands.rig import confirm, render_description
+
+HALT_WHY = "modules 1, 2, 3, 4, 5, 6, 7 HALTED (halt() was called)"
+
+
+class Chain(FakeRobot):
+    """A bus chain that records `enable()` and says why it needs a reset (`why`, None: it does not)."""
+
+    name = "powercube"
+
+    def __init__(self, why=None, state="halted"):
+        super().__init__()
+        self.why, self.joint_state, self.enables = why, state, []
+        self.enabled = False
+
+    def needs_reset(self):
+        return self.why
+
+    def enable(self, reset=False, home=False):
+        self.enables.append((reset, home))
+
+    def describe(self):
+        d = super().describe()
+        d["bus"] = {"interface": "virtual", "channel": "c1"}
+        for j in d["joints"]:
+            j.update(id=j["joint"], state=self.joint_state if self.why else "ready",
+                     flags=["HALTED", "HOME_OK"] if self.why else ["HOME_OK"])
+        return d
+
+
+def args(**given):
+    return argparse.Namespace(**{"backend": "powercube", "yes": False, "reset": False, "home": False, **given})
+
+
+def ask(robot, answer, **given):
+    out = io.StringIO()
+    try:
+        confirm(robot, args(**given), io.StringIO(answer), out)
+    finally:
+        ask.text = out.getvalue()
+
+
+@pytest.mark.parametrize("answer", ["n\n", "\n", "", "yes please\n"])
+def test_anything_but_yes_sends_nothing(answer):
+    robot = Chain(HALT_WHY)
+    with pytest.raises(ValueError, match="not confirmed: nothing was sent, the chain is as it was found"):
+        ask(robot, answer)
+    assert robot.enables == [] and robot.sent == [] and robot.halts == 0
+    assert f"The chain is halted ({HALT_WHY}). Reset it and move? [y/N]" in ask.text
+
+
+def test_a_halted_chain_is_shown_halted_and_reset_after_a_yes():
+    robot = Chain(HALT_WHY)
+    ask(robot, "y\n", home=True)
+    assert robot.enables == [(True, True)]
+    assert "halted (HALTED, HOME_OK)" in ask.text and f"needs a reset: {HALT_WHY}" in ask.text
+
+
+def test_a_faulted_chain_is_called_faulted():
+    robot = Chain("node 4: FAULT (EMCY 0x8611 following error)", state="fault")
+    ask(robot, "Y\n")
+    assert "The chain is faulted (node 4: FAULT (EMCY 0x8611 following error)). Reset it and move?" in ask.text
+    assert robot.enables == [(True, False)]
+
+
+def test_a_ready_chain_is_asked_to_move_and_enabled_without_a_reset():
+    robot = Chain()
+    ask(robot, "yes\n")
+    assert ask.text.rstrip().endswith("Move it? [y/N]") and "Reset" not in ask.text
+    assert robot.enables == [(False, False)]
+
+
+def test_yes_without_reset_refuses_a_halted_chain_naming_why():
+    robot = Chain(HALT_WHY)
+    with pytest.raises(ValueError, match=r"powercube: the chain is halted \(modules 1, .*\): not reset without "
+                                         r"--reset \(pass --yes --reset"):
+        ask(robot, "", yes=True)
+    assert robot.enables == [] and ask.text == ""
+
+
+def test_yes_with_reset_resets_and_yes_alone_enables_a_ready_chain():
+    halted, ready = Chain(HALT_WHY), Chain()
+    ask(halted, "", yes=True, reset=True)
+    ask(ready, "", yes=True)
+    assert halted.enables == [(True, False)] and ready.enables == [(False, False)]
+
+
+def test_the_in_process_emulated_chain_is_not_asked_but_follows_the_reset_rule():
+    robot = Chain(HALT_WHY)
+    robot.emulated = True
+    with pytest.raises(ValueError, match="not reset without --reset"):
+        ask(robot, "")
+    ask(robot, "", reset=True)
+    assert robot.enables == [(True, False)] and ask.text == ""
+
+
+def test_the_simulator_is_not_asked():
+    robot = Chain(HALT_WHY)
+    ask(robot, "", backend="sim")
+    assert robot.enables == [] and ask.text == ""
+
+
+def _described(backend: str, bus: dict, state="ready", flags=("HOME_OK",)) -> dict:
+    return {"backend": backend, "bus": bus, "halted": None,
+            "joints": [{"joint": j, "id": j + (1 if backend == "cia402" else 0), "position_deg": -12.3456 * j,
+                        "lower_deg": -160.0, "upper_deg": 160.0, "max_velocity_deg_s": 57.29578,
+                        "state": state, "flags": list(flags)} for j in range(1, 8)]}
+
+
+@pytest.mark.parametrize("backend, bus, head", [
+    ("powercube", {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 1000000},
+     "vservo: about to move this arm: powercube on interface pcan, channel PCAN_USBBUS1, 1000000 bit/s"),
+    ("cia402", {"interface": "socketcan", "channel": "can0"},
+     "vservo: about to move this arm: cia402 on interface socketcan, channel can0"),
+])
+def test_rendering_is_one_bus_line_and_a_joint_table_in_degrees(backend, bus, head):
+    lines = render_description(_described(backend, bus)).splitlines()
+    assert lines[0] == head and "None" not in "\n".join(lines)
+    assert lines[1].split() == ["joint", "id", "position", "°", "lower", "°", "upper", "°", "max", "°/s", "state"]
+    assert len(lines) == 2 + 7
+    first = lines[2].split()
+    assert first == ["1", "1" if backend == "powercube" else "2", "-12.35", "-160.00", "160.00", "57.30", "ready"]
+    assert len({len(line) for line in lines[2:]}) == 1  # aligned columns
+
+
+def test_rendering_names_the_flags_of_joints_that_are_not_ready_and_why():
+    d = _described("cia402", {"interface": "virtual", "channel": "x"}, state="fault", flags=("FAULT",))
+    d["halted"] = "node 2: FAULT (EMCY 0x8611)"
+    text = render_description(d)
+    assert text.count("fault (FAULT)") == 7 and text.endswith("needs a reset: node 2: FAULT (EMCY 0x8611)")
