@@ -40,6 +40,31 @@ def test_replay_reproduces_the_recorded_commands_exactly(capsys, recorded):
     assert replay_json(capsys, str(recorded)) == r
 
 
+def copy_sequence(source, target):
+    target.mkdir(exist_ok=True)
+    for f in source.iterdir():
+        (target / f.name).write_bytes(f.read_bytes())
+    return target
+
+
+def test_a_moved_recording_replays_with_the_critic_it_carries(capsys, recorded, tmp_path):
+    """The recording's own critic (from outside the folder) was copied in: the copy replays alike."""
+    doc = json.loads((recorded / "sequence.json").read_text())
+    assert doc["servo"]["critic"] == "recorded_critic.npz"
+    r = replay_json(capsys, str(copy_sequence(recorded, tmp_path / "moved")))
+    assert r["matches_recorded"] is True and r["largest_difference"] == 0.0
+
+
+def test_a_critic_named_outside_the_folder_is_refused(capsys, recorded, tmp_path):
+    moved = copy_sequence(recorded, tmp_path / "moved")
+    doc = json.loads((moved / "sequence.json").read_text())
+    doc["servo"]["critic"] = "../../../../etc/passwd"
+    (moved / "sequence.json").write_text(json.dumps(doc))
+    assert main(["replay", str(moved)]) == 2
+    err = capsys.readouterr().err
+    assert "field 'servo.critic' = '../../../../etc/passwd' does not name a file inside" in err
+
+
 def test_lost_frames_are_reported_and_give_zero_velocity(capsys, recorded):
     r = replay_json(capsys, str(recorded))
     assert r["lost"] == [f"frame_{i:04d}.png" for i in range(5, 9)] and r["valid"] == 10

@@ -50,6 +50,61 @@ def test_frames_outside_the_folder_are_refused_alike(seq_dir, name):
     assert "missing" not in message.replace("missing.png", "") and "exist" not in message
 
 
+def set_critic(d, name):
+    edit(d, lambda doc: doc.update(servo={"resolver": "critic", "critic": name}))
+
+
+@pytest.fixture
+def outside_critic(tmp_path):
+    """A real critic file outside the sequence folder."""
+    from vservo.paths import CRITIC_DIR
+    path = tmp_path / "outside_critic.npz"
+    path.write_bytes((CRITIC_DIR / "pose_critic_q10.npz").read_bytes())
+    return path
+
+
+@pytest.mark.parametrize("name", ["../../../../etc/passwd", "/etc/passwd", "OUTSIDE", "../outside_critic.npz",
+                                  "sub/../../outside_critic.npz", "link_out.npz", "dangling_out.npz"])
+def test_a_recorded_critic_outside_the_folder_is_refused(seq_dir, outside_critic, name):
+    os.symlink(outside_critic, seq_dir / "link_out.npz")
+    os.symlink(seq_dir.parent / "missing.npz", seq_dir / "dangling_out.npz")
+    name = str(outside_critic) if name == "OUTSIDE" else name
+    set_critic(seq_dir, name)
+    with pytest.raises(ValueError) as exc:
+        read_sequence(seq_dir)
+    assert f"field 'servo.critic' = {name!r} does not name a file inside {seq_dir}" in str(exc.value)
+
+
+def test_a_recorded_critic_is_a_file_of_the_folder_or_a_shipped_one(seq_dir, outside_critic):
+    from vservo.paths import CRITIC_DIR
+    (seq_dir / "critics").mkdir()
+    (seq_dir / "critics" / "mine.npz").write_bytes(outside_critic.read_bytes())
+    for name, found in (("pose_critic_q10.npz", CRITIC_DIR / "pose_critic_q10.npz"),
+                        ("critics/mine.npz", seq_dir / "critics" / "mine.npz"), (None, None)):
+        set_critic(seq_dir, name)
+        seq = read_sequence(seq_dir)
+        assert (seq.critic and seq.critic.resolve()) == (found and found.resolve())
+        assert seq.meta["servo"]["critic"] == name
+    for name, words in (("nosuch.npz", "names no file in"), ("critics", "is a folder, not a critic file"),
+                        ("critics/none.npz", "is missing, not a critic file")):
+        set_critic(seq_dir, name)
+        with pytest.raises(ValueError, match=f"field 'servo.critic' = {name!r}.*{words}"):
+            read_sequence(seq_dir)
+
+
+def test_the_writer_records_a_shipped_critic_by_name_and_copies_any_other(tmp_path, outside_critic):
+    from vservo.paths import CRITIC_DIR
+    for critic, name in ((CRITIC_DIR / "pose_critic.npz", "pose_critic.npz"),
+                         (outside_critic, sequence.RECORDED_CRITIC)):
+        d = tmp_path / name
+        with SequenceWriter(d, INTR, 0.2, desired_image=frame(), meta={"servo": {"critic": str(critic)}}) as w:
+            w.add(frame(), 0.0)
+        seq = read_sequence(d)
+        assert seq.meta["servo"]["critic"] == name and seq.critic.read_bytes() == critic.read_bytes()
+    assert (tmp_path / sequence.RECORDED_CRITIC / sequence.RECORDED_CRITIC).is_file()
+    assert not (tmp_path / "pose_critic.npz" / sequence.RECORDED_CRITIC).exists()
+
+
 def test_the_desired_image_is_confined_too(seq_dir):
     edit(seq_dir, lambda d: d.update(desired={"image": "../../x.png"}))
     with pytest.raises(ValueError, match=r"field 'desired\.image' = '\.\./\.\./x\.png' does not name a file inside"):

@@ -103,6 +103,13 @@ def test_png_with_a_good_header_and_a_corrupt_body_fails_when_loaded(seq_dir):
     ("t", lambda d: d["frames"][1].pop("t"), r"'frames\[1\]\.t' is missing"),
     ("q", lambda d: d["frames"][2].update(q=[0.0] * 6), r"'frames\[2\]\.q' must be a list of 7"),
     ("q", lambda d: d["frames"][0]["q"].__setitem__(3, None), r"'frames\[0\]\.q\[3\]' must be a finite number"),
+
+    ("v_c", lambda d: d["frames"][1].update(v_c="abc"), r"'frames\[1\]\.v_c' must be a list of 6 numbers, got 'abc'"),
+    ("v_c", lambda d: d["frames"][1].update(v_c=[0, 0, 0, 0, 0, "x"]), r"'frames\[1\]\.v_c\[5\]' must be a finite"),
+    ("dq", lambda d: d["frames"][0].update(dq=[0.0] * 6), r"'frames\[0\]\.dq' must be null or a list of 7"),
+    ("dq", lambda d: d["frames"][0].update(dq=[0.0] * 7) or d["frames"][0].pop("q"),
+     r"'frames\[0\]\.dq' is recorded without frames\[0\]\.q"),
+    ("valid", lambda d: d["frames"][2].update(valid="yes"), r"'frames\[2\]\.valid' must be true or false"),
 ])
 def test_bad_fields_are_named(seq_dir, field, change, message):
     doc = index(seq_dir)
@@ -111,6 +118,24 @@ def test_bad_fields_are_named(seq_dir, field, change, message):
     with pytest.raises(ValueError, match=message) as exc:
         read_sequence(seq_dir)
     assert "sequence.json" in str(exc.value)
+
+
+def test_recorded_commands_that_are_fine_pass(seq_dir):
+    doc = index(seq_dir)
+    doc["frames"][0].update(v_c=[0.1] * 6, dq=None)
+    doc["frames"][1].update(v_c=[0] * 6, dq=[0.0] * 7)
+    rewrite(seq_dir, doc)
+    infos = read_sequence(seq_dir).frame_info
+    assert infos[0].extra == {"valid": True, "v_c": [0.1] * 6, "dq": None} and infos[1].extra["dq"] == [0.0] * 7
+
+
+def test_a_frame_that_is_a_folder_is_named_as_one(seq_dir):
+    (seq_dir / "frame_0001.png").unlink()
+    (seq_dir / "frame_0001.png").mkdir()
+    with pytest.raises(ValueError, match=r"frames\[1\]\.file.*frame_0001\.png is a folder, not a PNG file"):
+        read_sequence(seq_dir)
+    with pytest.raises(ValueError, match=r"frame_0001\.png: frame file is a folder, not a PNG file"):
+        load_png(seq_dir / "frame_0001.png")
 
 
 def test_intrinsics_not_matching_the_frames(seq_dir):

@@ -10,7 +10,8 @@ A sequence is a directory with PNG frames and `sequence.json`:
 
 More fields may be present (`vservo servo --record` adds "servo": the loop settings, and
 per frame "v_c", "dq", "valid": the commands issued live); they are kept in `meta` /
-`FrameInfo.extra`.  Frames load as uint8 arrays in the project's one colour convention:
+`FrameInfo.extra`, the recorded commands checked (v_c: 6 finite numbers, dq: null or 7, and only
+on a frame that has q; valid: true or false).  Frames load as uint8 arrays in the project's one colour convention:
 grey (H, W) for 1-channel PNGs, BGR (H, W, 3) otherwise (OpenCV's order, as cameras give it).
 
 Validation is strict (`read_sequence`) and defensive (`vservo.safe_io`): the index is at most
@@ -18,14 +19,19 @@ Validation is strict (`read_sequence`) and defensive (`vservo.safe_io`): the ind
 required field is present with the right type and value; the "servo" settings pass
 `validate_servo_settings`; every listed file resolves inside the sequence folder (absolute
 names, `..` and links leading out are refused, with one message whatever lies outside), is
-present and a PNG whose header (checked at once, against `ImageLimits`) gives the
+present (a folder is named as one) and a PNG whose header (checked at once, against `ImageLimits`) gives the
 intrinsics' width × height, and whose byte count such an image can need; a PNG that fails
-to decode is reported when loaded.  Each failure is a ValueError naming the file and the field.
+to decode is reported when loaded.  The critic the "servo" settings name (`recorded_critic`) is
+confined alike: a file inside the folder, or by bare name a shipped critic (`vservo.paths.CRITIC_DIR`);
+`SequenceWriter` puts a critic from elsewhere into the folder.  Each failure is a ValueError naming
+the file and the field.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +58,10 @@ MAX_INDEX_BYTES = 64 * 1024 * 1024
 MAX_JSON_DEPTH = 16
 MAX_FRAMES = 1_000_000
 _PNG = ("PNG",)
+#: The name a critic from outside the folder is recorded under (`SequenceWriter`).
+RECORDED_CRITIC = "recorded_critic.npz"
+#: Per-frame recorded commands: field → entries (`_recorded_command`).
+COMMAND_SIZES = {"v_c": 6, "dq": 7}
 
 #: Servo settings by meaning: numeric ones as (low, high], the range the CLI accepts.
 SERVO_RANGES = {"gain": (0.0, 1e3), "dt": (1e-3, 10.0), "max_linear": (0.0, 10.0), "max_angular": (0.0, 10.0)}
@@ -81,6 +91,7 @@ class Sequence:
     desired_features: Features | None = None
     meta: dict = field(default_factory=dict)
     image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS
+    critic: Path | None = None  # the file meta["servo"]["critic"] names (`recorded_critic`), if any
 
     def __len__(self) -> int:
         return len(self.frame_info)
@@ -153,7 +164,7 @@ def _listed_png(root: Path, name, index: Path, field_name: str, intr: CameraIntr
         raise ValueError(f"{_where(index, field_name)} must be a file name, got {name!r}")
     file = inside_folder(root, name, _where(index, field_name))
     if not file.is_file():
-        raise ValueError(f"{_where(index, field_name)}: frame file {root / name} is missing")
+        raise ValueError(f"{_where(index, field_name)}: frame file {root / name} {_absent(file)}")
     try:
         header = image_header(file, limits, "image", _PNG)
     except ValueError as exc:
@@ -161,12 +172,17 @@ def _listed_png(root: Path, name, index: Path, field_name: str, intr: CameraIntr
     _check_size((header.width, header.height), intr, root / name)
 
 
+def _absent(file: Path) -> str:
+    """Why `file` is not a file to read: "is a folder, not a PNG file" or "is missing"."""
+    return "is a folder, not a PNG file" if file.is_dir() else "is missing"
+
+
 def load_png(file: Path, intrinsics: CameraIntrinsics | None = None,
              limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -> np.ndarray:
     """uint8 grey (H, W) or BGR (H, W, 3) image of a PNG file (header and size checked first,
     `vservo.safe_io.read_bgr`); ValueError naming the file if it cannot be decoded."""
     if not Path(file).is_file():
-        raise ValueError(f"{file}: frame file is missing")
+        raise ValueError(f"{file}: frame file {_absent(Path(file))}")
     image = read_bgr(file, limits, "frame", _PNG)
     if intrinsics is not None:
         _check_size((image.shape[1], image.shape[0]), intrinsics, Path(file))
@@ -188,6 +204,54 @@ def _q(value, index: Path, name: str) -> np.ndarray:
     if not isinstance(value, list) or len(value) != 7:
         raise ValueError(f"{_where(index, name)} must be a list of 7 joint angles, got {value!r}")
     return np.array([_number(v, index, f"{name}[{j}]") for j, v in enumerate(value)])
+
+
+def _recorded_command(fr: dict, name: str, index: Path, where: str) -> None:
+    """A frame's recorded command `name` (COMMAND_SIZES): a list of that many finite numbers; dq may
+    be null, and a dq list needs the frame's q (the step is resolved at it)."""
+    value = fr[name]
+    if name == "dq" and value is None:
+        return
+    size = COMMAND_SIZES[name]
+    if not isinstance(value, list) or len(value) != size:
+        kind = f"null or a list of {size} numbers" if name == "dq" else f"a list of {size} numbers"
+        raise ValueError(f"{_where(index, f'{where}.{name}')} must be {kind}, got {value!r}")
+    for i, v in enumerate(value):
+        _number(v, index, f"{where}.{name}[{i}]")
+    if name == "dq" and "q" not in fr:
+        raise ValueError(f"{_where(index, f'{where}.dq')} is recorded without {where}.q (the step it was "
+                         "resolved at)")
+
+
+def _frame_extra(fr: dict, index: Path, where: str) -> dict:
+    """The frame's fields beyond file, t and q, the recorded commands and validity checked."""
+    for name in COMMAND_SIZES:
+        if name in fr:
+            _recorded_command(fr, name, index, where)
+    if "valid" in fr and not isinstance(fr["valid"], bool):
+        raise ValueError(f"{_where(index, f'{where}.valid')} must be true or false, got {fr['valid']!r}")
+    return {k: v for k, v in fr.items() if k not in ("file", "t", "q")}
+
+
+def recorded_critic(root: Path, name: str | None, where: str) -> Path | None:
+    """The critic file a recording's servo.critic `name` stands for, confined as frames are: a file
+    inside the folder `root` (absolute names, `..` and links leading out refused, `inside_folder`), or
+    for a bare name with nothing of that name in the folder, the shipped critic of that name
+    (`vservo.paths.CRITIC_DIR`).  None for no critic; ValueError starting with `where` otherwise."""
+    from vservo.paths import CRITIC_DIR
+    if name is None:
+        return None
+    local = root / name
+    if Path(name).name == name and not os.path.lexists(local):
+        if (CRITIC_DIR / name).is_file():
+            return CRITIC_DIR / name
+        shipped = ", ".join(sorted(p.name for p in CRITIC_DIR.glob("*.npz")))
+        raise ValueError(f"{where} = {name!r} names no file in {root} and no shipped critic ({shipped})")
+    file = inside_folder(root, name, where)
+    if not file.is_file():
+        raise ValueError(f"{where} = {name!r}: {root / name} {'is a folder' if file.is_dir() else 'is missing'}, "
+                         "not a critic file")
+    return file
 
 
 def validate_servo_settings(settings, where: str = "servo settings") -> dict:
@@ -301,18 +365,35 @@ def read_sequence(directory, image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -
         t = _number(fr["t"], index, f"{where}.t")
         q = _q(fr["q"], index, f"{where}.q") if "q" in fr else None
         _listed_png(root, fr["file"], index, f"{where}.file", intr, image_limits)
-        extra = {k: v for k, v in fr.items() if k not in ("file", "t", "q")}
-        infos.append(FrameInfo(fr["file"], t, q, extra))
+        infos.append(FrameInfo(fr["file"], t, q, _frame_extra(fr, index, where)))
     meta = {k: v for k, v in doc.items() if k not in ("format", "intrinsics", "depth", "desired", "frames")}
+    critic = None
     if "servo" in meta:
         meta["servo"] = validate_servo_settings(meta["servo"], _where(index, "servo"))
-    return Sequence(root, intr, depth, infos, desired_file, desired_features, meta, image_limits)
+        critic = recorded_critic(root, meta["servo"].get("critic"), _where(index, "servo.critic"))
+    return Sequence(root, intr, depth, infos, desired_file, desired_features, meta, image_limits, critic)
+
+
+def _critic_reference(root: Path, critic: str) -> str:
+    """What a recording names its servo.critic by: the bare name of a shipped critic, else the
+    critic's file copied into the folder `root` as RECORDED_CRITIC (what `recorded_critic` accepts)."""
+    from vservo.paths import CRITIC_DIR
+    from vservo.resolver import shipped_critic
+    file = shipped_critic(critic).resolve()
+    if file.parent == CRITIC_DIR.resolve():
+        return file.name
+    if not file.is_file():
+        raise ValueError(f"SequenceWriter: critic {critic} is not a file")
+    shutil.copyfile(file, root / RECORDED_CRITIC)
+    return RECORDED_CRITIC
 
 
 class SequenceWriter:
     """Writes a sequence: `add(image, t, q=None, **extra)` per frame, `close()` writes sequence.json.
 
-    The desired set is an image (saved as desired.png) or a `Features`; `meta` adds top-level fields."""
+    The desired set is an image (saved as desired.png) or a `Features`; `meta` adds top-level fields.
+    A critic `meta["servo"]["critic"]` names is recorded by its shipped name or copied into the
+    folder (`_critic_reference`), so that the sequence replays wherever it is moved."""
 
     def __init__(self, directory, intrinsics: CameraIntrinsics, depth: float, *, desired_image=None,
                  desired_features: Features | None = None, meta: dict | None = None):
@@ -327,6 +408,9 @@ class SequenceWriter:
         else:
             self.doc["desired"] = {"features": {k: float(getattr(desired_features, k)) for k in FEATURE_NAMES}}
         self.doc.update(meta or {})
+        servo = self.doc.get("servo")
+        if isinstance(servo, dict) and servo.get("critic") is not None:
+            self.doc["servo"] = {**servo, "critic": _critic_reference(self.root, servo["critic"])}
         self.doc["frames"] = []
 
     def add(self, image, t: float, q=None, **extra) -> str:

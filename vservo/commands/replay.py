@@ -89,6 +89,8 @@ def replay(directory, video: str | None = None) -> tuple[dict, list]:
     seq = read_sequence(directory)
     settings = recorded_settings(validate_servo_settings(seq.meta.get("servo", {}),
                                                          f"{seq.path / 'sequence.json'}: field 'servo'"))
+    if seq.critic is not None:  # the file the recording's name stands for, confined by read_sequence
+        settings["critic"] = str(seq.critic)
     pipeline = build_pipeline(settings, seq.intrinsics, seq.depth, desired_image=seq.desired_image(),
                               desired_features=seq.desired_features)
     joints = iter(seq.joints()).__next__ if seq.has_q else None
