@@ -12,6 +12,7 @@ from hal.errors import (
                         LimitViolation,
                         ModuleError,
                         ProtocolError,
+                        RobotClosed,
                         RobotError,
                         RobotHalted,
                         UnknownBackend,
@@ -20,5 +21,5 @@ from rigmodel.camera import Camera, Frame
 
 __all__ = ["BACKENDS", "CAMERAS", "CAMERA_ENTRY_POINT_GROUP", "ENTRY_POINT_GROUP", "BusError", "Camera",
            "CameraLost", "CommunicationTimeout", "Frame", "JointState", "LimitViolation", "ModuleError",
-           "ProtocolError", "Robot", "RobotError", "RobotHalted", "UnknownBackend", "backend_names",
+           "ProtocolError", "Robot", "RobotClosed", "RobotError", "RobotHalted", "UnknownBackend", "backend_names",
            "camera_names", "open_camera", "open_robot"]

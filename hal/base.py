@@ -15,7 +15,9 @@ Rules every backend gets from here:
   there), or the measured position after a reset, a velocity command or a point move;
 - once halted — by `halt()`, or by the backend latching a fault with `_latch(reason)` —
   every motion raises `RobotHalted` until `reset()` succeeds;
-- after `close()` every call raises `RobotError("… is closed")`.
+- after `close()` every call raises `RobotClosed` (a `RobotError`: "<name>: the chain is closed");
+  `close()` stops the arm first (`_close`: a backend ends a velocity command, brings drives to a
+  safe state) and is idempotent; a backend's own reading methods call `_check_open()`.
 
 Start-up is in two steps, so that an operator sees the arm before anything changes it:
 1. opening (`open_robot(name, …, enable=False)`, a backend's constructor with `enable=False`)
@@ -27,6 +29,7 @@ Start-up is in two steps, so that an operator sees the arm before anything chang
    `home=True` (else `RobotError` naming them), writes limits, configures and enables.  Motion
    before `enable()` raises `RobotError`.  A constructor's default `enable=True` runs both steps
    with `reset=False`, so a library user never clears an emergency stop by opening a chain.
+   A step, a velocity command, a point move or homing before `enable()` raises `RobotError`.
 """
 from __future__ import annotations
 
@@ -38,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hal.errors import LimitViolation, RobotHalted, UnknownBackend
+from hal.errors import LimitViolation, RobotClosed, RobotError, RobotHalted, UnknownBackend
 from rigmodel.kinematics import JointLimits
 
 #: Relative slack on the velocity limit (the float round-off of Δq/duration).
@@ -107,6 +110,7 @@ class Robot(abc.ABC):
     def __init__(self) -> None:
         self._halt_reason: str | None = None
         self._commanded: np.ndarray | None = None
+        self._closed = False
 
     # ------------------------------------------------------------------ backend hooks
     @property
@@ -175,7 +179,20 @@ class Robot(abc.ABC):
         if self._halt_reason is None:
             self._halt_reason = reason
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _check_open(self) -> None:
+        """RobotClosed once `close()` has run (every public call checks it first)."""
+        if self._closed:
+            raise RobotClosed(f"{self.name}: the chain is closed")
+
     def _refuse_if_halted(self) -> None:
+        """RobotClosed after close(), RobotError before enable(), RobotHalted while halted."""
+        self._check_open()
+        if not self.enabled:
+            raise RobotError(f"{self.name}: not enabled: call enable() once the operator has confirmed")
         if self._halt_reason is not None:
             raise RobotHalted(self._halt_reason)
 
@@ -206,7 +223,8 @@ class Robot(abc.ABC):
 
     def point_move(self, q, speed: float = 0.5, timeout: float | None = None) -> None:
         """Move to q at `speed` × the slowest joint's velocity limit and wait until it is there."""
-        if not 0 < speed <= 1:
+        self._refuse_if_halted()
+        if not (isinstance(speed, (int, float, np.integer, np.floating)) and 0 < speed <= 1):
             raise ValueError(f"point_move: speed must be in (0, 1], got {speed}")
         q = joint_vector(q, self.n_joints, "point_move target")
         start = self.feedback_positions()
@@ -219,6 +237,7 @@ class Robot(abc.ABC):
     def halt(self) -> None:
         """Emergency stop of every joint; motion is refused until `reset()` (latched even if the
         stop itself fails, which then raises)."""
+        self._check_open()
         try:
             self._halt()
         finally:
@@ -226,6 +245,7 @@ class Robot(abc.ABC):
 
     def reset(self) -> None:
         """Clear faults and halts where the hardware allows; motion is allowed again."""
+        self._check_open()
         self._reset()
         self._halt_reason = None
         self._commanded = None
@@ -275,7 +295,17 @@ class Robot(abc.ABC):
                            for j in range(self.n_joints)]}
 
     def close(self) -> None:
-        """Release the backend (default: nothing to release)."""
+        """Stop the arm and release the backend (`_close`); later calls do nothing."""
+        if self._closed:
+            return
+        try:
+            self._close()
+        finally:
+            self._closed = True
+
+    def _close(self) -> None:
+        """Stop any motion in progress, bring the hardware to its documented safe state, release it
+        (default: nothing to release)."""
 
     def __enter__(self):
         return self

@@ -24,6 +24,10 @@ class ModuleError(RobotError):
         super().__init__(f"module {module}: {text} [{', '.join(self.flags) or 'no flags'}]")
 
 
+class RobotClosed(RobotError):
+    """The robot was closed (`close()`); nothing can be asked of it any more."""
+
+
 class RobotHalted(RobotError):
     """Motion refused: the robot is halted (by `halt()` or after a fault) until `reset()`.
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import pybullet as p
 
-from hal.base import JointState, Robot
+from hal.base import JointState, Robot, check_timeout
 from hal.sim.scene import SimScene
 from rigmodel.kinematics import HOME
 
@@ -47,6 +47,7 @@ class SimRobot(Robot):
         return self.scene.arm.limits
 
     def joint_positions(self) -> np.ndarray:
+        self._check_open()
         return self.scene.configuration()
 
     def joint_velocities(self) -> np.ndarray:
@@ -111,6 +112,8 @@ class SimRobot(Robot):
     def wait(self, timeout: float | None = None) -> None:
         """Step until the joints settle on the last move_to target (|Δq| < 1e-5 rad, |q̇| < 1e-4 rad/s)
         or `timeout` s of simulated time (default 2 s) have passed."""
+        timeout = check_timeout(timeout, "wait")
+        self._check_open()
         if self.kinematic or self._qd_cmd.any():
             return
         for _ in range(int(round((2.0 if timeout is None else timeout) / self.scene.time_step))):
@@ -139,7 +142,7 @@ class SimRobot(Robot):
         """Move to `HOME` at 80 % of the velocity limit and wait until settled."""
         self.point_move(HOME, speed=0.8)
 
-    def close(self) -> None:
+    def _close(self) -> None:
         self.scene.close()
 
 
