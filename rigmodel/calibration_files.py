@@ -12,16 +12,21 @@ Intrinsics are read from either layout, told apart by content:
   models such as equidistant are refused), `distortion_coefficients: {data: [...]}`; read
   with PyYAML's safe loader.
 Either way the values are checked by meaning: K = [[f_x, 0, c_x], [0, f_y, c_y], [0, 0, 1]]
-with finite f_x, f_y > 0 and no skew, the principal point inside the image
-(−½ ≤ c_x ≤ W − ½, −½ ≤ c_y ≤ H − ½, pixel centres at integers), 0, 4, 5, 8, 12 or 14
-finite distortion coefficients in OpenCV's order.  `save_intrinsics` writes the OpenCV layout.
+with finite f_x, f_y > 0 and no skew, 0, 4, 5, 8, 12 or 14 finite distortion coefficients in
+OpenCV's order, and nothing a real camera does not have (`rigmodel.camera.implausible`: a
+field of view of 0.5°..175° along each axis, the principal point inside the image, a lens
+model that neither squeezes nor stretches the image more than 4× and does not fold back);
+the inline form "fx,fy,cx,cy" is checked the same way.  `save_intrinsics` writes the OpenCV
+layout, `save_camera_info` the ROS one (plumb_bob, or rational_polynomial for 8 coefficients).
 
 Hand–eye: JSON `{"T_flange_camera": [[4 numbers] × 4]}` (row-major, metres; |p| ≤ 1 m).
 Flange poses: JSON `{"T_base_flange": [4×4, …]}` (metres; |p| ≤ 10 m).  Both are checked
 as proper rigid transforms (`rigmodel.frames.check_transform`); the translation bounds
 catch files written in millimetres.  Every file is at most `MAX_FILE_BYTES`, JSON at most
 `MAX_JSON_DEPTH` containers deep; every refusal is a ValueError naming the file and the field.
-Writes go to a temporary file in the same directory, then replace the target (atomic).
+A file name that is empty, a folder or missing is refused by name (ValueError, or
+FileNotFoundError for a missing file).  Writes go to a temporary file in the same directory,
+then replace the target (atomic).  cv2 is imported where FileStorage is used.
 """
 from __future__ import annotations
 
@@ -33,10 +38,9 @@ import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from rigmodel.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics, implausible
 from rigmodel.frames import check_transform
 
 logger = logging.getLogger(__name__)
@@ -57,7 +61,7 @@ _SAVE_SUFFIXES = (".yaml", ".yml", ".xml")
 
 def load_intrinsics(path) -> CameraIntrinsics:
     """The intrinsics in an OpenCV FileStorage (YAML/XML) or ROS camera_info (YAML) file."""
-    path = Path(path)
+    path = _existing_file(path, "intrinsics")
     text = _read_text(path)
     head = text.lstrip()[:64]
     if head.startswith(("%YAML:", "<?xml", "<opencv_storage")) or "opencv-matrix" in text:
@@ -68,6 +72,7 @@ def load_intrinsics(path) -> CameraIntrinsics:
 def save_intrinsics(path, intrinsics: CameraIntrinsics) -> None:
     """Write `intrinsics` as OpenCV FileStorage (.yaml/.yml → YAML, .xml → XML), in the layout
     `load_intrinsics` and OpenCV's calibration tools read; no distortion is written as 5 zeros."""
+    import cv2
     path = Path(path)
     if path.suffix.lower() not in _SAVE_SUFFIXES:
         raise ValueError(f"{path}: intrinsics are written as {', '.join(_SAVE_SUFFIXES)}, not {path.suffix!r}")
@@ -77,6 +82,35 @@ def save_intrinsics(path, intrinsics: CameraIntrinsics) -> None:
     fs.write("camera_matrix", intrinsics.matrix)
     fs.write("distortion_coefficients", np.array(intrinsics.dist or (0.0,) * 5, dtype=float).reshape(-1, 1))
     _write_text(path, fs.releaseAndGetString())
+
+
+def save_camera_info(path, intrinsics: CameraIntrinsics, camera_name: str = "camera") -> None:
+    """Write `intrinsics` as ROS camera_info YAML (camera_calibration_parsers' layout, which
+    `load_intrinsics` reads): plumb_bob with 5 coefficients (none or 4 are padded with zeros), or
+    rational_polynomial for 8; the thin-prism and tilted models (12, 14) have no ROS name and are
+    refused.  The rectification is the identity and the projection matrix that of
+    cv2.getOptimalNewCameraMatrix(K, D, size, alpha=0), as ROS's monocular camera_calibration writes."""
+    import cv2
+    import yaml
+    path = Path(path)
+    if path.suffix.lower() not in (".yaml", ".yml"):
+        raise ValueError(f"{path}: camera_info is written as .yaml or .yml, not {path.suffix!r}")
+    dist = list(intrinsics.dist) or [0.0] * 5
+    if len(dist) in (4, 5):
+        model, dist = "plumb_bob", dist + [0.0] * (5 - len(dist))
+    elif len(dist) == 8:
+        model = "rational_polynomial"
+    else:
+        raise ValueError(f"{path}: ROS camera_info has no distortion model for {len(dist)} coefficients "
+                         "(plumb_bob: 5, rational_polynomial: 8); write the OpenCV format instead")
+    size = (intrinsics.width, intrinsics.height)
+    P, _ = cv2.getOptimalNewCameraMatrix(intrinsics.matrix, np.array(dist), size, 0.0, size)
+    matrix = lambda rows, cols, data: {"rows": rows, "cols": cols, "data": [float(v) for v in np.ravel(data)]}
+    doc = {"image_width": intrinsics.width, "image_height": intrinsics.height, "camera_name": camera_name,
+           "camera_matrix": matrix(3, 3, intrinsics.matrix), "distortion_model": model,
+           "distortion_coefficients": matrix(1, len(dist), dist), "rectification_matrix": matrix(3, 3, np.eye(3)),
+           "projection_matrix": matrix(3, 4, np.c_[P, np.zeros(3)])}
+    _write_text(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
 
 
 def parse_intrinsics(text_or_path, width: int | None = None, height: int | None = None) -> CameraIntrinsics:
@@ -92,8 +126,15 @@ def parse_intrinsics(text_or_path, width: int | None = None, height: int | None 
         if width is None or height is None:
             raise ValueError(f"intrinsics {text!r}: the inline form fx,fy,cx,cy needs the image size, "
                              "which is not known here; give a calibration file (it holds the size)")
-        return CameraIntrinsics(fx, fy, cx, cy, width, height)
-    if not Path(text).exists():
+        try:
+            intr = CameraIntrinsics(fx, fy, cx, cy, width, height)
+        except ValueError as exc:
+            raise ValueError(f"intrinsics {text!r}: {exc}") from None
+        problem = implausible(intr)
+        if problem is not None:
+            raise ValueError(f"intrinsics {text!r}: {problem[1]}")
+        return intr
+    if text and not Path(text).exists():
         raise FileNotFoundError(f"intrinsics {text!r}: no such calibration file (nor four numbers fx,fy,cx,cy)")
     intr = load_intrinsics(text)
     for name, want, have in (("width", width, intr.width), ("height", height, intr.height)):
@@ -122,6 +163,7 @@ def intrinsics_arg(value: str | None, width: int | None = None, height: int | No
 
 
 def _from_opencv(path: Path, text: str) -> CameraIntrinsics:
+    import cv2
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
     except (cv2.error, SystemError) as exc:  # this binding reports parse errors as SystemError
@@ -152,6 +194,7 @@ def _fs_int(fs, path: Path, name: str) -> int:
 
 
 def _fs_matrix(fs, path: Path, name: str) -> np.ndarray:
+    import cv2
     node = fs.getNode(name)
     if node.empty():
         raise ValueError(f"{path}: missing field '{name}'")
@@ -226,9 +269,6 @@ def _build(path: Path, K: np.ndarray, dist: np.ndarray, width, height, model: st
     if K[0, 1] != 0 or K[1, 0] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)):
         raise ValueError(f"{path}: field 'camera_matrix' must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
                          f"(no skew), got {K.tolist()}")
-    if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
-        raise ValueError(f"{path}: field 'camera_matrix': principal point ({cx:g}, {cy:g}) lies outside the "
-                         f"{width}×{height} image")
     allowed = _DIST_BY_MODEL.get(model, _DIST_LENGTHS)
     if dist.size not in allowed:
         what = f"with distortion_model {model}" if model else "in OpenCV's order"
@@ -236,14 +276,19 @@ def _build(path: Path, K: np.ndarray, dist: np.ndarray, width, height, model: st
                          f"coefficients {what}, got {dist.size}")
     if not np.all(np.isfinite(dist)):
         raise ValueError(f"{path}: field 'distortion_coefficients' holds NaN or infinite entries")
-    return CameraIntrinsics(float(fx), float(fy), float(cx), float(cy), width, height, tuple(dist.tolist()))
+    intr = CameraIntrinsics(float(fx), float(fy), float(cx), float(cy), width, height, tuple(dist.tolist()))
+    problem = implausible(intr)
+    if problem is not None:
+        field = "distortion_coefficients" if problem[0] == "dist" else "camera_matrix"
+        raise ValueError(f"{path}: field '{field}': {problem[1]}")
+    return intr
 
 
 # --- hand–eye and flange poses -------------------------------------------------------------------
 
 def load_hand_eye(path) -> np.ndarray:
     """T_flange_camera (4×4, metres) from `{"T_flange_camera": [[…], …]}`."""
-    path = Path(path)
+    path = _existing_file(path, "hand-eye")
     return _transform(_load_json(path, "T_flange_camera"), f"{path}: field 'T_flange_camera'", MAX_HAND_EYE_OFFSET_M)
 
 
@@ -256,7 +301,7 @@ def save_hand_eye(path, T) -> None:
 
 def load_flange_poses(path) -> list[np.ndarray]:
     """The T_base_flange list (4×4 each, metres) of `{"T_base_flange": [4×4, …]}` (at least one pose)."""
-    path = Path(path)
+    path = _existing_file(path, "flange poses")
     poses = _load_json(path, "T_base_flange")
     if not isinstance(poses, list) or not poses:
         raise ValueError(f"{path}: field 'T_base_flange' must be a non-empty list of 4×4 matrices")
@@ -333,6 +378,20 @@ def _json_document(field: str, value: list) -> str:
 
 
 # --- bounded, atomic file access -------------------------------------------------------------------
+
+def _existing_file(path, what: str) -> Path:
+    """`path` as a Path if it names a file; an empty name or a folder is a ValueError, a missing
+    file FileNotFoundError, each naming `what` (intrinsics, hand-eye, …) and the path."""
+    name = os.fspath(path)
+    if not name:
+        raise ValueError(f"{what} file '': an empty file name")
+    path = Path(name)
+    if path.is_dir():
+        raise ValueError(f"{what} file {name!r}: a folder, not a file")
+    if not path.exists():
+        raise FileNotFoundError(f"{what} file {name!r}: no such file")
+    return path
+
 
 def _read_text(path: Path) -> str:
     with open(path, "rb") as f:

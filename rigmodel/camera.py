@@ -5,6 +5,9 @@ integer (u, v) (the OpenCV convention).  Optional lens distortion uses OpenCV's 
 and coefficient order (k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, τx, τy]]]]) — 0, 4, 5, 8
 (rational), 12 (thin prism) or 14 (tilted sensor) coefficients; with distortion,
 `normalize` undistorts (cv2.undistortPoints, iterated to 1e-12) and `to_pixels` distorts (cv2.projectPoints).
+
+`implausible(intrinsics)` says what no real camera has (the checks by meaning of every
+intrinsics a user gives, see its docstring).  cv2 is imported where it is used.
 """
 from __future__ import annotations
 
@@ -13,11 +16,18 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Protocol, runtime_checkable
 
-import cv2
 import numpy as np
 
 _DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+_UNDISTORT_ITERATIONS, _UNDISTORT_EPS = 100, 1e-12
+#: OpenCV's names of the distortion coefficients, in its order.
+DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tau_x", "tau_y")
+#: The field of view of a pinhole lens along an image axis, degrees (a focal length outside is refused).
+FOV_RANGE_DEG = (0.5, 175.0)
+#: How far lens distortion may scale a pixel's distance from the principal point (either way).
+MAX_DISTORTION_SCALE = 4.0
+#: Undistorting then distorting a pixel of the image must give it back within this (px).
+ROUND_TRIP_PX = 0.5
 
 
 @dataclass(frozen=True)
@@ -88,8 +98,10 @@ class CameraIntrinsics:
         if uv.shape[-1:] != (2,):
             raise ValueError(f"normalize: expected points of shape (..., 2), got {uv.shape}")
         if self.dist:
+            import cv2
+            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, _UNDISTORT_ITERATIONS, _UNDISTORT_EPS)
             pts = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.matrix, np.array(self.dist), None, None, None,
-                                          _UNDISTORT_CRITERIA)
+                                      criteria)
             return pts.reshape(uv.shape)
         return (uv - (self.cx, self.cy)) / (self.fx, self.fy)
 
@@ -99,6 +111,7 @@ class CameraIntrinsics:
         if xy.shape[-1:] != (2,):
             raise ValueError(f"to_pixels: expected points of shape (..., 2), got {xy.shape}")
         if self.dist:
+            import cv2
             pts = np.concatenate([xy.reshape(-1, 2), np.ones((xy.size // 2, 1))], axis=1)
             uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.matrix, np.array(self.dist))
             return uv.reshape(xy.shape)
@@ -108,14 +121,62 @@ class CameraIntrinsics:
         """The image as an ideal pinhole camera with the same K would see it (cv2.remap)."""
         if not self.dist:
             return image
+        import cv2
         map1, map2 = _undistort_maps(self)
         return cv2.remap(image, map1, map2, cv2.INTER_LINEAR)
 
 
 @lru_cache(maxsize=8)
 def _undistort_maps(intr: CameraIntrinsics):
+    import cv2
     return cv2.initUndistortRectifyMap(intr.matrix, np.array(intr.dist), None, intr.matrix,
                                        (intr.width, intr.height), cv2.CV_16SC2)
+
+
+def implausible(intr: CameraIntrinsics) -> tuple[str, str] | None:
+    """(quantity, why) for the first value of `intr` that no real camera has, or None.  The rules:
+
+    - focal lengths: the field of view along each image axis, 2·atan(W / 2f_x) and 2·atan(H / 2f_y),
+      within `FOV_RANGE_DEG` (so f_x = 1e308 px, a field of view of 0°, is refused);
+    - principal point inside the image: −½ ≤ c_x ≤ W − ½, −½ ≤ c_y ≤ H − ½ (pixel centres at integers);
+    - distortion ("dist"), on a 17×13 grid of pixels over the image, its border included: each
+      pixel's undistorted distance from the principal point (normalized) is within a factor
+      `MAX_DISTORTION_SCALE` of its distorted one (so k1 = 1e30, which squeezes the whole image
+      into a point, is refused), and distorting the undistorted pixel gives it back within
+      `ROUND_TRIP_PX` (the model is invertible over the image: it does not fold back).
+    """
+    for name, f, size in (("fx", intr.fx, intr.width), ("fy", intr.fy, intr.height)):
+        fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
+        if not FOV_RANGE_DEG[0] <= fov <= FOV_RANGE_DEG[1]:
+            return name, (f"{name} = {f:g} px gives a {fov:.3g}° field of view across {size} px; a lens gives "
+                          f"{FOV_RANGE_DEG[0]:g}°..{FOV_RANGE_DEG[1]:g}°")
+    if not (-0.5 <= intr.cx <= intr.width - 0.5 and -0.5 <= intr.cy <= intr.height - 0.5):
+        return "cx" if not -0.5 <= intr.cx <= intr.width - 0.5 else "cy", (
+            f"principal point ({intr.cx:g}, {intr.cy:g}) lies outside the {intr.width}×{intr.height} image")
+    problem = _distortion_problem(intr) if intr.dist else None
+    return None if problem is None else ("dist", problem)
+
+
+def _distortion_problem(intr: CameraIntrinsics) -> str | None:
+    """Why the distortion of `intr` is no lens's (`implausible`'s rules), or None."""
+    u, v = np.meshgrid(np.linspace(-0.5, intr.width - 0.5, 17), np.linspace(-0.5, intr.height - 0.5, 13))
+    grid = np.stack([u.ravel(), v.ravel()], axis=1)
+    pinhole = np.linalg.norm((grid - (intr.cx, intr.cy)) / (intr.fx, intr.fy), axis=1)
+    model = f"the lens model ({', '.join(f'{n} {c:g}' for n, c in zip(DIST_NAMES, intr.dist) if c)})"
+    with np.errstate(all="ignore"):
+        xy = intr.normalize(grid)
+        if not np.all(np.isfinite(xy)):
+            return f"{model} gives no ray for some pixels of the {intr.width}×{intr.height} image"
+        log_scale = np.log(np.linalg.norm(xy, axis=1)[pinhole > 1e-9] / pinhole[pinhole > 1e-9])
+    worst = float(np.exp(log_scale[np.argmax(np.abs(log_scale))])) if log_scale.size else 1.0
+    if not 1.0 / MAX_DISTORTION_SCALE <= worst <= MAX_DISTORTION_SCALE:
+        return (f"{model} scales a pixel's distance from the principal point by {worst:.3g}; a lens stays "
+                f"within 1/{MAX_DISTORTION_SCALE:g}..{MAX_DISTORTION_SCALE:g}")
+    miss = float(np.linalg.norm(intr.to_pixels(xy) - grid, axis=1).max())
+    if not miss <= ROUND_TRIP_PX:
+        return (f"{model} is not invertible over the {intr.width}×{intr.height} image (it folds back: a pixel "
+                f"undistorted and distorted again moves {miss:.3g} px)")
+    return None
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,6 @@
 """Calibration files: OpenCV FileStorage YAML/XML and ROS camera_info intrinsics, hand–eye, flange poses."""
 import copy
+import dataclasses
 import json
 import logging
 
@@ -305,3 +306,72 @@ def test_flange_poses_round_trip_and_refusals(tmp_path):
         cf.save_flange_poses(path, [])
     with pytest.raises(ValueError, match=r"T_base_flange\[0\]: translation 500 m exceeds 10 m"):
         cf.save_flange_poses(path, [np.block([[np.eye(3), np.array([[500.0], [0], [0]])], [np.zeros((1, 3)), 1]])])
+
+
+@pytest.mark.parametrize("change, field, why", [
+    (lambda d: d["camera_matrix"]["data"].__setitem__(0, 1e308), "camera_matrix", "fx = 1e\\+308 px gives a 0°"),
+    (lambda d: d["distortion_coefficients"]["data"].__setitem__(0, 1e30), "distortion_coefficients",
+     "k1 1e\\+30"),
+    (lambda d: d["camera_matrix"]["data"].__setitem__(2, 900.0), "camera_matrix", "principal point"),
+])
+def test_nonsense_intrinsics_are_refused_when_loaded_naming_file_and_field(tmp_path, change, field, why):
+    ros = _write_ros(tmp_path, _mutated(change))
+    with pytest.raises(ValueError, match=f"camera.yaml: field '{field}': .*{why}"):
+        cf.load_intrinsics(ros)
+    doc = _mutated(change)
+    opencv = tmp_path / "opencv.yaml"
+    fs = cv2.FileStorage(str(opencv), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 640)
+    fs.write("image_height", 480)
+    fs.write("camera_matrix", np.array(doc["camera_matrix"]["data"]).reshape(3, 3))
+    fs.write("distortion_coefficients", np.array(doc["distortion_coefficients"]["data"]).reshape(-1, 1))
+    fs.release()
+    with pytest.raises(ValueError, match=f"opencv.yaml: field '{field}': .*{why}"):
+        cf.load_intrinsics(opencv)
+
+
+@pytest.mark.parametrize("text, why", [("1e308,500,320,240", "fx = 1e\\+308"), ("500,500,320,1e9", "principal point"),
+                                       ("500,-1,320,240", "fy must be > 0")])
+def test_nonsense_inline_intrinsics_are_refused(text, why):
+    with pytest.raises(ValueError, match=f"intrinsics '{text}': .*{why}"):
+        cf.parse_intrinsics(text, 640, 480)
+
+
+def test_empty_folder_and_missing_names_are_refused_by_name(tmp_path):
+    with pytest.raises(ValueError, match="intrinsics file '': an empty file name"):
+        cf.parse_intrinsics("", 640, 480)
+    with pytest.raises(ValueError, match=f"intrinsics file '{tmp_path}': a folder, not a file"):
+        cf.parse_intrinsics(str(tmp_path), 640, 480)
+    with pytest.raises(ValueError, match="hand-eye file '': an empty file name"):
+        cf.load_hand_eye("")
+    with pytest.raises(ValueError, match="hand-eye file '.*': a folder"):
+        cf.load_hand_eye(tmp_path)
+    with pytest.raises(FileNotFoundError, match="hand-eye file '.*nope.json': no such file"):
+        cf.load_hand_eye(tmp_path / "nope.json")
+    with pytest.raises(ValueError, match="flange poses file '.*': a folder"):
+        cf.load_flange_poses(tmp_path)
+
+
+@pytest.mark.parametrize("dist, model", [((), "plumb_bob"), ((-0.21, 0.087, 0.0012, -0.0007), "plumb_bob"),
+                                         (EXPECTED.dist, "plumb_bob"),
+                                         ((-0.2134, 0.0876, 0.0012, -0.0007, -0.0152, 0.01, 0.002, -0.003),
+                                          "rational_polynomial")])
+def test_camera_info_round_trip(tmp_path, dist, model):
+    intr = CameraIntrinsics(612.471132, 610.3351, 318.234, 242.713, 640, 480, dist)
+    path = tmp_path / "camera_info.yaml"
+    cf.save_camera_info(path, intr, camera_name="eye_in_hand")
+    doc = yaml.safe_load(path.read_text())
+    assert doc["distortion_model"] == model and doc["camera_name"] == "eye_in_hand"
+    assert doc["rectification_matrix"]["data"] == np.eye(3).ravel().tolist()
+    P = np.array(doc["projection_matrix"]["data"]).reshape(3, 4)
+    assert P[2].tolist() == [0, 0, 1, 0] and np.all(P[:, 3] == 0)
+    padded = dataclasses.replace(intr, dist=dist + (0.0,) * (len(dist) == 4))   # plumb_bob has 5 terms
+    assert cf.load_intrinsics(path) == padded     # exact: floats written as YAML reprs; none reads back as none
+    assert len(doc["distortion_coefficients"]["data"]) == (8 if model == "rational_polynomial" else 5)
+
+
+def test_camera_info_refuses_what_ros_cannot_name(tmp_path):
+    with pytest.raises(ValueError, match="no distortion model for 12 coefficients"):
+        cf.save_camera_info(tmp_path / "c.yaml", CameraIntrinsics(500, 500, 320, 240, 640, 480, (0.01,) * 12))
+    with pytest.raises(ValueError, match="written as .yaml or .yml"):
+        cf.save_camera_info(tmp_path / "c.xml", EXPECTED)

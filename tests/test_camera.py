@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from rigmodel.camera import CameraIntrinsics
+from rigmodel.camera import CameraIntrinsics, implausible
 
 
 def test_from_fov_focal_and_centre():
@@ -53,3 +53,23 @@ def test_dict_round_trip():
     assert CameraIntrinsics.from_dict(intr.to_dict()) == intr
     with pytest.raises(ValueError, match="cx"):
         CameraIntrinsics.from_dict({"fx": 1, "fy": 1, "cy": 1, "width": 2, "height": 2})
+
+
+@pytest.mark.parametrize("intr, quantity, why", [
+    (CameraIntrinsics(1e308, 500, 320, 240, 640, 480), "fx", "field of view"),
+    (CameraIntrinsics(500, 0.5, 320, 240, 640, 480), "fy", "field of view"),
+    (CameraIntrinsics(500, 500, 700, 240, 640, 480), "cx", "outside the 640×480 image"),
+    (CameraIntrinsics(500, 500, 320, -3, 640, 480), "cy", "outside the 640×480 image"),
+    (CameraIntrinsics(500, 500, 320, 240, 640, 480, (1e30, 0, 0, 0)), "dist", "k1 1e+30"),
+    (CameraIntrinsics(500, 500, 320, 240, 640, 480, (-1.0, 0, 0, 0)), "dist", "folds back"),
+])
+def test_implausible_names_what_no_camera_has(intr, quantity, why):
+    problem = implausible(intr)
+    assert problem is not None and problem[0] == quantity and why in problem[1], problem
+
+
+@pytest.mark.parametrize("dist", [(), (-0.2651, -0.0467, 0.0018, -0.0003, 0.2523), (0.0, 0.0, 0.001, -0.0008),
+                                  (2.1, 0.5, 0, 0, 0.01, 2.4, 1.0, 0.1), (-0.28, 0.07, 0, 0)])
+def test_real_lenses_are_plausible(dist):
+    assert implausible(CameraIntrinsics(536.0, 536.0, 342.4, 235.5, 640, 480, dist)) is None
+    assert implausible(CameraIntrinsics.from_fov(640, 480, 120.0)) is None
