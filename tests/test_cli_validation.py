@@ -26,7 +26,7 @@ BAD_ARGUMENTS = [  # (argv, words the one-line error must contain)
     (["train", "--out", "{tmp}/c.npz", "--seed", "-1"], "--seed: -1 is outside 0..4,294,967,295"),
     (["train", "--out", "{tmp}/missing/c.npz"], "--out: {tmp}/missing/c.npz: folder {tmp}/missing does not exist"),
     (["train", "--out", "{tmp}/c"], "--out: {tmp}/c: the file name must end in .npz"),
-    (["train", "--out", "{tmp}"], "the file name must end in .npz"),
+    (["train", "--out", "{tmp}"], "is a folder, not a file"),
     (["evaluate", "--pairs", "1e10"], "--pairs: 1e10 is outside 1..100,000"),
     (["evaluate", "--pairs", "0"], "--pairs: 0 is outside 1..100,000"),
     (["evaluate", "--steps", "0"], "--steps: 0 is outside 1..1,000"),
@@ -43,8 +43,8 @@ BAD_ARGUMENTS = [  # (argv, words the one-line error must contain)
 ]
 
 BAD_VALUES = [  # parsed fine, refused by meaning before any work: (argv, words)
-    (["features", "{tmp}/img.png", "--intrinsics", "1e308,1e308,0,0"], "fx = 1e+308 px is outside [1, 1e+06] px"),
-    (["features", "{tmp}/img.png", "--intrinsics", "100,100,5000,20"], "cx = 5000 px lies outside the 80×60 image"),
+    (["features", "{tmp}/img.png", "--intrinsics", "1e308,1e308,0,0"], "fx = 1e+308 px"),
+    (["features", "{tmp}/img.png", "--intrinsics", "100,100,5000,20"], "lies outside the 80×60 image"),
     (["features", "{tmp}/img.png", "--intrinsics", "100,100,x,20"], "expected four numbers"),
     (["features", "{tmp}/nothing.png"], "{tmp}/nothing.png: image is missing"),
     (["features", "{tmp}/text.png"], "{tmp}/text.png: not a PNG or JPEG"),

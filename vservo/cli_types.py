@@ -8,18 +8,24 @@ argparse reports it in the sub-command's usage (exit status 2) before `run` star
 - `bounded_int(low, high)`: also accepts integral floats such as 1e5; `seed` = 0..2³²−1;
 - `float_list(count, each)`: comma-separated numbers (e.g. zone radii);
 - `vector3(bound)`: X,Y,Z with |each| ≤ bound;
-- `output_path(suffixes)`: a file to write: the suffix, an existing writable parent folder
-  (missing folders are an error, never created), not a directory.  Whether the file exists
-  is checked after parsing by `check_outputs(parser, args)` (`vservo.cli.main` calls it),
-  which refuses to overwrite one without `--force` (`add_force_flag`);
+- `output_path(suffixes)`: a file to write: the suffix, an existing parent folder where files can
+  be created (missing folders are an error, never created), not a folder or a device;
+  `output_path(PLOT_SUFFIXES)` for every `--plot`;
+- `output_folder()`: a folder to write (`--record DIR`): to create, or an existing writable one.
+  After parsing, `check_outputs(parser, args)` (`vservo.cli.main` calls it) refuses an existing
+  file or a non-empty folder without `--force` (`add_force_flag`); `output_snapshot` before the
+  run and `remove_new_outputs` after a failure or a stop signal remove what the run left half
+  written (what it created or changed), so no partial output is left;
 - `add_image_limit_argument(parser)` / `image_limits(args)`: `--max-image-pixels`;
 - `check_intrinsics(intr, where)`: focal lengths and principal point within sane bounds.
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -34,9 +40,11 @@ class HelpFormatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if (action.default not in (None, False, argparse.SUPPRESS) and "default" not in text
+        default = action.default  # compared by identity: an array default has no truth value
+        if (not any(default is v for v in (None, False, argparse.SUPPRESS)) and "default" not in text
                 and action.option_strings and action.nargs != 0):
-            default = action.default
+            if hasattr(default, "tolist"):  # a numpy array or scalar
+                default = default.tolist()
             if isinstance(default, (list, tuple)):
                 default = ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in default)
             text += f" (default: {default})"
@@ -132,34 +140,79 @@ def vector3(bound: float = 10.0, unit: str = "m"):
     return parse
 
 
+#: The file types `--plot` writes: those matplotlib's savefig supports (tests check the list).
+PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".svgz", ".eps", ".ps", ".jpg", ".jpeg", ".tif", ".tiff", ".webp",
+                 ".gif", ".avif", ".pgf", ".raw", ".rgba")
+
+
+def _check_writable(folder: Path, text: str, what: str) -> None:
+    """ArgumentTypeError unless a file can be created in `folder` (a real test: permission bits say
+    nothing for root, /proc or a read-only mount)."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".vservo-write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:  # /proc answers ENOENT
+        reason = "it takes no new files" if exc.errno == errno.ENOENT else exc.strerror
+        raise argparse.ArgumentTypeError(f"{text}: {what} {folder} is not writable ({reason})") from None
+
+
 class output_path:  # noqa: N801 — used like the other type factories
-    """A file to write: one of `suffixes` (any if empty), in an existing writable folder, not a
-    directory.  Marks the action so that `check_outputs` can refuse an existing file without --force."""
+    """A file to write: one of `suffixes` (any if empty), in an existing folder where files can be
+    created; not a folder, not a device or other non-regular file (`/dev/full`).  Marks the action so
+    that `check_outputs` refuses an existing file without --force and `output_snapshot` /
+    `remove_new_outputs` remove it if the run fails.  `output_path(PLOT_SUFFIXES)` is the type of
+    every `--plot`."""
 
     def __init__(self, suffixes: tuple[str, ...] = ()):
         self.suffixes = tuple(s.lower() for s in suffixes)
         self.__name__ = "output path"
 
     def __call__(self, text: str) -> Path:
+        if not str(text).strip():
+            raise argparse.ArgumentTypeError("an empty file name")
         path = Path(text)
+        if path.is_dir():
+            raise argparse.ArgumentTypeError(f"{text}: is a folder, not a file")
+        if path.exists() and not path.is_file():
+            raise argparse.ArgumentTypeError(f"{text}: is not a regular file (a device, a pipe or a socket)")
         if self.suffixes and path.suffix.lower() not in self.suffixes:
-            raise argparse.ArgumentTypeError(f"{text}: the file name must end in {' or '.join(self.suffixes)}")
+            raise argparse.ArgumentTypeError(f"{text}: the file name must end in {', '.join(self.suffixes)}")
         parent = path.parent
         if not parent.is_dir():
             raise argparse.ArgumentTypeError(f"{text}: folder {parent} does not exist (it is not created)")
+        if path.exists():
+            if not os.access(path, os.W_OK):
+                raise argparse.ArgumentTypeError(f"{text}: the file is not writable")
+        else:
+            _check_writable(parent, text, "folder")
+        return path
+
+
+class output_folder:  # noqa: N801 — used like the other type factories
+    """A folder to write (e.g. `--record DIR`): one to create, in an existing folder where it can be
+    created, or an existing folder where files can be created; not a file or a device.  An existing
+    folder that is not empty is refused by `check_outputs` without --force; if the run fails,
+    `remove_new_outputs` removes the folder it created, or the entries it created or changed in
+    a folder that existed.  Usage: `p.add_argument("--record", type=output_folder(), metavar="DIR")`."""
+
+    def __init__(self):
+        self.__name__ = "output folder"
+
+    def __call__(self, text: str) -> Path:
+        if not str(text).strip():
+            raise argparse.ArgumentTypeError("an empty folder name")
+        path = Path(text)
+        if path.exists() and not path.is_dir():
+            kind = "a file" if path.is_file() else "a device, a pipe or a socket"
+            raise argparse.ArgumentTypeError(f"{text}: is {kind}, not a folder")
         if path.is_dir():
-            raise argparse.ArgumentTypeError(f"{text}: is a directory, not a file")
-        try:  # a real write test (permission bits say nothing for root, /proc or a read-only mount)
-            if path.exists():
-                with open(path, "ab"):
-                    pass
-            else:
-                fd, probe = tempfile.mkstemp(dir=parent, prefix=".vservo-write-test-")
-                os.close(fd)
-                os.unlink(probe)
-        except OSError as exc:
-            where = f"folder {parent}" if not path.exists() else "the file"
-            raise argparse.ArgumentTypeError(f"{text}: {where} is not writable ({exc.strerror})") from None
+            _check_writable(path, text, "folder")
+            return path
+        parent = path.parent
+        if not parent.is_dir():
+            raise argparse.ArgumentTypeError(f"{text}: folder {parent} does not exist (it is not created)")
+        _check_writable(parent, text, "folder")
         return path
 
 
@@ -167,14 +220,79 @@ def add_force_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite output files that exist")
 
 
-def check_outputs(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """ValueError for an `output_path` argument naming an existing file when --force is not given."""
+def _output_actions(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """(flag, path, type) of each output argument given in `args`, also in the sub-command chosen."""
     for action in parser._actions:
-        if isinstance(action.type, output_path):
+        if isinstance(action, argparse._SubParsersAction):
+            chosen = action.choices.get(getattr(args, action.dest, None) or "")
+            if chosen is not None:
+                yield from _output_actions(chosen, args)
+        elif isinstance(action.type, (output_path, output_folder)):
             path = getattr(args, action.dest, None)
-            if path is not None and Path(path).exists() and not getattr(args, "force", False):
+            if path is not None:
                 flag = action.option_strings[0] if action.option_strings else action.dest
-                raise ValueError(f"{flag} {path}: the file exists (--force overwrites it)")
+                yield flag, Path(path), action.type
+
+
+def check_outputs(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """ValueError, without --force, for an `output_path` naming an existing file or an `output_folder`
+    naming a folder that is not empty."""
+    if getattr(args, "force", False):
+        return
+    for flag, path, kind in _output_actions(parser, args):
+        if isinstance(kind, output_folder):
+            if path.is_dir() and any(path.iterdir()):
+                raise ValueError(f"{flag} {path}: the folder exists and is not empty (--force overwrites it)")
+        elif path.exists():
+            raise ValueError(f"{flag} {path}: the file exists (--force overwrites it)")
+
+
+def _signature(path: Path):
+    """What tells a changed entry: (inode, size, mtime in ns), None if it does not exist."""
+    try:
+        st = path.lstat()
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def output_snapshot(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[tuple[Path, object]]:
+    """The state of every output the arguments name, before the run: per path its signature
+    (`_signature`), and for an existing folder the signature of each of its entries."""
+    snapshot = []
+    for _, path, kind in _output_actions(parser, args):
+        if isinstance(kind, output_folder) and path.is_dir() and not path.is_symlink():
+            snapshot.append((path, {entry.name: _signature(entry) for entry in path.iterdir()}))
+        else:
+            snapshot.append((path, _signature(path)))
+    return snapshot
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
+
+
+def remove_new_outputs(snapshot: list[tuple[Path, object]]) -> list[Path]:
+    """Remove what the run created or changed since `output_snapshot`: a file or folder that did not
+    exist or whose signature changed; inside a folder that existed, the entries that are new or
+    changed (never the folder itself).  Returns the paths removed; one that cannot be removed is
+    left (and not returned)."""
+    removed = []
+    for path, before in snapshot:
+        if isinstance(before, dict):
+            candidates = [e for e in path.iterdir() if before.get(e.name) != _signature(e)] if path.is_dir() else []
+        else:
+            candidates = [path] if _signature(path) not in (None, before) else []
+        for entry in candidates:
+            try:
+                _remove(entry)
+            except OSError:
+                continue
+            removed.append(entry)
+    return removed
 
 
 def add_image_limit_argument(parser: argparse.ArgumentParser) -> None:
