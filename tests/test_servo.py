@@ -109,6 +109,32 @@ def test_steps_beyond_the_velocity_limit_are_shortened(desired_image):
     assert servo.result.scaled_steps >= 2
 
 
+class MovingRobot(FakeRobot):
+    """A FakeRobot that is where it was last sent (each step reached at once)."""
+
+    def _move_to(self, q, duration):
+        super()._move_to(q, duration)
+        self.q = q.copy()
+
+
+def test_joint_motion_is_what_was_sent_and_what_was_reached(desired_image):
+    """joint_motion_rad sums the steps as sent (after the velocity scaling), not the resolver's larger
+    ones; measured_joint_motion_rad sums the angles read back."""
+    clock = FakeClock()
+    robot = MovingRobot(clock)
+    pipe = make_pipeline(desired_image, gain=30.0)
+    servo = Servo(pipe, Frames([shifted(desired_image, 30)] * 4, clock), robot,
+                  ServoConfig(max_iter=4, max_speed=0.1), clock=clock, sleep=clock.sleep)
+    result = servo.run()
+    sent = np.array([HOME] + [q for _, q, _ in robot.sent])
+    travel = float(np.abs(np.diff(sent, axis=0)).sum())
+    resolver = sum(float(np.abs(r.dq).sum()) for r in result.records)
+    assert result.scaled_steps >= 2 and resolver > 1.5 * travel  # the scaling mattered
+    assert result.joint_motion_rad == pytest.approx(travel, rel=1e-12)
+    assert result.measured_joint_motion_rad == pytest.approx(travel, rel=1e-12)
+    assert result.to_dict()["measured_joint_motion_rad"] == result.measured_joint_motion_rad
+
+
 @pytest.mark.parametrize("error", [CameraLost("camera 0: no frame for 1.0 s"), Interrupted(15)])
 def test_every_way_out_halts_the_arm(desired_image, error):
     clock = FakeClock()

@@ -23,7 +23,14 @@ Sending:
   its motion runs in simulated time.
 
 A lost target (invalid features) gives dq = 0: nothing is sent and the arm finishes the
-step it has, then stands.  `dry_run` computes everything and logs each joint target without
+step it has, then stands.
+
+Joint motion (`ServoResult`): `joint_motion_rad` = Σ_k Σ_i |Δθ_i(k)| of what was commanded, Δθ(k) =
+target − step start of each step sent (after the velocity and acceleration limits; in a dry run,
+of each step that would have been sent), or of the resolver's steps offline (nothing is sent);
+`measured_joint_motion_rad` = Σ_k Σ_i |q_i(k) − q_i(k−1)| of the angles the loop read back
+(`feedback_positions()` each iteration, `joint_positions()` once the last step ended): what the
+arm reached.  `dry_run` computes everything and logs each joint target without
 sending one motion command.
 
 Stopping: any exception leaving an iteration — a lost camera, a bus fault, a signal turned
@@ -138,7 +145,8 @@ class ServoResult:
     lost_frames: int = 0
     limit_clamps: int = 0
     scaled_steps: int = 0
-    joint_motion_rad: float = 0.0   # Σ_k Σ_i |Δθ_i(k)|: the joint travel the resolver commanded
+    joint_motion_rad: float = 0.0   # Σ_k Σ_i |Δθ_i(k)| commanded (after scaling; module doc)
+    measured_joint_motion_rad: float | None = None  # Σ_k Σ_i |q_i(k) − q_i(k−1)| read back, None without a robot
     records: list[IterationRecord] = field(default_factory=list)
     timings: list[dict] = field(default_factory=list)
     command_times: list[float] = field(default_factory=list)
@@ -151,7 +159,8 @@ class ServoResult:
                 "centroid_error_px": self.centroid_error_px, "area_error_pct": self.area_error_pct,
                 "alpha_error_deg": self.alpha_error_deg, "lost_frames": self.lost_frames,
                 "limit_clamps": self.limit_clamps, "scaled_steps": self.scaled_steps,
-                "joint_motion_rad": self.joint_motion_rad, **timing_summary([self], self.dt),
+                "joint_motion_rad": self.joint_motion_rad, "measured_joint_motion_rad": self.measured_joint_motion_rad,
+                **timing_summary([self], self.dt),
                 "iterations_per_s": self.iterations / self.loop_time if self.loop_time > 0 else None}
 
 
@@ -185,6 +194,7 @@ class Servo:
         self.desired_area = pipeline.law.desired.a
         self.result = ServoResult()
         self._last_velocity: np.ndarray | None = None
+        self._last_q: np.ndarray | None = None
         self._last_send: float | None = None
 
     # ------------------------------------------------------------------ one run
@@ -197,6 +207,9 @@ class Servo:
         self.result = res = ServoResult(stop_reason="running", dt=self.pipeline.dt)
         self.pipeline.reset()
         self._last_velocity = self._last_send = None
+        self._last_q = None
+        if self.robot is not None:
+            res.measured_joint_motion_rad = 0.0
         realtime = self.robot is not None and self.robot.realtime
         dt = self.pipeline.dt
         t_start = self._clock()
@@ -221,6 +234,7 @@ class Servo:
                 res.stop_reason = "max_iter"
             if self.robot is not None and not self.config.dry_run:
                 self.robot.wait()
+                self._measured(self.robot.joint_positions())
         except BaseException as exc:
             res.stop_reason = f"{type(exc).__name__}: {exc}"
             self._halt(res.stop_reason)
@@ -239,6 +253,8 @@ class Servo:
                 raise
             return None, None
         q = None if self.joints is None else self.joints()
+        if self.robot is not None:
+            self._measured(q)
         t1 = self._clock()
         rec = self.pipeline.step(frame.image, q)
         rec.index = k
@@ -254,7 +270,7 @@ class Servo:
         res.iterations = k + 1
         res.lost_frames += not rec.valid
         res.limit_clamps += rec.violations
-        if rec.dq is not None:
+        if self.robot is None and rec.dq is not None:
             res.joint_motion_rad += float(np.abs(rec.dq).sum())
         if rec.valid:
             c, a, al = feature_errors(rec.error, self.desired_area, self.pipeline.intrinsics)
@@ -273,6 +289,7 @@ class Servo:
         else:
             start, target = robot.step_start(), rec.q_target
             duration = max(dt, 1.01 * float(np.max(np.abs(target - start) / vmax)) + DURATION_SLACK)
+        self.result.joint_motion_rad += float(np.abs(target - start).sum())
         if self.config.dry_run:
             logger.info("dry run: iteration %d joint target %s (%.3f s)", rec.index,
                         np.array2string(target, precision=5), duration)
@@ -285,6 +302,13 @@ class Servo:
             self._last_velocity, self._last_send = (target - start) / duration, now
         else:
             robot.wait()
+
+    def _measured(self, q) -> None:
+        """Adds |q − the previous read| to the measured joint motion."""
+        q = np.asarray(q, dtype=float)
+        if self._last_q is not None:
+            self.result.measured_joint_motion_rad += float(np.abs(q - self._last_q).sum())
+        self._last_q = q.copy()
 
     def _limited_velocity(self, v: np.ndarray, vmax: np.ndarray) -> np.ndarray:
         """The step velocity within the (scaled) velocity limit and, where the robot states one, its

@@ -227,7 +227,7 @@ def _trial_entry(i: int, result, truth: dict | None) -> dict:
          "centroid_error_px": d["centroid_error_px"], "area_error_pct": d["area_error_pct"],
          "alpha_error_deg": d["alpha_error_deg"], "lost_frames": d["lost_frames"],
          "limit_clamps": d["limit_clamps"], "scaled_steps": d["scaled_steps"],
-         "joint_motion_rad": d["joint_motion_rad"]}
+         "joint_motion_rad": d["joint_motion_rad"], "measured_joint_motion_rad": d["measured_joint_motion_rad"]}
     if truth is not None:
         t.update(truth)
         t["success"] = bool(d["converged"] and truth["position_error_mm"] < TOL_POSITION_MM
