@@ -5,7 +5,7 @@
 
 Calibration views: from the present pose, where the camera must see the whole board, the
 arm is moved (`Robot.point_move`) to each view, the latest frame is grabbed after
-`--settle` s, and the flange pose T_base_flange = FK(q) of the joint angles read there is
+`--settle-time` s, and the flange pose T_base_flange = FK(q) of the joint angles read there is
 recorded.  DIR receives `view_000.png`, `view_001.png`, … and `poses.json`
 (`{"T_base_flange": [4×4, …]}`, one per image in file-name order, metres) — what
 `vservo calibrate camera|hand-eye --images DIR` reads — and `capture.json` (the joint angles,
@@ -64,6 +64,10 @@ from vservo.safe_io import load_json
 logger = logging.getLogger(__name__)
 
 VIEW_MARGIN_PX = 15.0
+#: capture's default --max-speed: point-to-point moves between views at this fraction of the limits.
+MOVE_SPEED = 0.3
+#: A board that the simulated camera sees whole from HOME (10 cm above the target): 8.8 × 6.4 cm with its border.
+SIM_PATTERN = "chessboard:8x5:0.008"
 MAX_VIEWS = 200
 
 
@@ -79,8 +83,8 @@ def register(sub):
                    "(default: the built-in one); used to plan views")
     c.add_argument("--camera-timeout", type=positive_float(60.0, "s"), default=1.0,
                    help="a camera without a fresh frame for this long is lost (s)")
-    c.add_argument("--settle", type=bounded_float(0.0, 60.0, unit="s"),
-                   help="wait after each move before grabbing (default 0 in sim, 0.5 s otherwise)")
+    c.add_argument("--settle-time", type=bounded_float(0.0, 60.0, unit="s"), metavar="S",
+                   help="wait S seconds after each move before grabbing (default 0 in sim, 0.5 otherwise)")
     k = p.add_argument_group("calibration views")
     k.add_argument("--out", metavar="DIR", help="folder for view_NNN.png, poses.json, capture.json (created)")
     k.add_argument("--pattern", type=pattern_arg, metavar="chessboard:COLSxROWS:SQUARE_M",
@@ -92,16 +96,17 @@ def register(sub):
                    help="largest tilt of a planned view about the board, degrees (default 50)")
     k.add_argument("--roll", type=bounded_float(0.0, 180.0, unit="°"), default=30.0,
                    help="largest roll about the optical axis, degrees (default 30)")
-    k.add_argument("--speed", type=bounded_float(0.0, 1.0, open_low=True), default=0.3,
-                   help="point-to-point speed, fraction of the joint velocity limits (default 0.3)")
     k.add_argument("--seed", type=seed, default=0, help="random seed of the planned views and sim noise (default 0)")
     d = p.add_argument_group("desired image")
     d.add_argument("--desired", type=output_path((".png",)), metavar="OUT.png",
                    help="grab the desired image at the present pose instead")
     d.add_argument("--target-size", type=float_list((2, 2), positive_float(10.0, "m")), metavar="W,H",
                    help="the target rectangle's sides, metres: also estimate the depth")
-    d.add_argument("--polarity", choices=("dark", "light"), default="dark", help="target darker or lighter "
-                   "than the background (default dark)")
+    pol = d.add_mutually_exclusive_group()
+    pol.add_argument("--dark", dest="polarity", action="store_const", const="dark",
+                     help="the target is darker than the background (default)")
+    pol.add_argument("--light", dest="polarity", action="store_const", const="light",
+                     help="the target is lighter than the background")
     s = p.add_argument_group("simulated camera (what calibration should find)")
     s.add_argument("--sim-distortion", type=float_list((1, 5), finite_float), metavar="K1[,K2[,P1,P2[,K3]]]",
                    help="lens distortion of the simulated camera (OpenCV order; a negative first value "
@@ -113,7 +118,9 @@ def register(sub):
                    help="anti-aliasing: render at N× and average down (default 2)")
     add_force_flag(p)
     add_json_flag(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, polarity="dark", max_speed=MOVE_SPEED)
+    speed = next(a for a in p._actions if a.dest == "max_speed")
+    speed.help = (f"move between views at F × the joint velocity limits, F in (0, 1] (default {MOVE_SPEED:g})")
 
 
 def check_arguments(args) -> None:
@@ -183,10 +190,12 @@ def _nominal_intrinsics(args, camera):
 
 def run(args) -> dict:
     check_arguments(args)
-    if args.settle is None:
-        args.settle = 0.0 if args.backend == "sim" else 0.5
+    if args.settle_time is None:
+        args.settle_time = 0.0 if args.backend == "sim" else 0.5
+    hand_eye = load_hand_eye(args.hand_eye) if args.hand_eye else DEFAULT_HAND_EYE
     with open_rig(args) as (robot, camera):
-        result = capture_desired(args, robot, camera) if args.desired else capture_views(args, robot, camera)
+        result = (capture_desired(args, robot, camera) if args.desired
+                  else capture_views(args, robot, camera, hand_eye))
     args.text = _text(result)
     return result
 
@@ -227,11 +236,11 @@ def _given_targets(path, arm: PowerCube, q0: np.ndarray) -> list[np.ndarray]:
     return targets
 
 
-def _planned_targets(args, image, intr, hand_eye, arm: PowerCube, q0: np.ndarray) -> list[np.ndarray]:
+def _planned_targets(args, image, intr, hand_eye, arm: PowerCube, q0: np.ndarray, camera=None) -> list[np.ndarray]:
     found = detect(image, args.pattern, "the present frame")
     if found is None:
         raise ValueError(f"board {args.pattern} not found in the present frame: move the arm so that the camera "
-                         "sees the whole board, then capture")
+                         f"sees the whole board, then capture{_sim_board_hint(camera, args.pattern)}")
     T_base_camera = arm.fk(q0) @ hand_eye
     flange_from_camera = invert_transform(hand_eye)
 
@@ -250,23 +259,39 @@ def _planned_targets(args, image, intr, hand_eye, arm: PowerCube, q0: np.ndarray
     return [q for _, q in views]
 
 
-def capture_views(args, robot, camera) -> dict:
+def _sim_board_hint(camera, pattern) -> str:
+    """For the simulated camera: the part of the board's plane it sees from here, W·d/f_x × H·d/f_y
+    (d the board centre's depth), beside the printed board's size, when the board does not fit."""
+    scene = getattr(camera, "scene", None)
+    if scene is None or getattr(scene, "board_id", None) is None:
+        return ""
+    depth = float((invert_transform(scene.camera_pose()) @ scene.board_pose())[2, 3])
+    k = camera.intrinsics
+    seen = (k.width * depth / k.fx, k.height * depth / k.fy)
+    board = pattern.board_size()
+    if depth > 0 and board[0] <= seen[0] and board[1] <= seen[1]:
+        return ""
+    return (f"; the simulated camera sees {100 * seen[0]:.1f} × {100 * seen[1]:.1f} cm of the board's plane "
+            f"{100 * depth:.1f} cm away, the board with its border is {100 * board[0]:.1f} × {100 * board[1]:.1f} "
+            f"cm: use a smaller one, e.g. {SIM_PATTERN}")
+
+
+def capture_views(args, robot, camera, hand_eye: np.ndarray = DEFAULT_HAND_EYE) -> dict:
     arm = PowerCube()
-    hand_eye = load_hand_eye(args.hand_eye) if args.hand_eye else DEFAULT_HAND_EYE
     q0 = robot.joint_positions()
     first = camera.grab().image
     intr = _nominal_intrinsics(args, camera)
     targets = (_given_targets(args.poses, arm, q0) if args.poses
-               else _planned_targets(args, first, intr, hand_eye, arm, q0))
+               else _planned_targets(args, first, intr, hand_eye, arm, q0, camera))
     out = Path(args.out)
     out.mkdir(exist_ok=True)
     confirm(robot, args)
     names, flanges, joints, found = [], [], [], []
     with halting(robot):
         for i, q in enumerate(targets):
-            robot.point_move(q, speed=args.speed)
-            if args.settle:
-                time.sleep(args.settle)
+            robot.point_move(q, speed=args.max_speed)
+            if args.settle_time:
+                time.sleep(args.settle_time)
             image = camera.grab().image
             q_read = robot.joint_positions()
             name = f"view_{i:03d}.png"
@@ -277,7 +302,7 @@ def capture_views(args, robot, camera) -> dict:
             flanges.append(arm.fk(q_read))
             found.append(detect(image, args.pattern, name) is not None)
             logger.info("view %d/%d: %s, board %s", i + 1, len(targets), name, "found" if found[-1] else "NOT found")
-        robot.point_move(q0, speed=args.speed)
+        robot.point_move(q0, speed=args.max_speed)
     save_flange_poses(out / "poses.json", flanges)
     meta = {"format": "vservo-capture/1", "pattern": str(args.pattern), "images": names,
             "q": [q.tolist() for q in joints], "board_found": found, "start_q": q0.tolist(),
