@@ -309,6 +309,8 @@ class Session:
         self.servo: Servo | None = None
         self.first_records = None
         self.hand_eye = load_hand_eye_arg(args.hand_eye)
+        #: True from the first motion on (after the confirmation): a failure is then a fault during the run.
+        self.running = False
 
     def _servo(self, pipeline, camera, robot, recorder: Recorder | None, video=None) -> Servo:
         args = self.args
@@ -364,6 +366,7 @@ class Session:
             recorder = self._recorder(intr, desired.image, stack)
             video = self._video(pipeline, desired.image, stack, lambda: scene.third_person_view(160, 120))
             servo = self._servo(pipeline, camera, robot, recorder, video)
+            self.running = True
             with halting(robot):
                 for i in range(args.trials):  # a dry run moves nothing: it servos from where the chain is
                     result, truth = run_trial(i, trials, robot, servo, recorder, place=sim or not args.dry_run,
@@ -379,6 +382,7 @@ class Session:
                 setattr(args, name, str(Path(getattr(args, name)).resolve()))
         job = SimTrialJob(args, _sim_intrinsics(args))
         with open_executor(args.workers, args.ray) as executor:
+            self.running = True
             for i, (result, truth) in enumerate(executor.imap(run_sim_trial, range(args.trials), shared=job)):
                 self._finish_run(i, result, truth, None)
 
@@ -405,6 +409,7 @@ class Session:
             confirm(robot, args)
             recorder = self._recorder(intr, desired_image, stack)
             servo = self._servo(pipeline, camera, robot, recorder, self._video(pipeline, desired_image, stack))
+            self.running = True
             with halting(robot):
                 if recorder is not None:
                     recorder.start(0)
@@ -523,17 +528,17 @@ def run(args) -> dict:
         except Interrupted as exc:
             stopped, args.status = f"stopped by {signal.Signals(exc.signum).name}", 128 + exc.signum
         except Exception as exc:
-            if not session.trials and (session.servo is None or not session.servo.result.iterations):
-                raise  # failed before any motion: reported as an error
-            stopped, args.status = f"stopped by {type(exc).__name__}: {exc}", 1
+            if not session.running:
+                raise  # refused before any motion: an error (exit 2 for ValueError, OSError, RobotError)
+            stopped, args.status = f"stopped by {type(exc).__name__}: {exc}", 1  # a fault during the run
     if stopped is not None:
         session.partial()
         print(f"vservo servo: {stopped}; the arm was halted", file=sys.stderr, flush=True)
     summary = summarize(args, session.trials, session.results)
     if stopped is not None:
         summary["stopped"] = stopped
-    elif args.camera != "sim":
-        args.status = 0 if summary["converged"] else 1
+    else:  # 0 only when every run converged (simulator trials: succeeded)
+        args.status = 0 if summary["trials"] and summary["success"] == summary["trials"] else 1
     if args.plot and session.first_records:
         plot_run(session.first_records, session.servo.desired_area, session.servo.pipeline.intrinsics, args.dt,
                  args.plot)
