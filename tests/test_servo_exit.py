@@ -1,12 +1,14 @@
 """`vservo servo` exit status (README table): 0 all converged, 1 not converged or a fault during the run
 (with the summary so far), 2 refused before any motion, 128 + signal for a stop signal."""
 import json
+import math
+import signal
 
 import pytest
 
 from hal.errors import BusError, RobotError
 from vservo.cli import main
-from vservo.servo import Servo
+from vservo.servo import Interrupted, Servo
 
 QUICK = ["--resolver", "pinv", "--features", "paper"]
 
@@ -36,7 +38,7 @@ def test_a_robot_fault_during_the_run_exits_1_with_the_summary_so_far(monkeypatc
     assert main(["servo", "--trials", "2", "--max-iter", "5", *QUICK, *bus]) == 1
     captured = capsys.readouterr()
     assert "stopped by BusError: bus off; the arm was halted" in captured.err
-    assert captured.out.startswith(f"vservo servo --backend {backend}")
+    assert captured.out.startswith(f"vservo servo --backend {backend}") and "nan" not in captured.out
 
 
 @pytest.mark.parametrize("backend", ["powercube", "cia402"])
@@ -48,3 +50,30 @@ def test_a_refusal_before_any_motion_exits_2(monkeypatch, capsys, backend):
                  "--interface", "virtual"]) == 2
     captured = capsys.readouterr()
     assert "error: chain refused to enable" in captured.err and captured.out == ""
+def test_an_interrupt_leaves_the_incomplete_trial_out_and_says_so(monkeypatch, capsys):
+    """Trial 1 (5 iterations) is complete, trial 2 is interrupted at its 2nd iteration: the medians are
+    those of trial 1, never `nan`, and the text says a trial was left out."""
+    fail_at(monkeypatch, 7, Interrupted(signal.SIGINT))
+    assert main(["servo", "--trials", "3", "--max-iter", "5", "--kinematic", *QUICK]) == 130
+    out = capsys.readouterr().out
+    assert "nan" not in out.lower() and "1 trial incomplete (interrupted), not counted" in out
+    assert "/1  (features converged" in out  # one trial counted
+
+
+def test_an_interrupt_in_json_is_strict_and_lists_the_incomplete_run(monkeypatch, capsys):
+    fail_at(monkeypatch, 7, Interrupted(signal.SIGTERM))
+    assert main(["servo", "--json", "--trials", "3", "--max-iter", "5", "--kinematic", *QUICK]) == 143
+    text = capsys.readouterr().out
+    r = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON token {c}"))
+    assert r["trials"] == 1 and [t["trial"] for t in r["per_trial"]] == [0]
+    assert r["incomplete"][0]["trial"] == 1 and r["incomplete"][0]["iterations"] == 1
+    assert all(v is None or not isinstance(v, float) or math.isfinite(v) for v in r["incomplete"][0].values())
+
+
+def test_json_of_a_lost_target_is_strict(capsys):
+    """A start 0.5 m off loses the target in every frame: its feature errors are null, never NaN."""
+    assert main(["servo", "--json", "--trials", "1", "--max-iter", "2", "--kinematic", *QUICK,
+                 "--start-offset", "0.5"]) == 1
+    r = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"non-strict JSON token {c}"))
+    t = r["per_trial"][0]
+    assert t["lost_frames"] == 2 and t["centroid_error_px"] is None and t["alpha_error_deg"] is None

@@ -65,6 +65,8 @@ SCENARIO_NAMES = ("clean", "effects", "dropout")
 SIX_DOF_SUPERSAMPLE = 4
 #: Consecutive converged frames that end a run: the paper's one in the simulator, three on a live camera.
 SIM_SETTLE, LIVE_SETTLE = 1, 3
+#: How the summary names a run cut short by a stop signal.
+STOP_WORDS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
 
 
 def register(sub):
@@ -275,15 +277,23 @@ def render_text(s: dict) -> str:
                   f"(max {s['max_rotation_error_deg']:.3f}), of which tilt median {s['median_tilt_deg']:.3f}°"]
     else:
         for t in s["per_trial"]:
+            errors = (f"centroid {t['centroid_error_px']:.3f} px, area {t['area_error_pct']:.3f} %, "
+                      f"α {t['alpha_error_deg']:.3f}°" if math.isfinite(t["centroid_error_px"])
+                      else "the target was never seen")
             lines.append(f"  {'CONVERGED' if t['converged'] else 'not converged'} after {t['iterations']} iterations "
-                         f"({t['stop_reason']}): centroid {t['centroid_error_px']:.3f} px, area "
-                         f"{t['area_error_pct']:.3f} %, α {t['alpha_error_deg']:.3f}°")
+                         f"({t['stop_reason']}): {errors}")
+    if s["camera"] == "sim" and not s["trials"]:
+        lines.append("  no trial completed")
+    for t in s.get("incomplete", ()):
+        run = "trial" if s["camera"] == "sim" else "run"
+        lines.append(f"  1 {run} incomplete ({t['why']}), not counted: {run} {t['trial'] + 1} stopped after "
+                     f"{t['iterations']} iterations")
     if s.get("iterations_per_s"):
         lines.append(f"  {s['iterations_per_s']:.1f} iterations/s")
     if "command_period_ms" in s:
-        cp, lat = s["command_period_ms"], s.get("frame_to_command_ms", {})
-        lines.append(f"  command period median {cp['median']:.2f} ms (p99 jitter {cp['p99_jitter']:.2f} ms); "
-                     f"frame to command median {lat.get('median', float('nan')):.2f} ms")
+        cp, lat = s["command_period_ms"], s.get("frame_to_command_ms")
+        lines.append(f"  command period median {cp['median']:.2f} ms (p99 jitter {cp['p99_jitter']:.2f} ms)"
+                     + (f"; frame to command median {lat['median']:.2f} ms" if lat else ""))
     if "profile_ms" in s:
         lines.append("  per iteration (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in s["profile_ms"].items()))
     return "\n".join(lines)
@@ -306,6 +316,7 @@ class Session:
         self.args = args
         self.trials: list[dict] = []
         self.results: list = []
+        self.incomplete: list[dict] = []  # runs cut short by a signal or a fault (`partial`)
         self.servo: Servo | None = None
         self.first_records = None
         self.hand_eye = load_hand_eye_arg(args.hand_eye)
@@ -333,16 +344,13 @@ class Session:
         self.first_records = self.first_records or result.records
         _progress(self.trials[-1], self.args.trials if self.args.camera == "sim" else 1)
 
-    def partial(self) -> None:
-        """Count the run that was cut short (it is judged unsuccessful)."""
+    def partial(self, why: str) -> None:
+        """Note the run that was cut short (`why`: "interrupted", or the fault) in `incomplete`: it is left
+        out of the trials and their medians (its ground truth was never taken)."""
         r = None if self.servo is None else self.servo.result
         if r is None or not r.iterations or any(r is done for done in self.results):
             return
-        self.results.append(r)
-        entry = _trial_entry(len(self.trials), r, None)
-        if self.args.camera == "sim":
-            entry.update(success=False, position_error_mm=math.nan, rotation_error_deg=math.nan, tilt_deg=math.nan)
-        self.trials.append(entry)
+        self.incomplete.append({**_trial_entry(len(self.trials), r, None), "why": why})
 
     # -------------------------------------------------------------- simulator trials
     def run_trials(self) -> None:
@@ -527,14 +535,18 @@ def run(args) -> dict:
             session.run_trials() if args.camera == "sim" else session.run_live()
         except Interrupted as exc:
             stopped, args.status = f"stopped by {signal.Signals(exc.signum).name}", 128 + exc.signum
+            why = STOP_WORDS.get(exc.signum, signal.Signals(exc.signum).name)
         except Exception as exc:
             if not session.running:
                 raise  # refused before any motion: an error (exit 2 for ValueError, OSError, RobotError)
             stopped, args.status = f"stopped by {type(exc).__name__}: {exc}", 1  # a fault during the run
+            why = f"{type(exc).__name__}: {exc}"
     if stopped is not None:
-        session.partial()
+        session.partial(why)
         print(f"vservo servo: {stopped}; the arm was halted", file=sys.stderr, flush=True)
     summary = summarize(args, session.trials, session.results)
+    if session.incomplete:
+        summary["incomplete"] = session.incomplete
     if stopped is not None:
         summary["stopped"] = stopped
     else:  # 0 only when every run converged (simulator trials: succeeded)
