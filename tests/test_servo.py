@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from fakes import FakeRobot
 
-from hal.errors import CameraLost
+from hal.errors import CameraLost, RobotHalted
 from hal.sim import SimCamera, SimRobot, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
 from rigmodel.camera import CameraIntrinsics, Frame
@@ -166,6 +166,52 @@ def test_dry_run_sends_no_motion(desired_image, caplog):
         result = servo.run()
     assert robot.sent == [] and result.iterations == 4 and robot.waits == 0
     assert sum("dry run" in m for m in caplog.messages) == 4
+
+
+class LatchingFrames(Frames):
+    """Frames whose `after`-th grab makes the robot latch a fault, as a driver's background watch does."""
+
+    def __init__(self, images, clock, robot, after):
+        super().__init__(images, clock)
+        self.robot, self.after = robot, after
+
+    def grab(self):
+        if self.index == self.after:
+            self.robot._latch("HeartbeatLost: node 3: no heartbeat within 500 ms")
+        return super().grab()
+
+
+def test_a_fault_latched_in_the_background_stops_a_dry_run(desired_image):
+    """A dry run sends no motion command, so it meets no fault through one: the latched halt stops it."""
+    clock = FakeClock()
+    robot = FakeRobot(clock)
+    camera = LatchingFrames([shifted(desired_image, 6)] * 6, clock, robot, after=2)
+    servo = Servo(make_pipeline(desired_image), camera, robot, ServoConfig(max_iter=6, dry_run=True),
+                  clock=clock, sleep=clock.sleep)
+    with pytest.raises(RobotHalted, match="HeartbeatLost"):
+        servo.run()
+    assert servo.result.iterations == 2 and robot.halts == 1 and robot.sent == []
+
+
+def test_a_dry_run_on_a_chain_sees_each_trial_start(scene):
+    """Trial mode, dry run on a chain (nothing moves): each trial's loop sees its own random start (the
+    camera renders it, q is it), its targets are taken from it, and ground truth is taken there."""
+    from vservo.commands.servo import run_trial
+    camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"])
+    trials = SimTrials(scene, camera, seed=3, robot_is_scene=False)
+    pipe = make_pipeline(trials.desired_image().image)
+    clock = FakeClock()
+    robot = FakeRobot(clock)
+    servo = Servo(pipe, camera, robot, ServoConfig(max_iter=2, dry_run=True), clock=clock, sleep=clock.sleep)
+    truths = []
+    for i in range(2):
+        result, truth = run_trial(i, trials, robot, servo, None, place=False)
+        trials.begin(i)
+        start = trials.draw_start()
+        assert all(np.array_equal(r.q, start) for r in result.records)
+        assert truth == trials.outcome(start) and not result.converged
+        truths.append(truth["position_error_mm"])
+    assert truths[0] != truths[1] and min(truths) > 1.0 and robot.sent == []
 
 
 def test_offline_run_ends_with_its_frames(desired_image):

@@ -77,3 +77,14 @@ def test_json_of_a_lost_target_is_strict(capsys):
     r = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"non-strict JSON token {c}"))
     t = r["per_trial"][0]
     assert t["lost_frames"] == 2 and t["centroid_error_px"] is None and t["alpha_error_deg"] is None
+
+
+def test_a_dry_run_over_a_bus_sees_each_trial_start(capsys):
+    """Dry run, trial mode, on a chain: nothing moves, so no trial converges (exit 1), and each trial is
+    judged at its own random start (not at the pose of the run before)."""
+    assert main(["servo", "--json", "--dry-run", "--trials", "2", "--max-iter", "2", *QUICK,
+                 "--backend", "powercube", "--interface", "virtual"]) == 1
+    r = json.loads(capsys.readouterr().out)
+    errors = [t["position_error_mm"] for t in r["per_trial"]]
+    assert r["success"] == 0 and errors[0] != errors[1] and min(errors) > 1.0
+    assert all(t["measured_joint_motion_rad"] < 1e-3 for t in r["per_trial"])

@@ -31,9 +31,11 @@ of each step that would have been sent), or of the resolver's steps offline (not
 `measured_joint_motion_rad` = Σ_k Σ_i |q_i(k) − q_i(k−1)| of the angles the loop read back
 (`feedback_positions()` each iteration, `joint_positions()` once the last step ended): what the
 arm reached.  `dry_run` computes everything and logs each joint target without
-sending one motion command.
+sending one motion command; since nothing moves, each step is taken from the q the loop read.
 
-Stopping: any exception leaving an iteration — a lost camera, a bus fault, a signal turned
+Stopping: any exception leaving an iteration — a lost camera, a bus fault (also one the robot
+latched in the background, e.g. a lost heartbeat: `robot.halted` is checked every iteration, so a
+dry run, which meets no fault through a motion command, stops on it too), a signal turned
 into `Interrupted` by `stop_on_signals()` — first halts the robot (HaltAll on a chain), then
 propagates; `result` always holds the summary so far.  Offline (no robot), the run ends
 when the frame source raises `EOFError` (a recording that has ended).
@@ -52,6 +54,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hal.errors import RobotHalted
 from vservo.pipeline import STAGES, IterationRecord, ServoPipeline
 
 logger = logging.getLogger(__name__)
@@ -263,6 +266,8 @@ class Servo:
             self._send(rec, realtime, frame)
         if self.robot is not None:
             self.robot.keep_alive()
+            if self.robot.halted is not None:  # a fault seen in the background (a dry run sends nothing to meet it)
+                raise RobotHalted(self.robot.halted)
         rec.timings["grab"] = t1 - t0
         rec.timings["hal"] = self._clock() - t2
         res.records.append(rec)
@@ -282,15 +287,16 @@ class Servo:
     def _send(self, rec: IterationRecord, realtime: bool, frame) -> None:
         robot, dt = self.robot, self.pipeline.dt
         vmax = robot.limits.max_velocity * self.config.max_speed
+        dry = self.config.dry_run  # nothing moves: each step would start where the loop read q
         if realtime:
             velocity = self._limited_velocity(rec.dq / dt, vmax)
-            start, *others = robot.step_starts()  # read last: it changes when the running step ends
+            start, *others = [rec.q] if dry else robot.step_starts()  # read last: it changes when a step ends
             target, duration = start + _fit_starts(velocity * dt, start, others, vmax * dt), dt
         else:
-            start, target = robot.step_start(), rec.q_target
+            start, target = rec.q if dry else robot.step_start(), rec.q_target
             duration = max(dt, 1.01 * float(np.max(np.abs(target - start) / vmax)) + DURATION_SLACK)
         self.result.joint_motion_rad += float(np.abs(target - start).sum())
-        if self.config.dry_run:
+        if dry:
             logger.info("dry run: iteration %d joint target %s (%.3f s)", rec.index,
                         np.array2string(target, precision=5), duration)
             return

@@ -376,7 +376,7 @@ class Session:
             servo = self._servo(pipeline, camera, robot, recorder, video)
             self.running = True
             with halting(robot):
-                for i in range(args.trials):  # a dry run moves nothing: it servos from where the chain is
+                for i in range(args.trials):  # a dry run on a chain moves nothing: the loop sees each start
                     result, truth = run_trial(i, trials, robot, servo, recorder, place=sim or not args.dry_run,
                                               start=first_start if i == 0 and not sim else None)
                     self._finish_run(i, result, truth, None)
@@ -504,19 +504,26 @@ class SimTrialJob:
 
 def run_trial(i: int, trials, robot, servo: Servo, recorder: Recorder | None, *, place: bool = True, start=None):
     """(ServoResult, ground truth) of trial i: its own random streams (`SimTrials.begin`), its own
-    recording, its start placed on the robot (`start`, else one drawn; none when `place` is False),
-    one servo, ground truth at the joint angles it ends at."""
+    recording, its start (`start`, else one drawn), one servo, ground truth at the joint angles it ends at.
+
+    The start is placed on the robot; with `place` False (a dry run on a chain, which sends no motion)
+    the loop sees it instead: the simulated camera renders it, the joint angles the loop reads are
+    it, and ground truth is taken there (a dry run moves nothing, so it ends where it started)."""
     trials.begin(i)
     if recorder is not None:
         recorder.start(i)
     try:
+        q0 = trials.draw_start() if start is None else np.array(start, dtype=float)
         if place:
-            trials.place(robot, trials.draw_start() if start is None else start)
+            trials.place(robot, q0)
+        else:
+            trials.camera.camera.joints = servo.joints = q0.copy
+            trials.camera.restart()
         result = servo.run()
     finally:
         if recorder is not None:
             recorder.finish()
-    return result, trials.outcome(robot.joint_positions())
+    return result, trials.outcome(robot.joint_positions() if place else q0)
 
 
 def run_sim_trial(job: SimTrialJob, i: int):
