@@ -214,6 +214,56 @@ def test_a_dry_run_on_a_chain_sees_each_trial_start(scene):
     assert truths[0] != truths[1] and min(truths) > 1.0 and robot.sent == []
 
 
+class SlowFrames(Frames):
+    """Frames whose grab takes `seconds` of the fake clock."""
+
+    def __init__(self, images, clock, seconds):
+        super().__init__(images, clock)
+        self.seconds = seconds
+
+    def grab(self):
+        self.clock.t += self.seconds
+        return super().grab()
+
+
+def slow_features(pipe, clock, seconds):
+    """The pipeline's feature stage takes `seconds` more of the fake clock (and says so in its timings)."""
+    step = pipe.step
+
+    def slow(image, q=None):
+        rec = step(image, q)
+        clock.t += seconds
+        rec.timings["features"] += seconds
+        return rec
+    pipe.step = slow
+
+
+@pytest.mark.parametrize("stage", ["grab", "features"])
+def test_a_loop_that_cannot_keep_its_period_says_so_once(desired_image, caplog, stage):
+    clock = FakeClock()
+    pipe = make_pipeline(desired_image)
+    images = [shifted(desired_image, 6)] * 12
+    camera = SlowFrames(images, clock, 0.25) if stage == "grab" else Frames(images, clock)
+    if stage == "features":
+        slow_features(pipe, clock, 0.25)
+    servo = Servo(pipe, camera, FakeRobot(clock), ServoConfig(max_iter=12, stop_when_converged=False),
+                  clock=clock, sleep=clock.sleep)
+    with caplog.at_level("WARNING", logger="vservo.servo"):
+        servo.run()
+    warnings = [m for m in caplog.messages if "cannot keep its period" in m]
+    assert len(warnings) == 1 and "against dt = 100 ms" in warnings[0]
+    assert f"the time goes to {stage}" in warnings[0], warnings[0]
+
+
+def test_a_loop_that_keeps_its_period_does_not_warn(desired_image, caplog):
+    clock = FakeClock()
+    servo = Servo(make_pipeline(desired_image), SlowFrames([shifted(desired_image, 6)] * 12, clock, 0.05),
+                  FakeRobot(clock), ServoConfig(max_iter=12, stop_when_converged=False), clock=clock, sleep=clock.sleep)
+    with caplog.at_level("WARNING", logger="vservo.servo"):
+        servo.run()
+    assert not [m for m in caplog.messages if "period" in m]
+
+
 def test_offline_run_ends_with_its_frames(desired_image):
     clock = FakeClock()
     servo = Servo(make_pipeline(desired_image), Frames([desired_image] * 3, clock), None,

@@ -18,7 +18,10 @@ Sending:
   where the robot states it (`max_acceleration`), within the acceleration limit from the
   previous step (`_limited_velocity`).  The loop then sleeps until the next period boundary
   t₀ + (k+1)·dt, so commands leave at the period the law assumes (a late iteration is not
-  made up for: the next boundary is taken from now);
+  made up for: the next boundary is taken from now).  A loop that cannot keep its period says
+  so, once per `Servo` (logging.warning): when, after `PERIOD_CHECK_AFTER` periods, the median
+  period between iteration starts exceeds (1 + `PERIOD_SLACK`)·dt, with the stage whose median
+  time per iteration is largest (grab, features, control, resolver, hal = the send);
 - the simulator gets `move_to(q_target, T)` then `wait()`, T = max(dt, 1.01·max|Δq/v_max| + 1 ms):
   its motion runs in simulated time.
 
@@ -60,6 +63,11 @@ from vservo.pipeline import STAGES, IterationRecord, ServoPipeline
 logger = logging.getLogger(__name__)
 
 DURATION_SLACK = 1e-3  # s: covers backends that round step times to milliseconds (the PowerCube)
+PERIOD_CHECK_AFTER = 5  # periods measured before the loop's period is judged
+PERIOD_SLACK = 0.1      # a median period above (1 + this)·dt is a loop that cannot keep its period
+#: How the period warning names each stage of `STAGES`.
+STAGE_NAMES = {"grab": "grab (the camera)", "features": "features", "control": "control (the law)",
+               "resolver": "resolve (the resolver)", "hal": "send (the robot)"}
 
 
 @dataclass(frozen=True)
@@ -198,6 +206,7 @@ class Servo:
         self.result = ServoResult()
         self._last_velocity: np.ndarray | None = None
         self._last_q: np.ndarray | None = None
+        self._period_warned = False
         self._last_send: float | None = None
 
     # ------------------------------------------------------------------ one run
@@ -217,6 +226,7 @@ class Servo:
         dt = self.pipeline.dt
         t_start = self._clock()
         boundary = t_start
+        starts: list[float] = []
         try:
             streak = 0
             for k in range(self.config.max_iter):
@@ -224,7 +234,10 @@ class Servo:
                     wait = boundary - self._clock()
                     if wait > 0:
                         self._sleep(wait)
-                    boundary = max(boundary, self._clock() - dt) + dt
+                    now = self._clock()
+                    boundary = max(boundary, now - dt) + dt
+                    starts.append(now)
+                    self._check_period(starts)
                 rec, frame = self._iteration(k, realtime)
                 if rec is None:
                     res.stop_reason = "frames ended"
@@ -308,6 +321,23 @@ class Servo:
             self._last_velocity, self._last_send = (target - start) / duration, now
         else:
             robot.wait()
+
+    def _check_period(self, starts: list[float]) -> None:
+        """Warn once if the median period between iteration starts exceeds (1 + PERIOD_SLACK)·dt,
+        naming the stage with the largest median time per iteration (module doc)."""
+        if self._period_warned or len(starts) <= PERIOD_CHECK_AFTER:
+            return
+        dt = self.pipeline.dt
+        period = float(np.median(np.diff(starts)))
+        if period <= (1 + PERIOD_SLACK) * dt:
+            return
+        timings = self.result.timings
+        stage_s = {s: float(np.median([t.get(s, 0.0) for t in timings])) for s in STAGES}
+        stage = max(stage_s, key=stage_s.get)
+        logger.warning("the loop cannot keep its period: median %.0f ms against dt = %.0f ms; the time goes to "
+                       "%s (median %.0f ms per iteration)", 1e3 * period, 1e3 * dt, STAGE_NAMES[stage],
+                       1e3 * stage_s[stage])
+        self._period_warned = True
 
     def _measured(self, q) -> None:
         """Adds |q − the previous read| to the measured joint motion."""
