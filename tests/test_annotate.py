@@ -208,3 +208,43 @@ def test_video_costs_a_fraction_of_a_servo_iteration(scene, run_frames, tmp_path
         add.append(t2 - t1)
     video.close()
     assert statistics.median(add) < 0.2 * statistics.median(loop)
+
+
+def drawn_text(monkeypatch, video, frames) -> list[str]:
+    """The first text line drawn on each annotated frame (cv2.putText watched)."""
+    import vservo.annotate as annotate
+    lines: list[str] = []
+    real = annotate.cv2.putText
+    monkeypatch.setattr(annotate.cv2, "putText", lambda img, text, *a, **k: (lines.append(text), real(img, text, *a, **k))[1])
+    firsts = []
+    for image, rec in frames:
+        lines.clear()
+        video.annotate(image, rec)
+        firsts.append(lines[0])
+    return firsts
+
+
+def test_the_overlay_names_the_trial(scene, run_frames, monkeypatch):
+    """Each frame says its trial; a run that counts its iterations from 0 again is the next trial,
+    and its centroid path starts afresh."""
+    desired_image, desired, frames = run_frames
+    video = RunVideo("unused.mp4", scene.intrinsics, desired, desired_image=desired_image, trials=3)
+    first = drawn_text(monkeypatch, video, frames[:3] + frames[:2])
+    assert [line.split("  ")[0] for line in first] == ["trial 1/3"] * 3 + ["trial 2/3"] * 2
+    assert first[0].startswith("trial 1/3  iter 0  VALID") and len(video._path_px) == 2
+    video.begin_trial(7)
+    assert drawn_text(monkeypatch, video, frames[:1])[0].startswith("trial 7/3  iter 0")
+    recorded = RunVideo("unused.mp4", scene.intrinsics, desired, trial=4)
+    assert drawn_text(monkeypatch, recorded, frames[:1])[0].startswith("trial 4  iter 0")
+    with pytest.raises(ValueError, match="trial must be an integer"):
+        RunVideo("unused.mp4", scene.intrinsics, desired, trial=-1)
+
+
+def test_the_trial_number_is_in_the_pixels(scene, run_frames):
+    """Rendered, not only asked for: trial 1 and trial 2 of the same frame differ in the text band."""
+    desired_image, desired, frames = run_frames
+    image, rec = frames[0]
+    one = RunVideo("unused.mp4", scene.intrinsics, desired, desired_image=desired_image).annotate(image, rec)
+    two = RunVideo("unused.mp4", scene.intrinsics, desired, desired_image=desired_image, trial=2).annotate(image, rec)
+    band = slice(0, 20)
+    assert (one[band] != two[band]).any() and (one[40:] == two[40:]).all()

@@ -8,7 +8,7 @@ import pytest
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import main
-from vservo.commands.replay import CSV_FIELDS, replay
+from vservo.commands.replay import csv_fields, replay
 from vservo.critic import FuzzyCritic
 from vservo.sequence import SequenceWriter, read_sequence
 from vservo.synthetic import facing_pose, render_target
@@ -20,7 +20,7 @@ def recorded(tmp_path_factory):
     critic = root / "riccati.npz"
     FuzzyCritic.from_riccati(PowerCube().jacobian(HOME)).save(critic)  # pose task
     assert main(["servo", "--trials", "1", "--seed", "3", "--max-iter", "14", "--scenario", "dropout",
-                 "--critic", str(critic), "--record", str(root / "seq"), "--json"]) == 0
+                 "--critic", str(critic), "--record", str(root / "seq"), "--json"]) == 1  # not converged in 14
     return root / "seq"
 
 
@@ -89,7 +89,10 @@ def test_csv_and_plot(capsys, recorded, tmp_path):
     assert main(["replay", str(recorded), "--csv", str(out), "--plot", str(fig)]) == 0
     assert "replayed commands equal the recorded ones" in capsys.readouterr().out
     rows = list(csv.reader(out.open()))
-    assert tuple(rows[0]) == CSV_FIELDS and len(rows) == 15 and fig.stat().st_size > 10_000
+    names = read_sequence(recorded).meta["servo"]["features"]
+    assert names == "moments"
+    assert tuple(rows[0]) == csv_fields(("x_n", "y_n", "a_n", "s_x", "s_y", "alpha"))
+    assert len(rows) == 15 and fig.stat().st_size > 10_000
 
 
 def test_sequence_without_q_gives_v_c_only(capsys, tmp_path):
@@ -116,7 +119,7 @@ def test_bad_sequence_is_a_clean_error(capsys, recorded, tmp_path):
 
 def test_multi_trial_record_writes_one_sequence_per_trial(tmp_path):
     assert main(["servo", "--trials", "2", "--max-iter", "3", "--kinematic", "--resolver", "pinv",
-                 "--record", str(tmp_path), "--json"]) == 0
+                 "--record", str(tmp_path), "--json"]) == 1  # not converged in 3 iterations
     assert [len(read_sequence(tmp_path / f"trial_{i:03d}")) for i in range(2)] == [3, 3]
 
 

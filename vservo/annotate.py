@@ -11,8 +11,12 @@ anything with `index`, `features`, `error`, `valid`, `reason`):
 - the major axis through the centroid: direction (cos α, sin α) in normalized coordinates,
   half-length the equivalent ellipse's semi-major axis 2·sqrt(λ_max), λ_max the larger
   eigenvalue of [[μ20, μ11], [μ11, μ02]]/a;
-- text: the iteration, the feature errors e = s − s* as Δx_g·f_x, Δy_g·f_y (px), Δa/a* (%),
+- text: the trial (run) number, the iteration, the feature errors e = s − s* as Δx_g·f_x, Δy_g·f_y (px), Δa/a* (%),
   Δα (°), and VALID or LOST with the reason.
+The trial number starts at `trial` (1 unless told, e.g. a recorded sequence's own) and goes up by
+one with each new run: at `begin_trial()`, or by itself when a record's iteration index is not
+above the previous record's (every run counts its iterations from 0); a new run also starts a
+new centroid path.  With `trials` (the number of runs) it reads "trial n/N".
 Drawing is in pixels of the undistorted image (what the features are computed on), so a
 camera with lens distortion is shown undistorted.
 
@@ -72,7 +76,7 @@ class RunVideo:
     def __init__(self, path, intrinsics: CameraIntrinsics, desired: Features, *, fps: float = 10.0,
                  desired_image: np.ndarray | None = None, polarity: str = "dark",
                  third_person: Callable[[], np.ndarray] | None = None, third_person_budget: float = 0.03,
-                 clock: Callable[[], float] = time.perf_counter):
+                 clock: Callable[[], float] = time.perf_counter, trial: int = 1, trials: int | None = None):
         self.path = Path(path)
         codec = CODECS.get(self.path.suffix.lower())
         if codec is None:
@@ -81,6 +85,10 @@ class RunVideo:
             raise ValueError(f"video {self.path}: fps must be in (0, 1000], got {fps}")
         if not desired.valid:
             raise ValueError(f"video {self.path}: the desired features are not valid ({desired.reason})")
+        if isinstance(trial, bool) or not isinstance(trial, int) or trial < 0:
+            raise ValueError(f"video {self.path}: trial must be an integer ≥ 0, got {trial!r}")
+        if trials is not None and (isinstance(trials, bool) or not isinstance(trials, int) or trials < 1):
+            raise ValueError(f"video {self.path}: trials must be an integer ≥ 1, got {trials!r}")
         if not 0 <= third_person_budget <= 1:
             raise ValueError(f"video: third_person_budget must be in [0, 1], got {third_person_budget}")
         self.intrinsics, self.desired, self.polarity = intrinsics, desired, polarity
@@ -91,6 +99,8 @@ class RunVideo:
         self._side_time = 0.0        # s spent rendering the third-person view
         self._started: float | None = None
         self._path_px: list[tuple[float, float]] = []
+        self.trial, self.trials = trial, trials
+        self._last_index: int | None = None
         self._desired_contour = self._contour_of_image(desired_image) if desired_image is not None else None
         self.frames = 0
         self.third_person_frames = 0
@@ -137,8 +147,18 @@ class RunVideo:
         return np.stack([k.fx * x + k.cx, k.fy * y + k.cy], axis=1)
 
     # ------------------------------------------------------------------ drawing
+    def begin_trial(self, number: int | None = None) -> None:
+        """The next frames are a new run: trial `number` (the next one if None), a new centroid path."""
+        self.trial = self.trial + 1 if number is None else number
+        self._path_px.clear()
+        self._last_index = None
+
     def annotate(self, image: np.ndarray, record) -> np.ndarray:
-        """The annotated BGR copy of one camera frame (no side view)."""
+        """The annotated BGR copy of one camera frame (no side view); a record whose index is not above
+        the previous one's begins the next trial (module docstring)."""
+        if self._last_index is not None and record.index <= self._last_index:
+            self.begin_trial()
+        self._last_index = record.index
         undistorted = self.intrinsics.undistort_image(image)
         out = _bgr(undistorted)
         f: Features = record.features
@@ -180,7 +200,8 @@ class RunVideo:
     def _draw_text(self, out: np.ndarray, record) -> None:
         e, k = np.asarray(record.error, dtype=float), self.intrinsics
         state = "VALID" if record.valid else f"LOST: {record.reason}"
-        lines = [f"iter {record.index}  {state}"]
+        trial = f"trial {self.trial}" + (f"/{self.trials}" if self.trials is not None else "")
+        lines = [f"{trial}  iter {record.index}  {state}"]
         if np.all(np.isfinite(e)):
             lines.append(f"e_x {e[0] * k.fx:+.1f}  e_y {e[1] * k.fy:+.1f} px")
             lines.append(f"e_a {100 * e[2] / self.desired.a:+.1f}%  e_alpha {math.degrees(e[3]):+.1f} deg")

@@ -4,9 +4,11 @@ Four panels: (1) the image-plane trajectory of the centroid and of the 4 corners
 (○) to the desired positions (×), in pixels with the image's extent; each frame's corners are
 matched to the previous frame's (the cyclic shift nearest them), so every track follows one
 physical corner; (2) the moment errors |Δx_g, Δy_g| (px), |Δa|/a* (%), |Δα| (°) per iteration
-on a log scale; (3) the feature set's own errors |s_i − s*_i| (log); (4) the camera pose error
-(position mm, rotation °, and tilt ° when given) per iteration, log scale, or without ground truth
-the commanded camera twist.  Lost frames leave gaps.
+on a log scale; (3) every feature of the set in use, |s_i − s*_i| by the set's names on a log
+scale, one axis per unit (`vservo.plots.unit_groups`: normalized coordinates, normalized moments
+in m, area, the tilt invariants, α in degrees); (4) the camera pose error (position mm, rotation °,
+and tilt ° when given) per iteration, log scale, or without ground truth the commanded camera
+twist, linear (m/s) and angular (°/s) on their own axes.  Lost frames leave gaps.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from vservo.features import Features
-from vservo.plots import plt, save_figure
+from vservo.plots import UNITS, feature_error_array, plot_twist, plt, save_figure, unit_groups
 
 _TINY = 1e-12  # floor of the log-scale panels (an exact zero would vanish)
 
@@ -35,16 +37,36 @@ def _corner_tracks(records) -> np.ndarray:
 
 def plot_servo_run(records, desired: Features, intrinsics: CameraIntrinsics, path, pose_errors=None, *,
                    feature_names=None) -> None:
-    """Write the run's figure (module docstring) to `path` (PNG).
+    """Write the run's figure (`servo_run_figure`, module docstring) to `path` (PNG)."""
+    fig, axes = servo_run_figure(records, desired, intrinsics, pose_errors, feature_names=feature_names)
+    save_figure(fig, axes, path)
+
+
+def servo_run_figure(records, desired: Features, intrinsics: CameraIntrinsics, pose_errors=None, *,
+                     feature_names=None):
+    """(figure, its axes) of a run (module docstring).
 
     records: the run's `IterationRecord`s; desired: s* (`pipeline.law.desired`); pose_errors: None or
     one row per record (position mm, rotation deg[, tilt deg]); feature_names: labels of the records'
-    `feature_error` entries (`pipeline.law.features.names`)."""
+    `feature_error` entries (`pipeline.law.features.names`; s1, s2, … when not given)."""
     if not records:
         raise ValueError("plot_servo_run: no records to plot")
+    if pose_errors is not None:
+        pose_errors = np.asarray(pose_errors, float)
+        if pose_errors.ndim != 2 or pose_errors.shape[0] != len(records) or pose_errors.shape[1] < 2:
+            raise ValueError(f"plot_servo_run: pose_errors must have one row (mm, deg[, deg]) per record, "
+                             f"got shape {pose_errors.shape} for {len(records)} records")
     k = np.arange(len(records))
-    fig, ax = plt.subplots(2, 2, figsize=(12, 9))
-    axes = ax.ravel()
+    fe = [r.feature_error for r in records]
+    first = next((e for e in fe if e is not None), None)
+    names = () if first is None else tuple(feature_names or (f"s{i + 1}" for i in range(len(first))))
+    groups = unit_groups(names)
+    fig = plt.figure(figsize=(12, 9 + 1.5 * max(len(groups) - 2, 0)))
+    grid = fig.add_gridspec(2, 2)
+    axes = [fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])]
+    feature_axes = ([fig.add_subplot(c) for c in grid[1, 0].subgridspec(len(groups), 1)] if groups
+                    else [fig.add_subplot(grid[1, 0])])
+    axes += feature_axes
 
     a = axes[0]
     xy = np.array([[r.features.xg, r.features.yg] if r.valid else [np.nan, np.nan] for r in records])
@@ -78,31 +100,27 @@ def plot_servo_run(records, desired: Features, intrinsics: CameraIntrinsics, pat
     a.semilogy(k, np.maximum(np.degrees(np.abs(err[:, 3])), _TINY), label="α (°)")
     a.set(xlabel="iteration", title="moment errors")
 
-    a = axes[2]
-    fe = [r.feature_error for r in records]
-    if all(e is not None for e in fe):
-        fe = np.abs(np.array(fe, float))
-        names = feature_names or [f"s{i + 1}" for i in range(fe.shape[1])]
-        for i in range(fe.shape[1]):
-            a.semilogy(k, np.maximum(fe[:, i], _TINY), label=names[i])
+    if groups:
+        errors = np.abs(feature_error_array(fe, len(names)))
+        for a, (unit, idx) in zip(feature_axes, groups, strict=True):
+            what, label, scale = UNITS[unit]
+            for i in idx:
+                a.semilogy(k, np.maximum(errors[:, i] * scale, _TINY), label=names[i])
+            a.set(xlabel="iteration", ylabel=label, title=f"feature errors |s − s*|: {what}")
     else:
-        a.plot([], [], " ", label="no feature errors recorded")
-    a.set(xlabel="iteration", title="feature errors |s − s*|")
+        feature_axes[0].plot([], [], " ", label="no feature errors recorded")
+        feature_axes[0].set(xlabel="iteration", title="feature errors |s − s*|")
 
-    a = axes[3]
     if pose_errors is not None:
-        pe = np.asarray(pose_errors, float)
-        if pe.ndim != 2 or pe.shape[0] != len(records) or pe.shape[1] < 2:
-            raise ValueError(f"plot_servo_run: pose_errors must have one row (mm, deg[, deg]) per record, "
-                             f"got shape {pe.shape} for {len(records)} records")
-        for i, name in enumerate(("position (mm)", "rotation (°)", "tilt (°)")[:pe.shape[1]]):
-            a.semilogy(k, np.maximum(pe[:, i], _TINY), label=name)
+        a = fig.add_subplot(grid[1, 1])
+        axes.append(a)
+        for i, name in enumerate(("position (mm)", "rotation (°)", "tilt (°)")[:pose_errors.shape[1]]):
+            a.semilogy(k, np.maximum(pose_errors[:, i], _TINY), label=name)
         a.axhline(1.0, color="grey", ls=":", lw=0.8)
         a.axhline(0.5, color="grey", ls="--", lw=0.8)
         a.set(xlabel="iteration", title="camera pose error (1 mm, 0.5°)")
     else:
-        v = np.array([r.v_c for r in records])
-        for i, name in enumerate(("v_x", "v_y", "v_z", "ω_x", "ω_y", "ω_z")):
-            a.plot(k, v[:, i], label=name)
-        a.set(xlabel="iteration", title="camera twist v_c (m/s, rad/s)")
-    save_figure(fig, axes, path)
+        twist_axes = [fig.add_subplot(c) for c in grid[1, 1].subgridspec(2, 1)]
+        axes += twist_axes
+        plot_twist(*twist_axes, k, np.array([r.v_c for r in records]), "iteration", "camera twist v_c")
+    return fig, axes

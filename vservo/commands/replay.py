@@ -14,29 +14,35 @@ velocity.  For a sequence recorded by `vservo servo`, the v_c and dq recorded li
 compared with the replayed ones: they match when the largest difference is within
 `MATCH_TOLERANCE` (the compiled resolver's floating-point summation order may differ
 between CPUs; on the recording machine they agree to the last bit).
+
+Every output names the feature set in use and all its features: the rows' and the CSV's
+`feature_error` (one column e_<name> per feature of the set), the figure (one axis per unit, and
+all six components of v_c, linear m/s and angular °/s), the video (with the trial number a
+recording carries).  A lost frame has no error: null in JSON, an empty CSV cell, a gap in the
+figure, and the text summary leaves it out and says so.  SOURCE and every output path are
+checked before any work (`vservo.cli_types.output_path`: the suffix, an existing writable
+folder, not a folder; an existing file only with --force).  This module imports only what its
+parser needs; numpy, OpenCV and matplotlib are imported when the command runs.
 """
 from __future__ import annotations
 
 import csv
 import functools
 import math
+import os
 from pathlib import Path
 
-import numpy as np
-
 from vservo.cli import add_json_flag
-from vservo.pipeline import build_pipeline, recorded_settings
-from vservo.sequence import SequenceCamera, read_sequence
-from vservo.servo import Servo, ServoConfig
-from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
 
-CSV_FIELDS = ("file", "valid", "reason", "xg", "yg", "a", "alpha", "e_xg", "e_yg", "e_a", "e_alpha",
-              *(f"v_c{i}" for i in range(6)), *(f"twist{i}" for i in range(6)), *(f"dq{i + 1}" for i in range(7)))
 MATCH_TOLERANCE = 1e-9  # m/s, rad/s and rad: largest |recorded − replayed| still counted equal
 MAX_FRAMES = 1_000_000
+SOURCE_KINDS = "a sequence folder (holding sequence.json), a video file, a camera index or a stream URL"
+LISTED_LOST = 10  # the text summary names this many lost frames, then counts the rest
 
 
 def register(sub):
+    from vservo.cli_types import PLOT_SUFFIXES, add_force_flag, output_path
+    from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
     p = sub.add_parser("replay", help="run the servo pipeline on a recorded image sequence, a video or a camera")
     p.add_argument("directory", metavar="SOURCE",
                    help="sequence directory (holding sequence.json), video file, camera index or stream URL")
@@ -49,11 +55,14 @@ def register(sub):
                    help=f"video/camera: the visual feature set (default {DEFAULT_FEATURE_SET}; a sequence brings its own)")
     p.add_argument("--max-frames", type=int, help="video/camera: stop after this many frames (default: the "
                    "end of the video; a camera needs it)")
-    p.add_argument("--csv", metavar="F", help="write one row per frame")
-    p.add_argument("--plot", metavar="F.png", help="feature errors and v_c per frame")
-    p.add_argument("--video", metavar="F.mp4", help="annotated video: each frame with the current and desired "
-                   "contours, the centroid path, the major axis and the errors")
-    p.add_argument("--force", action="store_true", help="overwrite an existing --video file")
+    p.add_argument("--csv", type=output_path((".csv",)), metavar="F.csv",
+                   help="write one row per frame: features, the set's errors e_<name>, v_c, twist, dq")
+    p.add_argument("--plot", type=output_path(PLOT_SUFFIXES), metavar="F.png",
+                   help="every feature error of the set (one axis per unit) and the 6 components of v_c per frame")
+    p.add_argument("--video", type=output_path((".mp4", ".avi")), metavar="F.mp4",
+                   help="annotated video: each frame with the current and desired contours, the centroid path, "
+                        "the major axis, the errors and the trial")
+    add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -63,17 +72,20 @@ def _num(v: float):
 
 
 def _largest_difference(recorded, replayed) -> float:
+    import numpy as np
     a, b = np.asarray(recorded, float), np.asarray(replayed, float)
     return math.inf if a.shape != b.shape else float(np.max(np.abs(a - b), initial=0.0))
 
 
-def _run(pipeline, camera, config: ServoConfig, video_path, joints=None) -> list:
-    """The records of `pipeline` over `camera`'s frames (offline), drawn into `video_path` if given."""
+def _run(pipeline, camera, config, video_path, joints=None, trial: int = 1) -> list:
+    """The records of `pipeline` over `camera`'s frames (offline), drawn into `video_path` if given
+    (the overlay numbering the run `trial`)."""
+    from vservo.servo import Servo
     video = None
     if video_path is not None:
         from vservo.annotate import RunVideo
         video = RunVideo(video_path, pipeline.intrinsics, pipeline.law.desired, fps=1.0 / pipeline.dt,
-                         polarity=pipeline.polarity)
+                         polarity=pipeline.polarity, trial=trial)
     try:
         servo = Servo(pipeline, camera, None, config, joints=joints,
                       on_iteration=None if video is None else lambda rec, frame: video.add(frame.image, rec))
@@ -83,9 +95,17 @@ def _run(pipeline, camera, config: ServoConfig, video_path, joints=None) -> list
             video.close()
 
 
+def _recorded_trial(meta: dict) -> int:
+    """The trial number (from 1) of a sequence `vservo servo --record` wrote (its 0-based "trial"), else 1."""
+    t = meta.get("trial")
+    return t + 1 if isinstance(t, int) and not isinstance(t, bool) and t >= 0 else 1
+
+
 def replay(directory, video: str | None = None) -> tuple[dict, list]:
     """(result dict, records) of replaying the sequence in `directory` (annotated into `video`)."""
-    from vservo.sequence import validate_servo_settings
+    from vservo.pipeline import build_pipeline, recorded_settings
+    from vservo.sequence import SequenceCamera, read_sequence, validate_servo_settings
+    from vservo.servo import ServoConfig
     seq = read_sequence(directory)
     settings = recorded_settings(validate_servo_settings(seq.meta.get("servo", {}),
                                                          f"{seq.path / 'sequence.json'}: field 'servo'"))
@@ -95,28 +115,32 @@ def replay(directory, video: str | None = None) -> tuple[dict, list]:
                               desired_features=seq.desired_features)
     joints = iter(seq.joints()).__next__ if seq.has_q else None
     records = _run(pipeline, SequenceCamera(seq), ServoConfig(max_iter=max(len(seq), 1), stop_when_converged=False),
-                   video, joints)
+                   video, joints, trial=_recorded_trial(seq.meta))
     rows = _rows(records, [info.file for info in seq.frame_info])
     diffs = [max(_largest_difference(info.extra["v_c"], row["v_c"]),
                  _largest_difference(info.extra["dq"], row["dq"]) if "dq" in info.extra and "dq" in row else 0.0)
              for info, row in zip(seq.frame_info, rows) if "v_c" in info.extra]
     largest = max(diffs) if diffs else None
-    return _result(seq.path, seq.intrinsics, rows, seq.has_q, None if largest is None
+    return _result(seq.path, pipeline, rows, seq.has_q, None if largest is None
                    else largest <= MATCH_TOLERANCE, largest), records
 
 
 def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | None = None,
                  max_frames: int | None = None, video: str | None = None,
-                 features: str = DEFAULT_FEATURE_SET) -> tuple[dict, list]:
-    """(result dict, records) of running the pipeline on a video file, camera or stream (no joint angles)."""
+                 features: str | None = None) -> tuple[dict, list]:
+    """(result dict, records) of running the pipeline on a video file, camera or stream (no joint angles),
+    with the feature set `features` (the default set if None)."""
     from hal import open_camera
     from rigmodel.calibration_files import intrinsics_arg
+    from vservo.pipeline import build_pipeline
     from vservo.safe_io import read_image
+    from vservo.servo import ServoConfig
+    from vservo.visual_features import DEFAULT_FEATURE_SET
     if desired_image is None:
         raise ValueError(f"{source}: a video or camera source needs --desired IMAGE (the view at the goal)")
     desired = read_image(desired_image, what="--desired")
     intr = intrinsics_arg(intrinsics, desired.shape[1], desired.shape[0])
-    pipeline = build_pipeline({"features": features}, intr, depth, desired_image=desired)
+    pipeline = build_pipeline({"features": features or DEFAULT_FEATURE_SET}, intr, depth, desired_image=desired)
     camera = open_camera(str(source), intrinsics=functools.partial(intrinsics_arg, intrinsics))
     try:
         records = _run(pipeline, camera, ServoConfig(max_iter=max_frames or MAX_FRAMES, stop_when_converged=False),
@@ -124,16 +148,20 @@ def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | N
     finally:
         camera.close()
     rows = _rows(records, [f"frame {r.index}" for r in records])
-    return _result(source, intr, rows, False, None, None), records
+    return _result(source, pipeline, rows, False, None, None), records
 
 
 def _rows(records, names) -> list[dict]:
+    """One dict per record: the moments seen, the moment error `error` [Δx_g, Δy_g, Δa, Δα], the feature
+    set's `feature_error` (in the order of the result's feature_names), v_c, and with q the twist and dq;
+    None for what a lost frame does not have."""
     rows = []
     for name, rec in zip(names, records):
         f = rec.features
+        fe = rec.feature_error
         row = {"file": name, "valid": rec.valid, "reason": rec.reason, "xg": _num(f.xg), "yg": _num(f.yg),
                "a": _num(f.a), "alpha": _num(f.alpha), "error": [_num(v) for v in rec.error],
-               "v_c": rec.v_c.tolist()}
+               "feature_error": None if fe is None else [_num(v) for v in fe], "v_c": rec.v_c.tolist()}
         if rec.dq is not None:
             row["twist_base"] = rec.twist_base.tolist()
             row["dq"] = rec.dq.tolist()
@@ -141,37 +169,78 @@ def _rows(records, names) -> list[dict]:
     return rows
 
 
-def _result(source, intrinsics, rows, has_q: bool, matches, largest) -> dict:
-    return {"directory": str(source), "intrinsics": intrinsics.to_dict(), "frames": len(rows),
-            "valid": sum(r["valid"] for r in rows),
+def _result(source, pipeline, rows, has_q: bool, matches, largest) -> dict:
+    features = pipeline.law.features
+    return {"directory": str(source), "intrinsics": pipeline.intrinsics.to_dict(), "feature_set": features.name,
+            "feature_names": list(features.names), "frames": len(rows), "valid": sum(r["valid"] for r in rows),
             "lost": [r["file"] for r in rows if not r["valid"]], "has_q": has_q,
             "matches_recorded": matches, "largest_difference": largest, "tolerance": MATCH_TOLERANCE, "rows": rows}
 
 
-def write_csv(path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(CSV_FIELDS)
-        for r in rows:
-            w.writerow([r["file"], int(r["valid"]), r["reason"], r["xg"], r["yg"], r["a"], r["alpha"],
-                        *r["error"], *r["v_c"], *r.get("twist_base", [None] * 6), *r.get("dq", [None] * 7)])
+def csv_fields(feature_names) -> tuple[str, ...]:
+    """The CSV header: file, valid, reason, the moments seen (xg, yg, a, alpha), one error column
+    e_<name> per feature of the set, v_c0..5, twist0..5 (base frame), dq1..7."""
+    return ("file", "valid", "reason", "xg", "yg", "a", "alpha", *(f"e_{n}" for n in feature_names),
+            *(f"v_c{i}" for i in range(6)), *(f"twist{i}" for i in range(6)), *(f"dq{i + 1}" for i in range(7)))
 
 
-def plot(path, rows: list[dict], intrinsics_fx: float, intrinsics_fy: float) -> None:
-    from vservo.plots import plt, save_figure
+def write_csv(path, rows: list[dict], feature_names) -> None:
+    """`rows` (`_rows`) as CSV at `path` (`csv_fields` header; a missing value is an empty cell);
+    OSError naming `path` when it cannot be written."""
+    n = len(feature_names)
+    try:
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(csv_fields(feature_names))
+            for r in rows:
+                w.writerow([r["file"], int(r["valid"]), r["reason"], r["xg"], r["yg"], r["a"], r["alpha"],
+                            *(r["feature_error"] or [None] * n), *r["v_c"], *r.get("twist_base", [None] * 6),
+                            *r.get("dq", [None] * 7)])
+    except OSError as exc:
+        raise OSError(f"--csv {path}: could not write ({exc.strerror or exc})") from exc
+
+
+def replay_figure(rows: list[dict], feature_names):
+    """(figure, axes): each feature error of the set per frame, one axis per unit
+    (`vservo.plots.plot_feature_errors`), then v_c: linear (m/s) and angular (°/s) on their own axes."""
+    import numpy as np
+
+    from vservo.plots import feature_error_array, plot_feature_errors, plot_twist, stacked_axes, unit_groups
+    names = tuple(feature_names)
     k = np.arange(len(rows))
-    err = np.array([[np.nan if v is None else v for v in r["error"]] for r in rows])
-    v = np.array([r["v_c"] for r in rows])
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    ax[0].plot(k, err[:, 0] * intrinsics_fx, label="x_g (px)")
-    ax[0].plot(k, err[:, 1] * intrinsics_fy, label="y_g (px)")
-    ax[0].plot(k, np.degrees(err[:, 3]), label="α (°)")
-    ax[0].set(xlabel="frame", title="feature errors (gaps: target lost)")
-    for i, name in ((0, "v_x"), (1, "v_y"), (2, "v_z")):
-        ax[1].plot(k, v[:, i], label=f"{name} (m/s)")
-    ax[1].plot(k, v[:, 5], label="ω_z (rad/s)")
-    ax[1].set(xlabel="frame", title="camera velocity v_c")
-    save_figure(fig, ax, path)
+    err = feature_error_array([r["feature_error"] for r in rows], len(names))
+    v = np.array([r["v_c"] for r in rows], float)
+    fig, axes = stacked_axes(len(unit_groups(names)) + 2)
+    plot_feature_errors(axes[:-2], k, err, names, "frame")
+    axes[0].set_title(f"{axes[0].get_title()} (gaps: target lost)")
+    plot_twist(axes[-2], axes[-1], k, v, "frame")
+    return fig, axes
+
+
+def plot(path, rows: list[dict], feature_names) -> None:
+    """`replay_figure` written to `path` (the format its suffix names)."""
+    from vservo.plots import save_figure
+    fig, axes = replay_figure(rows, feature_names)
+    save_figure(fig, axes, path)
+
+
+def source_kind(source: str) -> str:
+    """"sequence" (an existing folder), "video" (any other existing path: a file, a device node), or
+    "camera" (a device index, a URL with "://", a registered camera name); ValueError naming SOURCE
+    otherwise (empty, or a path that does not exist)."""
+    if not source.strip():
+        raise ValueError(f"SOURCE {source!r} is empty: give {SOURCE_KINDS}")
+    path = Path(source)
+    if path.is_dir():
+        return "sequence"
+    if os.path.lexists(path):
+        return "video"
+    from hal.cameras import camera_names
+    if source.strip().isdigit() or "://" in source or source in camera_names():
+        return "camera"
+    missing = next((p for p in reversed(path.parents) if p != Path(".") and not p.exists()), None)
+    why = f"folder {missing} does not exist" if missing is not None else "no such file or folder"
+    raise ValueError(f"SOURCE {source}: {why} (SOURCE is {SOURCE_KINDS})")
 
 
 def run(args) -> dict:
@@ -180,12 +249,7 @@ def run(args) -> dict:
         raise ValueError(f"--max-frames must be in 1..{MAX_FRAMES}, got {args.max_frames}")
     if not (math.isfinite(args.depth) and 0 < args.depth <= 100):
         raise ValueError(f"--depth must be in (0, 100] m, got {args.depth}")
-    for flag, path in (("--csv", args.csv), ("--plot", args.plot), ("--video", args.video)):
-        if path is not None and not Path(path).parent.is_dir():
-            raise ValueError(f"{flag} {path}: folder {Path(path).parent} does not exist")
-    if args.video is not None and Path(args.video).exists() and not args.force:
-        raise ValueError(f"--video {args.video}: exists (--force overwrites)")
-    if Path(source).is_dir():
+    if source_kind(source) == "sequence":
         given = [f for f, v in (("--desired", args.desired), ("--intrinsics", args.intrinsics),
                                 ("--max-frames", args.max_frames)) if v is not None]
         if given:
@@ -197,19 +261,54 @@ def run(args) -> dict:
     if not result["rows"]:
         raise ValueError(f"{source}: no frames")
     if args.csv:
-        write_csv(args.csv, result["rows"])
+        write_csv(args.csv, result["rows"], result["feature_names"])
     if args.plot:
-        plot(args.plot, result["rows"], result["intrinsics"]["fx"], result["intrinsics"]["fy"])
+        plot(args.plot, result["rows"], result["feature_names"])
+    args.text = render_text(result)
+    return result
+
+
+def _has_error(row: dict) -> bool:
+    e = row["feature_error"]
+    return row["valid"] and e is not None and all(v is not None for v in e)
+
+
+def _errors_text(row: dict, names) -> str:
+    return ", ".join(f"{n} {v:+.3g}" for n, v in zip(names, row["feature_error"]))
+
+
+def render_text(result: dict) -> str:
+    """The summary: frames and frames with the target, the lost ones (named, and said to have no
+    error: they are left out of every error shown), the comparison with the recorded commands, and
+    the last frame's feature errors and v_c (or, when the target is lost there, the last frame that
+    had it).  No value shown is NaN or infinite."""
+    rows, names = result["rows"], result["feature_names"]
+    lines = [f"{result['directory']}: {result['frames']} frames, {result['valid']} with the target "
+             f"(feature set {result['feature_set']}: {', '.join(names)})"]
+    lost = result["lost"]
+    if lost:
+        listed = ", ".join(lost[:LISTED_LOST]) + (f" and {len(lost) - LISTED_LOST} more" if len(lost) > LISTED_LOST
+                                                  else "")
+        lines.append(f"  lost: {len(lost)} frame{'s' if len(lost) > 1 else ''} ({listed}): the target was not "
+                     f"seen, so they have no error and are left out of the errors below")
+    else:
+        lines.append("  lost: none")
     largest = result["largest_difference"]
     if largest is None:
-        match = "no recorded commands to compare"
+        lines.append("  no recorded commands to compare")
+    elif not math.isfinite(largest):
+        lines.append("  replayed commands DIFFER from the recorded ones (a recorded command has another length)")
     else:
         verdict = "equal" if result["matches_recorded"] else "DIFFER from"
-        match = (f"replayed commands {verdict} the recorded ones (largest difference {largest:.2g}, "
-                 f"tolerance {MATCH_TOLERANCE:g})")
-    lines = [f"{result['directory']}: {result['frames']} frames, {result['valid']} with the target",
-             f"  lost: {', '.join(result['lost']) or 'none'}", f"  {match}"]
-    last = result["rows"][-1]
-    lines.append(f"  last frame {last['file']}: v_c = [{', '.join(f'{v:+.4f}' for v in last['v_c'])}]")
-    args.text = "\n".join(lines)
-    return result
+        lines.append(f"  replayed commands {verdict} the recorded ones (largest difference {largest:.2g}, "
+                     f"tolerance {MATCH_TOLERANCE:g})")
+    last = rows[-1]
+    v_c = f"v_c = [{', '.join(f'{v:+.4f}' for v in last['v_c'])}]"
+    if _has_error(last):
+        lines.append(f"  last frame {last['file']}: e = [{_errors_text(last, names)}], {v_c}")
+    else:
+        lines.append(f"  last frame {last['file']}: target lost ({last['reason']}), no error; {v_c}")
+        seen = next((r for r in reversed(rows) if _has_error(r)), None)
+        if seen is not None:
+            lines.append(f"  last frame with the target {seen['file']}: e = [{_errors_text(seen, names)}]")
+    return "\n".join(lines)
