@@ -295,6 +295,8 @@ def test_lost_target_sends_nothing(desired_image):
                   ServoConfig(max_iter=3), clock=clock, sleep=clock.sleep)
     result = servo.run()
     assert len(robot.sent) == 1 and result.lost_frames == 2
+    (why, frames), = result.lost_reasons.items()
+    assert frames == 2 and why.startswith("uniform image"), why
 
 
 @pytest.mark.parametrize("seed", [1, 2])

@@ -154,6 +154,7 @@ class ServoResult:
     area_error_pct: float = float("nan")
     alpha_error_deg: float = float("nan")
     lost_frames: int = 0
+    lost_reasons: dict[str, int] = field(default_factory=dict)  # why the target was lost → frames
     limit_clamps: int = 0
     scaled_steps: int = 0
     joint_motion_rad: float = 0.0   # Σ_k Σ_i |Δθ_i(k)| commanded (after scaling; module doc)
@@ -169,6 +170,7 @@ class ServoResult:
         return {"iterations": self.iterations, "converged": self.converged, "stop_reason": self.stop_reason,
                 "centroid_error_px": self.centroid_error_px, "area_error_pct": self.area_error_pct,
                 "alpha_error_deg": self.alpha_error_deg, "lost_frames": self.lost_frames,
+                "lost_reasons": dict(self.lost_reasons),
                 "limit_clamps": self.limit_clamps, "scaled_steps": self.scaled_steps,
                 "joint_motion_rad": self.joint_motion_rad, "measured_joint_motion_rad": self.measured_joint_motion_rad,
                 **timing_summary([self], self.dt),
@@ -286,7 +288,10 @@ class Servo:
         res.records.append(rec)
         res.timings.append(rec.timings)
         res.iterations = k + 1
-        res.lost_frames += not rec.valid
+        if not rec.valid:
+            res.lost_frames += 1
+            why = rec.reason.removeprefix("target lost: ")
+            res.lost_reasons[why] = res.lost_reasons.get(why, 0) + 1
         res.limit_clamps += rec.violations
         if self.robot is None and rec.dq is not None:
             res.joint_motion_rad += float(np.abs(rec.dq).sum())

@@ -10,6 +10,11 @@ angles (hardware in the loop; `--interface virtual` starts an emulated chain in-
 
     success ⇔ features converged and the camera within 1 mm and 0.5° of the desired pose
 
+An `--intrinsics` with lens distortion describes the simulated camera too: the scene renders that
+lens (its pinhole render remapped through the distortion, `hal.sim.scene`) and the pipeline
+undistorts each frame, as it does a real camera's.  A frame without a usable target is counted as
+lost, and the summary says in how many frames and why.
+
 With a live camera (`--camera INDEX|PATH|URL`) the run is one servo from wherever the arm
 is, towards s* from `--desired IMAGE` taken at depth `--depth`, until the features converge
 or `--max-iter`; it exits 0 when they converged, 1 when not.
@@ -227,7 +232,7 @@ def _trial_entry(i: int, result, truth: dict | None) -> dict:
     d = result.to_dict()
     t = {"trial": i, "iterations": d["iterations"], "converged": d["converged"], "stop_reason": d["stop_reason"],
          "centroid_error_px": d["centroid_error_px"], "area_error_pct": d["area_error_pct"],
-         "alpha_error_deg": d["alpha_error_deg"], "lost_frames": d["lost_frames"],
+         "alpha_error_deg": d["alpha_error_deg"], "lost_frames": d["lost_frames"], "lost_reasons": d["lost_reasons"],
          "limit_clamps": d["limit_clamps"], "scaled_steps": d["scaled_steps"],
          "joint_motion_rad": d["joint_motion_rad"], "measured_joint_motion_rad": d["measured_joint_motion_rad"]}
     if truth is not None:
@@ -282,6 +287,9 @@ def render_text(s: dict) -> str:
                       else "the target was never seen")
             lines.append(f"  {'CONVERGED' if t['converged'] else 'not converged'} after {t['iterations']} iterations "
                          f"({t['stop_reason']}): {errors}")
+    lost = _lost_line(s["per_trial"] + s.get("incomplete", []))
+    if lost:
+        lines.append(lost)
     if s["camera"] == "sim" and not s["trials"]:
         lines.append("  no trial completed")
     for t in s.get("incomplete", ()):
@@ -299,13 +307,29 @@ def render_text(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _lost_line(runs: list[dict]) -> str | None:
+    """"target lost in N of M frames (in K runs): why × frames, …", or None if it never was."""
+    lost = [t for t in runs if t["lost_frames"]]
+    if not lost:
+        return None
+    reasons: dict[str, int] = {}
+    for t in lost:
+        for why, n in t["lost_reasons"].items():
+            reasons[why] = reasons.get(why, 0) + n
+    frames = sum(t["iterations"] for t in runs)
+    where = f" (in {len(lost)} of {len(runs)} runs)" if len(runs) > 1 else ""
+    return (f"  target lost in {sum(t['lost_frames'] for t in lost)} of {frames} frames{where}: "
+            + "; ".join(f"{why} × {n}" for why, n in sorted(reasons.items(), key=lambda r: -r[1])))
+
+
 def _progress(t: dict, total: int) -> None:
     truth = ""
     if "success" in t:
         truth = (f", camera pose error {t['position_error_mm']:.3f} mm {t['rotation_error_deg']:.3f}° "
                  f"(tilt {t['tilt_deg']:.3f}°) → {'success' if t['success'] else 'FAIL'}")
+    lost = f", target lost in {t['lost_frames']} frames" if t["lost_frames"] else ""
     print(f"run {t['trial'] + 1}/{total}: {t['iterations']:3d} iterations, "
-          f"{'converged' if t['converged'] else 'NOT converged'}{truth}", file=sys.stderr, flush=True)
+          f"{'converged' if t['converged'] else 'NOT converged'}{lost}{truth}", file=sys.stderr, flush=True)
 
 
 # ---------------------------------------------------------------------------- the runs
