@@ -69,9 +69,15 @@ def plot_twist(ax_linear, ax_angular, k, v: np.ndarray, xlabel: str, title: str 
 
 
 def stacked_axes(n: int, width: float = 9.0, height: float = 2.3):
-    """(figure, n axes stacked vertically, sharing the x axis)."""
+    """(figure, n axes stacked vertically, sharing the x axis; `bottom_xlabel` once they are drawn)."""
     fig, ax = plt.subplots(n, 1, figsize=(width, height * n), sharex=True, squeeze=False)
     return fig, list(ax[:, 0])
+
+
+def bottom_xlabel(axes) -> None:
+    """Axes sharing x: its label only under the last one."""
+    for ax in axes[:-1]:
+        ax.set_xlabel("")
 
 
 def run_figure(records, feature_names, dt: float):
@@ -89,6 +95,7 @@ def run_figure(records, feature_names, dt: float):
     for j in range(qd.shape[1]):
         axes[-1].plot(k, np.degrees(qd[:, j]), label=f"θ{j + 1}")
     axes[-1].set(xlabel="iteration", ylabel="°/s", title="joint velocities Δθ/dt")
+    bottom_xlabel(axes)
     return fig, axes
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from vservo.features import Features
-from vservo.plots import UNITS, feature_error_array, plot_twist, plt, save_figure, unit_groups
+from vservo.plots import UNITS, bottom_xlabel, feature_error_array, plot_twist, plt, save_figure, unit_groups
 
 _TINY = 1e-12  # floor of the log-scale panels (an exact zero would vanish)
 
@@ -61,11 +61,11 @@ def servo_run_figure(records, desired: Features, intrinsics: CameraIntrinsics, p
     first = next((e for e in fe if e is not None), None)
     names = () if first is None else tuple(feature_names or (f"s{i + 1}" for i in range(len(first))))
     groups = unit_groups(names)
-    fig = plt.figure(figsize=(12, 9 + 1.5 * max(len(groups) - 2, 0)))
-    grid = fig.add_gridspec(2, 2)
+    fig = plt.figure(figsize=(12, 9 + 2.0 * max(len(groups) - 1, 0)))
+    grid = fig.add_gridspec(2, 2, height_ratios=(1.0, 1.0 + 0.5 * max(len(groups) - 1, 0)))
     axes = [fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])]
-    feature_axes = ([fig.add_subplot(c) for c in grid[1, 0].subgridspec(len(groups), 1)] if groups
-                    else [fig.add_subplot(grid[1, 0])])
+    feature_axes = (list(grid[1, 0].subgridspec(len(groups), 1).subplots(sharex=True, squeeze=False)[:, 0])
+                    if groups else [fig.add_subplot(grid[1, 0])])
     axes += feature_axes
 
     a = axes[0]
@@ -106,7 +106,8 @@ def servo_run_figure(records, desired: Features, intrinsics: CameraIntrinsics, p
             what, label, scale = UNITS[unit]
             for i in idx:
                 a.semilogy(k, np.maximum(errors[:, i] * scale, _TINY), label=names[i])
-            a.set(xlabel="iteration", ylabel=label, title=f"feature errors |s − s*|: {what}")
+            a.set(ylabel=label, title=f"|s − s*|: {what}")
+        feature_axes[-1].set_xlabel("iteration")
     else:
         feature_axes[0].plot([], [], " ", label="no feature errors recorded")
         feature_axes[0].set(xlabel="iteration", title="feature errors |s − s*|")
@@ -120,7 +121,8 @@ def servo_run_figure(records, desired: Features, intrinsics: CameraIntrinsics, p
         a.axhline(0.5, color="grey", ls="--", lw=0.8)
         a.set(xlabel="iteration", title="camera pose error (1 mm, 0.5°)")
     else:
-        twist_axes = [fig.add_subplot(c) for c in grid[1, 1].subgridspec(2, 1)]
+        twist_axes = list(grid[1, 1].subgridspec(2, 1).subplots(sharex=True)[:])
         axes += twist_axes
         plot_twist(*twist_axes, k, np.array([r.v_c for r in records]), "iteration", "camera twist v_c")
+        bottom_xlabel(twist_axes)
     return fig, axes

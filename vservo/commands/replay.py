@@ -205,7 +205,14 @@ def replay_figure(rows: list[dict], feature_names):
     (`vservo.plots.plot_feature_errors`), then v_c: linear (m/s) and angular (°/s) on their own axes."""
     import numpy as np
 
-    from vservo.plots import feature_error_array, plot_feature_errors, plot_twist, stacked_axes, unit_groups
+    from vservo.plots import (
+        bottom_xlabel,
+        feature_error_array,
+        plot_feature_errors,
+        plot_twist,
+        stacked_axes,
+        unit_groups,
+    )
     names = tuple(feature_names)
     k = np.arange(len(rows))
     err = feature_error_array([r["feature_error"] for r in rows], len(names))
@@ -214,6 +221,7 @@ def replay_figure(rows: list[dict], feature_names):
     plot_feature_errors(axes[:-2], k, err, names, "frame")
     axes[0].set_title(f"{axes[0].get_title()} (gaps: target lost)")
     plot_twist(axes[-2], axes[-1], k, v, "frame")
+    bottom_xlabel(axes)
     return fig, axes
 
 
