@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pybullet as p
 import pytest
+import yaml
 
 from hal.sim.scene import DEFAULT_INTRINSICS, SimScene
 from rigmodel.calibration_files import load_hand_eye, load_intrinsics, save_flange_poses, save_intrinsics
@@ -137,25 +138,75 @@ def runs():
 
 
 def test_intrinsics_from_15_views_within_the_targets(runs):
-    """f_x, f_y within 0.5 %, principal point within 1 px, k1 within 0.02 (truth −0.2), over 5 seeds."""
+    """f_x, f_y within 0.5 %, principal point within 3σ (OpenCV's standard deviation: free p1, p2 trade
+    off against it, σ ≈ 0.4–0.6 px here) and 1.5 px, k1 within 0.02 (truth −0.2), over 5 seeds."""
     for _, _, _, truth, _, missing, calib in runs:
         assert not missing
         k = calib.intrinsics
         assert abs(k.fx / truth.fx - 1) < 0.005 and abs(k.fy / truth.fy - 1) < 0.005
-        assert abs(k.cx - truth.cx) < 1.0 and abs(k.cy - truth.cy) < 1.0
+        for n in ("cx", "cy"):
+            assert abs(getattr(k, n) - getattr(truth, n)) < min(3 * calib.std[n], 1.5), n
         assert abs(k.dist[0] - truth.dist[0]) < 0.02
-        assert calib.rms_px < 0.3 and not calib.outliers and calib.model == ("k1", "k2")
+        assert calib.rms_px < 0.3 and not calib.outliers and calib.model == ("k1", "k2", "p1", "p2")
+        assert set(calib.std) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"} and not calib.unidentified
+
+
+TANGENTIAL = (-0.2, 0.05, 0.001, -0.0008)
+
+
+@pytest.fixture(scope="module")
+def tangential_views():
+    """Three seeds of 15 views of a lens with tangential distortion: [(detections, true intrinsics)]."""
+    out = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        with board_scene(seed, distortion=TANGENTIAL) as s:
+            images, _ = capture(s, 15, rng)
+            truth = s.true_intrinsics
+        dets, missing = C.detect_all(images, PATTERN)
+        assert not missing
+        out.append((dets, truth))
+    return out
+
+
+def test_tangential_distortion_is_estimated_by_default(tangential_views):
+    """p1 = 0.001, p2 = −0.0008: the default (k1, k2, p1, p2) puts the principal point within 0.75 px
+    (fixing p1 = p2 = 0 puts it 1–1.5 px off on the same detections) and finds p1, p2 within 0.0004."""
+    for dets, truth in tangential_views:
+        calib = C.calibrate_camera(dets, (320, 240))
+        k = calib.intrinsics
+        assert calib.model == ("k1", "k2", "p1", "p2")
+        assert np.hypot(k.cx - truth.cx, k.cy - truth.cy) < 0.75
+        np.testing.assert_allclose(k.dist[2:4], TANGENTIAL[2:4], atol=4e-4)
+        assert not calib.unidentified
+        fixed = C.calibrate_camera(dets, (320, 240), tangential=False).intrinsics
+        assert np.hypot(fixed.cx - truth.cx, fixed.cy - truth.cy) > 0.75
+        assert fixed.dist[2:4] == (0.0, 0.0)
+
+
+def test_a_term_the_views_cannot_tell_apart_is_named(tangential_views):
+    """Freeing k3 on views that keep 15 px inside the image: k2 and k3 trade off (variance inflation
+    above MAX_VIF, or not told from 0 with a 1σ of pixels at the image corners); fx..p2 stay identified."""
+    dets, _ = tangential_views[0]
+    calib = C.calibrate_camera(dets, (320, 240), k3=True)
+    assert calib.model == ("k1", "k2", "p1", "p2", "k3")
+    assert "k2" in calib.unidentified and set(calib.unidentified) <= {"k1", "k2", "k3"}
+    assert calib.terms["k2"]["vif"] > C.MAX_VIF > max(calib.terms[n]["vif"] for n in ("fx", "fy", "cx", "cy"))
+    assert calib.to_dict()["unidentified"] == calib.unidentified
+    k = C.calibrate_camera(dets, (320, 240))
+    assert set(k.terms) == set(k.std) and all(1 <= t["vif"] < C.MAX_VIF for t in k.terms.values())
 
 
 @pytest.mark.parametrize("method", list(C.HAND_EYE_METHODS))
-def test_hand_eye_from_10_poses_within_1mm_and_0_2deg(runs, method):
-    """Each OpenCV method, board poses from the calibrated intrinsics, first 10 views, 5 seeds."""
+def test_hand_eye_from_10_poses_within_1mm_and_0_35deg(runs, method):
+    """Each OpenCV method, board poses from the calibrated intrinsics, first 10 views, 5 seeds (the
+    rotation error follows the principal point's: 1 px off is 0.23° at f = 250 px)."""
     for _, flanges, X, _, dets, _, calib in runs:
         he = C.calibrate_hand_eye(flanges[:10], [C.board_pose(d, calib.intrinsics) for d in dets[:10]],
                                   method=method)
         dX = np.linalg.inv(X) @ he.T_flange_camera
         assert np.linalg.norm(dX[:3, 3]) < 1e-3
-        assert np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.2
+        assert np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.35
         d = he.to_dict()["consistency"]
         assert d["rms_mm"] < 1.0 and d["rms_deg"] < 0.5
 
@@ -238,12 +289,14 @@ def test_calibrate_commands_write_what_intrinsics_and_hand_eye_read(runs, tmp_pa
     k = load_intrinsics(cam)
     assert abs(k.fx / truth.fx - 1) < 0.005 and k.dist[0] == pytest.approx(r["distortion"][0])
     assert cv2.imread(str(plot)) is not None
+    he_plot = tmp_path / "consistency.png"
     assert main(["calibrate", "hand-eye", "--images", str(views), "--pattern", pattern, "--intrinsics", str(cam),
-                 "--method", "park", "--out", str(he), "--json"]) == 0
+                 "--method", "park", "--out", str(he), "--plot", str(he_plot), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["used"] == 12 and r["not_found"] == ["view_999.png"] and r["method"] == "park"
+    assert cv2.imread(str(he_plot)).shape[1] > 500
     dX = np.linalg.inv(X) @ load_hand_eye(he)
-    assert np.linalg.norm(dX[:3, 3]) < 1e-3 and np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.2
+    assert np.linalg.norm(dX[:3, 3]) < 1e-3 and np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.35
     assert len(r["consistency"]["per_view"]) == 12
 
 
@@ -299,3 +352,39 @@ def test_supersampled_render_keeps_the_pixel_centres():
             centroid = np.array([(w * u).sum(), (w * v).sum()]) / w.sum()
             want = s.project(s.target_corners()).mean(axis=0)
             np.testing.assert_allclose(centroid, want, atol=0.05 if ss == 3 else 0.5)
+
+
+def test_calibrate_camera_writes_ros_camera_info(runs, tmp_path, capsys):
+    images = runs[3][0]
+    views = tmp_path / "views"
+    _write(views, images[:10])
+    info = tmp_path / "camera_info.yaml"
+    assert main(["calibrate", "camera", "--images", str(views), "--pattern", "chessboard:8x5:0.01", "--format", "ros",
+                 "--out", str(info), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    doc = yaml.safe_load(info.read_text())
+    assert doc["distortion_model"] == "plumb_bob" and r["format"] == "ros"
+    k = load_intrinsics(info)
+    assert (k.fx, k.fy, k.cx, k.cy) == (r["fx"], r["fy"], r["cx"], r["cy"]) and list(k.dist) == r["distortion"]
+    assert main(["calibrate", "camera", "--images", str(views), "--pattern", "chessboard:8x5:0.01", "--format", "ros",
+                 "--out", str(tmp_path / "camera.xml")]) == 2
+    assert "--format ros is written as .yaml or .yml" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("target", ["camera", "hand-eye"])
+def test_plot_paths_are_checked_before_any_work(target, tmp_path, capsys):
+    """A bad suffix, a folder or an existing file (without --force) is refused with status 2 before the
+    images are read (the images folder here does not even exist)."""
+    existing = tmp_path / "old.png"
+    existing.write_bytes(b"x")
+    extra = ["--intrinsics", str(tmp_path / "none.yaml")] if target == "hand-eye" else []
+    for plot, message in ((tmp_path / "p.xyz", "must end in"), (tmp_path, "folder"),
+                          (existing, "the file exists"), (tmp_path / "no" / "p.png", "does not exist")):
+        try:
+            status = main(["calibrate", target, "--images", str(tmp_path / "nowhere"),
+                           "--pattern", "chessboard:8x5:0.01", *extra, "--plot", str(plot)])
+        except SystemExit as exc:    # argparse's own refusal: usage, then the one-line reason
+            status = exc.code
+        err = capsys.readouterr().err
+        assert status == 2 and message in err.splitlines()[-1], err
+    assert existing.read_bytes() == b"x"

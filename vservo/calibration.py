@@ -18,10 +18,12 @@ ChArUco — cv2.aruco.CharucoDetector; corners carry their ids, so the order is 
 
 Camera (`calibrate_camera`): cv2.calibrateCameraExtended on every view where the board was
 found: K and distortion (k1, k2, p1, p2, k3) with OpenCV's standard deviations.  By default
-only the radial k1, k2 are estimated (p1 = p2 = k3 = 0: CALIB_ZERO_TANGENT_DIST |
-CALIB_FIX_K3; `tangential=True`, `k3=True` free them): free tangential terms trade off
-against the principal point, and k3 against k1, k2, when the views do not reach far into the
-image corners.  Reported: the RMS reprojection error, each view's RMS and residual vectors
+k1, k2, p1, p2 are estimated and k3 = 0 (CALIB_FIX_K3), as ROS's camera_calibration does
+(OpenCV's own default frees k3 too); `tangential=False` fixes p1 = p2 = 0
+(CALIB_ZERO_TANGENT_DIST), `k3=True` frees k3.  Fixing a tangential term the lens has moves
+the principal point instead (p1 = 0.001, p2 = −0.0008 put it 1.9 px off with them fixed).
+Each estimated term is checked for identifiability (`identifiability`, rule there).
+Reported: the RMS reprojection error, each view's RMS and residual vectors
 (detected − reprojected, px); a view is flagged an outlier when its RMS exceeds both
 `OUTLIER_FACTOR` × the median view RMS and `OUTLIER_FLOOR_PX`.
 
@@ -59,6 +61,13 @@ MIN_HAND_EYE_VIEWS = 3
 MIN_CHARUCO_CORNERS = 6
 OUTLIER_FACTOR = 3.0
 OUTLIER_FLOOR_PX = 0.5
+#: A term not told from zero whose 1σ uncertainty moves some pixel of the image by more than this
+#: is not identified (`identifiability`).
+UNIDENTIFIED_PX = 1.0
+#: A term whose variance inflation factor exceeds this is confounded with the others (R² > 0.99).
+MAX_VIF = 100.0
+#: The intrinsic terms in calibrateCameraExtended's order (its stdDeviationsIntrinsics, first 9).
+INTRINSIC_TERMS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
 
 HAND_EYE_METHODS = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK,
@@ -289,8 +298,12 @@ class CameraCalibration:
     views: list[ViewError]
     rvecs: list[np.ndarray] = field(repr=False)
     tvecs: list[np.ndarray] = field(repr=False)
-    model: tuple[str, ...] = ("k1", "k2")     # the distortion coefficients estimated
+    model: tuple[str, ...] = ("k1", "k2", "p1", "p2")     # the distortion coefficients estimated
     std: dict[str, float] = field(default_factory=dict)  # OpenCV's standard deviations of the estimates
+    #: per estimated term: {"pixels": its 1σ effect on the image (px), "vif": its variance inflation}
+    terms: dict[str, dict[str, float]] = field(default_factory=dict)
+    unidentified: dict[str, str] = field(default_factory=dict)   # term → why it is not identifiable
+
 
     @property
     def outliers(self) -> list[str]:
@@ -300,19 +313,24 @@ class CameraCalibration:
         k = self.intrinsics
         return {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height,
                 "distortion": list(k.dist) or [0.0] * 5, "model": list(self.model), "std": self.std,
-                "rms_px": self.rms_px,
+                "terms": self.terms, "unidentified": self.unidentified, "rms_px": self.rms_px,
                 "views": [{"image": v.name, "rms_px": v.rms_px, "max_px": v.max_px, "outlier": v.outlier}
                           for v in self.views],
                 "outliers": self.outliers}
 
 
-def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *, tangential: bool = False,
+def camera_flags(tangential: bool = True, k3: bool = False) -> tuple[int, tuple[str, ...]]:
+    """(cv2.calibrateCamera flags, the distortion terms they leave free) of `calibrate_camera`'s options."""
+    flags = (0 if tangential else cv2.CALIB_ZERO_TANGENT_DIST) | (0 if k3 else cv2.CALIB_FIX_K3)
+    return flags, ("k1", "k2") + (("p1", "p2") if tangential else ()) + (("k3",) if k3 else ())
+
+
+def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *, tangential: bool = True,
                      k3: bool = False, missing: list[str] = ()) -> CameraCalibration:
     """Intrinsics from the board views (module doc); `image_size` = (width, height) px."""
     require_views(detections, missing, MIN_CAMERA_VIEWS, "camera calibration")
     w, h = (int(v) for v in image_size)
-    flags = (0 if tangential else cv2.CALIB_ZERO_TANGENT_DIST) | (0 if k3 else cv2.CALIB_FIX_K3)
-    model = ("k1", "k2") + (("p1", "p2") if tangential else ()) + (("k3",) if k3 else ())
+    flags, model = camera_flags(tangential, k3)
     obj = [d.object_points for d in detections]
     img = [d.corners for d in detections]
     rms, K, dist, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended(obj, img, (w, h), None, None, flags=flags)
@@ -330,9 +348,59 @@ def calibrate_camera(detections: list[Detection], image_size: tuple[int, int], *
         if v.outlier:
             logger.warning("%s: reprojection RMS %.3g px, an outlier (median %.3g px)", v.name, v.rms_px, median)
     intr = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h, tuple(float(c) for c in dist))
-    std_named = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"), (float(v) for v in std[:9])))
-    return CameraCalibration(intr, float(rms), views, list(rvecs), list(tvecs), model,
-                             {name: std_named[name] for name in ("fx", "fy", "cx", "cy", *model)})
+    std_named = dict(zip(INTRINSIC_TERMS, (float(v) for v in std[:9])))
+    free = ("fx", "fy", "cx", "cy", *model)
+    std_free = {name: std_named[name] for name in free}
+    values = dict(zip(INTRINSIC_TERMS, (K[0, 0], K[1, 1], K[0, 2], K[1, 2], *np.r_[dist, np.zeros(5)][:5])))
+    terms = identifiability(detections, intr, rvecs, tvecs, std_free)
+    unidentified = {}
+    for name, t in terms.items():
+        why = []
+        if abs(values[name]) < 2 * std_free[name] and t["pixels"] > UNIDENTIFIED_PX:
+            why.append(f"{values[name]:.3g} ± {std_free[name]:.3g} is not told from 0 and its 1σ moves the image "
+                       f"by up to {t['pixels']:.3g} px")
+        if t["vif"] > MAX_VIF:
+            why.append(f"it trades off against the other terms (variance inflation {t['vif']:.3g})")
+        if why:
+            unidentified[name] = "; ".join(why)
+            logger.info("%s is not identifiable from these views: %s", name, unidentified[name])
+    return CameraCalibration(intr, float(rms), views, list(rvecs), list(tvecs), model, std_free, terms, unidentified)
+
+
+def identifiability(detections: list[Detection], intr: CameraIntrinsics, rvecs, tvecs,
+                    std: dict[str, float]) -> dict[str, dict[str, float]]:
+    """Per estimated term θ_i (the keys of `std`, `INTRINSIC_TERMS` names): how well the views pin it.
+
+    - pixels: σ_i · max_p ‖∂(u, v)/∂θ_i‖ over a 9×7 grid of the image's pixels p (border
+      included; the derivative of cv2.projectPoints at the ray of each pixel): how far its 1σ
+      uncertainty can move a pixel;
+    - vif: the variance inflation factor S_ii · (S⁻¹)_ii = 1 / (1 − R_i²) of the intrinsics'
+      normal matrix S = Σ_v (J_iᵀJ_i − J_iᵀJ_e (J_eᵀJ_e)⁻¹ J_eᵀJ_i) (each view's extrinsics
+      eliminated; J_i, J_e the Jacobians of its reprojections in the intrinsics and in its
+      rvec, tvec), R_i² the share of θ_i's effect the other terms and the poses can mimic.
+
+    `calibrate_camera` calls θ_i not identifiable from the views when (a) vif > `MAX_VIF` (the
+    normal matrix is ill-conditioned in θ_i: it trades off against the others, as k3 against
+    k1, k2 when the views stay away from the image corners), or (b) |θ_i| < 2σ_i (not told from
+    0) while pixels > `UNIDENTIFIED_PX` (nor pinned near 0): a tangential term the lens does not
+    have is estimated as a small value with a small effect, and is identified.
+    """
+    names = list(std)
+    cols = [6 + INTRINSIC_TERMS.index(n) for n in names]
+    K, dist = intr.matrix, np.array(intr.dist or (0.0,) * 5, dtype=float)[:5]
+    dist = np.r_[dist, np.zeros(5 - dist.size)]
+    S = np.zeros((len(names), len(names)))
+    for d, r, t in zip(detections, rvecs, tvecs, strict=True):
+        _, jac = cv2.projectPoints(d.object_points, r, t, K, dist)
+        Ji, Je = jac[:, cols], jac[:, :6]
+        B = Ji.T @ Je
+        S += Ji.T @ Ji - B @ np.linalg.solve(Je.T @ Je, B.T)
+    vif = np.diag(S) * np.diag(np.linalg.pinv(S))
+    u, v = np.meshgrid(np.linspace(-0.5, intr.width - 0.5, 9), np.linspace(-0.5, intr.height - 0.5, 7))
+    rays = np.c_[intr.normalize(np.stack([u.ravel(), v.ravel()], axis=1)), np.ones(u.size)]
+    _, jac = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)
+    reach = np.linalg.norm(jac[:, cols].reshape(-1, 2, len(names)), axis=1).max(axis=0)
+    return {n: {"pixels": float(std[n] * reach[i]), "vif": float(vif[i])} for i, n in enumerate(names)}
 
 
 def plot_camera_calibration(calib: CameraCalibration, detections: list[Detection], path) -> None:
@@ -433,6 +501,27 @@ def calibrate_hand_eye(T_base_flange, T_camera_board, *, method: str = "tsai", n
     spread_deg = np.degrees(np.linalg.norm(rotation_log(mean[:3, :3].T @ boards[:, :3, :3]), axis=-1))
     names = list(names) if names is not None else [str(i) for i in range(len(A))]
     return HandEyeCalibration(X, method, mean, names, spread_mm, spread_deg)
+
+
+def plot_hand_eye(calib: HandEyeCalibration, path) -> None:
+    """The per-view consistency residuals (module doc): each view's board pose in the base against
+    the mean, translation |t_i − t̄| in mm and rotation angle of R̄ᵀR_i in degrees, side by side."""
+    from vservo.plots import plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(max(8.0, 0.35 * len(calib.names) + 4), 4.5))
+    for ax, values, unit, what in ((axes[0], calib.spread_mm, "mm", "translation"),
+                                   (axes[1], calib.spread_deg, "°", "rotation")):
+        rms = float(np.sqrt(np.mean(values ** 2)))
+        ax.bar(range(len(values)), values, color="tab:blue")
+        ax.axhline(rms, color="black", ls="--", lw=1, label=f"RMS {rms:.3g} {unit}")
+        ax.set_xticks(range(len(values)), calib.names, rotation=90, fontsize=7)
+        ax.set_ylabel(f"{what} residual ({unit})")
+        ax.set_title(f"board pose in the base: {what} per view")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"hand-eye consistency ({calib.method}, {len(calib.names)} views)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 # ---------------------------------------------------------------------------- views

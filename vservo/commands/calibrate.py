@@ -1,9 +1,10 @@
 """`vservo calibrate camera|hand-eye`: calibrate the camera and its mount from board images.
 
     vservo calibrate camera --images DIR --pattern chessboard:COLSxROWS:SQUARE_M [--out camera.yaml]
-                            [--plot F.png] [--tangential] [--k3] [--json]
+                            [--format opencv|ros] [--plot F.png] [--zero-tangent-dist] [--k3] [--json]
     vservo calibrate hand-eye --images DIR [--poses DIR/poses.json] --pattern … --intrinsics camera.yaml
-                              [--method tsai|park|horaud|andreff|daniilidis] [--out hand_eye.json] [--json]
+                              [--method tsai|park|horaud|andreff|daniilidis] [--out hand_eye.json]
+                              [--plot F.png] [--json]
 
 DIR holds the views (PNG, JPEG, BMP, PNM or WebP), taken in sorted file-name order; for the
 hand–eye, poses.json holds one flange pose per image in that order (`{"T_base_flange": [4×4,
@@ -11,7 +12,12 @@ hand–eye, poses.json holds one flange pose per image in that order (`{"T_base_
 ChArUco board is `charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]`.  Images where the board is
 not found are named, skipped and reported; fewer usable views than the method needs, or a
 pose count that is not the image count, is an error.  The algorithms are OpenCV's
-(`vservo.calibration`).  `--out` files are what `--intrinsics` and `--hand-eye` read.
+(`vservo.calibration`).  The camera's distortion model is k1, k2, p1, p2 by default, as ROS's
+camera_calibration estimates it (`--zero-tangent-dist` fixes p1 = p2 = 0, `--k3` frees k3);
+every estimated term is printed with its standard deviation, and a term the views do not
+identify is named (`vservo.calibration.identifiability`).  `--out` files are what
+`--intrinsics` and `--hand-eye` read: OpenCV FileStorage, or with `--format ros` ROS
+camera_info YAML.  Output paths are checked before any work.
 """
 from __future__ import annotations
 
@@ -21,7 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from rigmodel.calibration_files import load_flange_poses, load_intrinsics, save_hand_eye, save_intrinsics
+from rigmodel.calibration_files import (
+    load_flange_poses,
+    load_intrinsics,
+    save_camera_info,
+    save_hand_eye,
+    save_intrinsics,
+)
 from vservo.calibration import (
     HAND_EYE_METHODS,
     MIN_HAND_EYE_VIEWS,
@@ -31,6 +43,7 @@ from vservo.calibration import (
     calibrate_hand_eye,
     detect_all,
     plot_camera_calibration,
+    plot_hand_eye,
     require_views,
 )
 from vservo.cli import add_json_flag
@@ -38,6 +51,9 @@ from vservo.cli_types import add_force_flag, add_image_limit_argument, check_out
 from vservo.safe_io import DEFAULT_IMAGE_LIMITS, IMAGE_FORMATS, ImageLimits, read_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".pnm", ".webp")
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+#: --format → (what it writes, the suffixes it takes)
+FORMATS = {"opencv": (save_intrinsics, (".yaml", ".yml", ".xml")), "ros": (save_camera_info, (".yaml", ".yml"))}
 MAX_IMAGES = 1000
 
 
@@ -56,11 +72,14 @@ def register(sub):
     c = targets.add_parser("camera", help="intrinsics and lens distortion (cv2.calibrateCamera)")
     _common(c)
     c.add_argument("--out", type=output_path((".yaml", ".yml", ".xml")), metavar="camera.yaml",
-                   help="write the intrinsics (OpenCV FileStorage: camera_matrix, distortion_coefficients, "
-                        "image_width, image_height)")
-    c.add_argument("--plot", type=output_path((".png",)), metavar="F.png",
+                   help="write the intrinsics (what --intrinsics reads)")
+    c.add_argument("--format", choices=tuple(FORMATS), default="opencv",
+                   help="--out as OpenCV FileStorage (camera_matrix, distortion_coefficients, image_width, "
+                        "image_height; .yaml/.yml/.xml) or ROS camera_info YAML (default opencv)")
+    c.add_argument("--plot", type=output_path(PLOT_SUFFIXES), metavar="F.png",
                    help="detected corners with their residual vectors, and the error per view")
-    c.add_argument("--tangential", action="store_true", help="also estimate the tangential terms p1, p2")
+    c.add_argument("--zero-tangent-dist", action="store_true",
+                   help="fix the tangential terms p1 = p2 = 0 (default: estimate k1, k2, p1, p2)")
     c.add_argument("--k3", action="store_true", help="also estimate the radial term k3")
     c.set_defaults(func=run_camera, target_parser=c)
 
@@ -73,6 +92,8 @@ def register(sub):
     h.add_argument("--method", choices=tuple(HAND_EYE_METHODS), default="tsai", help="OpenCV's solver (default tsai)")
     h.add_argument("--out", type=output_path((".json",)), metavar="hand_eye.json",
                    help='write {"T_flange_camera": 4×4} (what --hand-eye reads)')
+    h.add_argument("--plot", type=output_path(PLOT_SUFFIXES), metavar="F.png",
+                   help="the consistency residuals per view (translation mm, rotation degrees)")
     h.set_defaults(func=run_hand_eye, target_parser=h)
 
 
@@ -106,7 +127,6 @@ def load_views(directory, limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -> list[tu
 
 
 def _detections(args):
-    check_outputs(args.target_parser, args)
     views = load_views(args.images, image_limits(args))
     detections, missing = detect_all(views, args.pattern)
     h, w = views[0][1].shape[:2]
@@ -114,14 +134,18 @@ def _detections(args):
 
 
 def run_camera(args) -> dict:
+    check_outputs(args.target_parser, args)
+    save, suffixes = FORMATS[args.format]
+    if args.out and args.out.suffix.lower() not in suffixes:
+        raise ValueError(f"--out {args.out}: --format {args.format} is written as {' or '.join(suffixes)}")
     views, detections, missing, size = _detections(args)
-    calib = calibrate_camera(detections, size, tangential=args.tangential, k3=args.k3, missing=missing)
+    calib = calibrate_camera(detections, size, tangential=not args.zero_tangent_dist, k3=args.k3, missing=missing)
     if args.out:
-        save_intrinsics(args.out, calib.intrinsics)
+        save(args.out, calib.intrinsics)
     if args.plot:
         plot_camera_calibration(calib, detections, args.plot)
     result = {"pattern": str(args.pattern), "images": len(views), "used": len(detections), "not_found": missing,
-              **calib.to_dict(), "out": args.out, "plot": args.plot}
+              **calib.to_dict(), "out": args.out, "format": args.format, "plot": args.plot}
     args.text = _camera_text(result)
     return result
 
@@ -129,9 +153,12 @@ def run_camera(args) -> dict:
 def _camera_text(r: dict) -> str:
     lines = [f"camera calibration from {r['used']} of {r['images']} images ({r['pattern']}, "
              f"{r['width']}×{r['height']} px, distortion model {', '.join(r['model'])})",
-             "  " + "  ".join(f"{n} {r[n]:.3f} ± {r['std'][n]:.3f}" for n in ("fx", "fy", "cx", "cy")) + " px",
-             "  distortion (k1, k2, p1, p2, k3) " + ", ".join(f"{c:.5g}" for c in r["distortion"]),
+             "  " + "  ".join(f"{n} {r[n]:.3f} ± {r['std'][n]:.3f}" for n in ("fx", "fy", "cx", "cy")) + " px (± 1σ)",
+             "  distortion " + ", ".join(
+                 f"{n} {c:.5g}" + (f" ± {r['std'][n]:.2g}" if n in r["std"] else " (fixed)")
+                 for n, c in zip(("k1", "k2", "p1", "p2", "k3"), r["distortion"])),
              f"  reprojection RMS {r['rms_px']:.3f} px"]
+    lines += [f"  {n} is not identifiable from these views: {why}" for n, why in r["unidentified"].items()]
     for v in r["views"]:
         lines.append(f"    {v['image']}: RMS {v['rms_px']:.3f} px, max {v['max_px']:.3f} px"
                      + ("  OUTLIER" if v["outlier"] else ""))
@@ -139,13 +166,15 @@ def _camera_text(r: dict) -> str:
         lines.append(f"  outlier views (consider removing them): {', '.join(r['outliers'])}")
     if r["not_found"]:
         lines.append(f"  board not found, skipped: {', '.join(r['not_found'])}")
-    for key, what in (("out", "intrinsics"), ("plot", "plot")):
-        if r[key]:
-            lines.append(f"  {what} written to {r[key]}")
+    if r["out"]:
+        lines.append(f"  intrinsics written to {r['out']}" + (" (ROS camera_info)" if r["format"] == "ros" else ""))
+    if r["plot"]:
+        lines.append(f"  plot written to {r['plot']}")
     return "\n".join(lines)
 
 
 def run_hand_eye(args) -> dict:
+    check_outputs(args.target_parser, args)
     pattern = args.pattern
     if not pattern.unambiguous:
         raise ValueError(f"--pattern {pattern}: COLS + ROWS is even, so the board looks the same turned by 180° and "
@@ -169,8 +198,11 @@ def run_hand_eye(args) -> dict:
                                names=[d.name for d in detections])
     if args.out:
         save_hand_eye(args.out, calib.T_flange_camera)
+    if args.plot:
+        plot_hand_eye(calib, args.plot)
     result = {"pattern": str(pattern), "images": len(views), "used": len(detections), "not_found": missing,
-              "intrinsics": str(args.intrinsics), "poses": str(poses_path), **calib.to_dict(), "out": args.out}
+              "intrinsics": str(args.intrinsics), "poses": str(poses_path), **calib.to_dict(), "out": args.out,
+              "plot": args.plot}
     args.text = _hand_eye_text(result)
     return result
 
@@ -190,4 +222,6 @@ def _hand_eye_text(r: dict) -> str:
         lines.append(f"  board not found, skipped: {', '.join(r['not_found'])}")
     if r["out"]:
         lines.append(f"  hand-eye written to {r['out']}")
+    if r["plot"]:
+        lines.append(f"  plot written to {r['plot']}")
     return "\n".join(lines)
