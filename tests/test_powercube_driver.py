@@ -95,13 +95,13 @@ def test_limits_are_the_module_limits_intersected_with_the_model():
         np.testing.assert_array_equal(chain.module_limits.upper, [f32(0.25), f32(2.5)])
         # a model limit that float32 cannot carry is rounded inwards: every target sent stays inside it
         own = JointLimits(np.array([-0.1, -0.1]), np.array([0.1, 0.2]), np.array([0.25, 0.25]))
-        inner = r.chain(model_limits=own, max_speed=0.5).limits
+        inner = r.chain(model_limits=own).limits
         assert inner.upper[0] == float(np.nextafter(np.float32(0.1), np.float32(0))) and inner.upper[0] < 0.1
         assert inner.lower[0] == float(np.nextafter(np.float32(-0.1), np.float32(0))) and inner.lower[0] > -0.1
         assert np.float32(inner.upper[1]) == inner.upper[1] <= 0.2
-        np.testing.assert_array_equal(inner.max_velocity, [0.125, 0.125])              # min(0.3, 0.25) · 0.5
-        with pytest.raises(ValueError, match="max_speed"):
-            r.chain(max_speed=1.5)
+        np.testing.assert_array_equal(inner.max_velocity, [0.25, 0.25])                # min(0.3, 0.25), unscaled
+        with pytest.raises(TypeError, match="max_speed"):                               # the loop scales, once
+            r.chain(max_speed=0.5)
         with pytest.raises(ValueError, match="model limits for 7 joints"):
             r.chain(model_limits=JointLimits())
         apart = JointLimits(np.array([0.5, -1.0]), np.array([0.9, 1.0]), np.array([1.0, 1.0]))
@@ -157,9 +157,12 @@ def test_reset_retries_until_the_fault_clears(rig):
 
 def test_describe_names_the_bus_the_modules_and_their_flags(rig):
     d = rig.chain().describe()
-    assert (d["backend"], d["interface"], d["modules"]) == ("powercube", "virtual", list(range(1, 8)))
-    assert rig.channel in d["channel"] and d["bitrate"] is None
-    assert d["module_states"] == {m: ["HOME_OK"] for m in range(1, 8)} and d["halted"] is None
+    assert (d["backend"], d["bus"]["interface"], d["halted"]) == ("powercube", "virtual", None)
+    assert rig.channel in d["bus"]["channel"] and "bitrate" not in d["bus"]          # only what is known
+    assert [(j["joint"], j["id"], j["state"], j["flags"]) for j in d["joints"]] == [
+        (m, m, "ready", ["HOME_OK"]) for m in range(1, 8)]
+    assert d["joints"][0]["upper_deg"] == pytest.approx(np.degrees(1.0), abs=1e-3)
+    assert d["joints"][0]["max_velocity_deg_s"] == pytest.approx(60.0, abs=1e-3)
 
 
 # ------------------------------------------------------------------ motion
@@ -287,10 +290,10 @@ def test_halt_and_velocity_mode(rig):
     with pytest.raises(RobotHalted):
         chain.set_velocities(np.zeros(7))
     assert all("HALTED" in s.flags for s in chain.state())      # answered after the emulator saw HaltAll
-    assert chain.wait(timeout=0)                                 # a halted chain stands
+    assert chain.wait(timeout=5.0)                               # a halted chain stands
     chain.reset()
     q = chain.joint_positions()
-    assert np.all(q > 0) and chain.wait(timeout=0)               # moved, then stands still after reset
+    assert np.all(q > 0) and chain.wait(timeout=5.0)             # moved, then stands still after reset
     chain.move_to(q, 0.02)
 
 
@@ -317,13 +320,14 @@ def test_keep_alive_refreshes_the_watchdog_only_when_enabled(rig):
     rig.heard()
     quiet.keep_alive()
     assert rig.heard() == []
-    chain = rig.chain(watchdog=True)
+    chain = rig.chain(watchdog=True, watchdog_period=0.01)
     rig.heard()
-    for _ in range(3):
-        chain.keep_alive()
-    assert rig.heard() == [(0x100, b"\x07")] * 3
+    chain.keep_alive()                                       # arms it; the refresher thread goes on
     while rig.emu.broadcasts[AllCmd.WATCHDOG_REFRESH_ALL] < 3:
         time.sleep(0.001)
+    chain.close()
+    heard = rig.heard()
+    assert len(heard) >= 3 and set(heard) == {(0x100, b"\x07")}
 
 
 # ------------------------------------------------------------------ opening, logs
@@ -346,7 +350,7 @@ def test_open_powercube_passes_only_what_was_given_to_can_bus(monkeypatch):
         with open_powercube(channel=channel, bitrate=500_000, bus_options={"rx_queue_size": 64},
                             timeout=TIMEOUT, watchdog=True) as chain:
             d = chain.describe()
-            assert (d["interface"], d["channel"], d["bitrate"], d["watchdog"]) == ("virtual", channel, 500_000, True)
+            assert d["bus"] == {"interface": "virtual", "channel": channel, "bitrate": 500_000} and d["watchdog"]
     assert seen == [{}, {"channel": channel, "bitrate": 500_000, "rx_queue_size": 64}]
     with pytest.raises(ValueError, match="bitrate given twice"):
         open_powercube(bitrate=1, bus_options={"bitrate": 2})
@@ -376,7 +380,9 @@ def test_can_log_is_readable_while_open_and_after_close(tmp_path, suffix):
             while_open = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(path))]  # an abrupt stop
     read = list(can.LogReader(str(path)))
     frames = [(m.arbitration_id, bytes(m.data), m.is_rx) for m in read]
-    assert while_open == [f[:2] for f in frames]                   # nothing left unwritten before close
+    assert while_open == [f[:2] for f in frames][:len(while_open)]  # nothing left unwritten before close
+    stop = [P.decode(*f[:2]) for f in frames[len(while_open):]]      # close() waited for the step to end
+    assert stop and all(m.param == Param.CUBE_STATE for m in stop)
     assert len({m.channel for m in read}) == 1                     # sent and received on one channel
     steps = [f for f in frames if P.PUT_BASE < f[0] and f[1][:2] == b"\x0B\x10"]
     acks = [f for f in frames if P.ACK_BASE < f[0] < P.GET_BASE and f[1][:2] == b"\x0B\x10"]

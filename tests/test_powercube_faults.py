@@ -7,14 +7,15 @@ import time
 import can
 import numpy as np
 import pytest
+from fakes import until
 from test_powercube_driver import HALT_ALL, RETRIES, TIMEOUT, Rig, host_motion_frames
 
 from hal.errors import BusError, CommunicationTimeout, ModuleError, ProtocolError, RobotHalted
 from hal.powercube import protocol as P
 from hal.powercube.emulated_module import f32
 from hal.powercube.link import BusConflict
+from hal.powercube.protocol import AllCmd, Mode, Param
 from hal.powercube.protocol import CubeState as S
-from hal.powercube.protocol import Mode, Param
 
 
 class FaultyBus:
@@ -263,13 +264,13 @@ def test_lost_answers_within_the_retries_are_recovered(rig, n):
 def test_watchdog_halts_the_modules_when_refreshes_stop():
     r = Rig(watchdog_timeout=0.25)
     try:
-        chain = r.chain(watchdog=True)
+        chain = r.chain(watchdog=True, watchdog_period=0.02, keep_alive_timeout=0.1)
         for _ in range(50):                            # refreshed every 10 ms: never halts
             chain.keep_alive()
             time.sleep(0.01)
         assert not any(w & S.HALTED for w in r.emu.state_words().values())
-        chain.move_to(np.full(7, 0.3), 3.0)
-        while not all(w & S.HALTED for w in r.emu.state_words().values()):   # no refresh any more
+        chain.move_to(np.full(7, 0.3), 6.0)
+        while not all(w & S.HALTED for w in r.emu.state_words().values()):   # the loop stalled: no refresh
             time.sleep(0.01)
         moved = r.emu.positions()
         assert np.all((moved > 0) & (moved < 0.3))     # stopped where it was
@@ -277,5 +278,23 @@ def test_watchdog_halts_the_modules_when_refreshes_stop():
         with pytest.raises(ModuleError, match="HALTED"):
             chain.move_to(np.full(7, 0.31), 3.0)
         assert_latched_then_recovers(r, chain)
+    finally:
+        r.close()
+
+
+def test_the_watchdog_is_refreshed_while_the_loop_is_slow_but_alive():
+    """A loop period longer than the modules' watchdog time (a slow camera grab) does not halt them: the
+    refresher thread keeps refreshing while keep_alive() came within keep_alive_timeout."""
+    r = Rig(watchdog_timeout=0.25)
+    try:
+        chain = r.chain(watchdog=True, watchdog_period=0.02, keep_alive_timeout=30.0)
+        chain.keep_alive()
+        chain.move_to(np.full(7, 0.3), 3.0)
+        first = r.emu.broadcasts[AllCmd.WATCHDOG_REFRESH_ALL]
+        until(lambda: r.emu.broadcasts[AllCmd.WATCHDOG_REFRESH_ALL] >= first + 40,  # ≥ 0.8 s without keep_alive()
+              "40 refreshes by the refresher thread", limit=60.0)
+        assert not any(w & S.HALTED for w in r.emu.state_words().values())
+        chain.keep_alive()
+        assert chain.halted is None
     finally:
         r.close()

@@ -49,8 +49,8 @@ def test_emulator_process_serves_the_chain_until_a_signal(signum, configured):
             assert chain.module_ids == IDS and chain.watchdog          # discovered; watchdog on off `virtual`
             assert chain._link.echoes is True                          # udp_multicast hands our frames back
             d = chain.describe()
-            assert (d["interface"], d["channel"]) == ("udp_multicast", group)
-            assert all("HOME_OK" in flags for flags in d["module_states"].values())
+            assert (d["bus"]["interface"], d["bus"]["channel"]) == ("udp_multicast", group)
+            assert all("HOME_OK" in j["flags"] for j in d["joints"])
             target = np.linspace(-0.05, 0.05, 7)
             chain.move_to(target, 0.2)
             chain.keep_alive()

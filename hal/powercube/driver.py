@@ -1,16 +1,25 @@
 """`PowerCubeChain`: a `hal.Robot` over a chain of PowerCube modules on any python-can bus.
 
-Start-up, `PowerCubeChain(bus, module_ids)` (module_ids None: discovery, `discover`):
-1. reset every module — up to `reset_attempts` rounds of Reset and a state read, each
-   exchange with its own retries — until none reports a fault bit, else `ModuleError`;
-2. a module without HOME_OK is refused (`ModuleError` naming it) unless `home=True`: those
-   modules are then homed and the chain waits (≤ `home_timeout` s) for their HOME_OK;
-3. `max_velocity=` / `max_acceleration=` (one value, or one per joint) are written
-   (SetExtended MaxVel / MaxAcc), each positive and within the module's DefMaxVel / DefMaxAcc;
-4. MinPos/MaxPos/MaxVel/MaxAcc are read and intersected with the arm model's limits
-   (`model_limits`, default `rigmodel.kinematics.JointLimits()` whose first n joints are the
-   chain's): lower = max, upper = min, both rounded inwards to float32 (the wire type, so
-   any target sent lies within both), velocity limit = min(MaxVel, model) · `max_speed`.
+Start-up in two steps (`hal.base`: start-up), `PowerCubeChain(bus, module_ids, enable=…)`:
+1. opening only *reads* (module_ids None: discovery, `discover`): the modules' state words,
+   MinPos/MaxPos/MaxVel/MaxAcc (and DefMaxVel/DefMaxAcc when `max_velocity=` /
+   `max_acceleration=` are to be written: each positive and within them, else ValueError).
+   No Reset, Home, SetExtended, motion, HaltAll or watchdog frame is sent; a fault while
+   opening latches the chain without a HaltAll (nothing was commanded).  `needs_reset()` names
+   the modules whose state word holds a fault bit (ERROR, HALTED, POWERFAULT/POW_*, BEYOND_*:
+   after an emergency stop, a fault, or a power-on state that wants a Reset) with their flags;
+   `describe()` shows each module as it is;
+2. `enable(reset, home)`: a chain that needs a reset is reset (up to `reset_attempts` rounds of
+   Reset and a state read, until no module reports a fault bit, else `ModuleError`) only with
+   `reset=True`, else `RobotHalted` saying why; modules without HOME_OK are homed (the chain
+   waits ≤ `home_timeout` s for their HOME_OK) only with `home=True`, else `ModuleError`
+   naming the first; then the limits are written and read again.  `enable=True` (the default)
+   runs both steps with `reset=False`: opening a chain never clears an emergency stop.
+Limits: the modules' MinPos/MaxPos/MaxVel/MaxAcc intersected with the arm model's
+(`model_limits`, default `rigmodel.kinematics.JointLimits()` whose first n joints are the
+chain's): lower = max, upper = min, both rounded inwards to float32 (the wire type, so any
+target sent lies within both), velocity limit = min(MaxVel, model), unscaled (a fraction of
+it is the caller's: `vservo.servo.ServoConfig.max_speed`).
 
 Motion, after the shared checks of `hal.base.Robot`:
 - `move_to(q, T)`: one FSTEP_ACK per module, T rounded to whole ms (1..65535); it returns
@@ -25,6 +34,14 @@ Motion, after the shared checks of `hal.base.Robot`:
   reset, a halt, homing or a velocity command) the measured position.  Within 10 ms of the
   running step's end both places are possible, and both are checked.
 - `set_velocities(qd)`: one FVEL_ACK per module.
+- `close()` stops the chain before it releases the bus (`_close`): velocity mode is ended with
+  FVEL_ACK 0 to every module, and the chain waits ≤ `stop_timeout` s (the running and queued
+  steps end in that time in a control loop) until no module reports motion; a chain still
+  moving then, or whose stop fails, gets HaltAll.
+  So a run ends at rest or halted, never mid-step.  A chain not enabled, or halted, is left as is.
+
+Threads: one lock (`RLock`) serialises every exchange and every command with its bookkeeping, so
+that several threads may share a chain (an answer is never collected by the wrong exchange).
 
 Faults latch the chain (motion raises `RobotHalted` until `reset()`) and broadcast HaltAll
 (0x100 [0x02]) at once; if the bus refuses that frame too, HaltAll is sent again before
@@ -34,15 +51,19 @@ malformed or unpairable answer (`ProtocolError`), another master commanding the 
 (`BusConflict`), and a NOT_OK acknowledgement whose module then reports ERROR, HALTED,
 POWERFAULT/POW_*, BEYOND_SOFT/HARD or has lost HOME_OK (`ModuleError`).
 
-Watchdog (`watchdog=True`): `keep_alive()` broadcasts WatchdogRefreshAll.  The first refresh
-arms the modules' watchdog; from then on a module halts when refreshes stop (`reset()` clears
-that), and the chain's own waits (`wait()`, homing) refresh it while they poll.  So nothing
-before the control loop's first `keep_alive()` (start-up, a first point move, a long
-computation) can trip it, and any pause of the loop afterwards does.
+Watchdog (`watchdog=True`): the first `keep_alive()` after `enable()` broadcasts
+WatchdogRefreshAll, which arms the modules' watchdog, and starts a refresher thread that
+broadcasts it every `watchdog_period` s while the chain is attended: while `keep_alive()`, or
+the chain's own waits (`wait()`, homing, `close()`), ran within `keep_alive_timeout` s.  So a
+loop slowed down by load (a camera grab, a render) does not trip it; a loop stalled for longer
+than `keep_alive_timeout`, a dead process or a lost bus does (the modules halt within their
+watchdog time; `reset()` clears that).  Nothing before the first `keep_alive()` can trip it.
 """
 from __future__ import annotations
 
+import functools
 import logging
+import threading
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -50,8 +71,8 @@ from typing import NamedTuple
 import can
 import numpy as np
 
-from hal.base import VELOCITY_TOLERANCE, JointState, Robot, check_within
-from hal.errors import BusError, CommunicationTimeout, ModuleError, ProtocolError, RobotError
+from hal.base import VELOCITY_TOLERANCE, JointState, Robot, check_timeout, check_within
+from hal.errors import BusError, CommunicationTimeout, ModuleError, ProtocolError, RobotError, RobotHalted
 from hal.powercube import protocol as P
 from hal.powercube.link import CanLink
 from hal.powercube.protocol import FAULT_BITS, MOTION_BITS, AllCmd, Cmd, CubeState, Mode, Param, ShortState
@@ -66,6 +87,8 @@ _MAX_STEP_MS = 0xFFFF
 _POLL = 0.002  # s between state polls while waiting
 #: s: how far the host's view of a step's start and end may be off the module's (send latency, clocks)
 _START_MARGIN = 0.01
+#: State bits that make a module "fault" rather than "halted" in `describe()`.
+_FAULT_ONLY = FAULT_BITS & ~CubeState.HALTED
 
 
 def _get_requests(module_ids, params) -> dict:
@@ -96,6 +119,36 @@ def _bus_info(bus: can.BusABC) -> dict:
     return {"interface": interface, "channel": getattr(bus, "channel_info", None), "bitrate": None}
 
 
+def module_state(word: int) -> str:
+    """One word for a state word: "fault" (ERROR, POWERFAULT/POW_*, BEYOND_*), "halted" (HALTED only),
+    "unreferenced" (no HOME_OK), else "ready"."""
+    if word & _FAULT_ONLY:
+        return "fault"
+    if word & CubeState.HALTED:
+        return "halted"
+    return "ready" if word & CubeState.HOME_OK else "unreferenced"
+
+
+def _why(words: dict[int, int]) -> str | None:
+    """The modules with a fault bit, grouped by their flags (HOME_OK left out), e.g.
+    "modules 1, 2, 3 HALTED; module 4 ERROR, TOW_ERROR"; None if none."""
+    groups: dict[tuple[str, ...], list[int]] = {}
+    for m, w in words.items():
+        if w & FAULT_BITS:
+            groups.setdefault(P.state_names(w & ~CubeState.HOME_OK), []).append(m)
+    return "; ".join(f"module{'s' if len(ms) > 1 else ''} {', '.join(map(str, ms))} {', '.join(names)}"
+                     for names, ms in groups.items()) or None
+
+
+def _locked(method):
+    """Run `method` holding the chain's lock (module doc: threads)."""
+    @functools.wraps(method)
+    def locked(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+    return locked
+
+
 class _Step(NamedTuple):
     """A step sent: its target and its start and end, in host time (estimates)."""
 
@@ -107,9 +160,10 @@ class _Step(NamedTuple):
 class PowerCubeChain(Robot):
     """PowerCube modules `module_ids` (joint 1 first; None: discover) on `bus` (module doc).
 
-    `timeout` (s) per attempt and `retries` bound every exchange.  `log` is a python-can writer
-    recording the traffic; `owns_bus` makes `close()` shut the bus down; `bus_info` (interface,
-    channel, bitrate) is what `describe()` reports of the bus (default: read from `bus`).
+    `timeout` (s) per attempt and `retries` bound every exchange.  `enable` False: open only (module
+    doc: start-up; `home` then goes to `enable()`).  `log` is a python-can writer recording the
+    traffic; `owns_bus` makes `close()` shut the bus down; `bus_info` (interface, channel, bitrate)
+    is what `describe()` reports of the bus (default: read from `bus`).
     """
 
     name = "powercube"
@@ -118,9 +172,11 @@ class PowerCubeChain(Robot):
     def __init__(self, bus: can.BusABC, module_ids=None, *, timeout: float = 0.05, retries: int = 2,
                  home: bool = False, home_timeout: float = 60.0, reset_attempts: int = 3, watchdog: bool = False,
                  model_limits: JointLimits | None = None, max_velocity=None, max_acceleration=None,
-                 max_speed: float = 1.0, feedback_max_age: float = 0.25, log: can.Listener | None = None,
-                 owns_bus: bool = False, bus_info: dict | None = None):
+                 feedback_max_age: float = 0.25, log: can.Listener | None = None, owns_bus: bool = False,
+                 bus_info: dict | None = None, enable: bool = True, watchdog_period: float = 0.1,
+                 keep_alive_timeout: float = 5.0, stop_timeout: float = 2.0):
         super().__init__()
+        self._lock = threading.RLock()
         self.bus = bus
         self._link = CanLink(bus, log)
         self._owns_bus = owns_bus
@@ -130,20 +186,27 @@ class PowerCubeChain(Robot):
         self._last_target: np.ndarray | None = None
         self._feedback: tuple[np.ndarray, float] | None = None
         self._velocity_mode = False
+        self._moving = False  # motion commanded and not yet seen to end
         self._watchdog_armed = False
+        self._refresher: threading.Thread | None = None
+        self._refresher_stop = threading.Event()
+        self._attended = 0.0
         self._short: list[int] = []
         self._unhomed: list[int] = []
+        self._writes: list[tuple[int, list[float]]] = []
+        self.enabled = False
         try:
             if not (timeout > 0 and retries >= 0 and reset_attempts >= 1 and home_timeout > 0
-                    and feedback_max_age >= 0):
-                raise ValueError("PowerCubeChain: timeout, home_timeout must be > 0, retries, feedback_max_age >= 0, "
-                                 f"reset_attempts >= 1 (got {timeout}, {home_timeout}, {retries}, "
-                                 f"{feedback_max_age}, {reset_attempts})")
-            if not 0 < max_speed <= 1:
-                raise ValueError(f"PowerCubeChain: max_speed must be in (0, 1], got {max_speed}")
+                    and feedback_max_age >= 0 and watchdog_period > 0 and keep_alive_timeout > 0
+                    and stop_timeout > 0):
+                raise ValueError("PowerCubeChain: timeout, home_timeout, watchdog_period, keep_alive_timeout, "
+                                 "stop_timeout must be > 0, retries, feedback_max_age >= 0, reset_attempts >= 1 "
+                                 f"(got {timeout}, {home_timeout}, {watchdog_period}, {keep_alive_timeout}, "
+                                 f"{stop_timeout}, {retries}, {feedback_max_age}, {reset_attempts})")
             self.timeout, self.retries, self.reset_attempts = float(timeout), int(retries), int(reset_attempts)
             self.home_timeout, self.feedback_max_age = float(home_timeout), float(feedback_max_age)
-            self.max_speed, self.watchdog = float(max_speed), bool(watchdog)
+            self.watchdog, self.watchdog_period = bool(watchdog), float(watchdog_period)
+            self.keep_alive_timeout, self.stop_timeout = float(keep_alive_timeout), float(stop_timeout)
             self.bus_info = dict(bus_info) if bus_info is not None else _bus_info(bus)
             if module_ids is None:
                 module_ids = _discover(self._link, range(P.MIN_MODULE, P.MAX_MODULE + 1), self.timeout)
@@ -155,21 +218,40 @@ class PowerCubeChain(Robot):
                     P.MIN_MODULE <= m <= P.MAX_MODULE for m in self.module_ids):
                 raise ValueError(f"PowerCubeChain: module ids must be distinct, in 1..31, got {self.module_ids}")
             self._link.modules = frozenset(self.module_ids)
-            self._start(home, model_limits, max_velocity, max_acceleration)
+            self._model_limits = model_limits
+            self._writes = self._check_limit_writes(max_velocity, max_acceleration)
+            words = self._state_words(self.module_ids)
+            self._unhomed = [m for m in self.module_ids if not words[m] & CubeState.HOME_OK]
+            self._limits = self._read_limits(model_limits)
+            if enable:
+                self.enable(reset=False, home=home)
         except BaseException:
             self.close()
             raise
 
-    def _start(self, home: bool, model_limits, max_velocity, max_acceleration) -> None:
-        words = self._reset()
-        if self._unhomed and not home:
-            m = self._unhomed[0]
-            raise ModuleError(m, P.state_names(words[m]), "not homed (no HOME_OK), so its limits are not valid: "
-                                                          "home the chain first, or open it with home=True")
+    @_locked
+    def enable(self, reset: bool = False, home: bool = False) -> None:
+        """Step 2 of the start-up (module doc): reset only with `reset`, home only with `home`, write the
+        limits; then motion is allowed.  Idempotent."""
+        why = self.needs_reset()
+        if why is not None:
+            if not reset:
+                raise RobotHalted(why)
+            self.reset()
+        elif self.enabled:
+            return
         if self._unhomed:
+            if not home:
+                m = self._unhomed[0]
+                raise ModuleError(m, P.state_names(self._state_words([m])[m]),
+                                  "not homed (no HOME_OK), so its limits are not valid: home the chain first, or "
+                                  "enable it with home=True (--home)")
             self._home_modules(list(self._unhomed))
-        self._write_limits(max_velocity, max_acceleration)
-        self._limits = self._read_limits(model_limits)
+        for param, values in self._writes:
+            self._exchange({(m, Cmd.SET_EXTENDED, param): P.set_extended(m, param, x)
+                            for m, x in zip(self.module_ids, values)})
+        self._limits = self._read_limits(self._model_limits)
+        self.enabled = True
 
     @staticmethod
     def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = DISCOVERY_TIMEOUT,
@@ -188,18 +270,24 @@ class PowerCubeChain(Robot):
         """Short-state flag names per joint from the last motion acknowledgement (no bus traffic)."""
         return [P.short_state_names(b) for b in self._short]
 
+    @_locked
     def joint_positions(self) -> np.ndarray:
+        self._check_open()
         t = time.monotonic()
         q = self._read(Param.ACT_POS)
         if not self._velocity_mode:
             self._feedback = (q.copy(), t)
         return q
 
+    @_locked
     def joint_velocities(self) -> np.ndarray:
+        self._check_open()
         return self._read(Param.ACT_VEL)
 
+    @_locked
     def state(self) -> list[JointState]:
         """Per joint (1..n): ActPos, ActVel and the CubeState flag names (reported, not raised)."""
+        self._check_open()
         answers = self._exchange(_get_requests(self.module_ids, (Param.ACT_POS, Param.ACT_VEL, Param.CUBE_STATE)))
         get = Cmd.GET_EXTENDED
         return [JointState(j + 1, answers[(m, get, Param.ACT_POS)].value, answers[(m, get, Param.ACT_VEL)].value,
@@ -208,6 +296,7 @@ class PowerCubeChain(Robot):
 
     def feedback_positions(self) -> np.ndarray:
         """The angles of the last FSTEP_ACKs (or position read) while ≤ `feedback_max_age` s old, else a read."""
+        self._check_open()
         fb = self._feedback
         if fb is not None and time.monotonic() - fb[1] <= self.feedback_max_age:
             return fb[0].copy()
@@ -217,15 +306,57 @@ class PowerCubeChain(Robot):
         """Where the next step starts (module doc: step buffer)."""
         return self.step_starts()[0].copy()
 
-    def describe(self) -> dict:
-        """Backend, bus (interface, channel, bitrate where known), module ids and each module's state flags."""
-        words = self._state_words(self.module_ids)
-        return {**super().describe(), **self.bus_info, "modules": list(self.module_ids),
-                "module_states": {m: list(P.state_names(w)) for m, w in words.items()},
-                "max_velocity": [round(float(v), 6) for v in self._limits.max_velocity],
-                "max_speed": self.max_speed, "watchdog": self.watchdog}
+    @_locked
+    def needs_reset(self) -> str | None:
+        """The modules reporting a fault bit, by id with their flags (their state words read, nothing
+        written), and the chain's own latched halt in parentheses; None if the chain may move."""
+        self._check_open()
+        return self._reset_reason(self._state_words(self.module_ids))
 
-    # ------------------------------------------------------------ Robot: motion hooks
+    def _reset_reason(self, words: dict[int, int]) -> str | None:
+        modules, latched = _why(words), self.halted
+        if modules is None:
+            return latched
+        return modules if latched is None else f"{modules} ({latched})"
+
+    @_locked
+    def describe(self) -> dict:
+        """`hal.base.Robot.describe`'s shape, read from the modules (positions and state words): each joint's
+        id, angle, limits, state word in one word (`module_state`) and its flag names; the bus's known
+        interface, channel and bitrate; and whether the watchdog is used."""
+        self._check_open()
+        q, words, lim = self._read(Param.ACT_POS), self._state_words(self.module_ids), self._limits
+        joints = [{"joint": j + 1, "id": m, "position_deg": round(float(np.degrees(q[j])), 3),
+                   "lower_deg": round(float(np.degrees(lim.lower[j])), 3),
+                   "upper_deg": round(float(np.degrees(lim.upper[j])), 3),
+                   "max_velocity_deg_s": round(float(np.degrees(lim.max_velocity[j])), 3),
+                   "state": module_state(words[m]), "flags": list(P.state_names(words[m]))}
+                  for j, m in enumerate(self.module_ids)]
+        bus = {k: self.bus_info[k] for k in ("interface", "channel", "bitrate") if self.bus_info.get(k) is not None}
+        return {"backend": self.name, "bus": bus, "halted": self._reset_reason(words), "joints": joints,
+                "watchdog": self.watchdog}
+
+    # ------------------------------------------------------------ Robot: motion hooks (and their lock)
+    @_locked
+    def move_to(self, q, duration: float) -> None:
+        super().move_to(q, duration)
+
+    @_locked
+    def set_velocities(self, qd) -> None:
+        super().set_velocities(qd)
+
+    @_locked
+    def halt(self) -> None:
+        super().halt()
+
+    @_locked
+    def reset(self) -> None:
+        super().reset()
+
+    @_locked
+    def home(self) -> None:
+        super().home()
+
     def _move_to(self, q: np.ndarray, duration: float) -> None:
         ms = round(duration * 1000.0)
         if not 1 <= ms <= _MAX_STEP_MS:
@@ -238,18 +369,20 @@ class PowerCubeChain(Robot):
         answers = self._motion({(m, Cmd.SET_MOTION, Mode.FSTEP_ACK): P.set_motion(m, Mode.FSTEP_ACK, float(v), ms)
                                 for m, v in zip(self.module_ids, q)})
         self._velocity_mode = False
+        self._moving = True
         self._feedback = (np.array([a.value for a in answers], float), t)
         self._record_step(q, ms / 1000.0, t, any(a.state & ShortState.FULLBUFFER for a in answers))
 
     def _set_velocities(self, qd: np.ndarray) -> None:
         self._refuse_unhomed()
         self._forget_motion()
-        self._velocity_mode = True
+        self._velocity_mode = self._moving = True
         self._motion({(m, Cmd.SET_MOTION, Mode.FVEL_ACK): P.set_motion(m, Mode.FVEL_ACK, float(v))
                       for m, v in zip(self.module_ids, qd)})
 
     def _halt(self) -> None:
         self._forget_motion()
+        self._velocity_mode = self._moving = False
         self._send_halt_all(raise_error=True)
 
     def _reset(self) -> dict[int, int]:
@@ -262,7 +395,7 @@ class PowerCubeChain(Robot):
             self._fault(exc)
             raise
         self._forget_motion()
-        self._velocity_mode = False
+        self._velocity_mode = self._moving = False
         ids = self.module_ids
         for _ in range(self.reset_attempts):
             self._exchange({(m, Cmd.RESET, None): P.reset(m) for m in ids})
@@ -283,47 +416,101 @@ class PowerCubeChain(Robot):
         self._home_modules(self.module_ids)
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Poll the state words until no module is in motion; False if `timeout` s passed first.
-
-        A fault seen while waiting halts the chain and raises `ModuleError` (a halted chain waits
-        for its modules to stand without raising)."""
+        """Poll the state words until no module is in motion; False if `timeout` s (None: no bound) passed
+        first.  A fault seen while waiting halts an enabled chain and raises `ModuleError` (a halted
+        chain waits for its modules to stand without raising).  Each poll holds the lock."""
+        timeout = check_timeout(timeout, "wait")
+        self._check_open()
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            words = self._state_words(self.module_ids)
-            if self.halted is None:
-                self._check_words(words)
-            if not any(w & MOTION_BITS for w in words.values()):
-                self._steps.clear()
-                return True
+            with self._lock:
+                self._check_open()
+                self._attended = time.monotonic()
+                words = self._state_words(self.module_ids)
+                if self.halted is None and self.enabled:
+                    self._check_words(words)
+                if not any(w & MOTION_BITS for w in words.values()):
+                    self._steps.clear()
+                    self._moving = self._moving and self._velocity_mode
+                    return True
             if deadline is not None and time.monotonic() >= deadline:
                 return False
-            self._refresh_watchdog()
             time.sleep(_POLL)
 
+    @_locked
     def keep_alive(self) -> None:
-        """Read what the bus holds (another master, stray answers) and, with the watchdog, broadcast
-        WatchdogRefreshAll (the first one arms the modules' watchdog)."""
+        """Read what the bus holds (another master, stray answers); with the watchdog and once enabled, the
+        first call arms it (WatchdogRefreshAll) and starts the refresher (module doc: watchdog).  Every
+        call marks the chain attended."""
+        self._check_open()
+        self._attended = time.monotonic()
         try:
             self._settle_owed_halt()
             self._link.drain()
-            if self.watchdog:
+            if self.watchdog and self.enabled and not self._watchdog_armed and self.halted is None:
                 self._link.send(_WATCHDOG)
                 self._watchdog_armed = True
+                self._refresher = threading.Thread(target=self._refresh_loop, name="powercube-watchdog",
+                                                   daemon=True)
+                self._refresher.start()
         except RobotError as exc:
             self._fault(exc)
             raise
 
-    def close(self) -> None:
-        """Release the log (its file completed) and, if owned, the bus.  Sends nothing."""
-        self._link.close()
-        if self._owns_bus:
-            self.bus.shutdown()
-            self._owns_bus = False
+    def _refresh_loop(self) -> None:
+        """The refresher thread: WatchdogRefreshAll every `watchdog_period` s while attended (module doc)."""
+        while not self._refresher_stop.wait(self.watchdog_period):
+            if time.monotonic() - self._attended > self.keep_alive_timeout:
+                continue  # the loop stalled: the modules' watchdog is let run out
+            with self._lock:
+                if self._closed or self._refresher_stop.is_set():
+                    return
+                try:
+                    self._link.send(_WATCHDOG)
+                except BusError as exc:
+                    self._fault(exc)
+                    return
+
+    def _close(self) -> None:
+        """Stop the chain (module doc: `close()`), then end the refresher, the log and, if owned, the bus."""
+        try:
+            if self.enabled and self.halted is None and self._moving:
+                self._stop_motion()
+            elif self._halt_owed:
+                with self._lock:
+                    self._settle_owed_halt()
+        except RobotError as exc:
+            logger.error("PowerCube chain: stopping it on close failed: %s: %s", type(exc).__name__, exc)
+        finally:
+            self._refresher_stop.set()
+            if self._refresher is not None and self._refresher is not threading.current_thread():
+                self._refresher.join()
+            with self._lock:
+                self._link.close()
+                if self._owns_bus:
+                    self.bus.shutdown()
+                    self._owns_bus = False
+
+    def _stop_motion(self) -> None:
+        """End velocity mode (FVEL_ACK 0), wait ≤ `stop_timeout` s for the modules to stand; HaltAll if not."""
+        with self._lock:
+            if self._velocity_mode:
+                self._motion({(m, Cmd.SET_MOTION, Mode.FVEL_ACK): P.set_motion(m, Mode.FVEL_ACK, 0.0)
+                              for m in self.module_ids})
+                self._velocity_mode = False
+        if not self.wait(self.stop_timeout):
+            logger.warning("PowerCube chain still moving %g s after close(): HaltAll", self.stop_timeout)
+            with self._lock:
+                self._latch("still moving when closed")
+                self._send_halt_all(raise_error=True)
+        self._forget_motion()
 
     # ------------------------------------------------------------ step buffer
+    @_locked
     def step_starts(self) -> list[np.ndarray]:
         """Where the next step may start, the likeliest first (module doc: step buffer): near the end
         of a running step with one queued, either target; a step must keep the limits from both."""
+        self._check_open()
         now, margin = time.monotonic(), _START_MARGIN
         steps = self._steps
         while steps and steps[0].end + margin < now:
@@ -370,11 +557,13 @@ class PowerCubeChain(Robot):
             self._halt_owed = False
 
     def _fault(self, exc: RobotError) -> None:
-        """Latch, forget the motion, broadcast HaltAll (owed if the bus refuses it)."""
+        """Latch, forget the motion and, once enabled, broadcast HaltAll (owed if the bus refuses it)."""
         self._latch(f"{type(exc).__name__}: {exc}")
         self._forget_motion()
+        self._velocity_mode = self._moving = False
         logger.warning("PowerCube chain halted: %s: %s", type(exc).__name__, exc)
-        self._send_halt_all()
+        if self.enabled:
+            self._send_halt_all()
 
     def _raise_fault(self, exc: RobotError):
         self._fault(exc)
@@ -394,19 +583,13 @@ class PowerCubeChain(Robot):
 
     # ------------------------------------------------------------ bus work
     def _exchange(self, requests: dict) -> dict:
-        """A paired exchange (`hal.powercube.link`); any failure latches the chain and sends HaltAll."""
-        try:
-            self._settle_owed_halt()
-            return self._link.exchange(requests, self.timeout, self.retries)
-        except RobotError as exc:
-            self._fault(exc)
-            raise
-
-    def _refresh_watchdog(self) -> None:
-        if self._watchdog_armed:
+        """A paired exchange (`hal.powercube.link`) under the lock; any failure latches the chain and, once
+        enabled, sends HaltAll."""
+        with self._lock:
             try:
-                self._link.send(_WATCHDOG)
-            except BusError as exc:
+                self._settle_owed_halt()
+                return self._link.exchange(requests, self.timeout, self.retries)
+            except RobotError as exc:
                 self._fault(exc)
                 raise
 
@@ -434,6 +617,7 @@ class PowerCubeChain(Robot):
         self._exchange({(m, Cmd.HOME, None): P.home(m) for m in ids})
         deadline = time.monotonic() + self.home_timeout
         while True:
+            self._attended = time.monotonic()
             words = self._state_words(ids)
             for m, w in words.items():
                 if w & FAULT_BITS:
@@ -444,12 +628,14 @@ class PowerCubeChain(Robot):
             if time.monotonic() >= deadline:
                 self._raise_fault(ModuleError(busy[0], P.state_names(words[busy[0]]),
                                               f"homing not finished after {self.home_timeout} s; chain halted"))
-            self._refresh_watchdog()
             time.sleep(_POLL)
         self._unhomed = [m for m in self._unhomed if m not in ids]
 
-    def _write_limits(self, max_velocity, max_acceleration) -> None:
+    def _check_limit_writes(self, max_velocity, max_acceleration) -> list[tuple[int, list[float]]]:
+        """The MaxVel / MaxAcc writes `enable()` makes: (parameter, one value per module), each checked
+        positive and within the module's DefMaxVel / DefMaxAcc (read) now, before anything is written."""
         ids, n = self.module_ids, len(self.module_ids)
+        writes = []
         for value, param, factory, what in ((max_velocity, Param.MAX_VEL, Param.DEF_MAX_VEL, "max_velocity"),
                                             (max_acceleration, Param.MAX_ACC, Param.DEF_MAX_ACC, "max_acceleration")):
             if value is None:
@@ -468,7 +654,8 @@ class PowerCubeChain(Robot):
                 j = int(over[0])
                 raise ValueError(f"{what}: joint {j + 1} (module {ids[j]}) {v[j]:.6g} is above the module's "
                                  f"factory limit {limit[j]:.6g}")
-            self._exchange({(m, Cmd.SET_EXTENDED, param): P.set_extended(m, param, float(x)) for m, x in zip(ids, v)})
+            writes.append((param, [float(x) for x in v]))
+        return writes
 
     def _read_limits(self, model_limits: JointLimits | None) -> JointLimits:
         ids, n = self.module_ids, len(self.module_ids)
@@ -487,10 +674,10 @@ class PowerCubeChain(Robot):
         for j in np.flatnonzero(~(lower < upper)):
             raise ValueError(f"joint {j + 1} (module {ids[j]}): the module's limits [{lo[j]:.6g}, {hi[j]:.6g}] and "
                              f"the model's [{model.lower[j]:.6g}, {model.upper[j]:.6g}] do not overlap")
-        #: MaxAcc of every module (rad/s²) and the module's own limits, as read at start-up.
+        #: MaxAcc of every module (rad/s²) and the module's own limits, as read.
         self.max_acceleration = acc
         self.module_limits = JointLimits(lo, hi, vel)
-        return JointLimits(lower, upper, np.minimum(vel, model.max_velocity[:n]) * self.max_speed)
+        return JointLimits(lower, upper, np.minimum(vel, model.max_velocity[:n]))
 
 
 def _open_bus(given: dict) -> tuple[can.BusABC, dict]:
@@ -509,7 +696,7 @@ def _open_bus(given: dict) -> tuple[can.BusABC, dict]:
 
 def open_powercube(interface: str | None = None, channel=None, bitrate: int | None = None, module_ids=None,
                    bus_options: dict | None = None, can_log: str | Path | None = None, home: bool = False,
-                   watchdog: bool | None = None, max_speed: float = 1.0, **chain_kwargs) -> PowerCubeChain:
+                   watchdog: bool | None = None, enable: bool = True, **chain_kwargs) -> PowerCubeChain:
     """Open the bus, discover the modules if `module_ids` is None, and return a `PowerCubeChain` that owns
     (and closes) the bus and the optional traffic log.
 
@@ -517,7 +704,8 @@ def open_powercube(interface: str | None = None, channel=None, bitrate: int | No
     `can.Bus` keyword) go to `can.Bus`, so python-can's own configuration supplies the rest as
     for every python-can tool.  `watchdog` None: on for every interface but the in-process
     `virtual` one.  `can_log`: a .asc, .blf or .log file written by python-can's `can.Logger`,
-    readable with `can.LogReader`.  Other keywords go to `PowerCubeChain`.
+    readable with `can.LogReader`.  `enable` False: open only (module doc: start-up).  Other
+    keywords go to `PowerCubeChain`.
     """
     if can_log is not None and Path(can_log).suffix.lower() not in LOG_SUFFIXES:
         raise ValueError(f"can_log {str(can_log)!r}: suffix must be one of {', '.join(LOG_SUFFIXES)}")
@@ -534,5 +722,5 @@ def open_powercube(interface: str | None = None, channel=None, bitrate: int | No
     info = {k: config.get(k) for k in ("interface", "channel", "bitrate")}
     if watchdog is None:
         watchdog = info["interface"] != "virtual"
-    return PowerCubeChain(bus, module_ids, home=home, watchdog=watchdog, max_speed=max_speed, log=log,
-                          owns_bus=True, bus_info=info, **chain_kwargs)  # closes both on failure
+    return PowerCubeChain(bus, module_ids, home=home, watchdog=watchdog, log=log, owns_bus=True, bus_info=info,
+                          enable=enable, **chain_kwargs)  # closes both on failure

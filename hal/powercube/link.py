@@ -25,10 +25,11 @@ broadcast (0x100), that this link did not send comes from another master: `BusCo
 naming the module (the answer its request will get is then expected, and dropped).  Some
 interfaces hand a sender its own frames back (udp_multicast does; socketcan with
 receive_own_messages).  A request's echo comes before its answer, so the first answer tells
-(`echoes`): on a bus that echoes, a frame equal to one sent in the last `echo_window` s and
-not yet echoed is taken for that echo (another master's identical frame inside that window
-goes unnoticed, its first different one does not); on a bus that does not, every such frame
-is another master's.
+(`echoes`): on a bus that echoes, a frame equal to one of the last `echo_frames` frames sent and
+not yet echoed is taken for that echo — matched by content in a window counted in frames, not in
+seconds, so an echo read late (a loaded host, a loop that paused) is still known as ours; another
+master's frame identical to one of ours still in flight goes unnoticed, its first different one
+does not.  On a bus that does not echo, every such frame is another master's.
 
 Bus failures: `bus.send` / `bus.recv` raising (can.CanError, OSError: bus-off, a full
 transmit buffer, the interface gone) become `BusError` naming the frame or the operation.
@@ -94,15 +95,15 @@ class CanLink:
 
     `modules`: the ids whose put/get frames only this link may send (set by the chain)."""
 
-    def __init__(self, bus: can.BusABC, log: can.Listener | None = None, *, echo_window: float = 1.0,
+    def __init__(self, bus: can.BusABC, log: can.Listener | None = None, *, echo_frames: int = 1024,
                  memory: float = 5.0):
         self.bus = bus
         self.log = log
         self.modules: frozenset[int] = frozenset()
-        self.echo_window, self.memory = float(echo_window), float(memory)
+        self.echo_frames, self.memory = int(echo_frames), float(memory)
         self._asked: dict[int, collections.deque[_Asked]] = {}
         self._echoes: dict[tuple[int, bytes], collections.deque[int]] = {}
-        self._sent: collections.deque[tuple[float, int, tuple[int, bytes]]] = collections.deque()
+        self._sent: collections.deque[tuple[int, tuple[int, bytes]]] = collections.deque()
         #: Whether the bus hands this link its own frames back: None until the first answer tells.
         self.echoes: bool | None = None
         self._seq = itertools.count()
@@ -125,8 +126,11 @@ class CanLink:
         seq = next(self._seq)
         ident = (frame.id, bytes(frame.data))
         if self.echoes is not False:
-            self._sent.append((now, seq, ident))
+            sent = self._sent
+            sent.append((seq, ident))
             self._echoes.setdefault(ident, collections.deque()).append(seq)
+            if len(sent) > self.echo_frames:
+                self._forget_sent(*sent.popleft())
         if key is not None:
             self._asked.setdefault(key[0], collections.deque()).append(_Asked(key, xid, now, ident, seq))
         if self.log is not None:
@@ -210,16 +214,15 @@ class CanLink:
             self._echoes.clear()
             self._sent.clear()
 
+    def _forget_sent(self, seq: int, ident: tuple[int, bytes]) -> None:
+        """A frame leaves the echo window: its echo, if still to come, would now be another master's."""
+        seqs = self._echoes.get(ident)
+        if seqs and seqs[0] == seq:
+            seqs.popleft()
+            if not seqs:
+                del self._echoes[ident]
+
     def _expire(self, now: float) -> None:
-        horizon = now - self.echo_window
-        sent = self._sent
-        while sent and sent[0][0] < horizon:
-            _, seq, ident = sent.popleft()
-            seqs = self._echoes.get(ident)
-            if seqs and seqs[0] == seq:
-                seqs.popleft()
-                if not seqs:
-                    del self._echoes[ident]
         horizon = now - self.memory
         for module in [m for m, q in self._asked.items() if not q or q[0].t < horizon]:
             queue = self._asked[module]
