@@ -353,21 +353,6 @@ def test_missing_tpdo_is_a_communication_timeout(rig, monkeypatch):
     assert_recovers(rig)
 
 
-def test_close_sends_nothing_and_the_drives_stop_on_their_own():
-    with Rig(heartbeat_timeout=0.2) as rig:
-        _close(rig)
-
-
-def _close(rig):
-    rig.heard()
-    rig.robot.close()
-    rig.robot = None
-    until(lambda: all(s is State.FAULT for s in rig.states().values()), "heartbeat consumer fault")
-    assert all(rig.emu.drive(n).error_code == 0x8130 for n in rig.node_ids)
-    sent_by_master = [f for f in rig.heard() if f[0] in (0x00, 0x80) or 0x200 < f[0] < 0x280 or 0x600 < f[0] < 0x680]
-    assert sent_by_master == []
-
-
 # ---------------------------------------------------------------- another EDS, bad configuration
 def foreign_eds(path, **changes):
     """The built-in EDS with other defaults: {section: value}."""
@@ -423,5 +408,5 @@ def test_bad_configuration_is_refused():
         Rig(master_id=2)
     with pytest.raises(ValueError, match="EDS file 'nope.eds' does not exist"):
         Rig(eds="nope.eds")
-    with pytest.raises(ValueError, match="max_speed"):
-        Rig(max_speed=0.0)
+    with pytest.raises(TypeError, match="max_speed"):    # the servo loop scales the limits, once
+        Rig(max_speed=0.5)

@@ -1,61 +1,88 @@
 """`Cia402Chain`: a `hal.Robot` over CiA 402 drives on a CANopen bus, built on `canopen`.
 
-Start-up (also what `reset()` runs; only the forced homing differs):
-1. NMT reset communication of every node; wait for each boot-up message.
-2. Heartbeat: the producer time 0x1017 is written and a heartbeat awaited from every node;
-   from then on a node silent for longer than `heartbeat_timeout` is a fault.  The master
-   (node `master_id`) produces its own heartbeat, and every drive with a 0x1016 consumes
-   it, so drives stop by themselves when the master goes away.
-3. Identity 0x1018 is read and logged; 0x1000 must name profile 402 and 0x6502 support
-   PP, homing and CSP.
-4. Units from the factor group 0x608F/0x6091 (`hal.cia402.units`) unless
-   `counts_per_radian` is given; the software position limits 0x607D are written from
-   `limits` (rounded inwards) and read back; the velocity limit is the smaller of
-   `limits.max_velocity` and the drive's 0x607F, times `max_speed`; the acceleration limit
-   the drive's 0x60C5 (or `max_acceleration` if smaller).
-5. PDO mapping by SDO (canopen `PdoMap.save`): RPDO1 = controlword 0x6040, target
-   position 0x607A, mode 0x6060; TPDO1 = statusword 0x6041, position actual 0x6064, mode
-   display 0x6061; both synchronous (transmission type 1); every other PDO disabled.
-6. NMT start; the state machine to OPERATION ENABLED (fault reset by the controlword's
-   bit 7 edge, shutdown → switch on → enable operation) in homing mode (6).  A drive that is
-   not referenced (statusword bit 12 clear in homing mode) is refused (`NodeError` naming
-   it) unless `home=True`: those drives are then homed.  Then cyclic synchronous position
-   mode (8).  `home()` homes every drive.
+Opening (`enable=False`; `hal.base`: start-up in two steps) only reads, by SDO upload (served in
+PRE-OPERATIONAL and OPERATIONAL, so no NMT command is needed): device type 0x1000 (profile
+402), supported drive modes 0x6502 (CSP and profile position needed), identity 0x1018,
+statusword, mode display, position 0x6064, error code 0x603F, the factor group 0x608F/0x6091,
+and the optional objects the run may use (0x1016, 0x1017, 0x607D, 0x607F, 0x6084, 0x606C,
+0x60C5, 0x60FF: an SDO abort 0x06020000/0x06090011 means "not there").  The NMT state comes
+from the drives' heartbeats when they produce one (0x1017 > 0).  Nothing is written, no NMT
+command, SYNC, PDO or heartbeat is sent.  `describe()` shows each drive (state: ready, halted
+(QUICK STOP ACTIVE), fault, disabled (SWITCH ON DISABLED, NOT READY TO SWITCH ON); flags: the
+statusword's names, CiA 402 state first); `needs_reset()` names the drives in FAULT (error code,
+EMCY if one was heard) or QUICK STOP ACTIVE.
+
+`enable(reset, home)` (after the operator's yes) refuses a faulted or quick-stopped chain unless
+`reset=True` (`RobotHalted` naming the nodes), and `home=True` unless every drive has homing
+mode; then:
+1. the master heartbeat starts (its own thread, `heartbeat_period`); NMT reset communication of
+   every node, each boot-up message awaited;
+2. producer heartbeat 0x1017 written and a heartbeat awaited from every node; from then on a node
+   silent for longer than `heartbeat_timeout` (default `DEFAULT_HEARTBEAT_TIMEOUT`, sized for a
+   loaded host) is a fault, and every drive with a 0x1016 consumes the master's heartbeat with
+   that time, so drives stop by themselves when the master goes away;
+3. software position limits 0x607D written from `limits` (rounded inwards) and read back, where
+   the drive has them (else the chain's own checks alone keep the limits);
+4. PDO mapping by SDO (canopen `PdoMap.save`): RPDO1 = controlword 0x6040, target position
+   0x607A, mode 0x6060; TPDO1 = statusword 0x6041, position actual 0x6064, mode display 0x6061;
+   both synchronous (transmission type 1); every other PDO disabled;
+5. NMT start; the state machine to OPERATION ENABLED (a fault reset — the controlword's bit 7
+   edge — only with `reset=True`) in homing mode (6) where the drive has it: one that is not
+   referenced (statusword bit 12 clear) is refused (`NodeError`) unless `home=True`, then homed.
+   A drive without homing mode is taken as referenced (an absolute encoder).  Then cyclic
+   synchronous position mode (8).  `home()` homes every drive.
+Limits: the velocity limit is min(`limits.max_velocity`, the drive's 0x607F) — unscaled, the
+servo loop scales it once; the acceleration limit the drive's 0x60C5 (or `max_acceleration` if
+smaller); a drive without 0x60C5 gets `max_acceleration`, else the model's velocity limit reached
+in `FALLBACK_ACCELERATION_TIME` s (logged).  Without 0x607F the model's velocity limit alone.
 
 A cycle is one RPDO1 to every node, one SYNC, and the TPDO1 of every node awaited
-(`pdo_timeout`): 15 frames for 7 nodes.  `move_to(q, T)` is one cycle with 0x60C2 = T
-(written only when T changes, rounded up to a representable value·10^index): the drives
-reach q one period later, so the servo loop streams one step per period without waiting.
-Besides the base checks, the step acceleration |v − v_prev| / T must stay within the
-acceleration limit (v_prev: the last step's velocity if it ended less than T/2 ago, else 0).
-`point_move` runs profile position mode (1); `set_velocities` profile velocity mode (3).
+(`pdo_timeout`): 15 frames for 7 nodes.  SYNC is produced by the cycle, once per step (it starts
+the drives' next CSP segment; the drives do not watch a SYNC period), the heartbeat by its own
+thread, so neither waits on the loop's compute.  `move_to(q, T)` is one cycle with 0x60C2 = T
+(written only when T changes, rounded up to a representable value·10^index): the drives reach q
+one period later, so the servo loop streams one step per period without waiting.  Besides the
+base checks, the step acceleration |v − v_prev| / T must stay within the acceleration limit
+(v_prev: the last step's velocity if it ended less than T/2 ago, else 0).  `point_move` runs
+profile position mode (1); `set_velocities` profile velocity mode (3, where the drives have it).
 
-Faults: a statusword fault bit, an EMCY, a node's heartbeat missing, a node leaving
-OPERATIONAL, an SDO abort or time-out, a missing TPDO, a bus error (a send refused, an
-error frame, the receive thread failing) → quick stop of every node (controlword 0x0002
-by RPDO and SYNC) and `_latch`, so motion raises `RobotHalted` until `reset()`.  Faults
-met in a command raise typed errors: `DriveFault` (node, 0x603F and EMCY decoded),
-`SdoAbort`, `HeartbeatLost`, `CommunicationTimeout`, `BusError`; those seen in the
-background (EMCY, heartbeat, bus) are found in `faults` and in the halt reason.
-`close()` sends nothing: the master heartbeat ends, and the drives' consumers stop them.
+Faults: a statusword fault bit, an EMCY, a node's heartbeat missing, a node leaving OPERATIONAL,
+an SDO abort or time-out, a missing TPDO, a bus error (a send refused, an error frame, the
+receive thread failing), another master (an NMT command for our nodes, a SYNC or an RPDO of our
+nodes that this master did not send: `SecondMaster`, naming the COB-ID) → quick stop of every
+node (controlword 0x0002 by RPDO and SYNC) and `_latch`, so motion raises `RobotHalted` until
+`reset()`.  Faults met in a command raise typed errors (all `RobotError`s): `DriveFault` (node,
+0x603F and EMCY decoded), `SdoAbort`, `HeartbeatLost`, `CommunicationTimeout`, `BusError`; those
+seen in the background are found in `faults` and in the halt reason.
+
+`close()` (every way out) leaves the drives safe and not faulted: quick stop (standstill awaited),
+then disable voltage and shutdown → READY TO SWITCH ON (power stage off; a drive already in FAULT
+stays so, it is not reset); each 0x1016 consumer the master set is given back the value found at
+opening (0, disabled, if that value watched this master); NMT enter PRE-OPERATIONAL (PDOs no
+longer act); only then the master heartbeat stops and the bus is released.  A chain never
+enabled sends nothing on close.  `can_log` (`open_cia402`) records every frame sent and received
+with python-can's `can.Logger`.
 """
 from __future__ import annotations
 
+import collections
 import functools
 import logging
 import math
 import threading
 import time
+from pathlib import Path
 
 import can
 import canopen
 import numpy as np
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from hal.base import VELOCITY_TOLERANCE, JointState, Robot, check_within, joint_vector
+from hal.base import VELOCITY_TOLERANCE, JointState, Robot, check_timeout, check_within, joint_vector
 from hal.cia402 import od as O
 from hal.cia402.bus import DEFAULT_NODE_IDS, MASTER_ID, bus_config, check_node_ids, new_network
-from hal.cia402.errors import DriveFault, HeartbeatLost, NodeError, SdoAbort
+from hal.cia402.codes import describe_code
+from hal.cia402.errors import DriveFault, HeartbeatLost, NodeError, SdoAbort, SecondMaster
 from hal.cia402.statemachine import (
     CW_CHANGE_IMMEDIATELY,
     CW_FAULT_RESET,
@@ -70,22 +97,46 @@ from hal.cia402.statemachine import (
     statusword_flags,
 )
 from hal.cia402.units import DriveUnits, counts_per_radian
-from hal.errors import BusError, CommunicationTimeout, RobotError
+from hal.errors import BusError, CommunicationTimeout, RobotError, RobotHalted
 from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
 
 logger = logging.getLogger(__name__)
 
 PP, PV, HM, CSP = O.PP, O.PV, O.HM, O.CSP
-_REQUIRED_MODES = {"profile position": O.MODE_BITS[PP], "homing": O.MODE_BITS[HM],
-                   "cyclic synchronous position": O.MODE_BITS[CSP]}   # 0x6502 bits
+#: Modes every drive must support (0x6502 bits): streaming and point moves.
+_REQUIRED_MODES = {"profile position": O.MODE_BITS[PP], "cyclic synchronous position": O.MODE_BITS[CSP]}
 _ENABLE = Command.ENABLE_OPERATION.word
 _QUICK_STOP = Command.QUICK_STOP.word
+_DISABLE_VOLTAGE = Command.DISABLE_VOLTAGE.word
+_SHUTDOWN = Command.SHUTDOWN.word
 _RPDO1 = ((O.CONTROLWORD, 0, 16), (O.TARGET_POSITION, 0, 32), (O.MODES_OF_OPERATION, 0, 8))
 _TPDO1 = ((O.STATUSWORD, 0, 16), (O.POSITION_ACTUAL, 0, 32), (O.MODES_DISPLAY, 0, 8))
-_NMT_START, _NMT_RESET_COMM = 0x01, 0x82
+_NMT_START, _NMT_PRE_OPERATIONAL, _NMT_RESET_COMM = 0x01, 0x80, 0x82
 _NMT_OPERATIONAL = 5
+_NMT_NAMES = {0: "BOOT-UP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
 _FAULT_STATES = (State.FAULT, State.FAULT_REACTION_ACTIVE)
+_STATE_WORDS = {State.FAULT: "fault", State.FAULT_REACTION_ACTIVE: "fault", State.QUICK_STOP_ACTIVE: "halted",
+                State.NOT_READY_TO_SWITCH_ON: "disabled", State.SWITCH_ON_DISABLED: "disabled",
+                State.READY_TO_SWITCH_ON: "ready", State.SWITCHED_ON: "ready", State.OPERATION_ENABLED: "ready"}
+#: SDO abort codes meaning "the drive has no such object / sub-index" (an optional object it lacks).
+_ABSENT = (0x06020000, 0x06090011)
+#: Optional objects read at opening: (index, sub-index).
+_OPTIONAL = ((O.CONSUMER_HEARTBEAT, 1), (O.PRODUCER_HEARTBEAT, None), (O.SOFTWARE_POSITION_LIMIT, 1),
+             (O.MAX_PROFILE_VELOCITY, None), (O.MAX_ACCELERATION, None), (O.PROFILE_DECELERATION, None),
+             (O.VELOCITY_ACTUAL, None), (O.TARGET_VELOCITY, None))
 _POLL = 0.005
+#: python-can log formats accepted for `can_log`.
+LOG_SUFFIXES = (".asc", ".blf", ".log")
+#: Consumer time the master sets in the drives and applies to theirs (s): long enough for a loaded
+#: host (a render or a compile holding the interpreter for a second), short enough to stop an arm
+#: whose master died.
+DEFAULT_HEARTBEAT_TIMEOUT = 2.0
+#: Without 0x60C5 (and no `max_acceleration`): the velocity limit reached in this many seconds.
+FALLBACK_ACCELERATION_TIME = 0.2
+#: How long `close()` waits for the quick stop to reach standstill before it switches the drives off (s).
+STOP_TIMEOUT = 5.0
+#: How long a sent frame may be echoed back (a bus with `receive_own_messages`) and still be ours (s).
+ECHO_WINDOW = 2.0
 
 
 def interpolation_period(duration: float) -> tuple[int, int]:
@@ -102,6 +153,14 @@ def _per_joint(value, n: int) -> np.ndarray | None:
     return None if value is None else np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
 
 
+def _seconds(value, what: str) -> float:
+    """`value` as a positive finite number of seconds (ValueError naming `what`)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"cia402: {what} must be a positive number of seconds, got {value!r}")
+    return float(value)
+
+
 def _sent(fn, what: str):
     """Run a send; a refused send (python-can error, OS error, no bus) becomes `BusError`."""
     try:
@@ -110,56 +169,137 @@ def _sent(fn, what: str):
         raise BusError(f"cannot {what}: {exc}") from None
 
 
-class _BusWatch(can.Listener):
-    """Reports error frames (a failing receive thread is seen by the monitor: `Notifier.exception`)."""
+class _Traffic:
+    """Every frame this master sends goes through `send`: logged (`log`, a python-can writer, also fed
+    the frames received) and, on a bus that echoes sent frames, remembered for `ECHO_WINDOW` s so that
+    its echo is not taken for another master's frame.  Thread-safe (one lock for the log)."""
 
-    def __init__(self, report):
-        self._report = report
+    def __init__(self, network: canopen.Network, log: can.Listener | None, echo: bool):
+        self.network, self.log, self.echo = network, log, echo
+        self._log_lock = threading.Lock()
+        self._sent: collections.deque = collections.deque()
+
+    def send(self, msg: can.Message) -> None:
+        msg.timestamp = time.time()
+        with self.network.send_lock:
+            if self.network.bus is None:
+                raise RuntimeError("not connected to a CAN bus")
+            self.network.bus.send(msg)
+            if self.echo:
+                self._sent.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
+        self.record(msg)
+
+    def record(self, msg: can.Message) -> None:
+        if self.log is not None:
+            with self._log_lock:
+                self.log.on_message_received(msg)
+
+    def is_echo(self, msg: can.Message) -> bool:
+        """True once for each frame this master sent within `ECHO_WINDOW` s that `msg` repeats."""
+        if not self.echo:
+            return False
+        key = (msg.arbitration_id, bytes(msg.data))
+        with self.network.send_lock:
+            now = time.monotonic()
+            while self._sent and now - self._sent[0][0] > ECHO_WINDOW:
+                self._sent.popleft()
+            for k, (_, cob, data) in enumerate(self._sent):
+                if (cob, data) == key:
+                    del self._sent[k]
+                    return True
+        return False
+
+    def close(self) -> None:
+        if self.log is not None:
+            with self._log_lock:
+                log, self.log = self.log, None
+                log.stop()
+
+
+class _BusWatch(can.Listener):
+    """Every received frame: logged; error frames reported; an NMT command for our nodes, a SYNC or an
+    RPDO of our nodes that this master did not send reported as `SecondMaster` (once per COB-ID until
+    `reset()`).  A failing receive thread is seen by the monitor (`Notifier.exception`)."""
+
+    def __init__(self, chain: Cia402Chain):
+        self._chain = chain
+        self.reported: set[int] = set()
 
     def on_message_received(self, msg: can.Message) -> None:
+        chain = self._chain
+        chain._traffic.record(msg)
         if msg.is_error_frame:
-            self._report(BusError(f"error frame received (id 0x{msg.arbitration_id:X}, data {bytes(msg.data).hex()})"))
+            chain._background_fault(BusError(f"error frame received (id 0x{msg.arbitration_id:X}, "
+                                              f"data {bytes(msg.data).hex()})"))
+            return
+        what = self.foreign(msg)
+        if what is None or chain._traffic.is_echo(msg) or msg.arbitration_id in self.reported:
+            return
+        self.reported.add(msg.arbitration_id)
+        chain._background_fault(SecondMaster(msg.arbitration_id, what))
+
+    def foreign(self, msg: can.Message) -> str | None:
+        """What `msg` is if it is a master's frame for our nodes (NMT, SYNC, RPDO), else None."""
+        if msg.is_extended_id or msg.is_remote_frame:
+            return None
+        cob, data, ids = msg.arbitration_id, bytes(msg.data), self._chain.node_ids
+        if cob == 0x000 and len(data) >= 2 and (data[1] == 0 or data[1] in ids):
+            return f"NMT command 0x{data[0]:02X} for {'every node' if data[1] == 0 else f'node {data[1]}'}"
+        if cob == 0x080:
+            return "SYNC"
+        if cob & 0x780 in (0x200, 0x300, 0x400, 0x500) and cob & 0x7F in ids:
+            return f"RPDO{(cob >> 8) - 1} of node {cob & 0x7F}"
+        return None
 
 
 class Cia402Chain(Robot):
     """CiA 402 drives `node_ids` (joint 1 first; default 2..8) on a canopen `network`.
 
     `eds`: the EDS describing the drives (default the built-in one).  `limits`: joint limits
-    (default `rigmodel.kinematics.JointLimits` for up to 7 joints).  `owns_network` makes
-    `close()` disconnect it.  Times in seconds.
+    (default `rigmodel.kinematics.JointLimits` for up to 7 joints).  `enable` (default True):
+    run `enable(reset=False, home=home)` at once; False only reads (module doc).  `log`: a
+    python-can writer recording the traffic (closed with the chain).  `owns_network` makes
+    `close()` disconnect it.  Times in seconds; `heartbeat_timeout` (default
+    `DEFAULT_HEARTBEAT_TIMEOUT`) must exceed `heartbeat_period` and be at most 65.535 s.
     """
 
     name = "cia402"
     realtime = True
 
     def __init__(self, network: canopen.Network, node_ids=DEFAULT_NODE_IDS, *, eds=None,
-                 limits: JointLimits | None = None, counts_per_radian=None, max_speed: float = 1.0,
-                 max_acceleration=None, home: bool = False, master_id: int = MASTER_ID, sdo_timeout: float = 0.3,
+                 limits: JointLimits | None = None, counts_per_radian=None, max_acceleration=None,
+                 enable: bool = True, home: bool = False, master_id: int = MASTER_ID, sdo_timeout: float = 0.3,
                  pdo_timeout: float = 0.2, boot_timeout: float = 2.0, heartbeat_period: float = 0.1,
-                 heartbeat_timeout: float = 0.5, enable_timeout: float = 1.0, homing_timeout: float = 60.0,
-                 owns_network: bool = False, bus_info: dict | None = None):
+                 heartbeat_timeout: float = DEFAULT_HEARTBEAT_TIMEOUT, enable_timeout: float = 1.0,
+                 homing_timeout: float = 60.0, log: can.Listener | None = None, owns_network: bool = False,
+                 bus_info: dict | None = None):
         super().__init__()
+        self.enabled = False
         self.network = network
         self._owns_network = owns_network
-        self._heartbeat_task = None
         self._monitor: threading.Thread | None = None
+        self._producer: threading.Thread | None = None
+        self._producer_stop = threading.Event()
         self._watch: _BusWatch | None = None
         self._wake = threading.Event()
-        self._closing = self._running = self._receive_failed = False
+        self._closing = self._running = self._receive_failed = self._driven = False
+        self.bus_info = dict(bus_info or {})
+        self._traffic = _Traffic(network, log, bool(self.bus_info.get("receive_own_messages")
+                                                    or getattr(network.bus, "receive_own_messages", False)))
         self.nodes: list[canopen.RemoteNode] = []
         try:
             self.node_ids = check_node_ids(node_ids, "cia402")
             n = len(self.node_ids)
-            if master_id in self.node_ids or not 1 <= master_id <= 127:
+            if isinstance(master_id, bool) or not isinstance(master_id, int) or master_id in self.node_ids \
+                    or not 1 <= master_id <= 127:
                 raise ValueError(f"cia402: master id {master_id} must be in 1..127 and not a drive's node id")
-            if not 0 < max_speed <= 1:
-                raise ValueError(f"cia402: max_speed must be in (0, 1], got {max_speed}")
-            for key, value in (("sdo_timeout", sdo_timeout), ("pdo_timeout", pdo_timeout),
-                               ("boot_timeout", boot_timeout), ("heartbeat_period", heartbeat_period),
-                               ("enable_timeout", enable_timeout), ("homing_timeout", homing_timeout)):
-                if not value > 0:
-                    raise ValueError(f"cia402: {key} must be > 0 s, got {value}")
-            if not 0.001 <= heartbeat_period <= 65.535 or not heartbeat_period < heartbeat_timeout <= 65.535:
+            sdo_timeout, pdo_timeout = _seconds(sdo_timeout, "sdo_timeout"), _seconds(pdo_timeout, "pdo_timeout")
+            boot_timeout, enable_timeout = _seconds(boot_timeout, "boot_timeout"), _seconds(enable_timeout,
+                                                                                          "enable_timeout")
+            homing_timeout = _seconds(homing_timeout, "homing_timeout")
+            heartbeat_period = _seconds(heartbeat_period, "heartbeat_period")
+            heartbeat_timeout = _seconds(heartbeat_timeout, "heartbeat_timeout")
+            if not 0.001 <= heartbeat_period < heartbeat_timeout <= 65.535:
                 raise ValueError(f"cia402: need 0.001 s ≤ heartbeat_period ({heartbeat_period} s) < heartbeat_timeout "
                                  f"({heartbeat_timeout} s) ≤ 65.535 s")
             if limits is None:
@@ -170,16 +310,19 @@ class Cia402Chain(Robot):
                 raise ValueError(f"cia402: {n} nodes but limits for {limits.lower.shape[0]} joints")
             self._configured_limits = self._limits = limits
             self._cpr_given, self._acc_given = _per_joint(counts_per_radian, n), _per_joint(max_acceleration, n)
-            self.max_speed, self.master_id, self.home_unreferenced = float(max_speed), int(master_id), bool(home)
+            self.master_id, self.home_unreferenced = int(master_id), bool(home)
             self.sdo_timeout, self.pdo_timeout, self.boot_timeout = sdo_timeout, pdo_timeout, boot_timeout
             self.heartbeat_period, self.heartbeat_timeout = heartbeat_period, heartbeat_timeout
             self.enable_timeout, self.homing_timeout = enable_timeout, homing_timeout
-            self.bus_info = dict(bus_info or {})
             self.units = DriveUnits(self._cpr_given if self._cpr_given is not None else np.ones(n))
             self.max_acceleration = np.full(n, np.inf)
             #: Every fault met (typed errors), oldest first; cleared by `reset()`.
             self.faults: list[RobotError] = []
             self.identities: list[dict] = []
+            #: Per node: the optional objects it has ((index, sub-index) of `_OPTIONAL`) and their values.
+            self.optional: list[dict] = [{} for _ in range(n)]
+            self._modes_supported = np.zeros(n, dtype=np.int64)
+            self._consumer_set: dict[int, int] = {}   # j → the 0x1016:1 found, for nodes whose consumer we set
             self._lock = threading.RLock()
             self._cond = threading.Condition()
             self._sw = np.zeros(n, dtype=np.int64)
@@ -188,10 +331,10 @@ class Cia402Chain(Robot):
             self._fresh: set[int] = set()
             self._booted: set[int] = set()
             self._hb_time = np.full(n, -np.inf)
-            self._hb_state = np.zeros(n, dtype=np.int64)
+            self._hb_state = np.full(n, -1, dtype=np.int64)
             self._hb_lost: set[int] = set()
             self._cw = [0] * n
-            self._mode = HM
+            self._mode: int | np.ndarray = HM
             self._quick_stop_due = threading.Event()
             self._period: tuple[int, int] | None = None
             self._profile: tuple | None = None
@@ -203,16 +346,19 @@ class Cia402Chain(Robot):
                 node.nmt.add_heartbeat_callback(functools.partial(self._on_heartbeat, j))
                 node.emcy.add_callback(functools.partial(self._on_emcy, j))
                 self.nodes.append(node)
-            self._watch = _BusWatch(self._background_fault)
+            self._network_send = self.network.send_message
+            self.network.send_message = self._send_message   # SDO, NMT: logged and told from a foreign master's
+            self._watch = _BusWatch(self)
             if self.network.notifier is not None:
                 self.network.notifier.add_listener(self._watch)
             else:
                 self.network.listeners.append(self._watch)
-            self._heartbeat_task = self._send(lambda: self.network.send_periodic(
-                0x700 + self.master_id, [_NMT_OPERATIONAL], heartbeat_period), "start the master heartbeat")
             self._monitor = threading.Thread(target=self._watchdog, name="cia402-monitor", daemon=True)
             self._monitor.start()
-            self._start_up()
+            with self._lock:
+                self._inspect()
+            if enable:
+                self.enable(reset=False, home=home)
         except BaseException:
             self.close()
             raise
@@ -223,27 +369,35 @@ class Cia402Chain(Robot):
         return self._limits
 
     def feedback_positions(self) -> np.ndarray:
-        """Positions from the last TPDO (at the last SYNC), rad; no bus traffic."""
+        """Positions from the last TPDO (at the last SYNC; read by SDO at opening), rad; no bus traffic."""
+        self._check_open()
         with self._cond:
             return self.units.to_radians(self._pos.copy())
 
     def joint_positions(self) -> np.ndarray:
         """Position actual values 0x6064 read by SDO now, rad."""
+        self._check_open()
         with self._lock:
             return self.units.to_radians([self._sdo(j, O.POSITION_ACTUAL) for j in range(len(self.nodes))])
 
     def joint_velocities(self) -> np.ndarray:
-        """Velocity actual values 0x606C read by SDO now, rad/s."""
+        """Velocity actual values 0x606C read by SDO now, rad/s (NodeError for a drive without 0x606C)."""
+        self._check_open()
         with self._lock:
+            for j in range(len(self.nodes)):
+                if (O.VELOCITY_ACTUAL, None) not in self.optional[j]:
+                    raise NodeError(self.node_ids[j], (), "has no velocity actual value 0x606C")
             return self.units.to_radians([self._sdo(j, O.VELOCITY_ACTUAL) for j in range(len(self.nodes))])
 
     def state(self) -> list[JointState]:
-        """Per joint (1..n): position, velocity and the statusword's flag names, read by SDO."""
+        """Per joint (1..n): position, velocity (NaN without 0x606C) and the statusword's flag names, by SDO."""
+        self._check_open()
         out = []
         with self._lock:
             for j in range(len(self.nodes)):
                 sw, mode = self._sdo(j, O.STATUSWORD), self._sdo(j, O.MODES_DISPLAY)
-                pos, vel = self._sdo(j, O.POSITION_ACTUAL), self._sdo(j, O.VELOCITY_ACTUAL)
+                pos = self._sdo(j, O.POSITION_ACTUAL)
+                vel = self._sdo(j, O.VELOCITY_ACTUAL) if (O.VELOCITY_ACTUAL, None) in self.optional[j] else math.nan
                 cpr = self.units.counts_per_radian[j]
                 out.append(JointState(j + 1, pos / cpr, vel / cpr, statusword_flags(sw, mode)))
         return out
@@ -267,6 +421,11 @@ class Cia402Chain(Robot):
     def _set_velocities(self, qd: np.ndarray) -> None:
         with self._lock:
             self._refuse_if_halted()
+            for j in range(len(self.nodes)):
+                if not self._modes_supported[j] >> O.MODE_BITS[PV] & 1 or \
+                        (O.TARGET_VELOCITY, None) not in self.optional[j]:
+                    raise NodeError(self.node_ids[j], (), "has no profile velocity mode (0x6502 bit 2, 0x60FF): "
+                                    "set_velocities is not available")
             counts = self.units.rate_to_counts(qd)
             for j in range(len(self.nodes)):
                 self._sdo(j, O.TARGET_VELOCITY, value=int(counts[j]))
@@ -275,8 +434,10 @@ class Cia402Chain(Robot):
     def point_move(self, q, speed: float = 0.5, timeout: float | None = None) -> None:
         """Profile position mode: each joint to q at `speed` × its velocity limit (acceleration
         at its limit); returns when every drive reports target reached, then back to CSP."""
-        if not 0 < speed <= 1:
-            raise ValueError(f"point_move: speed must be in (0, 1], got {speed}")
+        if isinstance(speed, bool) or not isinstance(speed, (int, float, np.integer, np.floating)) \
+                or not 0 < speed <= 1:
+            raise ValueError(f"point_move: speed must be in (0, 1], got {speed!r}")
+        timeout = check_timeout(timeout, "point_move")
         q = joint_vector(q, self.n_joints, "point_move target")
         self._refuse_if_halted()
         lim = self.limits
@@ -290,7 +451,8 @@ class Cia402Chain(Robot):
                 for j in range(len(self.nodes)):
                     self._sdo(j, O.PROFILE_VELOCITY, value=int(velocity[j]))
                     self._sdo(j, O.PROFILE_ACCELERATION, value=int(acceleration[j]))
-                    self._sdo(j, O.PROFILE_DECELERATION, value=int(acceleration[j]))
+                    if (O.PROFILE_DECELERATION, None) in self.optional[j]:   # else the acceleration serves
+                        self._sdo(j, O.PROFILE_DECELERATION, value=int(acceleration[j]))
                 self._profile = (tuple(velocity), tuple(acceleration))
             targets = self.units.to_counts(q)
             n = len(self.nodes)
@@ -308,68 +470,346 @@ class Cia402Chain(Robot):
         self._commanded = None
 
     def wait(self, timeout: float | None = None) -> bool:
-        """Sleep until the last CSP step has ended; False if `timeout` s passed first."""
+        """Sleep until the last CSP step has ended; False if `timeout` s passed first (`check_timeout`)."""
+        timeout = check_timeout(timeout, "wait")
+        self._check_open()
         left = self._step_end - time.monotonic()
         if timeout is not None and left > timeout:
-            time.sleep(max(timeout, 0.0))
+            time.sleep(timeout)
             return False
         if left > 0:
             time.sleep(left)
         return True
 
+    def keep_alive(self) -> None:
+        """Nothing to refresh: the master heartbeat has its own thread (RobotClosed after close)."""
+        self._check_open()
+
     def _halt(self) -> None:
         with self._lock:
-            self._quick_stop(confirm=True)
+            if self._driven:
+                self._quick_stop(confirm=True)
 
     def _reset(self) -> None:
         with self._lock:
             self.faults.clear()
-            self._start_up()
+            if self._watch is not None:
+                self._watch.reported.clear()
+            self._halt_reason = None
+            self._start_up(clear=True, home=False)
+            self.enabled = True
 
     def _home(self) -> None:
         with self._lock:
+            self._refuse_homing()
             self._set_mode(HM)
             self._run_homing(range(len(self.nodes)))
             self._set_mode(CSP)
 
-    def describe(self) -> dict:
-        return {**super().describe(), "bus": self.bus_info, "nodes": self.identities, "max_speed": self.max_speed,
-                "counts_per_radian": self.units.counts_per_radian.tolist(),
-                "max_acceleration": self.max_acceleration.tolist(),
-                "heartbeat_ms": round(self.heartbeat_period * 1000)}
+    def enable(self, reset: bool = False, home: bool = False) -> None:
+        """Make the chain ready after the operator's yes (module doc); idempotent.  A faulted or quick-stopped
+        chain (`needs_reset()`) only with `reset=True` (else RobotHalted saying why); `home=True` only if every
+        drive has homing mode (else NodeError, before anything is sent)."""
+        self._check_open()
+        with self._lock:
+            why = self.needs_reset()
+            if self.enabled and why is None:
+                return
+            if why is not None and not reset:
+                raise RobotHalted(why)
+            if home:
+                self._refuse_homing()
+            self.faults.clear()
+            if self._watch is not None:
+                self._watch.reported.clear()
+            self._halt_reason = None
+            self._commanded = None
+            self._start_up(clear=reset, home=home)
+            self.enabled = True
 
-    def close(self) -> None:
-        """Stop the monitor and the master heartbeat; disconnect the network if owned.  Sends nothing."""
+    def needs_reset(self) -> str | None:
+        """Why the chain must be reset before it moves, without changing it: a latched halt, and each drive in
+        FAULT (error code 0x603F, the last EMCY heard) or QUICK STOP ACTIVE, by node id; None if none."""
+        self._check_open()
+        with self._lock:
+            reasons = [] if self._halt_reason is None else [self._halt_reason]
+            states = self._states_now()
+            for j, sw in enumerate(states):
+                state = decode_state(int(sw)) if sw is not None else None
+                nid = self.node_ids[j]
+                if state in _FAULT_STATES:
+                    parts = [f"node {nid}: {state.name}"]
+                    code = self._read_error_code(j)
+                    if code:
+                        parts.append(f"error code {describe_code(code)}")
+                    emcy = self.nodes[j].emcy.active[-1] if self.nodes[j].emcy.active else None
+                    if emcy is not None:
+                        parts.append(f"EMCY {describe_code(emcy.code)}")
+                    reasons.append(", ".join(parts))
+                elif state is State.QUICK_STOP_ACTIVE:
+                    reasons.append(f"node {nid}: QUICK_STOP_ACTIVE (stopped by a quick stop)")
+            return "; ".join(dict.fromkeys(reasons)) or None
+
+    def describe(self) -> dict:
+        """The base shape (module doc: state ready / halted / fault / disabled, flags the statusword's names
+        with the CiA 402 state first), plus `nodes` (identity, NMT state where a heartbeat told it), the
+        acceleration limits (°/s²) and the heartbeat times (s)."""
+        self._check_open()
+        with self._lock:
+            d = super().describe()
+            states = self._states_now()
+            with self._cond:
+                modes = self._mode_display.copy()
+            for j, joint in enumerate(d["joints"]):
+                sw = states[j]
+                joint["id"] = self.node_ids[j]
+                if sw is None:
+                    joint["state"], joint["flags"] = "unknown", []
+                    continue
+                state = decode_state(int(sw))
+                joint["state"] = "halted" if self._halt_reason and _STATE_WORDS[state] == "ready" \
+                    else _STATE_WORDS[state]
+                joint["flags"] = list(statusword_flags(int(sw), int(modes[j])))
+            nodes = [{**ident, "nmt": _NMT_NAMES.get(int(self._hb_state[j]))} for j, ident in
+                     enumerate(self.identities)]
+            return {**d, "bus": self.bus_info, "nodes": nodes,
+                    "max_acceleration_deg_s2": [round(float(np.degrees(a)), 3) for a in self.max_acceleration],
+                    "heartbeat_period_s": self.heartbeat_period, "heartbeat_timeout_s": self.heartbeat_timeout}
+
+    def _states_now(self) -> list[int | None]:
+        """Each drive's statusword: from the TPDOs while running, else read by SDO (None if unreadable)."""
+        if self._running:
+            with self._cond:
+                return [int(s) for s in self._sw]
+        out = []
+        for j in range(len(self.nodes)):
+            try:
+                out.append(int(self._sdo_raw(j, O.STATUSWORD, None, None)))
+            except RobotError as exc:
+                logger.warning("node %d: statusword: %s", self.node_ids[j], exc)
+                out.append(None)
+        return out
+
+    def _read_error_code(self, j: int) -> int | None:
+        try:
+            return int(self._sdo_raw(j, O.ERROR_CODE, None, None))
+        except RobotError:
+            return None
+
+    def _refuse_homing(self) -> None:
+        for j in range(len(self.nodes)):
+            if not self._modes_supported[j] >> O.MODE_BITS[HM] & 1:
+                raise NodeError(self.node_ids[j], (), f"supported drive modes 0x{int(self._modes_supported[j]):08X} "
+                                "lack homing, which home=True (--home) needs")
+
+    # ------------------------------------------------------------ closing
+    def _close(self) -> None:
+        """Module doc: quick stop, READY TO SWITCH ON, 0x1016 given back, PRE-OPERATIONAL, heartbeat off, release."""
         self._running = False
+        try:
+            if self._driven and self.network.bus is not None:
+                with self._lock:
+                    self._stop_drives()
+                    self._restore_consumers()
+                    self._nmt_pre_operational()
+        finally:
+            self._release()
+
+    def _nmt_pre_operational(self) -> None:
+        for node in self.nodes:
+            try:
+                _sent(lambda node=node: node.nmt.send_command(_NMT_PRE_OPERATIONAL), "NMT enter pre-operational")
+            except BusError as exc:
+                logger.error("close: %s", exc)
+
+    def _stop_drives(self) -> None:
+        """Quick stop until standstill, then disable voltage and shutdown to READY TO SWITCH ON (faulted drives
+        are left in FAULT); best effort: a failure is logged, the rest still goes out."""
+        n = len(self.nodes)
+
+        def settle(cws, done, timeout, what):
+            deadline = time.monotonic() + timeout
+            while True:
+                with self._cond:
+                    held = self._pos.copy()
+                try:
+                    sw = self._exchange(cws, held, self._mode)
+                except RobotError as exc:
+                    logger.error("close: %s: %s", what, exc)
+                    return
+                states = [decode_state(int(s)) for s in sw]
+                if all(s in _FAULT_STATES or done(s, int(w)) for s, w in zip(states, sw)):
+                    return
+                if time.monotonic() > deadline:
+                    logger.error("close: %s not reached within %.3g s (states %s)", what, timeout,
+                                 ", ".join(f"node {nid} {s.name}" for nid, s in zip(self.node_ids, states)))
+                    return
+                time.sleep(_POLL)
+
+        def standing(state, sw):
+            return state is not State.OPERATION_ENABLED and (state is not State.QUICK_STOP_ACTIVE
+                                                              or bool(sw & SW_TARGET_REACHED))
+        settle([_QUICK_STOP] * n, standing, STOP_TIMEOUT, "quick stop standstill")
+        settle([_DISABLE_VOLTAGE] * n, lambda s, w: s in (State.SWITCH_ON_DISABLED, State.NOT_READY_TO_SWITCH_ON),
+               self.enable_timeout, "disable voltage")
+        settle([_SHUTDOWN] * n, lambda s, w: s is State.READY_TO_SWITCH_ON, self.enable_timeout, "shutdown")
+        logger.info("close: nodes %s quick-stopped and shut down (READY TO SWITCH ON)",
+                    ", ".join(map(str, self.node_ids)))
+
+    def _restore_consumers(self) -> None:
+        """Give each heartbeat consumer 0x1016:1 the master set back the value found (0 if it watched us)."""
+        for j, found in list(self._consumer_set.items()):
+            value = 0 if (found >> 16 & 0x7F) == self.master_id else found
+            try:
+                self._sdo_raw(j, O.CONSUMER_HEARTBEAT, 1, value)
+                del self._consumer_set[j]
+            except RobotError as exc:
+                logger.error("close: node %d: heartbeat consumer 0x1016:1 not restored: %s", self.node_ids[j], exc)
+
+    def _release(self) -> None:
+        """Stop the monitor and the master heartbeat; detach from (or disconnect) the network; close the log."""
         self._closing = True
         if self._monitor is not None:
             self._wake.set()
             self._monitor.join()
             self._monitor = None
-        if self._heartbeat_task is not None:
-            self._heartbeat_task.stop()
-            self._heartbeat_task = None
-        if self._owns_network:
-            self._owns_network = False
-            try:
-                self.network.disconnect()
-            except can.CanError as exc:   # canopen re-raises a failure of its receive thread
-                logger.warning("disconnect: %s", exc)
-            return
-        for node in self.nodes:
-            if self.network.nodes.get(node.id) is node:
-                del self.network[node.id]
-        self.nodes = []
-        if self._watch is not None and self.network.notifier is not None:
-            self.network.notifier.remove_listener(self._watch)
+        self._stop_heartbeat()
+        if getattr(self, "_network_send", None) is not None:
+            self.network.send_message = self._network_send
+        try:
+            if self._owns_network:
+                self._owns_network = False
+                try:
+                    self.network.disconnect()
+                except can.CanError as exc:   # canopen re-raises a failure of its receive thread
+                    logger.warning("disconnect: %s", exc)
+                return
+            for node in self.nodes:
+                if self.network.nodes.get(node.id) is node:
+                    del self.network[node.id]
+            self.nodes = []
+            if self._watch is not None:
+                if self.network.notifier is not None:
+                    self.network.notifier.remove_listener(self._watch)
+                elif self._watch in self.network.listeners:
+                    self.network.listeners.remove(self._watch)
+        finally:
+            self._traffic.close()
 
-    # ------------------------------------------------------------ start-up
-    def _start_up(self) -> None:
+    # ------------------------------------------------------------ opening: reads only
+    def _inspect(self) -> None:
+        """Module doc, opening: identities, modes, units, optional objects, limits, states; SDO uploads only."""
+        n = len(self.nodes)
+        since = time.monotonic()
+        self.identities = [self._identify(j) for j in range(n)]
+        for j in range(n):
+            for index, sub in _OPTIONAL:
+                value = self._optional(j, index, sub)
+                if value is not None:
+                    self.optional[j][(index, sub)] = value
+        self._read_units_and_limits()
+        positions = [self._sdo(j, O.POSITION_ACTUAL) for j in range(n)]
+        statuswords = [self._sdo(j, O.STATUSWORD) for j in range(n)]
+        modes = [self._sdo(j, O.MODES_DISPLAY) for j in range(n)]
+        with self._cond:   # never held across bus traffic: the TPDO and heartbeat callbacks take it
+            self._pos[:], self._sw[:], self._mode_display[:] = positions, statuswords, modes
+        producing = [self.optional[j].get((O.PRODUCER_HEARTBEAT, None), 0) for j in range(n)]
+        wait = max(producing) * 1.5e-3 + 0.05 if any(producing) else 0.0
+        with self._cond:   # the NMT state, from the heartbeat of each node that produces one
+            self._cond.wait_for(lambda: all(not producing[j] or self._hb_time[j] > since for j in range(n)),
+                                max(0.0, since + wait - time.monotonic()))
+
+    def _optional(self, j: int, index: int, sub: int | None):
+        """An optional object's value, or None when the drive lacks it (not in the EDS, or SDO abort
+        0x06020000 / 0x06090011); the first absence of each object is logged."""
+        od = self.nodes[j].object_dictionary
+        present = index in od and (sub is None or sub in od[index])
+        value = None
+        if present:
+            try:
+                value = self._sdo_raw(j, index, sub, None)
+            except SdoAbort as exc:
+                if exc.abort_code not in _ABSENT:
+                    raise self._fail(exc) from None
+            except RobotError as exc:
+                raise self._fail(exc) from None
+        if value is None:
+            logger.info("node %d has no 0x%04X%s (optional)", self.node_ids[j], index, "" if sub is None else
+                        f":{sub:02X}")
+        return value
+
+    def _identify(self, j: int) -> dict:
+        nid = self.node_ids[j]
+        device_type = self._sdo(j, O.DEVICE_TYPE)
+        if device_type & 0xFFFF != O.DRIVE_PROFILE:
+            raise self._fail(NodeError(nid, (), f"device type 0x{device_type:08X} is not a CiA 402 drive"))
+        modes = self._sdo(j, O.SUPPORTED_DRIVE_MODES)
+        self._modes_supported[j] = modes
+        missing = [name for name, bit in _REQUIRED_MODES.items() if not modes >> bit & 1]
+        if missing:
+            raise self._fail(NodeError(nid, (), f"supported drive modes 0x{modes:08X} lack {', '.join(missing)}"))
+        ident = {"node": nid, "vendor_id": self._sdo(j, O.IDENTITY, 1)}
+        for sub, key in ((2, "product_code"), (3, "revision"), (4, "serial")):   # optional in CiA 301
+            value = self._optional(j, O.IDENTITY, sub)
+            if value is not None:
+                ident[key] = value
+        ident["modes"] = f"0x{modes:08X}"
+        logger.info("node %d: %s", nid, ", ".join(f"{k} {v}" for k, v in ident.items() if k != "node"))
+        return ident
+
+    def _read_units_and_limits(self) -> None:
+        """Units from the factor group (or `counts_per_radian`); velocity limit min(model, 0x607F); acceleration
+        limit 0x60C5 (min with `max_acceleration`), else `max_acceleration`, else the model's velocity limit
+        reached in `FALLBACK_ACCELERATION_TIME` s."""
+        n = len(self.nodes)
+        if self._cpr_given is None:
+            factors = []
+            for j in range(n):
+                od = self.nodes[j].object_dictionary
+                if O.POSITION_ENCODER_RESOLUTION not in od or O.GEAR_RATIO not in od:
+                    raise self._fail(NodeError(self.node_ids[j], (), "has no factor group 0x608F/0x6091: give "
+                                               "counts_per_radian"))
+                factors.append(counts_per_radian(
+                    self._sdo(j, O.POSITION_ENCODER_RESOLUTION, 1), self._sdo(j, O.POSITION_ENCODER_RESOLUTION, 2),
+                    self._sdo(j, O.GEAR_RATIO, 1), self._sdo(j, O.GEAR_RATIO, 2)))
+            self.units = DriveUnits(factors)
+        lim = self._configured_limits
+        self.units.to_counts(lim.lower), self.units.to_counts(lim.upper)   # INTEGER32 range check
+        velocity = lim.max_velocity.copy()
+        acceleration = np.full(n, np.nan)
+        for j in range(n):
+            nid, have = self.node_ids[j], self.optional[j]
+            if (O.MAX_PROFILE_VELOCITY, None) in have:
+                v = have[(O.MAX_PROFILE_VELOCITY, None)] / self.units.counts_per_radian[j]
+                if not v > 0:
+                    raise self._fail(NodeError(nid, (), "max profile velocity 0x607F must be positive"))
+                velocity[j] = min(velocity[j], v)
+            else:
+                logger.info("node %d: no 0x607F: the model's velocity limit %.4g rad/s applies", nid, velocity[j])
+            if (O.MAX_ACCELERATION, None) in have:
+                a = have[(O.MAX_ACCELERATION, None)] / self.units.counts_per_radian[j]
+                if not a > 0:
+                    raise self._fail(NodeError(nid, (), "max acceleration 0x60C5 must be positive"))
+                acceleration[j] = a if self._acc_given is None else min(a, self._acc_given[j])
+            else:
+                acceleration[j] = (self._acc_given[j] if self._acc_given is not None
+                                   else velocity[j] / FALLBACK_ACCELERATION_TIME)
+                logger.warning("node %d has no max acceleration 0x60C5: %.4g rad/s² is used (%s)", nid,
+                               acceleration[j], "max_acceleration" if self._acc_given is not None else
+                               f"the velocity limit reached in {FALLBACK_ACCELERATION_TIME} s")
+        self._limits = JointLimits(lim.lower, lim.upper, velocity)
+        self.max_acceleration = acceleration
+
+    # ------------------------------------------------------------ enabling: the writes
+    def _start_up(self, clear: bool, home: bool) -> None:
+        """Module doc, `enable`: steps 1–5.  `clear`: fault reset / leave QUICK STOP ACTIVE allowed."""
         self._running = False
         self._quick_stop_due.clear()
         n = len(self.nodes)
+        self._start_heartbeat()
         with self._cond:
             self._booted.clear()
+        self._driven = True
         for node in self.nodes:
             self._send(lambda node=node: node.nmt.send_command(_NMT_RESET_COMM), "NMT reset communication")
         self._wait_nodes(lambda j: j in self._booted, self.boot_timeout,
@@ -383,13 +823,16 @@ class Cia402Chain(Robot):
                          lambda j: HeartbeatLost(self.node_ids[j], wait, f"node {self.node_ids[j]}: no heartbeat "
                                                  f"within {wait * 1e3:.0f} ms after setting 0x1017"))
         self._hb_lost.clear()
-        self.identities = [self._identify(j) for j in range(n)]
-        self._read_units_and_limits()
+        self._write_limits()
         for j in range(n):
             self._configure_pdos(j)
-            if O.CONSUMER_HEARTBEAT in self.nodes[j].object_dictionary:
+            if (O.CONSUMER_HEARTBEAT, 1) in self.optional[j]:
+                self._consumer_set.setdefault(j, int(self.optional[j][(O.CONSUMER_HEARTBEAT, 1)]))
                 self._sdo(j, O.CONSUMER_HEARTBEAT, 1,
                           value=self.master_id << 16 | round(self.heartbeat_timeout * 1000))
+            else:
+                logger.warning("node %d has no heartbeat consumer 0x1016: it will not stop by itself if this "
+                               "master goes away", self.node_ids[j])
         started = time.monotonic()
         for node in self.nodes:
             self._send(lambda node=node: node.nmt.send_command(_NMT_START), "NMT start")
@@ -397,16 +840,17 @@ class Cia402Chain(Robot):
                          lambda j: self._not_started(j, started, wait))
         positions = [self._sdo(j, O.POSITION_ACTUAL) for j in range(n)]
         statuswords = [self._sdo(j, O.STATUSWORD) for j in range(n)]
-        with self._cond:   # never held across bus traffic: the TPDO and heartbeat callbacks take it
+        with self._cond:
             self._pos[:], self._sw[:] = positions, statuswords
         self._cw = [0] * n
-        self._enable(HM)
-        to_home = [j for j in range(n) if not self._sw[j] & SW_OMS_12]
-        if to_home and not self.home_unreferenced:
+        homing = np.array([bool(self._modes_supported[j] >> O.MODE_BITS[HM] & 1) for j in range(n)])
+        self._enable(np.where(homing, HM, CSP), clear)
+        to_home = [j for j in range(n) if homing[j] and not self._sw[j] & SW_OMS_12]
+        if to_home and not home:
             j = to_home[0]
             raise self._fail(NodeError(self.node_ids[j], statusword_flags(int(self._sw[j]), HM),
                                        "is not referenced (homing attained bit clear in homing mode); "
-                                       "open with home=True to home it"))
+                                       "enable with home=True (--home) to home it"))
         if to_home:
             logger.info("homing node(s) %s", ", ".join(str(self.node_ids[j]) for j in to_home))
             self._run_homing(to_home)
@@ -417,54 +861,59 @@ class Cia402Chain(Robot):
             raise self.faults[0]
         self._running = True
 
-    def _not_started(self, j: int, started: float, wait: float) -> RobotError:
-        nid = self.node_ids[j]
-        if self._hb_time[j] <= started:
-            return HeartbeatLost(nid, wait, f"node {nid}: no heartbeat within {wait * 1e3:.0f} ms after NMT start")
-        return CommunicationTimeout(f"node {nid}: not OPERATIONAL within {wait * 1e3:.0f} ms after NMT start "
-                                    f"(NMT state {self._hb_state[j]})")
-
-    def _identify(self, j: int) -> dict:
-        nid = self.node_ids[j]
-        device_type = self._sdo(j, O.DEVICE_TYPE)
-        if device_type & 0xFFFF != O.DRIVE_PROFILE:
-            raise self._fail(NodeError(nid, (), f"device type 0x{device_type:08X} is not a CiA 402 drive"))
-        modes = self._sdo(j, O.SUPPORTED_DRIVE_MODES)
-        missing = [name for name, bit in _REQUIRED_MODES.items() if not modes >> bit & 1]
-        if missing:
-            raise self._fail(NodeError(nid, (), f"supported drive modes 0x{modes:08X} lack {', '.join(missing)}"))
-        ident = {"node": nid, **{key: self._sdo(j, O.IDENTITY, sub) for sub, key in
-                                 ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial"))}}
-        logger.info("node %d: vendor 0x%08X, product 0x%08X, revision 0x%08X, serial %d", nid, ident["vendor_id"],
-                    ident["product_code"], ident["revision"], ident["serial"])
-        return ident
-
-    def _read_units_and_limits(self) -> None:
-        n = len(self.nodes)
-        if self._cpr_given is None:
-            self.units = DriveUnits([counts_per_radian(
-                self._sdo(j, O.POSITION_ENCODER_RESOLUTION, 1), self._sdo(j, O.POSITION_ENCODER_RESOLUTION, 2),
-                self._sdo(j, O.GEAR_RATIO, 1), self._sdo(j, O.GEAR_RATIO, 2)) for j in range(n)])
+    def _write_limits(self) -> None:
+        """0x607D from `limits`, rounded inwards, read back, where the drive has it."""
         cpr = self.units.counts_per_radian
         lim = self._configured_limits
         lo, hi = np.ceil(lim.lower * cpr).astype(np.int64), np.floor(lim.upper * cpr).astype(np.int64)
-        self.units.to_counts(lim.lower), self.units.to_counts(lim.upper)   # INTEGER32 range check
-        for j in range(n):
+        for j in range(len(self.nodes)):
+            if (O.SOFTWARE_POSITION_LIMIT, 1) not in self.optional[j]:
+                logger.info("node %d has no software position limits 0x607D: the chain's checks alone keep "
+                            "the limits", self.node_ids[j])
+                continue
             self._sdo(j, O.SOFTWARE_POSITION_LIMIT, 1, value=int(lo[j]))
             self._sdo(j, O.SOFTWARE_POSITION_LIMIT, 2, value=int(hi[j]))
             back = (self._sdo(j, O.SOFTWARE_POSITION_LIMIT, 1), self._sdo(j, O.SOFTWARE_POSITION_LIMIT, 2))
             if back != (lo[j], hi[j]):
                 raise self._fail(NodeError(self.node_ids[j], (), f"software position limits 0x607D read back as "
                                            f"{back}, written ({lo[j]}, {hi[j]})"))
-        drive_velocity = self.units.to_radians([self._sdo(j, O.MAX_PROFILE_VELOCITY) for j in range(n)])
-        drive_acceleration = self.units.to_radians([self._sdo(j, O.MAX_ACCELERATION) for j in range(n)])
-        for j in np.flatnonzero((drive_velocity <= 0) | (drive_acceleration <= 0)):
-            raise self._fail(NodeError(self.node_ids[j], (), "max profile velocity 0x607F and max acceleration "
-                                       "0x60C5 must be positive"))
-        self._limits = JointLimits(lim.lower, lim.upper,
-                                   np.minimum(lim.max_velocity, drive_velocity) * self.max_speed)
-        self.max_acceleration = (drive_acceleration if self._acc_given is None
-                                 else np.minimum(drive_acceleration, self._acc_given))
+
+    def _start_heartbeat(self) -> None:
+        """The master heartbeat (0x700 + master id, OPERATIONAL) every `heartbeat_period` s in its own thread,
+        on a fixed schedule (a late beat is sent at once, the missed ones are skipped)."""
+        if self._producer is not None:
+            return
+        self._producer_stop.clear()
+        self._producer = threading.Thread(target=self._produce_heartbeat, name="cia402-heartbeat", daemon=True)
+        self._producer.start()
+
+    def _produce_heartbeat(self) -> None:
+        msg_id, period = 0x700 + self.master_id, self.heartbeat_period
+        due = time.monotonic()
+        failed = False
+        while not self._producer_stop.wait(max(0.0, due - time.monotonic())):
+            try:
+                self._transmit(msg_id, bytes([_NMT_OPERATIONAL]))
+                failed = False
+            except (can.CanError, OSError, RuntimeError) as exc:
+                if not failed:
+                    self._background_fault(BusError(f"cannot send the master heartbeat: {exc}"))
+                failed = True
+            now = time.monotonic()
+            due = max(due + period, now)
+
+    def _stop_heartbeat(self) -> None:
+        if self._producer is not None:
+            self._producer_stop.set()
+            self._producer.join()
+            self._producer = None
+
+    def _not_started(self, j: int, started: float, wait: float) -> RobotError:
+        nid = self.node_ids[j]
+        if self._hb_time[j] <= started:
+            return HeartbeatLost(nid, wait, f"node {nid}: no heartbeat within {wait * 1e3:.0f} ms after NMT start")
+        return CommunicationTimeout(f"node {nid}: not OPERATIONAL within {wait * 1e3:.0f} ms after NMT start "
+                                    f"(NMT state {self._hb_state[j]})")
 
     def _configure_pdos(self, j: int) -> None:
         """RPDO1/TPDO1 as in the module doc, synchronous; every other PDO of the node disabled."""
@@ -496,8 +945,10 @@ class Cia402Chain(Robot):
             self._tpdo_hooked.add(j)
 
     # ------------------------------------------------------------ state machine and modes
-    def _enable(self, mode: int) -> None:
-        """Drive every node to OPERATION ENABLED in `mode`; targets are the actual positions."""
+    def _enable(self, mode, clear: bool) -> None:
+        """Drive every node to OPERATION ENABLED in `mode` (one, or one per node); targets are the actual
+        positions.  A drive in FAULT is fault-reset, one in QUICK STOP ACTIVE taken out of it, only when
+        `clear` (else DriveFault / NodeError)."""
         deadline = time.monotonic() + self.enable_timeout
         sw = self._sw.copy()
         while True:
@@ -505,9 +956,17 @@ class Cia402Chain(Robot):
             if all(s is State.OPERATION_ENABLED for s in states) and np.all(self._mode_display == mode):
                 self._mode = mode
                 return
+            if not clear:
+                for j, state in enumerate(states):
+                    if state in _FAULT_STATES:
+                        raise self._fail(self._drive_fault(j, "in FAULT: not reset without reset=True"))
+                    if state is State.QUICK_STOP_ACTIVE:
+                        raise self._fail(NodeError(self.node_ids[j], statusword_flags(int(sw[j])),
+                                                   "QUICK STOP ACTIVE: not cleared without reset=True"))
             if time.monotonic() > deadline:
+                wanted = np.broadcast_to(mode, self._mode_display.shape)
                 j = next(j for j, s in enumerate(states) if s is not State.OPERATION_ENABLED or
-                         self._mode_display[j] != mode)
+                         self._mode_display[j] != wanted[j])
                 raise self._fail(self._drive_fault(j, f"not OPERATION ENABLED in mode {mode} within "
                                                       f"{self.enable_timeout} s"))
             cws = []
@@ -527,9 +986,9 @@ class Cia402Chain(Robot):
 
     def _set_mode(self, mode: int, targets=None) -> None:
         """Switch every (enabled) node to `mode`, holding where it is (or taking `targets`)."""
-        if mode == self._mode and np.all(self._mode_display == mode):
+        if np.all(self._mode == mode) and np.all(self._mode_display == mode):
             return
-        if self._mode == PV:
+        if np.all(self._mode == PV):
             for j in range(len(self.nodes)):
                 self._sdo(j, O.TARGET_VELOCITY, value=0)
             self._cycle([_ENABLE] * len(self.nodes), self._pos.copy(), self._mode)
@@ -541,7 +1000,7 @@ class Cia402Chain(Robot):
                     self.enable_timeout, f"switch to mode {mode}")
 
     def _ensure_mode(self, mode: int) -> None:
-        if self._mode != mode:
+        if np.any(self._mode != mode):
             self._set_mode(mode)
 
     def _run_homing(self, joints) -> None:
@@ -583,15 +1042,16 @@ class Cia402Chain(Robot):
         return period
 
     # ------------------------------------------------------------ cycles
-    def _exchange(self, cws, targets, mode: int) -> np.ndarray:
-        """RPDO1 to every node, SYNC, every TPDO1 awaited; returns the statuswords.  No side effects
-        on failure (BusError, CommunicationTimeout)."""
+    def _exchange(self, cws, targets, mode) -> np.ndarray:
+        """RPDO1 to every node, SYNC, every TPDO1 awaited; returns the statuswords.  `mode`: one, or one per
+        node.  No side effects on failure (BusError, CommunicationTimeout)."""
         n = len(self.nodes)
+        modes = np.broadcast_to(mode, (n,))
 
         def send():
             for j, node in enumerate(self.nodes):
                 m = node.rpdo.map[1]
-                m.map[0].raw, m.map[1].raw, m.map[2].raw = int(cws[j]), int(targets[j]), int(mode)
+                m.map[0].raw, m.map[1].raw, m.map[2].raw = int(cws[j]), int(targets[j]), int(modes[j])
                 self._transmit(m.cob_id, m.data)
             with self._cond:
                 self._fresh.clear()
@@ -607,7 +1067,7 @@ class Cia402Chain(Robot):
         self._cw = [int(c) for c in cws]
         return sw
 
-    def _cycle(self, cws, targets, mode: int, raise_on_fault: bool = True) -> np.ndarray:
+    def _cycle(self, cws, targets, mode, raise_on_fault: bool = True) -> np.ndarray:
         try:
             sw = self._exchange(cws, targets, mode)
         except RobotError as exc:
@@ -731,11 +1191,16 @@ class Cia402Chain(Robot):
             raise self._fail(exc) from None
 
     def _transmit(self, cob_id: int, data) -> None:
-        """A frame canopen encoded, sent as `Network.send_message` does but without re-raising a failure
-        of the receive thread (the monitor reports that), so a quick stop still goes out."""
-        msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
-        with self.network.send_lock:
-            self.network.bus.send(msg)
+        """A frame canopen encoded, sent as `Network.send_message` does (logged, remembered: `_Traffic`) but
+        without re-raising a failure of the receive thread (the monitor reports that), so a quick stop still
+        goes out."""
+        self._traffic.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+
+    def _send_message(self, can_id: int, data, remote: bool = False) -> None:
+        """`Network.send_message` for canopen's own sends (SDO, NMT) while the chain uses the network."""
+        self._traffic.send(can.Message(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=data,
+                                       is_remote_frame=remote))
+        self.network.check()
 
     def _sdo_raw(self, j: int, index: int, sub: int | None, value):
         """Read (value None) or write an object by SDO; typed errors, no side effects."""
@@ -776,16 +1241,29 @@ class Cia402Chain(Robot):
 
 
 def open_cia402(interface: str | None = None, channel=None, bitrate: int | None = None, node_ids=None, eds=None,
-                bus_options: dict | None = None, home: bool = False, max_speed: float = 1.0, **kw) -> Cia402Chain:
+                bus_options: dict | None = None, can_log: str | Path | None = None, **kw) -> Cia402Chain:
     """Connect a canopen `Network` (python-can gets only the interface, channel, bitrate and
     `bus_options` given; its own configuration supplies the rest) and return a `Cia402Chain`
-    of `node_ids` (default 2..8, joint 1 first) that owns the network.  Other keyword
-    arguments go to `Cia402Chain`."""
+    of `node_ids` (default 2..8, joint 1 first) that owns the network.  `can_log`: a .asc,
+    .blf or .log file written by python-can's `can.Logger` with every frame sent and received
+    (readable with `can.LogReader`).  Other keyword arguments (enable, home, heartbeat_timeout,
+    limits, …) go to `Cia402Chain`."""
+    if can_log is not None and Path(can_log).suffix.lower() not in LOG_SUFFIXES:
+        raise ValueError(f"can_log {str(can_log)!r}: suffix must be one of {', '.join(LOG_SUFFIXES)}")
+    for j in (node_ids if node_ids is not None else ()):
+        if isinstance(j, bool) or not isinstance(j, (int, np.integer)):
+            raise ValueError(f"cia402: node ids must be integers in 1..127, got {j!r}")
+    O.load_od(eds, 1)   # a bad EDS is refused before the bus is opened
     config = bus_config(interface, channel, bitrate, bus_options)
     network = new_network()
     try:
         network.connect(**config)
     except (can.CanError, OSError) as exc:
         raise BusError(f"cannot open the CAN bus {config or '(python-can configuration)'}: {exc}") from None
-    return Cia402Chain(network, DEFAULT_NODE_IDS if node_ids is None else node_ids, eds=eds, home=home,
-                       max_speed=max_speed, owns_network=True, bus_info=config, **kw)
+    try:
+        log = can.Logger(str(can_log)) if can_log is not None else None
+    except BaseException:
+        network.disconnect()
+        raise
+    return Cia402Chain(network, DEFAULT_NODE_IDS if node_ids is None else node_ids, eds=eds, log=log,
+                       owns_network=True, bus_info=config, **kw)   # closes both on failure

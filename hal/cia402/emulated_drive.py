@@ -23,7 +23,10 @@ Modes (0x6060):
   (0x6099:1, 0x609A) whatever the method 0x6098, then the position there becomes the
   home offset 0x607C and the drive is referenced.  An unreferenced drive counts from
   where it was powered up (an incremental encoder); a referenced one reads the true angle.
-Targets beyond the software limits 0x607D are clamped (statusword bit 11).
+Targets beyond the software limits 0x607D are clamped (statusword bit 11).  Optional objects a
+drive's EDS lacks (`hal.cia402.od.minimal_od`) mean: no 0x607F / 0x60C5, no velocity or
+acceleration limit of the drive's own; no 0x607D, only the INTEGER32 range; no 0x605A, option 2.
+A quick stop or a halt (controlword bit 8) received in OPERATION ENABLED is logged as a warning.
 
 Faults (transition 13): the axis brakes with the quick stop deceleration 0x6085 (fault
 reaction active), then FAULT; the drive sends an EMCY and sets 0x603F.  Following error:
@@ -59,6 +62,7 @@ from hal.cia402 import od as O
 from hal.cia402.codes import register_for
 from hal.cia402.statemachine import (
     CW_FAULT_RESET,
+    CW_HALT,
     CW_NEW_SETPOINT,
     CW_RELATIVE,
     SW_INTERNAL_LIMIT,
@@ -68,6 +72,7 @@ from hal.cia402.statemachine import (
     SW_REMOTE,
     SW_TARGET_REACHED,
     SW_VOLTAGE_ENABLED,
+    Command,
     State,
     decode_command,
     transition,
@@ -128,7 +133,7 @@ class EmulatedDrive:
         #: reported position = true position + offset (increments).
         self.offset = 0.0 if referenced else -float(round(true_counts))
         p0 = true_counts + self.offset
-        lo, hi = self._param(O.SOFTWARE_POSITION_LIMIT, 1), self._param(O.SOFTWARE_POSITION_LIMIT, 2)
+        lo, hi = self._limits()
         if self.referenced and not lo <= p0 <= hi:
             raise ValueError(f"emulator: node {node_id}: initial position {initial_position:.6g} rad outside the "
                              f"software position limits [{lo / self.counts_per_radian:.6g}, "
@@ -173,6 +178,13 @@ class EmulatedDrive:
     def _param(self, index: int, subindex: int = 0):
         """A stored (or default) object value, decoded."""
         return self._entry(index, subindex).decode_raw(self.node.get_data(index, subindex))
+
+    def _optional(self, index: int, subindex: int = 0, absent=math.inf):
+        """`_param` of an optional object, or `absent` when the object dictionary lacks it (a minimal
+        drive: no 0x607F / 0x60C5 means no such limit, no 0x607D no software limits, no 0x605A option 2)."""
+        if index not in self.node.object_dictionary:
+            return absent
+        return self._param(index, subindex)
 
     def _on_read(self, index, subindex, od):
         if index not in _LIVE:
@@ -406,8 +418,13 @@ class EmulatedDrive:
         prev, self._cw = self._cw, cw
         edge = bool(cw & CW_FAULT_RESET and not prev & CW_FAULT_RESET)
         old = self.state
-        new, number = transition(old, decode_command(cw), edge, self._param(O.QUICK_STOP_OPTION))
+        command = decode_command(cw)
+        new, number = transition(old, command, edge, self._optional(O.QUICK_STOP_OPTION, absent=2))
+        if cw & CW_HALT and not prev & CW_HALT and self.state is State.OPERATION_ENABLED:
+            logger.warning("node %d: halt received (controlword 0x%04X) in %s", self.id, cw, old.name)
         if number is not None:
+            if command is Command.QUICK_STOP and old is State.OPERATION_ENABLED:
+                logger.warning("node %d: quick stop received (controlword 0x%04X): braking", self.id, cw)
             logger.debug("node %d: transition %d %s → %s", self.id, number, old.name, new.name)
             self.state = new
             if number == 15:
@@ -452,7 +469,7 @@ class EmulatedDrive:
         if self.state is State.FAULT_REACTION_ACTIVE and now >= self.motion.t_end:
             self.state = State.FAULT                                   # transition 14
         elif (self.state is State.QUICK_STOP_ACTIVE and now >= self.motion.t_end
-              and self._param(O.QUICK_STOP_OPTION) <= 4):
+              and self._optional(O.QUICK_STOP_OPTION, absent=2) <= 4):
             self.state = State.SWITCH_ON_DISABLED                      # transition 12
         if self.state is State.OPERATION_ENABLED:
             if abs(self.demand.at(now)[0] - self.motion.at(now)[0]) > self._param(O.FOLLOWING_ERROR_WINDOW):
@@ -509,8 +526,13 @@ class EmulatedDrive:
         self.motion = self.demand = Brake(now, p, v, float(self._param(O.QUICK_STOP_DECELERATION)))
         self._segment_v, self._segment_end = 0.0, -math.inf
 
+    def _limits(self) -> tuple[float, float]:
+        """The software position limits 0x607D (increments), or the INTEGER32 range without them."""
+        return (self._optional(O.SOFTWARE_POSITION_LIMIT, 1, INT32_MIN),
+                self._optional(O.SOFTWARE_POSITION_LIMIT, 2, INT32_MAX))
+
     def _clamped(self, target: float) -> float:
-        lo, hi = self._param(O.SOFTWARE_POSITION_LIMIT, 1), self._param(O.SOFTWARE_POSITION_LIMIT, 2)
+        lo, hi = self._limits()
         self._limit_active = not lo <= target <= hi
         return min(max(target, lo), hi)
 
@@ -525,8 +547,8 @@ class EmulatedDrive:
         p = self.motion.at(now)[0]
         d = self.demand.at(now)[0]
         v_prev = self._segment_v if now <= self._segment_end + 0.5 * period else 0.0
-        dv = self._param(O.MAX_ACCELERATION) * period * (1 + LIMIT_SLACK)
-        vmax = self._param(O.MAX_PROFILE_VELOCITY) * (1 + LIMIT_SLACK)
+        dv = self._optional(O.MAX_ACCELERATION) * period * (1 + LIMIT_SLACK)
+        vmax = self._optional(O.MAX_PROFILE_VELOCITY) * (1 + LIMIT_SLACK)
         v = min(max((target - p) / period, v_prev - dv, -vmax), v_prev + dv, vmax)
         self._moving(now, Linear(now, p, p + v * period, period), Linear(now, d, target, period))
         self._segment_v, self._segment_end = v, now + period
@@ -535,13 +557,13 @@ class EmulatedDrive:
     def _profile_move(self, now: float, relative: bool) -> None:
         p = self.motion.at(now)[0]
         target = float(self._param(O.TARGET_POSITION)) + (self.demand.target if relative else 0.0)
-        velocity = min(self._param(O.PROFILE_VELOCITY), self._param(O.MAX_PROFILE_VELOCITY))
-        acceleration = min(self._param(O.PROFILE_ACCELERATION), self._param(O.MAX_ACCELERATION))
+        velocity = min(self._param(O.PROFILE_VELOCITY), self._optional(O.MAX_PROFILE_VELOCITY))
+        acceleration = min(self._param(O.PROFILE_ACCELERATION), self._optional(O.MAX_ACCELERATION))
         self._moving(now, Trapezoid(now, p, self._clamped(target), max(velocity, 1), max(acceleration, 1)))
 
     def _run_velocity(self, now: float, velocity: int) -> None:
-        vmax = self._param(O.MAX_PROFILE_VELOCITY)
-        lo, hi = self._param(O.SOFTWARE_POSITION_LIMIT, 1), self._param(O.SOFTWARE_POSITION_LIMIT, 2)
+        vmax = self._optional(O.MAX_PROFILE_VELOCITY)
+        lo, hi = self._limits()
         p = self.motion.at(now)[0]
         self._limit_active = False
         self._moving(now, Velocity(now, p, float(min(max(velocity, -vmax), vmax)), lo, hi))

@@ -14,6 +14,10 @@ producer stops, everything else goes on), `inject_following_error` (the axis sta
 commanded motion leaves a following error → fault 0x8611), `inject_emcy(code)` (a drive
 fault with that error code, announced by EMCY), `inject_sdo_abort` (the next SDO
 request(s) are aborted).
+
+`minimal=True` builds every drive with only the mandatory objects plus profile position and
+CSP (`hal.cia402.od.minimal_od`: no homing, no profile velocity, no heartbeat consumer, no
+0x607D / 0x607F / 0x60C5 …), as a standard drive without options is.
 """
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ import numpy as np
 
 from hal.cia402.bus import DEFAULT_NODE_IDS, bus_config, check_node_ids, new_network
 from hal.cia402.emulated_drive import EmulatedDrive
-from hal.cia402.od import load_od
+from hal.cia402.od import load_od, minimal_od
 from hal.cia402.statemachine import State
 
 logger = logging.getLogger(__name__)
@@ -41,10 +45,10 @@ class EmulatedCia402Chain:
 
     `initial_positions` (rad, per joint, default 0), `referenced` (False: the drives count
     from their power-up position until homed), `eds` (default the built-in EDS; one path
-    for every node)."""
+    for every node), `minimal` (drives with the mandatory objects only, module doc)."""
 
     def __init__(self, bus, node_ids=DEFAULT_NODE_IDS, *, eds=None, initial_positions=None,
-                 referenced: bool = True, tick: float = 0.01):
+                 referenced: bool = True, tick: float = 0.01, minimal: bool = False):
         ids = check_node_ids(node_ids, "emulator")
         q0 = np.zeros(len(ids)) if initial_positions is None else np.asarray(initial_positions, float)
         if q0.shape != (len(ids),):
@@ -55,7 +59,9 @@ class EmulatedCia402Chain:
         self.network = new_network(None if self._config is not None else bus)
         self._lock = threading.RLock()
         self._tick = float(tick)
-        self.drives = {nid: EmulatedDrive(nid, load_od(eds, nid), q, referenced=referenced, lock=self._lock,
+        def od(nid):
+            return minimal_od(load_od(eds, nid)) if minimal else load_od(eds, nid)
+        self.drives = {nid: EmulatedDrive(nid, od(nid), q, referenced=referenced, lock=self._lock,
                                           watch_heartbeat=self._watch_heartbeat)
                        for nid, q in zip(ids, q0)}
         for drive in self.drives.values():
@@ -120,6 +126,17 @@ class EmulatedCia402Chain:
             for d in self.drives.values():
                 d.update(now)
             return {nid: d.state for nid, d in self.drives.items()}
+
+    def summary(self) -> dict[int, dict]:
+        """Each node's CiA 402 state name and reported position (degrees) now, e.g. for a final report."""
+        with self._lock:
+            now = time.monotonic()
+            out = {}
+            for nid, d in self.drives.items():
+                d.update(now)
+                counts = d.motion.at(now)[0]
+                out[nid] = {"state": d.state.name, "position_deg": round(float(np.degrees(counts / d.counts_per_radian)), 3)}
+            return out
 
     def drive(self, node: int) -> EmulatedDrive:
         try:
@@ -193,7 +210,7 @@ def start_emulated_chain(interface: str | None, channel, node_ids=None, initial_
                          **kwargs) -> EmulatedCia402Chain:
     """Started `EmulatedCia402Chain` on `can.Bus(interface=…, channel=…, bitrate=…, **bus_options)`
     (only what is given is passed; python-can's configuration supplies the rest).  Default node
-    ids 2..8.  `kwargs` go to `EmulatedCia402Chain` (eds, referenced, tick)."""
+    ids 2..8.  `kwargs` go to `EmulatedCia402Chain` (eds, referenced, tick, minimal)."""
     config = bus_config(interface, channel, bitrate, bus_options)
     chain = EmulatedCia402Chain(config, DEFAULT_NODE_IDS if node_ids is None else node_ids,
                                 initial_positions=initial_positions, **kwargs)

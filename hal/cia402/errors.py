@@ -4,7 +4,7 @@ from __future__ import annotations
 from canopen.sdo.exceptions import SdoAbortedError
 
 from hal.cia402.codes import describe_code, register_names
-from hal.errors import CommunicationTimeout, ModuleError
+from hal.errors import BusError, CommunicationTimeout, ModuleError
 
 
 class NodeError(ModuleError):
@@ -52,3 +52,12 @@ class HeartbeatLost(CommunicationTimeout):
     def __init__(self, node: int, timeout: float, message: str = ""):
         self.node, self.timeout = node, timeout
         super().__init__(message or f"node {node}: no heartbeat within the consumer time {timeout * 1e3:.0f} ms")
+
+
+class SecondMaster(BusError):
+    """Another master drives our nodes: a frame only a master sends (an NMT command for our nodes, a
+    SYNC, an RPDO of one of our nodes) that this master did not send.  `cob_id` names it."""
+
+    def __init__(self, cob_id: int, what: str):
+        self.cob_id = cob_id
+        super().__init__(f"another master on the bus: {what} (COB-ID 0x{cob_id:03X}) that this master did not send")

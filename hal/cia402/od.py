@@ -10,6 +10,7 @@ increments/s² (the factor group 0x608F/0x6091 gives increments per joint revolu
 from __future__ import annotations
 
 import importlib.metadata
+import stat
 from pathlib import Path
 
 import canopen
@@ -86,12 +87,64 @@ def mapping_entry(index: int, subindex: int, bits: int) -> int:
     return index << 16 | subindex << 8 | bits
 
 
+#: Largest EDS file read (bytes): a real one is tens of kB; a bigger file is refused unread.
+MAX_EDS_BYTES = 4 * 1024 * 1024
+
+#: Optional objects (CiA 301, CiA 402-2) a minimal drive lacks: the heartbeat consumer, the quick stop
+#: option, home offset and homing, software position limits, max profile velocity, profile and
+#: max deceleration, max acceleration, target velocity (profile velocity mode).
+OPTIONAL_OBJECTS = (CONSUMER_HEARTBEAT, QUICK_STOP_OPTION, HOME_OFFSET, 0x6098, HOMING_SPEEDS,
+                    HOMING_ACCELERATION, SOFTWARE_POSITION_LIMIT, MAX_PROFILE_VELOCITY, PROFILE_DECELERATION,
+                    MAX_ACCELERATION, MAX_DECELERATION, TARGET_VELOCITY)
+#: 0x6502 of a minimal drive: profile position and cyclic synchronous position only.
+MINIMAL_MODES = 1 << MODE_BITS[PP] | 1 << MODE_BITS[CSP]
+
+
+def _check_eds_file(path: Path) -> None:
+    """ValueError saying what is wrong unless `path` is a readable, non-empty regular file of at most
+    `MAX_EDS_BYTES` with a [DeviceInfo] section (CiA 306: every EDS has one)."""
+    where = f"EDS file {str(path)!r}"
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        raise ValueError(f"{where} does not exist") from None
+    except OSError as exc:
+        raise ValueError(f"{where}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise ValueError(f"{where} is a folder, not an EDS file")
+    if not stat.S_ISREG(info.st_mode):
+        kind = ("a character device" if stat.S_ISCHR(info.st_mode) else "a block device" if stat.S_ISBLK(info.st_mode)
+                else "a pipe" if stat.S_ISFIFO(info.st_mode) else "a socket" if stat.S_ISSOCK(info.st_mode)
+                else "not a regular file")
+        raise ValueError(f"{where} is {kind}, not an EDS file")
+    if info.st_size == 0:
+        raise ValueError(f"{where} is empty, not an EDS file")
+    if info.st_size > MAX_EDS_BYTES:
+        raise ValueError(f"{where} has {info.st_size} bytes, more than an EDS file ({MAX_EDS_BYTES} at most)")
+    try:
+        text = path.read_bytes().decode("latin-1")
+    except OSError as exc:
+        raise ValueError(f"{where}: {exc.strerror or exc}") from None
+    if not any(line.strip().lower() == "[deviceinfo]" for line in text.splitlines()):
+        raise ValueError(f"{where} is not an EDS file: no [DeviceInfo] section")
+
+
 def load_od(eds: str | Path | None, node_id: int) -> canopen.ObjectDictionary:
-    """The object dictionary of node `node_id` from `eds` (the built-in EDS when None)."""
+    """The object dictionary of node `node_id` from `eds` (the built-in EDS when None); ValueError
+    saying what is wrong for a missing, special, empty, oversized or malformed file."""
     path = Path(EDS_FILE if eds is None else eds)
-    if not path.is_file():
-        raise ValueError(f"EDS file {str(path)!r} does not exist")
+    _check_eds_file(path)
     try:
         return canopen.import_od(str(path), node_id)
     except Exception as exc:  # configparser, KeyError, ValueError: a malformed file
         raise ValueError(f"EDS file {str(path)!r}: {type(exc).__name__}: {exc}") from None
+
+
+def minimal_od(od: canopen.ObjectDictionary) -> canopen.ObjectDictionary:
+    """`od` without the `OPTIONAL_OBJECTS` and with supported drive modes `MINIMAL_MODES`: a standard
+    drive with only the mandatory objects plus profile position and CSP (changed in place, returned)."""
+    for index in OPTIONAL_OBJECTS:
+        if index in od:
+            del od[index]
+    od[SUPPORTED_DRIVE_MODES].default = MINIMAL_MODES
+    return od
