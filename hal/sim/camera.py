@@ -1,49 +1,129 @@
 """The pybullet eye-in-hand camera as a `rigmodel.camera.Camera` (source "sim" of `hal.open_camera`).
 
-Each `grab()` renders the scene now, so the frame is always the latest.  With `joints`
-(a callable returning the arm's angles, e.g. a CAN chain's `joint_positions`) the
-scene's arm is first set to those angles: the simulated camera then sees what a camera
-on that arm would — hardware in the loop, across processes and buses.
+Two ways of delivering frames, chosen by what the scene's arm follows:
+
+- **Synchronous** (`joints` None: the simulator's own scene, whose time the loop steps, e.g. the
+  plain simulator trials and `SimRobot`): each `grab()` renders the scene now, so the frame is
+  always of the arm as it is, and a run is the same however slow the render.
+- **Hardware in the loop** (`joints` given, a callable returning the arm's angles, e.g. a CAN
+  chain's `joint_positions`): the simulated camera sees what a camera on that arm would, across
+  processes and buses, and delivers frames as a live camera does (`hal.opencv_camera`, realtime):
+  the render runs beside the loop, which takes the latest frame and never waits on a render
+  longer than it would on a camera's next frame (`fresh_wait`, a 30 fps camera's frame
+  interval), so the loop's period, the chain's watchdog refresh and its bus reads keep their
+  time however slow a render is (a loaded host measured 0.75–1.3 s).  The render is in a
+  process of its own, fed by a thread of the camera: pybullet holds the interpreter lock for
+  the whole of `getCameraImage` (measured: a thread beside a 1.2 s render got no time at all),
+  so a render thread would still stop every other thread of this process.
+
+Hardware in the loop, one `grab()`:
+
+    q = joints()                          read in the caller's thread (the chain's own thread)
+    the scene here is set to q            (checked; the third-person view follows the arm)
+    ask for a render of (q, target pose, board pose)    the newest request replaces an unstarted one
+    wait ≤ fresh_wait for that frame      then take the newest frame rendered, even one returned before
+    the scene's effects (lighting, blur, noise) applied to a frame the first time it is returned
+
+A frame returned again keeps its `Frame.index` (frames count the requests: an index that does
+not change is a repeated frame, and a gap is a request whose render was overtaken);
+`Frame.timestamp` is when its q was read (the exposure).  The first `grab()`, and the first
+after `discard_frames()` (a trial's new start), waits for the frame of its own q, up to
+`timeout`: a frame of where the arm was must not start a run.  `CameraLost` when the newest
+frame is older than `timeout` (renders have stalled), or the render process fails.  Scene
+changes other than the arm's angles (the target's pose, a scenario's dropout) are seen from
+the next frame, as a live camera's exposure lags.
 """
 from __future__ import annotations
 
+import logging
+import math
+import multiprocessing
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from hal.errors import CameraLost
 from hal.sim.scene import SimScene
 from rigmodel.camera import Frame
 
+logger = logging.getLogger(__name__)
+
+#: How long a hardware-in-the-loop grab waits for the frame of its own q: a 30 fps camera's frame interval.
+FRESH_WAIT = 1.0 / 30.0
+#: How long the render process may take to start (spawn, imports, the scene rebuilt).
+START_TIMEOUT = 120.0
+
 
 class SimCamera:
-    """Renders `scene` (RGB) and returns BGR frames, or grey ones with `grey=True`."""
+    """Renders `scene` (RGB) and returns BGR frames, or grey ones with `grey=True`; synchronous or
+    hardware in the loop by `joints` (module doc).  `timeout` and `fresh_wait` (s) are the
+    hardware-in-the-loop bounds."""
 
     def __init__(self, scene: SimScene, *, joints: Callable[[], np.ndarray] | None = None, grey: bool = False,
-                 owns_scene: bool = False):
-        self.scene, self.joints, self.grey = scene, joints, bool(grey)
+                 owns_scene: bool = False, timeout: float = 1.0, fresh_wait: float = FRESH_WAIT):
+        for name, value in (("timeout", timeout), ("fresh_wait", fresh_wait)):
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"sim camera: {name} must be a positive number of seconds, got {value!r}")
+        self.scene, self.grey = scene, bool(grey)
         self.intrinsics = scene.intrinsics
+        self.timeout, self.fresh_wait = float(timeout), float(fresh_wait)
         self._owns_scene = owns_scene
         self._index = 0
+        self._feed: _RenderFeed | None = None
+        self._joints = None
+        self.joints = joints
+
+    @property
+    def joints(self) -> Callable[[], np.ndarray] | None:
+        """The arm's angles the scene follows (hardware in the loop), or None (synchronous)."""
+        return self._joints
+
+    @joints.setter
+    def joints(self, joints: Callable[[], np.ndarray] | None) -> None:
+        if joints is not None and not callable(joints):
+            raise TypeError(f"sim camera: joints must be a callable returning the arm's angles, got {joints!r}")
+        self._joints = joints
+        if joints is not None and self._feed is None:  # started once; kept while joints is set aside
+            self._feed = _RenderFeed(self.scene, self.timeout, self.fresh_wait)
 
     def grab(self) -> Frame:
-        if self.joints is not None:
-            self.scene.set_configuration(self.joints())
-        rgb = self.scene.render()
-        stamp = time.monotonic()
-        image = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY if self.grey else cv2.COLOR_RGB2BGR)
-        self._index += 1
-        return Frame(image, stamp, self._index - 1)
+        if self._joints is None:
+            image = self.scene.render()
+            stamp, index = time.monotonic(), self._index
+            self._index += 1
+        else:
+            q = np.asarray(self._joints(), dtype=float)
+            self.scene.set_configuration(q)
+            image, stamp, index = self._feed.frame(q, self.scene)
+        return Frame(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY if self.grey else cv2.COLOR_RGB2BGR), stamp, index)
+
+    def discard_frames(self) -> None:
+        """Hardware in the loop: the next `grab()` waits for the frame of the q it reads (module doc)."""
+        if self._feed is not None:
+            self._feed.discard()
+
+    @property
+    def worker_pid(self) -> int | None:
+        """The render process's id (hardware in the loop), else None."""
+        return None if self._feed is None else self._feed.worker.pid
 
     def close(self) -> None:
+        """Stop the render process (if any); close the scene if this camera made it.  Idempotent."""
+        if self._feed is not None:
+            self._feed.close()
         if self._owns_scene:
             self.scene.close()
 
 
-def open_sim_camera(*, robot=None, scene: SimScene | None = None, grey: bool = False, **scene_kwargs) -> SimCamera:
-    """The sim camera: of `robot`'s own scene if it is the simulator; else of `scene` (or a new
-    `SimScene(**scene_kwargs)`), rendered at `robot.joint_positions()` when a robot is given."""
+def open_sim_camera(*, robot=None, scene: SimScene | None = None, grey: bool = False, timeout: float = 1.0,
+                    **scene_kwargs) -> SimCamera:
+    """The sim camera: of `robot`'s own scene if it is the simulator (synchronous); else of `scene`
+    (or a new `SimScene(**scene_kwargs)`), hardware in the loop at `robot.joint_positions()` when a
+    robot is given (module doc)."""
     own = getattr(robot, "scene", None)
     if isinstance(own, SimScene):
         if scene is not None or scene_kwargs:
@@ -51,4 +131,194 @@ def open_sim_camera(*, robot=None, scene: SimScene | None = None, grey: bool = F
         return SimCamera(own, grey=grey)
     owns = scene is None
     scene = scene or SimScene(**scene_kwargs)
-    return SimCamera(scene, joints=None if robot is None else robot.joint_positions, grey=grey, owns_scene=owns)
+    try:
+        return SimCamera(scene, joints=None if robot is None else robot.joint_positions, grey=grey,
+                         owns_scene=owns, timeout=timeout)
+    except BaseException:
+        if owns:
+            scene.close()
+        raise
+
+
+@dataclass
+class _Request:
+    index: int
+    stamp: float
+    q: np.ndarray
+    target_pose: np.ndarray
+    board_pose: np.ndarray | None
+
+
+class _RenderFeed:
+    """The hardware-in-the-loop delivery (module doc): a thread handing the newest request to the
+    render process (`_RenderWorker`) and keeping the newest frame."""
+
+    def __init__(self, scene: SimScene, timeout: float, fresh_wait: float):
+        self.timeout, self.fresh_wait = timeout, fresh_wait
+        self.worker = _RenderWorker(scene)
+        self._cond = threading.Condition()
+        self._request: _Request | None = None     # asked for, not yet started
+        self._latest: _Request | None = None      # the request of the newest frame
+        self._raw: np.ndarray | None = None        # its render, effects not applied
+        self._image: np.ndarray | None = None      # as returned, once it has been
+        self._returned = -1                        # index of the frame returned last
+        self._wait_from = 0                        # a frame of at least this index must be waited for
+        self._count = 0
+        self._failure: str | None = None
+        self._closed = False
+        self._repeats = 0
+        self._thread = threading.Thread(target=self._run, name="sim camera render feed", daemon=True)
+        self._thread.start()
+        scene.on_close(self.close)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._request is not None or self._closed)
+                if self._closed:
+                    return
+                request, self._request = self._request, None
+            try:
+                raw = self.worker.render(request.q, request.target_pose, request.board_pose)
+            except Exception as exc:  # the process died or refused: every grab from now on says so
+                with self._cond:
+                    why = str(exc) if isinstance(exc, CameraLost) else f"{type(exc).__name__}: {exc}"
+                    self._failure = f"the render process failed: {why}"
+                    self._cond.notify_all()
+                return
+            with self._cond:
+                self._latest, self._raw, self._image = request, raw, None
+                self._cond.notify_all()
+
+    def frame(self, q: np.ndarray, scene: SimScene) -> tuple[np.ndarray, float, int]:
+        """(RGB image, timestamp, index) for a grab at joint angles q (module doc)."""
+        with self._cond:
+            if self._failure is None and self._closed:
+                self._failure = "closed"
+            if self._failure is not None:
+                raise CameraLost(f"sim camera: {self._failure}")
+            board = scene.board_pose() if scene.board_id is not None else None
+            index = self._count
+            self._count += 1
+            self._request = _Request(index, time.monotonic(), q.copy(), scene.target_pose(), board)
+            self._cond.notify_all()
+            must = self._latest is None or self._returned < self._wait_from  # its own frame, up to timeout
+            self._cond.wait_for(lambda: self._failure is not None or
+                                self._latest is not None and self._latest.index >= index,
+                                self.timeout if must else self.fresh_wait)
+            if self._failure is not None:
+                raise CameraLost(f"sim camera: {self._failure}")
+            latest = self._latest
+            if latest is None or must and latest.index < self._wait_from:
+                raise CameraLost(f"sim camera: no frame within {self.timeout:g} s (the render is stalled)")
+            age = time.monotonic() - latest.stamp
+            if age > self.timeout:
+                raise CameraLost(f"sim camera: the newest frame is {age:.2f} s old, more than the {self.timeout:g} s "
+                                 "timeout (renders are slower than that)")
+            if self._image is None:
+                self._image = scene.apply_effects(self._raw)
+            if latest.index == self._returned:
+                self._repeats += 1
+                if self._repeats == 1:
+                    logger.warning("sim camera: a render took longer than the loop's period: frame %d returned "
+                                   "again (repeated frames keep their index)", latest.index)
+            self._returned = latest.index
+            return self._image, latest.stamp, latest.index
+
+    def discard(self) -> None:
+        with self._cond:
+            self._wait_from = self._count
+
+    def close(self) -> None:
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        self.worker.close()
+        self._thread.join(5.0)
+
+
+class _RenderWorker:
+    """The scene rebuilt (`SimScene.look_kwargs`) in a process of its own, rendering on request:
+    `render(q, target_pose, board_pose)` → `render_optics()` there, at those angles and poses."""
+
+    def __init__(self, scene: SimScene):
+        context = multiprocessing.get_context("spawn")  # not fork: this process has threads (bus, camera)
+        self._conn, child = context.Pipe()
+        self._process = context.Process(target=_serve, args=(child, scene.look_kwargs()),
+                                        name="vservo sim camera render", daemon=True)
+        self._process.start()
+        child.close()
+        self._lock = threading.Lock()
+        try:
+            if not self._conn.poll(START_TIMEOUT):
+                raise CameraLost(f"sim camera: the render process did not start within {START_TIMEOUT:g} s")
+            kind, value = self._conn.recv()
+        except (EOFError, OSError):
+            kind, value = "error", f"exited with status {self._process.exitcode}"
+        except BaseException:
+            self.close()
+            raise
+        if kind != "ready":
+            self.close()
+            raise CameraLost(f"sim camera: the render process did not start: {value}")
+        self.pid = value
+
+    def render(self, q: np.ndarray, target_pose: np.ndarray, board_pose: np.ndarray | None) -> np.ndarray:
+        with self._lock:
+            try:
+                self._conn.send((q, target_pose, board_pose))
+                kind, value = self._conn.recv()  # waits without the interpreter lock
+            except (EOFError, OSError):
+                raise CameraLost(f"the render process ended (status {self._process.exitcode})") from None
+        if kind != "frame":
+            raise CameraLost(value)
+        return value
+
+    def close(self) -> None:
+        """Ask the process to end, then end it if it does not (idempotent)."""
+        if self._process.is_alive():
+            try:
+                self._conn.send(None)
+            except OSError:
+                pass
+            self._process.join(5.0)
+            if self._process.is_alive():
+                self._process.terminate()
+                self._process.join(5.0)
+        self._conn.close()
+
+
+def _serve(conn, look: dict) -> None:
+    """The render process: build the scene, answer ("ready", pid), then ("frame", RGB) per request
+    until None or the pipe closes; a failure is answered ("error", text)."""
+    import os
+    try:
+        scene = SimScene(**look)
+    except Exception as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready", os.getpid()))
+    with scene:
+        while True:
+            try:
+                request = conn.recv()
+            except (EOFError, OSError):
+                return
+            if request is None:
+                return
+            q, target_pose, board_pose = request
+            try:
+                scene.set_configuration(q)
+                if not np.array_equal(target_pose, scene.target_pose()):
+                    scene.set_target_pose(target_pose)
+                if board_pose is not None and not np.array_equal(board_pose, scene.board_pose()):
+                    scene.set_board_pose(board_pose)
+                answer = ("frame", scene.render_optics())
+            except Exception as exc:
+                answer = ("error", f"{type(exc).__name__}: {exc}")
+            try:
+                conn.send(answer)
+            except OSError:
+                return

@@ -212,6 +212,15 @@ class SimScene:
                  light_direction=(0.3, 0.2, 1.0), time_step: float = 1.0 / 240.0, gravity: bool = True,
                  distortion=(), board_image: np.ndarray | None = None, board_size=None, board_pose=None,
                  supersample: int = 1):
+        #: What rebuilds this scene's look elsewhere (`look_kwargs`): the constructor's arguments but the
+        #: window and the effects, which a copy rendering for a camera process leaves out.
+        self._look = {"intrinsics": intrinsics, "arm": arm, "hand_eye": hand_eye, "target_size": target_size,
+                      "target_pose": target_pose, "target_color": target_color, "table_color": table_color,
+                      "distractors": distractors, "seed": seed, "q0": q0, "near": near, "far": far,
+                      "light_direction": light_direction, "time_step": time_step, "gravity": gravity,
+                      "distortion": distortion, "board_image": board_image, "board_size": board_size,
+                      "board_pose": board_pose, "supersample": supersample}
+        self._on_close: list = []
         self.arm = arm or PowerCube()
         self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
         self.intrinsics = _check_intrinsics(intrinsics)
@@ -453,6 +462,11 @@ class SimScene:
     def render(self, camera_pose=None) -> np.ndarray:
         """uint8 RGB image (H, W, 3) from the eye-in-hand camera, lens distortion and effects applied;
         from `camera_pose` (T_base_camera) instead if given, wherever the arm is."""
+        return self.apply_effects(self.render_optics(camera_pose))
+
+    def render_optics(self, camera_pose=None) -> np.ndarray:
+        """`render` without the effects: what the lens makes of the scene (pinhole, supersampling,
+        distortion), the same whichever effects are set."""
         view = self.view_matrix(camera_pose).T.ravel().tolist()  # column-major for OpenGL
         w, h = self._canvas_size
         image = self._snapshot(self.supersample * w, self.supersample * h, view, self._proj)
@@ -460,7 +474,23 @@ class SimScene:
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         if self._distortion is not None:
             image = self._distortion.apply(image)
+        return image
+
+    def apply_effects(self, image: np.ndarray) -> np.ndarray:
+        """The scene's effects (`ImageEffects`, drawing noise from its generator) applied to an
+        RGB image from `render_optics`."""
         return image if self.effects.identity else self.effects.apply(image, self._rng)
+
+    def look_kwargs(self) -> dict:
+        """Arguments that rebuild this scene, headless and without effects, for a render elsewhere
+        (a camera's render process, `hal.sim.camera`): its arm, camera, target, board, distractors
+        as constructed.  What changes afterwards (the joint angles, the target's and the board's
+        poses) is not in them."""
+        return dict(self._look)
+
+    def on_close(self, callback) -> None:
+        """Call `callback()` when the scene closes, before it disconnects (e.g. a camera's render process)."""
+        self._on_close.append(callback)
 
     def third_person_view(self, width: int = 320, height: int = 240, *, look_at=(0.22, 0.0, 0.32),
                           distance: float = 1.0, yaw: float = 50.0, pitch: float = -20.0,
@@ -487,7 +517,9 @@ class SimScene:
         return self.client is not None and p.isConnected(physicsClientId=self.client)
 
     def close(self) -> None:
-        """Disconnect the pybullet client (idempotent)."""
+        """Run the `on_close` callbacks, then disconnect the pybullet client (idempotent)."""
+        while self._on_close:
+            self._on_close.pop()()
         if self.connected:
             p.disconnect(physicsClientId=self.client)
         self.client = None

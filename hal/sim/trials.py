@@ -18,6 +18,8 @@ whichever trials ran before it, in whichever process — so trials can run side 
 Scenarios change what the camera sees during a trial: `effects` (noise σ = 6 grey levels,
 blur σ = 1 px, lighting gain 1 → 0.7 from iteration 6), `dropout` (the target leaves the
 view for iterations 5–8, then comes back).
+With the camera in the loop of hardware (`SimCamera` following a chain's `joints`) the target's
+moves show one frame later (`hal.sim.camera`); lighting, blur and noise from the same frame.
 
 Ground truth: the camera pose reached, against the desired one,
 position error ‖p − p_d‖, rotation error |log(R_dᵀR)|, tilt = angle between the optical axes.
@@ -88,10 +90,12 @@ class ScenarioCamera:
         self.index = 0
 
     def restart(self) -> None:
-        """Back to frame 0: the scenario's effects at full lighting, the target in place."""
+        """Back to frame 0: the scenario's effects at full lighting, the target in place; a camera
+        in the loop of hardware returns no frame from before (`SimCamera.discard_frames`)."""
         self.index = 0
         self.scene.set_effects(noise_std=self.scenario.noise_std, blur_sigma=self.scenario.blur_sigma, gain=1.0)
         self.scene.set_target_pose(self._target)
+        self.camera.discard_frames()
 
     def grab(self) -> Frame:
         sc, k = self.scenario, self.index

@@ -1,0 +1,170 @@
+"""The simulated camera in the loop of hardware (`hal.sim.camera`, `joints` given): renders in a process
+of its own fed by the camera's thread, the loop takes the latest frame and keeps its period however
+slow a render is; frames are those the synchronous camera renders; stale ones are a lost camera."""
+import os
+import threading
+
+import numpy as np
+import pytest
+from fakes import FakeRobot
+
+from hal.errors import CameraLost
+from hal.sim import camera as sim_camera
+from hal.sim.camera import SimCamera
+from hal.sim.scene import ImageEffects, SimScene
+from rigmodel.camera import CameraIntrinsics
+from rigmodel.kinematics import HOME
+from vservo.pipeline import build_pipeline
+from vservo.servo import Servo, ServoConfig
+
+SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
+NEAR_HOME = HOME + np.array([0.02, -0.03, 0.01, 0.04, -0.02, 0.03, 0.05])
+
+
+@pytest.fixture(scope="module")
+def scene():
+    with SimScene(SMALL) as s:
+        yield s
+
+
+def synchronous(scene, q, grey=False):
+    scene.set_configuration(q)
+    return SimCamera(scene, grey=grey).grab().image
+
+
+class Arm(FakeRobot):
+    """A realtime robot standing at `q` that counts the watchdog refreshes (`keep_alive`)."""
+
+    def __init__(self, clock, q=HOME):
+        super().__init__(clock)
+        self.q, self.refreshes = np.array(q, dtype=float), 0
+
+    def keep_alive(self):
+        self.refreshes += 1
+
+
+class FakeClock:
+    """Virtual time for the loop's pacing: `sleep` advances it (no wall-clock waits in the loop)."""
+
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        self.t += 1e-3
+        return self.t
+
+    def sleep(self, s):
+        self.t += s
+
+
+def test_frames_are_the_synchronous_renders_made_in_another_process(scene):
+    q = {"now": NEAR_HOME}
+    camera = SimCamera(scene, joints=lambda: q["now"])
+    try:
+        assert camera.worker_pid not in (None, os.getpid())
+        first = camera.grab()
+        np.testing.assert_array_equal(first.image, synchronous(scene, NEAR_HOME))
+        q["now"] = HOME
+        camera.discard_frames()  # a new start: the next frame is of it, not of where the arm was
+        second = camera.grab()
+        assert second.index > first.index
+        np.testing.assert_array_equal(second.image, synchronous(scene, HOME))
+    finally:
+        camera.close()
+    assert not camera._feed.worker._process.is_alive()
+
+
+def test_effects_apply_here_once_per_frame(scene):
+    """Lighting, blur and noise are the scene's, drawn from its generator, on the frame returned."""
+    camera = SimCamera(scene, joints=lambda: HOME, grey=True)
+    try:
+        scene.set_effects(gain=0.5)
+        dark = camera.grab().image
+    finally:
+        scene.set_effects(**vars(ImageEffects()))
+        camera.close()
+    assert dark.mean() < 0.6 * synchronous(scene, HOME, grey=True).mean()
+
+
+def test_a_slow_render_does_not_hold_up_the_loop(scene, monkeypatch):
+    """The render after the first is held until released: the loop still runs every iteration,
+    refreshing the watchdog each time, on the latest frame (repeated, its index unchanged); once
+    released, the frames are fresh again."""
+    release, started = threading.Event(), []
+    original = sim_camera._RenderWorker.render
+
+    def slow(self, q, target_pose, board_pose):
+        started.append(q)
+        if len(started) > 1:
+            release.wait()
+        return original(self, q, target_pose, board_pose)
+
+    monkeypatch.setattr(sim_camera._RenderWorker, "render", slow)
+    desired = synchronous(scene, HOME, grey=True)
+    clock = FakeClock()
+    arm = Arm(clock)
+    camera = SimCamera(scene, joints=arm.joint_positions, grey=True, timeout=600.0)
+    try:
+        pipe = build_pipeline({"resolver": "pinv", "features": "paper"}, SMALL, 0.10, desired_image=desired)
+        seen = []
+        servo = Servo(pipe, camera, arm, ServoConfig(max_iter=12, stop_when_converged=False),
+                      on_iteration=lambda rec, frame: seen.append(frame.index), clock=clock, sleep=clock.sleep)
+        result = servo.run()
+        assert result.iterations == 12 and arm.refreshes == 12
+        assert seen == [0] * 12 and len(started) == 2  # one render held, the loop on the latest frame
+        release.set()
+        camera.discard_frames()
+        fresh = camera.grab()
+        assert fresh.index == 12
+        np.testing.assert_array_equal(fresh.image, desired)
+    finally:
+        release.set()
+        camera.close()
+
+
+def test_frames_older_than_the_timeout_are_a_lost_camera(scene, monkeypatch):
+    release, calls = threading.Event(), []
+    original = sim_camera._RenderWorker.render
+
+    def stalled(self, *request):
+        calls.append(1)
+        if len(calls) > 1:
+            release.wait()
+        return original(self, *request)
+
+    monkeypatch.setattr(sim_camera._RenderWorker, "render", stalled)
+    camera = SimCamera(scene, joints=lambda: HOME, timeout=0.2, fresh_wait=0.01)
+    try:
+        camera.grab()
+        with pytest.raises(CameraLost, match=r"sim camera: the newest frame is .* old, more than the 0.2 s timeout"):
+            for _ in range(100_000):  # each grab waits fresh_wait: the frame ages past the timeout
+                camera.grab()
+    finally:
+        release.set()
+        camera.close()
+
+
+def test_a_dead_render_process_is_a_lost_camera(scene):
+    camera = SimCamera(scene, joints=lambda: HOME, timeout=30.0)
+    try:
+        camera.grab()
+        camera._feed.worker._process.kill()
+        with pytest.raises(CameraLost, match="sim camera: the render process failed: the render process ended"):
+            for _ in range(100):
+                camera.grab()
+    finally:
+        camera.close()
+
+
+def test_closing_the_scene_ends_the_render_process():
+    with SimScene(SMALL) as s:
+        camera = SimCamera(s, joints=lambda: HOME)
+        camera.grab()
+        process = camera._feed.worker._process
+    assert not process.is_alive()
+
+
+@pytest.mark.parametrize(("name", "value"), [("timeout", 0), ("fresh_wait", float("nan")), ("timeout", True)])
+def test_bounds_are_checked(scene, name, value):
+    with pytest.raises(ValueError, match=f"sim camera: {name} must be a positive number of seconds"):
+        SimCamera(scene, **{name: value})
