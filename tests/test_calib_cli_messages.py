@@ -70,3 +70,9 @@ def test_capture_speaks_the_cli_vocabulary(tmp_path):
     help_text = next(a for a in parser._subparsers._group_actions[0].choices["capture"]._actions
                      if a.dest == "max_speed").help
     assert "default 0.3" in help_text
+
+
+def test_calibrate_refuses_an_empty_images_name(capsys):
+    """`--images ''` would read the current folder (Path('') is '.'): refused by name."""
+    err = one_line_error(["calibrate", "camera", "--images", "", "--pattern", "chessboard:8x5:0.008"], capsys)
+    assert "--images '': an empty folder name" in err

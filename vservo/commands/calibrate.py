@@ -111,6 +111,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def load_views(directory, limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -> list[tuple[str, np.ndarray]]:
     """(file name, image) of every image in `directory`, sorted by file name, all of one size."""
+    if not str(directory):
+        raise ValueError("--images '': an empty folder name")
     directory = Path(directory)
     if not directory.is_dir():
         raise ValueError(f"--images {directory}: no such folder")
