@@ -30,7 +30,7 @@ BAD_ARGUMENTS = [  # (argv, words the one-line error must contain)
     (["evaluate", "--pairs", "1e10"], "--pairs: 1e10 is outside 1..100,000"),
     (["evaluate", "--pairs", "0"], "--pairs: 0 is outside 1..100,000"),
     (["evaluate", "--steps", "0"], "--steps: 0 is outside 1..1,000"),
-    (["evaluate", "--resolvers", "critic,magic"], "--resolvers: 'critic,magic': choose a comma-separated subset"),
+    (["evaluate", "--resolvers", "critic,magic"], "--resolvers: 'critic,magic': unknown name 'magic'"),
     (["reach", "--goal", "1e308,0,0"], "--goal: point '1e308,0,0': each coordinate must lie within ±5 m"),
     (["reach", "--goal", "nan,0,0"], "--goal: point 'nan,0,0': expected three finite numbers"),
     (["reach", "--start", "0.3,0.1"], "--start: point '0.3,0.1': expected three finite numbers"),
@@ -123,7 +123,7 @@ def test_force_overwrites(capsys, tmp):
 def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(capsys, monkeypatch):
     def broken(*a, **k):
         raise ZeroDivisionError("float division by zero")
-    monkeypatch.setattr("vservo.commands.reach.run_to_goal", broken)
+    monkeypatch.setattr("vservo.evaluation.run_to_goal", broken)
     assert main(["reach"]) == 1
     err = one_line_error(capsys, "reach")
     assert err == ["vservo reach: error: ZeroDivisionError: float division by zero (--debug shows the traceback)"]
@@ -134,8 +134,8 @@ def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(capsys, mo
     assert "Traceback" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command, patch", [(["evaluate", "--pairs", "2"], "vservo.commands.evaluate.evaluate_job"),
-                                            (["train", "--out", "{tmp}/t.npz"], "vservo.commands.train.train"),
+@pytest.mark.parametrize("command, patch", [(["evaluate", "--pairs", "2"], "vservo.evaluation.evaluate_job"),
+                                            (["train", "--out", "{tmp}/t.npz"], "vservo.snac.train"),
                                             (["bench", "--only", "resolver"], "vservo.bench.resolver.compare")])
 def test_ctrl_c_is_one_line_and_status_130(capsys, monkeypatch, tmp, command, patch):
     def interrupted(*a, **k):

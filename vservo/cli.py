@@ -125,7 +125,8 @@ class _Version(argparse.Action):
             text = version("vservo")
         except PackageNotFoundError:
             text = "unknown (not installed)"
-        parser.exit(message=f"vservo {text}\n")
+        print(f"vservo {text}")  # on stdout, as argparse's own version action does
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,6 +7,7 @@ argparse reports it in the sub-command's usage (exit status 2) before `run` star
 - `finite_float`; `bounded_float(low, high, open_low=…)`, `positive_float(high)`;
 - `bounded_int(low, high)`: also accepts integral floats such as 1e5; `seed` = 0..2³²−1;
 - `float_list(count, each)`: comma-separated numbers (e.g. zone radii);
+- `choice_list(choices)`: comma-separated names, each known and given once (`--resolvers`);
 - `vector3(bound)`: X,Y,Z with |each| ≤ bound;
 - `output_path(suffixes)`: a file to write: the suffix, an existing parent folder where files can
   be created (missing folders are an error, never created), not a folder or a device;
@@ -120,6 +121,25 @@ def float_list(count: tuple[int, int], each):
     return parse
 
 
+def choice_list(choices: tuple[str, ...]):
+    """Comma-separated names, each one of `choices` and given once, in the order given; an empty
+    entry ("pinv,,dls"), a name given twice ("critic,critic") or an unknown one is refused, named."""
+    expected = f"a comma-separated subset of {', '.join(choices)}, each once"
+
+    def parse(text: str) -> tuple[str, ...]:
+        names = [n.strip() for n in str(text).split(",")]
+        for i, name in enumerate(names):
+            if not name:
+                raise argparse.ArgumentTypeError(f"{text!r}: entry {i + 1} is empty (expected {expected})")
+            if name not in choices:
+                raise argparse.ArgumentTypeError(f"{text!r}: unknown name {name!r} (expected {expected})")
+            if name in names[:i]:
+                raise argparse.ArgumentTypeError(f"{text!r}: {name!r} is given twice (expected {expected})")
+        return tuple(names)
+    parse.__name__ = "list"
+    return parse
+
+
 def vector3(bound: float = 10.0, unit: str = "m"):
     """X,Y,Z: three finite numbers, each within ±bound."""
     def parse(text: str):
@@ -139,6 +159,10 @@ def vector3(bound: float = 10.0, unit: str = "m"):
     parse.__name__ = "point"
     return parse
 
+
+#: The names of `vservo.resolver.RESOLVERS`, here so that a parser's choices need no numpy (tests check
+#: that the two agree).
+RESOLVER_NAMES = ("critic", "pinv", "dls", "lqr")
 
 #: The file types `--plot` writes: those matplotlib's savefig supports (tests check the list).
 PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".svgz", ".eps", ".ps", ".jpg", ".jpeg", ".tif", ".tiff", ".webp",

@@ -23,8 +23,10 @@ import struct
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:  # imported where used: `vservo --help` loads this module and needs no numpy
+    import numpy as np
 
 MAX_JSON_BYTES = 32 * 1024 * 1024
 MAX_JSON_DEPTH = 32
@@ -309,6 +311,7 @@ def read_image(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, *, flags: int |
     """Decode an image file after `image_header` has passed it (cv2.IMREAD_UNCHANGED unless
     `flags`): the array has the header's size, in OpenCV's order (grey, BGR or BGRA)."""
     import cv2
+    import numpy as np
     fh, size = open_regular(path, what)
     with fh:  # the header checked and the bytes decoded come from one open file
         header = _header(fh, size, path, limits, what, formats)
@@ -334,6 +337,7 @@ def read_bgr(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, what: str = "imag
     """A uint8 image, grey (H, W) or BGR (H, W, 3) — the project's colour convention; alpha
     is dropped, 16-bit samples are refused (ValueError naming the file)."""
     import cv2
+    import numpy as np
     image = read_image(path, limits, what=what, formats=formats)
     if image.dtype != np.uint8:
         raise ValueError(f"{path}: {what} has {image.dtype} samples; 8-bit grey or colour images are expected")
@@ -347,6 +351,7 @@ def read_bgr(path, limits: ImageLimits = DEFAULT_IMAGE_LIMITS, what: str = "imag
 # ---------------------------------------------------------------------------- .npz
 def _npy_header(fp, name: str, where: str):
     """(shape, dtype) of one .npy member, from its header only."""
+    import numpy as np
     try:
         version = np.lib.format.read_magic(fp)
         if version == (1, 0):
@@ -368,6 +373,7 @@ def load_npz(path, *, max_file_bytes: int = MAX_NPZ_BYTES, max_array_bytes: int 
 
     Refused: a file that is not a zip archive of .npy members ("`expected`" says what it
     should be), a member whose header says more than max_array_bytes, object arrays."""
+    import numpy as np
     fh, _ = open_regular(path, what, max_file_bytes)
     try:
         archive = zipfile.ZipFile(fh)

@@ -31,6 +31,7 @@ In the linear case (constant J) the fixed point is eq. (10): W = P − Q =
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -49,6 +50,40 @@ MAX_STEPS = 1_000                # steps from each point
 MAX_TRANSITIONS = 1_000_000_000  # points × steps × passes: hours of training, not weeks
 MAX_RADIUS = 5.0                 # m: a zone radius past the arm's reach means nothing
 MAX_MEMORY_BYTES = 2 * 1024 ** 3  # the least-squares fit's working set (`training_memory_bytes`)
+
+logger = logging.getLogger(__name__)
+
+
+def uncompiled_kernels() -> list[str]:
+    """The names of the training's numba kernels (those of `rigmodel.kinematics` and
+    `vservo.snac_kernels`) that neither this process nor numba's on-disk cache holds compiled code
+    for: they compile on their first call."""
+    import numba.core.registry
+
+    import rigmodel.kinematics
+    import vservo.snac_kernels
+    missing = []
+    for module in (rigmodel.kinematics, vservo.snac_kernels):
+        for name, kernel in vars(module).items():
+            if not isinstance(kernel, numba.core.registry.CPUDispatcher) or kernel.overloads:
+                continue
+            try:  # numba internals: an empty index means no compiled code for the current source
+                cached = bool(kernel._cache._cache_file._load_index())
+            except (AttributeError, OSError):
+                cached = False
+            if not cached:
+                missing.append(f"{module.__name__}.{name}")
+    return missing
+
+
+def announce_compile() -> None:
+    """Warn (once, before the work) when the training kernels are not compiled yet: the first run
+    after installing spends about 2 minutes in numba's compiler, silently otherwise."""
+    missing = uncompiled_kernels()
+    if missing:
+        logger.warning("compiling %d training kernels with numba: about 2 minutes, once (cached afterwards)",
+                       len(missing))
+        logger.debug("kernels to compile: %s", ", ".join(missing))
 
 
 def _check_int(name: str, value, low: int, high: int) -> None:

@@ -7,12 +7,30 @@ forming φᵀφ) from δ = 0, preconditioned by the column scaling 1/√(diag(φ
 `iterations` steps or until the normal residual falls by 10⁶.  Every product runs in scipy's
 sparse kernels and numpy's sums, single-threaded, in a fixed order, so the result does not depend
 on a BLAS thread count.  The fits of SNAC (`vservo.snac`) and of a posture critic's Riccati start
-(`vservo.critic`) use it.
+(`vservo.critic`) use it.  Inside `with reporting(callback):` every `ridge_step` calls
+`callback(done, iterations)` after each iteration (and once more with done = iterations when it
+stops early), so that a caller of a fit that does not take a callback can show its progress.
 """
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
+from contextvars import ContextVar
+
 import numpy as np
 from scipy import sparse
+
+_progress: ContextVar[Callable[[int, int], None] | None] = ContextVar("ridge_step_progress", default=None)
+
+
+@contextlib.contextmanager
+def reporting(callback: Callable[[int, int], None]) -> Iterator[None]:
+    """`callback(done, iterations)` after each iteration of every `ridge_step` run in the block."""
+    token = _progress.set(callback)
+    try:
+        yield
+    finally:
+        _progress.reset(token)
 
 
 def fuzzy_regressor(idx: np.ndarray, mu: np.ndarray, v: np.ndarray, n_rules: int) -> sparse.csr_matrix:
@@ -39,9 +57,12 @@ def ridge_step(phi: sparse.csr_matrix, residual: np.ndarray, ridge: float, itera
     p = s.copy()
     gamma = np.einsum("ij,ij->j", s, s)
     stop = 1e-12 * gamma
-    for _ in range(iterations):
+    report = _progress.get()
+    for done in range(iterations):
         if np.all(gamma <= stop):
             break
+        if report is not None and done:
+            report(done, iterations)
         sp = p * scale
         q = phi @ sp
         alpha = gamma / np.maximum(np.einsum("ij,ij->j", q, q) + rho * np.einsum("ij,ij->j", sp, sp), 1e-300)
@@ -50,4 +71,6 @@ def ridge_step(phi: sparse.csr_matrix, residual: np.ndarray, ridge: float, itera
         s = (phi_t @ residual - rho * delta) * scale
         gamma, previous = np.einsum("ij,ij->j", s, s), gamma
         p = s + (gamma / np.maximum(previous, 1e-300)) * p
+    if report is not None:
+        report(iterations, iterations)
     return delta

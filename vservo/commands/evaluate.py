@@ -9,28 +9,15 @@ from __future__ import annotations
 
 import contextlib
 
-import numpy as np
-from tqdm import tqdm
-
 from vservo.cli import add_json_flag
-from vservo.cli_types import HelpFormatter, bounded_int, seed
-from vservo.evaluation import build_job, evaluate_job
-from vservo.parallel import add_scaleout_flags, open_executor
-from vservo.postures import FAMILIES
-from vservo.resolver import DEFAULT_CRITIC, RESOLVERS, shipped_critic
+from vservo.cli_types import RESOLVER_NAMES, HelpFormatter, bounded_int, choice_list, seed
+from vservo.parallel import add_scaleout_flags
 
+#: `vservo.postures.FAMILIES`, here so that the parser needs no numpy (tests check the two agree).
+FAMILIES = ("home", "random")
 FIELDS = ("within_0.5mm", "median_mm", "p99_mm", "max_mm", "limit_violations", "diverged", "us_per_step")
 MAX_PAIRS = 100_000
 MAX_STEPS = 1_000
-
-
-def _resolver_names(text: str) -> tuple[str, ...]:
-    import argparse
-    names = tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
-    unknown = [n for n in names if n not in RESOLVERS]
-    if not names or unknown:
-        raise argparse.ArgumentTypeError(f"{text!r}: choose a comma-separated subset of {', '.join(RESOLVERS)}")
-    return names
 
 
 def register(sub):
@@ -42,7 +29,8 @@ def register(sub):
     p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped position critic)")
     p.add_argument("--postures", choices=FAMILIES + ("both",), default="home",
                    help="start postures: reached from home, drawn at random within limits, or both")
-    p.add_argument("--resolvers", type=_resolver_names, default=tuple(RESOLVERS), help="comma-separated subset")
+    p.add_argument("--resolvers", type=choice_list(RESOLVER_NAMES), default=RESOLVER_NAMES,
+                   help="comma-separated subset, each once")
     add_scaleout_flags(p)
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -52,13 +40,14 @@ class _Bars:
     """One tqdm bar per family/resolver block on stderr, advanced per finished chunk (chunks finish in order)."""
 
     def __init__(self, pairs: int):
-        self.pairs, self.block, self.bar = pairs, None, None
+        from tqdm import tqdm
+        self.tqdm, self.pairs, self.block, self.bar = tqdm, pairs, None, None
 
     def __call__(self, family: str, name: str, done: int) -> None:
         if (family, name) != self.block:
             self.close()
             self.block = (family, name)
-            self.bar = tqdm(total=self.pairs, desc=f"{family}/{name}", unit="pair", disable=None)
+            self.bar = self.tqdm(total=self.pairs, desc=f"{family}/{name}", unit="pair", disable=None)
         self.bar.update(done)
 
     def close(self) -> None:
@@ -68,6 +57,12 @@ class _Bars:
 
 
 def run(args):
+    import numpy as np
+
+    from vservo.evaluation import build_job, evaluate_job
+    from vservo.parallel import open_executor
+    from vservo.resolver import DEFAULT_CRITIC, shipped_critic
+
     critic_path = shipped_critic(args.critic) if args.critic else DEFAULT_CRITIC
     job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers)
     with contextlib.closing(_Bars(args.pairs)) as bars, open_executor(args.workers, args.ray) as executor:

@@ -3,18 +3,17 @@
 Without --intrinsics the camera is a 60° horizontal field of view pinhole with square pixels
 and the principal point at the image centre (`CameraIntrinsics.from_fov(W, H, 60)`).
 The image is read defensively (`vservo.safe_io.read_image`): PNG, JPEG, BMP, PNM or WebP,
-its size checked from the header against `--max-image-pixels` before it is decoded.
+its size checked from the header against `--max-image-pixels` before it is decoded.  With --json the
+features of an image without a target are null (strict JSON), and "reason" says why.  The parser
+imports no numpy or OpenCV: `run` does.
 """
 from __future__ import annotations
 
 import math
 
-import cv2
-import numpy as np
-
-from rigmodel.camera import CameraIntrinsics
 from vservo.cli import add_json_flag
 from vservo.cli_types import (
+    PLOT_SUFFIXES,
     HelpFormatter,
     add_force_flag,
     add_image_limit_argument,
@@ -22,8 +21,6 @@ from vservo.cli_types import (
     image_limits,
     output_path,
 )
-from vservo.features import check_image, extract_features, find_region
-from vservo.safe_io import read_image
 
 DEFAULT_HFOV_DEG = 60.0
 BORDER_REASON = "touches the image border"
@@ -41,17 +38,18 @@ def register(sub):
                      help="the target is darker than the background (default)")
     pol.add_argument("--light", dest="polarity", action="store_const", const="light",
                      help="the target is lighter than the background")
-    p.add_argument("--plot", type=output_path((".png",)), metavar="F.png",
-                   help="draw the segmentation, centroid and axis over the image")
+    p.add_argument("--plot", type=output_path(PLOT_SUFFIXES), metavar="F.png",
+                   help="draw the segmentation, centroid and axis over the image (.png, .pdf, .svg, …)")
     add_force_flag(p)
     add_image_limit_argument(p)
     add_json_flag(p)
     p.set_defaults(func=run, polarity="dark")
 
 
-def parse_intrinsics(text: str | None, width: int, height: int) -> CameraIntrinsics:
+def parse_intrinsics(text: str | None, width: int, height: int):
     """--intrinsics (a calibration file or fx,fy,cx,cy) for a width×height image, checked by
     `vservo.cli_types.check_intrinsics`; None: a 60° horizontal field of view, centred."""
+    from rigmodel.camera import CameraIntrinsics
     if text is None:
         return CameraIntrinsics.from_fov(width, height, DEFAULT_HFOV_DEG)
     from rigmodel.calibration_files import parse_intrinsics as parse
@@ -65,8 +63,12 @@ def parse_intrinsics(text: str | None, width: int, height: int) -> CameraIntrins
     return intr
 
 
-def _plot(path, image: np.ndarray, intr: CameraIntrinsics, polarity: str, feats) -> None:
+def _plot(path, image, intr, polarity: str, feats) -> None:
+    import cv2
     import matplotlib
+    import numpy as np
+
+    from vservo.features import check_image, find_region
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -93,6 +95,7 @@ def _plot(path, image: np.ndarray, intr: CameraIntrinsics, polarity: str, feats)
 def _reason(feats, image, intr, polarity: str) -> str:
     """Why there are no features; when the region touches the border but the other polarity
     finds a target, the background was taken for the target: say the polarity is probably wrong."""
+    from vservo.features import extract_features
     if BORDER_REASON not in feats.reason:
         return feats.reason
     other = "light" if polarity == "dark" else "dark"
@@ -103,6 +106,9 @@ def _reason(feats, image, intr, polarity: str) -> str:
 
 
 def run(args):
+    from vservo.features import extract_features
+    from vservo.safe_io import read_image
+
     image = read_image(args.image, image_limits(args))
     intr = parse_intrinsics(args.intrinsics, image.shape[1], image.shape[0])
     feats = extract_features(image, intr, polarity=args.polarity)

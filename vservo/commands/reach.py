@@ -1,12 +1,10 @@
-"""`vservo reach`: one start → goal run (the paper's Fig. 2/3 experiment)."""
+"""`vservo reach`: one start → goal run (the paper's Fig. 2/3 experiment).
+
+The parser needs no numpy: the kinematics and resolvers are imported when the command runs."""
 from __future__ import annotations
 
-from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import add_json_flag
-from vservo.cli_types import HelpFormatter, add_force_flag, bounded_int, output_path, vector3
-from vservo.evaluation import run_to_goal
-from vservo.postures import reach_from
-from vservo.resolver import RESOLVERS, make_resolver
+from vservo.cli_types import RESOLVER_NAMES, HelpFormatter, add_force_flag, bounded_int, output_path, vector3
 
 MAX_STEPS = 10_000
 #: m: a point farther than this from the base is beyond any arm of this size (it reaches ~1.25 m)
@@ -17,12 +15,12 @@ _point = vector3(MAX_COORDINATE)
 def register(sub):
     p = sub.add_parser("reach", help="move the flange from a start to a goal point, printing the error per step",
                        formatter_class=HelpFormatter, description=__doc__.splitlines()[0])
-    p.add_argument("--start", type=_point, default=_point("0.3,-0.15,0.1"), metavar="X,Y,Z",
+    p.add_argument("--start", type=_point, default="0.3,-0.15,0.1", metavar="X,Y,Z",
                    help="start flange position, m (reached from the home posture); default 0.3,-0.15,0.1")
-    p.add_argument("--goal", type=_point, default=_point("0.4,0.1,0.2"), metavar="X,Y,Z",
+    p.add_argument("--goal", type=_point, default="0.4,0.1,0.2", metavar="X,Y,Z",
                    help="goal flange position, m; default (the paper's) 0.4,0.1,0.2")
     p.add_argument("--steps", type=bounded_int(1, MAX_STEPS), default=10, help="resolver steps")
-    p.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic", help="joint resolver")
+    p.add_argument("--resolver", choices=RESOLVER_NAMES, default="critic", help="joint resolver")
     p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped position critic)")
     p.add_argument("--plot", type=output_path((".png",)), metavar="F.png",
                    help="write the flange path, error, Δθ and θ per step to this PNG")
@@ -32,6 +30,11 @@ def register(sub):
 
 
 def run(args):
+    from rigmodel.kinematics import HOME, PowerCube
+    from vservo.evaluation import run_to_goal
+    from vservo.postures import reach_from
+    from vservo.resolver import make_resolver
+
     arm = PowerCube()
     q0, ok = reach_from(arm, args.start[None], HOME)
     if not ok[0]:

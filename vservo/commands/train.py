@@ -10,14 +10,17 @@ home-reached poses with small and large rotations).  `--premises position` train
 Everything is checked before the training starts — the flags by meaning, the output file
 (its folder must exist; an existing file needs --force) and the memory the fit will need —
 so a bad input fails at once, not after the training.  Ctrl-C stops it with one line and
-writes nothing.
+writes nothing (SIGTERM too, status 143; the worker processes are ended).
+
+The first run after installing (or after an update of the kernels) compiles the training kernels
+with numba, about 2 minutes, and says so; the compiled code is cached.  With -v each phase is
+logged; on a terminal the Riccati fit and SNAC each have a progress bar.  The parser imports
+no numpy (its bounds are copied here, tests check they agree): the training is imported by `run`.
 """
 from __future__ import annotations
 
-import numpy as np
-from tqdm import tqdm
+import logging
 
-from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import add_json_flag
 from vservo.cli_types import (
     HelpFormatter,
@@ -29,12 +32,17 @@ from vservo.cli_types import (
     positive_float,
     seed,
 )
-from vservo.critic import PAPER_REGION, POSTURE_JOINTS, POSTURE_ZONES, FuzzyCritic, FuzzyGrid, PostureGrid
-from vservo.parallel import add_scaleout_flags, open_executor
-from vservo.postures import TRAINING_FAMILIES, envelope_box, sample_postures
-from vservo.snac import MAX_POINTS, MAX_RADIUS, MAX_STEPS, ArmPlant, PosePlant, TrainingConfig, check_resources, train
+from vservo.parallel import add_scaleout_flags
+
+logger = logging.getLogger(__name__)
 
 MAX_ZONES = 40
+#: Copies for the parser (tests check them against their sources): `vservo.postures.TRAINING_FAMILIES`,
+#: `vservo.critic.POSTURE_JOINTS` / `POSTURE_ZONES`, `vservo.snac.MAX_POINTS` / `MAX_STEPS` / `MAX_RADIUS`.
+TRAINING_FAMILIES = ("home", "random", "mixed", "envelope")
+POSTURE_JOINTS = (1, 2, 3, 4, 5)
+POSTURE_ZONES = (5, 7, 7, 7, 5)
+MAX_POINTS, MAX_STEPS, MAX_RADIUS = 10_000_000, 1_000, 5.0
 
 #: The visual servo's pose steps are local: zones up to 10 cm (and 0.2 rad, see PosePlant).
 POSE_RADII = (0.02, 0.05, 0.1)
@@ -48,9 +56,13 @@ MAX_FIT_POSTURES = 1_000_000
 POSE_ZONES = (5, 5, 5, 5, 5)
 
 
-def operating_box(arm: PowerCube, family: str, grow: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Where the family's flanges are: the pose envelope's box, or the paper's operating region grown by
-    `grow` m."""
+def operating_box(arm, family: str, grow: float = 0.0):
+    """Where the family's flanges are (lower, upper corners, m): the pose envelope's box, or the paper's
+    operating region grown by `grow` m."""
+    import numpy as np
+
+    from vservo.critic import PAPER_REGION
+    from vservo.postures import envelope_box
     if family == "envelope":
         return envelope_box(arm)
     return np.array(PAPER_REGION[0]) - grow, np.array(PAPER_REGION[1]) + grow
@@ -106,28 +118,62 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def build_critic(arm: PowerCube, premises: str, task: str, zones, q: float, r: float, fit_postures: int,
-                 seed_: int, family: str = "mixed") -> tuple[FuzzyCritic, dict]:
-    """The untrained critic: the paper's (every W_i eq. (10)'s at home) or a posture critic whose knots
-    sit at the quantiles of the fit postures, whose rules start at eq. (10) at their own postures and
-    are then Riccati-fitted over those postures (`fit_riccati`).  The fit postures are the pose envelope's
-    when `family` is "envelope", else the mixed family's over the operating region grown by 0.1 m."""
+def build_critic(arm, premises: str, task: str, zones, q: float, r: float, fit_postures: int,
+                 seed_: int, family: str = "mixed", progress=None):
+    """The untrained critic and what its start reports: the paper's (every W_i eq. (10)'s at home) or a
+    posture critic whose knots sit at the quantiles of the fit postures, whose rules start at eq. (10)
+    at their own postures and are then Riccati-fitted over those postures (`fit_riccati`).  The fit
+    postures are the pose envelope's when `family` is "envelope", else the mixed family's over the
+    operating region grown by 0.1 m.  `progress(done, total, text)` follows the posture critic's
+    start: 1 step for the postures, 1 for the rules' nodes, then each iteration of the fit's
+    least squares (`vservo.sparse_fit.reporting`)."""
+    import numpy as np
+
+    from rigmodel.kinematics import HOME
+    from vservo.critic import FuzzyCritic, FuzzyGrid, PostureGrid
+    from vservo.postures import sample_postures
+    from vservo.sparse_fit import reporting
+
     if premises == "position":
         grid = FuzzyGrid(zones=tuple(zones or (5,)))
         jac_home = arm.position_jacobian(HOME)[1] if task == "position" else arm.jacobian(HOME)
         return FuzzyCritic.from_riccati(jac_home, grid, q=q, r=r, settings={"reference": "HOME", "task": task}), {}
+    report = progress or (lambda done, total, text: None)
     zones = tuple(zones or (POSE_ZONES if task == "pose" else POSTURE_ZONES))
     rng = np.random.default_rng([seed_, 1])
     fit_family = "envelope" if family == "envelope" else "mixed"
+    logger.info("Riccati start: drawing %d %s postures", fit_postures, fit_family)
+    report(0, None, f"drawing {fit_postures:,} postures")
     postures = sample_postures(arm, rng, fit_postures, fit_family, *operating_box(arm, fit_family, grow=0.1))
+    report(1, None, "rule nodes")
     grid = PostureGrid.from_postures(postures, arm.limits.lower, arm.limits.upper, zones)
     critic = FuzzyCritic.from_riccati_nodes(arm, grid, task, q=q, r=r)
-    residual = critic.fit_riccati(arm, postures)
+    logger.info("Riccati start: fitting %d rules over %d postures", grid.n_rules, fit_postures)
+    report(2, None, "least squares")
+    with reporting(lambda done, total: report(2 + done, 2 + total, "least squares")):
+        residual = critic.fit_riccati(arm, postures)
     critic.settings["riccati_fit"] = {"postures": fit_postures, "family": fit_family, "relative_residual": residual}
     return critic, {"riccati_fit_residual": residual}
 
 
+def _bar_progress(bar):
+    """A `progress(done, total, text)` that moves a tqdm bar (a total of None leaves the bar's total)."""
+    def progress(done, total, text):
+        if total is not None:
+            bar.total = total
+        bar.set_postfix_str(text, refresh=False)
+        bar.update(done - bar.n)
+    return progress
+
+
 def run(args):
+    import numpy as np
+    from tqdm import tqdm
+
+    from rigmodel.kinematics import PowerCube
+    from vservo.parallel import open_executor
+    from vservo.snac import ArmPlant, PosePlant, TrainingConfig, announce_compile, check_resources, train
+
     arm = PowerCube()
     counts, axes = (3, "x, y, z") if args.premises == "position" else (len(POSTURE_JOINTS), "θ2..θ6")
     if args.zones and len(args.zones) not in (1, counts):
@@ -138,19 +184,18 @@ def run(args):
     postures = args.postures or default_family(args.premises, args.task)
     config = TrainingConfig(points=args.points, steps=args.steps, postures=postures, radii=radii,
                             learning_rate=args.learning_rate, validation=args.validation, seed=args.seed)
-    critic, start = build_critic(arm, args.premises, args.task, args.zones, q, args.r, args.fit_postures, args.seed,
-                                 postures)
+    announce_compile()
+    with tqdm(desc="Riccati fit", unit="step", disable=None, leave=False) as bar:
+        critic, start = build_critic(arm, args.premises, args.task, args.zones, q, args.r, args.fit_postures,
+                                     args.seed, postures, _bar_progress(bar))
     check_resources(critic, config)
     plant = (ArmPlant if args.task == "position" else PosePlant)(
         arm, *operating_box(arm, config.postures), config.postures, config.pool, config.max_step,
         np.random.default_rng(config.seed))
+    logger.info("SNAC: %d transitions planned, %d worker(s)", config.planned_transitions, args.workers)
     with tqdm(total=config.planned_transitions, unit="tr", unit_scale=True, desc="SNAC", disable=None) as bar, \
             open_executor(args.workers, args.ray) as executor:
-        def progress(done, planned, text):
-            bar.total = planned
-            bar.update(done - bar.n)
-            bar.set_postfix_str(text)
-        summary = train(critic, plant, config, progress, executor)
+        summary = train(critic, plant, config, _bar_progress(bar), executor)
     critic.save(args.out)
     n_rules = critic.grid.n_rules
     result = {"out": str(args.out), "premises": args.premises, "rules": n_rules, "task": args.task, "seed": args.seed,
