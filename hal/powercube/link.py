@@ -129,7 +129,7 @@ class CanLink:
             sent = self._sent
             sent.append((seq, ident))
             self._echoes.setdefault(ident, collections.deque()).append(seq)
-            if len(sent) > self.echo_frames:
+            while len(sent) > self.echo_frames:
                 self._forget_sent(*sent.popleft())
         if key is not None:
             self._asked.setdefault(key[0], collections.deque()).append(_Asked(key, xid, now, ident, seq))
