@@ -84,7 +84,8 @@ def test_driver_and_emulator_in_two_processes_over_udp_multicast(sig):
     assert "Traceback" not in err
     result = json.loads(out)
     assert result["nodes"] == [4, 2, 3] and result["syncs"] > 5
-    assert set(result["states"].values()) <= {"QUICK_STOP_ACTIVE", "FAULT"}
+    assert set(result["states"].values()) == {"READY_TO_SWITCH_ON"}      # closed safe, not faulted
+    assert "quick stop received" in err
 
 
 def test_emulate_cia402_for_a_duration(capsys):

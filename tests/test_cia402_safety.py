@@ -355,3 +355,20 @@ def test_every_call_after_close_is_refused():
         for call in calls:
             with pytest.raises(RobotClosed, match="cia402: the chain is closed"):
                 call()
+
+
+def test_two_masters_on_one_bus_both_halt():
+    with Bus() as bus:
+        first, second = bus.open(), None
+        try:
+            with pytest.raises(RobotError, match="another master on the bus"):
+                second = bus.open()      # its NMT commands are foreign to the first, the first's quick stop to it
+                second.move_to(second.feedback_positions(), 0.1)
+            if second is not None:
+                second.close()
+            until(lambda: first.halted is not None, "latch")
+            assert "another master on the bus: NMT command 0x82" in first.halted
+            with pytest.raises(RobotHalted, match="COB-ID 0x000"):
+                first.move_to(first.feedback_positions(), 0.1)
+        finally:
+            first.close()

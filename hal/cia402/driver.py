@@ -137,6 +137,8 @@ FALLBACK_ACCELERATION_TIME = 0.2
 STOP_TIMEOUT = 5.0
 #: How long a sent frame may be echoed back (a bus with `receive_own_messages`) and still be ours (s).
 ECHO_WINDOW = 2.0
+#: How long after the boot-up messages the echo of the first NMT commands is awaited (s).
+ECHO_LEARN_TIME = 0.2
 
 
 def interpolation_period(duration: float) -> tuple[int, int]:
@@ -172,12 +174,15 @@ def _sent(fn, what: str):
 class _Traffic:
     """Every frame this master sends goes through `send`: logged (`log`, a python-can writer, also fed
     the frames received) and, on a bus that echoes sent frames, remembered for `ECHO_WINDOW` s so that
-    its echo is not taken for another master's frame.  Thread-safe (one lock for the log)."""
+    its echo is not taken for another master's frame: each sent frame excuses one equal frame heard.
+    Whether the bus echoes (udp_multicast does; `receive_own_messages` asks for it) is `echo`: True
+    when asked for, else learnt from the first NMT commands (`learn_echo`).  Thread-safe."""
 
-    def __init__(self, network: canopen.Network, log: can.Listener | None, echo: bool):
+    def __init__(self, network: canopen.Network, log: can.Listener | None, echo: bool | None):
         self.network, self.log, self.echo = network, log, echo
         self._log_lock = threading.Lock()
         self._sent: collections.deque = collections.deque()
+        self._echo_heard = threading.Event()
 
     def send(self, msg: can.Message) -> None:
         msg.timestamp = time.time()
@@ -185,7 +190,7 @@ class _Traffic:
             if self.network.bus is None:
                 raise RuntimeError("not connected to a CAN bus")
             self.network.bus.send(msg)
-            if self.echo:
+            if self.echo is not False:
                 self._sent.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
         self.record(msg)
 
@@ -196,7 +201,7 @@ class _Traffic:
 
     def is_echo(self, msg: can.Message) -> bool:
         """True once for each frame this master sent within `ECHO_WINDOW` s that `msg` repeats."""
-        if not self.echo:
+        if self.echo is False:
             return False
         key = (msg.arbitration_id, bytes(msg.data))
         with self.network.send_lock:
@@ -206,8 +211,18 @@ class _Traffic:
             for k, (_, cob, data) in enumerate(self._sent):
                 if (cob, data) == key:
                     del self._sent[k]
+                    self._echo_heard.set()
                     return True
         return False
+
+    def learn_echo(self, timeout: float) -> None:
+        """Once, after the first NMT commands went out: the bus echoes if one came back within `timeout` s."""
+        if self.echo is None:
+            self.echo = self._echo_heard.wait(timeout)
+            logger.info("the bus %s this master's frames", "echoes" if self.echo else "does not echo")
+            if not self.echo:
+                with self.network.send_lock:
+                    self._sent.clear()
 
     def close(self) -> None:
         if self.log is not None:
@@ -284,8 +299,8 @@ class Cia402Chain(Robot):
         self._wake = threading.Event()
         self._closing = self._running = self._receive_failed = self._driven = False
         self.bus_info = dict(bus_info or {})
-        self._traffic = _Traffic(network, log, bool(self.bus_info.get("receive_own_messages")
-                                                    or getattr(network.bus, "receive_own_messages", False)))
+        asked = self.bus_info.get("receive_own_messages") or getattr(network.bus, "receive_own_messages", False)
+        self._traffic = _Traffic(network, log, True if asked else None)
         self.nodes: list[canopen.RemoteNode] = []
         try:
             self.node_ids = check_node_ids(node_ids, "cia402")
@@ -815,6 +830,7 @@ class Cia402Chain(Robot):
         self._wait_nodes(lambda j: j in self._booted, self.boot_timeout,
                          lambda j: CommunicationTimeout(f"node {self.node_ids[j]}: no boot-up message within "
                                                         f"{self.boot_timeout} s after NMT reset communication"))
+        self._traffic.learn_echo(ECHO_LEARN_TIME)
         since = time.monotonic()
         for j in range(n):
             self._sdo(j, O.PRODUCER_HEARTBEAT, value=round(self.heartbeat_period * 1000))

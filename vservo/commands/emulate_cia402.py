@@ -4,7 +4,8 @@ The drives (`hal.cia402.emulator`) speak CANopen with the CiA 402 profile: a
 `vservo servo --backend cia402` or any CANopen master in another process talks to them
 over `udp_multicast` (or `socketcan`).  python-can gets only the options given; with
 --interface/--channel omitted its own configuration (~/.canrc, CAN_INTERFACE, …) applies.
-SIGINT and SIGTERM stop it cleanly.
+SIGINT and SIGTERM stop it cleanly.  A quick stop or halt a drive receives is logged (a warning
+naming the node); on exit each drive's final CiA 402 state and position (degrees) are printed.
 """
 from __future__ import annotations
 
@@ -19,9 +20,15 @@ from hal.cia402.emulator import start_emulated_chain
 from vservo.cli import add_json_flag
 from vservo.commands.rig_options import bus_option, id_list
 
+DESCRIPTION = ("Serve emulated CiA 402 servo drives (CANopen, one node per joint) on a CAN bus until SIGINT or "
+               "SIGTERM (or --duration), so that `vservo servo --backend cia402` or any CANopen master can be "
+               "tried without hardware, e.g. from another process over udp_multicast.  On exit each drive's "
+               "final state and position are printed.")
+
 
 def register(sub):
-    p = sub.add_parser("emulate-cia402", help="emulate a chain of CiA 402 drives (CANopen) on a CAN bus")
+    p = sub.add_parser("emulate-cia402", help="emulate a chain of CiA 402 drives (CANopen) on a CAN bus",
+                       description=DESCRIPTION)
     p.add_argument("--interface", default=None, help="python-can interface, e.g. udp_multicast, socketcan, virtual")
     p.add_argument("--channel", default=None, help="bus channel, e.g. a multicast group 239.74.163.2 or vcan0")
     p.add_argument("--bitrate", type=int, default=None, help="bit/s (passed to python-can only when given)")
@@ -31,6 +38,9 @@ def register(sub):
                    help="node ids in joint order (default 2,3,4,5,6,7,8)")
     p.add_argument("--eds", default=None, help="EDS file of the drives (default: the built-in one)")
     p.add_argument("--unreferenced", action="store_true", help="drives start unreferenced (need homing)")
+    p.add_argument("--minimal", action="store_true",
+                   help="drives with only the mandatory objects plus profile position and CSP (no homing, no "
+                        "0x60C5, no heartbeat consumer …), as a standard drive without options")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: a signal)")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -43,7 +53,8 @@ def run(args):
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         emu = start_emulated_chain(args.interface, args.channel, args.nodes, bitrate=args.bitrate,
-                                   bus_options=dict(args.bus_option), eds=args.eds, referenced=not args.unreferenced)
+                                   bus_options=dict(args.bus_option), eds=args.eds, referenced=not args.unreferenced,
+                                   minimal=args.minimal)
         t0 = time.monotonic()
         deadline = math.inf if args.duration is None else t0 + args.duration
         where = f"{args.interface or '(configured interface)'}:{args.channel or '(configured channel)'}"
@@ -58,9 +69,13 @@ def run(args):
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    final = emu.summary()
     result = {"interface": args.interface, "channel": args.channel, "nodes": args.nodes, "syncs": emu.syncs,
-              "states": {str(k): v.name for k, v in emu.states().items()},
+              "states": {str(k): v["state"] for k, v in final.items()},
+              "positions_deg": {str(k): v["position_deg"] for k, v in final.items()},
               "seconds": round(time.monotonic() - t0, 3)}
+    lines = [f"  node {nid}: {v['state']}, position {v['position_deg']:.3f}°" for nid, v in final.items()]
+    print("emulate-cia402: final state of each drive:\n" + "\n".join(lines), file=sys.stderr, flush=True)
     args.text = (f"emulated CiA 402 nodes {','.join(map(str, args.nodes))} on {where} for {result['seconds']} s: "
                  f"{emu.syncs} SYNCs served")
     return result
