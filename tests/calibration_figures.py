@@ -1,12 +1,15 @@
 """Measured figures of the calibration chain and of the annotated video (not a test: prints them).
 
-    python tests/calibration_figures.py chain [--seeds 5] [--pattern chessboard:8x5:0.008] [--andreff-in-metres]
+    python tests/calibration_figures.py chain [--seeds 5] [--pattern chessboard:8x5:0.008] [--distortion=K1,K2[,P1,P2]]
+                                              [--andreff-in-metres]
     python tests/calibration_figures.py video [--reps 8]
 
-chain: per seed, in the simulator (distortion k1 = −0.2, k2 = 0.05; noise σ = 1 grey level; the
-mount turned by ~2° and shifted by ~5 mm from the built-in one), through the CLI:
-`vservo capture` of 15 views from HOME → `vservo calibrate camera` on all 15 → `vservo calibrate
-hand-eye` with every method on the first 10; errors against the simulator's truth.
+chain: per seed, in the simulator (distortion k1 = −0.2, k2 = 0.05 unless --distortion; noise σ = 1
+grey level; the mount turned by ~2° and shifted by ~5 mm from the built-in one), through the CLI:
+`vservo capture` of 15 views from HOME → `vservo calibrate camera` (its default model k1, k2, p1, p2)
+on all 15 → `vservo calibrate hand-eye` with every method on the first 10; errors against the
+simulator's truth.  On the same detections, the principal point error of the other models:
+p1 = p2 = 0 fixed (`--zero-tangent-dist`, the default before) and OpenCV's default (k3 free too).
 
 video: servo runs in the simulator (40 iterations, kinematic arm) without a video, with the
 annotated camera video, and with the third-person view beside it (160×120, its default budget),
@@ -49,6 +52,8 @@ def chain(args) -> None:
         calibration._LENGTH_UNIT["andreff"] = 1.0
     root = Path(tempfile.mkdtemp(prefix="vservo-figures-"))
     worst = {"f_pct": 0.0, "pp_px": 0.0, "k1": 0.0, **{m: [0.0, 0.0] for m in METHODS}}
+    worst_pp: dict[str, float] = {}
+    true_dist = [float(v) for v in args.distortion.split(",")]
     try:
         for seed in range(args.seeds):
             rng = np.random.default_rng(100 + seed)
@@ -60,10 +65,11 @@ def chain(args) -> None:
             save_hand_eye(d / "mount.json", X)
             views = d / "views"
             cli(["capture", "--out", str(views), "--pattern", args.pattern, "--views", "15", "--kinematic",
-                 "--seed", str(seed), "--sim-distortion=-0.2,0.05", "--sim-hand-eye", str(d / "mount.json"),
+                 "--seed", str(seed), f"--sim-distortion={args.distortion}", "--sim-hand-eye", str(d / "mount.json"),
                  "--sim-noise", "1", "--sim-supersample", str(args.supersample)])
             r = cli(["calibrate", "camera", "--images", str(views), "--pattern", args.pattern,
                      "--out", str(d / "camera.yaml")])
+            pp_models = principal_point_by_model(views, args.pattern)
             first = d / "first10"
             first.mkdir()
             for f in sorted(views.glob("view_*.png"))[:10]:
@@ -71,11 +77,16 @@ def chain(args) -> None:
             save_flange_poses(first / "poses.json", load_flange_poses(views / "poses.json")[:10])
             f_pct = [100 * (r["fx"] / 250 - 1), 100 * (r["fy"] / 250 - 1)]
             pp = [r["cx"] - 159.5, r["cy"] - 119.5]
-            k1 = r["distortion"][0] + 0.2
+            k1 = r["distortion"][0] - true_dist[0]
             print(f"seed {seed}: {r['used']}/15 views  fx {f_pct[0]:+.3f} %  fy {f_pct[1]:+.3f} %  cx {pp[0]:+.3f} px  "
-                  f"cy {pp[1]:+.3f} px  k1 {r['distortion'][0]:+.4f} (error {k1:+.4f})  RMS {r['rms_px']:.3f} px")
+                  f"cy {pp[1]:+.3f} px  k1 {r['distortion'][0]:+.4f} (error {k1:+.4f})  p1, p2 "
+                  f"{r['distortion'][2]:+.5f}, {r['distortion'][3]:+.5f}  RMS {r['rms_px']:.3f} px"
+                  f"{'  not identified: ' + ', '.join(r['unidentified']) if r['unidentified'] else ''}")
+            print("    principal point off by " + ", ".join(f"{m} {e:.3f} px" for m, e in pp_models.items()))
             worst["f_pct"] = max(worst["f_pct"], *map(abs, f_pct))
             worst["pp_px"] = max(worst["pp_px"], *map(abs, pp))
+            for m, e in pp_models.items():
+                worst_pp[m] = max(worst_pp.get(m, 0.0), e)
             worst["k1"] = max(worst["k1"], abs(k1))
             line = []
             for m in METHODS:
@@ -88,10 +99,24 @@ def chain(args) -> None:
             print("    hand-eye from 10: " + ", ".join(line))
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    print(f"worst over {args.seeds} seeds: |f| {worst['f_pct']:.3f} %, principal point {worst['pp_px']:.3f} px, "
-          f"k1 {worst['k1']:.4f}")
+    print(f"worst over {args.seeds} seeds (lens {args.distortion}): |f| {worst['f_pct']:.3f} %, principal point "
+          f"{worst['pp_px']:.3f} px (per axis), k1 {worst['k1']:.4f}")
+    print("  principal point |Δc| on the same detections: "
+          + ", ".join(f"{m} {e:.3f} px" for m, e in worst_pp.items()))
     for m in METHODS:
         print(f"  {m:10s} {worst[m][0]:.3f} mm  {worst[m][1]:.3f}°")
+
+
+def principal_point_by_model(views: Path, pattern: str) -> dict[str, float]:
+    """|Δc| (px, against the sim's (159.5, 119.5)) of three distortion models on the same detections."""
+    from vservo.commands.calibrate import load_views
+    dets, _ = calibration.detect_all(load_views(views), calibration.Pattern.parse(pattern))
+    out = {}
+    for name, kw in (("k1,k2,p1,p2 (default)", {}), ("k1,k2 (--zero-tangent-dist)", {"tangential": False}),
+                     ("OpenCV's default (k3 too)", {"k3": True})):
+        k = calibration.calibrate_camera(dets, (320, 240), **kw).intrinsics
+        out[name] = float(np.hypot(k.cx - 159.5, k.cy - 119.5))
+    return out
 
 
 def video(args) -> None:
@@ -149,6 +174,7 @@ def run(argv=None) -> None:
     c.add_argument("--seeds", type=int, default=5)
     c.add_argument("--pattern", default="chessboard:8x5:0.008")
     c.add_argument("--supersample", type=int, default=2)
+    c.add_argument("--distortion", default="-0.2,0.05", help="the simulated lens, K1,K2[,P1,P2[,K3]]")
     c.add_argument("--andreff-in-metres", action="store_true", help="hand Andreff's method metres, not mm")
     v = sub.add_parser("video")
     v.add_argument("--reps", type=int, default=8)
