@@ -125,7 +125,8 @@ def test_workers_are_checked(workers):
             pass
 
 
-@pytest.mark.parametrize("address, message", [("", "--ray: expected local, auto, host:port or ray://host:port"),
+@pytest.mark.parametrize("address, message", [("", "--ray: expected local, auto, HOST:PORT or ray://HOST:PORT"),
+                                              ("nonsense", "--ray 'nonsense': expected local, auto, HOST:PORT"),
                                               ("auto", "--workers 2 sizes a local cluster (--ray local)")])
 def test_ray_addresses_are_checked_before_ray_is_imported(monkeypatch, address, message):
     monkeypatch.setitem(sys.modules, "ray", None)

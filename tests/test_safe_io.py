@@ -101,6 +101,18 @@ def test_opencv_prints_nothing_of_its_own(tmp_path, capfd):
     assert capfd.readouterr().err == ""
 
 
+@pytest.mark.parametrize("head", [b"\x89PNG\r\n\x1a\n", b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR\0\0", b"\xff\xd8",
+                                  b"\xff\xd8\xff\xc0\x00\x11\x08", b"\xff\xd8\xff\xe0\x00", b"BM\0\0",
+                                  b"RIFF\0\0\0\0WEBPVP8 ", b"P5 12"])
+def test_a_truncated_header_is_named_never_a_struct_error(tmp_path, head):
+    path = tmp_path / "frame.png"
+    path.write_bytes(head)
+    with pytest.raises(ValueError) as refused:
+        read_image(path)
+    assert str(refused.value).startswith(f"{path}: image has an unreadable header: ")
+    assert "unpack" not in str(refused.value) and "buffer" not in str(refused.value)
+
+
 # ---------------------------------------------------------------------------- JSON
 def test_json_depth_and_size_are_bounded(tmp_path):
     deep = tmp_path / "deep.json"
@@ -117,6 +129,21 @@ def test_json_depth_and_size_are_bounded(tmp_path):
     (tmp_path / "latin.json").write_bytes(b'{"a": "\xe9"}')
     with pytest.raises(ValueError, match="not UTF-8"):
         load_json(tmp_path / "latin.json")
+
+
+def test_json_numbers_too_long_or_too_large_are_refused_naming_file_and_field(tmp_path):
+    doc = tmp_path / "poses.json"
+    doc.write_text('{"T_base_flange": [[1, 0.5, 1' + "0" * 5000 + '], [2]]}')  # past Python's int limit
+    with pytest.raises(ValueError) as refused:
+        load_json(doc)
+    text = str(refused.value)
+    assert text.startswith(f"{doc}: field 'T_base_flange[0][2]': the number 100000000000…000000 is refused")
+    assert "5,001 characters, more than the 100 a number may have" in text and "sys.set_int_max_str_digits" not in text
+    doc.write_text('{"servo": {"gain": 1e999}}')
+    with pytest.raises(ValueError, match=r"field 'servo\.gain': the number 1e999 is refused \(too large for a double\)"):
+        load_json(doc)
+    doc.write_text('{"a": [-12345678901234567890, 0.1234567890123456789, 1e308]}')
+    assert load_json(doc) == {"a": [-12345678901234567890, 0.1234567890123456789, 1e308]}
 
 
 # ---------------------------------------------------------------------------- .npz

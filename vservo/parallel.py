@@ -83,14 +83,39 @@ def check_workers(workers) -> int:
     return workers
 
 
+def check_ray_address(address) -> str:
+    """`address` stripped if it is one Ray takes: "local", "auto", HOST:PORT or ray://HOST:PORT (port
+    1..65535); ValueError saying what is expected otherwise."""
+    expected = "expected local, auto, HOST:PORT or ray://HOST:PORT"
+    if not isinstance(address, str) or not address.strip():
+        raise ValueError(f"--ray: {expected}, got {address!r}")
+    text = address.strip()
+    if text in ("local", "auto"):
+        return text
+    host, sep, port = text.removeprefix("ray://").rpartition(":")
+    if not sep or not host.strip("[]") or not port.isdigit() or not 1 <= int(port) <= 65535 or " " in host:
+        raise ValueError(f"--ray {address!r}: {expected} (a port in 1..65535)")
+    return text
+
+
+def _ray_address_arg(text: str) -> str:
+    import argparse
+    try:
+        return check_ray_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--ray ").removeprefix("--ray: ")) from None
+
+
 def add_scaleout_flags(parser) -> None:
-    """`--workers N` and `--ray ADDRESS` (read back by `open_executor(args.workers, args.ray)`)."""
+    """`--workers N` and `--ray ADDRESS` (read back by `open_executor(args.workers, args.ray)`); an
+    address that is not one of `check_ray_address`'s forms is refused by the parser."""
     from vservo.cli_types import bounded_int
     g = parser.add_argument_group("scale-out")
     g.add_argument("--workers", type=bounded_int(1, MAX_WORKERS), default=1, metavar="N",
                    help="run on N local worker processes (default 1: in this process); with --ray local, the "
                         "local cluster's CPUs (default: all)")
-    g.add_argument("--ray", metavar="ADDRESS", help="run on Ray: local (start a cluster here), auto, host:6379 "
+    g.add_argument("--ray", metavar="ADDRESS", type=_ray_address_arg,
+                   help="run on Ray: local (start a cluster here), auto, host:6379 "
                    "or ray://host:10001 (needs the optional dependency ray); results equal the serial run's")
 
 
@@ -339,9 +364,7 @@ def open_executor(workers: int = 1, ray_address: str | None = None) -> Iterator[
     """The executor of `workers` and `ray_address` (module doc); its workers stopped on the way out."""
     workers = check_workers(workers)
     if ray_address is not None:
-        if not isinstance(ray_address, str) or not ray_address.strip():
-            raise ValueError(f"--ray: expected local, auto, host:port or ray://host:port, got {ray_address!r}")
-        ray_address = ray_address.strip()
+        ray_address = check_ray_address(ray_address)
         if ray_address != "local" and workers > 1:
             raise ValueError(f"--workers {workers} sizes a local cluster (--ray local); the cluster at --ray "
                              f"{ray_address} runs as many tasks at a time as it has CPUs")

@@ -30,6 +30,9 @@ if TYPE_CHECKING:  # imported where used: `vservo --help` loads this module and 
 
 MAX_JSON_BYTES = 32 * 1024 * 1024
 MAX_JSON_DEPTH = 32
+#: Characters of one JSON number at most (a double needs 24): longer ones ("1000…0", 5000 digits) are
+#: refused, as are numbers that overflow a double (1e999).
+MAX_JSON_NUMBER_CHARS = 100
 MAX_NPZ_BYTES = 64 * 1024 * 1024
 MAX_ARRAY_BYTES = 64 * 1024 * 1024
 _IMAGE_SLACK_BYTES = 1024 * 1024  # metadata, colour profiles, container overhead
@@ -137,16 +140,54 @@ def _depth(doc) -> int:
     return deepest
 
 
+class _Refused(str):
+    """A JSON number token refused by `_json_number` (kept as text until its field is known)."""
+
+
+def _json_number(kind):
+    """json.loads' parse_int/parse_float: the value, or `_Refused` for a token longer than
+    MAX_JSON_NUMBER_CHARS or a float that overflows to ±inf."""
+    def parse(token: str):
+        if len(token) > MAX_JSON_NUMBER_CHARS:
+            return _Refused(token)
+        value = kind(token)
+        return value if kind is int or math.isfinite(value) else _Refused(token)
+    return parse
+
+
+def _refused_number(doc):
+    """(field path, token) of the first refused number in a parsed document, None if there is none;
+    the path as `a.b[3]`."""
+    stack = [(doc, "")]
+    while stack:
+        value, path = stack.pop()
+        if isinstance(value, _Refused):
+            return path or "(the document)", str(value)
+        if isinstance(value, dict):
+            stack.extend((v, f"{path}.{k}" if path else str(k)) for k, v in reversed(value.items()))
+        elif isinstance(value, list):
+            stack.extend((v, f"{path}[{i}]") for i, v in reversed(list(enumerate(value))))
+    return None
+
+
 def loads_json(text: str, where: str, max_depth: int = MAX_JSON_DEPTH):
-    """Parse JSON text nested at most max_depth deep; ValueError starting with `where`."""
+    """Parse JSON text nested at most max_depth deep, each number at most MAX_JSON_NUMBER_CHARS
+    characters and finite as a double; ValueError starting with `where` (and naming the field)."""
     try:
-        doc = json.loads(text)
+        doc = json.loads(text, parse_int=_json_number(int), parse_float=_json_number(float))
     except RecursionError:
         raise ValueError(f"{where}: JSON nested deeper than {max_depth} levels") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{where}: not valid JSON ({exc})") from None
     if _depth(doc) > max_depth:
         raise ValueError(f"{where}: JSON nested deeper than {max_depth} levels")
+    refused = _refused_number(doc)
+    if refused is not None:
+        field, token = refused
+        shown = token if len(token) <= 24 else f"{token[:12]}…{token[-6:]}"
+        why = (f"{len(token):,} characters, more than the {MAX_JSON_NUMBER_CHARS} a number may have"
+               if len(token) > MAX_JSON_NUMBER_CHARS else "too large for a double")
+        raise ValueError(f"{where}: field {field!r}: the number {shown} is refused ({why})")
     return doc
 
 
