@@ -15,7 +15,8 @@ Either way the values are checked by meaning: K = [[f_x, 0, c_x], [0, f_y, c_y],
 with finite f_x, f_y > 0 and no skew, 0, 4, 5, 8, 12 or 14 finite distortion coefficients in
 OpenCV's order, and nothing a real camera does not have (`rigmodel.camera.implausible`: a
 field of view of 0.5°..175° along each axis, the principal point inside the image, a lens
-model that neither squeezes nor stretches the image more than 4× and does not fold back);
+model that neither squeezes nor stretches the image more than 4× nor folds back within the
+image's inscribed ellipse);
 the inline form "fx,fy,cx,cy" is checked the same way.  `save_intrinsics` writes the OpenCV
 layout, `save_camera_info` the ROS one (plumb_bob, or rational_polynomial for 8 coefficients).
 

@@ -139,11 +139,13 @@ def implausible(intr: CameraIntrinsics) -> tuple[str, str] | None:
     - focal lengths: the field of view along each image axis, 2·atan(W / 2f_x) and 2·atan(H / 2f_y),
       within `FOV_RANGE_DEG` (so f_x = 1e308 px, a field of view of 0°, is refused);
     - principal point inside the image: −½ ≤ c_x ≤ W − ½, −½ ≤ c_y ≤ H − ½ (pixel centres at integers);
-    - distortion ("dist"), on a 17×13 grid of pixels over the image, its border included: each
-      pixel's undistorted distance from the principal point (normalized) is within a factor
-      `MAX_DISTORTION_SCALE` of its distorted one (so k1 = 1e30, which squeezes the whole image
-      into a point, is refused), and distorting the undistorted pixel gives it back within
-      `ROUND_TRIP_PX` (the model is invertible over the image: it does not fold back).
+    - distortion ("dist"), on the pixels of a 17×13 grid over the image that lie in its inscribed
+      ellipse (border midpoints included; the corners are left out: calibration views seldom reach
+      them, and a fitted k3 may fold back there): each pixel's undistorted distance from the
+      principal point (normalized) is within a factor `MAX_DISTORTION_SCALE` of its distorted one
+      (so k1 = 1e30, which squeezes the whole image into a point, is refused), and distorting the
+      undistorted pixel gives it back within `ROUND_TRIP_PX` (the model is invertible there: it
+      does not fold back, as k1 = −1 at f = W·0.8 does halfway to the image's edge).
     """
     for name, f, size in (("fx", intr.fx, intr.width), ("fy", intr.fy, intr.height)):
         fov = math.degrees(2.0 * math.atan(size / (2.0 * f)))
@@ -161,6 +163,8 @@ def _distortion_problem(intr: CameraIntrinsics) -> str | None:
     """Why the distortion of `intr` is no lens's (`implausible`'s rules), or None."""
     u, v = np.meshgrid(np.linspace(-0.5, intr.width - 0.5, 17), np.linspace(-0.5, intr.height - 0.5, 13))
     grid = np.stack([u.ravel(), v.ravel()], axis=1)
+    half = np.array([intr.width, intr.height]) / 2.0
+    grid = grid[np.sum(((grid + 0.5 - half) / half) ** 2, axis=1) <= 1.0 + 1e-9]
     pinhole = np.linalg.norm((grid - (intr.cx, intr.cy)) / (intr.fx, intr.fy), axis=1)
     model = f"the lens model ({', '.join(f'{n} {c:g}' for n, c in zip(DIST_NAMES, intr.dist) if c)})"
     with np.errstate(all="ignore"):
@@ -174,8 +178,8 @@ def _distortion_problem(intr: CameraIntrinsics) -> str | None:
                 f"within 1/{MAX_DISTORTION_SCALE:g}..{MAX_DISTORTION_SCALE:g}")
     miss = float(np.linalg.norm(intr.to_pixels(xy) - grid, axis=1).max())
     if not miss <= ROUND_TRIP_PX:
-        return (f"{model} is not invertible over the {intr.width}×{intr.height} image (it folds back: a pixel "
-                f"undistorted and distorted again moves {miss:.3g} px)")
+        return (f"{model} is not invertible within the {intr.width}×{intr.height} image's inscribed ellipse (it "
+                f"folds back: a pixel undistorted and distorted again moves {miss:.3g} px)")
     return None
 
 

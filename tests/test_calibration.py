@@ -1,4 +1,5 @@
 """Camera and hand–eye calibration (vservo.calibration, vservo calibrate) against the simulator's truth."""
+import dataclasses
 import json
 import re
 
@@ -388,3 +389,22 @@ def test_plot_paths_are_checked_before_any_work(target, tmp_path, capsys):
         err = capsys.readouterr().err
         assert status == 2 and message in err.splitlines()[-1], err
     assert existing.read_bytes() == b"x"
+
+
+def test_a_calibration_no_lens_has_is_not_written(runs, tmp_path, capsys, monkeypatch):
+    """What `--intrinsics` would refuse (here k1 = −1: the model folds back inside the image) is not written."""
+    from vservo.commands import calibrate
+    real = calibrate.calibrate_camera
+
+    def folding(*args, **kw):
+        calib = real(*args, **kw)
+        calib.intrinsics = dataclasses.replace(calib.intrinsics, dist=(-1.0, 0.0, 0.0, 0.0, 0.0))
+        return calib
+    monkeypatch.setattr(calibrate, "calibrate_camera", folding)
+    views = tmp_path / "views"
+    _write(views, runs[0][0][:6])
+    out = tmp_path / "camera.yaml"
+    assert main(["calibrate", "camera", "--images", str(views), "--pattern", "chessboard:8x5:0.01",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "folds back" in err and "nothing written" in err and not out.exists()

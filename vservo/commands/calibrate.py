@@ -34,6 +34,7 @@ from rigmodel.calibration_files import (
     save_hand_eye,
     save_intrinsics,
 )
+from rigmodel.camera import implausible
 from vservo.calibration import (
     HAND_EYE_METHODS,
     MIN_HAND_EYE_VIEWS,
@@ -142,6 +143,11 @@ def run_camera(args) -> dict:
         raise ValueError(f"--out {args.out}: --format {args.format} is written as {' or '.join(suffixes)}")
     views, detections, missing, size = _detections(args)
     calib = calibrate_camera(detections, size, tangential=not args.zero_tangent_dist, k3=args.k3, missing=missing)
+    problem = implausible(calib.intrinsics)
+    if problem is not None and args.out:
+        raise ValueError(f"the calibration is no lens's, so --intrinsics would refuse it: {problem[1]}; nothing "
+                         f"written to {args.out}: estimate fewer terms (without --k3) or add views nearer the "
+                         "image's edges")
     if args.out:
         save(args.out, calib.intrinsics)
     if args.plot:
