@@ -16,6 +16,9 @@ gets its module's answer; should carrying one out fail, the module enters ERROR 
 answers (`EmulatedModule.error_answer`, counted in `internal_errors`).  Receive and send
 failures of the bus are counted in `bus_errors` and the thread goes on.
 
+A received HaltAll, or a module's own Halt, is logged (`logging.warning`, naming the modules)
+and counted (`broadcasts`, `halts`); `final_states()` says where each module ended.
+
 Modules start homed (HOME_OK) unless `homed=False`.  Watchdog: after its first
 WatchdogRefreshAll a module halts when no refresh came for `watchdog_timeout` s (default
 1.0 s — the protocol page gives no figure; ten periods of the 0.1 s servo loop; None or 0:
@@ -51,12 +54,15 @@ from hal.powercube.protocol import (
     MAX_MODULE,
     MIN_MODULE,
     PUT_BASE,
+    AllCmd,
     Broadcast,
+    Cmd,
     CubeState,
     Frame,
     Request,
     decode_request,
     encode_answer,
+    state_names,
 )
 from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
 
@@ -131,6 +137,7 @@ class EmulatedChain:
         self.internal_errors = 0
         self.bus_errors = 0
         self.broadcasts: collections.Counter = collections.Counter()  # AllCmd → count received
+        self.halts: collections.Counter = collections.Counter()  # module → its own Halt requests received
         self.baud_rate: int | None = None
 
     # ------------------------------------------------------------ lifecycle
@@ -177,6 +184,13 @@ class EmulatedChain:
         with self._lock:
             t = time.monotonic()
             return {m: mod.state_word(t) for m, mod in self.modules.items()}
+
+    def final_states(self) -> list[dict]:
+        """Each module now: {module, position_deg (rounded to 0.001°), flags (its state word's names)}."""
+        with self._lock:
+            t = time.monotonic()
+            return [{"module": m, "position_deg": round(float(np.degrees(mod.at(t)[0])), 3),
+                     "flags": list(state_names(mod.state_word(t)))} for m, mod in self.modules.items()]
 
     # ------------------------------------------------------------ fault injection
     def drop_answers(self, n: int = 1, module: int | None = None) -> None:
@@ -286,12 +300,17 @@ class EmulatedChain:
                 self.broadcasts[req.command] += 1
                 if req.rate is not None:
                     self.baud_rate = req.rate
-                for m, mod in self.modules.items():
-                    if m not in self._silent:
-                        mod.broadcast(req.command, t)
+                heard = [m for m in self.modules if m not in self._silent]
+                for m in heard:
+                    self.modules[m].broadcast(req.command, t)
+                if req.command == AllCmd.HALT_ALL:
+                    logger.warning("emulator: HaltAll received: modules %s halted", ", ".join(map(str, heard)))
                 return
             if req.module in self._silent:
                 return
+            if req.command == Cmd.HALT:
+                self.halts[req.module] += 1
+                logger.warning("emulator: module %d: Halt received, halted", req.module)
             frame = self._answer(self.modules[req.module], req, t)
             fault = self._take_fault(req.module) if self._faults else None
         self._emit(req.module, frame, fault)

@@ -8,11 +8,17 @@ udp_multicast).  Across processes use `udp_multicast` (channel: the multicast gr
 python-can's `virtual` interface only connects buses of one process.
 
 One line on stderr says what is served; at SIGINT/SIGTERM (or after `--duration` s) the
-emulator stops cleanly and the result — answers sent, malformed frames ignored — is printed.
+emulator stops cleanly, exit status 0, and the result is printed: answers sent, malformed frames
+ignored, and each module's final state (position in degrees, state flags).  A received HaltAll or
+Halt is logged as a warning naming the modules.  A stop signal is never lost to a thread that
+cannot act on it — after a SIGSTOP/SIGCONT stall too (`_stop_signals_taken`).
 """
 from __future__ import annotations
 
+import contextlib
+import select
 import signal
+import socket
 import sys
 import threading
 import time
@@ -70,35 +76,71 @@ def run(args):
         raise ValueError(f"no usable CAN interface ({exc}): give --interface, or configure python-can "
                          "(a config file such as ~/.canrc, or CAN_INTERFACE / CAN_CHANNEL)") from None
     where = f"{resolved['interface']} channel {resolved.get('channel')}"
-    try:
-        emu = EmulatedChain(config, ids, homed=not args.unhomed, watchdog_timeout=args.watchdog_timeout)
-    except can.CanError as exc:
-        raise OSError(f"cannot open the CAN bus ({where}): {exc}") from None
-    stop, stopped_by = threading.Event(), []
-
-    def on_signal(signum, _frame):
-        stopped_by.append(signal.Signals(signum).name)
-        stop.set()
-
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    t0 = time.monotonic()
-    try:
+    with _stop_signals_taken() as wait_for_stop:
+        try:
+            emu = EmulatedChain(config, ids, homed=not args.unhomed, watchdog_timeout=args.watchdog_timeout)
+        except can.CanError as exc:
+            raise OSError(f"cannot open the CAN bus ({where}): {exc}") from None
+        t0 = time.monotonic()
         with emu:
             watchdog = f"watchdog {args.watchdog_timeout:g} s" if args.watchdog_timeout else "no watchdog"
             print(f"emulate-powercube: serving modules {','.join(map(str, ids))} on {where} "
                   f"({'unhomed' if args.unhomed else 'homed'}, {watchdog}); SIGINT/SIGTERM stops",
                   file=sys.stderr, flush=True)
-            stop.wait(args.duration)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            stopped_by = wait_for_stop(args.duration)
+    final = emu.final_states()
     result = {"interface": resolved["interface"], "channel": resolved.get("channel"), "modules": ids,
               "answers": emu.answered, "malformed": emu.malformed, "internal_errors": emu.internal_errors,
               "bus_errors": emu.bus_errors, "seconds": round(time.monotonic() - t0, 3),
-              "stopped_by": stopped_by[0] if stopped_by else "duration"}
-    args.text = (f"emulated modules {','.join(map(str, ids))} on {where} for {result['seconds']} s "
-                 f"(stopped by {result['stopped_by']}): {emu.answered} answers, {emu.malformed} malformed "
-                 "frames ignored")
+              "stopped_by": stopped_by, "final": final}
+    args.text = "\n".join([f"emulated modules {','.join(map(str, ids))} on {where} for {result['seconds']} s "
+                           f"(stopped by {stopped_by}): {emu.answered} answers, {emu.malformed} malformed "
+                           "frames ignored; final state:"]
+                          + [f"  module {f['module']}: {f['position_deg']:.3f}° {', '.join(f['flags']) or '-'}"
+                             for f in final])
     return result
+
+
+def _sleep(duration: float | None) -> str:
+    threading.Event().wait(duration)
+    return "duration"
+
+
+@contextlib.contextmanager
+def _stop_signals_taken():
+    """SIGINT and SIGTERM taken for the block by the `wait(duration)` it yields: the signal's name, or
+    "duration" after `duration` s (None: no bound).  The kernel may hand a process's signal to any of
+    its threads (a numerical library's, the emulator's); Python then runs the handler only once the
+    main thread executes bytecode, which a thread blocked in a lock never does.  So the main thread
+    waits in `select` on python's signal wake-up socket, which the C-level handler writes the signal
+    number to from whichever thread took it.  Off the main thread (a test) `wait` just waits."""
+    if threading.current_thread() is not threading.main_thread():
+        yield _sleep
+        return
+    stops = (signal.SIGINT, signal.SIGTERM)
+    taken: list[int] = []
+    reader, writer = socket.socketpair()
+    reader.setblocking(False)
+    writer.setblocking(False)
+
+    def wait(duration: float | None) -> str:
+        deadline = None if duration is None else time.monotonic() + duration
+        while not taken:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                return "duration"
+            select.select([reader], [], [], left)
+            with contextlib.suppress(BlockingIOError):
+                taken.extend(n for n in reader.recv(64) if n in stops)
+        return signal.Signals(taken[0]).name
+
+    previous_fd = signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+    previous = {sig: signal.signal(sig, lambda signum, _frame: taken.append(signum)) for sig in stops}
+    try:
+        yield wait
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        signal.set_wakeup_fd(previous_fd)
+        reader.close()
+        writer.close()
