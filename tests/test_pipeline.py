@@ -12,8 +12,9 @@ from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import DEFAULT_HAND_EYE, se3_exp
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.critic import FuzzyCritic
-from vservo.pipeline import DEFAULT_SETTINGS, ServoPipeline, build_pipeline, recorded_settings
+from vservo.pipeline import ServoPipeline, build_pipeline, recorded_settings
 from vservo.resolver import CriticResolver
+from vservo.settings import DEFAULTS, ServoSettings
 
 SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
 ARM = PowerCube()
@@ -88,7 +89,6 @@ def test_build_pipeline_refuses_unknown_settings(desired):
         build_pipeline({"gian": 1.0}, SMALL, 0.1, desired_image=desired[1])
     with pytest.raises(ValueError, match="desired image"):
         build_pipeline({}, SMALL, 0.1, desired_image=np.zeros((120, 160), np.uint8))
-    assert set(DEFAULT_SETTINGS) >= {"gain", "dt", "resolver"}
 
 
 def test_pipeline_rejects_a_bad_period(desired):
@@ -115,16 +115,19 @@ def test_alpha_is_tracked_across_the_axis_wrap():
 
 
 def test_feature_settings(desired):
-    assert DEFAULT_SETTINGS["features"] == "moments"
+    assert DEFAULTS.features == "moments"
     pipe = make_pipeline(desired[1])
     assert pipe.law.feature_set == "moments" and not pipe.law.tilt_hold
     assert make_pipeline(desired[1], features="paper").law.tilt_hold
     with pytest.raises(ValueError, match="features must be one of moments, paper, points"):
         build_pipeline({"features": "sift"}, SMALL, 0.1, desired_image=desired[1])
-    with pytest.raises(ValueError, match="position task cannot execute"):
+    with pytest.raises(ValueError, match="task position is the paper's 4-DOF law"):
         build_pipeline({"features": "points", "task": "position", "resolver": "pinv"}, SMALL, 0.1,
                        desired_image=desired[1])
     assert recorded_settings({"gain": 2.0}) == {"features": "paper", "gain": 2.0}
+    pipe = build_pipeline(ServoSettings(resolver="pinv", features="paper", gain=2.0), SMALL, 0.1,
+                          desired_image=desired[1])  # the settings object itself
+    assert pipe.law.feature_set == "paper" and pipe.law.gain[0] == 2.0
     assert recorded_settings({"features": "points"})["features"] == "points"
 
 

@@ -86,14 +86,13 @@ def test_pinv_resolver_option(capsys):
     (["--interface", "virtual"], "only for a CAN backend"),
     (["--can-log", "bus.asc"], "only for a CAN backend"),
     (["--backend", "powercube", "--nodes", "2,3"], "use --modules"),
-    (["--backend", "cia402", "--interface", "virtual", "--can-log", "bus.asc"], "PowerCube driver only"),
     (["--trials", "0"], "--trials must be in 1..10000"),
     (["--backend", "powercube", "--can-log", "bus.txt"], "use a .asc, .blf, .log file"),
     (["--camera", "0"], "needs --desired IMAGE"),
     (["--camera", "0", "--desired", "d.png", "--start-tilt", "5"], "--start-tilt applies to simulator trials"),
     (["--desired", "d.png"], "--desired is for a live camera"),
-    (["--dt", "1e9"], "--dt must be in"),
-    (["--record", "/nonexistent/folder/run"], "does not exist"),
+    (["--dt", "1e9"], "--dt must be a number in (0.001, 10], got 1000000000.0"),
+    (["--gain", "0"], "--gain must be a number or 4 numbers in (0, 1000], got 0.0"),
     (["--settle", "0"], "--settle must be in 1..1000, got 0"),
     (["--backend", "powercube", "--interface", "virtual", "--modules", "1-6"],
      "--modules 1,2,3,4,5,6: 6 ids, the arm model has 7 joints"),
@@ -101,7 +100,6 @@ def test_pinv_resolver_option(capsys):
     (["--critic", "paper_pose_critic.npz", "--task", "position", "--features", "paper"],
      "a 6-D (pose) critic; the position task needs a 3-D (position) critic"),
     (["--start-tilt", "61"], "--start-tilt must be in [0, 60] °, got 61.0"),
-    (["--start-roll", "nan"], "--start-roll must be in [0, 180] °, got nan"),
     (["--start-offset", "-0.01"], "--start-offset must be in [0, 0.5] m, got -0.01"),
     (["--features", "points", "--task", "position"], "--task position is the paper's 4-DOF law"),
 ])
@@ -109,6 +107,31 @@ def test_bad_options_are_clean_errors(capsys, argv, message):
     assert main(["servo", *argv]) == 2
     captured = capsys.readouterr()
     assert message in captured.err and captured.out == ""
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--record", "/nonexistent/folder/run"], "folder /nonexistent/folder does not exist"),
+    (["--record", "/dev/full"], "/dev/full: is a device, a pipe or a socket, not a folder"),
+    (["--record", "{tmp}/a_file"], "a_file: is a file, not a folder"),
+    (["--plot", "{tmp}/p.xyz"], "the file name must end in .png, .pdf, .svg"),
+    (["--plot", "/dev/full"], "/dev/full: is not a regular file"),
+    (["--plot", "{tmp}"], "the file name must end in .png, .pdf, .svg"),
+    (["--video", "{tmp}/v.gif"], "the file name must end in .mp4, .avi"),
+    (["--start-roll", "nan"], "argument --start-roll: 'nan' is not a finite number"),
+])
+def test_outputs_and_numbers_are_checked_while_parsing(capsys, tmp_path, argv, message):
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(SystemExit) as exit_:
+        main(["servo", *[a.format(tmp=tmp_path) for a in argv]])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err, err
+
+
+def test_an_existing_plot_is_not_overwritten_without_force(capsys, tmp_path):
+    plot = tmp_path / "p.png"
+    plot.write_bytes(b"old")
+    assert main(["servo", "--trials", "1", "--plot", str(plot)]) == 2
+    assert "--force" in capsys.readouterr().err and plot.read_bytes() == b"old"
 
 
 def test_default_critic_converges(capsys):

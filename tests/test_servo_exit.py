@@ -45,7 +45,7 @@ def test_a_robot_fault_during_the_run_exits_1_with_the_summary_so_far(monkeypatc
 def test_a_refusal_before_any_motion_exits_2(monkeypatch, capsys, backend):
     def refuse(robot, args):
         raise RobotError("chain refused to enable")
-    monkeypatch.setattr("vservo.commands.servo.confirm", refuse)
+    monkeypatch.setattr("vservo.commands.rig.confirm", refuse)
     assert main(["servo", "--trials", "1", "--max-iter", "3", *QUICK, "--backend", backend,
                  "--interface", "virtual"]) == 2
     captured = capsys.readouterr()

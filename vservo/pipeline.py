@@ -4,7 +4,7 @@ One iteration (`ServoPipeline.step`), the data flow of DESIGN.md:
 
 1. features  extract_features(image)                         (normalized moments, corners)
 2. control   v_c = −K L̂⁻¹ (s − s*)                           (camera body twist, `vservo.control`,
-                                                               for the set `settings["features"]`)
+                                                               for the set `settings.features`)
 3. frames    V_f = Ad(T_flange_camera) v_c                    (flange body twist)
              V_b = [R v_f; R ω_f], R = R_base_flange(q)       (flange twist in the base frame, FK of q)
 4. resolver  task "pose" (default):  e = [v_b·dt; ω_b·dt + K·dt·φ_tilt]   (6-D base-frame step)
@@ -47,6 +47,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -57,26 +58,19 @@ from rigmodel.kinematics import PowerCube
 from vservo.control import VisualServoLaw
 from vservo.features import AlphaTracker, Features, extract_features
 from vservo.resolver import make_resolver
-from vservo.visual_features import DEFAULT_FEATURE_SET, EXTRACTION, FEATURE_SETS
+from vservo.settings import DEFAULTS, RECORDED_FEATURES, TASKS, ServoSettings
+from vservo.visual_features import EXTRACTION
 
 logger = logging.getLogger(__name__)
 
 STAGES = ("grab", "features", "control", "resolver", "hal")
-DEFAULT_DT = 0.1      # s, control period
-DEFAULT_GAIN = 3.0    # 1/s; K·dt = 0.3 of the error removed per iteration
-
-#: Everything that defines a pipeline besides the camera and s* (JSON-serialisable; recorded with sequences).
-DEFAULT_SETTINGS = {"gain": DEFAULT_GAIN, "dt": DEFAULT_DT, "interaction": "desired", "max_linear": 0.2,
-                    "max_angular": math.pi / 4, "polarity": "dark", "resolver": "critic", "critic": None,
-                    "task": "pose", "hand_eye": DEFAULT_HAND_EYE.tolist(), "features": DEFAULT_FEATURE_SET}
-TASKS = ("pose", "position")
 MOMENT_ORDER = 4  # of the desired view: enough for every feature set's interaction matrix
-RECORDED_DEFAULT_FEATURES = "paper"  # the feature set of a sequence that records none
 
 
 def recorded_settings(settings: dict) -> dict:
-    """The settings a recording was made with: its own, the paper's feature set if it names none."""
-    return {"features": RECORDED_DEFAULT_FEATURES, **settings}
+    """The settings a recording was made with: its own, the paper's feature set if it names none
+    (`vservo.settings.RECORDED_FEATURES`)."""
+    return {"features": RECORDED_FEATURES, **settings}
 
 
 @dataclass
@@ -105,9 +99,9 @@ class IterationRecord:
 class ServoPipeline:
     """image (+ q) → features → v_c → base twist → resolver step → q target (module docstring)."""
 
-    def __init__(self, law: VisualServoLaw, intrinsics: CameraIntrinsics, resolver=None, *, dt: float = DEFAULT_DT,
-                 hand_eye=DEFAULT_HAND_EYE, arm: PowerCube | None = None, polarity: str = "dark",
-                 task: str = "pose"):
+    def __init__(self, law: VisualServoLaw, intrinsics: CameraIntrinsics, resolver=None, *, dt: float = DEFAULTS.dt,
+                 hand_eye=DEFAULT_HAND_EYE, arm: PowerCube | None = None, polarity: str = DEFAULTS.polarity,
+                 task: str = DEFAULTS.task):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"control period dt must be a positive number of seconds, got {dt}")
         self.law, self.intrinsics, self.resolver = law, intrinsics, resolver
@@ -186,29 +180,25 @@ class ServoPipeline:
         return rec
 
 
-def build_pipeline(settings: dict, intrinsics: CameraIntrinsics, depth: float, *, desired_image=None,
-                   desired_features: Features | None = None, arm: PowerCube | None = None) -> ServoPipeline:
-    """The pipeline described by `settings` (keys of DEFAULT_SETTINGS; missing ones take the defaults),
-    its s* from `desired_features` or the features of `desired_image`, taken at depth Z* = `depth`.
+def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsics, depth: float, *,
+                   desired_image=None, desired_features: Features | None = None,
+                   arm: PowerCube | None = None) -> ServoPipeline:
+    """The pipeline described by `settings` (a `ServoSettings`, or a dict of its fields for
+    `ServoSettings.from_dict`: missing ones take the defaults, unknown ones are refused), its s* from
+    `desired_features` or the features of `desired_image`, taken at depth Z* = `depth`.
 
     The same settings rebuild the same pipeline: `vservo servo --record` stores them in the
     sequence and `vservo replay` rebuilds from them (through `recorded_settings`)."""
-    unknown = set(settings) - set(DEFAULT_SETTINGS)
-    if unknown:
-        raise ValueError(f"servo settings: unknown field(s) {', '.join(sorted(unknown))}")
-    cfg = {**DEFAULT_SETTINGS, **settings}
-    if cfg["features"] not in FEATURE_SETS:
-        raise ValueError(f"servo settings: features must be one of {', '.join(FEATURE_SETS)}, "
-                         f"got {cfg['features']!r}")
+    cfg = settings if isinstance(settings, ServoSettings) else ServoSettings.from_dict(settings)
     if desired_features is None:
         if desired_image is None:
             raise ValueError("build_pipeline: give a desired image or desired features")
-        desired_features = extract_features(desired_image, intrinsics, polarity=cfg["polarity"], order=MOMENT_ORDER,
-                                            corners=True, weights=EXTRACTION[cfg["features"]]["weights"])
+        desired_features = extract_features(desired_image, intrinsics, polarity=cfg.polarity, order=MOMENT_ORDER,
+                                            corners=True, weights=EXTRACTION[cfg.features]["weights"])
         if not desired_features.valid:
             raise ValueError(f"desired image: no usable target ({desired_features.reason})")
-    law = VisualServoLaw(desired_features, depth, gain=cfg["gain"], interaction=cfg["interaction"],
-                         max_linear=cfg["max_linear"], max_angular=cfg["max_angular"], feature_set=cfg["features"])
-    resolver = make_resolver(cfg["resolver"], critic_path=cfg["critic"], arm=arm, task=cfg["task"])
-    return ServoPipeline(law, intrinsics, resolver, dt=cfg["dt"], hand_eye=np.array(cfg["hand_eye"], dtype=float),
-                         polarity=cfg["polarity"], task=cfg["task"])
+    law = VisualServoLaw(desired_features, depth, gain=cfg.gain, interaction=cfg.interaction,
+                         max_linear=cfg.max_linear, max_angular=cfg.max_angular, feature_set=cfg.features)
+    resolver = make_resolver(cfg.resolver, critic_path=cfg.critic, arm=arm, task=cfg.task)
+    return ServoPipeline(law, intrinsics, resolver, dt=cfg.dt, hand_eye=cfg.hand_eye_matrix(),
+                         polarity=cfg.polarity, task=cfg.task)

@@ -63,8 +63,6 @@ RECORDED_CRITIC = "recorded_critic.npz"
 #: Per-frame recorded commands: field → entries (`_recorded_command`).
 COMMAND_SIZES = {"v_c": 6, "dq": 7}
 
-#: Servo settings by meaning: numeric ones as (low, high], the range the CLI accepts.
-SERVO_RANGES = {"gain": (0.0, 1e3), "dt": (1e-3, 10.0), "max_linear": (0.0, 10.0), "max_angular": (0.0, 10.0)}
 
 
 class SequenceEnded(EOFError):
@@ -255,54 +253,14 @@ def recorded_critic(root: Path, name: str | None, where: str) -> Path | None:
 
 
 def validate_servo_settings(settings, where: str = "servo settings") -> dict:
-    """The servo loop settings (keys of `vservo.pipeline.DEFAULT_SETTINGS`) checked by meaning, as
-    the CLI checks its flags: ValueError starting with `where` and naming the field otherwise.
+    """The servo loop settings checked by meaning by `vservo.settings.ServoSettings.from_recording`
+    (the fields, their ranges and choices, "features" taken as "paper" when absent): a ValueError
+    starting with `where` and naming the field otherwise.  Returns a new dict of the given fields
+    with plain Python values (floats, lists)."""
+    from vservo.settings import ServoSettings
 
-    gain: a number or 4 numbers in SERVO_RANGES["gain"]; dt, max_linear, max_angular: numbers in
-    their SERVO_RANGES (low, high]; interaction, polarity, resolver, task: one of their names;
-    critic: null or a file name; hand_eye: a 4×4 rigid transform.  Returns a new dict of the
-    given fields with plain Python values (floats, lists)."""
-    from rigmodel.frames import check_transform
-    from vservo.control import INTERACTIONS
-    from vservo.features import POLARITIES
-    from vservo.pipeline import DEFAULT_SETTINGS, TASKS
-    from vservo.resolver import RESOLVERS
-    from vservo.visual_features import FEATURE_SETS
-
-    if not isinstance(settings, dict):
-        raise ValueError(f"{where} must be an object, got {type(settings).__name__}")
-    unknown = sorted(set(settings) - set(DEFAULT_SETTINGS))
-    if unknown:
-        raise ValueError(f"{where}: unknown field(s) {', '.join(map(str, unknown))} "
-                         f"(known: {', '.join(DEFAULT_SETTINGS)})")
-    choices = {"interaction": INTERACTIONS, "polarity": POLARITIES, "resolver": tuple(RESOLVERS), "task": TASKS,
-               "features": FEATURE_SETS}
-    out = {}
-    for name, value in settings.items():
-        field_where = f"{where}.{name}"
-        if name in SERVO_RANGES:
-            low, high = SERVO_RANGES[name]
-            values = value if name == "gain" and isinstance(value, list) and len(value) == 4 else [value]
-            kind = "a number or 4 numbers" if name == "gain" else "a number"
-            for v in values:
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and low < v <= high):
-                    raise ValueError(f"{field_where} must be {kind} in ({low:g}, {high:g}], got {value!r}")
-            out[name] = [float(v) for v in values] if len(values) == 4 else float(values[0])
-        elif name in choices:
-            if value not in choices[name]:
-                raise ValueError(f"{field_where} must be one of {', '.join(choices[name])}, got {value!r}")
-            out[name] = value
-        elif name == "critic":
-            if value is not None and (not isinstance(value, str) or not value or "\x00" in value):
-                raise ValueError(f"{field_where} must be null or a file name, got {value!r}")
-            out[name] = value
-        else:  # hand_eye
-            if not (isinstance(value, list) and len(value) == 4
-                    and all(isinstance(row, list) and len(row) == 4 for row in value)
-                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for row in value for v in row)):
-                raise ValueError(f"{field_where} must be a 4×4 list of numbers (T_flange_camera), got {value!r}")
-            out[name] = check_transform(np.array(value, dtype=float), field_where).tolist()
-    return out
+    checked = ServoSettings.from_recording(settings, where).to_dict()
+    return {name: checked[name] for name in settings}
 
 
 def read_sequence(directory, image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -> Sequence:

@@ -69,14 +69,15 @@ from vservo.interaction import (
     check_features,
     point_rows,
 )
+from vservo.settings import DEFAULTS, FEATURE_SETS, INTERACTIONS  # noqa: F401 — INTERACTIONS re-exported
 
-FEATURE_SETS = ("moments", "paper", "points")
-DEFAULT_FEATURE_SET = "moments"  # Tahri & Chaumette's 6-DOF set; "paper" for fidelity runs
+#: The set names and the default (Tahri & Chaumette's 6-DOF set; "paper" for fidelity runs) are stated once,
+#: in `vservo.settings`.
+DEFAULT_FEATURE_SET = DEFAULTS.features
 #: How each set's features are extracted (`vservo.features.extract_features` options): the paper's
 #: set keeps the binary mask it was built on; the others weigh edge pixels by their coverage.
 EXTRACTION = {"moments": {"order": 4, "weights": "coverage"}, "paper": {"order": 3, "weights": "binary"},
               "points": {"order": 3, "weights": "coverage"}}
-INTERACTIONS = ("desired", "current", "mean")
 ALL_COLUMNS = (0, 1, 2, 3, 4, 5)
 AMBIGUOUS_MARGIN_DEG = 2.0
 RIGID_TOLERANCE = 0.05  # the two rigid corner matchings must beat the others by this residual

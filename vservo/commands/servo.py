@@ -42,36 +42,50 @@ import math
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from rigmodel.kinematics import HOME
 from vservo.cli import add_json_flag
-from vservo.commands.rig import (
-    add_robot_arguments,
-    bus_robot,
-    check_robot_arguments,
-    confirm,
-    halting,
-    load_hand_eye_arg,
-)
-from vservo.parallel import add_scaleout_flags, open_executor
-from vservo.pipeline import DEFAULT_DT, DEFAULT_GAIN, DEFAULT_SETTINGS, TASKS, build_pipeline
-from vservo.resolver import RESOLVERS, load_critic, shipped_critic
-from vservo.sequence import SequenceWriter
-from vservo.servo import Interrupted, Servo, ServoConfig, stop_on_signals, timing_summary
-from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
+from vservo.cli_types import finite_float, output_folder, output_path
+from vservo.commands.rig_options import add_robot_arguments, check_robot_arguments
+from vservo.parallel import add_scaleout_flags
+from vservo.settings import DEFAULTS, FEATURE_SETS, RESOLVERS, TASKS, ServoSettings, SettingsError
+
+if TYPE_CHECKING:  # the loop (numpy, the pipeline) is imported when a run starts
+    from vservo.servo import Servo
 
 logger = logging.getLogger(__name__)
 
 TOL_POSITION_MM, TOL_ROTATION_DEG = 1.0, 0.5
 DEFAULT_DEPTH = 0.10
-SCENARIO_NAMES = ("clean", "effects", "dropout")
+SCENARIOS_HELP = {"clean": "the rendered view", "effects": "noise, blur, a lighting change",
+                  "dropout": "the target lost for 4 frames"}
+SCENARIO_NAMES = tuple(SCENARIOS_HELP)
 SIX_DOF_SUPERSAMPLE = 4
 #: Consecutive converged frames that end a run: the paper's one in the simulator, three on a live camera.
 SIM_SETTLE, LIVE_SETTLE = 1, 3
 #: How the summary names a run cut short by a stop signal.
 STOP_WORDS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
+#: The simulator-trial options and their defaults.  Their flags default to None, so that what the user
+#: typed is known (a live servo refuses them); the start bounds are `hal.sim.trials.StartDistribution`'s
+#: defaults (tests/test_settings.py checks), used when a flag is not given.
+TRIAL_DEFAULTS = {"trials": 5, "scenario": "clean", "start_offset": 0.03, "start_roll": 20.0, "start_tilt": 0.0}
+START_FIELDS = {"start_offset": "offset", "start_roll": "roll_deg", "start_tilt": "tilt_deg"}
+#: The flag of each `ServoSettings` field the command sets.
+SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "critic": "--critic", "task": "--task",
+                  "features": "--features", "hand_eye": "--hand-eye"}
+FEATURES_HELP = {"moments": "Tahri & Chaumette's 6-DOF set, the simulator then renders anti-aliased",
+                 "paper": "x_g, y_g, a, α: the paper's 4-DOF law, without ω_x, ω_y",
+                 "points": "the 4 corners, IBVS"}
+TASKS_HELP = {"pose": "the camera twist as a 6-D step on all 7 joints: a 6-DOF feature set servoes the tilt "
+                      "away, with --features paper the tilt of the start is held",
+              "position": "the paper's 3-D step + tool roll, --features paper only"}
+#: Integer and real options with their accepted ranges: [low, high] for integers, (low, high] for reals.
+INT_RANGES = {"trials": (1, 10_000), "max_iter": (1, 100_000), "settle": (1, 1_000)}
+REAL_RANGES = {"depth": (1e-3, 100.0), "camera_timeout": (1e-3, 60.0)}
+
+
+def _choices_help(texts: dict, default: str) -> str:
+    return "; ".join(f"{name} ({text}{'; default' if name == default else ''})" for name, text in texts.items())
 
 
 def register(sub):
@@ -82,49 +96,51 @@ def register(sub):
                    help="sim (default: the simulator's camera, random-start trials), or a live source: "
                         "device index, video file, stream URL (one servo from the current pose)")
     c.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy",
-                   help="camera intrinsics: OpenCV FileStorage YAML/XML or ROS camera_info YAML, or fx,fy,cx,cy")
+                   help="camera intrinsics: OpenCV FileStorage YAML/XML or ROS camera_info YAML, or fx,fy,cx,cy "
+                        "(with --camera sim the simulator renders the lens distortion it states)")
     c.add_argument("--hand-eye", metavar="FILE", help='JSON {"T_flange_camera": 4×4} (default: the built-in mount)')
     c.add_argument("--desired", metavar="IMAGE", help="live camera: the image seen at the desired pose (s*)")
-    c.add_argument("--depth", type=float, default=DEFAULT_DEPTH,
+    c.add_argument("--depth", type=finite_float, default=DEFAULT_DEPTH,
                    help=f"distance of the target at the desired pose, m (default {DEFAULT_DEPTH})")
-    c.add_argument("--camera-timeout", type=float, default=1.0,
+    c.add_argument("--camera-timeout", type=finite_float, default=1.0,
                    help="live camera: seconds without a fresh frame before the camera counts as lost (default 1)")
+    d = TRIAL_DEFAULTS
     t = p.add_argument_group("simulator trials (--camera sim)")
-    t.add_argument("--trials", type=int, default=5, help="random starts (default 5)")
+    t.add_argument("--trials", type=int, help=f"random starts (default {d['trials']})")
     t.add_argument("--seed", type=int, default=0, help="random seed of the starts and image noise (default 0)")
-    t.add_argument("--scenario", choices=SCENARIO_NAMES, default="clean",
-                   help="clean (default); effects: noise, blur, lighting change; dropout: target lost 4 frames")
-    t.add_argument("--start-offset", type=float, default=0.03, metavar="M",
-                   help="start position ± M per camera axis (default 0.03)")
-    t.add_argument("--start-roll", type=float, default=20.0, metavar="DEG",
-                   help="start rotation ± DEG about the optical axis (default 20)")
-    t.add_argument("--start-tilt", type=float, default=0.0, metavar="DEG",
-                   help="start tilt up to DEG about a random axis in the image plane (default 0)")
+    t.add_argument("--scenario", choices=SCENARIO_NAMES, help=_choices_help(SCENARIOS_HELP, d["scenario"]))
+    t.add_argument("--start-offset", type=finite_float, metavar="M",
+                   help=f"start position ± M per camera axis (default {d['start_offset']:g})")
+    t.add_argument("--start-roll", type=finite_float, metavar="DEG",
+                   help=f"start rotation ± DEG about the optical axis (default {d['start_roll']:g})")
+    t.add_argument("--start-tilt", type=finite_float, metavar="DEG",
+                   help=f"start tilt up to DEG about a random axis in the image plane (default {d['start_tilt']:g})")
     add_scaleout_flags(p)
     s = p.add_argument_group("servo")
     s.add_argument("--max-iter", type=int, default=100, help="iterations per run (default 100)")
     s.add_argument("--settle", type=int, metavar="N",
                    help=f"stop after N consecutive converged frames (default {SIM_SETTLE} for simulator trials, "
                         f"{LIVE_SETTLE} for a live camera, whose noise can make one frame look converged)")
-    s.add_argument("--resolver", choices=tuple(RESOLVERS), default="critic", help="joint resolver (default critic)")
+    s.add_argument("--resolver", choices=RESOLVERS, default=DEFAULTS.resolver,
+                   help=f"joint resolver (default {DEFAULTS.resolver})")
     s.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
-    s.add_argument("--task", choices=TASKS, default="pose",
-                   help="pose (6-D step on 7 joints, holds the tilt; default) or position (the paper's 3-D "
-                        "step + tool roll)")
-    s.add_argument("--features", choices=FEATURE_SETS, default=DEFAULT_FEATURE_SET,
-                   help="visual features: paper (x_g, y_g, a, α with the tilt hold; default), moments (Tahri & "
-                        "Chaumette's 6-DOF set; the simulator then renders anti-aliased), points (4-corner IBVS)")
-    s.add_argument("--gain", type=float, default=DEFAULT_GAIN, help=f"servo gain K, 1/s (default {DEFAULT_GAIN})")
-    s.add_argument("--dt", type=float, default=DEFAULT_DT, help=f"control period, s (default {DEFAULT_DT})")
+    s.add_argument("--task", choices=TASKS, default=DEFAULTS.task, help=_choices_help(TASKS_HELP, DEFAULTS.task))
+    s.add_argument("--features", choices=FEATURE_SETS, default=DEFAULTS.features,
+                   help="visual features: " + _choices_help(FEATURES_HELP, DEFAULTS.features))
+    s.add_argument("--gain", type=finite_float, default=DEFAULTS.gain,
+                   help=f"servo gain K, 1/s (default {DEFAULTS.gain:g})")
+    s.add_argument("--dt", type=finite_float, default=DEFAULTS.dt, help=f"control period, s (default {DEFAULTS.dt:g})")
     s.add_argument("--dry-run", action="store_true",
                    help="compute and log the joint targets without sending one motion command")
     o = p.add_argument_group("output")
-    o.add_argument("--record", metavar="DIR", help="write each run as a vservo-sequence/1 "
+    o.add_argument("--record", type=output_folder(), metavar="DIR", help="write each run as a vservo-sequence/1 "
                    "(DIR itself for one run, DIR/trial_NNN for several)")
-    o.add_argument("--force", action="store_true", help="overwrite an existing recording")
-    o.add_argument("--plot", metavar="F.png", help="feature errors and joint velocities of the first run")
-    o.add_argument("--video", metavar="F.mp4", help="annotated camera video of every run (contours, centroid path, "
-                   "errors; in the simulator beside a third-person view of the arm)")
+    o.add_argument("--force", action="store_true", help="overwrite existing outputs (--record, --plot, --video)")
+    o.add_argument("--plot", type=output_path((".png", ".pdf", ".svg")), metavar="F.png",
+                   help="feature errors and joint velocities of the first run")
+    o.add_argument("--video", type=output_path((".mp4", ".avi")), metavar="F.mp4",
+                   help="annotated camera video of every run (contours, centroid path, errors; in the simulator "
+                        "beside a third-person view of the arm)")
     o.add_argument("--profile", action="store_true", help="time per stage of an iteration")
     add_json_flag(o)
     p.set_defaults(func=run)
@@ -132,70 +148,76 @@ def register(sub):
 
 # ---------------------------------------------------------------------------- checks
 def check_arguments(args) -> None:
-    """Every option by its meaning, before anything is opened; fills the default that depends on the
-    camera (--settle)."""
+    """Every option by its meaning, before anything is opened (the pipeline's settings are checked by
+    `servo_settings`); fills the defaults that depend on the camera (--settle, the trial options)."""
     check_robot_arguments(args)
-    if args.settle is None:
-        args.settle = SIM_SETTLE if args.camera == "sim" else LIVE_SETTLE
-    for name, low, high in (("trials", 1, 10_000), ("max_iter", 1, 100_000), ("settle", 1, 1_000)):
-        v = getattr(args, name)
-        if not low <= v <= high:
-            raise ValueError(f"--{name.replace('_', '-')} must be in {low}..{high}, got {v}")
-    for name, low, high in (("gain", 0.0, 1e3), ("dt", 1e-3, 10.0), ("depth", 1e-3, 100.0),
-                            ("camera_timeout", 1e-3, 60.0)):
-        v = getattr(args, name)
-        if not (math.isfinite(v) and low < v <= high):
-            raise ValueError(f"--{name.replace('_', '-')} must be in ({low:g}, {high:g}], got {v}")
-    if args.resolver == "critic":
-        load_critic(args.critic, args.task)  # the file exists, is a critic, and solves the task's step
-    if args.task == "position" and args.features != "paper":
-        raise ValueError("--task position is the paper's 4-DOF law: use it with --features paper")
+    _check_mode(args)
+    _check_ranges(args)
+    _check_scale_out(args)
+
+
+def _check_mode(args) -> None:
+    """A live servo takes --desired and none of the trial options; simulator trials take no --desired
+    and their start bounds within `hal.sim.trials.START_BOUNDS`.  Fills --settle and --trials/--scenario."""
     live = args.camera != "sim"
+    typed = [name for name in TRIAL_DEFAULTS if getattr(args, name) is not None]
     if live:
         if args.desired is None:
             raise ValueError("a live camera needs --desired IMAGE (the view at the desired pose) and --depth")
-        defaults = {"trials": 5, "scenario": "clean", "start_offset": 0.03, "start_roll": 20.0, "start_tilt": 0.0}
-        changed = [k for k, v in defaults.items() if getattr(args, k) != v]
-        if changed:
-            raise ValueError(f"--{changed[0].replace('_', '-')} applies to simulator trials (--camera sim) only")
+        if typed:
+            raise ValueError(f"--{typed[0].replace('_', '-')} applies to simulator trials (--camera sim) only")
     elif args.desired is not None:
         raise ValueError("--desired is for a live camera; the simulator renders s* at the desired pose")
-    else:
+    elif any(name in START_FIELDS for name in typed):
         from hal.sim.trials import START_BOUNDS  # the simulator's (pybullet), only for its trials
-        for flag, value, name, unit in (("--start-offset", args.start_offset, "offset", "m"),
-                                        ("--start-roll", args.start_roll, "roll_deg", "°"),
-                                        ("--start-tilt", args.start_tilt, "tilt_deg", "°")):
-            if not (math.isfinite(value) and 0.0 <= value <= START_BOUNDS[name]):
-                raise ValueError(f"{flag} must be in [0, {START_BOUNDS[name]:g}] {unit}, got {value}")
-    if args.workers > 1 or args.ray is not None:
-        if args.backend != "sim":
-            raise ValueError(f"--workers/--ray run simulator trials side by side (--backend sim); --backend "
-                             f"{args.backend} drives one arm: run it without them")
-        if live:
-            raise ValueError("--workers/--ray run simulator trials (--camera sim), not a live servo")
-        shown = [f for f, v in (("--video", args.video), ("--plot", args.plot), ("--gui", args.gui)) if v]
-        if shown:
-            raise ValueError(f"{shown[0]} shows the runs from this process: run it without --workers/--ray")
-    if args.record:
-        root = Path(args.record)
-        if not root.parent.is_dir():
-            raise ValueError(f"--record {root}: folder {root.parent} does not exist")
-        if root.exists() and not args.force and any(root.iterdir()):
-            raise ValueError(f"--record {root}: exists and is not empty (--force overwrites)")
-    if args.video is not None and Path(args.video).suffix.lower() not in (".mp4", ".avi"):
-        raise ValueError(f"--video {args.video}: use a .mp4 or .avi file")
-    for flag, path in (("--plot", args.plot), ("--video", args.video)):
-        if path is not None and not Path(path).parent.is_dir():
-            raise ValueError(f"{flag} {path}: folder {Path(path).parent} does not exist")
-        if flag == "--video" and path is not None and Path(path).exists() and not args.force:
-            raise ValueError(f"--video {path}: exists (--force overwrites)")
+        for name in typed:
+            bound, unit = START_BOUNDS.get(START_FIELDS.get(name)), "m" if name == "start_offset" else "°"
+            value = getattr(args, name)
+            if bound is not None and not 0.0 <= value <= bound:
+                raise ValueError(f"--{name.replace('_', '-')} must be in [0, {bound:g}] {unit}, got {value}")
+    if args.settle is None:
+        args.settle = LIVE_SETTLE if live else SIM_SETTLE
+    for name in ("trials", "scenario"):  # a live servo is one run of the rendered view
+        if getattr(args, name) is None:
+            setattr(args, name, 1 if live and name == "trials" else TRIAL_DEFAULTS[name])
 
 
-def _settings(args, hand_eye) -> dict:
-    return {**DEFAULT_SETTINGS, "gain": args.gain, "dt": args.dt, "resolver": args.resolver, "task": args.task,
-            "features": args.features,
-            "critic": None if args.critic is None else str(shipped_critic(args.critic).resolve()),
-            **({"hand_eye": hand_eye.tolist()} if hand_eye is not None else {})}
+def _check_ranges(args) -> None:
+    for name, (low, high) in INT_RANGES.items():
+        if not low <= getattr(args, name) <= high:
+            raise ValueError(f"--{name.replace('_', '-')} must be in {low}..{high}, got {getattr(args, name)}")
+    for name, (low, high) in REAL_RANGES.items():
+        if not low < getattr(args, name) <= high:
+            raise ValueError(f"--{name.replace('_', '-')} must be in ({low:g}, {high:g}], got {getattr(args, name)}")
+
+
+def _check_scale_out(args) -> None:
+    """--workers/--ray run simulator trials side by side, each in its own process."""
+    if args.workers <= 1 and args.ray is None:
+        return
+    if args.backend != "sim":
+        raise ValueError(f"--workers/--ray run simulator trials side by side (--backend sim); --backend "
+                         f"{args.backend} drives one arm: run it without them")
+    if args.camera != "sim":
+        raise ValueError("--workers/--ray run simulator trials (--camera sim), not a live servo")
+    shown = [f for f, v in (("--video", args.video), ("--plot", args.plot), ("--gui", args.gui)) if v]
+    if shown:
+        raise ValueError(f"{shown[0]} shows the runs from this process: run it without --workers/--ray")
+
+
+def servo_settings(args, hand_eye) -> ServoSettings:
+    """The pipeline's settings from the flags (the others at `DEFAULTS`), checked by meaning: a
+    ValueError naming the flag; a critic is checked to be one that solves the task's step."""
+    from vservo.resolver import load_critic, shipped_critic
+    critic = None if args.critic is None else str(shipped_critic(args.critic).resolve())
+    try:
+        settings = dataclasses.replace(DEFAULTS, gain=args.gain, dt=args.dt, resolver=args.resolver, task=args.task,
+                                       features=args.features, critic=critic, hand_eye=hand_eye)
+    except SettingsError as exc:
+        raise ValueError(f"{SETTINGS_FLAGS.get(exc.field, exc.field)} {exc.problem}") from None
+    if settings.resolver == "critic":
+        load_critic(args.critic, settings.task)  # the file exists, is a critic, and solves the task's step
+    return settings
 
 
 def _intrinsics_arg(text, width=None, height=None):
@@ -213,6 +235,7 @@ class Recorder:
         self.writer = None
 
     def start(self, i: int) -> None:
+        from vservo.sequence import SequenceWriter
         directory = self.root if self.runs == 1 else self.root / f"trial_{i:03d}"
         self.writer = SequenceWriter(directory, self.intrinsics, self.depth, desired_image=self.desired_image,
                                      meta={**self.meta, "trial": i})
@@ -243,6 +266,9 @@ def _trial_entry(i: int, result, truth: dict | None) -> dict:
 
 
 def summarize(args, trials: list[dict], results: list) -> dict:
+    import numpy as np
+
+    from vservo.servo import timing_summary
     col = lambda k: np.array([t[k] for t in trials], float)  # noqa: E731
     loop_time = sum(r.loop_time for r in results)
     n_iter = sum(r.iterations for r in results)
@@ -337,6 +363,7 @@ class Session:
     """One `vservo servo` invocation: what ran so far, so that any way out can report it."""
 
     def __init__(self, args):
+        from vservo.commands.rig import load_hand_eye_arg
         self.args = args
         self.trials: list[dict] = []
         self.results: list = []
@@ -344,10 +371,12 @@ class Session:
         self.servo: Servo | None = None
         self.first_records = None
         self.hand_eye = load_hand_eye_arg(args.hand_eye)
+        self.settings = servo_settings(args, self.hand_eye)
         #: True from the first motion on (after the confirmation): a failure is then a fault during the run.
         self.running = False
 
     def _servo(self, pipeline, camera, robot, recorder: Recorder | None, video=None) -> Servo:
+        from vservo.servo import Servo, ServoConfig
         args = self.args
 
         def on_iteration(rec, frame):
@@ -379,27 +408,27 @@ class Session:
     # -------------------------------------------------------------- simulator trials
     def run_trials(self) -> None:
         from hal.sim.robot import SimRobot
+        from vservo.commands import rig
         args = self.args
         if args.workers > 1 or args.ray is not None:
             return self._run_trials_scaled_out()
-        hand_eye = self.hand_eye
         intr = _sim_intrinsics(args)
         with contextlib.ExitStack() as stack:
             sim = args.backend == "sim"
-            scene, camera, trials, desired, pipeline = _sim_setup(args, hand_eye, intr, stack)
+            scene, camera, trials, desired, pipeline = _sim_setup(args, self.settings, intr, stack)
             if sim:
                 robot = SimRobot(scene, kinematic=args.kinematic)
             else:  # an emulated chain starts at the first start: the first trial (or a dry run) begins there
                 trials.begin(0)
                 first_start = trials.draw_start()
-                robot = stack.enter_context(bus_robot(args, first_start))
+                robot = stack.enter_context(rig.bus_robot(args, first_start))
                 camera.camera.joints = robot.joint_positions
-                confirm(robot, args)
+                rig.confirm(robot, args)
             recorder = self._recorder(intr, desired.image, stack)
             video = self._video(pipeline, desired.image, stack, lambda: scene.third_person_view(160, 120))
             servo = self._servo(pipeline, camera, robot, recorder, video)
             self.running = True
-            with halting(robot):
+            with rig.halting(robot):
                 for i in range(args.trials):  # a dry run on a chain moves nothing: the loop sees each start
                     result, truth = run_trial(i, trials, robot, servo, recorder, place=sim or not args.dry_run,
                                               start=first_start if i == 0 and not sim else None)
@@ -407,6 +436,8 @@ class Session:
 
     def _run_trials_scaled_out(self) -> None:
         """--workers/--ray: trial i in a worker (`SimTrialJob`), reported here in trial order as they finish."""
+        from vservo.parallel import open_executor
+        from vservo.resolver import shipped_critic
         args = argparse.Namespace(**vars(self.args))  # files named as the workers will find them
         args.critic = args.critic and str(shipped_critic(args.critic).resolve())
         for name in ("record", "hand_eye"):
@@ -421,12 +452,15 @@ class Session:
     # -------------------------------------------------------------- one live servo
     def run_live(self) -> None:
         from hal import open_camera
+        from rigmodel.kinematics import HOME
+        from vservo.commands import rig
+        from vservo.pipeline import build_pipeline
         from vservo.safe_io import read_image
         args = self.args
         hand_eye = self.hand_eye
         desired_image = read_image(args.desired, what="--desired")
         intr = _intrinsics_arg(args.intrinsics, desired_image.shape[1], desired_image.shape[0])
-        pipeline = build_pipeline(_settings(args, hand_eye), intr, args.depth, desired_image=desired_image)
+        pipeline = build_pipeline(self.settings, intr, args.depth, desired_image=desired_image)
         with contextlib.ExitStack() as stack:
             if args.backend == "sim":
                 from hal import open_robot
@@ -434,15 +468,15 @@ class Session:
                                    **({"hand_eye": hand_eye} if hand_eye is not None else {}))
                 stack.callback(robot.close)
             else:
-                robot = stack.enter_context(bus_robot(args, HOME))  # an emulated chain starts at HOME
+                robot = stack.enter_context(rig.bus_robot(args, HOME))  # an emulated chain starts at HOME
             camera = open_camera(args.camera, intrinsics=intr, timeout=args.camera_timeout)
             stack.callback(camera.close)
             pipeline.step(desired_image, robot.feedback_positions())  # compiles the resolver before timing
-            confirm(robot, args)
+            rig.confirm(robot, args)
             recorder = self._recorder(intr, desired_image, stack)
             servo = self._servo(pipeline, camera, robot, recorder, self._video(pipeline, desired_image, stack))
             self.running = True
-            with halting(robot):
+            with rig.halting(robot):
                 if recorder is not None:
                     recorder.start(0)
                 self._finish_run(0, servo.run(), None, recorder)
@@ -460,7 +494,7 @@ class Session:
         args = self.args
         if not args.record:
             return None
-        meta = {"servo": _settings(args, self.hand_eye),
+        meta = {"servo": self.settings.to_dict(),
                 "source": f"vservo servo --backend {args.backend} --camera {args.camera}",
                 "scenario": args.scenario, "seed": args.seed}
         rec = Recorder(args.record, args.trials if args.camera == "sim" else 1, intr, args.depth, desired_image,
@@ -474,13 +508,16 @@ def _sim_intrinsics(args):
     return DEFAULT_INTRINSICS if args.intrinsics is None else _intrinsics_arg(args.intrinsics, 320, 240)
 
 
-def _sim_setup(args, hand_eye, intr, stack: contextlib.ExitStack):
+def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack):
     """(scene, scenario camera, trials, s* frame, pipeline) of the simulator trials; the scene closed by `stack`,
     the resolver compiled before timing."""
     from hal.sim.camera import SimCamera
     from hal.sim.scene import SimScene
     from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
-    starts = StartDistribution(args.start_offset, args.start_roll, args.start_tilt)
+    from vservo.pipeline import build_pipeline
+    starts = StartDistribution(**{field: getattr(args, name) for name, field in START_FIELDS.items()
+                                  if getattr(args, name) is not None})  # the others at their defaults
+    hand_eye = None if settings.hand_eye is None else settings.hand_eye_matrix()
     # the simulated camera is the one described (a perfect calibration): its pinhole and its lens
     scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
                 "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {}),
@@ -492,7 +529,7 @@ def _sim_setup(args, hand_eye, intr, stack: contextlib.ExitStack):
     trials = SimTrials(scene, camera, depth=args.depth, starts=starts, seed=args.seed,
                        robot_is_scene=args.backend == "sim")
     desired = trials.desired_image()
-    pipeline = build_pipeline(_settings(args, hand_eye), intr, args.depth, desired_image=desired.image)
+    pipeline = build_pipeline(settings, intr, args.depth, desired_image=desired.image)
     pipeline.step(desired.image, trials.desired_configuration)  # compiles the resolver before timing
     return scene, camera, trials, desired, pipeline
 
@@ -513,7 +550,7 @@ class SimTrialJob:
         from hal.sim.robot import SimRobot
         stack = contextlib.ExitStack()  # lives as long as the worker process
         session = Session(self.args)
-        scene, camera, trials, desired, pipeline = _sim_setup(self.args, session.hand_eye, self.intrinsics, stack)
+        scene, camera, trials, desired, pipeline = _sim_setup(self.args, session.settings, self.intrinsics, stack)
         robot = SimRobot(scene, kinematic=self.args.kinematic)
         recorder = session._recorder(self.intrinsics, desired.image, stack)
         return stack, trials, robot, recorder, session._servo(pipeline, camera, robot, recorder)
@@ -526,13 +563,14 @@ class SimTrialJob:
         return run_trial(i, trials, robot, servo, recorder)
 
 
-def run_trial(i: int, trials, robot, servo: Servo, recorder: Recorder | None, *, place: bool = True, start=None):
+def run_trial(i: int, trials, robot, servo, recorder: Recorder | None, *, place: bool = True, start=None):
     """(ServoResult, ground truth) of trial i: its own random streams (`SimTrials.begin`), its own
     recording, its start (`start`, else one drawn), one servo, ground truth at the joint angles it ends at.
 
     The start is placed on the robot; with `place` False (a dry run on a chain, which sends no motion)
     the loop sees it instead: the simulated camera renders it, the joint angles the loop reads are
     it, and ground truth is taken there (a dry run moves nothing, so it ends where it started)."""
+    import numpy as np
     trials.begin(i)
     if recorder is not None:
         recorder.start(i)
@@ -556,6 +594,7 @@ def run_sim_trial(job: SimTrialJob, i: int):
 
 
 def run(args) -> dict:
+    from vservo.servo import Interrupted, stop_on_signals
     check_arguments(args)
     if args.dry_run:  # the joint targets are the point of a dry run: shown without -v
         logging.getLogger("vservo.servo").setLevel(logging.INFO)
@@ -592,6 +631,8 @@ def run(args) -> dict:
 
 def plot_run(records, desired_area: float, intrinsics, dt: float, path) -> None:
     """The paper's Figs. 6–7 for one run: feature errors and joint velocities per iteration."""
+    import numpy as np
+
     from vservo.plots import plt, save_figure
     k = np.arange(len(records))
     err = np.array([r.error for r in records])
