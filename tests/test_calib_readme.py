@@ -1,5 +1,6 @@
 """The README's calibration example, followed as written in the simulator: capture a board the simulated
-camera sees whole, calibrate the camera, then the mount (each command line verbatim, through vservo.cli.main)."""
+camera sees whole, calibrate the camera, then the mount, then servo with both files (each command line
+verbatim, through vservo.cli.main)."""
 import json
 import shlex
 from pathlib import Path
@@ -19,6 +20,7 @@ COMMANDS = (
     "vservo calibrate camera --images calib --pattern chessboard:8x5:0.008 --out camera.yaml",
     "vservo calibrate hand-eye --images calib --pattern chessboard:8x5:0.008 --intrinsics camera.yaml "
     "--out hand_eye.json --plot hand_eye.png",
+    "vservo servo --kinematic --trials 2 --intrinsics camera.yaml --hand-eye hand_eye.json",
 )
 
 
@@ -36,7 +38,7 @@ def test_the_readme_calibration_runs_in_the_simulator(tmp_path, monkeypatch, cap
         assert argv[0] == "vservo"
         assert main([*argv[1:], "--json"]) == 0, capsys.readouterr().err
         results.append(json.loads(capsys.readouterr().out))
-    captured, camera, hand_eye = results
+    captured, camera, hand_eye, servo = results
     assert captured["views"] == captured["board_found"] == 15
     k = load_intrinsics("camera.yaml")
     assert abs(k.fx / 250.0 - 1) < 0.01 and np.hypot(k.cx - 159.5, k.cy - 119.5) < 1.5
@@ -44,3 +46,4 @@ def test_the_readme_calibration_runs_in_the_simulator(tmp_path, monkeypatch, cap
     dX = np.linalg.inv(DEFAULT_HAND_EYE) @ load_hand_eye("hand_eye.json")   # the sim's mount is the built-in one
     assert np.linalg.norm(dX[:3, 3]) < 1e-3 and np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.35
     assert hand_eye["consistency"]["rms_mm"] < 1.0 and cv2.imread("hand_eye.png") is not None
+    assert servo["success"] == 2, servo
