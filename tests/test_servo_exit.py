@@ -88,3 +88,16 @@ def test_a_dry_run_over_a_bus_sees_each_trial_start(capsys):
     errors = [t["position_error_mm"] for t in r["per_trial"]]
     assert r["success"] == 0 and errors[0] != errors[1] and min(errors) > 1.0
     assert all(t["measured_joint_motion_rad"] < 1e-3 for t in r["per_trial"])
+
+
+@pytest.mark.parametrize("backend", ["powercube", "cia402"])
+def test_a_fault_while_moving_to_the_first_start_exits_1(monkeypatch, capsys, backend):
+    """The move to the first start is motion: a bus fault there is a fault during the run (it was exit 2,
+    the usage code, since no servo iteration had run yet)."""
+    def fault(self, robot, q0):
+        raise BusError("node 3: no heartbeat within 500 ms")
+    monkeypatch.setattr("hal.sim.trials.SimTrials.place", fault)
+    assert main(["servo", "--trials", "2", "--max-iter", "3", *QUICK, "--backend", backend,
+                 "--interface", "virtual"]) == 1
+    captured = capsys.readouterr()
+    assert "stopped by BusError: node 3: no heartbeat" in captured.err and "no trial completed" in captured.out
