@@ -86,24 +86,49 @@ def test_effects_apply_here_once_per_frame(scene):
     assert dark.mean() < 0.6 * synchronous(scene, HOME, grey=True).mean()
 
 
-def test_a_slow_render_does_not_hold_up_the_loop(scene, monkeypatch):
-    """The render after the first is held until released: the loop still runs every iteration,
-    refreshing the watchdog each time, on the latest frame (repeated, its index unchanged); once
-    released, the frames are fresh again."""
-    release, started = threading.Event(), []
+def held_renders(monkeypatch) -> tuple[threading.Event, list, threading.Event]:
+    """Every render after the first waits for `release`; (release, the q of each render asked for,
+    an event set once the second render waits)."""
+    release, started, holding = threading.Event(), [], threading.Event()
     original = sim_camera._RenderWorker.render
 
-    def slow(self, q, target_pose, board_pose):
+    def held(self, q, target_pose, board_pose):
         started.append(q)
         if len(started) > 1:
+            holding.set()
             release.wait()
         return original(self, q, target_pose, board_pose)
 
-    monkeypatch.setattr(sim_camera._RenderWorker, "render", slow)
+    monkeypatch.setattr(sim_camera._RenderWorker, "render", held)
+    return release, started, holding
+
+
+def test_a_grab_waits_for_a_fresh_frame_as_on_a_live_camera(scene, monkeypatch):
+    """By default no frame is returned twice: a grab waits (up to `timeout`) for the render of a
+    new one, and meanwhile the process's other threads run (here the one that releases it)."""
+    release, started, holding = held_renders(monkeypatch)
+    camera = SimCamera(scene, joints=lambda: HOME, timeout=600.0)
+    releaser = threading.Thread(target=lambda: holding.wait(600) and release.set())
+    try:
+        first = camera.grab()
+        releaser.start()
+        second = camera.grab()  # returns once the releaser, running meanwhile, lets the render finish
+    finally:
+        release.set()
+        camera.close()
+    releaser.join()
+    assert (first.index, second.index) == (0, 1) and len(started) == 2
+
+
+def test_with_fresh_wait_a_slow_render_does_not_hold_up_the_loop(scene, monkeypatch):
+    """`fresh_wait` given and the render after the first held until released: the loop still runs
+    every iteration, refreshing the watchdog each time, on the latest frame (repeated, its index
+    unchanged); once released, the frames are fresh again."""
+    release, started, _ = held_renders(monkeypatch)
     desired = synchronous(scene, HOME, grey=True)
     clock = FakeClock()
     arm = Arm(clock)
-    camera = SimCamera(scene, joints=arm.joint_positions, grey=True, timeout=600.0)
+    camera = SimCamera(scene, joints=arm.joint_positions, grey=True, timeout=600.0, fresh_wait=0.01)
     try:
         pipe = build_pipeline({"resolver": "pinv", "features": "paper"}, SMALL, 0.10, desired_image=desired)
         seen = []
@@ -122,17 +147,20 @@ def test_a_slow_render_does_not_hold_up_the_loop(scene, monkeypatch):
         camera.close()
 
 
-def test_frames_older_than_the_timeout_are_a_lost_camera(scene, monkeypatch):
-    release, calls = threading.Event(), []
-    original = sim_camera._RenderWorker.render
+def test_a_stalled_render_is_a_lost_camera(scene, monkeypatch):
+    release, _, _ = held_renders(monkeypatch)
+    camera = SimCamera(scene, joints=lambda: HOME, timeout=0.2)
+    try:
+        camera.grab()
+        with pytest.raises(CameraLost, match=r"sim camera: no fresh frame within 0.2 s \(the render is stalled\)"):
+            camera.grab()
+    finally:
+        release.set()
+        camera.close()
 
-    def stalled(self, *request):
-        calls.append(1)
-        if len(calls) > 1:
-            release.wait()
-        return original(self, *request)
 
-    monkeypatch.setattr(sim_camera._RenderWorker, "render", stalled)
+def test_with_fresh_wait_frames_older_than_the_timeout_are_a_lost_camera(scene, monkeypatch):
+    release, _, _ = held_renders(monkeypatch)
     camera = SimCamera(scene, joints=lambda: HOME, timeout=0.2, fresh_wait=0.01)
     try:
         camera.grab()

@@ -3,35 +3,38 @@
 Two ways of delivering frames, chosen by what the scene's arm follows:
 
 - **Synchronous** (`joints` None: the simulator's own scene, whose time the loop steps, e.g. the
-  plain simulator trials and `SimRobot`): each `grab()` renders the scene now, so the frame is
-  always of the arm as it is, and a run is the same however slow the render.
+  plain simulator trials and `SimRobot`): each `grab()` renders the scene now, in the caller's
+  thread, so the frame is of the arm as it is and a run is the same however slow the render.
 - **Hardware in the loop** (`joints` given, a callable returning the arm's angles, e.g. a CAN
   chain's `joint_positions`): the simulated camera sees what a camera on that arm would, across
-  processes and buses, and delivers frames as a live camera does (`hal.opencv_camera`, realtime):
-  the render runs beside the loop, which takes the latest frame and never waits on a render
-  longer than it would on a camera's next frame (`fresh_wait`, a 30 fps camera's frame
-  interval), so the loop's period, the chain's watchdog refresh and its bus reads keep their
-  time however slow a render is (a loaded host measured 0.75–1.3 s).  The render is in a
-  process of its own, fed by a thread of the camera: pybullet holds the interpreter lock for
-  the whole of `getCameraImage` (measured: a thread beside a 1.2 s render got no time at all),
-  so a render thread would still stop every other thread of this process.
+  processes and buses, and delivers frames as the live camera does (`hal.opencv_camera`,
+  realtime): rendered beside the loop, which takes the newest frame not returned before.  The
+  render runs in a process of its own, fed by a thread of the camera: pybullet holds the
+  interpreter lock through the whole of `getCameraImage` (measured: a thread beside a 1.2 s
+  render of this process got almost no time), so a render in a thread, or in the loop, stops
+  every thread of the process — the chain's watchdog refresh, its bus reader, a CiA 402 SYNC
+  producer.  Here a render only occupies another process; the loop's thread waits for its frame
+  without the lock, as it would on a camera.
 
 Hardware in the loop, one `grab()`:
 
-    q = joints()                          read in the caller's thread (the chain's own thread)
+    q = joints()                          read in the caller's thread (the chain's own)
     the scene here is set to q            (checked; the third-person view follows the arm)
     ask for a render of (q, target pose, board pose)    the newest request replaces an unstarted one
-    wait ≤ fresh_wait for that frame      then take the newest frame rendered, even one returned before
+    fresh_wait None (default):  wait ≤ timeout for a frame not returned before (a live camera)
+    fresh_wait = W:             wait ≤ W for the frame of this q, then take the newest frame even if
+                                returned before: the loop keeps its period whatever a render takes
     the scene's effects (lighting, blur, noise) applied to a frame the first time it is returned
 
-A frame returned again keeps its `Frame.index` (frames count the requests: an index that does
-not change is a repeated frame, and a gap is a request whose render was overtaken);
-`Frame.timestamp` is when its q was read (the exposure).  The first `grab()`, and the first
-after `discard_frames()` (a trial's new start), waits for the frame of its own q, up to
-`timeout`: a frame of where the arm was must not start a run.  `CameraLost` when the newest
-frame is older than `timeout` (renders have stalled), or the render process fails.  Scene
-changes other than the arm's angles (the target's pose, a scenario's dropout) are seen from
-the next frame, as a live camera's exposure lags.
+Frames count the requests (`Frame.index`): a gap is a request whose render was overtaken, and in
+the `fresh_wait` mode a repeated frame keeps its index (so a loop can tell it is not new);
+`Frame.timestamp` is when its q was read (the exposure).  The first `grab()`, and the first after
+`discard_frames()` (a trial's new start), waits up to `timeout` for a frame rendered from the q
+it reads: a frame of where the arm was must not start a run.  `CameraLost` when no fresh frame
+comes within `timeout` (default 10 s: a render on a loaded host took up to 1.3 s), when in the
+`fresh_wait` mode the newest frame is older than `timeout`, or when the render process fails.
+Scene changes other than the arm's angles (the target's pose in a scenario's dropout) are seen
+from the next frame requested.
 """
 from __future__ import annotations
 
@@ -52,25 +55,27 @@ from rigmodel.camera import Frame
 
 logger = logging.getLogger(__name__)
 
-#: How long a hardware-in-the-loop grab waits for the frame of its own q: a 30 fps camera's frame interval.
-FRESH_WAIT = 1.0 / 30.0
+#: Hardware in the loop: how long a grab waits for a fresh frame before the camera counts as lost.
+TIMEOUT = 10.0
 #: How long the render process may take to start (spawn, imports, the scene rebuilt).
 START_TIMEOUT = 120.0
 
 
 class SimCamera:
     """Renders `scene` (RGB) and returns BGR frames, or grey ones with `grey=True`; synchronous or
-    hardware in the loop by `joints` (module doc).  `timeout` and `fresh_wait` (s) are the
-    hardware-in-the-loop bounds."""
+    hardware in the loop by `joints` (module doc).  `timeout` and `fresh_wait` (s, or None) are
+    the hardware-in-the-loop bounds."""
 
     def __init__(self, scene: SimScene, *, joints: Callable[[], np.ndarray] | None = None, grey: bool = False,
-                 owns_scene: bool = False, timeout: float = 1.0, fresh_wait: float = FRESH_WAIT):
+                 owns_scene: bool = False, timeout: float = TIMEOUT, fresh_wait: float | None = None):
         for name, value in (("timeout", timeout), ("fresh_wait", fresh_wait)):
+            if value is None and name == "fresh_wait":
+                continue
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"sim camera: {name} must be a positive number of seconds, got {value!r}")
         self.scene, self.grey = scene, bool(grey)
         self.intrinsics = scene.intrinsics
-        self.timeout, self.fresh_wait = float(timeout), float(fresh_wait)
+        self.timeout, self.fresh_wait = float(timeout), None if fresh_wait is None else float(fresh_wait)
         self._owns_scene = owns_scene
         self._index = 0
         self._feed: _RenderFeed | None = None
@@ -119,7 +124,7 @@ class SimCamera:
             self.scene.close()
 
 
-def open_sim_camera(*, robot=None, scene: SimScene | None = None, grey: bool = False, timeout: float = 1.0,
+def open_sim_camera(*, robot=None, scene: SimScene | None = None, grey: bool = False, timeout: float = TIMEOUT,
                     **scene_kwargs) -> SimCamera:
     """The sim camera: of `robot`'s own scene if it is the simulator (synchronous); else of `scene`
     (or a new `SimScene(**scene_kwargs)`), hardware in the loop at `robot.joint_positions()` when a
@@ -153,7 +158,7 @@ class _RenderFeed:
     """The hardware-in-the-loop delivery (module doc): a thread handing the newest request to the
     render process (`_RenderWorker`) and keeping the newest frame."""
 
-    def __init__(self, scene: SimScene, timeout: float, fresh_wait: float):
+    def __init__(self, scene: SimScene, timeout: float, fresh_wait: float | None):
         self.timeout, self.fresh_wait = timeout, fresh_wait
         self.worker = _RenderWorker(scene)
         self._cond = threading.Condition()
@@ -202,15 +207,18 @@ class _RenderFeed:
             self._count += 1
             self._request = _Request(index, time.monotonic(), q.copy(), scene.target_pose(), board)
             self._cond.notify_all()
-            must = self._latest is None or self._returned < self._wait_from  # its own frame, up to timeout
+            must = self._latest is None or self._returned < self._wait_from  # a frame of this q, up to timeout
+            if must or self.fresh_wait is None:
+                floor, wait = (self._wait_from if must else self._returned + 1), self.timeout
+            else:
+                floor, wait = index, self.fresh_wait
             self._cond.wait_for(lambda: self._failure is not None or
-                                self._latest is not None and self._latest.index >= index,
-                                self.timeout if must else self.fresh_wait)
+                                self._latest is not None and self._latest.index >= floor, wait)
             if self._failure is not None:
                 raise CameraLost(f"sim camera: {self._failure}")
             latest = self._latest
-            if latest is None or must and latest.index < self._wait_from:
-                raise CameraLost(f"sim camera: no frame within {self.timeout:g} s (the render is stalled)")
+            if latest is None or latest.index < floor and (must or self.fresh_wait is None):
+                raise CameraLost(f"sim camera: no fresh frame within {self.timeout:g} s (the render is stalled)")
             age = time.monotonic() - latest.stamp
             if age > self.timeout:
                 raise CameraLost(f"sim camera: the newest frame is {age:.2f} s old, more than the {self.timeout:g} s "
@@ -220,8 +228,8 @@ class _RenderFeed:
             if latest.index == self._returned:
                 self._repeats += 1
                 if self._repeats == 1:
-                    logger.warning("sim camera: a render took longer than the loop's period: frame %d returned "
-                                   "again (repeated frames keep their index)", latest.index)
+                    logger.warning("sim camera: a render took longer than fresh_wait (%g s): frame %d returned "
+                                   "again (repeated frames keep their index)", self.fresh_wait, latest.index)
             self._returned = latest.index
             return self._image, latest.stamp, latest.index
 
