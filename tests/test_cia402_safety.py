@@ -3,6 +3,7 @@ safe close, a drive with only the mandatory objects, the heartbeat under load, t
 master on the bus, and use after close — against the emulated drives on python-can's virtual bus."""
 import itertools
 import math
+import random
 import threading
 import time
 
@@ -46,8 +47,10 @@ class Bus:
         self.listener = can.Bus(interface="virtual", channel=self.channel)
 
     def open(self, **kw):
+        """The driver with `FAST` timing and `kw` (a value None: the driver's default)."""
+        options = {k: v for k, v in {**FAST, **kw}.items() if v is not None}
         return hal.open_robot("cia402", interface="virtual", channel=self.channel, node_ids=self.node_ids,
-                              **{**FAST, **kw})
+                              **options)
 
     def heard(self):
         frames = []
@@ -244,8 +247,7 @@ def test_heartbeat_timeout_is_validated(bad):
 def test_default_heartbeat_timeout_is_sized_for_a_loaded_host():
     assert 1.5 <= DEFAULT_HEARTBEAT_TIMEOUT <= 2.0
     with Bus() as bus:
-        kw = {k: v for k, v in FAST.items() if k != "heartbeat_timeout"}
-        robot = hal.open_robot("cia402", interface="virtual", channel=bus.channel, node_ids=bus.node_ids, **kw)
+        robot = bus.open(heartbeat_timeout=None)
         try:
             assert all(local(bus, n, O.CONSUMER_HEARTBEAT, 1) == (1 << 16) | 2000 for n in bus.node_ids)
         finally:
@@ -281,6 +283,43 @@ def test_streaming_while_a_cpu_bound_thread_keeps_the_process_busy():
             stop.set()
             for t in burners:
                 t.join()
+            robot.close()
+
+
+def _interpreter_hog(seconds):
+    """A call that holds the interpreter lock for about `seconds` (one C call, sorting floats), as a render
+    or a long C computation in another thread can: every thread of the process, the heartbeat's too, stalls."""
+    probe = [random.random() for _ in range(100_000)]
+    t0 = time.perf_counter()
+    sorted(probe)
+    data = [random.random() for _ in range(int(len(probe) * seconds / (time.perf_counter() - t0)))]
+    return lambda: sorted(data)
+
+
+def test_streaming_survives_the_host_stalling_for_most_of_a_second():
+    hog = _interpreter_hog(0.7)                     # longer than the old consumer time 0.5 s, well under 2 s
+
+    def stall_three_times():                        # a render-like load: a long stall, then the host runs
+        for _ in range(3):
+            hog()
+            time.sleep(0.5)
+
+    with Bus() as bus:
+        robot = bus.open(heartbeat_timeout=None)    # the default consumer time
+        stalls = threading.Thread(target=stall_three_times, daemon=True)
+        try:
+            q = robot.feedback_positions()
+            stalls.start()
+            k = 0
+            while stalls.is_alive():
+                k += 1
+                robot.move_to(q + 0.0005 * np.sin(0.2 * k), 0.05)
+                robot.wait()
+            assert robot.halted is None and robot.faults == []
+            assert all(s is State.OPERATION_ENABLED for s in bus.emu.states().values())
+            assert all(bus.emu.drive(n).error_code == 0 for n in bus.node_ids)
+        finally:
+            stalls.join()
             robot.close()
 
 

@@ -7,7 +7,7 @@ serves emulated drives for runs without hardware.
 from hal.cia402.bus import DEFAULT_NODE_IDS
 from hal.cia402.driver import Cia402Chain, open_cia402
 from hal.cia402.emulator import EmulatedCia402Chain, start_emulated_chain
-from hal.cia402.errors import DriveFault, HeartbeatLost, NodeError, SdoAbort
+from hal.cia402.errors import DriveFault, HeartbeatLost, NodeError, SdoAbort, SecondMaster
 
 __all__ = ["DEFAULT_NODE_IDS", "Cia402Chain", "DriveFault", "EmulatedCia402Chain", "HeartbeatLost", "NodeError",
-           "SdoAbort", "open_cia402", "start_emulated_chain"]
+           "SdoAbort", "SecondMaster", "open_cia402", "start_emulated_chain"]

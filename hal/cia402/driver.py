@@ -137,6 +137,9 @@ FALLBACK_ACCELERATION_TIME = 0.2
 STOP_TIMEOUT = 5.0
 #: How long a sent frame may be echoed back (a bus with `receive_own_messages`) and still be ours (s).
 ECHO_WINDOW = 2.0
+#: A wait for TPDOs that wakes more than this many seconds past its deadline saw the host stall (the
+#: receive thread stalled with it): it is given `pdo_timeout` once more before it fails.
+STALL_TOLERANCE = 0.01
 #: How long after the boot-up messages the echo of the first NMT commands is awaited (s).
 ECHO_LEARN_TIME = 0.2
 
@@ -148,6 +151,14 @@ def interpolation_period(duration: float) -> tuple[int, int]:
         if value <= 255:
             return max(value, 1), index
     raise ValueError(f"step duration {duration} s is too long for the interpolation time period 0x60C2")
+
+
+def _state_of(statusword: int) -> State | None:
+    """The CiA 402 state a statusword shows, None for a pattern the standard does not define."""
+    try:
+        return decode_state(int(statusword))
+    except ValueError:
+        return None
 
 
 def _per_joint(value, n: int) -> np.ndarray | None:
@@ -550,9 +561,11 @@ class Cia402Chain(Robot):
             reasons = [] if self._halt_reason is None else [self._halt_reason]
             states = self._states_now()
             for j, sw in enumerate(states):
-                state = decode_state(int(sw)) if sw is not None else None
+                state = _state_of(sw) if sw is not None else None
                 nid = self.node_ids[j]
-                if state in _FAULT_STATES:
+                if sw is not None and state is None:
+                    reasons.append(f"node {nid}: statusword 0x{sw:04X} shows no CiA 402 state")
+                elif state in _FAULT_STATES:
                     parts = [f"node {nid}: {state.name}"]
                     code = self._read_error_code(j)
                     if code:
@@ -581,9 +594,8 @@ class Cia402Chain(Robot):
                 if sw is None:
                     joint["state"], joint["flags"] = "unknown", []
                     continue
-                state = decode_state(int(sw))
-                joint["state"] = "halted" if self._halt_reason and _STATE_WORDS[state] == "ready" \
-                    else _STATE_WORDS[state]
+                word = _STATE_WORDS.get(_state_of(sw), "unknown")
+                joint["state"] = "halted" if self._halt_reason and word == "ready" else word
                 joint["flags"] = list(statusword_flags(int(sw), int(modes[j])))
             nodes = [{**ident, "nmt": _NMT_NAMES.get(int(self._hb_state[j]))} for j, ident in
                      enumerate(self.identities)]
@@ -652,12 +664,13 @@ class Cia402Chain(Robot):
                 except RobotError as exc:
                     logger.error("close: %s: %s", what, exc)
                     return
-                states = [decode_state(int(s)) for s in sw]
+                states = [_state_of(s) for s in sw]
                 if all(s in _FAULT_STATES or done(s, int(w)) for s, w in zip(states, sw)):
                     return
                 if time.monotonic() > deadline:
                     logger.error("close: %s not reached within %.3g s (states %s)", what, timeout,
-                                 ", ".join(f"node {nid} {s.name}" for nid, s in zip(self.node_ids, states)))
+                                 ", ".join(f"node {nid} {s.name if s else '?'}" for nid, s in
+                                           zip(self.node_ids, states)))
                     return
                 time.sleep(_POLL)
 
@@ -784,9 +797,12 @@ class Cia402Chain(Robot):
                 if O.POSITION_ENCODER_RESOLUTION not in od or O.GEAR_RATIO not in od:
                     raise self._fail(NodeError(self.node_ids[j], (), "has no factor group 0x608F/0x6091: give "
                                                "counts_per_radian"))
-                factors.append(counts_per_radian(
-                    self._sdo(j, O.POSITION_ENCODER_RESOLUTION, 1), self._sdo(j, O.POSITION_ENCODER_RESOLUTION, 2),
-                    self._sdo(j, O.GEAR_RATIO, 1), self._sdo(j, O.GEAR_RATIO, 2)))
+                group = (self._sdo(j, O.POSITION_ENCODER_RESOLUTION, 1), self._sdo(j, O.POSITION_ENCODER_RESOLUTION, 2),
+                         self._sdo(j, O.GEAR_RATIO, 1), self._sdo(j, O.GEAR_RATIO, 2))
+                try:
+                    factors.append(counts_per_radian(*group))
+                except ValueError as exc:
+                    raise self._fail(NodeError(self.node_ids[j], (), str(exc))) from None
             self.units = DriveUnits(factors)
         lim = self._configured_limits
         self.units.to_counts(lim.lower), self.units.to_counts(lim.upper)   # INTEGER32 range check
@@ -968,7 +984,9 @@ class Cia402Chain(Robot):
         deadline = time.monotonic() + self.enable_timeout
         sw = self._sw.copy()
         while True:
-            states = [decode_state(int(s)) for s in sw]
+            states = [_state_of(s) for s in sw]
+            for j in (j for j, state in enumerate(states) if state is None):
+                raise self._fail(self._drive_fault(j, f"statusword 0x{int(sw[j]):04X} shows no CiA 402 state"))
             if all(s is State.OPERATION_ENABLED for s in states) and np.all(self._mode_display == mode):
                 self._mode = mode
                 return
@@ -1075,7 +1093,13 @@ class Cia402Chain(Robot):
 
         _sent(send, "send the cycle")
         with self._cond:
-            if not self._cond.wait_for(lambda: len(self._fresh) == n, self.pdo_timeout):
+            deadline, stalled = time.monotonic() + self.pdo_timeout, False
+            while not self._cond.wait_for(lambda: len(self._fresh) == n, max(0.0, deadline - time.monotonic())):
+                now = time.monotonic()
+                if not stalled and now - deadline > STALL_TOLERANCE:
+                    stalled = True   # woke late: the host stalled, the receive thread too; give it the time again
+                    deadline = now + self.pdo_timeout
+                    continue
                 missing = [self.node_ids[j] for j in range(n) if j not in self._fresh]
                 raise CommunicationTimeout(f"no TPDO from node(s) {', '.join(map(str, missing))} within "
                                            f"{self.pdo_timeout * 1e3:.0f} ms after SYNC")
@@ -1090,7 +1114,10 @@ class Cia402Chain(Robot):
             raise self._fail(exc) from None
         if raise_on_fault:
             for j, s in enumerate(sw):
-                if decode_state(int(s)) in _FAULT_STATES:
+                state = _state_of(s)
+                if state is None:
+                    raise self._fail(self._drive_fault(j, f"statusword 0x{int(s):04X} shows no CiA 402 state"))
+                if state in _FAULT_STATES:
                     raise self._fail(self._drive_fault(j, "fault reported in the statusword"))
         return sw
 
@@ -1106,7 +1133,7 @@ class Cia402Chain(Robot):
             if confirm:
                 raise
             return
-        still = [self.node_ids[j] for j, s in enumerate(sw) if decode_state(int(s)) is State.OPERATION_ENABLED]
+        still = [self.node_ids[j] for j, s in enumerate(sw) if _state_of(s) is State.OPERATION_ENABLED]
         if still and confirm:
             raise CommunicationTimeout(f"quick stop: node(s) {', '.join(map(str, still))} still OPERATION ENABLED")
         logger.info("quick stop sent to nodes %s", ", ".join(map(str, self.node_ids)))
@@ -1144,16 +1171,24 @@ class Cia402Chain(Robot):
                           emcy_register=None if emcy is None else emcy.register, message=message)
 
     def _watchdog(self) -> None:
-        """Monitor thread: heartbeat consumer, receive thread, deferred quick stops."""
+        """Monitor thread: heartbeat consumer, receive thread, deferred quick stops.  After a stall of the
+        host (this thread woke more than a heartbeat period late) the heartbeats are checked again only a
+        heartbeat period later, so that the receive thread, stalled too, has delivered the ones it holds."""
         period = min(self.heartbeat_period / 2, 0.02)
+        due = time.monotonic() + period
+        check_after = -math.inf
         while not self._closing:
-            self._wake.wait(period)
+            self._wake.wait(max(0.0, due - time.monotonic()))
             self._wake.clear()
             if self._closing:
                 return
+            now = time.monotonic()
+            if now - due > self.heartbeat_period:
+                check_after = now + self.heartbeat_period
+            due = now + period
             if self._running:
-                now = time.monotonic()
-                for j in np.flatnonzero(now - self._hb_time > self.heartbeat_timeout):
+                late = [] if now < check_after else np.flatnonzero(now - self._hb_time > self.heartbeat_timeout)
+                for j in late:
                     if j not in self._hb_lost:
                         self._hb_lost.add(j)
                         self._background_fault(HeartbeatLost(self.node_ids[j], self.heartbeat_timeout))
