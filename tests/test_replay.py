@@ -21,6 +21,7 @@ def recorded(tmp_path_factory):
     FuzzyCritic.from_riccati(PowerCube().jacobian(HOME)).save(critic)  # pose task
     assert main(["servo", "--trials", "1", "--seed", "3", "--max-iter", "14", "--scenario", "dropout",
                  "--critic", str(critic), "--record", str(root / "seq"), "--json"]) == 1  # not converged in 14
+    assert (root / "seq" / "sequence.json").is_file()  # status 1 for not converged, not for an error
     return root / "seq"
 
 
