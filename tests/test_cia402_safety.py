@@ -170,13 +170,15 @@ def _quiet_for(bus, consumer_time, periods=4):
     return frames
 
 
-@pytest.mark.parametrize("how", ["after motion", "after halt", "after a fault"])
+@pytest.mark.parametrize("how", ["after motion", "in velocity mode", "after halt", "after a fault"])
 def test_close_leaves_every_drive_ready_to_switch_on_and_unfaulted(how):
     with Bus() as bus:
         robot = bus.open(heartbeat_timeout=0.2)
         q = robot.feedback_positions()
         if how == "after motion":
             robot.move_to(q + 0.004, 0.05)                     # closed mid-step
+        elif how == "in velocity mode":
+            robot.set_velocities([0.2, -0.1, 0.0])             # closed while moving
         elif how == "after halt":
             robot.halt()
         else:
@@ -196,6 +198,8 @@ def test_close_leaves_every_drive_ready_to_switch_on_and_unfaulted(how):
         assert master_frames(frames) == []
         emcy = [(cob, data) for cob, data in frames if 0x080 < cob < 0x100 and data[:2] == b"\x30\x81"]
         assert emcy == [] and bus.emu.states() == expected
+        now = time.monotonic()
+        assert all(bus.emu.drive(n).motion.at(now)[1] == 0.0 for n in bus.node_ids)   # standing
 
 
 def test_a_chain_never_enabled_sends_nothing_on_close():
@@ -411,3 +415,11 @@ def test_two_masters_on_one_bus_both_halt():
                 first.move_to(first.feedback_positions(), 0.1)
         finally:
             first.close()
+
+
+def test_a_start_up_refused_midway_leaves_the_drives_safe():
+    with Bus(initial_positions=[0.05, -0.03, 0.02], referenced=False) as bus:
+        with pytest.raises(NodeError, match="node 2: is not referenced"):
+            bus.open()                                   # enabled in homing mode, then refused
+        until(lambda: all(s is State.READY_TO_SWITCH_ON for s in bus.emu.states().values()), "shut down")
+        assert all(local(bus, n, O.CONSUMER_HEARTBEAT, 1) == 0 for n in bus.node_ids)

@@ -308,7 +308,8 @@ class Cia402Chain(Robot):
         self._producer_stop = threading.Event()
         self._watch: _BusWatch | None = None
         self._wake = threading.Event()
-        self._closing = self._running = self._receive_failed = self._driven = False
+        #: _driven: a frame that changes a drive was sent (enable ran); _started: NMT start was sent.
+        self._closing = self._running = self._receive_failed = self._driven = self._started = False
         self.bus_info = dict(bus_info or {})
         asked = self.bus_info.get("receive_own_messages") or getattr(network.bus, "receive_own_messages", False)
         self._traffic = _Traffic(network, log, True if asked else None)
@@ -636,9 +637,11 @@ class Cia402Chain(Robot):
         try:
             if self._driven and self.network.bus is not None:
                 with self._lock:
-                    self._stop_drives()
+                    if self._started:
+                        self._stop_drives()
                     self._restore_consumers()
-                    self._nmt_pre_operational()
+                    if self._started:
+                        self._nmt_pre_operational()
         finally:
             self._release()
 
@@ -866,6 +869,7 @@ class Cia402Chain(Robot):
                 logger.warning("node %d has no heartbeat consumer 0x1016: it will not stop by itself if this "
                                "master goes away", self.node_ids[j])
         started = time.monotonic()
+        self._started = True
         for node in self.nodes:
             self._send(lambda node=node: node.nmt.send_command(_NMT_START), "NMT start")
         self._wait_nodes(lambda j: self._hb_time[j] > started and self._hb_state[j] == _NMT_OPERATIONAL, wait,
