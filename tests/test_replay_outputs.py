@@ -181,8 +181,12 @@ def test_a_csv_that_cannot_be_written_names_its_path():
                                  "alpha": None, "feature_error": None, "v_c": [0.0] * 6}] * 2000, MOMENTS)
 
 
-def test_the_command_module_is_light():
-    """numpy, cv2 and matplotlib are imported when the command runs, not with its module."""
-    code = "import vservo.commands.replay, sys; print(' '.join(sys.modules))"
-    loaded = set(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split())
+@pytest.mark.parametrize("code", ["import vservo.commands.replay",
+                                  "from vservo.cli import main\ntry:\n    main(['replay', '--help'])\n"
+                                  "except SystemExit:\n    pass"])
+def test_the_command_module_is_light(code):
+    """numpy, cv2 and matplotlib are imported when the command runs, not with its module or for --help."""
+    code += "\nimport sys\nprint('MODULES', ' '.join(sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    loaded = set(out.split("MODULES", 1)[1].split())
     assert not loaded & {"numpy", "cv2", "matplotlib"}

@@ -42,7 +42,7 @@ LISTED_LOST = 10  # the text summary names this many lost frames, then counts th
 
 def register(sub):
     from vservo.cli_types import PLOT_SUFFIXES, add_force_flag, output_path
-    from vservo.visual_features import DEFAULT_FEATURE_SET, FEATURE_SETS
+    from vservo.settings import DEFAULTS, FEATURE_SETS
     p = sub.add_parser("replay", help="run the servo pipeline on a recorded image sequence, a video or a camera")
     p.add_argument("directory", metavar="SOURCE",
                    help="sequence directory (holding sequence.json), video file, camera index or stream URL")
@@ -51,8 +51,8 @@ def register(sub):
                    "(default 0.10)")
     p.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy", help="video/camera: calibration file (OpenCV "
                    "YAML/XML, ROS camera_info) or fx,fy,cx,cy (default: 60° horizontal FOV)")
-    p.add_argument("--features", choices=FEATURE_SETS, default=DEFAULT_FEATURE_SET,
-                   help=f"video/camera: the visual feature set (default {DEFAULT_FEATURE_SET}; a sequence brings its own)")
+    p.add_argument("--features", choices=FEATURE_SETS, default=DEFAULTS.features,
+                   help=f"video/camera: the visual feature set (default {DEFAULTS.features}; a sequence brings its own)")
     p.add_argument("--max-frames", type=int, help="video/camera: stop after this many frames (default: the "
                    "end of the video; a camera needs it)")
     p.add_argument("--csv", type=output_path((".csv",)), metavar="F.csv",
@@ -135,12 +135,12 @@ def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | N
     from vservo.pipeline import build_pipeline
     from vservo.safe_io import read_image
     from vservo.servo import ServoConfig
-    from vservo.visual_features import DEFAULT_FEATURE_SET
+    from vservo.settings import DEFAULTS
     if desired_image is None:
         raise ValueError(f"{source}: a video or camera source needs --desired IMAGE (the view at the goal)")
     desired = read_image(desired_image, what="--desired")
     intr = intrinsics_arg(intrinsics, desired.shape[1], desired.shape[0])
-    pipeline = build_pipeline({"features": features or DEFAULT_FEATURE_SET}, intr, depth, desired_image=desired)
+    pipeline = build_pipeline({"features": features or DEFAULTS.features}, intr, depth, desired_image=desired)
     camera = open_camera(str(source), intrinsics=functools.partial(intrinsics_arg, intrinsics))
     try:
         records = _run(pipeline, camera, ServoConfig(max_iter=max_frames or MAX_FRAMES, stop_when_converged=False),
