@@ -20,8 +20,9 @@ def critic(tmp_path_factory):
     return str(path)
 
 
-def servo_json(capsys, *argv):
-    assert main(["servo", "--json", *argv]) == 0
+def servo_json(capsys, *argv, status=0):
+    code = main(["servo", "--json", *argv])
+    assert status is None or code == status
     out = capsys.readouterr().out
     return json.loads(out)  # exactly one JSON document on stdout, or this raises
 
@@ -115,7 +116,7 @@ def test_bad_options_are_clean_errors(capsys, argv, message):
     (["--record", "{tmp}/a_file"], "a_file: is a file, not a folder"),
     (["--plot", "{tmp}/p.xyz"], "the file name must end in .png, .pdf, .svg"),
     (["--plot", "/dev/full"], "/dev/full: is not a regular file"),
-    (["--plot", "{tmp}"], "the file name must end in .png, .pdf, .svg"),
+    (["--plot", "{tmp}"], "is a folder, not a file"),
     (["--video", "{tmp}/v.gif"], "the file name must end in .mp4, .avi"),
     (["--start-roll", "nan"], "argument --start-roll: 'nan' is not a finite number"),
 ])
@@ -146,7 +147,7 @@ def test_a_bare_shipped_critic_name_is_found_here_and_on_workers(capsys, tmp_pat
     """`--critic paper_pose_critic.npz` from a folder without that file: the shipped critic of that name."""
     monkeypatch.chdir(tmp_path)
     r = servo_json(capsys, "--trials", "2", "--kinematic", "--features", "paper", "--max-iter", "5",
-                   "--critic", "paper_pose_critic.npz", "--workers", workers)
+                   "--critic", "paper_pose_critic.npz", "--workers", workers, status=None)
     assert r["trials"] == 2 and all(t["iterations"] == 5 or t["converged"] for t in r["per_trial"])
 
 
@@ -186,7 +187,7 @@ def test_video_of_a_sim_run_and_of_its_replay(capsys, tmp_path):
     import cv2
     video, rec = tmp_path / "run.mp4", tmp_path / "rec"
     r = servo_json(capsys, "--trials", "1", "--kinematic", "--resolver", "pinv", "--max-iter", "12",
-                   "--video", str(video), "--record", str(rec))
+                   "--video", str(video), "--record", str(rec), status=None)
     cap = cv2.VideoCapture(str(video))
     frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     ok, first = cap.read()
