@@ -129,8 +129,9 @@ def test_a_failing_command_leaves_no_partial_plot(capsys, tmp_path, monkeypatch)
         raise OSError(28, "No space left on device")
     monkeypatch.setattr("vservo.plots.plot_reach", half_written)
     assert main(["reach", "--steps", "1", "--plot", str(plot)]) == 2
-    err = capsys.readouterr().err
-    assert not plot.exists() and f"removed the incomplete {plot}" in err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert not plot.exists()
+    assert err == [f"vservo reach: error: [Errno 28] No space left on device (removed the incomplete {plot})"]
 
 
 # ---------------------------------------------------------------------------- strict JSON

@@ -18,9 +18,9 @@ it), 2 bad usage, or refused before any motion (ValueError, OSError, `hal.errors
 escaping the command), 1 for anything unexpected, 130/143 for the signals; `--debug` adds the
 traceback.  When an error or a signal leaves the command, the output files and folders it named
 (`cli_types.output_path` / `output_folder`) that this run created or changed are removed, so no
-partial output is left.  A closed stdout (piped into `head`) ends quietly.  `-v` logs INFO, `-vv`
-DEBUG (and OpenCV's own log, silenced otherwise).  A mistyped flag is reported with the
-sub-command's usage.
+partial output is left, and the one line says so ("… (removed the incomplete F)").  A closed
+stdout (piped into `head`) ends quietly.  `-v` logs INFO, `-vv` DEBUG (and OpenCV's own log,
+silenced otherwise).  A mistyped flag is reported with the sub-command's usage.
 """
 from __future__ import annotations
 
@@ -263,20 +263,22 @@ def main(argv=None) -> int:
         argv = sys.argv[1:] if argv is None else list(argv)
         prog = f"vservo {_command_name(argv) or ''}".strip()
         args = None
+        removed: list = []
         try:
             args, command = _parse(argv)
             prog = f"vservo {args.command}"
-            return _run(command, args)
+            return _run(command, args, removed)
         except KeyboardInterrupt as exc:
             status, word = _stop_status(exc)
-            print(f"{prog}: {word}", file=sys.stderr, flush=True)
+            print(f"{prog}: {word}{_removed_note(removed)}", file=sys.stderr, flush=True)
             return status
         except BrokenPipeError:  # the reader (e.g. `head`) went away: nothing more to say, to anyone
             with contextlib.suppress(OSError, ValueError, AttributeError, io.UnsupportedOperation):
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nor at exit's flush
             return EXIT_BROKEN_PIPE
         except Exception as exc:  # noqa: BLE001 — every failure becomes one line (the traceback with --debug)
-            return _report(exc, prog, debug=getattr(args, "debug", False) or "--debug" in argv)
+            return _report(exc, prog, debug=getattr(args, "debug", False) or "--debug" in argv,
+                           note=_removed_note(removed))
 
 
 def _parse(argv):
@@ -290,33 +292,37 @@ def _parse(argv):
     return args, command
 
 
-def _run(command: argparse.ArgumentParser, args) -> int:
-    """check_outputs, run, emit; outputs this run created or changed are removed if it fails."""
+def _removed_note(removed: list) -> str:
+    return f" (removed the incomplete {', '.join(map(str, removed))})" if removed else ""
+
+
+def _run(command: argparse.ArgumentParser, args, removed: list) -> int:
+    """check_outputs, run, emit; outputs this run created or changed are removed if it fails (and
+    listed in `removed`, for the one line that reports the failure)."""
     from vservo.cli_types import check_outputs, output_snapshot, remove_new_outputs
     check_outputs(command, args)
     before = output_snapshot(command, args)
     try:
         result = args.func(args)
     except BaseException:
-        for path in remove_new_outputs(before):
-            print(f"vservo {args.command}: removed the incomplete {path}", file=sys.stderr)
+        removed.extend(remove_new_outputs(before))
         raise
     _emit(result, args)
     return int(getattr(args, "status", 0) or 0)
 
 
-def _report(exc: Exception, prog: str, debug: bool) -> int:
-    """One line on stderr for `exc` (the traceback before it with --debug); its exit status."""
+def _report(exc: Exception, prog: str, debug: bool, note: str = "") -> int:
+    """One line on stderr for `exc`, then `note` (the traceback before it with --debug); its exit status."""
     if debug:
         traceback.print_exc()
     errors = sys.modules.get("hal.errors")  # a RobotError exists only if hal.errors is loaded
     usage = (ValueError, OSError) + ((errors.RobotError,) if errors is not None else ())
     if isinstance(exc, usage):
-        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"{prog}: error: {_one_line(exc)}{note}", file=sys.stderr)
         return EXIT_USAGE
     kind = "out of memory" if isinstance(exc, MemoryError) else type(exc).__name__
     hint = "" if debug else " (--debug shows the traceback)"
-    print(f"{prog}: error: {kind}: {_one_line(exc)}{hint}", file=sys.stderr)
+    print(f"{prog}: error: {kind}: {_one_line(exc)}{hint}{note}", file=sys.stderr)
     return 1
 
 
