@@ -262,7 +262,6 @@ class Servo:
         return res
 
     def _iteration(self, k: int, realtime: bool):
-        res = self.result
         t0 = self._clock()
         try:
             frame = self.camera.grab()
@@ -285,22 +284,27 @@ class Servo:
                 raise RobotHalted(self.robot.halted)
         rec.timings["grab"] = t1 - t0
         rec.timings["hal"] = self._clock() - t2
+        self._account(k, rec)
+        if self.on_iteration is not None:
+            self.on_iteration(rec, frame)
+        return rec, frame
+
+    def _account(self, k: int, rec: IterationRecord) -> None:
+        """Iteration k's record into the result: counts, lost frames by reason, the last feature errors."""
+        res = self.result
         res.records.append(rec)
         res.timings.append(rec.timings)
         res.iterations = k + 1
-        if not rec.valid:
-            res.lost_frames += 1
-            why = rec.reason.removeprefix("target lost: ")
-            res.lost_reasons[why] = res.lost_reasons.get(why, 0) + 1
         res.limit_clamps += rec.violations
         if self.robot is None and rec.dq is not None:
             res.joint_motion_rad += float(np.abs(rec.dq).sum())
         if rec.valid:
             c, a, al = feature_errors(rec.error, self.desired_area, self.pipeline.intrinsics)
             res.centroid_error_px, res.area_error_pct, res.alpha_error_deg = c, 100 * a, al
-        if self.on_iteration is not None:
-            self.on_iteration(rec, frame)
-        return rec, frame
+        else:
+            res.lost_frames += 1
+            why = rec.reason.removeprefix("target lost: ")
+            res.lost_reasons[why] = res.lost_reasons.get(why, 0) + 1
 
     def _send(self, rec: IterationRecord, realtime: bool, frame) -> None:
         robot, dt = self.robot, self.pipeline.dt

@@ -168,18 +168,24 @@ def _check_mode(args) -> None:
             raise ValueError(f"--{typed[0].replace('_', '-')} applies to simulator trials (--camera sim) only")
     elif args.desired is not None:
         raise ValueError("--desired is for a live camera; the simulator renders s* at the desired pose")
-    elif any(name in START_FIELDS for name in typed):
-        from hal.sim.trials import START_BOUNDS  # the simulator's (pybullet), only for its trials
-        for name in typed:
-            bound, unit = START_BOUNDS.get(START_FIELDS.get(name)), "m" if name == "start_offset" else "°"
-            value = getattr(args, name)
-            if bound is not None and not 0.0 <= value <= bound:
-                raise ValueError(f"--{name.replace('_', '-')} must be in [0, {bound:g}] {unit}, got {value}")
+    else:
+        _check_start_bounds(args, [name for name in typed if name in START_FIELDS])
     if args.settle is None:
         args.settle = LIVE_SETTLE if live else SIM_SETTLE
     for name in ("trials", "scenario"):  # a live servo is one run of the rendered view
         if getattr(args, name) is None:
             setattr(args, name, 1 if live and name == "trials" else TRIAL_DEFAULTS[name])
+
+
+def _check_start_bounds(args, given: list[str]) -> None:
+    """The start options given, each within [0, `hal.sim.trials.START_BOUNDS`]."""
+    if not given:
+        return
+    from hal.sim.trials import START_BOUNDS  # the simulator's (pybullet), only for its trials
+    for name in given:
+        bound, unit, value = START_BOUNDS[START_FIELDS[name]], "m" if name == "start_offset" else "°", getattr(args, name)
+        if not 0.0 <= value <= bound:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, {bound:g}] {unit}, got {value}")
 
 
 def _check_ranges(args) -> None:
@@ -229,9 +235,9 @@ def _intrinsics_arg(text, width=None, height=None):
 class Recorder:
     """`--record`: one vservo-sequence/1 per run; every run's file is closed complete, whatever happens."""
 
-    def __init__(self, root, runs: int, intrinsics, depth: float, desired_image, meta: dict, force: bool):
+    def __init__(self, root, runs: int, intrinsics, depth: float, desired_image, meta: dict):
         self.root, self.runs, self.intrinsics, self.depth = Path(root), runs, intrinsics, depth
-        self.desired_image, self.meta, self.force = desired_image, meta, force
+        self.desired_image, self.meta = desired_image, meta
         self.writer = None
 
     def start(self, i: int) -> None:
@@ -498,7 +504,7 @@ class Session:
                 "source": f"vservo servo --backend {args.backend} --camera {args.camera}",
                 "scenario": args.scenario, "seed": args.seed}
         rec = Recorder(args.record, args.trials if args.camera == "sim" else 1, intr, args.depth, desired_image,
-                       meta, args.force)
+                       meta)
         stack.callback(rec.finish)
         return rec
 
