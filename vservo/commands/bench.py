@@ -5,10 +5,15 @@ its result (for --json) and a text table.  The long ones run only when asked for
 10⁵ fuzzed calls per resolver in fresh processes, every compile order, cold and warm numba cache),
 "scaleout" (serial against a process pool and a local Ray cluster), "servo_tradeoff" (the pose
 critic's Q against servo iterations) and "online" (what online SNAC updates buy).
+
+A section that fails does not end the bench: its entry is {"error": "<Type>: <message>"}, the
+sections after it still run, "failed" lists the failed ones and the exit status is 1 (a stop signal ends the bench
+as it ends every command: one line, 130 / 143).
 """
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
 
 from vservo.cli import add_json_flag
@@ -30,17 +35,39 @@ def register(sub):
     p.set_defaults(func=run)
 
 
+logger = logging.getLogger(__name__)
+
+
+def _section(name: str, quick: bool):
+    """(result, text) of section `name`, None if this installation has no such section module."""
+    try:
+        module = importlib.import_module(f"vservo.bench.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name == f"vservo.bench.{name}":
+            return None
+        raise
+    print(f"bench: {name} …", file=sys.stderr, flush=True)
+    return module.run(quick=quick)
+
+
 def run(args):
-    result, texts = {}, []
-    for name in args.only or SECTIONS:
+    result, texts, failed = {}, [], []
+    for name in dict.fromkeys(args.only or SECTIONS):
         try:
-            module = importlib.import_module(f"vservo.bench.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"vservo.bench.{name}":
-                continue
-            raise
-        print(f"bench: {name} …", file=sys.stderr, flush=True)
-        result[name], text = module.run(quick=args.quick)
-        texts.append(text)
+            section = _section(name, args.quick)
+        except Exception as exc:  # noqa: BLE001 — one section's failure is reported beside the others
+            logger.debug("bench section %s failed", name, exc_info=True)
+            message = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+            result[name] = {"error": message}
+            texts.append(f"{name}: FAILED: {message}")
+            failed.append(name)
+            continue
+        if section is not None:
+            result[name], text = section
+            texts.append(text)
+    if failed:
+        result["failed"] = failed
+        args.status = 1
+        print(f"bench: {len(failed)} section(s) failed: {', '.join(failed)}", file=sys.stderr, flush=True)
     args.text = "\n\n".join(texts)
     return result
