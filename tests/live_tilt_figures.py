@@ -11,8 +11,9 @@ shipped pose critic servos it, judged by the simulator's ground truth:
   anti-aliased render) renders the chain's joint angles — the hardware-in-the-loop camera of a rig
   with a simulated view — and `vservo.servo.Servo` streams the steps at dt;
 - `mjpeg`: the chain on `udp_multicast`; an MJPEG stream (`mjpeg_server.MJPEGServer`, JPEG quality
-  100) renders the scene at the chain's joint angles, and `vservo servo --camera URL --settle 3`
-  servos from a desired image taken through the same JPEG encoding: the live-camera path end to end.
+  100) of the simulated camera at the chain's joint angles (rendered in its own process), and
+  `vservo servo --camera URL --settle 3` servos from a desired image taken through the same JPEG
+  encoding: the live-camera path end to end.
 
 `tests/test_live_servo.py` runs one start of each.
 """
@@ -49,6 +50,9 @@ IDS = list(range(1, 8))
 JPEG_QUALITY = 100
 SETTLE = 3  # consecutive converged frames: a JPEG stream's noise can make one frame look converged
 MAX_ITER = 80
+#: --camera-timeout of the stream runs (s): a stream stalled this long is lost.  Generous: on a loaded
+#: host the server's thread can be kept from its next frame for over a second.
+CAMERA_TIMEOUT = 10.0
 
 
 def multicast_group() -> tuple[str, int]:
@@ -87,8 +91,8 @@ def sim_camera_run(scene, trials, desired, axis, shift, tilt_deg: float) -> dict
     channel = f"tilt-{uuid.uuid4().hex[:8]}"
     emu = start_emulated_chain("virtual", channel, IDS, q0)
     try:
-        with open_powercube(interface="virtual", channel=channel, module_ids=IDS) as chain:
-            camera = SimCamera(scene, joints=chain.joint_positions, grey=True)
+        with open_powercube(interface="virtual", channel=channel, module_ids=IDS) as chain, \
+                contextlib.closing(SimCamera(scene, joints=chain.joint_positions, grey=True)) as camera:
             pipeline = build_pipeline({}, scene.intrinsics, 0.10, desired_image=desired)
             result = Servo(pipeline, camera, chain, ServoConfig(max_iter=MAX_ITER)).run()
             q_end = chain.joint_positions()
@@ -109,15 +113,14 @@ def mjpeg_run(scene, trials, desired: Path, axis, shift, tilt_deg: float) -> dic
     q0 = tilted_start(scene, trials, axis, shift, tilt_deg)
     group, port = multicast_group()
     emu = start_emulated_chain("udp_multicast", group, IDS, q0, bus_options={"port": port})
-
-    def render():
-        scene.set_configuration(emu.positions())
-        return cv2.cvtColor(scene.render(), cv2.COLOR_RGB2BGR)
     k, out = scene.intrinsics, io.StringIO()
-    try:
-        with MJPEGServer(render, fps=20, quality=JPEG_QUALITY) as server, contextlib.redirect_stdout(out):
+    try:  # the stream's frames rendered in a process of their own: the servo loop here never waits on one
+        with contextlib.closing(SimCamera(scene, joints=emu.positions)) as camera, \
+                MJPEGServer(lambda: camera.grab().image, fps=20, quality=JPEG_QUALITY) as server, \
+                contextlib.redirect_stdout(out):
             main(["servo", "--json", "--backend", "powercube", "--interface", "udp_multicast", "--channel", group,
-                  "--bus-option", f"port={port}", "--yes", "--camera", server.url, "--desired", str(desired),
+                  "--bus-option", f"port={port}", "--modules", "1-7", "--yes", "--camera", server.url,
+                  "--camera-timeout", str(CAMERA_TIMEOUT), "--desired", str(desired),
                   "--intrinsics", f"{k.fx},{k.fy},{k.cx},{k.cy}", "--max-iter", str(MAX_ITER),
                   "--settle", str(SETTLE)])
         q_end = emu.positions()

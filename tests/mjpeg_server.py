@@ -8,7 +8,8 @@ One producer thread calls `render() -> uint8 BGR (H, W, 3) or grey (H, W) image`
 (so `render` is never called concurrently, and runs whether or not a client is connected),
 JPEG-encodes it and publishes it; every connected client is sent each published frame once
 (a slow client skips frames, as a real camera server does).  `frames` counts the frames
-published so far: the frame of counter k is the (k+1)-th `render()` result.
+published so far: the frame of counter k is the (k+1)-th `render()` result, and
+`wait_for_frames(n)` waits for the n-th (a test paces itself on the stream, not on sleeps).
 
 Bounded: the server stops itself `max_duration` seconds after `start()`; `stop()` (or leaving
 the `with` block) ends every stream — clients see the connection close — and joins all threads.
@@ -119,6 +120,12 @@ class MJPEGServer:
             if self._stop.is_set():
                 return None
             return self.frames, self._jpeg
+
+    def wait_for_frames(self, count: int, timeout: float = 60.0) -> bool:
+        """Wait until `count` frames have been published (True), the server stopped or `timeout` s passed."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.frames >= count or self._stop.is_set(), timeout) \
+                and self.frames >= count
 
     def stop(self) -> None:
         """End every stream and join the threads (idempotent)."""

@@ -6,14 +6,15 @@ import os
 import signal
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import can
 import cv2
 import numpy as np
 import pytest
-from live_tilt_figures import STARTS, mjpeg_run, multicast_group, scene_and_trials, sim_camera_run, write_desired
+from fakes import until
+from live_tilt_figures import CAMERA_TIMEOUT, STARTS, mjpeg_run, multicast_group, scene_and_trials, sim_camera_run, write_desired
 from mjpeg_server import MJPEGServer
 
 from hal.powercube.emulator import start_emulated_chain
@@ -58,21 +59,52 @@ def servo_json(capsys, argv, status=0):
     return json.loads(capsys.readouterr().out)
 
 
+class EmulatorProcess:
+    """`vservo emulate-powercube ARGS` in its own process; `ready` is set by the line it logs once it
+    serves (its stderr is read by a thread, so the process never blocks on a full pipe)."""
+
+    def __init__(self, *args: str):
+        self.proc = subprocess.Popen([sys.executable, "-m", "vservo", "emulate-powercube", *args],
+                                     stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        self.lines: list[str] = []
+        self.ready = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line)
+            if line.startswith("emulate-powercube: serving modules"):
+                self.ready.set()
+        self.ready.set()  # it ended: the waiter sees why in `lines`
+
+    def stop(self) -> tuple[int, str]:
+        """SIGTERM, then (exit status, everything it logged)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            status = self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            status = self.proc.wait()
+        self._reader.join(10)
+        return status, "".join(self.lines)
+
+
 def test_servo_across_processes_over_udp_multicast(capsys, group):
-    """The emulated chain in its own process; this process discovers it, drives it to a random start
-    and servos with the simulated camera rendering the chain's angles."""
-    emu = subprocess.Popen([sys.executable, "-m", "vservo", "emulate-powercube", *udp_args(group),
-                            "--modules", "1-7"], stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    """The emulated chain in its own process; this process drives it to a random start and servos with
+    the simulated camera rendering the chain's angles (in its own process: the loop keeps its period).
+    The servo starts once the emulator says it serves, and names the modules (no discovery to miss one
+    on a loaded host)."""
+    emu = EmulatorProcess(*udp_args(group), "--modules", "1-7")
     try:
-        time.sleep(1.5)
-        assert emu.poll() is None, emu.stderr.read()
-        r = servo_json(capsys, ["--backend", "powercube", *udp_args(group), "--yes", "--trials", "1",
-                                "--seed", "3", "--dt", "0.05", "--gain", "6", "--max-iter", "80",
+        assert emu.ready.wait(120) and emu.proc.poll() is None, "".join(emu.lines)
+        r = servo_json(capsys, ["--backend", "powercube", *udp_args(group), "--modules", "1-7", "--yes",
+                                "--trials", "1", "--seed", "3", "--dt", "0.05", "--gain", "6", "--max-iter", "80",
                                 "--features", "paper"])  # its aliased render keeps up with 50 ms
     finally:
-        emu.send_signal(signal.SIGTERM)
-        _, err = emu.communicate(timeout=10)
-    assert emu.returncode == 0, err
+        status, err = emu.stop()
+    assert status == 0, err
     assert r["success"] == 1 and r["command_period_ms"]["median"] > 45.0   # paced: never faster than dt
 
 
@@ -83,14 +115,12 @@ def test_live_mjpeg_camera_servos_the_chain(capsys, world, group, tmp_path):
     scene = SimScene()
     desired = tmp_path / "desired.png"
     cv2.imwrite(str(desired), world["desired"])
-
-    def render():
-        scene.set_configuration(emu.positions())
-        return cv2.cvtColor(scene.render(), cv2.COLOR_RGB2BGR)
+    camera = SimCamera(scene, joints=emu.positions)  # renders beside this process's loop, not in it
     k = world["intrinsics"]
     try:
-        with MJPEGServer(render, fps=40, quality=95) as server:
-            r = servo_json(capsys, ["--backend", "powercube", *udp_args(group), "--yes", "--camera", server.url,
+        with MJPEGServer(lambda: camera.grab().image, fps=40, quality=95) as server:
+            r = servo_json(capsys, ["--backend", "powercube", *udp_args(group), "--modules", "1-7", "--yes",
+                                    "--camera", server.url, "--camera-timeout", str(CAMERA_TIMEOUT),
                                     "--desired", str(desired), "--intrinsics", f"{k.fx},{k.fy},{k.cx},{k.cy}",
                                     "--dt", "0.05", "--gain", "6", "--max-iter", "80"])
     finally:
@@ -144,7 +174,8 @@ def test_python_can_configuration_applies_when_no_interface_is_given(capsys, gro
     for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
         monkeypatch.delenv(var, raising=False)
     try:
-        r = servo_json(capsys, ["--backend", "powercube", "--yes", "--dry-run", "--trials", "1", "--max-iter", "3"])
+        r = servo_json(capsys, ["--backend", "powercube", "--yes", "--dry-run", "--trials", "1", "--max-iter", "3"],
+                       status=1)  # 3 iterations do not converge: exit 1
     finally:
         emu.stop()
     assert r["dry_run"] and r["per_trial"][0]["iterations"] == 3
@@ -159,14 +190,14 @@ def test_a_real_bus_is_not_moved_without_confirmation(capsys, group, tmp_path, m
     finally:
         emu.stop()
     captured = capsys.readouterr()
-    assert "not confirmed" in captured.err and "modules" in captured.err
+    assert "not confirmed" in captured.err and "position °" in captured.err and "Move it? [y/N]" in captured.err
     assert motion_frames(log) == []
 
 
 def test_dry_run_sends_no_motion_frame(capsys, tmp_path):
     log = tmp_path / "bus.asc"
     r = servo_json(capsys, ["--backend", "powercube", "--interface", "virtual", "--dry-run", "--trials", "1",
-                            "--max-iter", "5", "--dt", "0.02", "--can-log", str(log)])
+                            "--max-iter", "5", "--dt", "0.02", "--can-log", str(log)], status=1)  # not converged
     assert r["per_trial"][0]["iterations"] == 5
     frames = list(can.LogReader(str(log)))
     assert frames and motion_frames(log) == []
@@ -178,16 +209,16 @@ def test_a_signal_mid_run_halts_the_arm_and_keeps_the_logs(tmp_path, signum, sta
     proc = subprocess.Popen([sys.executable, "-m", "vservo", "servo", "--backend", "powercube", "--interface",
                              "virtual", "--trials", "2", "--max-iter", "200", "--can-log", str(log), "--record",
                              str(rec), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    deadline = time.monotonic() + 120
     # frame_0004.png on disk means frames 0-3 are in the index (a signal may land between a PNG and its entry)
-    while time.monotonic() < deadline and not (rec / "trial_000" / "frame_0004.png").exists():
-        time.sleep(0.1)
+    until(lambda: (rec / "trial_000" / "frame_0004.png").exists() or proc.poll() is not None,
+          "the fifth frame recorded", limit=600, poll=0.05)
     proc.send_signal(signum)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == status, err
     assert f"stopped by {signal.Signals(signum).name}; the arm was halted" in err and "Traceback" not in err
     summary = json.loads(out)
-    assert summary["stopped"].startswith("stopped by") and summary["trials"] >= 1
+    assert summary["stopped"].startswith("stopped by")
+    assert summary["trials"] + len(summary.get("incomplete", [])) >= 1  # the trial cut short is listed apart
     frames = list(can.LogReader(str(log)))
     assert any((m.arbitration_id, bytes(m.data)) == HALT_ALL for m in frames)
     last_motion = max(i for i, m in enumerate(frames) if 0x0E0 < m.arbitration_id <= 0x0FF and m.data[:1] == b"\x0b")

@@ -61,10 +61,12 @@ def test_counter_encoding_survives_jpeg():
 
 
 def test_stream_grab_returns_the_newest_frame_not_a_queued_one():
-    """Server at 100 fps, consumer every 50 ms: a plain read() per grab would fall ~5 frames further
-    behind on every grab; the grabber keeps the lag to the frames in flight."""
+    """Server at 100 fps, consumer after every 5 frames published: a plain read() per grab would fall
+    ~5 frames further behind on every grab; the grabber keeps the lag to the frames in flight.  The
+    consumer paces itself on the server's frames, and the timeout is generous: a loaded host may
+    keep the server from its next frame for a second."""
     render = Counter()
-    with MJPEGServer(render, fps=100, max_duration=20) as server, OpenCVCamera(server.url) as cam:
+    with MJPEGServer(render, fps=100, max_duration=60) as server, OpenCVCamera(server.url, timeout=10.0) as cam:
         assert cam.intrinsics.width == W and cam.intrinsics.height == H
         counters, lags, frames = [], [], []
         for _ in range(12):
@@ -73,7 +75,7 @@ def test_stream_grab_returns_the_newest_frame_not_a_queued_one():
             counters.append(read_counter(frame.image))
             lags.append(newest - counters[-1])
             frames.append(frame)
-            time.sleep(0.05)
+            assert server.wait_for_frames(newest + 1 + 5), "the server stopped"
     assert frame.image.shape == (H, W, 3) and frame.image.dtype == np.uint8
     assert all(b > a for a, b in zip(counters, counters[1:])), counters
     assert max(lags) <= 5, lags    # measured ≤ 3, also under load; a plain read() per grab: +4 per grab
@@ -92,15 +94,18 @@ def test_stopped_server_is_camera_lost_naming_the_url():
 
 
 def test_stalled_stream_is_camera_lost_after_the_timeout():
+    """Frames 0…19 read with a generous timeout (a loaded host may delay one by a second), then the
+    server stalls: the grab that waits `timeout` (now 0.3 s) for a fresh frame is CameraLost."""
     render = Counter(stall_after=20)
-    with MJPEGServer(render, fps=50, max_duration=20) as server:
+    with MJPEGServer(render, fps=50, max_duration=60) as server:
         try:
-            with OpenCVCamera(server.url, timeout=0.3) as cam:
+            with OpenCVCamera(server.url, timeout=10.0) as cam:
                 while read_counter(cam.grab().image) < 19:   # frames 0…19, then the server stalls
                     pass
-                # whichever ends first: the wait in grab() or the grabber's read (both bounded by timeout)
-                with pytest.raises(CameraLost, match=r"(no fresh frame within|stalled for) 0\.3 s"):
+                cam.timeout = 0.3
+                with pytest.raises(CameraLost, match=r"no fresh frame within 0\.3 s"):
                     cam.grab()
+                render.release.set()  # the grabber's read returns: close() joins it at once
         finally:
             render.release.set()
 
