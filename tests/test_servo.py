@@ -342,3 +342,38 @@ def test_closed_loop_streams_over_the_virtual_can_bus(scene):
     d = result.to_dict()
     assert result.converged and truth["position_error_mm"] < 1.0 and truth["rotation_error_deg"] < 0.5
     assert d["command_period_ms"]["median"] > 36.0   # paced: never faster than dt (a loaded machine is slower)
+
+
+def test_joint_motion_over_the_virtual_can_bus_is_what_was_sent_and_reached(scene):
+    """On the emulated PowerCube chain, at a fifth of the velocity limit: joint_motion_rad is the sum
+    of |Δq| of the targets sent to the chain (after the scaling), measured_joint_motion_rad what
+    the chain's angles travelled; both below the resolver's own steps."""
+    from hal.powercube.driver import open_powercube
+    from hal.powercube.emulator import start_emulated_chain
+    camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"])
+    trials = SimTrials(scene, camera, seed=1, robot_is_scene=False)
+    pipe = make_pipeline(trials.desired_image().image, dt=0.04, gain=30.0)
+    trials.begin(0)
+    start = trials.draw_start()
+    channel = f"test-servo-{uuid.uuid4().hex[:8]}"
+    emulator = start_emulated_chain("virtual", channel, list(range(1, 8)), start)
+    try:
+        with open_powercube(interface="virtual", channel=channel, module_ids=list(range(1, 8))) as chain:
+            camera.camera.joints = chain.joint_positions
+            q0 = chain.joint_positions()
+            sent, move_to = [], chain.move_to
+
+            def recording(q, duration):
+                move_to(q, duration)
+                sent.append(np.array(q, dtype=float))
+            chain.move_to = recording
+            servo = Servo(pipe, camera, chain, ServoConfig(max_iter=8, max_speed=0.2, stop_when_converged=False))
+            result = servo.run()
+    finally:
+        emulator.stop()
+    travel = float(np.abs(np.diff([q0, *sent], axis=0)).sum())
+    resolver = sum(float(np.abs(r.dq).sum()) for r in result.records)
+    assert result.scaled_steps >= 3 and resolver > 1.2 * travel
+    assert result.joint_motion_rad == pytest.approx(travel, rel=1e-6)
+    assert result.measured_joint_motion_rad == pytest.approx(travel, rel=0.05)
+
