@@ -118,6 +118,9 @@ _FAULT_STATES = (State.FAULT, State.FAULT_REACTION_ACTIVE)
 _STATE_WORDS = {State.FAULT: "fault", State.FAULT_REACTION_ACTIVE: "fault", State.QUICK_STOP_ACTIVE: "halted",
                 State.NOT_READY_TO_SWITCH_ON: "disabled", State.SWITCH_ON_DISABLED: "disabled",
                 State.READY_TO_SWITCH_ON: "ready", State.SWITCHED_ON: "ready", State.OPERATION_ENABLED: "ready"}
+#: COB-ID function codes (bits 10..7) of frames only a drive sends: TPDO1–4, SDO answer, heartbeat
+#: (EMCY shares 0x080 with SYNC and is told apart in `_BusWatch.foreign`).
+_SLAVE_FUNCTIONS = frozenset((0x180, 0x280, 0x380, 0x480, 0x580, 0x700))
 #: SDO abort codes meaning "the drive has no such object / sub-index" (an optional object it lacks).
 _ABSENT = (0x06020000, 0x06090011)
 #: Optional objects read at opening: (index, sub-index).
@@ -196,18 +199,20 @@ class _Traffic:
         self._echo_heard = threading.Event()
 
     def send(self, msg: can.Message) -> None:
-        msg.timestamp = time.time()
-        with self.network.send_lock:
-            if self.network.bus is None:
+        network = self.network
+        with network.send_lock:
+            if network.bus is None:
                 raise RuntimeError("not connected to a CAN bus")
-            self.network.bus.send(msg)
+            network.bus.send(msg)
             if self.echo is not False:
                 self._sent.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
-        self.record(msg)
+        if self.log is not None:
+            msg.timestamp = time.time()
+            self.record(msg)
 
     def record(self, msg: can.Message) -> None:
-        if self.log is not None:
-            with self._log_lock:
+        with self._log_lock:
+            if self.log is not None:
                 self.log.on_message_received(msg)
 
     def is_echo(self, msg: can.Message) -> bool:
@@ -249,26 +254,31 @@ class _BusWatch(can.Listener):
 
     def __init__(self, chain: Cia402Chain):
         self._chain = chain
+        self._ids = frozenset(chain.node_ids)
         self.reported: set[int] = set()
 
     def on_message_received(self, msg: can.Message) -> None:
         chain = self._chain
-        chain._traffic.record(msg)
+        if chain._traffic.log is not None:
+            chain._traffic.record(msg)
         if msg.is_error_frame:
             chain._background_fault(BusError(f"error frame received (id 0x{msg.arbitration_id:X}, "
                                               f"data {bytes(msg.data).hex()})"))
             return
-        what = self.foreign(msg)
-        if what is None or chain._traffic.is_echo(msg) or msg.arbitration_id in self.reported:
+        cob = msg.arbitration_id
+        if cob & 0x780 in _SLAVE_FUNCTIONS:   # TPDO, SDO answer, heartbeat, EMCY: a drive's frame
             return
-        self.reported.add(msg.arbitration_id)
-        chain._background_fault(SecondMaster(msg.arbitration_id, what))
+        what = self.foreign(msg)
+        if what is None or chain._traffic.is_echo(msg) or cob in self.reported:
+            return
+        self.reported.add(cob)
+        chain._background_fault(SecondMaster(cob, what))
 
     def foreign(self, msg: can.Message) -> str | None:
         """What `msg` is if it is a master's frame for our nodes (NMT, SYNC, RPDO), else None."""
         if msg.is_extended_id or msg.is_remote_frame:
             return None
-        cob, data, ids = msg.arbitration_id, bytes(msg.data), self._chain.node_ids
+        cob, data, ids = msg.arbitration_id, bytes(msg.data), self._ids
         if cob == 0x000 and len(data) >= 2 and (data[1] == 0 or data[1] in ids):
             return f"NMT command 0x{data[0]:02X} for {'every node' if data[1] == 0 else f'node {data[1]}'}"
         if cob == 0x080:
@@ -337,7 +347,7 @@ class Cia402Chain(Robot):
                 raise ValueError(f"cia402: {n} nodes but limits for {limits.lower.shape[0]} joints")
             self._configured_limits = self._limits = limits
             self._cpr_given, self._acc_given = _per_joint(counts_per_radian, n), _per_joint(max_acceleration, n)
-            self.master_id, self.home_unreferenced = int(master_id), bool(home)
+            self.master_id = int(master_id)
             self.sdo_timeout, self.pdo_timeout, self.boot_timeout = sdo_timeout, pdo_timeout, boot_timeout
             self.heartbeat_period, self.heartbeat_timeout = heartbeat_period, heartbeat_timeout
             self.enable_timeout, self.homing_timeout = enable_timeout, homing_timeout
@@ -1305,7 +1315,8 @@ def open_cia402(interface: str | None = None, channel=None, bitrate: int | None 
     limits, …) go to `Cia402Chain`."""
     if can_log is not None and Path(can_log).suffix.lower() not in LOG_SUFFIXES:
         raise ValueError(f"can_log {str(can_log)!r}: suffix must be one of {', '.join(LOG_SUFFIXES)}")
-    for j in (node_ids if node_ids is not None else ()):
+    node_ids = list(DEFAULT_NODE_IDS if node_ids is None else node_ids)
+    for j in node_ids:
         if isinstance(j, bool) or not isinstance(j, (int, np.integer)):
             raise ValueError(f"cia402: node ids must be integers in 1..127, got {j!r}")
     O.load_od(eds, 1)   # a bad EDS is refused before the bus is opened
@@ -1320,5 +1331,5 @@ def open_cia402(interface: str | None = None, channel=None, bitrate: int | None 
     except BaseException:
         network.disconnect()
         raise
-    return Cia402Chain(network, DEFAULT_NODE_IDS if node_ids is None else node_ids, eds=eds, log=log,
+    return Cia402Chain(network, node_ids, eds=eds, log=log,
                        owns_network=True, bus_info=config, **kw)   # closes both on failure
