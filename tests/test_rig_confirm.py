@@ -1,13 +1,17 @@
 """The confirmation before a bus arm moves (`vservo.commands.rig.confirm`): the chain shown as it is,
 asked before a reset, left as found after a no; `--yes` resets only with `--reset`; the prompt's
-rendering of `describe()` in a person's units.  Against a recording fake here, and against the
-emulated PowerCube and CiA 402 chains through the CLI in `test_rig_bus.py`."""
+rendering of `describe()` in a person's units.  Against a recording fake, and against the emulated
+PowerCube and CiA 402 chains on the virtual bus (the real drivers opened with `enable=False`)."""
 import argparse
 import io
+import uuid
 
+import numpy as np
 import pytest
 from fakes import FakeRobot
 
+from hal import open_robot
+from rigmodel.kinematics import HOME
 from vservo.commands.rig import confirm, render_description
 
 HALT_WHY = "modules 1, 2, 3, 4, 5, 6, 7 HALTED (halt() was called)"
@@ -138,3 +142,102 @@ def test_rendering_names_the_flags_of_joints_that_are_not_ready_and_why():
     d["halted"] = "node 2: FAULT (EMCY 0x8611)"
     text = render_description(d)
     assert text.count("fault (FAULT)") == 7 and text.endswith("needs a reset: node 2: FAULT (EMCY 0x8611)")
+
+
+# ---------------------------------------------------------------- the emulated chains, real drivers
+
+#: backend → (emulator factory module, the ids option of open_robot, ids)
+EMULATED = {"powercube": ("hal.powercube.emulator", "module_ids", list(range(1, 8))),
+            "cia402": ("hal.cia402.emulator", "node_ids", list(range(2, 9)))}
+START = HOME + np.radians([10.0, -5.0, 20.0, -15.0, 30.0, -25.0, 40.0])
+#: A fault in the third joint's module / drive, as the hardware reports one.
+INJECT = {"powercube": lambda emu: emu.inject_error(3), "cia402": lambda emu: emu.inject_emcy(4, 0x2310)}
+
+
+class Emulated:
+    """An emulated chain at START on a virtual bus of its own; `open()` the real driver on it, reading only."""
+
+    def __init__(self, backend: str):
+        import importlib
+        module, self.ids_option, self.ids = EMULATED[backend]
+        self.backend, self.channel = backend, f"confirm-{backend}-{uuid.uuid4().hex[:8]}"
+        self.emu = importlib.import_module(module).start_emulated_chain("virtual", self.channel, self.ids, START)
+        self.robots = []
+
+    def open(self):
+        robot = open_robot(self.backend, interface="virtual", channel=self.channel, **{self.ids_option: self.ids},
+                           enable=False)
+        self.robots.append(robot)
+        return robot
+
+    def state(self) -> dict:
+        """What a Reset, a fault reset, an enable or motion would change: each module's state word, or
+        each drive's CiA 402 state, and the joint angles."""
+        emu = self.emu
+        states = emu.state_words() if self.backend == "powercube" else {n: s.name for n, s in emu.states().items()}
+        return {"states": states, "positions": np.round(emu.positions(), 9).tolist()}
+
+    def close(self) -> None:
+        for robot in self.robots:
+            robot.close()
+        self.emu.stop()
+
+
+@pytest.fixture(params=list(EMULATED))
+def chain(request):
+    c = Emulated(request.param)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def joint_rows(text: str) -> list[list[str]]:
+    lines = text.splitlines()
+    assert lines[1].split() == ["joint", "id", "position", "°", "lower", "°", "upper", "°", "max", "°/s", "state"]
+    return [line.split() for line in lines[2:9]]
+
+
+def test_the_prompt_shows_each_joint_in_degrees_with_limits_and_state(chain):
+    robot = chain.open()
+    before = chain.state()
+    with pytest.raises(ValueError, match="not confirmed"):
+        ask(robot, "n\n", backend=chain.backend)
+    text = ask.text
+    assert text.startswith(f"vservo: about to move this arm: {chain.backend} on interface virtual, "
+                           f"channel {chain.channel}\n")
+    assert "None" not in text and "counts_per_radian" not in text and "bit/s" not in text  # no bitrate on virtual
+    for j, (cells, q) in enumerate(zip(joint_rows(text), START), start=1):
+        assert cells[:3] == [str(j), str(chain.ids[j - 1]), f"{np.degrees(q):.2f}"], cells
+        lower, upper, vmax = map(float, cells[3:6])
+        assert lower < np.degrees(q) < upper and vmax == pytest.approx(60.0)  # the model's 60°/s
+        assert cells[6] in ("ready", "disabled"), cells  # the state of each module / drive, as it is
+    assert text.splitlines()[9] == "Move it? [y/N] "
+    assert chain.state() == before  # a no leaves the chain exactly as it was found
+
+
+def test_a_faulted_chain_is_shown_as_it_is_left_so_after_a_no_and_reset_after_a_yes(chain):
+    INJECT[chain.backend](chain.emu)
+    faulted = chain.state()
+    robot = chain.open()
+    with pytest.raises(ValueError, match="not confirmed"):
+        ask(robot, "n\n", backend=chain.backend)
+    text = ask.text
+    rows = joint_rows(text)
+    assert rows[2][6] == "fault" and rows[2][7].startswith("("), rows[2]  # the third joint, with its flags
+    assert "needs a reset: " in text and "The chain is faulted (" in text and "Reset it and move? [y/N]" in text
+    assert "None" not in text
+    assert chain.state() == faulted  # no Reset, no fault reset sent before the answer
+    robot.close()
+    robot = chain.open()
+    ask(robot, "y\n", backend=chain.backend)
+    assert robot.needs_reset() is None and chain.state()["states"] != faulted["states"]
+
+
+def test_yes_without_reset_refuses_a_faulted_chain_and_sends_nothing(chain):
+    INJECT[chain.backend](chain.emu)
+    faulted = chain.state()
+    robot = chain.open()
+    with pytest.raises(ValueError, match=f"{chain.backend}: the chain is faulted .*: not reset without --reset"):
+        ask(robot, "", backend=chain.backend, yes=True)
+    assert chain.state() == faulted
