@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 
+import can
 import numpy as np
 import pytest
 
@@ -112,3 +113,28 @@ def test_bus_budget_counts_frames_and_bits_per_period():
     assert math.isclose(cia402["load_pct"], 100 * cia402["bits"] / 1e6 / 0.1)
     heartbeats = result["cia402"]["with_heartbeats"]["frames_per_period"]["heartbeat"]
     assert 6 <= heartbeats <= 10                                  # 7 drives + the master, every 0.1 s
+
+
+def test_servo_a_chain_in_another_process_and_leave_it_safe(capsys):
+    """`servo --backend cia402` against `emulate-cia402` over udp_multicast: a short trial, then every drive in
+    READY TO SWITCH ON (not faulted: no EMCY 0x8130 once the master is gone), the heartbeat consumers restored."""
+    group, port = _multicast()
+    bus = ["--interface", "udp_multicast", "--channel", group, "--bus-option", f"port={port}"]
+    emu = EmulatorProcess(*bus)
+    try:
+        assert emu.ready.wait(60), "".join(emu.stderr_lines)
+        status = main(["servo", "--backend", "cia402", *bus, "--yes", "--trials", "1", "--seed", "3",
+                       "--max-iter", "5", "--heartbeat-timeout", "0.5", "--json"])
+        run = json.loads(capsys.readouterr().out)
+        with can.Bus(interface="udp_multicast", channel=group, port=port) as listener:
+            beats = 0
+            while beats < 4 * 0.5 / 0.1:                  # node 2's heartbeats span 4 consumer times
+                msg = listener.recv(5.0)
+                assert msg is not None, "the drives stopped producing heartbeats"
+                beats += msg.arbitration_id == 0x702
+        rc, out, err = emu.stop(signal.SIGTERM)
+    finally:
+        emu.kill()
+    assert status in (0, 1) and "fault" not in json.dumps(run).lower()
+    assert rc == 0 and "0x8130" not in err and "Traceback" not in err, err
+    assert set(json.loads(out)["states"].values()) == {"READY_TO_SWITCH_ON"}
