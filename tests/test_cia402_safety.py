@@ -419,7 +419,7 @@ def test_two_masters_on_one_bus_both_halt():
 
 def test_a_start_up_refused_midway_leaves_the_drives_safe():
     with Bus(initial_positions=[0.05, -0.03, 0.02], referenced=False) as bus:
-        with pytest.raises(NodeError, match="node 2: is not referenced"):
+        with pytest.raises(NodeError, match=r"node 2: is not referenced .*, nor node\(s\) 3, 4; .*home=True"):
             bus.open()                                   # enabled in homing mode, then refused
         until(lambda: all(s is State.READY_TO_SWITCH_ON for s in bus.emu.states().values()), "shut down")
         assert all(local(bus, n, O.CONSUMER_HEARTBEAT, 1) == 0 for n in bus.node_ids)

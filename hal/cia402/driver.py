@@ -894,9 +894,11 @@ class Cia402Chain(Robot):
         to_home = [j for j in range(n) if homing[j] and not self._sw[j] & SW_OMS_12]
         if to_home and not home:
             j = to_home[0]
+            others = [str(self.node_ids[k]) for k in to_home[1:]]
             raise self._fail(NodeError(self.node_ids[j], statusword_flags(int(self._sw[j]), HM),
-                                       "is not referenced (homing attained bit clear in homing mode); "
-                                       "enable with home=True (--home) to home it"))
+                                       "is not referenced (homing attained bit clear in homing mode)"
+                                       + (f", nor node(s) {', '.join(others)}" if others else "")
+                                       + "; enable with home=True (--home) to home them"))
         if to_home:
             logger.info("homing node(s) %s", ", ".join(str(self.node_ids[j]) for j in to_home))
             self._run_homing(to_home)
