@@ -89,6 +89,8 @@ _POLL = 0.002  # s between state polls while waiting
 _START_MARGIN = 0.01
 #: State bits that make a module "fault" rather than "halted" in `describe()`.
 _FAULT_ONLY = FAULT_BITS & ~CubeState.HALTED
+#: The short-state bits the motion path tests, as plain ints (an IntFlag operation builds a flag object).
+_NOT_OK, _FULLBUFFER = int(ShortState.NOT_OK), int(ShortState.FULLBUFFER)
 
 
 def _get_requests(module_ids, params) -> dict:
@@ -218,11 +220,12 @@ class PowerCubeChain(Robot):
                     P.MIN_MODULE <= m <= P.MAX_MODULE for m in self.module_ids):
                 raise ValueError(f"PowerCubeChain: module ids must be distinct, in 1..31, got {self.module_ids}")
             self._link.modules = frozenset(self.module_ids)
+            self._fstep_keys = [(m, Cmd.SET_MOTION, Mode.FSTEP_ACK) for m in self.module_ids]
             self._model_limits = model_limits
             self._writes = self._check_limit_writes(max_velocity, max_acceleration)
             words = self._state_words(self.module_ids)
             self._unhomed = [m for m in self.module_ids if not words[m] & CubeState.HOME_OK]
-            self._limits = self._read_limits(model_limits)
+            self._set_limits(self._read_limits(model_limits))
             if enable:
                 self.enable(reset=False, home=home)
         except BaseException:
@@ -250,8 +253,13 @@ class PowerCubeChain(Robot):
         for param, values in self._writes:
             self._exchange({(m, Cmd.SET_EXTENDED, param): P.set_extended(m, param, x)
                             for m, x in zip(self.module_ids, values)})
-        self._limits = self._read_limits(self._model_limits)
+        self._set_limits(self._read_limits(self._model_limits))
         self.enabled = True
+
+    def _set_limits(self, limits: JointLimits) -> None:
+        """The limits in force, and the step velocity bound the motion path checks (with its slack)."""
+        self._limits = limits
+        self._vmax = limits.max_velocity * (1.0 + VELOCITY_TOLERANCE)
 
     @staticmethod
     def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = DISCOVERY_TIMEOUT,
@@ -362,16 +370,18 @@ class PowerCubeChain(Robot):
         if not 1 <= ms <= _MAX_STEP_MS:
             raise ValueError(f"move_to: duration {duration!r} s outside 0.001..{_MAX_STEP_MS / 1000} s")
         self._refuse_unhomed()
-        vmax = self._limits.max_velocity * (1.0 + VELOCITY_TOLERANCE)
+        vmax = self._vmax
         for start in self.step_starts():
-            check_within((q - start) * (1000.0 / ms), -vmax, vmax, "step velocity")
+            velocity = (q - start) * (1000.0 / ms)
+            if not (np.abs(velocity) <= vmax).all():
+                check_within(velocity, -vmax, vmax, "step velocity")
         t = time.monotonic()
-        answers = self._motion({(m, Cmd.SET_MOTION, Mode.FSTEP_ACK): P.set_motion(m, Mode.FSTEP_ACK, float(v), ms)
-                                for m, v in zip(self.module_ids, q)})
+        answers = self._motion(dict(zip(self._fstep_keys, P.motion_frames(self.module_ids, Mode.FSTEP_ACK,
+                                                                          q.tolist(), ms))))
         self._velocity_mode = False
         self._moving = True
         self._feedback = (np.array([a.value for a in answers], float), t)
-        self._record_step(q, ms / 1000.0, t, any(a.state & ShortState.FULLBUFFER for a in answers))
+        self._record_step(q, ms / 1000.0, t, any(a.state & _FULLBUFFER for a in answers))
 
     def _set_velocities(self, qd: np.ndarray) -> None:
         self._refuse_unhomed()
@@ -598,7 +608,7 @@ class PowerCubeChain(Robot):
         answers = self._exchange(requests)
         acks = [answers[key] for key in requests]
         self._short = [a.state for a in acks]
-        suspects = [key[0] for key, a in zip(requests, acks) if a.state & ShortState.NOT_OK]
+        suspects = [key[0] for key, a in zip(requests, acks) if a.state & _NOT_OK]
         if suspects:
             self._check_words(self._state_words(suspects))
         return acks

@@ -122,9 +122,8 @@ class CanLink:
         except (can.CanError, OSError) as exc:
             raise BusError(f"sending {describe_frame(frame.id, frame.data)} failed: "
                            f"{type(exc).__name__}: {exc}") from exc
-        now = time.monotonic()
         seq = next(self._seq)
-        ident = (frame.id, bytes(frame.data))
+        ident = frame  # (id, data): a Frame is the tuple an echo is compared with
         if self.echoes is not False:
             sent = self._sent
             sent.append((seq, ident))
@@ -132,7 +131,10 @@ class CanLink:
             while len(sent) > self.echo_frames:
                 self._forget_sent(*sent.popleft())
         if key is not None:
-            self._asked.setdefault(key[0], collections.deque()).append(_Asked(key, xid, now, ident, seq))
+            queue = self._asked.get(key[0])
+            if queue is None:
+                queue = self._asked[key[0]] = collections.deque()
+            queue.append(_Asked(key, xid, time.monotonic(), ident, seq))
         if self.log is not None:
             msg.timestamp, msg.is_rx = time.time(), False
             self.log.on_message_received(msg)
@@ -170,6 +172,8 @@ class CanLink:
 
     def _attribute(self, answer: Answer, queue, lenient: bool) -> _Asked | None:
         key = answer.key
+        if queue and queue[0].key == key and self.echoes is not None:  # the usual case: the oldest asked
+            return queue.popleft()
         for i, asked in enumerate(queue or ()):
             if asked.key == key:
                 for _ in range(i + 1):  # the ones before it were asked earlier and will not be answered
@@ -223,13 +227,11 @@ class CanLink:
                 del self._echoes[ident]
 
     def _expire(self, now: float) -> None:
+        """Forget requests remembered longer than `memory` s (a module's queue stays, empty: one per id)."""
         horizon = now - self.memory
-        for module in [m for m, q in self._asked.items() if not q or q[0].t < horizon]:
-            queue = self._asked[module]
+        for queue in self._asked.values():
             while queue and queue[0].t < horizon:
                 queue.popleft()
-            if not queue:
-                del self._asked[module]
 
     def drain(self, lenient: bool = False) -> None:
         """Read every frame already queued: echoes and late answers are dropped, another master raises
@@ -246,17 +248,16 @@ class CanLink:
 
     # ------------------------------------------------------------ exchanges
     def _with_syncs(self, requests: dict[tuple, Frame]) -> dict[tuple, Frame]:
-        syncs = {}
-        for module in {key[0] for key in requests}:
-            queue = self._asked.get(module)
-            asked = {a.key for a in queue} if queue else ()
-            if not asked or asked.isdisjoint(requests):
+        syncs, remembered = {}, self._asked
+        for module in {key[0] for key in requests if remembered.get(key[0])}:
+            asked = {a.key for a in remembered[module]}
+            if asked.isdisjoint(requests):
                 continue
             used = asked | requests.keys()
             key = next((k for k in ((module, Cmd.GET_EXTENDED, p) for p in SYNC_PARAMS) if k not in used), None)
             if key is not None:
                 syncs[key] = get_extended(module, key[2])
-        return {**syncs, **requests}
+        return {**syncs, **requests} if syncs else dict(requests)
 
     def exchange(self, requests: dict[tuple, Frame], timeout: float, retries: int,
                  required: bool = True) -> dict[tuple, Answer]:
@@ -268,21 +269,23 @@ class CanLink:
         pending = self._with_syncs(requests)
         syncs = pending.keys() - requests.keys()
         answers: dict[tuple, Answer] = {}
-        clock = time.monotonic
+        clock, recv, take, send = time.monotonic, self._recv, self._take, self._send
         try:
             for _ in range(retries + 1):
                 for key, frame in pending.items():
-                    self._send(frame, key, xid)
+                    send(frame, key, xid)
                 deadline = clock() + timeout
                 while pending:
                     remaining = deadline - clock()
-                    msg = self._recv(remaining) if remaining > 0 else None
+                    msg = recv(remaining) if remaining > 0 else None
                     if msg is None:
                         break
-                    got = self._take(msg)
-                    if got is not None and got[1] is not None and got[1].xid == xid and got[0].key in pending:
-                        answers[got[0].key] = got[0]
-                        del pending[got[0].key]
+                    got = take(msg)
+                    if got is not None:
+                        asked = got[1]
+                        if asked is not None and asked.xid == xid and asked.key in pending:  # its key: the answer's
+                            answers[asked.key] = got[0]
+                            del pending[asked.key]
                 if not pending:
                     break
         finally:
@@ -293,7 +296,7 @@ class CanLink:
         if pending and required:
             missing = ", ".join(key_name(k) for k in sorted(pending, key=lambda k: (k[0], k[1], k[2] or 0)))
             raise CommunicationTimeout(f"no answer after {retries + 1} attempt(s) of {timeout * 1e3:.0f} ms: {missing}")
-        return {k: a for k, a in answers.items() if k not in syncs}
+        return {k: a for k, a in answers.items() if k not in syncs} if syncs else answers
 
     # ------------------------------------------------------------ log
     def flush_log(self) -> None:

@@ -271,6 +271,10 @@ class Answer(NamedTuple):
 _ECHO_CMDS = frozenset({Cmd.RESET, Cmd.HOME, Cmd.HALT, Cmd.RECALC_PID})
 _PARAM_STRUCTS = {p: struct.Struct("<BB" + code) for p, code in PARAM_TYPES.items()}
 _MODE_STRUCTS = {m: struct.Struct("<BB" + lay.value + ("H" if lay.timed else "")) for m, lay in MODE_LAYOUTS.items()}
+#: Enum members by value: a dict lookup gives the member `Mode(v)` gives, without the enum call.
+_MODES = {int(m): m for m in Mode}
+_PARAMS = {int(p): p for p in Param}
+_SET_MOTION, _GET_EXTENDED, _SET_EXTENDED = Cmd.SET_MOTION, Cmd.GET_EXTENDED, Cmd.SET_EXTENDED
 _EXT_ACK_F = struct.Struct("<BBfBB")
 _EXT_ACK_I = struct.Struct("<BBiBB")
 _ISTEP = struct.Struct("<BiH")
@@ -363,6 +367,25 @@ def set_motion(module: int, mode: int, value, time_ms: int | None = None) -> Fra
     if (time_ms is not None) != _layout(mode).timed:
         raise ProtocolError(f"motion mode 0x{mode:02X}: time_ms {'required' if time_ms is None else 'not allowed'}")
     return encode_request(Request(module, Cmd.SET_MOTION, mode, value, time_ms))
+
+
+def motion_frames(modules, mode: int, values, time_ms: int | None = None) -> list[Frame]:
+    """The SetMotion frames of one mode to several modules, `values[i]` to `modules[i]`: the frames
+    `set_motion` gives, with its checks (the mode and `time_ms` once, each module id and value)."""
+    lay = _layout(mode)
+    if (time_ms is not None) != lay.timed:
+        raise ProtocolError(f"motion mode 0x{mode:02X}: time_ms {'required' if time_ms is None else 'not allowed'}")
+    pack, isfinite, new_frame = _MODE_STRUCTS[mode].pack, math.isfinite, tuple.__new__
+    frames = []
+    for m, v in zip(modules, values):
+        if isinstance(v, float) and not isfinite(v):
+            raise ProtocolError(f"SetMotion mode 0x{mode:02X}: non-finite value {v!r}")
+        try:
+            data = pack(_SET_MOTION, mode, v, time_ms) if lay.timed else pack(_SET_MOTION, mode, v)
+        except (struct.error, OverflowError, TypeError) as exc:
+            raise ProtocolError(f"SetMotion mode 0x{mode:02X}: value out of range for its field ({exc})") from None
+        frames.append(new_frame(Frame, (PUT_BASE + _module(m), data)))
+    return frames
 
 
 def set_istep(module: int, ticks: int, time_ms: int) -> Frame:
@@ -486,41 +509,55 @@ def decode_request(fid: int, data: bytes) -> Request | Broadcast:
     raise _bad(fid, data, f"unknown put command 0x{cmd:02X}")
 
 
+#: Per motion mode, how its acknowledgement decodes: (mode member, extended, the extended layout's
+#: struct, whether its position is a float); and the commands' members by value.
+_MOTION_ACKS = {int(m): (m, lay.extended, _EXT_ACK_F if lay.float_position else _EXT_ACK_I, lay.float_position)
+                for m, lay in MODE_LAYOUTS.items()}
+_ANSWER_IDS = range(ACK_BASE + MIN_MODULE, ACK_BASE + MAX_MODULE + 1)
+_new_answer = tuple.__new__  # every field given: Answer's own __new__ (its defaults) is not needed
+
+
 def decode_answer(fid: int, data: bytes) -> Answer:
-    """Decode a module → host answer frame; ProtocolError if it breaks any rule."""
+    """Decode a module → host answer frame; ProtocolError if it breaks any rule.  (The motion
+    acknowledgement, the one a control loop receives most, is tried first.)"""
     data = bytes(data)
-    if not ACK_BASE + MIN_MODULE <= fid <= ACK_BASE + MAX_MODULE:
+    n = len(data)
+    if fid not in _ANSWER_IDS:
         raise _bad(fid, data, "identifier is not an answer identifier 0x0A1..0x0BF")
-    if not data or len(data) > 8:
+    if not 0 < n <= 8:
         raise _bad(fid, data, "answer needs 1..8 data bytes")
-    m, cmd, n = fid - ACK_BASE, data[0], len(data)
+    m, cmd = fid - ACK_BASE, data[0]
+    if cmd == _SET_MOTION and n >= 2:
+        ack = _MOTION_ACKS.get(data[1])
+        if ack is None:
+            raise _bad(fid, data, f"unknown motion mode 0x{data[1]:02X}")
+        mode, extended, st, float_position = ack
+        if not extended:
+            if n != 3 or data[2] != ACK_BYTE:
+                raise _bad(fid, data, "simple motion acknowledge must be [0x0B, mode, 0x64]")
+            return Answer(m, _SET_MOTION, mode)
+        if n != st.size:
+            raise _bad(fid, data, f"extended acknowledge needs {st.size} bytes, got {n}")
+        _, _, pos, state, dio = st.unpack(data)
+        if float_position and not math.isfinite(pos):  # the one field that can be a float
+            raise ProtocolError(f"frame 0x{fid:03X}: non-finite float in frame")
+        return _new_answer(Answer, (m, _SET_MOTION, mode, pos, state, dio))
     if cmd in _ECHO_CMDS or cmd == Cmd.SET_ISTEP:
         if n != 1:
             raise _bad(fid, data, "echo answer must be one byte")
         return Answer(m, Cmd(cmd))
     if n < 2:
         raise _bad(fid, data, "answer too short")
-    if cmd == Cmd.GET_EXTENDED:
+    if cmd == _GET_EXTENDED:
         st = _PARAM_STRUCTS.get(data[1])
         if st is None:
             raise _bad(fid, data, f"unknown parameter 0x{data[1]:02X}")
         _, p, value = _unpack(st, fid, data, "GetExtended answer")
-        return Answer(m, Cmd.GET_EXTENDED, Param(p), value)
-    if cmd == Cmd.SET_EXTENDED:
+        return Answer(m, _GET_EXTENDED, _PARAMS[p], value)
+    if cmd == _SET_EXTENDED:
         if data[1] not in PARAM_TYPES or n != 3 or data[2] != ACK_BYTE:
             raise _bad(fid, data, "SetExtended answer must be [0x08, known param, 0x64]")
-        return Answer(m, Cmd.SET_EXTENDED, Param(data[1]))
-    if cmd == Cmd.SET_MOTION:
-        lay = MODE_LAYOUTS.get(data[1])
-        if lay is None:
-            raise _bad(fid, data, f"unknown motion mode 0x{data[1]:02X}")
-        if not lay.extended:
-            if n != 3 or data[2] != ACK_BYTE:
-                raise _bad(fid, data, "simple motion acknowledge must be [0x0B, mode, 0x64]")
-            return Answer(m, Cmd.SET_MOTION, Mode(data[1]))
-        _, mode, pos, state, dio = _unpack(_EXT_ACK_F if lay.float_position else _EXT_ACK_I, fid, data,
-                                           "extended acknowledge")
-        return Answer(m, Cmd.SET_MOTION, Mode(mode), pos, state, dio)
+        return Answer(m, _SET_EXTENDED, _PARAMS[data[1]])
     raise _bad(fid, data, f"unknown answer command 0x{cmd:02X}")
 
 
