@@ -76,9 +76,10 @@ def test_top_level_help_imports_no_numpy():
     assert "numpy" not in _modules_after(["--help"])
 
 
-@pytest.mark.parametrize("command", LIGHT_COMMANDS)
-def test_light_command_help_imports_not_even_numpy(command):
-    loaded = _modules_after([command, "--help"])
+@pytest.mark.parametrize("argv", [[c, "--help"] for c in LIGHT_COMMANDS] + [["reach", "--goal", "1,2"]],
+                         ids=[*LIGHT_COMMANDS, "reach-usage-error"])
+def test_light_command_help_imports_not_even_numpy(argv):
+    loaded = _modules_after(argv)
     assert not loaded & {"numpy", "tqdm", *HEAVY}, sorted(loaded & {"numpy", "tqdm", *HEAVY})
 
 

@@ -141,21 +141,23 @@ def choice_list(choices: tuple[str, ...]):
 
 
 def vector3(bound: float = 10.0, unit: str = "m"):
-    """X,Y,Z: three finite numbers, each within ±bound."""
+    """X,Y,Z: three finite numbers, each within ±bound, as a numpy array (numpy is imported only for
+    a value that passes, so a refusal imports none)."""
     def parse(text: str):
-        import numpy as np
+        expected = f"point {text!r}: expected three finite numbers X,Y,Z in {unit}"
         parts = str(text).split(",")
         if len(parts) != 3:
-            raise argparse.ArgumentTypeError(f"point {text!r}: expected three finite numbers X,Y,Z in {unit}")
+            raise argparse.ArgumentTypeError(expected)
         try:
-            values = np.array([float(v) for v in parts])
+            values = [float(v) for v in parts]
         except ValueError:
-            raise argparse.ArgumentTypeError(f"point {text!r}: expected three finite numbers X,Y,Z in {unit}") from None
-        if not np.all(np.isfinite(values)):
-            raise argparse.ArgumentTypeError(f"point {text!r}: expected three finite numbers X,Y,Z in {unit}")
-        if np.abs(values).max() > bound:
+            raise argparse.ArgumentTypeError(expected) from None
+        if not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(expected)
+        if max(abs(v) for v in values) > bound:
             raise argparse.ArgumentTypeError(f"point {text!r}: each coordinate must lie within ±{bound:g} {unit}")
-        return values
+        import numpy as np
+        return np.array(values)
     parse.__name__ = "point"
     return parse
 
