@@ -247,7 +247,8 @@ class CanLink:
                 self.flush_log()
 
     # ------------------------------------------------------------ exchanges
-    def _with_syncs(self, requests: dict[tuple, Frame]) -> dict[tuple, Frame]:
+    def _syncs(self, requests: dict[tuple, Frame]) -> dict[tuple, Frame]:
+        """The sync requests to send before `requests` (module doc: pairing), usually none."""
         syncs, remembered = {}, self._asked
         for module in {key[0] for key in requests if remembered.get(key[0])}:
             asked = {a.key for a in remembered[module]}
@@ -257,7 +258,7 @@ class CanLink:
             key = next((k for k in ((module, Cmd.GET_EXTENDED, p) for p in SYNC_PARAMS) if k not in used), None)
             if key is not None:
                 syncs[key] = get_extended(module, key[2])
-        return {**syncs, **requests} if syncs else dict(requests)
+        return syncs
 
     def exchange(self, requests: dict[tuple, Frame], timeout: float, retries: int,
                  required: bool = True) -> dict[tuple, Answer]:
@@ -266,8 +267,8 @@ class CanLink:
         With `required=False` missing answers are not an error (used by discovery)."""
         self.drain()
         xid = next(self._xids)
-        pending = self._with_syncs(requests)
-        syncs = pending.keys() - requests.keys()
+        syncs = self._syncs(requests)
+        pending = {**syncs, **requests} if syncs else dict(requests)
         answers: dict[tuple, Answer] = {}
         clock, recv, take, send = time.monotonic, self._recv, self._take, self._send
         try:
@@ -289,9 +290,10 @@ class CanLink:
                 if not pending:
                     break
         finally:
-            self.flush_log()
-        for key in syncs & answers.keys():
-            if key[2] == Param.DEF_ADDRESS and answers[key].value != key[0]:
+            if self.log is not None:
+                self.flush_log()
+        for key in syncs:
+            if key[2] == Param.DEF_ADDRESS and key in answers and answers[key].value != key[0]:
                 raise ProtocolError(f"module {key[0]} reports bus address {answers[key].value}")
         if pending and required:
             missing = ", ".join(key_name(k) for k in sorted(pending, key=lambda k: (k[0], k[1], k[2] or 0)))

@@ -2,7 +2,8 @@
 
 Both contenders talk to the same emulator on the same virtual channel in the same run:
 - driver: `PowerCubeChain.move_to(q, 20 ms)` (limit checks, drain of the receive queue,
-  encode, send all, collect answers paired with their requests, decode, state check);
+  encode, send all, collect answers paired with their requests, decode, state check, under
+  the chain's lock); target: at most `TARGET_RATIO` × the bare loop;
 - bare: struct-packed FSTEP_ACK frames sent with `bus.send`, the 7 answers read with
   `bus.recv` and unpacked with struct.
 
@@ -25,6 +26,8 @@ from hal.powercube.protocol import ACK_BASE, PUT_BASE, Mode
 from vservo.bench.timing import compare, format_table
 
 N_MODULES, STEP_MS, BITRATE = 7, 20, 1_000_000
+#: The driver's cycle may cost at most this many times the bare loop's (its checks are its overhead).
+TARGET_RATIO = 1.3
 _FSTEP = struct.Struct("<BBfH")
 _EXT_ACK = struct.Struct("<BBfBB")
 
@@ -85,11 +88,11 @@ def run(quick: bool):
             bus.shutdown()
     wire = _wire_time(lengths)
     result = {"cycle_us": {k: v["median_us"] for k, v in rows.items()}, "ratio": rows["driver"]["ratio"],
-              "target_ratio": 1.5, "wire_1mbit": wire}
+              "target_ratio": TARGET_RATIO, "wire_1mbit": wire}
     text = "\n".join([
         format_table(f"CAN cycle: FSTEP_ACK to {N_MODULES} modules + answers, virtual bus, emulator", rows,
                      "bare python-can"),
-        f"  driver / bare = {result['ratio']:.2f} (target ≤ 1.5)",
+        f"  driver / bare = {result['ratio']:.2f} (target ≤ {TARGET_RATIO})",
         f"  wire time at 1 Mbit/s of that cycle ({wire['frames']} frames, {sum(lengths)} data bytes): "
         f"{wire['ms']:.2f} ms ({wire['bits']} bits) to {wire['ms_worst_stuffing']:.2f} ms "
         f"({wire['bits_worst_stuffing']} bits, worst-case stuffing)",
