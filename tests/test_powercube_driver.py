@@ -401,7 +401,7 @@ def test_open_powercube_rejects_bad_log_suffix(tmp_path):
 
 def test_open_powercube_without_modules_times_out():
     with pytest.raises(CommunicationTimeout, match="no PowerCube module"):
-        open_powercube("virtual", f"drv-empty-{uuid.uuid4().hex}", timeout=0.01)
+        open_powercube("virtual", f"drv-empty-{uuid.uuid4().hex}", timeout=0.01, discovery_patience=0.1)
 
 
 def test_bench_wire_time_of_a_cycle():

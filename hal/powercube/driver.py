@@ -1,7 +1,8 @@
 """`PowerCubeChain`: a `hal.Robot` over a chain of PowerCube modules on any python-can bus.
 
 Start-up in two steps (`hal.base`: start-up), `PowerCubeChain(bus, module_ids, enable=…)`:
-1. opening only *reads* (module_ids None: discovery, `discover`): the modules' state words,
+1. opening only *reads* (module_ids None: discovery, `discover`, which asks again for up to
+   `discovery_patience` s while no module answers): the modules' state words,
    MinPos/MaxPos/MaxVel/MaxAcc (and DefMaxVel/DefMaxAcc when `max_velocity=` /
    `max_acceleration=` are to be written: each positive and within them, else ValueError).
    No Reset, Home, SetExtended, motion, HaltAll or watchdog frame is sent; a fault while
@@ -99,12 +100,21 @@ def _get_requests(module_ids, params) -> dict:
 
 #: Discovery listens at least this long per round, twice (a loaded host answers late; it runs once).
 DISCOVERY_TIMEOUT = 0.25
+#: While no id at all has answered, discovery asks again, for up to this many seconds (a chain, or an
+#: emulator process, that comes up late on a loaded host), before "no PowerCube module answered".
+DISCOVERY_PATIENCE = 5.0
 
 
-def _discover(link: CanLink, ids, timeout: float) -> list[int]:
-    """The ids that answer a DEF_CUBE_VERSION read within max(timeout, DISCOVERY_TIMEOUT), asked twice."""
+def _discover(link: CanLink, ids, timeout: float, patience: float = DISCOVERY_PATIENCE) -> list[int]:
+    """The ids that answer a DEF_CUBE_VERSION read: rounds of asking each id and listening
+    max(timeout, DISCOVERY_TIMEOUT) s, the silent ids asked twice; the rounds go on while none has
+    answered, until `patience` s have passed (then the empty list)."""
     requests = _get_requests([int(m) for m in ids], [Param.DEF_CUBE_VERSION])
-    return sorted(key[0] for key in link.exchange(requests, max(timeout, DISCOVERY_TIMEOUT), 1, required=False))
+    deadline = time.monotonic() + patience
+    while True:
+        found = link.exchange(requests, max(timeout, DISCOVERY_TIMEOUT), 1, required=False)
+        if found or time.monotonic() >= deadline:
+            return sorted(key[0] for key in found)
 
 
 def _f32_inward(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -176,7 +186,8 @@ class PowerCubeChain(Robot):
                  model_limits: JointLimits | None = None, max_velocity=None, max_acceleration=None,
                  feedback_max_age: float = 0.25, log: can.Listener | None = None, owns_bus: bool = False,
                  bus_info: dict | None = None, enable: bool = True, watchdog_period: float = 0.1,
-                 keep_alive_timeout: float = 5.0, stop_timeout: float = 2.0):
+                 keep_alive_timeout: float = 5.0, stop_timeout: float = 2.0,
+                 discovery_patience: float = DISCOVERY_PATIENCE):
         super().__init__()
         self._lock = threading.RLock()
         self.bus = bus
@@ -200,18 +211,21 @@ class PowerCubeChain(Robot):
         try:
             if not (timeout > 0 and retries >= 0 and reset_attempts >= 1 and home_timeout > 0
                     and feedback_max_age >= 0 and watchdog_period > 0 and keep_alive_timeout > 0
-                    and stop_timeout > 0):
+                    and stop_timeout > 0 and discovery_patience >= 0):
                 raise ValueError("PowerCubeChain: timeout, home_timeout, watchdog_period, keep_alive_timeout, "
-                                 "stop_timeout must be > 0, retries, feedback_max_age >= 0, reset_attempts >= 1 "
-                                 f"(got {timeout}, {home_timeout}, {watchdog_period}, {keep_alive_timeout}, "
-                                 f"{stop_timeout}, {retries}, {feedback_max_age}, {reset_attempts})")
+                                 "stop_timeout must be > 0, retries, feedback_max_age, discovery_patience >= 0, "
+                                 f"reset_attempts >= 1 (got {timeout}, {home_timeout}, {watchdog_period}, "
+                                 f"{keep_alive_timeout}, {stop_timeout}, {retries}, {feedback_max_age}, "
+                                 f"{discovery_patience}, {reset_attempts})")
             self.timeout, self.retries, self.reset_attempts = float(timeout), int(retries), int(reset_attempts)
             self.home_timeout, self.feedback_max_age = float(home_timeout), float(feedback_max_age)
             self.watchdog, self.watchdog_period = bool(watchdog), float(watchdog_period)
             self.keep_alive_timeout, self.stop_timeout = float(keep_alive_timeout), float(stop_timeout)
+            self.discovery_patience = float(discovery_patience)
             self.bus_info = dict(bus_info) if bus_info is not None else _bus_info(bus)
             if module_ids is None:
-                module_ids = _discover(self._link, range(P.MIN_MODULE, P.MAX_MODULE + 1), self.timeout)
+                module_ids = _discover(self._link, range(P.MIN_MODULE, P.MAX_MODULE + 1), self.timeout,
+                                       self.discovery_patience)
                 if not module_ids:
                     raise CommunicationTimeout(f"no PowerCube module answered on {self.bus_info['interface']} "
                                                f"channel {self.bus_info['channel']}")
@@ -263,10 +277,11 @@ class PowerCubeChain(Robot):
 
     @staticmethod
     def discover(bus: can.BusABC, ids=range(1, 32), timeout: float = DISCOVERY_TIMEOUT,
-                 log: can.Listener | None = None) -> list[int]:
+                 log: can.Listener | None = None, patience: float = DISCOVERY_PATIENCE) -> list[int]:
         """Ids of the modules answering GetExtended(DefCubeVersion), sorted (`_discover`: each round listens
-        max(timeout, DISCOVERY_TIMEOUT) s, the silent ones are asked twice)."""
-        return _discover(CanLink(bus, log), ids, timeout)
+        max(timeout, DISCOVERY_TIMEOUT) s, the silent ones are asked twice; rounds go on for `patience` s
+        while none answers)."""
+        return _discover(CanLink(bus, log), ids, timeout, patience)
 
     # ------------------------------------------------------------ Robot: state
     @property
