@@ -101,3 +101,22 @@ def test_a_fault_while_moving_to_the_first_start_exits_1(monkeypatch, capsys, ba
                  "--interface", "virtual"]) == 1
     captured = capsys.readouterr()
     assert "stopped by BusError: node 3: no heartbeat" in captured.err and "no trial completed" in captured.out
+
+
+def test_a_lost_heartbeat_in_a_dry_run_is_a_fault(monkeypatch, capsys):
+    """A dry run on the CiA 402 chain sends no motion command, so a heartbeat lost in the background
+    meets none: the loop sees the latched halt and stops with exit 1, as a servo would."""
+    from hal.cia402.errors import HeartbeatLost
+    original, calls = Servo._iteration, []
+
+    def iteration(self, k, realtime):
+        calls.append(k)
+        if len(calls) == 2:
+            self.robot._background_fault(HeartbeatLost(4, 0.5))
+        return original(self, k, realtime)
+    monkeypatch.setattr(Servo, "_iteration", iteration)
+    assert main(["servo", "--dry-run", "--trials", "2", "--max-iter", "5", *QUICK, "--backend", "cia402",
+                 "--interface", "virtual"]) == 1
+    captured = capsys.readouterr()
+    assert "stopped by RobotHalted" in captured.err and "HeartbeatLost: node 4: no heartbeat" in captured.err
+    assert "1 trial incomplete" in captured.out
