@@ -5,8 +5,11 @@ Measured at the driver: every step the chain sends (`_move_to(q, duration)`) is 
 step's commanded velocity is (q_k − q_{k−1}) / duration_k (a step starts where the one before it
 ends: the loop chains from the running step's target).  The peak over the run, per joint against
 the model's limit, is max_k max_j |q_k,j − q_k−1,j| / (duration_k · v_max,j).  The start is rolled
-60° about the optical axis: the law's angular saturation (π/4 rad/s) asks the wrist for more than
-half its 60°/s, so the limit binds for the first steps."""
+51° about the optical axis (trial 0 of seed 8, rolls drawn in ±60°): the law's angular saturation
+(π/4 rad/s) asks the wrist for more than half its 60°/s, so the limit binds for the first steps.
+The paper's feature set (an aliased render, far shorter than the period) at dt = 0.2 s: each step
+follows the one before within 1.5 dt, so the acceleration limit lets the velocity ramp up to the bound
+(a period skipped restarts the ramp from rest)."""
 import numpy as np
 import pytest
 
@@ -29,8 +32,8 @@ def peak_velocity_fraction(monkeypatch, backend: str, max_speed: float) -> float
 
     monkeypatch.setattr(chain, "_move_to", recording)
     status = main(["servo", "--backend", backend, "--interface", "virtual", "--max-speed", str(max_speed),
-                   "--trials", "1", "--seed", "3", "--start-offset", "0", "--start-roll", "60",
-                   "--max-iter", "12", "--resolver", "pinv"])
+                   "--trials", "1", "--seed", "8", "--start-offset", "0", "--start-roll", "60",
+                   "--max-iter", "20", "--resolver", "pinv", "--features", "paper", "--dt", "0.2"])
     assert status in (0, 1)  # 12 iterations do not converge; a fault would have shown as 2 before any step
     vmax = PowerCube().limits.max_velocity
     fractions = [float(np.max(np.abs(q - q_prev) / (duration * vmax)))

@@ -71,7 +71,7 @@ def test_frames_are_the_synchronous_renders_made_in_another_process(scene):
         np.testing.assert_array_equal(second.image, synchronous(scene, HOME))
     finally:
         camera.close()
-    assert not camera._feed.worker._process.is_alive()
+    assert not camera._feed.worker.alive
 
 
 def test_effects_apply_here_once_per_frame(scene):
@@ -176,7 +176,7 @@ def test_a_dead_render_process_is_a_lost_camera(scene):
     camera = SimCamera(scene, joints=lambda: HOME, timeout=30.0)
     try:
         camera.grab()
-        camera._feed.worker._process.kill()
+        camera._feed.worker.kill()
         with pytest.raises(CameraLost, match="sim camera: the render process failed: the render process ended"):
             for _ in range(100):
                 camera.grab()
@@ -188,8 +188,8 @@ def test_closing_the_scene_ends_the_render_process():
     with SimScene(SMALL) as s:
         camera = SimCamera(s, joints=lambda: HOME)
         camera.grab()
-        process = camera._feed.worker._process
-    assert not process.is_alive()
+        worker = camera._feed.worker
+    assert not worker.alive
 
 
 @pytest.mark.parametrize(("name", "value"), [("timeout", 0), ("fresh_wait", float("nan")), ("timeout", True)])

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import logging
 import math
-import multiprocessing
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -248,30 +248,31 @@ class _RenderFeed:
 
 
 class _RenderWorker:
-    """The scene rebuilt (`SimScene.look_kwargs`) in a process of its own, rendering on request:
-    `render(q, target_pose, board_pose)` → `render_optics()` there, at those angles and poses."""
+    """The scene rebuilt (`SimScene.look_kwargs`) in a process of its own (`hal.sim.render_process`,
+    a fresh interpreter: no fork of this threaded process, no re-import of its main script),
+    rendering on request: `render(q, target_pose, board_pose)` → `render_optics()` there."""
 
     def __init__(self, scene: SimScene):
-        context = multiprocessing.get_context("spawn")  # not fork: this process has threads (bus, camera)
-        self._conn, child = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child, scene.look_kwargs()),
-                                        name="vservo sim camera render", daemon=True)
-        self._process.start()
-        child.close()
+        from hal.sim.render_process import start
+        self._process, self._conn = start(scene.look_kwargs())
+        self.pid = self._process.pid
         self._lock = threading.Lock()
         try:
             if not self._conn.poll(START_TIMEOUT):
                 raise CameraLost(f"sim camera: the render process did not start within {START_TIMEOUT:g} s")
             kind, value = self._conn.recv()
         except (EOFError, OSError):
-            kind, value = "error", f"exited with status {self._process.exitcode}"
+            kind, value = "error", f"it exited with status {self._process.wait(5.0)}"
         except BaseException:
             self.close()
             raise
         if kind != "ready":
             self.close()
             raise CameraLost(f"sim camera: the render process did not start: {value}")
-        self.pid = value
+
+    @property
+    def alive(self) -> bool:
+        return self._process.poll() is None
 
     def render(self, q: np.ndarray, target_pose: np.ndarray, board_pose: np.ndarray | None) -> np.ndarray:
         with self._lock:
@@ -279,54 +280,26 @@ class _RenderWorker:
                 self._conn.send((q, target_pose, board_pose))
                 kind, value = self._conn.recv()  # waits without the interpreter lock
             except (EOFError, OSError):
-                raise CameraLost(f"the render process ended (status {self._process.exitcode})") from None
+                raise CameraLost(f"the render process ended (status {self._process.poll()})") from None
         if kind != "frame":
             raise CameraLost(value)
         return value
 
+    def kill(self) -> None:
+        """End the process at once (as a crash would)."""
+        self._process.kill()
+        self._process.wait()
+
     def close(self) -> None:
         """Ask the process to end, then end it if it does not (idempotent)."""
-        if self._process.is_alive():
+        if self.alive:
             try:
                 self._conn.send(None)
             except OSError:
                 pass
-            self._process.join(5.0)
-            if self._process.is_alive():
-                self._process.terminate()
-                self._process.join(5.0)
+            try:
+                self._process.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait()
         self._conn.close()
-
-
-def _serve(conn, look: dict) -> None:
-    """The render process: build the scene, answer ("ready", pid), then ("frame", RGB) per request
-    until None or the pipe closes; a failure is answered ("error", text)."""
-    import os
-    try:
-        scene = SimScene(**look)
-    except Exception as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
-        return
-    conn.send(("ready", os.getpid()))
-    with scene:
-        while True:
-            try:
-                request = conn.recv()
-            except (EOFError, OSError):
-                return
-            if request is None:
-                return
-            q, target_pose, board_pose = request
-            try:
-                scene.set_configuration(q)
-                if not np.array_equal(target_pose, scene.target_pose()):
-                    scene.set_target_pose(target_pose)
-                if board_pose is not None and not np.array_equal(board_pose, scene.board_pose()):
-                    scene.set_board_pose(board_pose)
-                answer = ("frame", scene.render_optics())
-            except Exception as exc:
-                answer = ("error", f"{type(exc).__name__}: {exc}")
-            try:
-                conn.send(answer)
-            except OSError:
-                return
