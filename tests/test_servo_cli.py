@@ -114,6 +114,7 @@ def test_bad_options_are_clean_errors(capsys, argv, message):
     (["--record", "/nonexistent/folder/run"], "folder /nonexistent/folder does not exist"),
     (["--record", "/dev/full"], "/dev/full: is a device, a pipe or a socket, not a folder"),
     (["--record", "{tmp}/a_file"], "a_file: is a file, not a folder"),
+    (["--record", "/proc/rec"], "/proc/rec: folder /proc is not writable"),
     (["--plot", "{tmp}/p.xyz"], "the file name must end in .png, .pdf, .svg"),
     (["--plot", "/dev/full"], "/dev/full: is not a regular file"),
     (["--plot", "{tmp}"], "is a folder, not a file"),
