@@ -115,6 +115,7 @@ def test_bad_options_are_clean_errors(capsys, argv, message):
     (["--record", "/dev/full"], "/dev/full: is a device, a pipe or a socket, not a folder"),
     (["--record", "{tmp}/a_file"], "a_file: is a file, not a folder"),
     (["--record", "/proc/rec"], "/proc/rec: folder /proc is not writable"),
+    (["--seed", "-1"], "argument --seed: -1 is outside 0..4,294,967,295"),
     (["--plot", "{tmp}/p.xyz"], "the file name must end in .png, .pdf, .svg"),
     (["--plot", "/dev/full"], "/dev/full: is not a regular file"),
     (["--plot", "{tmp}"], "is a folder, not a file"),

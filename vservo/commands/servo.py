@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from vservo.cli import add_json_flag
-from vservo.cli_types import finite_float, output_folder, output_path
+from vservo.cli_types import finite_float, output_folder, output_path, seed
 from vservo.commands.rig_options import add_robot_arguments, check_robot_arguments
 from vservo.parallel import add_scaleout_flags
 from vservo.settings import DEFAULTS, FEATURE_SETS, RESOLVERS, TASKS, ServoSettings, SettingsError
@@ -107,7 +107,7 @@ def register(sub):
     d = TRIAL_DEFAULTS
     t = p.add_argument_group("simulator trials (--camera sim)")
     t.add_argument("--trials", type=int, help=f"random starts (default {d['trials']})")
-    t.add_argument("--seed", type=int, default=0, help="random seed of the starts and image noise (default 0)")
+    t.add_argument("--seed", type=seed, default=0, help="random seed of the starts and image noise (default 0)")
     t.add_argument("--scenario", choices=SCENARIO_NAMES, help=_choices_help(SCENARIOS_HELP, d["scenario"]))
     t.add_argument("--start-offset", type=finite_float, metavar="M",
                    help=f"start position ± M per camera axis (default {d['start_offset']:g})")
