@@ -104,3 +104,27 @@ def test_ids_help_uses_one_form():
     add_robot_arguments(p)
     text = " ".join(p.format_help().split())
     assert "e.g. 1-7 or 1,2,3,4,5,6,7" in text and "e.g. 2-8 or 2,3,4,5,6,7,8 (default 2-8)" in text
+
+
+def test_cia402_options_reach_the_driver_and_the_bus_is_logged(monkeypatch, capsys, tmp_path):
+    """`servo --backend cia402 -i virtual --eds F --heartbeat-timeout S --can-log F.asc`: the driver is
+    opened with them, and the log holds the run's frames (--can-log is no longer PowerCube's only)."""
+    import can
+
+    import vservo.commands.rig as rig
+    from hal.cia402.od import EDS_FILE
+    opened = {}
+    real = rig.open_robot
+
+    def spy(name, **kwargs):
+        opened.update(kwargs)
+        return real(name, **kwargs)
+
+    monkeypatch.setattr(rig, "open_robot", spy)
+    log = tmp_path / "bus.asc"
+    status = main(["servo", "--backend", "cia402", "-i", "virtual", "--eds", str(EDS_FILE), "--heartbeat-timeout",
+                   "3", "--can-log", str(log), "--dry-run", "--trials", "1", "--max-iter", "2", "--features", "paper"])
+    assert status in (0, 1), capsys.readouterr().err  # a dry run of 2 iterations does not converge
+    assert (opened["eds"], opened["heartbeat_timeout"], opened["can_log"]) == (str(EDS_FILE), 3.0, str(log))
+    frames = list(can.LogReader(str(log)))
+    assert any(m.arbitration_id == 0x000 for m in frames) and any(0x600 < m.arbitration_id < 0x680 for m in frames)
