@@ -17,13 +17,25 @@ lost, and the summary says in how many frames and why.
 
 With a live camera (`--camera INDEX|PATH|URL`) the run is one servo from wherever the arm
 is, towards s* from `--desired IMAGE` taken at depth `--depth`, until the features converge
-or `--max-iter`; it exits 0 when they converged, 1 when not.
+or `--max-iter`.
+
+Exit status: 0 when every run succeeded (simulator trials: converged and within the pose
+tolerance; a live servo: converged), 1 when one did not, or when a fault ended the run after the
+first motion (the move to the first start counts); 2 for bad usage or a refusal before any motion
+(the error escapes to `vservo.cli.main`); 128 + the signal for SIGINT, SIGTERM.
 
 Safety: on any interface but `virtual` the arm is shown and confirmation asked unless
 `--yes`; `--dry-run` runs camera, features, law and resolver and logs the joint targets
-without sending one motion command; every way out (Ctrl-C, SIGTERM, an exception, a lost
-camera or bus) halts the arm first, says why, prints the summary so far and exits non-zero
-(130 for SIGINT, 143 for SIGTERM, 1 otherwise); recordings and CAN logs are closed complete.
+without sending one motion command (in trial mode on a chain, each trial's loop sees its random
+start instead: `run_trial`); every way out (Ctrl-C, SIGTERM, an exception, a lost camera or bus)
+halts the arm first, says why, prints the summary so far and exits non-zero; recordings and CAN
+logs are closed complete.  The run cut short is left out of the trials and their medians and
+listed apart ("1 trial incomplete (interrupted), not counted"; JSON "incomplete").
+
+Defaults are stated once: the pipeline's flags (--gain, --dt, --resolver, --task, --features) take
+theirs from `vservo.settings.DEFAULTS` and are checked by `ServoSettings` (`servo_settings`, naming
+the flag); the simulator-trial flags default to None, so a live servo can refuse those typed, and
+are filled from `TRIAL_DEFAULTS`.
 
 Scale-out (`--workers N`, `--ray ADDRESS`; simulator trials only — a real arm is one arm): trial i
 runs in a worker process with its own DIRECT scene (`SimTrialJob`), and since every trial draws its
