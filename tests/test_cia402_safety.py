@@ -3,7 +3,6 @@ safe close, a drive with only the mandatory objects, the heartbeat under load, t
 master on the bus, and use after close — against the emulated drives on python-can's virtual bus."""
 import itertools
 import math
-import random
 import threading
 import time
 
@@ -290,22 +289,20 @@ def test_streaming_while_a_cpu_bound_thread_keeps_the_process_busy():
             robot.close()
 
 
-def _interpreter_hog(seconds):
-    """A call that holds the interpreter lock for about `seconds` (one C call, sorting floats), as a render
-    or a long C computation in another thread can: every thread of the process, the heartbeat's too, stalls."""
-    probe = [random.random() for _ in range(100_000)]
+def _hold_interpreter(seconds):
+    """Hold the interpreter lock for about `seconds` (one C call, `sum(range(n))`, linear in n, sized just
+    before by a probe under the host's load of the moment), as a render or a long C computation in
+    another thread can: every thread of the process, the heartbeat's too, stalls."""
+    probe = 500_000
     t0 = time.perf_counter()
-    sorted(probe)
-    data = [random.random() for _ in range(int(len(probe) * seconds / (time.perf_counter() - t0)))]
-    return lambda: sorted(data)
+    sum(range(probe))
+    sum(range(int(probe * seconds / (time.perf_counter() - t0))))
 
 
 def test_streaming_survives_the_host_stalling_for_most_of_a_second():
-    hog = _interpreter_hog(0.7)                     # longer than the old consumer time 0.5 s, well under 2 s
-
     def stall_three_times():                        # a render-like load: a long stall, then the host runs
         for _ in range(3):
-            hog()
+            _hold_interpreter(0.8)                  # longer than the old consumer time 0.5 s, well under 2 s
             time.sleep(0.5)
 
     with Bus() as bus:

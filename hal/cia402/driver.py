@@ -143,6 +143,9 @@ ECHO_WINDOW = 2.0
 #: A wait for TPDOs that wakes more than this many seconds past its deadline saw the host stall (the
 #: receive thread stalled with it): it is given `pdo_timeout` once more before it fails.
 STALL_TOLERANCE = 0.01
+#: Attempts of an SDO request that gets no answer within `sdo_timeout` (canopen's `MAX_RETRIES`; an answer
+#: to another object than the one asked for is refused by canopen, so a late answer is never misread).
+SDO_ATTEMPTS = 2
 #: How long after the boot-up messages the echo of the first NMT commands is awaited (s).
 ECHO_LEARN_TIME = 0.2
 
@@ -380,6 +383,7 @@ class Cia402Chain(Robot):
             for j, nid in enumerate(self.node_ids):
                 node = self.network.add_node(canopen.RemoteNode(nid, O.load_od(eds, nid)))
                 node.sdo.RESPONSE_TIMEOUT = sdo_timeout
+                node.sdo.MAX_RETRIES = SDO_ATTEMPTS   # a request unanswered (e.g. across a stall) is sent again
                 node.nmt.add_heartbeat_callback(functools.partial(self._on_heartbeat, j))
                 node.emcy.add_callback(functools.partial(self._on_emcy, j))
                 self.nodes.append(node)
