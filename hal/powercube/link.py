@@ -171,7 +171,7 @@ class CanLink:
         return None
 
     def _attribute(self, answer: Answer, queue, lenient: bool) -> _Asked | None:
-        key = answer.key
+        key = answer[:3]  # (module, command, param): `answer.key`, without the property call
         if queue and queue[0].key == key and self.echoes is not None:  # the usual case: the oldest asked
             return queue.popleft()
         for i, asked in enumerate(queue or ()):
@@ -284,9 +284,11 @@ class CanLink:
                     got = take(msg)
                     if got is not None:
                         asked = got[1]
-                        if asked is not None and asked.xid == xid and asked.key in pending:  # its key: the answer's
-                            answers[asked.key] = got[0]
-                            del pending[asked.key]
+                        if asked is not None and asked.xid == xid:
+                            key = asked.key  # the answer's own key (attributed by it)
+                            if key in pending:
+                                answers[key] = got[0]
+                                del pending[key]
                 if not pending:
                     break
         finally:
