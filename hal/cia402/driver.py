@@ -39,7 +39,10 @@ in `FALLBACK_ACCELERATION_TIME` s (logged).  Without 0x607F the model's velocity
 A cycle is one RPDO1 to every node, one SYNC, and the TPDO1 of every node awaited
 (`pdo_timeout`): 15 frames for 7 nodes.  SYNC is produced by the cycle, once per step (it starts
 the drives' next CSP segment; the drives do not watch a SYNC period), the heartbeat by its own
-thread, so neither waits on the loop's compute.  `move_to(q, T)` is one cycle with 0x60C2 = T
+thread, so neither waits on the loop's compute.  A stall of the whole host (a C call holding the
+interpreter, as a render can) is not taken for a fault: an SDO request unanswered is sent once more,
+a TPDO wait that woke late gets its time once more, the heartbeats are re-checked a period after.
+`move_to(q, T)` is one cycle with 0x60C2 = T
 (written only when T changes, rounded up to a representable value·10^index): the drives reach q
 one period later, so the servo loop streams one step per period without waiting.  Besides the
 base checks, the step acceleration |v − v_prev| / T must stay within the acceleration limit
