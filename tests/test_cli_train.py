@@ -13,7 +13,7 @@ def test_uncompiled_training_kernels_are_announced(tmp_path):
     code = "import logging; logging.basicConfig(); from vservo.snac import announce_compile; announce_compile()"
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)})
-    assert "training kernels with numba: about 2 minutes, once (cached afterwards)" in run.stderr
+    assert "training kernels with numba: half a minute to a few minutes, once (cached afterwards)" in run.stderr
 
 
 def test_train_announces_compilation_before_the_work_and_not_when_cached(capsys, tmp_path, monkeypatch):
@@ -23,7 +23,8 @@ def test_train_announces_compilation_before_the_work_and_not_when_cached(capsys,
     monkeypatch.setattr("vservo.commands.train.build_critic", lambda *a, **k: 1 / 0)  # the work: not reached
     assert main(argv) == 1
     err = capsys.readouterr().err.splitlines()
-    assert err[0] == "vservo: compiling 1 training kernels with numba: about 2 minutes, once (cached afterwards)"
+    assert err[0] == ("vservo: compiling 1 training kernels with numba: half a minute to a few minutes, once "
+                      "(cached afterwards)")
     monkeypatch.setattr("vservo.snac.uncompiled_kernels", lambda: [])
     assert main([*argv, "--force"]) == 1
     assert "compiling" not in capsys.readouterr().err

@@ -18,6 +18,8 @@ from vservo.parallel import MAX_WORKERS, RAY_MISSING, check_workers, open_execut
 TIMINGS = ("us_per_step", "iterations_per_s", "frame_to_command_ms", "command_period_ms", "profile_ms")
 EVALUATE = ["evaluate", "--pairs", "230", "--postures", "random", "--seed", "4", "--resolvers", "critic,pinv,dls,lqr"]
 SERVO = ["servo", "--trials", "3", "--max-iter", "8", "--seed", "3", "--resolver", "pinv", "--scenario", "effects"]
+#: Exit status of each serial run: 8 iterations are too few for SERVO's trials to converge (status 1).
+STATUS = {"evaluate": 0, "servo": 1}
 
 
 # ---------------------------------------------------------------------------- worker functions (importable by name)
@@ -44,8 +46,8 @@ def without_timings(r):
     return r
 
 
-def run_json(capsys, *argv):
-    assert main([*argv, "--json"]) == 0
+def run_json(capsys, *argv, status=0):
+    assert main([*argv, "--json"]) == status
     return json.loads(capsys.readouterr().out)
 
 
@@ -70,7 +72,7 @@ def serial(critic):
     for name, argv in (("evaluate", [*EVALUATE, "--critic", critic]), ("servo", SERVO)):
         buffer = io.StringIO()
         with contextlib.redirect_stdout(buffer):
-            assert main([*argv, "--json"]) == 0
+            assert main([*argv, "--json"]) == STATUS[name]
         out[name] = json.loads(buffer.getvalue())
     return out
 
@@ -143,7 +145,7 @@ def test_evaluate_on_two_workers_equals_the_serial_run(capsys, critic, serial):
 
 
 def test_sim_trials_on_two_workers_equal_the_serial_run_and_record_each_trial(capsys, serial, tmp_path):
-    parallel = run_json(capsys, *SERVO, "--workers", "2", "--record", str(tmp_path / "rec"))
+    parallel = run_json(capsys, *SERVO, "--workers", "2", "--record", str(tmp_path / "rec"), status=STATUS["servo"])
     assert without_timings(parallel) == without_timings(serial["servo"])
     assert [t["trial"] for t in parallel["per_trial"]] == [0, 1, 2]
     assert len({t["position_error_mm"] for t in parallel["per_trial"]}) == 3  # three different starts

@@ -77,12 +77,13 @@ def uncompiled_kernels() -> list[str]:
 
 
 def announce_compile() -> None:
-    """Warn (once, before the work) when the training kernels are not compiled yet: the first run
-    after installing spends about 2 minutes in numba's compiler, silently otherwise."""
+    """Warn (before the work) when the training kernels are not compiled yet: the first run after
+    installing spends half a minute of CPU (measured: 24 s; 3.5 min of wall time on a loaded 2-core
+    machine) in numba's compiler, silently otherwise."""
     missing = uncompiled_kernels()
     if missing:
-        logger.warning("compiling %d training kernels with numba: about 2 minutes, once (cached afterwards)",
-                       len(missing))
+        logger.warning("compiling %d training kernels with numba: half a minute to a few minutes, once (cached "
+                       "afterwards)", len(missing))
         logger.debug("kernels to compile: %s", ", ".join(missing))
 
 

@@ -13,7 +13,7 @@ so a bad input fails at once, not after the training.  Ctrl-C stops it with one 
 writes nothing (SIGTERM too, status 143; the worker processes are ended).
 
 The first run after installing (or after an update of the kernels) compiles the training kernels
-with numba, about 2 minutes, and says so; the compiled code is cached.  With -v each phase is
+with numba, half a minute to a few minutes, and says so; the compiled code is cached.  With -v each phase is
 logged; on a terminal the Riccati fit and SNAC each have a progress bar.  The parser imports
 no numpy (its bounds are copied here, tests check they agree): the training is imported by `run`.
 """
