@@ -253,7 +253,7 @@ class PowerCubeChain(Robot):
         why = self.needs_reset()
         if why is not None:
             if not reset:
-                raise RobotHalted(why)
+                raise RobotHalted(f"{why}; enable(reset=True) resets the chain")
             self.reset()
         elif self.enabled:
             return
