@@ -222,3 +222,17 @@ def test_servo_answered_no_leaves_a_halted_chain_halted_with_no_reset_logged(rig
     logged = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(log))]
     assert logged and state_changing(logged) == []            # no Reset (0x0E1 [00] …), nothing else
     assert all(w & S.HALTED for w in rig.emu.state_words().values())
+
+
+def test_servo_with_yes_but_no_reset_refuses_a_halted_chain_and_sends_nothing(rig, monkeypatch, tmp_path, capsys):
+    halted_by_a_first_run(rig)
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", rig.channel)
+    log = tmp_path / "bus.blf"
+    status = main(["servo", "--backend", "powercube", "--modules", "1-7", "--can-log", str(log), "--yes",
+                   "--trials", "1", "--max-iter", "2"])
+    err = capsys.readouterr().err
+    assert status == 2 and "not reset without --reset" in err and ALL_HALTED in err, err
+    logged = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(log))]
+    assert logged and state_changing(logged) == []
+    assert all(w & S.HALTED for w in rig.emu.state_words().values())
