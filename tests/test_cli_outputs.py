@@ -93,21 +93,25 @@ def test_a_non_empty_folder_needs_force_an_empty_one_does_not(tmp_path):
     cli_types.check_outputs(parser, parser.parse_args(["--record", str(tmp_path / "rec"), "--force"]))
 
 
-def test_what_a_failed_run_created_or_changed_is_removed_and_nothing_else(tmp_path):
+def test_what_a_failed_run_wrote_is_removed_and_nothing_else(tmp_path):
     parser = _parser()
-    rec = tmp_path / "rec"
+    rec, full = tmp_path / "rec", tmp_path / "full"
     rec.mkdir()
-    (rec / "kept").write_text("before")
-    (rec / "changed").write_text("before")
+    full.mkdir()
+    (full / "kept").write_text("before")
     args = parser.parse_args(["--out", str(tmp_path / "o.txt"), "--record", str(rec), "--force"])
     before = output_snapshot(parser, args)
     (tmp_path / "o.txt").write_text("half")
-    (rec / "changed").write_text("half written")
     (rec / "trial_000").mkdir()
     (rec / "trial_000" / "frame.png").write_bytes(b"x")
-    removed = remove_new_outputs(before)
-    assert sorted(map(Path, removed)) == sorted([tmp_path / "o.txt", rec / "changed", rec / "trial_000"])
-    assert sorted(p.name for p in rec.iterdir()) == ["kept"] and (rec / "kept").read_text() == "before"
+    (rec / "sequence.json").write_text("{")
+    assert sorted(remove_new_outputs(before)) == sorted([tmp_path / "o.txt", rec / "sequence.json", rec / "trial_000"])
+    assert rec.is_dir() and list(rec.iterdir()) == []
+    # a folder that held files: what the run wrote there cannot be told from what others wrote, it is left
+    before = output_snapshot(parser, parser.parse_args(["--record", str(full), "--force"]))
+    (full / "kept").write_text("changed")
+    (full / "new").write_text("x")
+    assert remove_new_outputs(before) == [] and sorted(p.name for p in full.iterdir()) == ["kept", "new"]
 
 
 def test_a_new_folder_is_removed_whole_an_untouched_file_is_kept(tmp_path):

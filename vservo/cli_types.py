@@ -16,7 +16,8 @@ argparse reports it in the sub-command's usage (exit status 2) before `run` star
   After parsing, `check_outputs(parser, args)` (`vservo.cli.main` calls it) refuses an existing
   file or a non-empty folder without `--force` (`add_force_flag`); `output_snapshot` before the
   run and `remove_new_outputs` after a failure or a stop signal remove what the run left half
-  written (what it created or changed), so no partial output is left;
+  written (a file it created or changed, a folder it created, the entries of a folder that was
+  empty; never anything in a folder that held files before), so no partial output is left;
 - `add_image_limit_argument(parser)` / `image_limits(args)`: `--max-image-pixels`;
 - `check_intrinsics(intr, where)`: focal lengths and principal point within sane bounds.
 """
@@ -219,8 +220,8 @@ class output_folder:  # noqa: N801 — used like the other type factories
     """A folder to write (e.g. `--record DIR`): one to create, in an existing folder where it can be
     created, or an existing folder where files can be created; not a file or a device.  An existing
     folder that is not empty is refused by `check_outputs` without --force; if the run fails,
-    `remove_new_outputs` removes the folder it created, or the entries it created or changed in
-    a folder that existed.  Usage: `p.add_argument("--record", type=output_folder(), metavar="DIR")`."""
+    `remove_new_outputs` removes the folder it created, or the entries of a folder that was empty
+    (a folder that held files is left as it is).  Usage: `p.add_argument("--record", type=output_folder(), metavar="DIR")`."""
 
     def __init__(self):
         self.__name__ = "output folder"
@@ -284,11 +285,14 @@ def _signature(path: Path):
 
 def output_snapshot(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[tuple[Path, object]]:
     """The state of every output the arguments name, before the run: per path its signature
-    (`_signature`), and for an existing folder the signature of each of its entries."""
+    (`_signature`); for an existing empty folder the set of its entries (empty).  An existing folder
+    that holds anything (written into with --force) is left out: what the run wrote there cannot be
+    told from what others write there meanwhile, so nothing in it is ever removed."""
     snapshot = []
     for _, path, kind in _output_actions(parser, args):
-        if isinstance(kind, output_folder) and path.is_dir() and not path.is_symlink():
-            snapshot.append((path, {entry.name: _signature(entry) for entry in path.iterdir()}))
+        if isinstance(kind, output_folder) and path.is_dir():
+            if not path.is_symlink() and not any(path.iterdir()):
+                snapshot.append((path, set()))
         else:
             snapshot.append((path, _signature(path)))
     return snapshot
@@ -303,13 +307,13 @@ def _remove(path: Path) -> None:
 
 def remove_new_outputs(snapshot: list[tuple[Path, object]]) -> list[Path]:
     """Remove what the run created or changed since `output_snapshot`: a file or folder that did not
-    exist or whose signature changed; inside a folder that existed, the entries that are new or
-    changed (never the folder itself).  Returns the paths removed; one that cannot be removed is
-    left (and not returned)."""
+    exist, or a file whose signature changed; inside a folder that existed empty, its entries (never
+    the folder itself).  Returns the paths removed; one that cannot be removed is left (and not
+    returned)."""
     removed = []
     for path, before in snapshot:
-        if isinstance(before, dict):
-            candidates = [e for e in path.iterdir() if before.get(e.name) != _signature(e)] if path.is_dir() else []
+        if isinstance(before, set):
+            candidates = [e for e in path.iterdir() if e.name not in before] if path.is_dir() else []
         else:
             candidates = [path] if _signature(path) not in (None, before) else []
         for entry in candidates:
