@@ -13,6 +13,7 @@ from vservo.control import VisualServoLaw
 from vservo.features import Features, extract_features, wrap_half_pi
 
 INTR = CameraIntrinsics.from_fov(640, 480, 60.0)
+PAPER = {"feature_set": "paper"}  # DESIRED is extracted at the paper's order (the servo's default set is moments)
 SIZE = (0.08, 0.05)
 Z = 0.25
 # desired edges off the pixel grid: an axis-aligned edge flips a whole pixel row at once (a dither)
@@ -27,13 +28,13 @@ def _extract(T):
 
 
 def test_lost_target_gives_zero_velocity_and_reason():
-    out = VisualServoLaw(DESIRED, Z).compute(Features.invalid("uniform image"))
+    out = VisualServoLaw(DESIRED, Z, **PAPER).compute(Features.invalid("uniform image"))
     assert not out.valid and "target lost" in out.reason and "uniform" in out.reason
     np.testing.assert_array_equal(out.v_c, np.zeros(6))
 
 
 def test_error_convention_alpha_wrap_and_no_wx_wy():
-    law = VisualServoLaw(DESIRED, Z, max_linear=math.inf, max_angular=math.inf)
+    law = VisualServoLaw(DESIRED, Z, max_linear=math.inf, max_angular=math.inf, **PAPER)
     cur = Features.from_values(DESIRED.xg + 0.01, DESIRED.yg, DESIRED.a, DESIRED.alpha + math.pi - 0.1)
     out = law.compute(cur)
     np.testing.assert_allclose(out.error, [0.01, 0, 0, -0.1], atol=1e-12)
@@ -42,8 +43,8 @@ def test_error_convention_alpha_wrap_and_no_wx_wy():
 
 
 def test_saturation_keeps_direction():
-    free = VisualServoLaw(DESIRED, Z, gain=5.0, max_linear=math.inf, max_angular=math.inf)
-    sat = VisualServoLaw(DESIRED, Z, gain=5.0, max_linear=0.01, max_angular=0.1)
+    free = VisualServoLaw(DESIRED, Z, gain=5.0, max_linear=math.inf, max_angular=math.inf, **PAPER)
+    sat = VisualServoLaw(DESIRED, Z, gain=5.0, max_linear=0.01, max_angular=0.1, **PAPER)
     cur = Features.from_values(0.1, -0.05, DESIRED.a * 0.7, 0.3)
     a, b = free.compute(cur), sat.compute(cur)
     assert b.saturated and np.linalg.norm(b.v_c[:3]) <= 0.01 + 1e-12 and abs(b.v_c[5]) <= 0.1 + 1e-12
@@ -52,23 +53,23 @@ def test_saturation_keeps_direction():
 
 def test_per_axis_gain_and_bad_arguments():
     cur = Features.from_values(0.05, 0.02, DESIRED.a * 0.9, 0.2)
-    one = VisualServoLaw(DESIRED, Z, gain=0.5, max_linear=math.inf, max_angular=math.inf).compute(cur)
+    one = VisualServoLaw(DESIRED, Z, gain=0.5, max_linear=math.inf, max_angular=math.inf, **PAPER).compute(cur)
     per = VisualServoLaw(DESIRED, Z, gain=[0.5, 0.5, 0.5, 1.0], max_linear=math.inf,
-                         max_angular=math.inf).compute(cur)
+                         max_angular=math.inf, **PAPER).compute(cur)
     np.testing.assert_allclose(per.v_c[5], 2 * one.v_c[5])
     np.testing.assert_allclose(per.v_c[:3], one.v_c[:3])
     for kw, match in [({"gain": -1}, "gain"), ({"interaction": "x"}, "interaction"),
                       ({"feature_set": "x"}, "feature set"), ({"max_linear": 0}, "max_linear"),
                       ({"gain": [1, 2, 3]}, "gain")]:
         with pytest.raises(ValueError, match=match):
-            VisualServoLaw(DESIRED, Z, **kw)
+            VisualServoLaw(DESIRED, Z, **{**PAPER, **kw})
     with pytest.raises(ValueError, match="desired"):
-        VisualServoLaw(Features.invalid("x"), Z)
+        VisualServoLaw(Features.invalid("x"), Z, **PAPER)
 
 
 def test_the_paper_law_is_unchanged_to_the_bit():
     """v = −K L⁻¹ e with the paper's closed-form 4×4 L* on [v_x, v_y, v_z, ω_z], e[3] wrapped."""
-    law = VisualServoLaw(DESIRED, Z, gain=[3.0, 2.0, 1.5, 3.0], max_linear=0.2, max_angular=math.pi / 4)
+    law = VisualServoLaw(DESIRED, Z, gain=[3.0, 2.0, 1.5, 3.0], max_linear=0.2, max_angular=math.pi / 4, **PAPER)
     d, iz = DESIRED, 1.0 / Z
     L = np.array([[-iz, 0.0, d.xg * iz, d.yg], [0.0, -iz, d.yg * iz, -d.xg], [0.0, 0.0, 2 * d.a * iz, 0.0],
                   [0.0, 0.0, 0.0, -1.0]])

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vservo.features import Features
+from vservo.settings import DEFAULTS
 from vservo.visual_features import INTERACTIONS, make_feature_set
 
 __all__ = ["INTERACTIONS", "ControlOutput", "VisualServoLaw"]
@@ -53,8 +54,11 @@ def _gains(gain) -> np.ndarray:
 class VisualServoLaw:
     """v_c = −K L̂⁻¹ (s − s*) for the feature set `feature_set` (module docstring)."""
 
-    def __init__(self, desired: Features, depth: float, *, gain=0.5, interaction: str = "desired",
-                 max_linear: float = 0.1, max_angular: float = math.pi / 4, feature_set: str = "paper"):
+    def __init__(self, desired: Features, depth: float, *, gain=DEFAULTS.gain, interaction: str = DEFAULTS.interaction,
+                 max_linear: float = DEFAULTS.max_linear, max_angular: float = DEFAULTS.max_angular,
+                 feature_set: str = DEFAULTS.features):
+        """The law for `feature_set` with s* = `desired` at depth Z* = `depth` (m); the keyword defaults are
+        the servo's (`vservo.settings.DEFAULTS`)."""
         if not desired.valid:
             raise ValueError(f"desired features are invalid: {desired.reason}")
         if not (math.isfinite(depth) and depth > 0):

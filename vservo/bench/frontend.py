@@ -19,7 +19,8 @@ from vservo.synthetic import facing_pose, render_target
 def run(quick: bool):
     intr = CameraIntrinsics.from_fov(640, 480, 60.0)
     size, depth = (0.08, 0.05), 0.25
-    law = VisualServoLaw(extract_features(render_target(intr, facing_pose(depth, yaw=0.2), size=size), intr), depth)
+    law = VisualServoLaw(extract_features(render_target(intr, facing_pose(depth, yaw=0.2), size=size), intr), depth,
+                         feature_set="paper")
     frame = render_target(intr, facing_pose(0.3, x=0.02, y=-0.01, yaw=0.5), size=size)
     noise = np.random.default_rng(0).integers(0, 8, frame.shape, dtype=np.uint8)
     frame = cv2.add(frame, noise)

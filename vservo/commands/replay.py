@@ -6,7 +6,7 @@ camera, and there are no joint angles: features, error and v_c only).
 
 The pipeline is rebuilt from the sequence: s* from its desired image or features, the loop
 settings from its "servo" field when `vservo servo --record` wrote it (defaults of
-`vservo.pipeline.DEFAULT_SETTINGS` otherwise), and run by the same `vservo.servo.Servo` as a
+`vservo.settings.DEFAULTS` otherwise), and run by the same `vservo.servo.Servo` as a
 live servo, without a robot.  Per frame: features, validity, error e = s − s*, v_c, and —
 when the frame has q — the base-frame twist and the joint step dq (resolved at the recorded
 q).  A frame where the target is lost is reported (valid false, reason) and gives zero

@@ -504,7 +504,8 @@ class Session:
             return None
         from vservo.annotate import RunVideo
         video = RunVideo(self.args.video, pipeline.intrinsics, pipeline.law.desired, fps=1.0 / pipeline.dt,
-                         desired_image=desired_image, polarity=pipeline.polarity, third_person=third_person)
+                         desired_image=desired_image, polarity=pipeline.polarity, third_person=third_person,
+                         trials=self.args.trials if self.args.camera == "sim" else None)
         stack.callback(video.close)
         return video
 
@@ -640,29 +641,9 @@ def run(args) -> dict:
     else:  # 0 only when every run converged (simulator trials: succeeded)
         args.status = 0 if summary["trials"] and summary["success"] == summary["trials"] else 1
     if args.plot and session.first_records:
-        plot_run(session.first_records, session.servo.desired_area, session.servo.pipeline.intrinsics, args.dt,
-                 args.plot)
+        from vservo.plots import plot_run
+        plot_run(session.first_records, session.servo.pipeline.law.features.names, args.dt, args.plot)
         summary["plot"] = args.plot
     args.text = render_text(summary)
     return summary
-
-
-def plot_run(records, desired_area: float, intrinsics, dt: float, path) -> None:
-    """The paper's Figs. 6–7 for one run: feature errors and joint velocities per iteration."""
-    import numpy as np
-
-    from vservo.plots import plt, save_figure
-    k = np.arange(len(records))
-    err = np.array([r.error for r in records])
-    qd = np.array([r.dq / dt if r.dq is not None else np.zeros(7) for r in records])
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-    ax[0].plot(k, err[:, 0] * intrinsics.fx, label="x_g (px)")
-    ax[0].plot(k, err[:, 1] * intrinsics.fy, label="y_g (px)")
-    ax[0].plot(k, 100 * err[:, 2] / desired_area, label="a (%)")
-    ax[0].plot(k, np.degrees(err[:, 3]), label="α (°)")
-    ax[0].set(xlabel="iteration", ylabel="feature error", title="feature errors s − s*")
-    for j in range(7):
-        ax[1].plot(k, qd[:, j], label=f"θ{j + 1}")
-    ax[1].set(xlabel="iteration", ylabel="rad/s", title="joint velocities Δθ/dt")
-    save_figure(fig, ax, path)
 
