@@ -25,14 +25,16 @@ broadcast (0x100), that this link did not send comes from another master: `BusCo
 naming the module (the answer its request will get is then expected, and dropped).  Some
 interfaces hand a sender its own frames back (udp_multicast does; socketcan with
 receive_own_messages).  A request's echo comes before its answer, so the first answer tells
-(`echoes`): on a bus that echoes, a frame equal to one of the last `echo_frames` frames sent and
-not yet echoed is taken for that echo — matched by content in a window counted in frames, not in
+(`echoes`): on a bus that echoes, a frame equal to one of the last `echo_frames` (1024) frames sent
+and not yet echoed is taken for that echo — matched by content in a window counted in frames, not in
 seconds, so an echo read late (a loaded host, a loop that paused) is still known as ours; another
 master's frame identical to one of ours still in flight goes unnoticed, its first different one
 does not.  On a bus that does not echo, every such frame is another master's.
 
 Bus failures: `bus.send` / `bus.recv` raising (can.CanError, OSError: bus-off, a full
 transmit buffer, the interface gone) become `BusError` naming the frame or the operation.
+
+Threads: a link is not thread-safe; its owner serialises every call (`PowerCubeChain`'s lock).
 
 Log: with `log` (a python-can writer, e.g. `can.Logger(path)`) every frame sent and received
 is recorded on one channel, sent ones with is_rx=False; the file is flushed after every
