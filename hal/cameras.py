@@ -4,6 +4,11 @@
 through the entry-point group `vservo.cameras` — or anything OpenCV's `VideoCapture`
 opens: a device index ("0"), a video file, or a stream URL (MJPEG over HTTP, RTSP).
 Every source returns `rigmodel.camera.Frame`s, the latest one on each `grab()`.
+
+`open_camera("sim", robot=arm)`: with the simulator robot, its own scene rendered at each grab;
+with any other robot (a CAN chain), a scene of its own (`SimScene` keywords, e.g. `intrinsics=`)
+rendered at the chain's joint angles in a process of its own — hardware in the loop, delivered
+as a live camera delivers frames (`hal.sim.camera`).
 """
 from __future__ import annotations
 

@@ -196,3 +196,23 @@ def test_closing_the_scene_ends_the_render_process():
 def test_bounds_are_checked(scene, name, value):
     with pytest.raises(ValueError, match=f"sim camera: {name} must be a positive number of seconds"):
         SimCamera(scene, **{name: value})
+
+
+def test_a_hardware_in_the_loop_run_ends_its_render_process(monkeypatch, capsys):
+    """`vservo servo --backend powercube --interface virtual` (the simulated camera in the loop of the
+    emulated chain) renders in a process of its own, ended when the run's scene closes."""
+    from hal.sim import render_process
+    from vservo.cli import main
+    started = []
+    real = render_process.start
+
+    def recording(look):
+        process, conn = real(look)
+        started.append(process)
+        return process, conn
+
+    monkeypatch.setattr(render_process, "start", recording)
+    status = main(["servo", "--backend", "powercube", "--interface", "virtual", "--dry-run", "--trials", "1",
+                   "--max-iter", "2", "--features", "paper"])
+    assert status in (0, 1), capsys.readouterr().err  # a 2-iteration dry run does not converge
+    assert len(started) == 1 and started[0].poll() is not None
