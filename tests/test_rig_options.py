@@ -27,6 +27,7 @@ def parse(*argv: str) -> argparse.Namespace:
 @pytest.mark.parametrize(("option", "message"), [
     ("port=abc", "port=abc: port must be an integer ≥ 0"),
     ("port=-3", "port=-3: port must be an integer ≥ 0"),
+    ("port=70000", "port=70000: port must be at most 65535"),
     ("bitrate=1.5e5", "bitrate=1.5e5: bitrate must be an integer ≥ 0"),
     ("receive_own_messages=maybe", "receive_own_messages=maybe: receive_own_messages is true or false"),
     ("fd=", "fd=: fd is true or false"),

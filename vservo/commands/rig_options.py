@@ -6,7 +6,7 @@ configuration (config file, `CAN_*` environment variables) applies otherwise; an
 keyword is `--bus-option KEY=VALUE` (repeatable) or, as python-can spells it, `--bus-kwargs
 KEY=VALUE [KEY=VALUE …]`.  A keyword python-can's interfaces take with a known type is checked by
 meaning (`BUS_OPTION_TYPES`: booleans are true/false/1/0/yes/no, counts and rates integers ≥ 0,
-times numbers ≥ 0); any other is converted as python-can's tools convert it (`can.util.cast_from_string`:
+a port at most 65535, times numbers ≥ 0); any other is converted as python-can's tools convert it (`can.util.cast_from_string`:
 an integer, a decimal, True/False, else the text).  Parsing and checking only: opening the rig
 is `vservo.commands.rig`.
 """
@@ -60,6 +60,8 @@ BUS_OPTION_TYPES: dict[str, str] = {
                      "hw_channel", "hw_index", "f_clock", "brp", "tseg1", "tseg2", "sjw", "nof_samples"), "int"),
     **dict.fromkeys(("poll_interval", "sleep_after_open", "timeout", "sample_point", "data_sample_point"), "float"),
 }
+#: The largest value of the integer keywords that have one (a UDP port, an IP hop limit).
+BUS_OPTION_MAXIMA = {"port": 65535, "hop_limit": 255}
 _BOOLEANS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 #: python-can's `can.util.cast_from_string`, for keywords of unknown type.
 _INTEGER, _DECIMAL = re.compile(r"^[-+]?\d+$"), re.compile(r"^[-+]?\d*\.\d+(?:e[-+]?\d+)?$")
@@ -84,6 +86,8 @@ def bus_option(text: str) -> tuple[str, object]:
         if number is None or not (math.isfinite(number) and number >= 0):
             what = "an integer" if kind == "int" else "a number"
             raise argparse.ArgumentTypeError(f"{key}={value}: {key} must be {what} ≥ 0")
+        if number > BUS_OPTION_MAXIMA.get(key, math.inf):
+            raise argparse.ArgumentTypeError(f"{key}={value}: {key} must be at most {BUS_OPTION_MAXIMA[key]}")
         return key, number
     if _INTEGER.match(value):
         return key, int(value)
