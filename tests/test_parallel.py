@@ -31,6 +31,12 @@ def whose(shared, _item):
     return os.getpid(), id(shared)
 
 
+def signal_masks(_item):
+    """(blocked, ignored) signal bit masks of this worker process (/proc/self/status)."""
+    fields = dict(line.split(":\t", 1) for line in open("/proc/self/status").read().splitlines() if ":\t" in line)
+    return int(fields["SigBlk"], 16), int(fields["SigIgn"], 16)
+
+
 def report_then_sleep(flag):
     with open(flag, "w") as f:
         f.write(str(os.getpid()))
@@ -135,6 +141,36 @@ def test_ray_addresses_are_checked_before_ray_is_imported(monkeypatch, address, 
     with pytest.raises(ValueError, match=re.escape(message)):
         with open_executor(2, address):
             pass
+
+
+def test_a_stop_signal_while_workers_start_is_held_until_they_have_started(monkeypatch):
+    import signal
+
+    from vservo import parallel
+    events = []
+
+    def stop(signum, _frame):
+        events.append("handler")
+        raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with parallel._spawning():
+                os.kill(os.getpid(), signal.SIGTERM)
+                events.append("block went on")
+            events.append("not reached")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert events == ["block went on", "handler"]
+    assert signal.pthread_sigmask(signal.SIG_BLOCK, set()) == set()  # the mask is back
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
+def test_workers_are_born_with_sigint_blocked(pool):
+    import signal
+    bit = 1 << (signal.SIGINT - 1)
+    for blocked, ignored in pool.map(signal_masks, range(4)):
+        assert blocked & bit and ignored & bit  # a Ctrl-C to the process group never reaches a worker
 
 
 # ---------------------------------------------------------------------------- the commands

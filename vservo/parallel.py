@@ -30,7 +30,8 @@ Backends:
   BLAS/OpenMP to one thread (`pin_threads`) and ignores SIGINT: the parent decides, and any
   exception leaving the executor's block (an error, Ctrl-C, SIGTERM turned into an exception)
   terminates the workers instead of waiting for their tasks.  On Linux a worker is also killed
-  when its parent dies by a signal it does not handle (prctl PR_SET_PDEATHSIG).
+  when its parent dies by a signal it does not handle (prctl PR_SET_PDEATHSIG).  Workers are
+  started with the stop signals held (`_spawning`): a signal never leaves one half started.
 - Ray (`ray_address`; `ray` is an optional dependency, imported only here): "local" starts a local
   cluster of `workers` CPUs (all CPUs when workers = 1) and shuts it down afterwards; any other
   address goes to `ray.init(address=…)` ("auto", "host:6379", "ray://host:10001"; Ray Client needs
@@ -210,9 +211,14 @@ class Executor:
 
     def imap(self, fn: Callable, items: Iterable, shared=None) -> Iterator:
         handle = self._handle(shared)
-        tasks = [self._submit(fn, handle, item) for item in items]
+        with self._submitting():
+            tasks = [self._submit(fn, handle, item) for item in items]
         self._pending.update(tasks)
         return self._collect(tasks)
+
+    def _submitting(self):
+        """The context the tasks are submitted in (the pool's: `_spawning`)."""
+        return contextlib.nullcontext()
 
     def _collect(self, tasks) -> Iterator:
         for task in tasks:
@@ -263,6 +269,9 @@ class ProcessExecutor(Executor):
         path = Path(self._folder.name) / f"{token}.pickle"
         path.write_bytes(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
         return Shared(token, str(path))
+
+    def _submitting(self):
+        return _spawning()  # a submit may start a worker
 
     def _submit(self, fn: Callable, handle: Shared | None, item):
         return self._pool.submit(_call, fn, handle, item)
@@ -337,6 +346,34 @@ class RayExecutor(Executor):
 
     def describe(self) -> str:
         return f"Ray at {self.address}"
+
+
+@contextlib.contextmanager
+def _spawning() -> Iterator[None]:
+    """Start worker processes in the block: a stop signal arriving meanwhile is held and raised
+    again when it ends, so that no worker is left half started (a spawned interpreter whose parent
+    stopped before sending it its task prints `EOFError: Ran out of input`); and SIGINT is blocked
+    in this thread, a mask the workers inherit, so that a terminal's Ctrl-C (sent to every process
+    of the group) never reaches a worker before its initializer ignores SIGINT.  Main thread only
+    (elsewhere a no-op: only it has handlers)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(signum)
+        if handler is not None and handler is not signal.SIG_IGN:
+            previous[signum] = signal.signal(signum, lambda number, _frame: held.append(number))
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if held:
+            signal.raise_signal(held[0])
 
 
 def _signal_handlers() -> dict:
