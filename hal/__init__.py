@@ -1,25 +1,47 @@
 """Hardware abstraction layer: one `Robot` interface and one `Camera` interface, backends by name.
 
 `hal` imports nothing from `vservo`; the types it shares with the algorithms (joint
-limits, intrinsics, `Camera`, `Frame`) live in `rigmodel`.
+limits, intrinsics, `Camera`, `Frame`) live in `rigmodel`.  The names below are loaded on
+first use (PEP 562), so that `from hal import backend_names` — a command's `--help` — loads
+neither numpy nor any backend.
 """
-from hal.base import BACKENDS, ENTRY_POINT_GROUP, JointState, Robot, backend_names, open_robot
-from hal.cameras import CAMERA_ENTRY_POINT_GROUP, CAMERAS, camera_names, open_camera
+from __future__ import annotations
+
+import importlib
+
 from hal.errors import (
-                        BusError,
-                        CameraLost,
-                        CommunicationTimeout,
-                        LimitViolation,
-                        ModuleError,
-                        ProtocolError,
-                        RobotClosed,
-                        RobotError,
-                        RobotHalted,
-                        UnknownBackend,
+    BusError,
+    CameraLost,
+    CommunicationTimeout,
+    LimitViolation,
+    ModuleError,
+    ProtocolError,
+    RobotClosed,
+    RobotError,
+    RobotHalted,
+    UnknownBackend,
 )
-from rigmodel.camera import Camera, Frame
+from hal.registry import BACKENDS, ENTRY_POINT_GROUP, backend_names, open_robot
+
+#: Public name → the module that defines it, imported when the name is first asked for.
+_LAZY = {"JointState": "hal.base", "Robot": "hal.base", "CAMERAS": "hal.cameras",
+         "CAMERA_ENTRY_POINT_GROUP": "hal.cameras", "camera_names": "hal.cameras", "open_camera": "hal.cameras",
+         "Camera": "rigmodel.camera", "Frame": "rigmodel.camera"}
 
 __all__ = ["BACKENDS", "CAMERAS", "CAMERA_ENTRY_POINT_GROUP", "ENTRY_POINT_GROUP", "BusError", "Camera",
            "CameraLost", "CommunicationTimeout", "Frame", "JointState", "LimitViolation", "ModuleError",
            "ProtocolError", "Robot", "RobotClosed", "RobotError", "RobotHalted", "UnknownBackend", "backend_names",
            "camera_names", "open_camera", "open_robot"]
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'hal' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

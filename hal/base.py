@@ -5,7 +5,7 @@ concrete public methods do the shared work once — as `BusABC.recv` does around
 `_recv_internal` — and call the backend's `_move_to`, `_set_velocities`, `_halt`,
 `_reset`, `_home`; each backend in its own sub-package, chosen by name with
 `open_robot(name, …)` from a registry that the entry-point group `vservo.robots` extends
-(as `can.interface` extends python-can).
+(as `can.interface` extends python-can): `hal.registry`, which imports nothing heavy.
 
 Rules every backend gets from here:
 - a joint vector has `n_joints` finite entries, else ValueError naming the joint;
@@ -34,14 +34,12 @@ Start-up is in two steps, so that an operator sees the arm before anything chang
 from __future__ import annotations
 
 import abc
-import importlib
-import importlib.metadata
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from hal.errors import LimitViolation, RobotClosed, RobotError, RobotHalted, UnknownBackend
+from hal.errors import LimitViolation, RobotClosed, RobotError, RobotHalted
 from rigmodel.kinematics import JointLimits
 
 #: Relative slack on the velocity limit (the float round-off of Δq/duration).
@@ -313,40 +311,3 @@ class Robot(abc.ABC):
     def __exit__(self, *exc):
         self.close()
         return False
-
-
-# ---------------------------------------------------------------------- registry
-#: Built-in backends: name → "module:factory".  Factories take keyword arguments.
-BACKENDS: dict[str, str] = {
-    "powercube": "hal.powercube.driver:open_powercube",
-    "cia402": "hal.cia402.driver:open_cia402",
-    "sim": "hal.sim.robot:open_sim",
-}
-#: Entry-point group through which other distributions add robot backends.
-ENTRY_POINT_GROUP = "vservo.robots"
-
-
-def _registry(builtin: dict[str, str], group: str) -> dict[str, str]:
-    found = dict(builtin)
-    for ep in importlib.metadata.entry_points(group=group):
-        found.setdefault(ep.name, ep.value)
-    return found
-
-
-def _load(registry: dict[str, str], name: str, what: str):
-    try:
-        target = registry[name]
-    except KeyError:
-        raise UnknownBackend(f"unknown {what} {name!r}; known: {', '.join(sorted(registry))}") from None
-    module_name, factory = target.split(":")
-    return getattr(importlib.import_module(module_name), factory)
-
-
-def backend_names() -> list[str]:
-    """Names `open_robot` accepts: the built-in backends and those of installed entry points."""
-    return sorted(_registry(BACKENDS, ENTRY_POINT_GROUP))
-
-
-def open_robot(backend: str, **kwargs) -> Robot:
-    """Open a robot by backend name, e.g. `open_robot("powercube", interface="virtual")`."""
-    return _load(_registry(BACKENDS, ENTRY_POINT_GROUP), backend, "robot backend")(**kwargs)

@@ -12,8 +12,12 @@ as a live camera delivers frames (`hal.sim.camera`).
 """
 from __future__ import annotations
 
-from hal.base import _load, _registry
-from rigmodel.camera import Camera
+from typing import TYPE_CHECKING
+
+from hal.registry import _load, _registry
+
+if TYPE_CHECKING:
+    from rigmodel.camera import Camera
 
 #: Built-in named sources: name → "module:factory".
 CAMERAS: dict[str, str] = {

@@ -60,12 +60,7 @@ def _modules_after(argv) -> set:
     return set(json.loads(run.stderr.splitlines()[-1]))
 
 
-#: servo's module still imports its work at the top (vservo/commands/servo.py, rig.py, rig_options.py,
-#: hal/__init__.py: owned elsewhere); strict, so the mark must go when they are made light.
-SERVO_HEAVY = pytest.mark.xfail(strict=True, reason="vservo.commands.servo imports numpy/cv2/numba/scipy at the top")
-
-
-@pytest.mark.parametrize("argv", [["--help"], pytest.param(["servo", "--help"], marks=SERVO_HEAVY),
+@pytest.mark.parametrize("argv", [["--help"], ["servo", "--help"],
                                   ["reach", "--goal", "1,2"]], ids=["top", "servo", "usage-error"])
 def test_help_and_usage_errors_import_no_numerical_library(argv):
     loaded = _modules_after(argv)

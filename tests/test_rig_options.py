@@ -129,3 +129,9 @@ def test_cia402_options_reach_the_driver_and_the_bus_is_logged(monkeypatch, caps
     assert (opened["eds"], opened["heartbeat_timeout"], opened["can_log"]) == (str(EDS_FILE), 3.0, str(log))
     frames = list(can.LogReader(str(log)))
     assert any(m.arbitration_id == 0x000 for m in frames) and any(0x600 < m.arbitration_id < 0x680 for m in frames)
+
+
+def test_the_id_count_is_the_arm_models_joint_count():
+    from rigmodel.kinematics import HOME
+    from vservo.commands.rig_options import ARM_JOINTS
+    assert ARM_JOINTS == len(HOME)

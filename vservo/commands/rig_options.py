@@ -19,11 +19,13 @@ import re
 import sys
 from pathlib import Path
 
-from hal import backend_names
-from rigmodel.kinematics import HOME
+from hal.registry import backend_names
 
 LOG_SUFFIXES = (".asc", ".blf", ".log")
-ARM_JOINTS = len(HOME)  # the PowerCube model's 7
+#: The arm model's joint count and the CiA 402 driver's default heartbeat consumer time, s, stated here so
+#: that `--help` loads neither (tests/test_rig_options.py checks both against their sources).
+ARM_JOINTS = 7
+CIA402_HEARTBEAT_TIMEOUT = 2.0
 
 #: Backends on a CAN bus, their id option, the ids they take by default on the virtual bus,
 #: and the in-process emulator started for `--interface virtual`.
@@ -119,9 +121,9 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--nodes", type=id_list, metavar="IDS",
                    help="cia402: node ids in joint order, e.g. 2-8 or 2,3,4,5,6,7,8 (default 2-8)")
     g.add_argument("--eds", metavar="FILE", help="cia402: EDS file of the drives (default: the built-in one)")
-    g.add_argument("--heartbeat-timeout", type=_seconds, action=_DriverDefaultHelp, metavar="S",
+    g.add_argument("--heartbeat-timeout", type=_seconds, metavar="S",
                    help="cia402: a drive faults when the master's heartbeat is silent S s, and the master when a "
-                        "drive's is (default: the driver's, {default} s)")
+                        f"drive's is (default: the driver's, {CIA402_HEARTBEAT_TIMEOUT:g} s)")
     g.add_argument("--home", action="store_true", help="reference (home) the joints that are not referenced")
     g.add_argument("--can-log", metavar="F.asc|F.blf|F.log", help="record the bus traffic with python-can's logger")
     g.add_argument("--yes", action="store_true", help="do not ask before moving a real arm")
@@ -143,23 +145,6 @@ def _seconds(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
     return value
-
-
-class _DriverDefaultHelp(argparse._StoreAction):
-    """A store action whose help names the CiA 402 driver's default for its option, read from
-    `Cia402Chain`'s signature only when the help is shown (the driver's import is not paid otherwise)."""
-
-    @property
-    def help(self) -> str:
-        import inspect
-
-        from hal.cia402.driver import Cia402Chain
-        default = inspect.signature(Cia402Chain).parameters[self.dest].default
-        return self._help.format(default=f"{default:g}")
-
-    @help.setter
-    def help(self, text: str) -> None:
-        self._help = text
 
 
 def check_robot_arguments(args) -> None:
