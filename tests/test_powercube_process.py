@@ -30,7 +30,7 @@ def free_udp_port() -> int:
 def test_emulator_process_serves_the_chain_until_a_signal(signum, configured):
     group, port = f"239.74.{random.randint(1, 254)}.{random.randint(1, 254)}", free_udp_port()
     bus = {"port": port, "hop_limit": 0}
-    argv = [sys.executable, "-m", "vservo", "emulate-powercube", "--modules", "2-8", "--unhomed",
+    argv = [sys.executable, "-m", "vservo", "emulate-powercube", "--modules", "2-8", "--unreferenced",
             "--watchdog-timeout", "5", "--json"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     if configured == "by options":
@@ -41,7 +41,7 @@ def test_emulator_process_serves_the_chain_until_a_signal(signum, configured):
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     try:
         ready = proc.stderr.readline()                     # the one line it logs, once it serves
-        assert f"serving modules 2,3,4,5,6,7,8 on udp_multicast channel {group} (unhomed" in ready, ready
+        assert f"serving modules 2,3,4,5,6,7,8 on udp_multicast channel {group} (unreferenced" in ready, ready
         with pytest.raises(ModuleError, match="not homed") as info:
             open_powercube("udp_multicast", group, bus_options=bus, timeout=0.2)
         assert info.value.module == 2

@@ -17,11 +17,18 @@ def lens(tmp_path, k1, k2):
     return str(path)
 
 
-def test_a_target_lost_in_every_frame_is_named(capsys, tmp_path):
-    """A strong barrel lens: the start's target is in the distorted view but cut off once undistorted."""
-    assert main(["servo", *QUICK, "--max-iter", "3", "--intrinsics", lens(tmp_path, -0.25, 0.08)]) == 1
+def test_frames_lost_at_the_end_of_a_run_are_named(capsys):
+    assert main(["servo", *QUICK, "--features", "paper", "--scenario", "dropout", "--max-iter", "7"]) == 1
     out = capsys.readouterr().out
-    assert "target lost in 3 of 3 frames: target touches the image border (cut off) × 3" in out, out
+    assert "target lost in 2 of 7 frames: uniform image: contrast 0 < 16 grey levels × 2" in out, out
+
+
+def test_a_start_behind_a_strong_lens_is_in_the_undistorted_view_too(capsys, tmp_path):
+    """A strong barrel lens: the start is drawn with the target in the distorted view and in the undistorted
+    one the pipeline sees (it was once drawn in the first only: cut off in every frame, 30.8 mm)."""
+    assert main(["servo", *QUICK, "--intrinsics", lens(tmp_path, -0.25, 0.08)]) == 0
+    out = capsys.readouterr().out
+    assert "success 1/1" in out and "target lost" not in out, out
 
 
 def test_a_dropout_is_counted(capsys):

@@ -440,14 +440,15 @@ class SimScene:
         T = self.camera_pose() if T_base_camera is None else T_base_camera
         return _FLIP @ np.linalg.inv(T)
 
-    def project(self, points_base, camera_pose=None) -> np.ndarray:
+    def project(self, points_base, camera_pose=None, *, distorted: bool = True) -> np.ndarray:
         """Predicted pixels (N, 2) of base-frame points (N, 3): u = f_x X/Z + c_x, v = f_y Y/Z + c_y,
-        through the lens distortion if the scene has one (`true_intrinsics.to_pixels`); seen from
-        the eye-in-hand camera, or from `camera_pose` (T_base_camera) if given."""
+        through the lens distortion if the scene has one and `distorted` (`true_intrinsics.to_pixels`;
+        without it, where the undistorted image shows them); seen from the eye-in-hand camera, or from
+        `camera_pose` (T_base_camera) if given."""
         pts = np.atleast_2d(np.asarray(points_base, dtype=float))
         T_cb = np.linalg.inv(self.camera_pose() if camera_pose is None else check_transform(camera_pose, "camera pose"))
         X = pts @ T_cb[:3, :3].T + T_cb[:3, 3]
-        if self._distortion is not None:
+        if self._distortion is not None and distorted:
             return self.true_intrinsics.to_pixels(X[:, :2] / X[:, 2:])
         k = self.intrinsics
         return np.column_stack([k.fx * X[:, 0] / X[:, 2] + k.cx, k.fy * X[:, 1] / X[:, 2] + k.cy])

@@ -114,6 +114,12 @@ class ScenarioCamera:
         self.camera.close()
 
 
+def _in_view(uv: np.ndarray, k) -> bool:
+    """Every pixel of `uv` at least VIEW_MARGIN_PX inside the image of `k`."""
+    return bool((uv.min(axis=0) >= VIEW_MARGIN_PX).all() and uv[:, 0].max() <= k.width - 1 - VIEW_MARGIN_PX
+                and uv[:, 1].max() <= k.height - 1 - VIEW_MARGIN_PX)
+
+
 class SimTrials:
     """Random starts around the desired pose of `scene`, placed on a robot, and their ground truth.
 
@@ -149,7 +155,8 @@ class SimTrials:
             self.camera.camera.joints = joints
 
     def draw_start(self, attempts: int = 200) -> np.ndarray:
-        """A start configuration (module doc), the whole target in view."""
+        """A start configuration (module doc), the whole target in view: in the image the lens makes and,
+        for a scene with distortion, in the undistorted one the pipeline sees."""
         scene, s, rng, k = self.scene, self.starts, self._rng, self.scene.intrinsics
         T_d = self.desired_pose
         for _ in range(attempts):
@@ -166,9 +173,8 @@ class SimTrials:
             except ValueError:
                 continue
             scene.set_configuration(q)
-            uv = scene.project(scene.target_corners())
-            if (uv.min(axis=0) >= VIEW_MARGIN_PX).all() and (uv[:, 0].max() <= k.width - 1 - VIEW_MARGIN_PX
-                                                            and uv[:, 1].max() <= k.height - 1 - VIEW_MARGIN_PX):
+            corners = scene.target_corners()
+            if all(_in_view(scene.project(corners, distorted=d), k) for d in (True, False)):
                 return q
         raise RuntimeError(f"no start with the target in view after {attempts} draws")
 

@@ -18,7 +18,7 @@ import time
 from hal.cia402.bus import DEFAULT_NODE_IDS
 from hal.cia402.emulator import start_emulated_chain
 from vservo.cli import add_json_flag
-from vservo.commands.rig_options import bus_option, id_list
+from vservo.commands.rig_options import add_bus_arguments, id_list
 
 DESCRIPTION = ("Serve emulated CiA 402 servo drives (CANopen, one node per joint) on a CAN bus until SIGINT or "
                "SIGTERM (or --duration), so that `vservo servo --backend cia402` or any CANopen master can be "
@@ -29,13 +29,10 @@ DESCRIPTION = ("Serve emulated CiA 402 servo drives (CANopen, one node per joint
 def register(sub):
     p = sub.add_parser("emulate-cia402", help="emulate a chain of CiA 402 drives (CANopen) on a CAN bus",
                        description=DESCRIPTION)
-    p.add_argument("--interface", default=None, help="python-can interface, e.g. udp_multicast, socketcan, virtual")
-    p.add_argument("--channel", default=None, help="bus channel, e.g. a multicast group 239.74.163.2 or vcan0")
-    p.add_argument("--bitrate", type=int, default=None, help="bit/s (passed to python-can only when given)")
-    p.add_argument("--bus-option", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
-                   help="more python-can bus arguments, e.g. port=43200 for udp_multicast (repeatable)")
-    p.add_argument("--nodes", type=id_list, default=list(DEFAULT_NODE_IDS),
-                   help="node ids in joint order (default 2,3,4,5,6,7,8)")
+    add_bus_arguments(p, "python-can interface, e.g. udp_multicast, socketcan, virtual "
+                         "(default: python-can's configuration)")
+    p.add_argument("--nodes", type=id_list, default=list(DEFAULT_NODE_IDS), metavar="IDS",
+                   help="node ids in joint order, e.g. 2-8 or 2,3,4,5,6,7,8 (default 2-8)")
     p.add_argument("--eds", default=None, help="EDS file of the drives (default: the built-in one)")
     p.add_argument("--unreferenced", action="store_true", help="drives start unreferenced (need homing)")
     p.add_argument("--minimal", action="store_true",

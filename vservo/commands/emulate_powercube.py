@@ -15,6 +15,7 @@ cannot act on it — after a SIGSTOP/SIGCONT stall too (`_stop_signals_taken`).
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import select
 import signal
@@ -27,21 +28,22 @@ import can
 
 from hal.powercube.emulator import WATCHDOG_TIMEOUT, EmulatedChain
 from vservo.cli import add_json_flag
-from vservo.commands.rig_options import bus_option, id_list
+from vservo.commands.rig_options import add_bus_arguments, id_list
 
+DESCRIPTION = ("Serve a chain of emulated PowerCube modules (the Amtec/Schunk CAN protocol) on a CAN bus until "
+               "SIGINT/SIGTERM, so that `vservo servo --backend powercube` can be tried without hardware, e.g. "
+               "from another process over udp_multicast.  On exit each module's final state and position are "
+               "printed.")
 
 def register(sub):
-    p = sub.add_parser("emulate-powercube", help="serve emulated PowerCube modules on a CAN bus until stopped")
-    p.add_argument("--interface", help="python-can interface, e.g. udp_multicast, socketcan "
-                   "(default: python-can's configuration)")
-    p.add_argument("--channel", help="python-can channel, e.g. 239.74.163.2, vcan0 "
-                   "(default: python-can's configuration)")
-    p.add_argument("--bitrate", type=int, help="bit/s (default: python-can's configuration)")
-    p.add_argument("--bus-option", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
-                   help="another can.Bus keyword (repeatable)")
+    p = sub.add_parser("emulate-powercube", help="serve emulated PowerCube modules on a CAN bus until stopped",
+                       description=DESCRIPTION)
+    add_bus_arguments(p, "python-can interface, e.g. udp_multicast, socketcan (default: python-can's configuration)")
     p.add_argument("--modules", type=id_list, default=list(range(1, 8)), metavar="IDS",
                    help="module ids, e.g. 2,3,4 or 1-7 (default 1-7)")
-    p.add_argument("--unhomed", action="store_true", help="modules start without HOME_OK (a driver must home them)")
+    p.add_argument("--unreferenced", action="store_true",
+                   help="modules start without HOME_OK, not referenced (a driver must home them)")
+    p.add_argument("--unhomed", action="store_true", dest="unreferenced", help=argparse.SUPPRESS)  # the old name
     p.add_argument("--watchdog-timeout", type=float, default=WATCHDOG_TIMEOUT, metavar="S",
                    help=f"a module halts S s after the last WatchdogRefreshAll, once it has seen one "
                         f"(default {WATCHDOG_TIMEOUT}; 0: no watchdog)")
@@ -78,14 +80,14 @@ def run(args):
     where = f"{resolved['interface']} channel {resolved.get('channel')}"
     with _stop_signals_taken() as wait_for_stop:
         try:
-            emu = EmulatedChain(config, ids, homed=not args.unhomed, watchdog_timeout=args.watchdog_timeout)
+            emu = EmulatedChain(config, ids, homed=not args.unreferenced, watchdog_timeout=args.watchdog_timeout)
         except can.CanError as exc:
             raise OSError(f"cannot open the CAN bus ({where}): {exc}") from None
         t0 = time.monotonic()
         with emu:
             watchdog = f"watchdog {args.watchdog_timeout:g} s" if args.watchdog_timeout else "no watchdog"
             print(f"emulate-powercube: serving modules {','.join(map(str, ids))} on {where} "
-                  f"({'unhomed' if args.unhomed else 'homed'}, {watchdog}); SIGINT/SIGTERM stops",
+                  f"({'unreferenced' if args.unreferenced else 'homed'}, {watchdog}); SIGINT/SIGTERM stops",
                   file=sys.stderr, flush=True)
             stopped_by = wait_for_stop(args.duration)
     final = emu.final_states()

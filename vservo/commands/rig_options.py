@@ -105,17 +105,24 @@ def speed_fraction(text: str) -> float:
     return value
 
 
-def add_robot_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", choices=backend_names(), default="sim", help="robot backend (default sim)")
-    g = p.add_argument_group("CAN bus (powercube, cia402)")
-    g.add_argument("-i", "--interface", help="python-can interface (virtual: an emulated chain in this process; "
-                   "default: python-can's configuration)")
-    g.add_argument("-c", "--channel", help="python-can channel (default: python-can's configuration)")
+def add_bus_arguments(g, interface_help: str = "python-can interface (default: python-can's configuration)") -> None:
+    """python-can's bus options, spelled as its own tools spell them: -i/--interface, -c/--channel,
+    -b/--bitrate, and any other can.Bus keyword as --bus-option KEY=VALUE or --bus-kwargs K=V [K=V …]."""
+    g.add_argument("-i", "--interface", help=interface_help)
+    g.add_argument("-c", "--channel", help="python-can channel, e.g. 239.74.163.2, vcan0, PCAN_USBBUS1 "
+                   "(default: python-can's configuration)")
     g.add_argument("-b", "--bitrate", type=int, help="bit/s (default: python-can's configuration)")
     g.add_argument("--bus-option", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
                    help="another can.Bus keyword, e.g. port=43200 (repeatable)")
     g.add_argument("--bus-kwargs", type=bus_option, action="extend", nargs="+", dest="bus_option",
                    metavar="KEY=VALUE", help="the same, as python-can's tools spell it: --bus-kwargs K=V [K=V …]")
+
+
+def add_robot_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=backend_names(), default="sim", help="robot backend (default sim)")
+    g = p.add_argument_group("CAN bus (powercube, cia402)")
+    add_bus_arguments(g, "python-can interface (virtual: an emulated chain in this process; "
+                         "default: python-can's configuration)")
     g.add_argument("--modules", type=id_list, metavar="IDS",
                    help="powercube: module ids in joint order, e.g. 1-7 or 1,2,3,4,5,6,7 (default: discover)")
     g.add_argument("--nodes", type=id_list, metavar="IDS",

@@ -545,6 +545,7 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
     scene = SimScene(**scene_kw)
     stack.callback(scene.close)
     camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS[args.scenario])
+    stack.callback(camera.close)
     trials = SimTrials(scene, camera, depth=args.depth, starts=starts, seed=args.seed,
                        robot_is_scene=args.backend == "sim")
     desired = trials.desired_image()
