@@ -30,7 +30,7 @@ class Command:
         self._changed = threading.Condition()
         self.process = subprocess.Popen([sys.executable, *python_flags, "-m", "vservo.cli", *argv], cwd=cwd,
                                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                        text=True)
+                                        text=True, start_new_session=True)  # its own group, as in a terminal
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
@@ -53,9 +53,13 @@ class Command:
                 self.process.kill()
                 raise AssertionError(f"{pattern!r} never appeared on stderr: {self.lines[-20:]}")
 
-    def stop(self, signum: int) -> tuple[int, list[str]]:
-        """Send `signum`; the exit status and the stderr lines that are not logging."""
-        self.process.send_signal(signum)
+    def stop(self, signum: int, group: bool = False) -> tuple[int, list[str]]:
+        """Send `signum` (to the whole process group with `group`, as a terminal's Ctrl-C does); the
+        exit status and the stderr lines that are not logging."""
+        if group:
+            os.killpg(self.process.pid, signum)
+        else:
+            self.process.send_signal(signum)
         status = self.process.wait(WAIT)
         self._reader.join(WAIT)
         own = [line for line in self.lines if line is not None and not any(m in line for m in LOG_MARKS)]
@@ -133,6 +137,17 @@ def test_a_signal_ends_the_run_and_its_workers(tmp_path, argv, marker, signum, s
     assert workers, "no worker process to watch"
     got, own = command.stop(signum)
     assert (got, own) == (status, [f"vservo {argv[0]}: {word}"])  # no traceback, no leaked-semaphore warning
+    assert wait_gone(workers) == []
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("marker", ["running on 2 local processes", "SNAC: "])
+def test_ctrl_c_to_the_process_group_while_workers_start_or_run_is_one_line(tmp_path, marker):
+    command = Command(["-v", *TRAIN, "--workers", "2", "--out", str(tmp_path / "c.npz")])
+    command.wait_for(marker)  # "SNAC: " is logged just before the pool starts its workers
+    workers = children(command.process.pid)
+    got, own = command.stop(signal.SIGINT, group=True)
+    assert (got, own) == (130, ["vservo train: interrupted"])  # no worker's KeyboardInterrupt or EOFError
     assert wait_gone(workers) == []
     assert list(tmp_path.iterdir()) == []
 
