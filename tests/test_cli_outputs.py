@@ -55,6 +55,11 @@ def test_an_existing_plot_needs_force(capsys, tmp_path, monkeypatch):
     assert plot.read_bytes() == b"keep me"
 
 
+def test_reach_plots_in_the_format_its_suffix_names(capsys, tmp_path):
+    assert main(["reach", "--steps", "2", "--plot", str(tmp_path / "r.pdf")]) == 0
+    assert (tmp_path / "r.pdf").read_bytes().startswith(b"%PDF")
+
+
 def test_features_plots_in_the_format_its_suffix_names(capsys, tmp_path):
     import cv2
     image = np.full((60, 80), 255, np.uint8)

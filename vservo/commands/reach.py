@@ -4,7 +4,7 @@ The parser needs no numpy: the kinematics and resolvers are imported when the co
 from __future__ import annotations
 
 from vservo.cli import add_json_flag
-from vservo.cli_types import RESOLVER_NAMES, HelpFormatter, add_force_flag, bounded_int, output_path, vector3
+from vservo.cli_types import PLOT_SUFFIXES, RESOLVER_NAMES, HelpFormatter, add_force_flag, bounded_int, output_path, vector3
 
 MAX_STEPS = 10_000
 #: m: a point farther than this from the base is beyond any arm of this size (it reaches ~1.25 m)
@@ -22,8 +22,8 @@ def register(sub):
     p.add_argument("--steps", type=bounded_int(1, MAX_STEPS), default=10, help="resolver steps")
     p.add_argument("--resolver", choices=RESOLVER_NAMES, default="critic", help="joint resolver")
     p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped position critic)")
-    p.add_argument("--plot", type=output_path((".png",)), metavar="F.png",
-                   help="write the flange path, error, Δθ and θ per step to this PNG")
+    p.add_argument("--plot", type=output_path(PLOT_SUFFIXES), metavar="F.png",
+                   help="write the flange path, error, Δθ and θ per step to this image (.png, .pdf, .svg, …)")
     add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
