@@ -50,6 +50,16 @@ def test_a_refusal_before_any_motion_exits_2(monkeypatch, capsys, backend):
                  "--interface", "virtual"]) == 2
     captured = capsys.readouterr()
     assert "error: chain refused to enable" in captured.err and captured.out == ""
+@pytest.mark.parametrize("backend", ["powercube", "cia402"])
+def test_a_signal_before_any_motion_says_nothing_moved(monkeypatch, capsys, backend):
+    def interrupted(robot, args):
+        raise Interrupted(signal.SIGTERM)
+    monkeypatch.setattr("vservo.commands.rig.confirm", interrupted)
+    assert main(["servo", "--trials", "1", *QUICK, "--backend", backend, "--interface", "virtual"]) == 143
+    err = capsys.readouterr().err
+    assert "stopped by SIGTERM; nothing had moved" in err and "halted" not in err, err
+
+
 def test_an_interrupt_leaves_the_incomplete_trial_out_and_says_so(monkeypatch, capsys):
     """Trial 1 (5 iterations) is complete, trial 2 is interrupted at its 2nd iteration: the medians are
     those of trial 1, never `nan`, and the text says a trial was left out."""

@@ -83,7 +83,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from hal.base import VELOCITY_TOLERANCE, JointState, Robot, check_timeout, check_within, joint_vector
 from hal.cia402 import od as O
-from hal.cia402.bus import DEFAULT_NODE_IDS, MASTER_ID, bus_config, check_node_ids, new_network
+from hal.cia402.bus import DEFAULT_NODE_IDS, MASTER_ID, bus_config, check_node_ids, frame_name, new_network
 from hal.cia402.codes import describe_code
 from hal.cia402.errors import DriveFault, HeartbeatLost, NodeError, SdoAbort, SecondMaster
 from hal.cia402.statemachine import (
@@ -290,7 +290,7 @@ class _BusWatch(can.Listener):
         if cob == 0x080:
             return "SYNC"
         if cob & 0x780 in (0x200, 0x300, 0x400, 0x500) and cob & 0x7F in ids:
-            return f"RPDO{(cob >> 8) - 1} of node {cob & 0x7F}"
+            return frame_name(cob)
         return None
 
 

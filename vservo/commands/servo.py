@@ -633,7 +633,8 @@ def run(args) -> dict:
             why = f"{type(exc).__name__}: {exc}"
     if stopped is not None:
         session.partial(why)
-        print(f"vservo servo: {stopped}; the arm was halted", file=sys.stderr, flush=True)
+        aftermath = "the arm was halted" if session.running else "nothing had moved"
+        print(f"vservo servo: {stopped}; {aftermath}", file=sys.stderr, flush=True)
     summary = summarize(args, session.trials, session.results)
     if session.incomplete:
         summary["incomplete"] = session.incomplete
