@@ -35,7 +35,7 @@ BAD_ARGUMENTS = [  # (argv, words the one-line error must contain)
     (["reach", "--goal", "nan,0,0"], "--goal: point 'nan,0,0': expected three finite numbers"),
     (["reach", "--start", "0.3,0.1"], "--start: point '0.3,0.1': expected three finite numbers"),
     (["reach", "--steps", "0"], "--steps: 0 is outside 1..10,000"),
-    (["reach", "--plot", "{tmp}/p.jpg"], "--plot: {tmp}/p.jpg: the file name must end in .png"),
+    (["reach", "--plot", "{tmp}/p.xyz"], "--plot: {tmp}/p.xyz: the file name must end in .png, .pdf, .svg"),
     (["features", "{tmp}/img.png", "--max-image-pixels", "0"], "--max-image-pixels: 0 is outside"),
     (["features", "{tmp}/img.png", "--plot", "{tmp}/none/p.png"], "folder {tmp}/none does not exist"),
     (["urdf", "--out", "{tmp}/none/x.urdf"], "folder {tmp}/none does not exist"),
