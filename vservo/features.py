@@ -58,7 +58,9 @@ class Features:
     interaction matrix needs them, the paper's servo law does not.  `central[p, q]` = μ_pq
     (normalized) for p + q ≤ its order, when computed; `corners` (4, 2) the target's corners in
     normalized coordinates (module docstring), when found.  `m00` (pixel area), `centroid_px`
-    and `bbox` (x, y, w, h in pixels) describe the segmented region."""
+    and `bbox` (x, y, w, h in pixels) describe the segmented region.  `symmetric`: the region is
+    centrally symmetric by its third-order moments (`is_symmetric`; None when not known); a fiducial
+    tag's `tag_id`, pose `T_camera_target` (4×4, metres) and `corners_px` (pixels) where known."""
 
     xg: float
     yg: float
@@ -73,6 +75,10 @@ class Features:
     threshold: float = NAN
     central: np.ndarray | None = field(default=None, compare=False, repr=False)
     corners: np.ndarray | None = field(default=None, compare=False)
+    symmetric: bool | None = None
+    tag_id: int | None = None
+    T_camera_target: np.ndarray | None = field(default=None, compare=False, repr=False)
+    corners_px: np.ndarray | None = field(default=None, compare=False)
 
     @property
     def order(self) -> int:
@@ -105,7 +111,9 @@ class Features:
         d = asdict(self)
         del d["central"]
         d["mu"] = dict(zip(MU_NAMES, self.mu)) if self.mu is not None else None
-        d["corners"] = None if self.corners is None else self.corners.tolist()
+        for name in ("corners", "T_camera_target", "corners_px"):
+            value = getattr(self, name)
+            d[name] = None if value is None else np.asarray(value, float).tolist()
         d["alpha_deg"] = math.degrees(self.alpha)
         return d
 
@@ -146,7 +154,64 @@ def features_from_central(xg: float, yg: float, a: float, mu, *, min_anisotropy:
         return Features.invalid(f"orientation undefined: region nearly isotropic "
                                 f"(anisotropy {spread / (mu20 + mu02):.3g} < {min_anisotropy})", **extras)
     alpha = 0.5 * math.atan2(2.0 * mu11, mu20 - mu02)
+    extras.setdefault("symmetric", is_symmetric(mu, a))
     return Features(xg, yg, a, alpha, mu=tuple(mu), **extras)
+
+
+SYMMETRY_TOLERANCE = 2e-3
+
+
+def _third_order_complex(mu) -> tuple[complex, complex]:
+    """The complex third-order central moments c21 = Σ z²z̄, c30 = Σ z³ (z = x + iy) from MU_NAMES values:
+    c21 = (μ30 + μ12) + i(μ21 + μ03), c30 = (μ30 − 3μ12) + i(3μ21 − μ03).  A rotation of the
+    region by θ (z → z e^(iθ)) multiplies c21 by e^(iθ) and c30 by e^(3iθ)."""
+    mu30, mu21, mu12, mu03 = mu[3:7]
+    return complex(mu30 + mu12, mu21 + mu03), complex(mu30 - 3.0 * mu12, 3.0 * mu21 - mu03)
+
+
+def asymmetry(mu, a: float) -> float:
+    """The third-order asymmetry of a region: A3 = sqrt(|c21|² + |c30|²) / a^(5/2), with c21, c30 its complex
+    third-order central moments (`_third_order_complex`) and `a` its area (same units as `mu`).  Invariant to
+    translation, rotation and scale; 0 for a centrally symmetric region (every odd-order central moment
+    vanishes: rectangle, ellipse, parallelogram).  Exact values: 0 for a rectangle, 0.068 for an equilateral
+    triangle, 0.078 for a 3×2 L, 0.044 for the tests' arrow; the binary mask of an anti-aliased 30×20 px
+    rectangle measures < 4e-4 at any angle (edge quantization), an L or arrow of the same size > 0.035."""
+    c21, c30 = _third_order_complex(mu)
+    return math.hypot(abs(c21), abs(c30)) / a ** 2.5
+
+
+def is_symmetric(mu, a: float, tolerance: float = SYMMETRY_TOLERANCE) -> bool | None:
+    """Centrally symmetric by the third-order test: `asymmetry(mu, a)` < tolerance (default
+    SYMMETRY_TOLERANCE = 2e-3: 5× the quantization of a 600 px rectangle's mask, 1/20 of an arrow's
+    value); None when the third-order moments are not known."""
+    if mu is None or len(mu) < 7 or not (a > 0):
+        return None
+    return asymmetry(mu, a) < tolerance
+
+
+def full_turn_alpha(features: Features, reference: Features, *, tolerance: float = SYMMETRY_TOLERANCE) -> float:
+    """α of `features` resolved over the whole turn relative to `reference` (Tahri & Chaumette 2005; ViSP's
+    vpMomentAlpha): the returned α* satisfies wrap(α* − α_ref) = θ, the rotation of the target from the
+    reference view to this one, θ ∈ (−π, π] (image axes, y down: positive clockwise on the screen).
+
+    The second-order α gives θ modulo π: θ₀ = wrap_half_pi(α − α_ref).  The third-order moments pick the
+    branch: the reference's c21, c30 rotated by θ₀ (`_third_order_complex`: factors e^(iθ₀), e^(3iθ₀)) are
+    compared with this view's; their correlation Re(c21 · conj(c21_ref e^(iθ₀))) + Re(c30 · conj(c30_ref e^(3iθ₀)))
+    is negative when the true rotation is θ₀ + π (both factors then flip sign).  When either region is
+    centrally symmetric (`is_symmetric` with `tolerance`), the branch cannot be told: θ = θ₀ (modulo π, today's
+    half-turn resolution).  Both features need `mu`; returns NaN when either is invalid."""
+    if not (features.valid and reference.valid):
+        return NAN
+    theta = float(wrap_half_pi(features.alpha - reference.alpha))
+    if is_symmetric(features.mu, features.a, tolerance) is False and \
+            is_symmetric(reference.mu, reference.a, tolerance) is False:
+        c21, c30 = _third_order_complex(features.mu)
+        r21, r30 = _third_order_complex(reference.mu)
+        turn = complex(math.cos(theta), math.sin(theta))
+        score = (c21 * (r21 * turn).conjugate()).real + (c30 * (r30 * turn ** 3).conjugate()).real
+        if score < 0:
+            theta = theta - math.pi if theta > 0 else theta + math.pi
+    return reference.alpha + theta
 
 
 def central_from_raw(raw) -> np.ndarray:
