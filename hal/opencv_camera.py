@@ -3,7 +3,10 @@
 `source` is an int or a string of digits (a device index, e.g. "0"), a URL with "://"
 (MJPEG over HTTP, RTSP, … opened with FFmpeg: `open_timeout` bounds connecting, `timeout` each
 read, so a stream stalled longer than `timeout` ends), or else a video file (or an
-image-sequence pattern such as "img_%04d.png").
+image-sequence pattern such as "img_%04d.png", read by OpenCV's CAP_IMAGES).  Through
+`open_opencv_camera` (the registry's factory, so `hal.open_camera`), a folder of images or a
+printf pattern is a `hal.image_sequence.ImageSequenceCamera` instead (natural order, every index
+present, read by the reader given as `read=`).
 
 How frames are delivered (`realtime`, default True for devices and streams, False for files):
 - realtime=True — a grabber thread reads the capture continuously and keeps only the newest
@@ -42,6 +45,7 @@ import cv2
 import numpy as np
 
 from hal.errors import CameraEnded, CameraLost
+from hal.image_sequence import ImageSequenceCamera, is_image_source, open_image_sequence
 from rigmodel.calibration_files import intrinsics_arg
 from rigmodel.camera import CameraIntrinsics, Frame
 
@@ -144,8 +148,13 @@ class OpenCVCamera:
         self.close()
 
 
-def open_opencv_camera(source, intrinsics: IntrinsicsSpec = None, timeout: float = 1.0, **kwargs) -> OpenCVCamera:
-    """`OpenCVCamera(source, intrinsics, timeout=…, realtime=…, open_timeout=…)` (the registry's factory)."""
+def open_opencv_camera(source, intrinsics: IntrinsicsSpec = None, timeout: float = 1.0, *,
+                       read: Callable[[Path], np.ndarray] | None = None, **kwargs) -> OpenCVCamera | ImageSequenceCamera:
+    """The registry's factory: for a folder or a printf pattern (`hal.image_sequence.is_image_source`) an
+    `ImageSequenceCamera` whose files `read` decodes; else `OpenCVCamera(source, intrinsics, timeout=…,
+    realtime=…, open_timeout=…)` (`read` unused: a video, device or stream is decoded by OpenCV)."""
+    if is_image_source(source):
+        return open_image_sequence(source, intrinsics, timeout=timeout, read=read, **kwargs)
     return OpenCVCamera(source, intrinsics, timeout=timeout, **kwargs)
 
 
@@ -156,6 +165,9 @@ def _classify(source) -> tuple[str, int | str]:
     if isinstance(source, int) or isinstance(source, str) and source.strip().isdigit():
         return "device", int(source)
     text = os.fspath(source)
+    if Path(text).is_dir():
+        raise ValueError(f"camera {text}: a folder, not a video: open it as an image sequence "
+                         "(hal.open_camera, hal.image_sequence.ImageSequenceCamera)")
     return ("stream", text) if "://" in text else ("file", text)
 
 
