@@ -307,22 +307,44 @@ def _otsu_midpoint(grey: np.ndarray, kind: int) -> float:
     return 0.5 * (mean_in + mean_out)
 
 
-def find_region(image: np.ndarray, *, polarity: str = "dark", threshold: float | None = None,
-                downscale: int | None = None, min_contrast: float = 16.0, similar_ratio: float = 0.5) -> Region:
-    """Segment the target (see the module docstring).  `image` must be uint8, grey or BGR(A).
+@dataclass(frozen=True)
+class Candidate:
+    """One segmented region before the choice (`segment`): its outer contour in the subsampled image, and
+    its area (contour area × f²), centroid (of the contour) and bounding box in full-resolution pixels."""
 
-    downscale: the subsampling factor f (default: round(width/160), at least 1);
-    similar_ratio: refuse when the second-largest region has ≥ this fraction of the largest's area."""
+    contour: np.ndarray
+    area: float
+    centroid: tuple[float, float]
+    bbox: tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Steps 1–4 of the module docstring without the choice: every external contour, largest first (ties:
+    the later one first), the threshold t, the factor f; `reason` says why there is none (uniform image)."""
+
+    candidates: tuple[Candidate, ...]
+    threshold: float
+    downscale: int
+    polarity: str
+    reason: str = ""
+
+
+def segment(image: np.ndarray, *, polarity: str = "dark", threshold: float | None = None,
+            downscale: int | None = None, min_contrast: float = 16.0) -> Segmentation:
+    """Every candidate region of `image` (uint8, grey or BGR(A)): steps 1–4 of the module docstring, the
+    contours sorted by decreasing area; `find_region` chooses among them, a `vservo.targets` tracker too."""
     if polarity not in POLARITIES:
         raise ValueError(f"polarity must be one of {POLARITIES}, got {polarity!r}")
-    h, w = image.shape[:2]
+    w = image.shape[1]
     f = max(1, round(w / 160)) if downscale is None else int(downscale)
     if f < 1:
         raise ValueError(f"downscale must be ≥ 1, got {downscale}")
     small = _grey(image[::f, ::f])
     lo, hi, _, _ = cv2.minMaxLoc(small)
     if hi - lo < min_contrast:
-        return Region(None, reason=f"uniform image: contrast {hi - lo:.0f} < {min_contrast:.0f} grey levels")
+        return Segmentation((), NAN, f, polarity,
+                            f"uniform image: contrast {hi - lo:.0f} < {min_contrast:.0f} grey levels")
     kind = cv2.THRESH_BINARY_INV if polarity == "dark" else cv2.THRESH_BINARY
     if threshold is None:
         t = _otsu_midpoint(small, kind)
@@ -330,17 +352,28 @@ def find_region(image: np.ndarray, *, polarity: str = "dark", threshold: float |
     binary = cv2.morphologyEx(binary, cv2.MORPH_OPEN, _OPEN_KERNEL)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     areas = sorted(((cv2.contourArea(c), i) for i, c in enumerate(contours)), reverse=True)
-    if not areas or areas[0][0] <= 0:
-        return Region(None, threshold=t, reason=f"no {polarity} target region found (threshold {t:.0f})")
-    if len(areas) > 1 and areas[1][0] >= similar_ratio * areas[0][0]:
-        return Region(None, threshold=t, reason=f"ambiguous target: {len(areas)} regions, the two largest of "
-                                                f"similar size ({areas[0][0] * f * f:.0f} and "
-                                                f"{areas[1][0] * f * f:.0f} px)")
-    contour = contours[areas[0][1]]
+    candidates = []
+    for area, i in areas:
+        bx, by, bw, bh = cv2.boundingRect(contours[i])
+        m = cv2.moments(contours[i])
+        centre = ((m["m10"] / m["m00"], m["m01"] / m["m00"]) if m["m00"] > 0
+                  else (bx + (bw - 1) / 2, by + (bh - 1) / 2))
+        candidates.append(Candidate(contours[i], area * f * f, (centre[0] * f, centre[1] * f),
+                                    (bx * f, by * f, bw * f, bh * f)))
+    return Segmentation(tuple(candidates), t, f, polarity)
+
+
+def region_of(image: np.ndarray, segmentation: Segmentation, candidate: Candidate) -> Region:
+    """Step 5 of the module docstring for one candidate of `segment(image, …)`: its exact full-resolution
+    0/1 mask, refused when it touches the image border."""
+    f, t, contour = segmentation.downscale, segmentation.threshold, candidate.contour
+    kind = cv2.THRESH_BINARY_INV if segmentation.polarity == "dark" else cv2.THRESH_BINARY
+    h, w = image.shape[:2]
+    sh, sw = (h + f - 1) // f, (w + f - 1) // f  # the subsampled image's shape
     bx, by, bw, bh = cv2.boundingRect(contour)
     # ROI in small pixels with a 2-pixel margin, then its full-resolution extent
     sx0, sy0 = max(bx - 2, 0), max(by - 2, 0)
-    sx1, sy1 = min(bx + bw + 2, small.shape[1]), min(by + bh + 2, small.shape[0])
+    sx1, sy1 = min(bx + bw + 2, sw), min(by + bh + 2, sh)
     x0, y0, x1, y1 = sx0 * f, sy0 * f, min(sx1 * f, w), min(sy1 * f, h)
     keep = np.zeros((sy1 - sy0, sx1 - sx0), np.uint8)
     cv2.drawContours(keep, [contour], 0, 1, thickness=cv2.FILLED, offset=(-sx0, -sy0))
@@ -353,6 +386,24 @@ def find_region(image: np.ndarray, *, polarity: str = "dark", threshold: float |
             or (x1 == w and mask[:, -1].any()) or (y1 == h and mask[-1].any())):
         return Region(None, threshold=t, reason="target touches the image border (cut off)")
     return Region(mask, x0, y0, t)
+
+
+def find_region(image: np.ndarray, *, polarity: str = "dark", threshold: float | None = None,
+                downscale: int | None = None, min_contrast: float = 16.0, similar_ratio: float = 0.5) -> Region:
+    """Segment the target (see the module docstring).  `image` must be uint8, grey or BGR(A).
+
+    downscale: the subsampling factor f (default: round(width/160), at least 1);
+    similar_ratio: refuse when the second-largest region has ≥ this fraction of the largest's area."""
+    seg = segment(image, polarity=polarity, threshold=threshold, downscale=downscale, min_contrast=min_contrast)
+    if seg.reason:
+        return Region(None, reason=seg.reason)
+    t, areas = seg.threshold, [c.area for c in seg.candidates]
+    if not areas or areas[0] <= 0:
+        return Region(None, threshold=t, reason=f"no {polarity} target region found (threshold {t:.0f})")
+    if len(areas) > 1 and areas[1] >= similar_ratio * areas[0]:
+        return Region(None, threshold=t, reason=f"ambiguous target: {len(areas)} regions, the two largest of "
+                                                f"similar size ({areas[0]:.0f} and {areas[1]:.0f} px)")
+    return region_of(image, seg, seg.candidates[0])
 
 
 def coverage_weights(grey: np.ndarray, mask: np.ndarray, polarity: str = "dark") -> np.ndarray:
@@ -450,20 +501,41 @@ def extract_features(image, intrinsics: CameraIntrinsics, *, polarity: str = "da
     size not matching the intrinsics, uniform, no/ambiguous/cut/too small (< min_area px)/isotropic
     region.  Raises ValueError only if `image` is not an image array at all.
     With lens distortion in `intrinsics` the frame is undistorted first (cv2.remap)."""
+    check_moment_options(order, weights)
+    image, reason = prepare_image(image, intrinsics)
+    if image is None:
+        return Features.invalid(reason)
+    region = find_region(image, polarity=polarity, threshold=threshold, downscale=downscale,
+                         min_contrast=min_contrast, similar_ratio=similar_ratio)
+    return region_features(image, region, intrinsics, polarity=polarity, min_area=min_area,
+                           min_anisotropy=min_anisotropy, order=order, corners=corners, weights=weights)
+
+
+def check_moment_options(order: int, weights: str) -> None:
+    """ValueError unless `order` is an integer in 3..MAX_ORDER and `weights` one of WEIGHTS."""
     if not (isinstance(order, int) and 3 <= order <= MAX_ORDER):
         raise ValueError(f"moment order must be an integer in 3..{MAX_ORDER}, got {order!r}")
     if weights not in WEIGHTS:
         raise ValueError(f"moment weights must be one of {WEIGHTS}, got {weights!r}")
+
+
+def prepare_image(image, intrinsics: CameraIntrinsics) -> tuple[np.ndarray | None, str]:
+    """(the uint8 image undistorted by `intrinsics`, "") or (None, reason) when unusable (`check_image`, or a
+    size other than the intrinsics'); ValueError if `image` is not an image array."""
     image, reason = check_image(image)
     if image is None:
-        return Features.invalid(reason)
+        return None, reason
     h, w = image.shape[:2]
     if (w, h) != (intrinsics.width, intrinsics.height):
-        return Features.invalid(f"image is {w}×{h} but the intrinsics are for "
-                                f"{intrinsics.width}×{intrinsics.height}")
-    image = intrinsics.undistort_image(image)
-    region = find_region(image, polarity=polarity, threshold=threshold, downscale=downscale,
-                         min_contrast=min_contrast, similar_ratio=similar_ratio)
+        return None, f"image is {w}×{h} but the intrinsics are for {intrinsics.width}×{intrinsics.height}"
+    return intrinsics.undistort_image(image), ""
+
+
+def region_features(image: np.ndarray, region: Region, intrinsics: CameraIntrinsics, *, polarity: str = "dark",
+                    min_area: float = 30.0, min_anisotropy: float = 0.02, order: int = 3, corners: bool = False,
+                    weights: str = "binary") -> Features:
+    """The features of a segmented `region` of the `prepare_image`d `image` (`extract_features`' options);
+    invalid with the region's reason when it has no mask."""
     if region.mask is None:
         return Features.invalid(region.reason, threshold=region.threshold)
     density = region.mask
