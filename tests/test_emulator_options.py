@@ -29,3 +29,12 @@ def test_help_says_what_the_command_is_for(command, capsys):
         build_parser().parse_args([command, "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert exit_.value.code == 0 and "without hardware" in out and "--unhomed" not in out
+
+
+def test_the_constants_stated_for_help_are_the_emulators():
+    from hal.cia402.bus import DEFAULT_NODE_IDS
+    from hal.powercube import emulator
+    from vservo.commands import emulate_powercube
+    from vservo.commands.rig_options import BUS_BACKENDS
+    assert emulate_powercube.WATCHDOG_TIMEOUT == emulator.WATCHDOG_TIMEOUT
+    assert BUS_BACKENDS["cia402"]["virtual_ids"] == list(DEFAULT_NODE_IDS)

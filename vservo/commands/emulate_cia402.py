@@ -15,10 +15,8 @@ import sys
 import threading
 import time
 
-from hal.cia402.bus import DEFAULT_NODE_IDS
-from hal.cia402.emulator import start_emulated_chain
 from vservo.cli import add_json_flag
-from vservo.commands.rig_options import add_bus_arguments, id_list
+from vservo.commands.rig_options import BUS_BACKENDS, add_bus_arguments, id_list
 
 DESCRIPTION = ("Serve emulated CiA 402 servo drives (CANopen, one node per joint) on a CAN bus until SIGINT or "
                "SIGTERM (or --duration), so that `vservo servo --backend cia402` or any CANopen master can be "
@@ -31,7 +29,7 @@ def register(sub):
                        description=DESCRIPTION)
     add_bus_arguments(p, "python-can interface, e.g. udp_multicast, socketcan, virtual "
                          "(default: python-can's configuration)")
-    p.add_argument("--nodes", type=id_list, default=list(DEFAULT_NODE_IDS), metavar="IDS",
+    p.add_argument("--nodes", type=id_list, default=list(BUS_BACKENDS["cia402"]["virtual_ids"]), metavar="IDS",
                    help="node ids in joint order, e.g. 2-8 or 2,3,4,5,6,7,8 (default 2-8)")
     p.add_argument("--eds", default=None, help="EDS file of the drives (default: the built-in one)")
     p.add_argument("--unreferenced", action="store_true", help="drives start unreferenced (need homing)")
@@ -46,6 +44,7 @@ def register(sub):
 def run(args):
     if args.duration is not None and not args.duration >= 0:
         raise ValueError(f"--duration {args.duration}: must be ≥ 0")
+    from hal.cia402.emulator import start_emulated_chain
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -24,11 +24,12 @@ import sys
 import threading
 import time
 
-import can
-
-from hal.powercube.emulator import WATCHDOG_TIMEOUT, EmulatedChain
 from vservo.cli import add_json_flag
 from vservo.commands.rig_options import add_bus_arguments, id_list
+
+#: The emulated modules' watchdog time, s (hal.powercube.emulator.WATCHDOG_TIMEOUT, stated here so that
+#: --help loads neither python-can nor the emulator; tests/test_emulator_options.py checks).
+WATCHDOG_TIMEOUT = 1.0
 
 DESCRIPTION = ("Serve a chain of emulated PowerCube modules (the Amtec/Schunk CAN protocol) on a CAN bus until "
                "SIGINT/SIGTERM, so that `vservo servo --backend powercube` can be tried without hardware, e.g. "
@@ -71,6 +72,9 @@ def run(args):
         raise ValueError(f"--duration {args.duration}: must be ≥ 0")
     if not args.watchdog_timeout >= 0:
         raise ValueError(f"--watchdog-timeout {args.watchdog_timeout}: must be ≥ 0 (0: no watchdog)")
+    import can
+
+    from hal.powercube.emulator import EmulatedChain
     config = _bus_config(args)
     try:
         resolved = can.util.load_config(config=dict(config))
