@@ -39,6 +39,26 @@ to 1/s px and a pixel's value is its coverage, as with a real sensor.  It costs 
 render time; corner detection on an aliased board is biased by up to ½ px along edges nearly
 parallel to the pixel rows or columns.
 
+Target look (`scene_target=`, `hal.sim.shapes`): "rectangle" (default, `target_size`, `target_color`),
+"arrow" (a non-symmetric planar arrow in the same bounding box and colour), or a fiducial tag
+"apriltag:FAMILY[:ID]" / "aruco:DICT[:ID]" (`tag_size` the black square's side; its white plate
+and black modules textured on the target plane; the target frame is then OpenCV's ArUco tag frame).
+
+Exact target (optional, `exact_target=True`; no calibration board): the target is drawn
+analytically over a pybullet render of everything else (the target hidden from it, the render at
+`supersample`).  Its plate and marks, planar polygons of known pose, are projected exactly (clipped
+at the near plane) and each canvas pixel's coverage c by them is its exact area
+(`hal.sim.coverage.polygon_coverage`), so that
+
+    I = B·(1 − c_plate) + P·(c_plate − c_marks) + M·c_marks
+
+with B the pybullet render, P and M the plate's and the marks' colours as TinyRenderer shades them
+(read from a 3×3 probe render straight above a point of each, once per target orientation: the
+shading depends on the face normal and the light, not the view).  An edge is then resolved to the
+exact area, better than a 4× supersampled render (to 1/16 of a pixel) at the cost of an aliased one.
+Whatever pybullet draws in front of the target (the arm, a distractor) is drawn behind it: keep
+them out of the target's line of sight.
+
 Images are rendered by the CPU TinyRenderer without shadows.  By default the table is
 fully transparent, which TinyRenderer skips, so the renderer's white background is the
 light table (the rasteriser's cost is per filled pixel: a 320×240 frame takes about
@@ -58,6 +78,8 @@ import numpy as np
 import pybullet as p
 from scipy.spatial.transform import Rotation
 
+from hal.sim.coverage import polygon_coverage
+from hal.sim.shapes import QUIET_MODULES, TargetLook, parse_scene_target
 from hal.sim.urdf import CAMERA_LINK, FLANGE_LINK, generate_urdf
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import DEFAULT_HAND_EYE, check_transform
@@ -211,7 +233,8 @@ class SimScene:
                  seed: int = 0, q0=HOME, near: float = 0.01, far: float = 3.0,
                  light_direction=(0.3, 0.2, 1.0), time_step: float = 1.0 / 240.0, gravity: bool = True,
                  distortion=(), board_image: np.ndarray | None = None, board_size=None, board_pose=None,
-                 supersample: int = 1):
+                 supersample: int = 1, scene_target: str = "rectangle", tag_size: float = 0.05,
+                 exact_target: bool = False):
         #: What rebuilds this scene's look elsewhere (`look_kwargs`): the constructor's arguments but the
         #: window and the effects, which a copy rendering for a camera process leaves out.
         self._look = {"intrinsics": intrinsics, "arm": arm, "hand_eye": hand_eye, "target_size": target_size,
@@ -219,7 +242,8 @@ class SimScene:
                       "distractors": distractors, "seed": seed, "q0": q0, "near": near, "far": far,
                       "light_direction": light_direction, "time_step": time_step, "gravity": gravity,
                       "distortion": distortion, "board_image": board_image, "board_size": board_size,
-                      "board_pose": board_pose, "supersample": supersample}
+                      "board_pose": board_pose, "supersample": supersample, "scene_target": scene_target,
+                      "tag_size": tag_size, "exact_target": exact_target}
         self._on_close: list = []
         self.arm = arm or PowerCube()
         self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
@@ -241,7 +265,15 @@ class SimScene:
         size = np.asarray(target_size, dtype=float)
         if size.shape != (2,) or not np.all(size > 0):
             raise ValueError(f"target_size must be two positive lengths (m), got {target_size}")
-        self.target_size = size
+        #: The target's look (`hal.sim.shapes.TargetLook`); `target_size` its bounding box.
+        self.look: TargetLook = parse_scene_target(scene_target, size, tag_size)
+        self.target_size = np.asarray(self.look.size, dtype=float)
+        if exact_target and board_image is not None:
+            raise ValueError("exact_target: not with a calibration board (the board lies over the target)")
+        self.exact_target = bool(exact_target)
+        self._near = float(near)
+        self._target_rgba = [*map(float, target_color), 1.0] if self.look.texture is None else [1.0, 1.0, 1.0, 1.0]
+        self._shading: tuple[bytes, np.ndarray, np.ndarray] | None = None  # (rotation, P, M) of `exact_target`
 
         self.client = p.connect(p.GUI if gui else p.DIRECT)
         if self.client < 0:
@@ -274,7 +306,10 @@ class SimScene:
         for link in (-1, 0):  # the base and the first module stand on the table: no contact there
             p.setCollisionFilterPair(self.robot_id, self.table_id, link, -1, 0, physicsClientId=c)
         half_t = (self.target_size[0] / 2, self.target_size[1] / 2, TARGET_THICKNESS / 2)
-        self.target_id = self._static_box(half_t, (0, 0, 0), (0, 0, 0, 1), target_color)
+        if self.look.spec == "rectangle":
+            self.target_id = self._static_box(half_t, (0, 0, 0), (0, 0, 0, 1), target_color)
+        else:
+            self.target_id = self._target_mesh(half_t, target_color)
         self.set_target_pose(DEFAULT_TARGET_POSE if target_pose is None else target_pose)
         layout = np.random.default_rng((seed, 1))  # its own stream: image noise does not depend on it
         self.distractor_ids = [self._distractor(layout) for _ in range(distractors)]
@@ -289,6 +324,36 @@ class SimScene:
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half_extents), physicsClientId=c)
         return p.createMultiBody(0.0, col, vis, list(position), list(quaternion), physicsClientId=c)
 
+    def _texture(self, image: np.ndarray, prefix: str) -> int:
+        """A pybullet texture of a uint8 grey or RGB image."""
+        fd, path = tempfile.mkstemp(suffix=".png", prefix=prefix)
+        try:
+            os.close(fd)
+            cv2.imwrite(path, image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            return p.loadTexture(path, physicsClientId=self.client)
+        finally:
+            os.unlink(path)
+
+    def _target_mesh(self, half_box, rgb) -> int:
+        """The arrow (a triangulated polygon) or the tag (a textured square) on the top face of a
+        collision box `half_box`: what pybullet draws of a target that is not the rectangle."""
+        c, top = self.client, TARGET_THICKNESS / 2
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half_box), physicsClientId=c)
+        if self.look.texture is None:  # the arrow: shaft (two triangles) and head, counter-clockwise from above
+            v = self.look.plate
+            vis = p.createVisualShape(p.GEOM_MESH, vertices=[[x, y, top] for x, y in v],
+                                      indices=[4, 5, 2, 4, 2, 3, 6, 0, 1], normals=[[0, 0, 1]] * len(v),
+                                      rgbaColor=self._target_rgba, physicsClientId=c)
+            return p.createMultiBody(0.0, col, vis, [0, 0, 0], [0, 0, 0, 1], physicsClientId=c)
+        hx, hy = self.target_size / 2
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=[[-hx, hy, top], [hx, hy, top], [hx, -hy, top], [-hx, -hy, top]],
+                                  indices=[0, 2, 1, 0, 3, 2], uvs=[[0, 1], [1, 1], [1, 0], [0, 0]],
+                                  normals=[[0, 0, 1]] * 4, physicsClientId=c)
+        body = p.createMultiBody(0.0, col, vis, [0, 0, 0], [0, 0, 0, 1], physicsClientId=c)
+        p.changeVisualShape(body, -1, textureUniqueId=self._texture(self.look.texture, "vservo-tag-"),
+                            rgbaColor=self._target_rgba, physicsClientId=c)
+        return body
+
     def _board(self, image, size, pose) -> None:
         """The calibration board: a textured quad (two triangles) of `size` metres (module doc).
         (TinyRenderer interpolates texture coordinates perspective-correctly: measured, splitting the
@@ -300,13 +365,7 @@ class SimScene:
         if size.shape != (2,) or not np.all(size > 0):
             raise ValueError(f"board_size must be two positive lengths (m) with board_image, got {size.tolist()}")
         c = self.client
-        fd, path = tempfile.mkstemp(suffix=".png", prefix="vservo-board-")
-        try:
-            os.close(fd)
-            cv2.imwrite(path, image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-            texture = p.loadTexture(path, physicsClientId=c)
-        finally:
-            os.unlink(path)
+        texture = self._texture(image, "vservo-board-")
         hx, hy = size / 2
         # corners top-left, top-right, bottom-right, bottom-left of the image; texture v = 1 is its top row
         vis = p.createVisualShape(p.GEOM_MESH, vertices=[[-hx, hy, 0], [hx, hy, 0], [hx, -hy, 0], [-hx, -hy, 0]],
@@ -400,8 +459,30 @@ class SimScene:
         if self.board_id is None:
             raise ValueError("this scene has no calibration board (SimScene(board_image=..., board_size=...))")
 
+    def _on_target(self, xy: np.ndarray) -> np.ndarray:
+        """Base-frame points (N, 3) of target-plane points (N, 2) (target frame, metres)."""
+        xy = np.asarray(xy, dtype=float)
+        return xy @ self._target_pose[:3, :2].T + self._target_pose[:3, 3]
+
+    def target_outline(self) -> np.ndarray:
+        """The target's plate outline in the base frame (N, 3), counter-clockwise about the normal:
+        the rectangle's 4 corners, the arrow's 7 vertices (tip first), a tag's white plate."""
+        return self._on_target(self.look.plate)
+
+    def tag_corners(self) -> np.ndarray:
+        """A tag target's black-square corners in the base frame (4, 3), ArUco order (`hal.sim.shapes`);
+        ValueError if the target is not a tag."""
+        return self._on_target(self.look.tag_corners())
+
+    def T_camera_target(self, camera_pose=None) -> np.ndarray:
+        """The target's pose in the camera frame (4×4; for a tag, T_camera_tag in OpenCV's ArUco frame),
+        from the eye-in-hand camera or `camera_pose` (T_base_camera)."""
+        T = self.camera_pose() if camera_pose is None else check_transform(camera_pose, "camera pose")
+        return np.linalg.inv(T) @ self._target_pose
+
     def target_corners(self) -> np.ndarray:
-        """The four top-face corners in the base frame (4, 3), counter-clockwise about the normal."""
+        """The four corners of the target's bounding box (its top face) in the base frame (4, 3),
+        counter-clockwise about the normal."""
         sx, sy = self.target_size / 2
         local = np.array([[sx, sy, 0, 1], [-sx, sy, 0, 1], [-sx, -sy, 0, 1], [sx, -sy, 0, 1]])
         return (local @ self._target_pose.T)[:, :3]
@@ -470,12 +551,100 @@ class SimScene:
         distortion), the same whichever effects are set."""
         view = self.view_matrix(camera_pose).T.ravel().tolist()  # column-major for OpenGL
         w, h = self._canvas_size
-        image = self._snapshot(self.supersample * w, self.supersample * h, view, self._proj)
+        if self.exact_target:
+            self._show_target(False)
+            try:
+                image = self._snapshot(self.supersample * w, self.supersample * h, view, self._proj)
+            finally:
+                self._show_target(True)
+        else:
+            image = self._snapshot(self.supersample * w, self.supersample * h, view, self._proj)
         if self.supersample > 1:
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        if self.exact_target:
+            image = self._draw_target(image, self.camera_pose() if camera_pose is None else camera_pose)
         if self._distortion is not None:
             image = self._distortion.apply(image)
         return image
+
+    # ------------------------------------------------------------------ exact target (module doc)
+    def _show_target(self, shown: bool) -> None:
+        rgba = self._target_rgba if shown else [*self._target_rgba[:3], 0.0]  # alpha 0: TinyRenderer skips it
+        p.changeVisualShape(self.target_id, -1, rgbaColor=rgba, physicsClientId=self.client)
+
+    def _probe(self, xy) -> np.ndarray:
+        """The RGB (3,) TinyRenderer draws at target-plane point xy: the centre of a 3×3 render
+        (f = 100 px) from 5 cm straight above it."""
+        T = self.camera_pose_above_target(0.05)
+        T[:3, 3] = self._on_target([xy])[0] + 0.05 * self._target_pose[:3, 2]
+        probe = CameraIntrinsics(100.0, 100.0, 1.0, 1.0, 3, 3)
+        proj = projection_matrix(probe, 0.01, 1.0).T.ravel().tolist()
+        return self._snapshot(3, 3, self.view_matrix(T).T.ravel().tolist(), proj)[1, 1].astype(np.float32)
+
+    def _target_shades(self) -> tuple[np.ndarray, np.ndarray]:
+        """(P, M): the plate's and the marks' colours as rendered, probed once per target orientation."""
+        key = self._target_pose[:3, :3].tobytes()
+        if self._shading is None or self._shading[0] != key:
+            look = self.look
+            if look.tag is None:
+                plate = self._probe((0.0, 0.0))  # inside the rectangle and the arrow's shaft
+                marks = plate
+            else:  # the quiet zone's middle, the black border's
+                s, m = look.tag_size, look.module
+                plate, marks = self._probe((0.0, s / 2 + QUIET_MODULES * m / 2)), self._probe((0.0, s / 2 - m / 2))
+            self._shading = (key, plate, marks)
+        return self._shading[1], self._shading[2]
+
+    def _projected(self, polygon: np.ndarray, T_ct: np.ndarray, k: CameraIntrinsics) -> np.ndarray | None:
+        """Pixels (N, 2) of a target-plane polygon seen with T_camera_target on canvas `k`, clipped to
+        the part in front of the near plane (Sutherland–Hodgman, one plane); None if nothing is."""
+        X = polygon @ T_ct[:3, :2].T + T_ct[:3, 3]
+        z, near = X[:, 2], self._near
+        if np.all(z >= near):
+            kept = X
+        else:
+            kept = []
+            for a, b, za, zb in zip(X, np.roll(X, -1, axis=0), z, np.roll(z, -1), strict=True):
+                if za >= near:
+                    kept.append(a)
+                if (za >= near) != (zb >= near):
+                    kept.append(a + (near - za) / (zb - za) * (b - a))
+            if len(kept) < 3:
+                return None
+            kept = np.array(kept)
+        return np.column_stack([k.fx * kept[:, 0] / kept[:, 2] + k.cx, k.fy * kept[:, 1] / kept[:, 2] + k.cy])
+
+    def _draw_target(self, image: np.ndarray, camera_pose) -> np.ndarray:
+        """The canvas render `image` (target hidden) with the target drawn at exact coverage (module doc)."""
+        k = self.intrinsics if self._distortion is None else self._distortion.canvas
+        T_ct = np.linalg.inv(check_transform(camera_pose, "camera pose")) @ self._target_pose
+        plate = self._projected(self.look.plate, T_ct, k)
+        if plate is None:
+            return image
+        lo = np.maximum(np.floor(plate.min(axis=0)).astype(int) - 1, 0)
+        hi = np.minimum(np.ceil(plate.max(axis=0)).astype(int) + 1, (k.width - 1, k.height - 1))
+        if np.any(hi < lo):
+            return image
+        (x0, y0), (w, h) = lo, hi - lo + 1
+        c_plate = polygon_coverage([plate], x0, y0, w, h)
+        c_marks = np.zeros_like(c_plate)
+        for mark in self.look.marks:  # each on its own box: the cost is the marks' area, not the tag's per mark
+            uv = self._projected(mark, T_ct, k)
+            if uv is None:
+                continue
+            a = np.maximum(np.floor(uv.min(axis=0)).astype(int) - 1, lo)
+            b = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + 1, hi)
+            if np.all(b >= a):
+                c_marks[a[1] - y0:b[1] - y0 + 1, a[0] - x0:b[0] - x0 + 1] += polygon_coverage(
+                    [uv], a[0], a[1], b[0] - a[0] + 1, b[1] - a[1] + 1)
+        c_marks = np.minimum(c_marks, c_plate)
+        P, M = self._target_shades()
+        out = image.copy()
+        roi = out[y0:y0 + h, x0:x0 + w].astype(np.float32)
+        cp, cm = c_plate[..., None].astype(np.float32), c_marks[..., None].astype(np.float32)
+        roi = roi * (1.0 - cp) + P * (cp - cm) + M * cm
+        out[y0:y0 + h, x0:x0 + w] = np.clip(np.rint(roi), 0, 255).astype(np.uint8)
+        return out
 
     def apply_effects(self, image: np.ndarray) -> np.ndarray:
         """The scene's effects (`ImageEffects`, drawing noise from its generator) applied to an
