@@ -2,7 +2,8 @@
 
 One iteration (`ServoPipeline.step`), the data flow of DESIGN.md:
 
-1. features  extract_features(image)                         (normalized moments, corners)
+1. features  extract_features(image), or target.measure(image)  (normalized moments, corners; a
+             `vservo.targets.Target` given to the pipeline acquires then tracks its target)
 2. control   v_c = −K L̂⁻¹ (s − s*)                           (camera body twist, `vservo.control`,
                                                                for the set `settings.features`)
 3. frames    V_f = Ad(T_flange_camera) v_c                    (flange body twist)
@@ -49,6 +50,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -60,6 +62,9 @@ from vservo.features import AlphaTracker, Features, extract_features
 from vservo.resolver import make_resolver
 from vservo.settings import DEFAULTS, RECORDED_FEATURES, TASKS, ServoSettings
 from vservo.visual_features import EXTRACTION
+
+if TYPE_CHECKING:
+    from vservo.targets import Target
 
 logger = logging.getLogger(__name__)
 
@@ -101,7 +106,7 @@ class ServoPipeline:
 
     def __init__(self, law: VisualServoLaw, intrinsics: CameraIntrinsics, resolver=None, *, dt: float = DEFAULTS.dt,
                  hand_eye=DEFAULT_HAND_EYE, arm: PowerCube | None = None, polarity: str = DEFAULTS.polarity,
-                 task: str = DEFAULTS.task):
+                 task: str = DEFAULTS.task, target: Target | None = None):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"control period dt must be a positive number of seconds, got {dt}")
         self.law, self.intrinsics, self.resolver = law, intrinsics, resolver
@@ -110,6 +115,7 @@ class ServoPipeline:
         self._flange_from_camera = adjoint(self.hand_eye)  # Ad(T_flange_camera), constant
         self.arm = arm or (resolver.arm if resolver is not None else PowerCube())
         self.polarity = polarity
+        self.target = target
         if task not in TASKS:
             raise ValueError(f"servo task {task!r}: choose one of {', '.join(TASKS)}")
         if task == "position" and not law.tilt_hold:
@@ -120,8 +126,11 @@ class ServoPipeline:
 
     def reset(self) -> None:
         """Start a new run: α is tracked afresh, the law's α branch and corner matching are set by the
-        next valid frame, and the next q with a step sets the tilt-hold reference."""
+        next valid frame, the next q with a step sets the tilt-hold reference, and a `target` acquires
+        again."""
         self._axis_reference = None
+        if self.target is not None:
+            self.target.reset()
         self._alpha = AlphaTracker()
         self.law.reset()
         self._warned = False
@@ -143,8 +152,12 @@ class ServoPipeline:
     def step(self, image, q=None) -> IterationRecord:
         """One iteration on `image`; with q (7,) and a resolver, also the base twist and joint step."""
         t0 = time.perf_counter()
-        f = extract_features(image, self.intrinsics, polarity=self.polarity, order=self.law.order, corners=True,
-                             weights=self.law.weights)
+        if self.target is None:
+            f = extract_features(image, self.intrinsics, polarity=self.polarity, order=self.law.order, corners=True,
+                                 weights=self.law.weights)
+        else:
+            f = self.target.measure(image, self.intrinsics, order=self.law.order, corners=True,
+                                    weights=self.law.weights)
         if f.valid:  # α is an axis (mod π): unwrapped across frames, so records do not jump
             f = replace(f, alpha=self._alpha.update(f.alpha))
         t1 = time.perf_counter()
