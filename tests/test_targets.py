@@ -1,8 +1,6 @@
 """vservo.targets: specs, region tracking among clutter, ROI/reference acquisition, lost frames, dots:N,
 tags (with a stand-in for vservo.markers' detector)."""
 import math
-import sys
-import types
 
 import cv2
 import numpy as np
@@ -172,7 +170,7 @@ def test_polarity_argument_fills_a_spec_without_one():
 @pytest.mark.parametrize("spec, kwargs, match", [
     ("blob", {}, "unknown kind"), ("", {}, "target spec"), ("region:grey", {}, "region\\[:dark\\|light\\]"),
     ("region:dark:x", {}, "expected"), ("dots", {}, "number of dots"), ("dots:2", {}, "3 ≤ N"),
-    ("dots:x", {}, "number of dots"), ("apriltag", {}, "FAMILY"), ("apriltag:99h9", {}, "unknown apriltag family"),
+    ("dots:x", {}, "number of dots"), ("apriltag", {}, "FAMILY"), ("apriltag:99h9", {}, "unknown apriltag family '99h9'"),
     ("apriltag:36h11:-1", {}, "non-negative"), ("apriltag:36h11:587", {}, "ids 0–586"),
     ("aruco:5X5_1000x", {}, "unknown aruco dictionary"), ("aruco:APRILTAG_36h11", {}, "named apriltag"),
     ("region:dark", {"polarity": "light"}, "polarity given"), ("region", {"tag_size": 0.05}, "tag size applies"),
@@ -187,32 +185,21 @@ def test_bad_specs_are_refused_by_name(spec, kwargs, match):
 
 @pytest.fixture
 def fake_markers(monkeypatch):
-    """A stand-in for vservo.markers: detect_tags returns the tags set in `fake.tags`; tag_features gives the
-    quadrilateral's Features (as the real one does, via the exact polygon moments)."""
-    from vservo.targets import polygon_features
-    fake = types.ModuleType("vservo.markers")
-    fake.tags, fake.calls = [], []
-
-    class Tag:
-        def __init__(self, tag_id, corners, T=None):
-            self.id, self.corners_px, self.T_camera_tag = tag_id, np.asarray(corners, float), T
+    """vservo.markers with detect_tags returning the tags set in `markers.tags` (its calls in `markers.calls`)."""
+    markers = pytest.importorskip("vservo.markers")
+    monkeypatch.setattr(markers, "tags", [], raising=False)
+    monkeypatch.setattr(markers, "calls", [], raising=False)
 
     def detect_tags(image, kind, family, *, intrinsics=None, tag_size=None):
-        fake.calls.append((kind, family, tag_size))
-        return list(fake.tags)
+        markers.calls.append((kind, family, tag_size))
+        return list(markers.tags)
 
-    def tag_features(tag, intrinsics, order=3, corners=True):
-        return polygon_features(tag.corners_px, intrinsics, order, min_anisotropy=0.0)
-
-    fake.Tag, fake.detect_tags, fake.tag_features = Tag, detect_tags, tag_features
-    monkeypatch.setitem(sys.modules, "vservo.markers", fake)
-    import vservo
-    monkeypatch.setattr(vservo, "markers", fake, raising=False)
-    return fake
+    monkeypatch.setattr(markers, "detect_tags", detect_tags)
+    return markers
 
 
 def _square(c, s=20.0):
-    return [(c[0] - s, c[1] - s), (c[0] + s, c[1] - s), (c[0] + s, c[1] + s), (c[0] - s, c[1] + s)]
+    return np.array([(c[0] - s, c[1] - s), (c[0] + s, c[1] - s), (c[0] + s, c[1] + s), (c[0] - s, c[1] + s)])
 
 
 def test_tag_target_locks_on_the_only_tag_then_follows_its_id(fake_markers):
@@ -241,3 +228,23 @@ def test_tag_target_several_tags_need_an_id_roi_or_reference(fake_markers):
     ref = Features(0.0, 0.0, 0.01, 0.0, tag_id=5)
     assert TagTarget("aruco", "4X4_50", reference=ref).measure(image, INTR).tag_id == 5
     assert not parse_target("aruco:4X4_50:9").measure(image, INTR).valid
+
+
+def test_a_rendered_tag_is_found_with_its_corners_and_pose():
+    """A rendered AprilTag (vservo.markers.render_tag) pasted at a known place: its id, corners within 0.3 px,
+    the depth of its pose from the tag size; a second tag in view then needs the ID."""
+    markers = pytest.importorskip("vservo.markers")
+    image = np.full((240, 320), 160, np.uint8)
+    tile = markers.render_tag("apriltag", "36h11", 3, 80)
+    q = (tile.shape[0] - 80) // 2
+    image[40:40 + tile.shape[0], 60:60 + tile.shape[1]] = tile
+    f = parse_target("apriltag:36h11", tag_size=0.05).measure(image, INTR)
+    assert f.valid and f.tag_id == 3, f.reason
+    x0, y0 = 60 + q - 0.5, 40 + q - 0.5
+    truth = np.array([[x0, y0], [x0 + 80, y0], [x0 + 80, y0 + 80], [x0, y0 + 80]])
+    assert np.abs(f.corners_px - truth).max() < 0.3
+    assert f.T_camera_target[2, 3] == pytest.approx(INTR.fx * 0.05 / 80, rel=0.01)
+    other = markers.render_tag("apriltag", "36h11", 7, 60)
+    image[130:130 + other.shape[0], 200:200 + other.shape[1]] = other
+    assert "ids 3, 7" in parse_target("apriltag:36h11").measure(image, INTR).reason
+    assert parse_target("apriltag:36h11:7").measure(image, INTR).tag_id == 7

@@ -451,27 +451,24 @@ class TagTarget:
 
 
 def _tag_family(kind: str, family: str, spec: str) -> str:
-    import cv2
-    name = f"DICT_APRILTAG_{family}" if kind == "apriltag" else f"DICT_{family.upper()}"
-    if kind == "aruco" and family.upper().startswith("APRILTAG"):
+    """The family as `vservo.markers` spells it (APRILTAG_FAMILIES / ARUCO_FAMILIES, matched regardless of case)."""
+    from vservo import markers
+    names = markers.APRILTAG_FAMILIES if kind == "apriltag" else markers.ARUCO_FAMILIES
+    for name in names:
+        if name.lower() == family.lower():
+            return name
+    if kind == "aruco" and family.lower().startswith("apriltag"):
         raise ValueError(f"target {spec!r}: AprilTag dictionaries are named apriltag:FAMILY (e.g. apriltag:36h11)")
-    if not hasattr(cv2.aruco, name):
-        known = sorted(n[len("DICT_"):] for n in dir(cv2.aruco) if n.startswith("DICT_"))
-        if kind == "apriltag":
-            known = [n[len("APRILTAG_"):] for n in known if n.startswith("APRILTAG_")]
-        else:
-            known = [n for n in known if not n.startswith("APRILTAG_")]
-        raise ValueError(f"target {spec!r}: unknown {kind} {'family' if kind == 'apriltag' else 'dictionary'} "
-                         f"{family!r} (one of {', '.join(known)})")
-    return family if kind == "apriltag" else family.upper()
+    what = "family" if kind == "apriltag" else "dictionary"
+    raise ValueError(f"target {spec!r}: unknown {kind} {what} {family!r} (one of {', '.join(sorted(names))})")
 
 
 def _tag_id(kind: str, family: str, text: str, spec: str) -> int:
-    import cv2
+    """The ID of a tag spec: an integer within the dictionary's ids."""
+    from vservo import markers
     if not text.isdigit():
         raise ValueError(f"target {spec!r}: the tag ID must be a non-negative integer, got {text!r}")
-    name = f"DICT_APRILTAG_{family}" if kind == "apriltag" else f"DICT_{family}"
-    size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0]
+    size = markers.dictionary(kind, family).bytesList.shape[0]
     if int(text) >= size:
         raise ValueError(f"target {spec!r}: the {kind}:{family} dictionary has ids 0–{size - 1}, got {text}")
     return int(text)
