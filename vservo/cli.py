@@ -61,6 +61,7 @@ COMMANDS = {
     "calibrate": ("calibrate", "camera intrinsics or hand-eye mount from images of a calibration board"),
     "capture": ("capture", "record calibration views (images + flange poses) or the desired image"),
     "features": ("features", "image-moment features (centroid, area, orientation) of one image"),
+    "track": ("track", "run the target tracking alone on images, a video or a camera, frame by frame"),
     "reach": ("reach", "move the flange from a start to a goal point, printing the error per step"),
     "evaluate": ("evaluate", "statistics of every resolver over random start/goal pairs in the cube"),
     "train": ("train", "train the fuzzy critic by SNAC (Riccati start) and save it as .npz"),
