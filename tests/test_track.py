@@ -189,6 +189,9 @@ class ScriptedCamera:
         self.k += 1
         return Frame(scene(self.k - 1), 0.0, self.k - 1)
 
+    def close(self):
+        self.k = self.n
+
 
 def test_a_stop_signal_or_a_lost_camera_ends_the_stream_with_the_frames_so_far():
     def target():
@@ -209,3 +212,58 @@ def test_track_help_imports_no_numerical_library():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     loaded = set(json.loads(run.stderr.splitlines()[-1]))
     assert not loaded & {"numpy", "cv2", "matplotlib", "tqdm"}, sorted(loaded & {"numpy", "cv2", "matplotlib"})
+
+
+def test_a_video_file_is_tracked_frame_by_frame(capsys, tmp_path):
+    path = tmp_path / "moving.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (W, H))
+    for k in range(FRAMES):
+        writer.write(scene(k))
+    writer.release()
+    doc = run_json(capsys, path, "--roi", ROI)
+    assert [r["valid"] for r in doc["frames"]] == [k != LOST for k in range(FRAMES)]
+    assert all(r["file"] is None for r in doc["frames"])
+    assert np.allclose(doc["frames"][-1]["centroid_px"], target_truth(FRAMES - 1)[:2], atol=0.5)
+
+
+def test_a_tag_gives_its_id_corners_and_pose(capsys, tmp_path):
+    from vservo.markers import render_tag
+    tag = render_tag("apriltag", "36h11", 3, 80)          # the black square 80 px, a white quiet zone around
+    q = (tag.shape[0] - 80) // 2
+    x0s = (40, 44, None, 48)                               # the black square's left column; None: no tag
+    for k, x0 in enumerate(x0s):
+        image = np.full((160, 200), 255, np.uint8)
+        if x0 is not None:
+            image[40 - q:40 - q + tag.shape[0], x0 - q:x0 - q + tag.shape[1]] = tag
+        cv2.imwrite(str(tmp_path / f"tag{k}.png"), image)
+    csv_path = tmp_path / "tag.csv"
+    doc = run_json(capsys, tmp_path, "--target", "apriltag:36h11", "--intrinsics", "200,200,99.5,79.5",
+                   "--tag-size", 0.05, "--csv", csv_path)
+    rows = doc["frames"]
+    assert [r["valid"] for r in rows] == [True, True, False, True] and "not in view" in rows[2]["reason"]
+    z = 200 * 0.05 / 80                                    # f·size/side: 0.125 m
+    for r, x0 in zip(rows, x0s):
+        if x0 is None:
+            assert r["T_camera_tag"] is None and r["corners_px"] is None and r["tag_id"] is None
+            continue
+        assert r["tag_id"] == 3 and len(r["corners_px"]) == 4
+        u = x0 + 39.5                                      # the square spans pixels x0 … x0 + 79
+        assert np.allclose(np.mean(r["corners_px"], axis=0), (u, 79.5), atol=0.3)
+        T = np.array(r["T_camera_tag"])
+        assert T[2, 3] == pytest.approx(z, rel=0.01) and T[0, 3] == pytest.approx((u - 99.5) * z / 200, abs=5e-4)
+    with open(csv_path, newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert float(table[0]["t_z"]) == pytest.approx(z, rel=0.01) and table[0]["tag_id"] == "3"
+    assert table[2]["t_z"] == "" and table[0]["u4"] != ""
+
+
+@pytest.mark.parametrize("end, status, said", [(Stopped(2), 130, "ended: interrupted"),
+                                               (CameraLost("camera 0: no fresh frame within 1 s"), 1,
+                                                "ended: camera lost: camera 0: no fresh frame")])
+def test_a_live_stream_cut_short_keeps_its_outputs_and_says_why(capsys, tmp_path, monkeypatch, end, status, said):
+    monkeypatch.setattr(track_cmd, "_open_source", lambda source, intrinsics, limits: ScriptedCamera(3, end))
+    out = tmp_path / "live.csv"
+    assert main(["track", "0", "--roi", ROI, "--csv", str(out)]) == status
+    assert said in capsys.readouterr().out
+    with open(out, newline="") as fh:
+        assert len(list(csv.reader(fh))) == 1 + 3            # complete: the three frames seen

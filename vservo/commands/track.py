@@ -259,7 +259,7 @@ def plot(path, rows: list[dict], title: str) -> None:
         axes[0].plot(lost, np.full(len(lost), low), "|", color="red", ms=12, label=f"lost ({len(lost)})")
     axes[0].set(ylabel="px", title=f"{title}: centroid")
     axes[1].plot(k, series(lambda r: r["area_px"]), label="area")
-    axes[1].set(ylabel="px²", title="area")
+    axes[1].set(ylabel="pixels", title="area")
     axes[2].plot(k, series(lambda r: r["alpha_deg"]), label="α")
     axes[2].set(xlabel="frame", ylabel="°", title="orientation α")
     bottom_xlabel(axes)
@@ -312,12 +312,28 @@ def _track_video(path, intrinsics, polarity: str):
             else:
                 state = f"frame {r['index']}  LOST: {r['reason']}"
             scale = max(0.3, out.shape[1] / 800)
-            height = int(16 * scale / 0.4)
-            width = cv2.getTextSize(state, _FONT, scale, 1)[0][0] + 8
-            out[:height + 4, :width] >>= 1           # darkened behind the text
-            cv2.putText(out, state, (4, height - 2), _FONT, scale, TEXT if record.valid else LOST, 1, cv2.LINE_8)
+            step = int(16 * scale / 0.4)
+            lines = _wrap(state, out.shape[1] - 8, lambda t: cv2.getTextSize(t, _FONT, scale, 1)[0][0])
+            width = max(cv2.getTextSize(line, _FONT, scale, 1)[0][0] for line in lines) + 8
+            out[:step * len(lines) + 4, :width] >>= 1           # darkened behind the text
+            for i, line in enumerate(lines):
+                cv2.putText(out, line, (4, step * (i + 1) - 2), _FONT, scale, TEXT if record.valid else LOST, 1,
+                            cv2.LINE_8)
 
     return TrackVideo()
+
+
+def _wrap(text: str, width: int, measure) -> list[str]:
+    """`text` in lines of at most `width` (as `measure(line)` gives it), broken between words; a word
+    wider than `width` gets a line of its own."""
+    lines: list[str] = []
+    for word in text.split(" "):
+        candidate = f"{lines[-1]} {word}" if lines else word
+        if lines and measure(candidate) <= width:
+            lines[-1] = candidate
+        else:
+            lines.append(word)
+    return lines
 
 
 class _Record:
