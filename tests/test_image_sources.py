@@ -147,3 +147,11 @@ def test_empty_or_missing_sources_and_bad_options(tmp_path):
         OpenCVCamera(tmp_path)
     with hal.open_camera(str(tmp_path), timeout=0.5, open_timeout=1.0) as cam:   # a live source's options
         assert len(cam) == 1
+
+
+def test_the_image_sources_import_nothing_from_vservo():
+    import subprocess
+    import sys
+    code = "import sys, hal.image_sequence, hal.opencv_camera; print(' '.join(sys.modules))"
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert not [m for m in loaded if m == "vservo" or m.startswith("vservo.")]

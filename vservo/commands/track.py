@@ -16,11 +16,11 @@ are only as good as them); a region or dots target without them is measured with
 
 Per frame (JSON "frames", CSV rows): index (the source's frame count; gaps are frames a live camera
 dropped), file (image sequences), valid, reason (null when valid), centroid_px [u, v], area_px (m00),
-alpha_deg, symmetric, tag_id, corners_px ([[u, v], …]: a tag's corners or a region's quadrilateral,
-pixels of the undistorted image), T_camera_tag (4×4, m; with --tag-size).  Missing values are null in
-JSON (strict: `vservo.cli.dumps`), empty CSV cells.  The summary: frames, valid, lost, lost_frames,
-lost_reasons (reason → count), fps (frames per second of wall time, reading included), measure_ms
-(median time of one measurement), how the stream ended.
+alpha_deg, symmetric, tag_id, corners_px ([[u, v], …]: a tag's corners (pixels of the image as read),
+the dots' centres or a region's quadrilateral (pixels of the undistorted image)), T_camera_tag (4×4, m;
+with --tag-size).  Missing values are null in JSON (strict: `vservo.cli.dumps`), empty CSV cells.  The
+summary: frames, valid, lost, lost_frames, lost_reasons (reason → count), fps (frames per second of wall
+time, reading included), measure_ms (median time of one measurement), how the stream ended.
 
 `--video` draws each frame with the target's outline and corners, its centroid, its track (the last
 `TRAIL` centroids) and, on a lost frame, the reason (`vservo.annotate.RunVideo`'s drawing, at
@@ -121,8 +121,9 @@ def _num(v) -> float | None:
 
 
 def _corners_px(f, intr):
-    """The target's points in pixels: `corners_px` when the target gives them, else its normalized
-    `corners` mapped by u = f_x x + c_x, v = f_y y + c_y; None when it has neither."""
+    """The target's points in pixels: `corners_px` when the target gives them (a tag's: in the image as
+    read), else its normalized `corners` mapped by u = f_x x + c_x, v = f_y y + c_y (the undistorted
+    image); None when it has neither."""
     import numpy as np
     px = getattr(f, "corners_px", None)
     if px is None and getattr(f, "corners", None) is not None:
@@ -337,11 +338,18 @@ def _wrap(text: str, width: int, measure) -> list[str]:
 
 
 class _Record:
-    """What RunVideo.annotate reads of a frame (index, features, valid) and the row."""
+    """What RunVideo.annotate reads of a frame (index, features, valid), the row, and the corners to draw
+    in pixels of the undistorted image RunVideo draws on (from the normalized `corners` when known: a
+    tag's `corners_px` are those of the image as read)."""
 
-    def __init__(self, row: dict, features):
+    def __init__(self, row: dict, features, intrinsics):
         self.row, self.features, self.index = row, features, row["index"]
-        self.valid, self.corners_px = row["valid"], row["corners_px"]
+        self.valid = row["valid"]
+        if getattr(features, "corners", None) is not None:
+            self.corners_px = [[intrinsics.fx * x + intrinsics.cx, intrinsics.fy * y + intrinsics.cy]
+                               for x, y in features.corners]
+        else:
+            self.corners_px = row["corners_px"]
 
 
 # ---------------------------------------------------------------------------- the command
@@ -395,7 +403,7 @@ def run(args) -> dict:
         with _progress(total) as bar:
             def on_frame(frame, features, row):
                 if video is not None:
-                    video.add(frame.image, _Record(row, features))
+                    video.add(frame.image, _Record(row, features, intr))
                 bar.update(1)
             run_ = track(camera, target, max_frames=args.max_frames, on_frame=on_frame)
     finally:
