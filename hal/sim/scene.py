@@ -59,6 +59,10 @@ exact area, better than a 4× supersampled render (to 1/16 of a pixel) at the co
 Whatever pybullet draws in front of the target (the arm, a distractor) is drawn behind it: keep
 them out of the target's line of sight.
 
+Clutter (optional, `clutter=True`, `hal.sim.clutter`, laid out from `seed`): a textured table patch
+around the target, dark distractors of the target's size class on it, and a tool always in the
+image's bottom-right corner (`occluded`); a textured table costs a full-frame fill (see below).
+
 Images are rendered by the CPU TinyRenderer without shadows.  By default the table is
 fully transparent, which TinyRenderer skips, so the renderer's white background is the
 light table (the rasteriser's cost is per filled pixel: a 320×240 frame takes about
@@ -78,6 +82,7 @@ import numpy as np
 import pybullet as p
 from scipy.spatial.transform import Rotation
 
+from hal.sim import clutter as _clutter
 from hal.sim.coverage import polygon_coverage
 from hal.sim.shapes import QUIET_MODULES, TargetLook, parse_scene_target
 from hal.sim.urdf import CAMERA_LINK, FLANGE_LINK, generate_urdf
@@ -234,7 +239,7 @@ class SimScene:
                  light_direction=(0.3, 0.2, 1.0), time_step: float = 1.0 / 240.0, gravity: bool = True,
                  distortion=(), board_image: np.ndarray | None = None, board_size=None, board_pose=None,
                  supersample: int = 1, scene_target: str = "rectangle", tag_size: float = 0.05,
-                 exact_target: bool = False):
+                 exact_target: bool = False, clutter: bool = False):
         #: What rebuilds this scene's look elsewhere (`look_kwargs`): the constructor's arguments but the
         #: window and the effects, which a copy rendering for a camera process leaves out.
         self._look = {"intrinsics": intrinsics, "arm": arm, "hand_eye": hand_eye, "target_size": target_size,
@@ -243,7 +248,7 @@ class SimScene:
                       "light_direction": light_direction, "time_step": time_step, "gravity": gravity,
                       "distortion": distortion, "board_image": board_image, "board_size": board_size,
                       "board_pose": board_pose, "supersample": supersample, "scene_target": scene_target,
-                      "tag_size": tag_size, "exact_target": exact_target}
+                      "tag_size": tag_size, "exact_target": exact_target, "clutter": clutter}
         self._on_close: list = []
         self.arm = arm or PowerCube()
         self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
@@ -274,6 +279,12 @@ class SimScene:
         self._near = float(near)
         self._target_rgba = [*map(float, target_color), 1.0] if self.look.texture is None else [1.0, 1.0, 1.0, 1.0]
         self._shading: tuple[bytes, np.ndarray, np.ndarray] | None = None  # (rotation, P, M) of `exact_target`
+        self.clutter = bool(clutter)
+        self.clutter_ids: list[int] = []
+        self.distractor_outlines: list[np.ndarray] = []  # clutter distractors, target-frame metres
+        w, h = self.intrinsics.width, self.intrinsics.height
+        self.tool_outline = _clutter.TOOL * (w, h) - 0.5 if self.clutter else None  # image pixels
+        self._tool = polygon_coverage([self.tool_outline], 0, 0, w, h)[..., None].astype(np.float32) if clutter else None
 
         self.client = p.connect(p.GUI if gui else p.DIRECT)
         if self.client < 0:
@@ -313,6 +324,40 @@ class SimScene:
         self.set_target_pose(DEFAULT_TARGET_POSE if target_pose is None else target_pose)
         layout = np.random.default_rng((seed, 1))  # its own stream: image noise does not depend on it
         self.distractor_ids = [self._distractor(layout) for _ in range(distractors)]
+        if self.clutter:
+            self._build_clutter(np.random.default_rng((seed, 2)))
+
+    def _flat_mesh(self, outline: np.ndarray, z: float, rgba, uvs=None) -> int:
+        """A visual-only convex polygon (target-frame outline (N, 2), counter-clockwise) at height z of the
+        target frame as built (a fan from its first vertex, facing +z)."""
+        n = len(outline)
+        kw = {"uvs": uvs} if uvs is not None else {}
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=[[x, y, z] for x, y in outline],
+                                  indices=[k for i in range(1, n - 1) for k in (0, i, i + 1)],
+                                  normals=[[0, 0, 1]] * n, rgbaColor=list(rgba), physicsClientId=self.client, **kw)
+        T = self._target_pose
+        return p.createMultiBody(0.0, -1, vis, T[:3, 3].tolist(), _quaternion(T[:3, :3]), physicsClientId=self.client)
+
+    def _build_clutter(self, rng: np.random.Generator) -> None:
+        """The textured table patch and the distractors of `hal.sim.clutter`, visual only (no collision)."""
+        h = _clutter.PATCH / 2
+        patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+        table = self._flat_mesh(patch, -TARGET_THICKNESS + 2e-4, [1, 1, 1, 1], uvs=[[0, 0], [1, 0], [1, 1], [0, 1]])
+        p.changeVisualShape(table, -1, textureUniqueId=self._texture(_clutter.noise_texture(rng), "vservo-table-"),
+                            physicsClientId=self.client)
+        self.clutter_ids = [table]
+        for d in _clutter.distractor_layout(rng, self.look.plate):
+            self.clutter_ids.append(self._flat_mesh(d.outline, -TARGET_THICKNESS / 2, [d.grey] * 3 + [1.0]))
+            self.distractor_outlines.append(d.outline)
+
+    def occluded(self, uv, margin: float = 0.0) -> np.ndarray:
+        """Whether each pixel of `uv` (N, 2) lies within `margin` px of the clutter's tool (`hal.sim.clutter`);
+        all False without clutter."""
+        uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        if self.tool_outline is None:
+            return np.zeros(len(uv), bool)
+        contour = self.tool_outline.astype(np.float32).reshape(-1, 1, 2)
+        return np.array([cv2.pointPolygonTest(contour, (float(u), float(v)), True) >= -margin for u, v in uv])
 
     def _static_box(self, half_extents, position, quaternion, rgb) -> int:
         """A fixed box of colour rgb; rgb None: fully transparent, which TinyRenderer skips."""
@@ -565,6 +610,8 @@ class SimScene:
             image = self._draw_target(image, self.camera_pose() if camera_pose is None else camera_pose)
         if self._distortion is not None:
             image = self._distortion.apply(image)
+        if self._tool is not None:  # the tool in the camera's view, at exact coverage
+            image = np.rint(image * (1.0 - self._tool) + _clutter.TOOL_GREY * self._tool).astype(np.uint8)
         return image
 
     # ------------------------------------------------------------------ exact target (module doc)

@@ -17,7 +17,9 @@ whichever trials ran before it, in whichever process — so trials can run side 
 
 Scenarios change what the camera sees during a trial: `effects` (noise σ = 6 grey levels,
 blur σ = 1 px, lighting gain 1 → 0.7 from iteration 6), `dropout` (the target leaves the
-view for iterations 5–8, then comes back).
+view for iterations 5–8, then comes back), `clutter` (the scene's clutter, `SimScene(clutter=True)`:
+a textured table, dark distractors of the target's size class, a tool in the image's corner; plus a light
+gradient, `ImageEffects.gradient` = 0.25: ±32 grey levels across the image).
 With the camera in the loop of hardware (`SimCamera` following a chain's `joints`) the target's
 moves show one frame later (`hal.sim.camera`); lighting, blur and noise from the same frame.
 
@@ -45,11 +47,14 @@ class Scenario:
     blur_sigma: float = 0.0
     lighting_change: tuple[int, float] | None = None   # (from iteration, gain)
     dropout: tuple[int, int] | None = None              # iterations [first, last] without the target
+    clutter: bool = False                               # the scene must have been built with clutter=True
+    gradient: float = 0.0                               # `ImageEffects.gradient` from frame 0
 
 
 SCENARIOS = {"clean": Scenario(),
              "effects": Scenario(noise_std=6.0, blur_sigma=1.0, lighting_change=(6, 0.7)),
-             "dropout": Scenario(dropout=(5, 8))}
+             "dropout": Scenario(dropout=(5, 8)),
+             "clutter": Scenario(clutter=True, gradient=0.25)}
 
 
 #: The largest start distribution drawn: offset m, roll and tilt degrees.
@@ -85,6 +90,8 @@ class ScenarioCamera:
     def __init__(self, camera: SimCamera, scenario: Scenario):
         self.camera, self.scenario = camera, scenario
         self.scene = camera.scene
+        if scenario.clutter and not self.scene.clutter:
+            raise ValueError("scenario clutter: the scene must be built with SimScene(clutter=True)")
         self.intrinsics = camera.intrinsics
         self._target = self.scene.target_pose()
         self.index = 0
@@ -93,7 +100,8 @@ class ScenarioCamera:
         """Back to frame 0: the scenario's effects at full lighting, the target in place; a camera
         in the loop of hardware returns no frame from before (`SimCamera.discard_frames`)."""
         self.index = 0
-        self.scene.set_effects(noise_std=self.scenario.noise_std, blur_sigma=self.scenario.blur_sigma, gain=1.0)
+        self.scene.set_effects(noise_std=self.scenario.noise_std, blur_sigma=self.scenario.blur_sigma, gain=1.0,
+                               gradient=self.scenario.gradient)
         self.scene.set_target_pose(self._target)
         self.camera.discard_frames()
 
@@ -118,6 +126,14 @@ def _in_view(uv: np.ndarray, k) -> bool:
     """Every pixel of `uv` at least VIEW_MARGIN_PX inside the image of `k`."""
     return bool((uv.min(axis=0) >= VIEW_MARGIN_PX).all() and uv[:, 0].max() <= k.width - 1 - VIEW_MARGIN_PX
                 and uv[:, 1].max() <= k.height - 1 - VIEW_MARGIN_PX)
+
+
+def _outline_points(scene: SimScene, step: float = 0.002) -> np.ndarray:
+    """The target's outline (base frame) sampled every ≤ `step` m."""
+    v = scene.target_outline()
+    out = [a + np.linspace(0.0, 1.0, max(1, int(np.ceil(np.linalg.norm(b - a) / step))), endpoint=False)[:, None] * (b - a)
+           for a, b in zip(v, np.roll(v, -1, axis=0), strict=True)]
+    return np.concatenate(out)
 
 
 class SimTrials:
@@ -156,7 +172,8 @@ class SimTrials:
 
     def draw_start(self, attempts: int = 200) -> np.ndarray:
         """A start configuration (module doc), the whole target in view: in the image the lens makes and,
-        for a scene with distortion, in the undistorted one the pipeline sees."""
+        for a scene with distortion, in the undistorted one the pipeline sees; with clutter, clear of the
+        tool in the image (`SimScene.occluded`) by VIEW_MARGIN_PX."""
         scene, s, rng, k = self.scene, self.starts, self._rng, self.scene.intrinsics
         T_d = self.desired_pose
         for _ in range(attempts):
@@ -174,7 +191,8 @@ class SimTrials:
                 continue
             scene.set_configuration(q)
             corners = scene.target_corners()
-            if all(_in_view(scene.project(corners, distorted=d), k) for d in (True, False)):
+            if all(_in_view(scene.project(corners, distorted=d), k) for d in (True, False)) and not (
+                    scene.clutter and scene.occluded(scene.project(_outline_points(scene)), VIEW_MARGIN_PX).any()):
                 return q
         raise RuntimeError(f"no start with the target in view after {attempts} draws")
 
