@@ -1,6 +1,7 @@
-"""A folder of images or a printf file pattern as a `rigmodel.camera.Camera` (`ImageSequenceCamera`).
+"""A folder of images, a printf file pattern or one image as a `rigmodel.camera.Camera` (`ImageSequenceCamera`).
 
 Which files, in which order:
+- one image file (a suffix of `IMAGE_SUFFIXES`): a sequence of one frame;
 - a folder: every file whose suffix OpenCV's `imread` decodes (`IMAGE_SUFFIXES`, any case; hidden
   files, such as macOS's "._img.png", left out), in natural order of their names (`natural_key`:
   runs of digits compare as numbers, so img2 < img10; the rest compares case-folded; ties by the
@@ -78,10 +79,12 @@ def is_pattern(source) -> bool:
 
 
 def is_image_source(source) -> bool:
-    """Whether `source` names an image sequence: an existing folder, or a printf pattern (`is_pattern`)."""
+    """Whether `source` names an image sequence: an existing folder, an image file (`IMAGE_SUFFIXES`), or a
+    printf pattern (`is_pattern`)."""
     if isinstance(source, bool) or not isinstance(source, (str, os.PathLike)):
         return False
-    return Path(os.fspath(source)).is_dir() or is_pattern(source)
+    path = Path(os.fspath(source))
+    return path.is_dir() or path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES or is_pattern(source)
 
 
 def _pattern_regex(name: str) -> re.Pattern | None:
@@ -169,8 +172,10 @@ class ImageSequenceCamera:
             self.kind, self.files = "pattern", list_pattern(text)
             if not self.files:
                 raise CameraLost(f"{self.name}: no file matches the pattern")
+        elif Path(text).is_file() and Path(text).suffix.lower() in IMAGE_SUFFIXES:
+            self.kind, self.files = "image", [Path(text)]
         else:
-            raise CameraLost(f"{self.name}: neither a folder nor a printf pattern (e.g. image.%04d.png)")
+            raise CameraLost(f"{self.name}: neither a folder, an image nor a printf pattern (e.g. image.%04d.png)")
         self._read = read or read_image_file
         self._lock = threading.Lock()
         self._next = 0

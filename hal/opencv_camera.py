@@ -5,8 +5,8 @@
 read, so a stream stalled longer than `timeout` ends), or else a video file (or an
 image-sequence pattern such as "img_%04d.png", read by OpenCV's CAP_IMAGES).  Through
 `open_opencv_camera` (the registry's factory, so `hal.open_camera`), a folder of images or a
-printf pattern is a `hal.image_sequence.ImageSequenceCamera` instead (natural order, every index
-present, read by the reader given as `read=`).
+printf pattern (or one image file) is a `hal.image_sequence.ImageSequenceCamera` instead (natural
+order, every index present, read by the reader given as `read=`).
 
 How frames are delivered (`realtime`, default True for devices and streams, False for files):
 - realtime=True — a grabber thread reads the capture continuously and keeps only the newest
@@ -118,7 +118,8 @@ class OpenCVCamera:
         except CameraLost as exc:
             if str(exc) != self._last_loss:
                 self._last_loss = str(exc)
-                logger.warning("%s", exc)
+                # the end of a file is how an offline run ends, not a fault
+                (logger.info if isinstance(exc, CameraEnded) else logger.warning)("%s", exc)
             raise
         if image.dtype != np.uint8 or not (image.ndim == 2 or image.ndim == 3 and image.shape[2] == 3):
             raise ValueError(f"{self.name}: frames are {image.dtype} of shape {image.shape}, "
@@ -150,7 +151,7 @@ class OpenCVCamera:
 
 def open_opencv_camera(source, intrinsics: IntrinsicsSpec = None, timeout: float = 1.0, *,
                        read: Callable[[Path], np.ndarray] | None = None, **kwargs) -> OpenCVCamera | ImageSequenceCamera:
-    """The registry's factory: for a folder or a printf pattern (`hal.image_sequence.is_image_source`) an
+    """The registry's factory: for a folder, an image or a printf pattern (`hal.image_sequence.is_image_source`) an
     `ImageSequenceCamera` whose files `read` decodes; else `OpenCVCamera(source, intrinsics, timeout=…,
     realtime=…, open_timeout=…)` (`read` unused: a video, device or stream is decoded by OpenCV)."""
     if is_image_source(source):

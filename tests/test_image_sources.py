@@ -9,7 +9,7 @@ import pytest
 
 import hal
 from hal.errors import CameraEnded, CameraLost
-from hal.image_sequence import ImageSequenceCamera, is_image_source, natural_key, open_image_sequence
+from hal.image_sequence import ImageSequenceCamera, is_image_source, is_pattern, natural_key, open_image_sequence
 from hal.opencv_camera import OpenCVCamera
 from rigmodel.calibration_files import intrinsics_arg
 from rigmodel.camera import CameraIntrinsics
@@ -69,7 +69,7 @@ def test_a_pattern_plays_every_index_present_in_order(tmp_path, caplog):
     write(tmp_path / "image.00007.png", 7)                 # not what %04d prints for 7: left out
     write(tmp_path / "image.0004.jpg", 4)                  # another suffix: left out
     pattern = str(tmp_path / "image.%04d.png")
-    assert is_image_source(pattern) and not is_image_source(tmp_path / "image.0001.png")
+    assert is_pattern(pattern) and not is_pattern(tmp_path / "image.0001.png") and is_image_source(pattern)
     with caplog.at_level(logging.WARNING), hal.open_camera(pattern) as cam:
         assert isinstance(cam, ImageSequenceCamera)
         assert play(cam) == [1, 2, 3, 5, 12]
@@ -155,3 +155,24 @@ def test_the_image_sources_import_nothing_from_vservo():
     code = "import sys, hal.image_sequence, hal.opencv_camera; print(' '.join(sys.modules))"
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert not [m for m in loaded if m == "vservo" or m.startswith("vservo.")]
+
+
+def test_one_image_file_is_a_sequence_of_one_frame(tmp_path):
+    write(tmp_path / "shot_007.png", 7)
+    write(tmp_path / "shot_008.png", 8)           # CAP_IMAGES would take the name for a pattern's start
+    with hal.open_camera(str(tmp_path / "shot_007.png"), read=read_bgr) as cam:
+        assert isinstance(cam, ImageSequenceCamera) and cam.kind == "image"
+        assert play(cam) == [7]
+
+
+def test_the_end_of_a_video_file_is_no_warning(tmp_path, caplog):
+    path = tmp_path / "v.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (W, H))
+    writer.write(numbered(1))
+    writer.release()
+    with caplog.at_level(logging.INFO), OpenCVCamera(path) as cam:
+        cam.grab()
+        with pytest.raises(CameraEnded):
+            cam.grab()
+    ended = [r for r in caplog.records if "video ended" in r.getMessage()]
+    assert ended and all(r.levelno == logging.INFO for r in ended)
