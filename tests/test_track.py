@@ -89,6 +89,9 @@ def test_text_summary_names_the_lost_frame_and_the_nominal_intrinsics(capsys, fr
     assert f"{FRAMES} frames" in out and f"seen in {FRAMES - 1}, lost in 1" in out
     assert f"lost frame {LOST} (img{LOST}.png): " in out
     assert "intrinsics nominal: 60° horizontal field of view" in out and "nan" not in out.lower()
+    assert main(["track", str(frames_dir)]) == 0                   # clutter: no only candidate to acquire
+    out = capsys.readouterr().out
+    assert f"seen in 0, lost in {FRAMES}" in out and "give --roi X,Y,W,H around it" in out
 
 
 def test_a_pattern_source_and_max_frames(capsys, tmp_path):

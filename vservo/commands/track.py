@@ -354,7 +354,7 @@ class _Record:
 
 # ---------------------------------------------------------------------------- the command
 def _open_source(source: str, intrinsics, limits):
-    """The camera of SOURCE: a folder or pattern an `ImageSequenceCamera` read by `read_bgr` within
+    """The camera of SOURCE: a folder, pattern or image an `ImageSequenceCamera` read by `read_bgr` within
     `limits`; any other path an `OpenCVCamera`; an index, URL or camera name `hal.open_camera`'s."""
     import functools
 
@@ -432,7 +432,8 @@ def run(args) -> dict:
 
 def render_text(result: dict) -> str:
     """The summary: frames, valid, lost (the first LISTED_LOST named with their reason), the reasons
-    counted, the rate, the intrinsics when nominal, how the stream ended."""
+    counted, the rate, --roi suggested when a region was never acquired without one, the intrinsics when
+    nominal, how the stream ended."""
     s, rows = result["summary"], result["frames"]
     lines = [f"{s['source']}: {s['frames']} frames, target {s['target']} seen in {s['valid']}, lost in {s['lost']}"]
     lost = [r for r in rows if not r["valid"]]
@@ -450,6 +451,8 @@ def render_text(result: dict) -> str:
                      + (f", α {last['alpha_deg']:+.1f}°" if last["alpha_deg"] is not None else ""))
     if s["fps"] is not None:
         lines.append(f"  {s['fps']:.1f} frames/s, {s['measure_ms']:.2f} ms per measurement (median)")
+    if s["valid"] == 0 and s["roi"] is None and s["target"].split(":")[0] not in TAG_KINDS:
+        lines.append("  the target was never acquired: give --roi X,Y,W,H around it in the first frame")
     if s["intrinsics_source"] != "given":
         lines.append(f"  intrinsics {s['intrinsics_source']}")
     lines.append(f"  ended: {s['ended']}")
