@@ -266,12 +266,23 @@ def test_tag_features_are_the_normalized_quadrilaterals():
     assert not flat.valid and "no area" in flat.reason and flat.tag_id == 5
 
 
+def test_tag_features_with_a_lens_take_the_pixel_area_of_the_corners():
+    lens = CameraIntrinsics(600.0, 600.0, 319.5, 239.5, 640, 480, (-0.25, 0.08, 0.0, 0.0))
+    corners = project(POSES["tilted"], lens)
+    f = tag_features(Tag(3, corners), lens, order=4)
+    raw_px = polygon_moments(corners, 1)
+    assert f.m00 == pytest.approx(raw_px[0, 0]) and f.centroid_px[0] == pytest.approx(raw_px[1, 0] / raw_px[0, 0])
+    undistorted = lens.normalize(corners)
+    assert f.a == pytest.approx(polygon_moments(undistorted, 0)[0, 0], rel=1e-12)
+    assert f.central == pytest.approx(polygon_moments(undistorted, 4, central=True), rel=1e-9, abs=1e-15)
+
+
 def test_polygon_moments_agree_with_vservo_synthetic():
     from vservo.synthetic import polygon_moments as moments_dict
     v = POLYGONS["concave"]
     raw = polygon_moments(v, 5)
     for key, value in moments_dict(v, 5).items():
-        assert raw[int(key[1]), int(key[2])] == value
+        assert raw[int(key[1]), int(key[2])] == pytest.approx(value, rel=1e-12, abs=1e-12 * raw[0, 0] * 60.0 ** 5)
 
 
 @pytest.mark.parametrize("roll_deg", [-170.0, -95.0, -30.0, 0.0, 45.0, 89.0, 135.0])

@@ -28,7 +28,7 @@ camera that sees it), the object points in the order IPPE_SQUARE requires, which
 corner order: (−s/2, s/2, 0), (s/2, s/2, 0), (s/2, −s/2, 0), (−s/2, −s/2, 0).  A point X of the
 tag is seen at X_c = T_camera_tag · X.
 
-Moments (`polygon_moments`, an array form of `vservo.synthetic.polygon_moments`): a tag's features
+Moments (`polygon_moments`, `vservo.synthetic.polygon_moments` as an array, vectorised): a tag's features
 are those of its quadrilateral, whose moments are exact by Green's theorem (Steger 1996): for the
 polygon (x_i, y_i), i = 0…n−1 (closed), with A_i = x_i y_(i+1) − x_(i+1) y_i,
 
@@ -52,12 +52,12 @@ import logging
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from math import comb
 
 import cv2
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo import synthetic
 from vservo.features import MAX_ORDER, Features, mu_tuple, wrap_half_pi
 
 logger = logging.getLogger(__name__)
@@ -80,6 +80,8 @@ REFINEMENTS = ("edges", "apriltag", "subpix", "none")
 #: reach + 1 px) away from its corners; a profile needs EDGE_MIN_CONTRAST grey levels, a side EDGE_MIN_POINTS.
 EDGE_REACH_CELLS, EDGE_REACH_PX, EDGE_STEP_PX = 0.8, (1.5, 6.0), 0.25
 EDGE_SAMPLES, EDGE_MARGIN, EDGE_MIN_CONTRAST, EDGE_MIN_POINTS = 24, 0.1, 20.0, 6
+_FRACTIONS = np.linspace(0.0, 1.0, EDGE_SAMPLES)
+_ROWS = np.arange(4 * EDGE_SAMPLES)
 #: The white margin `render_tag` puts around the marker, in marker cells (the quiet zone).
 QUIET_ZONE_CELLS = 2
 
@@ -113,71 +115,81 @@ def _detector(kind: str, family: str, refine: str):
     return cv2.aruco.ArucoDetector(dictionary(kind, family), params)
 
 
+_PREV = np.array([3, 0, 1, 2])   # side i−1 (from corner i−1 to corner i) of each corner i
+_NEXT = np.array([1, 2, 3, 0])
+
+
 def _fit_lines(pts: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """(normals (4, 2), centres (4, 2)) of the weighted total-least-squares lines through each side's
-    points (4, k, 2), weights (4, k); None when a side has fewer than EDGE_MIN_POINTS."""
+    """(normals (4, 2), offsets (4,)) of the weighted total-least-squares lines n·x = c through each
+    side's points (4, k, 2), weights (4, k): the normal is the least-variance direction of the weighted
+    scatter [[a, b], [b, d]], at angle ½·atan2(2b, a − d) + π/2; None when a side has fewer than
+    EDGE_MIN_POINTS points."""
     total = w.sum(axis=1)
     if not np.all(total >= EDGE_MIN_POINTS):
         return None
-    centre = (w[..., None] * pts).sum(axis=1) / total[:, None]
-    q = (pts - centre[:, None, :]) * np.sqrt(w)[..., None]
-    return np.linalg.eigh(np.einsum("ski,skj->sij", q, q))[1][:, :, 0], centre   # least-variance direction
+    x, y = pts[..., 0], pts[..., 1]
+    cx, cy = (w * x).sum(axis=1) / total, (w * y).sum(axis=1) / total
+    qx, qy = x - cx[:, None], y - cy[:, None]
+    a, b, d = (w * qx * qx).sum(axis=1), (w * qx * qy).sum(axis=1), (w * qy * qy).sum(axis=1)
+    phi = 0.5 * np.arctan2(2.0 * b, a - d)
+    nx, ny = -np.sin(phi), np.cos(phi)
+    return np.stack([nx, ny], axis=1), nx * cx + ny * cy
 
 
 def refine_corners(gray: np.ndarray, corners: np.ndarray, cells: int) -> np.ndarray | None:
     """The corners (4, 2, clockwise on the screen, dark inside) refined on the edges (module docstring):
     each side's edge points at the mid-level crossing of grey profiles across it, a line fitted through
-    them, the corners the intersections of adjacent lines; None when a side gives too few points."""
+    them, the corners the intersections of adjacent lines; None when a side gives too few points, or a
+    corner would move further than the profiles reach."""
     c = np.asarray(corners, dtype=float)
-    a, b = c, np.roll(c, -1, axis=0)
-    length = np.linalg.norm(b - a, axis=1)
+    side = c[_NEXT] - c
+    length = np.sqrt((side ** 2).sum(axis=1))
     if not np.all(length > 2.0):
         return None
-    t = (b - a) / length[:, None]
+    t = side / length[:, None]
     n = np.stack([t[:, 1], -t[:, 0]], axis=1)                        # outward (clockwise, y down)
-    r = float(np.clip(EDGE_REACH_CELLS * length.min() / cells, EDGE_REACH_PX[0], EDGE_REACH_PX[1]))
+    r = min(max(EDGE_REACH_CELLS * float(length.min()) / cells, EDGE_REACH_PX[0]), EDGE_REACH_PX[1])
     d = np.arange(-r, r + 1e-9, EDGE_STEP_PX)
-    frac = np.linspace(0.0, 1.0, EDGE_SAMPLES)
     margin = np.maximum(r + 1.0, EDGE_MARGIN * length)
-    s = margin[:, None] + frac[None, :] * (length - 2 * margin)[:, None]             # (4, k)
-    P = (a[:, None, None, :] + s[:, :, None, None] * t[:, None, None, :]
-         + d[None, None, :, None] * n[:, None, None, :])                             # (4, k, nd, 2)
-    flat = P.reshape(-1, len(d), 2)
+    s = margin[:, None] + _FRACTIONS[None, :] * (length - 2 * margin)[:, None]       # (4, k)
+    base = c[:, None, :] + s[..., None] * t[:, None, :]                             # (4, k, 2) on the side
+    P = base.reshape(-1, 1, 2) + d[None, :, None] * np.repeat(n, EDGE_SAMPLES, axis=0)[:, None, :]
     height, width = gray.shape
-    x0, y0 = (max(int(np.floor(flat[..., k].min())) - 1, 0) for k in (0, 1))
-    x1 = min(int(np.ceil(flat[..., 0].max())) + 2, width)
-    y1 = min(int(np.ceil(flat[..., 1].max())) + 2, height)
-    if x1 <= x0 or y1 <= y0:
+    lo_xy = np.maximum(np.floor(c.min(axis=0) - r).astype(int) - 1, 0)        # every profile point is
+    hi_xy = np.minimum(np.ceil(c.max(axis=0) + r).astype(int) + 2, (width, height))   # within r of the quad
+    if np.any(hi_xy <= lo_xy):
         return None
-    roi = gray[y0:y1, x0:x1].astype(np.float32)       # float: bilinear values not rounded to grey levels
-    v = cv2.remap(roi, (flat[..., 0] - x0).astype(np.float32), (flat[..., 1] - y0).astype(np.float32),
-                  cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    roi = gray[lo_xy[1]:hi_xy[1], lo_xy[0]:hi_xy[0]].astype(np.float32)   # float: bilinear values unrounded
+    P = (P - lo_xy).astype(np.float32)
+    v = cv2.remap(roi, P[..., 0], P[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     lo, hi = v.min(axis=1), v.max(axis=1)
-    level = 0.5 * (lo + hi)[:, None]
-    cross = (v[:, :-1] < level) & (v[:, 1:] >= level)
-    cost = np.where(cross, np.abs(d[:-1])[None, :], np.inf)
+    level = 0.5 * (lo + hi)
+    cross = (v[:, :-1] < level[:, None]) & (v[:, 1:] >= level[:, None])
+    cost = np.where(cross, np.abs(d[:-1]), np.inf)
     i0 = np.argmin(cost, axis=1)
-    rows = np.arange(len(v))
+    rows = _ROWS
     ok = np.isfinite(cost[rows, i0]) & (hi - lo >= EDGE_MIN_CONTRAST)
-    v0, v1 = v[rows, i0], v[rows, i0 + 1]
-    dc = d[i0] + (level[:, 0] - v0) / np.where(v1 > v0, v1 - v0, 1.0) * EDGE_STEP_PX
-    pts = flat[rows, 0].astype(np.float64) + (dc + r)[:, None] * np.repeat(n, EDGE_SAMPLES, axis=0)
-    pts, w = pts.reshape(4, EDGE_SAMPLES, 2), ok.reshape(4, EDGE_SAMPLES).astype(np.float64)
+    v0, v1 = v[rows, i0].astype(np.float64), v[rows, i0 + 1].astype(np.float64)
+    dc = d[i0] + (level - v0) / np.where(v1 > v0, v1 - v0, 1.0) * EDGE_STEP_PX
+    pts = (base.reshape(-1, 2) + dc[:, None] * np.repeat(n, EDGE_SAMPLES, axis=0)).reshape(4, EDGE_SAMPLES, 2)
+    w = ok.reshape(4, EDGE_SAMPLES).astype(np.float64)
     fit = _fit_lines(pts, w)
     if fit is None:
         return None
-    res = np.abs(np.einsum("ski,si->sk", pts - fit[1][:, None, :], fit[0]))    # drop the points beyond
-    sigma = 1.25 * (w * res).sum(axis=1) / w.sum(axis=1)                        # 3 σ (σ from the mean
-    fit = _fit_lines(pts, w * (res <= np.maximum(3.0 * sigma, 0.05)[:, None]))  # absolute residual), refit
-    if fit is None:
+    res = np.abs((pts @ fit[0][:, :, None])[..., 0] - fit[1][:, None])      # drop the points beyond 3σ
+    sigma = 1.25 * (w * res).sum(axis=1) / w.sum(axis=1)                     # (σ from the mean absolute
+    keep = res <= np.maximum(3.0 * sigma, 0.05)[:, None]                     # residual), refit
+    if not keep[w > 0].all():
+        fit = _fit_lines(pts, w * keep)
+        if fit is None:
+            return None
+    normal, offset = fit
+    n1, n2, c1, c2 = normal[_PREV], normal, offset[_PREV], offset                   # corner i: sides i−1, i
+    det = n1[:, 0] * n2[:, 1] - n1[:, 1] * n2[:, 0]
+    if not np.all(np.abs(det) > 1e-6):
         return None
-    normal, centre = fit
-    offset = np.einsum("si,si->s", normal, centre)
-    A = np.stack([np.roll(normal, 1, axis=0), normal], axis=1)               # sides i−1 and i meet at corner i
-    if not np.all(np.abs(np.linalg.det(A)) > 1e-6):
-        return None
-    out = np.linalg.solve(A, np.stack([np.roll(offset, 1), offset], axis=1)[..., None])[..., 0]
-    if np.abs(out - c).max() > r + 1.0:        # a corner that moved further than the profiles reach
+    out = np.stack([(c1 * n2[:, 1] - c2 * n1[:, 1]) / det, (n1[:, 0] * c2 - n2[:, 0] * c1) / det], axis=1)
+    if np.abs(out - c).max() > r + 1.0:
         return None
     return out
 
@@ -252,12 +264,37 @@ def detect_tags(image, kind: str, family: str, *, intrinsics: CameraIntrinsics |
     return sorted(tags, key=lambda t: t.id)
 
 
+@lru_cache(maxsize=MAX_ORDER + 1)
+def _green_coefficients(order: int) -> np.ndarray:
+    """C[p, q, k, l] = C(k+l, l) C(p+q−k−l, q−l) / ((p+q+2)(p+q+1) C(p+q, p)) for k ≤ p, l ≤ q,
+    p + q ≤ order (zero elsewhere): Green's theorem's weights (module docstring)."""
+    n = order + 1
+    C = np.zeros((n, n, n, n))
+    for p in range(n):
+        for q in range(n - p):
+            norm = (p + q + 2) * (p + q + 1) * comb(p + q, p)
+            for k in range(p + 1):
+                for j in range(q + 1):
+                    C[p, q, k, j] = comb(k + j, j) * comb(p + q - k - j, q - j) / norm
+    return C
+
+
 def _raw_moments(v: np.ndarray, order: int) -> np.ndarray:
-    """`vservo.synthetic.polygon_moments` (Green's theorem, m00 > 0 either way round) as an array [p, q]."""
-    m = np.zeros((order + 1, order + 1))
-    for key, value in synthetic.polygon_moments(v, order).items():
-        m[int(key[1]), int(key[2])] = value
-    return m
+    """m[p, q] by Green's theorem, m00 > 0 either way round (the array form of
+    `vservo.synthetic.polygon_moments`, vectorised: A[i, p, k] = x_i^k x_(i+1)^(p−k),
+    B[i, q, l] = y_i^l y_(i+1)^(q−l), m = Σ_kl C[p, q, k, l] Σ_i cross_i A[i, p, k] B[i, q, l])."""
+    x, y = v[:, 0], v[:, 1]
+    x1, y1 = np.concatenate((x[1:], x[:1])), np.concatenate((y[1:], y[:1]))
+    cross = x * y1 - x1 * y
+    k = np.arange(order + 1)
+    expo = k[:, None] - k[None, :]                       # p − k, used where k ≤ p
+    valid = expo >= 0
+    expo = np.where(valid, expo, 0)
+    A = np.where(valid, x[:, None, None] ** k * x1[:, None, None] ** expo, 0.0)
+    B = np.where(valid, y[:, None, None] ** k * y1[:, None, None] ** expo, 0.0)
+    S = np.tensordot(cross, A[:, :, None, :, None] * B[:, None, :, None, :], 1)    # [p, q, k, l]
+    m = (S * _green_coefficients(order)).sum(axis=(2, 3))
+    return -m if m[0, 0] < 0 else m
 
 
 def polygon_moments(vertices, order: int, *, central: bool = False) -> np.ndarray:
@@ -294,17 +331,23 @@ def tag_features(tag: Tag, intrinsics: CameraIntrinsics, order: int = 3, corners
     c_px = np.asarray(tag.corners_px, dtype=float).reshape(4, 2)
     xy = intrinsics.normalize(c_px)
     extras = {"tag_id": int(tag.id), "T_camera_target": tag.T_camera_tag, "corners_px": c_px}
-    raw_px = polygon_moments(c_px, 1)
-    if not raw_px[0, 0] >= 1.0:
+    raw = _raw_moments(xy, 1)
+    if intrinsics.dist:
+        raw_px = _raw_moments(c_px, 1)
+        m00_px, centroid_px = raw_px[0, 0], (raw_px[1, 0] / raw_px[0, 0], raw_px[0, 1] / raw_px[0, 0])
+    else:   # an affine map of the normalized quadrilateral
+        m00_px = raw[0, 0] * intrinsics.fx * intrinsics.fy
+        centroid_px = tuple(intrinsics.to_pixels(raw[[1, 0], [0, 1]] / raw[0, 0]))
+    if not m00_px >= 1.0:
         return Features.invalid(f"tag {tag.id}: its corners enclose no area (under a pixel)", **extras)
-    raw = polygon_moments(xy, 1)
-    mu = polygon_moments(xy, max(order, 3), central=True)
+    xg, yg = raw[1, 0] / raw[0, 0], raw[0, 1] / raw[0, 0]
+    mu = _raw_moments(xy - (xg, yg), max(order, 3))     # the moments about the centroid: central ones
+    mu[1, 0] = mu[0, 1] = 0.0
     d = (xy[1] - xy[0]) + (xy[2] - xy[3])
     x0, y0 = np.floor(c_px.min(axis=0)).astype(int)
     x1, y1 = np.ceil(c_px.max(axis=0)).astype(int)
-    return Features(float(raw[1, 0] / raw[0, 0]), float(raw[0, 1] / raw[0, 0]), float(raw[0, 0]),
-                    float(wrap_half_pi(math.atan2(d[1], d[0]))), mu=mu_tuple(mu), m00=float(raw_px[0, 0]),
-                    centroid_px=(float(raw_px[1, 0] / raw_px[0, 0]), float(raw_px[0, 1] / raw_px[0, 0])),
+    return Features(float(xg), float(yg), float(raw[0, 0]), float(wrap_half_pi(math.atan2(d[1], d[0]))),
+                    mu=mu_tuple(mu), m00=float(m00_px), centroid_px=(float(centroid_px[0]), float(centroid_px[1])),
                     bbox=(int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)),
                     central=mu if order > 3 else None, corners=xy if corners else None, symmetric=True, **extras)
 
