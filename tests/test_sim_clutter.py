@@ -80,3 +80,12 @@ def test_clutter_scenario_needs_a_clutter_scene_and_starts_clear_of_the_tool(sce
         trials.draw_start()
         uv = busy.project(busy.target_outline())
         assert not busy.occluded(uv, 5.0).any()
+
+
+def test_the_look_rebuilds_the_same_clutter(scenes):
+    """A camera's render process rebuilds the scene from `look_kwargs` (`hal.sim.render_process`): same image."""
+    busy, _ = scenes
+    T = busy.camera_pose_above_target(0.12, 0.2)
+    with SimScene(**busy.look_kwargs()) as copy:  # the effects are not in the look: compare the optics
+        copy.set_configuration(busy.configuration())
+        np.testing.assert_array_equal(copy.render_optics(T), busy.render_optics(T))
