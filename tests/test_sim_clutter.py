@@ -74,6 +74,10 @@ def test_clutter_scenario_needs_a_clutter_scene_and_starts_clear_of_the_tool(sce
     camera = ScenarioCamera(SimCamera(busy, grey=True), SCENARIOS["clutter"])
     trials = SimTrials(busy, camera, starts=StartDistribution(0.05, 180.0, 0.0), seed=3)
     frame = trials.desired_image()
+    x, y, w, h = trials.desired_roi()
+    uv = busy.project(busy.target_outline(), trials.desired_pose)
+    assert (x, y) == tuple(np.floor(uv.min(axis=0)).astype(int) - 3) and x + w - 1 == int(np.ceil(uv[:, 0].max())) + 3
+    assert frame.image[y + h // 2, x + w // 2] < THRESHOLD and frame.image[y + 1, x + 1] > THRESHOLD
     assert busy.effects.gradient == 0.25 and frame.image[:, :20].mean() < frame.image[:, 200:240].mean()
     for i in range(4):
         trials.begin(i)

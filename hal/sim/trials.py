@@ -170,6 +170,15 @@ class SimTrials:
         finally:
             self.camera.camera.joints = joints
 
+    def desired_roi(self, margin: int = 3) -> tuple[int, int, int, int]:
+        """(x, y, w, h) pixels: the box of the target's outline in the desired image, `margin` px wider on every
+        side, clipped to the image — the ground truth a tracked target acquires from in a cluttered view."""
+        k = self.scene.intrinsics
+        uv = self.scene.project(self.scene.target_outline(), self.desired_pose)
+        lo = np.maximum(np.floor(uv.min(axis=0)) - margin, 0).astype(int)
+        hi = np.minimum(np.ceil(uv.max(axis=0)) + margin, (k.width - 1, k.height - 1)).astype(int)
+        return int(lo[0]), int(lo[1]), int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
+
     def draw_start(self, attempts: int = 200) -> np.ndarray:
         """A start configuration (module doc), the whole target in view: in the image the lens makes and,
         for a scene with distortion, in the undistorted one the pipeline sees; with clutter, clear of the
