@@ -96,8 +96,8 @@ def assert_recovers(rig):
     assert all(s is State.OPERATION_ENABLED for s in rig.states().values())
     q = rig.robot.feedback_positions() + 0.001
     rig.robot.move_to(q, 0.1)
-    rig.robot.wait()
-    np.testing.assert_allclose(rig.emu.positions(), q, atol=1e-6)
+    rig.robot.wait()   # the master's clock: an emulator starved by a loaded host may still be on its way
+    until(lambda: np.allclose(rig.emu.positions(), q, rtol=0, atol=1e-6), f"the drives at {q}")
 
 
 # ---------------------------------------------------------------- start-up

@@ -115,7 +115,8 @@ def test_bus_off_owes_halt_all_until_the_bus_takes_frames_again(rig, next_call):
     bus.recover()
     getattr(chain, next_call)()
     heard = rig.heard()
-    assert heard[0] == HALT_ALL                       # before anything else
+    sent = [f for f in heard if not P.ACK_BASE < f[0] <= P.ACK_BASE + P.MAX_MODULE]  # a late answer may come first
+    assert sent[0] == HALT_ALL                        # before anything else this driver sends
     if next_call == "reset":
         assert chain.halted is None
         np.testing.assert_allclose(chain.joint_positions(), rig.emu.positions().astype(np.float32), atol=1e-7)
