@@ -93,6 +93,19 @@ def test_apriltag_id_corners_and_pose_at_known_pose(name):
     assert rotation_error_deg(tag.T_camera_tag[:3, :3], T[:3, :3]) < 0.5
 
 
+def test_opencvs_own_refinements_are_offered_and_the_apriltag_offset_applied():
+    """refine="apriltag" corners come back to pixel centres at integers (the library reports them ½ px
+    off: no systematic shift left); unrefined corners miss the 0.3 px that the edge fit meets."""
+    T = POSES["tilted"]
+    image, truth = scene([(3, T)]), project(T)
+    april = detect_tags(image, "apriltag", "36h11", refine="apriltag")[0].corners_px
+    assert np.abs((april - truth).mean(axis=0)).max() < 0.15
+    assert np.abs(detect_tags(image, "apriltag", "36h11", refine="none")[0].corners_px - truth).max() > 0.3
+    assert np.abs(detect_tags(image, "apriltag", "36h11", refine="subpix")[0].corners_px - truth).max() < 1.0
+    with pytest.raises(ValueError, match="corner refinement 'cornersubpix'"):
+        detect_tags(image, "apriltag", "36h11", refine="cornersubpix")
+
+
 def test_aruco_family_id_corners_and_pose():
     T = POSES["tilted"]
     tags = detect_tags(scene([(7, T)], kind="aruco", family="4X4_50"), "aruco", "4x4_50",

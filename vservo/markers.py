@@ -17,8 +17,12 @@ white margin); the edge is where the profile crosses the middle of its darkest a
 values (exact for a straight edge blurred by any point-symmetric kernel: defocus, the pixel's
 box); a total-least-squares line through each side's points, refitted without those beyond
 3σ; the corners are the intersections of adjacent lines.  Measured the same way: worst 0.15 px
-(median 0.07), for AprilTag and ArUco families alike.  When a side gives too few points (a tag
-cut by the image border, occluded) OpenCV's corners are kept.
+(median 0.07), for AprilTag and ArUco families alike; on the simulator's exact-coverage render
+(`hal.sim`, 320×240, 12 poses tilted up to 35°) worst 0.033 px, the pose within 0.07 mm / 0.16°.
+When a side gives too few points (a tag cut by the image border, occluded) OpenCV's corners are
+kept.  Cost on a 640×480 frame with one tag (shared 2-core machine): detectMarkers unrefined
+0.75–1.1 ms, the edge fit +0.45 ms, the pose +0.06 ms, `tag_features` 0.2 ms; OpenCV's
+CORNER_REFINE_APRILTAG would add about 2 ms, CORNER_REFINE_SUBPIX nothing measurable.
 
 Pose (`Tag.T_camera_tag`, 4×4, metres), when the intrinsics and the tag size (the side of the
 black square) are known: `cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)` (Collins & Bartoli's
