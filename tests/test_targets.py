@@ -248,3 +248,39 @@ def test_a_rendered_tag_is_found_with_its_corners_and_pose():
     image[130:130 + other.shape[0], 200:200 + other.shape[1]] = other
     assert "ids 3, 7" in parse_target("apriltag:36h11").measure(image, INTR).reason
     assert parse_target("apriltag:36h11:7").measure(image, INTR).tag_id == 7
+
+
+def _lit_plate(level):
+    """Four light dots on a plate of grey `level` (the lighting on it changes), the room around it at 60."""
+    img = np.full((240, 320), 60, np.uint8)
+    img[60:190, 80:250] = level
+    plate = scene([disc(c, 5) for c in [(110, 90), (220, 90), (220, 160), (110, 160)]], background=0, level=220)
+    return np.maximum(img, plate + 30)
+
+
+def test_dots_follow_their_grey_level_as_the_light_changes():
+    """The plate brightens from 60 to 170 grey levels: each frame's global threshold soon takes the plate for
+    dots (every dot lost); the local threshold (the dots' and the plate's levels, vpDot2's rule) keeps them."""
+    levels = range(60, 171, 10)
+    local, global_ = DotsTarget(4, "light"), DotsTarget(4, "light", threshold="global")
+    found = {"local": 0, "global": 0}
+    truth = np.array([(110, 90), (220, 90), (220, 160), (110, 160)], float)
+    for level in levels:
+        img = _lit_plate(level)
+        for name, target in (("local", local), ("global", global_)):
+            f = target.measure(img, INTR)
+            if f.valid and np.abs(f.corners_px - truth).max() < 0.3:
+                found[name] += 1
+    assert found == {"local": len(levels), "global": found["global"]} and found["global"] < len(levels) / 2, found
+
+
+def test_small_dots_are_tracked_at_full_resolution():
+    """Dots 6 px across at 640×480 (the default subsampling by 4 erases them after acquisition from a closer
+    view): the factor follows the dots' size."""
+    intr = CameraIntrinsics.from_fov(640, 480, 60.0)
+    target = DotsTarget(4)
+    for radius in (14, 12, 10, 8.5, 7, 6, 5, 4.2, 3.5, 3):
+        centres = [(250, 200), (390, 200), (390, 300), (250, 300)]
+        f = target.measure(scene([disc(c, radius) for c in centres], shape=(480, 640), k=4), intr)
+        assert f.valid, (radius, f.reason)
+        assert np.abs(f.corners_px - np.array(centres)).max() < 0.3

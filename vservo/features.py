@@ -284,7 +284,8 @@ def check_image(image) -> tuple[np.ndarray | None, str]:
     return None, f"unsupported image dtype {image.dtype} (use uint8, uint16, bool or float in [0, 1])"
 
 
-def _grey(part: np.ndarray) -> np.ndarray:
+def grey(part: np.ndarray) -> np.ndarray:
+    """The grey (H×W, contiguous) view of a uint8 grey, H×W×1, BGR or BGRA image."""
     if part.ndim == 2:
         return np.ascontiguousarray(part)
     if part.shape[2] == 1:
@@ -310,12 +311,16 @@ def _otsu_midpoint(grey: np.ndarray, kind: int) -> float:
 @dataclass(frozen=True)
 class Candidate:
     """One segmented region before the choice (`segment`): its outer contour in the subsampled image, and
-    its area (contour area × f²), centroid (of the contour) and bounding box in full-resolution pixels."""
+    its area (contour area × f², what `find_region` compares), centroid (of the contour), bounding box and
+    pixel count (`pixels` ≈ (A + P/2 + 1)·f², Pick's theorem for the contour through boundary pixel centres,
+    A its area, P its length: the blob's pixels, which the area misses on small blobs) in full-resolution
+    pixels."""
 
     contour: np.ndarray
     area: float
     centroid: tuple[float, float]
     bbox: tuple[int, int, int, int]
+    pixels: float
 
 
 @dataclass(frozen=True)
@@ -340,7 +345,7 @@ def segment(image: np.ndarray, *, polarity: str = "dark", threshold: float | Non
     f = max(1, round(w / 160)) if downscale is None else int(downscale)
     if f < 1:
         raise ValueError(f"downscale must be ≥ 1, got {downscale}")
-    small = _grey(image[::f, ::f])
+    small = grey(image[::f, ::f])
     lo, hi, _, _ = cv2.minMaxLoc(small)
     if hi - lo < min_contrast:
         return Segmentation((), NAN, f, polarity,
@@ -358,8 +363,9 @@ def segment(image: np.ndarray, *, polarity: str = "dark", threshold: float | Non
         m = cv2.moments(contours[i])
         centre = ((m["m10"] / m["m00"], m["m01"] / m["m00"]) if m["m00"] > 0
                   else (bx + (bw - 1) / 2, by + (bh - 1) / 2))
+        pixels = (area + cv2.arcLength(contours[i], True) / 2 + 1) * f * f
         candidates.append(Candidate(contours[i], area * f * f, (centre[0] * f, centre[1] * f),
-                                    (bx * f, by * f, bw * f, bh * f)))
+                                    (bx * f, by * f, bw * f, bh * f), pixels))
     return Segmentation(tuple(candidates), t, f, polarity)
 
 
@@ -380,7 +386,7 @@ def region_of(image: np.ndarray, segmentation: Segmentation, candidate: Candidat
     cv2.drawContours(keep, [contour], 0, 1, thickness=5, offset=(-sx0, -sy0))  # dilate by 2 small px
     if f > 1:
         keep = cv2.resize(keep, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)[:y1 - y0, :x1 - x0]
-    _, mask = cv2.threshold(_grey(image[y0:y1, x0:x1]), t, 1, kind)
+    _, mask = cv2.threshold(grey(image[y0:y1, x0:x1]), t, 1, kind)
     mask = cv2.bitwise_and(mask, keep)
     if ((x0 == 0 and mask[:, 0].any()) or (y0 == 0 and mask[0].any())
             or (x1 == w and mask[:, -1].any()) or (y1 == h and mask[-1].any())):
@@ -541,8 +547,8 @@ def region_features(image: np.ndarray, region: Region, intrinsics: CameraIntrins
     density = region.mask
     if weights == "coverage":
         mh, mw = region.mask.shape
-        grey = _grey(image[region.y0:region.y0 + mh, region.x0:region.x0 + mw])
-        density = coverage_weights(grey, region.mask, polarity)
+        roi = grey(image[region.y0:region.y0 + mh, region.x0:region.x0 + mw])
+        density = coverage_weights(roi, region.mask, polarity)
     m = cv2.moments(density)
     m00 = m["m00"]
     uc, vc = m["m10"] / m00 + region.x0, m["m01"] / m00 + region.y0

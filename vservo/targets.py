@@ -36,11 +36,13 @@ from vservo.features import (
     POLARITIES,
     Candidate,
     Features,
+    Region,
     central_from_raw,
     check_image,
     check_moment_options,
     features_from_central,
     find_region,
+    grey,
     mu_tuple,
     prepare_image,
     region_features,
@@ -52,6 +54,7 @@ from vservo.features import (
 TARGET_KINDS = ("region", "dots", "apriltag", "aruco")
 DEFAULT_SPEC = "region:dark"
 MAX_DOTS = 32
+DOT_SPAN = 6  # subsampled pixels across a tracked dot's smaller side, at least (`DotsTarget`)
 NAN = float("nan")
 
 
@@ -123,11 +126,16 @@ def _shape(contour) -> tuple[float, float]:
 
 @dataclass
 class _Track:
-    """A tracked region: its centroid, pixel area and bounding box (x, y, w, h) in the last frame it was seen."""
+    """A tracked region as segmented (`Candidate`) in the last frame it was seen: its centroid, pixel count
+    and bounding box (x, y, w, h)."""
 
     centroid: tuple[float, float]
     area: float
     bbox: tuple[int, int, int, int]
+
+    @classmethod
+    def of(cls, c: Candidate) -> _Track:
+        return cls(c.centroid, c.pixels, c.bbox)
 
 
 def _follow(track: _Track, candidates, window: float, size_precision: float,
@@ -143,7 +151,8 @@ def _follow(track: _Track, candidates, window: float, size_precision: float,
         du, dv = c.centroid[0] - u, c.centroid[1] - v
         if abs(du) > half_w or abs(dv) > half_h:
             continue
-        if not all(p * old <= new <= old / p for old, new in ((track.area, c.area), (bw, c.bbox[2]), (bh, c.bbox[3]))):
+        if not all(p * old <= new <= old / p for old, new in ((track.area, c.pixels), (bw, c.bbox[2]),
+                                                                (bh, c.bbox[3]))):
             continue
         d = math.hypot(du, dv)
         if d < best_d:
@@ -151,11 +160,37 @@ def _follow(track: _Track, candidates, window: float, size_precision: float,
     return best
 
 
+def local_threshold(image: np.ndarray, region: Region) -> float | None:
+    """The grey level halfway between a segmented region and its surround, as vpDot2 follows its dot's grey
+    level: (inside + outside)/2, inside the median grey of the region's mask eroded by 1 px (the mask when
+    that is empty), outside the median of its ROI's pixels beyond the mask dilated by 2 px; None when the
+    ROI has no such pixels."""
+    import cv2
+    h, w = region.mask.shape
+    g = grey(image[region.y0:region.y0 + h, region.x0:region.x0 + w])
+    core = cv2.erode(region.mask, np.ones((3, 3), np.uint8))
+    inside = g[(core if core.any() else region.mask) > 0]
+    outside = g[cv2.dilate(region.mask, np.ones((5, 5), np.uint8)) == 0]
+    if not len(outside):
+        return None
+    return 0.5 * (float(np.median(inside)) + float(np.median(outside)))
+
+
+THRESHOLDS = ("global", "local")
+
+
 class _Segmented:
-    """What region and dots targets share: polarity, acquisition options, the tracking rule."""
+    """What region and dots targets share: polarity, acquisition options, the tracking rule, the threshold:
+    "global" (every frame's own, `segment`'s Otsu midpoint) or "local" (after acquisition, the mean of the
+    tracked regions' `local_threshold`s in the previous frame where they were found)."""
 
     def __init__(self, polarity: str, roi, reference: Features | None, window: float, size_precision: float,
-                 downscale: int | None):
+                 downscale: int | None, threshold: str):
+        if threshold not in THRESHOLDS:
+            raise ValueError(f"threshold must be one of {THRESHOLDS}, got {threshold!r}")
+        self.threshold = threshold
+        self._level: float | None = None
+        self._auto_downscale: int | None = None  # a factor chosen from the track (dots), None: segment's
         if polarity not in POLARITIES:
             raise ValueError(f"target polarity must be one of {POLARITIES}, got {polarity!r}")
         if not (math.isfinite(window) and window >= 1):
@@ -175,8 +210,17 @@ class _Segmented:
             return None, None, (), reason
         if self.roi is not None:
             check_roi(self.roi, intrinsics.width, intrinsics.height)
-        seg = segment(image, polarity=self.polarity, downscale=self.downscale)
+        seg = segment(image, polarity=self.polarity,
+                      downscale=self.downscale if self.downscale is not None else self._auto_downscale,
+                      threshold=self._level if self.threshold == "local" else None)
         return image, seg, tuple(c for c in seg.candidates if c.area > 0), seg.reason
+
+    def _follow_level(self, image: np.ndarray, regions) -> None:
+        """With the local threshold, the next frame's from the regions found in this one."""
+        if self.threshold == "local":
+            levels = [t for t in (local_threshold(image, r) for r in regions) if t is not None]
+            if levels:
+                self._level = float(np.mean(levels))
 
     def _lost(self, track: _Track, what: str = "target") -> str:
         u, v = track.centroid
@@ -188,14 +232,14 @@ class RegionTarget(_Segmented):
 
     def __init__(self, polarity: str = "dark", *, roi=None, reference: Features | None = None, window: float = 5.0,
                  size_precision: float = 0.5, downscale: int | None = None, min_area: float = 30.0,
-                 min_anisotropy: float = 0.02, similar_ratio: float = 0.5):
-        super().__init__(polarity, roi, reference, window, size_precision, downscale)
+                 min_anisotropy: float = 0.02, similar_ratio: float = 0.5, threshold: str = "global"):
+        super().__init__(polarity, roi, reference, window, size_precision, downscale, threshold)
         self.spec = f"region:{polarity}"
         self.min_area, self.min_anisotropy, self.similar_ratio = min_area, min_anisotropy, similar_ratio
         self._track: _Track | None = None
 
     def reset(self) -> None:
-        self._track = None
+        self._track, self._level = None, None
 
     @property
     def track(self) -> _Track | None:
@@ -250,8 +294,9 @@ class RegionTarget(_Segmented):
         region = region_of(image, seg, chosen)
         f = region_features(image, region, intrinsics, polarity=self.polarity, min_area=self.min_area,
                             min_anisotropy=self.min_anisotropy, order=order, corners=corners, weights=weights)
-        if f.bbox is not None:
-            self._track = _Track(f.centroid_px, f.m00, f.bbox)
+        if region.mask is not None:
+            self._track = _Track.of(chosen)
+            self._follow_level(image, [region])
         return f
 
 
@@ -293,14 +338,24 @@ class DotsTarget(_Segmented):
     isotropic second-order moments, so its α is ill-defined: `min_anisotropy` defaults to 0 (always valid) and
     such a target is meant for the points feature set.
 
-    Acquisition takes N candidates (inside `roi` when given): the nearest, one by one, to `reference`'s
+    Acquisition considers the candidates no more elongated than `max_elongation` (λ₁/λ₂ of their contour's
+    second-order moments, default 6: an axis ratio of 2.4, a disc seen 65° from its normal; lines and edges
+    are left out), compared by their pixel counts, and takes N of them (inside `roi` when given): the
+    nearest, one by one, to `reference`'s
     `corners_px` when it has N of them, else the N most alike in size (`_similar`), refused when fewer than N
-    are found or when more than N fit."""
+    are found or when more than N fit.  Without a `downscale`, the subsampling factor of the frames after
+    acquisition is the default one (`vservo.features.segment`) reduced until the smallest dot spans at least
+    DOT_SPAN subsampled pixels across (small dots vanish in the 3×3 opening otherwise).  The threshold is
+    "local" by default (`_Segmented`): the dots' grey level and that of the plate around them."""
 
     def __init__(self, count: int, polarity: str = "dark", *, roi=None, reference: Features | None = None,
                  window: float = 5.0, size_precision: float = 0.5, downscale: int | None = None,
-                 min_anisotropy: float = 0.0, similar_ratio: float = 0.5):
-        super().__init__(polarity, roi, reference, window, size_precision, downscale)
+                 min_anisotropy: float = 0.0, similar_ratio: float = 0.5, max_elongation: float = 6.0,
+                 threshold: str = "local"):
+        super().__init__(polarity, roi, reference, window, size_precision, downscale, threshold)
+        if not max_elongation >= 1:
+            raise ValueError(f"max_elongation must be ≥ 1 (λ₁/λ₂ of a dot), got {max_elongation}")
+        self.max_elongation = float(max_elongation)
         if isinstance(count, bool) or not isinstance(count, int) or not 3 <= count <= MAX_DOTS:
             raise ValueError(f"dots:N needs 3 ≤ N ≤ {MAX_DOTS} dots (a polygon), got {count!r}")
         self.count = count
@@ -309,7 +364,7 @@ class DotsTarget(_Segmented):
         self._tracks: list[_Track] | None = None
 
     def reset(self) -> None:
-        self._tracks = None
+        self._tracks, self._level, self._auto_downscale = None, None, None
 
     def _acquire(self, candidates) -> tuple[list[int] | None, str]:
         n = self.count
@@ -340,7 +395,7 @@ class DotsTarget(_Segmented):
         """The N candidates of `pool` (sorted by decreasing area) most alike in size: the run of N consecutive
         ones with the smallest area ratio largest/smallest, refused (a reason) when that ratio exceeds
         1/similar_ratio or when a neighbour of the run would fit in it as well (ambiguous)."""
-        n, areas, limit = self.count, [candidates[i].area for i in pool], 1.0 / self.similar_ratio
+        n, areas, limit = self.count, [candidates[i].pixels for i in pool], 1.0 / self.similar_ratio
         s = min(range(len(pool) - n + 1), key=lambda k: areas[k] / areas[k + n - 1])
         if areas[s] / areas[s + n - 1] > limit:
             return f"no {n} {self.polarity} dots of similar size among {len(pool)} regions"
@@ -357,6 +412,8 @@ class DotsTarget(_Segmented):
         if reason:
             return Features.invalid(reason, threshold=NAN if seg is None else seg.threshold)
         if self._tracks is None:
+            candidates = sorted((c for c in candidates if _shape(c.contour)[1] <= self.max_elongation),
+                                key=lambda c: -c.pixels)
             chosen, reason = self._acquire(candidates)
         else:
             chosen, taken = [], set()
@@ -369,17 +426,22 @@ class DotsTarget(_Segmented):
                 taken.add(i)
         if chosen is None:
             return Features.invalid(reason, threshold=seg.threshold)
-        tracks = []
+        dots, regions = [], []
         for k, i in enumerate(chosen):
-            f = region_features(image, region_of(image, seg, candidates[i]), intrinsics, polarity=self.polarity,
-                                min_area=1.0, min_anisotropy=0.0, weights=weights)
+            regions.append(region_of(image, seg, candidates[i]))
+            f = region_features(image, regions[-1], intrinsics, polarity=self.polarity, min_area=1.0,
+                                min_anisotropy=0.0, weights=weights)
             if f.bbox is None or not math.isfinite(f.m00):
                 return Features.invalid(f"dot {k + 1} of {self.count}: {f.reason}", threshold=seg.threshold)
-            tracks.append(_Track(f.centroid_px, f.m00, f.bbox))
-        self._tracks = tracks
-        points = np.array([t.centroid for t in tracks])
-        x0, y0 = (min(t.bbox[j] for t in tracks) for j in (0, 1))
-        x1, y1 = (max(t.bbox[j] + t.bbox[j + 2] for t in tracks) for j in (0, 1))
+            dots.append(f)
+        self._tracks = [_Track.of(candidates[i]) for i in chosen]
+        self._follow_level(image, regions)
+        if self.downscale is None:  # the smallest dot spans ≥ DOT_SPAN subsampled pixels across
+            side = min(min(f.bbox[2], f.bbox[3]) for f in dots)
+            self._auto_downscale = max(1, min(max(1, round(image.shape[1] / 160)), side // DOT_SPAN))
+        points = np.array([f.centroid_px for f in dots])
+        x0, y0 = (min(f.bbox[j] for f in dots) for j in (0, 1))
+        x1, y1 = (max(f.bbox[j] + f.bbox[j + 2] for f in dots) for j in (0, 1))
         normalized = (points - (intrinsics.cx, intrinsics.cy)) / (intrinsics.fx, intrinsics.fy)
         return polygon_features(points, intrinsics, order, bbox=(x0, y0, x1 - x0, y1 - y0), threshold=seg.threshold,
                                 corners=normalized if corners else None, corners_px=points,
