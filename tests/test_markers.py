@@ -106,6 +106,16 @@ def test_opencvs_own_refinements_are_offered_and_the_apriltag_offset_applied():
         detect_tags(image, "apriltag", "36h11", refine="cornersubpix")
 
 
+def test_defocus_and_noise():
+    """A 1 px Gaussian defocus and sensor noise (σ = 3 grey levels): the corners still within 0.3 px
+    (the mid-level crossing of a symmetric blur stays on the edge)."""
+    rng = np.random.default_rng(5)
+    T = POSES["tilted-more"]
+    image = cv2.GaussianBlur(scene([(3, T)]).astype(np.float64), (0, 0), 1.0) + rng.normal(0.0, 3.0, (480, 640))
+    tag = detect_tags(np.clip(np.rint(image), 0, 255).astype(np.uint8), "apriltag", "36h11")[0]
+    assert np.abs(tag.corners_px - project(T)).max() < 0.3
+
+
 def test_aruco_family_id_corners_and_pose():
     T = POSES["tilted"]
     tags = detect_tags(scene([(7, T)], kind="aruco", family="4X4_50"), "aruco", "4x4_50",
