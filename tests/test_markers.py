@@ -3,6 +3,7 @@ right id, corners and pose; polygon moments are exact (cv2.moments, a fine raste
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -17,6 +18,7 @@ from vservo.markers import (
     dictionary,
     polygon_moments,
     render_tag,
+    tag_alpha_row,
     tag_features,
     tag_object_points,
 )
@@ -316,3 +318,23 @@ def test_tag_alpha_follows_the_tags_roll_mod_pi(roll_deg):
     # the tag's x axis turns by −θ on the screen (y down) for a roll θ about its z (towards the camera)
     wrapped = math.remainder(f.alpha + math.radians(roll_deg), math.pi)
     assert abs(wrapped) < 1e-9
+
+
+@pytest.mark.parametrize("name", ["facing", "tilted", "tilted-more"])
+def test_tag_alpha_row_matches_finite_differences(name):
+    """α̇ = L_α v_c: the camera moved by exp(±h e_k) (T_camera_tag ← exp(∓h e_k)·T_camera_tag)."""
+    from rigmodel.frames import se3_exp
+    T = POSES[name]
+    f = tag_features(Tag(0, project(T), T), INTR)
+    row = tag_alpha_row(f)
+    h = 1e-6
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = h
+        alphas = [tag_features(Tag(0, project(se3_exp(-sign * step) @ T)), INTR).alpha for sign in (1, -1)]
+        assert math.remainder(alphas[0] - alphas[1], math.pi) / (2 * h) == pytest.approx(row[k], abs=1e-5)
+    if name == "facing":   # parallel: the depth alone gives the same row, ∂α/∂ω_z = −1
+        plain = tag_alpha_row(replace(f, T_camera_target=None), depth=T[2, 3])
+        assert plain == pytest.approx(row, abs=1e-9) and row[5] == pytest.approx(-1.0)
+    with pytest.raises(ValueError, match="depth"):
+        tag_alpha_row(replace(f, T_camera_target=None))

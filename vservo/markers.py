@@ -67,7 +67,8 @@ from vservo.features import MAX_ORDER, Features, mu_tuple, wrap_half_pi
 logger = logging.getLogger(__name__)
 
 __all__ = ["APRILTAG_FAMILIES", "ARUCO_FAMILIES", "KINDS", "Tag", "detect_tags", "dictionary",
-           "polygon_moments", "refine_corners", "render_tag", "tag_features", "tag_object_points"]
+           "polygon_moments", "refine_corners", "render_tag", "tag_alpha_row", "tag_features",
+           "tag_object_points"]
 
 KINDS = ("apriltag", "aruco")
 APRILTAG_FAMILIES = {"16h5", "25h9", "36h10", "36h11"}  # cv2.aruco.DICT_APRILTAG_*
@@ -354,6 +355,30 @@ def tag_features(tag: Tag, intrinsics: CameraIntrinsics, order: int = 3, corners
                     mu=mu_tuple(mu), m00=float(m00_px), centroid_px=(float(centroid_px[0]), float(centroid_px[1])),
                     bbox=(int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)),
                     central=mu if order > 3 else None, corners=xy if corners else None, symmetric=True, **extras)
+
+
+def tag_alpha_row(features: Features, depth: float | None = None) -> np.ndarray:
+    """∂α/∂v_c (6,) of a tag's α (`tag_features`: α = atan2(d_y, d_x), d = (c1 − c0) + (c2 − c3)) from
+    its normalized corners: L_α = (d_x L_dy − d_y L_dx)/|d|², L_d = L_c1 − L_c0 + L_c2 − L_c3 with the
+    corners' point interaction rows (`vservo.interaction.point_rows`) at their depths (where their rays
+    meet the tag's plane, from `T_camera_target`, when known; else all at `depth`).  The moments' α row
+    (`vservo.interaction.alpha_row`) is 0/0 for a square."""
+    from vservo.interaction import point_rows
+    if features.corners is None:
+        raise ValueError("tag_alpha_row: the features hold no corners")
+    xy = np.asarray(features.corners, float)
+    if features.T_camera_target is not None:     # the ray Z·(x, y, 1) meets the tag's plane n·X = n·t
+        T = np.asarray(features.T_camera_target, float)
+        n = T[:3, 2]
+        z = float(n @ T[:3, 3]) / (xy @ n[:2] + n[2])
+    elif depth is not None:
+        z = np.full(4, float(depth))
+    else:
+        raise ValueError("tag_alpha_row: give the depth when the features hold no pose")
+    L = point_rows(xy, z).reshape(4, 2, 6)
+    d = (xy[1] - xy[0]) + (xy[2] - xy[3])
+    Ld = L[1] - L[0] + L[2] - L[3]
+    return (d[0] * Ld[1] - d[1] * Ld[0]) / float(d @ d)
 
 
 def render_tag(kind: str, family: str, tag_id: int, side_px: int, border_bits: int = 1) -> np.ndarray:
