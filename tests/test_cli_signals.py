@@ -123,12 +123,11 @@ def test_sigint_while_a_command_module_is_imported_by_the_parser_is_one_line():
     assert got == 130 and len(own) == 1 and own[0].endswith(": interrupted"), own
 
 
-@pytest.mark.parametrize("argv, marker", [
-    ([*TRAIN, "--workers", "2"], "running on 2 local processes"),
-    (["evaluate", "--pairs", "100000", "--steps", "50", "--workers", "2"], "running on 2 local processes"),
-], ids=["train", "evaluate"])
-@pytest.mark.parametrize("signum, status, word", [(signal.SIGINT, 130, "interrupted"),
-                                                  (signal.SIGTERM, 143, "terminated")])
+@pytest.mark.parametrize("argv, marker, signum, status, word", [  # each command once, each signal once
+    ([*TRAIN, "--workers", "2"], "running on 2 local processes", signal.SIGTERM, 143, "terminated"),
+    (["evaluate", "--pairs", "100000", "--steps", "50", "--workers", "2"], "running on 2 local processes",
+     signal.SIGINT, 130, "interrupted"),
+], ids=["train-SIGTERM", "evaluate-SIGINT"])
 def test_a_signal_ends_the_run_and_its_workers(tmp_path, argv, marker, signum, status, word):
     out = ["--out", str(tmp_path / "c.npz")] if argv[0] == "train" else []
     command = Command(["-v", *argv, *out])
@@ -141,7 +140,7 @@ def test_a_signal_ends_the_run_and_its_workers(tmp_path, argv, marker, signum, s
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("marker", ["running on 2 local processes", "SNAC: "])
+@pytest.mark.parametrize("marker", ["SNAC: "])  # while the workers start (running ones: the test above)
 def test_ctrl_c_to_the_process_group_while_workers_start_or_run_is_one_line(tmp_path, marker):
     command = Command(["-v", *TRAIN, "--workers", "2", "--out", str(tmp_path / "c.npz")])
     command.wait_for(marker)  # "SNAC: " is logged just before the pool starts its workers

@@ -135,7 +135,7 @@ def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(capsys, mo
 
 
 @pytest.mark.parametrize("command, patch", [(["evaluate", "--pairs", "2"], "vservo.evaluation.evaluate_job"),
-                                            (["train", "--out", "{tmp}/t.npz"], "vservo.snac.train"),
+                                            (["train", "--out", "{tmp}/t.npz"], "vservo.commands.train.build_critic"),
                                             (["bench", "--only", "resolver"], "vservo.bench.resolver.compare")])
 def test_ctrl_c_is_one_line_and_status_130(capsys, monkeypatch, tmp, command, patch):
     def interrupted(*a, **k):

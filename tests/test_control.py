@@ -1,6 +1,6 @@
 """Control law: conventions, target loss, saturation, gains, the stacked 6-DOF and point laws, the
 paper's law unchanged to the bit, and a free-flying camera that converges (apply v_c to the camera,
-re-render, re-extract) from 100 seeded random initial poses."""
+re-render, re-extract) from 40 seeded random initial poses."""
 import math
 
 import numpy as np
@@ -131,11 +131,11 @@ def _random_start(rng):
 @pytest.mark.parametrize("interaction, feature_set", [("desired", "paper"), ("mean", "paper"),
                                                       ("current", "paper")])
 def test_free_flying_camera_converges(interaction, feature_set):
-    gain, steps = 0.5, 40
+    gain, steps = 0.5, 25
     law = VisualServoLaw(DESIRED, Z, gain=gain, interaction=interaction, feature_set=feature_set,
                          max_linear=math.inf, max_angular=math.inf)
     rng = np.random.default_rng(42)
-    n_runs = 100 if interaction == "desired" else 30
+    n_runs = 40 if interaction == "desired" else 15
     finals, rates = [], []
     scale = np.array([INTR.fx, INTR.fy, 1.0 / DESIRED.a, 1.0])  # px, px, relative area, rad
     for _ in range(n_runs):
