@@ -284,3 +284,20 @@ def test_small_dots_are_tracked_at_full_resolution():
         f = target.measure(scene([disc(c, radius) for c in centres], shape=(480, 640), k=4), intr)
         assert f.valid, (radius, f.reason)
         assert np.abs(f.corners_px - np.array(centres)).max() < 0.3
+
+
+def test_region_with_the_local_threshold_follows_a_light_change():
+    """A light target on a plate that brightens: the global threshold soon merges them (lost), the local one
+    (RegionTarget(threshold="local")) keeps the target's centroid."""
+    bar = place(BAR, (165, 125), 20)
+    truth = _truth(bar)
+    local, global_ = RegionTarget("light", threshold="local"), RegionTarget("light")
+    found = {"local": 0, "global": 0}
+    for level in range(60, 171, 10):
+        img = np.full((240, 320), 60, np.uint8)
+        img[60:190, 80:250] = level
+        img = np.maximum(img, scene([bar], background=0, level=220) + 30)
+        for name, target in (("local", local), ("global", global_)):
+            f = target.measure(img, INTR)
+            found[name] += bool(f.valid and np.linalg.norm(np.array(f.centroid_px) - truth) < 0.5)
+    assert found["local"] == 12 and found["global"] < 6, found
