@@ -4,7 +4,9 @@ Features, in normalized image coordinates (x = (u − c_x)/f_x, y = (v − c_y)/
 - centroid x_g = m10/m00, y_g = m01/m00;
 - area a = m00 in normalized units (= pixel area / (f_x f_y));
 - orientation α = ½·atan2(2μ11, μ20 − μ02) ∈ (−π/2, π/2], defined modulo π
-  (`AlphaTracker` unwraps it across frames);
+  (`AlphaTracker` unwraps it across frames; `full_turn_alpha` resolves it over the whole turn relative
+  to a reference view from the third-order moments, unless the region is centrally symmetric:
+  `is_symmetric`, `Features.symmetric`);
 - and what the features of `vservo.visual_features` are computed from (Tahri & Chaumette's
   normalized set and tilt invariants, the corners).
 Central moments rescale as μ_pq(normalized) = μ_pq(pixels) / (f_x^(p+1) f_y^(q+1)).
@@ -21,9 +23,9 @@ Segmentation (`find_region`), built for < 3× the cost of one full-frame `cv2.mo
 2. reject low contrast; threshold it (default: Otsu moved to the midpoint of the two class
    means; dark target ⇔ value ≤ t);
 3. 3×3 morphological opening (removes specks narrower than ~3f pixels);
-4. external contours; the largest is the target, refused if the runner-up is of
-   similar area (ambiguous) or there is none;
-5. back at full resolution, on the region's bounding box (+2f margin) only: threshold with
+4. external contours (`segment`: every candidate, for the trackers of `vservo.targets`); the
+   largest is the target, refused if the runner-up is of similar area (ambiguous) or there is none;
+5. (`region_of`) back at full resolution, on the region's bounding box (+2f margin) only: threshold with
    the same t, keep the pixels inside the chosen contour dilated by 2f, and take
    `cv2.moments` of that exact 0/1 mask.  A region touching the image border is refused
    (its moments would be those of a cut target).
