@@ -7,8 +7,7 @@ neither numpy nor any backend.
 """
 from __future__ import annotations
 
-import importlib
-
+from hal._lazy import lazy_names
 from hal.errors import (
     BusError,
     CameraLost,
@@ -32,16 +31,4 @@ __all__ = ["BACKENDS", "CAMERAS", "CAMERA_ENTRY_POINT_GROUP", "ENTRY_POINT_GROUP
            "CameraLost", "CommunicationTimeout", "Frame", "JointState", "LimitViolation", "ModuleError",
            "ProtocolError", "Robot", "RobotClosed", "RobotError", "RobotHalted", "UnknownBackend", "backend_names",
            "camera_names", "open_camera", "open_robot"]
-
-
-def __getattr__(name: str):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'hal' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_names(__name__, _LAZY)

@@ -5,7 +5,7 @@ pybullet, so `vservo urdf` neither pays for it nor prints its banner.
 """
 from __future__ import annotations
 
-import importlib
+from hal._lazy import lazy_names
 
 #: Public name → the module that defines it.
 _LAZY = {"SimCamera": "hal.sim.camera", "open_sim_camera": "hal.sim.camera", "SimRobot": "hal.sim.robot",
@@ -14,16 +14,4 @@ _LAZY = {"SimCamera": "hal.sim.camera", "open_sim_camera": "hal.sim.camera", "Si
          "write_urdf": "hal.sim.urdf"}
 
 __all__ = sorted(_LAZY)
-
-
-def __getattr__(name: str):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'hal.sim' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_names(__name__, _LAZY)
