@@ -272,21 +272,25 @@ def test_streaming_while_a_cpu_bound_thread_keeps_the_process_busy():
         try:
             for t in burners:
                 t.start()
-            q = robot.feedback_positions()
             t_end = time.monotonic() + 4 * 0.5                     # several consumer periods
-            k = 0
-            while time.monotonic() < t_end:
-                k += 1
-                robot.move_to(q + 0.0005 * np.sin(0.2 * k), 0.05)
-                robot.wait()
-            assert robot.halted is None and robot.faults == []
-            assert all(s is State.OPERATION_ENABLED for s in bus.emu.states().values())
-            assert all(bus.emu.drive(n).error_code == 0 for n in bus.node_ids)
+            _stream_unfaulted(bus, robot, lambda: time.monotonic() < t_end)
         finally:
             stop.set()
             for t in burners:
                 t.join()
             robot.close()
+
+
+def _stream_unfaulted(bus, robot, going) -> None:
+    """Stream small 50 ms steps while `going()`, then: no halt, no fault, every drive enabled, no error code."""
+    q, k = robot.feedback_positions(), 0
+    while going():
+        k += 1
+        robot.move_to(q + 0.0005 * np.sin(0.2 * k), 0.05)
+        robot.wait()
+    assert robot.halted is None and robot.faults == []
+    assert all(s is State.OPERATION_ENABLED for s in bus.emu.states().values())
+    assert all(bus.emu.drive(n).error_code == 0 for n in bus.node_ids)
 
 
 def _hold_interpreter(seconds):
@@ -309,16 +313,8 @@ def test_streaming_survives_the_host_stalling_for_most_of_a_second():
         robot = bus.open(heartbeat_timeout=None)    # the default consumer time
         stalls = threading.Thread(target=stall_three_times, daemon=True)
         try:
-            q = robot.feedback_positions()
             stalls.start()
-            k = 0
-            while stalls.is_alive():
-                k += 1
-                robot.move_to(q + 0.0005 * np.sin(0.2 * k), 0.05)
-                robot.wait()
-            assert robot.halted is None and robot.faults == []
-            assert all(s is State.OPERATION_ENABLED for s in bus.emu.states().values())
-            assert all(bus.emu.drive(n).error_code == 0 for n in bus.node_ids)
+            _stream_unfaulted(bus, robot, stalls.is_alive)
         finally:
             stalls.join()
             robot.close()
