@@ -23,7 +23,7 @@ from vservo.features import Features
 from vservo.settings import DEFAULTS
 from vservo.visual_features import INTERACTIONS, make_feature_set
 
-__all__ = ["INTERACTIONS", "ControlOutput", "VisualServoLaw"]
+__all__ = ["INTERACTIONS", "ControlOutput", "VisualServoLaw", "check_limits", "gains", "saturate"]
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,9 @@ class ControlOutput:
     moment_error: np.ndarray | None = None
 
 
-def _gains(gain) -> np.ndarray:
+def gains(gain) -> np.ndarray:
+    """K as 6 gains, one per twist axis [v_x, v_y, v_z, ω_x, ω_y, ω_z] (1/s): a scalar for all six, 4 gains
+    [v_x, v_y, v_z, ω_z] (ω_x, ω_y take ω_z's) or 6; ValueError unless all are finite and positive."""
     g = np.asarray(gain, float)
     if g.ndim == 0:
         g = np.full(6, float(g))
@@ -49,6 +51,21 @@ def _gains(gain) -> np.ndarray:
         raise ValueError(f"gain must be a positive scalar, 4 positive gains [vx, vy, vz, wz] or 6 (one per "
                          f"twist axis), got {gain}")
     return g
+
+
+def check_limits(max_linear: float, max_angular: float) -> None:
+    """ValueError unless both speed limits are > 0 (math.inf: no limit)."""
+    for name, limit in (("max_linear", max_linear), ("max_angular", max_angular)):
+        if not limit > 0:
+            raise ValueError(f"{name} must be > 0 (use math.inf for no limit), got {limit}")
+
+
+def saturate(v_c: np.ndarray, max_linear: float, max_angular: float) -> tuple[np.ndarray, bool]:
+    """(v_c · s, s < 1) with s = min(1, max_linear/‖v‖, max_angular/‖ω‖): the whole twist [v; ω] scaled,
+    keeping its direction, so that neither limit is exceeded."""
+    scale = min(1.0, max_linear / max(float(np.linalg.norm(v_c[:3])), 1e-300),
+                max_angular / max(float(np.linalg.norm(v_c[3:])), 1e-300))
+    return v_c * scale, scale < 1.0
 
 
 class VisualServoLaw:
@@ -65,11 +82,9 @@ class VisualServoLaw:
             raise ValueError(f"desired depth must be a finite positive number of metres, got {depth}")
         if interaction not in INTERACTIONS:
             raise ValueError(f"interaction must be one of {INTERACTIONS}, got {interaction!r}")
-        for name, limit in (("max_linear", max_linear), ("max_angular", max_angular)):
-            if not limit > 0:
-                raise ValueError(f"{name} must be > 0 (use math.inf for no limit), got {limit}")
+        check_limits(max_linear, max_angular)
         self.features = make_feature_set(feature_set, desired, depth)
-        self.desired, self.depth, self.gain = desired, float(depth), _gains(gain)
+        self.desired, self.depth, self.gain = desired, float(depth), gains(gain)
         self.interaction, self.feature_set = interaction, feature_set
         self.max_linear, self.max_angular = float(max_linear), float(max_angular)
         self.columns = list(self.features.columns)
@@ -116,6 +131,5 @@ class VisualServoLaw:
         v = -g * (np.linalg.solve(L, e) if L.shape[0] == L.shape[1] else np.linalg.lstsq(L, e, rcond=None)[0])
         v_c = np.zeros(6)
         v_c[self.columns] = v
-        scale = min(1.0, self.max_linear / max(float(np.linalg.norm(v_c[:3])), 1e-300),
-                    self.max_angular / max(float(np.linalg.norm(v_c[3:])), 1e-300))
-        return ControlOutput(v_c * scale, e, True, "", scale < 1.0, self.features.moment_error(current))
+        v_c, saturated = saturate(v_c, self.max_linear, self.max_angular)
+        return ControlOutput(v_c, e, True, "", saturated, self.features.moment_error(current))

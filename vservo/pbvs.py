@@ -15,9 +15,10 @@ and for θu (both variants) L_θu = [0  L_w], L_w = I + (θ/2)[u]ₓ + (1 − si
 (ė = L v_c for the camera body twist v_c = [v; ω], moving the camera as T_o_c ← T_o_c·exp(v_c dt)).
 The law is v_c = −K L⁻¹ e (L 6×6, solved exactly), K a scalar or one gain per twist axis; with
 "cdMc" it is v = −K cdRcᵀ cd_t_c, ω = −K θu (L_w θu = θu), both errors decay as e^(−Kt) and the
-camera centre moves on a straight line.  Saturation as `vservo.control.VisualServoLaw`: the whole
-twist is scaled by min(1, max_linear/‖v‖, max_angular/‖ω‖).  A frame without a valid pose gives zero
-velocity, valid=False and the reason.
+camera centre moves on a straight line.  Gains and saturation are VisualServoLaw's
+(`vservo.control.gains`, `vservo.control.saturate`): the whole twist is scaled by
+min(1, max_linear/‖v‖, max_angular/‖ω‖).  A frame without a valid pose gives zero velocity,
+valid=False and the reason.
 
 `PoseServoLaw` has VisualServoLaw's interface (`compute`, `reset`, `converged`, `order`, `weights`,
 `tilt_hold`, `feature_set` = "pbvs", `gain`, `features`), so `vservo.pipeline.ServoPipeline` takes it
@@ -32,7 +33,7 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import check_transform, invert_transform, skew
-from vservo.control import ControlOutput, _gains
+from vservo.control import ControlOutput, check_limits, gains, saturate
 from vservo.features import Features
 from vservo.settings import DEFAULTS
 
@@ -164,13 +165,11 @@ class PoseServoLaw:
                  desired: Features | None = None):
         """The law to the desired pose T_cd_o = `desired_T_camera_target` (4×4, metres); `desired`, the
         features seen there (optional), only gives the records their moment error."""
-        for name, limit in (("max_linear", max_linear), ("max_angular", max_angular)):
-            if not limit > 0:
-                raise ValueError(f"{name} must be > 0 (use math.inf for no limit), got {limit}")
+        check_limits(max_linear, max_angular)
         self.features = PoseFeatures(desired_T_camera_target, variant, desired)
         self.desired_T_camera_target = self.features.T_star
         self.desired = desired
-        self.gain = _gains(gain)
+        self.gain = gains(gain)
         self.max_linear, self.max_angular = float(max_linear), float(max_angular)
         self.depth = self.features.depth
 
@@ -213,6 +212,5 @@ class PoseServoLaw:
         e = self.features.error(current)
         L = self.features.interaction(current)
         v_c = -self.gain * np.linalg.solve(L, e)
-        scale = min(1.0, self.max_linear / max(float(np.linalg.norm(v_c[:3])), 1e-300),
-                    self.max_angular / max(float(np.linalg.norm(v_c[3:])), 1e-300))
-        return ControlOutput(v_c * scale, e, True, "", scale < 1.0, self.features.moment_error(current))
+        v_c, saturated = saturate(v_c, self.max_linear, self.max_angular)
+        return ControlOutput(v_c, e, True, "", saturated, self.features.moment_error(current))
