@@ -93,3 +93,17 @@ def test_the_look_rebuilds_the_same_clutter(scenes):
     with SimScene(**busy.look_kwargs()) as copy:  # the effects are not in the look: compare the optics
         copy.set_configuration(busy.configuration())
         np.testing.assert_array_equal(copy.render_optics(T), busy.render_optics(T))
+
+
+def test_exact_render_draws_the_table_as_pybullet_textures_it(scenes):
+    """With the exact target the table patch is warped by its plane's homography instead of being textured by
+    pybullet: away from the target the two images agree to 1 grey level."""
+    busy, _ = scenes
+    T = busy.camera_pose_above_target(0.13, -0.4)
+    with SimScene(clutter=True, seed=5) as textured:
+        textured.set_configuration(busy.configuration())
+        a, b = busy.render_optics(T).astype(int), textured.render_optics(T).astype(int)
+    near = np.zeros(a.shape[:2], np.uint8)
+    cv2.fillPoly(near, [np.round(busy.project(busy.target_outline(), T)).astype(np.int32)], 1)
+    away = cv2.dilate(near, np.ones((7, 7), np.uint8)) == 0
+    assert np.abs(a - b)[away].max() <= 1

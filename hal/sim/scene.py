@@ -61,7 +61,10 @@ them out of the target's line of sight.
 
 Clutter (optional, `clutter=True`, `hal.sim.clutter`, laid out from `seed`): a textured table patch
 around the target, dark distractors of the target's size class on it, and a tool always in the
-image's bottom-right corner (`occluded`); a textured table costs a full-frame fill (see below).
+image's bottom-right corner (`occluded`).  TinyRenderer texturing the table costs a full-frame fill (see
+below); with `exact_target` the patch is hidden from it instead and drawn where it drew nothing (its
+segmentation mask is −1): the texture warped by the patch plane's homography (cv2.warpPerspective,
+bilinear) times its shading (probed once, as the target's), the same image to 1 grey level.
 
 Images are rendered by the CPU TinyRenderer without shadows.  By default the table is
 fully transparent, which TinyRenderer skips, so the renderer's white background is the
@@ -340,12 +343,20 @@ class SimScene:
 
     def _build_clutter(self, rng: np.random.Generator) -> None:
         """The textured table patch and the distractors of `hal.sim.clutter`, visual only (no collision)."""
-        h = _clutter.PATCH / 2
-        patch = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-        table = self._flat_mesh(patch, -TARGET_THICKNESS + 2e-4, [1, 1, 1, 1], uvs=[[0, 0], [1, 0], [1, 1], [0, 1]])
-        p.changeVisualShape(table, -1, textureUniqueId=self._texture(_clutter.noise_texture(rng), "vservo-table-"),
+        half = _clutter.PATCH / 2
+        patch = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+        self._patch_z, self._patch_pose = -TARGET_THICKNESS + 2e-4, self._target_pose.copy()
+        self._patch_texture = _clutter.noise_texture(rng)
+        table = self._flat_mesh(patch, self._patch_z, [1, 1, 1, 1], uvs=[[0, 0], [1, 0], [1, 1], [0, 1]])
+        p.changeVisualShape(table, -1, textureUniqueId=self._texture(self._patch_texture, "vservo-table-"),
                             physicsClientId=self.client)
         self.clutter_ids = [table]
+        # its shading (exact target: `_table_view`): a probe 2 cm in from a corner of the patch, far from the target
+        x = y = -half + 0.02
+        N = len(self._patch_texture)
+        col, row = int((x + half) / _clutter.PATCH * N), int((1 - (y + half) / _clutter.PATCH) * N)
+        point = self._patch_pose[:3, :3] @ [x, y, self._patch_z] + self._patch_pose[:3, 3]
+        self._patch_shading = self._probe_point(point) / float(self._patch_texture[row, col])
         for d in _clutter.distractor_layout(rng, self.look.plate):
             self.clutter_ids.append(self._flat_mesh(d.outline, -TARGET_THICKNESS / 2, [d.grey] * 3 + [1.0]))
             self.distractor_outlines.append(d.outline)
@@ -579,12 +590,15 @@ class SimScene:
         k = self.intrinsics
         return np.column_stack([k.fx * X[:, 0] / X[:, 2] + k.cx, k.fy * X[:, 1] / X[:, 2] + k.cy])
 
-    def _snapshot(self, width: int, height: int, view: np.ndarray, proj) -> np.ndarray:
-        """RGB uint8 (height, width, 3) rendered by TinyRenderer; matrices column-major."""
-        _, _, rgba, _, _ = p.getCameraImage(width, height, view, proj, shadow=0,
-                                            lightDirection=self._light, renderer=p.ER_TINY_RENDERER,
-                                            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
-        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+    def _snapshot(self, width: int, height: int, view: np.ndarray, proj, *, segmentation: bool = False):
+        """RGB uint8 (height, width, 3) rendered by TinyRenderer; matrices column-major.  With `segmentation`,
+        (RGB, body ids (height, width), −1 where nothing is drawn)."""
+        flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
+        _, _, rgba, _, seg = p.getCameraImage(width, height, view, proj, shadow=0,
+                                              lightDirection=self._light, renderer=p.ER_TINY_RENDERER,
+                                              flags=flags, physicsClientId=self.client)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+        return (rgb, np.asarray(seg).reshape(height, width)) if segmentation else rgb
 
     def render(self, camera_pose=None) -> np.ndarray:
         """uint8 RGB image (H, W, 3) from the eye-in-hand camera, lens distortion and effects applied;
@@ -597,11 +611,17 @@ class SimScene:
         view = self.view_matrix(camera_pose).T.ravel().tolist()  # column-major for OpenGL
         w, h = self._canvas_size
         if self.exact_target:
-            self._show_target(False)
+            camera = self.camera_pose() if camera_pose is None else camera_pose
+            table = self._table_view(camera) if self.clutter else None
+            hidden = [self.target_id] + ([self.clutter_ids[0]] if table is not None else [])
+            self._show(hidden, False)
             try:
-                image = self._snapshot(self.supersample * w, self.supersample * h, view, self._proj)
+                image, seg = self._snapshot(self.supersample * w, self.supersample * h, view, self._proj,
+                                            segmentation=True)
             finally:
-                self._show_target(True)
+                self._show(hidden, True)
+            if table is not None:  # the table patch where pybullet drew nothing
+                image = np.where((seg < 0)[..., None], table, image)
         else:
             image = self._snapshot(self.supersample * w, self.supersample * h, view, self._proj)
         if self.supersample > 1:
@@ -615,15 +635,43 @@ class SimScene:
         return image
 
     # ------------------------------------------------------------------ exact target (module doc)
-    def _show_target(self, shown: bool) -> None:
-        rgba = self._target_rgba if shown else [*self._target_rgba[:3], 0.0]  # alpha 0: TinyRenderer skips it
-        p.changeVisualShape(self.target_id, -1, rgbaColor=rgba, physicsClientId=self.client)
+    def _show(self, bodies, shown: bool) -> None:
+        """Show or hide (alpha 0: TinyRenderer skips it) the target or the clutter's table patch."""
+        for body in bodies:
+            rgba = self._target_rgba if body == self.target_id else [1.0, 1.0, 1.0, 1.0]
+            p.changeVisualShape(body, -1, rgbaColor=rgba if shown else [*rgba[:3], 0.0], physicsClientId=self.client)
+
+    def _table_view(self, camera_pose) -> np.ndarray | None:
+        """The clutter's table patch as the snapshot would show it (module doc, exact target): its texture
+        warped by the homography of its plane (bilinear), times its shading, white around it; None if the
+        plane's horizon is in the view (a ray would meet the plane behind the camera)."""
+        s, (w, h) = self.supersample, self._canvas_size
+        k = supersampled(self.intrinsics if self._distortion is None else self._distortion.canvas, s)
+        T = np.linalg.inv(check_transform(camera_pose, "camera pose")) @ self._patch_pose  # T_camera_patch
+        n, d0 = T[:3, 2], float(T[:3, 2] @ T[:3, 3])   # the plane n·X = d0 in the camera frame
+        K = np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]])
+        corners = np.array([[0, 0, 1], [s * w - 1, 0, 1], [0, s * h - 1, 1], [s * w - 1, s * h - 1, 1]], float)
+        if not np.all(d0 / (np.linalg.solve(K, corners.T).T @ n) > 0):
+            return None
+        size, N, half = _clutter.PATCH, len(self._patch_texture), _clutter.PATCH / 2
+        texel = np.array([[size / N, 0.0, 0.5 * size / N - half], [0.0, -size / N, half - 0.5 * size / N], [0, 0, 1]])
+        plane = np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3] + self._patch_z * T[:3, 2]])
+        H = K @ plane @ texel
+        grey = cv2.warpPerspective(self._patch_texture, H, (s * w, s * h), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=255)
+        shaded = grey[..., None].astype(np.float32) * self._patch_shading
+        inside = cv2.warpPerspective(np.ones_like(self._patch_texture), H, (s * w, s * h), flags=cv2.INTER_NEAREST)
+        return np.where(inside[..., None] > 0, np.clip(np.rint(shaded), 0, 255), 255).astype(np.uint8)
 
     def _probe(self, xy) -> np.ndarray:
-        """The RGB (3,) TinyRenderer draws at target-plane point xy: the centre of a 3×3 render
-        (f = 100 px) from 5 cm straight above it."""
+        """The RGB (3,) TinyRenderer draws at target-plane point xy (`_probe_point`)."""
+        return self._probe_point(self._on_target([xy])[0])
+
+    def _probe_point(self, point) -> np.ndarray:
+        """The RGB (3,) TinyRenderer draws at base-frame point `point`: the centre of a 3×3 render
+        (f = 100 px) from 5 cm above it along the target's normal."""
         T = self.camera_pose_above_target(0.05)
-        T[:3, 3] = self._on_target([xy])[0] + 0.05 * self._target_pose[:3, 2]
+        T[:3, 3] = np.asarray(point, dtype=float) + 0.05 * self._target_pose[:3, 2]
         probe = CameraIntrinsics(100.0, 100.0, 1.0, 1.0, 3, 3)
         proj = projection_matrix(probe, 0.01, 1.0).T.ravel().tolist()
         return self._snapshot(3, 3, self.view_matrix(T).T.ravel().tolist(), proj)[1, 1].astype(np.float32)
