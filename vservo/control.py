@@ -23,7 +23,7 @@ from vservo.features import Features
 from vservo.settings import DEFAULTS
 from vservo.visual_features import INTERACTIONS, make_feature_set
 
-__all__ = ["INTERACTIONS", "ControlOutput", "VisualServoLaw", "check_limits", "gains", "saturate"]
+__all__ = ["INTERACTIONS", "ControlOutput", "ServoLaw", "VisualServoLaw", "check_limits", "gains", "saturate"]
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,54 @@ def saturate(v_c: np.ndarray, max_linear: float, max_angular: float) -> tuple[np
     return v_c * scale, scale < 1.0
 
 
-class VisualServoLaw:
+class ServoLaw:
+    """What every law shares (the interface `vservo.pipeline.ServoPipeline` takes): its feature set
+    `features` (names, error, missing, moment_error, converged, order, weights, tilt_hold, reset), the
+    gains `gain` (6,) and the speed limits; `compute` gives v_c = `_velocity(current, e)` saturated
+    (`saturate`), or zero velocity, valid=False and the reason when the target is lost."""
+
+    gain: np.ndarray
+    max_linear: float
+    max_angular: float
+
+    @property
+    def order(self) -> int:
+        """The moment order the law needs from the front end."""
+        return self.features.order
+
+    @property
+    def weights(self) -> str:
+        """The moment weights the law's features are extracted with ("binary" or "coverage")."""
+        return self.features.weights
+
+    @property
+    def tilt_hold(self) -> bool:
+        """True when ω_x, ω_y are not controlled (the paper's set): the pipeline holds the tilt."""
+        return self.features.tilt_hold
+
+    def reset(self) -> None:
+        self.features.reset()
+
+    def converged(self, out: ControlOutput, tolerances, intrinsics) -> bool:
+        """`out` valid and within `tolerances` (centroid_px, area, alpha_deg) by the set's own criterion."""
+        return out.valid and self.features.converged(out.moment_error, out.error, tolerances, intrinsics)
+
+    def _velocity(self, current: Features, e: np.ndarray) -> np.ndarray:
+        """v_c (6,) before saturation for the error e of the valid features `current`."""
+        raise NotImplementedError
+
+    def compute(self, current: Features) -> ControlOutput:
+        """One step of the law for the current features."""
+        reason = current.reason if not current.valid else self.features.missing(current)
+        if reason:
+            return ControlOutput(np.zeros(6), np.full(len(self.features.names), np.nan), False,
+                                 f"target lost: {reason}", moment_error=np.full(4, np.nan))
+        e = self.features.error(current)
+        v_c, saturated = saturate(self._velocity(current, e), self.max_linear, self.max_angular)
+        return ControlOutput(v_c, e, True, "", saturated, self.features.moment_error(current))
+
+
+class VisualServoLaw(ServoLaw):
     """v_c = −K L̂⁻¹ (s − s*) for the feature set `feature_set` (module docstring)."""
 
     def __init__(self, desired: Features, depth: float, *, gain=DEFAULTS.gain, interaction: str = DEFAULTS.interaction,
@@ -97,39 +144,11 @@ class VisualServoLaw:
             raise ValueError(f"feature set {feature_set!r}: the desired interaction matrix is singular "
                              f"(condition {self.condition:.3g}); the desired view cannot fix all controlled axes")
 
-    @property
-    def order(self) -> int:
-        """The moment order the law needs from `extract_features`."""
-        return self.features.order
-
-    @property
-    def weights(self) -> str:
-        """The moment weights the law's features are extracted with ("binary" or "coverage")."""
-        return self.features.weights
-
-    @property
-    def tilt_hold(self) -> bool:
-        """True when ω_x, ω_y are not controlled (the paper's set): the pipeline holds the tilt."""
-        return self.features.tilt_hold
-
-    def reset(self) -> None:
-        self.features.reset()
-
-    def converged(self, out: ControlOutput, tolerances, intrinsics) -> bool:
-        """`out` within `tolerances` (centroid_px, area, alpha_deg) and the set's own criterion."""
-        return out.valid and self.features.converged(out.moment_error, out.error, tolerances, intrinsics)
-
-    def compute(self, current: Features) -> ControlOutput:
-        """One step of the law for the current features."""
-        reason = current.reason if not current.valid else self.features.missing(current)
-        if reason:
-            return ControlOutput(np.zeros(6), np.full(len(self.features.names), np.nan), False,
-                                 f"target lost: {reason}", moment_error=np.full(4, np.nan))
-        e = self.features.error(current)
+    def _velocity(self, current: Features, e: np.ndarray) -> np.ndarray:
+        """v_c = −K L̂⁻¹ e on the controlled axes (least squares for more rows than axes), 0 on the others."""
         L = self.features.interaction(current, self.interaction)
         g = self.gain[self.columns]
         v = -g * (np.linalg.solve(L, e) if L.shape[0] == L.shape[1] else np.linalg.lstsq(L, e, rcond=None)[0])
         v_c = np.zeros(6)
         v_c[self.columns] = v
-        v_c, saturated = saturate(v_c, self.max_linear, self.max_angular)
-        return ControlOutput(v_c, e, True, "", saturated, self.features.moment_error(current))
+        return v_c

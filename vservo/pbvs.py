@@ -33,7 +33,7 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import check_transform, invert_transform, skew
-from vservo.control import ControlOutput, check_limits, gains, saturate
+from vservo.control import ServoLaw, check_limits, gains
 from vservo.features import Features
 from vservo.settings import DEFAULTS
 
@@ -155,8 +155,8 @@ class PoseFeatures:
         return self.T_star[:3, 3] - R @ (self.T_star[:3, 3] + e[:3])
 
 
-class PoseServoLaw:
-    """v_c = −K L⁻¹ e on the target's pose (module docstring); VisualServoLaw's interface."""
+class PoseServoLaw(ServoLaw):
+    """v_c = −K L⁻¹ e on the target's pose (module docstring); VisualServoLaw's interface (`ServoLaw`)."""
 
     feature_set = "pbvs"
 
@@ -182,35 +182,6 @@ class PoseServoLaw:
             raise ValueError("desired features hold no target pose (a tag seen with its --tag-size gives one)")
         return cls(desired.T_camera_target, desired=desired, **kw)
 
-    @property
-    def order(self) -> int:
-        """The moment order the law asks the front end for (the pose needs none beyond a tag's)."""
-        return self.features.order
-
-    @property
-    def weights(self) -> str:
-        return self.features.weights
-
-    @property
-    def tilt_hold(self) -> bool:
-        """False: the law commands all six axes."""
-        return self.features.tilt_hold
-
-    def reset(self) -> None:
-        self.features.reset()
-
-    def converged(self, out: ControlOutput, tolerances, intrinsics: CameraIntrinsics) -> bool:
-        """`out` valid and its pose error within `tolerances` (`PoseFeatures.converged`)."""
-        return out.valid and self.features.converged(out.moment_error, out.error, tolerances, intrinsics)
-
-    def compute(self, current: Features) -> ControlOutput:
-        """One step of the law for the current features (their `T_camera_target`)."""
-        reason = current.reason if not current.valid else self.features.missing(current)
-        if reason:
-            return ControlOutput(np.zeros(6), np.full(6, np.nan), False, f"target lost: {reason}",
-                                 moment_error=np.full(4, np.nan))
-        e = self.features.error(current)
-        L = self.features.interaction(current)
-        v_c = -self.gain * np.linalg.solve(L, e)
-        v_c, saturated = saturate(v_c, self.max_linear, self.max_angular)
-        return ControlOutput(v_c, e, True, "", saturated, self.features.moment_error(current))
+    def _velocity(self, current: Features, e: np.ndarray) -> np.ndarray:
+        """v_c = −K L⁻¹ e (L 6×6, `PoseFeatures.interaction`)."""
+        return -self.gain * np.linalg.solve(self.features.interaction(current), e)
