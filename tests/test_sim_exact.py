@@ -97,3 +97,16 @@ def test_exact_render_clips_at_the_near_plane(scenes):
     assert depth.min() < 0.01 < depth.max()  # the pose does cut the plate
     dark = [np.count_nonzero(sc.render(T).max(axis=2) < 128) for sc in (fast, ref)]
     assert dark[0] > 1000 and dark[0] == pytest.approx(dark[1], rel=0.02)
+
+
+def test_exact_render_through_a_lens():
+    """With lens distortion the target is drawn on the pinhole canvas, then remapped like the rest: the same
+    region as the 4× supersampled distorted render (centroid to 0.1 px, area to 0.3 %)."""
+    lens = (-0.2, 0.05, 0.001, -0.001)
+    with SimScene(exact_target=True, distortion=lens) as fast, SimScene(supersample=4, distortion=lens) as ref:
+        T = _tilted(fast, 0.4, math.radians(8))
+        fa, fb = (extract_features(cv2.cvtColor(s.render(T), cv2.COLOR_RGB2GRAY), fast.intrinsics, order=4,
+                                   weights="coverage") for s in (fast, ref))
+        assert fa.valid and fb.valid
+        np.testing.assert_allclose(fa.centroid_px, fb.centroid_px, atol=0.1)
+        assert fa.m00 / fb.m00 == pytest.approx(1.0, abs=3e-3)
