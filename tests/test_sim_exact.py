@@ -110,3 +110,17 @@ def test_exact_render_through_a_lens():
         assert fa.valid and fb.valid
         np.testing.assert_allclose(fa.centroid_px, fb.centroid_px, atol=0.1)
         assert fa.m00 / fb.m00 == pytest.approx(1.0, abs=3e-3)
+
+
+def test_exact_render_clips_at_the_far_plane(scenes):
+    """The dropout scenario's target 10 m below the table is beyond the far plane (3 m): not drawn, as in pybullet."""
+    fast, _ = scenes
+    T = fast.camera_pose_above_target(0.10)
+    away = fast.target_pose()
+    away[2, 3] -= 10.0
+    fast.set_target_pose(away)
+    try:
+        assert fast.render(T).min() == 255
+    finally:
+        away[2, 3] += 10.0
+        fast.set_target_pose(away)

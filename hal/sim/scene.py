@@ -279,7 +279,7 @@ class SimScene:
         if exact_target and board_image is not None:
             raise ValueError("exact_target: not with a calibration board (the board lies over the target)")
         self.exact_target = bool(exact_target)
-        self._near = float(near)
+        self._near, self._far = float(near), float(far)
         self._target_rgba = [*map(float, target_color), 1.0] if self.look.texture is None else [1.0, 1.0, 1.0, 1.0]
         self._shading: tuple[bytes, np.ndarray, np.ndarray] | None = None  # (rotation, P, M) of `exact_target`
         self.clutter = bool(clutter)
@@ -692,22 +692,23 @@ class SimScene:
 
     def _projected(self, polygon: np.ndarray, T_ct: np.ndarray, k: CameraIntrinsics) -> np.ndarray | None:
         """Pixels (N, 2) of a target-plane polygon seen with T_camera_target on canvas `k`, clipped to
-        the part in front of the near plane (Sutherland–Hodgman, one plane); None if nothing is."""
+        the part between the near and far planes as pybullet clips (Sutherland–Hodgman, plane by plane);
+        None if nothing is left."""
         X = polygon @ T_ct[:3, :2].T + T_ct[:3, 3]
-        z, near = X[:, 2], self._near
-        if np.all(z >= near):
-            kept = X
-        else:
+        for side, plane in ((1.0, self._near), (-1.0, self._far)):  # keep side·(z − plane) ≥ 0
+            d = side * (X[:, 2] - plane)
+            if np.all(d >= 0):
+                continue
             kept = []
-            for a, b, za, zb in zip(X, np.roll(X, -1, axis=0), z, np.roll(z, -1), strict=True):
-                if za >= near:
+            for a, b, da, db in zip(X, np.roll(X, -1, axis=0), d, np.roll(d, -1), strict=True):
+                if da >= 0:
                     kept.append(a)
-                if (za >= near) != (zb >= near):
-                    kept.append(a + (near - za) / (zb - za) * (b - a))
+                if (da >= 0) != (db >= 0):
+                    kept.append(a + da / (da - db) * (b - a))
             if len(kept) < 3:
                 return None
-            kept = np.array(kept)
-        return np.column_stack([k.fx * kept[:, 0] / kept[:, 2] + k.cx, k.fy * kept[:, 1] / kept[:, 2] + k.cy])
+            X = np.array(kept)
+        return np.column_stack([k.fx * X[:, 0] / X[:, 2] + k.cx, k.fy * X[:, 1] / X[:, 2] + k.cy])
 
     def _draw_target(self, image: np.ndarray, camera_pose) -> np.ndarray:
         """The canvas render `image` (target hidden) with the target drawn at exact coverage (module doc)."""
