@@ -3,7 +3,10 @@
 One iteration (`ServoPipeline.step`), the data flow of DESIGN.md:
 
 1. features  extract_features(image), or target.measure(image)  (normalized moments, corners; a
-             `vservo.targets.Target` given to the pipeline acquires then tracks its target)
+             `vservo.targets.Target` given to the pipeline acquires then tracks its target); α
+             unwrapped across frames modulo π (`AlphaTracker`), or, for a target whose orientation is
+             known over the whole turn (not centrally symmetric, or a tag: the law's `Alpha.turn`),
+             α* + its rotation from the desired view, unwrapped over whole turns
 2. control   v_c = −K L̂⁻¹ (s − s*)                           (camera body twist, `vservo.control`,
                                                                for the set `settings.features`)
 3. frames    V_f = Ad(T_flange_camera) v_c                    (flange body twist)
@@ -57,7 +60,7 @@ import numpy as np
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import DEFAULT_HAND_EYE, adjoint, check_transform, flange_twist_to_base
 from rigmodel.kinematics import PowerCube
-from vservo.control import VisualServoLaw
+from vservo.control import ServoLaw, VisualServoLaw
 from vservo.features import AlphaTracker, Features, extract_features
 from vservo.resolver import make_resolver
 from vservo.settings import DEFAULTS, RECORDED_FEATURES, TASKS, ServoSettings
@@ -101,10 +104,24 @@ class IterationRecord:
     timings: dict[str, float] = field(default_factory=dict)  # stage → seconds
 
 
+class _TurnTracker:
+    """Unwraps an angle defined modulo 2π across frames (AlphaTracker's rule over whole turns): each output
+    is θ + 2kπ, k making it nearest the previous output."""
+
+    def __init__(self):
+        self._last: float | None = None
+
+    def update(self, angle: float) -> float:
+        if self._last is not None:
+            angle += 2 * math.pi * round((self._last - angle) / (2 * math.pi))
+        self._last = angle
+        return angle
+
+
 class ServoPipeline:
     """image (+ q) → features → v_c → base twist → resolver step → q target (module docstring)."""
 
-    def __init__(self, law: VisualServoLaw, intrinsics: CameraIntrinsics, resolver=None, *, dt: float = DEFAULTS.dt,
+    def __init__(self, law: ServoLaw, intrinsics: CameraIntrinsics, resolver=None, *, dt: float = DEFAULTS.dt,
                  hand_eye=DEFAULT_HAND_EYE, arm: PowerCube | None = None, polarity: str = DEFAULTS.polarity,
                  task: str = DEFAULTS.task, target: Target | None = None):
         if not (math.isfinite(dt) and dt > 0):
@@ -131,7 +148,7 @@ class ServoPipeline:
         self._axis_reference = None
         if self.target is not None:
             self.target.reset()
-        self._alpha = AlphaTracker()
+        self._alpha, self._turns = AlphaTracker(), _TurnTracker()
         self.law.reset()
         self._warned = False
 
@@ -158,7 +175,11 @@ class ServoPipeline:
         else:
             f = self.target.measure(image, self.intrinsics, order=self.law.order, corners=True,
                                     weights=self.law.weights)
-        if f.valid:  # α is an axis (mod π): unwrapped across frames, so records do not jump
+        alpha = getattr(self.law.features, "alpha", None)  # the pose law has none
+        theta = alpha.turn(f) if f.valid and alpha is not None else None
+        if theta is not None:  # a full-turn target: α* + its rotation, unwrapped over whole turns
+            f = replace(f, alpha=self._turns.update(alpha.s_star[0] + theta))
+        elif f.valid:  # α is an axis (mod π): unwrapped across frames, so records do not jump
             f = replace(f, alpha=self._alpha.update(f.alpha))
         t1 = time.perf_counter()
         out = self.law.compute(f)
@@ -195,23 +216,52 @@ class ServoPipeline:
 
 def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsics, depth: float, *,
                    desired_image=None, desired_features: Features | None = None,
-                   arm: PowerCube | None = None) -> ServoPipeline:
+                   arm: PowerCube | None = None, desired_roi=None) -> ServoPipeline:
     """The pipeline described by `settings` (a `ServoSettings`, or a dict of its fields for
     `ServoSettings.from_dict`: missing ones take the defaults, unknown ones are refused), its s* from
     `desired_features` or the features of `desired_image`, taken at depth Z* = `depth`.
 
+    The target (`settings.target`): None is today's untracked region (`extract_features` on every frame,
+    the desired image's too); a spec is measured in the desired image by a target of its own (acquired in
+    `desired_roi` when given, else in `settings.roi`, else the only candidate), and the run's
+    `vservo.targets.Target` (`parse_target(spec, roi=settings.roi, tag_size=…, reference=s*)`) acquires from
+    the ROI or by matching s*, then tracks.  A tag seen with its size gives its pose: Z* is then the tag's
+    depth at the desired pose, T_cd_o[2, 3], not `depth`.  The law (`settings.law`): "ibvs", the image law
+    on `settings.features` (`VisualServoLaw`); "pbvs", `PoseServoLaw.from_features(s*)` on the tag's pose.
+
     The same settings rebuild the same pipeline: `vservo servo --record` stores them in the
     sequence and `vservo replay` rebuilds from them (through `recorded_settings`)."""
     cfg = settings if isinstance(settings, ServoSettings) else ServoSettings.from_dict(settings)
+    weights = EXTRACTION[cfg.features]["weights"]
+    if cfg.target is not None:
+        from vservo.targets import check_roi, parse_target
+        for roi in (cfg.roi, desired_roi):
+            if roi is not None:
+                check_roi(roi, intrinsics.width, intrinsics.height)
     if desired_features is None:
         if desired_image is None:
             raise ValueError("build_pipeline: give a desired image or desired features")
-        desired_features = extract_features(desired_image, intrinsics, polarity=cfg.polarity, order=MOMENT_ORDER,
-                                            corners=True, weights=EXTRACTION[cfg.features]["weights"])
+        if cfg.target is None:
+            desired_features = extract_features(desired_image, intrinsics, polarity=cfg.polarity, order=MOMENT_ORDER,
+                                                corners=True, weights=weights)
+        else:
+            finder = parse_target(cfg.target, roi=cfg.roi if desired_roi is None else desired_roi,
+                                  tag_size=cfg.tag_size)
+            desired_features = finder.measure(desired_image, intrinsics, order=MOMENT_ORDER, corners=True,
+                                              weights=weights)
         if not desired_features.valid:
             raise ValueError(f"desired image: no usable target ({desired_features.reason})")
-    law = VisualServoLaw(desired_features, depth, gain=cfg.gain, interaction=cfg.interaction,
-                         max_linear=cfg.max_linear, max_angular=cfg.max_angular, feature_set=cfg.features)
+    if desired_features.T_camera_target is not None:
+        depth = float(np.asarray(desired_features.T_camera_target, float)[2, 3])
+    if cfg.law == "pbvs":
+        from vservo.pbvs import PoseServoLaw
+        law = PoseServoLaw.from_features(desired_features, gain=cfg.gain, max_linear=cfg.max_linear,
+                                         max_angular=cfg.max_angular)
+    else:
+        law = VisualServoLaw(desired_features, depth, gain=cfg.gain, interaction=cfg.interaction,
+                             max_linear=cfg.max_linear, max_angular=cfg.max_angular, feature_set=cfg.features)
+    target = None if cfg.target is None else parse_target(cfg.target, roi=cfg.roi, tag_size=cfg.tag_size,
+                                                          reference=desired_features)
     resolver = make_resolver(cfg.resolver, critic_path=cfg.critic, arm=arm, task=cfg.task)
     return ServoPipeline(law, intrinsics, resolver, dt=cfg.dt, hand_eye=cfg.hand_eye_matrix(),
-                         polarity=cfg.polarity, task=cfg.task)
+                         polarity=cfg.polarity, task=cfg.task, target=target)

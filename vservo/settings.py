@@ -15,17 +15,30 @@ Everything that defines a servo pipeline besides the camera, s* and the desired 
     task         "pose"         pose: the 6-D step on 7 joints; position: the paper's 3-D step + tool
                                 roll (only with the features "paper", whose law has no ω_x, ω_y)
     hand_eye     None           T_flange_camera, a 4×4 rigid transform (None: the built-in mount)
-    features     "moments"      visual feature set: moments, paper, points
+    features     None           visual feature set: moments, paper, points (None: the target's default,
+                                "points" for a tag — a square, whose s_x, s_y are undefined —, else "moments",
+                                the default)
+    target       None           what the front end looks for (`vservo.targets.parse_target` spec): None is
+                                today's untracked region of `polarity`, found anew in every frame
+                                (`extract_features`); a spec ("region:dark", "dots:4", "apriltag:36h11:0", …)
+                                is acquired once then tracked; a region/dots spec sets `polarity`
+    roi          None           X, Y, W, H pixels: the part of the first frame the target is acquired in
+                                (a region's ROI makes it tracked, "region:<polarity>")
+    tag_size     None           the tag's black square side, m (tags only): gives the tag's pose and the
+                                desired depth
+    law          "ibvs"         ibvs: the image law on `features`; pbvs: position-based servoing on the
+                                tag's pose (`vservo.pbvs`; a tag target with `tag_size`)
 
 `vservo servo`'s flags take their defaults (and their help's "default …") from `DEFAULTS`;
 `vservo.pipeline.build_pipeline` takes a `ServoSettings` (or a dict for `from_dict`); `vservo servo
 --record` stores `to_dict()` in a sequence, and `vservo.sequence` checks a recorded one with
-`from_recording` (a recording that names no feature set was made with "paper").
+`from_recording` (a recording that names no feature set was made with "paper"; one that names no
+target, no law, was made with today's untracked region and the image law).
 
 A refused value raises `SettingsError` (a ValueError) whose message names the field
 (`<where>.<field> must be …, got …`); `field` and `problem` let the CLI name its flag instead.
-This module imports nothing heavy: the hand-eye transform is checked (rigmodel.frames) only when
-one is given.
+This module imports nothing heavy: the hand-eye transform is checked (rigmodel.frames) and a target
+spec parsed (`vservo.targets`, OpenCV) only when one is given.
 """
 from __future__ import annotations
 
@@ -41,8 +54,13 @@ INTERACTIONS = ("desired", "current", "mean")
 POLARITIES = ("dark", "light")
 RESOLVERS = ("critic", "pinv", "dls", "lqr")
 TASKS = ("pose", "position")
+LAWS = ("ibvs", "pbvs")
 CHOICES = {"interaction": INTERACTIONS, "polarity": POLARITIES, "resolver": RESOLVERS, "task": TASKS,
-           "features": FEATURE_SETS}
+           "features": FEATURE_SETS, "law": LAWS}
+#: The target kinds that are fiducial tags (`vservo.targets.TARGET_KINDS`).
+TAG_KINDS = ("apriltag", "aruco")
+#: A tag's default feature set: its 4 exact corners (a square has no moment axis, no s_x, s_y).
+TAG_FEATURES = "points"
 #: Numeric fields as (low, high]: the values accepted.
 RANGES = {"gain": (0.0, 1e3), "dt": (1e-3, 10.0), "max_linear": (0.0, 10.0), "max_angular": (0.0, 10.0)}
 GAIN_AXES = 4  # a per-axis gain: [v_x, v_y, v_z, ω_z]
@@ -92,7 +110,11 @@ class ServoSettings:
     critic: str | None = None
     task: str = "pose"
     hand_eye: tuple[tuple[float, ...], ...] | None = None
-    features: str = "moments"
+    features: str | None = None
+    target: str | None = None
+    roi: tuple[int, int, int, int] | None = None
+    tag_size: float | None = None
+    law: str = "ibvs"
 
     def __post_init__(self):
         self._check("ServoSettings")
@@ -111,6 +133,7 @@ class ServoSettings:
                 kind = f"a number or {GAIN_AXES} numbers" if name == "gain" else "a number"
                 refuse(name, f"must be {kind} in ({low:g}, {high:g}], got {_shown(value)}")
             object.__setattr__(self, name, tuple(values) if many else values[0])
+        self._check_target(refuse)
         for name, choices in CHOICES.items():
             value = getattr(self, name)
             if not isinstance(value, str) or value not in choices:
@@ -122,6 +145,54 @@ class ServoSettings:
         if self.task == "position" and self.features != "paper":
             refuse("task", f"position is the paper's 4-DOF law (its step cannot execute ω_x, ω_y): use it with "
                            f"features paper, not {self.features}")
+        if self.law == "pbvs" and (not self.is_tag or self.tag_size is None):
+            refuse("law", "pbvs servoes on the target's pose: it needs a tag target (apriltag:… or aruco:…) "
+                          f"and its tag_size, got target {self.target or 'region:' + str(self.polarity)}"
+                          + ("" if not self.is_tag else " without tag_size"))
+        if self.is_tag and self.features == "moments":
+            refuse("features", "moments: s_x, s_y need an anisotropic target and a tag is a square: use points "
+                               "(a tag's default, its 4 corners) or paper")
+
+    @property
+    def is_tag(self) -> bool:
+        """Whether the target is a fiducial tag (apriltag:… or aruco:…)."""
+        return isinstance(self.target, str) and self.target.split(":")[0] in TAG_KINDS
+
+    def _check_target(self, refuse) -> None:
+        """target, roi, tag_size by `vservo.targets.parse_target` (imported only for a spec or a ROI), the
+        spec made canonical and a region/dots spec's polarity copied to `polarity`; then features None
+        resolved to the target's default."""
+        if self.roi is not None and self.target is None and self.polarity in POLARITIES:
+            object.__setattr__(self, "target", f"region:{self.polarity}")  # a ROI acquires, then tracks
+        if self.tag_size is not None:
+            size = _number(self.tag_size)
+            if size is None or not 0 < size <= 10:
+                refuse("tag_size", f"must be null or the tag's side in metres, in (0, 10], got {_shown(self.tag_size)}")
+            object.__setattr__(self, "tag_size", size)
+        if self.target is not None:
+            if not isinstance(self.target, str):
+                refuse("target", f"must be null or a target spec (e.g. region:dark, apriltag:36h11:0), got "
+                                 f"{_shown(self.target)}")
+            from vservo.targets import parse_roi, parse_target
+            try:
+                roi = None if self.roi is None else parse_roi(self.roi)
+            except ValueError as exc:
+                refuse("roi", f"must be null or X,Y,W,H (pixels): {exc}")
+            if self.tag_size is not None and not self.is_tag:
+                refuse("tag_size", f"applies to a tag target (apriltag:…, aruco:…), not {self.target}")
+            try:
+                target = parse_target(self.target, roi=roi, tag_size=self.tag_size)
+            except ValueError as exc:
+                problem = str(exc).removeprefix(f"target {self.target!r}: ")
+                refuse("target", f"{_shown(self.target)}: {problem}")
+            object.__setattr__(self, "target", target.spec)
+            object.__setattr__(self, "roi", roi)
+            if hasattr(target, "polarity"):
+                object.__setattr__(self, "polarity", target.polarity)
+        elif self.tag_size is not None:
+            refuse("tag_size", "applies to a tag target (apriltag:…, aruco:…); no target is given")
+        if self.features is None:
+            object.__setattr__(self, "features", TAG_FEATURES if self.is_tag else "moments")
 
     # ------------------------------------------------------------------ conversions
     @classmethod
@@ -142,7 +213,8 @@ class ServoSettings:
 
     @classmethod
     def from_recording(cls, data, where: str = "servo settings") -> ServoSettings:
-        """`from_dict` for a recorded sequence's "servo" settings: no "features" means "paper"."""
+        """`from_dict` for a recorded sequence's "servo" settings: no "features" means "paper" (no target
+        means today's untracked region, no law the image law: the defaults)."""
         if isinstance(data, Mapping) and "features" not in data:
             data = {**data, "features": RECORDED_FEATURES}
         return cls.from_dict(data, where)
@@ -151,8 +223,9 @@ class ServoSettings:
         """Every field as plain JSON values (gains and the hand-eye transform as lists; the built-in
         mount's transform when `hand_eye` is None), in field order: what a recording stores."""
         out = asdict(self)
-        if isinstance(self.gain, tuple):
-            out["gain"] = list(self.gain)
+        for name in ("gain", "roi"):
+            if isinstance(getattr(self, name), tuple):
+                out[name] = list(getattr(self, name))
         out["hand_eye"] = [list(row) for row in self.hand_eye_matrix().tolist()]
         return out
 

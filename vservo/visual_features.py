@@ -58,7 +58,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vservo.features import Features, wrap_half_pi
+from vservo.features import Features, full_turn_alpha, wrap_half_pi
 from vservo.interaction import (
     SERVO_COLUMNS,
     alpha_row,
@@ -140,11 +140,14 @@ class Area(VisualFeature):
 
 class Alpha(VisualFeature):
     """α; `track`: follow the error continuously from the branch set by `begin` (module docstring),
-    else wrap it into (−π/2, π/2]."""
+    else wrap it into (−π/2, π/2].  `full_turn` (a target that is not centrally symmetric, or a tag):
+    the error is the target's rotation from the desired view over the whole turn, `turn`, in (−π, π]."""
 
     names = ("alpha",)
 
     def __init__(self, desired: Features, depth: float, *, track: bool = False):
+        self.tag = desired.tag_id is not None and desired.corners is not None
+        self.full_turn = self.tag or desired.symmetric is False
         super().__init__(desired, depth)
         self.track = track
         self.branch = 0.0
@@ -153,17 +156,51 @@ class Alpha(VisualFeature):
         return np.array([f.alpha])
 
     def interaction(self, f, depth):
+        """The moments' α row; for a tag (a square: that row is 0/0) its corners' (`markers.tag_alpha_row`)."""
+        if self.tag:
+            from vservo.markers import tag_alpha_row
+            return tag_alpha_row(f, depth)[None, :]
         return alpha_row(f, depth)[None, :]
 
+    def turn(self, f: Features) -> float | None:
+        """θ ∈ (−π, π], the rotation of the target from the desired view over the whole turn: for a tag, of
+        the direction of its x axis d = (c1 − c0) + (c2 − c3) (its corners in ArUco order), for a region
+        `features.full_turn_alpha` relative to the desired features (the third-order moments pick the half
+        turn); None when it cannot be told (no full-turn target, a current view tested symmetric, no corners)."""
+        if not self.full_turn:
+            return None
+        if self.tag:
+            if f.corners is None:
+                return None
+            (dx, dy), (rx, ry) = (_tag_axis(c) for c in (f.corners, self.desired.corners))
+            return math.remainder(math.atan2(dy, dx) - math.atan2(ry, rx), 2 * math.pi)
+        if f.symmetric is not False:
+            return None
+        return math.remainder(full_turn_alpha(f, self.desired) - self.s_star[0], 2 * math.pi)
+
     def error(self, f):
+        theta = self.turn(f)
+        if theta is not None:  # the full turn: the branch is known, the shorter way round
+            self.branch = theta
+            return np.array([theta])
         e = wrap_half_pi(f.alpha - self.s_star[0])
         e += math.pi * round((self.branch - e) / math.pi)  # the branch nearest the last error
-        if self.track:
+        if self.track or self.full_turn:
             self.branch = float(e)
         return np.array([e])
 
     def begin(self, f, roll):
-        self.branch = roll.phi if self.track and roll is not None else 0.0
+        theta = self.turn(f)
+        if theta is not None:
+            self.branch = theta
+        else:
+            self.branch = roll.phi if self.track and roll is not None else 0.0
+
+
+def _tag_axis(corners) -> np.ndarray:
+    """A tag's x axis in the image from its corners in ArUco order: (c1 − c0) + (c2 − c3)."""
+    c = np.asarray(corners, float)
+    return (c[1] - c[0]) + (c[2] - c[3])
 
 
 class _Normalized(VisualFeature):
@@ -242,7 +279,8 @@ class TiltInvariants(VisualFeature):
 
 class Corners(VisualFeature):
     """The 4 corners [x_1, y_1, …, x_4, y_4] (normalized), desired corner i ↔ current corner (i + k) mod 4:
-    k chosen by `begin` (module docstring), then each frame the shift nearest the previous frame's match."""
+    k chosen by `begin` (module docstring), then each frame the shift nearest the previous frame's match;
+    a tag's corners (`identified`, in the tag's own order) are matched as they come, k = 0, over the whole turn."""
 
     names = tuple(f"{c}_{i}" for i in range(1, 5) for c in ("x", "y"))
     corners = True
@@ -250,6 +288,7 @@ class Corners(VisualFeature):
     def __init__(self, desired: Features, depth: float):
         if desired.corners is None:
             raise ValueError("the corner features need the desired image's 4 corners (none were found)")
+        self.identified = desired.tag_id is not None  # a tag's corners come in its own order: no matching
         self._matched = np.asarray(desired.corners, float)
         super().__init__(desired, depth)
         self._previous: np.ndarray | None = None
@@ -259,6 +298,8 @@ class Corners(VisualFeature):
             raise ValueError("target corners not found")
         if f is self.desired:
             return self._matched
+        if self.identified:
+            return np.asarray(f.corners, float)
         ref = self._previous if self._previous is not None else self._matched
         options = [np.roll(f.corners, -k, axis=0) for k in range(4)]
         return min(options, key=lambda c: float(np.sum((c - ref) ** 2)))
