@@ -19,8 +19,10 @@ def test_the_cli_takes_its_defaults_and_help_from_the_settings(capsys):
     from vservo.cli import build_parser
     parser = build_parser()
     args = parser.parse_args(["servo"])
-    for name in ("gain", "dt", "resolver", "task", "features"):
+    for name in ("gain", "dt", "resolver", "task", "law"):
         assert getattr(args, name) == getattr(DEFAULTS, name), name
+    # --features not given: the target's default set, the settings' (moments; points for a tag)
+    assert args.features is None and ServoSettings(features=args.features).features == DEFAULTS.features
     with pytest.raises(SystemExit):
         parser.parse_args(["servo", "--help"])
     text = " ".join(capsys.readouterr().out.split())

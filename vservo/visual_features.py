@@ -147,7 +147,7 @@ class Alpha(VisualFeature):
 
     def __init__(self, desired: Features, depth: float, *, track: bool = False):
         self.tag = desired.tag_id is not None and desired.corners is not None
-        self.full_turn = self.tag or desired.symmetric is False
+        self.full_turn = self.tag or (desired.symmetric is not None and not desired.symmetric)
         super().__init__(desired, depth)
         self.track = track
         self.branch = 0.0
@@ -174,9 +174,18 @@ class Alpha(VisualFeature):
                 return None
             (dx, dy), (rx, ry) = (_tag_axis(c) for c in (f.corners, self.desired.corners))
             return math.remainder(math.atan2(dy, dx) - math.atan2(ry, rx), 2 * math.pi)
-        if f.symmetric is not False:
+        if f.symmetric is None or f.symmetric:
             return None
         return math.remainder(full_turn_alpha(f, self.desired) - self.s_star[0], 2 * math.pi)
+
+    def rotation(self, f: Features) -> float:
+        """The target's rotation from the desired view as `error` gives it, without following it (`turn`, else
+        α − α* on the branch nearest the last error)."""
+        theta = self.turn(f)
+        if theta is not None:
+            return theta
+        e = float(wrap_half_pi(f.alpha - self.s_star[0]))
+        return e + math.pi * round((self.branch - e) / math.pi)
 
     def error(self, f):
         theta = self.turn(f)
@@ -244,10 +253,22 @@ def _complex_moments(mu: np.ndarray) -> tuple[complex, float, complex]:
 
 
 class TiltInvariants(VisualFeature):
-    """s_x, s_y (module docstring): P = s_y − i s_x = c30 · sqrt(a) · c11^(−3/2) · conj(c20)/c20."""
+    """s_x, s_y (module docstring): P = s_y − i s_x = c30 · sqrt(a) · c11^(−3/2) · conj(c20)/c20.
+
+    `derotate` (an `Alpha` of a full-turn target, whose P* ≠ 0 turns with the image): P̃ = P·e^(iθ), θ the
+    target's rotation from the desired view (`Alpha.rotation`), so the error P̃ − P* is that of the tilt alone
+    whatever the roll (P turns as e^(−iθ): far from the desired roll P − P* would ask for a tilt), with
+    L_P̃ = e^(iθ)(L_P + i P L_α)."""
 
     names = ("s_x", "s_y")
     order = 4
+
+    def __init__(self, desired: Features, depth: float, *, derotate: Alpha | None = None):
+        self.derotate = derotate
+        super().__init__(desired, depth)
+
+    def _turned(self, f: Features) -> complex:
+        return 1.0 if self.derotate is None else complex(math.cos(t := self.derotate.rotation(f)), math.sin(t))
 
     @staticmethod
     def _p(f: Features) -> tuple[complex, complex, np.ndarray]:
@@ -259,7 +280,7 @@ class TiltInvariants(VisualFeature):
         return c30 * g, g, mu
 
     def value(self, f):
-        P = self._p(f)[0]
+        P = self._p(f)[0] * self._turned(f)
         return np.array([-P.imag, P.real])
 
     def interaction(self, f, depth):
@@ -274,6 +295,8 @@ class TiltInvariants(VisualFeature):
         L_a = area_row(f, depth)
         L_P = g * L_c30 + P * (L_a / (2 * f.a) - 1.5 * L_c11 / c11 + L_c20.conjugate() / c20.conjugate()
                                - L_c20 / c20)
+        if self.derotate is not None:
+            L_P = self._turned(f) * (L_P + 1j * P * self.derotate.interaction(f, depth)[0])
         return np.vstack([-L_P.imag, L_P.real])
 
 
@@ -423,7 +446,7 @@ class FeatureSet:
 class _MomentSet(FeatureSet):
     def __init__(self, desired: Features, depth: float):
         alpha = Alpha(desired, depth, track=True)
-        self.tilt = TiltInvariants(desired, depth)
+        self.tilt = TiltInvariants(desired, depth, derotate=alpha if alpha.full_turn else None)
         super().__init__("moments", [NormalizedCentroid(desired, depth), NormalizedArea(desired, depth),
                                      self.tilt, alpha], ALL_COLUMNS, alpha, tilt_hold=False)
         self._tilt_inverse = np.linalg.inv(self.tilt.L_star[:, 3:5])

@@ -60,7 +60,7 @@ from vservo.cli import add_json_flag
 from vservo.cli_types import finite_float, output_folder, output_path, seed
 from vservo.commands.rig_options import add_robot_arguments, check_robot_arguments
 from vservo.parallel import add_scaleout_flags
-from vservo.settings import DEFAULTS, FEATURE_SETS, RESOLVERS, TASKS, ServoSettings, SettingsError
+from vservo.settings import DEFAULTS, FEATURE_SETS, LAWS, RESOLVERS, TAG_FEATURES, TASKS, ServoSettings, SettingsError
 
 if TYPE_CHECKING:  # the loop (numpy, the pipeline) is imported when a run starts
     from vservo.servo import Servo
@@ -70,7 +70,9 @@ logger = logging.getLogger(__name__)
 TOL_POSITION_MM, TOL_ROTATION_DEG = 1.0, 0.5
 DEFAULT_DEPTH = 0.10
 SCENARIOS_HELP = {"clean": "the rendered view", "effects": "noise, blur, a lighting change",
-                  "dropout": "the target lost for 4 frames"}
+                  "dropout": "the target lost for 4 frames",
+                  "clutter": "a textured table, look-alike distractors, a tool in view, a light gradient: the "
+                             "target is tracked (region:dark unless --target)"}
 SCENARIO_NAMES = tuple(SCENARIOS_HELP)
 SIX_DOF_SUPERSAMPLE = 4
 #: Consecutive converged frames that end a run: the paper's one in the simulator, three on a live camera.
@@ -84,7 +86,12 @@ TRIAL_DEFAULTS = {"trials": 5, "scenario": "clean", "start_offset": 0.03, "start
 START_FIELDS = {"start_offset": "offset", "start_roll": "roll_deg", "start_tilt": "tilt_deg"}
 #: The flag of each `ServoSettings` field the command sets.
 SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "critic": "--critic", "task": "--task",
-                  "features": "--features", "hand_eye": "--hand-eye"}
+                  "features": "--features", "hand_eye": "--hand-eye", "target": "--target", "roi": "--roi",
+                  "tag_size": "--tag-size", "law": "--law"}
+#: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_servo_targets.py checks).
+SCENE_TARGETS = ("rectangle", "arrow")
+LAWS_HELP = {"ibvs": "the image law on --features", "pbvs": "position-based, on a tag's pose (--target apriltag:… "
+                                                            "or aruco:… with --tag-size)"}
 FEATURES_HELP = {"moments": "Tahri & Chaumette's 6-DOF set, the simulator then renders anti-aliased",
                  "paper": "x_g, y_g, a, α: the paper's 4-DOF law, without ω_x, ω_y",
                  "points": "the 4 corners, IBVS"}
@@ -114,6 +121,7 @@ def register(sub):
     c.add_argument("--desired", metavar="IMAGE", help="live camera: the image seen at the desired pose (s*)")
     c.add_argument("--depth", type=finite_float, default=DEFAULT_DEPTH,
                    help=f"distance of the target at the desired pose, m (default {DEFAULT_DEPTH})")
+    add_target_arguments(c)
     c.add_argument("--camera-timeout", type=finite_float, default=1.0,
                    help="live camera: seconds without a fresh frame before the camera counts as lost (default 1)")
     d = TRIAL_DEFAULTS
@@ -127,6 +135,9 @@ def register(sub):
                    help=f"start rotation ± DEG about the optical axis (default {d['start_roll']:g})")
     t.add_argument("--start-tilt", type=finite_float, metavar="DEG",
                    help=f"start tilt up to DEG about a random axis in the image plane (default {d['start_tilt']:g})")
+    t.add_argument("--scene-target", choices=SCENE_TARGETS,
+                   help="the simulator's target: rectangle (default; a tag when --target names one) or arrow "
+                        "(not centrally symmetric: servoed over the whole turn)")
     add_scaleout_flags(p)
     s = p.add_argument_group("servo")
     s.add_argument("--max-iter", type=int, default=100, help="iterations per run (default 100)")
@@ -137,8 +148,10 @@ def register(sub):
                    help=f"joint resolver (default {DEFAULTS.resolver})")
     s.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
     s.add_argument("--task", choices=TASKS, default=DEFAULTS.task, help=_choices_help(TASKS_HELP, DEFAULTS.task))
-    s.add_argument("--features", choices=FEATURE_SETS, default=DEFAULTS.features,
-                   help="visual features: " + _choices_help(FEATURES_HELP, DEFAULTS.features))
+    s.add_argument("--features", choices=FEATURE_SETS,
+                   help="visual features: " + _choices_help(FEATURES_HELP, DEFAULTS.features)
+                        + f" ({TAG_FEATURES} for a tag target)")
+    s.add_argument("--law", choices=LAWS, default=DEFAULTS.law, help=_choices_help(LAWS_HELP, DEFAULTS.law))
     s.add_argument("--gain", type=finite_float, default=DEFAULTS.gain,
                    help=f"servo gain K, 1/s (default {DEFAULTS.gain:g})")
     s.add_argument("--dt", type=finite_float, default=DEFAULTS.dt, help=f"control period, s (default {DEFAULTS.dt:g})")
@@ -172,7 +185,7 @@ def _check_mode(args) -> None:
     """A live servo takes --desired and none of the trial options; simulator trials take no --desired
     and their start bounds within `hal.sim.trials.START_BOUNDS`.  Fills --settle and --trials/--scenario."""
     live = args.camera != "sim"
-    typed = [name for name in TRIAL_DEFAULTS if getattr(args, name) is not None]
+    typed = [name for name in (*TRIAL_DEFAULTS, "scene_target") if getattr(args, name) is not None]
     if live:
         if args.desired is None:
             raise ValueError("a live camera needs --desired IMAGE (the view at the desired pose) and --depth")
@@ -182,6 +195,9 @@ def _check_mode(args) -> None:
         raise ValueError("--desired is for a live camera; the simulator renders s* at the desired pose")
     else:
         _check_start_bounds(args, [name for name in typed if name in START_FIELDS])
+        if args.scene_target is not None and _is_tag(args.target):
+            raise ValueError(f"--scene-target {args.scene_target}: the scene shows the tag --target {args.target} "
+                             f"names; give one of them")
     if args.settle is None:
         args.settle = LIVE_SETTLE if live else SIM_SETTLE
     for name in ("trials", "scenario"):  # a live servo is one run of the rendered view
@@ -223,6 +239,32 @@ def _check_scale_out(args) -> None:
         raise ValueError(f"{shown[0]} shows the runs from this process: run it without --workers/--ray")
 
 
+def add_target_arguments(group, *, law: bool = False) -> None:
+    """--target SPEC, --roi X,Y,W,H, --tag-size M (and --law with `law`), checked by `ServoSettings` when the
+    command runs (`vservo.targets` parses them; this module stays light)."""
+    group.add_argument("--target", metavar="SPEC",
+                       help="what to servo on, acquired once then tracked: region[:dark|light], dots:N[:dark|light], "
+                            "apriltag:FAMILY[:ID], aruco:DICT[:ID] (default: the dark region found anew in every "
+                            "frame)")
+    group.add_argument("--roi", metavar="X,Y,W,H", help="acquire the target in this part of the first frame (pixels)")
+    group.add_argument("--tag-size", type=finite_float, metavar="M",
+                       help="a tag's black square side, m: its pose, and the desired depth (instead of --depth)")
+    if law:
+        group.add_argument("--law", choices=LAWS, default=DEFAULTS.law, help=_choices_help(LAWS_HELP, DEFAULTS.law))
+
+
+def _is_tag(spec) -> bool:
+    return isinstance(spec, str) and spec.strip().split(":")[0].lower() in ("apriltag", "aruco")
+
+
+def run_target(args) -> str | None:
+    """The target spec of the run: --target, else in the clutter scenario the dark region acquired then tracked
+    (today's, found anew in every frame, would be lost among the distractors), else None (today's)."""
+    if args.target is None and args.camera == "sim" and args.scenario == "clutter":
+        return "region:dark"
+    return args.target
+
+
 def servo_settings(args, hand_eye) -> ServoSettings:
     """The pipeline's settings from the flags (the others at `DEFAULTS`), checked by meaning: a
     ValueError naming the flag; a critic is checked to be one that solves the task's step."""
@@ -230,7 +272,8 @@ def servo_settings(args, hand_eye) -> ServoSettings:
     critic = None if args.critic is None else str(shipped_critic(args.critic).resolve())
     try:
         settings = dataclasses.replace(DEFAULTS, gain=args.gain, dt=args.dt, resolver=args.resolver, task=args.task,
-                                       features=args.features, critic=critic, hand_eye=hand_eye)
+                                       features=args.features, critic=critic, hand_eye=hand_eye,
+                                       target=run_target(args), roi=args.roi, tag_size=args.tag_size, law=args.law)
     except SettingsError as exc:
         raise ValueError(f"{SETTINGS_FLAGS.get(exc.field, exc.field)} {exc.problem}") from None
     if settings.resolver == "critic":
@@ -291,7 +334,8 @@ def summarize(args, trials: list[dict], results: list) -> dict:
     loop_time = sum(r.loop_time for r in results)
     n_iter = sum(r.iterations for r in results)
     out = {"backend": args.backend, "camera": args.camera, "resolver": args.resolver, "task": args.task,
-           "features": args.features, "scenario": args.scenario, "seed": args.seed, "dry_run": args.dry_run,
+           "features": args.features, "target": run_target(args), "law": args.law, "scenario": args.scenario,
+           "seed": args.seed, "dry_run": args.dry_run,
            "trials": len(trials),
            "converged": int(sum(t["converged"] for t in trials)),
            "median_iterations": float(np.median(col("iterations"))) if trials else None,
@@ -314,7 +358,10 @@ def summarize(args, trials: list[dict], results: list) -> dict:
 
 
 def render_text(s: dict) -> str:
-    head = (f"vservo servo --backend {s['backend']} --camera {s['camera']} (features {s['features']}, resolver "
+    target = "" if s.get("target") is None else f"target {s['target']}, "
+    law = "" if s.get("law", "ibvs") == "ibvs" else f"law {s['law']}, "
+    head = (f"vservo servo --backend {s['backend']} --camera {s['camera']} ({target}{law}features {s['features']}, "
+            f"resolver "
             f"{s['resolver']}, scenario {s['scenario']}, seed {s['seed']}{', DRY RUN' if s['dry_run'] else ''})")
     lines = [head]
     if "final_position_error_mm" in s:
@@ -390,6 +437,7 @@ class Session:
         self.first_records = None
         self.hand_eye = load_hand_eye_arg(args.hand_eye)
         self.settings = servo_settings(args, self.hand_eye)
+        args.features = self.settings.features  # the set in use (a tag's default when --features is not given)
         #: True from the first motion on (after the confirmation): a failure is then a fault during the run.
         self.running = False
 
@@ -541,7 +589,7 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
     scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
                 "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {}),
                 # the 6-DOF sets see a 1° tilt only through edge pixels: an aliased render hides it
-                "supersample": 1 if args.features == "paper" else SIX_DOF_SUPERSAMPLE}
+                "supersample": 1 if settings.features == "paper" else SIX_DOF_SUPERSAMPLE, **_scene_look(args, settings)}
     scene = SimScene(**scene_kw)
     stack.callback(scene.close)
     camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS[args.scenario])
@@ -549,9 +597,26 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
     trials = SimTrials(scene, camera, depth=args.depth, starts=starts, seed=args.seed,
                        robot_is_scene=args.backend == "sim")
     desired = trials.desired_image()
-    pipeline = build_pipeline(settings, intr, args.depth, desired_image=desired.image)
+    # in clutter the desired view has look-alikes too: its target is the one at the scene's target
+    desired_roi = trials.desired_roi() if settings.target is not None and args.scenario == "clutter" else None
+    pipeline = build_pipeline(settings, intr, args.depth, desired_image=desired.image, desired_roi=desired_roi)
     pipeline.step(desired.image, trials.desired_configuration)  # compiles the resolver before timing
     return scene, camera, trials, desired, pipeline
+
+
+def _scene_look(args, settings: ServoSettings) -> dict:
+    """The `SimScene` options of the target's look and the scenario: a tag when the target is one (its
+    --tag-size, else the scene's), --scene-target, the clutter."""
+    look: dict = {}
+    if settings.is_tag:
+        look["scene_target"] = settings.target
+        if settings.tag_size is not None:
+            look["tag_size"] = settings.tag_size
+    elif args.scene_target is not None:
+        look["scene_target"] = args.scene_target
+    if args.scenario == "clutter":
+        look["clutter"] = True
+    return look
 
 
 class SimTrialJob:
