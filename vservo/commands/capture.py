@@ -22,6 +22,9 @@ within its joint limits is dropped.
 Desired image: the present frame is written to OUT.png and its moment features printed;
 given the target's size (`--target-size W,H`, metres, a rectangle parallel to the image),
 also the depth estimate Z = sqrt(W·H / a) (a = normalized area: the target's area over Z²).
+`--target SPEC` (`vservo.targets`: a region, dots, an AprilTag or ArUco tag; `--roi X,Y,W,H` where to
+find it) names what is measured; a tag with `--tag-size M` gives its pose, whose depth is printed
+instead (and the simulator shows that tag on the target plane).
 
 Simulator (`--backend sim`, or `--camera sim` for a CAN chain in the loop): with `--pattern`
 the scene shows the board (on the target); `--sim-distortion`, `--sim-hand-eye`,
@@ -102,6 +105,12 @@ def register(sub):
                    help="grab the desired image at the present pose instead")
     d.add_argument("--target-size", type=float_list((2, 2), positive_float(10.0, "m")), metavar="W,H",
                    help="the target rectangle's sides, metres: also estimate the depth")
+    d.add_argument("--target", metavar="SPEC",
+                   help="the target to find (vservo.targets spec: region[:dark|light], dots:N, apriltag:FAMILY[:ID], "
+                        "aruco:DICT[:ID]; default: the region found alone); the simulator shows the tag it names")
+    d.add_argument("--roi", metavar="X,Y,W,H", help="find the target in this part of the frame (pixels)")
+    d.add_argument("--tag-size", type=finite_float, metavar="M",
+                   help="a tag's black square side, m: its pose T_camera_tag and the depth")
     pol = d.add_mutually_exclusive_group()
     pol.add_argument("--dark", dest="polarity", action="store_const", const="dark",
                      help="the target is darker than the background (default)")
@@ -137,6 +146,11 @@ def check_arguments(args) -> None:
             raise ValueError(f"--out {out}: folder {out.parent} does not exist (it is not created)")
     elif args.pattern is not None or args.poses is not None:
         raise ValueError("--pattern and --poses are for calibration views (--out), not --desired")
+    given = [f for f, v in (("--target", args.target), ("--roi", args.roi), ("--tag-size", args.tag_size)) if v]
+    if given and args.desired is None:
+        raise ValueError(f"{given[0]} is for the desired image (--desired), not calibration views")
+    if args.target is not None:
+        _desired_target(args)  # the spec, ROI and tag size checked by meaning before anything is opened
     sim_camera = args.camera == "sim"
     given = [f for f, v in (("--sim-distortion", args.sim_distortion), ("--sim-hand-eye", args.sim_hand_eye),
                             ("--sim-noise", args.sim_noise)) if v]
@@ -156,7 +170,26 @@ def _scene_options(args) -> dict:
         kw["hand_eye"] = load_hand_eye(args.sim_hand_eye)
     if args.out is not None:
         kw.update(board_image=args.pattern.board_image(), board_size=args.pattern.board_size())
+    elif args.target is not None and _desired_target(args).spec.split(":")[0] in ("apriltag", "aruco"):
+        kw["scene_target"] = _desired_target(args).spec
+        if args.tag_size is not None:
+            kw["tag_size"] = args.tag_size
     return kw
+
+
+def _desired_target(args):
+    """The `vservo.targets` target of --target/--roi/--tag-size (a region/dots spec naming no polarity takes
+    --dark/--light's); ValueError naming the option."""
+    from vservo.targets import parse_target
+    spec = args.target.strip()
+    kind, *rest = spec.split(":")
+    named = kind.lower() in ("region", "dots") and rest and rest[-1].lower() in ("dark", "light")
+    polarity = args.polarity if kind.lower() in ("region", "dots") and not named else None
+    try:
+        return parse_target(spec, polarity=polarity, roi=args.roi, tag_size=args.tag_size)
+    except ValueError as exc:
+        flag = "--roi" if str(exc).startswith("ROI") else "--tag-size" if "tag size" in str(exc) else "--target"
+        raise ValueError(f"{flag}: {exc}") from None
 
 
 @contextlib.contextmanager
@@ -204,7 +237,10 @@ def run(args) -> dict:
 def capture_desired(args, robot, camera) -> dict:
     image = camera.grab().image
     intr = _nominal_intrinsics(args, camera)
-    f = extract_features(image, intr, polarity=args.polarity)
+    if args.target is None:
+        f = extract_features(image, intr, polarity=args.polarity)
+    else:
+        f = _desired_target(args).measure(image, intr, corners=True)
     if not f.valid:
         raise ValueError(f"no usable target in the present frame ({f.reason}); nothing written")
     if not cv2.imwrite(str(args.desired), image):
@@ -212,7 +248,11 @@ def capture_desired(args, robot, camera) -> dict:
     q = robot.joint_positions()
     out = {"desired": str(args.desired), "features": f.to_dict(), "q": q, "T_base_flange": PowerCube().fk(q),
            "intrinsics": intr.to_dict()}
-    if args.target_size is not None:
+    if args.target is not None:
+        out["target"] = _desired_target(args).spec
+    if f.T_camera_target is not None:  # a tag of known size: its depth is its pose's
+        out["depth_m"] = float(np.asarray(f.T_camera_target)[2, 3])
+    elif args.target_size is not None:
         w, h = args.target_size
         out["target_size_m"] = [w, h]
         out["depth_m"] = math.sqrt(w * h / f.a)
@@ -320,9 +360,13 @@ def _text(r: dict) -> str:
         lines = [f"desired image written to {r['desired']}",
                  f"  features: x_g {f['xg']:+.5f}  y_g {f['yg']:+.5f}  a {f['a']:.6f}  α {f['alpha_deg']:+.3f}°  "
                  f"({f['m00']:.0f} px)"]
-        if "depth_m" in r:
+        if "target" in r:
+            lines[0] += f" (target {r['target']}" + (f", tag {f['tag_id']})" if f.get("tag_id") is not None else ")")
+        if "target_size_m" in r:
             w, h = r["target_size_m"]
             lines.append(f"  depth estimate {r['depth_m']:.4f} m (a {w:g} × {h:g} m target parallel to the image)")
+        elif "depth_m" in r:
+            lines.append(f"  depth {r['depth_m']:.4f} m (the tag's pose, from its size)")
         return "\n".join(lines)
     lines = [f"{r['views']} views written to {r['out']} (poses in {r['poses']}); board {r['pattern']} found in "
              f"{r['board_found']} of them"]
