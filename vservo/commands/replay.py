@@ -51,8 +51,11 @@ def register(sub):
                    "(default 0.10)")
     p.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy", help="video/camera: calibration file (OpenCV "
                    "YAML/XML, ROS camera_info) or fx,fy,cx,cy (default: 60° horizontal FOV)")
-    p.add_argument("--features", choices=FEATURE_SETS, default=DEFAULTS.features,
-                   help=f"video/camera: the visual feature set (default {DEFAULTS.features}; a sequence brings its own)")
+    p.add_argument("--features", choices=FEATURE_SETS,
+                   help=f"video/camera: the visual feature set (default {DEFAULTS.features}, points for a tag; a "
+                        f"sequence brings its own)")
+    from vservo.commands.servo import add_target_arguments
+    add_target_arguments(p.add_argument_group("video/camera: the target (a sequence brings its own)"), law=True)
     p.add_argument("--max-frames", type=int, help="video/camera: stop after this many frames (default: the "
                    "end of the video; a camera needs it)")
     p.add_argument("--csv", type=output_path((".csv",)), metavar="F.csv",
@@ -125,11 +128,24 @@ def replay(directory, video: str | None = None) -> tuple[dict, list]:
                    else largest <= MATCH_TOLERANCE, largest), records
 
 
+def replay_settings(args):
+    """The `ServoSettings` of a video/camera replay: --features, --target, --roi, --tag-size, --law (the others
+    at their defaults), checked by meaning; ValueError naming the flag."""
+    from vservo.settings import ServoSettings, SettingsError
+    flags = {"features": "--features", "target": "--target", "roi": "--roi", "tag_size": "--tag-size", "law": "--law"}
+    try:
+        return ServoSettings(features=args.features, target=args.target, roi=args.roi, tag_size=args.tag_size,
+                             law=args.law)
+    except SettingsError as exc:
+        raise ValueError(f"{flags.get(exc.field, exc.field)} {exc.problem}") from None
+
+
 def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | None = None,
                  max_frames: int | None = None, video: str | None = None,
-                 features: str | None = None) -> tuple[dict, list]:
+                 features: str | None = None, *, settings=None) -> tuple[dict, list]:
     """(result dict, records) of running the pipeline on a video file, camera or stream (no joint angles),
-    with the feature set `features` (the default set if None)."""
+    with `settings` (a `ServoSettings`: the target, the law), else the feature set `features` (the default
+    set if None)."""
     from hal import open_camera
     from rigmodel.calibration_files import intrinsics_arg
     from vservo.pipeline import build_pipeline
@@ -140,7 +156,8 @@ def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | N
         raise ValueError(f"{source}: a video or camera source needs --desired IMAGE (the view at the goal)")
     desired = read_image(desired_image, what="--desired")
     intr = intrinsics_arg(intrinsics, desired.shape[1], desired.shape[0])
-    pipeline = build_pipeline({"features": features or DEFAULTS.features}, intr, depth, desired_image=desired)
+    pipeline = build_pipeline(settings if settings is not None else {"features": features or DEFAULTS.features},
+                              intr, depth, desired_image=desired)
     camera = open_camera(str(source), intrinsics=functools.partial(intrinsics_arg, intrinsics))
     try:
         records = _run(pipeline, camera, ServoConfig(max_iter=max_frames or MAX_FRAMES, stop_when_converged=False),
@@ -171,7 +188,7 @@ def _rows(records, names) -> list[dict]:
 
 def _result(source, pipeline, rows, has_q: bool, matches, largest) -> dict:
     features = pipeline.law.features
-    return {"directory": str(source), "intrinsics": pipeline.intrinsics.to_dict(), "feature_set": features.name,
+    return {"directory": str(source), "intrinsics": pipeline.intrinsics.to_dict(), "feature_set": pipeline.law.feature_set,
             "feature_names": list(features.names), "frames": len(rows), "valid": sum(r["valid"] for r in rows),
             "lost": [r["file"] for r in rows if not r["valid"]], "has_q": has_q,
             "matches_recorded": matches, "largest_difference": largest, "tolerance": MATCH_TOLERANCE, "rows": rows}
@@ -259,13 +276,15 @@ def run(args) -> dict:
         raise ValueError(f"--depth must be in (0, 100] m, got {args.depth}")
     if source_kind(source) == "sequence":
         given = [f for f, v in (("--desired", args.desired), ("--intrinsics", args.intrinsics),
-                                ("--max-frames", args.max_frames)) if v is not None]
+                                ("--max-frames", args.max_frames), ("--features", args.features),
+                                ("--target", args.target), ("--roi", args.roi), ("--tag-size", args.tag_size),
+                                ("--law", None if args.law == "ibvs" else args.law)) if v is not None]
         if given:
             raise ValueError(f"{given[0]}: a sequence brings its own; the option is for a video or camera")
         result, _ = replay(source, args.video)
     else:
         result, _ = replay_video(source, args.desired, args.depth, args.intrinsics, args.max_frames, args.video,
-                                 args.features)
+                                 settings=replay_settings(args))
     if not result["rows"]:
         raise ValueError(f"{source}: no frames")
     if args.csv:
