@@ -606,7 +606,9 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
 
 def _scene_look(args, settings: ServoSettings) -> dict:
     """The `SimScene` options of the target's look and the scenario: a tag when the target is one (its
-    --tag-size, else the scene's), --scene-target, the clutter."""
+    --tag-size, else the scene's), --scene-target, the clutter.  A tag or the arrow is drawn at exact pixel
+    coverage (`SimScene(exact_target=True)`, unsupersampled: a 320×240 tag frame in 10 ms instead of 170 ms
+    for the 4× supersampled texture); the rectangle keeps its render (and today's numbers)."""
     look: dict = {}
     if settings.is_tag:
         look["scene_target"] = settings.target
@@ -614,6 +616,8 @@ def _scene_look(args, settings: ServoSettings) -> dict:
             look["tag_size"] = settings.tag_size
     elif args.scene_target is not None:
         look["scene_target"] = args.scene_target
+    if look.get("scene_target", "rectangle") != "rectangle":
+        look.update(exact_target=True, supersample=1)
     if args.scenario == "clutter":
         look["clutter"] = True
     return look
