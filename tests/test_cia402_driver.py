@@ -4,6 +4,7 @@ import configparser
 import itertools
 import math
 import struct
+import threading
 import time
 
 import can
@@ -328,6 +329,33 @@ def test_refused_send_is_a_bus_error(rig, monkeypatch):
     monkeypatch.undo()
     with pytest.raises(RobotHalted):
         rig.robot.move_to(rig.robot.feedback_positions(), 0.1)
+    assert_recovers(rig)
+
+
+class _WatchedLock:
+    """The chain's lock, telling when a thread other than its holder starts waiting for it."""
+
+    def __init__(self, lock):
+        self.lock, self.waiting = lock, threading.Event()
+
+    def __enter__(self):
+        if threading.current_thread() is not threading.main_thread():
+            self.waiting.set()
+        return self.lock.__enter__()
+
+    def __exit__(self, *exc):
+        return self.lock.__exit__(*exc)
+
+
+def test_a_quick_stop_requested_before_a_reset_is_not_sent_after_it(rig):
+    """A background fault asks the monitor for a quick stop; the monitor waits for the lock while a reset
+    holds it.  The reset clears the request: the chain it enabled must not be quick-stopped afterwards."""
+    robot = rig.robot
+    watched = robot._lock = _WatchedLock(robot._lock)
+    with watched.lock:
+        robot._background_fault(BusError("cannot send the master heartbeat: transmit buffer full"))
+        assert watched.waiting.wait(10), "the monitor did not ask for the lock"
+        robot.reset()
     assert_recovers(rig)
 
 

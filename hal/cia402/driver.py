@@ -1220,9 +1220,10 @@ class Cia402Chain(Robot):
                     self._receive_failed = True
                     self._background_fault(BusError(f"CAN receive thread failed: {notifier.exception}"))
             if self._quick_stop_due.is_set() and self._running:
-                self._quick_stop_due.clear()
-                with self._lock:
-                    self._quick_stop(confirm=False)
+                with self._lock:  # a reset() that ran while this waited for the lock has cleared the request
+                    if self._quick_stop_due.is_set() and self._halt_reason is not None:
+                        self._quick_stop_due.clear()
+                        self._quick_stop(confirm=False)
 
     # ------------------------------------------------------------ bus callbacks (notifier thread)
     def _on_tpdo(self, j: int, m) -> None:
