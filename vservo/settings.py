@@ -177,7 +177,7 @@ class ServoSettings:
             try:
                 roi = None if self.roi is None else parse_roi(self.roi)
             except ValueError as exc:
-                refuse("roi", f"must be null or X,Y,W,H (pixels): {exc}")
+                refuse("roi", f"{_shown(self.roi)}: {str(exc).removeprefix(f'ROI {self.roi!r}: ')}")
             if self.tag_size is not None and not self.is_tag:
                 refuse("tag_size", f"applies to a tag target (apriltag:…, aruco:…), not {self.target}")
             try:

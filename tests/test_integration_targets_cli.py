@@ -1,0 +1,64 @@
+"""`vservo servo`/`replay` with targets in the simulator: a tracked region gives today's numbers, a tag servoes
+with the image law and with pbvs, the arrow turns back from 170°, clutter, a recorded tag run replays exactly."""
+import json
+
+import pytest
+
+from vservo.cli import main
+
+
+def servo_json(capsys, *argv, status=0):
+    code = main(["servo", "--json", "--kinematic", *argv])
+    out = capsys.readouterr().out
+    assert code == status, out[-2000:]
+    return json.loads(out)
+
+
+def test_a_tracked_region_gives_the_default_numbers(capsys):
+    default = servo_json(capsys, "--trials", "1", "--seed", "4", "--features", "paper")
+    tracked = servo_json(capsys, "--trials", "1", "--seed", "4", "--features", "paper", "--target", "region", "--roi",
+                         "0,0,320,240")
+    assert default["target"] is None and tracked["target"] == "region"
+    assert tracked["per_trial"] == default["per_trial"] and default["success"] == 1
+
+
+@pytest.mark.parametrize("law", ["ibvs", "pbvs"])
+def test_a_tag_is_servoed_to_the_desired_pose(capsys, law, tmp_path):
+    r = servo_json(capsys, "--trials", "2", "--seed", "6", "--target", "apriltag:36h11:0", "--tag-size", "0.05",
+                   "--law", law, "--record", str(tmp_path / "rec"))
+    assert r["success"] == 2 and r["features"] == "points" and r["law"] == law, r["per_trial"]
+    assert r["max_position_error_mm"] < 1.0 and r["max_rotation_error_deg"] < 0.5
+    assert main(["replay", str(tmp_path / "rec" / "trial_001"), "--json"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    assert replayed["matches_recorded"] is True and replayed["feature_set"] == ("pbvs" if law == "pbvs" else "points")
+
+
+def test_the_arrow_turns_back_from_a_near_half_turn(capsys):
+    r = servo_json(capsys, "--trials", "2", "--seed", "3", "--scene-target", "arrow", "--start-roll", "170",
+                   "--features", "paper")
+    assert r["success"] == 2, r["per_trial"]
+
+
+def test_clutter_is_servoed_on_the_tracked_target(capsys):
+    r = servo_json(capsys, "--trials", "1", "--seed", "5", "--scenario", "clutter", "--features", "paper")
+    assert r["target"] == "region:dark" and r["success"] == 1, r["per_trial"]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--law", "pbvs"], "--law pbvs servoes on the target's pose: it needs a tag target"),
+    (["--target", "apriltag:36h11:0", "--features", "moments"], "--features moments: s_x, s_y need"),
+    (["--target", "region", "--tag-size", "0.05"], "--tag-size applies to a tag target"),
+    (["--target", "region", "--roi", "1,2"], "--roi '1,2': give X,Y,W,H"),
+    (["--target", "dots"], "--target 'dots': give the number of dots"),
+    (["--target", "apriltag:36h11:0", "--scene-target", "arrow"], "--scene-target arrow: the scene shows the tag"),
+    (["--camera", "0", "--desired", "x.png", "--scene-target", "arrow"], "--scene-target applies to simulator"),
+])
+def test_refused_target_options_are_one_line_errors(capsys, argv, words):
+    assert main(["servo", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and len(err.splitlines()) == 1, err
+
+
+def test_replay_refuses_target_options_with_a_sequence(capsys):
+    assert main(["replay", "data/images/clean", "--target", "region"]) == 2
+    assert "--target: a sequence brings its own" in capsys.readouterr().err
