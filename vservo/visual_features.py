@@ -50,6 +50,17 @@ matched so, and α's error is followed continuously from the branch nearest φ
 (e = wrap(α − α*) + kπ, k making it nearest c, the previous error).  A start whose |φ| lies within
 `AMBIGUOUS_MARGIN_DEG` of 90° is flagged ambiguous (the two half turns are then nearly as far).
 Without corners at that frame the error is wrapped as in the paper's set.
+
+Full turn (`Alpha.full_turn`): for a target that is not centrally symmetric (the desired features'
+`symmetric` False, by their third-order moments) the α error of every set is the target's rotation from the
+desired view over the whole turn, θ ∈ (−π, π] (`vservo.features.full_turn_alpha` relative to s*), so a
+start rolled by 170° turns back by 170°, not on by 190°; and the moment set's s_x, s_y, which turn with
+the image (P* ≠ 0 for such a target), are derotated by θ (`TiltInvariants`), so a roll asks for no tilt.
+A fiducial tag (`Features.tag_id`, corners in the tag's own order) is a square: its second-order moments
+have no axis, so its α is the direction of its x axis from its corners, over the whole turn, α's
+interaction row is the corners' (`vservo.markers.tag_alpha_row`), the corner features match its corners
+by identity, and s_x, s_y are undefined (the moment set is refused: `vservo.settings` gives a tag the
+points set).  A centrally symmetric target (the rectangle) keeps the half-turn resolution above exactly.
 """
 from __future__ import annotations
 
