@@ -59,6 +59,12 @@ def test_refused_target_options_are_one_line_errors(capsys, argv, words):
     assert words in err and len(err.splitlines()) == 1, err
 
 
+def test_the_scene_targets_offered_are_the_simulators():
+    from hal.sim.shapes import SHAPES
+    from vservo.commands.servo import SCENE_TARGETS
+    assert SCENE_TARGETS == SHAPES
+
+
 def test_replay_refuses_target_options_with_a_sequence(capsys):
     assert main(["replay", "data/images/clean", "--target", "region"]) == 2
     assert "--target: a sequence brings its own" in capsys.readouterr().err

@@ -15,6 +15,14 @@ lens (its pinhole render remapped through the distortion, `hal.sim.scene`) and t
 undistorts each frame, as it does a real camera's.  A frame without a usable target is counted as
 lost, and the summary says in how many frames and why.
 
+Targets (`vservo.settings`: `--target SPEC`, `--roi X,Y,W,H`, `--tag-size M`, `--law ibvs|pbvs`): by default
+the dark region is found anew in every frame (today's); a spec (region, dots, apriltag, aruco) is acquired
+once — in the ROI, else by matching s* — then tracked; a tag is servoed on its 4 corners (the points set)
+with the image law, or on its pose with `--law pbvs`, Z* then being the tag's depth.  In the simulator the
+scene shows the tag `--target` names (drawn at exact pixel coverage, as is `--scene-target arrow`), and
+`--scenario clutter` tracks the region (its desired-image target taken in the box the scene projects,
+`SimTrials.desired_roi`; each start acquires it by matching s*).
+
 With a live camera (`--camera INDEX|PATH|URL`) the run is one servo from wherever the arm
 is, towards s* from `--desired IMAGE` taken at depth `--depth`, until the features converge
 or `--max-iter`.
@@ -88,7 +96,7 @@ START_FIELDS = {"start_offset": "offset", "start_roll": "roll_deg", "start_tilt"
 SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "critic": "--critic", "task": "--task",
                   "features": "--features", "hand_eye": "--hand-eye", "target": "--target", "roi": "--roi",
                   "tag_size": "--tag-size", "law": "--law"}
-#: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_servo_targets.py checks).
+#: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_integration_targets_cli.py checks).
 SCENE_TARGETS = ("rectangle", "arrow")
 LAWS_HELP = {"ibvs": "the image law on --features", "pbvs": "position-based, on a tag's pose (--target apriltag:… "
                                                             "or aruco:… with --tag-size)"}
