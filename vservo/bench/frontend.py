@@ -1,8 +1,11 @@
-"""Bench section "frontend": features + control law per 640×480 frame vs a bare cv2.moments call.
+"""Bench section "frontend": the front end per 640×480 frame against bare OpenCV calls, interleaved.
 
-The frame is a synthetic grey 640×480 image of the 3:2 target (~180×110 px, slight noise); the
-reference is `cv2.moments` of that same whole image, timed interleaved in the same run.
-Target: front end < 1 ms median and < 3× the bare moments call.
+1. features + control law vs a bare `cv2.moments` of the same frame (a synthetic grey image of the
+   3:2 target, ~180×110 px, slight noise).  Target: < 1 ms median and < 3× the bare call.
+2. a tracked `region:dark` target (`vservo.targets`, in its steady state: each frame searched near
+   the last) vs today's untracked `extract_features`, on the same frame.  Target: ≤ 1.5×.
+3. an AprilTag (36h11, ~120 px) found, refined, its pose and moment features (`vservo.markers`) vs a
+   bare `cv2.aruco.ArucoDetector.detectMarkers` of the same frame.  Target: ≤ 1.2×.
 """
 from __future__ import annotations
 
@@ -13,7 +16,11 @@ from rigmodel.camera import CameraIntrinsics
 from vservo.bench.timing import compare, format_table
 from vservo.control import VisualServoLaw
 from vservo.features import extract_features
+from vservo.markers import detect_tags, dictionary, render_tag, tag_features
 from vservo.synthetic import facing_pose, render_target
+from vservo.targets import parse_target
+
+TRACKING_TARGET, TAG_TARGET = 1.5, 1.2
 
 
 def run(quick: bool):
@@ -41,4 +48,40 @@ def run(quick: bool):
     text = format_table("front end per 640×480 frame", rows, "cv2.moments (bare)")
     text += (f"\n  target < 1000 µs and < 3× moments: {front['median_us']:.0f} µs, "
              f"{front['ratio']:.2f}× → {'met' if result['meets_1ms'] and result['meets_3x'] else 'NOT met'}")
+    for name, (section, target) in {"tracking": _tracking(frame, intr, quick), "tags": _tags(intr, quick)}.items():
+        result[name] = section
+        rows = section["rows"]
+        reference, contender = list(rows)
+        text += "\n" + format_table(f"{name} per 640×480 frame", rows, reference)
+        text += (f"\n  target ≤ {target:g}× {reference}: {rows[contender]['ratio']:.2f}× → "
+                 f"{'met' if section['meets_target'] else 'NOT met'}")
     return result, text
+
+
+def _tracking(frame, intr, quick: bool):
+    """Rows of today's untracked extraction and a tracked region target, on `frame`."""
+    target = parse_target("region:dark")
+    assert target.measure(frame, intr).valid  # acquired: what follows is the tracking
+    rows = compare({"extract_features": lambda: extract_features(frame, intr),
+                    "region:dark tracked": lambda: target.measure(frame, intr)},
+                   rounds=6 if quick else 30, number=30 if quick else 200)
+    return {"rows": rows, "meets_target": rows["region:dark tracked"]["ratio"] <= TRACKING_TARGET}, TRACKING_TARGET
+
+
+def _tags(intr, quick: bool):
+    """Rows of a bare ArUco detection and the whole tag path (refined corners, pose, moments) on one frame."""
+    frame = np.full((intr.height, intr.width), 200, np.uint8)
+    tag = render_tag("apriltag", "36h11", 3, 120)
+    y, x = (intr.height - tag.shape[0]) // 2 + 17, (intr.width - tag.shape[1]) // 2 + 31
+    frame[y:y + tag.shape[0], x:x + tag.shape[1]] = tag
+    frame = cv2.GaussianBlur(frame, (0, 0), 0.7)
+    import cv2.aruco as aruco
+    bare = aruco.ArucoDetector(dictionary("apriltag", "36h11"))
+    assert len(detect_tags(frame, "apriltag", "36h11", intrinsics=intr, tag_size=0.05)) == 1
+
+    def whole():
+        return [tag_features(t, intr) for t in detect_tags(frame, "apriltag", "36h11", intrinsics=intr,
+                                                                tag_size=0.05)]
+    rows = compare({"detectMarkers (bare)": lambda: bare.detectMarkers(frame), "tag: found, pose, moments": whole},
+                   rounds=6 if quick else 30, number=10 if quick else 50)
+    return {"rows": rows, "meets_target": rows["tag: found, pose, moments"]["ratio"] <= TAG_TARGET}, TAG_TARGET
