@@ -39,9 +39,15 @@ def test_the_arrow_turns_back_from_a_near_half_turn(capsys):
     assert r["success"] == 2, r["per_trial"]
 
 
-def test_clutter_is_servoed_on_the_tracked_target(capsys):
-    r = servo_json(capsys, "--trials", "1", "--seed", "5", "--scenario", "clutter", "--features", "paper")
+def test_clutter_is_servoed_on_the_tracked_target_and_replays(capsys, tmp_path):
+    """The run records the box its desired target was taken in, so the replay takes the same one."""
+    r = servo_json(capsys, "--trials", "1", "--seed", "5", "--scenario", "clutter", "--features", "paper",
+                   "--record", str(tmp_path / "rec"))
     assert r["target"] == "region:dark" and r["success"] == 1, r["per_trial"]
+    meta = json.loads((tmp_path / "rec" / "sequence.json").read_text())
+    assert meta["servo"]["target"] == "region:dark" and len(meta["desired_roi"]) == 4
+    assert main(["replay", str(tmp_path / "rec"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["matches_recorded"] is True
 
 
 @pytest.mark.parametrize("argv, words", [

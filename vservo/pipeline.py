@@ -133,6 +133,7 @@ class ServoPipeline:
         self.arm = arm or (resolver.arm if resolver is not None else PowerCube())
         self.polarity = polarity
         self.target = target
+        self.desired_roi = None  # where s* was acquired in the desired image, when not the whole of it
         if task not in TASKS:
             raise ValueError(f"servo task {task!r}: choose one of {', '.join(TASKS)}")
         if task == "position" and not law.tilt_hold:
@@ -263,5 +264,7 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
     target = None if cfg.target is None else parse_target(cfg.target, roi=cfg.roi, tag_size=cfg.tag_size,
                                                           reference=desired_features)
     resolver = make_resolver(cfg.resolver, critic_path=cfg.critic, arm=arm, task=cfg.task)
-    return ServoPipeline(law, intrinsics, resolver, dt=cfg.dt, hand_eye=cfg.hand_eye_matrix(),
-                         polarity=cfg.polarity, task=cfg.task, target=target)
+    pipeline = ServoPipeline(law, intrinsics, resolver, dt=cfg.dt, hand_eye=cfg.hand_eye_matrix(),
+                             polarity=cfg.polarity, task=cfg.task, target=target)
+    pipeline.desired_roi = None if desired_roi is None or cfg.target is None else tuple(desired_roi)
+    return pipeline

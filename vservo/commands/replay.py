@@ -104,6 +104,21 @@ def _recorded_trial(meta: dict) -> int:
     return t + 1 if isinstance(t, int) and not isinstance(t, bool) and t >= 0 else 1
 
 
+def _desired_roi(seq):
+    """The box a recording's desired target was taken in ("desired_roi", `vservo servo --record` in clutter),
+    checked as a ROI (X,Y,W,H inside the image); None when it records none."""
+    roi = seq.meta.get("desired_roi")
+    if roi is None:
+        return None
+    from vservo.targets import check_roi, parse_roi
+    try:
+        roi = parse_roi(roi)
+        check_roi(roi, seq.intrinsics.width, seq.intrinsics.height)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{seq.path / 'sequence.json'}: field 'desired_roi': {exc}") from None
+    return roi
+
+
 def replay(directory, video: str | None = None) -> tuple[dict, list]:
     """(result dict, records) of replaying the sequence in `directory` (annotated into `video`)."""
     from vservo.pipeline import build_pipeline, recorded_settings
@@ -115,7 +130,7 @@ def replay(directory, video: str | None = None) -> tuple[dict, list]:
     if seq.critic is not None:  # the file the recording's name stands for, confined by read_sequence
         settings["critic"] = str(seq.critic)
     pipeline = build_pipeline(settings, seq.intrinsics, seq.depth, desired_image=seq.desired_image(),
-                              desired_features=seq.desired_features)
+                              desired_features=seq.desired_features, desired_roi=_desired_roi(seq))
     joints = iter(seq.joints()).__next__ if seq.has_q else None
     records = _run(pipeline, SequenceCamera(seq), ServoConfig(max_iter=max(len(seq), 1), stop_when_converged=False),
                    video, joints, trial=_recorded_trial(seq.meta))

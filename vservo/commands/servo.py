@@ -498,7 +498,7 @@ class Session:
                 robot = stack.enter_context(rig.bus_robot(args, first_start))
                 camera.camera.joints = robot.joint_positions
                 rig.confirm(robot, args)
-            recorder = self._recorder(intr, desired.image, stack)
+            recorder = self._recorder(intr, desired.image, stack, pipeline.desired_roi)
             video = self._video(pipeline, desired.image, stack, lambda: scene.third_person_view(160, 120))
             servo = self._servo(pipeline, camera, robot, recorder, video)
             self.running = True
@@ -565,13 +565,16 @@ class Session:
         stack.callback(video.close)
         return video
 
-    def _recorder(self, intr, desired_image, stack) -> Recorder | None:
+    def _recorder(self, intr, desired_image, stack, desired_roi=None) -> Recorder | None:
+        """`--record`'s writer; "desired_roi" (the box the desired image's target was taken in, in clutter)
+        is recorded so that a replay takes the same target."""
         args = self.args
         if not args.record:
             return None
         meta = {"servo": self.settings.to_dict(),
                 "source": f"vservo servo --backend {args.backend} --camera {args.camera}",
-                "scenario": args.scenario, "seed": args.seed}
+                "scenario": args.scenario, "seed": args.seed,
+                **({} if desired_roi is None else {"desired_roi": list(desired_roi)})}
         rec = Recorder(args.record, args.trials if args.camera == "sim" else 1, intr, args.depth, desired_image,
                        meta)
         stack.callback(rec.finish)
@@ -649,7 +652,7 @@ class SimTrialJob:
         session = Session(self.args)
         scene, camera, trials, desired, pipeline = _sim_setup(self.args, session.settings, self.intrinsics, stack)
         robot = SimRobot(scene, kinematic=self.args.kinematic)
-        recorder = session._recorder(self.intrinsics, desired.image, stack)
+        recorder = session._recorder(self.intrinsics, desired.image, stack, pipeline.desired_roi)
         return stack, trials, robot, recorder, session._servo(pipeline, camera, robot, recorder)
 
     def run(self, i: int):
