@@ -221,10 +221,7 @@ class ImageSequenceCamera:
         if (w, h) != self._size:
             raise ValueError(f"{self.name}: frame {index} ({self.files[index]}) is {w}×{h}, the sequence's "
                              f"first frame {self._size[0]}×{self._size[1]}")
-        intr = self.intrinsics
-        if (intr.width, intr.height) != (w, h):
-            raise ValueError(f"{self.name}: the intrinsics are for {intr.width}×{intr.height} images, "
-                             f"but the files are {w}×{h}")
+        self.intrinsics.check_image_size(w, h, self.name, "the files are")
 
     def grab(self) -> Frame:
         """The next frame in order; CameraEnded after the last, CameraLost once closed."""

@@ -102,7 +102,7 @@ class OpenCVCamera:
                 raise TypeError(f"{self.name}: intrinsics must be a CameraIntrinsics, a function (width, height) "
                                 f"→ CameraIntrinsics, or None; got {type(intrinsics).__name__}")
             self.intrinsics = intrinsics
-            self._check_size(width, height)
+            self.intrinsics.check_image_size(width, height, self.name)
         except BaseException:
             self.close()
             raise
@@ -124,14 +124,8 @@ class OpenCVCamera:
         if image.dtype != np.uint8 or not (image.ndim == 2 or image.ndim == 3 and image.shape[2] == 3):
             raise ValueError(f"{self.name}: frames are {image.dtype} of shape {image.shape}, "
                              "expected uint8 grey (H, W) or BGR (H, W, 3)")
-        self._check_size(image.shape[1], image.shape[0])
+        self.intrinsics.check_image_size(image.shape[1], image.shape[0], self.name)
         return Frame(image, stamp, index)
-
-    def _check_size(self, width: int, height: int) -> None:
-        intr = self.intrinsics
-        if (intr.width, intr.height) != (width, height):
-            raise ValueError(f"{self.name}: the intrinsics are for {intr.width}×{intr.height} images, "
-                             f"but the camera gives {width}×{height}")
 
     def close(self) -> None:
         """Stop the grabber (joined) and release the capture; safe from any thread, idempotent."""

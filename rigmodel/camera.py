@@ -117,6 +117,12 @@ class CameraIntrinsics:
             return uv.reshape(xy.shape)
         return xy * (self.fx, self.fy) + (self.cx, self.cy)
 
+    def check_image_size(self, width: int, height: int, where: str, source: str = "the camera gives") -> None:
+        """ValueError naming `where` unless images of width × height are the size these intrinsics are for."""
+        if (self.width, self.height) != (width, height):
+            raise ValueError(f"{where}: the intrinsics are for {self.width}×{self.height} images, "
+                             f"but {source} {width}×{height}")
+
     def undistort_image(self, image: np.ndarray) -> np.ndarray:
         """The image as an ideal pinhole camera with the same K would see it (cv2.remap)."""
         if not self.dist:
