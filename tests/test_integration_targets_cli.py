@@ -74,3 +74,16 @@ def test_the_scene_targets_offered_are_the_simulators():
 def test_replay_refuses_target_options_with_a_sequence(capsys):
     assert main(["replay", "data/images/clean", "--target", "region"]) == 2
     assert "--target: a sequence brings its own" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("pattern", [False, True])
+def test_replay_reads_a_folder_of_images_or_a_printf_pattern(capsys, tmp_path, pattern):
+    """Frames without a sequence.json (e.g. a public dataset's folder) run as a video does."""
+    import shutil
+    for i in range(3):
+        shutil.copy(f"data/images/clean/frame_{i:04d}.png", tmp_path / f"frame_{i:04d}.png")
+    source = str(tmp_path / "frame_%04d.png") if pattern else str(tmp_path)
+    assert main(["replay", source, "--desired", "data/images/clean/desired.png", "--intrinsics", "250,250,160,120",
+                 "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["frames"] == 3 and r["valid"] == 3 and r["feature_set"] == "moments"

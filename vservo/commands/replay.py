@@ -1,8 +1,9 @@
 """`vservo replay SOURCE`: the servo pipeline run offline, frame by frame, on recorded images.
 
-SOURCE is a `vservo-sequence/1` directory, or a video file / camera index / stream URL read
-through `hal.open_camera` (then `--desired IMAGE` gives s*, `--depth` Z*, `--intrinsics` the
-camera, and there are no joint angles: features, error and v_c only).
+SOURCE is a `vservo-sequence/1` directory, or a folder of images (in name order), a printf pattern
+(image.%04d.png), a video file / camera index / stream URL read through `hal.open_camera` (then
+`--desired IMAGE` gives s*, `--depth` Z*, `--intrinsics` the camera, `--target`/`--roi`/`--tag-size`/
+`--law` the target and law, and there are no joint angles: features, error and v_c only).
 
 The pipeline is rebuilt from the sequence: s* from its desired image or features, the loop
 settings from its "servo" field when `vservo servo --record` wrote it (defaults of
@@ -36,7 +37,8 @@ from vservo.cli import add_json_flag
 
 MATCH_TOLERANCE = 1e-9  # m/s, rad/s and rad: largest |recorded − replayed| still counted equal
 MAX_FRAMES = 1_000_000
-SOURCE_KINDS = "a sequence folder (holding sequence.json), a video file, a camera index or a stream URL"
+SOURCE_KINDS = ("a sequence folder (holding sequence.json), a folder of images, a video file, a camera index or a "
+                "stream URL")
 LISTED_LOST = 10  # the text summary names this many lost frames, then counts the rest
 
 
@@ -265,15 +267,15 @@ def plot(path, rows: list[dict], feature_names) -> None:
 
 
 def source_kind(source: str) -> str:
-    """"sequence" (an existing folder), "video" (any other existing path: a file, a device node), or
-    "camera" (a device index, a URL with "://", a registered camera name); ValueError naming SOURCE
-    otherwise (empty, or a path that does not exist)."""
+    """"sequence" (a folder holding sequence.json), "video" (any other existing path: a video or image file,
+    a folder of images read in name order, a device node), or "camera" (a device index, a URL with "://", a
+    registered camera name); ValueError naming SOURCE otherwise (empty, or a path that does not exist)."""
     if not source.strip():
         raise ValueError(f"SOURCE {source!r} is empty: give {SOURCE_KINDS}")
     path = Path(source)
     if path.is_dir():
-        return "sequence"
-    if os.path.lexists(path):
+        return "sequence" if (path / "sequence.json").exists() else "video"
+    if os.path.lexists(path) or "%" in path.name:  # a printf pattern: hal.open_camera names a missing file
         return "video"
     from hal.cameras import camera_names
     if source.strip().isdigit() or "://" in source or source in camera_names():
