@@ -18,7 +18,7 @@ def test_a_tracked_region_gives_the_default_numbers(capsys):
     default = servo_json(capsys, "--trials", "1", "--seed", "4", "--features", "paper")
     tracked = servo_json(capsys, "--trials", "1", "--seed", "4", "--features", "paper", "--target", "region", "--roi",
                          "0,0,320,240")
-    assert default["target"] is None and tracked["target"] == "region"
+    assert default["target"] is None and tracked["target"] == "region:dark"
     assert tracked["per_trial"] == default["per_trial"] and default["success"] == 1
 
 

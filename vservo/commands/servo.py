@@ -445,7 +445,8 @@ class Session:
         self.first_records = None
         self.hand_eye = load_hand_eye_arg(args.hand_eye)
         self.settings = servo_settings(args, self.hand_eye)
-        args.features = self.settings.features  # the set in use (a tag's default when --features is not given)
+        # the set in use (a tag's default when --features is not given), the target's canonical spec
+        args.features, args.target = self.settings.features, self.settings.target
         #: True from the first motion on (after the confirmation): a failure is then a fault during the run.
         self.running = False
 
