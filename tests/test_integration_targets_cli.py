@@ -33,6 +33,11 @@ def test_a_tag_is_servoed_to_the_desired_pose(capsys, law, tmp_path):
     assert replayed["matches_recorded"] is True and replayed["feature_set"] == ("pbvs" if law == "pbvs" else "points")
 
 
+def test_the_exact_render_servoes_the_default_set(capsys):
+    r = servo_json(capsys, "--trials", "2", "--seed", "5", "--render", "exact")
+    assert r["success"] == 2 and r["max_tilt_deg"] < 0.05, r["per_trial"]
+
+
 def test_the_arrow_turns_back_from_a_near_half_turn(capsys):
     r = servo_json(capsys, "--trials", "2", "--seed", "3", "--scene-target", "arrow", "--start-roll", "170",
                    "--features", "paper")
@@ -58,6 +63,7 @@ def test_clutter_is_servoed_on_the_tracked_target_and_replays(capsys, tmp_path):
     (["--target", "dots"], "--target 'dots': give the number of dots"),
     (["--target", "apriltag:36h11:0", "--scene-target", "arrow"], "--scene-target arrow: the scene shows the tag"),
     (["--camera", "0", "--desired", "x.png", "--scene-target", "arrow"], "--scene-target applies to simulator"),
+    (["--camera", "0", "--desired", "x.png", "--render", "exact"], "--render applies to simulator"),
 ])
 def test_refused_target_options_are_one_line_errors(capsys, argv, words):
     assert main(["servo", *argv]) == 2

@@ -98,6 +98,9 @@ SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "cri
                   "tag_size": "--tag-size", "law": "--law"}
 #: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_integration_targets_cli.py checks).
 SCENE_TARGETS = ("rectangle", "arrow")
+RENDERS_HELP = {"supersampled": "pybullet's render, 4× supersampled for a 6-DOF set",
+                "exact": "drawn at exact pixel coverage over an unsupersampled render of the rest (hal.sim.coverage)"}
+RENDERS = tuple(RENDERS_HELP)
 LAWS_HELP = {"ibvs": "the image law on --features", "pbvs": "position-based, on a tag's pose (--target apriltag:… "
                                                             "or aruco:… with --tag-size)"}
 FEATURES_HELP = {"moments": "Tahri & Chaumette's 6-DOF set, the simulator then renders anti-aliased",
@@ -143,6 +146,9 @@ def register(sub):
                    help=f"start rotation ± DEG about the optical axis (default {d['start_roll']:g})")
     t.add_argument("--start-tilt", type=finite_float, metavar="DEG",
                    help=f"start tilt up to DEG about a random axis in the image plane (default {d['start_tilt']:g})")
+    t.add_argument("--render", choices=RENDERS,
+                   help="the simulator's target: " + _choices_help(RENDERS_HELP, "") + " (default: exact for a tag or "
+                        "the arrow, else supersampled, as before)")
     t.add_argument("--scene-target", choices=SCENE_TARGETS,
                    help="the simulator's target: rectangle (default; a tag when --target names one) or arrow "
                         "(not centrally symmetric: servoed over the whole turn)")
@@ -193,7 +199,7 @@ def _check_mode(args) -> None:
     """A live servo takes --desired and none of the trial options; simulator trials take no --desired
     and their start bounds within `hal.sim.trials.START_BOUNDS`.  Fills --settle and --trials/--scenario."""
     live = args.camera != "sim"
-    typed = [name for name in (*TRIAL_DEFAULTS, "scene_target") if getattr(args, name) is not None]
+    typed = [name for name in (*TRIAL_DEFAULTS, "scene_target", "render") if getattr(args, name) is not None]
     if live:
         if args.desired is None:
             raise ValueError("a live camera needs --desired IMAGE (the view at the desired pose) and --depth")
@@ -618,9 +624,10 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
 
 def _scene_look(args, settings: ServoSettings) -> dict:
     """The `SimScene` options of the target's look and the scenario: a tag when the target is one (its
-    --tag-size, else the scene's), --scene-target, the clutter.  A tag or the arrow is drawn at exact pixel
-    coverage (`SimScene(exact_target=True)`, unsupersampled: a 320×240 tag frame in 10 ms instead of 170 ms
-    for the 4× supersampled texture); the rectangle keeps its render (and today's numbers)."""
+    --tag-size, else the scene's), --scene-target, the clutter, --render.  By default a tag or the arrow is
+    drawn at exact pixel coverage (`SimScene(exact_target=True)`, unsupersampled: a 320×240 tag frame in
+    10 ms instead of 170 ms for the 4× supersampled texture); the rectangle keeps its render (and today's
+    numbers) unless --render exact."""
     look: dict = {}
     if settings.is_tag:
         look["scene_target"] = settings.target
@@ -628,7 +635,8 @@ def _scene_look(args, settings: ServoSettings) -> dict:
             look["tag_size"] = settings.tag_size
     elif args.scene_target is not None:
         look["scene_target"] = args.scene_target
-    if look.get("scene_target", "rectangle") != "rectangle":
+    render = args.render or ("exact" if look.get("scene_target", "rectangle") != "rectangle" else "supersampled")
+    if render == "exact":
         look.update(exact_target=True, supersample=1)
     if args.scenario == "clutter":
         look["clutter"] = True
