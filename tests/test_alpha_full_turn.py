@@ -76,3 +76,11 @@ def test_to_dict_holds_the_new_fields_as_json_values():
     d = json.loads(json.dumps(f.to_dict()))
     assert d["symmetric"] is False and d["tag_id"] == 3 and d["T_camera_target"][0] == [1, 0, 0, 0]
     assert d["corners_px"] == [[0, 0]] * 4
+
+
+def test_the_symmetry_test_answers_a_python_bool_for_numpy_inputs():
+    import numpy as np
+
+    from vservo.features import is_symmetric
+    answer = is_symmetric(np.array([1e-3, 0.0, 5e-4, 0.0, 0.0, 0.0, 0.0]), np.float64(0.01))
+    assert answer is True

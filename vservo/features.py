@@ -188,7 +188,7 @@ def is_symmetric(mu, a: float, tolerance: float = SYMMETRY_TOLERANCE) -> bool | 
     value); None when the third-order moments are not known."""
     if mu is None or len(mu) < 7 or not (a > 0):
         return None
-    return asymmetry(mu, a) < tolerance
+    return bool(asymmetry(mu, a) < tolerance)
 
 
 def full_turn_alpha(features: Features, reference: Features, *, tolerance: float = SYMMETRY_TOLERANCE) -> float:
