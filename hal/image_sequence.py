@@ -157,6 +157,20 @@ def read_image_file(path: Path) -> np.ndarray:
     return image
 
 
+def resolve_intrinsics(intrinsics, width: int, height: int, name: str) -> CameraIntrinsics:
+    """The intrinsics of a `width` × `height` source named `name`: given, made by a function
+    (width, height) → CameraIntrinsics, or, for None, `rigmodel.calibration_files.intrinsics_arg`'s
+    default for that size; TypeError for anything else."""
+    if intrinsics is None:
+        intrinsics = intrinsics_arg(None, width, height)
+    elif callable(intrinsics) and not isinstance(intrinsics, CameraIntrinsics):
+        intrinsics = intrinsics(width, height)
+    if not isinstance(intrinsics, CameraIntrinsics):
+        raise TypeError(f"{name}: intrinsics must be a CameraIntrinsics, a function (width, height) "
+                        f"→ CameraIntrinsics, or None; got {type(intrinsics).__name__}")
+    return intrinsics
+
+
 class ImageSequenceCamera:
     """A `Camera` over a folder of images or a printf pattern (module docstring: order, delivery, errors)."""
 
@@ -182,14 +196,7 @@ class ImageSequenceCamera:
         self._closed = False
         first = self._load(0)
         height, width = first.shape[:2]
-        if intrinsics is None:
-            intrinsics = intrinsics_arg(None, width, height)
-        elif callable(intrinsics) and not isinstance(intrinsics, CameraIntrinsics):
-            intrinsics = intrinsics(width, height)
-        if not isinstance(intrinsics, CameraIntrinsics):
-            raise TypeError(f"{self.name}: intrinsics must be a CameraIntrinsics, a function (width, height) "
-                            f"→ CameraIntrinsics, or None; got {type(intrinsics).__name__}")
-        self.intrinsics = intrinsics
+        self.intrinsics = resolve_intrinsics(intrinsics, width, height, self.name)
         self._size = (width, height)
         self._check_size(first, 0)
         self._pending: np.ndarray | None = first

@@ -45,8 +45,7 @@ import cv2
 import numpy as np
 
 from hal.errors import CameraEnded, CameraLost
-from hal.image_sequence import ImageSequenceCamera, is_image_source, open_image_sequence
-from rigmodel.calibration_files import intrinsics_arg
+from hal.image_sequence import ImageSequenceCamera, is_image_source, open_image_sequence, resolve_intrinsics
 from rigmodel.camera import CameraIntrinsics, Frame
 
 logger = logging.getLogger(__name__)
@@ -94,14 +93,7 @@ class OpenCVCamera:
         self._last_loss = None
         try:
             height, width = self._reader.first_shape(self.open_timeout)[:2]
-            if intrinsics is None:
-                intrinsics = intrinsics_arg(None, width, height)
-            elif callable(intrinsics) and not isinstance(intrinsics, CameraIntrinsics):
-                intrinsics = intrinsics(width, height)
-            if not isinstance(intrinsics, CameraIntrinsics):
-                raise TypeError(f"{self.name}: intrinsics must be a CameraIntrinsics, a function (width, height) "
-                                f"→ CameraIntrinsics, or None; got {type(intrinsics).__name__}")
-            self.intrinsics = intrinsics
+            self.intrinsics = resolve_intrinsics(intrinsics, width, height, self.name)
             self.intrinsics.check_image_size(width, height, self.name)
         except BaseException:
             self.close()
