@@ -354,3 +354,22 @@ def check_intrinsics(intr, where: str = "intrinsics") -> None:
         if not -0.5 <= v <= size - 0.5:
             raise ValueError(f"{where}: {name} = {v:g} px lies outside the {intr.width}×{intr.height} image "
                              f"([-0.5, {size - 0.5:g}])")
+
+
+#: The target specs `vservo.targets.parse_target` takes, for the help of --target.
+TARGET_SPECS = "region[:dark|light], dots:N[:dark|light], apriltag:FAMILY[:ID], aruco:DICT[:ID]"
+
+
+def add_target_arguments(group, *, absent: str, default: str | None = None) -> None:
+    """--target SPEC (`TARGET_SPECS`; `default`, described as `absent` in the help), --roi X,Y,W,H (pixels of the
+    first frame) and --tag-size M (a tag's black square side, metres, in (0, 10]); the spec and the ROI are
+    checked by meaning where they are used (`vservo.targets.parse_target`), so a parser stays light."""
+    group.add_argument("--target", default=default, metavar="SPEC",
+                       help=f"what to look for, acquired once then tracked: {TARGET_SPECS} (default: {absent})")
+    group.add_argument("--roi", metavar="X,Y,W,H",
+                       help="acquire the target in this part of the first frame (pixels: X, Y ≥ 0, W, H ≥ 1, inside "
+                            "the image)")
+    group.add_argument("--tag-size", type=positive_float(10.0, "m"), metavar="M",
+                       help="a tag's black square side, m: its pose T_camera_tag (and a servo's desired depth, "
+                            "instead of --depth)")
+

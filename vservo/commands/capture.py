@@ -51,6 +51,7 @@ from vservo.calibration import board_pose, detect, plan_views
 from vservo.cli import add_json_flag
 from vservo.cli_types import (
     add_force_flag,
+    add_target_arguments,
     bounded_float,
     bounded_int,
     finite_float,
@@ -105,12 +106,7 @@ def register(sub):
                    help="grab the desired image at the present pose instead")
     d.add_argument("--target-size", type=float_list((2, 2), positive_float(10.0, "m")), metavar="W,H",
                    help="the target rectangle's sides, metres: also estimate the depth")
-    d.add_argument("--target", metavar="SPEC",
-                   help="the target to find (vservo.targets spec: region[:dark|light], dots:N, apriltag:FAMILY[:ID], "
-                        "aruco:DICT[:ID]; default: the region found alone); the simulator shows the tag it names")
-    d.add_argument("--roi", metavar="X,Y,W,H", help="find the target in this part of the frame (pixels)")
-    d.add_argument("--tag-size", type=finite_float, metavar="M",
-                   help="a tag's black square side, m: its pose T_camera_tag and the depth")
+    add_target_arguments(d, absent="the region found alone; the simulator shows the tag a spec names")
     pol = d.add_mutually_exclusive_group()
     pol.add_argument("--dark", dest="polarity", action="store_const", const="dark",
                      help="the target is darker than the background (default)")

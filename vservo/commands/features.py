@@ -30,10 +30,10 @@ from vservo.cli_types import (
     HelpFormatter,
     add_force_flag,
     add_image_limit_argument,
+    add_target_arguments,
     check_intrinsics,
     image_limits,
     output_path,
-    positive_float,
 )
 
 DEFAULT_HFOV_DEG = 60.0
@@ -52,13 +52,7 @@ def register(sub):
                      help="the target is darker than the background (default)")
     pol.add_argument("--light", dest="polarity", action="store_const", const="light",
                      help="the target is lighter than the background")
-    p.add_argument("--target", metavar="SPEC",
-                   help="what to measure: region[:dark|light], dots:N[:dark|light], apriltag:FAMILY[:ID] or "
-                        "aruco:DICT[:ID] (default: the dominant region of the polarity)")
-    p.add_argument("--roi", metavar="X,Y,W,H",
-                   help="acquire the target in this part of the image (pixels: X, Y ≥ 0, W, H ≥ 1, inside the image)")
-    p.add_argument("--tag-size", type=positive_float(10.0, "m"), metavar="M",
-                   help="a tag target's side (the black square) in metres: gives each tag's pose (needs --intrinsics)")
+    add_target_arguments(p, absent="the dominant region of the polarity, not tracked")
     p.add_argument("--reference", metavar="REF_IMAGE",
                    help="report α as the rotation of the target from this image (same size) to IMAGE, over the "
                         "whole turn when the target is not centrally symmetric")

@@ -65,6 +65,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from vservo.cli import add_json_flag
+from vservo.cli_types import add_target_arguments as _target_arguments
 from vservo.cli_types import finite_float, output_folder, output_path, seed
 from vservo.commands.rig_options import add_robot_arguments, check_robot_arguments
 from vservo.parallel import add_scaleout_flags
@@ -254,15 +255,9 @@ def _check_scale_out(args) -> None:
 
 
 def add_target_arguments(group, *, law: bool = False) -> None:
-    """--target SPEC, --roi X,Y,W,H, --tag-size M (and --law with `law`), checked by `ServoSettings` when the
-    command runs (`vservo.targets` parses them; this module stays light)."""
-    group.add_argument("--target", metavar="SPEC",
-                       help="what to servo on, acquired once then tracked: region[:dark|light], dots:N[:dark|light], "
-                            "apriltag:FAMILY[:ID], aruco:DICT[:ID] (default: the dark region found anew in every "
-                            "frame)")
-    group.add_argument("--roi", metavar="X,Y,W,H", help="acquire the target in this part of the first frame (pixels)")
-    group.add_argument("--tag-size", type=finite_float, metavar="M",
-                       help="a tag's black square side, m: its pose, and the desired depth (instead of --depth)")
+    """`cli_types.add_target_arguments` for a servo (and --law with `law`), checked by `ServoSettings` when the
+    command runs."""
+    _target_arguments(group, absent="the dark region found anew in every frame")
     if law:
         group.add_argument("--law", choices=LAWS, default=DEFAULTS.law, help=_choices_help(LAWS_HELP, DEFAULTS.law))
 

@@ -48,10 +48,10 @@ from vservo.cli_types import (
     HelpFormatter,
     add_force_flag,
     add_image_limit_argument,
+    add_target_arguments,
     bounded_int,
     image_limits,
     output_path,
-    positive_float,
 )
 from vservo.commands.features import DEFAULT_HFOV_DEG
 
@@ -91,16 +91,10 @@ def register(sub):
                        formatter_class=HelpFormatter, description=__doc__.splitlines()[0])
     p.add_argument("source", metavar="SOURCE", type=source_arg,
                    help="folder of images, printf pattern (image.%%04d.png), video file, camera index or stream URL")
-    p.add_argument("--target", default="region:dark", metavar="SPEC",
-                   help="region[:dark|light], dots:N[:dark|light], apriltag:FAMILY[:ID], aruco:DICT[:ID] "
-                        "(default region:dark)")
-    p.add_argument("--roi", metavar="X,Y,W,H", help="where the target is in the first frame (pixels: X, Y ≥ 0, W, H ≥ 1, "
-                   "inside the image)")
+    add_target_arguments(p, default="region:dark", absent="region:dark")
     p.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy",
                    help="calibration file (OpenCV YAML/XML, ROS camera_info) or fx,fy,cx,cy in pixels; needed for "
                         f"tags (default for regions: a nominal {DEFAULT_HFOV_DEG:g}° horizontal field of view)")
-    p.add_argument("--tag-size", type=positive_float(10.0, "m"), metavar="M",
-                   help="side of a tag's black square, m: gives each frame's T_camera_tag")
     p.add_argument("--max-frames", type=bounded_int(1, MAX_FRAMES), metavar="N",
                    help="stop after N frames (default: the end of the files; a camera runs until Ctrl-C)")
     p.add_argument("--csv", type=output_path((".csv",)), metavar="F.csv", help="write one row per frame")
