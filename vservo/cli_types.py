@@ -19,7 +19,6 @@ argparse reports it in the sub-command's usage (exit status 2) before `run` star
   written (a file it created or changed, a folder it created, the entries of a folder that was
   empty; never anything in a folder that held files before), so no partial output is left;
 - `add_image_limit_argument(parser)` / `image_limits(args)`: `--max-image-pixels`;
-- `check_intrinsics(intr, where)`: focal lengths and principal point within sane bounds.
 """
 from __future__ import annotations
 
@@ -32,9 +31,6 @@ import tempfile
 from pathlib import Path
 
 from vservo.safe_io import DEFAULT_IMAGE_LIMITS, ImageLimits
-
-MAX_FOCAL_PX = 1e6
-MIN_FOCAL_PX = 1.0
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -342,20 +338,6 @@ def image_limits(args: argparse.Namespace) -> ImageLimits:
     return ImageLimits(max_width=side, max_height=side, max_pixels=n)
 
 
-def check_intrinsics(intr, where: str = "intrinsics") -> None:
-    """ValueError unless MIN_FOCAL_PX ≤ f_x, f_y ≤ MAX_FOCAL_PX and the principal point lies in
-    the image (−½ ≤ c_x ≤ W − ½, −½ ≤ c_y ≤ H − ½, pixel centres at integers)."""
-    for name in ("fx", "fy"):
-        v = getattr(intr, name)
-        if not MIN_FOCAL_PX <= v <= MAX_FOCAL_PX:
-            raise ValueError(f"{where}: {name} = {v:g} px is outside [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] px")
-    for name, size in (("cx", intr.width), ("cy", intr.height)):
-        v = getattr(intr, name)
-        if not -0.5 <= v <= size - 0.5:
-            raise ValueError(f"{where}: {name} = {v:g} px lies outside the {intr.width}×{intr.height} image "
-                             f"([-0.5, {size - 0.5:g}])")
-
-
 #: The target specs `vservo.targets.parse_target` takes, for the help of --target.
 TARGET_SPECS = "region[:dark|light], dots:N[:dark|light], apriltag:FAMILY[:ID], aruco:DICT[:ID]"
 
@@ -372,4 +354,3 @@ def add_target_arguments(group, *, absent: str, default: str | None = None) -> N
     group.add_argument("--tag-size", type=positive_float(10.0, "m"), metavar="M",
                        help="a tag's black square side, m: its pose T_camera_tag (and a servo's desired depth, "
                             "instead of --depth)")
-

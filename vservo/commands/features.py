@@ -31,7 +31,6 @@ from vservo.cli_types import (
     add_force_flag,
     add_image_limit_argument,
     add_target_arguments,
-    check_intrinsics,
     image_limits,
     output_path,
 )
@@ -65,8 +64,8 @@ def register(sub):
 
 
 def parse_intrinsics(text: str | None, width: int, height: int):
-    """--intrinsics (a calibration file or fx,fy,cx,cy) for a width×height image, checked by
-    `vservo.cli_types.check_intrinsics`; None: a 60° horizontal field of view, centred."""
+    """--intrinsics (a calibration file or fx,fy,cx,cy) for a width×height image, checked by meaning
+    (`rigmodel.camera.implausible`, applied by the parser); None: a 60° horizontal field of view, centred."""
     from rigmodel.camera import CameraIntrinsics
     if text is None:
         return CameraIntrinsics.from_fov(width, height, DEFAULT_HFOV_DEG)
@@ -77,7 +76,6 @@ def parse_intrinsics(text: str | None, width: int, height: int):
         raise ValueError(str(exc)) from None
     except ValueError as exc:
         raise ValueError(f"--intrinsics {text}: {exc}") from None
-    check_intrinsics(intr, f"--intrinsics {text}")
     return intr
 
 
