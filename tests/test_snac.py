@@ -34,14 +34,14 @@ def test_short_training_lowers_the_evaluation_error():
     rng = np.random.default_rng(3)
     q0, goals = sample_pairs(ARM, rng, 60, "home", critic.grid.lower, critic.grid.upper)
     before = evaluate_pairs(CriticResolver(critic), q0, goals)
-    config = TrainingConfig(points=10_000, steps=20, batch=2_000, pool=1_000, seed=0)
+    config = TrainingConfig(points=2_000, steps=5, batch=500, pool=1_000, seed=0)  # median 1.73 → 0.018 mm
     plant = ArmPlant(ARM, critic.grid.lower, critic.grid.upper, "home", config.pool, config.max_step,
                      np.random.default_rng(0))
     train(critic, plant, config)
     after = evaluate_pairs(CriticResolver(critic), q0, goals)
     assert after["median_mm"] < 0.5 * before["median_mm"]
     assert after["within_0.5mm"] > before["within_0.5mm"]
-    assert critic.settings["training"]["points"] == 10_000
+    assert critic.settings["training"]["points"] == 2_000
 
 
 def test_pose_plant_is_the_pose_task_to_first_order():
