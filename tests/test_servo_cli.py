@@ -29,7 +29,7 @@ def servo_json(capsys, *argv, status=0):
 
 def test_sim_json_summary(capsys, critic, tmp_path):
     plot = tmp_path / "fig.png"
-    r = servo_json(capsys, "--trials", "2", "--seed", "5", "--kinematic", "--critic", critic,
+    r = servo_json(capsys, "--trials", "2", "--seed", "5", "--kinematic", "--critic", critic, "--render", "exact",
                    "--profile", "--plot", str(plot))
     assert KEYS <= r.keys() and r["trials"] == 2 and r["converged"] == 2
     assert r["median_iterations"] < 40 and r["iterations_per_s"] > 0
@@ -40,8 +40,8 @@ def test_sim_json_summary(capsys, critic, tmp_path):
 
 
 def test_seeded_runs_repeat(capsys, critic):
-    a = servo_json(capsys, "--trials", "1", "--seed", "2", "--kinematic", "--critic", critic)
-    b = servo_json(capsys, "--trials", "1", "--seed", "2", "--kinematic", "--critic", critic)
+    a = servo_json(capsys, "--trials", "1", "--seed", "2", "--kinematic", "--critic", critic, "--render", "exact")
+    b = servo_json(capsys, "--trials", "1", "--seed", "2", "--kinematic", "--critic", critic, "--render", "exact")
     assert a["per_trial"] == b["per_trial"]
 
 
