@@ -17,7 +17,8 @@ from vservo.parallel import MAX_WORKERS, RAY_MISSING, check_workers, open_execut
 
 TIMINGS = ("us_per_step", "iterations_per_s", "frame_to_command_ms", "command_period_ms", "profile_ms")
 EVALUATE = ["evaluate", "--pairs", "230", "--postures", "random", "--seed", "4", "--resolvers", "critic,pinv,dls,lqr"]
-SERVO = ["servo", "--trials", "3", "--max-iter", "8", "--seed", "3", "--resolver", "pinv", "--scenario", "effects"]
+SERVO = ["servo", "--trials", "3", "--max-iter", "8", "--seed", "3", "--resolver", "pinv", "--scenario", "effects",
+         "--render", "exact"]  # the exact render: the scale-out, not the render, is under test
 #: Exit status of each serial run: 8 iterations are too few for SERVO's trials to converge (status 1).
 STATUS = {"evaluate": 0, "servo": 1}
 
