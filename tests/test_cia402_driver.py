@@ -27,22 +27,25 @@ _channels = itertools.count()
 class Rig:
     """Emulated drives, the driver (opened through the registry) and a listener, on one fresh channel."""
 
-    def __init__(self, node_ids=(2, 3, 4), emu_kw=None, **robot_kw):
+    def __init__(self, node_ids=(2, 3, 4), emu_kw=None, *, connect: bool = True, **robot_kw):
         self.channel = f"cia402-drv-test-{next(_channels)}"
         self.node_ids = list(node_ids)
         self.emu = EmulatedCia402Chain({"interface": "virtual", "channel": self.channel}, node_ids,
                                        **(emu_kw or {})).start()
         self.listener = can.Bus(interface="virtual", channel=self.channel)
         self.robot = None
-        try:
-            self.robot = self.open(**robot_kw)
-        except BaseException:
-            self.close()
-            raise
+        if connect:
+            try:
+                self.robot = self.open(**robot_kw)
+            except BaseException:
+                self.close()
+                raise
 
     def open(self, **kw):
+        """The driver with `FAST` timing and `kw` (a value None: the driver's default)."""
+        options = {k: v for k, v in {**FAST, **kw}.items() if v is not None}
         return hal.open_robot("cia402", interface="virtual", channel=self.channel, node_ids=self.node_ids,
-                              **{**FAST, **kw})
+                              **options)
 
     def heard(self, skip_heartbeats=True):
         frames = []

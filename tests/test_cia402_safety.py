@@ -12,8 +12,7 @@ import pytest
 from fakes import until
 from test_cia402_driver import CPR, FAST, Rig, assert_all_stopped, foreign_eds, local
 
-import hal
-from hal.cia402 import EmulatedCia402Chain, NodeError
+from hal.cia402 import NodeError
 from hal.cia402 import od as O
 from hal.cia402.driver import DEFAULT_HEARTBEAT_TIMEOUT, FALLBACK_ACCELERATION_TIME
 from hal.cia402.errors import SecondMaster
@@ -36,43 +35,19 @@ def sdo_downloads(frames):
     return [(cob, data) for cob, data in frames if 0x600 <= cob < 0x680 and data[0] >> 5 in (0, 1)]
 
 
-class Bus:
-    """Emulated drives on a fresh virtual channel and a listener; the driver is opened by the test."""
+class Bus(Rig):
+    """Emulated drives on a fresh virtual channel and a listener that hears every frame; the driver is
+    opened by the test (`open`)."""
 
     def __init__(self, node_ids=(2, 3, 4), **emu_kw):
-        self.channel = f"cia402-safety-{next(_channels)}"
-        self.node_ids = list(node_ids)
-        self.emu = EmulatedCia402Chain({"interface": "virtual", "channel": self.channel}, node_ids, **emu_kw).start()
-        self.listener = can.Bus(interface="virtual", channel=self.channel)
-
-    def open(self, **kw):
-        """The driver with `FAST` timing and `kw` (a value None: the driver's default)."""
-        options = {k: v for k, v in {**FAST, **kw}.items() if v is not None}
-        return hal.open_robot("cia402", interface="virtual", channel=self.channel, node_ids=self.node_ids,
-                              **options)
+        super().__init__(node_ids, emu_kw, connect=False)
 
     def heard(self):
-        frames = []
-        while (msg := self.listener.recv(0)) is not None:
-            frames.append((msg.arbitration_id, bytes(msg.data)))
-        return frames
-
-    def states(self):
-        return self.emu.states()
+        return super().heard(skip_heartbeats=False)
 
     def fault(self, node, code=0x2310):
         self.emu.inject_emcy(node, code)
         until(lambda: self.emu.states()[node] is State.FAULT, f"node {node} in FAULT")
-
-    def close(self):
-        self.listener.shutdown()
-        self.emu.stop()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 # ---------------------------------------------------------------- item 1: open reads, enable after the yes
