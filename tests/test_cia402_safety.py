@@ -301,9 +301,11 @@ def test_can_log_records_the_traffic_both_ways(tmp_path):
         robot = bus.open(can_log=str(log))
         robot.move_to(robot.feedback_positions() + 0.001, 0.05)
         robot.close()
-    ids = {msg.arbitration_id for msg in can.LogReader(str(log))}
-    assert {0x000, 0x080, 0x202, 0x701, 0x602} <= ids          # sent: NMT, SYNC, RPDO, heartbeat, SDO
-    assert {0x182, 0x582, 0x702} <= ids                        # received: TPDO, SDO answer, heartbeat
+    frames = list(can.LogReader(str(log)))
+    sent = {msg.arbitration_id for msg in frames if not msg.is_rx}
+    received = {msg.arbitration_id for msg in frames if msg.is_rx}
+    assert {0x000, 0x080, 0x202, 0x701, 0x602} <= sent         # sent (Tx): NMT, SYNC, RPDO, heartbeat, SDO
+    assert {0x182, 0x582, 0x702} <= received                   # received (Rx): TPDO, SDO answer, heartbeat
     with Bus() as bus, pytest.raises(ValueError, match="suffix"):
         bus.open(can_log=str(tmp_path / "bus.txt"))
 

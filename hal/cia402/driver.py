@@ -213,7 +213,7 @@ class _Traffic:
             if self.echo is not False:
                 self._sent.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
         if self.log is not None:
-            msg.timestamp = time.time()
+            msg.timestamp, msg.is_rx = time.time(), False  # logged as sent (Tx), as the PowerCube link logs
             self.record(msg)
 
     def record(self, msg: can.Message) -> None:
