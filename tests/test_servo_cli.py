@@ -4,7 +4,8 @@ import json
 import pytest
 
 from rigmodel.kinematics import HOME, PowerCube
-from vservo.cli import main
+from vservo.cli import build_parser, main
+from vservo.commands.servo import _scene_look, servo_settings
 from vservo.critic import FuzzyCritic
 from vservo.pipeline import STAGES
 
@@ -43,6 +44,22 @@ def test_seeded_runs_repeat(capsys, critic):
     a = servo_json(capsys, "--trials", "1", "--seed", "2", "--kinematic", "--critic", critic, "--render", "exact")
     b = servo_json(capsys, "--trials", "1", "--seed", "2", "--kinematic", "--critic", critic, "--render", "exact")
     assert a["per_trial"] == b["per_trial"]
+
+
+EXACT, FORMER_6DOF, FORMER_PAPER = {"exact_target": True, "supersample": 1}, {"supersample": 4}, {"supersample": 1}
+
+
+@pytest.mark.parametrize("argv, render", [
+    ([], EXACT), (["--features", "paper"], EXACT), (["--scene-target", "arrow"], EXACT),
+    (["--target", "apriltag:36h11:0"], EXACT), (["--scenario", "clutter"], EXACT),
+    (["--render", "supersampled"], FORMER_6DOF), (["--render", "supersampled", "--features", "paper"], FORMER_PAPER),
+])
+def test_every_target_is_drawn_exactly_unless_the_former_render_is_asked(argv, render):
+    """The default render is exact for every target, feature set and scenario; --render supersampled is the
+    former one: pybullet's, 4× supersampled for the 6-DOF set, aliased for the paper's."""
+    args = build_parser().parse_args(["servo", *argv])
+    look = _scene_look(args, servo_settings(args, None))
+    assert {key: look[key] for key in ("exact_target", "supersample") if key in look} == render
 
 
 def test_powercube_virtual_closes_the_loop_over_can(capsys, critic, tmp_path):

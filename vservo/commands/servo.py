@@ -19,7 +19,8 @@ Targets (`vservo.settings`: `--target SPEC`, `--roi X,Y,W,H`, `--tag-size M`, `-
 the dark region is found anew in every frame (today's); a spec (region, dots, apriltag, aruco) is acquired
 once — in the ROI, else by matching s* — then tracked; a tag is servoed on its 4 corners (the points set)
 with the image law, or on its pose with `--law pbvs`, Z* then being the tag's depth.  In the simulator the
-scene shows the tag `--target` names (drawn at exact pixel coverage, as is `--scene-target arrow`), and
+scene shows the tag `--target` names; every target is drawn at exact pixel coverage (`--render exact`, the
+default; `--render supersampled` is the former render, pybullet's, 4× supersampled for a 6-DOF set), and
 `--scenario clutter` tracks the region (its desired-image target taken in the box the scene projects,
 `SimTrials.desired_roi`; each start acquires it by matching s*).
 
@@ -83,6 +84,7 @@ SCENARIOS_HELP = {"clean": "the rendered view", "effects": "noise, blur, a light
                   "clutter": "a textured table, look-alike distractors, a tool in view, a light gradient: the "
                              "target is tracked (region:dark unless --target)"}
 SCENARIO_NAMES = tuple(SCENARIOS_HELP)
+#: The supersampling of `--render supersampled` for a 6-DOF set (the paper's set: 1, the aliased render).
 SIX_DOF_SUPERSAMPLE = 4
 #: Consecutive converged frames that end a run: the paper's one in the simulator, three on a live camera.
 SIM_SETTLE, LIVE_SETTLE = 1, 3
@@ -99,9 +101,12 @@ SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "cri
                   "tag_size": "--tag-size", "law": "--law"}
 #: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_integration_targets_cli.py checks).
 SCENE_TARGETS = ("rectangle", "arrow")
-RENDERS_HELP = {"supersampled": "pybullet's render, 4× supersampled for a 6-DOF set",
-                "exact": "drawn at exact pixel coverage over an unsupersampled render of the rest (hal.sim.coverage)"}
+RENDERS_HELP = {"exact": "the target drawn at exact pixel coverage over an unsupersampled render of the rest "
+                         "(hal.sim.coverage)",
+                "supersampled": "the former render: pybullet draws the target too, 4× supersampled for a 6-DOF "
+                                "set, aliased for the paper's"}
 RENDERS = tuple(RENDERS_HELP)
+DEFAULT_RENDER = "exact"
 LAWS_HELP = {"ibvs": "the image law on --features", "pbvs": "position-based, on a tag's pose (--target apriltag:… "
                                                             "or aruco:… with --tag-size)"}
 FEATURES_HELP = {"moments": "Tahri & Chaumette's 6-DOF set, the simulator then renders anti-aliased",
@@ -148,8 +153,7 @@ def register(sub):
     t.add_argument("--start-tilt", type=finite_float, metavar="DEG",
                    help=f"start tilt up to DEG about a random axis in the image plane (default {d['start_tilt']:g})")
     t.add_argument("--render", choices=RENDERS,
-                   help="the simulator's target: " + _choices_help(RENDERS_HELP, "") + " (default: exact for a tag or "
-                        "the arrow, else supersampled, as before)")
+                   help="the simulator's render of the target: " + _choices_help(RENDERS_HELP, DEFAULT_RENDER))
     t.add_argument("--scene-target", choices=SCENE_TARGETS,
                    help="the simulator's target: rectangle (default; a tag when --target names one) or arrow "
                         "(not centrally symmetric: servoed over the whole turn)")
@@ -601,8 +605,7 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
     # the simulated camera is the one described (a perfect calibration): its pinhole and its lens
     scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
                 "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {}),
-                # the 6-DOF sets see a 1° tilt only through edge pixels: an aliased render hides it
-                "supersample": 1 if settings.features == "paper" else SIX_DOF_SUPERSAMPLE, **_scene_look(args, settings)}
+                **_scene_look(args, settings)}
     scene = SimScene(**scene_kw)
     stack.callback(scene.close)
     camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS[args.scenario])
@@ -619,10 +622,11 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
 
 def _scene_look(args, settings: ServoSettings) -> dict:
     """The `SimScene` options of the target's look and the scenario: a tag when the target is one (its
-    --tag-size, else the scene's), --scene-target, the clutter, --render.  By default a tag or the arrow is
-    drawn at exact pixel coverage (`SimScene(exact_target=True)`, unsupersampled: a 320×240 tag frame in
-    10 ms instead of 170 ms for the 4× supersampled texture); the rectangle keeps its render (and today's
-    numbers) unless --render exact."""
+    --tag-size, else the scene's), --scene-target, the clutter, --render.  By default (exact) the target is
+    drawn at exact pixel coverage (`SimScene(exact_target=True)`) over an unsupersampled render: edges
+    resolved to the exact area at the cost of an aliased frame (320×240: ~10 ms instead of ~150 ms for the
+    4× supersampled one).  --render supersampled is pybullet's render, 4× supersampled for a 6-DOF set (a
+    1° tilt shows only in edge pixels: an aliased render hides it), aliased for the paper's set."""
     look: dict = {}
     if settings.is_tag:
         look["scene_target"] = settings.target
@@ -630,9 +634,10 @@ def _scene_look(args, settings: ServoSettings) -> dict:
             look["tag_size"] = settings.tag_size
     elif args.scene_target is not None:
         look["scene_target"] = args.scene_target
-    render = args.render or ("exact" if look.get("scene_target", "rectangle") != "rectangle" else "supersampled")
-    if render == "exact":
+    if (args.render or DEFAULT_RENDER) == "exact":
         look.update(exact_target=True, supersample=1)
+    else:
+        look["supersample"] = 1 if settings.features == "paper" else SIX_DOF_SUPERSAMPLE
     if args.scenario == "clutter":
         look["clutter"] = True
     return look
