@@ -15,6 +15,7 @@ from vservo.pipeline import build_pipeline
 from vservo.settings import DEFAULTS, ServoSettings, SettingsError
 from vservo.synthetic import facing_pose, polygon_moments, project, render_target, target_features
 from vservo.targets import RegionTarget
+from vservo.visual_features import TiltInvariants
 
 INTR = CameraIntrinsics.from_fov(320, 240, 60.0)
 #: A planar arrow along +x (the simulator's shape, `hal.sim.shapes.arrow_outline` of 6 × 4 cm), metres.
@@ -22,7 +23,7 @@ ARROW = np.array([[0.03, 0.0], [0.006, 0.02], [0.006, 0.008], [-0.03, 0.008], [-
                   [0.006, -0.02]])
 
 
-def arrow_features(T_camera_target, order: int = 4):
+def arrow_features(T_camera_target, order: int = 5):
     """Exact features of the arrow seen from T_camera_target (polygon moments, normalized coordinates)."""
     xy = project(T_camera_target, np.hstack([ARROW, np.zeros((len(ARROW), 1))]))
     raw = np.zeros((order + 1, order + 1))
@@ -92,7 +93,7 @@ def test_the_settings_parse_no_target_until_one_is_given():
 def test_a_non_symmetric_target_is_turned_back_the_shorter_way_over_the_whole_turn(feature_set, degrees):
     """The arrow rolled by θ about the optical axis: the α error is θ itself (not θ modulo 180°, which reads
     −10° for 170° and would turn the camera 190° the wrong way), ω_z follows its sign, and the derotated
-    s_x, s_y see no tilt (a pure roll asks for no ω_x, ω_y)."""
+    shape moments see no tilt (a pure roll asks for no ω_x, ω_y)."""
     desired = arrow_features(facing_pose(0.1))
     assert desired.symmetric is False
     law = VisualServoLaw(desired, 0.1, feature_set=feature_set)
@@ -101,12 +102,12 @@ def test_a_non_symmetric_target_is_turned_back_the_shorter_way_over_the_whole_tu
     assert out.valid and abs(out.error[-1] - theta) < 1e-9 and abs(out.moment_error[3] - theta) < 1e-9
     assert np.sign(out.v_c[5]) == np.sign(theta) and abs(out.v_c[5]) > 0.1
     if feature_set == "moments":
-        assert np.abs(out.error[3:5]).max() < 1e-12  # s_x, s_y
+        assert np.abs(out.error[3:11]).max() < 1e-12  # the 8 shape moments
         assert np.abs(out.v_c[3:5]).max() < 1e-9 * abs(out.v_c[5])
 
 
-def test_the_derotated_tilt_invariants_have_the_interaction_of_finite_differences():
-    """L of [x_n, y_n, a_n, s_x, s_y, α] of the arrow at a 170° roll, against the features' change when the
+def test_the_derotated_shape_moments_have_the_interaction_of_finite_differences():
+    """L of [x_n, y_n, a_n, c21, c30, c31, c40 (re, im), α] of the arrow at a 170° roll, against the features' change when the
     camera moves by each twist axis for 1e-6 s."""
     from rigmodel.kinematics import rotation_exp
     law = VisualServoLaw(arrow_features(facing_pose(0.1)), 0.1)
@@ -124,10 +125,10 @@ def test_the_derotated_tilt_invariants_have_the_interaction_of_finite_difference
 
 
 def test_the_rectangle_keeps_its_half_turn_resolution():
-    """Centrally symmetric: 170° is −10° as before, no derotation (today's law exactly)."""
+    """Centrally symmetric: 170° is −10° as before, s_x, s_y not derotated (today's law exactly)."""
     desired = target_features(facing_pose(0.1), order=4)
     law = VisualServoLaw(desired, 0.1)
-    assert desired.symmetric and not law.features.alpha.full_turn and law.features.tilt.derotate is None
+    assert desired.symmetric and not law.features.alpha.full_turn and isinstance(law.features.tilt, TiltInvariants)
     out = law.compute(target_features(facing_pose(0.1, yaw=math.radians(170)), order=4))
     assert abs(out.error[-1] - math.radians(-10)) < 1e-9 and out.v_c[5] < 0
 

@@ -72,7 +72,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 STAGES = ("grab", "features", "control", "resolver", "hal")
-MOMENT_ORDER = 4  # of the desired view: enough for every feature set's interaction matrix
+MOMENT_ORDER = 5  # of the desired view: enough for every feature set's interaction matrix
 
 
 def recorded_settings(settings: dict) -> dict:

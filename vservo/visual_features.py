@@ -11,8 +11,8 @@ the desired pose (L*, constant) or their mean ½(L + L*).  Features:
   (Tahri & Chaumette 2005, "Point-based and region-based image moments for visual servoing of
   planar objects", IEEE T-RO 21(6)): L_an = −(a_n/2a) L_a, L_xn = a_n L_xg + x_g L_an (y_n alike);
   at a parallel pose their translation block is −I;
-- `TiltInvariants` s_x, s_y, which drive ω_x, ω_y (Tahri & Chaumette 2005; ViSP's vpMomentCInvariant
-  Sx, Sy from normalized moments).  With the complex moments c20 = μ20 − μ02 + 2i μ11,
+- `TiltInvariants` s_x, s_y (of a centrally symmetric target), which drive ω_x, ω_y (Tahri & Chaumette
+  2005; ViSP's vpMomentCInvariant Sx, Sy from normalized moments).  With the complex moments c20 = μ20 − μ02 + 2i μ11,
   c11 = μ20 + μ02, c30 = (μ30 − 3μ12) + i(3μ21 − μ03):
       P = s_y − i s_x = c30 · sqrt(a) · c11^(−3/2) · conj(c20)/c20,
   invariant to image translation and scale (so to v_x, v_y, v_z at a parallel pose), turning
@@ -29,12 +29,15 @@ the desired pose (L*, constant) or their mean ½(L + L*).  Features:
   target parallel to the pixel grid does not change at all for tilts up to ~1.5° (measured in
   the simulator), so the tilt is only as good as that; weighting the edge pixels by their
   coverage (`EXTRACTION`) on a 1/4-px anti-aliased render brings its scatter to 0.15° (std);
+- `ShapeMoments`: a target's complex moments of orders 3 and 4 in its own frame (for one that is not centrally
+  symmetric; "Full turn" below);
 - `Corners`: the target's 4 corners as points (classic IBVS), matched to the desired ones.
 
 Sets (`FEATURE_SETS`), controlled twist axes, and what "converged" adds to the moment tolerances:
-- "moments" (default): [x_n, y_n, a_n, s_x, s_y, α], all 6 axes, v_c = −K L̂⁻¹ e (6×6);
-  converged also needs the rotation that the tilt error τ = ‖C*⁻¹ Δ(s_x, s_y)‖ (C* = ∂(s_x, s_y)/
-  ∂(ω_x, ω_y) at the desired pose) and the α error stand for, sqrt(τ² + Δα²), below the α tolerance;
+- "moments" (default): [x_n, y_n, a_n, s_x, s_y, α], all 6 axes, v_c = −K L̂⁻¹ e (6×6), or with
+  `ShapeMoments` for s_x, s_y (12 rows) by least squares; converged also needs the rotation that the tilt
+  error τ = ‖C*⁺ Δs_tilt‖ (C* = ∂s_tilt/∂(ω_x, ω_y) at the desired pose) and the α error stand for,
+  sqrt(τ² + Δα²), below the α tolerance;
 - "paper": [x_g, y_g, a, α] on [v_x, v_y, v_z, ω_z] (ω_x = ω_y = 0; the pipeline holds the tilt);
 - "points": the 4 corners, all 6 axes by least squares v_c = −K L̂⁺ e (8×6); converged also
   needs every corner within the centroid tolerance (px).
@@ -54,8 +57,13 @@ Without corners at that frame the error is wrapped as in the paper's set.
 Full turn (`Alpha.full_turn`): for a target that is not centrally symmetric (the desired features'
 `symmetric` False, by their third-order moments) the α error of every set is the target's rotation from the
 desired view over the whole turn, θ ∈ (−π, π] (`vservo.features.full_turn_alpha` relative to s*), so a
-start rolled by 170° turns back by 170°, not on by 190°; and the moment set's s_x, s_y, which turn with
-the image (P* ≠ 0 for such a target), are derotated by θ (`TiltInvariants`), so a roll asks for no tilt.
+start rolled by 170° turns back by 170°, not on by 190°.  Such a target's s_x, s_y are not zero seen parallel
+and can sense the tilt poorly: white noise on the arrow's outline scatters the pose through them 5.6× as
+much as the least it can (the Gauss–Markov bound of its vertices as the features), the rectangle's 1.04×.
+Its moment set takes instead `ShapeMoments`, the complex moments of orders 3 and 4 in the target's own
+frame (derotated by θ, so a roll asks for no tilt), 8 rows solved by least squares with the others: the
+arrow 1.6× that bound, an L 1.4× (1.7× with s_x, s_y; tests/test_shape_moments.py).  Their interaction
+needs the moments up to order 5.
 A fiducial tag (`Features.tag_id`, corners in the tag's own order) is a square: its second-order moments
 have no axis, so its α is the direction of its x axis from its corners, over the whole turn, α's
 interaction row is the corners' (`vservo.markers.tag_alpha_row`), the corner features match its corners
@@ -264,22 +272,10 @@ def _complex_moments(mu: np.ndarray) -> tuple[complex, float, complex]:
 
 
 class TiltInvariants(VisualFeature):
-    """s_x, s_y (module docstring): P = s_y − i s_x = c30 · sqrt(a) · c11^(−3/2) · conj(c20)/c20.
-
-    `derotate` (an `Alpha` of a full-turn target, whose P* ≠ 0 turns with the image): P̃ = P·e^(iθ), θ the
-    target's rotation from the desired view (`Alpha.rotation`), so the error P̃ − P* is that of the tilt alone
-    whatever the roll (P turns as e^(−iθ): far from the desired roll P − P* would ask for a tilt), with
-    L_P̃ = e^(iθ)(L_P + i P L_α)."""
+    """s_x, s_y (module docstring): P = s_y − i s_x = c30 · sqrt(a) · c11^(−3/2) · conj(c20)/c20."""
 
     names = ("s_x", "s_y")
     order = 4
-
-    def __init__(self, desired: Features, depth: float, *, derotate: Alpha | None = None):
-        self.derotate = derotate
-        super().__init__(desired, depth)
-
-    def _turned(self, f: Features) -> complex:
-        return 1.0 if self.derotate is None else complex(math.cos(t := self.derotate.rotation(f)), math.sin(t))
 
     @staticmethod
     def _p(f: Features) -> tuple[complex, complex, np.ndarray]:
@@ -291,7 +287,7 @@ class TiltInvariants(VisualFeature):
         return c30 * g, g, mu
 
     def value(self, f):
-        P = self._p(f)[0] * self._turned(f)
+        P = self._p(f)[0]
         return np.array([-P.imag, P.real])
 
     def interaction(self, f, depth):
@@ -306,9 +302,67 @@ class TiltInvariants(VisualFeature):
         L_a = area_row(f, depth)
         L_P = g * L_c30 + P * (L_a / (2 * f.a) - 1.5 * L_c11 / c11 + L_c20.conjugate() / c20.conjugate()
                                - L_c20 / c20)
-        if self.derotate is not None:
-            L_P = self._turned(f) * (L_P + 1j * P * self.derotate.interaction(f, depth)[0])
         return np.vstack([-L_P.imag, L_P.real])
+
+
+def complex_moment_terms(p: int, q: int) -> dict[tuple[int, int], complex]:
+    """c_pq = Σ z^p z̄^q (z = x + iy, about the centroid) as Σ coef·μ_ij: the binomial expansion of
+    (x + iy)^p (x − iy)^q.  A rotation of the region by θ multiplies c_pq by e^(i(p − q)θ)."""
+    terms: dict[tuple[int, int], complex] = {}
+    for k in range(p + 1):
+        for m in range(q + 1):
+            key = (k + m, p + q - k - m)
+            terms[key] = terms.get(key, 0) + math.comb(p, k) * math.comb(q, m) * 1j ** (p - k) * (-1j) ** (q - m)
+    return terms
+
+
+class ShapeMoments(VisualFeature):
+    """The target's shape in its own frame, for a target that is not centrally symmetric (module docstring):
+    the complex moments c_pq of orders n = p + q = 3 and 4 (c21, c30, c31, c40), normalized and derotated,
+        V_pq = c_pq · a^((n − 2)/2) · c11^(−n/2) · e^(−i(p − q)θ),
+    θ the target's rotation from the desired view over the whole turn (`Alpha.rotation`).  Each is invariant
+    to image translation, scale and rotation, so at a parallel pose only the tilt moves them; their real and
+    imaginary parts are 8 rows for ω_x, ω_y, solved by least squares with the others.  With N = c·a^β·c11^(−γ)
+    and k = p − q:  L_N = a^β c11^(−γ) L_c + N (β L_a / a − γ L_c11 / c11),  L_V = e^(−ikθ) (L_N − i k N L_θ),
+    L_θ = α's row.  The rows need the central moments up to order 5."""
+
+    PAIRS = ((2, 1), (3, 0), (3, 1), (4, 0))
+    names = tuple(f"c{p}{q}_{part}" for p, q in PAIRS for part in ("re", "im"))
+    order = 5
+
+    def __init__(self, desired: Features, depth: float, *, alpha: Alpha):
+        self.alpha = alpha
+        super().__init__(desired, depth)
+
+    def _normalized(self, f: Features, mu: np.ndarray, rows: dict | None = None):
+        c11 = float(mu[2, 0] + mu[0, 2])
+        theta = self.alpha.rotation(f)
+        for p, q in self.PAIRS:
+            n, k = p + q, p - q
+            beta, gamma = (n - 2) / 2, n / 2
+            terms = complex_moment_terms(p, q)
+            c = sum(coef * mu[ij] for ij, coef in terms.items())
+            scale = f.a ** beta * c11 ** -gamma
+            turn = complex(math.cos(k * theta), -math.sin(k * theta))
+            if rows is None:
+                yield c * scale * turn
+            else:
+                L_c = sum(coef * rows[ij] for ij, coef in terms.items())
+                N = c * scale
+                L_N = scale * L_c + N * (beta * rows["a"] / f.a - gamma * rows["c11"] / c11)
+                yield turn * (L_N - 1j * k * N * rows["theta"])
+
+    def value(self, f):
+        return np.array([part for v in self._normalized(f, central_array(f, 4))
+                         for part in (v.real, v.imag)])
+
+    def interaction(self, f, depth):
+        mu = central_array(f, 5)
+        rows = {(i, j): central_moment_row(mu, f.xg, f.yg, depth, i, j)
+                for n in (2, 3, 4) for i in range(n + 1) for j in (n - i,)}
+        rows.update(a=area_row(f, depth), c11=rows[2, 0] + rows[0, 2],
+                    theta=self.alpha.interaction(f, depth)[0])
+        return np.vstack([part for L in self._normalized(f, mu, rows) for part in (L.real, L.imag)])
 
 
 class Corners(VisualFeature):
@@ -454,22 +508,27 @@ class FeatureSet:
         return True
 
 
+def _shaped(desired: Features) -> bool:
+    """Whether the moment set's tilt rows are `ShapeMoments` (a region that is not centrally symmetric), not
+    s_x, s_y (a centrally symmetric one; a tag, a square, has neither)."""
+    return desired.symmetric is False and desired.tag_id is None
+
+
 class _MomentSet(FeatureSet):
     def __init__(self, desired: Features, depth: float):
         alpha = Alpha(desired, depth, track=True)
-        self.tilt = TiltInvariants(desired, depth, derotate=alpha if alpha.full_turn else None)
+        self.tilt = ShapeMoments(desired, depth, alpha=alpha) if _shaped(desired) else TiltInvariants(desired, depth)
         super().__init__("moments", [NormalizedCentroid(desired, depth), NormalizedArea(desired, depth),
                                      self.tilt, alpha], ALL_COLUMNS, alpha, tilt_hold=False)
-        self._tilt_inverse = np.linalg.inv(self.tilt.L_star[:, 3:5])
+        self._tilt_rows = slice(self.names.index(self.tilt.names[0]), self.names.index(self.tilt.names[-1]) + 1)
+        self._tilt_inverse = np.linalg.pinv(self.tilt.L_star[:, 3:5])
 
     def tilt_error(self, feature_error) -> float:
-        """The tilt the (s_x, s_y) error stands for, rad: ‖C*⁻¹ Δ(s_x, s_y)‖."""
-        i = self.names.index("s_x")
-        return float(np.linalg.norm(self._tilt_inverse @ feature_error[i:i + 2]))
+        """The tilt the error of the tilt rows stands for, rad: ‖C*⁺ Δs_tilt‖, C* = ∂s_tilt/∂(ω_x, ω_y) at s*."""
+        return float(np.linalg.norm(self._tilt_inverse @ feature_error[self._tilt_rows]))
 
     def _extra_converged(self, feature_error, tolerances, intrinsics):
         return math.degrees(math.hypot(self.tilt_error(feature_error), feature_error[-1])) < tolerances.alpha_deg
-
 
 class _PointSet(FeatureSet):
     def __init__(self, desired: Features, depth: float):
@@ -491,7 +550,8 @@ def make_feature_set(name: str, desired: Features, depth: float) -> FeatureSet:
         alpha = Alpha(desired, depth)
         return FeatureSet(name, [Centroid(desired, depth), Area(desired, depth), alpha], SERVO_COLUMNS, alpha,
                           tilt_hold=True)
-    if desired.order < 4 and name == "moments":
-        raise ValueError("feature set 'moments' needs the desired view's central moments up to order 4 "
+    need = (ShapeMoments if _shaped(desired) else TiltInvariants).order
+    if name == "moments" and desired.order < need:
+        raise ValueError(f"feature set 'moments' needs the desired view's central moments up to order {need} "
                          "(a desired image; desired features given by value support only 'paper')")
     return _MomentSet(desired, depth) if name == "moments" else _PointSet(desired, depth)
