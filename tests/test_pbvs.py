@@ -12,6 +12,7 @@ from rigmodel.frames import invert_transform, se3_exp
 from vservo.features import Features
 from vservo.pbvs import VARIANTS, PoseServoLaw, pose_error, pose_interaction, rotation_vector
 from vservo.servo import Tolerances
+from vservo.settings import DEFAULTS
 
 INTR = CameraIntrinsics(600.0, 600.0, 319.5, 239.5, 640, 480)
 FACING = np.diag([1.0, -1.0, -1.0])   # the tag's z towards the camera, its y up in the image
@@ -103,6 +104,49 @@ def test_free_flying_camera_converges_from_20_random_poses(variant):
         else:
             pytest.fail(f"trial {trial}: not converged, error {pose_error(invert_transform(T_o_c), DESIRED, variant)}")
         assert saturated, f"trial {trial}: the start should saturate the twist"
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_exact_pose_error_decays_by_one_minus_gain_dt_per_iteration(variant):
+    """The servo's K = 3/s, dt = 0.1 s, an exact pose, the camera moved by exp(v_c dt) (unsaturated): θu keeps
+    its axis and falls by exactly 1 − K dt = 0.7 per iteration (cdRc·exp(−K dt θu) = exp((1 − K dt) θu));
+    with "cdMc", cd_t_c ← (I − K dt V(−K dt θu)) cd_t_c, i.e. 0.7·cd_t_c turned by at most
+    K dt (φ/2 + φ²/6)·‖cd_t_c‖, φ = K dt θ (se3_exp's V)."""
+    rng = np.random.default_rng(4)
+    decay = 1.0 - DEFAULTS.gain * DEFAULTS.dt
+    law = PoseServoLaw(DESIRED, variant=variant)
+    for _ in range(5):
+        T_o_c = start_pose(rng, max_angle=0.2, max_offset=0.02)
+        e0 = e = pose_error(invert_transform(T_o_c), DESIRED, variant)
+        for k in range(1, 16):
+            out = law.compute(seen(T_o_c))
+            assert not out.saturated
+            T_o_c = T_o_c @ se3_exp(out.v_c * DEFAULTS.dt)
+            e, previous = pose_error(invert_transform(T_o_c), DESIRED, variant), e
+            assert e[3:] == pytest.approx(decay ** k * e0[3:], abs=1e-12)
+            if variant == "cdMc":
+                phi = DEFAULTS.gain * DEFAULTS.dt * np.linalg.norm(previous[3:])
+                bound = DEFAULTS.gain * DEFAULTS.dt * (phi / 2 + phi ** 2 / 6) * np.linalg.norm(previous[:3])
+                assert np.linalg.norm(e[:3] - decay * previous[:3]) <= bound + 1e-15
+
+
+def test_exact_pose_converges_at_the_iteration_the_decay_predicts():
+    """A start whose cd_t_c lies along its rotation axis (20 mm, 10°): with an exact pose e_k = 0.7^k e₀, so the
+    law's criterion (‖cd_t_c‖ < 1 px · Z*/f_x = 0.5 mm, θ < 0.5°) first holds at k = max(⌈ln(0.5/20)/ln 0.7⌉,
+    ⌈ln(0.5/10)/ln 0.7⌉) = max(11, 9) = 11: the pose law needs no more iterations than its decay."""
+    axis = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])
+    T_cd_c = transform(se3_exp(np.concatenate([np.zeros(3), math.radians(10.0) * axis]))[:3, :3], 0.02 * axis)
+    T_o_c = invert_transform(DESIRED) @ T_cd_c
+    law, tol = PoseServoLaw(DESIRED), Tolerances()
+    decay = math.log(1.0 - DEFAULTS.gain * DEFAULTS.dt)
+    expected = max(math.ceil(math.log(0.5 / 20.0) / decay), math.ceil(math.log(0.5 / 10.0) / decay))
+    k = 0
+    while not law.converged(out := law.compute(seen(T_o_c)), tol, INTR):
+        T_o_c = T_o_c @ se3_exp(out.v_c * DEFAULTS.dt)
+        k += 1
+        assert k < 30, "not converged"
+    assert k == expected == 11
+    assert np.linalg.norm(out.error[:3]) == pytest.approx(0.02 * 0.7 ** 11, rel=1e-9)
 
 
 def test_cdmc_law_moves_the_camera_centre_on_a_straight_line():

@@ -15,8 +15,13 @@ and for θu (both variants) L_θu = [0  L_w], L_w = I + (θ/2)[u]ₓ + (1 − si
 (ė = L v_c for the camera body twist v_c = [v; ω], moving the camera as T_o_c ← T_o_c·exp(v_c dt)).
 The law is v_c = −K L⁻¹ e (L 6×6, solved exactly), K a scalar or one gain per twist axis; with
 "cdMc" it is v = −K cdRcᵀ cd_t_c, ω = −K θu (L_w θu = θu), both errors decay as e^(−Kt) and the
-camera centre moves on a straight line.  Gains and saturation are VisualServoLaw's
-(`vservo.control.gains`, `vservo.control.saturate`): the whole twist is scaled by
+camera centre moves on a straight line.  Per control period dt (the camera moved by exp(v_c dt),
+unsaturated) θu falls by exactly 1 − K dt (ω = −K θu for both variants), and "cdMc"'s cd_t_c by 1 − K dt
+up to a turn of O(K dt θ): with an exact pose the law converges when (1 − K dt)^k e₀ is within the
+tolerances.  The law is only as steady as the measured pose, whose noise it follows at the full gain
+(nothing filters it): near the desired view the tilt of a small tag seen square-on, with the matching
+sideways shift (the camera orbiting the tag), is the pose's weakest part.  Gains and saturation are
+VisualServoLaw's (`vservo.control.gains`, `vservo.control.saturate`): the whole twist is scaled by
 min(1, max_linear/‖v‖, max_angular/‖ω‖).  A frame without a valid pose gives zero velocity,
 valid=False and the reason.
 
