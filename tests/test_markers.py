@@ -10,13 +10,15 @@ import numpy as np
 import pytest
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import central_from_raw
+from vservo import markers
+from vservo.features import MAX_ORDER, central_from_raw
 from vservo.markers import (
     APRILTAG_FAMILIES,
     Tag,
     detect_tags,
     dictionary,
     polygon_moments,
+    refine_corners,
     render_tag,
     tag_alpha_row,
     tag_features,
@@ -116,6 +118,62 @@ def test_defocus_and_noise():
     image = cv2.GaussianBlur(scene([(3, T)]).astype(np.float64), (0, 0), 1.0) + rng.normal(0.0, 3.0, (480, 640))
     tag = detect_tags(np.clip(np.rint(image), 0, 255).astype(np.uint8), "apriltag", "36h11")[0]
     assert np.abs(tag.corners_px - project(T)).max() < 0.3
+
+
+def reference_refinement(gray: np.ndarray, corners: np.ndarray, cells: int) -> np.ndarray | None:
+    """The edge-line fit as the markers module docstring states it, written independently of its compiled
+    kernel: scipy's linear spline (exact bilinear, the border replicated), numpy's crossing search, the
+    line the least eigenvector of each side's scatter, the corners by np.linalg.solve."""
+    from scipy.ndimage import map_coordinates
+    c = np.asarray(corners, float)
+    side = np.roll(c, -1, axis=0) - c
+    length = np.linalg.norm(side, axis=1)
+    r = float(np.clip(markers.EDGE_REACH_CELLS * length.min() / cells, *markers.EDGE_REACH_PX))
+    d = np.arange(-r, r + 1e-9, markers.EDGE_STEP_PX)
+    lines = []
+    for i in range(4):
+        t = side[i] / length[i]
+        n = np.array([t[1], -t[0]])
+        margin = max(r + 1.0, markers.EDGE_MARGIN * length[i])
+        points = []
+        for s in np.linspace(margin, length[i] - margin, markers.EDGE_SAMPLES):
+            base = c[i] + s * t
+            xy = base + d[:, None] * n
+            v = map_coordinates(gray.astype(float), [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+            level = (v.min() + v.max()) / 2
+            up = np.flatnonzero((v[:-1] < level) & (v[1:] >= level))
+            if v.max() - v.min() < markers.EDGE_MIN_CONTRAST or not len(up):
+                continue
+            j = up[np.argmin(np.abs(d[up]))]
+            points.append(base + (d[j] + (level - v[j]) / (v[j + 1] - v[j]) * markers.EDGE_STEP_PX) * n)
+        p = np.array(points)
+        for _ in range(2):                       # the fit, then the refit without the points beyond 3σ
+            if len(p) < markers.EDGE_MIN_POINTS:
+                return None
+            centre = p.mean(axis=0)
+            normal = np.linalg.eigh(np.cov((p - centre).T))[1][:, 0]
+            res = np.abs((p - centre) @ normal)
+            p = p[res <= max(3.0 * 1.25 * res.mean(), 0.05)]
+        lines.append((normal, normal @ centre))
+    return np.array([np.linalg.solve([lines[i - 1][0], lines[i][0]], [lines[i - 1][1], lines[i][1]]) for i in range(4)])
+
+
+@pytest.mark.parametrize("name", POSES)
+def test_edge_refinement_is_the_documented_fit(name):
+    """The compiled edge fit against the independent reference, from OpenCV's unrefined corners, on the
+    scene, on it cropped 2 px left of the tag (profiles reaching past the image border) and cropped
+    through the tag's middle: the same corners, or both refusing (the facing tag, its left side gone)."""
+    image = scene([(3, POSES[name])])
+    unrefined = detect_tags(image, "apriltag", "36h11", refine="none")[0].corners_px
+    refused = []
+    for crop in (0, int(unrefined[:, 0].min()) - 2, int(unrefined[:, 0].mean())):
+        corners, cropped = unrefined - (crop, 0), image[:, crop:]
+        got, expected = refine_corners(cropped, corners, 8), reference_refinement(cropped, corners, 8)
+        assert (got is None) == (expected is None)
+        if got is not None:
+            assert np.abs(got - expected).max() < 1e-9
+        refused.append(got is None)
+    assert refused[:2] == [False, False] and (refused[2] or name != "facing")
 
 
 def test_aruco_family_id_corners_and_pose():
@@ -302,12 +360,35 @@ def test_tag_features_with_a_lens_take_the_pixel_area_of_the_corners():
     assert f.central == pytest.approx(polygon_moments(undistorted, 4, central=True), rel=1e-9, abs=1e-15)
 
 
-def test_polygon_moments_agree_with_vservo_synthetic():
+def random_polygon(rng, n: int) -> np.ndarray:
+    """A simple (star-shaped) polygon of n vertices: sorted angles, random radii, somewhere in a 600 px frame."""
+    angles = np.sort(rng.uniform(0.0, 2 * math.pi, n))
+    radii = rng.uniform(5.0, 60.0, n)
+    return rng.uniform(0.0, 600.0, 2) + np.column_stack([radii * np.cos(angles), radii * np.sin(angles)])
+
+
+@pytest.mark.parametrize("n", [3, 4, 5, 9])
+def test_polygon_moments_agree_with_vservo_synthetic(n):
+    """The compiled Green's theorem against `vservo.synthetic.polygon_moments` (numpy, its own sums), on
+    random polygons, every order up to MAX_ORDER, either orientation; the central moments against
+    `central_from_raw` of those raw moments, taken about the centroid."""
     from vservo.synthetic import polygon_moments as moments_dict
-    v = POLYGONS["concave"]
-    raw = polygon_moments(v, 5)
-    for key, value in moments_dict(v, 5).items():
-        assert raw[int(key[1]), int(key[2])] == pytest.approx(value, rel=1e-12, abs=1e-12 * raw[0, 0] * 60.0 ** 5)
+    rng = np.random.default_rng(n)
+    for _ in range(5):
+        v = random_polygon(rng, n)
+        scale = np.abs(v).max()
+        raw = polygon_moments(v[::-1] if rng.random() < 0.5 else v, MAX_ORDER)
+        for key, value in moments_dict(v, MAX_ORDER).items():
+            p, q = int(key[1]), int(key[2])
+            assert raw[p, q] == pytest.approx(value, rel=1e-12, abs=1e-12 * raw[0, 0] * scale ** (p + q))
+        centred = v - raw[[1, 0], [0, 1]] / raw[0, 0]
+        shifted = moments_dict(centred, MAX_ORDER)
+        reference = central_from_raw(np.array([[shifted.get(f"m{p}{q}", 0.0) for q in range(MAX_ORDER + 1)]
+                                               for p in range(MAX_ORDER + 1)]))
+        size = np.abs(centred).max()
+        orders = np.add.outer(np.arange(MAX_ORDER + 1), np.arange(MAX_ORDER + 1))
+        assert np.all(np.abs(polygon_moments(v, MAX_ORDER, central=True) - reference)
+                      <= 1e-11 * raw[0, 0] * size ** orders)
 
 
 @pytest.mark.parametrize("roll_deg", [-170.0, -95.0, -30.0, 0.0, 45.0, 89.0, 135.0])

@@ -59,6 +59,7 @@ from functools import lru_cache
 from math import comb
 
 import cv2
+import numba
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
@@ -85,8 +86,9 @@ REFINEMENTS = ("edges", "apriltag", "subpix", "none")
 #: reach + 1 px) away from its corners; a profile needs EDGE_MIN_CONTRAST grey levels, a side EDGE_MIN_POINTS.
 EDGE_REACH_CELLS, EDGE_REACH_PX, EDGE_STEP_PX = 0.8, (1.5, 6.0), 0.25
 EDGE_SAMPLES, EDGE_MARGIN, EDGE_MIN_CONTRAST, EDGE_MIN_POINTS = 24, 0.1, 20.0, 6
-_FRACTIONS = np.linspace(0.0, 1.0, EDGE_SAMPLES)
-_ROWS = np.arange(4 * EDGE_SAMPLES)
+#: The compiled kernels (numba, on-disk cache): numpy's error model (a division by zero gives inf/NaN,
+#: which the kernels test for, rather than raising).
+_JIT = {"cache": True, "error_model": "numpy"}
 #: The white margin `render_tag` puts around the marker, in marker cells (the quiet zone).
 QUIET_ZONE_CELLS = 2
 
@@ -120,83 +122,132 @@ def _detector(kind: str, family: str, refine: str):
     return cv2.aruco.ArucoDetector(dictionary(kind, family), params)
 
 
-_PREV = np.array([3, 0, 1, 2])   # side i−1 (from corner i−1 to corner i) of each corner i
-_NEXT = np.array([1, 2, 3, 0])
+@numba.njit(**_JIT)
+def _bilinear(gray, x: float, y: float) -> float:
+    """The image (at least 2 × 2) at (x, y) (pixel centres at integers), bilinear in double precision,
+    the border replicated (a point past the border takes the value at the border)."""
+    h, w = gray.shape
+    x, y = min(max(x, 0.0), w - 1.0), min(max(y, 0.0), h - 1.0)
+    x0, y0 = min(int(x), w - 2), min(int(y), h - 2)
+    fx, fy = x - x0, y - y0
+    top = (1.0 - fx) * gray[y0, x0] + fx * gray[y0, x0 + 1]
+    bottom = (1.0 - fx) * gray[y0 + 1, x0] + fx * gray[y0 + 1, x0 + 1]
+    return (1.0 - fy) * top + fy * bottom
 
 
-def _fit_lines(pts: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """(normals (4, 2), offsets (4,)) of the weighted total-least-squares lines n·x = c through each
-    side's points (4, k, 2), weights (4, k): the normal is the least-variance direction of the weighted
-    scatter [[a, b], [b, d]], at angle ½·atan2(2b, a − d) + π/2; None when a side has fewer than
-    EDGE_MIN_POINTS points."""
-    total = w.sum(axis=1)
-    if not np.all(total >= EDGE_MIN_POINTS):
-        return None
-    x, y = pts[..., 0], pts[..., 1]
-    cx, cy = (w * x).sum(axis=1) / total, (w * y).sum(axis=1) / total
-    qx, qy = x - cx[:, None], y - cy[:, None]
-    a, b, d = (w * qx * qx).sum(axis=1), (w * qx * qy).sum(axis=1), (w * qy * qy).sum(axis=1)
-    phi = 0.5 * np.arctan2(2.0 * b, a - d)
-    nx, ny = -np.sin(phi), np.cos(phi)
-    return np.stack([nx, ny], axis=1), nx * cx + ny * cy
+@numba.njit(**_JIT)
+def _edge_offset(gray, bx: float, by: float, nx: float, ny: float, r: float, v) -> float:
+    """Where the grey profile across a side at (bx, by), along its outward normal n, sampled at
+    d_j = −r + j·EDGE_STEP_PX (j < len(v), the profile's buffer), crosses the middle of its extremes upwards (dark inside,
+    bright outside), linearly between samples, at the crossing nearest d = 0; NaN when it has none
+    or less than EDGE_MIN_CONTRAST."""
+    count = len(v)
+    for j in range(count):
+        d = -r + j * EDGE_STEP_PX
+        v[j] = _bilinear(gray, bx + d * nx, by + d * ny)
+    lo, hi = v.min(), v.max()
+    if hi - lo < EDGE_MIN_CONTRAST:
+        return math.nan
+    level = 0.5 * (lo + hi)
+    best, at = math.inf, -1
+    for j in range(count - 1):
+        d = -r + j * EDGE_STEP_PX
+        if v[j] < level and v[j + 1] >= level and abs(d) < best:
+            best, at = abs(d), j
+    if at < 0:
+        return math.nan
+    return -r + at * EDGE_STEP_PX + (level - v[at]) / (v[at + 1] - v[at]) * EDGE_STEP_PX
+
+
+@numba.njit(**_JIT)
+def _fit_line(px, py, w):
+    """(n_x, n_y, c) of the weighted total-least-squares line n·x = c through the points (px, py),
+    weights w: the normal is the least-variance direction of the weighted scatter [[a, b], [b, d]],
+    at angle ½·atan2(2b, a − d) + π/2; NaNs when the weights sum to under EDGE_MIN_POINTS."""
+    total = w.sum()
+    if not total >= EDGE_MIN_POINTS:
+        return math.nan, math.nan, math.nan
+    cx, cy = (w * px).sum() / total, (w * py).sum() / total
+    qx, qy = px - cx, py - cy
+    phi = 0.5 * math.atan2(2.0 * (w * qx * qy).sum(), (w * qx * qx).sum() - (w * qy * qy).sum())
+    nx, ny = -math.sin(phi), math.cos(phi)
+    return nx, ny, nx * cx + ny * cy
+
+
+@numba.njit(**_JIT)
+def _side_line(gray, ax: float, ay: float, bx: float, by: float, r: float, count: int, samples: int):
+    """(n_x, n_y, c) of the edge line of the side from corner a to corner b (clockwise on the screen):
+    the mid-level crossings at `samples` places, EDGE_MARGIN of the side (at least r + 1 px) from its
+    corners, a line through them, refitted without the points beyond 3σ (σ = 1.25 × the mean
+    absolute residual, at least 0.05/3 px); NaNs when too few points."""
+    length = math.hypot(bx - ax, by - ay)
+    tx, ty = (bx - ax) / length, (by - ay) / length
+    nx, ny = ty, -tx                                           # outward (clockwise, y down)
+    margin = max(r + 1.0, EDGE_MARGIN * length)
+    px, py, w, profile = np.empty(samples), np.empty(samples), np.zeros(samples), np.empty(count)
+    for k in range(samples):
+        s = margin + k / (samples - 1) * (length - 2.0 * margin)
+        x, y = ax + s * tx, ay + s * ty
+        dc = _edge_offset(gray, x, y, nx, ny, r, profile)
+        if math.isfinite(dc):
+            w[k] = 1.0
+        else:
+            dc = 0.0
+        px[k], py[k] = x + dc * nx, y + dc * ny
+    lx, ly, c = _fit_line(px, py, w)
+    if not math.isfinite(c):
+        return lx, ly, c
+    res = np.abs(px * lx + py * ly - c)
+    sigma = 1.25 * (w * res).sum() / w.sum()
+    keep = (res <= max(3.0 * sigma, 0.05)) | (w == 0.0)
+    if keep.all():
+        return lx, ly, c
+    return _fit_line(px, py, w * keep)
+
+
+@numba.njit(**_JIT)
+def _refine_quad(gray, corners, cells: int, samples: int):
+    """The kernel of `refine_corners`: the refined corners (4, 2), or an empty array when it fails."""
+    failed = np.empty((0, 2))
+    lengths = np.empty(4)
+    for i in range(4):
+        j = (i + 1) % 4
+        lengths[i] = math.hypot(corners[j, 0] - corners[i, 0], corners[j, 1] - corners[i, 1])
+    if not lengths.min() > 2.0:
+        return failed
+    r = min(max(EDGE_REACH_CELLS * lengths.min() / cells, EDGE_REACH_PX[0]), EDGE_REACH_PX[1])
+    count = math.ceil((2.0 * r + 1e-9) / EDGE_STEP_PX)       # the samples of −r … r (np.arange's count)
+    lines = np.empty((4, 3))
+    for i in range(4):
+        j = (i + 1) % 4
+        nx, ny, c = _side_line(gray, corners[i, 0], corners[i, 1], corners[j, 0], corners[j, 1], r, count, samples)
+        if not math.isfinite(c):
+            return failed
+        lines[i, 0], lines[i, 1], lines[i, 2] = nx, ny, c
+    out = np.empty((4, 2))
+    for i in range(4):                                        # corner i: sides i − 1 and i
+        h = (i + 3) % 4
+        n1x, n1y, c1, n2x, n2y, c2 = lines[h, 0], lines[h, 1], lines[h, 2], lines[i, 0], lines[i, 1], lines[i, 2]
+        det = n1x * n2y - n1y * n2x
+        if not abs(det) > 1e-6:
+            return failed
+        out[i, 0], out[i, 1] = (c1 * n2y - c2 * n1y) / det, (n1x * c2 - n2x * c1) / det
+    if np.abs(out - corners).max() > r + 1.0:
+        return failed
+    return out
 
 
 def refine_corners(gray: np.ndarray, corners: np.ndarray, cells: int) -> np.ndarray | None:
     """The corners (4, 2, clockwise on the screen, dark inside) refined on the edges (module docstring):
-    each side's edge points at the mid-level crossing of grey profiles across it, a line fitted through
-    them, the corners the intersections of adjacent lines; None when a side gives too few points, or a
-    corner would move further than the profiles reach."""
-    c = np.asarray(corners, dtype=float)
-    side = c[_NEXT] - c
-    length = np.sqrt((side ** 2).sum(axis=1))
-    if not np.all(length > 2.0):
-        return None
-    t = side / length[:, None]
-    n = np.stack([t[:, 1], -t[:, 0]], axis=1)                        # outward (clockwise, y down)
-    r = min(max(EDGE_REACH_CELLS * float(length.min()) / cells, EDGE_REACH_PX[0]), EDGE_REACH_PX[1])
-    d = np.arange(-r, r + 1e-9, EDGE_STEP_PX)
-    margin = np.maximum(r + 1.0, EDGE_MARGIN * length)
-    s = margin[:, None] + _FRACTIONS[None, :] * (length - 2 * margin)[:, None]       # (4, k)
-    base = c[:, None, :] + s[..., None] * t[:, None, :]                             # (4, k, 2) on the side
-    P = base.reshape(-1, 1, 2) + d[None, :, None] * np.repeat(n, EDGE_SAMPLES, axis=0)[:, None, :]
-    height, width = gray.shape
-    lo_xy = np.maximum(np.floor(c.min(axis=0) - r).astype(int) - 1, 0)        # every profile point is
-    hi_xy = np.minimum(np.ceil(c.max(axis=0) + r).astype(int) + 2, (width, height))   # within r of the quad
-    if np.any(hi_xy <= lo_xy):
-        return None
-    roi = gray[lo_xy[1]:hi_xy[1], lo_xy[0]:hi_xy[0]].astype(np.float32)   # float: bilinear values unrounded
-    P = (P - lo_xy).astype(np.float32)
-    v = cv2.remap(roi, P[..., 0], P[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    lo, hi = v.min(axis=1), v.max(axis=1)
-    level = 0.5 * (lo + hi)
-    cross = (v[:, :-1] < level[:, None]) & (v[:, 1:] >= level[:, None])
-    cost = np.where(cross, np.abs(d[:-1]), np.inf)
-    i0 = np.argmin(cost, axis=1)
-    rows = _ROWS
-    ok = np.isfinite(cost[rows, i0]) & (hi - lo >= EDGE_MIN_CONTRAST)
-    v0, v1 = v[rows, i0].astype(np.float64), v[rows, i0 + 1].astype(np.float64)
-    dc = d[i0] + (level - v0) / np.where(v1 > v0, v1 - v0, 1.0) * EDGE_STEP_PX
-    pts = (base.reshape(-1, 2) + dc[:, None] * np.repeat(n, EDGE_SAMPLES, axis=0)).reshape(4, EDGE_SAMPLES, 2)
-    w = ok.reshape(4, EDGE_SAMPLES).astype(np.float64)
-    fit = _fit_lines(pts, w)
-    if fit is None:
-        return None
-    res = np.abs((pts @ fit[0][:, :, None])[..., 0] - fit[1][:, None])      # drop the points beyond 3σ
-    sigma = 1.25 * (w * res).sum(axis=1) / w.sum(axis=1)                     # (σ from the mean absolute
-    keep = res <= np.maximum(3.0 * sigma, 0.05)[:, None]                     # residual), refit
-    if not keep[w > 0].all():
-        fit = _fit_lines(pts, w * keep)
-        if fit is None:
-            return None
-    normal, offset = fit
-    n1, n2, c1, c2 = normal[_PREV], normal, offset[_PREV], offset                   # corner i: sides i−1, i
-    det = n1[:, 0] * n2[:, 1] - n1[:, 1] * n2[:, 0]
-    if not np.all(np.abs(det) > 1e-6):
-        return None
-    out = np.stack([(c1 * n2[:, 1] - c2 * n1[:, 1]) / det, (n1[:, 0] * c2 - n2[:, 0] * c1) / det], axis=1)
-    if np.abs(out - c).max() > r + 1.0:
-        return None
-    return out
+    each side's edge points at the mid-level crossing of grey profiles across it (bilinear, double
+    precision, the border replicated), a line fitted through them, the corners the intersections of
+    adjacent lines; None when a side gives too few points, or a corner would move further than the
+    profiles reach.  `gray`: uint8 (H, W); `cells`: the tag's side in cells (bits + 2 × border)."""
+    gray = np.ascontiguousarray(gray, dtype=np.uint8)
+    if gray.ndim != 2 or min(gray.shape) < 2:
+        raise ValueError(f"refine_corners: expected a grey image of at least 2 × 2 pixels, got shape {gray.shape}")
+    out = _refine_quad(gray, np.asarray(corners, dtype=np.float64).reshape(4, 2), int(cells), EDGE_SAMPLES)
+    return out if len(out) else None
 
 
 @dataclass(frozen=True)
@@ -269,7 +320,6 @@ def detect_tags(image, kind: str, family: str, *, intrinsics: CameraIntrinsics |
     return sorted(tags, key=lambda t: t.id)
 
 
-@lru_cache(maxsize=MAX_ORDER + 1)
 def _green_coefficients(order: int) -> np.ndarray:
     """C[p, q, k, l] = C(k+l, l) C(p+q−k−l, q−l) / ((p+q+2)(p+q+1) C(p+q, p)) for k ≤ p, l ≤ q,
     p + q ≤ order (zero elsewhere): Green's theorem's weights (module docstring)."""
@@ -284,22 +334,45 @@ def _green_coefficients(order: int) -> np.ndarray:
     return C
 
 
-def _raw_moments(v: np.ndarray, order: int) -> np.ndarray:
-    """m[p, q] by Green's theorem, m00 > 0 either way round (the array form of
-    `vservo.synthetic.polygon_moments`, vectorised: A[i, p, k] = x_i^k x_(i+1)^(p−k),
-    B[i, q, l] = y_i^l y_(i+1)^(q−l), m = Σ_kl C[p, q, k, l] Σ_i cross_i A[i, p, k] B[i, q, l])."""
-    x, y = v[:, 0], v[:, 1]
-    x1, y1 = np.concatenate((x[1:], x[:1])), np.concatenate((y[1:], y[:1]))
-    cross = x * y1 - x1 * y
-    k = np.arange(order + 1)
-    expo = k[:, None] - k[None, :]                       # p − k, used where k ≤ p
-    valid = expo >= 0
-    expo = np.where(valid, expo, 0)
-    A = np.where(valid, x[:, None, None] ** k * x1[:, None, None] ** expo, 0.0)
-    B = np.where(valid, y[:, None, None] ** k * y1[:, None, None] ** expo, 0.0)
-    S = np.tensordot(cross, A[:, :, None, :, None] * B[:, None, :, None, :], 1)    # [p, q, k, l]
-    m = (S * _green_coefficients(order)).sum(axis=(2, 3))
+#: Green's weights up to MAX_ORDER (those of a lower order are the same entries).
+_GREEN = _green_coefficients(MAX_ORDER)
+
+
+@numba.njit(**_JIT)
+def _green_moments(v, order: int, C):
+    """m[p, q], p + q ≤ order (zero above), of the polygon v (n, 2) by Green's theorem (module
+    docstring) with the weights C = `_GREEN`: m_pq = Σ_i A_i Σ_kg C[p, q, k, g] x_i^k x_(i+1)^(p−k)
+    y_i^g y_(i+1)^(q−g), m00 > 0 either way round (the compiled `vservo.synthetic.polygon_moments`)."""
+    n, size = len(v), order + 1
+    m = np.zeros((size, size))
+    xa, xb, ya, yb = np.ones(size), np.ones(size), np.ones(size), np.ones(size)     # powers 0 … order
+    for i in range(n):
+        j = (i + 1) % n
+        area = v[i, 0] * v[j, 1] - v[j, 0] * v[i, 1]
+        for e in range(1, size):
+            xa[e], xb[e] = xa[e - 1] * v[i, 0], xb[e - 1] * v[j, 0]
+            ya[e], yb[e] = ya[e - 1] * v[i, 1], yb[e - 1] * v[j, 1]
+        for p in range(size):
+            for q in range(size - p):
+                s = 0.0
+                for k in range(p + 1):
+                    for g in range(q + 1):
+                        s += C[p, q, k, g] * xa[k] * xb[p - k] * ya[g] * yb[q - g]
+                m[p, q] += area * s
     return -m if m[0, 0] < 0 else m
+
+
+def _central(v: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """(head, μ): the raw moments of order ≤ 1 of the polygon v (n, 2) and its central moments
+    μ[p, q], p + q ≤ order, those of the polygon moved to its centroid (no cancellation from large
+    coordinates; μ10 = μ01 = 0; all zero for a polygon of zero area)."""
+    head = _green_moments(v, 1, _GREEN)
+    if head[0, 0] == 0.0:
+        return head, np.zeros((order + 1, order + 1))
+    mu = _green_moments(v - (head[1, 0] / head[0, 0], head[0, 1] / head[0, 0]), order, _GREEN)
+    if order >= 1:
+        mu[1, 0] = mu[0, 1] = 0.0
+    return head, mu
 
 
 def polygon_moments(vertices, order: int, *, central: bool = False) -> np.ndarray:
@@ -307,54 +380,51 @@ def polygon_moments(vertices, order: int, *, central: bool = False) -> np.ndarra
     closed: the last vertex joins the first) as an array [p, q] for p + q ≤ `order` ≤ MAX_ORDER (zero
     above): raw m_pq = ∫∫ x^p y^q dx dy by Green's theorem (module docstring), or with `central` the
     central μ_pq (about the centroid; μ10 = μ01 = 0).  A polygon of zero area has zero moments."""
-    v = np.asarray(vertices, dtype=float)
+    v = np.ascontiguousarray(vertices, dtype=float)
     if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:
         raise ValueError(f"polygon_moments: expected n ≥ 3 vertices of shape (n, 2), got shape {v.shape}")
     if not np.all(np.isfinite(v)):
         raise ValueError("polygon_moments: the vertices contain NaN or infinite values")
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 0 <= order <= MAX_ORDER:
         raise ValueError(f"polygon_moments: order must be an integer in 0..{MAX_ORDER}, got {order!r}")
-    order = int(order)
-    if not central:
-        return _raw_moments(v, order)
-    head = _raw_moments(v, 1)
-    if head[0, 0] == 0.0:
-        return np.zeros((order + 1, order + 1))
-    mu = _raw_moments(v - (head[1, 0] / head[0, 0], head[0, 1] / head[0, 0]), order)
-    if order >= 1:
-        mu[1, 0] = mu[0, 1] = 0.0
-    return mu
+    if central:
+        return _central(v, int(order))[1]
+    return _green_moments(v, int(order), _GREEN)
 
 
 def tag_features(tag: Tag, intrinsics: CameraIntrinsics, order: int = 3, corners: bool = True) -> Features:
     """The moment features of the tag's quadrilateral in normalized coordinates (module docstring):
     centroid, area a = m00, α of the tag's x axis (mod π), `mu` (orders 2–3), `central` (every
-    μ_pq, p + q ≤ order) when order > 3, `corners` (normalized, ArUco order: positive shoelace sum,
-    as `vservo.features` orders them) with `corners`; m00, centroid_px, bbox and corners_px in pixels,
-    `tag_id`, `T_camera_target` (the tag's pose, when known) and `symmetric` True (a square: α's
-    branch comes from the corners' order, not from the third-order moments)."""
+    μ_pq, p + q ≤ order ≤ MAX_ORDER) when order > 3, `corners` (normalized, ArUco order: positive
+    shoelace sum, as `vservo.features` orders them) with `corners`; m00, centroid_px, bbox and
+    corners_px in pixels, `tag_id`, `T_camera_target` (the tag's pose, when known) and `symmetric`
+    True (a square: α's branch comes from the corners' order, not from the third-order moments)."""
+    if not order <= MAX_ORDER:
+        raise ValueError(f"tag_features: order must be at most {MAX_ORDER}, got {order!r}")
     c_px = np.asarray(tag.corners_px, dtype=float).reshape(4, 2)
-    xy = intrinsics.normalize(c_px)
+    xy = np.ascontiguousarray(intrinsics.normalize(c_px))
     extras = {"tag_id": int(tag.id), "T_camera_target": tag.T_camera_tag, "corners_px": c_px}
-    raw = _raw_moments(xy, 1)
-    if intrinsics.dist:
-        raw_px = _raw_moments(c_px, 1)
-        m00_px, centroid_px = raw_px[0, 0], (raw_px[1, 0] / raw_px[0, 0], raw_px[0, 1] / raw_px[0, 0])
-    else:   # an affine map of the normalized quadrilateral
-        m00_px = raw[0, 0] * intrinsics.fx * intrinsics.fy
-        centroid_px = tuple(intrinsics.to_pixels(raw[[1, 0], [0, 1]] / raw[0, 0]))
+    head, mu = _central(xy, max(order, 3))
+    a = float(head[0, 0])
+    if intrinsics.dist:     # the pixel area and centroid of the corners themselves
+        px = _green_moments(np.ascontiguousarray(c_px), 1, _GREEN)
+        m00_px, mx_px, my_px = float(px[0, 0]), float(px[1, 0]), float(px[0, 1])
+    else:                   # an affine map of the normalized quadrilateral
+        m00_px = a * intrinsics.fx * intrinsics.fy
     if not m00_px >= 1.0:
         return Features.invalid(f"tag {tag.id}: its corners enclose no area (under a pixel)", **extras)
-    xg, yg = raw[1, 0] / raw[0, 0], raw[0, 1] / raw[0, 0]
-    mu = _raw_moments(xy - (xg, yg), max(order, 3))     # the moments about the centroid: central ones
-    mu[1, 0] = mu[0, 1] = 0.0
-    d = (xy[1] - xy[0]) + (xy[2] - xy[3])
-    x0, y0 = np.floor(c_px.min(axis=0)).astype(int)
-    x1, y1 = np.ceil(c_px.max(axis=0)).astype(int)
-    return Features(float(xg), float(yg), float(raw[0, 0]), float(wrap_half_pi(math.atan2(d[1], d[0]))),
-                    mu=mu_tuple(mu), m00=float(m00_px), centroid_px=(float(centroid_px[0]), float(centroid_px[1])),
-                    bbox=(int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)),
-                    central=mu if order > 3 else None, corners=xy if corners else None, symmetric=True, **extras)
+    xg, yg = float(head[1, 0]) / a, float(head[0, 1]) / a
+    if intrinsics.dist:
+        centroid_px = (mx_px / m00_px, my_px / m00_px)
+    else:
+        centroid_px = (xg * intrinsics.fx + intrinsics.cx, yg * intrinsics.fy + intrinsics.cy)
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = xy.tolist()
+    alpha = float(wrap_half_pi(math.atan2((y1 - y0) + (y2 - y3), (x1 - x0) + (x2 - x3))))
+    us, vs = c_px.T.tolist()
+    u0, v0, u1, v1 = math.floor(min(us)), math.floor(min(vs)), math.ceil(max(us)), math.ceil(max(vs))
+    return Features(xg, yg, a, alpha, mu=mu_tuple(mu), m00=m00_px, centroid_px=centroid_px,
+                    bbox=(u0, v0, u1 - u0 + 1, v1 - v0 + 1), central=mu if order > 3 else None,
+                    corners=xy if corners else None, symmetric=True, **extras)
 
 
 def tag_alpha_row(features: Features, depth: float | None = None) -> np.ndarray:
