@@ -96,8 +96,9 @@ def test_rendered_views_converge_within_1_mm_and_half_a_degree():
 
 
 def test_pipeline_servos_a_tilted_start_away_in_the_simulator():
-    """The pybullet arm, anti-aliased camera, pinv resolver, moment features: a start tilted
-    by 10–15° ends within 1 mm and 0.5° of the desired pose, its tilt servoed away."""
+    """The pybullet arm, the camera at exact pixel coverage (anti-aliased: the servo's default render), pinv
+    resolver, moment features: a start tilted by 10–15° ends within 1 mm and 0.5° of the desired pose, its
+    tilt servoed away."""
     from hal.sim import SimCamera, SimRobot, SimScene
     from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
     from vservo.pipeline import build_pipeline
@@ -107,7 +108,7 @@ def test_pipeline_servos_a_tilted_start_away_in_the_simulator():
         def converged(self, rec):
             return self.pipeline.converged(rec, self.config.tolerances)
 
-    with SimScene(INTR, supersample=4) as scene:
+    with SimScene(INTR, exact_target=True) as scene:
         camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"])
         trials = SimTrials(scene, camera, starts=StartDistribution(0.02, 30.0, 15.0), seed=5)
         pipe = build_pipeline({"resolver": "pinv", "features": "moments"}, INTR, 0.10,
