@@ -138,14 +138,15 @@ def _bilinear(gray, x: float, y: float) -> float:
 @numba.njit(**_JIT)
 def _edge_offset(gray, bx: float, by: float, nx: float, ny: float, r: float, v) -> float:
     """Where the grey profile across a side at (bx, by), along its outward normal n, sampled at
-    d_j = −r + j·EDGE_STEP_PX (j < len(v), the profile's buffer), crosses the middle of its extremes upwards (dark inside,
-    bright outside), linearly between samples, at the crossing nearest d = 0; NaN when it has none
-    or less than EDGE_MIN_CONTRAST."""
+    d_j = −r + j·EDGE_STEP_PX (j < len(v), the profile's buffer), crosses the middle of its extremes
+    upwards (dark inside, bright outside), linearly between samples, at the crossing nearest d = 0;
+    NaN when it has none or less than EDGE_MIN_CONTRAST."""
     count = len(v)
+    lo, hi = math.inf, -math.inf
     for j in range(count):
         d = -r + j * EDGE_STEP_PX
         v[j] = _bilinear(gray, bx + d * nx, by + d * ny)
-    lo, hi = v.min(), v.max()
+        lo, hi = min(lo, v[j]), max(hi, v[j])
     if hi - lo < EDGE_MIN_CONTRAST:
         return math.nan
     level = 0.5 * (lo + hi)
@@ -164,12 +165,17 @@ def _fit_line(px, py, w):
     """(n_x, n_y, c) of the weighted total-least-squares line n·x = c through the points (px, py),
     weights w: the normal is the least-variance direction of the weighted scatter [[a, b], [b, d]],
     at angle ½·atan2(2b, a − d) + π/2; NaNs when the weights sum to under EDGE_MIN_POINTS."""
-    total = w.sum()
+    total, sx, sy = 0.0, 0.0, 0.0
+    for k in range(len(w)):
+        total, sx, sy = total + w[k], sx + w[k] * px[k], sy + w[k] * py[k]
     if not total >= EDGE_MIN_POINTS:
         return math.nan, math.nan, math.nan
-    cx, cy = (w * px).sum() / total, (w * py).sum() / total
-    qx, qy = px - cx, py - cy
-    phi = 0.5 * math.atan2(2.0 * (w * qx * qy).sum(), (w * qx * qx).sum() - (w * qy * qy).sum())
+    cx, cy = sx / total, sy / total
+    a, b, d = 0.0, 0.0, 0.0
+    for k in range(len(w)):
+        qx, qy = px[k] - cx, py[k] - cy
+        a, b, d = a + w[k] * qx * qx, b + w[k] * qx * qy, d + w[k] * qy * qy
+    phi = 0.5 * math.atan2(2.0 * b, a - d)
     nx, ny = -math.sin(phi), math.cos(phi)
     return nx, ny, nx * cx + ny * cy
 
@@ -199,10 +205,10 @@ def _side_line(gray, ax: float, ay: float, bx: float, by: float, r: float, count
         return lx, ly, c
     res = np.abs(px * lx + py * ly - c)
     sigma = 1.25 * (w * res).sum() / w.sum()
-    keep = (res <= max(3.0 * sigma, 0.05)) | (w == 0.0)
-    if keep.all():
+    kept = w * (res <= max(3.0 * sigma, 0.05))
+    if np.array_equal(kept, w):
         return lx, ly, c
-    return _fit_line(px, py, w * keep)
+    return _fit_line(px, py, kept)
 
 
 @numba.njit(**_JIT)
@@ -271,15 +277,109 @@ def tag_object_points(tag_size: float) -> np.ndarray:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
+@numba.njit(**_JIT)
+def _square_homography(x, h: float):
+    """H (3 × 3, H22 = 1) taking the tag's corners (−h, h), (h, h), (h, −h), (−h, −h) to the normalized
+    points x (4, 2): the unit square's projective map onto the quadrilateral (Heckbert 1989) after
+    (X, Y) ↦ ((X + h)/2h, (h − Y)/2h); an empty array when the quadrilateral is degenerate."""
+    sx, sy = x[0, 0] - x[1, 0] + x[2, 0] - x[3, 0], x[0, 1] - x[1, 1] + x[2, 1] - x[3, 1]
+    dx1, dx2, dy1, dy2 = x[1, 0] - x[2, 0], x[3, 0] - x[2, 0], x[1, 1] - x[2, 1], x[3, 1] - x[2, 1]
+    den = dx1 * dy2 - dx2 * dy1
+    if not abs(den) > 1e-300:
+        return np.empty((0, 3))
+    g, k = (sx * dy2 - dx2 * sy) / den, (dx1 * sy - sx * dy1) / den
+    unit = np.array([[x[1, 0] - x[0, 0] + g * x[1, 0], x[3, 0] - x[0, 0] + k * x[3, 0], x[0, 0]],
+                     [x[1, 1] - x[0, 1] + g * x[1, 1], x[3, 1] - x[0, 1] + k * x[3, 1], x[0, 1]],
+                     [g, k, 1.0]])
+    to_unit = np.array([[0.5 / h, 0.0, 0.5], [0.0, -0.5 / h, 0.5], [0.0, 0.0, 1.0]])
+    H = unit @ to_unit
+    return H / H[2, 2]
+
+
+@numba.njit(**_JIT)
+def _det3(a, b, c):
+    """The determinant of the 3 × 3 matrix of columns a, b, c."""
+    return (a[0] * (b[1] * c[2] - b[2] * c[1]) - b[0] * (a[1] * c[2] - a[2] * c[1])
+            + c[0] * (a[1] * b[2] - a[2] * b[1]))
+
+
+@numba.njit(**_JIT)
+def _ippe_translation(R, x, h: float):
+    """t minimizing Σ_i |(R X_i + t)_xy − x_i (R X_i + t)_z|² over the tag's corners X_i (the linear
+    least squares of the projection: normal equations [[4, 0, −Σu], [0, 4, −Σv], [−Σu, −Σv, Σ(u² + v²)]] t = b,
+    solved by Cramer's rule) and the RMS of the reprojection x_i − π(R X_i + t) (per coordinate)."""
+    P = np.empty((4, 3))
+    su, sv, suv, b = 0.0, 0.0, 0.0, np.zeros(3)
+    for i in range(4):
+        X, Y = (-h, h, h, -h)[i], (h, h, -h, -h)[i]
+        u, v = x[i, 0], x[i, 1]
+        for r in range(3):
+            P[i, r] = R[r, 0] * X + R[r, 1] * Y
+        ru, rv = u * P[i, 2] - P[i, 0], v * P[i, 2] - P[i, 1]
+        su, sv, suv = su + u, sv + v, suv + u * u + v * v
+        b[0], b[1], b[2] = b[0] + ru, b[1] + rv, b[2] - u * ru - v * rv
+    c0, c1, c2 = np.array([4.0, 0.0, -su]), np.array([0.0, 4.0, -sv]), np.array([-su, -sv, suv])
+    det = _det3(c0, c1, c2)
+    t = np.array([_det3(b, c1, c2), _det3(c0, b, c2), _det3(c0, c1, b)]) / det
+    err = 0.0
+    for i in range(4):
+        z = P[i, 2] + t[2]
+        err += ((P[i, 0] + t[0]) / z - x[i, 0]) ** 2 + ((P[i, 1] + t[1]) / z - x[i, 1]) ** 2
+    return t, math.sqrt(err / 8.0)
+
+
+@numba.njit(**_JIT)
+def _ippe_square(x, size: float):
+    """T_camera_tag (4 × 4) of the square tag of side `size` seen at the normalized corners x (4, 2, ArUco
+    order): IPPE (Collins & Bartoli 2014).  With H the homography of the tag's plane, J its Jacobian
+    at the tag's centre and v = (H02, H12) that centre's image, R_v a rotation taking z to the ray
+    (v, 1) and B = [I₂ | −v] R_v[:, :2]: A = B⁻¹J, γ its largest singular value, R̃ = A/γ the top of
+    the rotation's first two columns, completed by ±(√(1 − |r̃₁|²), √(1 − |r̃₂|²)) (signs making them
+    orthogonal), R = R_v [r₁ r₂ r₁ × r₂]; t by `_ippe_translation`; of the two, the one of least
+    reprojection error (the first on a tie).  An empty array when the corners are degenerate."""
+    h = 0.5 * size
+    H = _square_homography(x, h)
+    if len(H) == 0:
+        return np.empty((0, 4))
+    vx, vy = H[0, 2], H[1, 2]
+    j00, j01, j10, j11 = H[0, 0] - vx * H[2, 0], H[0, 1] - vx * H[2, 1], H[1, 0] - vy * H[2, 0], H[1, 1] - vy * H[2, 1]
+    norm = math.sqrt(vx * vx + vy * vy + 1.0)
+    ax, ay, az = vx / norm, vy / norm, 1.0 / norm            # R_v: about z × ray, by the angle to the ray
+    w = 1.0 / (1.0 + az)
+    Rv = np.array([[1.0 - ax * ax * w, -ax * ay * w, ax], [-ax * ay * w, 1.0 - ay * ay * w, ay], [-ax, -ay, az]])
+    b00, b01, b10, b11 = Rv[0, 0] - vx * Rv[2, 0], Rv[0, 1] - vx * Rv[2, 1], Rv[1, 0] - vy * Rv[2, 0], Rv[1, 1] - vy * Rv[2, 1]
+    detB = b00 * b11 - b01 * b10
+    if not abs(detB) > 1e-300:
+        return np.empty((0, 4))
+    a00, a01 = (b11 * j00 - b01 * j10) / detB, (b11 * j01 - b01 * j11) / detB
+    a10, a11 = (b00 * j10 - b10 * j00) / detB, (b00 * j11 - b10 * j01) / detB
+    g00, g01, g11 = a00 * a00 + a01 * a01, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11
+    gamma = math.sqrt(0.5 * (g00 + g11 + math.sqrt((g00 - g11) ** 2 + 4.0 * g01 * g01)))
+    if not gamma > 1e-12:
+        return np.empty((0, 4))
+    r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
+    b0 = math.sqrt(max(1.0 - r00 * r00 - r10 * r10, 0.0))
+    b1 = math.sqrt(max(1.0 - r01 * r01 - r11 * r11, 0.0))
+    if r00 * r01 + r10 * r11 > 0.0:
+        b1 = -b1
+    best, T = math.inf, np.eye(4)
+    for sign in (1.0, -1.0):
+        c = np.array([[r00, r01, r10 * sign * b1 - sign * b0 * r11],
+                      [r10, r11, sign * b0 * r01 - r00 * sign * b1],
+                      [sign * b0, sign * b1, r00 * r11 - r10 * r01]])       # [r1 r2 r1 × r2]
+        R = Rv @ c
+        t, err = _ippe_translation(R, x, h)
+        if err < best:
+            best = err
+            T[:3, :3], T[:3, 3] = R, t
+    return T if math.isfinite(best) else np.empty((0, 4))
+
+
 def _pose(corners_px: np.ndarray, intrinsics: CameraIntrinsics, tag_size: float) -> np.ndarray | None:
-    ok, rvec, tvec = cv2.solvePnP(tag_object_points(tag_size), corners_px.reshape(4, 1, 2),
-                                  intrinsics.matrix, np.array(intrinsics.dist, float), flags=cv2.SOLVEPNP_IPPE_SQUARE)
-    if not ok:
-        return None
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(rvec)[0]
-    T[:3, 3] = tvec.ravel()
-    return T
+    """T_camera_tag of the tag seen at `corners_px`: IPPE on its normalized (undistorted) corners
+    (`_ippe_square`, the algorithm of OpenCV's SOLVEPNP_IPPE_SQUARE); None when they are degenerate."""
+    T = _ippe_square(np.ascontiguousarray(intrinsics.normalize(corners_px)), float(tag_size))
+    return T if len(T) else None
 
 
 def detect_tags(image, kind: str, family: str, *, intrinsics: CameraIntrinsics | None = None,
@@ -339,19 +439,20 @@ _GREEN = _green_coefficients(MAX_ORDER)
 
 
 @numba.njit(**_JIT)
-def _green_moments(v, order: int, C):
-    """m[p, q], p + q ≤ order (zero above), of the polygon v (n, 2) by Green's theorem (module
-    docstring) with the weights C = `_GREEN`: m_pq = Σ_i A_i Σ_kg C[p, q, k, g] x_i^k x_(i+1)^(p−k)
-    y_i^g y_(i+1)^(q−g), m00 > 0 either way round (the compiled `vservo.synthetic.polygon_moments`)."""
+def _green_moments(v, order: int, C, ox: float, oy: float):
+    """m[p, q], p + q ≤ order (zero above), of the polygon v (n, 2) moved by −(ox, oy), by Green's
+    theorem (module docstring) with the weights C = `_GREEN`: m_pq = Σ_i A_i Σ_kg C[p, q, k, g] x_i^k
+    x_(i+1)^(p−k) y_i^g y_(i+1)^(q−g), m00 > 0 either way round (the compiled
+    `vservo.synthetic.polygon_moments`)."""
     n, size = len(v), order + 1
     m = np.zeros((size, size))
     xa, xb, ya, yb = np.ones(size), np.ones(size), np.ones(size), np.ones(size)     # powers 0 … order
     for i in range(n):
         j = (i + 1) % n
-        area = v[i, 0] * v[j, 1] - v[j, 0] * v[i, 1]
+        x0, y0, x1, y1 = v[i, 0] - ox, v[i, 1] - oy, v[j, 0] - ox, v[j, 1] - oy
+        area = x0 * y1 - x1 * y0
         for e in range(1, size):
-            xa[e], xb[e] = xa[e - 1] * v[i, 0], xb[e - 1] * v[j, 0]
-            ya[e], yb[e] = ya[e - 1] * v[i, 1], yb[e - 1] * v[j, 1]
+            xa[e], xb[e], ya[e], yb[e] = xa[e - 1] * x0, xb[e - 1] * x1, ya[e - 1] * y0, yb[e - 1] * y1
         for p in range(size):
             for q in range(size - p):
                 s = 0.0
@@ -366,10 +467,10 @@ def _central(v: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
     """(head, μ): the raw moments of order ≤ 1 of the polygon v (n, 2) and its central moments
     μ[p, q], p + q ≤ order, those of the polygon moved to its centroid (no cancellation from large
     coordinates; μ10 = μ01 = 0; all zero for a polygon of zero area)."""
-    head = _green_moments(v, 1, _GREEN)
+    head = _green_moments(v, 1, _GREEN, 0.0, 0.0)
     if head[0, 0] == 0.0:
         return head, np.zeros((order + 1, order + 1))
-    mu = _green_moments(v - (head[1, 0] / head[0, 0], head[0, 1] / head[0, 0]), order, _GREEN)
+    mu = _green_moments(v, order, _GREEN, head[1, 0] / head[0, 0], head[0, 1] / head[0, 0])
     if order >= 1:
         mu[1, 0] = mu[0, 1] = 0.0
     return head, mu
@@ -389,7 +490,7 @@ def polygon_moments(vertices, order: int, *, central: bool = False) -> np.ndarra
         raise ValueError(f"polygon_moments: order must be an integer in 0..{MAX_ORDER}, got {order!r}")
     if central:
         return _central(v, int(order))[1]
-    return _green_moments(v, int(order), _GREEN)
+    return _green_moments(v, int(order), _GREEN, 0.0, 0.0)
 
 
 def tag_features(tag: Tag, intrinsics: CameraIntrinsics, order: int = 3, corners: bool = True) -> Features:
@@ -407,7 +508,7 @@ def tag_features(tag: Tag, intrinsics: CameraIntrinsics, order: int = 3, corners
     head, mu = _central(xy, max(order, 3))
     a = float(head[0, 0])
     if intrinsics.dist:     # the pixel area and centroid of the corners themselves
-        px = _green_moments(np.ascontiguousarray(c_px), 1, _GREEN)
+        px = _green_moments(np.ascontiguousarray(c_px), 1, _GREEN, 0.0, 0.0)
         m00_px, mx_px, my_px = float(px[0, 0]), float(px[1, 0]), float(px[0, 1])
     else:                   # an affine map of the normalized quadrilateral
         m00_px = a * intrinsics.fx * intrinsics.fy
