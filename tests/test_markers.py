@@ -186,6 +186,24 @@ def test_aruco_family_id_corners_and_pose():
     assert rotation_error_deg(tags[0].T_camera_tag[:3, :3], T[:3, :3]) < 0.5
 
 
+def test_pose_is_opencvs_ippe_square():
+    """The compiled IPPE against cv2.solvePnP(SOLVEPNP_IPPE_SQUARE) on random views of the tag (corners
+    exact and with 0.1 px noise): the same solution of the two; exact corners give the pose back."""
+    rng = np.random.default_rng(11)
+    intr = CameraIntrinsics(600.0, 560.0, 319.5, 239.5, 640, 480)
+    for k in range(200):
+        T = pose(FACING @ rot(*rng.normal(0.0, 0.6, 3)), [*rng.uniform(-0.1, 0.1, 2), rng.uniform(0.2, 1.0)])
+        corners = project(T, intr) + rng.normal(0.0, 0.1, (4, 2)) * (k % 2)
+        _, rvec, tvec = cv2.solvePnP(tag_object_points(SIZE), corners.reshape(4, 1, 2), intr.matrix, None,
+                                     flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        got = markers._pose(corners, intr, SIZE)
+        assert np.abs(got[:3, :3] - cv2.Rodrigues(rvec)[0]).max() < 1e-6
+        assert np.abs(got[:3, 3] - tvec.ravel()).max() < 1e-6 * T[2, 3]
+        assert (got[3] == [0, 0, 0, 1]).all() and np.abs(got[:3, :3] @ got[:3, :3].T - np.eye(3)).max() < 1e-12
+        if k % 2 == 0:
+            assert np.abs(got - T).max() < 1e-9
+
+
 def test_pose_frame_is_arucos_tag_frame():
     """Origin at the centre, x right and y up in the image of a facing tag, z out towards the camera."""
     tag = detect_tags(scene([(3, POSES["facing"])]), "apriltag", "36h11", intrinsics=INTR, tag_size=SIZE)[0]
