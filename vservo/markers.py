@@ -115,11 +115,14 @@ def dictionary(kind: str, family: str):
 
 @lru_cache(maxsize=32)
 def _detector(kind: str, family: str, refine: str):
+    """(the ArucoDetector of the family with the default DetectorParameters but OpenCV's refinement for
+    `refine`, the tag's side in cells: bits + 2 × border)."""
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = {"edges": cv2.aruco.CORNER_REFINE_NONE, "none": cv2.aruco.CORNER_REFINE_NONE,
                                      "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
                                      "subpix": cv2.aruco.CORNER_REFINE_SUBPIX}[refine]
-    return cv2.aruco.ArucoDetector(dictionary(kind, family), params)
+    d = dictionary(kind, family)
+    return cv2.aruco.ArucoDetector(d, params), d.markerSize + 2 * params.markerBorderBits
 
 
 @numba.njit(**_JIT)
@@ -203,12 +206,18 @@ def _side_line(gray, ax: float, ay: float, bx: float, by: float, r: float, count
     lx, ly, c = _fit_line(px, py, w)
     if not math.isfinite(c):
         return lx, ly, c
-    res = np.abs(px * lx + py * ly - c)
-    sigma = 1.25 * (w * res).sum() / w.sum()
-    kept = w * (res <= max(3.0 * sigma, 0.05))
-    if np.array_equal(kept, w):
-        return lx, ly, c
-    return _fit_line(px, py, kept)
+    res, total, spread = np.empty(samples), 0.0, 0.0
+    for k in range(samples):
+        res[k] = abs(px[k] * lx + py[k] * ly - c)
+        total, spread = total + w[k], spread + w[k] * res[k]
+    sigma = 1.25 * spread / total
+    bound = max(3.0 * sigma, 0.05)
+    kept = np.empty(samples)
+    dropped = False
+    for k in range(samples):
+        kept[k] = w[k] if res[k] <= bound else 0.0
+        dropped |= kept[k] != w[k]
+    return _fit_line(px, py, kept) if dropped else (lx, ly, c)
 
 
 @numba.njit(**_JIT)
@@ -238,8 +247,9 @@ def _refine_quad(gray, corners, cells: int, samples: int):
         if not abs(det) > 1e-6:
             return failed
         out[i, 0], out[i, 1] = (c1 * n2y - c2 * n1y) / det, (n1x * c2 - n2x * c1) / det
-    if np.abs(out - corners).max() > r + 1.0:
-        return failed
+    for i in range(4):
+        if not (abs(out[i, 0] - corners[i, 0]) <= r + 1.0 and abs(out[i, 1] - corners[i, 1]) <= r + 1.0):
+            return failed
     return out
 
 
@@ -288,12 +298,31 @@ def _square_homography(x, h: float):
     if not abs(den) > 1e-300:
         return np.empty((0, 3))
     g, k = (sx * dy2 - dx2 * sy) / den, (dx1 * sy - sx * dy1) / den
-    unit = np.array([[x[1, 0] - x[0, 0] + g * x[1, 0], x[3, 0] - x[0, 0] + k * x[3, 0], x[0, 0]],
-                     [x[1, 1] - x[0, 1] + g * x[1, 1], x[3, 1] - x[0, 1] + k * x[3, 1], x[0, 1]],
-                     [g, k, 1.0]])
-    to_unit = np.array([[0.5 / h, 0.0, 0.5], [0.0, -0.5 / h, 0.5], [0.0, 0.0, 1.0]])
-    H = unit @ to_unit
+    unit = _matrix3(x[1, 0] - x[0, 0] + g * x[1, 0], x[3, 0] - x[0, 0] + k * x[3, 0], x[0, 0],
+                    x[1, 1] - x[0, 1] + g * x[1, 1], x[3, 1] - x[0, 1] + k * x[3, 1], x[0, 1], g, k, 1.0)
+    H = _product3(unit, _matrix3(0.5 / h, 0.0, 0.5, 0.0, -0.5 / h, 0.5, 0.0, 0.0, 1.0))
     return H / H[2, 2]
+
+
+@numba.njit(**_JIT)
+def _matrix3(a00, a01, a02, a10, a11, a12, a20, a21, a22):
+    """The 3 × 3 matrix of these entries, row by row (numba compiles nested list literals slowly)."""
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = a00, a01, a02
+    out[1, 0], out[1, 1], out[1, 2] = a10, a11, a12
+    out[2, 0], out[2, 1], out[2, 2] = a20, a21, a22
+    return out
+
+
+@numba.njit(**_JIT)
+def _product3(A, B):
+    """The 3 × 3 matrix product A B (loops: no BLAS call to compile)."""
+    out = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                out[i, j] += A[i, k] * B[k, j]
+    return out
 
 
 @numba.njit(**_JIT)
@@ -318,9 +347,11 @@ def _ippe_translation(R, x, h: float):
         ru, rv = u * P[i, 2] - P[i, 0], v * P[i, 2] - P[i, 1]
         su, sv, suv = su + u, sv + v, suv + u * u + v * v
         b[0], b[1], b[2] = b[0] + ru, b[1] + rv, b[2] - u * ru - v * rv
-    c0, c1, c2 = np.array([4.0, 0.0, -su]), np.array([0.0, 4.0, -sv]), np.array([-su, -sv, suv])
+    N = _matrix3(4.0, 0.0, -su, 0.0, 4.0, -sv, -su, -sv, suv)
+    c0, c1, c2 = N[0], N[1], N[2]                              # (symmetric: the columns)
     det = _det3(c0, c1, c2)
-    t = np.array([_det3(b, c1, c2), _det3(c0, b, c2), _det3(c0, c1, b)]) / det
+    t = np.empty(3)
+    t[0], t[1], t[2] = _det3(b, c1, c2) / det, _det3(c0, b, c2) / det, _det3(c0, c1, b) / det
     err = 0.0
     for i in range(4):
         z = P[i, 2] + t[2]
@@ -329,15 +360,25 @@ def _ippe_translation(R, x, h: float):
 
 
 @numba.njit(**_JIT)
-def _ippe_square(x, size: float):
-    """T_camera_tag (4 × 4) of the square tag of side `size` seen at the normalized corners x (4, 2, ArUco
-    order): IPPE (Collins & Bartoli 2014).  With H the homography of the tag's plane, J its Jacobian
-    at the tag's centre and v = (H02, H12) that centre's image, R_v a rotation taking z to the ray
+def _affine_normalized(c, fx: float, fy: float, cx: float, cy: float):
+    """The points c (n, 2) mapped by x = (u − c_x)/f_x, y = (v − c_y)/f_y (the identity for 1, 1, 0, 0)."""
+    out = np.empty_like(c)
+    for i in range(len(c)):
+        out[i, 0], out[i, 1] = (c[i, 0] - cx) / fx, (c[i, 1] - cy) / fy
+    return out
+
+
+@numba.njit(**_JIT)
+def _ippe_square(c, fx: float, fy: float, cx: float, cy: float, size: float):
+    """T_camera_tag (4 × 4) of the square tag of side `size` seen at the corners c (4, 2, ArUco order),
+    normalized by `_affine_normalized`: IPPE (Collins & Bartoli 2014).  With H the homography of the
+    tag's plane, J its Jacobian at the tag's centre and v = (H02, H12) that centre's image, R_v a rotation taking z to the ray
     (v, 1) and B = [I₂ | −v] R_v[:, :2]: A = B⁻¹J, γ its largest singular value, R̃ = A/γ the top of
     the rotation's first two columns, completed by ±(√(1 − |r̃₁|²), √(1 − |r̃₂|²)) (signs making them
     orthogonal), R = R_v [r₁ r₂ r₁ × r₂]; t by `_ippe_translation`; of the two, the one of least
     reprojection error (the first on a tie).  An empty array when the corners are degenerate."""
     h = 0.5 * size
+    x = _affine_normalized(c, fx, fy, cx, cy)
     H = _square_homography(x, h)
     if len(H) == 0:
         return np.empty((0, 4))
@@ -346,7 +387,7 @@ def _ippe_square(x, size: float):
     norm = math.sqrt(vx * vx + vy * vy + 1.0)
     ax, ay, az = vx / norm, vy / norm, 1.0 / norm            # R_v: about z × ray, by the angle to the ray
     w = 1.0 / (1.0 + az)
-    Rv = np.array([[1.0 - ax * ax * w, -ax * ay * w, ax], [-ax * ay * w, 1.0 - ay * ay * w, ay], [-ax, -ay, az]])
+    Rv = _matrix3(1.0 - ax * ax * w, -ax * ay * w, ax, -ax * ay * w, 1.0 - ay * ay * w, ay, -ax, -ay, az)
     b00, b01, b10, b11 = Rv[0, 0] - vx * Rv[2, 0], Rv[0, 1] - vx * Rv[2, 1], Rv[1, 0] - vy * Rv[2, 0], Rv[1, 1] - vy * Rv[2, 1]
     detB = b00 * b11 - b01 * b10
     if not abs(detB) > 1e-300:
@@ -364,21 +405,31 @@ def _ippe_square(x, size: float):
         b1 = -b1
     best, T = math.inf, np.eye(4)
     for sign in (1.0, -1.0):
-        c = np.array([[r00, r01, r10 * sign * b1 - sign * b0 * r11],
-                      [r10, r11, sign * b0 * r01 - r00 * sign * b1],
-                      [sign * b0, sign * b1, r00 * r11 - r10 * r01]])       # [r1 r2 r1 × r2]
-        R = Rv @ c
+        R = _product3(Rv, _matrix3(r00, r01, r10 * sign * b1 - sign * b0 * r11,       # [r1 r2 r1 × r2]
+                                   r10, r11, sign * b0 * r01 - r00 * sign * b1,
+                                   sign * b0, sign * b1, r00 * r11 - r10 * r01))
         t, err = _ippe_translation(R, x, h)
         if err < best:
             best = err
-            T[:3, :3], T[:3, 3] = R, t
+            for i in range(3):
+                T[i, 0], T[i, 1], T[i, 2], T[i, 3] = R[i, 0], R[i, 1], R[i, 2], t[i]
     return T if math.isfinite(best) else np.empty((0, 4))
 
 
+def _normalizing(corners_px: np.ndarray, intrinsics: CameraIntrinsics) -> tuple:
+    """(corners, f_x, f_y, c_x, c_y) for a kernel that normalizes by `_affine_normalized`: the pixel
+    corners and the intrinsics without distortion; with it the undistorted normalized corners
+    (`CameraIntrinsics.normalize`) and the identity."""
+    if intrinsics.dist:
+        return np.ascontiguousarray(intrinsics.normalize(corners_px)), 1.0, 1.0, 0.0, 0.0
+    return np.ascontiguousarray(corners_px, dtype=np.float64), intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
+
+
 def _pose(corners_px: np.ndarray, intrinsics: CameraIntrinsics, tag_size: float) -> np.ndarray | None:
-    """T_camera_tag of the tag seen at `corners_px`: IPPE on its normalized (undistorted) corners
-    (`_ippe_square`, the algorithm of OpenCV's SOLVEPNP_IPPE_SQUARE); None when they are degenerate."""
-    T = _ippe_square(np.ascontiguousarray(intrinsics.normalize(corners_px)), float(tag_size))
+    """T_camera_tag of the tag seen at `corners_px`: IPPE on its normalized (undistorted:
+    `CameraIntrinsics.normalize`) corners (`_ippe_square`, the algorithm of OpenCV's
+    SOLVEPNP_IPPE_SQUARE); None when they are degenerate."""
+    T = _ippe_square(*_normalizing(corners_px, intrinsics), float(tag_size))
     return T if len(T) else None
 
 
@@ -399,22 +450,22 @@ def detect_tags(image, kind: str, family: str, *, intrinsics: CameraIntrinsics |
         raise ValueError(f"detect_tags: expected a grey or colour image, got shape {image.shape}")
     if image.dtype != np.uint8:
         image = np.clip(image, 0, 255).astype(np.uint8)
-    detector = _detector(kind, family, refine)
+    detector, cells = _detector(kind, family, refine)
     corners, ids, _ = detector.detectMarkers(image)
     if ids is None:
         return []
-    cells = detector.getDictionary().markerSize + 2 * detector.getDetectorParameters().markerBorderBits
+    image = np.ascontiguousarray(image)      # (a marker found: at least 2 × 2, as `refine_corners` needs)
     tags = []
     for c, tag_id in zip(corners, ids.ravel()):
         c = c.reshape(4, 2).astype(np.float64)
         if refine == "apriltag":
             c += APRILTAG_CORNER_OFFSET
         elif refine == "edges":
-            refined = refine_corners(image, c, cells)
-            if refined is None:
-                logger.debug("%s %s tag %d: edge refinement failed, OpenCV's corners kept", kind, family, tag_id)
-            else:
+            refined = _refine_quad(image, c, cells, EDGE_SAMPLES)      # `refine_corners`
+            if len(refined):
                 c = refined
+            else:
+                logger.debug("%s %s tag %d: edge refinement failed, OpenCV's corners kept", kind, family, tag_id)
         pose = _pose(c, intrinsics, tag_size) if intrinsics is not None and tag_size is not None else None
         tags.append(Tag(int(tag_id), c, pose))
     return sorted(tags, key=lambda t: t.id)
@@ -463,17 +514,40 @@ def _green_moments(v, order: int, C, ox: float, oy: float):
     return -m if m[0, 0] < 0 else m
 
 
-def _central(v: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+@numba.njit(**_JIT)
+def _central(v, order: int, C):
     """(head, μ): the raw moments of order ≤ 1 of the polygon v (n, 2) and its central moments
     μ[p, q], p + q ≤ order, those of the polygon moved to its centroid (no cancellation from large
     coordinates; μ10 = μ01 = 0; all zero for a polygon of zero area)."""
-    head = _green_moments(v, 1, _GREEN, 0.0, 0.0)
+    head = _green_moments(v, 1, C, 0.0, 0.0)
     if head[0, 0] == 0.0:
         return head, np.zeros((order + 1, order + 1))
-    mu = _green_moments(v, order, _GREEN, head[1, 0] / head[0, 0], head[0, 1] / head[0, 0])
+    mu = _green_moments(v, order, C, head[1, 0] / head[0, 0], head[0, 1] / head[0, 0])
     if order >= 1:
         mu[1, 0] = mu[0, 1] = 0.0
     return head, mu
+
+
+@numba.njit(**_JIT)
+def _tag_moments(c_px, c, fx: float, fy: float, cx: float, cy: float, affine: bool, order: int, C):
+    """The numbers of `tag_features` from the pixel corners c_px (4, 2) and the corners c normalized
+    by `_affine_normalized` (`_normalizing`): (xy (4, 2) normalized, μ (normalized, order), a, x_g, y_g,
+    atan2(d_y, d_x), pixel m00, u_g, v_g, and the pixel bounds floor(u_min), floor(v_min), ceil(u_max),
+    ceil(v_max)).  The pixel area and centroid: with `affine` (no distortion) the images of the
+    normalized ones, else those of c_px themselves."""
+    xy = _affine_normalized(c, fx, fy, cx, cy)
+    head, mu = _central(xy, order, C)
+    a = head[0, 0]
+    xg, yg = head[1, 0] / a, head[0, 1] / a
+    if affine:
+        m00, ug, vg = a * fx * fy, xg * fx + cx, yg * fy + cy
+    else:
+        px = _green_moments(c_px, 1, C, 0.0, 0.0)
+        m00, ug, vg = px[0, 0], px[1, 0] / px[0, 0], px[0, 1] / px[0, 0]
+    angle = math.atan2((xy[1, 1] - xy[0, 1]) + (xy[2, 1] - xy[3, 1]), (xy[1, 0] - xy[0, 0]) + (xy[2, 0] - xy[3, 0]))
+    lo0, lo1, hi0, hi1 = c_px[:, 0].min(), c_px[:, 1].min(), c_px[:, 0].max(), c_px[:, 1].max()
+    return (xy, mu, a, xg, yg, angle, m00, ug, vg,
+            math.floor(lo0), math.floor(lo1), math.ceil(hi0), math.ceil(hi1))
 
 
 def polygon_moments(vertices, order: int, *, central: bool = False) -> np.ndarray:
@@ -489,7 +563,7 @@ def polygon_moments(vertices, order: int, *, central: bool = False) -> np.ndarra
     if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 0 <= order <= MAX_ORDER:
         raise ValueError(f"polygon_moments: order must be an integer in 0..{MAX_ORDER}, got {order!r}")
     if central:
-        return _central(v, int(order))[1]
+        return _central(v, int(order), _GREEN)[1]
     return _green_moments(v, int(order), _GREEN, 0.0, 0.0)
 
 
@@ -502,28 +576,13 @@ def tag_features(tag: Tag, intrinsics: CameraIntrinsics, order: int = 3, corners
     True (a square: α's branch comes from the corners' order, not from the third-order moments)."""
     if not order <= MAX_ORDER:
         raise ValueError(f"tag_features: order must be at most {MAX_ORDER}, got {order!r}")
-    c_px = np.asarray(tag.corners_px, dtype=float).reshape(4, 2)
-    xy = np.ascontiguousarray(intrinsics.normalize(c_px))
+    c_px = np.ascontiguousarray(tag.corners_px, dtype=np.float64).reshape(4, 2)
     extras = {"tag_id": int(tag.id), "T_camera_target": tag.T_camera_tag, "corners_px": c_px}
-    head, mu = _central(xy, max(order, 3))
-    a = float(head[0, 0])
-    if intrinsics.dist:     # the pixel area and centroid of the corners themselves
-        px = _green_moments(np.ascontiguousarray(c_px), 1, _GREEN, 0.0, 0.0)
-        m00_px, mx_px, my_px = float(px[0, 0]), float(px[1, 0]), float(px[0, 1])
-    else:                   # an affine map of the normalized quadrilateral
-        m00_px = a * intrinsics.fx * intrinsics.fy
+    xy, mu, a, xg, yg, angle, m00_px, ug, vg, u0, v0, u1, v1 = _tag_moments(
+        c_px, *_normalizing(c_px, intrinsics), not intrinsics.dist, max(order, 3), _GREEN)
     if not m00_px >= 1.0:
         return Features.invalid(f"tag {tag.id}: its corners enclose no area (under a pixel)", **extras)
-    xg, yg = float(head[1, 0]) / a, float(head[0, 1]) / a
-    if intrinsics.dist:
-        centroid_px = (mx_px / m00_px, my_px / m00_px)
-    else:
-        centroid_px = (xg * intrinsics.fx + intrinsics.cx, yg * intrinsics.fy + intrinsics.cy)
-    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = xy.tolist()
-    alpha = float(wrap_half_pi(math.atan2((y1 - y0) + (y2 - y3), (x1 - x0) + (x2 - x3))))
-    us, vs = c_px.T.tolist()
-    u0, v0, u1, v1 = math.floor(min(us)), math.floor(min(vs)), math.ceil(max(us)), math.ceil(max(vs))
-    return Features(xg, yg, a, alpha, mu=mu_tuple(mu), m00=m00_px, centroid_px=centroid_px,
+    return Features(xg, yg, a, float(wrap_half_pi(angle)), mu=mu_tuple(mu), m00=m00_px, centroid_px=(ug, vg),
                     bbox=(u0, v0, u1 - u0 + 1, v1 - v0 + 1), central=mu if order > 3 else None,
                     corners=xy if corners else None, symmetric=True, **extras)
 
