@@ -20,19 +20,30 @@ box); a total-least-squares line through each side's points, refitted without th
 (median 0.07), for AprilTag and ArUco families alike; on the simulator's exact-coverage render
 (`hal.sim`, 320×240, 12 poses tilted up to 35°) worst 0.033 px, the pose within 0.07 mm / 0.16°.
 When a side gives too few points (a tag cut by the image border, occluded) OpenCV's corners are
-kept.  Cost on a 640×480 frame with one tag (shared 2-core machine): detectMarkers unrefined
-0.75–1.1 ms, the edge fit +0.45 ms, the pose +0.06 ms, `tag_features` 0.2 ms; OpenCV's
-CORNER_REFINE_APRILTAG would add about 2 ms, CORNER_REFINE_SUBPIX nothing measurable.
+kept.  OpenCV's CORNER_REFINE_APRILTAG would add about 2 ms a frame, CORNER_REFINE_SUBPIX nothing
+measurable.
+
+Cost.  At some tens of microseconds a tag, numpy's per-call overhead was the cost of the edge fit,
+the pose and the moments, so each is one compiled call (numba, nopython, cached on disk like
+`vservo.kernels`): `_refine_quad` (the profiles sampled bilinearly in double precision, the border
+replicated), `_ippe_square` and `_tag_moments`.  The first use with an empty numba cache compiles
+them (about 9 s on the shared 2-core machine); a process with the cache warm pays about 0.5 s of
+numba start-up at its first tag.  Per 640×480 frame with one tag, after detectMarkers (unrefined,
+0.7–1.2 ms), each stage adds some 10–50 µs (`vservo bench --only frontend --json`, "parts_us" of
+"tags": the bookkeeping of `detect_tags`, the edge fit, the pose, `tag_features`), about twice its
+cost in isolation (detectMarkers leaves the caches cold).
 
 Pose (`Tag.T_camera_tag`, 4×4, metres), when the intrinsics and the tag size (the side of the
-black square) are known: `cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)` (Collins & Bartoli's
-infinitesimal plane-based pose, the square special case) with the intrinsics' distortion, in
-OpenCV's ArUco tag frame: origin at the tag's centre, x right, y up, z out of the tag (towards a
-camera that sees it), the object points in the order IPPE_SQUARE requires, which is the ArUco
-corner order: (−s/2, s/2, 0), (s/2, s/2, 0), (s/2, −s/2, 0), (−s/2, −s/2, 0).  A point X of the
-tag is seen at X_c = T_camera_tag · X.
+black square) are known: Collins & Bartoli's infinitesimal plane-based pose for a square
+(`_ippe_square`: the algorithm of `cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)`, whose pose it gives to
+1e-6 on random views, tests/test_markers.py, and exact corners give the pose back within 1e-9,
+closer than OpenCV, which goes through a rotation vector) on the corners normalized (undistorted) by the
+intrinsics (`CameraIntrinsics.normalize`), in OpenCV's ArUco tag frame: origin at the tag's centre,
+x right, y up, z out of the tag (towards a camera that sees it), the object points in the order
+IPPE_SQUARE requires, which is the ArUco corner order: (−s/2, s/2, 0), (s/2, s/2, 0), (s/2, −s/2, 0),
+(−s/2, −s/2, 0).  A point X of the tag is seen at X_c = T_camera_tag · X.
 
-Moments (`polygon_moments`, `vservo.synthetic.polygon_moments` as an array, vectorised): a tag's features
+Moments (`polygon_moments`, `vservo.synthetic.polygon_moments` as an array, compiled): a tag's features
 are those of its quadrilateral, whose moments are exact by Green's theorem (Steger 1996): for the
 polygon (x_i, y_i), i = 0…n−1 (closed), with A_i = x_i y_(i+1) − x_(i+1) y_i,
 

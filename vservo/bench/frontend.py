@@ -69,7 +69,9 @@ def _tracking(frame, intr, quick: bool):
 
 
 def _tags(intr, quick: bool):
-    """Rows of a bare ArUco detection and the whole tag path (refined corners, pose, moments) on one frame."""
+    """Rows of a bare ArUco detection and the whole tag path (refined corners, pose, moments) on one frame,
+    and `parts_us`: what each stage adds, timed in the same interleaved run (`detect_tags` unrefined,
+    then with the edge fit, with the pose, with `tag_features`), µs over the row before."""
     frame = np.full((intr.height, intr.width), 200, np.uint8)
     tag = render_tag("apriltag", "36h11", 3, 120)
     y, x = (intr.height - tag.shape[0]) // 2 + 17, (intr.width - tag.shape[1]) // 2 + 31
@@ -82,6 +84,15 @@ def _tags(intr, quick: bool):
     def whole():
         return [tag_features(t, intr) for t in detect_tags(frame, "apriltag", "36h11", intrinsics=intr,
                                                                 tag_size=0.05)]
-    rows = compare({"detectMarkers (bare)": lambda: bare.detectMarkers(frame), "tag: found, pose, moments": whole},
-                   rounds=6 if quick else 30, number=10 if quick else 50)
-    return {"rows": rows, "meets_target": rows["tag: found, pose, moments"]["ratio"] <= TAG_TARGET}, TAG_TARGET
+    stages = {"detectMarkers (bare)": lambda: bare.detectMarkers(frame),
+              "detection bookkeeping": lambda: detect_tags(frame, "apriltag", "36h11", refine="none"),
+              "edge fit": lambda: detect_tags(frame, "apriltag", "36h11"),
+              "pose": lambda: detect_tags(frame, "apriltag", "36h11", intrinsics=intr, tag_size=0.05),
+              "tag: found, pose, moments": whole}
+    timed = compare(stages, rounds=6 if quick else 30, number=10 if quick else 50)
+    rows = {name: timed[name] for name in ("detectMarkers (bare)", "tag: found, pose, moments")}
+    names = list(timed)
+    parts = {("tag_features" if later == names[-1] else later): timed[later]["median_us"] - timed[earlier]["median_us"]
+             for earlier, later in zip(names, names[1:])}
+    return ({"rows": rows, "parts_us": parts, "meets_target": rows["tag: found, pose, moments"]["ratio"] <= TAG_TARGET},
+            TAG_TARGET)
