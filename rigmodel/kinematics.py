@@ -57,11 +57,13 @@ def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class JointLimits:
-    """Per-joint position limits (rad) and a velocity limit (rad/s)."""
+    """Per-joint position limits (rad), a velocity limit (rad/s) and, where known, an acceleration limit
+    (rad/s², None when not stated)."""
 
     lower: np.ndarray = field(default_factory=lambda: DEFAULT_LOWER.copy())
     upper: np.ndarray = field(default_factory=lambda: DEFAULT_UPPER.copy())
     max_velocity: np.ndarray = field(default_factory=lambda: np.full(7, np.radians(60.0)))
+    max_acceleration: np.ndarray | None = None
 
     def __post_init__(self):
         lo, hi = np.asarray(self.lower, float), np.asarray(self.upper, float)
@@ -73,6 +75,11 @@ class JointLimits:
             raise ValueError(f"joint limits: lower must be < upper (joint {bad[0] + 1})")
         if not np.all(vel > 0):
             raise ValueError("joint limits: max_velocity must be positive")
+        if self.max_acceleration is not None:
+            acc = np.broadcast_to(np.asarray(self.max_acceleration, float), lo.shape).copy()
+            if not np.all(acc > 0):
+                raise ValueError("joint limits: max_acceleration must be positive")
+            object.__setattr__(self, "max_acceleration", acc)
         object.__setattr__(self, "lower", lo)
         object.__setattr__(self, "upper", hi)
         object.__setattr__(self, "max_velocity", vel)
