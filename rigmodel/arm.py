@@ -65,32 +65,33 @@ class ArmModel:
 
     def __post_init__(self):
         n = len(self.joint_names)
+        who = f"arm {self.name!r}" + (f" ({self.urdf_path})" if self.urdf_path else "")
         origins = np.array(self.origins, dtype=float)
         axes = np.array(self.axes, dtype=float)
         if n < MIN_JOINTS:
-            raise ValueError(f"arm {self.name!r}: {n} revolute joints between {self.base_link!r} and "
+            raise ValueError(f"{who}: {n} revolute joints between {self.base_link!r} and "
                              f"{self.tip_link!r}; a model needs at least {MIN_JOINTS}")
         if origins.shape != (n + 1, 4, 4) or axes.shape != (n, 3):
-            raise ValueError(f"arm {self.name!r}: {n} joints need origins (n + 1, 4, 4) and axes (n, 3), "
+            raise ValueError(f"{who}: {n} joints need origins (n + 1, 4, 4) and axes (n, 3), "
                              f"got {origins.shape} and {axes.shape}")
         for i, origin in enumerate(origins):
-            check_transform(origin, f"arm {self.name!r}: origin O_{i}")
+            check_transform(origin, f"{who}: origin O_{i}")
         bad = np.flatnonzero(~(np.abs(np.linalg.norm(axes, axis=1) - 1.0) <= _UNIT_TOL))
         if bad.size:
-            raise ValueError(f"arm {self.name!r}: the axis of joint {self.joint_names[bad[0]]!r} is not a unit vector")
+            raise ValueError(f"{who}: the axis of joint {self.joint_names[bad[0]]!r} is not a unit vector")
         if self.limits.lower.shape != (n,):
-            raise ValueError(f"arm {self.name!r}: limits for {self.limits.lower.shape[0]} joints, the arm has {n}")
+            raise ValueError(f"{who}: limits for {self.limits.lower.shape[0]} joints, the arm has {n}")
         home = np.array(self.home, dtype=float)
         if home.shape != (n,) or not self.limits.contains(home):
-            raise ValueError(f"arm {self.name!r}: home {home.tolist()} is not a posture of {n} joints within the limits")
+            raise ValueError(f"{who}: home {home.tolist()} is not a posture of {n} joints within the limits")
         _set = lambda name, value: object.__setattr__(self, name, value)
         _set("joint_names", tuple(self.joint_names))
         _set("origins", origins)
         _set("axes", axes)
         _set("home", home)
-        _set("hand_eye", check_transform(self.hand_eye, f"arm {self.name!r}: hand_eye").copy())
+        _set("hand_eye", check_transform(self.hand_eye, f"{who}: hand_eye").copy())
         if self.target_pose is not None:
-            _set("target_pose", check_transform(self.target_pose, f"arm {self.name!r}: target_pose").copy())
+            _set("target_pose", check_transform(self.target_pose, f"{who}: target_pose").copy())
         _set("chain", canonical_chain(origins, axes))
         _set("n", n)
 
@@ -265,7 +266,7 @@ def from_urdf(path, base_link: str | None = None, tip_link: str | None = None, *
     tip = tip_link or _only_end(path, robot, base)
     path_joints = _joints_between(path, joints, base, tip)
     origins, axes, names, limits = _fold(path, path_joints)
-    limits = JointLimits(*np.array(limits).T)
+    limits = JointLimits(*np.array(limits).reshape(-1, 3).T)
     model_fields = dict(home=limits.clamp(np.zeros(len(names))), base_link=base, tip_link=tip, urdf_path=path)
     model_fields.update(fields)
     return ArmModel(name or path.stem, tuple(names), origins, axes, limits, **model_fields)

@@ -93,11 +93,12 @@ SHIPPED: dict[str, ShippedArm] = {
                     max_velocity=_deg([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0])),
         (0.0, 52.91, 0.0, -94.58, 0.0, 32.51, 0.0), 0.095, (0.55, 0.0, 0.0)),
     # UFactory, xArm 6 specifications: J1 ±360°, J2 −118..120°, J3 −225..11°, J4 ±360°, J5 −97..180°,
-    # J6 ±360°, joint speed 180°/s; no acceleration published.
+    # J6 ±360°, joint speed 180°/s; no acceleration published.  The ranges in radians as UFactory's own
+    # xarm_description rounds them (its URDF is the simulator's; −118° = −2.05949 lies 0.0005 rad past it).
     "xarm6": ShippedArm(
         "xarm/xarm6_robot.urdf", "link_base", "link6", _names("joint", 6),
-        JointLimits(lower=_deg([-360.0, -118.0, -225.0, -360.0, -97.0, -360.0]),
-                    upper=_deg([360.0, 120.0, 11.0, 360.0, 180.0, 360.0]),
+        JointLimits(lower=[-2 * np.pi, -2.059, -3.927, -2 * np.pi, -1.69297, -2 * np.pi],
+                    upper=[2 * np.pi, 2.0944, 0.19198, 2 * np.pi, np.pi, 2 * np.pi],
                     max_velocity=_deg([180.0] * 6)),
         (0.0, 6.59, -26.25, 0.0, 19.66, 180.0), 0.05, (0.35, 0.0, 0.0)),
 }
