@@ -68,6 +68,7 @@ import math
 from dataclasses import dataclass
 from functools import lru_cache
 from math import comb
+from operator import attrgetter
 
 import cv2
 import numba
@@ -104,6 +105,7 @@ _JIT = {"cache": True, "error_model": "numpy"}
 QUIET_ZONE_CELLS = 2
 
 
+@lru_cache(maxsize=64)
 def _canonical(kind: str, family: str) -> tuple[str, str]:
     """(kind, family) spelled as the tables have them; ValueError naming what is unknown."""
     kind = str(kind).lower()
@@ -467,8 +469,7 @@ def detect_tags(image, kind: str, family: str, *, intrinsics: CameraIntrinsics |
         return []
     image = np.ascontiguousarray(image)      # (a marker found: at least 2 × 2, as `refine_corners` needs)
     tags = []
-    for c, tag_id in zip(corners, ids.ravel()):
-        c = c.reshape(4, 2).astype(np.float64)
+    for c, tag_id in zip(np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2), ids.ravel().tolist()):
         if refine == "apriltag":
             c += APRILTAG_CORNER_OFFSET
         elif refine == "edges":
@@ -478,8 +479,8 @@ def detect_tags(image, kind: str, family: str, *, intrinsics: CameraIntrinsics |
             else:
                 logger.debug("%s %s tag %d: edge refinement failed, OpenCV's corners kept", kind, family, tag_id)
         pose = _pose(c, intrinsics, tag_size) if intrinsics is not None and tag_size is not None else None
-        tags.append(Tag(int(tag_id), c, pose))
-    return sorted(tags, key=lambda t: t.id)
+        tags.append(Tag(tag_id, c, pose))
+    return sorted(tags, key=attrgetter("id"))
 
 
 def _green_coefficients(order: int) -> np.ndarray:
