@@ -3,6 +3,8 @@ URDFs with offsets, rpy origins, tilted and reversed axes, fixed joints, branche
 independent numpy product, Jacobians against finite differences, the PowerCube model against
 `PowerCube()`, the shipped homes, and the refusals."""
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,10 +12,8 @@ import pytest
 
 from rigmodel.arm import MIN_JOINTS, from_dh, from_urdf
 from rigmodel.kinematics import HOME, JointLimits, PowerCube, rotation_log
+from rigmodel.reference import pinocchio_kinematics
 from rigmodel.robots import SHIPPED, load_arm, shipped_urdf
-
-pin = pytest.importorskip("pinocchio")
-from rigmodel.reference import pinocchio_kinematics  # noqa: E402
 
 POWERCUBE_URDF = Path(__file__).resolve().parent.parent / "data" / "urdf" / "powercube.urdf"
 URDF_ARMS = [name for name, arm in SHIPPED.items() if arm.urdf]
@@ -357,3 +357,12 @@ def test_acceleration_limits_are_optional_and_checked():
     np.testing.assert_array_equal(JointLimits(max_acceleration=2.0).max_acceleration, np.full(7, 2.0))
     with pytest.raises(ValueError, match="max_acceleration must be positive"):
         JointLimits(max_acceleration=[1.0] * 6 + [0.0])
+
+
+def test_the_arm_modules_import_neither_package_nor_a_urdf_reader_until_asked():
+    code = ("import sys, rigmodel, rigmodel.robots, rigmodel.reference; before = set(sys.modules); "
+            "rigmodel.load_arm('powercube'); print(' '.join(sys.modules)); print(' '.join(before))")
+    after, before = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                   cwd=Path(__file__).resolve().parent.parent).stdout.splitlines()
+    assert not {m for m in after.split() if m.split(".")[0] in ("vservo", "hal", "pinocchio")}
+    assert "yourdfpy" not in before.split() and "yourdfpy" not in after.split()  # the DH arm reads no URDF
