@@ -20,7 +20,6 @@ lower < upper or a positive velocity limit, a zero axis, and fewer than `MIN_JOI
 from __future__ import annotations
 
 import dataclasses
-import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,8 +29,6 @@ import numpy as np
 from rigmodel.chain import NO_JACOBIAN, NO_POSE, NOT_FINITE, WRONG_LENGTH, canonical_chain, chain_pose_batch_into, chain_pose_into
 from rigmodel.frames import DEFAULT_HAND_EYE, check_transform
 from rigmodel.kinematics import JointLimits, rotation_log
-
-logger = logging.getLogger(__name__)
 
 #: The fewest joints a model may have: the arms of this project are redundant or at least 6-DOF.
 MIN_JOINTS = 6
@@ -46,7 +43,8 @@ class ArmModel:
     `origins` (n + 1, 4, 4) are the O_i, `axes` (n, 3) the unit a_i, `limits` n-joint `JointLimits`,
     `home` (n,) a posture within them.  `hand_eye` is T_tip_camera (the camera mount used with this
     arm) and `target_pose` T_base_target, the target the camera looks down at from `home` (None if not
-    stated).  `urdf_path` is the file the model was read from (None for a DH model).
+    stated).  `urdf_path` is the file the model was read from (None for a DH model).  Derived: `n`, the
+    number of joints, and `chain`, the compiled kernels' form of the arm (`rigmodel.chain.canonical_chain`).
     """
 
     name: str

@@ -156,8 +156,10 @@ def test_the_powercube_camera_and_target_are_the_simulators():
 @pytest.mark.parametrize("name", list(SHIPPED))
 def test_home_looks_straight_down_at_the_target_from_10_cm(name):
     model = load_arm(name)
-    camera = model.fk(model.home) @ model.hand_eye
-    assert camera[:3, 2] @ [0.0, 0.0, -1.0] >= math.cos(math.radians(1.0))
+    tool = model.fk(model.home)
+    camera = tool @ model.hand_eye
+    assert tool[:3, 2] @ [0.0, 0.0, -1.0] >= math.cos(math.radians(1.0))
+    np.testing.assert_allclose(camera[:3, 2], tool[:3, 2], atol=1e-12)  # the camera looks along the tool z
     np.testing.assert_allclose(camera[:3, 3], model.target_pose[:3, 3] + [0.0, 0.0, 0.10], atol=1e-3)
     np.testing.assert_allclose(camera[:3, 0], model.target_pose[:3, 0], atol=1e-3)  # image x along the target's x
     margin = np.minimum(model.home - model.limits.lower, model.limits.upper - model.home)
