@@ -388,12 +388,11 @@ def random_polygon(rng, n: int) -> np.ndarray:
 @pytest.mark.parametrize("n", [3, 4, 5, 9])
 def test_polygon_moments_agree_with_vservo_synthetic(n):
     """The compiled Green's theorem against `vservo.synthetic.polygon_moments` (numpy, its own sums), on
-    random polygons, every order up to MAX_ORDER, either orientation; the central moments against
-    `central_from_raw` of those raw moments, taken about the centroid."""
+    random polygons (and the concave one of POLYGONS), every order up to MAX_ORDER, either orientation;
+    the central moments against `central_from_raw` of those raw moments, taken about the centroid."""
     from vservo.synthetic import polygon_moments as moments_dict
     rng = np.random.default_rng(n)
-    for _ in range(5):
-        v = random_polygon(rng, n)
+    for v in [random_polygon(rng, n) for _ in range(5)] + ([POLYGONS["concave"]] if n == 5 else []):
         scale = np.abs(v).max()
         raw = polygon_moments(v[::-1] if rng.random() < 0.5 else v, MAX_ORDER)
         for key, value in moments_dict(v, MAX_ORDER).items():
