@@ -271,8 +271,9 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, cells: int) -> np.ndar
     each side's edge points at the mid-level crossing of grey profiles across it (bilinear, double
     precision, the border replicated), a line fitted through them, the corners the intersections of
     adjacent lines; None when a side gives too few points, or a corner would move further than the
-    profiles reach.  `gray`: uint8 (H, W); `cells`: the tag's side in cells (bits + 2 × border)."""
-    gray = np.ascontiguousarray(gray, dtype=np.uint8)
+    profiles reach.  `gray`: (H, W), grey levels 0–255 of any real dtype (uint8 as `detect_tags` gives
+    it; another dtype compiles the kernel once for it); `cells`: the tag's side in cells (bits + 2 × border)."""
+    gray = np.ascontiguousarray(gray)
     if gray.ndim != 2 or min(gray.shape) < 2:
         raise ValueError(f"refine_corners: expected a grey image of at least 2 × 2 pixels, got shape {gray.shape}")
     out = _refine_quad(gray, np.asarray(corners, dtype=np.float64).reshape(4, 2), int(cells), EDGE_SAMPLES)
