@@ -186,22 +186,35 @@ def test_aruco_family_id_corners_and_pose():
     assert rotation_error_deg(tags[0].T_camera_tag[:3, :3], T[:3, :3]) < 0.5
 
 
-def test_pose_is_opencvs_ippe_square():
-    """The compiled IPPE against cv2.solvePnP(SOLVEPNP_IPPE_SQUARE) on random views of the tag (corners
-    exact and with 0.1 px noise): the same solution of the two; exact corners give the pose back."""
+def _reprojection_px(R, t, corners, intr):
+    P = tag_object_points(SIZE) @ R.T + t
+    return float(np.sqrt(np.mean((intr.to_pixels(P[:, :2] / P[:, 2:]) - corners) ** 2)))
+
+
+def test_pose_is_opencvs_ippe_square_refined_by_least_squares():
+    """The compiled pose against cv2.solvePnP(SOLVEPNP_IPPE_SQUARE) followed by cv2.solvePnPRefineLM (run to
+    convergence) on random views of the tag (corners exact and with 0.1 px noise): the same least-squares
+    pose (reprojection error equal to 1e-6 px, never above IPPE's own); exact corners give the pose back."""
     rng = np.random.default_rng(11)
     intr = CameraIntrinsics(600.0, 560.0, 319.5, 239.5, 640, 480)
+    obj, until_converged = tag_object_points(SIZE), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-15)
+    improved = 0
     for k in range(200):
         T = pose(FACING @ rot(*rng.normal(0.0, 0.6, 3)), [*rng.uniform(-0.1, 0.1, 2), rng.uniform(0.2, 1.0)])
         corners = project(T, intr) + rng.normal(0.0, 0.1, (4, 2)) * (k % 2)
-        _, rvec, tvec = cv2.solvePnP(tag_object_points(SIZE), corners.reshape(4, 1, 2), intr.matrix, None,
-                                     flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        _, rvec, tvec = cv2.solvePnP(obj, corners.reshape(4, 1, 2), intr.matrix, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        ippe = _reprojection_px(cv2.Rodrigues(rvec)[0], tvec.ravel(), corners, intr)
+        rvec, tvec = cv2.solvePnPRefineLM(obj, corners.reshape(4, 1, 2), intr.matrix, None, rvec, tvec, until_converged)
         got = markers._pose(corners, intr, SIZE)
-        assert np.abs(got[:3, :3] - cv2.Rodrigues(rvec)[0]).max() < 1e-6
-        assert np.abs(got[:3, 3] - tvec.ravel()).max() < 1e-6 * T[2, 3]
+        mine, lm = _reprojection_px(got[:3, :3], got[:3, 3], corners, intr), _reprojection_px(
+            cv2.Rodrigues(rvec)[0], tvec.ravel(), corners, intr)
+        assert abs(mine - lm) < 1e-6 and mine <= ippe + 1e-9, (k, mine, lm, ippe)
+        assert np.abs(got[:3, :3] - cv2.Rodrigues(rvec)[0]).max() < 1e-4
         assert (got[3] == [0, 0, 0, 1]).all() and np.abs(got[:3, :3] @ got[:3, :3].T - np.eye(3)).max() < 1e-12
+        improved += mine < ippe - 1e-4
         if k % 2 == 0:
             assert np.abs(got - T).max() < 1e-9
+    assert improved > 50  # noisy corners: the least-squares pose is not IPPE's
 
 
 def test_pose_frame_is_arucos_tag_frame():

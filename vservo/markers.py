@@ -430,6 +430,92 @@ def _ippe_square(c, fx: float, fy: float, cx: float, cy: float, size: float):
     return T if math.isfinite(best) else np.empty((0, 4))
 
 
+#: Gauss–Newton iterations of the pose on the reprojection error (`_refine_pose`).
+POSE_ITERATIONS = 4
+
+
+@numba.njit(**_JIT)
+def _solve6(A, b):
+    """x of A x = b for a symmetric positive definite 6 × 6 A (Cholesky, loops: no LAPACK to compile);
+    an empty array when A is not positive definite."""
+    L = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(i + 1):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not acc > 0.0:
+                    return np.empty(0)
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+    y = np.empty(6)
+    for i in range(6):
+        acc = b[i]
+        for k in range(i):
+            acc -= L[i, k] * y[k]
+        y[i] = acc / L[i, i]
+    x = np.empty(6)
+    for i in range(5, -1, -1):
+        acc = y[i]
+        for k in range(i + 1, 6):
+            acc -= L[k, i] * x[k]
+        x[i] = acc / L[i, i]
+    return x
+
+
+@numba.njit(**_JIT)
+def _refine_pose(T, x, h: float, fx: float, fy: float):
+    """T refined in place by Gauss–Newton on the reprojection error of the tag's 4 corners in pixels,
+    r_i = (f_x (X_i/Z_i − x_i), f_y (Y_i/Z_i − y_i)), (X, Y, Z)_i = R P_i + t: each step solves
+    (JᵀJ) δ = −Jᵀr for the camera-frame twist δ = (ω, v) (∂X/∂δ = [−[X]× | I]) and applies
+    R ← exp([ω]×) R, t ← exp([ω]×) t + v; `POSE_ITERATIONS` steps at most, fewer once |δ| < 1e-12.
+    IPPE's pose is exact for the homography through the 4 corners, not the least-squares pose: near
+    a square-on view the difference is degrees of tilt for a tenth of a pixel of corner noise."""
+    for _ in range(POSE_ITERATIONS):
+        JtJ, Jtr = np.zeros((6, 6)), np.zeros(6)
+        for i in range(4):
+            P0, P1 = (-h, h, h, -h)[i], (h, h, -h, -h)[i]
+            X = T[0, 0] * P0 + T[0, 1] * P1 + T[0, 3]
+            Y = T[1, 0] * P0 + T[1, 1] * P1 + T[1, 3]
+            Z = T[2, 0] * P0 + T[2, 1] * P1 + T[2, 3]
+            if not Z > 0.0:
+                return
+            ru, rv = fx * (X / Z - x[i, 0]), fy * (Y / Z - x[i, 1])
+            gu0, gu2 = fx / Z, -fx * X / (Z * Z)          # ∂r_u/∂(X, Z); ∂r_u/∂Y = 0
+            gv1, gv2 = fy / Z, -fy * Y / (Z * Z)
+            # rows ∂r/∂(ω, v): g · [−[X]× | I], with −[X]× = [[0, Z, −Y], [−Z, 0, X], [Y, −X, 0]]
+            ju = (gu2 * Y, gu0 * Z - gu2 * X, -gu0 * Y, gu0, 0.0, gu2)
+            jv = (-gv1 * Z + gv2 * Y, -gv2 * X, gv1 * X, 0.0, gv1, gv2)
+            for a in range(6):
+                Jtr[a] += ju[a] * ru + jv[a] * rv
+                for b in range(6):
+                    JtJ[a, b] += ju[a] * ju[b] + jv[a] * jv[b]
+        d = _solve6(JtJ, -Jtr)
+        if len(d) == 0:
+            return
+        w0, w1, w2 = d[0], d[1], d[2]
+        angle = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        if angle > 1e-12:
+            k0, k1, k2 = w0 / angle, w1 / angle, w2 / angle
+            c, s = math.cos(angle), math.sin(angle)
+            C = 1.0 - c
+            E = _matrix3(c + k0 * k0 * C, k0 * k1 * C - k2 * s, k0 * k2 * C + k1 * s,
+                         k1 * k0 * C + k2 * s, c + k1 * k1 * C, k1 * k2 * C - k0 * s,
+                         k2 * k0 * C - k1 * s, k2 * k1 * C + k0 * s, c + k2 * k2 * C)
+            M = np.empty((3, 4))
+            for r in range(3):
+                for col in range(4):
+                    M[r, col] = E[r, 0] * T[0, col] + E[r, 1] * T[1, col] + E[r, 2] * T[2, col]
+            T[:3, :] = M
+        T[0, 3] += d[3]
+        T[1, 3] += d[4]
+        T[2, 3] += d[5]
+        if angle < 1e-12 and abs(d[3]) + abs(d[4]) + abs(d[5]) < 1e-12:
+            return
+
+
 def _normalizing(corners_px: np.ndarray, intrinsics: CameraIntrinsics) -> tuple:
     """(corners, f_x, f_y, c_x, c_y) for a kernel that normalizes by `_affine_normalized`: the pixel
     corners and the intrinsics without distortion; with it the undistorted normalized corners
@@ -442,9 +528,14 @@ def _normalizing(corners_px: np.ndarray, intrinsics: CameraIntrinsics) -> tuple:
 def _pose(corners_px: np.ndarray, intrinsics: CameraIntrinsics, tag_size: float) -> np.ndarray | None:
     """T_camera_tag of the tag seen at `corners_px`: IPPE on its normalized (undistorted:
     `CameraIntrinsics.normalize`) corners (`_ippe_square`, the algorithm of OpenCV's
-    SOLVEPNP_IPPE_SQUARE); None when they are degenerate."""
-    T = _ippe_square(*_normalizing(corners_px, intrinsics), float(tag_size))
-    return T if len(T) else None
+    SOLVEPNP_IPPE_SQUARE), refined on the reprojection error (`_refine_pose`, as
+    `cv2.solvePnPRefineLM` would); None when they are degenerate."""
+    c, fx, fy, cx, cy = _normalizing(corners_px, intrinsics)
+    T = _ippe_square(c, fx, fy, cx, cy, float(tag_size))
+    if not len(T):
+        return None
+    _refine_pose(T, _affine_normalized(c, fx, fy, cx, cy), 0.5 * float(tag_size), intrinsics.fx, intrinsics.fy)
+    return T
 
 
 def detect_tags(image, kind: str, family: str, *, intrinsics: CameraIntrinsics | None = None,
