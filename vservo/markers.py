@@ -41,7 +41,12 @@ closer than OpenCV, which goes through a rotation vector) on the corners normali
 intrinsics (`CameraIntrinsics.normalize`), in OpenCV's ArUco tag frame: origin at the tag's centre,
 x right, y up, z out of the tag (towards a camera that sees it), the object points in the order
 IPPE_SQUARE requires, which is the ArUco corner order: (−s/2, s/2, 0), (s/2, s/2, 0), (s/2, −s/2, 0),
-(−s/2, −s/2, 0).  A point X of the tag is seen at X_c = T_camera_tag · X.
+(−s/2, −s/2, 0).  A point X of the tag is seen at X_c = T_camera_tag · X.  IPPE's pose is exact for
+the homography through the 4 corners, which is not the least-squares pose: on a view near square-on
+a tenth of a pixel of corner noise tilts it by about 0.5° (a position-based servo then dithers), so
+it is refined by Gauss–Newton on the reprojection error in pixels (`_refine_pose`, 4 steps: the pose
+`cv2.solvePnPRefineLM` converges to, within 1e-6 px; in the simulator the pose law's median
+iterations fall from 35 to 15).
 
 Moments (`polygon_moments`, `vservo.synthetic.polygon_moments` as an array, compiled): a tag's features
 are those of its quadrilateral, whose moments are exact by Green's theorem (Steger 1996): for the
