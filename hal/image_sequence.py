@@ -21,7 +21,7 @@ Files are read by `read(path) → image` (uint8, grey (H, W) or BGR (H, W, 3)). 
 `read_image_file`, is what `OpenCVCamera` applies to a file: a regular file (never a FIFO that
 would block), decoded by OpenCV, bounded only by OpenCV's own limit (CV_IO_MAX_IMAGE_PIXELS);
 `hal` imports nothing from `vservo`, so the CLI passes the project's bounded reader
-(`vservo.safe_io.read_bgr` with `--max-image-pixels`: the size read from the header before
+(`vservo.outputs.safe_io.read_bgr` with `--max-image-pixels`: the size read from the header before
 decoding).  A file that cannot be read or decoded is a ValueError naming the file and the frame;
 so is a frame of another size than the first.  `intrinsics` is taken as `OpenCVCamera` takes it
 (a `CameraIntrinsics`, a function (width, height) → CameraIntrinsics called with the first

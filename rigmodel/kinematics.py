@@ -277,7 +277,7 @@ def _position_chain(cq, sq, d):
 
 
 #: Options of every compiled kinematics kernel: cached on disk, exact IEEE arithmetic (no fastmath).
-#: `vservo.kernels` uses these options and this compiled `_chain` too.
+#: `vservo.resolution.kernels` uses these options and this compiled `_chain` too.
 _JIT = {"cache": True, "error_model": "numpy"}
 _chain = numba.njit(**_JIT)(_position_chain)
 #: Zero-size stand-ins for an output a caller does not want (`_pose_row` skips them).

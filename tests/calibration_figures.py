@@ -32,8 +32,8 @@ import numpy as np
 from rigmodel.calibration_files import load_flange_poses, save_flange_poses, save_hand_eye
 from rigmodel.frames import DEFAULT_HAND_EYE
 from rigmodel.kinematics import rotation_exp, rotation_log
-from vservo import calibration
 from vservo.cli import main
+from vservo.vision import calibration
 
 METHODS = tuple(calibration.HAND_EYE_METHODS)
 
@@ -122,10 +122,10 @@ def principal_point_by_model(views: Path, pattern: str) -> dict[str, float]:
 def video(args) -> None:
     from hal.sim import SimCamera, SimRobot, SimScene
     from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
-    from vservo.annotate import RunVideo
-    from vservo.features import extract_features
-    from vservo.pipeline import build_pipeline
-    from vservo.servo import Servo, ServoConfig
+    from vservo.loop.pipeline import build_pipeline
+    from vservo.loop.servo import Servo, ServoConfig
+    from vservo.outputs.annotate import RunVideo
+    from vservo.vision.features import extract_features
 
     scene = SimScene()
     camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"])

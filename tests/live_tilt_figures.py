@@ -9,7 +9,7 @@ shipped pose critic servos it, judged by the simulator's ground truth:
 
 - `sim`: the chain on python-can's `virtual` bus; the simulated camera (`hal.sim.SimCamera`, the
   anti-aliased render) renders the chain's joint angles — the hardware-in-the-loop camera of a rig
-  with a simulated view — and `vservo.servo.Servo` streams the steps at dt;
+  with a simulated view — and `vservo.loop.servo.Servo` streams the steps at dt;
 - `mjpeg`: the chain on `udp_multicast`; an MJPEG stream (`mjpeg_server.MJPEGServer`, JPEG quality
   100) of the simulated camera at the chain's joint angles (rendered in its own process), and
   `vservo servo --camera URL --settle 3` servos from a desired image taken through the same JPEG
@@ -40,8 +40,8 @@ from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
 from rigmodel.kinematics import rotation_exp
 from vservo.cli import main
 from vservo.commands.servo import TOL_POSITION_MM, TOL_ROTATION_DEG
-from vservo.pipeline import build_pipeline
-from vservo.servo import Servo, ServoConfig
+from vservo.loop.pipeline import build_pipeline
+from vservo.loop.servo import Servo, ServoConfig
 
 #: Tilt axis (image frame) and the start's shift (m, camera frame) that keeps the target in view.
 STARTS = (((1, 0, 0), (0, 0.02, 0)), ((-1, 0, 0), (0, -0.02, 0)), ((0, 1, 0), (-0.02, 0, 0)),

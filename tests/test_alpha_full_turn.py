@@ -1,4 +1,4 @@
-"""Full-turn orientation (vservo.features.full_turn_alpha): non-symmetric shapes rotated over the whole turn
+"""Full-turn orientation (vservo.vision.features.full_turn_alpha): non-symmetric shapes rotated over the whole turn
 are recovered to 0.5°, a centrally symmetric rectangle stays modulo 180° and is flagged symmetric."""
 import math
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import Features, asymmetry, extract_features, full_turn_alpha, is_symmetric
+from vservo.vision.features import Features, asymmetry, extract_features, full_turn_alpha, is_symmetric
 
 INTR = CameraIntrinsics.from_fov(320, 240, 60.0)
 L_SHAPE = np.array([[0, 0], [3, 0], [3, 1], [1, 1], [1, 2], [0, 2]], float)
@@ -81,6 +81,6 @@ def test_to_dict_holds_the_new_fields_as_json_values():
 def test_the_symmetry_test_answers_a_python_bool_for_numpy_inputs():
     import numpy as np
 
-    from vservo.features import is_symmetric
+    from vservo.vision.features import is_symmetric
     answer = is_symmetric(np.array([1e-3, 0.0, 5e-4, 0.0, 0.0, 0.0, 0.0]), np.float64(0.01))
     assert answer is True

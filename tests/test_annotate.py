@@ -1,4 +1,4 @@
-"""Annotated run video (vservo.annotate.RunVideo) and the simulator's third-person view."""
+"""Annotated run video (vservo.outputs.annotate.RunVideo) and the simulator's third-person view."""
 import math
 import statistics
 import time
@@ -9,9 +9,9 @@ import pytest
 
 from hal.sim.scene import SimScene
 from rigmodel.kinematics import HOME
-from vservo.annotate import CURRENT, DESIRED, RunVideo, equivalent_ellipse
-from vservo.features import Features, extract_features, features_from_central
-from vservo.pipeline import IterationRecord, build_pipeline
+from vservo.loop.pipeline import IterationRecord, build_pipeline
+from vservo.outputs.annotate import CURRENT, DESIRED, RunVideo, equivalent_ellipse
+from vservo.vision.features import Features, extract_features, features_from_central
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +212,7 @@ def test_video_costs_a_fraction_of_a_servo_iteration(scene, run_frames, tmp_path
 
 def drawn_text(monkeypatch, video, frames) -> list[str]:
     """The first text line drawn on each annotated frame (cv2.putText watched)."""
-    import vservo.annotate as annotate
+    import vservo.outputs.annotate as annotate
     lines: list[str] = []
     real = annotate.cv2.putText
     monkeypatch.setattr(annotate.cv2, "putText", lambda img, text, *a, **k: (lines.append(text), real(img, text, *a, **k))[1])

@@ -2,6 +2,7 @@
 (non-editable) install that finds its data."""
 import importlib.metadata
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -34,11 +35,18 @@ def test_rigmodel_imports_neither_package():
     assert not {m for m in loaded if m.split(".")[0] in ("vservo", "hal")}
 
 
-def test_public_names_stay_importable():
-    from vservo.camera import CameraIntrinsics
-    from vservo.kinematics import HOME as home
-    from vservo.kinematics import PowerCube
-    assert PowerCube().fk(home).shape == (4, 4) and CameraIntrinsics.__name__ == "CameraIntrinsics"
+def test_the_readme_layout_names_every_vservo_module():
+    """Every module of vservo's subpackages is named in the README's layout, and the layout names no module
+    that is not there (the regroup by concern is documented as it is)."""
+    layout = (ROOT / "README.md").read_text().split("## Layout", 1)[1].split("```")[1]
+    lines = layout.splitlines()
+    for package in ("vision", "resolution", "loop", "outputs"):
+        start = next(i for i, text in enumerate(lines) if text.startswith(f"  {package}/"))
+        end = next(i for i in range(start + 1, len(lines)) if not lines[i].startswith(" " * 15))
+        line = " ".join(lines[start:end])
+        modules = {p.stem for p in (ROOT / "vservo" / package).glob("*.py")} - {"__init__"}
+        named = {m for m in modules if re.search(rf"\b{m}\b", line)}
+        assert named == modules, (package, modules - named)
 
 
 def test_move_to_checks_before_the_backend_sees_anything():
@@ -96,7 +104,7 @@ def test_a_regular_install_finds_its_data(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
                     "--target", str(target), str(ROOT)], check=True, capture_output=True)
     env = {**os.environ, "PYTHONPATH": str(target)}
-    code = ("import vservo.paths as p, vservo.resolver as r; "
+    code = ("import vservo.paths as p, vservo.resolution.resolver as r; "
             "print(p.DATA_DIR, r.CriticResolver.default() is not None, len(list(p.IMAGES_DIR.glob('*/*.png'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env,
                          cwd=tmp_path).stdout.split()

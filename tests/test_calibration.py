@@ -1,4 +1,4 @@
-"""Camera and hand–eye calibration (vservo.calibration, vservo calibrate) against the simulator's truth."""
+"""Camera and hand–eye calibration (vservo.vision.calibration, vservo calibrate) against the simulator's truth."""
 import dataclasses
 import json
 import re
@@ -13,8 +13,8 @@ from hal.sim.scene import DEFAULT_INTRINSICS, SimScene
 from rigmodel.calibration_files import load_hand_eye, load_intrinsics, save_flange_poses, save_intrinsics
 from rigmodel.frames import DEFAULT_HAND_EYE
 from rigmodel.kinematics import rotation_exp, rotation_log
-from vservo import calibration as C
 from vservo.cli import main
+from vservo.vision import calibration as C
 
 PATTERN = C.Pattern.parse("chessboard:8x5:0.01")
 DISTORTION = (-0.2, 0.05, 0.0, 0.0)

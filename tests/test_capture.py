@@ -82,8 +82,8 @@ def test_calibration_files_drive_a_servo_on_the_true_camera(mount, calibrated):
     pipeline built from the calibrated files only; it reaches the desired pose (ground truth)."""
     from hal.sim import SimCamera, SimRobot, SimScene
     from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
-    from vservo.pipeline import build_pipeline
-    from vservo.servo import Servo, ServoConfig
+    from vservo.loop.pipeline import build_pipeline
+    from vservo.loop.servo import Servo, ServoConfig
     X, _ = mount
     _, cam, he, _ = calibrated
     with SimScene(distortion=(-0.2, 0.05, 0.0, 0.0), hand_eye=X) as scene:

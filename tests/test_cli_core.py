@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from vservo.cli import main
-from vservo.critic import FuzzyCritic
+from vservo.resolution.critic import FuzzyCritic
 
 FIELDS = {"within_0.5mm", "median_mm", "p99_mm", "max_mm", "limit_violations", "us_per_step"}
 

@@ -49,7 +49,7 @@ def test_plot_paths_are_refused_before_any_work(capsys, tmp_path, name, words):
 def test_an_existing_plot_needs_force(capsys, tmp_path, monkeypatch):
     plot = tmp_path / "old.png"
     plot.write_bytes(b"keep me")
-    monkeypatch.setattr("vservo.evaluation.run_to_goal", lambda *a: pytest.fail("ran before the refusal"))
+    monkeypatch.setattr("vservo.resolution.evaluation.run_to_goal", lambda *a: pytest.fail("ran before the refusal"))
     assert main(["reach", "--plot", str(plot)]) == 2
     assert "--plot " + str(plot) + ": the file exists (--force overwrites it)" in capsys.readouterr().err
     assert plot.read_bytes() == b"keep me"
@@ -136,7 +136,7 @@ def test_a_failing_command_leaves_no_partial_plot(capsys, tmp_path, monkeypatch)
     def half_written(run, goal, path, title=""):
         Path(path).write_bytes(b"\x89PNG half")
         raise OSError(28, "No space left on device")
-    monkeypatch.setattr("vservo.plots.plot_reach", half_written)
+    monkeypatch.setattr("vservo.outputs.plots.plot_reach", half_written)
     assert main(["reach", "--steps", "1", "--plot", str(plot)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert not plot.exists()

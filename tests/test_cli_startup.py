@@ -79,9 +79,9 @@ def test_light_command_help_imports_not_even_numpy(argv):
 
 
 def test_the_parsers_copies_agree_with_their_sources():
-    from vservo import critic, postures, resolver, snac
     from vservo.cli_types import RESOLVER_NAMES
     from vservo.commands import evaluate, train
+    from vservo.resolution import critic, postures, resolver, snac
     assert RESOLVER_NAMES == tuple(resolver.RESOLVERS)
     assert evaluate.FAMILIES == postures.FAMILIES
     assert train.TRAINING_FAMILIES == postures.TRAINING_FAMILIES

@@ -10,7 +10,7 @@ from vservo.commands.train import build_critic
 
 def test_uncompiled_training_kernels_are_announced(tmp_path):
     # An empty numba cache folder: nothing is compiled for it yet (nothing is compiled here either).
-    code = "import logging; logging.basicConfig(); from vservo.snac import announce_compile; announce_compile()"
+    code = "import logging; logging.basicConfig(); from vservo.resolution.snac import announce_compile; announce_compile()"
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)})
     assert "training kernels with numba: half a minute to a few minutes, once (cached afterwards)" in run.stderr
@@ -19,13 +19,13 @@ def test_uncompiled_training_kernels_are_announced(tmp_path):
 def test_train_announces_compilation_before_the_work_and_not_when_cached(capsys, tmp_path, monkeypatch):
     argv = ["train", "--out", str(tmp_path / "c.npz"), "--points", "200", "--steps", "2", "--zones", "2",
             "--premises", "position", "--validation", "0"]
-    monkeypatch.setattr("vservo.snac.uncompiled_kernels", lambda: ["rigmodel.kinematics._chain"])
+    monkeypatch.setattr("vservo.resolution.snac.uncompiled_kernels", lambda: ["rigmodel.kinematics._chain"])
     monkeypatch.setattr("vservo.commands.train.build_critic", lambda *a, **k: 1 / 0)  # the work: not reached
     assert main(argv) == 1
     err = capsys.readouterr().err.splitlines()
     assert err[0] == ("vservo: compiling 1 training kernels with numba: half a minute to a few minutes, once "
                       "(cached afterwards)")
-    monkeypatch.setattr("vservo.snac.uncompiled_kernels", lambda: [])
+    monkeypatch.setattr("vservo.resolution.snac.uncompiled_kernels", lambda: [])
     assert main([*argv, "--force"]) == 1
     assert "compiling" not in capsys.readouterr().err
 

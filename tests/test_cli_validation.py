@@ -8,7 +8,7 @@ import pytest
 from rigmodel.kinematics import HOME, PowerCube
 from vservo import cli
 from vservo.cli import main
-from vservo.critic import FuzzyCritic
+from vservo.resolution.critic import FuzzyCritic
 
 BAD_ARGUMENTS = [  # (argv, words the one-line error must contain)
     (["train", "--out", "{tmp}/c.npz", "--steps", "0"], "--steps: 0 is outside 1..1,000"),
@@ -64,7 +64,7 @@ def tmp(tmp_path):
     from test_safe_io import png_header
 
     from rigmodel.camera import CameraIntrinsics
-    from vservo.synthetic import facing_pose, render_target
+    from vservo.vision.synthetic import facing_pose, render_target
     intr = CameraIntrinsics(fx=100.0, fy=100.0, cx=39.5, cy=29.5, width=80, height=60)
     cv2.imwrite(str(tmp_path / "img.png"), render_target(intr, facing_pose(0.2), size=(0.06, 0.04)))
     (tmp_path / "text.png").write_text("hello")
@@ -123,7 +123,7 @@ def test_force_overwrites(capsys, tmp):
 def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(capsys, monkeypatch):
     def broken(*a, **k):
         raise ZeroDivisionError("float division by zero")
-    monkeypatch.setattr("vservo.evaluation.run_to_goal", broken)
+    monkeypatch.setattr("vservo.resolution.evaluation.run_to_goal", broken)
     assert main(["reach"]) == 1
     err = one_line_error(capsys, "reach")
     assert err == ["vservo reach: error: ZeroDivisionError: float division by zero (--debug shows the traceback)"]
@@ -134,7 +134,7 @@ def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(capsys, mo
     assert "Traceback" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command, patch", [(["evaluate", "--pairs", "2"], "vservo.evaluation.evaluate_job"),
+@pytest.mark.parametrize("command, patch", [(["evaluate", "--pairs", "2"], "vservo.resolution.evaluation.evaluate_job"),
                                             (["train", "--out", "{tmp}/t.npz"], "vservo.commands.train.build_critic"),
                                             (["bench", "--only", "resolver"], "vservo.bench.resolver.compare")])
 def test_ctrl_c_is_one_line_and_status_130(capsys, monkeypatch, tmp, command, patch):

@@ -8,9 +8,9 @@ import pytest
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import invert_transform, se3_exp
-from vservo import synthetic as syn
-from vservo.control import VisualServoLaw
-from vservo.features import Features, extract_features, wrap_half_pi
+from vservo.vision import synthetic as syn
+from vservo.vision.control import VisualServoLaw
+from vservo.vision.features import Features, extract_features, wrap_half_pi
 
 INTR = CameraIntrinsics.from_fov(640, 480, 60.0)
 PAPER = {"feature_set": "paper"}  # DESIRED is extracted at the paper's order (the servo's default set is moments)

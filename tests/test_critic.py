@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from rigmodel.kinematics import HOME, PowerCube
-from vservo.critic import FuzzyCritic, FuzzyGrid, riccati_weights
+from vservo.resolution.critic import FuzzyCritic, FuzzyGrid, riccati_weights
 
 ARM = PowerCube()
 J_HOME = ARM.position_jacobian(HOME)[1]
@@ -31,7 +31,7 @@ def test_memberships_normalised_and_two_zones_prominent():
 
 
 def test_kernel_matches_batched_costate():
-    from vservo import kernels
+    from vservo.resolution import kernels
     rng = np.random.default_rng(1)
     c = FuzzyCritic.from_riccati(J_HOME)
     c.weights = c.weights + rng.normal(scale=0.3, size=c.weights.shape)

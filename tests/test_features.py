@@ -6,8 +6,8 @@ import pytest
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import invert_transform, se3_exp
-from vservo import synthetic as syn
-from vservo.features import AlphaTracker, Features, coverage_weights, extract_features, wrap_half_pi
+from vservo.vision import synthetic as syn
+from vservo.vision.features import AlphaTracker, Features, coverage_weights, extract_features, wrap_half_pi
 
 INTR = CameraIntrinsics.from_fov(640, 480, 60.0)
 SIZE = (0.08, 0.05)
@@ -150,7 +150,7 @@ def test_coverage_weights_follow_the_edge_below_a_pixel():
     """Parallel views of the rectangle (true c30 = 0) at random sub-pixel offsets, rendered at 1/8 px: the tilt
     the third-order invariants s_x, s_y stand for scatters several times less with coverage weights
     than with the binary mask (which rounds every edge pixel); on a two-level image they are the mask."""
-    from vservo.visual_features import TiltInvariants
+    from vservo.vision.visual_features import TiltInvariants
     intr = CameraIntrinsics(fx=250.0, fy=250.0, cx=159.5, cy=119.5, width=320, height=240)
     size = (0.06, 0.04)
     tilt = TiltInvariants(syn.target_features(syn.facing_pose(0.1, yaw=1.5), size, order=4), 0.1)

@@ -13,7 +13,7 @@ from hal.image_sequence import ImageSequenceCamera, is_image_source, is_pattern,
 from hal.opencv_camera import OpenCVCamera
 from rigmodel.calibration_files import intrinsics_arg
 from rigmodel.camera import CameraIntrinsics
-from vservo.safe_io import ImageLimits, read_bgr
+from vservo.outputs.safe_io import ImageLimits, read_bgr
 
 W, H = 64, 48
 

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.control import VisualServoLaw
-from vservo.features import central_from_raw, features_from_central, mu_tuple
-from vservo.markers import Tag, tag_features, tag_object_points
-from vservo.pipeline import build_pipeline
+from vservo.loop.pipeline import build_pipeline
 from vservo.settings import DEFAULTS, ServoSettings, SettingsError
-from vservo.synthetic import facing_pose, polygon_moments, project, render_target, target_features
-from vservo.targets import RegionTarget
-from vservo.visual_features import TiltInvariants
+from vservo.vision.control import VisualServoLaw
+from vservo.vision.features import central_from_raw, features_from_central, mu_tuple
+from vservo.vision.markers import Tag, tag_features, tag_object_points
+from vservo.vision.synthetic import facing_pose, polygon_moments, project, render_target, target_features
+from vservo.vision.targets import RegionTarget
+from vservo.vision.visual_features import TiltInvariants
 
 INTR = CameraIntrinsics.from_fov(320, 240, 60.0)
 #: A planar arrow along +x (the simulator's shape, `hal.sim.shapes.arrow_outline` of 6 × 4 cm), metres.
@@ -82,7 +82,8 @@ def test_refused_target_settings_name_the_field(fields, field, words):
 
 
 def test_the_settings_parse_no_target_until_one_is_given():
-    code = "import sys, vservo.settings as s; s.ServoSettings(); print('vservo.targets' in sys.modules, 'cv2' in sys.modules)"
+    code = ("import sys, vservo.settings as s; s.ServoSettings(); "
+            "print('vservo.vision.targets' in sys.modules, 'cv2' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
 

@@ -6,9 +6,9 @@ import pytest
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import invert_transform, se3_exp
-from vservo import synthetic as syn
-from vservo.features import Features, extract_features
-from vservo.interaction import central_array, central_moment_row, moment_interaction, point_rows
+from vservo.vision import synthetic as syn
+from vservo.vision.features import Features, extract_features
+from vservo.vision.interaction import central_array, central_moment_row, moment_interaction, point_rows
 
 INTR = CameraIntrinsics.from_fov(640, 480, 60.0)
 SIZE = (0.12, 0.08)

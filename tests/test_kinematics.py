@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from rigmodel.kinematics import HOME, JointLimits, PowerCube, dh_transform, jacobian_from_frames
-from vservo import kernels
-from vservo.postures import reach_from
+from vservo.resolution import kernels
+from vservo.resolution.postures import reach_from
 
 ARM = PowerCube()
 RNG = np.random.default_rng(42)

@@ -21,7 +21,7 @@ from hal.powercube.emulator import start_emulated_chain
 from hal.sim import SimCamera, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials
 from vservo.cli import main
-from vservo.sequence import read_sequence
+from vservo.loop.sequence import read_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 IDS = list(range(1, 8))

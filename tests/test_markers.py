@@ -1,4 +1,4 @@
-"""vservo.markers: tags rendered into a synthetic camera view at a known pose are found with the
+"""vservo.vision.markers: tags rendered into a synthetic camera view at a known pose are found with the
 right id, corners and pose; polygon moments are exact (cv2.moments, a fine rasterisation)."""
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from rigmodel.camera import CameraIntrinsics
-from vservo import markers
-from vservo.features import MAX_ORDER, central_from_raw
-from vservo.markers import (
+from vservo.vision import markers
+from vservo.vision.features import MAX_ORDER, central_from_raw
+from vservo.vision.markers import (
     APRILTAG_FAMILIES,
     Tag,
     detect_tags,
@@ -370,7 +370,7 @@ def test_tag_features_are_the_normalized_quadrilaterals():
     assert f.mu[0] == pytest.approx(f.central[2, 0]) and f.mu[3] == pytest.approx(f.central[3, 0])
     assert f.corners == pytest.approx(intr.normalize(corners))
     x, y = f.corners[:, 0], f.corners[:, 1]
-    assert float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)) > 0   # vservo.features' corner order
+    assert float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)) > 0   # vservo.vision.features' corner order
     assert f.bbox[0] <= corners[:, 0].min() and f.bbox[0] + f.bbox[2] - 1 >= corners[:, 0].max()
     assert f.tag_id == 3 and f.T_camera_target is T and f.corners_px == pytest.approx(corners)
     assert f.symmetric is True
@@ -400,10 +400,10 @@ def random_polygon(rng, n: int) -> np.ndarray:
 
 @pytest.mark.parametrize("n", [3, 4, 5, 9])
 def test_polygon_moments_agree_with_vservo_synthetic(n):
-    """The compiled Green's theorem against `vservo.synthetic.polygon_moments` (numpy, its own sums), on
+    """The compiled Green's theorem against `vservo.vision.synthetic.polygon_moments` (numpy, its own sums), on
     random polygons (and the concave one of POLYGONS), every order up to MAX_ORDER, either orientation;
     the central moments against `central_from_raw` of those raw moments, taken about the centroid."""
-    from vservo.synthetic import polygon_moments as moments_dict
+    from vservo.vision.synthetic import polygon_moments as moments_dict
     rng = np.random.default_rng(n)
     for v in [random_polygon(rng, n) for _ in range(5)] + ([POLYGONS["concave"]] if n == 5 else []):
         scale = np.abs(v).max()

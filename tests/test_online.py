@@ -1,11 +1,11 @@
-"""Bounded online SNAC updates of a posture critic (`vservo.online`)."""
+"""Bounded online SNAC updates of a posture critic (`vservo.resolution.online`)."""
 import numpy as np
 import pytest
 
 from rigmodel.kinematics import HOME, PowerCube
-from vservo.critic import FuzzyCritic, PostureGrid
-from vservo.online import OnlineCritic
-from vservo.resolver import CriticResolver
+from vservo.resolution.critic import FuzzyCritic, PostureGrid
+from vservo.resolution.online import OnlineCritic
+from vservo.resolution.resolver import CriticResolver
 
 ARM = PowerCube()
 GRID = PostureGrid.uniform(ARM.limits.lower, ARM.limits.upper, 4)

@@ -12,8 +12,8 @@ import pytest
 
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import main
-from vservo.critic import FuzzyCritic
 from vservo.parallel import MAX_WORKERS, RAY_MISSING, check_workers, open_executor
+from vservo.resolution.critic import FuzzyCritic
 
 TIMINGS = ("us_per_step", "iterations_per_s", "frame_to_command_ms", "command_period_ms", "profile_ms")
 EVALUATE = ["evaluate", "--pairs", "230", "--postures", "random", "--seed", "4", "--resolvers", "critic,pinv,dls,lqr"]
@@ -257,8 +257,8 @@ def test_evaluate_on_ray_equals_the_serial_run(capsys, critic, serial, ray_clust
 
 def test_training_on_ray_gives_the_local_critic_exactly(ray_cluster):
     """SNAC's batches of a round run as Ray tasks; the fit sums them in batch order: the same critic."""
-    from vservo import snac
-    from vservo.critic import PAPER_REGION, PostureGrid
+    from vservo.resolution import snac
+    from vservo.resolution.critic import PAPER_REGION, PostureGrid
     arm = PowerCube()
     grid = PostureGrid.uniform(arm.limits.lower, arm.limits.upper, (3, 4, 3, 4, 3))
     config = snac.TrainingConfig(points=400, steps=4, radii=(0.05,), batch=100, pool=100, fit_samples=200,

@@ -1,4 +1,4 @@
-"""vservo.pbvs: the pose error's interaction matrix against finite differences along each twist axis,
+"""vservo.vision.pbvs: the pose error's interaction matrix against finite differences along each twist axis,
 and a free-flying camera converging to the desired pose from random starts (ViSP's PBVS)."""
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import pytest
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import invert_transform, se3_exp
-from vservo.features import Features
-from vservo.pbvs import VARIANTS, PoseServoLaw, pose_error, pose_interaction, rotation_vector
-from vservo.servo import Tolerances
+from vservo.loop.servo import Tolerances
 from vservo.settings import DEFAULTS
+from vservo.vision.features import Features
+from vservo.vision.pbvs import VARIANTS, PoseServoLaw, pose_error, pose_interaction, rotation_vector
 
 INTR = CameraIntrinsics(600.0, 600.0, 319.5, 239.5, 640, 480)
 FACING = np.diag([1.0, -1.0, -1.0])   # the tag's z towards the camera, its y up in the image
@@ -230,8 +230,8 @@ def test_pipeline_takes_the_law_with_a_tag_target():
     as the true pose does (within the pose's accuracy), and the desired view counts as converged."""
     from test_markers import scene
 
-    from vservo.pipeline import ServoPipeline
-    from vservo.targets import parse_target
+    from vservo.loop.pipeline import ServoPipeline
+    from vservo.vision.targets import parse_target
 
     law = PoseServoLaw(DESIRED, gain=1.0, max_linear=math.inf, max_angular=math.inf)
     pipeline = ServoPipeline(law, INTR, target=parse_target("apriltag:36h11:3", tag_size=0.05))

@@ -11,9 +11,9 @@ from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistributi
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import DEFAULT_HAND_EYE, se3_exp
 from rigmodel.kinematics import HOME, PowerCube
-from vservo.critic import FuzzyCritic
-from vservo.pipeline import ServoPipeline, build_pipeline, recorded_settings
-from vservo.resolver import CriticResolver
+from vservo.loop.pipeline import ServoPipeline, build_pipeline, recorded_settings
+from vservo.resolution.critic import FuzzyCritic
+from vservo.resolution.resolver import CriticResolver
 from vservo.settings import DEFAULTS, ServoSettings
 
 SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
@@ -100,7 +100,7 @@ def test_pipeline_rejects_a_bad_period(desired):
 def test_alpha_is_tracked_across_the_axis_wrap():
     """A target turning through 90° (α defined mod π): the recorded α keeps increasing and the
     α error stays continuous, so v_c does not flip."""
-    from vservo.synthetic import facing_pose, render_target
+    from vservo.vision.synthetic import facing_pose, render_target
     intr = CameraIntrinsics.from_fov(320, 240, 60.0)
     desired = render_target(intr, facing_pose(0.10, yaw=math.radians(80)))
     pipe = build_pipeline({}, intr, 0.10, desired_image=desired)
@@ -155,7 +155,7 @@ def test_the_desired_view_commands_exactly_nothing(desired, features):
 
 
 def test_converged_by_the_set_criterion(trials, desired):
-    from vservo.servo import Tolerances
+    from vservo.loop.servo import Tolerances
     pipe = make_pipeline(desired[1])
     at_goal = pipe.step(desired[1], trials.desired_configuration)
     assert pipe.converged(at_goal, Tolerances()) and not at_goal.ambiguous
@@ -165,7 +165,7 @@ def test_converged_by_the_set_criterion(trials, desired):
 
 
 def test_plot_servo_run(tmp_path, trials, desired):
-    from vservo.servo_plots import plot_servo_run
+    from vservo.outputs.servo_plots import plot_servo_run
     pipe = make_pipeline(desired[1])
     q = trials.draw_start()
     image = trials.camera.grab().image

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.pipeline import build_pipeline
-from vservo.plots import FEATURE_UNITS, plt, run_figure, save_figure, unit_groups
-from vservo.servo_plots import servo_run_figure
-from vservo.synthetic import facing_pose, render_target
-from vservo.visual_features import FEATURE_SETS, make_feature_set
+from vservo.loop.pipeline import build_pipeline
+from vservo.outputs.plots import FEATURE_UNITS, plt, run_figure, save_figure, unit_groups
+from vservo.outputs.servo_plots import servo_run_figure
+from vservo.vision.synthetic import facing_pose, render_target
+from vservo.vision.visual_features import FEATURE_SETS, make_feature_set
 
 MOMENTS = ("x_n", "y_n", "a_n", "s_x", "s_y", "alpha")
 INTR = CameraIntrinsics(fx=100.0, fy=100.0, cx=39.5, cy=29.5, width=80, height=60)
@@ -31,7 +31,7 @@ def fake_records(n_features: int, n: int = 5):
 
 def test_every_shipped_feature_has_a_unit():
     desired = render_target(INTR, facing_pose(0.2), size=(0.06, 0.04))
-    from vservo.features import extract_features
+    from vservo.vision.features import extract_features
     f = extract_features(desired, INTR, order=4, corners=True)
     for name in FEATURE_SETS:
         names = make_feature_set(name, f, 0.2).names
@@ -59,7 +59,7 @@ def test_servo_plot_shows_every_feature_of_the_moment_set_one_unit_per_axis():
 
 
 def test_run_figure_is_written(tmp_path):
-    from vservo.plots import plot_run
+    from vservo.outputs.plots import plot_run
     plot_run(fake_records(4), ("x_g", "y_g", "a", "alpha"), 0.1, tmp_path / "run.png")
     assert (tmp_path / "run.png").stat().st_size > 10_000
     with pytest.raises(ValueError, match="no records"):

@@ -3,16 +3,16 @@ import numpy as np
 import pytest
 
 from rigmodel.kinematics import HOME, PowerCube
-from vservo import kernels, snac
-from vservo.critic import (
+from vservo.resolution import kernels, snac
+from vservo.resolution.critic import (
     PAPER_REGION,
     FuzzyCritic,
     PostureGrid,
     isotropic_riccati_weights,
     riccati_weights,
 )
-from vservo.postures import sample_postures
-from vservo.resolver import CriticResolver
+from vservo.resolution.postures import sample_postures
+from vservo.resolution.resolver import CriticResolver
 
 ARM = PowerCube()
 LOWER, UPPER = np.array(PAPER_REGION[0]), np.array(PAPER_REGION[1])

@@ -2,7 +2,14 @@
 import numpy as np
 
 from rigmodel.kinematics import HOME, PowerCube, rotation_exp, rotation_log
-from vservo.postures import ENVELOPE_ROLL, ENVELOPE_TILT, envelope_box, envelope_goals, reach_pose_from, sample_postures
+from vservo.resolution.postures import (
+    ENVELOPE_ROLL,
+    ENVELOPE_TILT,
+    envelope_box,
+    envelope_goals,
+    reach_pose_from,
+    sample_postures,
+)
 
 ARM = PowerCube()
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hal.powercube import motion
+from hal import motion
 from hal.powercube import protocol as P
 from hal.powercube.emulated_module import EmulatedModule, f32
 from hal.powercube.emulator import EmulatedChain, default_limits

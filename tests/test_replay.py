@@ -9,9 +9,9 @@ from rigmodel.camera import CameraIntrinsics
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import main
 from vservo.commands.replay import csv_fields, replay
-from vservo.critic import FuzzyCritic
-from vservo.sequence import SequenceWriter, read_sequence
-from vservo.synthetic import facing_pose, render_target
+from vservo.loop.sequence import SequenceWriter, read_sequence
+from vservo.resolution.critic import FuzzyCritic
+from vservo.vision.synthetic import facing_pose, render_target
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import pytest
 
 from rigmodel.camera import CameraIntrinsics
 from vservo.cli import main
-from vservo.synthetic import facing_pose, render_target
+from vservo.vision.synthetic import facing_pose, render_target
 
 INTR = CameraIntrinsics(fx=100.0, fy=100.0, cx=39.5, cy=29.5, width=80, height=60)
 MOMENTS = ["x_n", "y_n", "a_n", "s_x", "s_y", "alpha"]
@@ -25,7 +25,7 @@ def image(x: float = 0.0):
 @pytest.fixture
 def sequence(tmp_path):
     """Four frames without q (moments set): the target off centre, lost, nearer, lost again at the end."""
-    from vservo.sequence import SequenceWriter
+    from vservo.loop.sequence import SequenceWriter
     blank = np.full_like(image(), 255)
     with SequenceWriter(tmp_path / "seq", INTR, 0.2, desired_image=image(),
                         meta={"servo": {"resolver": "pinv", "features": "moments"}, "trial": 2}) as w:
@@ -67,7 +67,7 @@ def test_csv_has_one_named_error_column_per_feature_of_the_set(capsys, sequence,
 def test_replay_figure_shows_every_feature_and_all_six_velocities(sequence):
     """Before: x_g, y_g, α and v_x, v_y, v_z, ω_z only (no area, no ω_x, ω_y), px and ° on one axis."""
     from vservo.commands.replay import replay, replay_figure
-    from vservo.plots import plt
+    from vservo.outputs.plots import plt
     result, _ = replay(sequence)
     fig, axes = replay_figure(result["rows"], result["feature_names"])
     try:
@@ -95,7 +95,7 @@ def test_replay_plot_and_video_are_written(capsys, sequence, tmp_path):
 
 def test_the_replayed_video_numbers_the_recorded_trial(sequence, tmp_path, monkeypatch):
     """A sequence recorded as trial 2 (0-based, as `servo --record` writes it) is shown as trial 3."""
-    import vservo.annotate as annotate
+    import vservo.outputs.annotate as annotate
     from vservo.commands.replay import replay
     drawn = []
     real = annotate.cv2.putText

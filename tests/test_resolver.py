@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from rigmodel.kinematics import HOME, PowerCube
-from vservo.critic import FuzzyCritic
-from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver, make_resolver
+from vservo.resolution.critic import FuzzyCritic
+from vservo.resolution.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver, make_resolver
 
 ARM = PowerCube()
 J_HOME = ARM.position_jacobian(HOME)[1]
@@ -110,9 +110,9 @@ def test_shipped_critic_loads_and_steps():
 
 
 def test_no_step_ever_grows_the_true_error_even_from_random_postures():
-    from vservo.critic import PAPER_REGION
-    from vservo.evaluation import evaluate_pairs
-    from vservo.postures import sample_pairs
+    from vservo.resolution.critic import PAPER_REGION
+    from vservo.resolution.evaluation import evaluate_pairs
+    from vservo.resolution.postures import sample_pairs
     rng = np.random.default_rng(11)
     q0, goals = sample_pairs(ARM, rng, 40, "random", *PAPER_REGION)
     wild = FuzzyCritic.from_riccati(J_HOME)

@@ -14,8 +14,8 @@ from hal.sim.camera import SimCamera
 from hal.sim.scene import ImageEffects, SimScene
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.kinematics import HOME
-from vservo.pipeline import build_pipeline
-from vservo.servo import Servo, ServoConfig
+from vservo.loop.pipeline import build_pipeline
+from vservo.loop.servo import Servo, ServoConfig
 
 SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
 NEAR_HOME = HOME + np.array([0.02, -0.03, 0.01, 0.04, -0.02, 0.03, 0.05])

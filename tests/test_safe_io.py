@@ -1,4 +1,4 @@
-"""vservo.safe_io: sizes checked from headers before anything is decoded or loaded; paths kept inside."""
+"""vservo.outputs.safe_io: sizes checked from headers before anything is decoded or loaded; paths kept inside."""
 import io
 import json
 import os
@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from vservo import safe_io
-from vservo.critic import FuzzyCritic
-from vservo.safe_io import ImageLimits, image_header, inside_folder, load_json, load_npz, read_bgr, read_image
+from vservo.outputs import safe_io
+from vservo.outputs.safe_io import ImageLimits, image_header, inside_folder, load_json, load_npz, read_bgr, read_image
+from vservo.resolution.critic import FuzzyCritic
 
 
 def png_header(width, height, extra=b""):

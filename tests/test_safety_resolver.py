@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from rigmodel.kinematics import HOME, PowerCube
-from vservo import kernels
 from vservo.bench import fuzz
-from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
+from vservo.resolution import kernels
+from vservo.resolution.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
 
 ARM = PowerCube()
 LO, HI = ARM.limits.lower, ARM.limits.upper

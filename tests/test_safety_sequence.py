@@ -9,10 +9,10 @@ import pytest
 from test_safe_io import png_header
 
 from rigmodel.camera import Camera, CameraIntrinsics
-from vservo import sequence
-from vservo.features import extract_features
-from vservo.sequence import SequenceCamera, SequenceEnded, SequenceWriter, read_sequence, validate_servo_settings
-from vservo.synthetic import facing_pose, render_target
+from vservo.loop import sequence
+from vservo.loop.sequence import SequenceCamera, SequenceEnded, SequenceWriter, read_sequence, validate_servo_settings
+from vservo.vision.features import extract_features
+from vservo.vision.synthetic import facing_pose, render_target
 
 INTR = CameraIntrinsics(fx=100.0, fy=100.0, cx=39.5, cy=29.5, width=80, height=60)
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import Features
-from vservo.sequence import SequenceWriter, load_png, read_sequence
-from vservo.synthetic import facing_pose, render_target
+from vservo.loop.sequence import SequenceWriter, load_png, read_sequence
+from vservo.vision.features import Features
+from vservo.vision.synthetic import facing_pose, render_target
 
 INTR = CameraIntrinsics(fx=100.0, fy=100.0, cx=39.5, cy=29.5, width=80, height=60)
 

@@ -12,10 +12,10 @@ from hal.sim import SimCamera, SimRobot, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
 from rigmodel.camera import CameraIntrinsics, Frame
 from rigmodel.kinematics import HOME, JointLimits, PowerCube
-from vservo.critic import FuzzyCritic
-from vservo.pipeline import STAGES, build_pipeline
-from vservo.resolver import CriticResolver
-from vservo.servo import Interrupted, Servo, ServoConfig, Tolerances
+from vservo.loop.pipeline import STAGES, build_pipeline
+from vservo.loop.servo import Interrupted, Servo, ServoConfig, Tolerances
+from vservo.resolution.critic import FuzzyCritic
+from vservo.resolution.resolver import CriticResolver
 
 SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
 ARM = PowerCube()
@@ -162,7 +162,7 @@ def test_dry_run_sends_no_motion(desired_image, caplog):
     robot = FakeRobot(clock)
     servo = Servo(make_pipeline(desired_image), Frames([shifted(desired_image, 6)] * 4, clock), robot,
                   ServoConfig(max_iter=4, dry_run=True), clock=clock, sleep=clock.sleep)
-    with caplog.at_level("INFO", logger="vservo.servo"):
+    with caplog.at_level("INFO", logger="vservo.loop.servo"):
         result = servo.run()
     assert robot.sent == [] and result.iterations == 4 and robot.waits == 0
     assert sum("dry run" in m for m in caplog.messages) == 4
@@ -248,7 +248,7 @@ def test_a_loop_that_cannot_keep_its_period_says_so_once(desired_image, caplog, 
         slow_features(pipe, clock, 0.25)
     servo = Servo(pipe, camera, FakeRobot(clock), ServoConfig(max_iter=12, stop_when_converged=False),
                   clock=clock, sleep=clock.sleep)
-    with caplog.at_level("WARNING", logger="vservo.servo"):
+    with caplog.at_level("WARNING", logger="vservo.loop.servo"):
         servo.run()
     warnings = [m for m in caplog.messages if "cannot keep its period" in m]
     assert len(warnings) == 1 and "against dt = 100 ms" in warnings[0]
@@ -259,7 +259,7 @@ def test_a_loop_that_keeps_its_period_does_not_warn(desired_image, caplog):
     clock = FakeClock()
     servo = Servo(make_pipeline(desired_image), SlowFrames([shifted(desired_image, 6)] * 12, clock, 0.05),
                   FakeRobot(clock), ServoConfig(max_iter=12, stop_when_converged=False), clock=clock, sleep=clock.sleep)
-    with caplog.at_level("WARNING", logger="vservo.servo"):
+    with caplog.at_level("WARNING", logger="vservo.loop.servo"):
         servo.run()
     assert not [m for m in caplog.messages if "period" in m]
 

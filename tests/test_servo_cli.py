@@ -6,8 +6,8 @@ import pytest
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import build_parser, main
 from vservo.commands.servo import _scene_look, servo_settings
-from vservo.critic import FuzzyCritic
-from vservo.pipeline import STAGES
+from vservo.loop.pipeline import STAGES
+from vservo.resolution.critic import FuzzyCritic
 
 KEYS = {"trials", "success", "median_iterations", "final_position_error_mm", "final_rotation_error_deg",
         "iterations_per_s"}

@@ -8,7 +8,7 @@ import pytest
 
 from hal.errors import BusError, RobotError
 from vservo.cli import main
-from vservo.servo import Interrupted, Servo
+from vservo.loop.servo import Interrupted, Servo
 
 QUICK = ["--resolver", "pinv", "--features", "paper"]
 

@@ -34,8 +34,9 @@ def test_the_cli_takes_its_defaults_and_help_from_the_settings(capsys):
 
 def test_the_choices_are_those_the_modules_implement():
     from hal.sim.trials import StartDistribution
-    from vservo import features, resolver, visual_features
     from vservo.commands.servo import START_FIELDS, TRIAL_DEFAULTS
+    from vservo.resolution import resolver
+    from vservo.vision import features, visual_features
     assert RESOLVERS == tuple(resolver.RESOLVERS) and POLARITIES == features.POLARITIES
     assert visual_features.FEATURE_SETS == FEATURE_SETS and visual_features.DEFAULT_FEATURE_SET == DEFAULTS.features
     start = StartDistribution()
@@ -79,7 +80,7 @@ def test_dicts_round_trip_and_unknown_fields_are_refused():
 
 def test_the_servo_command_module_imports_no_loop_at_import_time():
     """`vservo servo --help` needs the parser only: no OpenCV, pybullet, pipeline, resolver or loop."""
-    heavy = ("cv2", "pybullet", "vservo.pipeline", "vservo.resolver", "vservo.servo", "vservo.sequence")
+    heavy = ("cv2", "pybullet", "vservo.loop.pipeline", "vservo.resolution.resolver", "vservo.loop.servo", "vservo.loop.sequence")
     code = f"import sys, vservo.commands.servo; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

@@ -10,10 +10,10 @@ import pytest
 
 from rigmodel.frames import invert_transform, se3_exp
 from rigmodel.kinematics import rotation_exp, rotation_log
-from vservo.control import VisualServoLaw
-from vservo.features import central_from_raw, features_from_central, mu_tuple
-from vservo.synthetic import facing_pose, polygon_moments, project
-from vservo.visual_features import ShapeMoments, TiltInvariants, complex_moment_terms
+from vservo.vision.control import VisualServoLaw
+from vservo.vision.features import central_from_raw, features_from_central, mu_tuple
+from vservo.vision.synthetic import facing_pose, polygon_moments, project
+from vservo.vision.visual_features import ShapeMoments, TiltInvariants, complex_moment_terms
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_integration_targets import ARROW  # noqa: E402

@@ -7,7 +7,7 @@ import pytest
 
 from hal.sim.scene import SimScene
 from hal.sim.shapes import ARROW_HEAD, ARROW_SHAFT, arrow_outline, parse_scene_target
-from vservo.features import extract_features
+from vservo.vision.features import extract_features
 
 
 def test_arrow_outline_is_the_stated_polygon():

@@ -8,7 +8,7 @@ import pytest
 from hal.sim.coverage import polygon_coverage
 from hal.sim.scene import SimScene
 from rigmodel.kinematics import rotation_exp
-from vservo.features import extract_features
+from vservo.vision.features import extract_features
 
 QUAD = np.array([[10.3, 5.2], [40.7, 9.9], [35.1, 30.4], [8.2, 25.6]])
 

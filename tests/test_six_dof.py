@@ -10,9 +10,9 @@ import pytest
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import invert_transform, se3_exp
 from rigmodel.kinematics import rotation_exp, rotation_log
-from vservo import synthetic as syn
-from vservo.control import VisualServoLaw
-from vservo.features import extract_features
+from vservo.vision import synthetic as syn
+from vservo.vision.control import VisualServoLaw
+from vservo.vision.features import extract_features
 
 INTR = CameraIntrinsics(fx=250.0, fy=250.0, cx=159.5, cy=119.5, width=320, height=240)
 SIZE = (0.06, 0.04)
@@ -101,8 +101,8 @@ def test_pipeline_servos_a_tilted_start_away_in_the_simulator():
     tilt servoed away."""
     from hal.sim import SimCamera, SimRobot, SimScene
     from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
-    from vservo.pipeline import build_pipeline
-    from vservo.servo import Servo, ServoConfig
+    from vservo.loop.pipeline import build_pipeline
+    from vservo.loop.servo import Servo, ServoConfig
 
     class SetServo(Servo):
         def converged(self, rec):

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from rigmodel.kinematics import HOME, PowerCube
-from vservo.critic import FuzzyCritic, FuzzyGrid, riccati_weights
-from vservo.evaluation import evaluate_pairs
-from vservo.postures import sample_pairs
-from vservo.resolver import CriticResolver
-from vservo.snac import ArmPlant, LinearPlant, TrainingConfig, train
+from vservo.resolution.critic import FuzzyCritic, FuzzyGrid, riccati_weights
+from vservo.resolution.evaluation import evaluate_pairs
+from vservo.resolution.postures import sample_pairs
+from vservo.resolution.resolver import CriticResolver
+from vservo.resolution.snac import ArmPlant, LinearPlant, TrainingConfig, train
 
 ARM = PowerCube()
 
@@ -46,8 +46,8 @@ def test_short_training_lowers_the_evaluation_error():
 
 def test_pose_plant_is_the_pose_task_to_first_order():
     """e(k+1) − e(k) = −J u + O(u², ‖e‖·u) for e = [x_d − x; log(R_d Rᵀ)] and J = [J_v; J_ω]."""
-    from vservo.critic import PAPER_REGION
-    from vservo.snac import PosePlant
+    from vservo.resolution.critic import PAPER_REGION
+    from vservo.resolution.snac import PosePlant
     rng = np.random.default_rng(0)
     plant = PosePlant(ARM, *PAPER_REGION, "home", 100, 0.5, rng)
     state = plant.sample(rng, 20, 0.001)          # goals 1 mm / ≤ 0.4 rad roll away
@@ -62,8 +62,8 @@ def test_pose_plant_is_the_pose_task_to_first_order():
 
 def test_pose_plant_goals_roll_freely_and_barely_tilt():
     from rigmodel.kinematics import rotation_log
-    from vservo.critic import PAPER_REGION
-    from vservo.snac import PosePlant
+    from vservo.resolution.critic import PAPER_REGION
+    from vservo.resolution.snac import PosePlant
     rng = np.random.default_rng(1)
     plant = PosePlant(ARM, *PAPER_REGION, "home", 200, 0.5, rng, max_roll=0.4, tilt_per_metre=0.5)
     q, goal, rot = plant.sample(rng, 500, 0.1)
@@ -109,7 +109,7 @@ def test_config_is_checked_by_meaning(field, value, words):
 
 
 def test_too_many_zones_for_the_memory_bound_is_refused_before_training():
-    from vservo.snac import check_resources
+    from vservo.resolution.snac import check_resources
     critic = FuzzyCritic.from_riccati(ARM.jacobian(HOME), FuzzyGrid(zones=(12, 12, 12)))
     with pytest.raises(ValueError, match=r"GiB for the least-squares fit, more than the 2 GiB allowed"):
         check_resources(critic, TrainingConfig())

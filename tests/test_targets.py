@@ -1,5 +1,5 @@
-"""vservo.targets: specs, region tracking among clutter, ROI/reference acquisition, lost frames, dots:N,
-tags (with a stand-in for vservo.markers' detector)."""
+"""vservo.vision.targets: specs, region tracking among clutter, ROI/reference acquisition, lost frames, dots:N,
+tags (with a stand-in for vservo.vision.markers' detector)."""
 import math
 
 import cv2
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from rigmodel.camera import CameraIntrinsics
-from vservo import synthetic as syn
-from vservo.features import Features, extract_features
-from vservo.targets import DotsTarget, RegionTarget, TagTarget, parse_roi, parse_target
+from vservo.vision import synthetic as syn
+from vservo.vision.features import Features, extract_features
+from vservo.vision.targets import DotsTarget, RegionTarget, TagTarget, parse_roi, parse_target
 
 INTR = CameraIntrinsics.from_fov(320, 240, 60.0)
 L_SHAPE = np.array([[0, 0], [3, 0], [3, 1], [1, 1], [1, 2], [0, 2]], float) * 9.0
@@ -185,8 +185,8 @@ def test_bad_specs_are_refused_by_name(spec, kwargs, match):
 
 @pytest.fixture
 def fake_markers(monkeypatch):
-    """vservo.markers with detect_tags returning the tags set in `markers.tags` (its calls in `markers.calls`)."""
-    markers = pytest.importorskip("vservo.markers")
+    """vservo.vision.markers with detect_tags returning the tags set in `markers.tags` (its calls in `markers.calls`)."""
+    markers = pytest.importorskip("vservo.vision.markers")
     monkeypatch.setattr(markers, "tags", [], raising=False)
     monkeypatch.setattr(markers, "calls", [], raising=False)
 
@@ -231,9 +231,9 @@ def test_tag_target_several_tags_need_an_id_roi_or_reference(fake_markers):
 
 
 def test_a_rendered_tag_is_found_with_its_corners_and_pose():
-    """A rendered AprilTag (vservo.markers.render_tag) pasted at a known place: its id, corners within 0.3 px,
+    """A rendered AprilTag (vservo.vision.markers.render_tag) pasted at a known place: its id, corners within 0.3 px,
     the depth of its pose from the tag size; a second tag in view then needs the ID."""
-    markers = pytest.importorskip("vservo.markers")
+    markers = pytest.importorskip("vservo.vision.markers")
     image = np.full((240, 320), 160, np.uint8)
     tile = markers.render_tag("apriltag", "36h11", 3, 80)
     q = (tile.shape[0] - 80) // 2

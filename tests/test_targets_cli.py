@@ -70,7 +70,7 @@ def test_reference_matches_the_target_in_clutter(tmp_path, capsys):
 
 
 def test_every_tag_in_view_with_its_pose(tmp_path, capsys):
-    markers = pytest.importorskip("vservo.markers")
+    markers = pytest.importorskip("vservo.vision.markers")
     image = np.full((240, 320), 170, np.uint8)
     for tag_id, (x, y), side in [(3, (30, 30), 80), (11, (190, 110), 64)]:
         tile = markers.render_tag("apriltag", "36h11", tag_id, side)

@@ -3,9 +3,9 @@ on the target it acquired when look-alikes enter the view."""
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.pipeline import ServoPipeline, build_pipeline
-from vservo.synthetic import facing_pose, render_target
-from vservo.targets import RegionTarget
+from vservo.loop.pipeline import ServoPipeline, build_pipeline
+from vservo.vision.synthetic import facing_pose, render_target
+from vservo.vision.targets import RegionTarget
 
 INTR = CameraIntrinsics.from_fov(320, 240, 60.0)
 

@@ -13,7 +13,7 @@ from hal.errors import CameraLost
 from rigmodel.camera import CameraIntrinsics, Frame
 from vservo.cli import Stopped, main
 from vservo.commands import track as track_cmd
-from vservo.targets import parse_target
+from vservo.vision.targets import parse_target
 
 W, H = 160, 120
 FRAMES = 6
@@ -230,7 +230,7 @@ def test_a_video_file_is_tracked_frame_by_frame(capsys, tmp_path):
 
 
 def test_a_tag_gives_its_id_corners_and_pose(capsys, tmp_path):
-    from vservo.markers import render_tag
+    from vservo.vision.markers import render_tag
     tag = render_tag("apriltag", "36h11", 3, 80)          # the black square 80 px, a white quiet zone around
     q = (tag.shape[0] - 80) // 2
     x0s = (40, 44, None, 48)                               # the black square's left column; None: no tag

@@ -8,9 +8,9 @@ import pytest
 
 from rigmodel.frames import invert_transform, se3_exp
 from rigmodel.kinematics import rotation_exp
-from vservo import synthetic as syn
-from vservo.features import Features, wrap_half_pi
-from vservo.visual_features import (
+from vservo.vision import synthetic as syn
+from vservo.vision.features import Features, wrap_half_pi
+from vservo.vision.visual_features import (
     FEATURE_SETS,
     Alpha,
     Area,

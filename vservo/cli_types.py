@@ -30,7 +30,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from vservo.safe_io import DEFAULT_IMAGE_LIMITS, ImageLimits
+from vservo.outputs.safe_io import DEFAULT_IMAGE_LIMITS, ImageLimits
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -159,7 +159,7 @@ def vector3(bound: float = 10.0, unit: str = "m"):
     return parse
 
 
-#: The names of `vservo.resolver.RESOLVERS`, here so that a parser's choices need no numpy (tests check
+#: The names of `vservo.resolution.resolver.RESOLVERS`, here so that a parser's choices need no numpy (tests check
 #: that the two agree).
 RESOLVER_NAMES = ("critic", "pinv", "dls", "lqr")
 
@@ -338,14 +338,14 @@ def image_limits(args: argparse.Namespace) -> ImageLimits:
     return ImageLimits(max_width=side, max_height=side, max_pixels=n)
 
 
-#: The target specs `vservo.targets.parse_target` takes, for the help of --target.
+#: The target specs `vservo.vision.targets.parse_target` takes, for the help of --target.
 TARGET_SPECS = "region[:dark|light], dots:N[:dark|light], apriltag:FAMILY[:ID], aruco:DICT[:ID]"
 
 
 def add_target_arguments(group, *, absent: str, default: str | None = None) -> None:
     """--target SPEC (`TARGET_SPECS`; `default`, described as `absent` in the help), --roi X,Y,W,H (pixels of the
     first frame) and --tag-size M (a tag's black square side, metres, in (0, 10]); the spec and the ROI are
-    checked by meaning where they are used (`vservo.targets.parse_target`), so a parser stays light."""
+    checked by meaning where they are used (`vservo.vision.targets.parse_target`), so a parser stays light."""
     group.add_argument("--target", default=default, metavar="SPEC",
                        help=f"what to look for, acquired once then tracked: {TARGET_SPECS} (default: {absent})")
     group.add_argument("--roi", metavar="X,Y,W,H",

@@ -18,7 +18,7 @@ Everything that defines a servo pipeline besides the camera, s* and the desired 
     features     None           visual feature set: moments, paper, points (None: the target's default,
                                 "points" for a tag — a square, whose s_x, s_y are undefined —, else "moments",
                                 the default)
-    target       None           what the front end looks for (`vservo.targets.parse_target` spec): None is
+    target       None           what the front end looks for (`vservo.vision.targets.parse_target` spec): None is
                                 today's untracked region of `polarity`, found anew in every frame
                                 (`extract_features`); a spec ("region:dark", "dots:4", "apriltag:36h11:0", …)
                                 is acquired once then tracked; a region/dots spec sets `polarity`
@@ -27,18 +27,18 @@ Everything that defines a servo pipeline besides the camera, s* and the desired 
     tag_size     None           the tag's black square side, m (tags only): gives the tag's pose and the
                                 desired depth
     law          "ibvs"         ibvs: the image law on `features`; pbvs: position-based servoing on the
-                                tag's pose (`vservo.pbvs`; a tag target with `tag_size`)
+                                tag's pose (`vservo.vision.pbvs`; a tag target with `tag_size`)
 
 `vservo servo`'s flags take their defaults (and their help's "default …") from `DEFAULTS`;
-`vservo.pipeline.build_pipeline` takes a `ServoSettings` (or a dict for `from_dict`); `vservo servo
---record` stores `to_dict()` in a sequence, and `vservo.sequence` checks a recorded one with
+`vservo.loop.pipeline.build_pipeline` takes a `ServoSettings` (or a dict for `from_dict`); `vservo servo
+--record` stores `to_dict()` in a sequence, and `vservo.loop.sequence` checks a recorded one with
 `from_recording` (a recording that names no feature set was made with "paper"; one that names no
 target, no law, was made with today's untracked region and the image law).
 
 A refused value raises `SettingsError` (a ValueError) whose message names the field
 (`<where>.<field> must be …, got …`); `field` and `problem` let the CLI name its flag instead.
 This module imports nothing heavy: the hand-eye transform is checked (rigmodel.frames) and a target
-spec parsed (`vservo.targets`, OpenCV) only when one is given.
+spec parsed (`vservo.vision.targets`, OpenCV) only when one is given.
 """
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 
 #: The choices of the named fields.  They are the keys of the modules that implement them
-#: (`vservo.resolver.RESOLVERS`, `vservo.features.POLARITIES`; tests/test_settings.py checks).
+#: (`vservo.resolution.resolver.RESOLVERS`, `vservo.vision.features.POLARITIES`; tests/test_settings.py checks).
 FEATURE_SETS = ("moments", "paper", "points")
 INTERACTIONS = ("desired", "current", "mean")
 POLARITIES = ("dark", "light")
@@ -57,7 +57,7 @@ TASKS = ("pose", "position")
 LAWS = ("ibvs", "pbvs")
 CHOICES = {"interaction": INTERACTIONS, "polarity": POLARITIES, "resolver": RESOLVERS, "task": TASKS,
            "features": FEATURE_SETS, "law": LAWS}
-#: The target kinds that are fiducial tags (`vservo.targets.TARGET_KINDS`).
+#: The target kinds that are fiducial tags (`vservo.vision.targets.TARGET_KINDS`).
 TAG_KINDS = ("apriltag", "aruco")
 #: A tag's default feature set: its 4 exact corners (a square has no moment axis, no s_x, s_y).
 TAG_FEATURES = "points"
@@ -159,7 +159,7 @@ class ServoSettings:
         return isinstance(self.target, str) and self.target.split(":")[0] in TAG_KINDS
 
     def _check_target(self, refuse) -> None:
-        """target, roi, tag_size by `vservo.targets.parse_target` (imported only for a spec or a ROI), the
+        """target, roi, tag_size by `vservo.vision.targets.parse_target` (imported only for a spec or a ROI), the
         spec made canonical and a region/dots spec's polarity copied to `polarity`; then features None
         resolved to the target's default."""
         if self.roi is not None and self.target is None and self.polarity in POLARITIES:
@@ -173,7 +173,7 @@ class ServoSettings:
             if not isinstance(self.target, str):
                 refuse("target", f"must be null or a target spec (e.g. region:dark, apriltag:36h11:0), got "
                                  f"{_shown(self.target)}")
-            from vservo.targets import parse_roi, parse_target
+            from vservo.vision.targets import parse_roi, parse_target
             try:
                 roi = None if self.roi is None else parse_roi(self.roi)
             except ValueError as exc:

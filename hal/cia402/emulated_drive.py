@@ -3,7 +3,7 @@ with the drive state machine, the position modes and fault reactions.
 
 The node's SDO server is canopen's; read callbacks give the live objects (statusword,
 positions, velocity, error code), write callbacks act on the controlword, the mode, the
-PDO mapping and the heartbeat consumer.  Motion is analytic (`hal.powercube.motion`
+PDO mapping and the heartbeat consumer.  Motion is analytic (`hal.motion`
 profiles in increments, evaluated at any time), so there is no simulation tick; the
 chain calls `update(t)` now and then for what happens with time alone (a fault reaction
 ending, homing ending, the following-error and heartbeat-consumer time-outs).
@@ -78,7 +78,7 @@ from hal.cia402.statemachine import (
     transition,
 )
 from hal.cia402.units import INT32_MAX, INT32_MIN, counts_per_radian
-from hal.powercube.motion import Hold, Linear, Trapezoid, Velocity
+from hal.motion import Hold, Linear, Trapezoid, Velocity
 
 logger = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ Limits: the modules' MinPos/MaxPos/MaxVel/MaxAcc intersected with the arm model'
 (`model_limits`, default `rigmodel.kinematics.JointLimits()` whose first n joints are the
 chain's): lower = max, upper = min, both rounded inwards to float32 (the wire type, so any
 target sent lies within both), velocity limit = min(MaxVel, model), unscaled (a fraction of
-it is the caller's: `vservo.servo.ServoConfig.max_speed`).
+it is the caller's: `vservo.loop.servo.ServoConfig.max_speed`).
 
 Motion, after the shared checks of `hal.base.Robot`:
 - `move_to(q, T)`: one FSTEP_ACK per module, T rounded to whole ms (1..65535); it returns

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import struct
 
-from hal.powercube import motion
+from hal import motion
 from hal.powercube.protocol import (
     FAULT_BITS,
     MODE_LAYOUTS,

@@ -6,7 +6,7 @@
 
 `start_emulated_chain(interface, channel, module_ids, initial_positions)` starts one (the
 in-process chain behind `--interface virtual`).  Motion is analytic (position as a function
-of time since the command, `hal.powercube.motion`), so there is no simulation tick.
+of time since the command, `hal.motion`), so there is no simulation tick.
 
 The emulator never stops answering: a frame on an identifier of its modules (put/get) or the
 broadcast identifier that does not decode — remote frames included — is counted in

@@ -2,9 +2,9 @@
 
 1. features + control law vs a bare `cv2.moments` of the same frame (a synthetic grey image of the
    3:2 target, ~180×110 px, slight noise).  Target: < 1 ms median and < 3× the bare call.
-2. a tracked `region:dark` target (`vservo.targets`, in its steady state: each frame searched near
+2. a tracked `region:dark` target (`vservo.vision.targets`, in its steady state: each frame searched near
    the last) vs today's untracked `extract_features`, on the same frame.  Target: ≤ 1.5×.
-3. an AprilTag (36h11, ~120 px) found, refined, its pose and moment features (`vservo.markers`) vs a
+3. an AprilTag (36h11, ~120 px) found, refined, its pose and moment features (`vservo.vision.markers`) vs a
    bare `cv2.aruco.ArucoDetector.detectMarkers` of the same frame.  Target: ≤ 1.2×.
 """
 from __future__ import annotations
@@ -14,11 +14,11 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from vservo.bench.timing import compare, format_table
-from vservo.control import VisualServoLaw
-from vservo.features import extract_features
-from vservo.markers import detect_tags, dictionary, render_tag, tag_features
-from vservo.synthetic import facing_pose, render_target
-from vservo.targets import parse_target
+from vservo.vision.control import VisualServoLaw
+from vservo.vision.features import extract_features
+from vservo.vision.markers import detect_tags, dictionary, render_tag, tag_features
+from vservo.vision.synthetic import facing_pose, render_target
+from vservo.vision.targets import parse_target
 
 TRACKING_TARGET, TAG_TARGET = 1.5, 1.2
 

@@ -3,7 +3,7 @@
 Each resolver (the shipped position and pose critics, pinv, DLS, LQR) is called on seeded
 fuzzed inputs (`fuzz_cases`): sane steps at sane postures, steps up to 1e308, NaN/±inf in
 the step or the posture, postures past the limits (within and beyond
-`vservo.kernels.POSTURE_TOLERANCE`), postures exactly at the limits, subnormals.  Every call
+`vservo.resolution.kernels.POSTURE_TOLERANCE`), postures exactly at the limits, subnormals.  Every call
 must either raise ValueError or return a finite dq with lower ≤ q + dq ≤ upper exactly; a
 non-finite input must always be refused.  The calls run in fresh processes (`python -m
 vservo.bench.fuzz`), one per compile order (which resolver's kernel numba compiles first),
@@ -29,14 +29,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def make(name: str):
-    from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
+    from vservo.resolution.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
     return {"critic": CriticResolver.default, "critic_pose": CriticResolver.default_pose, "pinv": PinvResolver,
             "dls": DLSResolver, "lqr": LQRResolver}[name]()
 
 
 def fuzz_cases(rng: np.random.Generator, n: int, lower: np.ndarray, upper: np.ndarray, dims: tuple[int, ...]):
     """n (q, e, bad) cases; bad: the input holds a non-finite value (it must be refused)."""
-    from vservo.kernels import POSTURE_TOLERANCE
+    from vservo.resolution.kernels import POSTURE_TOLERANCE
     special = np.array([np.nan, np.inf, -np.inf])
     for _ in range(n):
         q = rng.uniform(lower, upper)

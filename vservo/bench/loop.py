@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from vservo.cli import build_parser
 from vservo.commands.servo import run as run_servo
-from vservo.pipeline import STAGES
+from vservo.loop.pipeline import STAGES
 
 CASES = {"sim, paper set": ["--backend", "sim", "--features", "paper"], "sim": ["--backend", "sim"],
          "sim, supersampled": ["--backend", "sim", "--render", "supersampled"],

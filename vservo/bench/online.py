@@ -1,4 +1,4 @@
-"""Bench section "online" (on request): what bounded online SNAC updates (`vservo.online`) buy.
+"""Bench section "online" (on request): what bounded online SNAC updates (`vservo.resolution.online`) buy.
 
 Two disjoint sets of random-posture start/goal pairs (10 steps each, the shipped posture critic):
 the critic adapts while it runs the first set, then is measured frozen on the second, beside the
@@ -11,11 +11,11 @@ import dataclasses
 import numpy as np
 
 from rigmodel.kinematics import PowerCube
-from vservo.critic import PAPER_REGION, FuzzyCritic
-from vservo.evaluation import TOLERANCE, evaluate_pairs
-from vservo.online import OnlineCritic
-from vservo.postures import sample_pairs
-from vservo.resolver import DEFAULT_CRITIC, CriticResolver
+from vservo.resolution.critic import PAPER_REGION, FuzzyCritic
+from vservo.resolution.evaluation import TOLERANCE, evaluate_pairs
+from vservo.resolution.online import OnlineCritic
+from vservo.resolution.postures import sample_pairs
+from vservo.resolution.resolver import DEFAULT_CRITIC, CriticResolver
 
 SETTINGS = ((0.2, 0.25), (0.05, 0.1), (0.02, 0.05))  # (learning rate, trust radius)
 

@@ -11,9 +11,9 @@ import numpy as np
 
 from rigmodel.kinematics import PowerCube
 from vservo.bench.timing import compare, format_table
-from vservo.critic import PAPER_REGION
-from vservo.postures import sample_pairs
-from vservo.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
+from vservo.resolution.critic import PAPER_REGION
+from vservo.resolution.postures import sample_pairs
+from vservo.resolution.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
 
 TARGET_PER_PINV, TARGET_PER_DLS = 0.5, 1.0
 

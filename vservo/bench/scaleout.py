@@ -18,9 +18,9 @@ import os
 import statistics
 import time
 
-from vservo.evaluation import build_job, evaluate_job
 from vservo.parallel import RAY_MISSING, open_executor
-from vservo.resolver import DEFAULT_CRITIC, RESOLVERS
+from vservo.resolution.evaluation import build_job, evaluate_job
+from vservo.resolution.resolver import DEFAULT_CRITIC, RESOLVERS
 
 BACKENDS = {"serial": {"workers": 1}, "2 local processes": {"workers": 2},
             "Ray local, 2 CPUs": {"workers": 2, "ray_address": "local"}}

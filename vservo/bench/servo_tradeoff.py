@@ -14,7 +14,7 @@ from pathlib import Path
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.cli import build_parser
 from vservo.commands.servo import run as run_servo
-from vservo.critic import FuzzyCritic
+from vservo.resolution.critic import FuzzyCritic
 
 Q_VALUES = (10.0, 100.0, 1000.0, 10000.0)
 

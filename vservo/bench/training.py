@@ -1,6 +1,6 @@
 """Bench section "training": SNAC throughput (transitions per second) of both critics, side by side, and
 the fraction of the machine's FLOP limit it reaches (the counted arithmetic of
-`vservo.snac.flops_per_transition` against a dense matmul's rate, every BLAS thread, measured here)."""
+`vservo.resolution.snac.flops_per_transition` against a dense matmul's rate, every BLAS thread, measured here)."""
 from __future__ import annotations
 
 import resource
@@ -9,8 +9,8 @@ import time
 import numpy as np
 
 from rigmodel.kinematics import HOME, PowerCube
-from vservo.critic import PAPER_REGION, POSTURE_ZONES, FuzzyCritic, FuzzyGrid, PostureGrid
-from vservo.snac import ArmPlant, TrainingConfig, flops_per_transition, train
+from vservo.resolution.critic import PAPER_REGION, POSTURE_ZONES, FuzzyCritic, FuzzyGrid, PostureGrid
+from vservo.resolution.snac import ArmPlant, TrainingConfig, flops_per_transition, train
 
 
 def matmul_flop_rate(size: int = 1024, repeats: int = 5) -> float:

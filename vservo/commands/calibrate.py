@@ -12,10 +12,10 @@ hand–eye, poses.json holds one flange pose per image in that order (`{"T_base_
 ChArUco board is `charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]`.  Images where the board is
 not found are named, skipped and reported; fewer usable views than the method needs, or a
 pose count that is not the image count, is an error.  The algorithms are OpenCV's
-(`vservo.calibration`).  The camera's distortion model is k1, k2, p1, p2 by default, as ROS's
+(`vservo.vision.calibration`).  The camera's distortion model is k1, k2, p1, p2 by default, as ROS's
 camera_calibration estimates it (`--zero-tangent-dist` fixes p1 = p2 = 0, `--k3` frees k3);
 every estimated term is printed with its standard deviation, and a term the views do not
-identify is named (`vservo.calibration.identifiability`).  `--out` files are what
+identify is named (`vservo.vision.calibration.identifiability`).  `--out` files are what
 `--intrinsics` and `--hand-eye` read: OpenCV FileStorage, or with `--format ros` ROS
 camera_info YAML.  Output paths are checked before any work.
 """
@@ -35,7 +35,10 @@ from rigmodel.calibration_files import (
     save_intrinsics,
 )
 from rigmodel.camera import implausible
-from vservo.calibration import (
+from vservo.cli import add_json_flag
+from vservo.cli_types import add_force_flag, add_image_limit_argument, check_outputs, image_limits, output_path
+from vservo.outputs.safe_io import DEFAULT_IMAGE_LIMITS, IMAGE_FORMATS, ImageLimits, read_image
+from vservo.vision.calibration import (
     HAND_EYE_METHODS,
     MIN_HAND_EYE_VIEWS,
     Pattern,
@@ -47,9 +50,6 @@ from vservo.calibration import (
     plot_hand_eye,
     require_views,
 )
-from vservo.cli import add_json_flag
-from vservo.cli_types import add_force_flag, add_image_limit_argument, check_outputs, image_limits, output_path
-from vservo.safe_io import DEFAULT_IMAGE_LIMITS, IMAGE_FORMATS, ImageLimits, read_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".pnm", ".webp")
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")

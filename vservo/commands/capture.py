@@ -13,7 +13,7 @@ the pattern and the options, for the record).  The arm returns to its start at t
 
 The views are given (`--poses F.json`: `{"q": [[7 angles], …]}`, or `{"T_base_flange": […]}`
 solved by inverse kinematics from the present angles), or planned around the present
-pose (`vservo.calibration.plan_views`): the board is located in the present frame with the
+pose (`vservo.vision.calibration.plan_views`): the board is located in the present frame with the
 nominal intrinsics (`--intrinsics`, default the camera's) and mount (`--hand-eye`, default
 the built-in one), and views are drawn at up to `--tilt` degrees about the board, rolled up to
 `--roll`, keeping every corner `VIEW_MARGIN_PX` inside the image; a draw the arm cannot reach
@@ -22,7 +22,7 @@ within its joint limits is dropped.
 Desired image: the present frame is written to OUT.png and its moment features printed;
 given the target's size (`--target-size W,H`, metres, a rectangle parallel to the image),
 also the depth estimate Z = sqrt(W·H / a) (a = normalized area: the target's area over Z²).
-`--target SPEC` (`vservo.targets`: a region, dots, an AprilTag or ArUco tag; `--roi X,Y,W,H` where to
+`--target SPEC` (`vservo.vision.targets`: a region, dots, an AprilTag or ArUco tag; `--roi X,Y,W,H` where to
 find it) names what is measured; a tag with `--tag-size M` gives its pose, whose depth is printed
 instead (and the simulator shows that tag on the target plane).
 
@@ -47,7 +47,6 @@ import numpy as np
 from rigmodel.calibration_files import intrinsics_arg, load_flange_poses, load_hand_eye, save_flange_poses
 from rigmodel.frames import DEFAULT_HAND_EYE, invert_transform
 from rigmodel.kinematics import PowerCube
-from vservo.calibration import board_pose, detect, plan_views
 from vservo.cli import add_json_flag
 from vservo.cli_types import (
     add_force_flag,
@@ -62,8 +61,9 @@ from vservo.cli_types import (
 )
 from vservo.commands.calibrate import pattern_arg
 from vservo.commands.rig import add_robot_arguments, bus_robot, check_robot_arguments, confirm, halting
-from vservo.features import extract_features
-from vservo.safe_io import load_json
+from vservo.outputs.safe_io import load_json
+from vservo.vision.calibration import board_pose, detect, plan_views
+from vservo.vision.features import extract_features
 
 logger = logging.getLogger(__name__)
 
@@ -174,9 +174,9 @@ def _scene_options(args) -> dict:
 
 
 def _desired_target(args):
-    """The `vservo.targets` target of --target/--roi/--tag-size (a region/dots spec naming no polarity takes
+    """The `vservo.vision.targets` target of --target/--roi/--tag-size (a region/dots spec naming no polarity takes
     --dark/--light's); ValueError naming the option."""
-    from vservo.targets import parse_target
+    from vservo.vision.targets import parse_target
     spec = args.target.strip()
     kind, *rest = spec.split(":")
     named = kind.lower() in ("region", "dots") and rest and rest[-1].lower() in ("dark", "light")

@@ -2,7 +2,7 @@
 
 The JSON result records how it was made — seed, pairs, steps, posture family, critic file,
 Q and R — beside the statistics per posture family and resolver ("results").  `--workers N`
-and `--ray ADDRESS` run fixed chunks of pairs in worker processes (`vservo.evaluation.PairsJob`):
+and `--ray ADDRESS` run fixed chunks of pairs in worker processes (`vservo.resolution.evaluation.PairsJob`):
 the results are those of the serial run, the timing `us_per_step` aside.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ from vservo.cli import add_json_flag
 from vservo.cli_types import RESOLVER_NAMES, HelpFormatter, bounded_int, choice_list, seed
 from vservo.parallel import add_scaleout_flags
 
-#: `vservo.postures.FAMILIES`, here so that the parser needs no numpy (tests check the two agree).
+#: `vservo.resolution.postures.FAMILIES`, here so that the parser needs no numpy (tests check the two agree).
 FAMILIES = ("home", "random")
 FIELDS = ("within_0.5mm", "median_mm", "p99_mm", "max_mm", "limit_violations", "diverged", "us_per_step")
 MAX_PAIRS = 100_000
@@ -59,9 +59,9 @@ class _Bars:
 def run(args):
     import numpy as np
 
-    from vservo.evaluation import build_job, evaluate_job
     from vservo.parallel import open_executor
-    from vservo.resolver import DEFAULT_CRITIC, shipped_critic
+    from vservo.resolution.evaluation import build_job, evaluate_job
+    from vservo.resolution.resolver import DEFAULT_CRITIC, shipped_critic
 
     critic_path = shipped_critic(args.critic) if args.critic else DEFAULT_CRITIC
     job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers)

@@ -1,7 +1,7 @@
 """`vservo features IMAGE`: the moment features of one image (and optionally a plot of the segmentation).
 
-Without --target the features are `vservo.features.extract_features`' (the one dominant region of the
-polarity); with `--target SPEC` (`vservo.targets.parse_target`: region[:dark|light], dots:N[:dark|light],
+Without --target the features are `vservo.vision.features.extract_features`' (the one dominant region of the
+polarity); with `--target SPEC` (`vservo.vision.targets.parse_target`: region[:dark|light], dots:N[:dark|light],
 apriltag:FAMILY[:ID], aruco:DICT[:ID]) they are that target's, acquired from `--roi X,Y,W,H` (pixels) when
 given, else by matching the reference's features, else as the only candidate.  A tag target also lists
 every tag of its family in view ("targets": id, corners_px, T_camera_tag with `--tag-size` and
@@ -9,13 +9,13 @@ every tag of its family in view ("targets": id, corners_px, T_camera_tag with `-
 
 With `--reference REF_IMAGE` (same size) α is the rotation of the target from REF_IMAGE to IMAGE, in image
 axes (positive clockwise on the screen): over the whole turn, in (−180°, 180°], from the third-order
-moments (`vservo.features.full_turn_alpha`) or a tag's corners, or modulo 180° (in (−90°, 90°]) when the
+moments (`vservo.vision.features.full_turn_alpha`) or a tag's corners, or modulo 180° (in (−90°, 90°]) when the
 target is centrally symmetric ("alpha_turn": "full" or "half"); "features.symmetric" is the image's own
 third-order test and "alpha_image_deg" its orientation modulo 180°.
 
 Without --intrinsics the camera is a 60° horizontal field of view pinhole with square pixels
 and the principal point at the image centre (`CameraIntrinsics.from_fov(W, H, 60)`).
-The image is read defensively (`vservo.safe_io.read_image`): PNG, JPEG, BMP, PNM or WebP,
+The image is read defensively (`vservo.outputs.safe_io.read_image`): PNG, JPEG, BMP, PNM or WebP,
 its size checked from the header against `--max-image-pixels` before it is decoded.  With --json the
 features of an image without a target are null (strict JSON), and "reason" says why.  The parser
 imports no numpy or OpenCV: `run` does.
@@ -84,7 +84,7 @@ def _plot(path, image, intr, polarity: str, feats, segmentation: bool = True) ->
     import matplotlib
     import numpy as np
 
-    from vservo.features import check_image, find_region
+    from vservo.vision.features import check_image, find_region
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -118,7 +118,7 @@ def _plot(path, image, intr, polarity: str, feats, segmentation: bool = True) ->
 def _reason(feats, image, intr, polarity: str) -> str:
     """Why there are no features; when the region touches the border but the other polarity
     finds a target, the background was taken for the target: say the polarity is probably wrong."""
-    from vservo.features import extract_features
+    from vservo.vision.features import extract_features
     if BORDER_REASON not in feats.reason:
         return feats.reason
     other = "light" if polarity == "dark" else "dark"
@@ -129,7 +129,7 @@ def _reason(feats, image, intr, polarity: str) -> str:
 
 
 def _read_image(path: str, args, what: str):
-    from vservo.safe_io import read_image
+    from vservo.outputs.safe_io import read_image
     return read_image(path, image_limits(args), what=what)
 
 
@@ -138,7 +138,7 @@ def _rotation(feats, ref) -> tuple[float, str]:
     corners over the whole turn; a region's by `full_turn_alpha` (half a turn when either is symmetric)."""
     import numpy as np
 
-    from vservo.features import full_turn_alpha, wrap_half_pi
+    from vservo.vision.features import full_turn_alpha, wrap_half_pi
     if not (feats.valid and ref.valid):
         return math.nan, "half"
     if feats.tag_id is not None and feats.corners_px is not None and ref.corners_px is not None:
@@ -153,7 +153,7 @@ def _rotation(feats, ref) -> tuple[float, str]:
 
 
 def _tag_entry(tag, intr) -> dict:
-    from vservo.markers import tag_features
+    from vservo.vision.markers import tag_features
     f = tag_features(tag, intr)
     return {**tag.to_dict(), "centroid_px": list(f.centroid_px) if f.valid else None,
             "area_px": f.m00 if f.valid else None, "alpha_deg": math.degrees(f.alpha) if f.valid else None}
@@ -161,7 +161,7 @@ def _tag_entry(tag, intr) -> dict:
 
 def _make_target(args, image, intr, reference):
     """The --target (with --roi, --tag-size, the polarity) checked by meaning; None without --target/--roi."""
-    from vservo.targets import DEFAULT_SPEC, check_roi, parse_roi, parse_target
+    from vservo.vision.targets import DEFAULT_SPEC, check_roi, parse_roi, parse_target
     roi = None
     if args.roi is not None:
         try:
@@ -185,7 +185,7 @@ def _make_target(args, image, intr, reference):
 def run(args):
     from dataclasses import replace
 
-    from vservo.features import extract_features
+    from vservo.vision.features import extract_features
 
     image = _read_image(args.image, args, "image")
     intr = parse_intrinsics(args.intrinsics, image.shape[1], image.shape[0])

@@ -31,9 +31,9 @@ def register(sub):
 
 def run(args):
     from rigmodel.kinematics import HOME, PowerCube
-    from vservo.evaluation import run_to_goal
-    from vservo.postures import reach_from
-    from vservo.resolver import make_resolver
+    from vservo.resolution.evaluation import run_to_goal
+    from vservo.resolution.postures import reach_from
+    from vservo.resolution.resolver import make_resolver
 
     arm = PowerCube()
     q0, ok = reach_from(arm, args.start[None], HOME)
@@ -44,7 +44,7 @@ def run(args):
     rows = [{"step": k, "error_mm": float(err * 1e3), "x": run_.x[k].tolist(), "q": run_.q[k].tolist()}
             for k, err in enumerate(run_.error)]
     if args.plot:
-        from vservo.plots import plot_reach
+        from vservo.outputs.plots import plot_reach
         plot_reach(run_, args.goal, args.plot, title=f"{args.resolver}: {args.start.tolist()} → {args.goal.tolist()}")
     args.text = "\n".join([f"{args.resolver}: start {args.start.tolist()} → goal {args.goal.tolist()}",
                            *(f"  step {r['step']:2d}  error {r['error_mm']:10.4f} mm" for r in rows),

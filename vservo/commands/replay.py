@@ -7,7 +7,7 @@ SOURCE is a `vservo-sequence/1` directory, or a folder of images (in name order)
 
 The pipeline is rebuilt from the sequence: s* from its desired image or features, the loop
 settings from its "servo" field when `vservo servo --record` wrote it (defaults of
-`vservo.settings.DEFAULTS` otherwise), and run by the same `vservo.servo.Servo` as a
+`vservo.settings.DEFAULTS` otherwise), and run by the same `vservo.loop.servo.Servo` as a
 live servo, without a robot.  Per frame: features, validity, error e = s − s*, v_c, and —
 when the frame has q — the base-frame twist and the joint step dq (resolved at the recorded
 q).  A frame where the target is lost is reported (valid false, reason) and gives zero
@@ -85,10 +85,10 @@ def _largest_difference(recorded, replayed) -> float:
 def _run(pipeline, camera, config, video_path, joints=None, trial: int = 1) -> list:
     """The records of `pipeline` over `camera`'s frames (offline), drawn into `video_path` if given
     (the overlay numbering the run `trial`)."""
-    from vservo.servo import Servo
+    from vservo.loop.servo import Servo
     video = None
     if video_path is not None:
-        from vservo.annotate import RunVideo
+        from vservo.outputs.annotate import RunVideo
         video = RunVideo(video_path, pipeline.intrinsics, pipeline.law.desired, fps=1.0 / pipeline.dt,
                          polarity=pipeline.polarity, trial=trial)
     try:
@@ -112,7 +112,7 @@ def _desired_roi(seq):
     roi = seq.meta.get("desired_roi")
     if roi is None:
         return None
-    from vservo.targets import check_roi, parse_roi
+    from vservo.vision.targets import check_roi, parse_roi
     try:
         roi = parse_roi(roi)
         check_roi(roi, seq.intrinsics.width, seq.intrinsics.height)
@@ -123,9 +123,9 @@ def _desired_roi(seq):
 
 def replay(directory, video: str | None = None) -> tuple[dict, list]:
     """(result dict, records) of replaying the sequence in `directory` (annotated into `video`)."""
-    from vservo.pipeline import build_pipeline, recorded_settings
-    from vservo.sequence import SequenceCamera, read_sequence, validate_servo_settings
-    from vservo.servo import ServoConfig
+    from vservo.loop.pipeline import build_pipeline, recorded_settings
+    from vservo.loop.sequence import SequenceCamera, read_sequence, validate_servo_settings
+    from vservo.loop.servo import ServoConfig
     seq = read_sequence(directory)
     settings = recorded_settings(validate_servo_settings(seq.meta.get("servo", {}),
                                                          f"{seq.path / 'sequence.json'}: field 'servo'"))
@@ -165,9 +165,9 @@ def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | N
     set if None)."""
     from hal import open_camera
     from rigmodel.calibration_files import intrinsics_arg
-    from vservo.pipeline import build_pipeline
-    from vservo.safe_io import read_image
-    from vservo.servo import ServoConfig
+    from vservo.loop.pipeline import build_pipeline
+    from vservo.loop.servo import ServoConfig
+    from vservo.outputs.safe_io import read_image
     from vservo.settings import DEFAULTS
     if desired_image is None:
         raise ValueError(f"{source}: a video or camera source needs --desired IMAGE (the view at the goal)")
@@ -236,10 +236,10 @@ def write_csv(path, rows: list[dict], feature_names) -> None:
 
 def replay_figure(rows: list[dict], feature_names):
     """(figure, axes): each feature error of the set per frame, one axis per unit
-    (`vservo.plots.plot_feature_errors`), then v_c: linear (m/s) and angular (°/s) on their own axes."""
+    (`vservo.outputs.plots.plot_feature_errors`), then v_c: linear (m/s) and angular (°/s) on their own axes."""
     import numpy as np
 
-    from vservo.plots import (
+    from vservo.outputs.plots import (
         bottom_xlabel,
         feature_error_array,
         plot_feature_errors,
@@ -261,7 +261,7 @@ def replay_figure(rows: list[dict], feature_names):
 
 def plot(path, rows: list[dict], feature_names) -> None:
     """`replay_figure` written to `path` (the format its suffix names)."""
-    from vservo.plots import save_figure
+    from vservo.outputs.plots import save_figure
     fig, axes = replay_figure(rows, feature_names)
     save_figure(fig, axes, path)
 

@@ -12,7 +12,7 @@ A no sends nothing: the chain is left exactly as it was found.  `--yes` (and the
 `virtual` bus, whose emulated chain nobody can watch) skips the question, but a chain that
 needs a reset is reset only with `--reset`: a script that skips the question does not clear an
 emergency stop.  `halting(robot)` halts the arm on every way out of its block (an exception, a
-signal turned into `vservo.servo.Interrupted`).
+signal turned into `vservo.loop.servo.Interrupted`).
 """
 from __future__ import annotations
 

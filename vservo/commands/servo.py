@@ -73,7 +73,7 @@ from vservo.parallel import add_scaleout_flags
 from vservo.settings import DEFAULTS, FEATURE_SETS, LAWS, RESOLVERS, TAG_FEATURES, TASKS, ServoSettings, SettingsError
 
 if TYPE_CHECKING:  # the loop (numpy, the pipeline) is imported when a run starts
-    from vservo.servo import Servo
+    from vservo.loop.servo import Servo
 
 logger = logging.getLogger(__name__)
 
@@ -281,7 +281,7 @@ def run_target(args) -> str | None:
 def servo_settings(args, hand_eye) -> ServoSettings:
     """The pipeline's settings from the flags (the others at `DEFAULTS`), checked by meaning: a
     ValueError naming the flag; a critic is checked to be one that solves the task's step."""
-    from vservo.resolver import load_critic, shipped_critic
+    from vservo.resolution.resolver import load_critic, shipped_critic
     critic = None if args.critic is None else str(shipped_critic(args.critic).resolve())
     try:
         settings = dataclasses.replace(DEFAULTS, gain=args.gain, dt=args.dt, resolver=args.resolver, task=args.task,
@@ -309,7 +309,7 @@ class Recorder:
         self.writer = None
 
     def start(self, i: int) -> None:
-        from vservo.sequence import SequenceWriter
+        from vservo.loop.sequence import SequenceWriter
         directory = self.root if self.runs == 1 else self.root / f"trial_{i:03d}"
         self.writer = SequenceWriter(directory, self.intrinsics, self.depth, desired_image=self.desired_image,
                                      meta={**self.meta, "trial": i})
@@ -342,7 +342,7 @@ def _trial_entry(i: int, result, truth: dict | None) -> dict:
 def summarize(args, trials: list[dict], results: list) -> dict:
     import numpy as np
 
-    from vservo.servo import timing_summary
+    from vservo.loop.servo import timing_summary
     col = lambda k: np.array([t[k] for t in trials], float)  # noqa: E731
     loop_time = sum(r.loop_time for r in results)
     n_iter = sum(r.iterations for r in results)
@@ -456,7 +456,7 @@ class Session:
         self.running = False
 
     def _servo(self, pipeline, camera, robot, recorder: Recorder | None, video=None) -> Servo:
-        from vservo.servo import Servo, ServoConfig
+        from vservo.loop.servo import Servo, ServoConfig
         args = self.args
 
         def on_iteration(rec, frame):
@@ -517,7 +517,7 @@ class Session:
     def _run_trials_scaled_out(self) -> None:
         """--workers/--ray: trial i in a worker (`SimTrialJob`), reported here in trial order as they finish."""
         from vservo.parallel import open_executor
-        from vservo.resolver import shipped_critic
+        from vservo.resolution.resolver import shipped_critic
         args = argparse.Namespace(**vars(self.args))  # files named as the workers will find them
         args.critic = args.critic and str(shipped_critic(args.critic).resolve())
         for name in ("record", "hand_eye"):
@@ -534,8 +534,8 @@ class Session:
         from hal import open_camera
         from rigmodel.kinematics import HOME
         from vservo.commands import rig
-        from vservo.pipeline import build_pipeline
-        from vservo.safe_io import read_image
+        from vservo.loop.pipeline import build_pipeline
+        from vservo.outputs.safe_io import read_image
         args = self.args
         hand_eye = self.hand_eye
         desired_image = read_image(args.desired, what="--desired")
@@ -564,7 +564,7 @@ class Session:
     def _video(self, pipeline, desired_image, stack, third_person=None):
         if not self.args.video:
             return None
-        from vservo.annotate import RunVideo
+        from vservo.outputs.annotate import RunVideo
         video = RunVideo(self.args.video, pipeline.intrinsics, pipeline.law.desired, fps=1.0 / pipeline.dt,
                          desired_image=desired_image, polarity=pipeline.polarity, third_person=third_person,
                          trials=self.args.trials if self.args.camera == "sim" else None)
@@ -598,7 +598,7 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
     from hal.sim.camera import SimCamera
     from hal.sim.scene import SimScene
     from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
-    from vservo.pipeline import build_pipeline
+    from vservo.loop.pipeline import build_pipeline
     starts = StartDistribution(**{field: getattr(args, name) for name, field in START_FIELDS.items()
                                   if getattr(args, name) is not None})  # the others at their defaults
     hand_eye = None if settings.hand_eye is None else settings.hand_eye_matrix()
@@ -703,10 +703,10 @@ def run_sim_trial(job: SimTrialJob, i: int):
 
 
 def run(args) -> dict:
-    from vservo.servo import Interrupted, stop_on_signals
+    from vservo.loop.servo import Interrupted, stop_on_signals
     check_arguments(args)
     if args.dry_run:  # the joint targets are the point of a dry run: shown without -v
-        logging.getLogger("vservo.servo").setLevel(logging.INFO)
+        logging.getLogger("vservo.loop.servo").setLevel(logging.INFO)
     session = Session(args)
     stopped = None
     with stop_on_signals():
@@ -732,7 +732,7 @@ def run(args) -> dict:
     else:  # 0 only when every run converged (simulator trials: succeeded)
         args.status = 0 if summary["trials"] and summary["success"] == summary["trials"] else 1
     if args.plot and session.first_records:
-        from vservo.plots import plot_run
+        from vservo.outputs.plots import plot_run
         plot_run(session.first_records, session.servo.pipeline.law.features.names, args.dt, args.plot)
         summary["plot"] = args.plot
     args.text = render_text(summary)

@@ -3,10 +3,10 @@
 SOURCE is a folder of images (natural order: img2 before img10), a printf pattern (image.%04d.png), a
 video file, a camera index or a stream URL (`hal.image_sequence`, `hal.opencv_camera`).  Files are
 played frame by frame, none dropped; a camera or stream delivers its newest frame.  Image files are read
-by the bounded reader (`vservo.safe_io.read_bgr`, `--max-image-pixels` checked from the header before
+by the bounded reader (`vservo.outputs.safe_io.read_bgr`, `--max-image-pixels` checked from the header before
 decoding); a frame that cannot be read is an error naming its file.
 
-The target (`vservo.targets.parse_target(SPEC, roi=…, tag_size=…)`) is acquired on the first frame —
+The target (`vservo.vision.targets.parse_target(SPEC, roi=…, tag_size=…)`) is acquired on the first frame —
 from `--roi X,Y,W,H` (pixels), else the only candidate — then tracked: each frame gives its features,
 or a lost frame with the reason.  A lost frame is a result, not a failure.
 
@@ -23,8 +23,8 @@ summary: frames, valid, lost, lost_frames, lost_reasons (reason → count), fps 
 time, reading included), measure_ms (median time of one measurement), how the stream ended.
 
 `--video` draws each frame with the target's outline and corners, its centroid, its track (the last
-`TRAIL` centroids) and, on a lost frame, the reason (`vservo.annotate.RunVideo`'s drawing, at
-`VIDEO_FPS`); `--plot` the centroid, area and α per frame (`vservo.plots`), lost frames marked.
+`TRAIL` centroids) and, on a lost frame, the reason (`vservo.outputs.annotate.RunVideo`'s drawing, at
+`VIDEO_FPS`); `--plot` the centroid, area and α per frame (`vservo.outputs.plots`), lost frames marked.
 Output paths are checked before any work.  Progress goes to stderr on a terminal.
 
 Exit status: 0 when every frame of the stream (or --max-frames of them) was processed; 2 for bad input
@@ -144,7 +144,7 @@ def frame_row(index: int, file, f, intr) -> dict:
 
 
 def track(camera, target, *, max_frames: int | None = None, on_frame=None, corners: bool = True) -> dict:
-    """Measure `target` (a `vservo.targets.Target`) on every frame `camera` gives, until it ends
+    """Measure `target` (a `vservo.vision.targets.Target`) on every frame `camera` gives, until it ends
     (`EOFError`) or `max_frames`; `on_frame(frame, features, row)` after each.  Returns {"frames": rows,
     "ended": why, "lost_camera": message or None, "elapsed_s", "measure_s": per-frame times}.  A camera
     lost mid-stream ends the run (its message kept); a stop signal ends it too, marked "interrupted"
@@ -234,11 +234,11 @@ def write_csv(path, rows: list[dict]) -> None:
 
 
 def plot(path, rows: list[dict], title: str) -> None:
-    """Centroid u, v (px), area (px) and α (°) per frame on three axes (`vservo.plots`); lost frames are
+    """Centroid u, v (px), area (px) and α (°) per frame on three axes (`vservo.outputs.plots`); lost frames are
     gaps, marked in red under the centroid axis."""
     import numpy as np
 
-    from vservo.plots import bottom_xlabel, save_figure, stacked_axes
+    from vservo.outputs.plots import bottom_xlabel, save_figure, stacked_axes
     k = np.array([r["index"] for r in rows])
 
     def series(get):
@@ -262,14 +262,14 @@ def plot(path, rows: list[dict], title: str) -> None:
 
 
 def _track_video(path, intrinsics, polarity: str):
-    """A `vservo.annotate.RunVideo` drawing a tracked target (no desired view, no errors): the target's
+    """A `vservo.outputs.annotate.RunVideo` drawing a tracked target (no desired view, no errors): the target's
     outline, its corners (the first one ringed), its centroid and axis, its last TRAIL centroids, and a
     line "frame i  VALID | LOST: reason" (u, v, area, α when valid)."""
     import cv2
     import numpy as np
 
-    from vservo.annotate import _FONT, CURRENT, LOST, TEXT, RunVideo
-    from vservo.features import Features
+    from vservo.outputs.annotate import _FONT, CURRENT, LOST, TEXT, RunVideo
+    from vservo.vision.features import Features
 
     class TrackVideo(RunVideo):
         def __init__(self):
@@ -354,7 +354,7 @@ def _open_source(source: str, intrinsics, limits):
 
     from hal import open_camera
     from hal.opencv_camera import open_opencv_camera
-    from vservo.safe_io import read_bgr
+    from vservo.outputs.safe_io import read_bgr
     reader = functools.partial(read_bgr, limits=limits)
     if os.path.lexists(source) or "%" in Path(source).name:   # a path: never a registered camera's name
         return open_opencv_camera(source, intrinsics, read=reader)
@@ -368,7 +368,7 @@ def _progress(total):
 
 def run(args) -> dict:
     from vservo.commands.features import parse_intrinsics
-    from vservo.targets import check_roi, parse_roi, parse_target
+    from vservo.vision.targets import check_roi, parse_roi, parse_target
 
     roi = None
     if args.roi is not None:

@@ -3,7 +3,7 @@
 The default is the posture-aware critic (premises θ2..θ6, consequents in the shoulder frame): its
 rules start at eq. (10) at their own postures, are Riccati-fitted over the postures an arm takes,
 then SNAC refines them, each fit safeguarded on a validation set.  With `--task pose` (the visual
-servo's 6-D step) the fit postures and the SNAC starts are the pose envelope's (`vservo.postures`:
+servo's 6-D step) the fit postures and the SNAC starts are the pose envelope's (`vservo.resolution.postures`:
 home-reached poses with small and large rotations).  `--premises position` trains the paper's critic
 (fuzzified on the flange position, every rule starting at home's eq. (10)).
 
@@ -37,8 +37,8 @@ from vservo.parallel import add_scaleout_flags
 logger = logging.getLogger(__name__)
 
 MAX_ZONES = 40
-#: Copies for the parser (tests check them against their sources): `vservo.postures.TRAINING_FAMILIES`,
-#: `vservo.critic.POSTURE_JOINTS` / `POSTURE_ZONES`, `vservo.snac.MAX_POINTS` / `MAX_STEPS` / `MAX_RADIUS`.
+#: Copies for the parser (tests check them against their sources): `vservo.resolution.postures.TRAINING_FAMILIES`,
+#: `vservo.resolution.critic.POSTURE_JOINTS` / `POSTURE_ZONES`, `vservo.resolution.snac.MAX_POINTS` / `MAX_STEPS` / `MAX_RADIUS`.
 TRAINING_FAMILIES = ("home", "random", "mixed", "envelope")
 POSTURE_JOINTS = (1, 2, 3, 4, 5)
 POSTURE_ZONES = (5, 7, 7, 7, 5)
@@ -61,8 +61,8 @@ def operating_box(arm, family: str, grow: float = 0.0):
     operating region grown by `grow` m."""
     import numpy as np
 
-    from vservo.critic import PAPER_REGION
-    from vservo.postures import envelope_box
+    from vservo.resolution.critic import PAPER_REGION
+    from vservo.resolution.postures import envelope_box
     if family == "envelope":
         return envelope_box(arm)
     return np.array(PAPER_REGION[0]) - grow, np.array(PAPER_REGION[1]) + grow
@@ -126,13 +126,13 @@ def build_critic(arm, premises: str, task: str, zones, q: float, r: float, fit_p
     postures are the pose envelope's when `family` is "envelope", else the mixed family's over the
     operating region grown by 0.1 m.  `progress(done, total, text)` follows the posture critic's
     start: 1 step for the postures, 1 for the rules' nodes, then each iteration of the fit's
-    least squares (`vservo.sparse_fit.reporting`)."""
+    least squares (`vservo.resolution.sparse_fit.reporting`)."""
     import numpy as np
 
     from rigmodel.kinematics import HOME
-    from vservo.critic import FuzzyCritic, FuzzyGrid, PostureGrid
-    from vservo.postures import sample_postures
-    from vservo.sparse_fit import reporting
+    from vservo.resolution.critic import FuzzyCritic, FuzzyGrid, PostureGrid
+    from vservo.resolution.postures import sample_postures
+    from vservo.resolution.sparse_fit import reporting
 
     if premises == "position":
         grid = FuzzyGrid(zones=tuple(zones or (5,)))
@@ -172,7 +172,7 @@ def run(args):
 
     from rigmodel.kinematics import PowerCube
     from vservo.parallel import open_executor
-    from vservo.snac import ArmPlant, PosePlant, TrainingConfig, announce_compile, check_resources, train
+    from vservo.resolution.snac import ArmPlant, PosePlant, TrainingConfig, announce_compile, check_resources, train
 
     arm = PowerCube()
     counts, axes = (3, "x, y, z") if args.premises == "position" else (len(POSTURE_JOINTS), "θ2..θ6")

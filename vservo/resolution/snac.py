@@ -40,10 +40,10 @@ import numpy as np
 from scipy import sparse
 
 from rigmodel.kinematics import PowerCube, rotation_exp, rotation_log
-from vservo.critic import FuzzyCritic, shoulder_rotations
-from vservo.postures import TRAINING_FAMILIES, sample_postures, uniform_in_box
-from vservo.snac_kernels import posture_transitions
-from vservo.sparse_fit import fuzzy_regressor, ridge_step
+from vservo.resolution.critic import FuzzyCritic, shoulder_rotations
+from vservo.resolution.postures import TRAINING_FAMILIES, sample_postures, uniform_in_box
+from vservo.resolution.snac_kernels import posture_transitions
+from vservo.resolution.sparse_fit import fuzzy_regressor, ridge_step
 
 MAX_POINTS = 10_000_000          # operating points: 20× the paper's 500 000
 MAX_STEPS = 1_000                # steps from each point
@@ -56,14 +56,14 @@ logger = logging.getLogger(__name__)
 
 def uncompiled_kernels() -> list[str]:
     """The names of the training's numba kernels (those of `rigmodel.kinematics` and
-    `vservo.snac_kernels`) that neither this process nor numba's on-disk cache holds compiled code
+    `vservo.resolution.snac_kernels`) that neither this process nor numba's on-disk cache holds compiled code
     for: they compile on their first call."""
     import numba.core.registry
 
     import rigmodel.kinematics
-    import vservo.snac_kernels
+    import vservo.resolution.snac_kernels
     missing = []
-    for module in (rigmodel.kinematics, vservo.snac_kernels):
+    for module in (rigmodel.kinematics, vservo.resolution.snac_kernels):
         for name, kernel in vars(module).items():
             if not isinstance(kernel, numba.core.registry.CPUDispatcher) or kernel.overloads:
                 continue
@@ -108,7 +108,7 @@ class TrainingConfig:
     batch: int = 10_000                        # points simulated together (one fit each)
     max_passes: int = 3                        # repeats of a zone before moving on regardless
     tol: float = 1e-3                          # convergence: relative change of W over a pass
-    postures: str = "home"                     # start-posture family (vservo.postures)
+    postures: str = "home"                     # start-posture family (vservo.resolution.postures)
     pool: int = 20_000                         # distinct start postures drawn from the family
     max_step: float = 0.5                      # per-step joint cap, rad (as the resolver)
     fit_samples: int = 20_000                  # transitions per batch that enter the fit (random subset)
@@ -156,7 +156,7 @@ def training_memory_bytes(critic: FuzzyCritic, config: TrainingConfig) -> int:
     """Bytes the fit holds at its peak, about: the sparse regressor φ of a round (rows × firing rules
     × m entries, value and index, held three times: the batches', stacked, transposed), the CGLS
     vectors (a handful of n_rules·m × m arrays) and a batch's firing rules (three steps' worth).
-    φᵀφ is never formed (`vservo.sparse_fit`)."""
+    φᵀφ is never formed (`vservo.resolution.sparse_fit`)."""
     g, m = critic.grid, critic.Q.shape[0]
     firing = g.firing
     rows = min(config.fit_samples + config.steps, config.batch * config.steps) * config.fit_batches
@@ -371,7 +371,7 @@ def transitions(critic, plant, state, steps, rng, fit_samples):
     run, those with ‖e_n‖ > 0 kept) the firing rules and weights, ẽ_n = e_n/‖e_n‖ and
     λ̃_n = λ_t,n/‖e_n‖, both in the consequents' frame (the shoulder frame for a posture critic), so
     that the regressor is φ_n = μ̄_n ⊗ ẽ_n; and the cost Σ_n Σ_k e(k)ᵀQe(k) + ΔθᵀRΔθ (the joint
-    steps the clamp left free).  A posture critic on the arm runs compiled (`vservo.snac_kernels`,
+    steps the clamp left free).  A posture critic on the arm runs compiled (`vservo.resolution.snac_kernels`,
     the same arithmetic); the numpy loop is the reference.
     """
     n = len(state[0])
@@ -443,7 +443,7 @@ def _numpy_transitions(critic, plant, state, steps, picks):
 
 
 def regressor(critic, samples) -> sparse.csr_matrix:
-    """φ of one batch's samples (`vservo.sparse_fit.fuzzy_regressor`): row n holds μ̄_n,k ẽ_n,c at
+    """φ of one batch's samples (`vservo.resolution.sparse_fit.fuzzy_regressor`): row n holds μ̄_n,k ẽ_n,c at
     column rule_k·m + c."""
     idx, mu, e, _ = samples
     return fuzzy_regressor(idx, mu, e, critic.grid.n_rules)
@@ -484,7 +484,7 @@ def _safe_update(critic, plant, config, batches, validation, baseline=None) -> t
 def fit_step(critic, batches, ridge: float, iterations: int = FIT_ITERATIONS) -> np.ndarray:
     """δ = W_LS − W (n_rules, m, m), W_LS the ridge-regularised joint least-squares fit over the samples
     of every batch (stacked in batch order): δ minimises ‖φ δ − (λ̃ − φ X_old)‖² + ρ‖δ‖²
-    (`vservo.sparse_fit.ridge_step`).  For a posture critic a rule only meets the rules of
+    (`vservo.resolution.sparse_fit.ridge_step`).  For a posture critic a rule only meets the rules of
     neighbouring cells, so φ is sparse (the paper's grid fires every rule: φ is dense, stored sparse);
     φᵀφ is never formed."""
     n_rules, m = critic.grid.n_rules, critic.Q.shape[0]

@@ -7,12 +7,12 @@ Features, in normalized image coordinates (x = (u − c_x)/f_x, y = (v − c_y)/
   (`AlphaTracker` unwraps it across frames; `full_turn_alpha` resolves it over the whole turn relative
   to a reference view from the third-order moments, unless the region is centrally symmetric:
   `is_symmetric`, `Features.symmetric`);
-- and what the features of `vservo.visual_features` are computed from (Tahri & Chaumette's
+- and what the features of `vservo.vision.visual_features` are computed from (Tahri & Chaumette's
   normalized set and tilt invariants, the corners).
 Central moments rescale as μ_pq(normalized) = μ_pq(pixels) / (f_x^(p+1) f_y^(q+1)).
 `mu` holds orders 2–3 (from `cv2.moments`); with `order` > 3, `central` holds every μ_pq,
 p + q ≤ order, summed over the region's mask, or over its coverage (`coverage_weights`, sub-pixel
-edges; the features of `vservo.visual_features` use it and need order 4).  With `corners`, the
+edges; the features of `vservo.vision.visual_features` use it and need order 4).  With `corners`, the
 target's 4 corners are found (`find_corners`): the mask's outline reduced to 4 vertices
 (`cv2.approxPolyDP`), each side then refitted as a line through the outline points of its middle
 part (`cv2.fitLine`) and the corners taken as the intersections of adjacent sides; ordered so
@@ -23,7 +23,7 @@ Segmentation (`find_region`), built for < 3× the cost of one full-frame `cv2.mo
 2. reject low contrast; threshold it (default: Otsu moved to the midpoint of the two class
    means; dark target ⇔ value ≤ t);
 3. 3×3 morphological opening (removes specks narrower than ~3f pixels);
-4. external contours (`segment`: every candidate, for the trackers of `vservo.targets`); the
+4. external contours (`segment`: every candidate, for the trackers of `vservo.vision.targets`); the
    largest is the target, refused if the runner-up is of similar area (ambiguous) or there is none;
 5. (`region_of`) back at full resolution, on the region's bounding box (+2f margin) only: threshold with
    the same t, keep the pixels inside the chosen contour dilated by 2f, and take
@@ -340,7 +340,7 @@ class Segmentation:
 def segment(image: np.ndarray, *, polarity: str = "dark", threshold: float | None = None,
             downscale: int | None = None, min_contrast: float = 16.0) -> Segmentation:
     """Every candidate region of `image` (uint8, grey or BGR(A)): steps 1–4 of the module docstring, the
-    contours sorted by decreasing area; `find_region` chooses among them, a `vservo.targets` tracker too."""
+    contours sorted by decreasing area; `find_region` chooses among them, a `vservo.vision.targets` tracker too."""
     if polarity not in POLARITIES:
         raise ValueError(f"polarity must be one of {POLARITIES}, got {polarity!r}")
     w = image.shape[1]

@@ -241,9 +241,9 @@ def critic_step(q, e, arm, params):
     c_k = c_0 + k s, so g_k ∝ A^k C_k with A = exp((x − c_0) s/σ²) and
     C_k = exp(−k² s²/(2σ²)): one exponential per axis.  x is clipped to the
     fuzzified region grown by one spacing, so nothing overflows.  The rules are
-    mixed first, W̄ = Σ_i μ̄_i W_i, then λ̂ = W̄ e.  (`vservo.critic.FuzzyGrid` bounds the
-    zones and width so that A^k C_k stays finite: Z(Z − 1)/w² ≤ `vservo.critic.MAX_MEMBERSHIP_EXPONENT`.)
-    `params` (see `vservo.critic.FuzzyCritic.kernel_params`): rows 0–2, one per
+    mixed first, W̄ = Σ_i μ̄_i W_i, then λ̂ = W̄ e.  (`vservo.resolution.critic.FuzzyGrid` bounds the
+    zones and width so that A^k C_k stays finite: Z(Z − 1)/w² ≤ `vservo.resolution.critic.MAX_MEMBERSHIP_EXPONENT`.)
+    `params` (see `vservo.resolution.critic.FuzzyCritic.kernel_params`): rows 0–2, one per
     axis, [Z_j, c_0, s/σ², clip_lo, clip_hi, C_0, …]; row 3 [guard, limit margin, m,
     1/r_1, …, 1/r_n, refine]; row 4 + (m·i + k) holds the entries W_r[i, k] of every rule r
     (so each mixed entry is one contiguous dot product), m = 3
@@ -334,7 +334,7 @@ def _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, margin, guard, dq):
 
 @numba.njit(**_EXACT)
 def posture_critic_step(q, e, arm, head, weights):
-    """Δθ = R⁻¹ Jᵀ λ̂ with posture premises (`vservo.critic.PostureGrid`); no inverse.
+    """Δθ = R⁻¹ Jᵀ λ̂ with posture premises (`vservo.resolution.critic.PostureGrid`); no inverse.
 
     λ̂ = R_z(θ1) W̄ R_z(θ1)ᵀ e,  W̄ = Σ_r μ̄_r W_r over the 2^D firing rules (`firing_rules`).
     With `refine`, one residual sweep: λ̂ ← λ̂ + R_z W̄ R_zᵀ (e − G λ̂), G = J R⁻¹ Jᵀ — the critic applied

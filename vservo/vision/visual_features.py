@@ -1,8 +1,8 @@
 """Visual features as objects (after ViSP's vpBasicFeature / vpFeatureMoment*), and the sets the servo stacks.
 
-A `VisualFeature` knows, for the planar target seen in an image (`vservo.features.Features`),
+A `VisualFeature` knows, for the planar target seen in an image (`vservo.vision.features.Features`),
 its value s, its desired value s* (from the desired features it was built with, at depth Z*),
-its error e = s − s* and its interaction matrix L (ṡ = L v_c, `vservo.interaction`) at the
+its error e = s − s* and its interaction matrix L (ṡ = L v_c, `vservo.vision.interaction`) at the
 current pose (depth estimated Z = Z*·sqrt(a*/a), exact for a target parallel to the image), at
 the desired pose (L*, constant) or their mean ½(L + L*).  Features:
 
@@ -56,7 +56,7 @@ Without corners at that frame the error is wrapped as in the paper's set.
 
 Full turn (`Alpha.full_turn`): for a target that is not centrally symmetric (the desired features'
 `symmetric` False, by their third-order moments) the α error of every set is the target's rotation from the
-desired view over the whole turn, θ ∈ (−π, π] (`vservo.features.full_turn_alpha` relative to s*), so a
+desired view over the whole turn, θ ∈ (−π, π] (`vservo.vision.features.full_turn_alpha` relative to s*), so a
 start rolled by 170° turns back by 170°, not on by 190°.  Such a target's s_x, s_y are not zero seen parallel
 and can sense the tilt poorly: white noise on the arrow's outline scatters the pose through them 5.6× as
 much as the least it can (the Gauss–Markov bound of its vertices as the features), the rectangle's 1.04×.
@@ -66,7 +66,7 @@ arrow 1.6× that bound, an L 1.4× (1.7× with s_x, s_y; tests/test_shape_moment
 needs the moments up to order 5.
 A fiducial tag (`Features.tag_id`, corners in the tag's own order) is a square: its second-order moments
 have no axis, so its α is the direction of its x axis from its corners, over the whole turn, α's
-interaction row is the corners' (`vservo.markers.tag_alpha_row`), the corner features match its corners
+interaction row is the corners' (`vservo.vision.markers.tag_alpha_row`), the corner features match its corners
 by identity, and s_x, s_y are undefined (the moment set is refused: `vservo.settings` gives a tag the
 points set).  A centrally symmetric target (the rectangle) keeps the half-turn resolution above exactly.
 """
@@ -77,8 +77,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vservo.features import Features, full_turn_alpha, wrap_half_pi
-from vservo.interaction import (
+from vservo.settings import DEFAULTS, FEATURE_SETS, INTERACTIONS  # noqa: F401 — INTERACTIONS re-exported
+from vservo.vision.features import Features, full_turn_alpha, wrap_half_pi
+from vservo.vision.interaction import (
     SERVO_COLUMNS,
     alpha_row,
     area_row,
@@ -88,12 +89,11 @@ from vservo.interaction import (
     check_features,
     point_rows,
 )
-from vservo.settings import DEFAULTS, FEATURE_SETS, INTERACTIONS  # noqa: F401 — INTERACTIONS re-exported
 
 #: The set names and the default (Tahri & Chaumette's 6-DOF set; "paper" for fidelity runs) are stated once,
 #: in `vservo.settings`.
 DEFAULT_FEATURE_SET = DEFAULTS.features
-#: How each set's features are extracted (`vservo.features.extract_features` options): the paper's
+#: How each set's features are extracted (`vservo.vision.features.extract_features` options): the paper's
 #: set keeps the binary mask it was built on; the others weigh edge pixels by their coverage.
 EXTRACTION = {"moments": {"order": 4, "weights": "coverage"}, "paper": {"order": 3, "weights": "binary"},
               "points": {"order": 3, "weights": "coverage"}}
@@ -177,7 +177,7 @@ class Alpha(VisualFeature):
     def interaction(self, f, depth):
         """The moments' α row; for a tag (a square: that row is 0/0) its corners' (`markers.tag_alpha_row`)."""
         if self.tag:
-            from vservo.markers import tag_alpha_row
+            from vservo.vision.markers import tag_alpha_row
             return tag_alpha_row(f, depth)[None, :]
         return alpha_row(f, depth)[None, :]
 

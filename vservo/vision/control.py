@@ -1,6 +1,6 @@
 """Camera-velocity law of image-based visual servoing over a stacked feature set (ViSP's vpServo).
 
-e = s − s* for the set's features (`vservo.visual_features`), and on the set's controlled twist
+e = s − s* for the set's features (`vservo.vision.visual_features`), and on the set's controlled twist
 axes (all six, or the paper's [v_x, v_y, v_z, ω_z] with ω_x = ω_y = 0):
 
     v = −K · L̂⁻¹ e   (a square L̂: a linear solve),   v = −K · L̂⁺ e   (more rows: least squares),
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vservo.features import Features
 from vservo.settings import DEFAULTS
-from vservo.visual_features import INTERACTIONS, make_feature_set
+from vservo.vision.features import Features
+from vservo.vision.visual_features import INTERACTIONS, make_feature_set
 
 __all__ = ["INTERACTIONS", "ControlOutput", "ServoLaw", "VisualServoLaw", "check_limits", "gains", "saturate"]
 
@@ -69,7 +69,7 @@ def saturate(v_c: np.ndarray, max_linear: float, max_angular: float) -> tuple[np
 
 
 class ServoLaw:
-    """What every law shares (the interface `vservo.pipeline.ServoPipeline` takes): its feature set
+    """What every law shares (the interface `vservo.loop.pipeline.ServoPipeline` takes): its feature set
     `features` (names, error, missing, moment_error, converged, order, weights, tilt_hold, reset), the
     gains `gain` (6,) and the speed limits; `compute` gives v_c = `_velocity(current, e)` saturated
     (`saturate`), or zero velocity, valid=False and the reason when the target is lost."""

@@ -25,7 +25,7 @@ UNITS = {"coordinate": ("image coordinates", "normalized", 1.0),
          "ratio": ("tilt invariants", "dimensionless", 1.0),
          "angle": ("orientation", "°", 180.0 / math.pi),
          "other": ("other features", "own units", 1.0)}
-#: feature name (`vservo.visual_features` sets) → unit key; a name not listed is "other"
+#: feature name (`vservo.vision.visual_features` sets) → unit key; a name not listed is "other"
 FEATURE_UNITS = {"x_g": "coordinate", "y_g": "coordinate",
                  **{f"{c}_{i}": "coordinate" for i in range(1, 5) for c in ("x", "y")},
                  "x_n": "metre", "y_n": "metre", "a_n": "metre", "a": "area",

@@ -21,12 +21,12 @@ up to a turn of O(K dt θ): with an exact pose the law converges when (1 − K d
 tolerances.  The law is only as steady as the measured pose, whose noise it follows at the full gain
 (nothing filters it): near the desired view the tilt of a small tag seen square-on, with the matching
 sideways shift (the camera orbiting the tag), is the pose's weakest part.  Gains and saturation are
-VisualServoLaw's (`vservo.control.gains`, `vservo.control.saturate`): the whole twist is scaled by
+VisualServoLaw's (`vservo.vision.control.gains`, `vservo.vision.control.saturate`): the whole twist is scaled by
 min(1, max_linear/‖v‖, max_angular/‖ω‖).  A frame without a valid pose gives zero velocity,
 valid=False and the reason.
 
 `PoseServoLaw` has VisualServoLaw's interface (`compute`, `reset`, `converged`, `order`, `weights`,
-`tilt_hold`, `feature_set` = "pbvs", `gain`, `features`), so `vservo.pipeline.ServoPipeline` takes it
+`tilt_hold`, `feature_set` = "pbvs", `gain`, `features`), so `vservo.loop.pipeline.ServoPipeline` takes it
 as its law.  Converged: θ below the α tolerance and ‖cd_t_c‖ below the translation that moves the
 target's image by the centroid tolerance at the desired depth, ‖cd_t_c‖ · f_x / Z* < centroid_px.
 """
@@ -38,9 +38,9 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import check_transform, invert_transform, skew
-from vservo.control import ServoLaw, check_limits, gains
-from vservo.features import Features
 from vservo.settings import DEFAULTS
+from vservo.vision.control import ServoLaw, check_limits, gains
+from vservo.vision.features import Features
 
 __all__ = ["VARIANTS", "PoseFeatures", "PoseServoLaw", "pose_error", "pose_interaction", "rotation_vector"]
 
@@ -98,7 +98,7 @@ def pose_interaction(T_camera_target, desired_T_camera_target, variant: str = "c
 
 
 class PoseFeatures:
-    """The pose as the law's feature set (the interface of `vservo.visual_features.FeatureSet` that the
+    """The pose as the law's feature set (the interface of `vservo.vision.visual_features.FeatureSet` that the
     pipeline uses): names, error, interaction, missing, converged; no roll estimate (`roll` None)."""
 
     names = ("t_x", "t_y", "t_z", "tu_x", "tu_y", "tu_z")

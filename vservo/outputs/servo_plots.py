@@ -5,7 +5,7 @@ Four panels: (1) the image-plane trajectory of the centroid and of the 4 corners
 matched to the previous frame's (the cyclic shift nearest them), so every track follows one
 physical corner; (2) the moment errors |Δx_g, Δy_g| (px), |Δa|/a* (%), |Δα| (°) per iteration
 on a log scale; (3) every feature of the set in use, |s_i − s*_i| by the set's names on a log
-scale, one axis per unit (`vservo.plots.unit_groups`: normalized coordinates, normalized moments
+scale, one axis per unit (`vservo.outputs.plots.unit_groups`: normalized coordinates, normalized moments
 in m, area, the tilt invariants, α in degrees); (4) the camera pose error (position mm, rotation °,
 and tilt ° when given) per iteration, log scale, or without ground truth the commanded camera
 twist, linear (m/s) and angular (°/s) on their own axes.  Lost frames leave gaps.
@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import Features
-from vservo.plots import UNITS, bottom_xlabel, feature_error_array, plot_twist, plt, save_figure, unit_groups
+from vservo.outputs.plots import UNITS, bottom_xlabel, feature_error_array, plot_twist, plt, save_figure, unit_groups
+from vservo.vision.features import Features
 
 _TINY = 1e-12  # floor of the log-scale panels (an exact zero would vanish)
 

@@ -17,7 +17,7 @@ limit before clamping, and `violations` counts them over the resolver's life.
 Refused with ValueError, by every resolver and whatever the compiled kernels' history:
 q or e with NaN/±inf entries, a posture more than `kernels.POSTURE_TOLERANCE` past a
 joint limit, and a step the method cannot form finitely.  A step longer than
-`kernels.MAX_STEP_NORM` is scaled down to that length (see `vservo.kernels`).
+`kernels.MAX_STEP_NORM` is scaled down to that length (see `vservo.resolution.kernels`).
 
 - `CriticResolver`: Δθ = R⁻¹ Jᵀ λ̂ with the T-S fuzzy critic (eq. 13); no
   pseudo-inverse, no solve, no inverse on this path.
@@ -34,9 +34,9 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from rigmodel.kinematics import PowerCube
-from vservo import kernels
-from vservo.critic import FuzzyCritic
 from vservo.paths import CRITIC_DIR
+from vservo.resolution import kernels
+from vservo.resolution.critic import FuzzyCritic
 
 #: The positioning task's critic: posture premises (`vservo train`'s default, seed 0).
 DEFAULT_CRITIC = CRITIC_DIR / "posture_critic.npz"
@@ -115,13 +115,13 @@ class CriticResolver(Resolver):
     """The paper's resolver: Δθ = R⁻¹ Jᵀ λ̂(x, e), λ̂ from the T-S fuzzy critic.
 
     `guard` (default on) shortens a step to the first-order optimum along itself
-    (see `vservo.kernels.critic_step`) so that the critic cannot overshoot at
+    (see `vservo.resolution.kernels.critic_step`) so that the critic cannot overshoot at
     postures unlike those it was trained on.  `limit_margin` (rad, default 0.1;
     0 turns it off) makes R grow as r·(margin + |Δθ_i|)/d_i for a joint moving
     toward a limit d_i away, so the critic never asks a joint for more than its
     remaining range and steers the others instead of running into the clamp.
     `refine` (default: on for a posture critic, off for the paper's) adds one residual sweep of the
-    critic on the error its own step leaves by the plant model (`vservo.kernels._residual_sweep`).
+    critic on the error its own step leaves by the plant model (`vservo.resolution.kernels._residual_sweep`).
     """
 
     name = "critic"

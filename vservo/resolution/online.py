@@ -2,7 +2,7 @@
 
 After a step Δθ from posture q with error e, the arm shows the next posture q′ and error e′.  That
 transition gives SNAC's target for the costate the critic produced (paper steps 5–6, with the
-stiffness correction of `vservo.snac`):
+stiffness correction of `vservo.resolution.snac`):
 
     λ_a = W̄(q) e,   λ_d = Q e′ + W̄(q′) e′,   λ_t = λ_a + (I + (Q + W̄) G)⁻¹ (λ_d − λ_a),   G = J R⁻¹ Jᵀ,
 
@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from vservo.critic import shoulder_rotations
-from vservo.resolver import CriticResolver
+from vservo.resolution.critic import shoulder_rotations
+from vservo.resolution.resolver import CriticResolver
 
 
 class OnlineCritic:

@@ -14,7 +14,7 @@ per frame "v_c", "dq", "valid": the commands issued live); they are kept in `met
 on a frame that has q; valid: true or false).  Frames load as uint8 arrays in the project's one colour convention:
 grey (H, W) for 1-channel PNGs, BGR (H, W, 3) otherwise (OpenCV's order, as cameras give it).
 
-Validation is strict (`read_sequence`) and defensive (`vservo.safe_io`): the index is at most
+Validation is strict (`read_sequence`) and defensive (`vservo.outputs.safe_io`): the index is at most
 `MAX_INDEX_BYTES` and `MAX_JSON_DEPTH` deep, lists at most `MAX_FRAMES` frames; every
 required field is present with the right type and value; the "servo" settings pass
 `validate_servo_settings`; every listed file resolves inside the sequence folder (absolute
@@ -40,8 +40,7 @@ import cv2
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics, Frame
-from vservo.features import Features
-from vservo.safe_io import (
+from vservo.outputs.safe_io import (
     DEFAULT_IMAGE_LIMITS,
     ImageLimits,
     image_header,
@@ -50,6 +49,7 @@ from vservo.safe_io import (
     quiet_opencv,
     read_bgr,
 )
+from vservo.vision.features import Features
 
 FORMAT = "vservo-sequence/1"
 INDEX = "sequence.json"
@@ -178,7 +178,7 @@ def _absent(file: Path) -> str:
 def load_png(file: Path, intrinsics: CameraIntrinsics | None = None,
              limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -> np.ndarray:
     """uint8 grey (H, W) or BGR (H, W, 3) image of a PNG file (header and size checked first,
-    `vservo.safe_io.read_bgr`); ValueError naming the file if it cannot be decoded."""
+    `vservo.outputs.safe_io.read_bgr`); ValueError naming the file if it cannot be decoded."""
     if not Path(file).is_file():
         raise ValueError(f"{file}: frame file {_absent(Path(file))}")
     image = read_bgr(file, limits, "frame", _PNG)
@@ -336,7 +336,7 @@ def _critic_reference(root: Path, critic: str) -> str:
     """What a recording names its servo.critic by: the bare name of a shipped critic, else the
     critic's file copied into the folder `root` as RECORDED_CRITIC (what `recorded_critic` accepts)."""
     from vservo.paths import CRITIC_DIR
-    from vservo.resolver import shipped_critic
+    from vservo.resolution.resolver import shipped_critic
     file = shipped_critic(critic).resolve()
     if file.parent == CRITIC_DIR.resolve():
         return file.name

@@ -30,15 +30,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from vservo.safe_io import load_npz, loads_json
-from vservo.sparse_fit import fuzzy_regressor, ridge_step
+from vservo.outputs.safe_io import load_npz, loads_json
+from vservo.resolution.sparse_fit import fuzzy_regressor, ridge_step
 
 #: The paper's operating region, metres (section IV).
 PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
 FORMAT_VERSION = 2               # 2 adds the posture premises; version 1 files (position premises) still load
 #: A fuzzified region lies within ±this many metres of the base (the arm reaches ~1.25 m).
 MAX_REGION = 10.0
-#: The compiled step forms g_k ∝ A^k C_k (`vservo.kernels.critic_step`); its largest exponent is
+#: The compiled step forms g_k ∝ A^k C_k (`vservo.resolution.kernels.critic_step`); its largest exponent is
 #: Z(Z − 1)/w² (Z zones, width w), kept below this so that nothing overflows (e^600 ≈ 1e260).
 MAX_MEMBERSHIP_EXPONENT = 600.0
 #: A critic file holds at most this many bytes (a 12-zone pose critic is 0.5 MB).
@@ -343,7 +343,7 @@ class FuzzyCritic:
         (N, 7), min Σ_n ‖G_n (W̄_n − W*_n)‖²_F with G = J_s R⁻¹ J_sᵀ and W* = eq. (10)'s W at J_s, J_s the
         Jacobian in the shoulder frame (θ1 = 0), so the one-step error e(k+1) = (I − G W̄) e(k) of the
         fitted critic is that of the Riccati solution's as nearly as the rules allow; ridge-regularised
-        towards the current weights (`vservo.sparse_fit.ridge_step`).  In place; returns the relative
+        towards the current weights (`vservo.resolution.sparse_fit.ridge_step`).  In place; returns the relative
         residual ‖G (W̄ − W*)‖/‖G W*‖ over the postures."""
         if self.grid.premises != "posture":
             raise ValueError("fit_riccati: a posture critic only (the paper's critic starts at one Jacobian)")
@@ -387,8 +387,8 @@ class FuzzyCritic:
         return np.einsum("nij,nj->ni", self.base_weights(q, active), E)
 
     def kernel_params(self, guard: bool, limit_margin: float = 0.0, refine: bool = False) -> tuple:
-        """The packed arguments of the compiled step: (params,) for `vservo.kernels.critic_step` (paper
-        grid), (head, weights) for `vservo.kernels.posture_critic_step` (layouts documented there)."""
+        """The packed arguments of the compiled step: (params,) for `vservo.resolution.kernels.critic_step` (paper
+        grid), (head, weights) for `vservo.resolution.kernels.posture_critic_step` (layouts documented there)."""
         m, n = self.Q.shape[0], self.r.shape[0]
         if (m, n) not in ((3, 6), (6, 7)):
             raise ValueError(f"critic task {m}-D on {n} joints: the compiled step serves the positioning "
@@ -434,7 +434,7 @@ class FuzzyCritic:
 
     @classmethod
     def load(cls, path) -> FuzzyCritic:
-        """Read a critic .npz (`vservo.safe_io.load_npz`: sizes checked from the headers first);
+        """Read a critic .npz (`vservo.outputs.safe_io.load_npz`: sizes checked from the headers first);
         refuse unknown versions, wrong shapes, non-finite values and Q or R not positive definite.
         A version 1 file (it names no premises) is a position-premise critic."""
         data = load_npz(path, max_file_bytes=MAX_CRITIC_BYTES, max_array_bytes=MAX_CRITIC_BYTES,

@@ -1,9 +1,9 @@
 """Targets: what the front end looks for in each frame, acquired once, then tracked.
 
 A target is named by a spec (`parse_target`):
-- `region[:dark|light]` (default `region:dark`): one segmented region (`vservo.features`), `RegionTarget`;
+- `region[:dark|light]` (default `region:dark`): one segmented region (`vservo.vision.features`), `RegionTarget`;
 - `dots:N[:dark|light]`: N blobs, their polygon's moments and the N points, `DotsTarget`;
-- `apriltag:FAMILY[:ID]`, `aruco:DICT[:ID]`: a fiducial tag (`vservo.markers`, imported on first use), `TagTarget`.
+- `apriltag:FAMILY[:ID]`, `aruco:DICT[:ID]`: a fiducial tag (`vservo.vision.markers`, imported on first use), `TagTarget`.
 
 Every target has `measure(image, intrinsics, order=, corners=, weights=) -> Features` (invalid with a reason
 when it is not found: a lost frame) and `reset()` (the next frame acquires again).
@@ -19,7 +19,7 @@ centroid, `window` (default 5, vpDot2's) times the previous bounding box's width
 accepted when its centroid lies in the window and its area and bounding-box width and height are within
 [p, 1/p] of the previous ones (p = `size_precision`, default 0.5); the nearest accepted one is taken.  None
 found: a lost frame; the track keeps its last position, so the target is found again when it comes back.
-Candidates are those of `vservo.features.segment` (the whole frame's threshold), and the chosen one's mask
+Candidates are those of `vservo.vision.features.segment` (the whole frame's threshold), and the chosen one's mask
 and moments are computed exactly as `extract_features` does: on an image holding only the target, the
 Features are equal to `extract_features`'.
 """
@@ -32,7 +32,7 @@ from typing import Protocol
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import (
+from vservo.vision.features import (
     POLARITIES,
     Candidate,
     Features,
@@ -311,8 +311,8 @@ def _order_around(points: np.ndarray) -> np.ndarray:
 
 def polygon_features(points_px, intrinsics: CameraIntrinsics, order: int = 3, **extras) -> Features:
     """Features of the polygon through `points_px` (N ≥ 3, pixels, in order): its exact moments in normalized
-    coordinates (Green's theorem, `vservo.synthetic.polygon_moments`), central ones up to `order` when > 3."""
-    from vservo.synthetic import polygon_moments
+    coordinates (Green's theorem, `vservo.vision.synthetic.polygon_moments`), central ones up to `order` when > 3."""
+    from vservo.vision.synthetic import polygon_moments
     px = np.asarray(points_px, float)
     xy = (px - (intrinsics.cx, intrinsics.cy)) / (intrinsics.fx, intrinsics.fy)
     moments = polygon_moments(xy, max(order, 3))
@@ -344,7 +344,7 @@ class DotsTarget(_Segmented):
     nearest, one by one, to `reference`'s
     `corners_px` when it has N of them, else the N most alike in size (`_similar`), refused when fewer than N
     are found or when more than N fit.  Without a `downscale`, the subsampling factor of the frames after
-    acquisition is the default one (`vservo.features.segment`) reduced until the smallest dot spans at least
+    acquisition is the default one (`vservo.vision.features.segment`) reduced until the smallest dot spans at least
     DOT_SPAN subsampled pixels across (small dots vanish in the 3×3 opening otherwise).  The threshold is
     "local" by default (`_Segmented`): the dots' grey level and that of the plate around them."""
 
@@ -449,10 +449,10 @@ class DotsTarget(_Segmented):
 
 
 class TagTarget:
-    """`apriltag:FAMILY[:ID]` / `aruco:DICT[:ID]`: a fiducial tag (`vservo.markers.detect_tags`, imported on
+    """`apriltag:FAMILY[:ID]` / `aruco:DICT[:ID]`: a fiducial tag (`vservo.vision.markers.detect_tags`, imported on
     first use).  Without an ID the tag is acquired as the only one in view (inside `roi` when given; that of
     `reference.tag_id` when the reference has one), then followed by its id.  Features: those of its
-    quadrilateral (`vservo.markers.tag_features`) with `tag_id`, `T_camera_target` (with `tag_size`) and
+    quadrilateral (`vservo.vision.markers.tag_features`) with `tag_id`, `T_camera_target` (with `tag_size`) and
     `corners_px`."""
 
     def __init__(self, kind: str, family: str, tag_id: int | None = None, *, tag_size: float | None = None,
@@ -470,14 +470,14 @@ class TagTarget:
         self._locked = self.tag_id
 
     def detect(self, image, intrinsics: CameraIntrinsics | None = None) -> list:
-        """Every tag of this family in view (`vservo.markers.detect_tags`), as `vservo.markers.Tag`s."""
-        from vservo import markers
+        """Every tag of this family in view (`vservo.vision.markers.detect_tags`), as `vservo.vision.markers.Tag`s."""
+        from vservo.vision import markers
         return markers.detect_tags(image, self.kind, self.family, intrinsics=intrinsics, tag_size=self.tag_size)
 
     def measure(self, image, intrinsics: CameraIntrinsics, *, order: int = 3, corners: bool = False,
                 weights: str = "binary") -> Features:
         """The tag's Features in this frame; invalid with a reason when it is not in view."""
-        from vservo import markers
+        from vservo.vision import markers
         check_moment_options(order, weights)
         if self.roi is not None:
             check_roi(self.roi, intrinsics.width, intrinsics.height)
@@ -513,8 +513,8 @@ class TagTarget:
 
 
 def _tag_family(kind: str, family: str, spec: str) -> str:
-    """The family as `vservo.markers` spells it (APRILTAG_FAMILIES / ARUCO_FAMILIES, matched regardless of case)."""
-    from vservo import markers
+    """The family as `vservo.vision.markers` spells it (APRILTAG_FAMILIES / ARUCO_FAMILIES, matched regardless of case)."""
+    from vservo.vision import markers
     names = markers.APRILTAG_FAMILIES if kind == "apriltag" else markers.ARUCO_FAMILIES
     for name in names:
         if name.lower() == family.lower():
@@ -527,7 +527,7 @@ def _tag_family(kind: str, family: str, spec: str) -> str:
 
 def _tag_id(kind: str, family: str, text: str, spec: str) -> int:
     """The ID of a tag spec: an integer within the dictionary's ids."""
-    from vservo import markers
+    from vservo.vision import markers
     if not text.isdigit():
         raise ValueError(f"target {spec!r}: the tag ID must be a non-negative integer, got {text!r}")
     size = markers.dictionary(kind, family).bytesList.shape[0]

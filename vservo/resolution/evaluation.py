@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from rigmodel.kinematics import PowerCube
-from vservo.critic import PAPER_REGION, FuzzyCritic
-from vservo.postures import FAMILIES, sample_pairs
-from vservo.resolver import Resolver, load_critic, make_resolver
+from vservo.resolution.critic import PAPER_REGION, FuzzyCritic
+from vservo.resolution.postures import FAMILIES, sample_pairs
+from vservo.resolution.resolver import Resolver, load_critic, make_resolver
 
 TOLERANCE = 0.5e-3  # the paper's 0.5 mm
 MAX_STEPS = 10_000

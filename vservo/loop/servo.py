@@ -58,7 +58,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hal.errors import RobotHalted
-from vservo.pipeline import STAGES, IterationRecord, ServoPipeline
+from vservo.loop.pipeline import STAGES, IterationRecord, ServoPipeline
 
 logger = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ distortion the edges are subdivided before distorting.
          · x_k^i x_{k+1}^(p−i) y_k^j y_{k+1}^(q−j),
 made orientation-independent (m00 > 0), for any order p + q ≤ `order`.
 `target_features` turns them into `Features` carrying the central moments up to that order and
-the projected corners, the exact counterpart of `vservo.features.extract_features`.
+the projected corners, the exact counterpart of `vservo.vision.features.extract_features`.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import check_transform
-from vservo.features import Features, central_from_raw, features_from_central, mu_tuple, shoelace
+from vservo.vision.features import Features, central_from_raw, features_from_central, mu_tuple, shoelace
 
 DEFAULT_SIZE = (0.06, 0.04)  # metres: a 3:2 rectangle (a square has no orientation)
 MAX_ORDER = 8
@@ -76,7 +76,7 @@ def polygon_moments(xy, order: int = 3) -> dict[str, float]:
 def target_features(T_camera_target, size=DEFAULT_SIZE, *, order: int = 3, **kw) -> Features:
     """Exact features of the projected target: analytic moments (normalized coordinates) up to
     `order` ≥ 3 (central moments in `Features.central` when > 3) and the projected corners
-    (`Features.corners`, in the order of `vservo.features.find_corners`: positive shoelace sum)."""
+    (`Features.corners`, in the order of `vservo.vision.features.find_corners`: positive shoelace sum)."""
     if not (isinstance(order, int) and 3 <= order <= MAX_ORDER):
         raise ValueError(f"moment order must be an integer in 3..{MAX_ORDER}, got {order!r}")
     corners = project(T_camera_target, target_corners(size))

@@ -6,8 +6,8 @@ one column of δ per column of r.  CGLS (conjugate gradients on the normal equat
 forming φᵀφ) from δ = 0, preconditioned by the column scaling 1/√(diag(φᵀφ) + ρ), for at most
 `iterations` steps or until the normal residual falls by 10⁶.  Every product runs in scipy's
 sparse kernels and numpy's sums, single-threaded, in a fixed order, so the result does not depend
-on a BLAS thread count.  The fits of SNAC (`vservo.snac`) and of a posture critic's Riccati start
-(`vservo.critic`) use it.  Inside `with reporting(callback):` every `ridge_step` calls
+on a BLAS thread count.  The fits of SNAC (`vservo.resolution.snac`) and of a posture critic's Riccati start
+(`vservo.resolution.critic`) use it.  Inside `with reporting(callback):` every `ridge_step` calls
 `callback(done, iterations)` after each iteration (and once more with done = iterations when it
 stops early), so that a caller of a fit that does not take a callback can show its progress.
 """

@@ -3,11 +3,11 @@
 One iteration (`ServoPipeline.step`), the data flow of DESIGN.md:
 
 1. features  extract_features(image), or target.measure(image)  (normalized moments, corners; a
-             `vservo.targets.Target` given to the pipeline acquires then tracks its target); α
+             `vservo.vision.targets.Target` given to the pipeline acquires then tracks its target); α
              unwrapped across frames modulo π (`AlphaTracker`), or, for a target whose orientation is
              known over the whole turn (not centrally symmetric, or a tag: the law's `Alpha.turn`),
              α* + its rotation from the desired view, unwrapped over whole turns
-2. control   v_c = −K L̂⁻¹ (s − s*)                           (camera body twist, `vservo.control`,
+2. control   v_c = −K L̂⁻¹ (s − s*)                           (camera body twist, `vservo.vision.control`,
                                                                for the set `settings.features`)
 3. frames    V_f = Ad(T_flange_camera) v_c                    (flange body twist)
              V_b = [R v_f; R ω_f], R = R_base_flange(q)       (flange twist in the base frame, FK of q)
@@ -21,7 +21,7 @@ V_b·dt, so the step handed to the resolver is exactly the motion the law asks f
 period.  The product K·dt (gain × period) is then the fraction of the feature error removed
 per iteration.
 
-Feature sets (`vservo.visual_features`): "moments" (default, Tahri & Chaumette's
+Feature sets (`vservo.vision.visual_features`): "moments" (default, Tahri & Chaumette's
 [x_n, y_n, a_n, s_x, s_y, α]) and "points" (the 4 corners) control all six axes, so ω_x, ω_y
 come from the law and the camera's tilt is servoed away; they need the pose task (the
 position task cannot execute ω_x, ω_y).  "paper" ([x_g, y_g, a, α], the paper's 4-DOF law)
@@ -43,7 +43,7 @@ fields mean), `feature_error` the set's own e = s − s*.  `converged(rec, toler
 a record by the set's criterion (`FeatureSet.converged`).  A sequence that records no
 feature set was made with the paper's (`recorded_settings`).
 
-`vservo.servo.Servo` runs iterations against a robot and a camera (or offline on recorded
+`vservo.loop.servo.Servo` runs iterations against a robot and a camera (or offline on recorded
 frames) and adds the time of the stages it owns, grab and hal, to each `IterationRecord`.
 """
 from __future__ import annotations
@@ -60,14 +60,14 @@ import numpy as np
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import DEFAULT_HAND_EYE, adjoint, check_transform, flange_twist_to_base
 from rigmodel.kinematics import PowerCube
-from vservo.control import ServoLaw, VisualServoLaw
-from vservo.features import AlphaTracker, Features, extract_features
-from vservo.resolver import make_resolver
+from vservo.resolution.resolver import make_resolver
 from vservo.settings import DEFAULTS, RECORDED_FEATURES, TASKS, ServoSettings
-from vservo.visual_features import EXTRACTION
+from vservo.vision.control import ServoLaw, VisualServoLaw
+from vservo.vision.features import AlphaTracker, Features, extract_features
+from vservo.vision.visual_features import EXTRACTION
 
 if TYPE_CHECKING:
-    from vservo.targets import Target
+    from vservo.vision.targets import Target
 
 logger = logging.getLogger(__name__)
 
@@ -225,7 +225,7 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
     The target (`settings.target`): None is today's untracked region (`extract_features` on every frame,
     the desired image's too); a spec is measured in the desired image by a target of its own (acquired in
     `desired_roi` when given, else in `settings.roi`, else the only candidate), and the run's
-    `vservo.targets.Target` (`parse_target(spec, roi=settings.roi, tag_size=…, reference=s*)`) acquires from
+    `vservo.vision.targets.Target` (`parse_target(spec, roi=settings.roi, tag_size=…, reference=s*)`) acquires from
     the ROI or by matching s*, then tracks.  A tag seen with its size gives its pose: Z* is then the tag's
     depth at the desired pose, T_cd_o[2, 3], not `depth`.  The law (`settings.law`): "ibvs", the image law
     on `settings.features` (`VisualServoLaw`); "pbvs", `PoseServoLaw.from_features(s*)` on the tag's pose.
@@ -235,7 +235,7 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
     cfg = settings if isinstance(settings, ServoSettings) else ServoSettings.from_dict(settings)
     weights = EXTRACTION[cfg.features]["weights"]
     if cfg.target is not None:
-        from vservo.targets import check_roi, parse_target
+        from vservo.vision.targets import check_roi, parse_target
         for roi in (cfg.roi, desired_roi):
             if roi is not None:
                 check_roi(roi, intrinsics.width, intrinsics.height)
@@ -255,7 +255,7 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
     if desired_features.T_camera_target is not None:
         depth = float(np.asarray(desired_features.T_camera_target, float)[2, 3])
     if cfg.law == "pbvs":
-        from vservo.pbvs import PoseServoLaw
+        from vservo.vision.pbvs import PoseServoLaw
         law = PoseServoLaw.from_features(desired_features, gain=cfg.gain, max_linear=cfg.max_linear,
                                          max_angular=cfg.max_angular)
     else:

@@ -1,9 +1,9 @@
 """SNAC transitions of a posture critic on the arm, compiled: every step of every point in one pass.
 
-`vservo.snac.transitions` states the algorithm in numpy (and runs it for the paper's grid and the
+`vservo.resolution.snac.transitions` states the algorithm in numpy (and runs it for the paper's grid and the
 linear plant); this kernel does the same arithmetic per point, fused in one loop (small m×m
 working arrays per step, no batch-sized temporaries): the
-chain and Jacobian (`rigmodel.kinematics._pose_row`), the firing rules (`vservo.kernels.firing_rules`),
+chain and Jacobian (`rigmodel.kinematics._pose_row`), the firing rules (`vservo.resolution.kernels.firing_rules`),
 λ_a = W̄ e, u = R⁻¹Jᵀλ_a, the capped and clamped step, and for the transitions picked for the fit
 λ_d = Q e(k+1) + W̄(k+1) e(k+1) and λ_t = λ_a + (I + (Q + W̄) G)⁻¹ (λ_d − λ_a), where
 G = J S R⁻¹ Jᵀ is the step's real sensitivity: S holds the cap's scale for every joint the clamp
@@ -19,7 +19,7 @@ import numba
 import numpy as np
 
 from rigmodel.kinematics import _pose_row
-from vservo.kernels import firing_rules
+from vservo.resolution.kernels import firing_rules
 
 _FLAGS = {"cache": True, "error_model": "numpy", "parallel": True}
 _SERIAL = {"cache": True, "error_model": "numpy"}
@@ -140,7 +140,7 @@ def posture_transitions(q0, goal_x, goal_R, steps, slots, d, lower, upper, max_s
     slots[k, i] ≥ 0 is the output row of point i's transition at step k (−1: not picked); a row
     whose ‖e‖ ≤ 1e-12 is left out (out_ok false).  The joints u drives are the Jacobian's columns
     (θ1..θ6 for the position task, θ1..θ7 for the pose task); the step is scaled to
-    max|u_i| ≤ max_step and θ + u clamped to [lower, upper] (as `vservo.snac.ArmPlant.apply`).
+    max|u_i| ≤ max_step and θ + u clamped to [lower, upper] (as `vservo.resolution.snac.ArmPlant.apply`).
     Outputs in the shoulder frame: ẽ = R_z(θ1)ᵀ e/‖e‖, λ̃ = R_z(θ1)ᵀ λ_t/‖e‖; out_cost[i] the run's
     cost Σ_k e(k)ᵀQe(k) + ΔθᵀRΔθ over the joint steps the clamp left free.
     """

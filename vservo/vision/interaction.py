@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from vservo.features import Features
+from vservo.vision.features import Features
 
 SERVO_COLUMNS = (0, 1, 2, 5)  # the paper's law: v_x, v_y, v_z, ω_z
 NAN = float("nan")

@@ -25,7 +25,7 @@ measurable.
 
 Cost.  At some tens of microseconds a tag, numpy's per-call overhead was the cost of the edge fit,
 the pose and the moments, so each is one compiled call (numba, nopython, cached on disk like
-`vservo.kernels`): `_refine_quad` (the profiles sampled bilinearly in double precision, the border
+`vservo.resolution.kernels`): `_refine_quad` (the profiles sampled bilinearly in double precision, the border
 replicated), `_ippe_square` and `_tag_moments`.  The first use with an empty numba cache compiles
 them (about 9 s on the shared 2-core machine); a process with the cache warm pays about 0.5 s of
 numba start-up at its first tag.  Per 640×480 frame with one tag, after detectMarkers (unrefined,
@@ -48,7 +48,7 @@ it is refined by Gauss–Newton on the reprojection error in pixels (`_refine_po
 `cv2.solvePnPRefineLM` converges to, within 1e-6 px; in the simulator the pose law's median
 iterations fall from 35 to 15).
 
-Moments (`polygon_moments`, `vservo.synthetic.polygon_moments` as an array, compiled): a tag's features
+Moments (`polygon_moments`, `vservo.vision.synthetic.polygon_moments` as an array, compiled): a tag's features
 are those of its quadrilateral, whose moments are exact by Green's theorem (Steger 1996): for the
 polygon (x_i, y_i), i = 0…n−1 (closed), with A_i = x_i y_(i+1) − x_(i+1) y_i,
 
@@ -60,11 +60,11 @@ the polygon moved to its centroid (no cancellation from large coordinates).
 
 Tag features (`tag_features`): the corners are normalized (undistorted, x = (u − c_x)/f_x) and
 the moments taken of the normalized quadrilateral, which is the same as
-μ_pq(normalized) = μ_pq(pixels)/(f_x^(p+1) f_y^(q+1)) without distortion (`vservo.features`).
+μ_pq(normalized) = μ_pq(pixels)/(f_x^(p+1) f_y^(q+1)) without distortion (`vservo.vision.features`).
 A square's second-order moments have no axis (μ20 = μ02, μ11 = 0), so α is not the moments'
 axis but the direction of the tag's own x axis in the image, α = atan2(d_y, d_x) with
 d = (c1 − c0) + (c2 − c3) (top and bottom sides, normalized), taken modulo π like every α
-(`vservo.features.wrap_half_pi`); the corners, in the tag's order, give the full turn.
+(`vservo.vision.features.wrap_half_pi`); the corners, in the tag's order, give the full turn.
 """
 from __future__ import annotations
 
@@ -80,7 +80,7 @@ import numba
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import MAX_ORDER, Features, mu_tuple, wrap_half_pi
+from vservo.vision.features import MAX_ORDER, Features, mu_tuple, wrap_half_pi
 
 logger = logging.getLogger(__name__)
 
@@ -603,7 +603,7 @@ def _green_moments(v, order: int, C, ox: float, oy: float):
     """m[p, q], p + q ≤ order (zero above), of the polygon v (n, 2) moved by −(ox, oy), by Green's
     theorem (module docstring) with the weights C = `_GREEN`: m_pq = Σ_i A_i Σ_kg C[p, q, k, g] x_i^k
     x_(i+1)^(p−k) y_i^g y_(i+1)^(q−g), m00 > 0 either way round (the compiled
-    `vservo.synthetic.polygon_moments`)."""
+    `vservo.vision.synthetic.polygon_moments`)."""
     n, size = len(v), order + 1
     m = np.zeros((size, size))
     xa, xb, ya, yb = np.ones(size), np.ones(size), np.ones(size), np.ones(size)     # powers 0 … order
@@ -680,7 +680,7 @@ def tag_features(tag: Tag, intrinsics: CameraIntrinsics, order: int = 3, corners
     """The moment features of the tag's quadrilateral in normalized coordinates (module docstring):
     centroid, area a = m00, α of the tag's x axis (mod π), `mu` (orders 2–3), `central` (every
     μ_pq, p + q ≤ order ≤ MAX_ORDER) when order > 3, `corners` (normalized, ArUco order: positive
-    shoelace sum, as `vservo.features` orders them) with `corners`; m00, centroid_px, bbox and
+    shoelace sum, as `vservo.vision.features` orders them) with `corners`; m00, centroid_px, bbox and
     corners_px in pixels, `tag_id`, `T_camera_target` (the tag's pose, when known) and `symmetric`
     True (a square: α's branch comes from the corners' order, not from the third-order moments)."""
     if not order <= MAX_ORDER:
@@ -699,10 +699,10 @@ def tag_features(tag: Tag, intrinsics: CameraIntrinsics, order: int = 3, corners
 def tag_alpha_row(features: Features, depth: float | None = None) -> np.ndarray:
     """∂α/∂v_c (6,) of a tag's α (`tag_features`: α = atan2(d_y, d_x), d = (c1 − c0) + (c2 − c3)) from
     its normalized corners: L_α = (d_x L_dy − d_y L_dx)/|d|², L_d = L_c1 − L_c0 + L_c2 − L_c3 with the
-    corners' point interaction rows (`vservo.interaction.point_rows`) at their depths (where their rays
+    corners' point interaction rows (`vservo.vision.interaction.point_rows`) at their depths (where their rays
     meet the tag's plane, from `T_camera_target`, when known; else all at `depth`).  The moments' α row
-    (`vservo.interaction.alpha_row`) is 0/0 for a square."""
-    from vservo.interaction import point_rows
+    (`vservo.vision.interaction.alpha_row`) is 0/0 for a square."""
+    from vservo.vision.interaction import point_rows
     if features.corners is None:
         raise ValueError("tag_alpha_row: the features hold no corners")
     xy = np.asarray(features.corners, float)

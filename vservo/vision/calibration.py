@@ -406,7 +406,7 @@ def identifiability(detections: list[Detection], intr: CameraIntrinsics, rvecs, 
 def plot_camera_calibration(calib: CameraCalibration, detections: list[Detection], path) -> None:
     """PNG: every detected corner over the image area with its residual vector (magnified), and
     the RMS of each view (outliers in red)."""
-    from vservo.plots import plt
+    from vservo.outputs.plots import plt
 
     k = calib.intrinsics
     res = np.concatenate([v.residuals for v in calib.views])
@@ -506,7 +506,7 @@ def calibrate_hand_eye(T_base_flange, T_camera_board, *, method: str = "tsai", n
 def plot_hand_eye(calib: HandEyeCalibration, path) -> None:
     """The per-view consistency residuals (module doc): each view's board pose in the base against
     the mean, translation |t_i − t̄| in mm and rotation angle of R̄ᵀR_i in degrees, side by side."""
-    from vservo.plots import plt
+    from vservo.outputs.plots import plt
 
     fig, axes = plt.subplots(1, 2, figsize=(max(8.0, 0.35 * len(calib.names) + 4), 4.5))
     for ax, values, unit, what in ((axes[0], calib.spread_mm, "mm", "translation"),

@@ -1,6 +1,6 @@
 """Annotated run video: each camera frame with what the servo saw and wanted, written with cv2.VideoWriter.
 
-Per frame (`RunVideo.add(image, record)`, `record` a `vservo.pipeline.IterationRecord` or
+Per frame (`RunVideo.add(image, record)`, `record` a `vservo.loop.pipeline.IterationRecord` or
 anything with `index`, `features`, `error`, `valid`, `reason`):
 
 - the current target contour (green; the outline of the pixels the moments came from: those
@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.features import Features, find_region
+from vservo.vision.features import Features, find_region
 
 logger = logging.getLogger(__name__)
 
