@@ -6,6 +6,11 @@ with `rigmodel.load_arm`), camera intrinsics, frames and the `Camera` interface
 (`rigmodel.camera`), rigid-body transforms and twists (`rigmodel.frames`).
 """
 
+#: The shipped arms' names (`rigmodel.robots.SHIPPED`, stated here so that a parser can name them without loading
+#: a model) and the default arm everywhere: the paper's.
+SHIPPED_ARMS = ("powercube", "panda", "iiwa14", "xarm6")
+DEFAULT_ARM = "powercube"
+
 
 def __getattr__(name: str):
     """`rigmodel.load_arm` and `rigmodel.ArmModel`, imported on first use (not with every rigmodel module)."""

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rigmodel import DEFAULT_ARM
 from rigmodel.arm import ArmModel, from_dh, from_urdf
 from rigmodel.frames import DEFAULT_HAND_EYE
 from rigmodel.kinematics import JointLimits, PowerCube
@@ -102,8 +103,6 @@ SHIPPED: dict[str, ShippedArm] = {
                     max_velocity=_deg([180.0] * 6)),
         (0.0, 6.59, -26.25, 0.0, 19.66, 180.0), 0.05, (0.35, 0.0, 0.0)),
 }
-#: The default arm everywhere.
-DEFAULT_ARM = "powercube"
 
 
 def shipped_urdf(name: str) -> Path | None:

@@ -368,3 +368,9 @@ def test_the_arm_modules_import_neither_package_nor_a_urdf_reader_until_asked():
                                    cwd=Path(__file__).resolve().parent.parent).stdout.splitlines()
     assert not {m for m in after.split() if m.split(".")[0] in ("vservo", "hal", "pinocchio")}
     assert "yourdfpy" not in before.split() and "yourdfpy" not in after.split()  # the DH arm reads no URDF
+
+
+def test_the_light_list_of_shipped_arms_is_the_table():
+    import rigmodel
+    from rigmodel.robots import SHIPPED
+    assert tuple(SHIPPED) == rigmodel.SHIPPED_ARMS and rigmodel.DEFAULT_ARM == "powercube"

@@ -84,3 +84,19 @@ def test_the_servo_command_module_imports_no_loop_at_import_time():
     code = f"import sys, vservo.commands.servo; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_the_robot_is_a_setting_checked_by_loading_it():
+    """robot, base_link, tip_link: recorded, the default the PowerCube (not loaded from any file), another arm
+    loaded when the settings are made; a bad one refused naming the field and why."""
+    from vservo.settings import ServoSettings, SettingsError
+    d = ServoSettings().to_dict()
+    assert (d["robot"], d["base_link"], d["tip_link"]) == ("powercube", None, None)
+    panda = ServoSettings(robot="panda")
+    assert panda.arm().n == 7 and panda.arm().tip_link == "panda_hand"
+    assert (panda.hand_eye_matrix() == panda.arm().hand_eye).all()
+    assert ServoSettings.from_recording(panda.to_dict()).robot == "panda"
+    for bad, words in (({"robot": "nope"}, "neither a shipped arm"), ({"robot": "panda", "tip_link": "zz"}, "'zz'"),
+                       ({"tip_link": ""}, "link name")):
+        with pytest.raises(SettingsError, match=words):
+            ServoSettings(**bad)

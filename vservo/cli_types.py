@@ -354,3 +354,15 @@ def add_target_arguments(group, *, absent: str, default: str | None = None) -> N
     group.add_argument("--tag-size", type=positive_float(10.0, "m"), metavar="M",
                        help="a tag's black square side, m: its pose T_camera_tag (and a servo's desired depth, "
                             "instead of --depth)")
+
+
+def add_robot_arguments(group) -> None:
+    """--robot NAME|FILE.urdf (default powercube, the paper's arm), --base-link and --tip-link (a URDF's chain);
+    the model is loaded and checked where it is used (`ServoSettings.arm`, `rigmodel.load_arm`)."""
+    from rigmodel import DEFAULT_ARM, SHIPPED_ARMS
+
+    group.add_argument("--robot", default=DEFAULT_ARM, metavar="NAME|FILE.urdf",
+                       help=f"the arm: {', '.join(SHIPPED_ARMS)} or a URDF file (default {DEFAULT_ARM})")
+    group.add_argument("--base-link", metavar="LINK", help="the URDF link the arm's chain starts at (default: its root)")
+    group.add_argument("--tip-link", metavar="LINK",
+                       help="the URDF link the camera is mounted on (default: the end of the only serial chain)")

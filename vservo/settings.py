@@ -28,6 +28,9 @@ Everything that defines a servo pipeline besides the camera, s* and the desired 
                                 desired depth
     law          "ibvs"         ibvs: the image law on `features`; pbvs: position-based servoing on the
                                 tag's pose (`vservo.vision.pbvs`; a tag target with `tag_size`)
+    robot        "powercube"    the arm: a shipped name (`rigmodel.robots.SHIPPED`) or a URDF file
+    base_link    None           the URDF link the chain starts at (None: its root; the shipped arm's own)
+    tip_link     None           the URDF link the camera is mounted on (None: the end of the only chain)
 
 `vservo servo`'s flags take their defaults (and their help's "default …") from `DEFAULTS`;
 `vservo.loop.pipeline.build_pipeline` takes a `ServoSettings` (or a dict for `from_dict`); `vservo servo
@@ -115,6 +118,9 @@ class ServoSettings:
     roi: tuple[int, int, int, int] | None = None
     tag_size: float | None = None
     law: str = "ibvs"
+    robot: str = "powercube"
+    base_link: str | None = None
+    tip_link: str | None = None
 
     def __post_init__(self):
         self._check("ServoSettings")
@@ -152,6 +158,22 @@ class ServoSettings:
         if self.is_tag and self.features == "moments":
             refuse("features", "moments: s_x, s_y need an anisotropic target and a tag is a square: use points "
                                "(a tag's default, its 4 corners) or paper")
+        self._check_robot(refuse)
+
+    def _check_robot(self, refuse) -> None:
+        """robot, base_link, tip_link: the model loads (`rigmodel.load_arm`: a shipped name, or a URDF file whose
+        chain has 6 or more revolute joints) — loaded here only for another arm than the default."""
+        if not isinstance(self.robot, str) or not self.robot or "\x00" in self.robot:
+            refuse("robot", f"must be a shipped arm's name or a URDF file, got {_shown(self.robot)}")
+        for name in ("base_link", "tip_link"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, str) or not value):
+                refuse(name, f"must be null or a link name, got {_shown(value)}")
+        if (self.robot, self.base_link, self.tip_link) != ("powercube", None, None):
+            try:
+                self.arm()
+            except (OSError, ValueError) as exc:
+                refuse("robot", f"{_shown(self.robot)}: {exc}")
 
     @property
     def is_tag(self) -> bool:
@@ -230,11 +252,19 @@ class ServoSettings:
         return out
 
     def hand_eye_matrix(self):
-        """T_flange_camera as a 4×4 array: `hand_eye`, or the built-in mount."""
+        """T_tip_camera as a 4×4 array: `hand_eye`, or the arm's built-in mount (`ArmModel.hand_eye`)."""
         import numpy as np
 
-        from rigmodel.frames import DEFAULT_HAND_EYE
-        return DEFAULT_HAND_EYE.copy() if self.hand_eye is None else np.array(self.hand_eye, dtype=float)
+        return self.arm().hand_eye.copy() if self.hand_eye is None else np.array(self.hand_eye, dtype=float)
+
+    def arm(self):
+        """The arm model (`rigmodel.load_arm(robot, base_link, tip_link)`), loaded once per settings object."""
+        cached = self.__dict__.get("_arm")
+        if cached is None:
+            from rigmodel import load_arm
+            cached = load_arm(self.robot, self.base_link, self.tip_link)
+            object.__setattr__(self, "_arm", cached)
+        return cached
 
 
 def _transform(value, where: str, refuse) -> tuple[tuple[float, ...], ...]:
