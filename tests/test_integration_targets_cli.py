@@ -38,9 +38,12 @@ def test_the_exact_render_servoes_the_default_set(capsys):
     assert r["success"] == 2 and r["max_tilt_deg"] < 0.05, r["per_trial"]
 
 
-def test_the_arrow_turns_back_from_a_near_half_turn(capsys):
+@pytest.mark.parametrize("features", ["paper", "moments"])
+def test_the_arrow_turns_back_from_a_near_half_turn(capsys, features):
+    """Rolled up to ±170°: both sets turn back the shorter way and end within 1 mm / 0.5° (the moment set on the
+    arrow's shape moments, `ShapeMoments`, extracted to order 5)."""
     r = servo_json(capsys, "--trials", "2", "--seed", "3", "--scene-target", "arrow", "--start-roll", "170",
-                   "--features", "paper")
+                   "--features", features)
     assert r["success"] == 2, r["per_trial"]
 
 
