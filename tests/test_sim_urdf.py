@@ -1,4 +1,4 @@
-"""The generated URDF against the DH model: pybullet link poses vs PowerCube().fk."""
+"""The generated URDF against the DH model: pybullet link poses vs the PowerCube model's fk."""
 import json
 import xml.etree.ElementTree as ET
 
@@ -8,6 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from hal.sim.scene import SimScene
 from hal.sim.urdf import generate_urdf
+from rigmodel import load_arm
+from rigmodel.arm import from_dh
 from rigmodel.frames import DEFAULT_HAND_EYE
 from rigmodel.kinematics import JointLimits, PowerCube
 from vservo import cli
@@ -43,7 +45,7 @@ def test_urdf_joints_carry_the_dh_limits():
 
 
 def test_flange_and_camera_poses_match_forward_kinematics(scene):
-    arm = PowerCube()
+    arm = load_arm("powercube")
     for q in _random_q(arm, np.random.default_rng(1), 100):
         scene.set_configuration(q)
         T = arm.fk(q)
@@ -53,7 +55,8 @@ def test_flange_and_camera_poses_match_forward_kinematics(scene):
 
 def test_other_dh_offsets_and_hand_eye_are_honoured():
     rng = np.random.default_rng(2)
-    arm = PowerCube(d=(0.3, 0.35, 0.3, 0.2))
+    table = PowerCube(d=(0.3, 0.35, 0.3, 0.2))
+    arm = from_dh(table.d, table.a, table.alpha, limits=JointLimits(), home=load_arm("powercube").home)
     hand_eye = np.eye(4)
     hand_eye[:3, :3] = Rotation.random(random_state=3).as_matrix()
     hand_eye[:3, 3] = (0.01, -0.02, 0.07)

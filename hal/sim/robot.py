@@ -20,7 +20,6 @@ import pybullet as p
 
 from hal.base import JointState, Robot, check_timeout
 from hal.sim.scene import SimScene
-from rigmodel.kinematics import HOME
 
 
 class SimRobot(Robot):
@@ -37,9 +36,9 @@ class SimRobot(Robot):
         self._gains = (float(position_gain), float(velocity_gain))
         self._forces = [p.getJointInfo(scene.robot_id, j, physicsClientId=scene.client)[10]
                         for j in scene.joint_indices]
-        self._qd_cmd = np.zeros(7)
+        self._qd_cmd = np.zeros(self.scene.arm.n)
         self._target = scene.configuration()
-        self._drive(self._target, np.zeros(7), step=False)
+        self._drive(self._target, np.zeros(self.scene.arm.n), step=False)
 
     # ------------------------------------------------------------------ state
     @property
@@ -58,7 +57,7 @@ class SimRobot(Robot):
         q, qd = self.joint_positions(), self.joint_velocities()
         halted = ("halted",) if self.halted else ()
         return [JointState(j + 1, float(q[j]), float(qd[j]), halted + (("moving",) if abs(qd[j]) > 1e-3 else ()))
-                for j in range(7)]
+                for j in range(len(q))]
 
     def step_start(self) -> np.ndarray:
         """A simulated step ramps from the present angles."""
@@ -72,9 +71,10 @@ class SimRobot(Robot):
             s.set_configuration(q_ref)
             return
         kp, kd = self._gains
+        n = len(s.joint_indices)
         p.setJointMotorControlArray(s.robot_id, s.joint_indices, p.POSITION_CONTROL,
                                     targetPositions=list(q_ref), targetVelocities=list(qd_ref),
-                                    forces=self._forces, positionGains=[kp] * 7, velocityGains=[kd] * 7,
+                                    forces=self._forces, positionGains=[kp] * n, velocityGains=[kd] * n,
                                     physicsClientId=s.client)
         if step:
             s.step()
@@ -83,14 +83,14 @@ class SimRobot(Robot):
         """Ramp to q over `duration` s of simulated time (see the module doc)."""
         q0 = self.joint_positions()
         qd = (q - q0) / duration
-        self._qd_cmd = np.zeros(7)
+        self._qd_cmd = np.zeros(self.scene.arm.n)
         self._target = q
         if self.kinematic:
             self.scene.set_configuration(q)
             return
         n = max(1, int(round(duration / self.scene.time_step)))
         for k in range(1, n + 1):
-            self._drive(q0 + (q - q0) * (k / n), qd if k < n else np.zeros(7))
+            self._drive(q0 + (q - q0) * (k / n), qd if k < n else np.zeros(self.scene.arm.n))
 
     def _set_velocities(self, qd: np.ndarray) -> None:
         """Command joint velocities; they act while simulated time passes (`advance`)."""
@@ -120,27 +120,27 @@ class SimRobot(Robot):
             if (np.abs(self.joint_positions() - self._target).max() < 1e-5
                     and np.abs(self.scene.joint_velocities()).max() < 1e-4):
                 return
-            self._drive(self._target, np.zeros(7))
+            self._drive(self._target, np.zeros(self.scene.arm.n))
 
     def _halt(self) -> None:
         """Stop every joint where it is."""
-        self._qd_cmd = np.zeros(7)
+        self._qd_cmd = np.zeros(self.scene.arm.n)
         self._target = self.joint_positions()
-        self._drive(self._target, np.zeros(7), step=False)
+        self._drive(self._target, np.zeros(self.scene.arm.n), step=False)
         if not self.kinematic:
-            for j in self.scene.joint_indices:  # kill the residual motion at once
-                p.resetJointState(self.scene.robot_id, j, float(self._target[j]), 0.0,
+            for j, angle in zip(self.scene.joint_indices, self._target, strict=True):  # kill the residual motion
+                p.resetJointState(self.scene.robot_id, j, float(angle), 0.0,
                                   physicsClientId=self.scene.client)
 
     def _reset(self) -> None:
         """Nothing to clear; the joint reference is taken afresh (the scene may have been set meanwhile)."""
-        self._qd_cmd = np.zeros(7)
+        self._qd_cmd = np.zeros(self.scene.arm.n)
         self._target = self.joint_positions()
-        self._drive(self._target, np.zeros(7), step=False)
+        self._drive(self._target, np.zeros(self.scene.arm.n), step=False)
 
     def _home(self) -> None:
-        """Move to `HOME` at 80 % of the velocity limit and wait until settled."""
-        self.point_move(HOME, speed=0.8)
+        """Move to the arm's home (`ArmModel.home`) at 80 % of the velocity limit and wait until settled."""
+        self.point_move(self.scene.arm.home, speed=0.8)
 
     def _close(self) -> None:
         self.scene.close()

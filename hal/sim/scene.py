@@ -1,6 +1,14 @@
-"""pybullet scene of the eye-in-hand set-up: the PowerCube arm, a table, a planar target.
+"""pybullet scene of the eye-in-hand set-up: an arm (`rigmodel.arm.ArmModel`), a table, a planar target.
 
-Frames: the pybullet world is the arm's base frame.  `T_a_b` is the pose of b in a.
+The arm: the PowerCube's URDF is generated from its DH model (`hal.sim.urdf`); an arm stated by a
+URDF (the shipped panda, iiwa14, xarm6, or a user's file) is loaded from that file, its meshes found
+relative to the file's folder (pybullet's search path), so a link's mesh shows where the file has
+one.  The model's joints are pybullet's joints of the same names (`arm.joint_names`), other joints
+(a gripper's fingers) are left at their rest; the camera is mounted on `arm.tip_link`'s link frame
+(pybullet's URDF link frame, not its centre of mass) by the hand–eye transform T_tip_camera.
+
+Frames: the pybullet world is the arm's base frame (`arm.base_link`: when it is not the URDF's root,
+the body is placed so that it is).  `T_a_b` is the pose of b in a.
 The target frame sits at the centre of the target's top face (the target plane), z
 along its normal (up, towards the camera), x along the first side of `target_size`.
 
@@ -75,10 +83,14 @@ driven by one seeded generator.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 import os
+import sys
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -88,17 +100,18 @@ from scipy.spatial.transform import Rotation
 from hal.sim import clutter as _clutter
 from hal.sim.coverage import polygon_coverage
 from hal.sim.shapes import QUIET_MODULES, TargetLook, parse_scene_target
-from hal.sim.urdf import CAMERA_LINK, FLANGE_LINK, generate_urdf
+from hal.sim.urdf import BASE_LINK, CAMERA_LINK, FLANGE_LINK, JOINT_NAMES, LINK_NAMES, generate_urdf
+from rigmodel.arm import ArmModel
 from rigmodel.camera import CameraIntrinsics
-from rigmodel.frames import DEFAULT_HAND_EYE, check_transform
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel.frames import check_transform
+from rigmodel.robots import CAMERA_HEIGHT, load_arm
 
 #: 320×240 camera; the default 6 cm × 4 cm target seen from 10 cm spans 150 × 100 px.
 DEFAULT_INTRINSICS = CameraIntrinsics(fx=250.0, fy=250.0, cx=159.5, cy=119.5, width=320, height=240)
 
-#: Target on the table under the camera at HOME: centre (0.45, 0, 0), long side along base y,
-#: so that `camera_pose_above_target(0.10, 0.0)` is the camera pose at `HOME` (to 0.02 mm:
-#: HOME is given to 0.01°).
+#: The PowerCube's target (its `ArmModel.target_pose`), on the table under the camera at home: centre
+#: (0.45, 0, 0), long side along base y, so that `camera_pose_above_target(0.10, 0.0)` is the camera
+#: pose at home (to 0.02 mm: home is given to 0.01°).  Every arm's scene puts the target at its model's.
 DEFAULT_TARGET_POSE = np.array([
     [0.0, -1.0, 0.0, 0.45],
     [1.0, 0.0, 0.0, 0.0],
@@ -209,6 +222,22 @@ class _Distortion:
         return cv2.remap(canvas_image, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+@contextmanager
+def _stdout_to_stderr():
+    """File descriptor 1 sent to 2 meanwhile (C stdio flushed at both ends): what pybullet prints while it
+    loads a file stays out of the standard output, which `--json` keeps for its object."""
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        libc.fflush(None)
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _pose(position, quaternion) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = np.reshape(p.getMatrixFromQuaternion(quaternion), (3, 3))
@@ -224,9 +253,11 @@ def _quaternion(R: np.ndarray) -> list[float]:
 class SimScene:
     """A pybullet client holding the arm, a table, the target and optional distractors.
 
-    DIRECT (headless) by default; `gui=True` opens the pybullet window.  The arm is
-    loaded from `generate_urdf(arm, hand_eye)`, base fixed at the world origin, and
-    put in configuration `q0` (default `HOME`).  The table top is at z = −TARGET_THICKNESS
+    DIRECT (headless) by default; `gui=True` opens the pybullet window.  The arm (default
+    `load_arm("powercube")`) is loaded as the module doc says, base fixed at the world origin, the
+    camera mounted by `hand_eye` (default the model's, `arm.hand_eye`), and put in configuration `q0`
+    (default `arm.home`).  The target is at `target_pose` (default the model's `arm.target_pose`; for a
+    model that states none, `CAMERA_HEIGHT` in front of the camera at home, facing it).  The table top is at z = −TARGET_THICKNESS
     so the default target plane is z = 0; the table collides but is drawn only if
     `table_color` is given (otherwise it is the white background, see the module doc).
     `distractors` boxes of random size and colour are strewn on the table (seeded) 10–25 cm
@@ -235,10 +266,10 @@ class SimScene:
     """
 
     def __init__(self, intrinsics: CameraIntrinsics = DEFAULT_INTRINSICS, *, gui: bool = False,
-                 arm: PowerCube | None = None, hand_eye=DEFAULT_HAND_EYE,
+                 arm: ArmModel | None = None, hand_eye=None,
                  target_size=(0.06, 0.04), target_pose=None, target_color=(0.05, 0.05, 0.05),
                  table_color=None, effects: ImageEffects | None = None, distractors: int = 0,
-                 seed: int = 0, q0=HOME, near: float = 0.01, far: float = 3.0,
+                 seed: int = 0, q0=None, near: float = 0.01, far: float = 3.0,
                  light_direction=(0.3, 0.2, 1.0), time_step: float = 1.0 / 240.0, gravity: bool = True,
                  distortion=(), board_image: np.ndarray | None = None, board_size=None, board_pose=None,
                  supersample: int = 1, scene_target: str = "rectangle", tag_size: float = 0.05,
@@ -253,8 +284,9 @@ class SimScene:
                       "board_pose": board_pose, "supersample": supersample, "scene_target": scene_target,
                       "tag_size": tag_size, "exact_target": exact_target, "clutter": clutter}
         self._on_close: list = []
-        self.arm = arm or PowerCube()
-        self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
+        self.arm = arm or load_arm("powercube")
+        self.hand_eye = check_transform(self.arm.hand_eye if hand_eye is None else hand_eye,
+                                        "hand-eye transform T_flange_camera")
         self.intrinsics = _check_intrinsics(intrinsics)
         self.true_intrinsics = replace(self.intrinsics, dist=tuple(distortion))
         self._distortion = _Distortion(self.true_intrinsics) if self.true_intrinsics.dist else None
@@ -297,7 +329,7 @@ class SimScene:
             self.board_id = None
             if board_image is not None:
                 self._board(board_image, board_size, board_pose)
-            self.set_configuration(q0)
+            self.set_configuration(self.arm.home if q0 is None else q0)
         except Exception:
             self.close()
             raise
@@ -307,28 +339,70 @@ class SimScene:
         c = self.client
         p.setTimeStep(self.time_step, physicsClientId=c)
         p.setGravity(0.0, 0.0, -9.81 if gravity else 0.0, physicsClientId=c)
-        fd, path = tempfile.mkstemp(suffix=".urdf", prefix="vservo-powercube-")
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(generate_urdf(self.arm, self.hand_eye))
-            self.robot_id = p.loadURDF(path, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
-        finally:
-            os.unlink(path)
-        self.joint_indices = list(range(7))
+        self.robot_id = self._load_arm()
+        self._map_arm()
         half = np.array(TABLE_SIZE) / 2
         self.table_id = self._static_box(half, (0.4, 0.0, -TARGET_THICKNESS - half[2]), (0, 0, 0, 1), table_color)
-        for link in (-1, 0):  # the base and the first module stand on the table: no contact there
+        for link in (-1, self._base_index, self.joint_indices[0]):  # the base and the first link stand on the table
             p.setCollisionFilterPair(self.robot_id, self.table_id, link, -1, 0, physicsClientId=c)
         half_t = (self.target_size[0] / 2, self.target_size[1] / 2, TARGET_THICKNESS / 2)
         if self.look.spec == "rectangle":
             self.target_id = self._static_box(half_t, (0, 0, 0), (0, 0, 0, 1), target_color)
         else:
             self.target_id = self._target_mesh(half_t, target_color)
-        self.set_target_pose(DEFAULT_TARGET_POSE if target_pose is None else target_pose)
+        self.set_target_pose(self._default_target() if target_pose is None else target_pose)
         layout = np.random.default_rng((seed, 1))  # its own stream: image noise does not depend on it
         self.distractor_ids = [self._distractor(layout) for _ in range(distractors)]
         if self.clutter:
             self._build_clutter(np.random.default_rng((seed, 2)))
+
+    def _load_arm(self) -> int:
+        """The pybullet body of the arm: its URDF file, with that file's folder on the search path (meshes
+        named relative to it, `package://` ones too), or the PowerCube's generated URDF."""
+        flags, c = p.URDF_USE_INERTIA_FROM_FILE, self.client
+        if self.arm.urdf_path is not None:
+            path = Path(self.arm.urdf_path).resolve()
+            p.setAdditionalSearchPath(str(path.parent), physicsClientId=c)
+            with _stdout_to_stderr():  # the loader's warnings (e.g. an inertia it rejects) are printf'ed
+                return p.loadURDF(str(path), useFixedBase=True, flags=flags, physicsClientId=c)
+        fd, path = tempfile.mkstemp(suffix=".urdf", prefix="vservo-powercube-")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(generate_urdf(self.arm, self.hand_eye))
+            return p.loadURDF(path, useFixedBase=True, flags=flags, physicsClientId=c)
+        finally:
+            os.unlink(path)
+
+    def _map_arm(self) -> None:
+        """`joint_indices`: pybullet's joint of each model joint (by name; the generated URDF's names for a DH
+        model); `_tip_index`, `_base_index`: the links of the tip and the base (−1 for the root); the camera:
+        the generated URDF's camera link, else the tip link and the hand–eye mount (`_camera`: link, T); the
+        body moved so that the base link's frame is the world's."""
+        c, body, arm = self.client, self.robot_id, self.arm
+        names, tip, base = ((arm.joint_names, arm.tip_link, arm.base_link) if arm.urdf_path is not None
+                            else (JOINT_NAMES, LINK_NAMES[FLANGE_LINK], BASE_LINK))
+        info = [p.getJointInfo(body, j, physicsClientId=c) for j in range(p.getNumJoints(body, physicsClientId=c))]
+        joints = {i[1].decode(): i[0] for i in info}
+        links = {i[12].decode(): i[0] for i in info}
+        links[p.getBodyInfo(body, physicsClientId=c)[0].decode()] = -1
+        missing = [name for name in (*names, tip, base) if name not in (links if name in (tip, base) else joints)]
+        if missing:
+            raise ValueError(f"simulator: arm {arm.name!r}: pybullet's model has no {', '.join(missing)}")
+        self.joint_indices = [joints[name] for name in names]
+        self._tip_index, self._base_index = links[tip], links[base]
+        self._camera = (self._tip_index, self.hand_eye) if arm.urdf_path is not None else (CAMERA_LINK, np.eye(4))
+        if self._base_index >= 0:
+            T_world_root = _pose(*p.getBasePositionAndOrientation(body, physicsClientId=c))
+            T = np.linalg.solve(self._link_pose(self._base_index), T_world_root)
+            p.resetBasePositionAndOrientation(body, T[:3, 3].tolist(), _quaternion(T[:3, :3]), physicsClientId=c)
+
+    def _default_target(self) -> np.ndarray:
+        """The model's target pose, or (none stated) `CAMERA_HEIGHT` in front of the camera at home, facing it."""
+        if self.arm.target_pose is not None:
+            return self.arm.target_pose
+        ahead = np.diag([1.0, -1.0, -1.0, 1.0])
+        ahead[2, 3] = CAMERA_HEIGHT
+        return self.arm.fk(self.arm.home) @ self.hand_eye @ ahead
 
     def _flat_mesh(self, outline: np.ndarray, z: float, rgba, uvs=None) -> int:
         """A visual-only convex polygon (target-frame outline (N, 2), counter-clockwise) at height z of the
@@ -447,7 +521,7 @@ class SimScene:
 
     # ----------------------------------------------------------------- the arm
     def configuration(self) -> np.ndarray:
-        """Joint angles (7,), rad."""
+        """Joint angles (n,), rad, in the model's order."""
         states = p.getJointStates(self.robot_id, self.joint_indices, physicsClientId=self.client)
         return np.array([s[0] for s in states])
 
@@ -456,10 +530,10 @@ class SimScene:
         return np.array([s[1] for s in states])
 
     def set_configuration(self, q) -> None:
-        """Kinematic reset of the 7 joints to q (zero velocity); ValueError if q is outside the limits."""
+        """Kinematic reset of the arm's n joints to q (zero velocity); ValueError if q is outside the limits."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (7,) or not np.all(np.isfinite(q)):
-            raise ValueError(f"configuration must be 7 finite angles, got {q}")
+        if q.shape != (self.arm.n,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"configuration must be {self.arm.n} finite angles, got {q}")
         bad = np.flatnonzero(self.arm.limits.violations(q))
         if bad.size:
             j = bad[0]
@@ -478,12 +552,14 @@ class SimScene:
         return _pose(s[4], s[5])  # URDF link frame, not the inertial frame
 
     def flange_pose(self) -> np.ndarray:
-        """T_base_flange (4×4) as simulated."""
-        return self._link_pose(FLANGE_LINK)
+        """T_base_tip (4×4) as simulated: the link frame of `arm.tip_link` (the PowerCube's flange)."""
+        return self._link_pose(self._tip_index)
 
     def camera_pose(self) -> np.ndarray:
-        """T_base_camera (4×4) as simulated (OpenCV camera axes)."""
-        return self._link_pose(CAMERA_LINK)
+        """T_base_camera = T_base_tip · T_tip_camera (4×4) as simulated (OpenCV camera axes): the pose of the
+        generated URDF's camera link, or of an arm's tip link times the mount."""
+        link, mount = self._camera
+        return self._link_pose(link) @ mount
 
     # ---------------------------------------------------------------- the target
     def target_pose(self) -> np.ndarray:
@@ -560,10 +636,10 @@ class SimScene:
         return T
 
     # ------------------------------------------------------------------ inverse kinematics
-    def configuration_for_camera_pose(self, T_base_camera, q_seed=HOME, tol: float = 1e-9,
+    def configuration_for_camera_pose(self, T_base_camera, q_seed=None, tol: float = 1e-9,
                                       max_iter: int = 300, damping: float = 1e-3) -> np.ndarray:
-        """Joint angles (7,) putting the camera at T_base_camera (full 6-DOF pose, roll by θ7):
-        `PowerCube.inverse_kinematics` of the flange pose T_base_camera · T_flange_camera⁻¹.
+        """Joint angles (n,) putting the camera at T_base_camera (full 6-DOF pose), from q_seed (default
+        `arm.home`): `ArmModel.inverse_kinematics` of the tip pose T_base_camera · T_tip_camera⁻¹.
         Raises ValueError if the pose is not reached to `tol` (m and rad) within the limits."""
         T_c = check_transform(T_base_camera, "camera pose")
         try:

@@ -7,6 +7,9 @@ per camera axis, ±`--start-roll` about the optical axis, tilted up to `--start-
 robot is the simulator itself (`--backend sim`) or a CAN chain (`--backend powercube|cia402`)
 driven to each start and then servoed, the simulated camera rendering the chain's joint
 angles (hardware in the loop; `--interface virtual` starts an emulated chain in-process).
+The arm is `--robot NAME|FILE.urdf` (`--base-link`, `--tip-link`; default the PowerCube): the
+simulator loads its URDF, mounts the camera on its tip by its hand–eye transform and puts the target
+where the model says, the starts drawn around the desired pose above it (reached from the arm's home).
 
     success ⇔ features converged and the camera within 1 mm and 0.5° of the desired pose
 
@@ -65,7 +68,9 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from rigmodel import DEFAULT_ARM
 from vservo.cli import add_json_flag
+from vservo.cli_types import add_robot_arguments as add_arm_arguments
 from vservo.cli_types import add_target_arguments as _target_arguments
 from vservo.cli_types import finite_float, output_folder, output_path, seed
 from vservo.commands.rig_options import add_robot_arguments, check_robot_arguments
@@ -98,7 +103,8 @@ START_FIELDS = {"start_offset": "offset", "start_roll": "roll_deg", "start_tilt"
 #: The flag of each `ServoSettings` field the command sets.
 SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "critic": "--critic", "task": "--task",
                   "features": "--features", "hand_eye": "--hand-eye", "target": "--target", "roi": "--roi",
-                  "tag_size": "--tag-size", "law": "--law"}
+                  "tag_size": "--tag-size", "law": "--law", "robot": "--robot", "base_link": "--base-link",
+                  "tip_link": "--tip-link"}
 #: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_integration_targets_cli.py checks).
 SCENE_TARGETS = ("rectangle", "arrow")
 RENDERS_HELP = {"exact": "the target drawn at exact pixel coverage over an unsupersampled render of the rest "
@@ -112,7 +118,7 @@ LAWS_HELP = {"ibvs": "the image law on --features", "pbvs": "position-based, on 
 FEATURES_HELP = {"moments": "Tahri & Chaumette's 6-DOF set, the simulator then renders anti-aliased",
                  "paper": "x_g, y_g, a, α: the paper's 4-DOF law, without ω_x, ω_y",
                  "points": "the 4 corners, IBVS"}
-TASKS_HELP = {"pose": "the camera twist as a 6-D step on all 7 joints: a 6-DOF feature set servoes the tilt "
+TASKS_HELP = {"pose": "the camera twist as a 6-D step on all the arm's joints: a 6-DOF feature set servoes the tilt "
                       "away, with --features paper the tilt of the start is held",
               "position": "the paper's 3-D step + tool roll, --features paper only"}
 #: Integer and real options with their accepted ranges: [low, high] for integers, (low, high] for reals.
@@ -127,6 +133,7 @@ def _choices_help(texts: dict, default: str) -> str:
 def register(sub):
     p = sub.add_parser("servo", help="closed-loop eye-in-hand servoing (simulator trials or a live camera)")
     add_robot_arguments(p)
+    add_arm_arguments(p.add_argument_group("arm"))
     c = p.add_argument_group("camera and target")
     c.add_argument("--camera", default="sim", metavar="sim|INDEX|PATH|URL",
                    help="sim (default: the simulator's camera, random-start trials), or a live source: "
@@ -286,7 +293,8 @@ def servo_settings(args, hand_eye) -> ServoSettings:
     try:
         settings = dataclasses.replace(DEFAULTS, gain=args.gain, dt=args.dt, resolver=args.resolver, task=args.task,
                                        features=args.features, critic=critic, hand_eye=hand_eye,
-                                       target=run_target(args), roi=args.roi, tag_size=args.tag_size, law=args.law)
+                                       target=run_target(args), roi=args.roi, tag_size=args.tag_size, law=args.law,
+                                       robot=args.robot, base_link=args.base_link, tip_link=args.tip_link)
     except SettingsError as exc:
         raise ValueError(f"{SETTINGS_FLAGS.get(exc.field, exc.field)} {exc.problem}") from None
     if settings.resolver == "critic":
@@ -346,7 +354,7 @@ def summarize(args, trials: list[dict], results: list) -> dict:
     col = lambda k: np.array([t[k] for t in trials], float)  # noqa: E731
     loop_time = sum(r.loop_time for r in results)
     n_iter = sum(r.iterations for r in results)
-    out = {"backend": args.backend, "camera": args.camera, "resolver": args.resolver, "task": args.task,
+    out = {"backend": args.backend, "robot": args.robot, "camera": args.camera, "resolver": args.resolver, "task": args.task,
            "features": args.features, "target": run_target(args), "law": args.law, "scenario": args.scenario,
            "seed": args.seed, "dry_run": args.dry_run,
            "trials": len(trials),
@@ -373,7 +381,8 @@ def summarize(args, trials: list[dict], results: list) -> dict:
 def render_text(s: dict) -> str:
     target = "" if s.get("target") is None else f"target {s['target']}, "
     law = "" if s.get("law", "ibvs") == "ibvs" else f"law {s['law']}, "
-    head = (f"vservo servo --backend {s['backend']} --camera {s['camera']} ({target}{law}features {s['features']}, "
+    robot = "" if s.get("robot", DEFAULT_ARM) == DEFAULT_ARM else f" --robot {s['robot']}"
+    head = (f"vservo servo --backend {s['backend']}{robot} --camera {s['camera']} ({target}{law}features {s['features']}, "
             f"resolver "
             f"{s['resolver']}, scenario {s['scenario']}, seed {s['seed']}{', DRY RUN' if s['dry_run'] else ''})")
     lines = [head]
@@ -532,23 +541,22 @@ class Session:
     # -------------------------------------------------------------- one live servo
     def run_live(self) -> None:
         from hal import open_camera
-        from rigmodel.kinematics import HOME
         from vservo.commands import rig
         from vservo.loop.pipeline import build_pipeline
         from vservo.outputs.safe_io import read_image
         args = self.args
-        hand_eye = self.hand_eye
         desired_image = read_image(args.desired, what="--desired")
         intr = _intrinsics_arg(args.intrinsics, desired_image.shape[1], desired_image.shape[0])
         pipeline = build_pipeline(self.settings, intr, args.depth, desired_image=desired_image)
+        arm = self.settings.arm()
         with contextlib.ExitStack() as stack:
             if args.backend == "sim":
                 from hal import open_robot
-                robot = open_robot("sim", kinematic=args.kinematic, gui=args.gui, intrinsics=intr,
-                                   **({"hand_eye": hand_eye} if hand_eye is not None else {}))
+                robot = open_robot("sim", kinematic=args.kinematic, gui=args.gui, intrinsics=intr, arm=arm,
+                                   hand_eye=self.settings.hand_eye_matrix())
                 stack.callback(robot.close)
             else:
-                robot = stack.enter_context(rig.bus_robot(args, HOME))  # an emulated chain starts at HOME
+                robot = stack.enter_context(rig.bus_robot(args, arm.home))  # an emulated chain starts at home
             camera = open_camera(args.camera, intrinsics=intr, timeout=args.camera_timeout)
             stack.callback(camera.close)
             pipeline.step(desired_image, robot.feedback_positions())  # compiles the resolver before timing
@@ -601,10 +609,9 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
     from vservo.loop.pipeline import build_pipeline
     starts = StartDistribution(**{field: getattr(args, name) for name, field in START_FIELDS.items()
                                   if getattr(args, name) is not None})  # the others at their defaults
-    hand_eye = None if settings.hand_eye is None else settings.hand_eye_matrix()
-    # the simulated camera is the one described (a perfect calibration): its pinhole and its lens
+    # the simulated camera is the one described (a perfect calibration): its pinhole and its lens, on the arm's mount
     scene_kw = {"seed": args.seed, "gui": args.gui, "intrinsics": dataclasses.replace(intr, dist=()),
-                "distortion": intr.dist, **({"hand_eye": hand_eye} if hand_eye is not None else {}),
+                "distortion": intr.dist, "arm": settings.arm(), "hand_eye": settings.hand_eye_matrix(),
                 **_scene_look(args, settings)}
     scene = SimScene(**scene_kw)
     stack.callback(scene.close)

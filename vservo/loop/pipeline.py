@@ -26,7 +26,7 @@ Feature sets (`vservo.vision.visual_features`): "moments" (default, Tahri & Chau
 come from the law and the camera's tilt is servoed away; they need the pose task (the
 position task cannot execute ω_x, ω_y).  "paper" ([x_g, y_g, a, α], the paper's 4-DOF law)
 has ω_x = ω_y = 0 in v_c.  With the pose task that zero is a command: the resolver (the
-pose-task critic, on all 7 joints with the 6×7 Jacobian) is asked for no tilt, and, for this
+pose-task critic, on all n joints with the 6×n Jacobian) is asked for no tilt, and, for this
 set only, a tilt hold keeps the optical axis where it was at the start of the run:
 φ_tilt = angle·(z × z_ref)/|z × z_ref| is the rotation taking the current flange axis z back
 to z_ref (FK of the first q), removed at the servo's rotational rate K_ωz·dt.  Without the
@@ -58,8 +58,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from rigmodel.frames import DEFAULT_HAND_EYE, adjoint, check_transform, flange_twist_to_base
-from rigmodel.kinematics import PowerCube
+from rigmodel.frames import adjoint, check_transform, flange_twist_to_base
+from rigmodel.robots import load_arm
 from vservo.resolution.resolver import make_resolver
 from vservo.settings import DEFAULTS, RECORDED_FEATURES, TASKS, ServoSettings
 from vservo.vision.control import ServoLaw, VisualServoLaw
@@ -67,6 +67,7 @@ from vservo.vision.features import AlphaTracker, Features, extract_features
 from vservo.vision.visual_features import EXTRACTION
 
 if TYPE_CHECKING:
+    from rigmodel.arm import ArmModel
     from vservo.vision.targets import Target
 
 logger = logging.getLogger(__name__)
@@ -95,10 +96,10 @@ class IterationRecord:
     saturated: bool
     feature_error: np.ndarray | None = None  # the feature set's e = s − s*, NaN when lost
     ambiguous: bool = False               # the run's start was a near half turn (visual_features)
-    q: np.ndarray | None = None           # joint angles the step was resolved at (7,)
+    q: np.ndarray | None = None           # joint angles the step was resolved at (n,)
     twist_base: np.ndarray | None = None  # flange twist in the base frame (6,)
     step: np.ndarray | None = None        # resolver input: (6,) pose task, (4,) position task
-    dq: np.ndarray | None = None          # joint step (7,)
+    dq: np.ndarray | None = None          # joint step (n,)
     q_target: np.ndarray | None = None    # q + dq
     violations: int = 0                   # joints the resolver clamped at a limit
     timings: dict[str, float] = field(default_factory=dict)  # stage → seconds
@@ -119,18 +120,22 @@ class _TurnTracker:
 
 
 class ServoPipeline:
-    """image (+ q) → features → v_c → base twist → resolver step → q target (module docstring)."""
+    """image (+ q) → features → v_c → base twist → resolver step → q target (module docstring).
+
+    `arm` (default: the resolver's, else `load_arm("powercube")`) gives the flange (tip) pose of q, its n
+    joints and, through the resolver, their limits; `hand_eye` (default the arm's mount) T_tip_camera."""
 
     def __init__(self, law: ServoLaw, intrinsics: CameraIntrinsics, resolver=None, *, dt: float = DEFAULTS.dt,
-                 hand_eye=DEFAULT_HAND_EYE, arm: PowerCube | None = None, polarity: str = DEFAULTS.polarity,
+                 hand_eye=None, arm: ArmModel | None = None, polarity: str = DEFAULTS.polarity,
                  task: str = DEFAULTS.task, target: Target | None = None):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"control period dt must be a positive number of seconds, got {dt}")
         self.law, self.intrinsics, self.resolver = law, intrinsics, resolver
         self.dt = float(dt)
-        self.hand_eye = check_transform(hand_eye, "hand-eye transform T_flange_camera")
+        self.arm = arm or (resolver.arm if resolver is not None else load_arm("powercube"))
+        self.hand_eye = check_transform(self.arm.hand_eye if hand_eye is None else hand_eye,
+                                        "hand-eye transform T_flange_camera")
         self._flange_from_camera = adjoint(self.hand_eye)  # Ad(T_flange_camera), constant
-        self.arm = arm or (resolver.arm if resolver is not None else PowerCube())
         self.polarity = polarity
         self.target = target
         self.desired_roi = None  # where s* was acquired in the desired image, when not the whole of it
@@ -168,7 +173,7 @@ class ServoPipeline:
         return math.atan2(sin, float(axis @ self._axis_reference)) / sin * cross
 
     def step(self, image, q=None) -> IterationRecord:
-        """One iteration on `image`; with q (7,) and a resolver, also the base twist and joint step."""
+        """One iteration on `image`; with q (n,) and a resolver, also the base twist and joint step."""
         t0 = time.perf_counter()
         if self.target is None:
             f = extract_features(image, self.intrinsics, polarity=self.polarity, order=self.law.order, corners=True,
@@ -194,8 +199,9 @@ class ServoPipeline:
             self._warned = True
         if q is not None:
             rec.q = np.array(q, dtype=float)
-            if rec.q.shape != (7,):
-                raise ValueError(f"joint positions must have 7 entries, got shape {rec.q.shape}")
+            if rec.q.shape != (self.arm.n,):
+                raise ValueError(f"joint positions must have {self.arm.n} entries (arm {self.arm.name!r}), "
+                                 f"got shape {rec.q.shape}")
             v_f = self._flange_from_camera @ out.v_c      # = camera_twist_to_flange(v_c, hand_eye)
             T_base_flange = self.arm.fk(rec.q)
             rec.twist_base = flange_twist_to_base(v_f, T_base_flange)
@@ -217,7 +223,7 @@ class ServoPipeline:
 
 def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsics, depth: float, *,
                    desired_image=None, desired_features: Features | None = None,
-                   arm: PowerCube | None = None, desired_roi=None) -> ServoPipeline:
+                   desired_roi=None) -> ServoPipeline:
     """The pipeline described by `settings` (a `ServoSettings`, or a dict of its fields for
     `ServoSettings.from_dict`: missing ones take the defaults, unknown ones are refused), its s* from
     `desired_features` or the features of `desired_image`, taken at depth Z* = `depth`.
@@ -230,7 +236,9 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
     depth at the desired pose, T_cd_o[2, 3], not `depth`.  The law (`settings.law`): "ibvs", the image law
     on `settings.features` (`VisualServoLaw`); "pbvs", `PoseServoLaw.from_features(s*)` on the tag's pose.
 
-    The same settings rebuild the same pipeline: `vservo servo --record` stores them in the
+    The arm is the settings' (`ServoSettings.arm()`: --robot, --base-link, --tip-link), handed to the
+    resolver and the pipeline; the camera mount is `settings.hand_eye_matrix()` (the arm's unless given).
+    The same settings rebuild the same pipeline: `vservo servo --record` stores them (the robot too) in the
     sequence and `vservo replay` rebuilds from them (through `recorded_settings`)."""
     cfg = settings if isinstance(settings, ServoSettings) else ServoSettings.from_dict(settings)
     weights = EXTRACTION[cfg.features]["weights"]
@@ -263,8 +271,9 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
                              max_linear=cfg.max_linear, max_angular=cfg.max_angular, feature_set=cfg.features)
     target = None if cfg.target is None else parse_target(cfg.target, roi=cfg.roi, tag_size=cfg.tag_size,
                                                           reference=desired_features)
+    arm = cfg.arm()
     resolver = make_resolver(cfg.resolver, critic_path=cfg.critic, arm=arm, task=cfg.task)
-    pipeline = ServoPipeline(law, intrinsics, resolver, dt=cfg.dt, hand_eye=cfg.hand_eye_matrix(),
+    pipeline = ServoPipeline(law, intrinsics, resolver, dt=cfg.dt, hand_eye=cfg.hand_eye_matrix(), arm=arm,
                              polarity=cfg.polarity, task=cfg.task, target=target)
     pipeline.desired_roi = None if desired_roi is None or cfg.target is None else tuple(desired_roi)
     return pipeline

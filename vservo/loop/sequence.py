@@ -6,13 +6,15 @@ A sequence is a directory with PNG frames and `sequence.json`:
      "intrinsics": {"fx", "fy", "cx", "cy", "width", "height"[, "dist"]},
      "depth": Z* (m, > 0),
      "desired": {"image": "desired.png"} or {"features": {"xg", "yg", "a", "alpha"}},
-     "frames": [{"file": "frame_0000.png", "t": 0.0, "q": [7 angles, optional]}, ...]}
+     "frames": [{"file": "frame_0000.png", "t": 0.0, "q": [n angles, optional]}, ...]}
 
 More fields may be present (`vservo servo --record` adds "servo": the loop settings, and
 per frame "v_c", "dq", "valid": the commands issued live); they are kept in `meta` /
-`FrameInfo.extra`, the recorded commands checked (v_c: 6 finite numbers, dq: null or 7, and only
-on a frame that has q; valid: true or false).  Frames load as uint8 arrays in the project's one colour convention:
-grey (H, W) for 1-channel PNGs, BGR (H, W, 3) otherwise (OpenCV's order, as cameras give it).
+`FrameInfo.extra`, the recorded commands checked (v_c: 6 finite numbers, dq: null or n, and only
+on a frame that has q; valid: true or false).  n is the number of joints of the arm the "servo" settings
+record (`robot`, `base_link`, `tip_link`; a sequence that records none was made on the PowerCube).
+Frames load as uint8 arrays in the project's one colour convention: grey (H, W) for 1-channel PNGs,
+BGR (H, W, 3) otherwise (OpenCV's order, as cameras give it).
 
 Validation is strict (`read_sequence`) and defensive (`vservo.outputs.safe_io`): the index is at most
 `MAX_INDEX_BYTES` and `MAX_JSON_DEPTH` deep, lists at most `MAX_FRAMES` frames; every
@@ -60,8 +62,8 @@ MAX_FRAMES = 1_000_000
 _PNG = ("PNG",)
 #: The name a critic from outside the folder is recorded under (`SequenceWriter`).
 RECORDED_CRITIC = "recorded_critic.npz"
-#: Per-frame recorded commands: field → entries (`_recorded_command`).
-COMMAND_SIZES = {"v_c": 6, "dq": 7}
+#: Per-frame recorded commands: field → entries (`_recorded_command`), "joints" standing for the arm's n.
+COMMAND_SIZES = {"v_c": 6, "dq": "joints"}
 
 
 
@@ -198,19 +200,19 @@ def save_png(file: Path, image: np.ndarray) -> None:
         raise OSError(f"{file}: could not write the PNG")
 
 
-def _q(value, index: Path, name: str) -> np.ndarray:
-    if not isinstance(value, list) or len(value) != 7:
-        raise ValueError(f"{_where(index, name)} must be a list of 7 joint angles, got {value!r}")
+def _q(value, index: Path, name: str, joints: int) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != joints:
+        raise ValueError(f"{_where(index, name)} must be a list of {joints} joint angles, got {value!r}")
     return np.array([_number(v, index, f"{name}[{j}]") for j, v in enumerate(value)])
 
 
-def _recorded_command(fr: dict, name: str, index: Path, where: str) -> None:
-    """A frame's recorded command `name` (COMMAND_SIZES): a list of that many finite numbers; dq may
-    be null, and a dq list needs the frame's q (the step is resolved at it)."""
+def _recorded_command(fr: dict, name: str, index: Path, where: str, joints: int) -> None:
+    """A frame's recorded command `name` (COMMAND_SIZES, `joints` entries for dq): a list of that many finite
+    numbers; dq may be null, and a dq list needs the frame's q (the step is resolved at it)."""
     value = fr[name]
     if name == "dq" and value is None:
         return
-    size = COMMAND_SIZES[name]
+    size = joints if COMMAND_SIZES[name] == "joints" else COMMAND_SIZES[name]
     if not isinstance(value, list) or len(value) != size:
         kind = f"null or a list of {size} numbers" if name == "dq" else f"a list of {size} numbers"
         raise ValueError(f"{_where(index, f'{where}.{name}')} must be {kind}, got {value!r}")
@@ -221,11 +223,11 @@ def _recorded_command(fr: dict, name: str, index: Path, where: str) -> None:
                          "resolved at)")
 
 
-def _frame_extra(fr: dict, index: Path, where: str) -> dict:
+def _frame_extra(fr: dict, index: Path, where: str, joints: int) -> dict:
     """The frame's fields beyond file, t and q, the recorded commands and validity checked."""
     for name in COMMAND_SIZES:
         if name in fr:
-            _recorded_command(fr, name, index, where)
+            _recorded_command(fr, name, index, where, joints)
     if "valid" in fr and not isinstance(fr["valid"], bool):
         raise ValueError(f"{_where(index, f'{where}.valid')} must be true or false, got {fr['valid']!r}")
     return {k: v for k, v in fr.items() if k not in ("file", "t", "q")}
@@ -261,6 +263,14 @@ def validate_servo_settings(settings, where: str = "servo settings") -> dict:
 
     checked = ServoSettings.from_recording(settings, where).to_dict()
     return {name: checked[name] for name in settings}
+
+
+def recorded_joints(servo: dict) -> int:
+    """The number of joints of the arm recorded servo settings name (`vservo.settings.ServoSettings.arm`; the
+    PowerCube when they name none), what a frame's q and dq hold."""
+    from vservo.settings import ServoSettings
+
+    return ServoSettings.from_recording(servo).arm().n
 
 
 def read_sequence(directory, image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -> Sequence:
@@ -306,6 +316,12 @@ def read_sequence(directory, image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -
         except ValueError as exc:
             raise ValueError(f"{_where(index, 'desired.features')}: {exc}") from None
 
+    meta = {k: v for k, v in doc.items() if k not in ("format", "intrinsics", "depth", "desired", "frames")}
+    critic = None
+    if "servo" in meta:
+        meta["servo"] = validate_servo_settings(meta["servo"], _where(index, "servo"))
+        critic = recorded_critic(root, meta["servo"].get("critic"), _where(index, "servo.critic"))
+    joints = recorded_joints(meta.get("servo", {}))
     frames = doc["frames"]
     if not isinstance(frames, list) or not frames:
         raise ValueError(f"{_where(index, 'frames')} must be a non-empty list")
@@ -321,14 +337,9 @@ def read_sequence(directory, image_limits: ImageLimits = DEFAULT_IMAGE_LIMITS) -
             if k not in fr:
                 raise ValueError(f"{_where(index, f'{where}.{k}')} is missing")
         t = _number(fr["t"], index, f"{where}.t")
-        q = _q(fr["q"], index, f"{where}.q") if "q" in fr else None
+        q = _q(fr["q"], index, f"{where}.q", joints) if "q" in fr else None
         _listed_png(root, fr["file"], index, f"{where}.file", intr, image_limits)
-        infos.append(FrameInfo(fr["file"], t, q, _frame_extra(fr, index, where)))
-    meta = {k: v for k, v in doc.items() if k not in ("format", "intrinsics", "depth", "desired", "frames")}
-    critic = None
-    if "servo" in meta:
-        meta["servo"] = validate_servo_settings(meta["servo"], _where(index, "servo"))
-        critic = recorded_critic(root, meta["servo"].get("critic"), _where(index, "servo.critic"))
+        infos.append(FrameInfo(fr["file"], t, q, _frame_extra(fr, index, where, joints)))
     return Sequence(root, intr, depth, infos, desired_file, desired_features, meta, image_limits, critic)
 
 
