@@ -9,10 +9,16 @@ concrete public methods do the shared work once — as `BusABC.recv` does around
 
 Rules every backend gets from here:
 - a joint vector has `n_joints` finite entries, else ValueError naming the joint;
-- a position target lies within `limits` and the step velocity |q − q_start| / duration
+- the arm is a model (`rigmodel.ArmModel`, the `arm=` keyword of every backend; None: the
+  PowerCube's), whose joint names the errors give ("joint 3 (panda_joint3): position …");
+- a position target lies within `limits` and the step velocity v = (q − q_start) / T
   within `limits.max_velocity`, else `LimitViolation`, before anything is sent;
   q_start is where the step starts: the last commanded target (a queued step starts
   there), or the measured position after a reset, a velocity command or a point move;
+- on a realtime robot, where `limits.max_acceleration` is stated, the step's implied
+  acceleration |v − v_prev| / T is within it too (`check_step_acceleration`): v_prev is the
+  velocity of the step sent last if this one follows it (is sent before that step's end plus
+  half its duration), else 0 (the arm stands); T is the duration the backend used (rounded);
 - once halted — by `halt()`, or by the backend latching a fault with `_latch(reason)` —
   every motion raises `RobotHalted` until `reset()` succeeds;
 - after `close()` every call raises `RobotClosed` (a `RobotError`: "<name>: the chain is closed");
@@ -34,21 +40,50 @@ Start-up is in two steps, so that an operator sees the arm before anything chang
 from __future__ import annotations
 
 import abc
+import functools
 import math
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hal.errors import LimitViolation, RobotClosed, RobotError, RobotHalted
+from hal.errors import JointCountMismatch, LimitViolation, RobotClosed, RobotError, RobotHalted, joint_label
 from rigmodel.kinematics import JointLimits
 
-#: Relative slack on the velocity limit (the float round-off of Δq/duration).
+if TYPE_CHECKING:
+    from rigmodel.arm import ArmModel
+
+#: Relative slack on the velocity and acceleration limits (the float round-off of Δq/duration).
 VELOCITY_TOLERANCE = 1e-9
 
 
-def joint_vector(values, n: int, what: str) -> np.ndarray:
+@functools.lru_cache(maxsize=1)
+def default_arm() -> ArmModel:
+    """The arm model a backend drives when given none: the PowerCube's (`rigmodel.load_arm("powercube")`)."""
+    from rigmodel import load_arm
+
+    return load_arm("powercube")
+
+
+def arm_limits(arm: ArmModel | None, n: int, backend: str, what: str) -> JointLimits:
+    """The limits a chain of n joints (modules, nodes: `what`) takes from its model: `arm.limits`, the count
+    checked (`JointCountMismatch` naming both); with no arm, the PowerCube's first n joints (a bench of some
+    of its modules; more than it has are refused the same way)."""
+    model = arm if arm is not None else default_arm()
+    lim = model.limits
+    if n > model.n or (arm is not None and n != model.n):
+        raise JointCountMismatch(backend, n, what, model.name, model.n)
+    if n == model.n:
+        return lim
+    acc = None if lim.max_acceleration is None else lim.max_acceleration[:n]
+    return JointLimits(lim.lower[:n], lim.upper[:n], lim.max_velocity[:n], acc)
+
+
+def joint_vector(values, n: int, what: str, names: Sequence[str] | None = None) -> np.ndarray:
     """`values` as a float (n,) array of real numbers (not text, not complex, not bool); ValueError naming
-    `what` and the first non-finite joint."""
+    `what` and the first non-finite joint (with its name from `names`)."""
     raw = np.asarray(values)
     if raw.dtype.kind not in "iuf":
         raise ValueError(f"{what}: expected {n} real numbers (radians), got {raw.dtype.name} values")
@@ -56,7 +91,8 @@ def joint_vector(values, n: int, what: str) -> np.ndarray:
     if v.shape != (n,):
         raise ValueError(f"{what}: expected {n} joint values ({n} finite numbers), got shape {v.shape}")
     if not np.all(np.isfinite(v)):
-        raise ValueError(f"{what}: joint {int(np.flatnonzero(~np.isfinite(v))[0]) + 1} is not finite")
+        j = int(np.flatnonzero(~np.isfinite(v))[0])
+        raise ValueError(f"{what}: {joint_label(j + 1, names[j] if names else None)} is not finite")
     return v
 
 
@@ -72,12 +108,14 @@ def check_timeout(timeout, what: str) -> float | None:
     return t
 
 
-def check_within(values, lower, upper, what: str) -> None:
-    """LimitViolation for the first joint (numbered from 1) whose value lies outside [lower, upper]."""
+def check_within(values, lower, upper, what: str, names: Sequence[str] | None = None) -> None:
+    """LimitViolation for the first joint (numbered from 1, named from `names`) whose value lies outside
+    [lower, upper]."""
     bad = np.flatnonzero((values < lower) | (values > upper))
     if bad.size:
         j = int(bad[0])
-        raise LimitViolation(j + 1, float(values[j]), float(lower[j]), float(upper[j]), what)
+        raise LimitViolation(j + 1, float(values[j]), float(lower[j]), float(upper[j]), what,
+                             names[j] if names else None)
 
 
 @dataclass(frozen=True)
@@ -91,7 +129,8 @@ class JointState:
 
 
 class Robot(abc.ABC):
-    """An arm of `n_joints` joints.  Use as a context manager; `close()` releases the backend.
+    """An arm of `n_joints` joints, the model `arm` (None: the PowerCube's).  Use as a context manager;
+    `close()` releases the backend.
 
     `realtime` is True for a backend whose motion runs in wall-clock time (a CAN chain, real
     or emulated): the servo loop then streams one step per control period without waiting.
@@ -105,9 +144,12 @@ class Robot(abc.ABC):
     #: Per-joint acceleration limits (rad/s², (n,)) the backend enforces between steps, or None.
     max_acceleration: np.ndarray | None = None
 
-    def __init__(self) -> None:
+    def __init__(self, arm: ArmModel | None = None) -> None:
+        self._arm = arm
         self._halt_reason: str | None = None
         self._commanded: np.ndarray | None = None
+        #: The last step sent while a stream of steps runs: (velocity, host time of its end, duration).
+        self._last_step: tuple[np.ndarray, float, float] | None = None
         self._closed = False
 
     # ------------------------------------------------------------------ backend hooks
@@ -129,8 +171,9 @@ class Robot(abc.ABC):
         """Per-joint state with decoded flag names."""
 
     @abc.abstractmethod
-    def _move_to(self, q: np.ndarray, duration: float) -> None:
-        """Send one step reaching the checked target q in exactly `duration` s."""
+    def _move_to(self, q: np.ndarray, duration: float) -> float | None:
+        """Send one step reaching the checked target q in `duration` s; return the duration used where the
+        hardware rounds it (None: exactly `duration`)."""
 
     @abc.abstractmethod
     def _set_velocities(self, qd: np.ndarray) -> None:
@@ -152,6 +195,16 @@ class Robot(abc.ABC):
     @property
     def n_joints(self) -> int:
         return len(self.limits.lower)
+
+    @property
+    def arm(self) -> ArmModel:
+        """The arm model this robot drives (`default_arm()` when none was given)."""
+        return self._arm if self._arm is not None else default_arm()
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The model's names of the n joints, joint 1 first."""
+        return self.arm.joint_names[: self.n_joints]
 
     @property
     def halted(self) -> str | None:
@@ -198,35 +251,55 @@ class Robot(abc.ABC):
         """One step reaching q (n,) in exactly `duration` s, started after any step in progress.
 
         Checks (module doc) come first; nothing is sent when one fails."""
-        q = joint_vector(q, self.n_joints, "move_to target")
+        q = joint_vector(q, self.n_joints, "move_to target", self.joint_names)
         duration = float(duration)
         if not (math.isfinite(duration) and duration > 0):
             raise ValueError(f"move_to: duration must be a positive number of seconds, got {duration}")
         self._refuse_if_halted()
-        lim = self.limits
-        check_within(q, lim.lower, lim.upper, "position")
+        lim, names, start = self.limits, self.joint_names, self.step_start()
+        check_within(q, lim.lower, lim.upper, "position", names)
         vmax = lim.max_velocity * (1.0 + VELOCITY_TOLERANCE)
-        check_within((q - self.step_start()) / duration, -vmax, vmax, "step velocity")
-        self._move_to(q, duration)
+        check_within((q - start) / duration, -vmax, vmax, "step velocity", names)
+        if self.realtime:
+            self.check_step_acceleration(q - start, duration)
+        used = self._move_to(q, duration)
         self._commanded = q
+        used = duration if used is None else float(used)
+        self._last_step = ((q - start) / used, time.monotonic() + used, used)
+
+    def check_step_acceleration(self, dq: np.ndarray, duration: float) -> None:
+        """LimitViolation ("step acceleration") unless |dq / T − v_prev| / T ≤ `limits.max_acceleration`
+        (module doc; nothing to check where the limits state none)."""
+        amax = self.limits.max_acceleration
+        if amax is None:
+            return
+        step = self._last_step
+        follows = self._commanded is not None and step is not None and time.monotonic() <= step[1] + 0.5 * step[2]
+        v_prev = step[0] if follows else 0.0
+        amax = amax * (1.0 + VELOCITY_TOLERANCE)
+        check_within((dq / duration - v_prev) / duration, -amax, amax, "step acceleration", self.joint_names)
 
     def set_velocities(self, qd) -> None:
         """Command joint velocities (n,), rad/s, each within its limit."""
-        qd = joint_vector(qd, self.n_joints, "joint velocities")
+        qd = joint_vector(qd, self.n_joints, "joint velocities", self.joint_names)
         self._refuse_if_halted()
         vmax = self.limits.max_velocity * (1.0 + VELOCITY_TOLERANCE)
-        check_within(qd, -vmax, vmax, "velocity")
+        check_within(qd, -vmax, vmax, "velocity", self.joint_names)
         self._set_velocities(qd)
         self._commanded = None
 
     def point_move(self, q, speed: float = 0.5, timeout: float | None = None) -> None:
-        """Move to q at `speed` × the slowest joint's velocity limit and wait until it is there."""
+        """Move to q in one step from rest and wait until it is there: T = max(max_i |Δq_i| / (speed·v_i),
+        max_i √(|Δq_i| / (speed·a_i)) where an acceleration limit a is stated, 10 ms)."""
         self._refuse_if_halted()
         if not (isinstance(speed, (int, float, np.integer, np.floating)) and 0 < speed <= 1):
             raise ValueError(f"point_move: speed must be in (0, 1], got {speed}")
-        q = joint_vector(q, self.n_joints, "point_move target")
-        start = self.feedback_positions()
-        duration = max(float(np.max(np.abs(q - start) / self.limits.max_velocity)) / speed, 0.01)
+        q = joint_vector(q, self.n_joints, "point_move target", self.joint_names)
+        dq = np.abs(q - self.feedback_positions())
+        lim = self.limits
+        duration = max(float(np.max(dq / lim.max_velocity)) / speed, 0.01)
+        if lim.max_acceleration is not None:
+            duration = max(duration, float(np.sqrt(np.max(dq / lim.max_acceleration) / speed)))
         self._commanded = None
         self.move_to(q, duration)
         self.wait(timeout)

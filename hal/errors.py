@@ -38,12 +38,28 @@ class RobotHalted(RobotError):
         super().__init__(f"robot halted, motion refused until reset(): {reason}")
 
 
-class LimitViolation(RobotError):
-    """A command would take a joint past its position or velocity limit; nothing was sent."""
+def joint_label(joint: int, name: str | None = None) -> str:
+    """"joint 3 (panda_joint3)": the joint's number (from 1) and its model name, left out when it only
+    repeats the number ("joint3")."""
+    return f"joint {joint}" if name in (None, "", f"joint{joint}") else f"joint {joint} ({name})"
 
-    def __init__(self, joint, value, lower, upper, what: str = "position"):
+
+class LimitViolation(RobotError):
+    """A command would take a joint past its position, velocity or acceleration limit; nothing was sent.
+    `joint` is numbered from 1, `name` its name in the arm model (None: not known)."""
+
+    def __init__(self, joint, value, lower, upper, what: str = "position", name: str | None = None):
         self.joint, self.value, self.lower, self.upper, self.what = joint, value, lower, upper, what
-        super().__init__(f"joint {joint}: {what} {value:.6g} outside [{lower:.6g}, {upper:.6g}]")
+        self.name = name
+        super().__init__(f"{joint_label(joint, name)}: {what} {value:.6g} outside [{lower:.6g}, {upper:.6g}]")
+
+
+class JointCountMismatch(RobotError, ValueError):
+    """A chain's joint count (modules, nodes) is not its arm model's: `found` and `expected` say both."""
+
+    def __init__(self, backend: str, found: int, what: str, arm: str, expected: int):
+        self.found, self.expected = found, expected
+        super().__init__(f"{backend}: {found} {what}, the arm model {arm!r} has {expected} joints")
 
 
 class ProtocolError(RobotError):

@@ -32,9 +32,9 @@ def test_help_says_what_the_command_is_for(command, capsys):
 
 
 def test_the_constants_stated_for_help_are_the_emulators():
-    from hal.cia402.bus import DEFAULT_NODE_IDS
+    from hal.cia402.bus import default_node_ids
     from hal.powercube import emulator
     from vservo.commands import emulate_powercube
-    from vservo.commands.rig_options import BUS_BACKENDS
+    from vservo.commands.rig_options import virtual_ids
     assert emulate_powercube.WATCHDOG_TIMEOUT == emulator.WATCHDOG_TIMEOUT
-    assert BUS_BACKENDS["cia402"]["virtual_ids"] == list(DEFAULT_NODE_IDS)
+    assert virtual_ids("cia402", 6) == default_node_ids(6) == [2, 3, 4, 5, 6, 7]

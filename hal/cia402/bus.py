@@ -13,9 +13,14 @@ import canopen.network
 
 logger = logging.getLogger(__name__)
 
-#: Node ids of a 7-joint arm, joint 1 first; node 1 is the master's.
-DEFAULT_NODE_IDS = (2, 3, 4, 5, 6, 7, 8)
+#: The master's node id; the drives' default ids follow it (`default_node_ids`).
 MASTER_ID = 1
+
+
+def default_node_ids(n: int) -> list[int]:
+    """The node ids of an n-joint arm, joint 1 first: MASTER_ID + 1 .. MASTER_ID + n (2..n+1)."""
+    return list(range(MASTER_ID + 1, MASTER_ID + 1 + n))
+
 #: Longest wait of canopen's receive thread (s), so that disconnecting takes no longer.
 NOTIFIER_CYCLE = 0.05
 

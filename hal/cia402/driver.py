@@ -31,10 +31,15 @@ mode; then:
    referenced (statusword bit 12 clear) is refused (`NodeError`) unless `home=True`, then homed.
    A drive without homing mode is taken as referenced (an absolute encoder).  Then cyclic
    synchronous position mode (8).  `home()` homes every drive.
+Arm model (`arm=`, a `rigmodel.ArmModel`): one node per joint, so `arm.n` nodes (default ids
+2..n+1, `default_node_ids`; another count is refused, `JointCountMismatch` naming both, before
+anything is sent).  No arm: the PowerCube's model, whose first n joints a shorter chain (a bench
+of drives) takes.  `limits` replaces the model's limits (one per node).
 Limits: the velocity limit is min(`limits.max_velocity`, the drive's 0x607F) — unscaled, the
 servo loop scales it once; the acceleration limit the drive's 0x60C5 (or `max_acceleration` if
 smaller); a drive without 0x60C5 gets `max_acceleration`, else the model's velocity limit reached
-in `FALLBACK_ACCELERATION_TIME` s (logged).  Without 0x607F the model's velocity limit alone.
+in `FALLBACK_ACCELERATION_TIME` s (logged); the model's acceleration limit, where it states one,
+bounds each.  Without 0x607F the model's velocity limit alone.
 
 A cycle is one RPDO1 to every node, one SYNC, and the TPDO1 of every node awaited
 (`pdo_timeout`): 15 frames for 7 nodes.  SYNC is produced by the cycle, once per step (it starts
@@ -45,8 +50,9 @@ a TPDO wait that woke late gets its time once more, the heartbeats are re-checke
 `move_to(q, T)` is one cycle with 0x60C2 = T
 (written only when T changes, rounded up to a representable value·10^index): the drives reach q
 one period later, so the servo loop streams one step per period without waiting.  Besides the
-base checks, the step acceleration |v − v_prev| / T must stay within the acceleration limit
-(v_prev: the last step's velocity if it ended less than T/2 ago, else 0).  `point_move` runs
+base checks, which hold the step acceleration |v − v_prev| / T within the acceleration limit
+(`hal.base`; v_prev: the last step's velocity if it ended less than T/2 ago, else 0, as the drives
+take it).  `point_move` runs
 profile position mode (1); `set_velocities` profile velocity mode (3, where the drives have it).
 
 Faults: a statusword fault bit, an EMCY, a node's heartbeat missing, a node leaving OPERATIONAL,
@@ -75,15 +81,16 @@ import math
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
 import canopen
 import numpy as np
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from hal.base import VELOCITY_TOLERANCE, JointState, Robot, check_timeout, check_within, joint_vector
+from hal.base import JointState, Robot, arm_limits, check_timeout, check_within, joint_vector
 from hal.cia402 import od as O
-from hal.cia402.bus import DEFAULT_NODE_IDS, MASTER_ID, bus_config, check_node_ids, frame_name, new_network
+from hal.cia402.bus import MASTER_ID, bus_config, check_node_ids, default_node_ids, frame_name, new_network
 from hal.cia402.codes import describe_code
 from hal.cia402.errors import DriveFault, HeartbeatLost, NodeError, SdoAbort, SecondMaster
 from hal.cia402.statemachine import (
@@ -101,7 +108,10 @@ from hal.cia402.statemachine import (
 )
 from hal.cia402.units import DriveUnits, counts_per_radian
 from hal.errors import BusError, CommunicationTimeout, RobotError, RobotHalted
-from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
+from rigmodel.kinematics import JointLimits
+
+if TYPE_CHECKING:
+    from rigmodel.arm import ArmModel
 
 logger = logging.getLogger(__name__)
 
@@ -295,10 +305,10 @@ class _BusWatch(can.Listener):
 
 
 class Cia402Chain(Robot):
-    """CiA 402 drives `node_ids` (joint 1 first; default 2..8) on a canopen `network`.
+    """CiA 402 drives `node_ids` (joint 1 first; default 2..n+1) on a canopen `network`, driving `arm`.
 
     `eds`: the EDS describing the drives (default the built-in one).  `limits`: joint limits
-    (default `rigmodel.kinematics.JointLimits` for up to 7 joints).  `enable` (default True):
+    (default the model's, module doc: arm model).  `enable` (default True):
     run `enable(reset=False, home=home)` at once; False only reads (module doc).  `log`: a
     python-can writer recording the traffic (closed with the chain).  `owns_network` makes
     `close()` disconnect it.  Times in seconds; `heartbeat_timeout` (default
@@ -308,14 +318,14 @@ class Cia402Chain(Robot):
     name = "cia402"
     realtime = True
 
-    def __init__(self, network: canopen.Network, node_ids=DEFAULT_NODE_IDS, *, eds=None,
+    def __init__(self, network: canopen.Network, node_ids=None, *, eds=None, arm: ArmModel | None = None,
                  limits: JointLimits | None = None, counts_per_radian=None, max_acceleration=None,
                  enable: bool = True, home: bool = False, master_id: int = MASTER_ID, sdo_timeout: float = 0.3,
                  pdo_timeout: float = 0.2, boot_timeout: float = 2.0, heartbeat_period: float = 0.1,
                  heartbeat_timeout: float = DEFAULT_HEARTBEAT_TIMEOUT, enable_timeout: float = 1.0,
                  homing_timeout: float = 60.0, log: can.Listener | None = None, owns_network: bool = False,
                  bus_info: dict | None = None):
-        super().__init__()
+        super().__init__(arm)
         self.enabled = False
         self.network = network
         self._owns_network = owns_network
@@ -331,7 +341,7 @@ class Cia402Chain(Robot):
         self._traffic = _Traffic(network, log, True if asked else None)
         self.nodes: list[canopen.RemoteNode] = []
         try:
-            self.node_ids = check_node_ids(node_ids, "cia402")
+            self.node_ids = check_node_ids(default_node_ids(self.arm.n) if node_ids is None else node_ids, "cia402")
             n = len(self.node_ids)
             if isinstance(master_id, bool) or not isinstance(master_id, int) or master_id in self.node_ids \
                     or not 1 <= master_id <= 127:
@@ -346,9 +356,7 @@ class Cia402Chain(Robot):
                 raise ValueError(f"cia402: need 0.001 s ≤ heartbeat_period ({heartbeat_period} s) < heartbeat_timeout "
                                  f"({heartbeat_timeout} s) ≤ 65.535 s")
             if limits is None:
-                if n > len(DEFAULT_LOWER):
-                    raise ValueError(f"cia402: no default limits for {n} joints; pass limits")
-                limits = JointLimits(DEFAULT_LOWER[:n], DEFAULT_UPPER[:n], JointLimits().max_velocity[:n])
+                limits = arm_limits(arm, n, "cia402", "nodes" if n > 1 else "node")
             if limits.lower.shape != (n,):
                 raise ValueError(f"cia402: {n} nodes but limits for {limits.lower.shape[0]} joints")
             self._configured_limits = self._limits = limits
@@ -381,7 +389,7 @@ class Cia402Chain(Robot):
             self._quick_stop_due = threading.Event()
             self._period: tuple[int, int] | None = None
             self._profile: tuple | None = None
-            self._step_velocity, self._step_end, self._step_period = np.zeros(n), -math.inf, 0.0
+            self._step_end = -math.inf
             self._tpdo_hooked: set[int] = set()
             for j, nid in enumerate(self.node_ids):
                 node = self.network.add_node(canopen.RemoteNode(nid, O.load_od(eds, nid)))
@@ -446,21 +454,15 @@ class Cia402Chain(Robot):
                 out.append(JointState(j + 1, pos / cpr, vel / cpr, statusword_flags(sw, mode)))
         return out
 
-    def _move_to(self, q: np.ndarray, duration: float) -> None:
+    def _move_to(self, q: np.ndarray, duration: float) -> float:
         with self._lock:
             self._refuse_if_halted()
             self._ensure_mode(CSP)
-            now = time.monotonic()
-            start = self.step_start()
-            v = (q - start) / duration
-            v_prev = self._step_velocity if now <= self._step_end + 0.5 * self._step_period else 0.0
-            amax = self.max_acceleration * (1.0 + VELOCITY_TOLERANCE)
-            check_within((v - v_prev) / duration, -amax, amax, "step acceleration")
             value, index = self._set_period(duration)
             period = value * 10.0 ** index
             self._cycle([_ENABLE] * len(self.nodes), self.units.to_counts(q), CSP)
-            self._step_velocity = (q - start) / period
-            self._step_end, self._step_period = time.monotonic() + period, period
+            self._step_end = time.monotonic() + period
+            return period
 
     def _set_velocities(self, qd: np.ndarray) -> None:
         with self._lock:
@@ -482,10 +484,10 @@ class Cia402Chain(Robot):
                 or not 0 < speed <= 1:
             raise ValueError(f"point_move: speed must be in (0, 1], got {speed!r}")
         timeout = check_timeout(timeout, "point_move")
-        q = joint_vector(q, self.n_joints, "point_move target")
+        q = joint_vector(q, self.n_joints, "point_move target", self.joint_names)
         self._refuse_if_halted()
         lim = self.limits
-        check_within(q, lim.lower, lim.upper, "position")
+        check_within(q, lim.lower, lim.upper, "position", self.joint_names)
         with self._lock:
             self._refuse_if_halted()
             start = self.feedback_positions()
@@ -848,7 +850,9 @@ class Cia402Chain(Robot):
                 logger.warning("node %d has no max acceleration 0x60C5: %.4g rad/s² is used (%s)", nid,
                                acceleration[j], "max_acceleration" if self._acc_given is not None else
                                f"the velocity limit reached in {FALLBACK_ACCELERATION_TIME} s")
-        self._limits = JointLimits(lim.lower, lim.upper, velocity)
+        if lim.max_acceleration is not None:
+            acceleration = np.minimum(acceleration, lim.max_acceleration)
+        self._limits = JointLimits(lim.lower, lim.upper, velocity, acceleration)
         self.max_acceleration = acceleration
 
     # ------------------------------------------------------------ enabling: the writes
@@ -1319,14 +1323,13 @@ def open_cia402(interface: str | None = None, channel=None, bitrate: int | None 
                 bus_options: dict | None = None, can_log: str | Path | None = None, **kw) -> Cia402Chain:
     """Connect a canopen `Network` (python-can gets only the interface, channel, bitrate and
     `bus_options` given; its own configuration supplies the rest) and return a `Cia402Chain`
-    of `node_ids` (default 2..8, joint 1 first) that owns the network.  `can_log`: a .asc,
+    of `node_ids` (default 2..n+1 for the n joints of `arm=`, joint 1 first) that owns the network.  `can_log`: a .asc,
     .blf or .log file written by python-can's `can.Logger` with every frame sent and received
     (readable with `can.LogReader`).  Other keyword arguments (enable, home, heartbeat_timeout,
     limits, …) go to `Cia402Chain`."""
     if can_log is not None and Path(can_log).suffix.lower() not in LOG_SUFFIXES:
         raise ValueError(f"can_log {str(can_log)!r}: suffix must be one of {', '.join(LOG_SUFFIXES)}")
-    node_ids = list(DEFAULT_NODE_IDS if node_ids is None else node_ids)
-    for j in node_ids:
+    for j in node_ids or ():
         if isinstance(j, bool) or not isinstance(j, (int, np.integer)):
             raise ValueError(f"cia402: node ids must be integers in 1..127, got {j!r}")
     O.load_od(eds, 1)   # a bad EDS is refused before the bus is opened

@@ -15,6 +15,11 @@ commanded motion leaves a following error → fault 0x8611), `inject_emcy(code)`
 fault with that error code, announced by EMCY), `inject_sdo_abort` (the next SDO
 request(s) are aborted).
 
+`arm=` (a `rigmodel.ArmModel`): one drive per joint of the model (default ids 2..n+1; another count
+is refused), each drive's software position limits 0x607D, max profile velocity 0x607F and (where the
+model states one) max acceleration 0x60C5 set to that joint's limits (`hal.cia402.od.with_limits`),
+starting at the model's home.  Without it the drives have the EDS's own limits.
+
 `minimal=True` builds every drive with only the mandatory objects plus profile position and
 CSP (`hal.cia402.od.minimal_od`: no homing, no profile velocity, no heartbeat consumer, no
 0x607D / 0x607F / 0x60C5 …), as a standard drive without options is.
@@ -25,13 +30,18 @@ import logging
 import threading
 import time
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
 
-from hal.cia402.bus import DEFAULT_NODE_IDS, bus_config, check_node_ids, new_network
+from hal.base import arm_limits, default_arm
+from hal.cia402.bus import bus_config, check_node_ids, default_node_ids, new_network
 from hal.cia402.emulated_drive import EmulatedDrive
-from hal.cia402.od import load_od, minimal_od
+from hal.cia402.od import load_od, minimal_od, with_limits
+
+if TYPE_CHECKING:
+    from rigmodel.arm import ArmModel
 from hal.cia402.statemachine import State
 
 logger = logging.getLogger(__name__)
@@ -43,14 +53,18 @@ class EmulatedCia402Chain:
     """Drives `node_ids` (joint order) on `bus`: a dict of `can.Bus` keyword arguments
     (opened on `start()`, closed on `stop()`) or an open `can.BusABC` (left open).
 
-    `initial_positions` (rad, per joint, default 0), `referenced` (False: the drives count
+    `arm` (module doc; default ids 2..n+1 of the PowerCube's model without it), `initial_positions`
+    (rad, per joint, default `arm.home`, or 0 without `arm`), `referenced` (False: the drives count
     from their power-up position until homed), `eds` (default the built-in EDS; one path
     for every node), `minimal` (drives with the mandatory objects only, module doc)."""
 
-    def __init__(self, bus, node_ids=DEFAULT_NODE_IDS, *, eds=None, initial_positions=None,
+    def __init__(self, bus, node_ids=None, *, arm: ArmModel | None = None, eds=None, initial_positions=None,
                  referenced: bool = True, tick: float = 0.01, minimal: bool = False):
-        ids = check_node_ids(node_ids, "emulator")
-        q0 = np.zeros(len(ids)) if initial_positions is None else np.asarray(initial_positions, float)
+        ids = check_node_ids(default_node_ids((arm or default_arm()).n) if node_ids is None else node_ids, "emulator")
+        limits = None if arm is None else arm_limits(arm, len(ids), "emulator", "nodes")
+        if initial_positions is None:
+            initial_positions = np.zeros(len(ids)) if arm is None else arm.home
+        q0 = np.asarray(initial_positions, float)
         if q0.shape != (len(ids),):
             raise ValueError(f"emulator: initial_positions needs {len(ids)} values, got shape {q0.shape}")
         if not tick > 0:
@@ -59,11 +73,15 @@ class EmulatedCia402Chain:
         self.network = new_network(None if self._config is not None else bus)
         self._lock = threading.RLock()
         self._tick = float(tick)
-        def od(nid):
-            return minimal_od(load_od(eds, nid)) if minimal else load_od(eds, nid)
-        self.drives = {nid: EmulatedDrive(nid, od(nid), q, referenced=referenced, lock=self._lock,
+        def od(j, nid):
+            od = minimal_od(load_od(eds, nid)) if minimal else load_od(eds, nid)
+            if limits is None:
+                return od
+            acc = None if limits.max_acceleration is None else limits.max_acceleration[j]
+            return with_limits(od, limits.lower[j], limits.upper[j], limits.max_velocity[j], acc)
+        self.drives = {nid: EmulatedDrive(nid, od(j, nid), q, referenced=referenced, lock=self._lock,
                                           watch_heartbeat=self._watch_heartbeat)
-                       for nid, q in zip(ids, q0)}
+                       for j, (nid, q) in enumerate(zip(ids, q0))}
         for drive in self.drives.values():
             self.network.add_node(drive.node)
         self.network.subscribe(_SYNC, self._on_sync)
@@ -210,10 +228,9 @@ def start_emulated_chain(interface: str | None, channel, node_ids=None, initial_
                          **kwargs) -> EmulatedCia402Chain:
     """Started `EmulatedCia402Chain` on `can.Bus(interface=…, channel=…, bitrate=…, **bus_options)`
     (only what is given is passed; python-can's configuration supplies the rest).  Default node
-    ids 2..8.  `kwargs` go to `EmulatedCia402Chain` (eds, referenced, tick, minimal)."""
+    ids 2..n+1.  `kwargs` go to `EmulatedCia402Chain` (arm, eds, referenced, tick, minimal)."""
     config = bus_config(interface, channel, bitrate, bus_options)
-    chain = EmulatedCia402Chain(config, DEFAULT_NODE_IDS if node_ids is None else node_ids,
-                                initial_positions=initial_positions, **kwargs)
+    chain = EmulatedCia402Chain(config, node_ids, initial_positions=initial_positions, **kwargs)
     try:
         return chain.start()
     except can.CanError as exc:

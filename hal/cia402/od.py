@@ -10,10 +10,13 @@ increments/s² (the factor group 0x608F/0x6091 gives increments per joint revolu
 from __future__ import annotations
 
 import importlib.metadata
+import math
 import stat
 from pathlib import Path
 
 import canopen
+
+from hal.cia402.units import counts_per_radian
 
 _EDS_NAME = "cia402_drive.eds"
 
@@ -147,4 +150,22 @@ def minimal_od(od: canopen.ObjectDictionary) -> canopen.ObjectDictionary:
         if index in od:
             del od[index]
     od[SUPPORTED_DRIVE_MODES].default = MINIMAL_MODES
+    return od
+
+
+def with_limits(od: canopen.ObjectDictionary, lower: float, upper: float, max_velocity: float,
+                max_acceleration: float | None = None) -> canopen.ObjectDictionary:
+    """`od` whose defaults are one joint's limits (rad, rad/s, rad/s²; None: the EDS's own acceleration),
+    in increments by its factor group: the software position limits 0x607D rounded inwards, the max
+    profile velocity 0x607F and max acceleration 0x60C5 rounded down, where the dictionary has them
+    (changed in place, returned)."""
+    group = [od[POSITION_ENCODER_RESOLUTION][1], od[POSITION_ENCODER_RESOLUTION][2], od[GEAR_RATIO][1],
+             od[GEAR_RATIO][2]]
+    cpr = counts_per_radian(*(int(v.default) for v in group))
+    if SOFTWARE_POSITION_LIMIT in od:
+        od[SOFTWARE_POSITION_LIMIT][1].default = math.ceil(lower * cpr)
+        od[SOFTWARE_POSITION_LIMIT][2].default = math.floor(upper * cpr)
+    for index, value in ((MAX_PROFILE_VELOCITY, max_velocity), (MAX_ACCELERATION, max_acceleration)):
+        if index in od and value is not None:
+            od[index].default = math.floor(value * cpr)
     return od

@@ -16,11 +16,16 @@ Start-up in two steps (`hal.base`: start-up), `PowerCubeChain(bus, module_ids, e
    waits ≤ `home_timeout` s for their HOME_OK) only with `home=True`, else `ModuleError`
    naming the first; then the limits are written and read again.  `enable=True` (the default)
    runs both steps with `reset=False`: opening a chain never clears an emergency stop.
-Limits: the modules' MinPos/MaxPos/MaxVel/MaxAcc intersected with the arm model's
-(`model_limits`, default `rigmodel.kinematics.JointLimits()` whose first n joints are the
-chain's): lower = max, upper = min, both rounded inwards to float32 (the wire type, so any
-target sent lies within both), velocity limit = min(MaxVel, model), unscaled (a fraction of
-it is the caller's: `vservo.loop.servo.ServoConfig.max_speed`).
+Arm model (`arm=`, a `rigmodel.ArmModel`): one module per joint, so a chain of `arm.n` modules
+(6 or more; another count is refused, `JointCountMismatch` naming both, before anything but the
+discovery is read).  No arm: the PowerCube's model, whose first n joints a shorter chain (a bench
+of modules) takes.  `model_limits` replaces the model's limits (one per module).
+Limits: the modules' MinPos/MaxPos/MaxVel/MaxAcc intersected with the model's: lower = max,
+upper = min, both rounded inwards to float32 (the wire type, so any target sent lies within
+both), velocity limit = min(MaxVel, model), unscaled (a fraction of it is the caller's:
+`vservo.loop.servo.ServoConfig.max_speed`); the acceleration limit a step is checked against
+(`hal.base`) is the model's, where it states one; `max_acceleration` (what the servo loop keeps
+its steps within) is min(MaxAcc, the model's).
 
 Motion, after the shared checks of `hal.base.Robot`:
 - `move_to(q, T)`: one FSTEP_ACK per module, T rounded to whole ms (1..65535); it returns
@@ -67,17 +72,20 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import can
 import numpy as np
 
-from hal.base import VELOCITY_TOLERANCE, JointState, Robot, check_timeout, check_within
+from hal.base import VELOCITY_TOLERANCE, JointState, Robot, arm_limits, check_timeout, check_within
 from hal.errors import BusError, CommunicationTimeout, ModuleError, ProtocolError, RobotError, RobotHalted
 from hal.powercube import protocol as P
 from hal.powercube.link import CanLink
 from hal.powercube.protocol import FAULT_BITS, MOTION_BITS, AllCmd, Cmd, CubeState, Mode, Param, ShortState
 from rigmodel.kinematics import JointLimits
+
+if TYPE_CHECKING:
+    from rigmodel.arm import ArmModel
 
 logger = logging.getLogger(__name__)
 
@@ -170,7 +178,7 @@ class _Step(NamedTuple):
 
 
 class PowerCubeChain(Robot):
-    """PowerCube modules `module_ids` (joint 1 first; None: discover) on `bus` (module doc).
+    """PowerCube modules `module_ids` (joint 1 first; None: discover) on `bus`, driving `arm` (module doc).
 
     `timeout` (s) per attempt and `retries` bound every exchange.  `enable` False: open only (module
     doc: start-up; `home` then goes to `enable()`).  `log` is a python-can writer recording the
@@ -183,12 +191,12 @@ class PowerCubeChain(Robot):
 
     def __init__(self, bus: can.BusABC, module_ids=None, *, timeout: float = 0.05, retries: int = 2,
                  home: bool = False, home_timeout: float = 60.0, reset_attempts: int = 3, watchdog: bool = False,
-                 model_limits: JointLimits | None = None, max_velocity=None, max_acceleration=None,
+                 arm: ArmModel | None = None, model_limits: JointLimits | None = None, max_velocity=None, max_acceleration=None,
                  feedback_max_age: float = 0.25, log: can.Listener | None = None, owns_bus: bool = False,
                  bus_info: dict | None = None, enable: bool = True, watchdog_period: float = 0.1,
                  keep_alive_timeout: float = 5.0, stop_timeout: float = 2.0,
                  discovery_patience: float = DISCOVERY_PATIENCE):
-        super().__init__()
+        super().__init__(arm)
         self._lock = threading.RLock()
         self.bus = bus
         self._link = CanLink(bus, log)
@@ -235,11 +243,11 @@ class PowerCubeChain(Robot):
                 raise ValueError(f"PowerCubeChain: module ids must be distinct, in 1..31, got {self.module_ids}")
             self._link.modules = frozenset(self.module_ids)
             self._fstep_keys = [(m, Cmd.SET_MOTION, Mode.FSTEP_ACK) for m in self.module_ids]
-            self._model_limits = model_limits
+            self._model_limits = self._limits_of_model(arm, model_limits)
             self._writes = self._check_limit_writes(max_velocity, max_acceleration)
             words = self._state_words(self.module_ids)
             self._unhomed = [m for m in self.module_ids if not words[m] & CubeState.HOME_OK]
-            self._set_limits(self._read_limits(model_limits))
+            self._set_limits(self._read_limits())
             if enable:
                 self.enable(reset=False, home=home)
         except BaseException:
@@ -267,7 +275,7 @@ class PowerCubeChain(Robot):
         for param, values in self._writes:
             self._exchange({(m, Cmd.SET_EXTENDED, param): P.set_extended(m, param, x)
                             for m, x in zip(self.module_ids, values)})
-        self._set_limits(self._read_limits(self._model_limits))
+        self._set_limits(self._read_limits())
         self.enabled = True
 
     def _set_limits(self, limits: JointLimits) -> None:
@@ -380,7 +388,7 @@ class PowerCubeChain(Robot):
     def home(self) -> None:
         super().home()
 
-    def _move_to(self, q: np.ndarray, duration: float) -> None:
+    def _move_to(self, q: np.ndarray, duration: float) -> float:
         ms = round(duration * 1000.0)
         if not 1 <= ms <= _MAX_STEP_MS:
             raise ValueError(f"move_to: duration {duration!r} s outside 0.001..{_MAX_STEP_MS / 1000} s")
@@ -389,7 +397,7 @@ class PowerCubeChain(Robot):
         for start in self.step_starts():
             velocity = (q - start) * (1000.0 / ms)
             if not (np.abs(velocity) <= vmax).all():
-                check_within(velocity, -vmax, vmax, "step velocity")
+                check_within(velocity, -vmax, vmax, "step velocity", self.joint_names)
         t = time.monotonic()
         answers = self._motion(dict(zip(self._fstep_keys, P.motion_frames(self.module_ids, Mode.FSTEP_ACK,
                                                                           q.tolist(), ms))))
@@ -397,6 +405,7 @@ class PowerCubeChain(Robot):
         self._moving = True
         self._feedback = (np.array([a.value for a in answers], float), t)
         self._record_step(q, ms / 1000.0, t, any(a.state & _FULLBUFFER for a in answers))
+        return ms / 1000.0
 
     def _set_velocities(self, qd: np.ndarray) -> None:
         self._refuse_unhomed()
@@ -682,12 +691,19 @@ class PowerCubeChain(Robot):
             writes.append((param, [float(x) for x in v]))
         return writes
 
-    def _read_limits(self, model_limits: JointLimits | None) -> JointLimits:
-        ids, n = self.module_ids, len(self.module_ids)
-        model = model_limits if model_limits is not None else JointLimits()
-        if len(model.lower) < n or (model_limits is not None and len(model.lower) != n):
-            raise ValueError(f"PowerCubeChain: {n} modules but model limits for {len(model.lower)} joints; "
+    def _limits_of_model(self, arm: ArmModel | None, model_limits: JointLimits | None) -> JointLimits:
+        """The model's limits for the chain's modules (module doc: arm model)."""
+        n = len(self.module_ids)
+        if model_limits is None:
+            return arm_limits(arm, n, "powercube", "modules" if n > 1 else "module")
+        if len(model_limits.lower) != n:
+            raise ValueError(f"PowerCubeChain: {n} modules but model limits for {len(model_limits.lower)} joints; "
                              "pass model_limits= for this chain")
+        return model_limits
+
+    def _read_limits(self) -> JointLimits:
+        """The modules' limits read and intersected with the model's (module doc: limits)."""
+        ids, model = self.module_ids, self._model_limits
         params = (Param.MIN_POS, Param.MAX_POS, Param.MAX_VEL, Param.MAX_ACC)
         answers = self._exchange(_get_requests(ids, params))
         lo, hi, vel, acc = (np.array([answers[(m, Cmd.GET_EXTENDED, p)].value for m in ids], float) for p in params)
@@ -695,14 +711,15 @@ class PowerCubeChain(Robot):
             if not (lo[j] < hi[j] and vel[j] > 0 and acc[j] > 0):
                 raise ProtocolError(f"module {m}: inconsistent limits MinPos={lo[j]} MaxPos={hi[j]} MaxVel={vel[j]} "
                                     f"MaxAcc={acc[j]}")
-        lower, upper = _f32_inward(np.maximum(lo, model.lower[:n]), np.minimum(hi, model.upper[:n]))
+        lower, upper = _f32_inward(np.maximum(lo, model.lower), np.minimum(hi, model.upper))
         for j in np.flatnonzero(~(lower < upper)):
             raise ValueError(f"joint {j + 1} (module {ids[j]}): the module's limits [{lo[j]:.6g}, {hi[j]:.6g}] and "
                              f"the model's [{model.lower[j]:.6g}, {model.upper[j]:.6g}] do not overlap")
-        #: MaxAcc of every module (rad/s²) and the module's own limits, as read.
-        self.max_acceleration = acc
+        #: MaxAcc of every module, within the model's acceleration limit where it states one (rad/s²), and the
+        #: module's own limits, as read.
+        self.max_acceleration = acc if model.max_acceleration is None else np.minimum(acc, model.max_acceleration)
         self.module_limits = JointLimits(lo, hi, vel)
-        return JointLimits(lower, upper, np.minimum(vel, model.max_velocity[:n]))
+        return JointLimits(lower, upper, np.minimum(vel, model.max_velocity), model.max_acceleration)
 
 
 def _open_bus(given: dict) -> tuple[can.BusABC, dict]:

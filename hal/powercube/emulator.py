@@ -42,10 +42,12 @@ import logging
 import threading
 import time
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
 
+from hal.base import arm_limits, default_arm
 from hal.errors import ProtocolError
 from hal.powercube.emulated_module import EmulatedModule
 from hal.powercube.protocol import (
@@ -64,7 +66,10 @@ from hal.powercube.protocol import (
     encode_answer,
     state_names,
 )
-from rigmodel.kinematics import DEFAULT_LOWER, DEFAULT_UPPER, JointLimits
+from rigmodel.kinematics import JointLimits
+
+if TYPE_CHECKING:
+    from rigmodel.arm import ArmModel
 
 logger = logging.getLogger(__name__)
 
@@ -73,10 +78,14 @@ WATCHDOG_TIMEOUT = 1.0
 _FAULT_KINDS = ("drop", "delay", "duplicate", "remote", "corrupt")
 
 
+#: The emulated modules' MaxAcc (rad/s²) where the arm model states no acceleration limit.
+MAX_ACCELERATION = 4.0
+
+
 def default_limits(n: int) -> JointLimits:
-    """The arm model's limits (`JointLimits()`) for n modules, repeated beyond its 7 joints."""
-    model = JointLimits()
-    return JointLimits(np.resize(DEFAULT_LOWER, n), np.resize(DEFAULT_UPPER, n), np.resize(model.max_velocity, n))
+    """The PowerCube model's limits (`hal.base.default_arm`) for n modules, its joints repeated beyond its own."""
+    model = default_arm().limits
+    return JointLimits(np.resize(model.lower, n), np.resize(model.upper, n), np.resize(model.max_velocity, n))
 
 
 class _AnswerFault:
@@ -89,24 +98,31 @@ class _AnswerFault:
 class EmulatedChain:
     """Emulated modules `module_ids` on `bus` (a `can.BusABC`, or a dict of `can.Bus` keyword arguments).
 
-    Joint i (in `module_ids` order) gets limits.lower[i]/upper[i]/max_velocity[i] (default
-    `default_limits`), the acceleration limit `max_acceleration` (scalar or per joint, rad/s²)
-    and starts at `initial_positions[i]` (default 0).  A bus given as a dict is opened and
-    closed by the chain.
+    Joint i (in `module_ids` order; default 1..n for the n joints of `arm`, the PowerCube's model when
+    None) gets limits.lower[i]/upper[i]/max_velocity[i] (default: the model's, a chain of `arm.n`
+    modules; without `arm`, `default_limits`), the acceleration limit `max_acceleration` (scalar or
+    per joint, rad/s²; default the model's where it states one, else `MAX_ACCELERATION`) and starts
+    at `initial_positions[i]` (default `arm.home`; without `arm`, 0).  A bus given as a dict is
+    opened and closed by the chain.
     """
 
-    def __init__(self, bus, module_ids=range(1, 8), *, limits: JointLimits | None = None,
-                 initial_positions=None, max_acceleration=4.0, homed: bool = True,
+    def __init__(self, bus, module_ids=None, *, arm: ArmModel | None = None, limits: JointLimits | None = None,
+                 initial_positions=None, max_acceleration=None, homed: bool = True,
                  home_duration: float = 0.05, watchdog_timeout: float | None = WATCHDOG_TIMEOUT,
                  poll_interval: float = 0.02):
-        ids = [int(m) for m in module_ids]
+        ids = [int(m) for m in (range(1, (arm or default_arm()).n + 1) if module_ids is None else module_ids)]
         if not ids or len(set(ids)) != len(ids) or not all(MIN_MODULE <= m <= MAX_MODULE for m in ids):
             raise ValueError(f"emulator: module ids must be distinct and in {MIN_MODULE}..{MAX_MODULE}, got {ids}")
         n = len(ids)
-        limits = limits if limits is not None else default_limits(n)
+        if limits is None:
+            limits = default_limits(n) if arm is None else arm_limits(arm, n, "emulator", "modules")
         if limits.lower.shape != (n,):
             raise ValueError(f"emulator: {n} modules but limits for {limits.lower.shape[0]} joints")
-        q0 = np.zeros(n) if initial_positions is None else np.asarray(initial_positions, float)
+        if initial_positions is None:
+            initial_positions = np.zeros(n) if arm is None else arm.home
+        q0 = np.asarray(initial_positions, float)
+        if max_acceleration is None:
+            max_acceleration = MAX_ACCELERATION if limits.max_acceleration is None else limits.max_acceleration
         acc = np.broadcast_to(np.asarray(max_acceleration, float), (n,))
         if q0.shape != (n,):
             raise ValueError(f"emulator: initial_positions needs {n} values, got shape {q0.shape}")

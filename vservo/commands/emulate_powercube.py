@@ -7,6 +7,11 @@ udp_multicast).  Across processes use `udp_multicast` (channel: the multicast gr
 239.74.163.2) or `socketcan` (e.g. a `vcan0` made with `ip link add dev vcan0 type vcan`);
 python-can's `virtual` interface only connects buses of one process.
 
+The modules are one per joint of the arm `--robot` names (a shipped name or a URDF file; default the
+PowerCube), with that model's joint limits (position, velocity; acceleration where it states one) and
+starting at its home; `--modules` defaults to 1..n for its n joints.  The PowerCube's modules start
+at 0 and any number of them may be served, with its limits (repeated past its seventh joint).
+
 One line on stderr says what is served; at SIGINT/SIGTERM (or after `--duration` s) the
 emulator stops cleanly, exit status 0, and the result is printed: answers sent, malformed frames
 ignored, and each module's final state (position in degrees, state flags).  A received HaltAll or
@@ -25,7 +30,8 @@ import threading
 import time
 
 from vservo.cli import add_json_flag
-from vservo.commands.rig_options import add_bus_arguments, id_list
+from vservo.cli_types import add_robot_arguments
+from vservo.commands.rig_options import add_bus_arguments, arm_of, id_list, names_an_arm, virtual_ids
 
 #: The emulated modules' watchdog time, s (hal.powercube.emulator.WATCHDOG_TIMEOUT, stated here so that
 #: --help loads neither python-can nor the emulator; tests/test_emulator_options.py checks).
@@ -40,8 +46,9 @@ def register(sub):
     p = sub.add_parser("emulate-powercube", help="serve emulated PowerCube modules on a CAN bus until stopped",
                        description=DESCRIPTION)
     add_bus_arguments(p, "python-can interface, e.g. udp_multicast, socketcan (default: python-can's configuration)")
-    p.add_argument("--modules", type=id_list, default=list(range(1, 8)), metavar="IDS",
-                   help="module ids, e.g. 2,3,4 or 1-7 (default 1-7)")
+    p.add_argument("--modules", type=id_list, metavar="IDS",
+                   help="module ids, e.g. 2,3,4 or 1-7 (default 1..n for the arm's n joints: 1-7 for the PowerCube)")
+    add_robot_arguments(p.add_argument_group("arm model (the modules' joint limits)"))
     p.add_argument("--unreferenced", action="store_true",
                    help="modules start without HOME_OK, not referenced (a driver must home them)")
     p.add_argument("--unhomed", action="store_true", dest="unreferenced", help=argparse.SUPPRESS)  # the old name
@@ -64,7 +71,8 @@ def _bus_config(args) -> dict:
 
 
 def run(args):
-    ids = args.modules
+    arm = arm_of(args) if names_an_arm(args) else None
+    ids = args.modules or virtual_ids("powercube", arm_of(args).n)
     bad = [m for m in ids if not 1 <= m <= 31]
     if bad:
         raise ValueError(f"--modules: PowerCube module ids are 1..31, got {bad[0]}")
@@ -84,14 +92,16 @@ def run(args):
     where = f"{resolved['interface']} channel {resolved.get('channel')}"
     with _stop_signals_taken() as wait_for_stop:
         try:
-            emu = EmulatedChain(config, ids, homed=not args.unreferenced, watchdog_timeout=args.watchdog_timeout)
+            emu = EmulatedChain(config, ids, arm=arm, homed=not args.unreferenced,
+                                watchdog_timeout=args.watchdog_timeout)
         except can.CanError as exc:
             raise OSError(f"cannot open the CAN bus ({where}): {exc}") from None
         t0 = time.monotonic()
         with emu:
             watchdog = f"watchdog {args.watchdog_timeout:g} s" if args.watchdog_timeout else "no watchdog"
             print(f"emulate-powercube: serving modules {','.join(map(str, ids))} on {where} "
-                  f"({'unreferenced' if args.unreferenced else 'homed'}, {watchdog}); SIGINT/SIGTERM stops",
+                  f"({'unreferenced' if args.unreferenced else 'homed'}, {watchdog}, arm {arm_of(args).name}); "
+                  "SIGINT/SIGTERM stops",
                   file=sys.stderr, flush=True)
             stopped_by = wait_for_stop(args.duration)
     final = emu.final_states()

@@ -1,8 +1,11 @@
 """Opening a rig from command-line options: a robot backend and a camera, by name, safely.
 
 Shared by every command that moves or watches an arm (`servo`, `capture`); the options
-themselves are `vservo.commands.rig_options`.  On the `virtual` interface an emulated chain is
-started in this process first, so the command runs with no hardware.
+themselves are `vservo.commands.rig_options`.  The chain drives the arm model the options name
+(--robot, --base-link, --tip-link where the command has them; else the PowerCube's): one module or
+node per joint, a chain of another length refused before anything moves.  On the `virtual`
+interface an emulated chain of that arm is started in this process first, so the command runs with
+no hardware.
 
 Safety, in two steps (`hal.base`: start-up): `bus_robot` opens the chain with `enable=False`,
 which only reads it; `confirm()` shows it as it is (`describe()`: each joint's angle, limits and
@@ -26,25 +29,29 @@ from collections.abc import Iterator
 import numpy as np
 
 from hal import open_robot
+from hal.errors import JointCountMismatch
 from vservo.commands.rig_options import (  # noqa: F401 — the options, re-exported for the commands
-    ARM_JOINTS,
     BUS_BACKENDS,
     _ids,
     add_robot_arguments,
+    arm_of,
     bus_option,
     check_robot_arguments,
     id_list,
     speed_fraction,
+    virtual_ids,
 )
 
 logger = logging.getLogger(__name__)
 
 
 @contextlib.contextmanager
-def bus_robot(args, initial_positions) -> Iterator:
-    """The CAN robot of `args`, opened without changing it (`enable=False`: `confirm()` enables it);
-    on `--interface virtual` first an emulated chain at `initial_positions`."""
+def bus_robot(args, initial_positions=None) -> Iterator:
+    """The CAN robot of `args` driving the arm they name (`arm_of`), opened without changing it
+    (`enable=False`: `confirm()` enables it); on `--interface virtual` first an emulated chain of that
+    arm at `initial_positions` (None: the arm's home)."""
     spec = BUS_BACKENDS[args.backend]
+    arm = arm_of(args)
     ids = _ids(args)
     kwargs = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate))
               if v is not None}
@@ -55,17 +62,18 @@ def bus_robot(args, initial_positions) -> Iterator:
     emulator = None
     with contextlib.ExitStack() as stack:
         if args.interface == "virtual":
-            ids = ids or spec["virtual_ids"]
+            ids = ids or virtual_ids(args.backend, arm.n)
             kwargs.setdefault("channel", f"vservo-{args.backend}-{uuid.uuid4().hex[:8]}")
             module, factory = spec["emulator"].split(":")
             start = getattr(importlib.import_module(module), factory)
-            emulator = start("virtual", kwargs["channel"], ids, initial_positions)
+            emulator = start("virtual", kwargs["channel"], ids, initial_positions, arm=arm)
             stack.callback(emulator.stop)
-        robot = open_robot(args.backend, **{spec["ids"]: ids}, enable=False, **options, **kwargs)
+        try:
+            robot = open_robot(args.backend, **{spec["ids"]: ids}, arm=arm, enable=False, **options, **kwargs)
+        except JointCountMismatch as exc:  # e.g. a discovery that missed modules
+            raise ValueError(f"{args.backend}: {exc.found} joints answered, the arm model has {exc.expected}: "
+                             f"check the chain, or give its ids in joint order with {spec['flag']}") from None
         stack.callback(robot.close)
-        if robot.n_joints != ARM_JOINTS:  # e.g. a discovery that missed modules
-            raise ValueError(f"{args.backend}: {robot.n_joints} joints answered, the arm model has {ARM_JOINTS}: "
-                             f"check the chain, or give its ids in joint order with {spec['flag']}")
         robot.emulated = emulator is not None
         yield robot
 

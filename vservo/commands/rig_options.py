@@ -13,6 +13,7 @@ is `vservo.commands.rig`.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import re
@@ -20,21 +21,51 @@ import sys
 from pathlib import Path
 
 from hal.registry import backend_names
+from rigmodel import DEFAULT_ARM
 
 LOG_SUFFIXES = (".asc", ".blf", ".log")
-#: The arm model's joint count and the CiA 402 driver's default heartbeat consumer time, s, stated here so
-#: that `--help` loads neither (tests/test_rig_options.py checks both against their sources).
-ARM_JOINTS = 7
+#: The CiA 402 driver's default heartbeat consumer time, s, stated here so that `--help` does not load the
+#: driver (tests/test_rig_options.py checks it against its source).
 CIA402_HEARTBEAT_TIMEOUT = 2.0
 
-#: Backends on a CAN bus, their id option, the ids they take by default on the virtual bus,
-#: and the in-process emulator started for `--interface virtual`.
+#: Backends on a CAN bus, their id option, the first of the ids they take by default on the virtual bus
+#: (one per joint of the arm from there: `virtual_ids`), and the in-process emulator started for
+#: `--interface virtual`.
 BUS_BACKENDS = {
-    "powercube": {"ids": "module_ids", "flag": "--modules", "virtual_ids": list(range(1, 8)),
+    "powercube": {"ids": "module_ids", "flag": "--modules", "first_id": 1,
                   "emulator": "hal.powercube.emulator:start_emulated_chain"},
-    "cia402": {"ids": "node_ids", "flag": "--nodes", "virtual_ids": list(range(2, 9)),
+    "cia402": {"ids": "node_ids", "flag": "--nodes", "first_id": 2,
                "emulator": "hal.cia402.emulator:start_emulated_chain"},
 }
+
+
+def virtual_ids(backend: str, n: int) -> list[int]:
+    """The ids of an n-joint chain of `backend` by default: first_id .. first_id + n − 1."""
+    first = BUS_BACKENDS[backend]["first_id"]
+    return list(range(first, first + n))
+
+
+def names_an_arm(args) -> bool:
+    """Whether the options name another arm than the default one (--robot, --base-link, --tip-link of
+    `vservo.cli_types.add_robot_arguments`, where the command has them)."""
+    return _arm_spec(args) != (DEFAULT_ARM, None, None)
+
+
+def arm_of(args):
+    """The arm model the options name (`rigmodel.load_arm`; the default arm where the command has no --robot)."""
+    return _load_arm(*_arm_spec(args))
+
+
+def _arm_spec(args) -> tuple[str, str | None, str | None]:
+    return (getattr(args, "robot", None) or DEFAULT_ARM, getattr(args, "base_link", None),
+            getattr(args, "tip_link", None))
+
+
+@functools.lru_cache(maxsize=4)
+def _load_arm(spec: str, base_link: str | None, tip_link: str | None):
+    from rigmodel import load_arm
+
+    return load_arm(spec, base_link, tip_link)
 
 
 def id_list(text: str) -> list[int]:
@@ -124,9 +155,11 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_arguments(g, "python-can interface (virtual: an emulated chain in this process; "
                          "default: python-can's configuration)")
     g.add_argument("--modules", type=id_list, metavar="IDS",
-                   help="powercube: module ids in joint order, e.g. 1-7 or 1,2,3,4,5,6,7 (default: discover)")
+                   help="powercube: module ids in joint order, one per joint of the arm, e.g. 1-7 or 1,2,3,4,5,6,7 "
+                        "(default: discover)")
     g.add_argument("--nodes", type=id_list, metavar="IDS",
-                   help="cia402: node ids in joint order, e.g. 2-8 or 2,3,4,5,6,7,8 (default 2-8)")
+                   help="cia402: node ids in joint order, one per joint of the arm, e.g. 2-8 or 2,3,4,5,6,7,8 "
+                        "(default 2-8), 2..n+1 for an arm of n joints")
     g.add_argument("--eds", metavar="FILE", help="cia402: EDS file of the drives (default: the built-in one)")
     g.add_argument("--heartbeat-timeout", type=_seconds, metavar="S",
                    help="cia402: a drive faults when the master's heartbeat is silent S s, and the master when a "
@@ -176,9 +209,10 @@ def check_robot_arguments(args) -> None:
             instead = f"; use {bus['flag']}" if other[0] in ("--modules", "--nodes") else " (only of cia402)"
             raise ValueError(f"{other[0]} is not an option of --backend {args.backend}{instead}")
         ids = _ids(args)
-        if ids is not None and len(ids) != ARM_JOINTS:
+        if ids is not None and len(ids) != arm_of(args).n:
+            arm = arm_of(args)
             raise ValueError(f"{bus['flag']} {','.join(map(str, ids))}: {len(ids)} ids, the arm model has "
-                             f"{ARM_JOINTS} joints (one id per joint, in joint order)")
+                             f"{arm.n} joints ({arm.name}: one id per joint, in joint order)")
         _check_bus_options(args.bus_option)
         if args.can_log is not None and Path(args.can_log).suffix.lower() not in LOG_SUFFIXES:
             raise ValueError(f"--can-log {args.can_log}: use a {', '.join(LOG_SUFFIXES)} file")
