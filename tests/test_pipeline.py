@@ -8,8 +8,9 @@ import pytest
 
 from hal.sim import SimCamera, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
+from rigmodel import load_arm
 from rigmodel.camera import CameraIntrinsics
-from rigmodel.frames import DEFAULT_HAND_EYE, se3_exp
+from rigmodel.frames import DEFAULT_HAND_EYE, adjoint, se3_exp
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.loop.pipeline import ServoPipeline, build_pipeline, recorded_settings
 from vservo.resolution.critic import FuzzyCritic
@@ -69,6 +70,28 @@ def test_step_is_the_flange_motion_of_the_camera_twist(trials, desired, task):
         np.testing.assert_allclose(rec.step[3], (T_bf[:3, 2] @ rec.twist_base[3:]) * pipe.dt, atol=1e-15)
     np.testing.assert_array_equal(rec.q_target, q0 + rec.dq)
     assert set(rec.timings) == {"features", "control", "resolver"}
+
+
+@pytest.mark.parametrize("name", ["xarm6", "panda"])
+def test_step_on_another_arm_is_its_pinv_of_the_flange_motion(name):
+    """--robot: the step is resolved at the arm's n joints from its own fk and mount (base twist ×
+    dt), dq = J(q)⁺ e on its 6×n Jacobian (numpy, no clamp for this small step); q of the PowerCube's
+    7 refused for the xArm's 6."""
+    arm = load_arm(name)
+    with SimScene(SMALL, arm=arm) as scene:
+        trials = SimTrials(scene, ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS["clean"]), seed=3)
+        pipe = build_pipeline({"resolver": "pinv", "robot": name}, SMALL, 0.10, desired_image=trials.desired_image().image)
+        q0 = trials.draw_start()
+        image = trials.camera.grab().image
+    rec = pipe.step(image, q0)
+    assert pipe.arm.name == name and rec.valid and rec.dq.shape == (arm.n,)
+    T_bf = arm.fk(q0)
+    V = np.concatenate([T_bf[:3, :3] @ v for v in np.split(adjoint(arm.hand_eye) @ rec.v_c, 2)])
+    np.testing.assert_allclose(rec.step, V * pipe.dt, atol=1e-15)
+    np.testing.assert_allclose(rec.dq, np.linalg.pinv(arm.jacobian(q0)) @ rec.step, atol=1e-9)
+    if arm.n != 7:
+        with pytest.raises(ValueError, match=f"must have {arm.n} entries"):
+            pipe.step(image, np.zeros(7))
 
 
 def test_lost_target_gives_zero_velocity_and_no_motion(desired):

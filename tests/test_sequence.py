@@ -129,6 +129,21 @@ def test_recorded_commands_that_are_fine_pass(seq_dir):
     assert infos[0].extra == {"valid": True, "v_c": [0.1] * 6, "dq": None} and infos[1].extra["dq"] == [0.0] * 7
 
 
+def test_q_and_dq_hold_the_recorded_arms_joints(seq_dir):
+    """A sequence recorded on the xArm 6 (servo.robot) holds 6 angles per q and dq; 7 are refused, naming 6."""
+    doc = index(seq_dir)
+    doc["servo"] = {"robot": "xarm6", "resolver": "pinv"}
+    for fr in doc["frames"]:
+        fr.update(q=[0.1] * 6, dq=[0.0] * 6)
+    rewrite(seq_dir, doc)
+    seq = read_sequence(seq_dir)
+    assert seq.meta["servo"]["robot"] == "xarm6" and [f.q.shape for f in seq.frame_info] == [(6,)] * 3
+    doc["frames"][1]["dq"] = [0.0] * 7
+    rewrite(seq_dir, doc)
+    with pytest.raises(ValueError, match=r"'frames\[1\]\.dq' must be null or a list of 6"):
+        read_sequence(seq_dir)
+
+
 def test_a_frame_that_is_a_folder_is_named_as_one(seq_dir):
     (seq_dir / "frame_0001.png").unlink()
     (seq_dir / "frame_0001.png").mkdir()
