@@ -120,6 +120,8 @@ def test_pinv_resolver_option(capsys):
     (["--start-tilt", "61"], "--start-tilt must be in [0, 60] °, got 61.0"),
     (["--start-offset", "-0.01"], "--start-offset must be in [0, 0.5] m, got -0.01"),
     (["--features", "points", "--task", "position"], "--task position is the paper's 4-DOF law"),
+    (["--robot", "nosuch"], "--robot 'nosuch': arm 'nosuch' is neither a shipped arm (powercube, panda, iiwa14, xarm6)"),
+    (["--robot", "panda", "--tip-link", "nolink"], "tip_link 'nolink' is not a link of the URDF"),
 ])
 def test_bad_options_are_clean_errors(capsys, argv, message):
     assert main(["servo", *argv]) == 2

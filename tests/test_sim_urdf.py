@@ -76,5 +76,5 @@ def test_urdf_command_writes_file(tmp_path, capsys):
     out = tmp_path / "arm.urdf"
     assert cli.main(["urdf", "--out", str(out), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert result == {"path": str(out), "links": 10}
+    assert result == {"robot": "powercube", "path": str(out), "links": 10, "source": None}
     assert out.read_text() == generate_urdf()
