@@ -1,4 +1,5 @@
-"""pybullet eye-in-hand simulator backend: URDF from the DH table, scene, `SimRobot` ("sim").
+"""pybullet eye-in-hand simulator backend: any arm model (its URDF, or the PowerCube's generated from its DH
+table), scene, `SimRobot` ("sim").
 
 The names below are loaded on first use (PEP 562): `hal.sim.urdf` (the URDF writer) loads no
 pybullet, so `vservo urdf` neither pays for it nor prints its banner.

@@ -9,7 +9,8 @@ uniformly in the image plane:
     R_start = R_d · Rz(ψ) · exp(τ·[cos β, sin β, 0]),   p_start = p_d + R_d·Δ
 
 redrawn until the whole target lies `VIEW_MARGIN_PX` inside the image and the pose is
-reachable within the joint limits (`SimScene.configuration_for_camera_pose`).
+reachable within the joint limits (`SimScene.configuration_for_camera_pose`, seeded at the arm's home):
+whatever the arm, its starts lie in its workspace around its home posture, above its target.
 
 Trial i (`SimTrials.begin(i)`) draws its start and its image noise from streams of its own,
 seeded by (seed, i) (`numpy.random.SeedSequence(seed, spawn_key=(i, stream))`): a trial is the same
