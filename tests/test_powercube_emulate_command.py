@@ -12,13 +12,15 @@ import uuid
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from fakes import until
 from test_powercube_process import free_udp_port
 
 from hal.powercube import EmulatedChain
 from hal.powercube import protocol as P
-from hal.powercube.protocol import AllCmd
+from hal.powercube.emulated_module import f32
+from hal.powercube.protocol import AllCmd, Param
 from vservo.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -97,3 +99,19 @@ def test_sigterm_ends_the_emulator_after_sigstop_and_sigcont(run):
     lines = out.splitlines()
     assert "(stopped by SIGTERM)" in lines[0]
     assert lines[1:] == [f"  module {m}: 0.000° HOME_OK, HALTED" for m in range(1, 8)]
+
+
+def test_the_command_serves_one_module_per_joint_of_the_robot_with_its_limits(capsys):
+    """`--robot xarm6`: modules 1-6 at the xArm's home, its limits in the modules; 7 modules are refused."""
+    from rigmodel import load_arm
+    xarm = load_arm("xarm6")
+    channel = f"emu-arm-{uuid.uuid4().hex}"
+    argv = ["emulate-powercube", "-i", "virtual", "-c", channel, "--robot", "xarm6", "--duration", "0", "--json"]
+    assert main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["modules"] == [1, 2, 3, 4, 5, 6]
+    assert [f["position_deg"] for f in result["final"]] == [round(float(v), 3) for v in np.degrees(xarm.home)]
+    with EmulatedChain({"interface": "virtual", "channel": channel}, arm=xarm) as emu:
+        assert [m.params[Param.MAX_POS] for m in emu.modules.values()] == [f32(v) for v in xarm.limits.upper]
+    assert main([*argv, "--modules", "1-7"]) == 2
+    assert "emulator: 7 modules, the arm model 'xarm6' has 6 joints" in capsys.readouterr().err
