@@ -5,33 +5,33 @@ import time
 import numpy as np
 
 from hal.base import JointState, Robot
-from rigmodel.kinematics import HOME, JointLimits
 
 
 class FakeRobot(Robot):
-    """A realtime robot at HOME.  `sent` holds (time, q, duration) per step that reached the backend
-    (time from `clock`, if given); the `fail_at`-th step raises OSError (a bus failure)."""
+    """A realtime robot of `arm` (None: the PowerCube's model) at its home.  `sent` holds (time, q, duration)
+    per step that reached the backend (time from `clock`, if given); the `fail_at`-th step raises OSError
+    (a bus failure)."""
 
     name = "fake"
 
-    def __init__(self, clock=None, fail_at=None):
-        super().__init__()
+    def __init__(self, clock=None, fail_at=None, arm=None):
+        super().__init__(arm)
         self.clock, self.fail_at = clock, fail_at
-        self.q = HOME.copy()
+        self.q = self.arm.home.copy()
         self.sent, self.velocities, self.halts, self.waits = [], [], 0, 0
 
     @property
     def limits(self):
-        return JointLimits()
+        return self.arm.limits
 
     def joint_positions(self):
         return self.q.copy()
 
     def joint_velocities(self):
-        return np.zeros(7)
+        return np.zeros(self.arm.n)
 
     def state(self):
-        return [JointState(j + 1, float(self.q[j]), 0.0, ()) for j in range(7)]
+        return [JointState(j + 1, float(self.q[j]), 0.0, ()) for j in range(self.arm.n)]
 
     def _move_to(self, q, duration):
         if self.fail_at is not None and len(self.sent) == self.fail_at:

@@ -67,6 +67,33 @@ def test_move_to_checks_before_the_backend_sees_anything():
     assert len(r.sent) == 2 and r.velocities == []
 
 
+def test_the_checks_name_the_models_joints_and_hold_its_acceleration_limit():
+    """A Panda: errors name its joints; a step from rest, and a step after the one just sent, are held within
+    its acceleration limit (joint 7: 20 rad/s²); a point move takes the time that limit needs; a robot that is
+    not realtime (its steps run in its own time) has no stream to check."""
+    from rigmodel import load_arm
+    panda = load_arm("panda")
+    r, home = FakeRobot(arm=panda), panda.home
+    assert r.joint_names == panda.joint_names and r.n_joints == 7
+    with pytest.raises(ValueError, match=r"joint 3 \(panda_joint3\) is not finite"):
+        r.move_to(np.where(np.arange(7) == 2, np.nan, home), 0.1)
+    with pytest.raises(LimitViolation, match=r"joint 6 \(panda_joint6\): position -0.1 outside \[-0.0175, 3.7525\]"):
+        r.move_to(np.where(np.arange(7) == 5, -0.1, home), 10.0)
+    joint7 = np.eye(7)[6]
+    with pytest.raises(LimitViolation, match=r"joint 7 \(panda_joint7\): step acceleration 21 outside \[-20"):
+        r.move_to(home + 0.21 * joint7, 0.1)                       # 2.1 rad/s from rest in 0.1 s
+    r.move_to(home + 0.15 * joint7, 0.1)                            # 1.5 rad/s: 15 rad/s²
+    r.move_to(home + 0.40 * joint7, 0.1)                            # 2.5 rad/s after 1.5: 10 rad/s²
+    with pytest.raises(LimitViolation, match=r"joint 7 \(panda_joint7\): step acceleration -25"):
+        r.move_to(home + 0.40 * joint7, 0.1)                        # a stop from 2.5 rad/s in 0.1 s
+    r.point_move(home + 0.01 * joint7, speed=1.0)                   # from rest: T = √(Δq/a) ≥ 10 ms
+    assert r.sent[-1][2] == pytest.approx(np.sqrt(0.01 / 20.0))    # the FakeRobot stands at home
+    slow = FakeRobot(arm=panda)
+    slow.realtime = False
+    slow.move_to(home + 0.21 * joint7, 0.1)
+    assert len(r.sent) == 3 and len(slow.sent) == 1
+
+
 def test_a_halted_robot_refuses_motion_until_reset():
     r = FakeRobot()
     r.halt()
