@@ -241,3 +241,23 @@ def test_yes_without_reset_refuses_a_faulted_chain_and_sends_nothing(chain):
     with pytest.raises(ValueError, match=f"{chain.backend}: the chain is faulted .*: not reset without --reset"):
         ask(robot, "", backend=chain.backend, yes=True)
     assert chain.state() == faulted
+
+
+@pytest.mark.parametrize("backend, first", [("powercube", 1), ("cia402", 2)])
+def test_the_rig_opens_the_chain_of_the_arm_the_options_name(backend, first):
+    """--robot xarm6 on the virtual bus: an emulated chain of 6 modules / drives at the xArm's home, the driver
+    opened with that model (its limits, 6 ids from the backend's first); confirmed, it moves."""
+    from rigmodel import load_arm
+    from vservo.commands.rig import bus_robot
+    xarm = load_arm("xarm6")
+    args = argparse.Namespace(backend=backend, interface="virtual", channel=None, bitrate=None, bus_option=[],
+                              modules=None, nodes=None, can_log=None, eds=None, heartbeat_timeout=None,
+                              robot="xarm6", base_link=None, tip_link=None, yes=True, reset=False, home=False)
+    with bus_robot(args) as robot:
+        assert robot.emulated and robot.arm.name == "xarm6" and robot.n_joints == 6
+        assert [j["id"] for j in robot.describe()["joints"]] == list(range(first, first + 6))
+        np.testing.assert_allclose(robot.joint_positions(), xarm.home, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(robot.limits.upper, xarm.limits.upper, rtol=0, atol=1e-6)
+        confirm(robot, args)
+        robot.move_to(xarm.home + 0.01, 0.1)
+        robot.wait()

@@ -42,7 +42,7 @@ in `FALLBACK_ACCELERATION_TIME` s (logged); the model's acceleration limit, wher
 bounds each.  Without 0x607F the model's velocity limit alone.
 
 A cycle is one RPDO1 to every node, one SYNC, and the TPDO1 of every node awaited
-(`pdo_timeout`): 15 frames for 7 nodes.  SYNC is produced by the cycle, once per step (it starts
+(`pdo_timeout`): 2n + 1 frames for n nodes.  SYNC is produced by the cycle, once per step (it starts
 the drives' next CSP segment; the drives do not watch a SYNC period), the heartbeat by its own
 thread, so neither waits on the loop's compute.  A stall of the whole host (a C call holding the
 interpreter, as a render can) is not taken for a fault: an SDO request unanswered is sent once more,

@@ -38,7 +38,8 @@ Motion, after the shared checks of `hal.base.Robot`:
   acknowledgements' FULLBUFFER, so `step_start()` is where the next step starts: the running
   step's target while a step is queued behind it, else the last target sent, else (after a
   reset, a halt, homing or a velocity command) the measured position.  Within 10 ms of the
-  running step's end both places are possible, and both are checked.
+  running step's end both places are possible, and both are checked (the step velocity; an
+  acceleration limit of the model is checked from the likeliest start against the step sent last).
 - `set_velocities(qd)`: one FVEL_ACK per module.
 - `close()` stops the chain before it releases the bus (`_close`): velocity mode is ended with
   FVEL_ACK 0 to every module, and the chain waits ≤ `stop_timeout` s (the running and queued
