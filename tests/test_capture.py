@@ -77,6 +77,17 @@ def test_capture_calibrate_chain_finds_the_simulated_camera(mount, calibrated):
     assert np.linalg.norm(dX[:3, 3]) < 1e-3 and np.degrees(np.linalg.norm(rotation_log(dX[:3, :3]))) < 0.2
 
 
+def test_capture_and_hand_eye_name_the_arm_and_the_offset_from_its_mount(mount, calibrated):
+    X, _ = mount
+    views, _, _, (captured, _, hand_eye) = calibrated
+    assert captured["robot"] == hand_eye["robot"] == json.loads((views / "capture.json").read_text())["robot"]
+    assert captured["robot"] == "powercube"
+    true_offset = X[:3, 3] - DEFAULT_HAND_EYE[:3, 3]  # the built-in mount is the PowerCube's own
+    true_turn = np.degrees(np.linalg.norm(rotation_log(DEFAULT_HAND_EYE[:3, :3].T @ X[:3, :3])))
+    assert abs(hand_eye["from_nominal"]["mm"] - 1e3 * np.linalg.norm(true_offset)) < 1.0
+    assert abs(hand_eye["from_nominal"]["deg"] - true_turn) < 0.2
+
+
 def test_calibration_files_drive_a_servo_on_the_true_camera(mount, calibrated):
     """The loop closed: the simulated camera as it really is (distorted, on the true mount), the servo
     pipeline built from the calibrated files only; it reaches the desired pose (ground truth)."""

@@ -13,7 +13,8 @@ def test_bench_json_reports_the_sections_that_ran_and_the_one_that_failed(capsys
     status = main(["bench", "--only", "resolver", "--only", "kinematics", "--only", "training", "--json"])
     out, err = capsys.readouterr()
     assert status == 1
-    assert json.loads(out) == {"resolver": {"met": True}, "kinematics": {"error": "RuntimeError: the section broke"},
+    assert json.loads(out) == {"robot": "powercube", "joints": 7, "resolver": {"met": True},
+                               "kinematics": {"error": "RuntimeError: the section broke"},
                                "training": {"rate": 1.0}, "failed": ["kinematics"]}
     assert "bench: 1 section(s) failed: kinematics" in err
 

@@ -3,7 +3,7 @@ import os
 import subprocess
 import sys
 
-from rigmodel.kinematics import PowerCube
+from rigmodel import load_arm
 from vservo.cli import main
 from vservo.commands.train import build_critic
 
@@ -32,7 +32,7 @@ def test_train_announces_compilation_before_the_work_and_not_when_cached(capsys,
 
 def test_the_riccati_fit_reports_its_progress():
     calls = []
-    critic, start = build_critic(PowerCube(), "posture", "position", (2, 2, 2, 2, 2), 1000.0, 1.0, 300, 0,
+    critic, start = build_critic(load_arm("powercube"), "posture", "position", (2, 2, 2, 2, 2), 1000.0, 1.0, 300, 0,
                                  progress=lambda done, total, text: calls.append((done, total, text)))
     assert 0 < start["riccati_fit_residual"] < 1
     assert calls[0] == (0, None, "drawing 300 postures") and calls[1] == (1, None, "rule nodes")

@@ -92,7 +92,7 @@ def test_csv_and_plot(capsys, recorded, tmp_path):
     rows = list(csv.reader(out.open()))
     names = read_sequence(recorded).meta["servo"]["features"]
     assert names == "moments"
-    assert tuple(rows[0]) == csv_fields(("x_n", "y_n", "a_n", "s_x", "s_y", "alpha"))
+    assert tuple(rows[0]) == csv_fields(("x_n", "y_n", "a_n", "s_x", "s_y", "alpha"), 7)
     assert len(rows) == 15 and fig.stat().st_size > 10_000
 
 

@@ -178,7 +178,7 @@ def test_a_csv_that_cannot_be_written_names_its_path():
     from vservo.commands.replay import write_csv
     with pytest.raises(OSError, match=r"--csv /dev/full: could not write \(No space left on device\)"):
         write_csv("/dev/full", [{"file": "f", "valid": False, "reason": "lost", "xg": None, "yg": None, "a": None,
-                                 "alpha": None, "feature_error": None, "v_c": [0.0] * 6}] * 2000, MOMENTS)
+                                 "alpha": None, "feature_error": None, "v_c": [0.0] * 6}] * 2000, MOMENTS, 7)
 
 
 @pytest.mark.parametrize("code", ["import vservo.commands.replay",

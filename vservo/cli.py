@@ -67,7 +67,7 @@ COMMANDS = {
     "train": ("train", "train the fuzzy critic by SNAC (Riccati start) and save it as .npz"),
     "bench": ("bench", "side-by-side timings: resolvers, kinematics, training, front end, CAN cycle, bus budget, "
                        "loop"),
-    "urdf": ("urdf", "write the PowerCube URDF (DH links, joint limits, flange and camera links)"),
+    "urdf": ("urdf", "write the arm's URDF (the PowerCube's from its DH table) or describe a URDF's chain"),
     "emulate-powercube": ("emulate_powercube", "serve emulated PowerCube modules on a CAN bus until stopped"),
     "emulate-cia402": ("emulate_cia402", "emulate a chain of CiA 402 drives (CANopen) on a CAN bus"),
 }

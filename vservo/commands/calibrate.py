@@ -18,6 +18,11 @@ every estimated term is printed with its standard deviation, and a term the view
 identify is named (`vservo.vision.calibration.identifiability`).  `--out` files are what
 `--intrinsics` and `--hand-eye` read: OpenCV FileStorage, or with `--format ros` ROS
 camera_info YAML.  Output paths are checked before any work.
+
+The hand–eye's `--robot` (with `--base-link`, `--tip-link`; default the PowerCube) is the arm the views were
+taken on: its tip link is the "flange" of the poses.  It is refused when DIR/capture.json (`vservo capture`)
+records another arm, and the result is compared with the arm's built-in mount (`from_nominal`: how far the
+calibrated camera lies from it, mm and degrees).
 """
 from __future__ import annotations
 
@@ -36,7 +41,14 @@ from rigmodel.calibration_files import (
 )
 from rigmodel.camera import implausible
 from vservo.cli import add_json_flag
-from vservo.cli_types import add_force_flag, add_image_limit_argument, check_outputs, image_limits, output_path
+from vservo.cli_types import (
+    add_force_flag,
+    add_image_limit_argument,
+    add_robot_arguments,
+    check_outputs,
+    image_limits,
+    output_path,
+)
 from vservo.outputs.safe_io import DEFAULT_IMAGE_LIMITS, IMAGE_FORMATS, ImageLimits, read_image
 from vservo.vision.calibration import (
     HAND_EYE_METHODS,
@@ -95,6 +107,7 @@ def register(sub):
                    help='write {"T_flange_camera": 4×4} (what --hand-eye reads)')
     h.add_argument("--plot", type=output_path(PLOT_SUFFIXES), metavar="F.png",
                    help="the consistency residuals per view (translation mm, rotation degrees)")
+    add_robot_arguments(h)
     h.set_defaults(func=run_hand_eye, target_parser=h)
 
 
@@ -181,8 +194,31 @@ def _camera_text(r: dict) -> str:
     return "\n".join(lines)
 
 
+def _captured_on(images, arm) -> None:
+    """ValueError when images/capture.json (`vservo capture`) records another arm than `arm`."""
+    from vservo.outputs.safe_io import load_json
+    meta_path = Path(images) / "capture.json"
+    meta = load_json(meta_path, what="capture record") if meta_path.is_file() else {}
+    recorded = meta.get("robot") if isinstance(meta, dict) else None
+    if recorded is not None and recorded != arm.name:
+        raise ValueError(f"--robot {arm.name}: the views in {images} were captured on {recorded} ({meta_path}); "
+                         f"give --robot {recorded}")
+
+
+def from_nominal(T, nominal) -> dict:
+    """How far the calibrated mount T lies from the `nominal` one: ‖t − t_nominal‖ (mm) and the angle of
+    R_nominalᵀ R (degrees)."""
+    T, nominal = np.asarray(T), np.asarray(nominal)
+    cos = (np.trace(nominal[:3, :3].T @ T[:3, :3]) - 1) / 2
+    return {"mm": float(1e3 * np.linalg.norm(T[:3, 3] - nominal[:3, 3])),
+            "deg": math.degrees(math.acos(np.clip(cos, -1.0, 1.0)))}
+
+
 def run_hand_eye(args) -> dict:
+    from vservo.commands.arm_option import load_robot
     check_outputs(args.target_parser, args)
+    arm = load_robot(args)
+    _captured_on(args.images, arm)
     pattern = args.pattern
     if not pattern.unambiguous:
         raise ValueError(f"--pattern {pattern}: COLS + ROWS is even, so the board looks the same turned by 180° and "
@@ -208,9 +244,9 @@ def run_hand_eye(args) -> dict:
         save_hand_eye(args.out, calib.T_flange_camera)
     if args.plot:
         plot_hand_eye(calib, args.plot)
-    result = {"pattern": str(pattern), "images": len(views), "used": len(detections), "not_found": missing,
-              "intrinsics": str(args.intrinsics), "poses": str(poses_path), **calib.to_dict(), "out": args.out,
-              "plot": args.plot}
+    result = {"robot": arm.name, "pattern": str(pattern), "images": len(views), "used": len(detections),
+              "not_found": missing, "intrinsics": str(args.intrinsics), "poses": str(poses_path), **calib.to_dict(),
+              "from_nominal": from_nominal(calib.T_flange_camera, arm.hand_eye), "out": args.out, "plot": args.plot}
     args.text = _hand_eye_text(result)
     return result
 
@@ -219,10 +255,12 @@ def _hand_eye_text(r: dict) -> str:
     T = np.asarray(r["T_flange_camera"])
     angle = math.degrees(math.acos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0)))
     c = r["consistency"]
-    lines = [f"hand-eye calibration ({r['method']}) from {r['used']} of {r['images']} views ({r['pattern']})",
+    lines = [f"hand-eye calibration ({r['method']}) of {r['robot']} from {r['used']} of {r['images']} views "
+             f"({r['pattern']})",
              "  T_flange_camera:"]
     lines += ["    [" + ", ".join(f"{v:+.6f}" for v in row) + "]" for row in T]
-    lines += [f"  camera {1e3 * np.linalg.norm(T[:3, 3]):.2f} mm from the flange origin, turned {angle:.2f}°",
+    lines += [f"  camera {1e3 * np.linalg.norm(T[:3, 3]):.2f} mm from the flange origin, turned {angle:.2f}°; "
+              f"{r['from_nominal']['mm']:.2f} mm and {r['from_nominal']['deg']:.2f}° from the arm's built-in mount",
               f"  consistency (the board's pose in the base over all views): RMS {c['rms_mm']:.3f} mm "
               f"(max {c['max_mm']:.3f}), RMS {c['rms_deg']:.3f}° (max {c['max_deg']:.3f})"]
     lines += [f"    {v['image']}: {v['mm']:.3f} mm, {v['deg']:.3f}°" for v in c["per_view"]]

@@ -45,8 +45,7 @@ import cv2
 import numpy as np
 
 from rigmodel.calibration_files import intrinsics_arg, load_flange_poses, load_hand_eye, save_flange_poses
-from rigmodel.frames import DEFAULT_HAND_EYE, invert_transform
-from rigmodel.kinematics import PowerCube
+from rigmodel.frames import invert_transform
 from vservo.cli import add_json_flag
 from vservo.cli_types import (
     add_force_flag,
@@ -59,6 +58,8 @@ from vservo.cli_types import (
     positive_float,
     seed,
 )
+from vservo.cli_types import add_robot_arguments as add_arm_arguments
+from vservo.commands.arm_option import arm_keyword, load_robot
 from vservo.commands.calibrate import pattern_arg
 from vservo.commands.rig import add_robot_arguments, bus_robot, check_robot_arguments, confirm, halting
 from vservo.outputs.safe_io import load_json
@@ -78,13 +79,14 @@ MAX_VIEWS = 200
 def register(sub):
     p = sub.add_parser("capture", help="record calibration views (images + flange poses) or the desired image")
     add_robot_arguments(p)
+    add_arm_arguments(p)
     c = p.add_argument_group("camera")
     c.add_argument("--camera", default="sim", metavar="sim|INDEX|PATH|URL",
                    help="sim (the simulator's camera), or a device index, video file or stream URL")
     c.add_argument("--intrinsics", metavar="FILE|fx,fy,cx,cy",
                    help="nominal intrinsics for planning views and for the features (default: the camera's)")
     c.add_argument("--hand-eye", metavar="FILE", help='nominal mount, JSON {"T_flange_camera": 4×4} '
-                   "(default: the built-in one); used to plan views")
+                   "(default: the arm's built-in one); used to plan views")
     c.add_argument("--camera-timeout", type=positive_float(60.0, "s"), default=1.0,
                    help="a camera without a fresh frame for this long is lost (s)")
     c.add_argument("--settle-time", type=bounded_float(0.0, 60.0, unit="s"), metavar="S",
@@ -94,7 +96,7 @@ def register(sub):
     k.add_argument("--pattern", type=pattern_arg, metavar="chessboard:COLSxROWS:SQUARE_M",
                    help="the calibration board (inner corners, metres); in sim it is drawn on the target")
     k.add_argument("--views", type=bounded_int(1, MAX_VIEWS), default=15, help="planned views (default 15)")
-    k.add_argument("--poses", metavar="F.json", help='the views instead of planning them: {"q": [[7 angles], …]} '
+    k.add_argument("--poses", metavar="F.json", help='the views instead of planning them: {"q": [[n angles], …]} '
                    'or {"T_base_flange": [4×4, …]}')
     k.add_argument("--tilt", type=bounded_float(0.0, 80.0, unit="°"), default=50.0,
                    help="largest tilt of a planned view about the board, degrees (default 50)")
@@ -117,7 +119,7 @@ def register(sub):
                    help="lens distortion of the simulated camera (OpenCV order; a negative first value "
                         "needs the = form: --sim-distortion=-0.2,0.05)")
     s.add_argument("--sim-hand-eye", metavar="FILE", help='the simulated mount, JSON {"T_flange_camera": 4×4} '
-                   "(default: the built-in one)")
+                   "(default: the arm's built-in one)")
     s.add_argument("--sim-noise", type=bounded_float(0.0, 50.0), default=0.0, help="image noise σ, grey levels")
     s.add_argument("--sim-supersample", type=bounded_int(1, 4), default=2,
                    help="anti-aliasing: render at N× and average down (default 2)")
@@ -156,9 +158,9 @@ def check_arguments(args) -> None:
         raise ValueError("--sim-distortion: give K1, K1,K2, K1,K2,P1,P2 or K1,K2,P1,P2,K3")
 
 
-def _scene_options(args) -> dict:
-    """SimScene keyword arguments of the --sim-* options (and the board of --pattern)."""
-    kw = {"seed": args.seed, "supersample": args.sim_supersample}
+def _scene_options(args, arm) -> dict:
+    """SimScene keyword arguments of the --sim-* options (the board of --pattern, the arm of --robot)."""
+    kw = {"seed": args.seed, "supersample": args.sim_supersample, **arm_keyword(arm)}
     if args.sim_distortion:
         dist = tuple(args.sim_distortion)
         kw["distortion"] = dist + (0.0,) * ((4 if len(dist) <= 4 else 5) - len(dist))
@@ -189,18 +191,17 @@ def _desired_target(args):
 
 
 @contextlib.contextmanager
-def open_rig(args):
-    """(robot, camera) opened by name, closed on exit."""
+def open_rig(args, arm):
+    """(robot, camera) opened by name for `arm` (the --robot model), closed on exit."""
     from hal import open_camera, open_robot
-    from rigmodel.kinematics import HOME
-    scene_kw = _scene_options(args) if args.camera == "sim" else {}
+    scene_kw = _scene_options(args, arm) if args.camera == "sim" else {}
     with contextlib.ExitStack() as stack:
         if args.backend == "sim":
-            robot = open_robot("sim", kinematic=args.kinematic, gui=args.gui, **scene_kw)
+            robot = open_robot("sim", kinematic=args.kinematic, gui=args.gui, **{**arm_keyword(arm), **scene_kw})
             stack.callback(robot.close)
             scene_kw = {}  # the sim camera renders the robot's own scene
         else:
-            robot = stack.enter_context(bus_robot(args, HOME))
+            robot = stack.enter_context(bus_robot(args, arm.home))
         if args.camera == "sim":
             camera = open_camera("sim", robot=robot, **scene_kw)
             if args.sim_noise:
@@ -218,19 +219,20 @@ def _nominal_intrinsics(args, camera):
 
 
 def run(args) -> dict:
+    arm = load_robot(args)
     check_arguments(args)
     if args.settle_time is None:
         args.settle_time = 0.0 if args.backend == "sim" else 0.5
-    hand_eye = load_hand_eye(args.hand_eye) if args.hand_eye else DEFAULT_HAND_EYE
-    with open_rig(args) as (robot, camera):
-        result = (capture_desired(args, robot, camera) if args.desired
-                  else capture_views(args, robot, camera, hand_eye))
+    hand_eye = load_hand_eye(args.hand_eye) if args.hand_eye else arm.hand_eye
+    with open_rig(args, arm) as (robot, camera):
+        result = (capture_desired(args, arm, robot, camera) if args.desired
+                  else capture_views(args, arm, robot, camera, hand_eye))
     args.text = _text(result)
     return result
 
 
 # ---------------------------------------------------------------------------- desired image
-def capture_desired(args, robot, camera) -> dict:
+def capture_desired(args, arm, robot, camera) -> dict:
     image = camera.grab().image
     intr = _nominal_intrinsics(args, camera)
     if args.target is None:
@@ -242,7 +244,7 @@ def capture_desired(args, robot, camera) -> dict:
     if not cv2.imwrite(str(args.desired), image):
         raise OSError(f"--desired {args.desired}: could not be written")
     q = robot.joint_positions()
-    out = {"desired": str(args.desired), "features": f.to_dict(), "q": q, "T_base_flange": PowerCube().fk(q),
+    out = {"desired": str(args.desired), "robot": arm.name, "features": f.to_dict(), "q": q, "T_base_flange": arm.fk(q),
            "intrinsics": intr.to_dict()}
     if args.target is not None:
         out["target"] = _desired_target(args).spec
@@ -256,12 +258,13 @@ def capture_desired(args, robot, camera) -> dict:
 
 
 # ---------------------------------------------------------------------------- calibration views
-def _given_targets(path, arm: PowerCube, q0: np.ndarray) -> list[np.ndarray]:
+def _given_targets(path, arm, q0: np.ndarray) -> list[np.ndarray]:
     doc = load_json(path, what="--poses file")
     if isinstance(doc, dict) and "q" in doc:
         qs = np.array(doc["q"], dtype=float)
-        if qs.ndim != 2 or qs.shape[1] != 7 or not len(qs) or not np.all(np.isfinite(qs)):
-            raise ValueError(f"--poses {path}: field 'q' must be a non-empty list of 7 finite joint angles (rad)")
+        if qs.ndim != 2 or qs.shape[1] != arm.n or not len(qs) or not np.all(np.isfinite(qs)):
+            raise ValueError(f"--poses {path}: field 'q' must be a non-empty list of {arm.n} finite joint angles "
+                             f"(rad) each, the joints of {arm.name}")
         return list(qs)
     targets = []
     for i, T in enumerate(load_flange_poses(path)):
@@ -272,7 +275,7 @@ def _given_targets(path, arm: PowerCube, q0: np.ndarray) -> list[np.ndarray]:
     return targets
 
 
-def _planned_targets(args, image, intr, hand_eye, arm: PowerCube, q0: np.ndarray, camera=None) -> list[np.ndarray]:
+def _planned_targets(args, image, intr, hand_eye, arm, q0: np.ndarray, camera=None) -> list[np.ndarray]:
     found = detect(image, args.pattern, "the present frame")
     if found is None:
         raise ValueError(f"board {args.pattern} not found in the present frame: move the arm so that the camera "
@@ -312,8 +315,9 @@ def _sim_board_hint(camera, pattern) -> str:
             f"cm: use a smaller one, e.g. {SIM_PATTERN}")
 
 
-def capture_views(args, robot, camera, hand_eye: np.ndarray = DEFAULT_HAND_EYE) -> dict:
-    arm = PowerCube()
+def capture_views(args, arm, robot, camera, hand_eye: np.ndarray) -> dict:
+    """The calibration views around the present pose of `robot` (an `arm`, the --robot model: its
+    kinematics plan the views and give each view's flange pose), written to --out."""
     q0 = robot.joint_positions()
     first = camera.grab().image
     intr = _nominal_intrinsics(args, camera)
@@ -340,12 +344,12 @@ def capture_views(args, robot, camera, hand_eye: np.ndarray = DEFAULT_HAND_EYE) 
             logger.info("view %d/%d: %s, board %s", i + 1, len(targets), name, "found" if found[-1] else "NOT found")
         robot.point_move(q0, speed=args.max_speed)
     save_flange_poses(out / "poses.json", flanges)
-    meta = {"format": "vservo-capture/1", "pattern": str(args.pattern), "images": names,
+    meta = {"format": "vservo-capture/1", "robot": arm.name, "pattern": str(args.pattern), "images": names,
             "q": [q.tolist() for q in joints], "board_found": found, "start_q": q0.tolist(),
             "source": f"vservo capture --backend {args.backend} --camera {args.camera}",
             "planned": args.poses is None, "seed": args.seed}
     (out / "capture.json").write_text(json.dumps(meta, indent=1) + "\n")
-    return {"out": str(out), "views": len(names), "board_found": int(sum(found)),
+    return {"out": str(out), "robot": arm.name, "views": len(names), "board_found": int(sum(found)),
             "not_found": [n for n, ok in zip(names, found) if not ok], "pattern": str(args.pattern),
             "poses": str(out / "poses.json"), "intrinsics": intr.to_dict()}
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 
 from vservo.cli import add_json_flag
-from vservo.cli_types import RESOLVER_NAMES, HelpFormatter, bounded_int, choice_list, seed
+from vservo.cli_types import RESOLVER_NAMES, HelpFormatter, add_robot_arguments, bounded_int, choice_list, seed
 from vservo.parallel import add_scaleout_flags
 
 #: `vservo.resolution.postures.FAMILIES`, here so that the parser needs no numpy (tests check the two agree).
@@ -31,6 +31,7 @@ def register(sub):
                    help="start postures: reached from home, drawn at random within limits, or both")
     p.add_argument("--resolvers", type=choice_list(RESOLVER_NAMES), default=RESOLVER_NAMES,
                    help="comma-separated subset, each once")
+    add_robot_arguments(p)
     add_scaleout_flags(p)
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -59,22 +60,29 @@ class _Bars:
 def run(args):
     import numpy as np
 
+    from rigmodel import DEFAULT_ARM
+    from vservo.commands.arm_option import arm_keyword, arm_summary, is_default, load_robot
     from vservo.parallel import open_executor
     from vservo.resolution.evaluation import build_job, evaluate_job
     from vservo.resolution.resolver import DEFAULT_CRITIC, shipped_critic
 
+    arm = load_robot(args)
+    if args.critic is None and "critic" in args.resolvers and not is_default(arm):
+        raise ValueError(f"--robot {arm.name}: the shipped critic is the {DEFAULT_ARM}'s; give --critic F.npz (one "
+                         f"trained for this arm: vservo train --robot {args.robot}) or --resolvers without critic")
     critic_path = shipped_critic(args.critic) if args.critic else DEFAULT_CRITIC
-    job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers)
+    job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers,
+                            **arm_keyword(arm, build_job))
     with contextlib.closing(_Bars(args.pairs)) as bars, open_executor(args.workers, args.ray) as executor:
         results = evaluate_job(job, executor, progress=bars)
     lines = []
     for family, block in results.items():
-        lines.append(f"{args.pairs} pairs, {args.steps} steps, {family} postures, seed {args.seed} "
+        lines.append(f"{arm.name} ({arm.n} joints): {args.pairs} pairs, {args.steps} steps, {family} postures, seed {args.seed} "
                      f"(critic {critic_path}, Q = {job.q_weight:g}·I, R = {float(critic.r[0]):g}·I):")
         lines.append(f"  {'resolver':<8}" + "".join(f"{f:>18}" for f in FIELDS))
         for name, r in block.items():
             lines.append(f"  {name:<8}" + "".join(f"{r[f]:>18.4g}" for f in FIELDS))
     args.text = "\n".join(lines)
-    return {"seed": args.seed, "pairs": args.pairs, "steps": args.steps, "postures": args.postures,
+    return {**arm_summary(arm), "seed": args.seed, "pairs": args.pairs, "steps": args.steps, "postures": args.postures,
             "critic": str(critic_path), "Q": critic.Q.tolist(), "R": np.diag(critic.r).tolist(),
             "results": results}

@@ -4,7 +4,16 @@ The parser needs no numpy: the kinematics and resolvers are imported when the co
 from __future__ import annotations
 
 from vservo.cli import add_json_flag
-from vservo.cli_types import PLOT_SUFFIXES, RESOLVER_NAMES, HelpFormatter, add_force_flag, bounded_int, output_path, vector3
+from vservo.cli_types import (
+    PLOT_SUFFIXES,
+    RESOLVER_NAMES,
+    HelpFormatter,
+    add_force_flag,
+    add_robot_arguments,
+    bounded_int,
+    output_path,
+    vector3,
+)
 
 MAX_STEPS = 10_000
 #: m: a point farther than this from the base is beyond any arm of this size (it reaches ~1.25 m)
@@ -24,30 +33,32 @@ def register(sub):
     p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped position critic)")
     p.add_argument("--plot", type=output_path(PLOT_SUFFIXES), metavar="F.png",
                    help="write the flange path, error, Δθ and θ per step to this image (.png, .pdf, .svg, …)")
+    add_robot_arguments(p)
     add_force_flag(p)
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args):
-    from rigmodel.kinematics import HOME, PowerCube
+    from vservo.commands.arm_option import arm_keyword, arm_summary, load_robot
     from vservo.resolution.evaluation import run_to_goal
     from vservo.resolution.postures import reach_from
     from vservo.resolution.resolver import make_resolver
 
-    arm = PowerCube()
-    q0, ok = reach_from(arm, args.start[None], HOME)
+    arm = load_robot(args)
+    resolver = make_resolver(args.resolver, args.critic, **arm_keyword(arm, make_resolver))
+    q0, ok = reach_from(resolver.arm, args.start[None], arm.home)  # the model the resolver steps on
     if not ok[0]:
-        raise ValueError(f"start {args.start.tolist()} is not reachable from the home posture")
-    resolver = make_resolver(args.resolver, args.critic)
+        raise ValueError(f"start {args.start.tolist()} is not reachable from the home posture of {arm.name}")
     run_ = run_to_goal(resolver, q0[0], args.goal, args.steps)
     rows = [{"step": k, "error_mm": float(err * 1e3), "x": run_.x[k].tolist(), "q": run_.q[k].tolist()}
             for k, err in enumerate(run_.error)]
     if args.plot:
         from vservo.outputs.plots import plot_reach
         plot_reach(run_, args.goal, args.plot, title=f"{args.resolver}: {args.start.tolist()} → {args.goal.tolist()}")
-    args.text = "\n".join([f"{args.resolver}: start {args.start.tolist()} → goal {args.goal.tolist()}",
+    args.text = "\n".join([f"{args.resolver} on {arm.name} ({arm.n} joints): start {args.start.tolist()} → goal "
+                           f"{args.goal.tolist()}",
                            *(f"  step {r['step']:2d}  error {r['error_mm']:10.4f} mm" for r in rows),
                            f"  limit violations (clamped): {run_.violations}"])
-    return {"resolver": args.resolver, "start": args.start, "goal": args.goal, "steps": rows,
+    return {**arm_summary(arm), "resolver": args.resolver, "start": args.start, "goal": args.goal, "steps": rows,
             "final_error_mm": rows[-1]["error_mm"], "limit_violations": run_.violations}

@@ -8,7 +8,10 @@ SOURCE is a `vservo-sequence/1` directory, or a folder of images (in name order)
 The pipeline is rebuilt from the sequence: s* from its desired image or features, the loop
 settings from its "servo" field when `vservo servo --record` wrote it (defaults of
 `vservo.settings.DEFAULTS` otherwise), and run by the same `vservo.loop.servo.Servo` as a
-live servo, without a robot.  Per frame: features, validity, error e = s − s*, v_c, and —
+live servo, without a robot.  The arm is the one the sequence records (its "servo" settings' robot, the
+PowerCube for a sequence that names none); `--robot` (with `--base-link`, `--tip-link`) replaces it, e.g. by
+the same arm's refined URDF, only with as many joints as the recorded postures (another count is refused:
+the recorded q and dq could not be those of that arm).  Per frame: features, validity, error e = s − s*, v_c, and —
 when the frame has q — the base-frame twist and the joint step dq (resolved at the recorded
 q).  A frame where the target is lost is reported (valid false, reason) and gives zero
 velocity.  For a sequence recorded by `vservo servo`, the v_c and dq recorded live are
@@ -43,7 +46,7 @@ LISTED_LOST = 10  # the text summary names this many lost frames, then counts th
 
 
 def register(sub):
-    from vservo.cli_types import PLOT_SUFFIXES, add_force_flag, output_path
+    from vservo.cli_types import PLOT_SUFFIXES, add_force_flag, add_robot_arguments, output_path
     from vservo.settings import DEFAULTS, FEATURE_SETS
     p = sub.add_parser("replay", help="run the servo pipeline on a recorded image sequence, a video or a camera")
     p.add_argument("directory", metavar="SOURCE",
@@ -67,9 +70,13 @@ def register(sub):
     p.add_argument("--video", type=output_path((".mp4", ".avi")), metavar="F.mp4",
                    help="annotated video: each frame with the current and desired contours, the centroid path, "
                         "the major axis, the errors and the trial")
+    add_robot_arguments(p)
+    robot = next(a for a in p._actions if a.dest == "robot")
+    robot.help = ("the arm: a shipped name or a URDF file (default: the one the sequence records; the PowerCube for a "
+                  "video, a camera or a sequence that names none)")
     add_force_flag(p)
     add_json_flag(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, robot=None)
 
 
 def _num(v: float):
@@ -121,16 +128,44 @@ def _desired_roi(seq):
     return roi
 
 
-def replay(directory, video: str | None = None) -> tuple[dict, list]:
-    """(result dict, records) of replaying the sequence in `directory` (annotated into `video`)."""
+def robot_override(args) -> dict | None:
+    """The `ServoSettings` fields (robot, base_link, tip_link) of --robot, --base-link, --tip-link, the model
+    loaded once to check them (`arm_option.load_robot`); None without --robot (the source's own arm), a
+    ValueError for a link given without it."""
+    if args.robot is None:
+        given = [f for f, v in (("--base-link", args.base_link), ("--tip-link", args.tip_link)) if v is not None]
+        if given:
+            raise ValueError(f"{given[0]} needs --robot (a sequence records its own chain)")
+        return None
+    from vservo.commands.arm_option import load_robot
+    load_robot(args)
+    return {"robot": args.robot, "base_link": args.base_link, "tip_link": args.tip_link}
+
+
+def _check_joints(seq, arm) -> None:
+    """ValueError unless the recorded postures have `arm`'s number of joints."""
+    q = next((info.q for info in seq.frame_info if info.q is not None), None)
+    if q is not None and len(q) != arm.n:
+        recorded = seq.meta.get("servo", {}).get("robot", "powercube")
+        raise ValueError(f"--robot {arm.name}: an arm of {arm.n} joints, the sequence's postures have {len(q)} "
+                         f"(recorded on {recorded})")
+
+
+def replay(directory, video: str | None = None, robot: dict | None = None) -> tuple[dict, list]:
+    """(result dict, records) of replaying the sequence in `directory` (annotated into `video`), on the arm it
+    records or on the one `robot` names (`robot_override`: as many joints as the recorded postures)."""
     from vservo.loop.pipeline import build_pipeline, recorded_settings
     from vservo.loop.sequence import SequenceCamera, read_sequence, validate_servo_settings
     from vservo.loop.servo import ServoConfig
+    from vservo.settings import ServoSettings
     seq = read_sequence(directory)
-    settings = recorded_settings(validate_servo_settings(seq.meta.get("servo", {}),
-                                                         f"{seq.path / 'sequence.json'}: field 'servo'"))
+    where = f"{seq.path / 'sequence.json'}: field 'servo'"
+    settings = recorded_settings(validate_servo_settings(seq.meta.get("servo", {}), where))
     if seq.critic is not None:  # the file the recording's name stands for, confined by read_sequence
         settings["critic"] = str(seq.critic)
+    settings = ServoSettings.from_dict({**settings, **(robot or {})}, where)
+    if robot is not None:
+        _check_joints(seq, settings.arm())
     pipeline = build_pipeline(settings, seq.intrinsics, seq.depth, desired_image=seq.desired_image(),
                               desired_features=seq.desired_features, desired_roi=_desired_roi(seq))
     joints = iter(seq.joints()).__next__ if seq.has_q else None
@@ -141,18 +176,20 @@ def replay(directory, video: str | None = None) -> tuple[dict, list]:
                  _largest_difference(info.extra["dq"], row["dq"]) if "dq" in info.extra and "dq" in row else 0.0)
              for info, row in zip(seq.frame_info, rows) if "v_c" in info.extra]
     largest = max(diffs) if diffs else None
-    return _result(seq.path, pipeline, rows, seq.has_q, None if largest is None
+    return _result(seq.path, settings.arm(), pipeline, rows, seq.has_q, None if largest is None
                    else largest <= MATCH_TOLERANCE, largest), records
 
 
 def replay_settings(args):
-    """The `ServoSettings` of a video/camera replay: --features, --target, --roi, --tag-size, --law (the others
-    at their defaults), checked by meaning; ValueError naming the flag."""
+    """The `ServoSettings` of a video/camera replay: --features, --target, --roi, --tag-size, --law and the arm
+    (`robot_override`, the default arm without --robot; the others at their defaults), checked by meaning;
+    ValueError naming the flag."""
     from vservo.settings import ServoSettings, SettingsError
-    flags = {"features": "--features", "target": "--target", "roi": "--roi", "tag_size": "--tag-size", "law": "--law"}
+    flags = {"features": "--features", "target": "--target", "roi": "--roi", "tag_size": "--tag-size", "law": "--law",
+             "robot": "--robot"}
     try:
         return ServoSettings(features=args.features, target=args.target, roi=args.roi, tag_size=args.tag_size,
-                             law=args.law)
+                             law=args.law, **(robot_override(args) or {}))
     except SettingsError as exc:
         raise ValueError(f"{flags.get(exc.field, exc.field)} {exc.problem}") from None
 
@@ -168,13 +205,13 @@ def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | N
     from vservo.loop.pipeline import build_pipeline
     from vservo.loop.servo import ServoConfig
     from vservo.outputs.safe_io import read_image
-    from vservo.settings import DEFAULTS
+    from vservo.settings import DEFAULTS, ServoSettings
     if desired_image is None:
         raise ValueError(f"{source}: a video or camera source needs --desired IMAGE (the view at the goal)")
     desired = read_image(desired_image, what="--desired")
     intr = intrinsics_arg(intrinsics, desired.shape[1], desired.shape[0])
-    pipeline = build_pipeline(settings if settings is not None else {"features": features or DEFAULTS.features},
-                              intr, depth, desired_image=desired)
+    settings = settings if settings is not None else ServoSettings(features=features or DEFAULTS.features)
+    pipeline = build_pipeline(settings, intr, depth, desired_image=desired)
     camera = open_camera(str(source), intrinsics=functools.partial(intrinsics_arg, intrinsics))
     try:
         records = _run(pipeline, camera, ServoConfig(max_iter=max_frames or MAX_FRAMES, stop_when_converged=False),
@@ -182,7 +219,7 @@ def replay_video(source, desired_image, depth: float = 0.10, intrinsics: str | N
     finally:
         camera.close()
     rows = _rows(records, [f"frame {r.index}" for r in records])
-    return _result(source, pipeline, rows, False, None, None), records
+    return _result(source, settings.arm(), pipeline, rows, False, None, None), records
 
 
 def _rows(records, names) -> list[dict]:
@@ -203,33 +240,35 @@ def _rows(records, names) -> list[dict]:
     return rows
 
 
-def _result(source, pipeline, rows, has_q: bool, matches, largest) -> dict:
+def _result(source, arm, pipeline, rows, has_q: bool, matches, largest) -> dict:
+    from vservo.commands.arm_option import arm_summary
     features = pipeline.law.features
-    return {"directory": str(source), "intrinsics": pipeline.intrinsics.to_dict(), "feature_set": pipeline.law.feature_set,
-            "feature_names": list(features.names), "frames": len(rows), "valid": sum(r["valid"] for r in rows),
+    return {"directory": str(source), **arm_summary(arm), "intrinsics": pipeline.intrinsics.to_dict(),
+            "feature_set": pipeline.law.feature_set, "feature_names": list(features.names), "frames": len(rows),
+            "valid": sum(r["valid"] for r in rows),
             "lost": [r["file"] for r in rows if not r["valid"]], "has_q": has_q,
             "matches_recorded": matches, "largest_difference": largest, "tolerance": MATCH_TOLERANCE, "rows": rows}
 
 
-def csv_fields(feature_names) -> tuple[str, ...]:
+def csv_fields(feature_names, joints: int) -> tuple[str, ...]:
     """The CSV header: file, valid, reason, the moments seen (xg, yg, a, alpha), one error column
-    e_<name> per feature of the set, v_c0..5, twist0..5 (base frame), dq1..7."""
+    e_<name> per feature of the set, v_c0..5, twist0..5 (base frame), dq1..dq<joints> (the arm's n)."""
     return ("file", "valid", "reason", "xg", "yg", "a", "alpha", *(f"e_{n}" for n in feature_names),
-            *(f"v_c{i}" for i in range(6)), *(f"twist{i}" for i in range(6)), *(f"dq{i + 1}" for i in range(7)))
+            *(f"v_c{i}" for i in range(6)), *(f"twist{i}" for i in range(6)), *(f"dq{i + 1}" for i in range(joints)))
 
 
-def write_csv(path, rows: list[dict], feature_names) -> None:
+def write_csv(path, rows: list[dict], feature_names, joints: int) -> None:
     """`rows` (`_rows`) as CSV at `path` (`csv_fields` header; a missing value is an empty cell);
     OSError naming `path` when it cannot be written."""
     n = len(feature_names)
     try:
         with open(path, "w", newline="") as fh:
             w = csv.writer(fh)
-            w.writerow(csv_fields(feature_names))
+            w.writerow(csv_fields(feature_names, joints))
             for r in rows:
                 w.writerow([r["file"], int(r["valid"]), r["reason"], r["xg"], r["yg"], r["a"], r["alpha"],
                             *(r["feature_error"] or [None] * n), *r["v_c"], *r.get("twist_base", [None] * 6),
-                            *r.get("dq", [None] * 7)])
+                            *r.get("dq", [None] * joints)])
     except OSError as exc:
         raise OSError(f"--csv {path}: could not write ({exc.strerror or exc})") from exc
 
@@ -298,14 +337,14 @@ def run(args) -> dict:
                                 ("--law", None if args.law == "ibvs" else args.law)) if v is not None]
         if given:
             raise ValueError(f"{given[0]}: a sequence brings its own; the option is for a video or camera")
-        result, _ = replay(source, args.video)
+        result, _ = replay(source, args.video, robot_override(args))
     else:
         result, _ = replay_video(source, args.desired, args.depth, args.intrinsics, args.max_frames, args.video,
                                  settings=replay_settings(args))
     if not result["rows"]:
         raise ValueError(f"{source}: no frames")
     if args.csv:
-        write_csv(args.csv, result["rows"], result["feature_names"])
+        write_csv(args.csv, result["rows"], result["feature_names"], result["joints"])
     if args.plot:
         plot(args.plot, result["rows"], result["feature_names"])
     args.text = render_text(result)

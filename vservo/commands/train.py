@@ -25,6 +25,7 @@ from vservo.cli import add_json_flag
 from vservo.cli_types import (
     HelpFormatter,
     add_force_flag,
+    add_robot_arguments,
     bounded_float,
     bounded_int,
     float_list,
@@ -113,6 +114,7 @@ def register(sub):
                    help="zone radii C_i, metres, comma-separated (default: 0.05,0.1,0.2,0.4,0.8 for "
                    "the position task; 0.02,0.05,0.1 for the pose task, whose steps are local)")
     p.add_argument("--seed", type=seed, default=0, help="random seed")
+    add_robot_arguments(p)
     add_scaleout_flags(p)
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -129,14 +131,13 @@ def build_critic(arm, premises: str, task: str, zones, q: float, r: float, fit_p
     least squares (`vservo.resolution.sparse_fit.reporting`)."""
     import numpy as np
 
-    from rigmodel.kinematics import HOME
     from vservo.resolution.critic import FuzzyCritic, FuzzyGrid, PostureGrid
     from vservo.resolution.postures import sample_postures
     from vservo.resolution.sparse_fit import reporting
 
     if premises == "position":
         grid = FuzzyGrid(zones=tuple(zones or (5,)))
-        jac_home = arm.position_jacobian(HOME)[1] if task == "position" else arm.jacobian(HOME)
+        jac_home = arm.position_jacobian(arm.home)[1] if task == "position" else arm.jacobian(arm.home)
         return FuzzyCritic.from_riccati(jac_home, grid, q=q, r=r, settings={"reference": "HOME", "task": task}), {}
     report = progress or (lambda done, total, text: None)
     zones = tuple(zones or (POSE_ZONES if task == "pose" else POSTURE_ZONES))
@@ -156,6 +157,18 @@ def build_critic(arm, premises: str, task: str, zones, q: float, r: float, fit_p
     return critic, {"riccati_fit_residual": residual}
 
 
+def check_trainable(arm) -> None:
+    """ValueError, naming why, for another arm than the PowerCube: the posture critic's premises (θ2..θ6,
+    `POSTURE_JOINTS`) and zones are the PowerCube's until they are chosen from the model."""
+    from rigmodel import DEFAULT_ARM
+    from vservo.commands.arm_option import is_default
+
+    if not is_default(arm):
+        raise ValueError(f"--robot {arm.name}: training a critic for another arm than the {DEFAULT_ARM} waits on "
+                         f"premises chosen from the arm model (vservo.resolution.critic keeps the {DEFAULT_ARM}'s "
+                         "θ2..θ6 and their zones)")
+
+
 def _bar_progress(bar):
     """A `progress(done, total, text)` that moves a tqdm bar (a total of None leaves the bar's total)."""
     def progress(done, total, text):
@@ -170,11 +183,12 @@ def run(args):
     import numpy as np
     from tqdm import tqdm
 
-    from rigmodel.kinematics import PowerCube
+    from vservo.commands.arm_option import arm_summary, load_robot
     from vservo.parallel import open_executor
     from vservo.resolution.snac import ArmPlant, PosePlant, TrainingConfig, announce_compile, check_resources, train
 
-    arm = PowerCube()
+    arm = load_robot(args)
+    check_trainable(arm)
     counts, axes = (3, "x, y, z") if args.premises == "position" else (len(POSTURE_JOINTS), "θ2..θ6")
     if args.zones and len(args.zones) not in (1, counts):
         raise ValueError(f"--zones {','.join(map(str, args.zones))}: {args.premises} premises take 1 or {counts} "
@@ -196,12 +210,14 @@ def run(args):
     with tqdm(total=config.planned_transitions, unit="tr", unit_scale=True, desc="SNAC", disable=None) as bar, \
             open_executor(args.workers, args.ray) as executor:
         summary = train(critic, plant, config, _bar_progress(bar), executor)
+    critic.settings["robot"] = arm.name  # what `vservo.resolution.resolver.check_critic_fits` reads
     critic.save(args.out)
     n_rules = critic.grid.n_rules
-    result = {"out": str(args.out), "premises": args.premises, "rules": n_rules, "task": args.task, "seed": args.seed,
+    result = {**arm_summary(arm), "out": str(args.out), "premises": args.premises, "rules": n_rules, "task": args.task,
+              "seed": args.seed,
               "q": q, **start, **{k: summary[k] for k in ("transitions", "seconds", "transitions_per_s", "rejected_fits")},
               "passes": summary["history"]}
-    args.text = (f"trained {n_rules} rules ({args.premises} premises) on {summary['transitions']:,} transitions in "
+    args.text = (f"trained {n_rules} rules ({args.premises} premises, {arm.name}) on {summary['transitions']:,} transitions in "
                  f"{summary['seconds']:.1f} s ({summary['transitions_per_s']:,.0f}/s; "
                  f"{summary['rejected_fits']} fits dropped by the safeguard) → {args.out}")
     return result
