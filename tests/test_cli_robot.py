@@ -138,6 +138,21 @@ def test_reach_names_the_arm(capsys):
     assert (d["robot"], d["joints"]) == ("powercube", 7) and len(d["steps"][0]["q"]) == 7
 
 
+@pytest.mark.parametrize("robot, joints", [("xarm6", 6), ("panda", 7)])
+def test_reach_steps_another_arm(robot, joints, capsys):
+    from rigmodel import load_arm
+    d = run_json(["reach", "--robot", robot, "--resolver", "pinv", "--goal", "0.4,0.1,0.3"], capsys)
+    assert (d["robot"], d["joints"]) == (robot, joints) and all(len(r["q"]) == joints for r in d["steps"])
+    arm = load_arm(robot)
+    np.testing.assert_allclose(arm.fk(d["steps"][-1]["q"])[:3, 3], [0.4, 0.1, 0.3], atol=1e-6)  # its own tip
+    np.testing.assert_allclose(arm.fk(d["steps"][0]["q"])[:3, 3], d["start"], atol=1e-6)
+
+
+def test_evaluate_runs_pinv_and_dls_on_another_arm(capsys):
+    d = run_json(["evaluate", "--robot", "xarm6", "--pairs", "3", "--steps", "3", "--resolvers", "pinv,dls"], capsys)
+    assert (d["robot"], d["joints"]) == ("xarm6", 6) and set(d["results"]["home"]) == {"pinv", "dls"}
+
+
 def test_evaluate_names_the_arm(capsys):
     d = run_json(["evaluate", "--pairs", "2", "--steps", "2", "--resolvers", "pinv"], capsys)
     assert (d["robot"], d["joints"]) == ("powercube", 7)
@@ -185,6 +200,20 @@ def test_replay_refuses_an_arm_of_another_joint_count(capsys):
     assert "6 joints" in err and "have 7" in err and "powercube" in err
 
 
+def test_replay_uses_the_arm_a_sequence_records(tmp_path, capsys):
+    seq, table = tmp_path / "seq", tmp_path / "r.csv"
+    assert main(["servo", "--robot", "xarm6", "--resolver", "pinv", "--trials", "1", "--max-iter", "4",
+                 "--record", str(seq)]) in (0, 1)
+    capsys.readouterr()
+    d = run_json(["replay", str(seq), "--csv", str(table)], capsys)
+    assert (d["robot"], d["joints"]) == ("xarm6", 6) and d["matches_recorded"] is True
+    assert all(len(r["dq"]) == 6 for r in d["rows"])
+    assert table.read_text().splitlines()[0].endswith(",dq1,dq2,dq3,dq4,dq5,dq6")
+    file = run_json(["replay", str(seq), "--robot", str(shipped_urdf("xarm6"))], capsys)  # the same chain
+    assert file["matches_recorded"] is True and file["rows"] == d["rows"]
+    assert "have 6 (recorded on xarm6)" in one_line_error(["replay", str(seq), "--robot", "panda"], capsys)
+
+
 def test_replay_links_need_robot(capsys):
     err = one_line_error(["replay", str(CLEAN), "--tip-link", "flange"], capsys)
     assert "--tip-link needs --robot" in err
@@ -195,6 +224,21 @@ def test_hand_eye_refuses_views_captured_on_another_arm(tmp_path, capsys, no_wor
     (tmp_path / "capture.json").write_text(json.dumps({"format": "vservo-capture/1", "robot": "panda"}))
     err = one_line_error(_argv("calibrate hand-eye", tmp_path), capsys)
     assert "captured on panda" in err and "--robot panda" in err
+
+
+def test_capture_and_hand_eye_on_another_arm_find_its_mount(tmp_path, capsys):
+    """The Panda's views are planned by its kinematics and their poses are its fk: the hand-eye finds the
+    simulator's mount, the Panda's own, and refuses the views for the default arm."""
+    views, cam = tmp_path / "views", tmp_path / "camera.yaml"
+    board = "chessboard:8x5:0.008"
+    captured = run_json(["capture", "--robot", "panda", "--out", str(views), "--pattern", board, "--views", "10",
+                         "--kinematic"], capsys)
+    run_json(["calibrate", "camera", "--images", str(views), "--pattern", board, "--out", str(cam)], capsys)
+    hand_eye = ["calibrate", "hand-eye", "--images", str(views), "--pattern", board, "--intrinsics", str(cam)]
+    d = run_json([*hand_eye, "--robot", "panda"], capsys)
+    assert captured["robot"] == d["robot"] == "panda"
+    assert d["from_nominal"]["mm"] < 1.0 and d["from_nominal"]["deg"] < 0.2
+    assert "captured on panda" in one_line_error(hand_eye, capsys)
 
 
 def test_from_nominal_measures_the_offset_and_the_turn():
