@@ -203,8 +203,9 @@ class Robot(abc.ABC):
 
     @property
     def joint_names(self) -> tuple[str, ...]:
-        """The model's names of the n joints, joint 1 first."""
-        return self.arm.joint_names[: self.n_joints]
+        """The model's names of the n joints, joint 1 first ("joint<k>" past the model's own)."""
+        n, names = self.n_joints, self.arm.joint_names
+        return names[:n] + tuple(f"joint{k + 1}" for k in range(len(names), n))
 
     @property
     def halted(self) -> str | None:
