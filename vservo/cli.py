@@ -38,8 +38,9 @@ import threading
 import traceback
 
 DESCRIPTION = """\
-Eye-in-hand visual servoing of a 7-joint arm (PowerCube): a camera on the flange sees a target and the
-arm moves until the image matches the desired one.  It runs in a simulator, or on a real arm over CAN
+Eye-in-hand visual servoing of a serial arm: a camera on the flange sees a target and the arm moves
+until the image matches the desired one.  The arm is the paper's 7-joint PowerCube unless --robot names
+another (panda, iiwa14, xarm6 or a URDF file).  It runs in a simulator, or on a real arm over CAN
 (PowerCube modules or CiA 402 drives), with a fuzzy adaptive critic (or pinv, DLS, LQR) resolving
 the redundant joints."""
 
