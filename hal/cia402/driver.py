@@ -1320,7 +1320,8 @@ class Cia402Chain(Robot):
 
 
 def open_cia402(interface: str | None = None, channel=None, bitrate: int | None = None, node_ids=None, eds=None,
-                bus_options: dict | None = None, can_log: str | Path | None = None, **kw) -> Cia402Chain:
+                bus_options: dict | None = None, can_log: str | Path | None = None, arm: ArmModel | None = None,
+                **kw) -> Cia402Chain:
     """Connect a canopen `Network` (python-can gets only the interface, channel, bitrate and
     `bus_options` given; its own configuration supplies the rest) and return a `Cia402Chain`
     of `node_ids` (default 2..n+1 for the n joints of `arm=`, joint 1 first) that owns the network.  `can_log`: a .asc,
@@ -1344,5 +1345,5 @@ def open_cia402(interface: str | None = None, channel=None, bitrate: int | None 
     except BaseException:
         network.disconnect()
         raise
-    return Cia402Chain(network, node_ids, eds=eds, log=log,
+    return Cia402Chain(network, node_ids, eds=eds, arm=arm, log=log,
                        owns_network=True, bus_info=config, **kw)   # closes both on failure

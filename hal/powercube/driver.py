@@ -739,9 +739,10 @@ def _open_bus(given: dict) -> tuple[can.BusABC, dict]:
 
 def open_powercube(interface: str | None = None, channel=None, bitrate: int | None = None, module_ids=None,
                    bus_options: dict | None = None, can_log: str | Path | None = None, home: bool = False,
-                   watchdog: bool | None = None, enable: bool = True, **chain_kwargs) -> PowerCubeChain:
-    """Open the bus, discover the modules if `module_ids` is None, and return a `PowerCubeChain` that owns
-    (and closes) the bus and the optional traffic log.
+                   watchdog: bool | None = None, enable: bool = True, arm: ArmModel | None = None,
+                   **chain_kwargs) -> PowerCubeChain:
+    """Open the bus, discover the modules if `module_ids` is None, and return a `PowerCubeChain` of the arm
+    model `arm` (None: the PowerCube's) that owns (and closes) the bus and the optional traffic log.
 
     Only the bus settings given (`interface`, `channel`, `bitrate`, `bus_options` — any other
     `can.Bus` keyword) go to `can.Bus`, so python-can's own configuration supplies the rest as
@@ -766,4 +767,4 @@ def open_powercube(interface: str | None = None, channel=None, bitrate: int | No
     if watchdog is None:
         watchdog = info["interface"] != "virtual"
     return PowerCubeChain(bus, module_ids, home=home, watchdog=watchdog, log=log, owns_bus=True, bus_info=info,
-                          enable=enable, **chain_kwargs)  # closes both on failure
+                          enable=enable, arm=arm, **chain_kwargs)  # closes both on failure
