@@ -30,7 +30,7 @@ class SimRobot(Robot):
 
     def __init__(self, scene: SimScene, *, kinematic: bool = False, position_gain: float = 0.3,
                  velocity_gain: float = 1.0):
-        super().__init__()
+        super().__init__(scene.arm)
         self.scene = scene
         self.kinematic = bool(kinematic)
         self._gains = (float(position_gain), float(velocity_gain))
