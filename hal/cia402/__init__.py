@@ -3,20 +3,13 @@
 `Cia402Chain(network, node_ids, …)` is the `hal.Robot`; `open_cia402(…)` (the registry
 factory of backend "cia402") connects the network and builds it; `EmulatedCia402Chain`
 serves emulated drives for runs without hardware.  Node ids default to 2..n+1 for an arm of n
-joints (`default_node_ids`); `DEFAULT_NODE_IDS` are those of the default arm (the PowerCube's).
+joints (`default_node_ids`).
 """
 from hal.cia402.bus import default_node_ids
 from hal.cia402.driver import Cia402Chain, open_cia402
 from hal.cia402.emulator import EmulatedCia402Chain, start_emulated_chain
 from hal.cia402.errors import DriveFault, HeartbeatLost, NodeError, SdoAbort, SecondMaster
 
-__all__ = ["DEFAULT_NODE_IDS", "Cia402Chain", "DriveFault", "EmulatedCia402Chain", "HeartbeatLost", "NodeError",
+__all__ = ["Cia402Chain", "DriveFault", "EmulatedCia402Chain", "HeartbeatLost", "NodeError",
            "SdoAbort", "SecondMaster", "default_node_ids", "open_cia402", "start_emulated_chain"]
 
-
-def __getattr__(name: str):
-    """`DEFAULT_NODE_IDS`: `default_node_ids` of the default arm's joint count (`hal.base.default_arm`)."""
-    if name == "DEFAULT_NODE_IDS":
-        from hal.base import default_arm
-        return tuple(default_node_ids(default_arm().n))
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

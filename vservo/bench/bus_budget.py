@@ -22,12 +22,13 @@ import time
 import can
 import numpy as np
 
-from hal.cia402 import DEFAULT_NODE_IDS, EmulatedCia402Chain, open_cia402
+from hal.base import default_arm
+from hal.cia402 import EmulatedCia402Chain, default_node_ids, open_cia402
 from hal.powercube import EmulatedChain, PowerCubeChain
 from hal.powercube.protocol import ACK_BASE, PUT_BASE
 from vservo.bench.can_cycle import frame_bits
 
-N_JOINTS, BITRATE, PERIOD = 7, 1_000_000, 0.1
+N_JOINTS, BITRATE, PERIOD = default_arm().n, 1_000_000, 0.1  # the paper's arm: 7 joints
 STEP = 1e-3   # rad per period, far inside every limit
 
 
@@ -84,8 +85,8 @@ def _per_period(frames: list[can.Message], classify, periods: dict[str, float], 
 
 def measure_cia402(periods: int, period: float = PERIOD) -> dict:
     channel = f"bench-bus-budget-cia402-{os.getpid()}"
-    with EmulatedCia402Chain({"interface": "virtual", "channel": channel}, DEFAULT_NODE_IDS[:N_JOINTS]):
-        robot = open_cia402("virtual", channel, node_ids=DEFAULT_NODE_IDS[:N_JOINTS])
+    with EmulatedCia402Chain({"interface": "virtual", "channel": channel}, tuple(default_node_ids(N_JOINTS))):
+        robot = open_cia402("virtual", channel, node_ids=tuple(default_node_ids(N_JOINTS)))
         listener = can.Bus(interface="virtual", channel=channel)
         try:
             frames, elapsed = _stream(robot, listener, periods, period)
