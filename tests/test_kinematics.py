@@ -104,7 +104,7 @@ def test_pinocchio_agrees_on_the_flange_pose_and_jacobian():
     pytest.importorskip("pinocchio")
     from vservo.bench.kinematics import pinocchio_kinematics
 
-    one_pass, separate = pinocchio_kinematics(ARM)
+    one_pass, separate = pinocchio_kinematics()  # the PowerCube's model
     for q in WIDE[:20]:
         T, J = ARM.fk_jacobian(q)
         for pin_fk_jacobian in (one_pass, separate):

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from rigmodel import load_arm
 from rigmodel.kinematics import HOME, PowerCube
 from vservo.resolution import kernels, snac
 from vservo.resolution.critic import (
@@ -11,7 +12,7 @@ from vservo.resolution.critic import (
     isotropic_riccati_weights,
     riccati_weights,
 )
-from vservo.resolution.postures import sample_postures
+from vservo.resolution.postures import operating_region, sample_postures
 from vservo.resolution.resolver import CriticResolver
 
 ARM = PowerCube()
@@ -91,11 +92,17 @@ def test_one_rule_serves_every_base_rotation():
     np.testing.assert_allclose(resolver.solve(turned, rz @ e), resolver.solve(q, e), rtol=1e-9, atol=1e-13)
 
 
+@pytest.mark.parametrize("robot", ["powercube", "panda"])
 @pytest.mark.parametrize("plant_class", [snac.ArmPlant, snac.PosePlant])
-def test_compiled_transitions_equal_the_numpy_reference(plant_class):
+def test_compiled_transitions_equal_the_numpy_reference(plant_class, robot):
+    """The SNAC kernel walks the model's chain: the PowerCube's, and the Panda's (offset elbow, 7 joints)."""
     task = "position" if plant_class is snac.ArmPlant else "pose"
-    c = FuzzyCritic.from_riccati_nodes(ARM, SMALL, task, q=100.0)
-    plant = plant_class(ARM, LOWER, UPPER, "mixed", 200, 0.5, np.random.default_rng(0))
+    arm, grid, box = ARM, SMALL, (LOWER, UPPER)
+    if robot != "powercube":
+        arm = load_arm(robot)
+        grid, box = PostureGrid.uniform(arm.limits.lower, arm.limits.upper, (3, 3, 3), (1, 3, 5)), operating_region(arm)
+    c = FuzzyCritic.from_riccati_nodes(arm, grid, task, q=100.0)
+    plant = plant_class(arm, *box, "mixed", 200, 0.5, np.random.default_rng(0))
     state = plant.sample(np.random.default_rng(1), 60, 0.1)
     picks = [np.random.default_rng(k).choice(60, 20, replace=False) for k in range(4)]
     fast, fast_cost = snac._compiled_transitions(c, plant, state, 4, picks)

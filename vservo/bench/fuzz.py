@@ -48,16 +48,16 @@ def fuzz_cases(rng: np.random.Generator, n: int, lower: np.ndarray, upper: np.nd
         elif kind == 2:  # non-finite step entry
             e[rng.integers(dim)] = special[rng.integers(3)]
         elif kind == 3:  # non-finite posture entry
-            q[rng.integers(7)] = special[rng.integers(3)]
+            q[rng.integers(len(q))] = special[rng.integers(3)]
         elif kind == 4:  # past a limit, within the tolerance
-            j = rng.integers(7)
+            j = rng.integers(len(q))
             q[j] = (lower[j] if rng.random() < 0.5 else upper[j]) + rng.uniform(-1, 1) * POSTURE_TOLERANCE
         elif kind == 5:  # far past a limit
-            j = rng.integers(7)
+            j = rng.integers(len(q))
             past = 10.0 ** rng.uniform(-1.2, 300)
             q[j] = lower[j] - past if rng.random() < 0.5 else upper[j] + past
         elif kind == 6:  # at the limits, stepping outwards
-            at = rng.random(7) < 0.5
+            at = rng.random(len(q)) < 0.5
             q = np.where(at, lower, upper)
             e = rng.normal(size=dim) * 0.5
         elif kind == 7:  # subnormal and signed-zero entries
@@ -68,11 +68,10 @@ def fuzz_cases(rng: np.random.Generator, n: int, lower: np.ndarray, upper: np.nd
 
 def worker(order: tuple[str, ...], calls: int, seed: int) -> dict:
     """In this process: build the resolvers in `order` (first calls compile in that order), fuzz each."""
-    from rigmodel.kinematics import HOME
     resolvers = {}
     for name in order:
         resolvers[name] = make(name)
-        resolvers[name].solve(HOME, np.zeros(6 if name == "critic_pose" else 3))  # compile now, in this order
+        resolvers[name].solve(resolvers[name].arm.home, np.zeros(6 if name == "critic_pose" else 3))  # compile now, in this order
     out = {}
     for name in order:
         r = resolvers[name]

@@ -1,7 +1,8 @@
 """Bench section "resolver": one resolver step, critic vs pinv vs DLS vs LQR, side by side.
 
-Two tables: the paper's positioning step (3-D, θ1..θ6, the shipped position
-critic) and the visual servo's pose step (6-D, θ1..θ7, the shipped pose critic).
+Two tables: the paper's positioning step (3-D, on the arm's position joints, the shipped position
+critic) and the visual servo's pose step (6-D, every joint, the shipped pose critic); the PowerCube's
+by default (`run(quick, arm)` for another arm with shipped critics).
 Targets, with a pass/fail verdict per task: critic ≤ 0.5 × pinv and critic < 1 × DLS
 (median µs of `solve(q, e)`, timed interleaved in the same run).
 """
@@ -9,10 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from rigmodel.kinematics import PowerCube
 from vservo.bench.timing import compare, format_table
-from vservo.resolution.critic import PAPER_REGION
-from vservo.resolution.postures import sample_pairs
+from vservo.resolution.arms import as_arm
+from vservo.resolution.postures import operating_region, sample_pairs
 from vservo.resolution.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
 
 TARGET_PER_PINV, TARGET_PER_DLS = 0.5, 1.0
@@ -28,9 +28,9 @@ def _table(resolvers, q, e, quick):
                             "ratio": slow["lqr"]["ratio"] * slow["pinv"]["median_us"] / fast["pinv"]["median_us"]}}
 
 
-def run(quick: bool):
-    arm = PowerCube()
-    q0, goals = sample_pairs(arm, np.random.default_rng(0), 1, "home", *PAPER_REGION)
+def run(quick: bool, arm=None):
+    arm = as_arm(arm)
+    q0, goals = sample_pairs(arm, np.random.default_rng(0), 1, "home", *operating_region(arm))
     q = q0[0]
     e3 = goals[0] - arm.position_jacobian(q)[0]
     e6 = np.r_[0.2 * e3, 0.02, -0.01, 0.05]

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from rigmodel.kinematics import HOME, PowerCube
+from vservo.resolution.arms import as_arm
 from vservo.resolution.critic import PAPER_REGION, POSTURE_ZONES, FuzzyCritic, FuzzyGrid, PostureGrid
 from vservo.resolution.snac import ArmPlant, TrainingConfig, flops_per_transition, train
 
@@ -26,13 +26,13 @@ def matmul_flop_rate(size: int = 1024, repeats: int = 5) -> float:
     return 2.0 * size ** 3 / best
 
 
-def run(quick: bool):
-    arm = PowerCube()
+def run(quick: bool, arm=None):
+    arm = as_arm(arm)
     lower, upper = np.array(PAPER_REGION[0]), np.array(PAPER_REGION[1])
     critics = {
         "posture (compiled)": (FuzzyCritic.from_riccati_nodes(arm, PostureGrid.uniform(
             arm.limits.lower, arm.limits.upper, POSTURE_ZONES), "position", q=1000.0), "mixed"),
-        "paper (numpy)": (FuzzyCritic.from_riccati(arm.position_jacobian(HOME)[1], FuzzyGrid()), "home"),
+        "paper (numpy)": (FuzzyCritic.from_riccati(arm.position_jacobian(arm.home)[1], FuzzyGrid()), "home"),
     }
     peak = matmul_flop_rate(512 if quick else 1024)
     result, lines = {"matmul_gflop_per_s": peak / 1e9}, [f"  machine: dense matmul {peak / 1e9:.1f} GFLOP/s"]

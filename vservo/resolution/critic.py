@@ -31,6 +31,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from vservo.outputs.safe_io import load_npz, loads_json
+from vservo.resolution.arms import as_arm
 from vservo.resolution.sparse_fit import fuzzy_regressor, ridge_step
 
 #: The paper's operating region, metres (section IV).
@@ -205,9 +206,9 @@ class PostureGrid:
         if not 1 <= len(self.joints) <= 6 or len(self.knots) != len(self.joints):
             raise ValueError(f"posture grid: 1 to 6 premise joints, one knot vector each; got joints "
                              f"{list(self.joints)} and {len(self.knots)} knot vectors")
-        if sorted(set(self.joints)) != list(self.joints) or not all(1 <= j <= 6 for j in self.joints):
-            raise ValueError(f"posture grid: premise joints must be distinct, increasing, among θ2..θ7 "
-                             f"(indices 1..6), got {list(self.joints)}")
+        if sorted(set(self.joints)) != list(self.joints) or not all(1 <= j for j in self.joints):
+            raise ValueError(f"posture grid: premise joints must be distinct, increasing, from θ2 on "
+                             f"(indices ≥ 1; θ1 turns the shoulder frame), got {list(self.joints)}")
         for j, k in zip(self.joints, self.knots):
             if len(k) < 2 or not np.all(np.isfinite(k)) or not np.all(np.diff(k) > 0) or np.abs(k).max() > 2 * np.pi:
                 raise ValueError(f"posture grid: knots of θ{j + 1} must be ≥ 2 finite, increasing angles within "
@@ -263,7 +264,7 @@ class PostureGrid:
         return np.stack(np.meshgrid(*self.knots, indexing="ij"), axis=-1).reshape(-1, len(self.knots))
 
     def active(self, q: np.ndarray, x: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The 2^D firing rules (idx) and weights μ̄ for postures q (N, 7), both (N, 2^D); rows of μ̄ sum to 1."""
+        """The 2^D firing rules (idx) and weights μ̄ for postures q (N, n), both (N, 2^D); rows of μ̄ sum to 1."""
         q = np.atleast_2d(q)
         idx = np.zeros((len(q), 1), dtype=np.int64)
         w = np.ones((len(q), 1))
@@ -326,7 +327,8 @@ class FuzzyCritic:
         """A posture critic whose every W_i is eq. (10)'s W at its own rule's posture (θ1 = 0, so the
         shoulder frame is the base frame there; joints that are not premises at 0), in closed form
         (`isotropic_riccati_weights`)."""
-        postures = np.zeros((grid.n_rules, 7))
+        arm = as_arm(arm)
+        postures = np.zeros((grid.n_rules, arm.n))
         postures[:, list(grid.joints)] = grid.centers()
         if task == "position":
             jac = arm.position_jacobian_batch(postures)[1]
@@ -340,14 +342,14 @@ class FuzzyCritic:
 
     def fit_riccati(self, arm, postures: np.ndarray, iterations: int = 60, ridge: float = 1e-4) -> float:
         """Project eq. (10) onto the posture critic in the metric of the step it makes: over `postures`
-        (N, 7), min Σ_n ‖G_n (W̄_n − W*_n)‖²_F with G = J_s R⁻¹ J_sᵀ and W* = eq. (10)'s W at J_s, J_s the
+        (N, n), min Σ_n ‖G_n (W̄_n − W*_n)‖²_F with G = J_s R⁻¹ J_sᵀ and W* = eq. (10)'s W at J_s, J_s the
         Jacobian in the shoulder frame (θ1 = 0), so the one-step error e(k+1) = (I − G W̄) e(k) of the
         fitted critic is that of the Riccati solution's as nearly as the rules allow; ridge-regularised
         towards the current weights (`vservo.resolution.sparse_fit.ridge_step`).  In place; returns the relative
         residual ‖G (W̄ − W*)‖/‖G W*‖ over the postures."""
         if self.grid.premises != "posture":
             raise ValueError("fit_riccati: a posture critic only (the paper's critic starts at one Jacobian)")
-        m = self.Q.shape[0]
+        m, arm = self.Q.shape[0], as_arm(arm)
         q0 = np.array(postures, dtype=float)
         q0[:, 0] = 0.0
         jac = arm.position_jacobian_batch(q0)[1] if m == 3 else arm.jacobian_batch(q0)
@@ -381,7 +383,7 @@ class FuzzyCritic:
         return rot @ mixed @ np.swapaxes(rot, 1, 2)
 
     def costate_batch(self, q: np.ndarray, x: np.ndarray, E: np.ndarray, active: tuple | None = None) -> np.ndarray:
-        """λ̂ = Σ_i μ̄_i W_i e (base frame) for N postures q (N, 7), flange positions x (N, 3; a posture critic
+        """λ̂ = Σ_i μ̄_i W_i e (base frame) for N postures q (N, n), tip positions x (N, 3; a posture critic
         ignores them: None will do) and errors E (N, m)."""
         active = self.grid.active(q, x) if active is None else active
         return np.einsum("nij,nj->ni", self.base_weights(q, active), E)
@@ -390,9 +392,9 @@ class FuzzyCritic:
         """The packed arguments of the compiled step: (params,) for `vservo.resolution.kernels.critic_step` (paper
         grid), (head, weights) for `vservo.resolution.kernels.posture_critic_step` (layouts documented there)."""
         m, n = self.Q.shape[0], self.r.shape[0]
-        if (m, n) not in ((3, 6), (6, 7)):
+        if m not in (3, 6):
             raise ValueError(f"critic task {m}-D on {n} joints: the compiled step serves the positioning "
-                             "task (3-D on θ1..θ6) and the pose task (6-D on θ1..θ7)")
+                             "task (3-D on the arm's position joints) and the pose task (6-D on all its joints)")
         g = self.grid
         if g.premises == "posture":
             d = len(g.joints)

@@ -1,7 +1,7 @@
 """Closed-loop positioning runs: the paper's Fig. 2–5 experiments and many-pair statistics.
 
 A run applies a resolver for `steps` steps, e(k) = x_d − x(θ(k)), θ(k+1) = θ(k) + solve(θ(k), e(k)),
-and records the flange error after every step.  Every resolver is driven through
+and records the tip's position error after every step (any arm: the resolver's model).  Every resolver is driven through
 its public `solve` on the same pairs, so the figures compare like for like.
 
 Many pairs: `run_pairs` keeps the raw outcome (`PairResults`: final errors in pair order, counts,
@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rigmodel.kinematics import PowerCube
-from vservo.resolution.critic import PAPER_REGION, FuzzyCritic
-from vservo.resolution.postures import FAMILIES, sample_pairs
+from rigmodel.arm import ArmModel
+from vservo.resolution.arms import as_arm
+from vservo.resolution.critic import FuzzyCritic
+from vservo.resolution.postures import FAMILIES, operating_region, sample_pairs
 from vservo.resolution.resolver import Resolver, load_critic, make_resolver
 
 TOLERANCE = 0.5e-3  # the paper's 0.5 mm
@@ -33,21 +34,23 @@ def _check_steps(steps) -> int:
 
 @dataclass
 class Run:
-    q: np.ndarray          # (steps + 1, 7) joint angles
-    x: np.ndarray          # (steps + 1, 3) flange positions
-    dq: np.ndarray         # (steps, 7) joint steps
+    q: np.ndarray          # (steps + 1, n) joint angles
+    x: np.ndarray          # (steps + 1, 3) tip positions
+    dq: np.ndarray         # (steps, n) joint steps
     error: np.ndarray      # (steps + 1,) ‖x_d − x‖, metres
     violations: int        # joints commanded past a limit (before clamping)
     solve_seconds: float   # time spent inside resolver.solve
 
 
-def run_to_goal(resolver: Resolver, q_start, x_goal, steps: int = 10, arm: PowerCube | None = None) -> Run:
+def run_to_goal(resolver: Resolver, q_start, x_goal, steps: int = 10, arm: ArmModel | None = None) -> Run:
+    """`steps` steps of `resolver` from posture q_start toward the tip position x_goal, the tip measured on
+    `arm` (default: the resolver's)."""
     steps = _check_steps(steps)
-    arm = arm or resolver.arm
+    arm = resolver.arm if arm is None else as_arm(arm)
     q = np.asarray(q_start, float).copy()
     x_goal = np.asarray(x_goal, float)
-    if q.shape != (7,) or x_goal.shape != (3,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(x_goal))):
-        raise ValueError(f"run_to_goal: a start posture of 7 and a goal of 3 finite numbers, got shapes "
+    if q.shape != (arm.n,) or x_goal.shape != (3,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(x_goal))):
+        raise ValueError(f"run_to_goal: a start posture of {arm.n} and a goal of 3 finite numbers, got shapes "
                          f"{q.shape} and {x_goal.shape}")
     qs, xs, dqs, errs = [q.copy()], [], [], []
     violations, spent = 0, 0.0
@@ -143,11 +146,12 @@ class PairsJob:
     and the resolver only, so chunks evaluated anywhere, merged in pair order, give the serial
     statistics exactly (`us_per_step`, a timing, aside)."""
 
-    pairs: dict          # posture family → (q_starts (n, 7), goals (n, 3))
+    pairs: dict          # posture family → (q_starts (n, joints), goals (n, 3))
     resolvers: tuple     # resolver names
     critic: str          # critic file (an absolute path: workers may run elsewhere)
     q_weight: float      # the LQR reference's Q = q·I
     steps: int = 10
+    arm: ArmModel | None = None  # the arm (None: the PowerCube)
 
     def __post_init__(self):
         self._built = {}
@@ -155,10 +159,17 @@ class PairsJob:
     def __getstate__(self):
         return {**self.__dict__, "_built": {}}
 
+    def __setstate__(self, state):
+        """As shipped, with the arm rebuilt from its fields (`ArmModel.replace`): an object store may hand
+        its arrays back read-only, which the compiled chain does not take."""
+        self.__dict__.update(state)
+        if self.arm is not None:
+            self.arm = self.arm.replace()
+
     def resolver(self, name: str) -> Resolver:
         """The resolver `name`, built in this process on first use."""
         if name not in self._built:
-            self._built[name] = make_resolver(name, self.critic, q_weight=self.q_weight)
+            self._built[name] = make_resolver(name, self.critic, q_weight=self.q_weight, arm=self.arm)
         return self._built[name]
 
     def chunks(self, size: int = CHUNK_PAIRS) -> list[tuple[str, str, int, int]]:
@@ -168,15 +179,18 @@ class PairsJob:
                 for lo in range(0, len(goals), size)]
 
 
-def build_job(critic_path, postures: str, pairs: int, steps: int, seed: int, resolvers) -> tuple[PairsJob, FuzzyCritic]:
-    """The pairs of every posture family (`postures`: a family or "both"), drawn in order from one seeded
-    generator, and the job of evaluating `resolvers` on them; also the critic (its Q and R are reported)."""
-    critic = load_critic(critic_path, "position")
-    arm = PowerCube()
+def build_job(critic_path, postures: str, pairs: int, steps: int, seed: int, resolvers,
+              arm: ArmModel | None = None) -> tuple[PairsJob, FuzzyCritic]:
+    """The pairs of every posture family (`postures`: a family or "both") in the arm's operating region
+    (`operating_region`), drawn in order from one seeded generator, and the job of evaluating `resolvers`
+    on them; also the critic (its Q and R are reported)."""
+    arm = as_arm(arm)
+    critic = load_critic(critic_path, "position", arm)
     rng = np.random.default_rng(seed)
     families = FAMILIES if postures == "both" else (postures,)
-    drawn = {family: sample_pairs(arm, rng, pairs, family, *PAPER_REGION) for family in families}
-    return PairsJob(drawn, tuple(resolvers), str(Path(critic_path).resolve()), float(critic.Q[0, 0]), steps), critic
+    drawn = {family: sample_pairs(arm, rng, pairs, family, *operating_region(arm)) for family in families}
+    return PairsJob(drawn, tuple(resolvers), str(Path(critic_path).resolve()), float(critic.Q[0, 0]), steps,
+                    arm), critic
 
 
 def run_chunk(job: PairsJob, chunk: tuple[str, str, int, int]) -> PairResults:

@@ -2,14 +2,19 @@
 
 At a few microseconds per step the cost of a resolver is numpy's per-call
 overhead, not arithmetic, so the one-configuration path of each resolver is
-compiled: the same position chain (`rigmodel.kinematics._position_chain`, compiled
-from its own source), the same step cap and joint-limit clamp, and each
-method's own algebra.  Every resolver gets the same treatment, so comparisons
+compiled: the same chain of the arm model (`rigmodel.chain.chain_pose_row`, one code path
+for every arm), the same step cap and joint-limit clamp, and each method's own algebra.
+Every resolver gets the same treatment, so comparisons
 between them stay like for like.
 
-Arguments are packed so that a call costs little to dispatch: `arm` is
-`pack_arm(PowerCube, max_step)` = [d_1..d_7, lower_1..7, upper_1..7, max_step].
-Each kernel returns (dq (7,), n): n ≥ 0 counts the joints whose commanded position
+Arguments are packed so that a call costs little to dispatch: `arm` is `pack_arm(model, max_step)` =
+[n, p, max_step, lower_1..n, upper_1..n, chain (n + 1, 3, 4), position chain (p + 1, 3, 4)] (row-major) for a
+model of n joints whose first p are the positioning task's (`rigmodel.arm.ArmModel.position_joints`: the
+3×p task J_v; p = n − 1 when the last joint only rolls the tool, as the PowerCube's θ7).  `chain` is the
+model's (`ArmModel.chain`); the position chain is its first p joints with the fixed rest folded in at
+θ_{p+1..n} = 0, which puts the tip at the same point whatever those angles (they do not move it): the
+backtracking's position tests walk it.  The pose task uses [J_v; J_ω] (6×n).
+Each kernel returns (dq (n,), k): k ≥ 0 counts the joints whose commanded position
 q + dq lay past a limit before it was clamped; n < 0 (dq zero) refuses the input:
 `NON_FINITE_INPUT` (q or e holds NaN/±inf), `OUTSIDE_LIMITS` (a joint of q lies more than
 `POSTURE_TOLERANCE` past a limit) or `NON_FINITE_STEP` (the method's Δθ is not finite).
@@ -33,8 +38,9 @@ import math
 import numba
 import numpy as np
 
+from rigmodel.chain import chain_pose_row
 from rigmodel.kinematics import _JIT as _EXACT
-from rigmodel.kinematics import _chain
+from vservo.resolution.arms import as_arm
 
 logger = logging.getLogger(__name__)
 
@@ -75,35 +81,61 @@ def announce_compile(*kernels) -> None:
 
 
 def pack_arm(arm, max_step: float) -> np.ndarray:
-    """[d (7), lower (7), upper (7), max_step] for the kernels."""
-    return np.concatenate([arm.d, arm.limits.lower, arm.limits.upper, [float(max_step)]])
+    """[n, p, max_step, lower (n), upper (n), chain (n + 1, 3, 4), position chain (p + 1, 3, 4)] of an
+    `ArmModel` (module doc; `vservo.resolution.arms.as_arm` for None or the former PowerCube class)."""
+    arm = as_arm(arm)
+    p = len(arm.position_joints)
+    return np.concatenate([[arm.n, p, float(max_step)], arm.limits.lower, arm.limits.upper, arm.chain.ravel(),
+                           position_chain(arm.chain, p).ravel()])
+
+
+def position_chain(chain: np.ndarray, p: int) -> np.ndarray:
+    """The first p joints of a chain (n + 1, 3, 4), C_p′ = C_p · C_{p+1} ⋯ C_n (the joints past p at 0)."""
+    rows = np.array([0.0, 0.0, 0.0, 1.0])
+    tail = np.eye(4)
+    for c in chain[:p:-1]:
+        tail = np.vstack([c, rows]) @ tail
+    out = chain[:p + 1].copy()
+    out[p] = (np.vstack([chain[p], rows]) @ tail)[:3]
+    return out
 
 
 @numba.njit(**_EXACT)
-def _kinematics(q, arm):
-    d = (arm[0], arm[1], arm[2], arm[3], arm[4], arm[5], arm[6])
-    return _chain(np.cos(q), np.sin(q), d)
+def _chain(arm, whole):
+    """The model's chain (n + 1, 3, 4) if `whole`, else the position chain (p + 1, 3, 4): views into the
+    packed arm."""
+    n, p = int(arm[0]), int(arm[1])
+    start = 3 + 2 * n
+    if whole:
+        return arm[start:start + 12 * (n + 1)].reshape((n + 1, 3, 4))
+    start += 12 * (n + 1)
+    return arm[start:start + 12 * (p + 1)].reshape((p + 1, 3, 4))
 
 
 @numba.njit(**_EXACT)
-def _task_jacobian(jt, axes, m):
-    """The task Jacobian: J_v (3×6) for the positioning task, [J_v 0; J_ω] (6×7) for the pose task."""
-    if m == 3:
-        out = np.empty((3, 6))
-        for i in range(6):
-            out[0, i] = jt[0][i]
-            out[1, i] = jt[1][i]
-            out[2, i] = jt[2][i]
-        return out
-    out = np.zeros((6, 7))
-    for i in range(6):
-        out[0, i] = jt[0][i]
-        out[1, i] = jt[1][i]
-        out[2, i] = jt[2][i]
-    for i in range(7):
-        out[3, i] = axes[i][0]
-        out[4, i] = axes[i][1]
-        out[5, i] = axes[i][2]
+def _kinematics(q, arm, whole):
+    """(T, J, position) at q from one pass of a chain: the tip pose (4×4; its rotation only if `whole`),
+    [J_v; J_ω], 6×n of the whole chain (every joint's axis) or 6×p of the position chain (what a 3-D step
+    needs), and the position chain (`_chain`, for the backtracking's tests)."""
+    position = _chain(arm, False)
+    chain = _chain(arm, True) if whole else position
+    T, J = np.empty((4, 4)), np.empty((6, chain.shape[0] - 1))
+    chain_pose_row(q, chain, T, J)
+    return T, J, position
+
+
+@numba.njit(**_EXACT)
+def _task_jacobian(J, arm, m):
+    """The task Jacobian: J_v over the p position joints (3×p, a copy) for the positioning task,
+    [J_v; J_ω] (6×n, J itself) for the pose task."""
+    if m != 3:
+        return J
+    p = int(arm[1])
+    out = np.empty((3, p))
+    for i in range(p):
+        out[0, i] = J[0, i]
+        out[1, i] = J[1, i]
+        out[2, i] = J[2, i]
     return out
 
 
@@ -116,12 +148,12 @@ def task_dimension(e) -> int:
 def admit(q, e, arm):
     """(0, e′) for a usable posture and step, e′ a fresh copy of e scaled down to `MAX_STEP_NORM`
     if longer; else (NON_FINITE_INPUT or OUTSIDE_LIMITS, e′).  Compiled exactly: the input check."""
-    n = e.shape[0]
+    n, joints = e.shape[0], int(arm[0])
     out = np.empty(n)
-    for i in range(7):
+    for i in range(joints):
         if not math.isfinite(q[i]):
             return NON_FINITE_INPUT, out
-        if q[i] < arm[7 + i] - POSTURE_TOLERANCE or q[i] > arm[14 + i] + POSTURE_TOLERANCE:
+        if q[i] < arm[3 + i] - POSTURE_TOLERANCE or q[i] > arm[3 + joints + i] + POSTURE_TOLERANCE:
             return OUTSIDE_LIMITS, out
     peak = 0.0
     for i in range(n):
@@ -145,8 +177,9 @@ def admit(q, e, arm):
 def _into_limits(q, dq, arm):
     """dq_i ← the step that puts q_i + dq_i on the limit it passes, exactly in floating point
     (fl(q + fl(limit − q)) may round past the limit: corrected by ulps)."""
-    for i in range(7):
-        lower, upper = arm[7 + i], arm[14 + i]
+    n = dq.shape[0]
+    for i in range(n):
+        lower, upper = arm[3 + i], arm[3 + n + i]
         if q[i] + dq[i] < lower:
             dq[i] = lower - q[i]
             while q[i] + dq[i] < lower:
@@ -158,15 +191,17 @@ def _into_limits(q, dq, arm):
 
 
 @numba.njit(**_EXACT)
-def _finish(q, dqn, xt, axes, e, arm):
+def _finish(q, dqn, T, J, position, e, arm):
     """Tool roll, step cap, limit clamp and backtracking: the tail every resolver shares.
 
-    q and e have passed `admit`.  dqn holds Δθ1..6 (positioning task) or Δθ1..7 (pose task);
-    a non-finite one is refused (NON_FINITE_STEP).  With a 4-D step
-    e = [Δx, Δy, Δz, Δφ_z], the wrist roll makes the tool roll Δφ_z:
-    Δθ7 = Δφ_z − Σ_i (z_6 · z_{i−1}) Δθ_i (undoing what θ1..6 roll the tool).
+    q and e have passed `admit`; T, J and the position chain are `_kinematics`' at q (J of every joint
+    unless e is a 3-D step).
+    dqn holds Δθ of the p position joints (positioning task) or of all n (pose task); a non-finite
+    one is refused (NON_FINITE_STEP).  With a 4-D step e = [Δx, Δy, Δz, Δφ_z] (an arm whose last
+    joint n rolls the tool: p = n − 1), that joint makes the tool roll Δφ_z:
+    Δθ_n = Δφ_z − Σ_{i<n} (z_n · z_i) Δθ_i (undoing what the others roll the tool; z_i = J_ω column i).
     Then the step is scaled so that max|Δθ_i| ≤ max_step, and q + Δθ clamped.
-    Last, the step is halved (up to 12 times, then dropped) until the flange
+    Last, the step is halved (up to 12 times, then dropped) until the tip
     really ends closer to the goal position x + e_xyz than it starts:
     ‖x + e_xyz − x(q + Δθ)‖ ≤ ‖e_xyz‖, so a step never makes the position error grow.
     For a pose step the rotation joins the test to first order, with a length scale
@@ -174,30 +209,31 @@ def _finish(q, dqn, xt, axes, e, arm):
     Every returned step passes `_into_limits` (a joint read within the tolerance past its limit
     is brought back to it, even by a dropped step).
     """
-    dq = np.zeros(7)
+    n = int(arm[0])
+    dq, trial, Tn = np.zeros(n), np.empty(n), np.empty((4, 4))
+    no_jacobian = J[:0, :0]  # the trials need the tip position only
     for i in range(dqn.shape[0]):
         if not math.isfinite(dqn[i]):
             return dq, NON_FINITE_STEP
         dq[i] = dqn[i]
     if e.shape[0] == 4:
-        z6 = axes[6]
+        last = n - 1
         roll = 0.0
-        for i in range(6):
-            zi = axes[i]
-            roll += (z6[0] * zi[0] + z6[1] * zi[1] + z6[2] * zi[2]) * dq[i]
-        dq[6] = e[3] - roll
-    max_step = arm[21]
+        for i in range(last):
+            roll += (J[3, last] * J[3, i] + J[4, last] * J[4, i] + J[5, last] * J[5, i]) * dq[i]
+        dq[last] = e[3] - roll
+    max_step = arm[2]
     peak = 0.0
-    for i in range(7):
+    for i in range(n):
         peak = max(peak, abs(dq[i]))
     if peak > max_step:
         scale = max_step / peak
-        for i in range(7):
+        for i in range(n):
             dq[i] *= scale
     violations = 0
-    for i in range(7):
+    for i in range(n):
         target = q[i] + dq[i]
-        lower, upper = arm[7 + i], arm[14 + i]
+        lower, upper = arm[3 + i], arm[3 + n + i]
         if target < lower:
             violations += 1
             dq[i] = lower - q[i]
@@ -208,16 +244,15 @@ def _finish(q, dqn, xt, axes, e, arm):
     t0 = t1 = t2 = 0.0  # J_ω Δθ, the first-order turn
     if e.shape[0] == 6:
         start += ROTATION_SCALE2 * (e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
-        for i in range(7):
-            t0 += axes[i][0] * dq[i]
-            t1 += axes[i][1] * dq[i]
-            t2 += axes[i][2] * dq[i]
-    trial = np.empty(7)
+        for i in range(n):
+            t0 += J[3, i] * dq[i]
+            t1 += J[4, i] * dq[i]
+            t2 += J[5, i] * dq[i]
     for _ in range(13):
-        for i in range(7):
+        for i in range(n):
             trial[i] = q[i] + dq[i]
-        xn, _, _ = _kinematics(trial, arm)
-        d0, d1, d2 = xt[0] + e[0] - xn[0], xt[1] + e[1] - xn[1], xt[2] + e[2] - xn[2]
+        chain_pose_row(trial, position, Tn, no_jacobian)
+        d0, d1, d2 = T[0, 3] + e[0] - Tn[0, 3], T[1, 3] + e[1] - Tn[1, 3], T[2, 3] + e[2] - Tn[2, 3]
         left = d0 * d0 + d1 * d1 + d2 * d2
         if e.shape[0] == 6:
             left += ROTATION_SCALE2 * ((e[3] - t0) ** 2 + (e[4] - t1) ** 2 + (e[5] - t2) ** 2)
@@ -225,7 +260,7 @@ def _finish(q, dqn, xt, axes, e, arm):
         if left <= start:
             _into_limits(q, dq, arm)
             return dq, violations
-        for i in range(7):
+        for i in range(n):
             dq[i] *= 0.5
     dq[:] = 0.0
     _into_limits(q, dq, arm)
@@ -247,7 +282,7 @@ def critic_step(q, e, arm, params):
     axis, [Z_j, c_0, s/σ², clip_lo, clip_hi, C_0, …]; row 3 [guard, limit margin, m,
     1/r_1, …, 1/r_n, refine]; row 4 + (m·i + k) holds the entries W_r[i, k] of every rule r
     (so each mixed entry is one contiguous dot product), m = 3
-    (position task, J = J_v, n = 6 joints) or m = 6 (pose task, J = [J_v; J_ω], n = 7).
+    (position task, J = J_v on the p position joints) or m = 6 (pose task, J = [J_v; J_ω] on all n).
     With a limit margin > 0, R grows for joints nearing a limit (`_limit_weighting`).
     With guard ≠ 0 the step is shortened to the first-order optimum along itself,
     α = min(1, eᵀv/‖v‖²) with v = J Δθ, and replaced by the Jacobian-transpose
@@ -256,11 +291,11 @@ def critic_step(q, e, arm, params):
     """
     code, e = admit(q, e, arm)
     if code != 0:
-        return np.zeros(7), code
-    xt, jt, axes = _kinematics(q, arm)
+        return np.zeros(q.shape[0]), code
+    T, J, position = _kinematics(q, arm, e.shape[0] != 3)
     m = int(params[3, 2])
     mm = m * m
-    jac = _task_jacobian(jt, axes, m)
+    jac = _task_jacobian(J, arm, m)
     n = jac.shape[1]
     zx, zy, zz = int(params[0, 0]), int(params[1, 0]), int(params[2, 0])
     n_rules = zx * zy * zz
@@ -271,8 +306,8 @@ def critic_step(q, e, arm, params):
     lam = scratch[zx + zy + zz + n_rules + mm:zx + zy + zz + n_rules + mm + m]
     sweep = scratch[zx + zy + zz + n_rules + mm + m:zx + zy + zz + n_rules + mm + 4 * m]
     dq = scratch[zx + zy + zz + n_rules + mm + 4 * m:]
-    total = (_axis_memberships(xt[0], params[0], gx) * _axis_memberships(xt[1], params[1], gy)
-             * _axis_memberships(xt[2], params[2], gz))
+    total = (_axis_memberships(T[0, 3], params[0], gx) * _axis_memberships(T[1, 3], params[1], gy)
+             * _axis_memberships(T[2, 3], params[2], gz))
     for a in range(zx):  # μ̄ = gx gy gz / (Σgx Σgy Σgz): normalised once
         gx[a] /= total
     r = 0
@@ -291,7 +326,7 @@ def critic_step(q, e, arm, params):
         lam[i] = acc
     if params[3, 3 + n] != 0.0:  # base-frame consequents: the sweep without a turn
         _residual_sweep(mixed, 1.0, 0.0, e, jac, r_inv, lam, sweep)
-    return _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, params[3, 1], params[3, 0] != 0.0, dq)
+    return _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, params[3, 1], params[3, 0] != 0.0, dq)
 
 
 @numba.njit(**_EXACT)
@@ -315,7 +350,7 @@ def _residual_sweep(mixed, c1, s1, e, jac, r_inv, lam, scratch):
 
 
 @numba.njit(**_EXACT)
-def _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, margin, guard, dq):
+def _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, margin, guard, dq):
     """Δθ = R⁻¹ Jᵀ λ̂ into dq, then the limit-aware R, the guard and the shared tail (`_finish`)."""
     m, n = jac.shape
     for i in range(n):
@@ -329,7 +364,7 @@ def _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, margin, guard, dq):
         _guard(dq, jac, e, r_inv)
         if margin > 0.0:  # the guard may have fallen back to Jᵀe
             _limit_weighting(q, dq, arm, margin)
-    return _finish(q, dq, xt, axes, e, arm)
+    return _finish(q, dq, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
@@ -346,11 +381,11 @@ def posture_critic_step(q, e, arm, head, weights):
     """
     code, e = admit(q, e, arm)
     if code != 0:
-        return np.zeros(7), code
-    xt, jt, axes = _kinematics(q, arm)
+        return np.zeros(q.shape[0]), code
+    T, J, position = _kinematics(q, arm, e.shape[0] != 3)
     last = head.shape[0] - 1
     m, d = int(head[last, 2]), int(head[last, 3])
-    jac = _task_jacobian(jt, axes, m)
+    jac = _task_jacobian(J, arm, m)
     n = jac.shape[1]
     firing = 1 << d
     scratch = np.empty(m * m + 5 * m + n + firing)
@@ -370,7 +405,7 @@ def posture_critic_step(q, e, arm, head, weights):
     _shoulder_costate(mixed, c1, s1, e, rotated, lam)
     if head[last, 4] != 0.0:
         _residual_sweep(mixed, c1, s1, e, jac, r_inv, lam, sweep)
-    return _critic_tail(q, e, lam, jac, xt, axes, arm, r_inv, head[last, 1], head[last, 0] != 0.0, dq)
+    return _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, head[last, 1], head[last, 0] != 0.0, dq)
 
 
 @numba.njit(**_EXACT)
@@ -465,11 +500,12 @@ def _limit_weighting(q, dq, arm, margin):
     """Joint-limit-aware R, in place: r_i ← r_i · max(1, (margin + |Δθ_i|) / d_i) for a
     joint moving toward a limit d_i away, so that |Δθ_i| < d_i always: no joint is
     asked to cover more than its remaining range (one at its limit stays there)."""
+    n = int(arm[0])
     for i in range(dq.shape[0]):
         if dq[i] > 0.0:
-            d = arm[14 + i] - q[i]
+            d = arm[3 + n + i] - q[i]
         else:
-            d = q[i] - arm[7 + i]
+            d = q[i] - arm[3 + i]
         reach = margin + abs(dq[i])
         if d <= 0.0:
             dq[i] = 0.0
@@ -509,11 +545,11 @@ def pinv_step(q, e, arm):
     """Δθ = J⁺ e with the Moore–Penrose pseudo-inverse (SVD)."""
     code, e = admit(q, e, arm)
     if code != 0:
-        return np.zeros(7), code
-    xt, jt, axes = _kinematics(q, arm)
+        return np.zeros(q.shape[0]), code
+    T, J, position = _kinematics(q, arm, e.shape[0] != 3)
     m = 6 if e.shape[0] == 6 else 3
-    dq = np.linalg.pinv(_task_jacobian(jt, axes, m)) @ e[:m]
-    return _finish(q, dq, xt, axes, e, arm)
+    dq = np.linalg.pinv(_task_jacobian(J, arm, m)) @ e[:m]
+    return _finish(q, dq, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
@@ -521,15 +557,15 @@ def dls_step(q, e, arm, damping2):
     """Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e, damped least squares (solved, not inverted)."""
     code, e = admit(q, e, arm)
     if code != 0:
-        return np.zeros(7), code
-    xt, jt, axes = _kinematics(q, arm)
+        return np.zeros(q.shape[0]), code
+    T, J, position = _kinematics(q, arm, e.shape[0] != 3)
     m = 6 if e.shape[0] == 6 else 3
-    jac = _task_jacobian(jt, axes, m)
+    jac = _task_jacobian(J, arm, m)
     a = jac @ jac.T
     for i in range(m):
         a[i, i] += damping2
     dq = jac.T @ np.linalg.solve(a, e[:m].copy())
-    return _finish(q, dq, xt, axes, e, arm)
+    return _finish(q, dq, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
@@ -537,13 +573,12 @@ def finish_step(q, dqn, e, arm):
     """The shared tail for a Δθ computed outside (the LQR reference, which checks q and e itself)."""
     code, e = admit(q, e, arm)
     if code != 0:
-        return np.zeros(7), code
-    xt, jt, axes = _kinematics(q, arm)
-    return _finish(q, dqn, xt, axes, e, arm)
+        return np.zeros(q.shape[0]), code
+    T, J, position = _kinematics(q, arm, e.shape[0] != 3)
+    return _finish(q, dqn, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
 def task_jacobian(q, arm, m):
-    """The task Jacobian at q (3×6 or 6×7), compiled (for the LQR reference)."""
-    xt, jt, axes = _kinematics(q, arm)
-    return _task_jacobian(jt, axes, m)
+    """The task Jacobian at q (3×p or 6×n), compiled (for the LQR reference)."""
+    return _task_jacobian(_kinematics(q, arm, m != 3)[1], arm, m).copy()

@@ -1,16 +1,16 @@
-"""Start postures and start/goal pairs in the operating region, batched.
+"""Start postures and start/goal pairs in the operating region, batched, for any arm model.
 
-Two families, because a critic fuzzified on the flange position x alone meets
+Two families, because a critic fuzzified on the tip position x alone meets
 several arm postures for one x:
 
-- ``home``: the posture the arm takes when it moves the flange from the home
-  posture (`rigmodel.kinematics.HOME`) to x, with damped least squares — how a real
+- ``home``: the posture the arm takes when it moves the tip from its home
+  posture (`ArmModel.home`) to x, with damped least squares — how a real
   session reaches a start point;
-- ``random``: joint angles drawn uniformly within the limits, kept when the
-  flange falls inside the region (rejection sampling);
+- ``random``: joint angles drawn uniformly within the limits (a joint that only rolls the tool at 0),
+  kept when the tip falls inside the region (rejection sampling);
 - ``mixed`` (for training a posture critic on what an arm meets): a quarter home-reached, the
   rest random;
-- ``envelope`` (the pose task's): the postures the arm takes when it moves the flange from home
+- ``envelope`` (the pose task's): the postures the arm takes when it moves the tip from home
   to a *pose*: a position in the box, home's tool orientation turned about the tool axis by up to
   ±`ENVELOPE_ROLL` and tilted by up to `ENVELOPE_TILT` about an axis across it — small and large
   rotations, as an eye-in-hand camera's starts have (rolls are wrist rolls, tilts move every joint).
@@ -19,14 +19,29 @@ from __future__ import annotations
 
 import numpy as np
 
-from rigmodel.kinematics import HOME, PowerCube, rotation_exp, rotation_log
+from rigmodel.arm import ArmModel
+from rigmodel.kinematics import rotation_exp, rotation_log
+from vservo.resolution.arms import as_arm, is_paper_arm
+from vservo.resolution.critic import PAPER_REGION
 
 FAMILIES = ("home", "random")
 TRAINING_FAMILIES = FAMILIES + ("mixed", "envelope")
-ENVELOPE_OFFSET = 0.15              # m per base axis about home's flange position (`envelope_box`)
+ENVELOPE_OFFSET = 0.15              # m per base axis about home's tip position (`envelope_box`)
 ENVELOPE_ROLL = np.pi               # rad about the tool axis
 ENVELOPE_TILT = np.radians(35.0)    # rad, the largest tilt of the tool axis from home's
 MAX_ROUNDS = 200  # sampling rounds before a box no posture of the family reaches is refused
+
+
+def operating_region(arm: ArmModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of the tip positions a positioning run works in: the paper's region for the
+    PowerCube (`PAPER_REGION`, centred on its home tip position), for another arm the same box
+    (0.5 × 0.5 × 0.3 m) centred on that arm's home tip position."""
+    arm = as_arm(arm)
+    lower, upper = np.array(PAPER_REGION[0]), np.array(PAPER_REGION[1])
+    if is_paper_arm(arm):
+        return lower, upper
+    centre = arm.fk(arm.home)[:3, 3]
+    return centre - (upper - lower) / 2, centre + (upper - lower) / 2
 
 
 def uniform_in_box(rng: np.random.Generator, n: int, lower, upper) -> np.ndarray:
@@ -42,28 +57,31 @@ def damped_step(jac: np.ndarray, e: np.ndarray, damping: float, max_step: float)
     return step * np.minimum(1.0, max_step / np.maximum(peak, 1e-300))
 
 
-def reach_from(arm: PowerCube, goals: np.ndarray, q_start=HOME, iterations: int = 60, damping: float = 1e-3,
+def reach_from(arm: ArmModel | None, goals: np.ndarray, q_start=None, iterations: int = 60, damping: float = 1e-3,
                max_step: float = 0.2, tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
-    """Batched damped-least-squares reach of flange positions goals (N, 3) on θ1..θ6 (`damped_step`,
-    clamped to the limits): postures (N, 7) and a mask of those within tol.  Set-up only, not a control
-    path."""
+    """Batched damped-least-squares reach of tip positions goals (N, 3) on the p position joints from q_start
+    (default the arm's home; `damped_step`, clamped to the limits): postures (N, n) and a mask of those
+    within tol.  Set-up only, not a control path."""
+    arm = as_arm(arm)
     goals = np.atleast_2d(goals)
-    q = np.tile(np.asarray(q_start, float), (len(goals), 1))
-    lo, hi = arm.limits.lower[:6], arm.limits.upper[:6]
+    q = np.tile(np.asarray(arm.home if q_start is None else q_start, float), (len(goals), 1))
+    p = len(arm.position_joints)
+    lo, hi = arm.limits.lower[:p], arm.limits.upper[:p]
     for _ in range(iterations):
         x, jac = arm.position_jacobian_batch(q)
-        q[:, :6] = np.clip(q[:, :6] + damped_step(jac, goals - x, damping, max_step), lo, hi)
+        q[:, :p] = np.clip(q[:, :p] + damped_step(jac, goals - x, damping, max_step), lo, hi)
     x, _ = arm.position_jacobian_batch(q)
     return q, np.linalg.norm(goals - x, axis=1) < tol
 
 
-def reach_pose_from(arm: PowerCube, T_goals: np.ndarray, q_start=HOME, iterations: int = 100,
+def reach_pose_from(arm: ArmModel | None, T_goals: np.ndarray, q_start=None, iterations: int = 100,
                     damping: float = 1e-3, max_step: float = 0.2, tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
-    """Batched damped-least-squares reach of flange poses T_goals (N, 4, 4) on all 7 joints, with
-    e = [p_d − p; log(R_d Rᵀ)] and the 6×7 Jacobian (`damped_step`, clamped to the limits), as
-    `PowerCube.inverse_kinematics` does one at a time: postures (N, 7) and a mask of those within tol
-    (m and rad).  Set-up only, not a control path."""
-    q = np.tile(np.asarray(q_start, float), (len(T_goals), 1))
+    """Batched damped-least-squares reach of tip poses T_goals (N, 4, 4) on all n joints from q_start
+    (default home), with e = [p_d − p; log(R_d Rᵀ)] and the 6×n Jacobian (`damped_step`, clamped to the
+    limits), as `ArmModel.inverse_kinematics` does one at a time: postures (N, n) and a mask of those within
+    tol (m and rad).  Set-up only, not a control path."""
+    arm = as_arm(arm)
+    q = np.tile(np.asarray(arm.home if q_start is None else q_start, float), (len(T_goals), 1))
     lo, hi = arm.limits.lower, arm.limits.upper
 
     def error(q):
@@ -76,17 +94,19 @@ def reach_pose_from(arm: PowerCube, T_goals: np.ndarray, q_start=HOME, iteration
     return q, np.abs(error(q)[0]).max(axis=1) < tol
 
 
-def envelope_box(arm: PowerCube, offset: float = ENVELOPE_OFFSET) -> tuple[np.ndarray, np.ndarray]:
-    """The box of the ``envelope`` family's flange positions: home's ± `offset` per base axis."""
-    x_home = arm.fk(HOME)[:3, 3]
+def envelope_box(arm: ArmModel | None, offset: float = ENVELOPE_OFFSET) -> tuple[np.ndarray, np.ndarray]:
+    """The box of the ``envelope`` family's tip positions: home's ± `offset` per base axis."""
+    arm = as_arm(arm)
+    x_home = arm.fk(arm.home)[:3, 3]
     return x_home - offset, x_home + offset
 
 
-def envelope_goals(arm: PowerCube, rng: np.random.Generator, n: int, lower, upper) -> np.ndarray:
-    """Flange poses (n, 4, 4) of the ``envelope`` family: positions uniform in the box, home's
+def envelope_goals(arm: ArmModel | None, rng: np.random.Generator, n: int, lower, upper) -> np.ndarray:
+    """Tip poses (n, 4, 4) of the ``envelope`` family: positions uniform in the box, home's
     orientation R_h turned as exp(τ [cos β, sin β, 0]_h) exp(ψ z_h) R_h, ψ uniform in ±ENVELOPE_ROLL, the tilt
     τ with the density of a uniform direction within ENVELOPE_TILT of the tool axis, β uniform."""
-    R_home = arm.fk(HOME)[:3, :3]
+    arm = as_arm(arm)
+    R_home = arm.fk(arm.home)[:3, :3]
     roll = rng.uniform(-ENVELOPE_ROLL, ENVELOPE_ROLL, size=n)
     tilt = np.arccos(rng.uniform(np.cos(ENVELOPE_TILT), 1.0, size=n))
     beta = rng.uniform(0.0, 2 * np.pi, size=n)
@@ -97,13 +117,15 @@ def envelope_goals(arm: PowerCube, rng: np.random.Generator, n: int, lower, uppe
     return T
 
 
-def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: str, lower, upper) -> np.ndarray:
-    """n postures (n, 7) whose flange lies in the box [lower, upper], from the given family.
+def sample_postures(arm: ArmModel | None, rng: np.random.Generator, n: int, family: str, lower,
+                    upper) -> np.ndarray:
+    """n postures (n, joints) whose tip lies in the box [lower, upper], from the given family.
 
     Sampling runs in rounds (each tries the postures still missing); a box the family reaches
     too rarely is refused (ValueError) after `MAX_ROUNDS` rounds, or after 3 without one hit."""
     if family not in TRAINING_FAMILIES:
         raise ValueError(f"posture family {family!r}: choose one of {', '.join(TRAINING_FAMILIES)}")
+    arm = as_arm(arm)
     if n < 1:
         raise ValueError(f"{family} postures: ask for at least one, got n = {n}")
     if family == "mixed":
@@ -117,7 +139,7 @@ def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: st
         if have >= n:
             break
         if round_ == MAX_ROUNDS or (round_ >= 3 and have == 0):
-            raise ValueError(f"{family} postures: only {have} of {n} found with the flange in the box "
+            raise ValueError(f"{family} postures: only {have} of {n} found with the tip in the box "
                              f"{np.round(lower, 4).tolist()} – {np.round(upper, 4).tolist()} m after {round_} "
                              f"rounds (is the box within the arm's reach?)")
         want = n - have
@@ -126,8 +148,8 @@ def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: st
         elif family == "envelope":
             q, ok = reach_pose_from(arm, envelope_goals(arm, rng, want, lower, upper))
         else:
-            q = rng.uniform(arm.limits.lower, arm.limits.upper, size=(8 * want + 64, 7))
-            q[:, 6] = 0.0
+            q = rng.uniform(arm.limits.lower, arm.limits.upper, size=(8 * want + 64, arm.n))
+            q[:, len(arm.position_joints):] = 0.0
             x, _ = arm.position_jacobian_batch(q)
             ok = np.all((x >= lower) & (x <= upper), axis=1)
         out.append(q[ok][:want])
@@ -135,6 +157,6 @@ def sample_postures(arm: PowerCube, rng: np.random.Generator, n: int, family: st
     return np.concatenate(out)[:n]
 
 
-def sample_pairs(arm: PowerCube, rng: np.random.Generator, n: int, family: str, lower, upper):
-    """(q_start (n, 7), x_goal (n, 3)): start postures of a family, goals uniform in the box."""
+def sample_pairs(arm: ArmModel | None, rng: np.random.Generator, n: int, family: str, lower, upper):
+    """(q_start (n, joints), x_goal (n, 3)): start postures of a family, goals uniform in the box."""
     return sample_postures(arm, rng, n, family, lower, upper), uniform_in_box(rng, n, lower, upper)

@@ -1,15 +1,18 @@
 """Cartesian → joint resolvers behind one interface: `solve(q, e) → dq`.
 
-q: 7 joint angles; e: the Cartesian step toward the goal, one of
-- [Δx, Δy, Δz] in the base frame (metres): the paper's positioning task, on θ1..θ6;
-- [Δx, Δy, Δz, Δφ_z]: the same plus a rotation about the tool (flange z) axis
-  (rad), made by the wrist roll: Δθ7 = Δφ_z − z_6ᵀ J_ω,1..6 Δθ1..6, which undoes the
-  roll that θ1..6 cause (the tool's tilt is left free);
+The arm is a model (`rigmodel.arm.ArmModel`, `arm=`; the PowerCube's by default) of n joints whose
+first p drive the positioning task (`ArmModel.position_joints`: the PowerCube's θ1..θ6, θ7 rolling the tool).
+q: n joint angles; e: the Cartesian step toward the goal, one of
+- [Δx, Δy, Δz] in the base frame (metres): the paper's positioning task, on the p position joints
+  (the 3×p Jacobian J_v);
+- [Δx, Δy, Δz, Δφ_z] (an arm whose last joint rolls the tool, p = n − 1): the same plus a rotation
+  about the tool z axis (rad), made by that joint: Δθ_n = Δφ_z − z_nᵀ J_ω,1..p Δθ_1..p, which undoes
+  the roll the others cause (the tool's tilt is left free);
 - [Δx, Δy, Δz, Δφ_x, Δφ_y, Δφ_z]: a pose step (rotation vector in the base frame)
-  on all 7 joints with the 6×7 Jacobian [J_v; J_ω] — what the visual servo uses, so
-  that ω_x = ω_y = 0 really holds the camera's tilt.  The critic then needs a
+  on all n joints with the 6×n Jacobian [J_v; J_ω] (square for a 6-joint arm) — what the visual
+  servo uses, so that ω_x = ω_y = 0 really holds the camera's tilt.  The critic then needs a
   pose-task critic (`CriticResolver.default_pose()`).
-dq: 7 joint steps.  Every resolver then applies the same per-step
+dq: n joint steps.  Every resolver then applies the same per-step
 cap (max |Δθ_i| ≤ max_step) and clamps q + dq to the joint limits (exactly: q + dq never
 lies past one); `last_violations` says how many joints the step would have taken past a
 limit before clamping, and `violations` counts them over the resolver's life.
@@ -33,9 +36,10 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from rigmodel.kinematics import PowerCube
+from rigmodel.arm import ArmModel
 from vservo.paths import CRITIC_DIR
 from vservo.resolution import kernels
+from vservo.resolution.arms import as_arm, is_paper_arm, robot_argument
 from vservo.resolution.critic import FuzzyCritic
 
 #: The positioning task's critic: posture premises (`vservo train`'s default, seed 0).
@@ -67,24 +71,26 @@ class Resolver:
 
     name = "resolver"
     _kernels: tuple = ()                      # the compiled kernels the method calls
-    _step_shapes = ((3,), (4,), (6,))         # the steps e it accepts
 
-    def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP):
-        self.arm = arm or PowerCube()
+    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP):
+        self.arm = as_arm(arm)
         self.max_step = _positive(max_step, "max_step", self.name, MAX_STEP_CAP)
         self._arm = kernels.pack_arm(self.arm, self.max_step)
+        self._q_shape = (self.arm.n,)
+        #: The steps e it accepts: 3-D, 4-D when the arm's last joint rolls the tool (p = n − 1), 6-D.
+        self._step_shapes = ((3,), (4,), (6,)) if tool_rolls(self.arm) else ((3,), (6,))
         kernels.announce_compile(*self._kernels)
         self.last_violations = 0
         self.violations = 0
 
     def solve(self, q, e) -> np.ndarray:
-        """dq (7,) for posture q (7,) and Cartesian step e (3, 4 or 6); see the module docstring."""
+        """dq (n,) for posture q (n,) and Cartesian step e (3, 4 or 6); see the module docstring."""
         try:
             q = np.ascontiguousarray(q, dtype=float)
             e = np.ascontiguousarray(e, dtype=float)
         except (TypeError, ValueError):
             raise ValueError(f"{self.name}: q and e must be arrays of numbers") from None
-        if q.shape != (7,) or e.shape not in self._step_shapes:
+        if q.shape != self._q_shape or e.shape not in self._step_shapes:
             raise ValueError(self._shape_error(q, e))
         dq, n = self._step(q, e)
         if n < 0:
@@ -94,7 +100,9 @@ class Resolver:
         return dq
 
     def _shape_error(self, q: np.ndarray, e: np.ndarray) -> str:
-        return f"{self.name}: q must have 7 entries and e 3, 4 or 6, got {q.shape} and {e.shape}"
+        steps = " or ".join(str(shape[0]) for shape in self._step_shapes)
+        return (f"{self.name}: q must have {self.arm.n} entries (arm {self.arm.name!r}) and e {steps}, "
+                f"got {q.shape} and {e.shape}")
 
     def _refusal(self, code: int, q: np.ndarray, e: np.ndarray) -> str:
         if code == kernels.NON_FINITE_INPUT:
@@ -122,35 +130,37 @@ class CriticResolver(Resolver):
     remaining range and steers the others instead of running into the clamp.
     `refine` (default: on for a posture critic, off for the paper's) adds one residual sweep of the
     critic on the error its own step leaves by the plant model (`vservo.resolution.kernels._residual_sweep`).
+    The critic must fit the arm (`check_critic_fits`).
     """
 
     name = "critic"
 
-    def __init__(self, critic: FuzzyCritic, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP,
+    def __init__(self, critic: FuzzyCritic, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP,
                  guard: bool = True, limit_margin: float = 0.1, refine: bool | None = None):
         self._kernel = kernels.posture_critic_step if critic.grid.premises == "posture" else kernels.critic_step
         self._kernels = (self._kernel,)
         super().__init__(arm, max_step)
         if not (np.isfinite(limit_margin) and 0 <= limit_margin <= 1):
             raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
+        check_critic_fits(critic, self.arm)
         self.critic = critic
         self.refine = critic.grid.premises == "posture" if refine is None else bool(refine)
         self._params = critic.kernel_params(guard, limit_margin, self.refine)
         self.task_dim = critic.Q.shape[0]
-        self._step_shapes = ((6,),) if self.task_dim == 6 else ((3,), (4,))
+        self._step_shapes = ((6,),) if self.task_dim == 6 else tuple(s for s in self._step_shapes if s != (6,))
 
     @classmethod
     def default(cls, **kwargs) -> CriticResolver:
-        """The shipped positioning-task critic (data/critic/posture_critic.npz, posture premises)."""
-        return cls(FuzzyCritic.load(DEFAULT_CRITIC), **kwargs)
+        """The shipped positioning-task critic of the arm (`default_critic_path`; posture premises)."""
+        return cls(FuzzyCritic.load(default_critic_path(as_arm(kwargs.get("arm")), "position")), **kwargs)
 
     @classmethod
     def default_pose(cls, **kwargs) -> CriticResolver:
-        """The shipped pose-task critic (data/critic/pose_critic.npz, posture premises), for 6-D steps."""
-        return cls(FuzzyCritic.load(DEFAULT_POSE_CRITIC), **kwargs)
+        """The shipped pose-task critic of the arm (`default_critic_path`; posture premises), for 6-D steps."""
+        return cls(FuzzyCritic.load(default_critic_path(as_arm(kwargs.get("arm")), "pose")), **kwargs)
 
     def _shape_error(self, q, e):
-        if q.shape == (7,) and e.shape in Resolver._step_shapes:
+        if q.shape == (self.arm.n,) and e.shape in ((3,), (4,), (6,)):
             return (f"critic: this critic solves a {self.task_dim}-D task, the step has {len(e)} entries"
                     f" (3-D/4-D steps need the positioning critic, 6-D steps the pose critic)")
         return super()._shape_error(q, e)
@@ -171,7 +181,7 @@ class DLSResolver(Resolver):
     name = "dls"
     _kernels = (kernels.dls_step,)
 
-    def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP, damping: float = 0.01):
+    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, damping: float = 0.01):
         super().__init__(arm, max_step)
         self.damping2 = _positive(damping, "damping", self.name, 10.0) ** 2
         if self.damping2 < 1e-12:
@@ -185,7 +195,7 @@ class LQRResolver(Resolver):
     name = "lqr"
     _kernels = (kernels.admit, kernels.task_jacobian, kernels.finish_step)
 
-    def __init__(self, arm: PowerCube | None = None, max_step: float = DEFAULT_MAX_STEP, q: float = 10.0,
+    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, q: float = 10.0,
                  r: float = 1.0):
         super().__init__(arm, max_step)
         self.q_weight = _positive(q, "q", self.name, 1e6)
@@ -194,7 +204,7 @@ class LQRResolver(Resolver):
     def _step(self, q, e):
         code, e = kernels.admit(q, e, self._arm)  # the kernels' input check and step cap, before the DARE
         if code != 0:
-            return np.zeros(7), code
+            return np.zeros(self.arm.n), code
         m = kernels.task_dimension(e)
         jac = kernels.task_jacobian(q, self._arm, m)
         R = self.r_weight * np.eye(jac.shape[1])
@@ -220,12 +230,57 @@ RESOLVERS = {"critic": CriticResolver, "pinv": PinvResolver, "dls": DLSResolver,
 TASK_DIMENSIONS = {"position": 3, "pose": 6}
 
 
-def load_critic(path=None, task: str = "position") -> FuzzyCritic:
-    """The critic at `path` (a bare shipped name as `shipped_critic` finds it; None: the shipped one for
-    `task`), refused with a ValueError naming the file unless it solves that task's step."""
+def tool_rolls(arm: ArmModel) -> bool:
+    """Whether the arm's last joint only rolls the tool (it is not a position joint: p = n − 1)."""
+    return len(arm.position_joints) == arm.n - 1
+
+
+def task_joints(arm: ArmModel, task: str) -> int:
+    """How many joints a task's step drives: the p position joints, or all n for the pose task."""
+    return arm.n if task == "pose" else len(arm.position_joints)
+
+
+def default_critic_path(arm: ArmModel, task: str = "position") -> Path:
+    """The shipped critic of `task` for `arm`: the PowerCube's `DEFAULT_CRITIC` / `DEFAULT_POSE_CRITIC`, another
+    arm's CRITIC_DIR/<arm>_posture_critic.npz / <arm>_pose_critic.npz.  ValueError naming the arm and how
+    to train one when there is none."""
     if task not in TASK_DIMENSIONS:
         raise ValueError(f"critic task {task!r}: choose one of {', '.join(TASK_DIMENSIONS)}")
-    path = shipped_critic(path) if path else (DEFAULT_POSE_CRITIC if task == "pose" else DEFAULT_CRITIC)
+    if is_paper_arm(arm):
+        return DEFAULT_POSE_CRITIC if task == "pose" else DEFAULT_CRITIC
+    path = CRITIC_DIR / f"{arm.name}_{'pose' if task == 'pose' else 'posture'}_critic.npz"
+    if not path.is_file():
+        raise ValueError(f"no {task} critic is shipped for arm {arm.name!r}: train one with `vservo train --robot "
+                         f"{robot_argument(arm)}{' --task pose' if task == 'pose' else ''}` and pass it with "
+                         f"--critic, or choose another resolver (pinv, dls, lqr)")
+    return path
+
+
+def check_critic_fits(critic: FuzzyCritic, arm: ArmModel) -> None:
+    """ValueError unless `critic` can run on `arm`: R has one entry per joint of its task (p position joints
+    for a 3-D critic, n for a 6-D one), posture premises name joints of the arm, and a critic that records
+    the arm it was trained for (settings "robot") names this one."""
+    m, trained_for = critic.Q.shape[0], critic.settings.get("robot")
+    task = "pose" if m == 6 else "position"
+    if trained_for is not None and str(trained_for) not in (arm.name, str(arm.urdf_path)):
+        raise ValueError(f"critic: trained for arm {trained_for!r}, not {arm.name!r}: train one with "
+                         f"`vservo train --robot {robot_argument(arm)}`")
+    if m not in TASK_DIMENSIONS.values() or len(critic.r) != task_joints(arm, task):
+        raise ValueError(f"critic: a {m}-D critic on {len(critic.r)} joints; arm {arm.name!r} has "
+                         f"{task_joints(arm, task)} joints for the {task} task: train one with "
+                         f"`vservo train --robot {robot_argument(arm)}`")
+    if critic.grid.premises == "posture" and max(critic.grid.joints) >= arm.n:
+        raise ValueError(f"critic: premise joints {[j + 1 for j in critic.grid.joints]} beyond arm "
+                         f"{arm.name!r}'s {arm.n} joints")
+
+
+def load_critic(path=None, task: str = "position", arm: ArmModel | None = None) -> FuzzyCritic:
+    """The critic at `path` (a bare shipped name as `shipped_critic` finds it; None: the shipped one for
+    `task` and `arm`, `default_critic_path`), refused with a ValueError naming the file unless it solves that
+    task's step."""
+    if task not in TASK_DIMENSIONS:
+        raise ValueError(f"critic task {task!r}: choose one of {', '.join(TASK_DIMENSIONS)}")
+    path = shipped_critic(path) if path else default_critic_path(as_arm(arm), task)
     critic = FuzzyCritic.load(path)
     m, need = critic.Q.shape[0], TASK_DIMENSIONS[task]
     if m != need:
@@ -235,17 +290,19 @@ def load_critic(path=None, task: str = "position") -> FuzzyCritic:
 
 
 def make_resolver(name: str, critic_path=None, q_weight: float | None = None, task: str = "position",
-                  **kwargs) -> Resolver:
-    """A resolver by name; the critic from `critic_path` (default: the shipped one for `task`,
-    "position" or "pose").
+                  arm: ArmModel | None = None, **kwargs) -> Resolver:
+    """A resolver by name for `arm` (an `ArmModel`, default the PowerCube's); the critic from `critic_path`
+    (default: the shipped one for `task`, "position" or "pose", and the arm: `default_critic_path`).
 
     `q_weight` sets the LQR reference's Q = q·I (`vservo evaluate` passes the critic's, so
     that the two solve the same problem).
     """
     if name not in RESOLVERS:
         raise ValueError(f"unknown resolver {name!r}; choose one of {', '.join(RESOLVERS)}")
+    arm = as_arm(arm)
+    kwargs["arm"] = arm
     if name == "critic":
-        return CriticResolver(load_critic(critic_path, task), **kwargs)
+        return CriticResolver(load_critic(critic_path, task, arm), **kwargs)
     if name == "lqr" and q_weight is not None:
         kwargs.setdefault("q", q_weight)
     return RESOLVERS[name](**kwargs)

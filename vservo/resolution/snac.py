@@ -39,7 +39,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import sparse
 
-from rigmodel.kinematics import PowerCube, rotation_exp, rotation_log
+from rigmodel.arm import ArmModel
+from rigmodel.kinematics import rotation_exp, rotation_log
+from vservo.resolution.arms import as_arm
 from vservo.resolution.critic import FuzzyCritic, shoulder_rotations
 from vservo.resolution.postures import TRAINING_FAMILIES, sample_postures, uniform_in_box
 from vservo.resolution.snac_kernels import posture_transitions
@@ -207,11 +209,11 @@ class ArmPlant:
     critic is trained on the motion it will command.
     """
 
-    def __init__(self, arm: PowerCube, lower, upper, family: str, pool: int, max_step: float,
+    def __init__(self, arm: ArmModel | None, lower, upper, family: str, pool: int, max_step: float,
                  rng: np.random.Generator):
-        self.arm, self.lower, self.upper, self.max_step = arm, np.asarray(lower), np.asarray(upper), max_step
-        self.pool = sample_postures(arm, rng, pool, family, self.lower, self.upper)
-        self.pool_x, _ = arm.position_jacobian_batch(self.pool)
+        self.arm, self.lower, self.upper, self.max_step = as_arm(arm), np.asarray(lower), np.asarray(upper), max_step
+        self.pool = sample_postures(self.arm, rng, pool, family, self.lower, self.upper)
+        self.pool_x, _ = self.arm.position_jacobian_batch(self.pool)
 
     def sample(self, rng: np.random.Generator, n: int, radius: float):
         """Start postures from the pool, goals uniform in the ball ‖x_d − x‖ < radius (kept in the box)."""
@@ -222,13 +224,13 @@ class ArmPlant:
         return self.pool[idx].copy(), np.clip(goal, self.lower, self.upper)
 
     def observe(self, state):
-        """(q, x, e, J): postures, flange positions, errors and task Jacobians of a batch."""
+        """(q, x, e, J): postures, tip positions, errors and task Jacobians of a batch."""
         q, goal = state
         x, jac = self.arm.position_jacobian_batch(q)
         return q, x, goal - x, jac
 
     def apply(self, state, u):
-        """θ ← clamp(θ + s Δθ) on the joints u drives (θ1..6 here, all 7 for the pose task), with the cap's
+        """θ ← clamp(θ + s Δθ) on the joints u drives (the p position joints here, all n for the pose task), with the cap's
         scale s ≤ 1; returns the new state and, per joint, the scale it really moved by (0 if clamped)."""
         q, *goal = state
         n = u.shape[1]
@@ -241,7 +243,7 @@ class ArmPlant:
 
 
 class PosePlant(ArmPlant):
-    """The pose task on all 7 joints: e = [x_d − x; log(R_d Rᵀ)], J = [J_v; J_ω] (6×7).
+    """The pose task on all n joints: e = [x_d − x; log(R_d Rᵀ)], J = [J_v; J_ω] (6×n).
 
     Goals: a position in the ball of radius C around the start, and an orientation
     turned from the start's by a roll about the tool axis, uniform in ±`max_roll`, and a
@@ -286,7 +288,8 @@ class LinearPlant:
 
     def observe(self, state):
         x, e = state
-        return np.zeros((len(x), 7)), x, e, np.broadcast_to(self.jac, (len(x),) + self.jac.shape)
+        postures = np.zeros((len(x), self.jac.shape[1] + 1))  # any posture: J does not depend on it
+        return postures, x, e, np.broadcast_to(self.jac, (len(x),) + self.jac.shape)
 
     def apply(self, state, u):
         x, e = state
@@ -400,7 +403,7 @@ def _compiled_transitions(critic, plant, state, steps, picks):
     goal_rot = rot[0] if rot else np.zeros((n, 3, 3))
     lim = plant.arm.limits
     posture_transitions(np.ascontiguousarray(q), np.ascontiguousarray(goal), np.ascontiguousarray(goal_rot), steps,
-                        slots, plant.arm.d, lim.lower, lim.upper, plant.max_step, head, weights, critic.Q,
+                        slots, plant.arm.chain, lim.lower, lim.upper, plant.max_step, head, weights, critic.Q,
                         1.0 / critic.r, *out, cost)
     ok = out[4]
     return tuple(part[ok] for part in out[:4]), float(cost.sum())

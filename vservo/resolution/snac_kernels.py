@@ -3,7 +3,8 @@
 `vservo.resolution.snac.transitions` states the algorithm in numpy (and runs it for the paper's grid and the
 linear plant); this kernel does the same arithmetic per point, fused in one loop (small m×m
 working arrays per step, no batch-sized temporaries): the
-chain and Jacobian (`rigmodel.kinematics._pose_row`), the firing rules (`vservo.resolution.kernels.firing_rules`),
+chain and Jacobian of the arm model (`rigmodel.chain.chain_pose_row`, any arm), the firing rules
+(`vservo.resolution.kernels.firing_rules`),
 λ_a = W̄ e, u = R⁻¹Jᵀλ_a, the capped and clamped step, and for the transitions picked for the fit
 λ_d = Q e(k+1) + W̄(k+1) e(k+1) and λ_t = λ_a + (I + (Q + W̄) G)⁻¹ (λ_d − λ_a), where
 G = J S R⁻¹ Jᵀ is the step's real sensitivity: S holds the cap's scale for every joint the clamp
@@ -18,7 +19,7 @@ import math
 import numba
 import numpy as np
 
-from rigmodel.kinematics import _pose_row
+from rigmodel.chain import chain_pose_row
 from vservo.resolution.kernels import firing_rules
 
 _FLAGS = {"cache": True, "error_model": "numpy", "parallel": True}
@@ -49,9 +50,9 @@ def rotation_log(R, out):
 
 
 @numba.njit(**_SERIAL)
-def _observe(q, d, goal_x, goal_R, m, T, J, e, R):
+def _observe(q, chain, goal_x, goal_R, m, T, J, e, R):
     """T, J at q and the task error e: x_d − x, and for the pose task log(R_d Rᵀ) as well."""
-    _pose_row(q, d, T, J)
+    chain_pose_row(q, chain, T, J)
     for r in range(3):
         e[r] = goal_x[r] - T[r, 3]
     if m == 6:
@@ -133,13 +134,14 @@ def _solve_small(A, b):
 
 
 @numba.njit(**_FLAGS)
-def posture_transitions(q0, goal_x, goal_R, steps, slots, d, lower, upper, max_step, head, weights, Q, r_inv,
+def posture_transitions(q0, goal_x, goal_R, steps, slots, chain, lower, upper, max_step, head, weights, Q, r_inv,
                         out_rules, out_mu, out_e, out_lam, out_ok, out_cost):
     """Run `steps` steps from each start q0[i] toward its goal; write the picked transitions.
 
     slots[k, i] ≥ 0 is the output row of point i's transition at step k (−1: not picked); a row
-    whose ‖e‖ ≤ 1e-12 is left out (out_ok false).  The joints u drives are the Jacobian's columns
-    (θ1..θ6 for the position task, θ1..θ7 for the pose task); the step is scaled to
+    whose ‖e‖ ≤ 1e-12 is left out (out_ok false).  `chain` is the arm model's (`ArmModel.chain`, n joints);
+    the joints u drives are the Jacobian's first len(r_inv) columns (the p position joints for the
+    position task, all n for the pose task); the step is scaled to
     max|u_i| ≤ max_step and θ + u clamped to [lower, upper] (as `vservo.resolution.snac.ArmPlant.apply`).
     Outputs in the shoulder frame: ẽ = R_z(θ1)ᵀ e/‖e‖, λ̃ = R_z(θ1)ᵀ λ_t/‖e‖; out_cost[i] the run's
     cost Σ_k e(k)ᵀQe(k) + ΔθᵀRΔθ over the joint steps the clamp left free.
@@ -149,14 +151,14 @@ def posture_transitions(q0, goal_x, goal_R, steps, slots, d, lower, upper, max_s
     firing = 1 << dims
     for i in numba.prange(q0.shape[0]):
         q = q0[i].copy()
-        T, J = np.empty((4, 4)), np.empty((6, 7))
-        T1, J1 = np.empty((4, 4)), np.empty((6, 7))
+        T, J = np.empty((4, 4)), np.empty((6, q0.shape[1]))
+        T1, J1 = np.empty((4, 4)), np.empty((6, q0.shape[1]))
         Rw = np.empty((3, 3))
         e, e1 = np.empty(m), np.empty(m)
         W, W1 = np.empty((m, m)), np.empty((m, m))
         rules, mu = np.empty(firing, np.int64), np.empty(firing)
         rules1, mu1 = np.empty(firing, np.int64), np.empty(firing)
-        _observe(q, d, goal_x[i], goal_R[i], m, T, J, e, Rw)
+        _observe(q, chain, goal_x[i], goal_R[i], m, T, J, e, Rw)
         _base_weights(q, head, dims, weights, m, rules, mu, W)
         cost = 0.0
         lam_a, lam_d, u, free = np.empty(m), np.empty(m), np.empty(n), np.empty(n)
@@ -180,7 +182,7 @@ def posture_transitions(q0, goal_x, goal_R, steps, slots, d, lower, upper, max_s
                     cost += e[r] * Q[r, c] * e[c]
             for j in range(n):
                 cost += (u[j] * free[j]) ** 2 / r_inv[j]
-            _observe(q1, d, goal_x[i], goal_R[i], m, T1, J1, e1, Rw)
+            _observe(q1, chain, goal_x[i], goal_R[i], m, T1, J1, e1, Rw)
             _base_weights(q1, head, dims, weights, m, rules1, mu1, W1)
             row = slots[k, i]
             if row >= 0:
