@@ -7,7 +7,14 @@ import pytest
 
 from rigmodel import load_arm
 from vservo.resolution import kernels
-from vservo.resolution.critic import FuzzyCritic, PostureGrid
+from vservo.resolution.critic import (
+    POSTURE_JOINTS,
+    POSTURE_ZONES,
+    FuzzyCritic,
+    PostureGrid,
+    premise_joints,
+    premise_zones,
+)
 from vservo.resolution.resolver import (
     CriticResolver,
     DLSResolver,
@@ -181,3 +188,38 @@ def test_a_posture_critic_runs_on_the_panda():
         assert arm.limits.contains(q)
         errors.append(np.linalg.norm(goal - arm.fk(q)[:3, 3]))
     assert np.all(np.diff(errors) <= 1e-12) and errors[-1] < 0.1 * errors[0]
+
+
+@pytest.mark.parametrize("name", list(ARMS))
+def test_the_premises_are_the_joints_that_shape_the_jacobian(name):
+    """In the shoulder frame the task Jacobians depend on the premise joints only: turning θ1 turns them by
+    R_z(θ1), and a joint that is not a premise (the tool roll) leaves them as they are.  The PowerCube's
+    premises and zones are its measured defaults."""
+    arm = ARMS[name]
+    joints = premise_joints(arm)
+    others = [j for j in range(1, arm.n) if j not in joints]
+    rng = np.random.default_rng(11)
+    for q in _inner_postures(arm, rng, 5, margin=0.1):
+        J = arm.jacobian(q)
+        moved = q.copy()
+        moved[0] += 0.4
+        moved[others] += 0.3
+        Rz = np.array([[np.cos(0.4), -np.sin(0.4), 0], [np.sin(0.4), np.cos(0.4), 0], [0, 0, 1]])
+        np.testing.assert_allclose(arm.jacobian(moved), np.vstack([Rz @ J[:3], Rz @ J[3:]]), atol=1e-12)
+        for j in joints:  # and every premise does shape it
+            bent = q.copy()
+            bent[j] += 0.3
+            assert np.abs(arm.jacobian(bent) - J).max() > 1e-3
+    assert len(premise_zones(arm)) == len(premise_zones(arm, "pose")) == len(joints)
+    if name == "powercube":
+        assert joints == POSTURE_JOINTS and premise_zones(arm) == POSTURE_ZONES
+
+
+def test_a_posture_critic_needs_the_first_joint_about_the_base_z_axis():
+    arm = ARMS["powercube"]
+    tilted = arm.replace(axes=np.vstack([[1.0, 0.0, 0.0], arm.axes[1:]]))
+    grid = PostureGrid.uniform(arm.limits.lower, arm.limits.upper, 2, premise_joints(arm))
+    with pytest.raises(ValueError, match="turns about \\[1.0, 0.0, 0.0\\].*base \\+z axis"):
+        FuzzyCritic.from_riccati_nodes(tilted, grid, "position")
+    with pytest.raises(ValueError, match="base \\+z axis"):
+        CriticResolver(FuzzyCritic.from_riccati_nodes(arm, grid, "position"), arm=tilted)

@@ -180,6 +180,36 @@ POSTURE_JOINTS = (1, 2, 3, 4, 5)
 #: 74.5 % with 5 elbow zones, on the same 2 000 pairs).
 POSTURE_ZONES = (5, 7, 7, 7, 5)
 MAX_POSTURE_RULES = 200_000
+#: Zones of a premise joint chosen from the model (`premise_zones`): the first and last premise (shoulder and
+#: wrist pivots) and the inner ones (rolls and elbow), as the PowerCube's measured `POSTURE_ZONES`.
+OUTER_ZONES, INNER_ZONES = 5, 7
+
+
+def premise_joints(arm) -> tuple[int, ...]:
+    """The joints (0-based) whose angles shape the task Jacobians in the shoulder frame: θ2..θ_p, p the
+    position joints (`ArmModel.position_joints`).  θ1 is the shoulder frame's turn (J(θ) = R_z(θ1) J(0, θ2, …)
+    when θ1 turns about the base z axis, `check_shoulder_frame`); a last joint that only rolls the tool
+    changes neither J_v nor J_ω in base axes.  The PowerCube's: θ2..θ6, `POSTURE_JOINTS`."""
+    return tuple(range(1, len(as_arm(arm).position_joints)))
+
+
+def premise_zones(arm, task: str = "position") -> tuple[int, ...]:
+    """Zones per premise joint: for the position task `OUTER_ZONES` on the first and last premise and
+    `INNER_ZONES` between (the PowerCube's `POSTURE_ZONES`); for the pose task `OUTER_ZONES` on each."""
+    d = len(premise_joints(arm))
+    if task == "pose":
+        return (OUTER_ZONES,) * d
+    return (OUTER_ZONES,) + (INNER_ZONES,) * (d - 2) + (OUTER_ZONES,)
+
+
+def check_shoulder_frame(arm) -> None:
+    """ValueError unless the arm's first joint turns about the base +z axis, which the posture critic's
+    shoulder-frame consequents (R_z(θ1)) assume."""
+    arm = as_arm(arm)
+    axis = arm.origins[0, :3, :3] @ arm.axes[0]
+    if not np.allclose(axis, (0.0, 0.0, 1.0), rtol=0.0, atol=1e-9):
+        raise ValueError(f"arm {arm.name!r}: its first joint turns about {np.round(axis, 6).tolist()} in the base "
+                         "frame; the posture critic's shoulder frame needs it to turn about the base +z axis")
 
 
 @dataclass
@@ -326,8 +356,10 @@ class FuzzyCritic:
                            r: float = 1.0, settings: dict | None = None) -> FuzzyCritic:
         """A posture critic whose every W_i is eq. (10)'s W at its own rule's posture (θ1 = 0, so the
         shoulder frame is the base frame there; joints that are not premises at 0), in closed form
-        (`isotropic_riccati_weights`)."""
+        (`isotropic_riccati_weights`).  The arm's first joint must turn about the base z axis
+        (`check_shoulder_frame`)."""
         arm = as_arm(arm)
+        check_shoulder_frame(arm)
         postures = np.zeros((grid.n_rules, arm.n))
         postures[:, list(grid.joints)] = grid.centers()
         if task == "position":

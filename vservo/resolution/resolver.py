@@ -40,7 +40,7 @@ from rigmodel.arm import ArmModel
 from vservo.paths import CRITIC_DIR
 from vservo.resolution import kernels
 from vservo.resolution.arms import as_arm, is_paper_arm, robot_argument
-from vservo.resolution.critic import FuzzyCritic
+from vservo.resolution.critic import FuzzyCritic, check_shoulder_frame
 
 #: The positioning task's critic: posture premises (`vservo train`'s default, seed 0).
 DEFAULT_CRITIC = CRITIC_DIR / "posture_critic.npz"
@@ -258,8 +258,9 @@ def default_critic_path(arm: ArmModel, task: str = "position") -> Path:
 
 def check_critic_fits(critic: FuzzyCritic, arm: ArmModel) -> None:
     """ValueError unless `critic` can run on `arm`: R has one entry per joint of its task (p position joints
-    for a 3-D critic, n for a 6-D one), posture premises name joints of the arm, and a critic that records
-    the arm it was trained for (settings "robot") names this one."""
+    for a 3-D critic, n for a 6-D one), posture premises name joints of the arm whose first joint turns about
+    the base z axis (`check_shoulder_frame`), and a critic that records the arm it was trained for
+    (settings "robot") names this one."""
     m, trained_for = critic.Q.shape[0], critic.settings.get("robot")
     task = "pose" if m == 6 else "position"
     if trained_for is not None and str(trained_for) not in (arm.name, str(arm.urdf_path)):
@@ -269,9 +270,11 @@ def check_critic_fits(critic: FuzzyCritic, arm: ArmModel) -> None:
         raise ValueError(f"critic: a {m}-D critic on {len(critic.r)} joints; arm {arm.name!r} has "
                          f"{task_joints(arm, task)} joints for the {task} task: train one with "
                          f"`vservo train --robot {robot_argument(arm)}`")
-    if critic.grid.premises == "posture" and max(critic.grid.joints) >= arm.n:
-        raise ValueError(f"critic: premise joints {[j + 1 for j in critic.grid.joints]} beyond arm "
-                         f"{arm.name!r}'s {arm.n} joints")
+    if critic.grid.premises == "posture":
+        if max(critic.grid.joints) >= arm.n:
+            raise ValueError(f"critic: premise joints {[j + 1 for j in critic.grid.joints]} beyond arm "
+                             f"{arm.name!r}'s {arm.n} joints")
+        check_shoulder_frame(arm)
 
 
 def load_critic(path=None, task: str = "position", arm: ArmModel | None = None) -> FuzzyCritic:
