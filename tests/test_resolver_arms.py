@@ -223,3 +223,18 @@ def test_a_posture_critic_needs_the_first_joint_about_the_base_z_axis():
         FuzzyCritic.from_riccati_nodes(tilted, grid, "position")
     with pytest.raises(ValueError, match="base \\+z axis"):
         CriticResolver(FuzzyCritic.from_riccati_nodes(arm, grid, "position"), arm=tilted)
+
+
+def test_an_arm_whose_last_joint_moves_the_tip_has_no_tool_roll_step():
+    """A tool 5 cm off the Panda's last axis: every joint is a position joint (3×7 J_v), and a 4-D step
+    (position + tool roll by the last joint) is refused; 3-D steps are the numpy pinv's."""
+    panda = ARMS["panda"]
+    origins = panda.origins.copy()
+    origins[-1] = origins[-1] @ np.array([[1, 0, 0, 0.05], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    arm = panda.replace(origins=origins)
+    assert len(arm.position_joints) == arm.n
+    r = PinvResolver(arm)
+    with pytest.raises(ValueError, match="e 3 or 6"):
+        r.solve(arm.home, np.zeros(4))
+    e = np.array([1e-4, -2e-4, 1e-4])
+    np.testing.assert_allclose(r.solve(arm.home, e), np.linalg.pinv(arm.jacobian(arm.home)[:3]) @ e, rtol=0, atol=1e-12)
