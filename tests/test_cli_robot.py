@@ -163,9 +163,24 @@ def test_evaluate_refuses_the_powercube_critic_for_another_arm(capsys, no_work):
     assert "--critic" in err and "panda" in err
 
 
-def test_train_for_another_arm_is_refused_naming_why(tmp_path, capsys, no_work):
-    err = one_line_error(["train", "--out", str(tmp_path / "c.npz"), "--robot", "panda"], capsys)
-    assert "premises" in err and not (tmp_path / "c.npz").exists()
+def test_train_fits_a_critic_to_another_arm_and_records_it(tmp_path, capsys):
+    from rigmodel import load_arm
+    from vservo.resolution.critic import FuzzyCritic
+    out = tmp_path / "xarm6.npz"
+    d = run_json(["train", "--robot", "xarm6", "--out", str(out), "--points", "200", "--steps", "2", "--zones", "2",
+                  "--fit-postures", "300", "--validation", "0"], capsys)
+    arm, critic = load_arm("xarm6"), FuzzyCritic.load(out)
+    assert (d["robot"], d["joints"]) == ("xarm6", 6) and critic.settings["robot"] == "xarm6"
+    p = len(arm.position_joints)  # θ1 turns the shoulder frame: the premises are θ2..θp
+    assert critic.grid.joints == tuple(range(1, p)) and critic.r.shape == (p,)
+    run = run_json(["reach", "--robot", "xarm6", "--critic", str(out)], capsys)
+    assert all(len(r["q"]) == 6 for r in run["steps"]) and run["final_error_mm"] < run["steps"][0]["error_mm"]
+    assert "trained for arm 'xarm6'" in one_line_error(["reach", "--robot", "panda", "--critic", str(out)], capsys)
+
+
+def test_train_zones_are_counted_on_the_arms_premises(tmp_path, capsys, no_work):
+    err = one_line_error(["train", "--robot", "iiwa14", "--out", str(tmp_path / "c.npz"), "--zones", "2,2,2"], capsys)
+    assert "take 1 or 5 counts (θ2..θ6)" in err
 
 
 def test_bench_hands_the_arm_to_the_sections_that_take_one(capsys, monkeypatch):

@@ -79,13 +79,14 @@ def test_light_command_help_imports_not_even_numpy(argv):
 
 
 def test_the_parsers_copies_agree_with_their_sources():
+    from rigmodel import load_arm
     from vservo.cli_types import RESOLVER_NAMES
     from vservo.commands import evaluate, train
     from vservo.resolution import critic, postures, resolver, snac
     assert RESOLVER_NAMES == tuple(resolver.RESOLVERS)
     assert evaluate.FAMILIES == postures.FAMILIES
     assert train.TRAINING_FAMILIES == postures.TRAINING_FAMILIES
-    assert (train.POSTURE_JOINTS, train.POSTURE_ZONES) == (critic.POSTURE_JOINTS, critic.POSTURE_ZONES)
+    assert train.POSTURE_ZONES == critic.POSTURE_ZONES == critic.premise_zones(load_arm("powercube"))
     assert (train.MAX_POINTS, train.MAX_STEPS, train.MAX_RADIUS) == (snac.MAX_POINTS, snac.MAX_STEPS, snac.MAX_RADIUS)
 
 

@@ -37,6 +37,21 @@ def register(sub):
     p.set_defaults(func=run)
 
 
+def critic_file(critic, resolvers, arm):
+    """The critic evaluated (and whose Q the LQR reference takes): --critic, else the arm's shipped one
+    (`vservo.resolution.resolver.default_critic_path`: a ValueError naming how to train one when there is none
+    and the critic is among `resolvers`; if it is not, the PowerCube's, for its Q alone)."""
+    from vservo.resolution.resolver import DEFAULT_CRITIC, default_critic_path, shipped_critic
+    if critic:
+        return shipped_critic(critic)
+    try:
+        return default_critic_path(arm)
+    except ValueError:
+        if "critic" in resolvers:
+            raise
+        return DEFAULT_CRITIC
+
+
 class _Bars:
     """One tqdm bar per family/resolver block on stderr, advanced per finished chunk (chunks finish in order)."""
 
@@ -60,17 +75,12 @@ class _Bars:
 def run(args):
     import numpy as np
 
-    from rigmodel import DEFAULT_ARM
-    from vservo.commands.arm_option import arm_keyword, arm_summary, is_default, load_robot
+    from vservo.commands.arm_option import arm_keyword, arm_summary, load_robot
     from vservo.parallel import open_executor
     from vservo.resolution.evaluation import build_job, evaluate_job
-    from vservo.resolution.resolver import DEFAULT_CRITIC, shipped_critic
 
     arm = load_robot(args)
-    if args.critic is None and "critic" in args.resolvers and not is_default(arm):
-        raise ValueError(f"--robot {arm.name}: the shipped critic is the {DEFAULT_ARM}'s; give --critic F.npz (one "
-                         f"trained for this arm: vservo train --robot {args.robot}) or --resolvers without critic")
-    critic_path = shipped_critic(args.critic) if args.critic else DEFAULT_CRITIC
+    critic_path = critic_file(args.critic, args.resolvers, arm)
     job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers,
                             **arm_keyword(arm, build_job))
     with contextlib.closing(_Bars(args.pairs)) as bars, open_executor(args.workers, args.ray) as executor:

@@ -1,7 +1,8 @@
 """`vservo train`: SNAC-train the T-S fuzzy critic (paper section III) and save it.
 
-The default is the posture-aware critic (premises θ2..θ6, consequents in the shoulder frame): its
-rules start at eq. (10) at their own postures, are Riccati-fitted over the postures an arm takes,
+The default is the posture-aware critic (premises θ2..θ6 on the PowerCube, the joints that shape the
+Jacobian on the arm --robot names: `vservo.resolution.critic.premise_joints`; consequents in the shoulder
+frame): its rules start at eq. (10) at their own postures, are Riccati-fitted over the postures an arm takes,
 then SNAC refines them, each fit safeguarded on a validation set.  With `--task pose` (the visual
 servo's 6-D step) the fit postures and the SNAC starts are the pose envelope's (`vservo.resolution.postures`:
 home-reached poses with small and large rotations).  `--premises position` trains the paper's critic
@@ -38,10 +39,12 @@ from vservo.parallel import add_scaleout_flags
 logger = logging.getLogger(__name__)
 
 MAX_ZONES = 40
-#: Copies for the parser (tests check them against their sources): `vservo.resolution.postures.TRAINING_FAMILIES`,
-#: `vservo.resolution.critic.POSTURE_JOINTS` / `POSTURE_ZONES`, `vservo.resolution.snac.MAX_POINTS` / `MAX_STEPS` / `MAX_RADIUS`.
+#: The most --zones counts the parser takes (an arm's premise count is checked against its model when it runs).
+MAX_PREMISES = 16
+#: Copies for the parser's help (tests check them against their sources): `vservo.resolution.postures.TRAINING_FAMILIES`,
+#: `vservo.resolution.critic.POSTURE_ZONES` (the PowerCube's), `vservo.resolution.snac.MAX_POINTS` / `MAX_STEPS` /
+#: `MAX_RADIUS`.
 TRAINING_FAMILIES = ("home", "random", "mixed", "envelope")
-POSTURE_JOINTS = (1, 2, 3, 4, 5)
 POSTURE_ZONES = (5, 7, 7, 7, 5)
 MAX_POINTS, MAX_STEPS, MAX_RADIUS = 10_000_000, 1_000, 5.0
 
@@ -58,15 +61,13 @@ POSE_ZONES = (5, 5, 5, 5, 5)
 
 
 def operating_box(arm, family: str, grow: float = 0.0):
-    """Where the family's flanges are (lower, upper corners, m): the pose envelope's box, or the paper's
-    operating region grown by `grow` m."""
-    import numpy as np
-
-    from vservo.resolution.critic import PAPER_REGION
-    from vservo.resolution.postures import envelope_box
+    """Where the family's tips are (lower, upper corners, m): the pose envelope's box, or the arm's operating
+    region (`vservo.resolution.postures.operating_region`: the paper's for the PowerCube) grown by `grow` m."""
+    from vservo.resolution.postures import envelope_box, operating_region
     if family == "envelope":
         return envelope_box(arm)
-    return np.array(PAPER_REGION[0]) - grow, np.array(PAPER_REGION[1]) + grow
+    lower, upper = operating_region(arm)
+    return lower - grow, upper + grow
 
 
 def default_family(premises: str, task: str) -> str:
@@ -89,11 +90,11 @@ def register(sub):
     p.add_argument("--points", type=bounded_int(1, MAX_POINTS), default=500_000,
                    help="operating points N_D over all zones")
     p.add_argument("--steps", type=bounded_int(1, MAX_STEPS), default=50, help="steps N from each point")
-    p.add_argument("--zones", type=float_list((1, len(POSTURE_JOINTS)), bounded_int(2, MAX_ZONES)),
+    p.add_argument("--zones", type=float_list((1, MAX_PREMISES), bounded_int(2, MAX_ZONES)),
                    help=f"fuzzy zones: one count per axis of x, y, z (position premises, default 5) or per premise "
-                        f"joint θ2..θ6 (posture premises, default {','.join(map(str, POSTURE_ZONES))}, for the pose task "
-                        f"{','.join(map(str, POSE_ZONES))}); one number "
-                        "is used for every axis")
+                        f"joint, θ2..θ6 on the PowerCube (posture premises, default {','.join(map(str, POSTURE_ZONES))}, "
+                        f"for the pose task {','.join(map(str, POSE_ZONES))}; another arm's from its model); one "
+                        "number is used for every axis")
     p.add_argument("--q", type=positive_float(1e6), help="Q = q·I (metres⁻²; default 1000 for posture premises, "
                    "10 for position premises; the paper used 1)")
     p.add_argument("--r", type=positive_float(1e6), default=1.0, help="R = r·I (rad⁻²)")
@@ -131,23 +132,23 @@ def build_critic(arm, premises: str, task: str, zones, q: float, r: float, fit_p
     least squares (`vservo.resolution.sparse_fit.reporting`)."""
     import numpy as np
 
-    from vservo.resolution.critic import FuzzyCritic, FuzzyGrid, PostureGrid
+    from vservo.resolution.critic import FuzzyCritic, FuzzyGrid, PostureGrid, premise_joints, premise_zones
     from vservo.resolution.postures import sample_postures
     from vservo.resolution.sparse_fit import reporting
 
     if premises == "position":
-        grid = FuzzyGrid(zones=tuple(zones or (5,)))
+        grid = FuzzyGrid(*operating_box(arm, "home"), zones=tuple(zones or (5,)))
         jac_home = arm.position_jacobian(arm.home)[1] if task == "position" else arm.jacobian(arm.home)
         return FuzzyCritic.from_riccati(jac_home, grid, q=q, r=r, settings={"reference": "HOME", "task": task}), {}
     report = progress or (lambda done, total, text: None)
-    zones = tuple(zones or (POSE_ZONES if task == "pose" else POSTURE_ZONES))
+    zones = tuple(zones or premise_zones(arm, task))
     rng = np.random.default_rng([seed_, 1])
     fit_family = "envelope" if family == "envelope" else "mixed"
     logger.info("Riccati start: drawing %d %s postures", fit_postures, fit_family)
     report(0, None, f"drawing {fit_postures:,} postures")
     postures = sample_postures(arm, rng, fit_postures, fit_family, *operating_box(arm, fit_family, grow=0.1))
     report(1, None, "rule nodes")
-    grid = PostureGrid.from_postures(postures, arm.limits.lower, arm.limits.upper, zones)
+    grid = PostureGrid.from_postures(postures, arm.limits.lower, arm.limits.upper, zones, joints=premise_joints(arm))
     critic = FuzzyCritic.from_riccati_nodes(arm, grid, task, q=q, r=r)
     logger.info("Riccati start: fitting %d rules over %d postures", grid.n_rules, fit_postures)
     report(2, None, "least squares")
@@ -157,16 +158,16 @@ def build_critic(arm, premises: str, task: str, zones, q: float, r: float, fit_p
     return critic, {"riccati_fit_residual": residual}
 
 
-def check_trainable(arm) -> None:
-    """ValueError, naming why, for another arm than the PowerCube: the posture critic's premises (θ2..θ6,
-    `POSTURE_JOINTS`) and zones are the PowerCube's until they are chosen from the model."""
-    from rigmodel import DEFAULT_ARM
-    from vservo.commands.arm_option import is_default
-
-    if not is_default(arm):
-        raise ValueError(f"--robot {arm.name}: training a critic for another arm than the {DEFAULT_ARM} waits on "
-                         f"premises chosen from the arm model (vservo.resolution.critic keeps the {DEFAULT_ARM}'s "
-                         "θ2..θ6 and their zones)")
+def premise_counts(arm, premises: str) -> tuple[int, str]:
+    """How many --zones counts `premises` take on `arm`, and what they stand for: x, y, z (position premises),
+    or the joints `vservo.resolution.critic.premise_joints` chooses (θ2..θ6 on the PowerCube), whose shoulder
+    frame is checked first (`check_shoulder_frame`: a ValueError before any work)."""
+    from vservo.resolution.critic import check_shoulder_frame, premise_joints
+    if premises == "position":
+        return 3, "x, y, z"
+    check_shoulder_frame(arm)
+    joints = premise_joints(arm)
+    return len(joints), f"θ{joints[0] + 1}..θ{joints[-1] + 1}"
 
 
 def _bar_progress(bar):
@@ -188,8 +189,7 @@ def run(args):
     from vservo.resolution.snac import ArmPlant, PosePlant, TrainingConfig, announce_compile, check_resources, train
 
     arm = load_robot(args)
-    check_trainable(arm)
-    counts, axes = (3, "x, y, z") if args.premises == "position" else (len(POSTURE_JOINTS), "θ2..θ6")
+    counts, axes = premise_counts(arm, args.premises)
     if args.zones and len(args.zones) not in (1, counts):
         raise ValueError(f"--zones {','.join(map(str, args.zones))}: {args.premises} premises take 1 or {counts} "
                          f"counts ({axes})")
