@@ -8,14 +8,16 @@ arm is moved (`Robot.point_move`) to each view, the latest frame is grabbed afte
 `--settle-time` s, and the flange pose T_base_flange = FK(q) of the joint angles read there is
 recorded.  DIR receives `view_000.png`, `view_001.png`, … and `poses.json`
 (`{"T_base_flange": [4×4, …]}`, one per image in file-name order, metres) — what
-`vservo calibrate camera|hand-eye --images DIR` reads — and `capture.json` (the joint angles,
-the pattern and the options, for the record).  The arm returns to its start at the end.
+`vservo calibrate camera|hand-eye --images DIR` reads — and `capture.json` (the arm, the joint
+angles, the pattern and the options, for the record).  The arm returns to its start at the end.
+The arm is --robot's (default the PowerCube; `--base-link`, `--tip-link` for a URDF's chain): its model
+gives FK, the inverse kinematics of the views and the default mount, its tip link is the "flange".
 
-The views are given (`--poses F.json`: `{"q": [[7 angles], …]}`, or `{"T_base_flange": […]}`
+The views are given (`--poses F.json`: `{"q": [[n angles], …]}`, or `{"T_base_flange": […]}`
 solved by inverse kinematics from the present angles), or planned around the present
 pose (`vservo.vision.calibration.plan_views`): the board is located in the present frame with the
 nominal intrinsics (`--intrinsics`, default the camera's) and mount (`--hand-eye`, default
-the built-in one), and views are drawn at up to `--tilt` degrees about the board, rolled up to
+the arm's built-in one), and views are drawn at up to `--tilt` degrees about the board, rolled up to
 `--roll`, keeping every corner `VIEW_MARGIN_PX` inside the image; a draw the arm cannot reach
 within its joint limits is dropped.
 
