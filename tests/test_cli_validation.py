@@ -1,5 +1,7 @@
 """Every CLI input is checked by meaning before any work; every failure is one line with a status."""
 import logging
+import os
+import signal
 import sys
 
 import numpy as np
@@ -144,6 +146,21 @@ def test_ctrl_c_is_one_line_and_status_130(capsys, monkeypatch, tmp, command, pa
     assert main(fill(command, tmp)) == 130
     assert capsys.readouterr().err.strip().splitlines()[-1] == f"vservo {command[0]}: interrupted"
     assert not (tmp / "t.npz").exists()
+
+
+@pytest.mark.parametrize("signum, status, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
+def test_a_stop_that_an_import_turns_into_another_error_is_still_the_stop(capsys, monkeypatch, signum, status, word):
+    """A signal during an extension module's initialisation can come out as its ImportError (numpy's C-API
+    import does this): once a stop signal has arrived, whatever error ends the run is reported as the stop."""
+    def imports_numpy_when_the_signal_lands(*a, **k):
+        try:
+            os.kill(os.getpid(), signum)
+            signal.pause()  # the handler raises Stopped at once
+        except KeyboardInterrupt as exc:
+            raise ImportError("numpy.core.multiarray failed to import") from exc
+    monkeypatch.setattr("vservo.resolution.evaluation.run_to_goal", imports_numpy_when_the_signal_lands)
+    assert main(["reach"]) == status
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vservo reach: {word}"
 
 
 def test_a_closed_pipe_ends_quietly(capsys, monkeypatch):

@@ -226,11 +226,12 @@ def _one_line(text: str) -> str:
 def stop_signals():
     """SIGINT and SIGTERM raise `Stopped` in the main thread for the block (the first one; later ones
     are ignored while the command winds down), the previous handlers restored afterwards.  A signal
-    the parent process set to be ignored (nohup, a background job) stays ignored."""
+    the parent process set to be ignored (nohup, a background job) stays ignored.  Yields the list of
+    the signals received (the first one, once one came)."""
+    stopping: list[int] = []
     if threading.current_thread() is not threading.main_thread():
-        yield  # only the main thread can handle signals
+        yield stopping  # only the main thread can handle signals
         return
-    stopping = []
 
     def handler(signum, _frame):
         if not stopping:
@@ -242,7 +243,7 @@ def stop_signals():
         if signal.getsignal(signum) is not signal.SIG_IGN:
             previous[signum] = signal.signal(signum, handler)
     try:
-        yield
+        yield stopping
     finally:
         for signum, old in previous.items():
             signal.signal(signum, old)
@@ -261,7 +262,7 @@ def _command_name(argv) -> str | None:
 
 def main(argv=None) -> int:
     """Run `vservo` with argv (sys.argv[1:] by default); the exit status (module doc)."""
-    with stop_signals():
+    with stop_signals() as stopping:
         argv = sys.argv[1:] if argv is None else list(argv)
         prog = f"vservo {_command_name(argv) or ''}".strip()
         args = None
@@ -271,14 +272,14 @@ def main(argv=None) -> int:
             prog = f"vservo {args.command}"
             return _run(command, args, removed)
         except KeyboardInterrupt as exc:
-            status, word = _stop_status(exc)
-            print(f"{prog}: {word}{_removed_note(removed)}", file=sys.stderr, flush=True)
-            return status
+            return _stopped(prog, exc, removed)
         except BrokenPipeError:  # the reader (e.g. `head`) went away: nothing more to say, to anyone
             with contextlib.suppress(OSError, ValueError, AttributeError, io.UnsupportedOperation):
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nor at exit's flush
             return EXIT_BROKEN_PIPE
         except Exception as exc:  # noqa: BLE001 — every failure becomes one line (the traceback with --debug)
+            if stopping:  # what the stop became on its way out (e.g. an extension's init turns it into ImportError)
+                return _stopped(prog, Stopped(stopping[0]), removed)
             return _report(exc, prog, debug=getattr(args, "debug", False) or "--debug" in argv,
                            note=_removed_note(removed))
 
@@ -292,6 +293,13 @@ def _parse(argv):
     configure_logging(args.verbose)
     args.text = None
     return args, command
+
+
+def _stopped(prog: str, exc: KeyboardInterrupt, removed: list) -> int:
+    """The one line of a stopped run ("interrupted", "terminated"); its status, 128 + the signal."""
+    status, word = _stop_status(exc)
+    print(f"{prog}: {word}{_removed_note(removed)}", file=sys.stderr, flush=True)
+    return status
 
 
 def _removed_note(removed: list) -> str:
