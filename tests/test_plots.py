@@ -88,3 +88,13 @@ def test_the_servo_run_figure_groups_the_set_by_unit_and_splits_the_twist():
         np.testing.assert_allclose(twist[1].get_lines()[2].get_ydata(), [math.degrees(r.v_c[5]) for r in records])
     finally:
         plt.close(fig)
+
+
+def test_run_figure_plots_one_velocity_per_joint_of_the_arm():
+    """A 6-joint arm's run: six joint-velocity lines, zero where no step was made."""
+    recs = fake_records(len(MOMENTS))
+    for r in recs:
+        r.dq = None if r.dq is None else np.asarray(r.dq)[:6]
+    fig, axes = run_figure(recs, MOMENTS, dt=0.1)
+    assert len(axes[-1].lines) == 6
+    plt.close(fig)
