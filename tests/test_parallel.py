@@ -250,6 +250,16 @@ def test_ray_maps_in_order_with_a_shared_object_and_returns_errors_as_they_were(
     assert ray_cluster.is_initialized()  # a connection it did not open is left open
 
 
+def test_a_shared_array_reaches_a_ray_worker_writeable_as_from_the_pool(ray_cluster, pool):
+    """Ray's object store hands out read-only arrays, another type to numba (every worker would compile its
+    kernels again): the shared object is copied once per worker, as the pool's pickle gives it.  np.copyto of
+    the same values into it raises "assignment destination is read-only" on a read-only array."""
+    matrix = np.eye(3)
+    with open_executor(2, "local") as ex:
+        assert ex.map(np.copyto, [np.eye(3)] * 2, shared=matrix) == [None, None]
+    assert pool.map(np.copyto, [np.eye(3)] * 2, shared=matrix) == [None, None]
+
+
 def test_evaluate_on_ray_equals_the_serial_run(capsys, critic, serial, ray_cluster):
     on_ray = run_json(capsys, *EVALUATE, "--critic", critic, "--ray", "local")
     assert without_timings(on_ray) == without_timings(serial["evaluate"])

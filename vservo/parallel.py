@@ -17,7 +17,9 @@ Shared objects: `share(obj)` pickles obj once and returns a handle usable in any
 calls; `map(…, shared=obj)` with a plain object shares it for that call.  Each worker process
 deserialises it once (on its first task that needs it) and keeps it: the pool through a pickle file
 in a temporary folder of this executor (kept until the executor closes), Ray through its object
-store (`ray.put` once, `ray.get` once per worker process).  The object is read-only to fn, except
+store (`ray.put` once, `ray.get` once per worker process, then copied as the pool's pickle gives it:
+the store's arrays are read-only, another type to numba, for which each worker would compile every
+kernel again instead of loading the cached ones).  The object is read-only to fn, except
 for caches it builds of itself on first use (resolvers, a simulator scene) that do not change fn's
 results; inline, fn gets the object itself.
 
@@ -152,7 +154,7 @@ def _load(handle: Shared):
             value = pickle.loads(Path(handle.payload).read_bytes())
         else:
             import ray
-            value = ray.get(handle.payload[0])
+            value = pickle.loads(pickle.dumps(ray.get(handle.payload[0])))
         while len(_cache) >= _KEEP_SHARED:
             _cache.popitem(last=False)
     _cache[handle.token] = value
