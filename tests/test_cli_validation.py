@@ -163,6 +163,28 @@ def test_a_stop_that_an_import_turns_into_another_error_is_still_the_stop(capsys
     assert capsys.readouterr().err.strip().splitlines()[-1] == f"vservo reach: {word}"
 
 
+def test_a_stop_that_lands_in_a_finalizer_still_ends_the_run(capsys, monkeypatch):
+    """A signal handled while a finalizer runs (the collector's, e.g. during an import) raises where Python
+    swallows the exception ("Exception ignored in …"): it is delivered again and ends the command."""
+    class Dropped:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the handler runs here: its Stopped cannot leave __del__
+                pass
+
+    went_on = []
+
+    def a_finalizer_takes_the_signal(*a, **k):
+        Dropped()
+        for _ in range(10 ** 7):  # the command goes on: the stop delivered again must end it here
+            pass
+        went_on.append(True)
+        raise RuntimeError("the stop was swallowed")
+    monkeypatch.setattr("vservo.resolution.evaluation.run_to_goal", a_finalizer_takes_the_signal)
+    assert main(["reach"]) == 130 and not went_on
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "vservo reach: interrupted"
+
+
 def test_a_closed_pipe_ends_quietly(capsys, monkeypatch):
     class ClosedPipe:
         def write(self, text):

@@ -24,6 +24,7 @@ silenced otherwise).  A mistyped flag is reported with the sub-command's usage.
 """
 from __future__ import annotations
 
+import _thread
 import argparse
 import contextlib
 import importlib
@@ -226,8 +227,9 @@ def _one_line(text: str) -> str:
 def stop_signals():
     """SIGINT and SIGTERM raise `Stopped` in the main thread for the block (the first one; later ones
     are ignored while the command winds down), the previous handlers restored afterwards.  A signal
-    the parent process set to be ignored (nohup, a background job) stays ignored.  Yields the list of
-    the signals received (the first one, once one came)."""
+    the parent process set to be ignored (nohup, a background job) stays ignored.  A stop raised where
+    Python cannot raise (a finalizer run by the collector, e.g. during an import: "Exception ignored in
+    …") is delivered again, so it still ends the command.  Yields the list of the signals received."""
     stopping: list[int] = []
     if threading.current_thread() is not threading.main_thread():
         yield stopping  # only the main thread can handle signals
@@ -238,6 +240,14 @@ def stop_signals():
             stopping.append(signum)
             raise Stopped(signum)
 
+    def unraisable(info):  # the stop raised in a finalizer, which swallows it: deliver it again, later
+        if isinstance(info.exc_value, Stopped):
+            stopping.clear()
+            threading.Timer(0.01, _thread.interrupt_main, (info.exc_value.signum,)).start()
+        else:
+            previous_hook(info)
+
+    previous_hook, sys.unraisablehook = sys.unraisablehook, unraisable
     previous = {}
     for signum in STOP_SIGNALS:
         if signal.getsignal(signum) is not signal.SIG_IGN:
@@ -247,6 +257,7 @@ def stop_signals():
     finally:
         for signum, old in previous.items():
             signal.signal(signum, old)
+        sys.unraisablehook = previous_hook
 
 
 def _stop_status(exc: KeyboardInterrupt) -> tuple[int, str]:
