@@ -28,7 +28,7 @@ import numpy as np
 
 from rigmodel.chain import NO_JACOBIAN, NO_POSE, NOT_FINITE, WRONG_LENGTH, canonical_chain, chain_pose_batch_into, chain_pose_into
 from rigmodel.frames import DEFAULT_HAND_EYE, check_transform
-from rigmodel.kinematics import JointLimits, rotation_log
+from rigmodel.kinematics import JointLimits, PoseBatches, damped_inverse_kinematics
 
 #: The fewest joints a model may have: the arms of this project are redundant or at least 6-DOF.
 MIN_JOINTS = 6
@@ -37,7 +37,7 @@ _UNIT_TOL = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
-class ArmModel:
+class ArmModel(PoseBatches):
     """A serial revolute arm: T_base_tip(q) = O_0 · R(a_1, q_1) · O_1 ⋯ R(a_n, q_n) · O_n (module doc).
 
     `origins` (n + 1, 4, 4) are the O_i, `axes` (n, 3) the unit a_i, `limits` n-joint `JointLimits`,
@@ -144,18 +144,6 @@ class ArmModel:
             raise ValueError(f"joint vector has non-finite entries: {q}")
 
     # ----------------------------------------------------------------- batched
-    def fk_batch(self, q) -> np.ndarray:
-        """Tip poses for N postures: (N, 4, 4)."""
-        return self._pose_batch(q, True, False)[0]
-
-    def jacobian_batch(self, q) -> np.ndarray:
-        """Geometric Jacobians for N postures: (N, 6, n)."""
-        return self._pose_batch(q, False, True)[1]
-
-    def fk_jacobian_batch(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """(`fk_batch(q)`, `jacobian_batch(q)`) from one pass of the chain per posture."""
-        return self._pose_batch(q, True, True)
-
     def position_jacobian_batch(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Tip positions (N, 3) and position Jacobians (N, 3, m) (`position_jacobian` for each row)."""
         T, J = self.fk_jacobian_batch(self._task_posture(np.asarray(q, dtype=float)))
@@ -181,27 +169,12 @@ class ArmModel:
     # ---------------------------------------------------------------- inverse
     def inverse_kinematics(self, T_base_tip, q_seed=None, tol: float = 1e-9, max_iter: int = 300,
                            damping: float = 1e-3) -> np.ndarray:
-        """Joint angles (n,) putting the tip at T_base_tip (full pose), from q_seed (default `home`).
-
-        Damped least squares: e = [p_d − p; log(R_d Rᵀ)] (base frame), Δq = Jᵀ(JJᵀ + δ²I)⁻¹ e with J
-        the 6×n geometric Jacobian, steps capped at 0.2 rad, clamped to the joint limits; the
-        minimum-norm steps keep the posture near the seed.  ValueError if the pose is not reached to
-        `tol` (m and rad) within the limits.
-        """
+        """Joint angles (n,) putting the tip at T_base_tip (full pose): `rigmodel.kinematics.
+        damped_inverse_kinematics` from q_seed (default `home`)."""
         T_d = check_transform(T_base_tip, "inverse kinematics target")
-        lim = self.limits
-        q = lim.clamp(np.asarray(self.home if q_seed is None else q_seed, dtype=float))
-        err = math.inf
-        for _ in range(max_iter):
-            T, J = self.fk_jacobian(q)
-            e = np.concatenate([T_d[:3, 3] - T[:3, 3], rotation_log(T_d[:3, :3] @ T[:3, :3].T)])
-            err = float(np.abs(e).max())
-            if err < tol:
-                return q
-            dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), e)
-            q = lim.clamp(q + dq * min(1.0, 0.2 / max(np.abs(dq).max(), 1e-12)))
-        raise ValueError(f"arm {self.name!r}: pose not reachable within the joint limits from the seed "
-                         f"(residual {err:.3g} after {max_iter} iterations)")
+        q = np.asarray(self.home if q_seed is None else q_seed, dtype=float)
+        return damped_inverse_kinematics(self, T_d, q, tol=tol, max_iter=max_iter, damping=damping,
+                                         who=f"arm {self.name!r}: ")
 
 
 # ---------------------------------------------------------------------- DH tables

@@ -96,7 +96,47 @@ class JointLimits:
         return not bool(np.any(self.violations(q)))
 
 
-class PowerCube:
+class PoseBatches:
+    """The batched forms of a model whose `_pose_batch(q, pose, jacobian)` fills (N, 4, 4) tip poses and
+    (N, 6, n) Jacobians in one pass of its chain per posture (the PowerCube's, `rigmodel.arm.ArmModel`)."""
+
+    def fk_batch(self, q) -> np.ndarray:
+        """Tip poses for N postures: (N, 4, 4)."""
+        return self._pose_batch(q, True, False)[0]
+
+    def jacobian_batch(self, q) -> np.ndarray:
+        """Geometric Jacobians for N postures: (N, 6, n)."""
+        return self._pose_batch(q, False, True)[1]
+
+    def fk_jacobian_batch(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """(`fk_batch(q)`, `jacobian_batch(q)`) from one pass of the chain per posture."""
+        return self._pose_batch(q, True, True)
+
+
+def damped_inverse_kinematics(arm, T_d: np.ndarray, q: np.ndarray, *, tol: float, max_iter: int, damping: float,
+                              who: str = "") -> np.ndarray:
+    """Joint angles putting `arm`'s tip at the checked pose T_d, from the seed q (clamped to `arm.limits`).
+
+    Damped least squares: e = [p_d − p; log(R_d Rᵀ)] (base frame), Δq = Jᵀ(JJᵀ + δ²I)⁻¹ e with J the 6×n
+    geometric Jacobian (`arm.fk_jacobian`), steps capped at 0.2 rad, clamped to the joint limits; the
+    minimum-norm steps keep the posture near the seed.  ValueError (starting with `who`) if the pose is not
+    reached to `tol` (m and rad) within the limits in `max_iter` steps."""
+    lim = arm.limits
+    q = lim.clamp(q)
+    err = math.inf
+    for _ in range(max_iter):
+        T, J = arm.fk_jacobian(q)
+        e = np.concatenate([T_d[:3, 3] - T[:3, 3], rotation_log(T_d[:3, :3] @ T[:3, :3].T)])
+        err = float(np.abs(e).max())
+        if err < tol:
+            return q
+        dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), e)
+        q = lim.clamp(q + dq * min(1.0, 0.2 / max(np.abs(dq).max(), 1e-12)))
+    raise ValueError(f"{who}pose not reachable within the joint limits from the seed "
+                     f"(residual {err:.3g} after {max_iter} iterations)")
+
+
+class PowerCube(PoseBatches):
     """The 7-DOF PowerCube arm of the paper: DH model, FK, Jacobians, limits."""
 
     def __init__(self, d=(D1, D3, D5, D7), limits: JointLimits | None = None):
@@ -143,30 +183,12 @@ class PowerCube:
 
     def inverse_kinematics(self, T_base_flange, q_seed=HOME, tol: float = 1e-9, max_iter: int = 300,
                            damping: float = 1e-3) -> np.ndarray:
-        """Joint angles (7,) putting the flange at T_base_flange (full 6-DOF pose).
-
-        Damped least squares: e = [p_d − p; log(R_d Rᵀ)] (base frame), Δq = Jᵀ(JJᵀ + δ²I)⁻¹ e with
-        J the 6×7 geometric Jacobian, steps capped at 0.2 rad, clamped to the joint limits.  Starting
-        from q_seed the minimum-norm steps keep the posture near the seed.  Raises ValueError if the
-        pose is not reached to `tol` (m and rad) within the limits.
-        """
+        """Joint angles (7,) putting the flange at T_base_flange (full 6-DOF pose): `damped_inverse_kinematics`
+        from q_seed."""
         T_d = np.asarray(T_base_flange, dtype=float)
         if T_d.shape != (4, 4) or not np.all(np.isfinite(T_d)):
             raise ValueError(f"inverse kinematics: target must be a finite 4×4 pose, got shape {T_d.shape}")
-        lim = self.limits
-        q = lim.clamp(_check_q(q_seed))
-        err = np.inf
-        for _ in range(max_iter):
-            T = self.fk(q)
-            e = np.concatenate([T_d[:3, 3] - T[:3, 3], rotation_log(T_d[:3, :3] @ T[:3, :3].T)])
-            err = float(np.abs(e).max())
-            if err < tol:
-                return q
-            J = self.jacobian(q)
-            dq = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), e)
-            q = lim.clamp(q + dq * min(1.0, 0.2 / max(np.abs(dq).max(), 1e-12)))
-        raise ValueError(f"pose not reachable within the joint limits from the given seed "
-                         f"(residual {err:.3g} after {max_iter} iterations)")
+        return damped_inverse_kinematics(self, T_d, _check_q(q_seed), tol=tol, max_iter=max_iter, damping=damping)
 
     # ----------------------------------------------------------------- batched
     def link_frames_batch(self, q) -> np.ndarray:
@@ -188,18 +210,6 @@ class PowerCube:
         for i in range(7):
             frames[:, i + 1] = frames[:, i] @ A[:, i]
         return frames
-
-    def fk_batch(self, q) -> np.ndarray:
-        """Flange poses for N configurations: (N, 4, 4)."""
-        return self._pose_batch(q, True, False)[0]
-
-    def jacobian_batch(self, q) -> np.ndarray:
-        """Geometric Jacobians for N configurations: (N, 6, 7)."""
-        return self._pose_batch(q, False, True)[1]
-
-    def fk_jacobian_batch(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """(`fk_batch(q)`, `jacobian_batch(q)`) from one pass of the chain per configuration."""
-        return self._pose_batch(q, True, True)
 
     def _pose_batch(self, q, pose: bool, jacobian: bool) -> tuple[np.ndarray, np.ndarray]:
         q = np.asarray(q, dtype=float)
