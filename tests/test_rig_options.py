@@ -133,9 +133,10 @@ def test_cia402_options_reach_the_driver_and_the_bus_is_logged(monkeypatch, caps
 
 def test_the_id_count_is_the_arm_models_joint_count():
     from rigmodel.kinematics import HOME
-    from vservo.commands.rig_options import arm_of, virtual_ids
+    from vservo.commands.arm_option import load_robot
+    from vservo.commands.rig_options import virtual_ids
     args = parse("--backend", "cia402", "--nodes", "2-8")      # no --robot here: the PowerCube's model
-    assert arm_of(args).n == len(HOME) and virtual_ids("powercube", arm_of(args).n) == list(range(1, len(HOME) + 1))
+    assert load_robot(args).n == len(HOME) and virtual_ids("powercube", load_robot(args).n) == list(range(1, len(HOME) + 1))
     check_robot_arguments(args)
     args.robot = "xarm6"                                         # as cli_types.add_robot_arguments sets it
     with pytest.raises(ValueError, match=r"--nodes 2,3,4,5,6,7,8: 7 ids, the arm model has 6 joints \(xarm6"):

@@ -9,16 +9,33 @@ callee does not take an arm yet.
 """
 from __future__ import annotations
 
+import functools
 import inspect
 
 from rigmodel import DEFAULT_ARM
 
 
 def load_robot(args):
-    """The `rigmodel.arm.ArmModel` of `args.robot`, `args.base_link`, `args.tip_link` (`rigmodel.load_arm`)."""
+    """The `rigmodel.arm.ArmModel` of `args.robot`, `args.base_link`, `args.tip_link` (`rigmodel.load_arm`; the
+    default arm for a command without --robot), loaded once per spec."""
+    return _load_arm(*_arm_spec(args))
+
+
+def names_an_arm(args) -> bool:
+    """Whether the options name another arm than the default one."""
+    return _arm_spec(args) != (DEFAULT_ARM, None, None)
+
+
+def _arm_spec(args) -> tuple[str, str | None, str | None]:
+    return (getattr(args, "robot", None) or DEFAULT_ARM, getattr(args, "base_link", None),
+            getattr(args, "tip_link", None))
+
+
+@functools.lru_cache(maxsize=4)
+def _load_arm(spec: str, base_link: str | None, tip_link: str | None):
     from rigmodel import load_arm
 
-    return load_arm(args.robot, args.base_link, args.tip_link)
+    return load_arm(spec, base_link, tip_link)
 
 
 def is_default(arm) -> bool:

@@ -21,7 +21,8 @@ import time
 
 from vservo.cli import add_json_flag
 from vservo.cli_types import add_robot_arguments
-from vservo.commands.rig_options import add_bus_arguments, arm_of, id_list, names_an_arm, virtual_ids
+from vservo.commands.arm_option import load_robot, names_an_arm
+from vservo.commands.rig_options import add_bus_arguments, id_list, virtual_ids
 
 DESCRIPTION = ("Serve emulated CiA 402 servo drives (CANopen, one node per joint) on a CAN bus until SIGINT or "
                "SIGTERM (or --duration), so that `vservo servo --backend cia402` or any CANopen master can be "
@@ -52,8 +53,8 @@ def run(args):
     if args.duration is not None and not args.duration >= 0:
         raise ValueError(f"--duration {args.duration}: must be ≥ 0")
     from hal.cia402.emulator import start_emulated_chain
-    arm = arm_of(args) if names_an_arm(args) else None
-    args.nodes = args.nodes or virtual_ids("cia402", arm_of(args).n)
+    arm = load_robot(args) if names_an_arm(args) else None
+    args.nodes = args.nodes or virtual_ids("cia402", load_robot(args).n)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -63,7 +64,7 @@ def run(args):
         t0 = time.monotonic()
         deadline = math.inf if args.duration is None else t0 + args.duration
         where = f"{args.interface or '(configured interface)'}:{args.channel or '(configured channel)'}"
-        print(f"emulate-cia402: nodes {','.join(map(str, args.nodes))} on {where} (arm {arm_of(args).name}, "
+        print(f"emulate-cia402: nodes {','.join(map(str, args.nodes))} on {where} (arm {load_robot(args).name}, "
               f"{'SIGINT/SIGTERM to stop' if args.duration is None else f'{args.duration} s'})",
               file=sys.stderr, flush=True)
         try:

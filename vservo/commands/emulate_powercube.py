@@ -31,7 +31,8 @@ import time
 
 from vservo.cli import add_json_flag
 from vservo.cli_types import add_robot_arguments
-from vservo.commands.rig_options import add_bus_arguments, arm_of, id_list, names_an_arm, virtual_ids
+from vservo.commands.arm_option import load_robot, names_an_arm
+from vservo.commands.rig_options import add_bus_arguments, id_list, virtual_ids
 
 #: The emulated modules' watchdog time, s (hal.powercube.emulator.WATCHDOG_TIMEOUT, stated here so that
 #: --help loads neither python-can nor the emulator; tests/test_emulator_options.py checks).
@@ -71,8 +72,8 @@ def _bus_config(args) -> dict:
 
 
 def run(args):
-    arm = arm_of(args) if names_an_arm(args) else None
-    ids = args.modules or virtual_ids("powercube", arm_of(args).n)
+    arm = load_robot(args) if names_an_arm(args) else None
+    ids = args.modules or virtual_ids("powercube", load_robot(args).n)
     bad = [m for m in ids if not 1 <= m <= 31]
     if bad:
         raise ValueError(f"--modules: PowerCube module ids are 1..31, got {bad[0]}")
@@ -100,7 +101,7 @@ def run(args):
         with emu:
             watchdog = f"watchdog {args.watchdog_timeout:g} s" if args.watchdog_timeout else "no watchdog"
             print(f"emulate-powercube: serving modules {','.join(map(str, ids))} on {where} "
-                  f"({'unreferenced' if args.unreferenced else 'homed'}, {watchdog}, arm {arm_of(args).name}); "
+                  f"({'unreferenced' if args.unreferenced else 'homed'}, {watchdog}, arm {load_robot(args).name}); "
                   "SIGINT/SIGTERM stops",
                   file=sys.stderr, flush=True)
             stopped_by = wait_for_stop(args.duration)

@@ -30,11 +30,11 @@ import numpy as np
 
 from hal import open_robot
 from hal.errors import JointCountMismatch
+from vservo.commands.arm_option import load_robot
 from vservo.commands.rig_options import (  # noqa: F401 — the options, re-exported for the commands
     BUS_BACKENDS,
     _ids,
     add_robot_arguments,
-    arm_of,
     bus_option,
     check_robot_arguments,
     id_list,
@@ -47,11 +47,11 @@ logger = logging.getLogger(__name__)
 
 @contextlib.contextmanager
 def bus_robot(args, initial_positions=None) -> Iterator:
-    """The CAN robot of `args` driving the arm they name (`arm_of`), opened without changing it
+    """The CAN robot of `args` driving the arm they name (`arm_option.load_robot`), opened without changing it
     (`enable=False`: `confirm()` enables it); on `--interface virtual` first an emulated chain of that
     arm at `initial_positions` (None: the arm's home)."""
     spec = BUS_BACKENDS[args.backend]
-    arm = arm_of(args)
+    arm = load_robot(args)
     ids = _ids(args)
     kwargs = {k: v for k, v in (("interface", args.interface), ("channel", args.channel), ("bitrate", args.bitrate))
               if v is not None}

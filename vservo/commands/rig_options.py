@@ -13,7 +13,6 @@ is `vservo.commands.rig`.
 from __future__ import annotations
 
 import argparse
-import functools
 import math
 import os
 import re
@@ -21,7 +20,7 @@ import sys
 from pathlib import Path
 
 from hal.registry import backend_names
-from rigmodel import DEFAULT_ARM
+from vservo.commands.arm_option import load_robot
 
 LOG_SUFFIXES = (".asc", ".blf", ".log")
 #: The CiA 402 driver's default heartbeat consumer time, s, stated here so that `--help` does not load the
@@ -43,29 +42,6 @@ def virtual_ids(backend: str, n: int) -> list[int]:
     """The ids of an n-joint chain of `backend` by default: first_id .. first_id + n − 1."""
     first = BUS_BACKENDS[backend]["first_id"]
     return list(range(first, first + n))
-
-
-def names_an_arm(args) -> bool:
-    """Whether the options name another arm than the default one (--robot, --base-link, --tip-link of
-    `vservo.cli_types.add_robot_arguments`, where the command has them)."""
-    return _arm_spec(args) != (DEFAULT_ARM, None, None)
-
-
-def arm_of(args):
-    """The arm model the options name (`rigmodel.load_arm`; the default arm where the command has no --robot)."""
-    return _load_arm(*_arm_spec(args))
-
-
-def _arm_spec(args) -> tuple[str, str | None, str | None]:
-    return (getattr(args, "robot", None) or DEFAULT_ARM, getattr(args, "base_link", None),
-            getattr(args, "tip_link", None))
-
-
-@functools.lru_cache(maxsize=4)
-def _load_arm(spec: str, base_link: str | None, tip_link: str | None):
-    from rigmodel import load_arm
-
-    return load_arm(spec, base_link, tip_link)
 
 
 def id_list(text: str) -> list[int]:
@@ -209,8 +185,8 @@ def check_robot_arguments(args) -> None:
             instead = f"; use {bus['flag']}" if other[0] in ("--modules", "--nodes") else " (only of cia402)"
             raise ValueError(f"{other[0]} is not an option of --backend {args.backend}{instead}")
         ids = _ids(args)
-        if ids is not None and len(ids) != arm_of(args).n:
-            arm = arm_of(args)
+        if ids is not None and len(ids) != load_robot(args).n:
+            arm = load_robot(args)
             raise ValueError(f"{bus['flag']} {','.join(map(str, ids))}: {len(ids)} ids, the arm model has "
                              f"{arm.n} joints ({arm.name}: one id per joint, in joint order)")
         _check_bus_options(args.bus_option)
