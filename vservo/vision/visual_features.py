@@ -328,6 +328,7 @@ class ShapeMoments(VisualFeature):
 
     PAIRS = ((2, 1), (3, 0), (3, 1), (4, 0))
     names = tuple(f"c{p}{q}_{part}" for p, q in PAIRS for part in ("re", "im"))
+    TERMS = {pq: complex_moment_terms(*pq) for pq in PAIRS}  # expanded once, not per frame
     order = 5
 
     def __init__(self, desired: Features, depth: float, *, alpha: Alpha):
@@ -340,7 +341,7 @@ class ShapeMoments(VisualFeature):
         for p, q in self.PAIRS:
             n, k = p + q, p - q
             beta, gamma = (n - 2) / 2, n / 2
-            terms = complex_moment_terms(p, q)
+            terms = self.TERMS[p, q]
             c = sum(coef * mu[ij] for ij, coef in terms.items())
             scale = f.a ** beta * c11 ** -gamma
             turn = complex(math.cos(k * theta), -math.sin(k * theta))
