@@ -20,6 +20,7 @@ lower < upper or a positive velocity limit, a zero axis, and fewer than `MIN_JOI
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -249,11 +250,20 @@ def _read_urdf(path: Path):
         raise FileNotFoundError(f"URDF file not found: {path}")
     import yourdfpy  # trimesh comes with it (~1 s): only when a URDF is read
 
+    notes: list[str] = []  # yourdfpy logs the parser's own error, then tries again: keep the first, show none
+    parser_log = logging.getLogger("yourdfpy")
+    keep = logging.Handler()
+    keep.emit = lambda record: notes.append(record.getMessage())
+    propagate, parser_log.propagate = parser_log.propagate, False
+    parser_log.addHandler(keep)
     try:
         urdf = yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)
     except Exception as exc:  # lxml and yourdfpy raise many kinds; the file is what the caller must fix
-        raise ValueError(f"{path}: not a readable URDF ({exc})") from exc
+        raise ValueError(f"{path}: not a readable URDF ({notes[0] if notes else exc})") from exc
+    finally:
+        parser_log.removeHandler(keep)
+        parser_log.propagate = propagate
     return urdf.robot
 
 

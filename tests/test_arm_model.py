@@ -336,6 +336,14 @@ def test_links_and_files_are_named_in_the_errors(tmp_path):
         load_arm("powercube", tip_link="camera")
 
 
+def test_an_unreadable_urdf_is_one_error_naming_the_parsers_complaint(tmp_path, caplog):
+    """Not XML: the error names the file and the parser's own message; yourdfpy's log lines reach no one."""
+    (tmp_path / "text.urdf").write_text("not xml")
+    with caplog.at_level("DEBUG"), pytest.raises(ValueError, match=r"text.urdf: not a readable URDF \(Start tag expected"):
+        from_urdf(tmp_path / "text.urdf")
+    assert not [r for r in caplog.records if r.name.startswith("yourdfpy")]
+
+
 def test_postures_are_checked_and_converted():
     model = load_arm("xarm6")
     q = model.home
