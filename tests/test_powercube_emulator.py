@@ -377,8 +377,11 @@ def _is_malformed(frame) -> bool:
     return False
 
 
-def _all_answer(emu, host):
-    """Every module answers DefAddress with its id (after the frames already queued are read)."""
+def _all_answer(emu, host, received):
+    """Once the emulator has handled `received` frames in all (the sent ones: a random request may ask
+    DefAddress too, so the probe's answer alone does not show the queue is read), every module answers
+    DefAddress with its id."""
+    assert emu.wait_received(received, timeout=60.0), f"emulator handled {emu.received} of {received} frames"
     while host.recv(0) is not None:
         pass
     for m in emu.module_ids:
@@ -400,10 +403,10 @@ def test_fuzzed_frames_over_the_bus_never_stop_the_emulator(rig):
               suppress_health_check=[HealthCheck.too_slow])
     @given(frames=_FRAMES)
     def check(frames):
-        before = emu.malformed
+        before, received = emu.malformed, emu.received
         for frame in frames:
             host.send(can.Message(arbitration_id=frame.id, data=frame.data, is_extended_id=False))
-        _all_answer(emu, host)
+        _all_answer(emu, host, received + len(frames))
         assert emu.malformed - before == sum(map(_is_malformed, frames))
         assert emu.internal_errors == 0 and emu._thread.is_alive()
 
@@ -454,6 +457,7 @@ def test_ten_thousand_odd_and_malformed_frames_leave_every_module_answering(rig)
     emu, host = rig
     rng = np.random.default_rng(11)
     malformed = requests = 0
+    received = emu.received
     for _ in range(10_000):
         if rng.random() < 0.02:
             fid = int(rng.choice([0x0E2, 0x0C4, 0x100]))
@@ -466,7 +470,7 @@ def test_ten_thousand_odd_and_malformed_frames_leave_every_module_answering(rig)
             requests += isinstance(P.decode_request(frame.id, frame.data), Request)
         except P.ProtocolError:
             malformed += 1
-    _all_answer(emu, host)
+    _all_answer(emu, host, received + 10_000)
     assert emu.malformed == malformed > 2000 and requests > 5000
     assert emu.answered == requests + 3                     # every request answered, and the 3 probes
     assert emu.internal_errors == 0 and emu.bus_errors == 0

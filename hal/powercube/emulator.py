@@ -148,6 +148,8 @@ class EmulatedChain:
         self._delayed: list[tuple[float, int, can.Message]] = []
         self._busy_until: dict[int, float] = {}
         self._seq = itertools.count()
+        self._handled = threading.Condition()
+        self.received = 0  # frames read from the bus and handled (answered, counted or ignored)
         self.malformed = 0
         self.answered = 0
         self.internal_errors = 0
@@ -163,6 +165,11 @@ class EmulatedChain:
             self._thread = threading.Thread(target=self._run, name="powercube-emulator", daemon=True)
             self._thread.start()
         return self
+
+    def wait_received(self, count: int, timeout: float) -> bool:
+        """Block until `count` frames in all have been read and handled, or `timeout` s pass; True if they were."""
+        with self._handled:
+            return self._handled.wait_for(lambda: self.received >= count, timeout)
 
     def stop(self) -> None:
         if self._thread is not None:
@@ -294,6 +301,9 @@ class EmulatedChain:
                 except Exception:  # the emulator must keep answering whatever happened to one frame
                     self.internal_errors += 1
                     logger.exception("emulator: frame 0x%03X not handled", msg.arbitration_id)
+                with self._handled:
+                    self.received += 1
+                    self._handled.notify_all()
 
     def _flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
