@@ -33,6 +33,9 @@ import numpy as np
 
 #: Link offsets of the PowerCube arm in Table I, metres.
 D1, D3, D5, D7 = 0.318, 0.3375, 0.3085, 0.2656
+#: Table I's rows (standard DH, a_i = 0): offsets d_i (m) and twists α_i (rad) of the seven links.
+TABLE_I_D = np.array([D1, 0.0, D3, 0.0, D5, 0.0, D7])
+TABLE_I_ALPHA = np.radians([-90.0, 90.0, -90.0, 90.0, -90.0, 90.0, 0.0])
 
 #: Default joint limits, radians: PowerCube PR rotary modules (θ1, θ3, θ5, θ7)
 #: turn ±160°, PW pivot modules (θ2, θ4, θ6) ±115° with this arm's links.
@@ -143,7 +146,7 @@ class PowerCube(PoseBatches):
         d1, d3, d5, d7 = (float(v) for v in d)
         self.d = np.array([d1, 0.0, d3, 0.0, d5, 0.0, d7])
         self.a = np.zeros(7)
-        self.alpha = np.radians([-90.0, 90.0, -90.0, 90.0, -90.0, 90.0, 0.0])
+        self.alpha = TABLE_I_ALPHA.copy()
         self.limits = limits or JointLimits()
         self._d = self.d.copy()  # the compiled chain's offsets (a = 0 and α of Table I are built in)
 

@@ -28,7 +28,7 @@ import numpy as np
 from rigmodel import DEFAULT_ARM
 from rigmodel.arm import ArmModel, from_dh, from_urdf
 from rigmodel.frames import DEFAULT_HAND_EYE
-from rigmodel.kinematics import JointLimits, PowerCube
+from rigmodel.kinematics import TABLE_I_ALPHA, TABLE_I_D, JointLimits
 
 #: The camera axes at home in the base frame: x along +y_base, y along +x_base, z (optical) along −z_base.
 _CAMERA_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -132,9 +132,8 @@ def load_arm(spec: str | Path = DEFAULT_ARM, base_link: str | None = None, tip_l
     if arm.urdf is None:
         if base_link not in (None, arm.base_link) or tip_link not in (None, arm.tip_link):
             raise ValueError(f"arm {name!r} is stated by its DH table: its chain is {arm.base_link} → {arm.tip_link}")
-        pc = PowerCube()
-        return from_dh(pc.d, pc.a, pc.alpha, limits=arm.limits, home=np.radians(arm.home_deg), name=name,
-                       joint_names=arm.joint_names, **_mount(arm))
+        return from_dh(TABLE_I_D, np.zeros(len(TABLE_I_D)), TABLE_I_ALPHA, limits=arm.limits,
+                       home=np.radians(arm.home_deg), name=name, joint_names=arm.joint_names, **_mount(arm))
     model = from_urdf(shipped_urdf(name), base_link or arm.base_link, tip_link or arm.tip_link, name=name)
     return _published(model, arm)
 

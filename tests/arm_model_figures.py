@@ -7,8 +7,7 @@ Per arm, interleaved (`vservo.bench.timing.compare`, medians of rounds): one pos
 against Pinocchio's one pass (`computeFrameJacobian` in LOCAL_WORLD_ALIGNED, then
 `updateFramePlacement`), and `fk(q)` + `jacobian(q)` against `framesForwardKinematics` then
 `computeFrameJacobian`; N postures, `fk_jacobian_batch` against Pinocchio's one pass looped over the
-rows.  For the PowerCube, its unrolled Table I chain (`PowerCube().fk_jacobian`, `fk_jacobian_batch`) is
-timed beside.
+rows.
 Pinocchio runs on the arm's URDF with the joints off the chain locked (`rigmodel.reference`); both
 must agree to 1e-12 on 200 postures before anything is timed.
 """
@@ -19,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from rigmodel.kinematics import PowerCube
 from rigmodel.reference import pinocchio_kinematics
 from rigmodel.robots import SHIPPED, load_arm
 from vservo.bench.timing import compare
@@ -53,10 +51,6 @@ def arm_ratios(name: str, rounds: int, number: int, batch: int) -> dict:
               "pinocchio fk; jacobian": lambda: separate(q), "fk + jacobian": lambda: (fk(q), jacobian(q))}
     batched = {"pinocchio looped": lambda: [one_pass(r) for r in rows],
                "fk_jacobian_batch": lambda: model.fk_jacobian_batch(qb)}
-    if name == "powercube":
-        unrolled = PowerCube()
-        single["PowerCube().fk_jacobian"] = lambda: unrolled.fk_jacobian(q)
-        batched["PowerCube().fk_jacobian_batch"] = lambda: unrolled.fk_jacobian_batch(qb)
     t = compare(single, reference="pinocchio one pass", rounds=rounds, number=number)
     tb = compare(batched, reference="pinocchio looped", rounds=max(3, rounds // 4), number=max(1, number // 1000))
     return {"one_pass": t["fk_jacobian"]["ratio"],

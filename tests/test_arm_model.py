@@ -1,7 +1,7 @@
 """`rigmodel.arm` / `rigmodel.robots`: the arm models against Pinocchio (shipped URDF arms and generated
 URDFs with offsets, rpy origins, tilted and reversed axes, fixed joints, branches), DH tables against an
-independent numpy product, Jacobians against finite differences, the PowerCube model against
-`PowerCube()`, the shipped homes, and the refusals."""
+independent numpy product, Jacobians against finite differences, the shipped PowerCube URDF against the
+DH model (Table I itself: tests/test_kinematics.py), the shipped homes, and the refusals."""
 import math
 import subprocess
 import sys
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rigmodel.arm import MIN_JOINTS, from_dh, from_urdf
-from rigmodel.kinematics import HOME, JointLimits, PowerCube, rotation_log
+from rigmodel.kinematics import JointLimits, rotation_log
 from rigmodel.reference import pinocchio_kinematics
 from rigmodel.robots import SHIPPED, load_arm, shipped_urdf
 
@@ -116,25 +116,6 @@ def test_shipped_urdf_arms_match_pinocchio(name):
     model = load_arm(name)
     assert model.urdf_path == shipped_urdf(name) and model.name == name
     assert_matches_pinocchio(model, n=100)
-
-
-def test_powercube_is_table_one():
-    arm, model = PowerCube(), load_arm()
-    q = np.random.default_rng(3).uniform(-2 * np.pi, 2 * np.pi, size=(200, 7))
-    T, J = model.fk_jacobian_batch(q)
-    np.testing.assert_allclose(T, arm.fk_batch(q), rtol=0, atol=TOL)
-    np.testing.assert_allclose(J, arm.jacobian_batch(q), rtol=0, atol=TOL)
-    for qk in q[:20]:
-        np.testing.assert_allclose(model.fk(qk), arm.fk(qk), rtol=0, atol=TOL)
-        np.testing.assert_allclose(model.jacobian(qk), arm.jacobian(qk), rtol=0, atol=TOL)
-        for x, y in zip(model.position_jacobian(qk[:6]), arm.position_jacobian(qk[:6])):
-            np.testing.assert_allclose(x, y, rtol=0, atol=TOL)
-    for x, y in zip(model.position_jacobian_batch(q), arm.position_jacobian_batch(q)):
-        np.testing.assert_allclose(x, y, rtol=0, atol=TOL)
-    np.testing.assert_array_equal(model.home, HOME)
-    for field in ("lower", "upper", "max_velocity"):
-        np.testing.assert_array_equal(getattr(model.limits, field), getattr(arm.limits, field))
-    assert model.urdf_path is None and (model.base_link, model.tip_link) == ("base_link", "flange")
 
 
 def test_the_shipped_powercube_urdf_is_the_same_arm():

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from hal.sim.scene import DEFAULT_INTRINSICS
+from rigmodel import load_arm
 from rigmodel.calibration_files import load_flange_poses, load_hand_eye, load_intrinsics, save_hand_eye
 from rigmodel.frames import DEFAULT_HAND_EYE
-from rigmodel.kinematics import HOME, PowerCube, rotation_exp, rotation_log
+from rigmodel.kinematics import HOME, rotation_exp, rotation_log
 from vservo.cli import main
 
 PATTERN = "chessboard:8x5:0.008"     # 88 × 64 mm with its border: most of the view from HOME (10 cm above)
@@ -61,7 +62,7 @@ def test_capture_writes_the_layout_calibrate_reads(calibrated):
     poses = load_flange_poses(views / "poses.json")
     meta = json.loads((views / "capture.json").read_text())
     assert len(poses) == len(meta["q"]) == 12
-    arm = PowerCube()
+    arm = load_arm("powercube")
     for T, q in zip(poses, meta["q"], strict=True):
         np.testing.assert_allclose(T, arm.fk(q), atol=1e-12)
 
@@ -121,7 +122,7 @@ def test_capture_at_given_joint_angles(tmp_path, capsys):
     assert r["views"] == 3
     poses = load_flange_poses(views / "poses.json")
     for T, q in zip(poses, qs, strict=True):
-        np.testing.assert_allclose(T, PowerCube().fk(q), atol=1e-9)
+        np.testing.assert_allclose(T, load_arm("powercube").fk(q), atol=1e-9)
     again = tmp_path / "again"                                  # flange poses given: solved by IK, same poses
     run_json(["capture", "--out", str(again), "--pattern", PATTERN, "--poses", str(views / "poses.json"),
               "--kinematic"], capsys)

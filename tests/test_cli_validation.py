@@ -7,7 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel import load_arm
+from rigmodel.kinematics import HOME
 from vservo import cli
 from vservo.cli import main
 from vservo.resolution.critic import FuzzyCritic
@@ -73,7 +74,7 @@ def tmp(tmp_path):
     (tmp_path / "huge.png").write_bytes(png_header(30_000, 30_000, bytes(100)))
     (tmp_path / "exists.png").write_bytes(b"keep me")
     (tmp_path / "exists.npz").write_bytes(b"keep me")
-    c = FuzzyCritic.from_riccati(PowerCube().position_jacobian(HOME)[1])
+    c = FuzzyCritic.from_riccati(load_arm("powercube").position_jacobian(HOME)[1])
     np.savez(tmp_path / "negative_q.npz", format_version=1, kind="vservo-fuzzy-critic", lower=c.grid.lower,
              upper=c.grid.upper, zones=np.array(c.grid.zones), width=0.5, weights=c.weights, Q=-10 * np.eye(3),
              r=c.r, settings="{}")

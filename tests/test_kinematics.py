@@ -1,20 +1,48 @@
+"""The PowerCube's model (`rigmodel.load_arm("powercube")`, the paper's Table I) against the plain numpy DH
+product of the table stated here by hand, finite differences and Pinocchio; its home, limits, batched forms
+and refusals."""
 import numpy as np
 import pytest
 
-from rigmodel.kinematics import HOME, JointLimits, PowerCube, dh_transform, jacobian_from_frames
+from rigmodel import load_arm
+from rigmodel.arm import from_dh
+from rigmodel.kinematics import HOME, JointLimits
 from vservo.resolution import kernels
 from vservo.resolution.postures import reach_from
 
-ARM = PowerCube()
+#: The paper's Table I (standard DH, a_i = 0): offsets d_i (m) and twists α_i (degrees).
+TABLE_D = (0.318, 0.0, 0.3375, 0.0, 0.3085, 0.0, 0.2656)
+TABLE_ALPHA = (-90.0, 90.0, -90.0, 90.0, -90.0, 90.0, 0.0)
+OTHER_D = (0.25, 0.0, 0.4, 0.0, 0.2, 0.0, 0.1)
+
+ARM = load_arm("powercube")
 RNG = np.random.default_rng(42)
 QS = RNG.uniform(ARM.limits.lower, ARM.limits.upper, size=(20, 7))
-WIDE = RNG.uniform(-2 * np.pi, 2 * np.pi, size=(50, 7))  # past the limits too: the model has none
+WIDE = RNG.uniform(-2 * np.pi, 2 * np.pi, size=(50, 7))  # past the limits too: fk checks none
 
 
-def reference(arm, q):
-    """Flange pose and Jacobian from the plain numpy DH product."""
-    frames = arm.link_frames(q)
-    return frames[-1], jacobian_from_frames(frames)
+def reference(d, q):
+    """Flange pose and Jacobian of Table I with offsets d from the plain numpy DH product
+    A_i = Rz(θ_i) Tz(d_i) Rx(α_i): column i is [z_{i−1} × (p_7 − p_{i−1}); z_{i−1}]."""
+    frames = [np.eye(4)]
+    for theta, d_i, alpha in zip(q, d, np.radians(TABLE_ALPHA)):
+        ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
+        frames.append(frames[-1] @ np.array([[ct, -st * ca, st * sa, 0.0], [st, ct * ca, -ct * sa, 0.0],
+                                             [0.0, sa, ca, d_i], [0.0, 0.0, 0.0, 1.0]]))
+    z, p = np.array([F[:3, 2] for F in frames[:7]]), np.array([F[:3, 3] for F in frames[:7]])
+    return frames[7], np.vstack([np.cross(z, frames[7][:3, 3] - p).T, z.T])
+
+
+def test_the_model_is_table_one_with_the_modules_limits_and_home():
+    """±160° rotary (θ1, θ3, θ5, θ7) and ±115° pivot modules, 60°/s, no acceleration limit; the home posture."""
+    np.testing.assert_array_equal(ARM.limits.upper, np.radians([160.0, 115.0] * 3 + [160.0]))
+    np.testing.assert_array_equal(ARM.limits.lower, -ARM.limits.upper)
+    np.testing.assert_array_equal(ARM.limits.max_velocity, np.full(7, np.radians(60.0)))
+    assert ARM.limits.max_acceleration is None
+    np.testing.assert_array_equal(ARM.home, np.radians([0.0, 35.70, 0.0, 89.19, 0.0, 55.11, 0.0]))
+    np.testing.assert_array_equal(ARM.home, HOME)
+    assert ARM.urdf_path is None and (ARM.base_link, ARM.tip_link, ARM.n) == ("base_link", "flange", 7)
+    assert ARM.joint_names == tuple(f"joint{i}" for i in range(1, 8))
 
 
 def test_home_is_above_the_workspace_pointing_down():
@@ -26,12 +54,6 @@ def test_home_is_above_the_workspace_pointing_down():
 def test_zero_posture_is_straight_up():
     T = ARM.fk(np.zeros(7))
     np.testing.assert_allclose(T[:3, 3], [0, 0, 0.318 + 0.3375 + 0.3085 + 0.2656], atol=1e-12)
-
-
-def test_dh_transform_is_rigid():
-    A = dh_transform(0.3, 0.1, 0.2, -np.pi / 2)
-    np.testing.assert_allclose(A[:3, :3] @ A[:3, :3].T, np.eye(3), atol=1e-12)
-    assert np.isclose(np.linalg.det(A[:3, :3]), 1.0)
 
 
 @pytest.mark.parametrize("q", QS[:8])
@@ -48,10 +70,11 @@ def test_jacobian_matches_finite_differences(q):
         np.testing.assert_allclose([dR[2, 1], dR[0, 2], dR[1, 0]], J[3:, i], atol=1e-8)
 
 
-@pytest.mark.parametrize("arm", [ARM, PowerCube(d=(0.25, 0.4, 0.2, 0.1))], ids=["table-1", "other-offsets"])
-def test_compiled_kinematics_equal_the_numpy_dh_product(arm):
+@pytest.mark.parametrize("d", [TABLE_D, OTHER_D], ids=["table-1", "other-offsets"])
+def test_compiled_kinematics_equal_the_numpy_dh_product(d):
+    arm = ARM if d == TABLE_D else from_dh(d, np.zeros(7), np.radians(TABLE_ALPHA), limits=JointLimits())
     for q in np.vstack([WIDE, np.zeros(7), HOME]):
-        T_ref, J_ref = reference(arm, q)
+        T_ref, J_ref = reference(d, q)
         np.testing.assert_allclose(arm.fk(q), T_ref, rtol=0, atol=1e-12)
         np.testing.assert_allclose(arm.jacobian(q), J_ref, rtol=0, atol=1e-12)
         T, J = arm.fk_jacobian(q)
@@ -60,10 +83,14 @@ def test_compiled_kinematics_equal_the_numpy_dh_product(arm):
         x, Jp = arm.position_jacobian(q)
         np.testing.assert_allclose(x, T_ref[:3, 3], rtol=0, atol=1e-12)
         np.testing.assert_allclose(Jp, J_ref[:3, :6], rtol=0, atol=1e-12)
-    frames = arm.link_frames_batch(WIDE)
     T, J = arm.fk_jacobian_batch(WIDE)
-    np.testing.assert_allclose(T, frames[:, -1], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(J, jacobian_from_frames(frames), rtol=0, atol=1e-12)
+    x, Jp = arm.position_jacobian_batch(WIDE)
+    for k, q in enumerate(WIDE):
+        T_ref, J_ref = reference(d, q)
+        np.testing.assert_allclose(T[k], T_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(J[k], J_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(x[k], T_ref[:3, 3], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Jp[k], J_ref[:3, :6], rtol=0, atol=1e-12)
 
 
 def test_flange_pose_is_a_rigid_transform():
@@ -172,7 +199,7 @@ def test_bad_joint_vectors_are_refused():
             call(np.zeros((2, 7)))
         with pytest.raises(ValueError, match=r"got shape \(\)"):
             call(0.5)
-    with pytest.raises(ValueError, match="6 or 7 entries"):
+    with pytest.raises(ValueError, match=r"7 entries, got shape \(5,\)"):
         ARM.position_jacobian(np.zeros(5))
     for call in (ARM.fk_batch, ARM.jacobian_batch, ARM.fk_jacobian_batch):
         with pytest.raises(ValueError, match=r"\(N, 7\), got \(3, 6\)"):

@@ -13,7 +13,7 @@ follows the one before within 1.5 dt, so the acceleration limit lets the velocit
 import numpy as np
 import pytest
 
-from rigmodel.kinematics import PowerCube
+from rigmodel import load_arm
 from vservo.cli import main
 
 DRIVERS = {"powercube": "hal.powercube.driver.PowerCubeChain", "cia402": "hal.cia402.driver.Cia402Chain"}
@@ -35,7 +35,7 @@ def peak_velocity_fraction(monkeypatch, backend: str, max_speed: float) -> float
                    "--trials", "1", "--seed", "8", "--start-offset", "0", "--start-roll", "60",
                    "--max-iter", "20", "--resolver", "pinv", "--features", "paper", "--dt", "0.2"])
     assert status in (0, 1)  # 12 iterations do not converge; a fault would have shown as 2 before any step
-    vmax = PowerCube().limits.max_velocity
+    vmax = load_arm("powercube").limits.max_velocity
     fractions = [float(np.max(np.abs(q - q_prev) / (duration * vmax)))
                  for (q_prev, _), (q, duration) in zip(steps, steps[1:])]
     assert len(fractions) >= 5, f"only {len(steps)} steps were sent"

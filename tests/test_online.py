@@ -2,12 +2,13 @@
 import numpy as np
 import pytest
 
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel import load_arm
+from rigmodel.kinematics import HOME
 from vservo.resolution.critic import FuzzyCritic, PostureGrid
 from vservo.resolution.online import OnlineCritic
 from vservo.resolution.resolver import CriticResolver
 
-ARM = PowerCube()
+ARM = load_arm("powercube")
 GRID = PostureGrid.uniform(ARM.limits.lower, ARM.limits.upper, 4)
 
 

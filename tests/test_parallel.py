@@ -10,7 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel import load_arm
+from rigmodel.kinematics import HOME
 from vservo.cli import main
 from vservo.parallel import MAX_WORKERS, RAY_MISSING, check_workers, open_executor
 from vservo.resolution.critic import FuzzyCritic
@@ -68,7 +69,7 @@ def pool():
 def critic(tmp_path_factory):
     """The Riccati-initialised position critic (independent of the shipped, trained file)."""
     path = tmp_path_factory.mktemp("critic") / "riccati.npz"
-    FuzzyCritic.from_riccati(PowerCube().position_jacobian(HOME)[1]).save(path)
+    FuzzyCritic.from_riccati(load_arm("powercube").position_jacobian(HOME)[1]).save(path)
     return str(path)
 
 
@@ -269,7 +270,7 @@ def test_training_on_ray_gives_the_local_critic_exactly(ray_cluster):
     """SNAC's batches of a round run as Ray tasks; the fit sums them in batch order: the same critic."""
     from vservo.resolution import snac
     from vservo.resolution.critic import PAPER_REGION, PostureGrid
-    arm = PowerCube()
+    arm = load_arm("powercube")
     grid = PostureGrid.uniform(arm.limits.lower, arm.limits.upper, (3, 4, 3, 4, 3))
     config = snac.TrainingConfig(points=400, steps=4, radii=(0.05,), batch=100, pool=100, fit_samples=200,
                                  fit_batches=2, validation=0, max_passes=1, postures="mixed", seed=3)

@@ -11,14 +11,14 @@ from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistributi
 from rigmodel import load_arm
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import DEFAULT_HAND_EYE, adjoint, se3_exp
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME
 from vservo.loop.pipeline import ServoPipeline, build_pipeline, recorded_settings
 from vservo.resolution.critic import FuzzyCritic
 from vservo.resolution.resolver import CriticResolver
 from vservo.settings import DEFAULTS, ServoSettings
 
 SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
-ARM = PowerCube()
+ARM = load_arm("powercube")
 
 
 @pytest.fixture(scope="module")

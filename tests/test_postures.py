@@ -1,7 +1,8 @@
 """Start-posture families: the pose envelope (home-reached poses with small and large rotations)."""
 import numpy as np
 
-from rigmodel.kinematics import HOME, PowerCube, rotation_exp, rotation_log
+from rigmodel import load_arm
+from rigmodel.kinematics import HOME, rotation_exp, rotation_log
 from vservo.resolution.postures import (
     ENVELOPE_ROLL,
     ENVELOPE_TILT,
@@ -11,7 +12,7 @@ from vservo.resolution.postures import (
     sample_postures,
 )
 
-ARM = PowerCube()
+ARM = load_arm("powercube")
 
 
 def test_pose_reach_lands_on_the_goal_poses_by_forward_kinematics():

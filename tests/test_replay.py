@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from rigmodel import load_arm
 from rigmodel.camera import CameraIntrinsics
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME
 from vservo.cli import main
 from vservo.commands.replay import csv_fields, replay
 from vservo.loop.sequence import SequenceWriter, read_sequence
@@ -18,7 +19,7 @@ from vservo.vision.synthetic import facing_pose, render_target
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("rec")
     critic = root / "riccati.npz"
-    FuzzyCritic.from_riccati(PowerCube().jacobian(HOME)).save(critic)  # pose task
+    FuzzyCritic.from_riccati(load_arm("powercube").jacobian(HOME)).save(critic)  # pose task
     assert main(["servo", "--trials", "1", "--seed", "3", "--max-iter", "14", "--scenario", "dropout",
                  "--critic", str(critic), "--record", str(root / "seq"), "--json"]) == 1  # not converged in 14
     assert (root / "seq" / "sequence.json").is_file()  # status 1 for not converged, not for an error

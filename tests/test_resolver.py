@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel import load_arm
+from rigmodel.kinematics import HOME
 from vservo.resolution.critic import FuzzyCritic
 from vservo.resolution.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver, make_resolver
 
-ARM = PowerCube()
+ARM = load_arm("powercube")
 J_HOME = ARM.position_jacobian(HOME)[1]
 CRITIC = FuzzyCritic.from_riccati(J_HOME)
 

@@ -2,12 +2,13 @@
 import numpy as np
 import pytest
 
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel import load_arm
+from rigmodel.kinematics import HOME
 from vservo.bench import fuzz
 from vservo.resolution import kernels
 from vservo.resolution.resolver import CriticResolver, DLSResolver, LQRResolver, PinvResolver
 
-ARM = PowerCube()
+ARM = load_arm("powercube")
 LO, HI = ARM.limits.lower, ARM.limits.upper
 RESOLVERS = {"critic": CriticResolver.default, "critic_pose": CriticResolver.default_pose, "pinv": PinvResolver,
              "dls": DLSResolver, "lqr": LQRResolver}

@@ -10,15 +10,16 @@ from fakes import FakeRobot
 from hal.errors import CameraLost, RobotHalted
 from hal.sim import SimCamera, SimRobot, SimScene
 from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
+from rigmodel import load_arm
 from rigmodel.camera import CameraIntrinsics, Frame
-from rigmodel.kinematics import HOME, JointLimits, PowerCube
+from rigmodel.kinematics import HOME, JointLimits
 from vservo.loop.pipeline import STAGES, build_pipeline
 from vservo.loop.servo import Interrupted, Servo, ServoConfig, Tolerances
 from vservo.resolution.critic import FuzzyCritic
 from vservo.resolution.resolver import CriticResolver
 
 SMALL = CameraIntrinsics(fx=125.0, fy=125.0, cx=79.5, cy=59.5, width=160, height=120)
-ARM = PowerCube()
+ARM = load_arm("powercube")
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,8 @@ import json
 
 import pytest
 
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel import load_arm
+from rigmodel.kinematics import HOME
 from vservo.cli import build_parser, main
 from vservo.commands.servo import _scene_look, servo_settings
 from vservo.loop.pipeline import STAGES
@@ -17,7 +18,7 @@ KEYS = {"trials", "success", "median_iterations", "final_position_error_mm", "fi
 def critic(tmp_path_factory):
     """The Riccati-initialised critic (independent of the shipped, trained file)."""
     path = tmp_path_factory.mktemp("critic") / "riccati.npz"
-    FuzzyCritic.from_riccati(PowerCube().jacobian(HOME)).save(path)  # pose task
+    FuzzyCritic.from_riccati(load_arm("powercube").jacobian(HOME)).save(path)  # pose task
     return str(path)
 
 

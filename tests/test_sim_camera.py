@@ -5,8 +5,9 @@ import pybullet as p
 import pytest
 
 from hal.sim.scene import ImageEffects, SimScene, projection_matrix
+from rigmodel import load_arm
 from rigmodel.camera import CameraIntrinsics
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel.kinematics import HOME
 
 #: Deliberately asymmetric: fx ≠ fy, principal point off-centre, so swapped terms show.
 ODD = CameraIntrinsics(fx=170.0, fy=150.0, cx=74.3, cy=66.8, width=160, height=120)
@@ -98,7 +99,7 @@ def test_camera_pose_above_target_geometry(scene):
 
 def test_configuration_for_camera_pose_reaches_random_reachable_poses(scene):
     rng = np.random.default_rng(7)
-    arm = PowerCube()
+    arm = load_arm("powercube")
     for _ in range(10):
         q_true = np.clip(HOME + rng.uniform(-0.4, 0.4, 7), arm.limits.lower, arm.limits.upper)
         scene.set_configuration(q_true)

@@ -11,7 +11,7 @@ from hal.sim.urdf import generate_urdf
 from rigmodel import load_arm
 from rigmodel.arm import from_dh
 from rigmodel.frames import DEFAULT_HAND_EYE
-from rigmodel.kinematics import JointLimits, PowerCube
+from rigmodel.kinematics import TABLE_I_ALPHA, JointLimits
 from vservo import cli
 from vservo.paths import URDF_FILE
 
@@ -55,8 +55,8 @@ def test_flange_and_camera_poses_match_forward_kinematics(scene):
 
 def test_other_dh_offsets_and_hand_eye_are_honoured():
     rng = np.random.default_rng(2)
-    table = PowerCube(d=(0.3, 0.35, 0.3, 0.2))
-    arm = from_dh(table.d, table.a, table.alpha, limits=JointLimits(), home=load_arm("powercube").home)
+    arm = from_dh([0.3, 0.0, 0.35, 0.0, 0.3, 0.0, 0.2], np.zeros(7), TABLE_I_ALPHA, limits=JointLimits(),
+                  home=load_arm("powercube").home)
     hand_eye = np.eye(4)
     hand_eye[:3, :3] = Rotation.random(random_state=3).as_matrix()
     hand_eye[:3, 3] = (0.01, -0.02, 0.07)

@@ -10,7 +10,7 @@ import dataclasses
 
 import numpy as np
 
-from rigmodel.kinematics import PowerCube
+from rigmodel.robots import load_arm
 from vservo.resolution.critic import PAPER_REGION, FuzzyCritic
 from vservo.resolution.evaluation import TOLERANCE, evaluate_pairs
 from vservo.resolution.online import OnlineCritic
@@ -41,7 +41,7 @@ def _frozen(resolver: CriticResolver, starts, goals) -> float:
 
 
 def run(quick: bool):
-    arm = PowerCube()
+    arm = load_arm("powercube")
     pairs = 200 if quick else 1000
     rng = np.random.default_rng(0)
     lower, upper = np.array(PAPER_REGION[0]), np.array(PAPER_REGION[1])

@@ -11,7 +11,7 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-from rigmodel.kinematics import HOME, PowerCube
+from rigmodel.robots import load_arm
 from vservo.cli import build_parser
 from vservo.commands.servo import run as run_servo
 from vservo.resolution.critic import FuzzyCritic
@@ -28,12 +28,12 @@ def _servo(extra: list, trials: int) -> dict:
 
 def run(quick: bool):
     trials = 5 if quick else 20
-    arm = PowerCube()
+    arm = load_arm("powercube")
     rows = {"pinv": _servo(["--resolver", "pinv"], trials)}
     with tempfile.TemporaryDirectory() as folder:
         for q in Q_VALUES:
             path = Path(folder) / f"pose_q{q:g}.npz"
-            FuzzyCritic.from_riccati(arm.jacobian(HOME), q=q, settings={"task": "pose"}).save(path)
+            FuzzyCritic.from_riccati(arm.jacobian(arm.home), q=q, settings={"task": "pose"}).save(path)
             rows[f"critic q={q:g}"] = _servo(["--resolver", "critic", "--critic", str(path)], trials)
     base = rows["pinv"]["median_iterations"]
     result, lines = {}, [f"Pose critic Q = q·I (Riccati start at home, R = I) against pinv, {trials} sim trials each:",
