@@ -374,8 +374,10 @@ def test_two_masters_on_one_bus_both_halt():
     with Bus() as bus:
         first, second = bus.open(), None
         try:
-            with pytest.raises(RobotError, match="another master on the bus"):
-                second = bus.open()      # its NMT commands are foreign to the first, the first's quick stop to it
+            # its NMT commands are foreign to the first, the first's quick stop to it; on a loaded machine the
+            # second may instead find the drives already quick-stopped by the first: refused either way
+            with pytest.raises(RobotError, match="another master on the bus|QUICK STOP ACTIVE: not cleared"):
+                second = bus.open()
                 second.move_to(second.feedback_positions(), 0.1)
             if second is not None:
                 second.close()
