@@ -25,7 +25,10 @@ With the camera in the loop of hardware (`SimCamera` following a chain's `joints
 moves show one frame later (`hal.sim.camera`); lighting, blur and noise from the same frame.
 
 Ground truth: the camera pose reached, against the desired one,
-position error ‖p − p_d‖, rotation error |log(R_dᵀR)|, tilt = angle between the optical axes.
+position error ‖p − p_d‖, rotation error |log(R_dᵀR)|, tilt = angle between the optical axes.  For a
+moving target the desired pose is carried with it: T_d(t) = T_base_target(t)·T_base_target(0)⁻¹·T_d
+(`SimTrials.desired_pose_now`, the target as the last frame showed it); `SimTrials.tracking_error(q)` is
+the camera's error against it at joint angles q (the arm model's FK and mount: the scene's own).
 """
 from __future__ import annotations
 
@@ -36,6 +39,7 @@ import numpy as np
 
 from hal.sim.camera import SimCamera
 from hal.sim.scene import SimScene
+from hal.sim.target_path import TargetPath
 from rigmodel.camera import Frame
 from rigmodel.kinematics import rotation_exp, rotation_log
 
@@ -50,12 +54,14 @@ class Scenario:
     dropout: tuple[int, int] | None = None              # iterations [first, last] without the target
     clutter: bool = False                               # the scene must have been built with clutter=True
     gradient: float = 0.0                               # `ImageEffects.gradient` from frame 0
+    path: TargetPath | None = None                      # the target's motion from frame 0 (a tracking run)
 
 
 SCENARIOS = {"clean": Scenario(),
              "effects": Scenario(noise_std=6.0, blur_sigma=1.0, lighting_change=(6, 0.7)),
              "dropout": Scenario(dropout=(5, 8)),
-             "clutter": Scenario(clutter=True, gradient=0.25)}
+             "clutter": Scenario(clutter=True, gradient=0.25),
+             "moving": Scenario(path=TargetPath())}
 
 
 #: The largest start distribution drawn: offset m, roll and tilt degrees.
@@ -86,21 +92,31 @@ def pose_errors(T, T_desired) -> tuple[float, float, float]:
 
 
 class ScenarioCamera:
-    """A `SimCamera` whose frames follow a scenario: effects from the start, events by frame index."""
+    """A `SimCamera` whose frames follow a scenario: effects from the start, events by frame index; a
+    scenario's `path` moves the target to T_base_target(k·`dt`) before frame k."""
 
-    def __init__(self, camera: SimCamera, scenario: Scenario):
+    def __init__(self, camera: SimCamera, scenario: Scenario, *, dt: float | None = None):
         self.camera, self.scenario = camera, scenario
         self.scene = camera.scene
         if scenario.clutter and not self.scene.clutter:
             raise ValueError("scenario clutter: the scene must be built with SimScene(clutter=True)")
+        if scenario.path is not None and not (dt is not None and math.isfinite(dt) and dt > 0):
+            raise ValueError(f"a moving target's scenario needs the control period dt > 0 (s), got {dt}")
         self.intrinsics = camera.intrinsics
+        self.dt = dt
         self._target = self.scene.target_pose()
+        self._motion = None  # T_base_target(t)·T_base_target(0)⁻¹ of the last frame, None while at the start
         self.index = 0
+
+    def carried(self, T_base) -> np.ndarray:
+        """A base-frame pose carried with the target from its start to where the last frame showed it:
+        T_base_target(t)·T_base_target(0)⁻¹·T_base (`T_base` itself while the target is at its start)."""
+        return np.asarray(T_base, float) if self._motion is None else self._motion @ T_base
 
     def restart(self) -> None:
         """Back to frame 0: the scenario's effects at full lighting, the target in place; a camera
         in the loop of hardware returns no frame from before (`SimCamera.discard_frames`)."""
-        self.index = 0
+        self.index, self._motion = 0, None
         self.scene.set_effects(noise_std=self.scenario.noise_std, blur_sigma=self.scenario.blur_sigma, gain=1.0,
                                gradient=self.scenario.gradient)
         self.scene.set_target_pose(self._target)
@@ -116,6 +132,10 @@ class ScenarioCamera:
             self.scene.set_target_pose(away)
         if sc.dropout is not None and k == sc.dropout[1] + 1:
             self.scene.set_target_pose(self._target)
+        if sc.path is not None:
+            target = sc.path.pose(self._target, k * self.dt)
+            self.scene.set_target_pose(target)
+            self._motion = target @ np.linalg.inv(self._target)
         self.index += 1
         return self.camera.grab()
 
@@ -215,8 +235,20 @@ class SimTrials:
             robot.point_move(q0)
         self.camera.restart()
 
+    def desired_pose_now(self) -> np.ndarray:
+        """The desired camera pose carried with the target as the last frame showed it (module doc)."""
+        return self.camera.carried(self.desired_pose)
+
+    def tracking_error(self, q) -> tuple[float, float]:
+        """(position error mm, rotation error deg) of the camera at joint angles q against
+        `desired_pose_now` (the camera pose from the arm model's FK and the scene's mount)."""
+        T = self.scene.arm.fk(np.asarray(q, float)) @ self.scene.hand_eye
+        pos, rot, _ = pose_errors(T, self.desired_pose_now())
+        return pos, rot
+
     def outcome(self, q) -> dict:
-        """Ground truth at joint angles q: camera pose errors against the desired pose."""
+        """Ground truth at joint angles q: camera pose errors against the desired pose (carried with a
+        moving target)."""
         self.scene.set_configuration(q)
-        pos, rot, tilt = pose_errors(self.scene.camera_pose(), self.desired_pose)
+        pos, rot, tilt = pose_errors(self.scene.camera_pose(), self.desired_pose_now())
         return {"position_error_mm": pos, "rotation_error_deg": rot, "tilt_deg": tilt}
