@@ -31,6 +31,8 @@ Everything that defines a servo pipeline besides the camera, s* and the desired 
     robot        "powercube"    the arm: a shipped name (`rigmodel.robots.SHIPPED`) or a URDF file
     base_link    None           the URDF link the chain starts at (None: its root; the shipped arm's own)
     tip_link     None           the URDF link the camera is mounted on (None: the end of the only chain)
+    feedforward  False          feed the target's own motion forward in the image law (an estimate of ∂e/∂t,
+                                low-pass filtered: `vservo.vision.control.FeedForward`); ibvs only
 
 `vservo servo`'s flags take their defaults (and their help's "default …") from `DEFAULTS`;
 `vservo.loop.pipeline.build_pipeline` takes a `ServoSettings` (or a dict for `from_dict`); `vservo servo
@@ -121,6 +123,7 @@ class ServoSettings:
     robot: str = "powercube"
     base_link: str | None = None
     tip_link: str | None = None
+    feedforward: bool = False
 
     def __post_init__(self):
         self._check("ServoSettings")
@@ -155,6 +158,10 @@ class ServoSettings:
             refuse("law", "pbvs servoes on the target's pose: it needs a tag target (apriltag:… or aruco:…) "
                           f"and its tag_size, got target {self.target or 'region:' + str(self.polarity)}"
                           + ("" if not self.is_tag else " without tag_size"))
+        if not isinstance(self.feedforward, bool):
+            refuse("feedforward", f"must be true or false, got {_shown(self.feedforward)}")
+        if self.feedforward and self.law == "pbvs":
+            refuse("feedforward", "is the image law's (ibvs): pbvs has no feed-forward of the target's motion")
         if self.is_tag and self.features == "moments":
             refuse("features", "moments: s_x, s_y need an anisotropic target and a tag is a square: use points "
                                "(a tag's default, its 4 corners) or paper")

@@ -9,6 +9,8 @@ One iteration (`ServoPipeline.step`), the data flow of DESIGN.md:
              α* + its rotation from the desired view, unwrapped over whole turns
 2. control   v_c = −K L̂⁻¹ (s − s*)                           (camera body twist, `vservo.vision.control`,
                                                                for the set `settings.features`)
+             − L̂⁻¹ d_k with `settings.feedforward`           (the target's motion fed forward, d_k the filtered
+                                                               estimate of ∂e/∂t, `FeedForward`)
 3. frames    V_f = Ad(T_flange_camera) v_c                    (flange body twist)
              V_b = [R v_f; R ω_f], R = R_base_flange(q)       (flange twist in the base frame, FK of q)
 4. resolver  task "pose" (default):  e = [v_b·dt; ω_b·dt + K·dt·φ_tilt]   (6-D base-frame step)
@@ -38,6 +40,13 @@ where it drifts (measured: median 1.7°, up to 3.9° over 50 starts, enough to m
 
 A lost target (invalid features) gives v_c = 0, hence dq = 0 (the arm holds still).
 
+The feed-forward's executed twist: with q given at frames k−1 and k, the camera twist over the period is
+taken from FK and the hand–eye mount, T_c = T_base_tip(q)·T_tip_camera:
+
+    ξ_{k−1} = [R_{k−1}ᵀ (p_k − p_{k−1});  log(R_{k−1}ᵀ R_k)] / dt      (camera body axes at k−1)
+
+(what the arm did, clamps and velocity limits included); without q the law uses the twist it commanded.
+
 Records: `error` is [Δx_g, Δy_g, Δa, Δα] for every set (what `converged` and the recordings'
 fields mean), `feature_error` the set's own e = s − s*.  `converged(rec, tolerances)` judges
 a record by the set's criterion (`FeatureSet.converged`).  A sequence that records no
@@ -59,10 +68,11 @@ import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
 from rigmodel.frames import adjoint, check_transform, flange_twist_to_base
+from rigmodel.kinematics import rotation_log
 from rigmodel.robots import load_arm
 from vservo.resolution.resolver import make_resolver
 from vservo.settings import DEFAULTS, RECORDED_FEATURES, TASKS, ServoSettings
-from vservo.vision.control import ServoLaw, VisualServoLaw
+from vservo.vision.control import FeedForward, ServoLaw, VisualServoLaw
 from vservo.vision.features import AlphaTracker, Features, extract_features
 from vservo.vision.visual_features import EXTRACTION
 
@@ -152,6 +162,7 @@ class ServoPipeline:
         next valid frame, the next q with a step sets the tilt-hold reference, and a `target` acquires
         again."""
         self._axis_reference = None
+        self._camera_pose = None  # T_base_camera at the last q, for the feed-forward's executed twist
         if self.target is not None:
             self.target.reset()
         self._alpha, self._turns = AlphaTracker(), _TurnTracker()
@@ -172,8 +183,25 @@ class ServoPipeline:
             return np.zeros(3)
         return math.atan2(sin, float(axis @ self._axis_reference)) / sin * cross
 
+    def _executed_twist(self, q) -> np.ndarray | None:
+        """ξ_{k−1} (module docstring) from the previous q to `q`, or None (no feed-forward, no q, or the
+        first q of the run)."""
+        if self.law.feedforward is None or q is None:
+            return None
+        T, previous = self.arm.fk(q) @ self.hand_eye, self._camera_pose
+        self._camera_pose = T
+        if previous is None:
+            return None
+        R = previous[:3, :3]
+        return np.concatenate([R.T @ (T[:3, 3] - previous[:3, 3]), rotation_log(R.T @ T[:3, :3])]) / self.dt
+
     def step(self, image, q=None) -> IterationRecord:
         """One iteration on `image`; with q (n,) and a resolver, also the base twist and joint step."""
+        if q is not None:
+            q = np.array(q, dtype=float)
+            if q.shape != (self.arm.n,):
+                raise ValueError(f"joint positions must have {self.arm.n} entries (arm {self.arm.name!r}), "
+                                 f"got shape {q.shape}")
         t0 = time.perf_counter()
         if self.target is None:
             f = extract_features(image, self.intrinsics, polarity=self.polarity, order=self.law.order, corners=True,
@@ -188,7 +216,7 @@ class ServoPipeline:
         elif f.valid:  # α is an axis (mod π): unwrapped across frames, so records do not jump
             f = replace(f, alpha=self._alpha.update(f.alpha))
         t1 = time.perf_counter()
-        out = self.law.compute(f)
+        out = self.law.compute(f, self._executed_twist(q))
         roll = self.law.features.roll
         rec = IterationRecord(0, f, out.valid, out.reason, out.moment_error, out.v_c, out.saturated,
                               feature_error=out.error, ambiguous=roll is not None and roll.ambiguous)
@@ -198,10 +226,7 @@ class ServoPipeline:
                            math.degrees(roll.phi))
             self._warned = True
         if q is not None:
-            rec.q = np.array(q, dtype=float)
-            if rec.q.shape != (self.arm.n,):
-                raise ValueError(f"joint positions must have {self.arm.n} entries (arm {self.arm.name!r}), "
-                                 f"got shape {rec.q.shape}")
+            rec.q = q
             v_f = self._flange_from_camera @ out.v_c      # = camera_twist_to_flange(v_c, hand_eye)
             T_base_flange = self.arm.fk(rec.q)
             rec.twist_base = flange_twist_to_base(v_f, T_base_flange)
@@ -235,6 +260,7 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
     the ROI or by matching s*, then tracks.  A tag seen with its size gives its pose: Z* is then the tag's
     depth at the desired pose, T_cd_o[2, 3], not `depth`.  The law (`settings.law`): "ibvs", the image law
     on `settings.features` (`VisualServoLaw`); "pbvs", `PoseServoLaw.from_features(s*)` on the tag's pose.
+    `settings.feedforward` gives the image law a `FeedForward` at the period dt (the target's motion fed forward).
 
     The arm is the settings' (`ServoSettings.arm()`: --robot, --base-link, --tip-link), handed to the
     resolver and the pipeline; the camera mount is `settings.hand_eye_matrix()` (the arm's unless given).
@@ -268,7 +294,8 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
                                          max_angular=cfg.max_angular)
     else:
         law = VisualServoLaw(desired_features, depth, gain=cfg.gain, interaction=cfg.interaction,
-                             max_linear=cfg.max_linear, max_angular=cfg.max_angular, feature_set=cfg.features)
+                             max_linear=cfg.max_linear, max_angular=cfg.max_angular, feature_set=cfg.features,
+                             feedforward=FeedForward(cfg.dt) if cfg.feedforward else None)
     target = None if cfg.target is None else parse_target(cfg.target, roi=cfg.roi, tag_size=cfg.tag_size,
                                                           reference=desired_features)
     arm = cfg.arm()
