@@ -27,6 +27,17 @@ default; `--render supersampled` is the former render, pybullet's, 4× supersamp
 `--scenario clutter` tracks the region (its desired-image target taken in the box the scene projects,
 `SimTrials.desired_roi`; each start acquires it by matching s*).
 
+A moving target (`--scenario moving`, `hal.sim.target_path`): the target goes round a closed lap in the
+table plane at `--target-speed` m/s, its heading swinging about its normal at up to `--target-turn` °/s, and
+each trial tracks it for `--duration` s (duration/dt iterations; it does not stop at convergence; one trial
+unless --trials).  The summary adds `tracking` (median and p95 of the centroid, area and α errors and of the
+camera's pose error to the desired pose carried with the target, from the 5th second on, half-way in a
+shorter run), `min_joint_margin_rad`, `min_manipulability`, `joints_clamped` and `rss_mb`
+(`vservo.loop.servo.run_metrics`); a progress line every `PROGRESS_EVERY_S` s of the run; `--plot` draws
+the long run (joint margins, manipulability, tracking errors over time).  A tracking trial succeeds when it
+lasted its duration with the target seen in every frame.  `--feedforward` feeds the target's motion forward
+in the image law (`vservo.vision.control.FeedForward`).
+
 With a live camera (`--camera INDEX|PATH|URL`) the run is one servo from wherever the arm
 is, towards s* from `--desired IMAGE` taken at depth `--depth`, until the features converge
 or `--max-iter`.
@@ -87,7 +98,9 @@ DEFAULT_DEPTH = 0.10
 SCENARIOS_HELP = {"clean": "the rendered view", "effects": "noise, blur, a lighting change",
                   "dropout": "the target lost for 4 frames",
                   "clutter": "a textured table, look-alike distractors, a tool in view, a light gradient: the "
-                             "target is tracked (region:dark unless --target)"}
+                             "target is tracked (region:dark unless --target)",
+                  "moving": "the target goes round a closed lap (--target-speed, --target-turn) and is tracked for "
+                            "--duration"}
 SCENARIO_NAMES = tuple(SCENARIOS_HELP)
 #: The supersampling of `--render supersampled` for a 6-DOF set (the paper's set: 1, the aliased render).
 SIX_DOF_SUPERSAMPLE = 4
@@ -100,11 +113,19 @@ STOP_WORDS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
 #: defaults (tests/test_settings.py checks), used when a flag is not given.
 TRIAL_DEFAULTS = {"trials": 5, "scenario": "clean", "start_offset": 0.03, "start_roll": 20.0, "start_tilt": 0.0}
 START_FIELDS = {"start_offset": "offset", "start_roll": "roll_deg", "start_tilt": "tilt_deg"}
+#: The moving target's options (`--scenario moving` only; their flags default to None) and their defaults.
+MOVING_DEFAULTS = {"target_speed": 0.02, "target_turn": 5.0, "duration": 60.0}
+MOVING_HELP = {"target_speed": ("M/S", "the target's speed along its lap"),
+               "target_turn": ("DEG/S", "the target's peak turn rate about its normal"),
+               "duration": ("S", "how long each trial tracks the target")}
+MAX_DURATION_S = 86_400.0
+PROGRESS_EVERY_S = 30.0  # s of a tracking run between its progress lines
+DEFAULT_MAX_ITER = 100
 #: The flag of each `ServoSettings` field the command sets.
 SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "critic": "--critic", "task": "--task",
                   "features": "--features", "hand_eye": "--hand-eye", "target": "--target", "roi": "--roi",
                   "tag_size": "--tag-size", "law": "--law", "robot": "--robot", "base_link": "--base-link",
-                  "tip_link": "--tip-link"}
+                  "tip_link": "--tip-link", "feedforward": "--feedforward"}
 #: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_integration_targets_cli.py checks).
 SCENE_TARGETS = ("rectangle", "arrow")
 RENDERS_HELP = {"exact": "the target drawn at exact pixel coverage over an unsupersampled render of the rest "
@@ -159,6 +180,9 @@ def register(sub):
                    help=f"start rotation ± DEG about the optical axis (default {d['start_roll']:g})")
     t.add_argument("--start-tilt", type=finite_float, metavar="DEG",
                    help=f"start tilt up to DEG about a random axis in the image plane (default {d['start_tilt']:g})")
+    for name, (metavar, text) in MOVING_HELP.items():
+        t.add_argument(f"--{name.replace('_', '-')}", type=finite_float, metavar=metavar,
+                       help=f"--scenario moving: {text} (default {MOVING_DEFAULTS[name]:g})")
     t.add_argument("--render", choices=RENDERS,
                    help="the simulator's render of the target: " + _choices_help(RENDERS_HELP, DEFAULT_RENDER))
     t.add_argument("--scene-target", choices=SCENE_TARGETS,
@@ -166,7 +190,8 @@ def register(sub):
                         "(not centrally symmetric: servoed over the whole turn)")
     add_scaleout_flags(p)
     s = p.add_argument_group("servo")
-    s.add_argument("--max-iter", type=int, default=100, help="iterations per run (default 100)")
+    s.add_argument("--max-iter", type=int, help=f"iterations per run (default {DEFAULT_MAX_ITER}; a moving "
+                                                "target's run lasts --duration)")
     s.add_argument("--settle", type=int, metavar="N",
                    help=f"stop after N consecutive converged frames (default {SIM_SETTLE} for simulator trials, "
                         f"{LIVE_SETTLE} for a live camera, whose noise can make one frame look converged)")
@@ -181,6 +206,9 @@ def register(sub):
     s.add_argument("--gain", type=finite_float, default=DEFAULTS.gain,
                    help=f"servo gain K, 1/s (default {DEFAULTS.gain:g})")
     s.add_argument("--dt", type=finite_float, default=DEFAULTS.dt, help=f"control period, s (default {DEFAULTS.dt:g})")
+    s.add_argument("--feedforward", action="store_true",
+                   help="feed the target's own motion forward in the image law (a filtered estimate of ∂e/∂t; "
+                        "not with --law pbvs)")
     s.add_argument("--dry-run", action="store_true",
                    help="compute and log the joint targets without sending one motion command")
     o = p.add_argument_group("output")
@@ -188,7 +216,8 @@ def register(sub):
                    "(DIR itself for one run, DIR/trial_NNN for several)")
     o.add_argument("--force", action="store_true", help="overwrite existing outputs (--record, --plot, --video)")
     o.add_argument("--plot", type=output_path((".png", ".pdf", ".svg")), metavar="F.png",
-                   help="feature errors and joint velocities of the first run")
+                   help="feature errors and joint velocities of the first run (a moving target's: joint margins, "
+                        "manipulability and tracking errors over time)")
     o.add_argument("--video", type=output_path((".mp4", ".avi")), metavar="F.mp4",
                    help="annotated camera video of every run (contours, centroid path, errors; in the simulator "
                         "beside a third-person view of the arm)")
@@ -203,6 +232,7 @@ def check_arguments(args) -> None:
     `servo_settings`); fills the defaults that depend on the camera (--settle, the trial options)."""
     check_robot_arguments(args)
     _check_mode(args)
+    _check_moving(args)
     _check_ranges(args)
     _check_scale_out(args)
 
@@ -226,9 +256,46 @@ def _check_mode(args) -> None:
                              f"names; give one of them")
     if args.settle is None:
         args.settle = LIVE_SETTLE if live else SIM_SETTLE
-    for name in ("trials", "scenario"):  # a live servo is one run of the rendered view
+    moving = args.scenario == "moving"
+    for name in ("trials", "scenario"):  # a live servo is one run of the rendered view, a tracking run one trial
         if getattr(args, name) is None:
-            setattr(args, name, 1 if live and name == "trials" else TRIAL_DEFAULTS[name])
+            setattr(args, name, 1 if (live or moving) and name == "trials" else TRIAL_DEFAULTS[name])
+
+
+def _check_moving(args) -> None:
+    """--target-speed, --target-turn, --duration only with --scenario moving, by meaning (the lap a
+    `hal.sim.target_path.TargetPath` can make, iterations = duration/dt within --max-iter's range); they
+    and --max-iter are filled: a tracking run lasts duration/dt iterations, any other `DEFAULT_MAX_ITER`."""
+    given = [name for name in MOVING_DEFAULTS if getattr(args, name) is not None]
+    if args.scenario != "moving":
+        if given:
+            raise ValueError(f"--{given[0].replace('_', '-')} applies to --scenario moving only")
+        args.max_iter = DEFAULT_MAX_ITER if args.max_iter is None else args.max_iter
+        return
+    if args.max_iter is not None:
+        raise ValueError("--max-iter: a moving target's run lasts --duration S (iterations = duration/dt)")
+    for name, value in MOVING_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    from hal.sim.target_path import MAX_SPEED, MAX_TURN_DEG, TargetPath
+    if not 0 < args.target_speed <= MAX_SPEED:
+        raise ValueError(f"--target-speed must be in (0, {MAX_SPEED:g}] m/s (a faster target outruns the camera), "
+                         f"got {args.target_speed}")
+    if not 0 <= args.target_turn <= MAX_TURN_DEG:
+        raise ValueError(f"--target-turn must be in [0, {MAX_TURN_DEG:g}] °/s, got {args.target_turn}")
+    try:
+        TargetPath(args.target_speed, args.target_turn)
+    except ValueError as exc:
+        raise ValueError(f"--target-speed {args.target_speed:g}, --target-turn {args.target_turn:g}: {exc}") from None
+    if not 0 < args.duration <= MAX_DURATION_S:
+        raise ValueError(f"--duration must be in (0, {MAX_DURATION_S:g}] s, got {args.duration}")
+    if not args.dt > 0:
+        return  # --dt is refused with the pipeline's settings
+    args.max_iter = max(1, round(args.duration / args.dt))
+    high = INT_RANGES["max_iter"][1]
+    if args.max_iter > high:
+        raise ValueError(f"--duration {args.duration:g} s at --dt {args.dt:g} s is {args.max_iter} iterations: at "
+                         f"most {high}")
 
 
 def _check_start_bounds(args, given: list[str]) -> None:
@@ -294,7 +361,8 @@ def servo_settings(args, hand_eye) -> ServoSettings:
         settings = dataclasses.replace(DEFAULTS, gain=args.gain, dt=args.dt, resolver=args.resolver, task=args.task,
                                        features=args.features, critic=critic, hand_eye=hand_eye,
                                        target=run_target(args), roi=args.roi, tag_size=args.tag_size, law=args.law,
-                                       robot=args.robot, base_link=args.base_link, tip_link=args.tip_link)
+                                       robot=args.robot, base_link=args.base_link, tip_link=args.tip_link,
+                                       feedforward=args.feedforward)
     except SettingsError as exc:
         raise ValueError(f"{SETTINGS_FLAGS.get(exc.field, exc.field)} {exc.problem}") from None
     if settings.resolver == "critic":
@@ -333,17 +401,30 @@ class Recorder:
 
 
 # ---------------------------------------------------------------------------- summary
-def _trial_entry(i: int, result, truth: dict | None) -> dict:
+def _long_run(results) -> dict:
+    """What a tracking run adds to the summary (`vservo.loop.servo.run_metrics`), and the resident memory
+    at the first run's start and the last one's end."""
+    from vservo.loop.servo import run_metrics
+    rss = {"start": results[0].rss_mb.get("start"), "end": results[-1].rss_mb.get("end")} if results else None
+    return {**run_metrics(results), "rss_mb": rss}
+
+
+def _trial_entry(i: int, result, truth: dict | None, *, tracking: bool = False) -> dict:
+    """One run's line of the summary; a tracking run's (`tracking`) with its `_long_run` keys, a success
+    when it lasted its duration with the target seen in every frame."""
     d = result.to_dict()
     t = {"trial": i, "iterations": d["iterations"], "converged": d["converged"], "stop_reason": d["stop_reason"],
          "centroid_error_px": d["centroid_error_px"], "area_error_pct": d["area_error_pct"],
          "alpha_error_deg": d["alpha_error_deg"], "lost_frames": d["lost_frames"], "lost_reasons": d["lost_reasons"],
          "limit_clamps": d["limit_clamps"], "scaled_steps": d["scaled_steps"],
          "joint_motion_rad": d["joint_motion_rad"], "measured_joint_motion_rad": d["measured_joint_motion_rad"]}
+    if tracking:
+        t.update(_long_run([result]))
     if truth is not None:
         t.update(truth)
-        t["success"] = bool(d["converged"] and truth["position_error_mm"] < TOL_POSITION_MM
-                            and truth["rotation_error_deg"] < TOL_ROTATION_DEG)
+        t["success"] = (d["stop_reason"] == "max_iter" and not d["lost_frames"] if tracking else
+                        bool(d["converged"] and truth["position_error_mm"] < TOL_POSITION_MM
+                             and truth["rotation_error_deg"] < TOL_ROTATION_DEG))
     return t
 
 
@@ -356,7 +437,7 @@ def summarize(args, trials: list[dict], results: list) -> dict:
     n_iter = sum(r.iterations for r in results)
     out = {"backend": args.backend, "robot": args.robot, "camera": args.camera, "resolver": args.resolver, "task": args.task,
            "features": args.features, "target": run_target(args), "law": args.law, "scenario": args.scenario,
-           "seed": args.seed, "dry_run": args.dry_run,
+           "seed": args.seed, "dry_run": args.dry_run, "feedforward": args.feedforward,
            "trials": len(trials),
            "converged": int(sum(t["converged"] for t in trials)),
            "median_iterations": float(np.median(col("iterations"))) if trials else None,
@@ -371,6 +452,9 @@ def summarize(args, trials: list[dict], results: list) -> dict:
                     "median_tilt_deg": float(np.median(col("tilt_deg"))), "max_tilt_deg": float(col("tilt_deg").max())})
     else:
         out["success"] = out["converged"]
+    if args.scenario == "moving":
+        out.update({"target_speed": args.target_speed, "target_turn": args.target_turn, "duration_s": args.duration,
+                    **_long_run(results)})
     timing = timing_summary(results, args.dt)
     if args.profile and timing["stage_ms"]:
         out["profile_ms"] = timing["stage_ms"]
@@ -382,11 +466,16 @@ def render_text(s: dict) -> str:
     target = "" if s.get("target") is None else f"target {s['target']}, "
     law = "" if s.get("law", "ibvs") == "ibvs" else f"law {s['law']}, "
     robot = "" if s.get("robot", DEFAULT_ARM) == DEFAULT_ARM else f" --robot {s['robot']}"
+    ff = ", feed-forward" if s.get("feedforward") else ""
+    moving = (f" at {s['target_speed']:g} m/s, {s['target_turn']:g} °/s for {s['duration_s']:g} s"
+              if "duration_s" in s else "")
     head = (f"vservo servo --backend {s['backend']}{robot} --camera {s['camera']} ({target}{law}features {s['features']}, "
             f"resolver "
-            f"{s['resolver']}, scenario {s['scenario']}, seed {s['seed']}{', DRY RUN' if s['dry_run'] else ''})")
+            f"{s['resolver']}{ff}, scenario {s['scenario']}{moving}, seed {s['seed']}{', DRY RUN' if s['dry_run'] else ''})")
     lines = [head]
-    if "final_position_error_mm" in s:
+    if "duration_s" in s:
+        lines += _long_run_lines(s)
+    elif "final_position_error_mm" in s:
         lines += [f"  success {s['success']}/{s['trials']}  (features converged {s['converged']}/{s['trials']}; "
                   f"success = converged and camera within {TOL_POSITION_MM} mm, {TOL_ROTATION_DEG}°)",
                   f"  median iterations {s['median_iterations']:.0f}",
@@ -420,6 +509,47 @@ def render_text(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _spread_text(spread: dict | None, unit: str) -> str:
+    return "n/a" if spread is None else f"median {spread['median']:.3g}{unit} (p95 {spread['p95']:.3g})"
+
+
+def _long_run_lines(s: dict) -> list[str]:
+    """A tracking run's summary lines: success, the tracking errors, the posture minima, the memory."""
+    lines = [f"  success {s['success']}/{s['trials']}  (tracked for the whole {s['duration_s']:g} s with the target "
+             f"in every frame)"]
+    tr = s["tracking"]
+    if tr is not None:
+        lines += [f"  tracking from {tr['after_s']:g} s ({tr['iterations']} iterations): centroid "
+                  f"{_spread_text(tr['centroid_px'], ' px')}, area {_spread_text(tr['area_pct'], ' %')}, "
+                  f"α {_spread_text(tr['alpha_deg'], '°')}",
+                  f"  camera pose error to the moving desired pose: {_spread_text(tr['camera_mm'], ' mm')}, "
+                  f"{_spread_text(tr['camera_deg'], '°')}"]
+    margin, w, rss = s["min_joint_margin_rad"], s["min_manipulability"], s["rss_mb"]
+    lines.append(f"  smallest joint margin {'n/a' if margin is None else f'{margin:.3f} rad'}, smallest "
+                 f"manipulability {'n/a' if w is None else f'{w:.4g}'}, joints clamped {s['joints_clamped']}"
+                 + ("" if rss is None else f"; memory {rss['start']:.0f} → {rss['end']:.0f} MB"))
+    return lines
+
+
+def _tracking_progress(result, done: int, total: int, window: int, dt: float) -> None:
+    """A tracking run's progress line: its time so far, the medians over the last `window` iterations,
+    its posture minima and clamps, and its iterations per second over the window (the stages' time)."""
+    import numpy as np
+
+    from vservo.loop.servo import run_metrics
+    tr = result.trace.arrays()
+    last = slice(-window, None)
+    centroid, camera = tr["errors"][last, 0], tr["camera"][last]
+    busy = sum(sum(t.values()) for t in result.timings[-window:])
+    metrics = run_metrics([result], after_s=0.0)
+    med = lambda x: float(np.median(x[np.isfinite(x)])) if np.isfinite(x).any() else float("nan")  # noqa: E731
+    margin = metrics["min_joint_margin_rad"]
+    print(f"run {done + 1}/{total}: {result.iterations * dt:.0f} s, last {window * dt:.0f} s: centroid median "
+          f"{med(centroid):.2f} px, camera {med(camera[:, 0]):.2f} mm {med(camera[:, 1]):.3f}°; smallest margin "
+          f"{float('nan') if margin is None else margin:.3f} rad, clamps {metrics['joints_clamped']}, "
+          f"{window / busy if busy > 0 else float('nan'):.1f} it/s", file=sys.stderr, flush=True)
+
+
 def _lost_line(runs: list[dict]) -> str | None:
     """"target lost in N of M frames (in K runs): why × frames, …", or None if it never was."""
     lost = [t for t in runs if t["lost_frames"]]
@@ -436,6 +566,15 @@ def _lost_line(runs: list[dict]) -> str | None:
 
 
 def _progress(t: dict, total: int) -> None:
+    if "tracking" in t:
+        tr = t["tracking"] or {}
+        errors = "" if tr.get("centroid_px") is None else f", centroid {_spread_text(tr['centroid_px'], ' px')}"
+        camera = "" if tr.get("camera_mm") is None else f", camera {_spread_text(tr['camera_mm'], ' mm')}"
+        lost = f", target lost in {t['lost_frames']} frames" if t["lost_frames"] else ""
+        verdict = "" if "success" not in t else f" → {'success' if t['success'] else 'FAIL'}"
+        print(f"run {t['trial'] + 1}/{total}: {t['iterations']} iterations tracked{errors}{camera}{lost}{verdict}",
+              file=sys.stderr, flush=True)
+        return
     truth = ""
     if "success" in t:
         truth = (f", camera pose error {t['position_error_mm']:.3f} mm {t['rotation_error_deg']:.3f}° "
@@ -464,25 +603,32 @@ class Session:
         #: True from the first motion on (after the confirmation): a failure is then a fault during the run.
         self.running = False
 
-    def _servo(self, pipeline, camera, robot, recorder: Recorder | None, video=None) -> Servo:
+    def _servo(self, pipeline, camera, robot, recorder: Recorder | None, video=None, trials=None) -> Servo:
+        """The loop of the runs; a moving target's (`--scenario moving`, with the simulator's `trials` for the
+        ground truth) tracks for its whole duration, keeps only its last record and prints its progress."""
         from vservo.loop.servo import Servo, ServoConfig
         args = self.args
+        tracking = args.scenario == "moving"
+        window = max(1, round(PROGRESS_EVERY_S / pipeline.dt))
 
         def on_iteration(rec, frame):
             if recorder is not None:
                 recorder.add(rec, frame, pipeline.dt)
             if video is not None:
                 video.add(frame.image, rec)
+            if tracking and (rec.index + 1) % window == 0:
+                _tracking_progress(self.servo.result, len(self.trials), args.trials, window, pipeline.dt)
         config = ServoConfig(max_iter=args.max_iter, max_speed=args.max_speed, dry_run=args.dry_run,
-                             settle=args.settle)
-        self.servo = Servo(pipeline, camera, robot, config, on_iteration=on_iteration)
+                             settle=args.settle, stop_when_converged=not tracking, keep_records=not tracking)
+        self.servo = Servo(pipeline, camera, robot, config, on_iteration=on_iteration,
+                           ground_truth=trials.tracking_error if tracking and trials is not None else None)
         return self.servo
 
     def _finish_run(self, i: int, result, truth, recorder) -> None:
         if recorder is not None:
             recorder.finish()
         self.results.append(result)
-        self.trials.append(_trial_entry(i, result, truth))
+        self.trials.append(_trial_entry(i, result, truth, tracking=self.args.scenario == "moving"))
         self.first_records = self.first_records or result.records
         _progress(self.trials[-1], self.args.trials if self.args.camera == "sim" else 1)
 
@@ -492,7 +638,8 @@ class Session:
         r = None if self.servo is None else self.servo.result
         if r is None or not r.iterations or any(r is done for done in self.results):
             return
-        self.incomplete.append({**_trial_entry(len(self.trials), r, None), "why": why})
+        self.incomplete.append({**_trial_entry(len(self.trials), r, None, tracking=self.args.scenario == "moving"),
+                                "why": why})
 
     # -------------------------------------------------------------- simulator trials
     def run_trials(self) -> None:
@@ -515,7 +662,7 @@ class Session:
                 rig.confirm(robot, args)
             recorder = self._recorder(intr, desired.image, stack, pipeline.desired_roi)
             video = self._video(pipeline, desired.image, stack, lambda: scene.third_person_view(160, 120))
-            servo = self._servo(pipeline, camera, robot, recorder, video)
+            servo = self._servo(pipeline, camera, robot, recorder, video, trials)
             self.running = True
             with rig.halting(robot):
                 for i in range(args.trials):  # a dry run on a chain moves nothing: the loop sees each start
@@ -588,6 +735,7 @@ class Session:
         meta = {"servo": self.settings.to_dict(),
                 "source": f"vservo servo --backend {args.backend} --camera {args.camera}",
                 "scenario": args.scenario, "seed": args.seed,
+                **({} if args.scenario != "moving" else {"target_path": dataclasses.asdict(_scenario(args).path)}),
                 **({} if desired_roi is None else {"desired_roi": list(desired_roi)})}
         rec = Recorder(args.record, args.trials if args.camera == "sim" else 1, intr, args.depth, desired_image,
                        meta)
@@ -605,7 +753,7 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
     the resolver compiled before timing."""
     from hal.sim.camera import SimCamera
     from hal.sim.scene import SimScene
-    from hal.sim.trials import SCENARIOS, ScenarioCamera, SimTrials, StartDistribution
+    from hal.sim.trials import ScenarioCamera, SimTrials, StartDistribution
     from vservo.loop.pipeline import build_pipeline
     starts = StartDistribution(**{field: getattr(args, name) for name, field in START_FIELDS.items()
                                   if getattr(args, name) is not None})  # the others at their defaults
@@ -615,7 +763,7 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
                 **_scene_look(args, settings)}
     scene = SimScene(**scene_kw)
     stack.callback(scene.close)
-    camera = ScenarioCamera(SimCamera(scene, grey=True), SCENARIOS[args.scenario])
+    camera = ScenarioCamera(SimCamera(scene, grey=True), _scenario(args), dt=settings.dt)
     stack.callback(camera.close)
     trials = SimTrials(scene, camera, depth=args.depth, starts=starts, seed=args.seed,
                        robot_is_scene=args.backend == "sim")
@@ -625,6 +773,16 @@ def _sim_setup(args, settings: ServoSettings, intr, stack: contextlib.ExitStack)
     pipeline = build_pipeline(settings, intr, args.depth, desired_image=desired.image, desired_roi=desired_roi)
     pipeline.step(desired.image, trials.desired_configuration)  # compiles the resolver before timing
     return scene, camera, trials, desired, pipeline
+
+
+def _scenario(args):
+    """The `hal.sim.trials.Scenario` of --scenario; a moving target's path at --target-speed, --target-turn."""
+    from hal.sim.target_path import TargetPath
+    from hal.sim.trials import SCENARIOS
+    scenario = SCENARIOS[args.scenario]
+    if scenario.path is None:
+        return scenario
+    return dataclasses.replace(scenario, path=TargetPath(args.target_speed, args.target_turn))
 
 
 def _scene_look(args, settings: ServoSettings) -> dict:
@@ -669,7 +827,7 @@ class SimTrialJob:
         scene, camera, trials, desired, pipeline = _sim_setup(self.args, session.settings, self.intrinsics, stack)
         robot = SimRobot(scene, kinematic=self.args.kinematic)
         recorder = session._recorder(self.intrinsics, desired.image, stack, pipeline.desired_roi)
-        return stack, trials, robot, recorder, session._servo(pipeline, camera, robot, recorder)
+        return stack, trials, robot, recorder, session._servo(pipeline, camera, robot, recorder, trials=trials)
 
     def run(self, i: int):
         """(ServoResult, ground truth) of trial i."""
@@ -738,7 +896,12 @@ def run(args) -> dict:
         summary["stopped"] = stopped
     else:  # 0 only when every run converged (simulator trials: succeeded)
         args.status = 0 if summary["trials"] and summary["success"] == summary["trials"] else 1
-    if args.plot and session.first_records:
+    if args.plot and session.first_records and args.scenario == "moving":
+        from vservo.outputs.servo_plots import plot_long_run
+        plot_long_run(session.results[0].trace, args.plot,
+                      title=f"{args.resolver}{', feed-forward' if args.feedforward else ''}")
+        summary["plot"] = args.plot
+    elif args.plot and session.first_records:
         from vservo.outputs.plots import plot_run
         plot_run(session.first_records, session.servo.pipeline.law.features.names, args.dt, args.plot)
         summary["plot"] = args.plot

@@ -44,12 +44,23 @@ propagates; `result` always holds the summary so far.  Offline (no robot), the r
 when the frame source raises `EOFError` (a recording that has ended).
 
 Converged ⇔ ‖(Δx_g f_x, Δy_g f_y)‖ < 1 px, |Δa|/a* < 1 %, |Δα| < 0.5° (`Tolerances`).
+
+A tracking run (a moving target) does not stop at convergence (`ServoConfig.stop_when_converged`
+False) and keeps only its last record (`keep_records` False: memory stays flat over a long run);
+every run keeps a `RunTrace`, a few numbers per iteration, and `run_metrics` sums it up:
+`tracking`, the median and p95 of each error over the iterations from `TRACKING_AFTER_S` on
+(from half-way in a shorter run; centroid px, area %, α ° of the valid frames; the camera's pose error in mm and ° where a
+`ground_truth(q)` gives it), `min_joint_margin_rad` = min_k min_i min(q_i − q_i,min, q_i,max − q_i)
+over the q read, `min_manipulability` = min_k √det(J(q_k) J(q_k)ᵀ) (the 6×n Jacobian), and
+`joints_clamped` (the resolver's limit clamps).  `rss_mb` is the process's resident memory
+(/proc/self/status VmRSS) when the run starts and when it ends.
 """
 from __future__ import annotations
 
 import contextlib
 import logging
 import math
+import resource
 import signal
 import time
 from collections.abc import Callable, Iterator
@@ -62,6 +73,7 @@ from vservo.loop.pipeline import STAGES, IterationRecord, ServoPipeline
 
 logger = logging.getLogger(__name__)
 
+TRACKING_AFTER_S = 5.0  # s: the tracking errors are measured from here on (the first seconds converge)
 DURATION_SLACK = 1e-3  # s: covers backends that round step times to milliseconds (the PowerCube)
 PERIOD_CHECK_AFTER = 5  # periods measured before the loop's period is judged
 PERIOD_SLACK = 0.1      # a median period above (1 + this)·dt is a loop that cannot keep its period
@@ -91,6 +103,7 @@ class ServoConfig:
     stop_when_converged: bool = True
     tolerances: Tolerances = Tolerances()
     settle: int = 1
+    keep_records: bool = True  # False: `ServoResult.records` holds only the last record (a long run)
 
     def __post_init__(self):
         for name, high in (("max_iter", 1_000_000), ("settle", 1_000)):
@@ -143,6 +156,89 @@ def timing_summary(results, dt: float) -> dict:
                                     "n": len(latencies)} if len(latencies) else None}
 
 
+def rss_mb() -> float:
+    """The process's resident memory now (MB): VmRSS of /proc/self/status, else the peak (getrusage)."""
+    with contextlib.suppress(OSError):
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def joint_margins(arm, q) -> np.ndarray:
+    """Each joint's distance to its nearer limit, min(q_i − q_i,min, q_i,max − q_i) (rad, n)."""
+    return np.minimum(q - arm.limits.lower, arm.limits.upper - q)
+
+
+def manipulability(arm, q) -> float:
+    """Yoshikawa's manipulability √det(J Jᵀ) of the 6×n Jacobian at q."""
+    J = arm.jacobian(q)
+    return math.sqrt(max(float(np.linalg.det(J @ J.T)), 0.0))
+
+
+@dataclass
+class RunTrace:
+    """A few numbers per iteration (module doc): time t = k·dt (s); the moment errors (centroid px,
+    area %, α °; NaN when lost); the joint margins (rad, n; NaN without q) and the manipulability at the q
+    read; the camera's pose error to the ground truth (mm, °; NaN without one)."""
+
+    t: list[float] = field(default_factory=list)
+    errors: list[tuple[float, float, float]] = field(default_factory=list)
+    margins: list[np.ndarray] = field(default_factory=list)
+    manipulability: list[float] = field(default_factory=list)
+    camera: list[tuple[float, float]] = field(default_factory=list)
+
+    def add(self, t: float, errors, margins: np.ndarray, w: float, camera) -> None:
+        self.t.append(t)
+        self.errors.append(errors)
+        self.margins.append(margins)
+        self.manipulability.append(w)
+        self.camera.append(camera)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The series as arrays: t (N,), errors (N, 3), margins (N, n), manipulability (N,), camera (N, 2)."""
+        n = len(self.t)
+        return {"t": np.array(self.t, float), "errors": np.array(self.errors, float).reshape(n, 3),
+                "margins": np.array(self.margins, float).reshape(n, -1) if n else np.zeros((0, 0)),
+                "manipulability": np.array(self.manipulability, float),
+                "camera": np.array(self.camera, float).reshape(n, 2)}
+
+
+def _spread(x: np.ndarray) -> dict | None:
+    """{"median", "p95"} of the finite entries of x, None if there are none."""
+    x = x[np.isfinite(x)]
+    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95))} if len(x) else None
+
+
+def _least(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(x.min()) if len(x) else None
+
+
+def run_metrics(results, after_s: float = TRACKING_AFTER_S) -> dict:
+    """The runs' traces pooled (module doc): `tracking` (None without iterations) over each run's iterations
+    from min(`after_s`, half its length) on (its "after_s": the earliest of these), `min_joint_margin_rad`,
+    `min_manipulability` (None without q), `joints_clamped`."""
+    traces = [tr for tr in (r.trace.arrays() for r in results) if len(tr["t"])]
+    starts = [min(after_s, tr["t"][-1] / 2) for tr in traces]
+
+    def pooled(key: str, width: int, late: bool) -> np.ndarray:
+        parts = [tr[key][tr["t"] >= start - 1e-9] if late else tr[key] for tr, start in zip(traces, starts, strict=True)]
+        return np.concatenate(parts).reshape(-1, width) if parts else np.zeros((0, width))
+
+    errors, camera = pooled("errors", 3, True), pooled("camera", 2, True)
+    tracking = None
+    if len(errors):
+        tracking = {"after_s": min(starts), "iterations": len(errors),
+                    **{name: _spread(col) for name, col in zip(("centroid_px", "area_pct", "alpha_deg"), errors.T,
+                                                               strict=True)},
+                    "camera_mm": _spread(camera[:, 0]), "camera_deg": _spread(camera[:, 1])}
+    return {"tracking": tracking, "min_joint_margin_rad": _least(pooled("margins", 1, False).ravel()),
+            "min_manipulability": _least(pooled("manipulability", 1, False).ravel()),
+            "joints_clamped": int(sum(r.limit_clamps for r in results))}
+
+
 @dataclass
 class ServoResult:
     """The summary of one run (kept up to date while it runs)."""
@@ -165,6 +261,8 @@ class ServoResult:
     latencies: list[float] = field(default_factory=list)
     loop_time: float = 0.0
     dt: float = 0.1  # the control period the run was paced at
+    trace: RunTrace = field(default_factory=RunTrace)
+    rss_mb: dict[str, float] = field(default_factory=dict)  # resident memory at the "start" and the "end"
 
     def to_dict(self) -> dict:
         return {"iterations": self.iterations, "converged": self.converged, "stop_reason": self.stop_reason,
@@ -173,7 +271,7 @@ class ServoResult:
                 "lost_reasons": dict(self.lost_reasons),
                 "limit_clamps": self.limit_clamps, "scaled_steps": self.scaled_steps,
                 "joint_motion_rad": self.joint_motion_rad, "measured_joint_motion_rad": self.measured_joint_motion_rad,
-                **timing_summary([self], self.dt),
+                **timing_summary([self], self.dt), **run_metrics([self]), "rss_mb": dict(self.rss_mb),
                 "iterations_per_s": self.iterations / self.loop_time if self.loop_time > 0 else None}
 
 
@@ -194,13 +292,17 @@ class Servo:
     """Runs `pipeline` with frames from `camera` and commands to `robot` (module doc).
 
     Without a robot the run is offline: `joints` (a callable, or None) gives the q of each frame.
-    `on_iteration(rec, frame)` is called after each iteration (recording, video, progress).
+    `on_iteration(rec, frame)` is called after each iteration (recording, video, progress);
+    `ground_truth(q)`, when given, is the camera's (position mm, rotation deg) error at the q an iteration
+    read, for the run's trace (a simulator knows it).
     """
 
     def __init__(self, pipeline: ServoPipeline, camera, robot=None, config: ServoConfig = ServoConfig(), *,
                  joints: Callable[[], np.ndarray] | None = None, on_iteration=None,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+                 ground_truth: Callable[[np.ndarray], tuple[float, float]] | None = None):
         self.pipeline, self.camera, self.robot, self.config = pipeline, camera, robot, config
+        self.ground_truth = ground_truth
         self.joints = joints if joints is not None or robot is None else robot.feedback_positions
         self.on_iteration = on_iteration
         self._clock, self._sleep = clock, sleep
@@ -218,7 +320,7 @@ class Servo:
 
     def run(self) -> ServoResult:
         """One servo from wherever the arm is, until converged, `max_iter`, or the frames end."""
-        self.result = res = ServoResult(stop_reason="running", dt=self.pipeline.dt)
+        self.result = res = ServoResult(stop_reason="running", dt=self.pipeline.dt, rss_mb={"start": rss_mb()})
         self.pipeline.reset()
         self._last_velocity = self._last_send = None
         self._last_q = None
@@ -259,6 +361,7 @@ class Servo:
             raise
         finally:
             res.loop_time = self._clock() - t_start
+            res.rss_mb["end"] = rss_mb()
         return res
 
     def _iteration(self, k: int, realtime: bool):
@@ -292,7 +395,10 @@ class Servo:
     def _account(self, k: int, rec: IterationRecord) -> None:
         """Iteration k's record into the result: counts, lost frames by reason, the last feature errors."""
         res = self.result
-        res.records.append(rec)
+        if self.config.keep_records or not res.records:
+            res.records.append(rec)
+        else:
+            res.records[-1] = rec
         res.timings.append(rec.timings)
         res.iterations = k + 1
         res.limit_clamps += rec.violations
@@ -305,6 +411,18 @@ class Servo:
             res.lost_frames += 1
             why = rec.reason.removeprefix("target lost: ")
             res.lost_reasons[why] = res.lost_reasons.get(why, 0) + 1
+        self._trace(k, rec)
+
+    def _trace(self, k: int, rec: IterationRecord) -> None:
+        """Iteration k into the run's `RunTrace`."""
+        res, arm = self.result, self.pipeline.arm
+        errors = (res.centroid_error_px, res.area_error_pct, res.alpha_error_deg) if rec.valid else (math.nan,) * 3
+        if rec.q is None:
+            margins, w, camera = np.full(arm.n, math.nan), math.nan, (math.nan, math.nan)
+        else:
+            margins, w = joint_margins(arm, rec.q), manipulability(arm, rec.q)
+            camera = (math.nan, math.nan) if self.ground_truth is None else tuple(self.ground_truth(rec.q))
+        res.trace.add(k * self.pipeline.dt, errors, margins, w, camera)
 
     def _send(self, rec: IterationRecord, realtime: bool, frame) -> None:
         robot, dt = self.robot, self.pipeline.dt

@@ -9,13 +9,27 @@ scale, one axis per unit (`vservo.outputs.plots.unit_groups`: normalized coordin
 in m, area, the tilt invariants, α in degrees); (4) the camera pose error (position mm, rotation °,
 and tilt ° when given) per iteration, log scale, or without ground truth the commanded camera
 twist, linear (m/s) and angular (°/s) on their own axes.  Lost frames leave gaps.
+
+A long run (a moving target tracked for minutes, `vservo.loop.servo.RunTrace`) is drawn over time instead
+(`plot_long_run`): each joint's margin to its nearer limit (rad; with several runs, the smallest margin of
+each), the manipulability √det(J Jᵀ), the centroid error (px) and the camera's position (mm) and rotation (°)
+errors to the moving desired pose, on log scales, one unit per axis.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from rigmodel.camera import CameraIntrinsics
-from vservo.outputs.plots import UNITS, bottom_xlabel, feature_error_array, plot_twist, plt, save_figure, unit_groups
+from vservo.outputs.plots import (
+    UNITS,
+    bottom_xlabel,
+    feature_error_array,
+    plot_twist,
+    plt,
+    save_figure,
+    stacked_axes,
+    unit_groups,
+)
 from vservo.vision.features import Features
 
 _TINY = 1e-12  # floor of the log-scale panels (an exact zero would vanish)
@@ -125,4 +139,38 @@ def servo_run_figure(records, desired: Features, intrinsics: CameraIntrinsics, p
         axes += twist_axes
         plot_twist(*twist_axes, k, np.array([r.v_c for r in records]), "iteration", "camera twist v_c")
         bottom_xlabel(twist_axes)
+    return fig, axes
+
+
+def plot_long_run(traces, path, *, title: str = "") -> None:
+    """`long_run_figure` written to `path`."""
+    fig, axes = long_run_figure(traces, title=title)
+    save_figure(fig, axes, path)
+
+
+def long_run_figure(traces, *, title: str = ""):
+    """(figure, its axes) of one long run's `RunTrace`, or of several ({label: trace}) on the same axes
+    (module docstring)."""
+    runs = traces if isinstance(traces, dict) else {"": traces}
+    if not runs or not all(len(tr.t) for tr in runs.values()):
+        raise ValueError("plot_long_run: no iterations to plot")
+    fig, axes = stacked_axes(5, width=10.0, height=2.0)
+    for label, trace in runs.items():
+        a = trace.arrays()
+        t, name = a["t"], f"{label}: " if label else ""
+        if len(runs) == 1:
+            for i in range(a["margins"].shape[1]):
+                axes[0].plot(t, a["margins"][:, i], lw=0.8, label=f"θ{i + 1}")
+        else:
+            axes[0].plot(t, np.min(a["margins"], axis=1), lw=0.8, label=f"{label} (smallest)")
+        axes[1].plot(t, a["manipulability"], lw=0.8, label=label or None)
+        axes[2].semilogy(t, np.maximum(a["errors"][:, 0], _TINY), lw=0.6, label=f"{name}centroid")
+        axes[3].semilogy(t, np.maximum(a["camera"][:, 0], _TINY), lw=0.6, label=f"{name}position")
+        axes[4].semilogy(t, np.maximum(a["camera"][:, 1], _TINY), lw=0.6, label=f"{name}rotation")
+    axes[0].set(ylabel="rad", title=f"{title + ': ' if title else ''}joint margin to the nearer limit")
+    axes[1].set(ylabel="√det(J Jᵀ)", title="manipulability")
+    axes[2].set(ylabel="px", title="centroid error")
+    axes[3].set(ylabel="mm", title="camera position error to the moving desired pose")
+    axes[4].set(ylabel="°", title="camera rotation error to the moving desired pose", xlabel="time (s)")
+    bottom_xlabel(axes)
     return fig, axes
