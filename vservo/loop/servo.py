@@ -177,32 +177,35 @@ def manipulability(arm, q) -> float:
     return math.sqrt(max(float(np.linalg.det(J @ J.T)), 0.0))
 
 
-@dataclass
 class RunTrace:
     """A few numbers per iteration (module doc): time t = k·dt (s); the moment errors (centroid px,
     area %, α °; NaN when lost); the joint margins (rad, n; NaN without q) and the manipulability at the q
-    read; the camera's pose error to the ground truth (mm, °; NaN without one)."""
+    read; the camera's pose error to the ground truth (mm, °; NaN without one).  Kept as rows of one float
+    array that doubles when full: 8·(n + 7) bytes per iteration."""
 
-    t: list[float] = field(default_factory=list)
-    errors: list[tuple[float, float, float]] = field(default_factory=list)
-    margins: list[np.ndarray] = field(default_factory=list)
-    manipulability: list[float] = field(default_factory=list)
-    camera: list[tuple[float, float]] = field(default_factory=list)
+    def __init__(self):
+        self._rows, self._n = np.zeros((0, 0)), 0
+
+    def __len__(self) -> int:
+        return self._n
 
     def add(self, t: float, errors, margins: np.ndarray, w: float, camera) -> None:
-        self.t.append(t)
-        self.errors.append(errors)
-        self.margins.append(margins)
-        self.manipulability.append(w)
-        self.camera.append(camera)
+        row = np.concatenate([[t], errors, [w], camera, margins])
+        if self._n == len(self._rows):
+            grown = np.empty((max(64, 2 * self._n), len(row)))
+            if self._n:
+                grown[: self._n] = self._rows
+            self._rows = grown
+        self._rows[self._n] = row
+        self._n += 1
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The series as arrays: t (N,), errors (N, 3), margins (N, n), manipulability (N,), camera (N, 2)."""
-        n = len(self.t)
-        return {"t": np.array(self.t, float), "errors": np.array(self.errors, float).reshape(n, 3),
-                "margins": np.array(self.margins, float).reshape(n, -1) if n else np.zeros((0, 0)),
-                "manipulability": np.array(self.manipulability, float),
-                "camera": np.array(self.camera, float).reshape(n, 2)}
+        """The series as arrays (copies): t (N,), errors (N, 3), manipulability (N,), camera (N, 2), margins (N, n)."""
+        r = self._rows[: self._n]
+        if not self._n:
+            r = np.zeros((0, 7))
+        return {"t": r[:, 0].copy(), "errors": r[:, 1:4].copy(), "manipulability": r[:, 4].copy(),
+                "camera": r[:, 5:7].copy(), "margins": r[:, 7:].copy()}
 
 
 def _spread(x: np.ndarray) -> dict | None:

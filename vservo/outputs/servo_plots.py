@@ -152,7 +152,7 @@ def long_run_figure(traces, *, title: str = ""):
     """(figure, its axes) of one long run's `RunTrace`, or of several ({label: trace}) on the same axes
     (module docstring)."""
     runs = traces if isinstance(traces, dict) else {"": traces}
-    if not runs or not all(len(tr.t) for tr in runs.values()):
+    if not runs or not all(len(tr) for tr in runs.values()):
         raise ValueError("plot_long_run: no iterations to plot")
     fig, axes = stacked_axes(5, width=10.0, height=2.0)
     for label, trace in runs.items():
