@@ -172,12 +172,14 @@ class SimTrials:
         self.desired_configuration = scene.configuration_for_camera_pose(self.desired_pose)
         self.robot_is_scene = robot_is_scene
         self.seed = seed
+        self.trial = 0  # the trial begun last (`begin`)
         self._rng = np.random.default_rng(seed)
 
     def begin(self, trial: int) -> None:
         """Trial number `trial` from here on: its start draws and its image noise from its own streams (module doc)."""
         if isinstance(trial, bool) or not isinstance(trial, (int, np.integer)) or trial < 0:
             raise ValueError(f"trial must be an integer >= 0, got {trial!r}")
+        self.trial = int(trial)
         self._rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(int(trial), 0)))
         self.scene.seed_noise(np.random.SeedSequence(self.seed, spawn_key=(int(trial), 1)))
 

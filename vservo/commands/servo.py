@@ -617,7 +617,8 @@ class Session:
             if video is not None:
                 video.add(frame.image, rec)
             if tracking and (rec.index + 1) % window == 0:
-                _tracking_progress(self.servo.result, len(self.trials), args.trials, window, pipeline.dt)
+                run = len(self.trials) if trials is None else trials.trial  # a worker's session has no trials
+                _tracking_progress(self.servo.result, run, args.trials, window, pipeline.dt)
         config = ServoConfig(max_iter=args.max_iter, max_speed=args.max_speed, dry_run=args.dry_run,
                              settle=args.settle, stop_when_converged=not tracking, keep_records=not tracking)
         self.servo = Servo(pipeline, camera, robot, config, on_iteration=on_iteration,
