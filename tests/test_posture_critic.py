@@ -200,3 +200,69 @@ def test_the_residual_sweep_is_the_critic_applied_to_the_error_its_step_leaves()
     lam = lam1 + paper.costate_batch(HOME[None], x[None], (e - J @ J.T @ lam1)[None])[0]
     dq, _ = kernels.critic_step(HOME, e, arm, *paper.kernel_params(guard=False, refine=True))
     np.testing.assert_allclose(dq[:6], J.T @ lam, rtol=1e-9)
+
+
+def _limit_factor(q, dq, lower, upper, margin):
+    """The steered step's brake (kernels._limit_factor), stated again: min(1, d / (|dq| + min(margin, |dq|)))."""
+    d = upper - q if dq > 0 else q - lower
+    return 0.0 if d <= 0 else min(1.0, d / (abs(dq) + min(margin, abs(dq))))
+
+
+def test_the_steered_step_brakes_joints_near_a_limit_and_its_sweeps_never_leave_a_larger_modelled_error():
+    """steered: R⁻¹ grows by the brake first, then each sweep moves λ̂ along c = W̄(e − G_b λ̂) by the
+    minimal-residual length, G_b = J R_b⁻¹ Jᵀ — the kernel against that rule stated in numpy, at postures
+    with joints close to their limits (where the other joints must take up the braked one's share)."""
+    grid = PostureGrid.uniform(ARM.limits.lower, ARM.limits.upper, 4)
+    c = FuzzyCritic.from_riccati_nodes(ARM, grid, "position")
+    margin, sweeps = 0.1, 3
+    arm = kernels.pack_arm(ARM, 10.0)
+    lower, upper = ARM.limits.lower, ARM.limits.upper
+    rng = np.random.default_rng(11)
+    braked_cases = checked = 0
+    for _ in range(40):
+        q = rng.uniform(0.6 * lower, 0.6 * upper)
+        j = rng.integers(1, 6)
+        q[j] = upper[j] - rng.uniform(1e-6, 2e-4) if rng.random() < 0.5 else lower[j] + rng.uniform(1e-6, 2e-4)
+        e = rng.normal(scale=2e-4, size=3)
+        x, J = ARM.position_jacobian(q)
+        W = c.base_weights(q[None], grid.active(q[None]))[0]
+        lam = W @ e
+        u = J.T @ lam / c.r
+        rb = np.array([f / r for f, r in zip([_limit_factor(q[i], u[i], lower[i], upper[i], margin)
+                                                for i in range(6)], c.r)])
+        residuals = [np.linalg.norm(e - J @ (rb * (J.T @ lam)))]
+        for _ in range(sweeps):
+            res = e - J @ (rb * (J.T @ lam))
+            corr = W @ res
+            v = J @ (rb * (J.T @ corr))
+            if not res @ v > 0:
+                break
+            lam = lam + (res @ v) / (v @ v) * corr
+            residuals.append(np.linalg.norm(e - J @ (rb * (J.T @ lam))))
+        assert all(b <= a * (1 + 1e-12) for a, b in zip(residuals, residuals[1:]))
+        dq, violations = kernels.posture_critic_step(
+            q, e, arm, *c.kernel_params(guard=False, limit_margin=margin, refine=sweeps, steered=True))
+        want = rb * (J.T @ lam)
+        want *= [_limit_factor(q[i], want[i], lower[i], upper[i], margin) for i in range(6)]
+        if violations or np.abs(want).max() > 0.5 or not np.any(dq):
+            continue  # clamped, capped or dropped by the tail
+        halvings = [k for k in range(13) if np.allclose(dq[:6], want / 2 ** k, rtol=1e-9, atol=1e-15)]
+        assert halvings, (dq[:6], want)  # the rule's step, or it halved by the shared tail's backtracking
+        braked_cases += bool(np.any(rb < 1.0 / c.r))
+        checked += 1
+    assert checked >= 30 and braked_cases >= 10
+
+
+def test_a_critic_resolver_takes_the_step_its_file_names_and_refuses_an_unknown_one():
+    from vservo.resolution.online import OnlineCritic
+    c = FuzzyCritic.from_riccati_nodes(ARM, SMALL, "position")
+    assert CriticResolver(c, ARM).step == "plain" and CriticResolver(c, ARM).refine == 1
+    c.settings["step"] = "steered"
+    steered = CriticResolver(c, ARM)
+    assert steered.step == "steered" and steered.refine == 3
+    with pytest.raises(ValueError, match="online SNAC: learns from a plain critic step"):
+        OnlineCritic(steered)
+    with pytest.raises(ValueError, match="step 'bold': choose one of plain, steered"):
+        CriticResolver(c, ARM, step="bold")
+    with pytest.raises(ValueError, match="refine must count 0 to 10"):
+        CriticResolver(c, ARM, refine=11)

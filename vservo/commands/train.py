@@ -186,6 +186,7 @@ def run(args):
 
     from vservo.commands.arm_option import arm_summary, load_robot
     from vservo.parallel import open_executor
+    from vservo.resolution.resolver import default_step
     from vservo.resolution.snac import ArmPlant, PosePlant, TrainingConfig, announce_compile, check_resources, train
 
     arm = load_robot(args)
@@ -211,6 +212,8 @@ def run(args):
             open_executor(args.workers, args.ray) as executor:
         summary = train(critic, plant, config, _bar_progress(bar), executor)
     critic.settings["robot"] = arm.name  # what `vservo.resolution.resolver.check_critic_fits` reads
+    if args.premises == "posture":  # how the resolver forms its step (`vservo.resolution.resolver.CRITIC_STEPS`)
+        critic.settings["step"] = default_step(arm)
     critic.save(args.out)
     n_rules = critic.grid.n_rules
     result = {**arm_summary(arm), "out": str(args.out), "premises": args.premises, "rules": n_rules, "task": args.task,

@@ -32,7 +32,7 @@ from scipy.linalg import solve_discrete_are
 
 from vservo.outputs.safe_io import load_npz, loads_json
 from vservo.resolution.arms import as_arm
-from vservo.resolution.sparse_fit import fuzzy_regressor, ridge_step
+from vservo.resolution.sparse_fit import SAMPLE_CHUNK, NormalBlocks, ridge_cg
 
 #: The paper's operating region, metres (section IV).
 PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
@@ -372,31 +372,34 @@ class FuzzyCritic:
         W = isotropic_riccati_weights(jac, q, r)
         return cls(grid, W, q * np.eye(m), np.full(n, float(r)), {"task": task, **(settings or {})})
 
-    def fit_riccati(self, arm, postures: np.ndarray, iterations: int = 60, ridge: float = 1e-4) -> float:
+    def fit_riccati(self, arm, postures: np.ndarray, iterations: int = 60, ridge: float = 1e-4,
+                    chunk: int = SAMPLE_CHUNK) -> float:
         """Project eq. (10) onto the posture critic in the metric of the step it makes: over `postures`
         (N, n), min Σ_n ‖G_n (W̄_n − W*_n)‖²_F with G = J_s R⁻¹ J_sᵀ and W* = eq. (10)'s W at J_s, J_s the
         Jacobian in the shoulder frame (θ1 = 0), so the one-step error e(k+1) = (I − G W̄) e(k) of the
         fitted critic is that of the Riccati solution's as nearly as the rules allow; ridge-regularised
-        towards the current weights (`vservo.resolution.sparse_fit.ridge_step`).  In place; returns the relative
-        residual ‖G (W̄ − W*)‖/‖G W*‖ over the postures."""
+        towards the current weights (`vservo.resolution.sparse_fit.ridge_cg`).  Posture n's rows of the
+        regressor are μ̄_nᵀ ⊗ G_n; their normal equations are accumulated `chunk` postures at a time
+        (`vservo.resolution.sparse_fit.NormalBlocks`), so the fit's memory does not grow with N.  In place;
+        returns the relative residual ‖G (W̄ − W*)‖/‖G W*‖ over the postures."""
         if self.grid.premises != "posture":
             raise ValueError("fit_riccati: a posture critic only (the paper's critic starts at one Jacobian)")
-        m, arm = self.Q.shape[0], as_arm(arm)
-        q0 = np.array(postures, dtype=float)
-        q0[:, 0] = 0.0
-        jac = arm.position_jacobian_batch(q0)[1] if m == 3 else arm.jacobian_batch(q0)
+        m, arm, grid = self.Q.shape[0], as_arm(arm), self.grid
         if not (np.allclose(self.Q, self.Q[0, 0] * np.eye(m)) and np.allclose(self.r, self.r[0])):
             raise ValueError("fit_riccati: the closed-form Riccati solution needs Q = q·I and R = r·I")
-        target_w = isotropic_riccati_weights(jac, float(self.Q[0, 0]), float(self.r[0]))
-        gram = jac @ np.swapaxes(jac, 1, 2) / self.r[0]
-        target = (gram @ target_w).reshape(-1, m)                       # rows (posture, a), columns c
-        idx, mu = self.grid.active(q0)          # row (posture, a): μ̄_k G[a, c] at column rule_k·m + c
-        phi = fuzzy_regressor(np.repeat(idx, m, axis=0), np.repeat(mu, m, axis=0), gram.reshape(-1, m),
-                              self.grid.n_rules)
-        x_old = self.weights.reshape(self.grid.n_rules * m, m)            # rows (rule, b), columns c
-        x_new = x_old + ridge_step(phi, target - phi @ x_old, ridge, iterations)
-        self.weights = x_new.reshape(self.grid.n_rules, m, m).copy()
-        return float(np.linalg.norm(phi @ x_new - target) / np.linalg.norm(target))
+        q, r = float(self.Q[0, 0]), float(self.r[0])
+        normal = NormalBlocks(grid.zones, grid.strides, m, m)
+        postures = np.asarray(postures, dtype=float)
+        for start in range(0, len(postures), chunk):
+            q0 = postures[start:start + chunk].copy()
+            q0[:, 0] = 0.0
+            jac = arm.position_jacobian_batch(q0)[1] if m == 3 else arm.jacobian_batch(q0)
+            gram = jac @ np.swapaxes(jac, 1, 2) / r
+            normal.add(*grid.active(q0), gram, gram @ isotropic_riccati_weights(jac, q, r))
+        x_old = self.weights                                 # x[rule, b, c] = W_rule[b, c]
+        step = ridge_cg(normal.normal, normal.diagonal(), normal.rhs - normal.normal(x_old), ridge, iterations)
+        self.weights = x_old + step
+        return float(np.sqrt(normal.residual2(self.weights) / normal.target2))
 
     # ------------------------------------------------------------- evaluate
     def mixed_weights(self, idx: np.ndarray, mu: np.ndarray) -> np.ndarray:
@@ -420,9 +423,10 @@ class FuzzyCritic:
         active = self.grid.active(q, x) if active is None else active
         return np.einsum("nij,nj->ni", self.base_weights(q, active), E)
 
-    def kernel_params(self, guard: bool, limit_margin: float = 0.0, refine: bool = False) -> tuple:
+    def kernel_params(self, guard: bool, limit_margin: float = 0.0, refine: int = 0, steered: bool = False) -> tuple:
         """The packed arguments of the compiled step: (params,) for `vservo.resolution.kernels.critic_step` (paper
-        grid), (head, weights) for `vservo.resolution.kernels.posture_critic_step` (layouts documented there)."""
+        grid), (head, weights) for `vservo.resolution.kernels.posture_critic_step` (layouts documented there);
+        `refine` residual sweeps (True: one), plain or `steered` (`vservo.resolution.kernels._sweeps`)."""
         m, n = self.Q.shape[0], self.r.shape[0]
         if m not in (3, 6):
             raise ValueError(f"critic task {m}-D on {n} joints: the compiled step serves the positioning "
@@ -430,14 +434,14 @@ class FuzzyCritic:
         g = self.grid
         if g.premises == "posture":
             d = len(g.joints)
-            head = np.zeros((d + 1, max(3 + max(g.zones), 5 + n)))
+            head = np.zeros((d + 1, max(3 + max(g.zones), 6 + n)))
             for j, (knots, joint, stride) in enumerate(zip(g.knots, g.joints, g.strides)):
                 head[j, :3] = (len(knots), joint, stride)
                 head[j, 3:3 + len(knots)] = knots
-            head[d, :5] = (1.0 if guard else 0.0, limit_margin, m, d, 1.0 if refine else 0.0)
-            head[d, 5:5 + n] = 1.0 / self.r
+            head[d, :6] = (1.0 if guard else 0.0, limit_margin, m, d, int(refine), 1.0 if steered else 0.0)
+            head[d, 6:6 + n] = 1.0 / self.r
             return head, np.ascontiguousarray(self.weights.reshape(g.n_rules, m * m))
-        params = np.zeros((4 + m * m, max(5 + max(g.zones), 4 + n, g.n_rules)))
+        params = np.zeros((4 + m * m, max(5 + max(g.zones), 5 + n, g.n_rules)))
         s, sig = g.spacing, g.sigma
         for j in range(3):
             k = np.arange(g.zones[j])
@@ -445,7 +449,7 @@ class FuzzyCritic:
             params[j, 5:5 + g.zones[j]] = np.exp(-(k * s[j]) ** 2 / (2 * sig[j] ** 2))
         params[3, :3] = (1.0 if guard else 0.0, limit_margin, m)
         params[3, 3:3 + n] = 1.0 / self.r
-        params[3, 3 + n] = 1.0 if refine else 0.0
+        params[3, 3 + n:5 + n] = (int(refine), 1.0 if steered else 0.0)
         params[4:, :g.n_rules] = self.weights.reshape(g.n_rules, m * m).T
         return (params,)
 

@@ -280,14 +280,14 @@ def critic_step(q, e, arm, params):
     zones and width so that A^k C_k stays finite: Z(Z − 1)/w² ≤ `vservo.resolution.critic.MAX_MEMBERSHIP_EXPONENT`.)
     `params` (see `vservo.resolution.critic.FuzzyCritic.kernel_params`): rows 0–2, one per
     axis, [Z_j, c_0, s/σ², clip_lo, clip_hi, C_0, …]; row 3 [guard, limit margin, m,
-    1/r_1, …, 1/r_n, refine]; row 4 + (m·i + k) holds the entries W_r[i, k] of every rule r
+    1/r_1, …, 1/r_n, sweeps, steered]; row 4 + (m·i + k) holds the entries W_r[i, k] of every rule r
     (so each mixed entry is one contiguous dot product), m = 3
     (position task, J = J_v on the p position joints) or m = 6 (pose task, J = [J_v; J_ω] on all n).
     With a limit margin > 0, R grows for joints nearing a limit (`_limit_weighting`).
     With guard ≠ 0 the step is shortened to the first-order optimum along itself,
     α = min(1, eᵀv/‖v‖²) with v = J Δθ, and replaced by the Jacobian-transpose
-    direction R⁻¹Jᵀe if it points away from e (eᵀv ≤ 0).  With refine ≠ 0, one residual sweep
-    λ̂ ← λ̂ + W̄ (e − G λ̂) first, as `posture_critic_step` does.
+    direction R⁻¹Jᵀe if it points away from e (eᵀv ≤ 0).  Before that, the residual sweeps
+    λ̂ ← λ̂ + W̄ (e − G λ̂), plain or steered (`_sweeps`), as `posture_critic_step` does.
     """
     code, e = admit(q, e, arm)
     if code != 0:
@@ -299,13 +299,13 @@ def critic_step(q, e, arm, params):
     n = jac.shape[1]
     zx, zy, zz = int(params[0, 0]), int(params[1, 0]), int(params[2, 0])
     n_rules = zx * zy * zz
-    scratch = np.empty(zx + zy + zz + n_rules + mm + 4 * m + n)
+    scratch = np.empty(zx + zy + zz + n_rules + mm + 5 * m + 2 * n)
     gx, gy, gz = scratch[:zx], scratch[zx:zx + zy], scratch[zx + zy:zx + zy + zz]
     mu = scratch[zx + zy + zz:zx + zy + zz + n_rules]
     mixed = scratch[zx + zy + zz + n_rules:zx + zy + zz + n_rules + mm]
     lam = scratch[zx + zy + zz + n_rules + mm:zx + zy + zz + n_rules + mm + m]
-    sweep = scratch[zx + zy + zz + n_rules + mm + m:zx + zy + zz + n_rules + mm + 4 * m]
-    dq = scratch[zx + zy + zz + n_rules + mm + 4 * m:]
+    sweep = scratch[zx + zy + zz + n_rules + mm + m:zx + zy + zz + n_rules + mm + 5 * m + n]
+    dq = scratch[zx + zy + zz + n_rules + mm + 5 * m + n:]
     total = (_axis_memberships(T[0, 3], params[0], gx) * _axis_memberships(T[1, 3], params[1], gy)
              * _axis_memberships(T[2, 3], params[2], gz))
     for a in range(zx):  # μ̄ = gx gy gz / (Σgx Σgy Σgz): normalised once
@@ -324,34 +324,79 @@ def critic_step(q, e, arm, params):
         for k in range(m):
             acc += mixed[m * i + k] * e[k]
         lam[i] = acc
-    if params[3, 3 + n] != 0.0:  # base-frame consequents: the sweep without a turn
-        _residual_sweep(mixed, 1.0, 0.0, e, jac, r_inv, lam, sweep)
-    return _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, params[3, 1], params[3, 0] != 0.0, dq)
+    steered = params[3, 4 + n] != 0.0  # base-frame consequents: the sweeps without a turn
+    r_inv = _sweeps(mixed, 1.0, 0.0, e, jac, r_inv, lam, q, arm, params[3, 1], int(params[3, 3 + n]), steered, sweep)
+    return _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, params[3, 1], params[3, 0] != 0.0, steered, dq)
 
 
 @numba.njit(**_EXACT)
-def _residual_sweep(mixed, c1, s1, e, jac, r_inv, lam, scratch):
-    """λ̂ ← λ̂ + R_z W̄ R_zᵀ (e − G λ̂), G = J R⁻¹ Jᵀ: the critic applied to the error its own step leaves
-    by the plant model e(k+1) = e − J Δθ (a one-step error I − G W̄ = ε becomes ε²).  scratch ≥ 3m."""
+def _sweeps(mixed, c1, s1, e, jac, r_inv, lam, q, arm, margin, sweeps, steered, scratch):
+    """`sweeps` residual sweeps on λ̂ in place, each the critic applied to the error its own step leaves by
+    the plant model e(k+1) = e − J R⁻¹ Jᵀ λ̂; returns the R⁻¹ (n,) the step is to take.
+
+    Plain (the PowerCube's shipped critics): λ̂ ← λ̂ + R_z W̄ R_zᵀ (e − G λ̂), G = J R⁻¹ Jᵀ (a one-step
+    error I − G W̄ = ε becomes ε^(sweeps + 1)); R⁻¹ as given.
+    Steered: R first grows for the joints that R⁻¹Jᵀλ̂ drives toward a limit (`_limit_factor`, step-relative),
+    and every sweep models the plant with that R, so the other joints take up what a braked joint
+    cannot do; each sweep moves along its correction c = R_z W̄ R_zᵀ (e − G λ̂) by the minimal-residual
+    length α = rᵀv/‖v‖², v = G c, r = e − G λ̂ (none if rᵀv ≤ 0), so that a sweep never leaves a larger
+    modelled error, even where the rules' W̄ is far from G⁻¹.  Returns the grown R⁻¹ (in scratch).
+    scratch ≥ 4m + n."""
     m, n = jac.shape
     residual, rotated, correction = scratch[:m], scratch[m:2 * m], scratch[2 * m:3 * m]
-    for r in range(m):
-        residual[r] = e[r]
+    if not steered:
+        for _ in range(sweeps):
+            for r in range(m):
+                residual[r] = e[r]
+            _subtract_gram(jac, r_inv, lam, residual)
+            _shoulder_costate(mixed, c1, s1, residual, rotated, correction)
+            for r in range(m):
+                lam[r] += correction[r]
+        return r_inv
+    modelled, braked = scratch[3 * m:4 * m], scratch[4 * m:4 * m + n]
+    joints = int(arm[0])
     for i in range(n):
         acc = 0.0
         for k in range(m):
             acc += jac[k, i] * lam[k]
-        acc *= r_inv[i]
+        braked[i] = r_inv[i] * _limit_factor(q[i], r_inv[i] * acc, arm[3 + i], arm[3 + joints + i], margin, True)
+    for _ in range(sweeps):
         for r in range(m):
-            residual[r] -= jac[r, i] * acc
-    _shoulder_costate(mixed, c1, s1, residual, rotated, correction)
-    for r in range(m):
-        lam[r] += correction[r]
+            residual[r] = e[r]
+            modelled[r] = 0.0
+        _subtract_gram(jac, braked, lam, residual)
+        _shoulder_costate(mixed, c1, s1, residual, rotated, correction)
+        _subtract_gram(jac, braked, correction, modelled)  # −G c
+        rv = 0.0
+        vv = 0.0
+        for r in range(m):
+            rv -= residual[r] * modelled[r]
+            vv += modelled[r] * modelled[r]
+        if not rv > 0.0:
+            break
+        alpha = rv / vv
+        for r in range(m):
+            lam[r] += alpha * correction[r]
+    return braked
 
 
 @numba.njit(**_EXACT)
-def _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, margin, guard, dq):
-    """Δθ = R⁻¹ Jᵀ λ̂ into dq, then the limit-aware R, the guard and the shared tail (`_finish`)."""
+def _subtract_gram(jac, r_inv, x, out):
+    """out ← out − J R⁻¹ Jᵀ x, joint by joint."""
+    m, n = jac.shape
+    for i in range(n):
+        acc = 0.0
+        for k in range(m):
+            acc += jac[k, i] * x[k]
+        acc *= r_inv[i]
+        for r in range(m):
+            out[r] -= jac[r, i] * acc
+
+
+@numba.njit(**_EXACT)
+def _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, margin, guard, steered, dq):
+    """Δθ = R⁻¹ Jᵀ λ̂ into dq, then the limit-aware R (step-relative if `steered`), the guard and the shared
+    tail (`_finish`)."""
     m, n = jac.shape
     for i in range(n):
         acc = 0.0
@@ -359,11 +404,11 @@ def _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, margin, guard, dq):
             acc += jac[k, i] * lam[k]
         dq[i] = r_inv[i] * acc
     if margin > 0.0:
-        _limit_weighting(q, dq, arm, margin)
+        _limit_weighting(q, dq, arm, margin, steered)
     if guard:
         _guard(dq, jac, e, r_inv)
         if margin > 0.0:  # the guard may have fallen back to Jᵀe
-            _limit_weighting(q, dq, arm, margin)
+            _limit_weighting(q, dq, arm, margin, steered)
     return _finish(q, dq, T, J, position, e, arm)
 
 
@@ -372,11 +417,11 @@ def posture_critic_step(q, e, arm, head, weights):
     """Δθ = R⁻¹ Jᵀ λ̂ with posture premises (`vservo.resolution.critic.PostureGrid`); no inverse.
 
     λ̂ = R_z(θ1) W̄ R_z(θ1)ᵀ e,  W̄ = Σ_r μ̄_r W_r over the 2^D firing rules (`firing_rules`).
-    With `refine`, one residual sweep: λ̂ ← λ̂ + R_z W̄ R_zᵀ (e − G λ̂), G = J R⁻¹ Jᵀ — the critic applied
-    to the error its own step leaves by the plant model e(k+1) = e − J Δθ (a two-step look-ahead,
-    still products only: if the one-step error is I − G W̄ = ε, it becomes ε²).
+    Then the residual sweeps: λ̂ ← λ̂ + R_z W̄ R_zᵀ (e − G λ̂), G = J R⁻¹ Jᵀ — the critic applied
+    to the error its own step leaves by the plant model e(k+1) = e − J Δθ (a look-ahead, still products
+    only: if the one-step error is I − G W̄ = ε, one sweep makes it ε²), plain or steered (`_sweeps`).
     `head` rows 0..D−1: [Z_j, joint_j, stride_j, t_0 … t_{Z−1}]; row D: [guard, limit margin, m, D,
-    refine, 1/r_1, …, 1/r_n]; `weights` (n_rules, m·m) row r = W_r row-major.  Then as
+    sweeps, steered, 1/r_1, …, 1/r_n]; `weights` (n_rules, m·m) row r = W_r row-major.  Then as
     `critic_step`: limit-aware R, guard, shared tail.
     """
     code, e = admit(q, e, arm)
@@ -388,12 +433,12 @@ def posture_critic_step(q, e, arm, head, weights):
     jac = _task_jacobian(J, arm, m)
     n = jac.shape[1]
     firing = 1 << d
-    scratch = np.empty(m * m + 5 * m + n + firing)
+    scratch = np.empty(m * m + 6 * m + 2 * n + firing)
     mixed = scratch[:m * m]
     rotated, lam = scratch[m * m:m * m + m], scratch[m * m + m:m * m + 2 * m]
-    sweep = scratch[m * m + 2 * m:m * m + 5 * m]
-    dq = scratch[m * m + 5 * m:m * m + 5 * m + n]
-    weights_of = scratch[m * m + 5 * m + n:]
+    sweep = scratch[m * m + 2 * m:m * m + 6 * m + n]
+    dq = scratch[m * m + 6 * m + n:m * m + 6 * m + 2 * n]
+    weights_of = scratch[m * m + 6 * m + 2 * n:]
     rules = np.empty(firing, np.int64)
     firing_rules(q, head, d, rules, weights_of)
     mixed[:] = 0.0
@@ -401,11 +446,10 @@ def posture_critic_step(q, e, arm, head, weights):
         if weights_of[k] != 0.0:
             _accumulate(mixed, weights[rules[k]], weights_of[k])
     c1, s1 = math.cos(q[0]), math.sin(q[0])
-    r_inv = head[last, 5:5 + n]
+    margin, steered = head[last, 1], head[last, 5] != 0.0
     _shoulder_costate(mixed, c1, s1, e, rotated, lam)
-    if head[last, 4] != 0.0:
-        _residual_sweep(mixed, c1, s1, e, jac, r_inv, lam, sweep)
-    return _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, head[last, 1], head[last, 0] != 0.0, dq)
+    r_inv = _sweeps(mixed, c1, s1, e, jac, head[last, 6:6 + n], lam, q, arm, margin, int(head[last, 4]), steered, sweep)
+    return _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, margin, head[last, 0] != 0.0, steered, dq)
 
 
 @numba.njit(**_EXACT)
@@ -496,21 +540,31 @@ def _axis_memberships(x, row, out):
 
 
 @numba.njit(**_EXACT)
-def _limit_weighting(q, dq, arm, margin):
-    """Joint-limit-aware R, in place: r_i ← r_i · max(1, (margin + |Δθ_i|) / d_i) for a
-    joint moving toward a limit d_i away, so that |Δθ_i| < d_i always: no joint is
-    asked to cover more than its remaining range (one at its limit stays there)."""
+def _limit_weighting(q, dq, arm, margin, steered=False):
+    """Joint-limit-aware R, in place: r_i ← r_i / f_i, Δθ_i ← f_i Δθ_i with f_i = `_limit_factor`, so
+    that |Δθ_i| < d_i always: no joint is asked to cover more than its remaining range d_i toward the
+    limit it moves to (one at its limit stays there)."""
     n = int(arm[0])
     for i in range(dq.shape[0]):
-        if dq[i] > 0.0:
-            d = arm[3 + n + i] - q[i]
-        else:
-            d = q[i] - arm[3 + i]
-        reach = margin + abs(dq[i])
-        if d <= 0.0:
+        f = _limit_factor(q[i], dq[i], arm[3 + i], arm[3 + n + i], margin, steered)
+        if f == 0.0:
             dq[i] = 0.0
-        elif d < reach:
-            dq[i] *= d / reach
+        elif f != 1.0:
+            dq[i] *= f
+
+
+@numba.njit(**_EXACT)
+def _limit_factor(q, dq, lower, upper, margin, steered):
+    """The limit-aware R's factor on a joint's step dq from q: min(1, d/reach), d the range left toward the
+    limit dq moves to (0 at or past it), reach = |dq| + margin, or with `steered` |dq| + min(margin, |dq|):
+    a short step is then braked only when it would cover more than half the range left, so a joint
+    near its limit still makes the last millimetres (plain: within the margin every step is braked by
+    d/(margin + |dq|), however short)."""
+    d = upper - q if dq > 0.0 else q - lower
+    if d <= 0.0:
+        return 0.0
+    reach = abs(dq) + (min(margin, abs(dq)) if steered else margin)
+    return d / reach if d < reach else 1.0
 
 
 @numba.njit(**_EXACT)

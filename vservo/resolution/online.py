@@ -6,7 +6,7 @@ stiffness correction of `vservo.resolution.snac`):
 
     λ_a = W̄(q) e,   λ_d = Q e′ + W̄(q′) e′,   λ_t = λ_a + (I + (Q + W̄) G)⁻¹ (λ_d − λ_a),   G = J R⁻¹ Jᵀ,
 
-(λ_a the costate the step followed: with the resolver's residual sweep, λ_a + W̄(e − Gλ_a)), and the
+(λ_a the costate the step followed: after each of the resolver's plain residual sweeps, λ_a + W̄(e − Gλ_a)), and the
 firing rules move by a normalised least-mean-squares step on the shoulder-frame consequents
 (λ_s = Σ_i μ̄_i W_i e_s) toward the correction λ_t − λ_a:
 
@@ -36,6 +36,9 @@ class OnlineCritic:
         critic = resolver.critic
         if critic.grid.premises != "posture":
             raise ValueError("online SNAC: needs a posture critic (the paper's critic fires every rule)")
+        if resolver.step != "plain":
+            raise ValueError(f"online SNAC: learns from a plain critic step (its costate is W̄e and its sweeps); this "
+                             f"resolver's step is {resolver.step!r}: make the CriticResolver with step='plain'")
         for name, value, high in (("learning_rate", learning_rate, 1.0), ("max_change", max_change, 1.0),
                                   ("trust", trust, 10.0), ("max_error", max_error, 10.0)):
             if not (np.isfinite(value) and 0 < value <= high):
@@ -65,7 +68,7 @@ class OnlineCritic:
         mixed = critic.base_weights(q[None], active)  # W̄ in the base frame (1, m, m)
         lam_a = np.einsum("nij,nj->ni", mixed, e[None])[0]
         gram = (jac / critic.r) @ jac.T
-        if self.resolver.refine:  # the costate the step followed: with the residual sweep
+        for _ in range(self.resolver.refine):  # the costate the step followed: with the residual sweeps
             lam_a = lam_a + np.einsum("nij,nj->ni", mixed, (e - gram @ lam_a)[None])[0]
         n = jac.shape[1]
         step = jac.T @ lam_a / critic.r

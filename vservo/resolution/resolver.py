@@ -52,6 +52,17 @@ DEFAULT_POSE_CRITIC = CRITIC_DIR / "pose_critic.npz"
 #: The paper-premise pose critic (eq. (10) at home, every rule alike), for fidelity runs.
 PAPER_POSE_CRITIC = CRITIC_DIR / "paper_pose_critic.npz"
 DEFAULT_MAX_STEP = 0.5
+#: How a critic forms its step from λ̂ = W̄ e (`vservo.resolution.kernels._sweeps`), as its file names it
+#: (settings "step", written by `vservo train`; a file that names none is "plain"):
+#: - plain: one residual sweep for a posture critic (none for the paper's), then the limit-aware R — the
+#:   PowerCube's shipped critics;
+#: - steered: the limit-aware R (step-relative) first, then `STEERED_SWEEPS` minimal-residual sweeps on the plant
+#:   with that R, so the other joints take up what a joint near its limit cannot do.
+CRITIC_STEPS = ("plain", "steered")
+#: Residual sweeps of the steered step (measured on the Panda's position critic, 1 000 pairs per family: 96.8 %
+#: of random-posture pairs within 0.5 mm with 1 sweep, 96.9 % with 2, 97.2 % with 3, 97.1 % with 5).
+STEERED_SWEEPS = 3
+MAX_SWEEPS = 10
 MAX_STEP_CAP = np.pi  # rad: the largest per-step joint cap accepted
 
 
@@ -128,15 +139,17 @@ class CriticResolver(Resolver):
     0 turns it off) makes R grow as r·(margin + |Δθ_i|)/d_i for a joint moving
     toward a limit d_i away, so the critic never asks a joint for more than its
     remaining range and steers the others instead of running into the clamp.
-    `refine` (default: on for a posture critic, off for the paper's) adds one residual sweep of the
-    critic on the error its own step leaves by the plant model (`vservo.resolution.kernels._residual_sweep`).
+    `step` ("plain" or "steered", `CRITIC_STEPS`; default: what the critic's file names, else plain) says how
+    the step is formed from λ̂; `refine` (default: `STEERED_SWEEPS` for a steered step, else one for a posture
+    critic and none for the paper's) counts the residual sweeps of the critic on the error its own step
+    leaves by the plant model (`vservo.resolution.kernels._sweeps`).
     The critic must fit the arm (`check_critic_fits`).
     """
 
     name = "critic"
 
     def __init__(self, critic: FuzzyCritic, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP,
-                 guard: bool = True, limit_margin: float = 0.1, refine: bool | None = None):
+                 guard: bool = True, limit_margin: float = 0.1, refine: int | None = None, step: str | None = None):
         self._kernel = kernels.posture_critic_step if critic.grid.premises == "posture" else kernels.critic_step
         self._kernels = (self._kernel,)
         super().__init__(arm, max_step)
@@ -144,8 +157,16 @@ class CriticResolver(Resolver):
             raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
         check_critic_fits(critic, self.arm)
         self.critic = critic
-        self.refine = critic.grid.premises == "posture" if refine is None else bool(refine)
-        self._params = critic.kernel_params(guard, limit_margin, self.refine)
+        self.step = critic_step(critic) if step is None else step
+        if self.step not in CRITIC_STEPS:
+            raise ValueError(f"critic: step {self.step!r}: choose one of {', '.join(CRITIC_STEPS)}")
+        steered = self.step == "steered"
+        if refine is None:
+            refine = STEERED_SWEEPS if steered else int(critic.grid.premises == "posture")
+        if not isinstance(refine, (bool, int, np.integer)) or not 0 <= refine <= MAX_SWEEPS:
+            raise ValueError(f"critic: refine must count 0 to {MAX_SWEEPS} residual sweeps (True: one), got {refine!r}")
+        self.refine = int(refine)
+        self._params = critic.kernel_params(guard, limit_margin, self.refine, steered)
         self.task_dim = critic.Q.shape[0]
         self._step_shapes = ((6,),) if self.task_dim == 6 else tuple(s for s in self._step_shapes if s != (6,))
 
@@ -254,6 +275,17 @@ def default_critic_path(arm: ArmModel, task: str = "position") -> Path:
                          f"{robot_argument(arm)}{' --task pose' if task == 'pose' else ''}` and pass it with "
                          f"--critic, or choose another resolver (pinv, dls, lqr)")
     return path
+
+
+def critic_step(critic: FuzzyCritic) -> str:
+    """The step the critic's file names (settings "step", `CRITIC_STEPS`): "plain" when it names none."""
+    return str(critic.settings.get("step", "plain"))
+
+
+def default_step(arm: ArmModel) -> str:
+    """The step `vservo train` records for a critic of `arm`: plain for the PowerCube (its shipped critics and
+    figures), steered for any other arm."""
+    return "plain" if is_paper_arm(arm) else "steered"
 
 
 def check_critic_fits(critic: FuzzyCritic, arm: ArmModel) -> None:

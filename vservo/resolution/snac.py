@@ -37,15 +37,15 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy import sparse
 
 from rigmodel.arm import ArmModel
 from rigmodel.kinematics import rotation_exp, rotation_log
 from vservo.resolution.arms import as_arm
 from vservo.resolution.critic import FuzzyCritic, shoulder_rotations
+from vservo.resolution.kernels import position_chain
 from vservo.resolution.postures import TRAINING_FAMILIES, sample_postures, uniform_in_box
 from vservo.resolution.snac_kernels import posture_transitions
-from vservo.resolution.sparse_fit import fuzzy_regressor, ridge_step
+from vservo.resolution.sparse_fit import FuzzyRows, ridge_cg
 
 MAX_POINTS = 10_000_000          # operating points: 20× the paper's 500 000
 MAX_STEPS = 1_000                # steps from each point
@@ -401,9 +401,11 @@ def _compiled_transitions(critic, plant, state, steps, picks):
            np.zeros(rows, bool))
     cost = np.zeros(n)
     goal_rot = rot[0] if rot else np.zeros((n, 3, 3))
-    lim = plant.arm.limits
+    lim, chain = plant.arm.limits, plant.arm.chain
+    if m == 3:  # the position task: the chain of the position joints, the rest folded in (they do not move the tip)
+        chain = position_chain(chain, len(critic.r))
     posture_transitions(np.ascontiguousarray(q), np.ascontiguousarray(goal), np.ascontiguousarray(goal_rot), steps,
-                        slots, plant.arm.chain, lim.lower, lim.upper, plant.max_step, head, weights, critic.Q,
+                        slots, chain, lim.lower, lim.upper, plant.max_step, head, weights, critic.Q,
                         1.0 / critic.r, *out, cost)
     ok = out[4]
     return tuple(part[ok] for part in out[:4]), float(cost.sum())
@@ -445,13 +447,6 @@ def _numpy_transitions(critic, plant, state, steps, picks):
     return tuple(np.concatenate(part) for part in zip(*picked)), cost
 
 
-def regressor(critic, samples) -> sparse.csr_matrix:
-    """φ of one batch's samples (`vservo.resolution.sparse_fit.fuzzy_regressor`): row n holds μ̄_n,k ẽ_n,c at
-    column rule_k·m + c."""
-    idx, mu, e, _ = samples
-    return fuzzy_regressor(idx, mu, e, critic.grid.n_rules)
-
-
 def _safe_update(critic, plant, config, batches, validation, baseline=None) -> tuple[float, float | None]:
     """W ← W + η δ with δ the least-squares step (`fit_step`); returns the η taken and the validation
     cost of the weights it leaves (None without a validation set).
@@ -486,14 +481,13 @@ def _safe_update(critic, plant, config, batches, validation, baseline=None) -> t
 
 def fit_step(critic, batches, ridge: float, iterations: int = FIT_ITERATIONS) -> np.ndarray:
     """δ = W_LS − W (n_rules, m, m), W_LS the ridge-regularised joint least-squares fit over the samples
-    of every batch (stacked in batch order): δ minimises ‖φ δ − (λ̃ − φ X_old)‖² + ρ‖δ‖²
-    (`vservo.resolution.sparse_fit.ridge_step`).  For a posture critic a rule only meets the rules of
-    neighbouring cells, so φ is sparse (the paper's grid fires every rule: φ is dense, stored sparse);
-    φᵀφ is never formed."""
-    n_rules, m = critic.grid.n_rules, critic.Q.shape[0]
-    phi = sparse.vstack([regressor(critic, b) for b in batches], format="csr")
-    target = np.concatenate([b[3] for b in batches])
-    # λ = Xᵀ φ with X[(rule, k), i] = W_rule[i, k].
-    x_old = critic.weights.transpose(0, 2, 1).reshape(n_rules * m, m)
-    delta = ridge_step(phi, target - phi @ x_old, ridge, iterations)
-    return delta.reshape(n_rules, m, m).transpose(0, 2, 1)
+    of every batch (stacked in batch order): δ minimises ‖φ δ − (λ̃ − φ X_old)‖² + ρ‖δ‖² with
+    X[rule, k, i] = W_rule[i, k] and sample n's row φ_n = μ̄_nᵀ ⊗ ẽ_nᵀ (`vservo.resolution.sparse_fit.ridge_cg`
+    on `FuzzyRows`: φ is kept as its factors, the samples' firing rules, weights and errors, and φᵀφ is
+    never formed).  For a posture critic a rule only meets the rules of neighbouring cells (2^D fire at a
+    sample); the paper's grid fires every rule."""
+    idx, mu, e, target = (np.concatenate([b[i] for b in batches]) for i in range(4))
+    rows = FuzzyRows(idx, mu, e, critic.grid.n_rules)
+    x_old = critic.weights.transpose(0, 2, 1)
+    rhs = rows.transpose_times(target) - rows.normal(x_old)
+    return ridge_cg(rows.normal, rows.diagonal(), rhs, ridge, iterations).transpose(0, 2, 1)

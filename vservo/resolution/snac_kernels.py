@@ -66,22 +66,50 @@ def _observe(q, chain, goal_x, goal_R, m, T, J, e, R):
 
 
 @numba.njit(**_SERIAL)
-def _base_weights(q, head, d, weights, m, rules, mu, out):
-    """W̄ = R_z(θ1) (Σ_k μ̄_k W_k) R_z(θ1)ᵀ (m×m, base frame) at posture q into out."""
+def _shoulder_weights(q, head, d, weights, m, rules, mu, out):
+    """W̄_s = Σ_k μ̄_k W_k (m×m, in the consequents' shoulder frame) at posture q into out; rules, mu ← the
+    firing rules and their weights."""
     firing_rules(q, head, d, rules, mu)
-    mixed = np.zeros((m, m))
+    for i in range(m):
+        for c in range(m):
+            out[i, c] = 0.0
     for k in range(rules.shape[0]):
         if mu[k] != 0.0:
             row = weights[rules[k]]
             for i in range(m):
                 for c in range(m):
-                    mixed[i, c] += mu[k] * row[m * i + c]
-    c1, s1 = math.cos(q[0]), math.sin(q[0])
-    rot, half = np.zeros((m, m)), np.empty((m, m))
-    for b in range(0, m, 3):
-        rot[b, b], rot[b, b + 1], rot[b + 1, b], rot[b + 1, b + 1], rot[b + 2, b + 2] = c1, -s1, s1, c1, 1.0
-    _mul(rot, mixed, half)
-    _mul(half, rot, out, True)
+                    out[i, c] += mu[k] * row[m * i + c]
+
+
+@numba.njit(**_SERIAL)
+def _turn(c1, s1, v, out, sign):
+    """out ← R_z(θ1) v (sign 1) or R_z(θ1)ᵀ v (sign −1) on each 3-block of v; c1, s1 = cos θ1, sin θ1."""
+    for b in range(0, v.shape[0], 3):
+        x, y = v[b], v[b + 1]
+        out[b] = c1 * x - sign * s1 * y
+        out[b + 1] = c1 * y + sign * s1 * x
+        out[b + 2] = v[b + 2]
+
+
+@numba.njit(**_SERIAL)
+def _costate(W, c1, s1, e, scratch, out):
+    """out ← R_z(θ1) W̄_s R_z(θ1)ᵀ e, the base-frame costate of e (scratch: m entries)."""
+    _turn(c1, s1, e, out, -1.0)
+    _matvec(W, out, scratch)
+    _turn(c1, s1, scratch, out, 1.0)
+
+
+@numba.njit(**_SERIAL)
+def _base_matrix(W, c1, s1, out):
+    """out ← R_z(θ1) W̄_s R_z(θ1)ᵀ (m×m): row i of W̄_s R_zᵀ is R_z W̄_s[i]; then R_z turns every column."""
+    m = W.shape[0]
+    for i in range(m):
+        _turn(c1, s1, W[i], out[i], 1.0)
+    for c in range(m):
+        for b in range(0, m, 3):
+            x, y = out[b, c], out[b + 1, c]
+            out[b, c] = c1 * x - s1 * y
+            out[b + 1, c] = c1 * y + s1 * x
 
 
 @numba.njit(**_SERIAL)
@@ -107,10 +135,9 @@ def _matvec(A, x, out, transpose=False):
 
 
 @numba.njit(**_SERIAL)
-def _solve_small(A, b):
-    """x with A x = b for a small dense A (Gaussian elimination, partial pivoting; training only)."""
-    n = b.shape[0]
-    A, x = A.copy(), b.copy()
+def _solve_small(A, x):
+    """x ← A⁻¹ x for a small dense A (Gaussian elimination, partial pivoting; A is overwritten; training only)."""
+    n = x.shape[0]
     for col in range(n):
         pivot = col
         for r in range(col + 1, n):
@@ -130,7 +157,6 @@ def _solve_small(A, b):
         for c in range(r + 1, n):
             acc -= A[r, c] * x[c]
         x[r] = acc / A[r, r]
-    return x
 
 
 @numba.njit(**_FLAGS)
@@ -139,41 +165,47 @@ def posture_transitions(q0, goal_x, goal_R, steps, slots, chain, lower, upper, m
     """Run `steps` steps from each start q0[i] toward its goal; write the picked transitions.
 
     slots[k, i] ≥ 0 is the output row of point i's transition at step k (−1: not picked); a row
-    whose ‖e‖ ≤ 1e-12 is left out (out_ok false).  `chain` is the arm model's (`ArmModel.chain`, n joints);
-    the joints u drives are the Jacobian's first len(r_inv) columns (the p position joints for the
-    position task, all n for the pose task); the step is scaled to
+    whose ‖e‖ ≤ 1e-12 is left out (out_ok false).  `chain` is the arm model's (`ArmModel.chain`, all n
+    joints) for the pose task, its position chain (`vservo.resolution.kernels.position_chain`) for the
+    position task; the joints u drives are the Jacobian's first len(r_inv) columns (the p position joints
+    for the position task, all n for the pose task); the step is scaled to
     max|u_i| ≤ max_step and θ + u clamped to [lower, upper] (as `vservo.resolution.snac.ArmPlant.apply`).
     Outputs in the shoulder frame: ẽ = R_z(θ1)ᵀ e/‖e‖, λ̃ = R_z(θ1)ᵀ λ_t/‖e‖; out_cost[i] the run's
-    cost Σ_k e(k)ᵀQe(k) + ΔθᵀRΔθ over the joint steps the clamp left free.
+    cost Σ_k e(k)ᵀQe(k) + ΔθᵀRΔθ over the joint steps the clamp left free.  W̄ stays in the shoulder
+    frame: λ_a = R_z W̄_s R_zᵀ e is two turns of a vector; the base-frame matrix is formed only for the
+    picked transitions' stiffness.  Nothing is allocated per step.
     """
     m, n = Q.shape[0], r_inv.shape[0]
     dims = head.shape[0] - 1
     firing = 1 << dims
+    joints = chain.shape[0] - 1
     for i in numba.prange(q0.shape[0]):
-        q = q0[i].copy()
-        T, J = np.empty((4, 4)), np.empty((6, q0.shape[1]))
-        T1, J1 = np.empty((4, 4)), np.empty((6, q0.shape[1]))
+        q, q1 = q0[i, :joints].copy(), np.empty(joints)
+        T, J = np.empty((4, 4)), np.empty((6, joints))
+        T1, J1 = np.empty((4, 4)), np.empty((6, joints))
         Rw = np.empty((3, 3))
         e, e1 = np.empty(m), np.empty(m)
-        W, W1 = np.empty((m, m)), np.empty((m, m))
+        W, W1, Wb = np.empty((m, m)), np.empty((m, m)), np.empty((m, m))
         rules, mu = np.empty(firing, np.int64), np.empty(firing)
         rules1, mu1 = np.empty(firing, np.int64), np.empty(firing)
-        _observe(q, chain, goal_x[i], goal_R[i], m, T, J, e, Rw)
-        _base_weights(q, head, dims, weights, m, rules, mu, W)
-        cost = 0.0
-        lam_a, lam_d, u, free = np.empty(m), np.empty(m), np.empty(n), np.empty(n)
+        lam_a, lam_d, lam_t, turned, u = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(n)
+        free = np.empty(n)
         gram, stiff, jr = np.empty((m, m)), np.empty((m, m)), np.empty((m, n))
+        _observe(q, chain, goal_x[i], goal_R[i], m, T, J, e, Rw)
+        _shoulder_weights(q, head, dims, weights, m, rules, mu, W)
+        c1, s1 = math.cos(q[0]), math.sin(q[0])
+        cost = 0.0
         for k in range(steps):
             jac = J[:m, :n]
-            _matvec(W, e, lam_a)
+            _costate(W, c1, s1, e, turned, lam_a)
             _matvec(jac, lam_a, u, True)
-            for j in range(n):
-                u[j] *= r_inv[j]
             peak = 0.0
             for j in range(n):
+                u[j] *= r_inv[j]
                 peak = max(peak, abs(u[j]))
             scale = min(1.0, max_step / max(peak, 1e-300))
-            q1 = q.copy()
+            for j in range(joints):
+                q1[j] = q[j]
             for j in range(n):  # free[j]: the scale a joint moves by (0 where the clamp holds it)
                 q1[j] = min(max(q[j] + u[j] * scale, lower[j]), upper[j])
                 free[j] = scale if q1[j] == q[j] + u[j] * scale else 0.0
@@ -183,38 +215,39 @@ def posture_transitions(q0, goal_x, goal_R, steps, slots, chain, lower, upper, m
             for j in range(n):
                 cost += (u[j] * free[j]) ** 2 / r_inv[j]
             _observe(q1, chain, goal_x[i], goal_R[i], m, T1, J1, e1, Rw)
-            _base_weights(q1, head, dims, weights, m, rules1, mu1, W1)
+            _shoulder_weights(q1, head, dims, weights, m, rules1, mu1, W1)
+            c1n, s1n = math.cos(q1[0]), math.sin(q1[0])
             row = slots[k, i]
             if row >= 0:
                 norm = math.sqrt(np.sum(e * e))
                 out_ok[row] = norm > 1e-12
                 if norm > 1e-12:
-                    for r in range(m):  # λ_d = (Q + W̄(k+1)) e(k+1)
+                    _costate(W1, c1n, s1n, e1, turned, lam_d)   # λ_d − λ_a = Q e(k+1) + W̄(k+1) e(k+1) − λ_a
+                    for r in range(m):
                         acc = 0.0
                         for c in range(m):
-                            acc += (Q[r, c] + W1[r, c]) * e1[c]
-                        lam_d[r] = acc - lam_a[r]
+                            acc += Q[r, c] * e1[c]
+                        lam_d[r] += acc - lam_a[r]
                         for j in range(n):
                             jr[r, j] = jac[r, j] * r_inv[j] * free[j]
                     _mul(jr, jac, gram, True)
+                    _base_matrix(W, c1, s1, Wb)
                     for r in range(m):
                         for c in range(m):
                             acc = 1.0 if r == c else 0.0
                             for k2 in range(m):
-                                acc += (Q[r, k2] + W[r, k2]) * gram[k2, c]
+                                acc += (Q[r, k2] + Wb[r, k2]) * gram[k2, c]
                             stiff[r, c] = acc
-                    lam_t = lam_a + _solve_small(stiff, lam_d)
-                    c1, s1 = math.cos(q[0]), math.sin(q[0])
-                    for b in range(0, m, 3):
-                        out_e[row, b] = (c1 * e[b] + s1 * e[b + 1]) / norm
-                        out_e[row, b + 1] = (c1 * e[b + 1] - s1 * e[b]) / norm
-                        out_e[row, b + 2] = e[b + 2] / norm
-                        out_lam[row, b] = (c1 * lam_t[b] + s1 * lam_t[b + 1]) / norm
-                        out_lam[row, b + 1] = (c1 * lam_t[b + 1] - s1 * lam_t[b]) / norm
-                        out_lam[row, b + 2] = lam_t[b + 2] / norm
+                    _solve_small(stiff, lam_d)
+                    for r in range(m):
+                        lam_t[r] = (lam_a[r] + lam_d[r]) / norm
+                        turned[r] = e[r] / norm
+                    _turn(c1, s1, turned, out_e[row], -1.0)
+                    _turn(c1, s1, lam_t, out_lam[row], -1.0)
                     out_rules[row] = rules
                     out_mu[row] = mu
-            q = q1
+            q, q1 = q1, q
+            c1, s1 = c1n, s1n
             T, T1, J, J1, e, e1, W, W1 = T1, T, J1, J, e1, e, W1, W
             rules, rules1, mu, mu1 = rules1, rules, mu1, mu
         out_cost[i] = cost
