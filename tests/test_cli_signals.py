@@ -158,6 +158,7 @@ def test_a_stop_while_the_output_is_written_leaves_no_partial_file(capsys, tmp_p
         Path(path).write_bytes(b"PK half an archive")
         raise cli.Stopped(signal.SIGTERM)
     monkeypatch.setattr("vservo.resolution.critic.FuzzyCritic.save", stopped_while_saving)
+    monkeypatch.setattr("vservo.resolution.snac.uncompiled_kernels", lambda: [])  # a fresh cache adds its notice
     status = main(["train", "--out", str(out), "--points", "200", "--steps", "2", "--zones", "2", "--premises",
                    "position", "--validation", "0"])
     err = capsys.readouterr().err.strip().splitlines()
