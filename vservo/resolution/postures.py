@@ -61,17 +61,23 @@ def reach_from(arm: ArmModel | None, goals: np.ndarray, q_start=None, iterations
                max_step: float = 0.2, tol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
     """Batched damped-least-squares reach of tip positions goals (N, 3) on the p position joints from q_start
     (default the arm's home; `damped_step`, clamped to the limits): postures (N, n) and a mask of those
-    within tol.  Set-up only, not a control path."""
+    within tol.  A posture within `SETTLED`·tol stops iterating (`_iterate`).  Set-up only, not a control
+    path."""
     arm = as_arm(arm)
     goals = np.atleast_2d(goals)
     q = np.tile(np.asarray(arm.home if q_start is None else q_start, float), (len(goals), 1))
     p = len(arm.position_joints)
     lo, hi = arm.limits.lower[:p], arm.limits.upper[:p]
-    for _ in range(iterations):
+
+    def error(q, rows):
         x, jac = arm.position_jacobian_batch(q)
-        q[:, :p] = np.clip(q[:, :p] + damped_step(jac, goals - x, damping, max_step), lo, hi)
-    x, _ = arm.position_jacobian_batch(q)
-    return q, np.linalg.norm(goals - x, axis=1) < tol
+        return goals[rows] - x, jac
+
+    def step(q, e, jac):
+        q = q.copy()
+        q[:, :p] = np.clip(q[:, :p] + damped_step(jac, e, damping, max_step), lo, hi)
+        return q
+    return _iterate(q, error, step, iterations, tol)
 
 
 def reach_pose_from(arm: ArmModel | None, T_goals: np.ndarray, q_start=None, iterations: int = 100,
@@ -79,19 +85,39 @@ def reach_pose_from(arm: ArmModel | None, T_goals: np.ndarray, q_start=None, ite
     """Batched damped-least-squares reach of tip poses T_goals (N, 4, 4) on all n joints from q_start
     (default home), with e = [p_d − p; log(R_d Rᵀ)] and the 6×n Jacobian (`damped_step`, clamped to the
     limits), as `ArmModel.inverse_kinematics` does one at a time: postures (N, n) and a mask of those within
-    tol (m and rad).  Set-up only, not a control path."""
+    tol (m and rad).  A posture within `SETTLED`·tol stops iterating (`_iterate`).  Set-up only, not a
+    control path."""
     arm = as_arm(arm)
     q = np.tile(np.asarray(arm.home if q_start is None else q_start, float), (len(T_goals), 1))
     lo, hi = arm.limits.lower, arm.limits.upper
 
-    def error(q):
+    def error(q, rows):
         T, jac = arm.fk_jacobian_batch(q)
-        rot = rotation_log(T_goals[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2))
-        return np.concatenate([T_goals[:, :3, 3] - T[:, :3, 3], rot], axis=1), jac
+        goal = T_goals[rows]
+        rot = rotation_log(goal[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2))
+        return np.concatenate([goal[:, :3, 3] - T[:, :3, 3], rot], axis=1), jac
+    return _iterate(q, error, lambda q, e, jac: np.clip(q + damped_step(jac, e, damping, max_step), lo, hi),
+                    iterations, tol)
+
+
+#: A reach's posture whose error is within SETTLED·tol is done: the next damped step (nearly Gauss–Newton at
+#: δ = 1e-3) would change it by about that error, far below tol.
+SETTLED = 1e-3
+
+
+def _iterate(q: np.ndarray, error, step, iterations: int, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """q ← step(q, e, J) on the rows still moving, `iterations` times, e, J = error(q, rows): a row whose
+    max|e| falls within SETTLED·tol leaves the batch (the rest iterate on alone, the batch shrinking as the
+    reach converges); returns q and the mask of rows within tol at the end."""
+    rows = np.arange(len(q))
     for _ in range(iterations):
-        e, jac = error(q)
-        q = np.clip(q + damped_step(jac, e, damping, max_step), lo, hi)
-    return q, np.abs(error(q)[0]).max(axis=1) < tol
+        e, jac = error(q[rows], rows)
+        moving = np.abs(e).max(axis=1) > SETTLED * tol
+        rows, e, jac = rows[moving], e[moving], jac[moving]
+        if not len(rows):
+            break
+        q[rows] = step(q[rows], e, jac)
+    return q, np.abs(error(q, np.arange(len(q)))[0]).max(axis=1) < tol
 
 
 def envelope_box(arm: ArmModel | None, offset: float = ENVELOPE_OFFSET) -> tuple[np.ndarray, np.ndarray]:
