@@ -159,8 +159,9 @@ def test_evaluate_names_the_arm(capsys):
 
 
 def test_evaluate_refuses_the_powercube_critic_for_another_arm(capsys, no_work):
-    err = one_line_error(["evaluate", "--pairs", "1", "--robot", "panda"], capsys)
-    assert "--critic" in err and "panda" in err
+    from vservo.resolution.resolver import DEFAULT_CRITIC
+    err = one_line_error(["evaluate", "--pairs", "1", "--robot", "panda", "--critic", str(DEFAULT_CRITIC)], capsys)
+    assert "panda" in err and "powercube" in err
 
 
 def test_train_fits_a_critic_to_another_arm_and_records_it(tmp_path, capsys):

@@ -52,7 +52,7 @@ def test_save_load_round_trip(tmp_path):
     c.save(tmp_path / "c.npz")
     d = FuzzyCritic.load(tmp_path / "c.npz")
     np.testing.assert_array_equal(d.weights, c.weights)
-    assert d.grid.zones == (3, 4, 5) and d.settings == {"note": "x"}
+    assert d.grid.zones == (3, 4, 5) and d.settings == {"note": "x", "robot": "powercube"}  # files before per-arm ones
 
 
 def _write(path, **overrides):

@@ -148,17 +148,22 @@ def test_refusal_codes_on_any_arm(name):
         r.solve(np.zeros(arm.n + 1), e)
 
 
-def test_make_resolver_serves_any_arm_and_refuses_a_critic_it_has_not_got():
+def test_make_resolver_serves_any_arm_with_its_shipped_critics_and_refuses_a_critic_it_has_not_got(monkeypatch, tmp_path):
     for name in OTHERS:
         arm = ARMS[name]
         for method in ("pinv", "dls", "lqr"):
             r = make_resolver(method, arm=arm)
             assert r.arm is arm and r.solve(arm.home, np.zeros(6)).shape == (arm.n,)
+        for task, m in (("position", 3), ("pose", 6)):
+            r = make_resolver("critic", arm=arm, task=task)
+            assert r.critic.settings["robot"] == name and r.step == "steered" and r.task_dim == m
+    monkeypatch.setattr("vservo.resolution.resolver.CRITIC_DIR", tmp_path)  # an arm without shipped critics
+    for name in OTHERS:
         with pytest.raises(ValueError, match=f"no position critic is shipped for arm '{name}'.*vservo train "
                                              f"--robot {name}"):
-            make_resolver("critic", arm=arm)
+            make_resolver("critic", arm=ARMS[name])
         with pytest.raises(ValueError, match=f"no pose critic .*'{name}'.*--robot {name} --task pose"):
-            make_resolver("critic", arm=arm, task="pose")
+            make_resolver("critic", arm=ARMS[name], task="pose")
 
 
 def test_a_critic_must_fit_the_arm():
@@ -166,8 +171,12 @@ def test_a_critic_must_fit_the_arm():
     critic recording another robot: refused."""
     xarm = ARMS["xarm6"]
     for task in ("position", "pose"):
+        critic = load_critic(None, task)
+        with pytest.raises(ValueError, match="trained for arm 'powercube', not 'xarm6'.*--robot xarm6"):
+            check_critic_fits(critic, xarm)
+        del critic.settings["robot"]  # an in-memory critic that names no arm: its joints are counted
         with pytest.raises(ValueError, match="arm 'xarm6' has .* joints for the .* task.*--robot xarm6"):
-            check_critic_fits(load_critic(None, task), xarm)
+            check_critic_fits(critic, xarm)
     critic = load_critic(None, "position")
     critic.settings = {**critic.settings, "robot": "panda"}
     with pytest.raises(ValueError, match="trained for arm 'panda', not 'powercube'"):

@@ -98,9 +98,10 @@ def test_loading_prints_nothing_on_stdout(capfd):
 
 @pytest.mark.parametrize("name", SHIPPED_ARMS)
 def test_sim_servo_converges_on_every_shipped_arm(name, capsys):
-    """Two random starts, pinv, the exact render: both end with the camera within 1 mm and 0.5°."""
-    argv = ["servo", "--backend", "sim", "--robot", name, "--trials", "2", "--resolver", "pinv", "--json"]
+    """Two random starts, the default features and resolver (the arm's shipped pose critic), the exact render:
+    both end with the camera within 1 mm and 0.5°."""
+    argv = ["servo", "--backend", "sim", "--robot", name, "--trials", "2", "--json"]
     assert cli.main(argv) == 0
     r = json.loads(capsys.readouterr().out)
-    assert r["robot"] == name and r["success"] == r["trials"] == 2
+    assert r["robot"] == name and r["success"] == r["trials"] == 2 and r["resolver"] == "critic"
     assert r["max_position_error_mm"] < 1.0 and r["max_rotation_error_deg"] < 0.5

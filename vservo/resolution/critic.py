@@ -474,7 +474,8 @@ class FuzzyCritic:
     def load(cls, path) -> FuzzyCritic:
         """Read a critic .npz (`vservo.outputs.safe_io.load_npz`: sizes checked from the headers first);
         refuse unknown versions, wrong shapes, non-finite values and Q or R not positive definite.
-        A version 1 file (it names no premises) is a position-premise critic."""
+        A version 1 file (it names no premises) is a position-premise critic; a file that names no robot
+        (settings "robot") was trained for the PowerCube (every file before per-arm training was)."""
         data = load_npz(path, max_file_bytes=MAX_CRITIC_BYTES, max_array_bytes=MAX_CRITIC_BYTES,
                         what="critic file", expected=CRITIC_FILE)
         required = ("format_version", "kind", "zones", "weights", "Q", "r", "settings")
@@ -504,6 +505,7 @@ class FuzzyCritic:
         settings = loads_json(str(data["settings"]), f"{path}: field 'settings'")
         if not isinstance(settings, dict):
             raise ValueError(f"{path}: field 'settings' must be a JSON object")
+        settings.setdefault("robot", "powercube")
         try:
             if premises == "posture":
                 joints, knots = data["joints"], data["knots"]
