@@ -41,6 +41,13 @@ import numpy as np
 from rigmodel.chain import chain_pose_row
 from rigmodel.kinematics import _JIT as _EXACT
 from vservo.resolution.arms import as_arm
+from vservo.resolution.null_space import (
+    MANIPULABILITY,
+    cap_null_motion,
+    exact_null_step,
+    joint_objective_step,
+    manipulability_step,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -268,7 +275,7 @@ def _finish(q, dqn, T, J, position, e, arm):
 
 
 @numba.njit(**_EXACT)
-def critic_step(q, e, arm, params):
+def critic_step(q, e, arm, params, secondary=None):
     """Δθ = R⁻¹ Jᵀ λ̂, λ̂ = Σ_i μ̄_i(x) W_i e (paper eqs. 12–13); no inverse.
 
     μ̄ is the normalised product of per-axis Gaussians, which factorises:
@@ -288,6 +295,8 @@ def critic_step(q, e, arm, params):
     α = min(1, eᵀv/‖v‖²) with v = J Δθ, and replaced by the Jacobian-transpose
     direction R⁻¹Jᵀe if it points away from e (eᵀv ≤ 0).  Before that, the residual sweeps
     λ̂ ← λ̂ + W̄ (e − G λ̂), plain or steered (`_sweeps`), as `posture_critic_step` does.
+    With `secondary` (`vservo.resolution.secondary.pack_secondary`; omitted: none, compiled without it), the
+    critic's own null-space motion is added last (`_critic_null_step`).
     """
     code, e = admit(q, e, arm)
     if code != 0:
@@ -325,8 +334,12 @@ def critic_step(q, e, arm, params):
             acc += mixed[m * i + k] * e[k]
         lam[i] = acc
     steered = params[3, 4 + n] != 0.0  # base-frame consequents: the sweeps without a turn
-    r_inv = _sweeps(mixed, 1.0, 0.0, e, jac, r_inv, lam, q, arm, params[3, 1], int(params[3, 3 + n]), steered, sweep)
-    return _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, params[3, 1], params[3, 0] != 0.0, steered, dq)
+    sweeps = int(params[3, 3 + n])
+    r_inv = _sweeps(mixed, 1.0, 0.0, e, jac, r_inv, lam, q, arm, params[3, 1], sweeps, steered, sweep)
+    _critic_direction(q, e, lam, jac, arm, r_inv, params[3, 1], params[3, 0] != 0.0, steered, dq)
+    if secondary is not None:
+        _critic_null_step(q, jac, J, arm, secondary, mixed, 1.0, 0.0, r_inv, sweeps, dq, sweep)
+    return _finish(q, dq, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
@@ -394,9 +407,8 @@ def _subtract_gram(jac, r_inv, x, out):
 
 
 @numba.njit(**_EXACT)
-def _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, margin, guard, steered, dq):
-    """Δθ = R⁻¹ Jᵀ λ̂ into dq, then the limit-aware R (step-relative if `steered`), the guard and the shared
-    tail (`_finish`)."""
+def _critic_direction(q, e, lam, jac, arm, r_inv, margin, guard, steered, dq):
+    """Δθ = R⁻¹ Jᵀ λ̂ into dq, then the limit-aware R (step-relative if `steered`) and the guard."""
     m, n = jac.shape
     for i in range(n):
         acc = 0.0
@@ -409,11 +421,43 @@ def _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, margin, guard, stee
         _guard(dq, jac, e, r_inv)
         if margin > 0.0:  # the guard may have fallen back to Jᵀe
             _limit_weighting(q, dq, arm, margin, steered)
-    return _finish(q, dq, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
-def posture_critic_step(q, e, arm, head, weights):
+def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, sweeps, dq, scratch):
+    """dq += N_c z, the critic's null-space motion: z = −k ∇h (`vservo.resolution.null_space`) and
+    N_c z = z − R⁻¹ Jᵀ λ̂_z, λ̂_z the critic's costate of the task step J z — R_z W̄ R_zᵀ J z, then `sweeps` plain
+    residual sweeps (`_sweeps`) — so N_c = I − R⁻¹ Jᵀ Λ J with products only (no pseudo-inverse; the
+    manipulability gradient alone takes the SVD of J).  J N_c z = (I − G Λ) J z, G = J R⁻¹ Jᵀ: the critic's
+    one-step error ε^(sweeps + 1) applied to J z, removed by the next step.  N_c z is capped to secondary[2]
+    per joint.  scratch ≥ 4m + n_t."""
+    m, n_t = jac.shape
+    z, nz = np.empty(n_t), np.empty(n_t)
+    if int(secondary[0]) == MANIPULABILITY:
+        u, s, vt = np.linalg.svd(jac, full_matrices=False)
+        manipulability_step(J, m, u, s, vt, secondary[1], z)
+    else:
+        joint_objective_step(q, arm, secondary, z)
+    task, rotated, lam = np.zeros(m), np.empty(m), np.empty(m)
+    for r in range(m):
+        acc = 0.0
+        for i in range(n_t):
+            acc += jac[r, i] * z[i]
+        task[r] = acc
+    _shoulder_costate(mixed, c1, s1, task, rotated, lam)
+    _sweeps(mixed, c1, s1, task, jac, r_inv, lam, q, arm, 0.0, sweeps, False, scratch)
+    for i in range(n_t):
+        acc = 0.0
+        for r in range(m):
+            acc += jac[r, i] * lam[r]
+        nz[i] = z[i] - r_inv[i] * acc
+    cap_null_motion(nz, secondary[2])
+    for i in range(n_t):
+        dq[i] += nz[i]
+
+
+@numba.njit(**_EXACT)
+def posture_critic_step(q, e, arm, head, weights, secondary=None):
     """Δθ = R⁻¹ Jᵀ λ̂ with posture premises (`vservo.resolution.critic.PostureGrid`); no inverse.
 
     λ̂ = R_z(θ1) W̄ R_z(θ1)ᵀ e,  W̄ = Σ_r μ̄_r W_r over the 2^D firing rules (`firing_rules`).
@@ -422,7 +466,8 @@ def posture_critic_step(q, e, arm, head, weights):
     only: if the one-step error is I − G W̄ = ε, one sweep makes it ε²), plain or steered (`_sweeps`).
     `head` rows 0..D−1: [Z_j, joint_j, stride_j, t_0 … t_{Z−1}]; row D: [guard, limit margin, m, D,
     sweeps, steered, 1/r_1, …, 1/r_n]; `weights` (n_rules, m·m) row r = W_r row-major.  Then as
-    `critic_step`: limit-aware R, guard, shared tail.
+    `critic_step`: limit-aware R, guard, the critic's null-space motion with `secondary` (`_critic_null_step`),
+    shared tail.
     """
     code, e = admit(q, e, arm)
     if code != 0:
@@ -448,8 +493,12 @@ def posture_critic_step(q, e, arm, head, weights):
     c1, s1 = math.cos(q[0]), math.sin(q[0])
     margin, steered = head[last, 1], head[last, 5] != 0.0
     _shoulder_costate(mixed, c1, s1, e, rotated, lam)
-    r_inv = _sweeps(mixed, c1, s1, e, jac, head[last, 6:6 + n], lam, q, arm, margin, int(head[last, 4]), steered, sweep)
-    return _critic_tail(q, e, lam, jac, T, J, position, arm, r_inv, margin, head[last, 0] != 0.0, steered, dq)
+    sweeps = int(head[last, 4])
+    r_inv = _sweeps(mixed, c1, s1, e, jac, head[last, 6:6 + n], lam, q, arm, margin, sweeps, steered, sweep)
+    _critic_direction(q, e, lam, jac, arm, r_inv, margin, head[last, 0] != 0.0, steered, dq)
+    if secondary is not None:
+        _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, sweeps, dq, sweep)
+    return _finish(q, dq, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
@@ -595,20 +644,26 @@ def _guard(dq, jac, e, r_inv):
 
 
 @numba.njit(**_EXACT)
-def pinv_step(q, e, arm):
-    """Δθ = J⁺ e with the Moore–Penrose pseudo-inverse (SVD)."""
+def pinv_step(q, e, arm, secondary=None):
+    """Δθ = J⁺ e with the Moore–Penrose pseudo-inverse (SVD); with `secondary`
+    (`vservo.resolution.secondary.pack_secondary`; omitted: none, compiled without it), + (I − J⁺J) z
+    (`vservo.resolution.null_space.exact_null_step`)."""
     code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(q.shape[0]), code
     T, J, position = _kinematics(q, arm, e.shape[0] != 3)
     m = 6 if e.shape[0] == 6 else 3
-    dq = np.linalg.pinv(_task_jacobian(J, arm, m)) @ e[:m]
+    jac = _task_jacobian(J, arm, m)
+    dq = np.linalg.pinv(jac) @ e[:m]
+    if secondary is not None:
+        exact_null_step(q, jac, J, arm, secondary, dq)
     return _finish(q, dq, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
-def dls_step(q, e, arm, damping2):
-    """Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e, damped least squares (solved, not inverted)."""
+def dls_step(q, e, arm, damping2, secondary=None):
+    """Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e, damped least squares (solved, not inverted); with `secondary`, + (I − J⁺J) z as
+    `pinv_step` (the exact projector: the damping acts on the task step only)."""
     code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(q.shape[0]), code
@@ -619,16 +674,22 @@ def dls_step(q, e, arm, damping2):
     for i in range(m):
         a[i, i] += damping2
     dq = jac.T @ np.linalg.solve(a, e[:m].copy())
+    if secondary is not None:
+        exact_null_step(q, jac, J, arm, secondary, dq)
     return _finish(q, dq, T, J, position, e, arm)
 
 
 @numba.njit(**_EXACT)
-def finish_step(q, dqn, e, arm):
-    """The shared tail for a Δθ computed outside (the LQR reference, which checks q and e itself)."""
+def finish_step(q, dqn, e, arm, secondary=None):
+    """The shared tail for a Δθ computed outside (the LQR reference, which checks q and e itself); with
+    `secondary`, (I − J⁺J) z added first as `pinv_step`."""
     code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(q.shape[0]), code
     T, J, position = _kinematics(q, arm, e.shape[0] != 3)
+    if secondary is not None:
+        dqn = dqn.copy()
+        exact_null_step(q, _task_jacobian(J, arm, 6 if e.shape[0] == 6 else 3), J, arm, secondary, dqn)
     return _finish(q, dqn, T, J, position, e, arm)
 
 

@@ -12,7 +12,9 @@ q: n joint angles; e: the Cartesian step toward the goal, one of
   on all n joints with the 6×n Jacobian [J_v; J_ω] (square for a 6-joint arm) — what the visual
   servo uses, so that ω_x = ω_y = 0 really holds the camera's tilt.  The critic then needs a
   pose-task critic (`CriticResolver.default_pose()`).
-dq: n joint steps.  Every resolver then applies the same per-step
+dq: n joint steps.  `secondary` (every resolver; `vservo.resolution.secondary`: none, limits, manipulability,
+posture) adds a joint motion in the null space of the task, each method's own (the exact projector for pinv,
+DLS and LQR, the critic's approximate inverse for the critic).  Every resolver then applies the same per-step
 cap (max |Δθ_i| ≤ max_step) and clamps q + dq to the joint limits (exactly: q + dq never
 lies past one); `last_violations` says how many joints the step would have taken past a
 limit before clamping, and `violations` counts them over the resolver's life.
@@ -41,6 +43,7 @@ from vservo.paths import CRITIC_DIR
 from vservo.resolution import kernels
 from vservo.resolution.arms import as_arm, is_paper_arm, robot_argument
 from vservo.resolution.critic import FuzzyCritic, check_shoulder_frame
+from vservo.resolution.secondary import check_secondary, pack_secondary
 
 #: The positioning task's critic: posture premises (`vservo train`'s default, seed 0).
 DEFAULT_CRITIC = CRITIC_DIR / "posture_critic.npz"
@@ -78,14 +81,19 @@ def _positive(value, name: str, what: str, high: float = np.inf) -> float:
 
 
 class Resolver:
-    """Base: checks inputs, runs the method's compiled step, keeps limit statistics."""
+    """Base: checks inputs, runs the method's compiled step, keeps limit statistics.  `secondary` names the
+    objective of the null-space motion (`vservo.resolution.secondary.NAMES`, default "none": the step of
+    old, compiled without it); `_secondary` is what the kernels take after their own arguments (empty for none)."""
 
     name = "resolver"
     _kernels: tuple = ()                      # the compiled kernels the method calls
 
-    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP):
+    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, secondary: str = "none"):
         self.arm = as_arm(arm)
         self.max_step = _positive(max_step, "max_step", self.name, MAX_STEP_CAP)
+        self.secondary = check_secondary(secondary, self.name)
+        packed = pack_secondary(self.secondary, self.arm, self.max_step)
+        self._secondary = () if packed is None else (packed,)
         self._arm = kernels.pack_arm(self.arm, self.max_step)
         self._q_shape = (self.arm.n,)
         #: The steps e it accepts: 3-D, 4-D when the arm's last joint rolls the tool (p = n − 1), 6-D.
@@ -149,10 +157,11 @@ class CriticResolver(Resolver):
     name = "critic"
 
     def __init__(self, critic: FuzzyCritic, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP,
-                 guard: bool = True, limit_margin: float = 0.1, refine: int | None = None, step: str | None = None):
+                 guard: bool = True, limit_margin: float = 0.1, refine: int | None = None, step: str | None = None,
+                 secondary: str = "none"):
         self._kernel = kernels.posture_critic_step if critic.grid.premises == "posture" else kernels.critic_step
         self._kernels = (self._kernel,)
-        super().__init__(arm, max_step)
+        super().__init__(arm, max_step, secondary)
         if not (np.isfinite(limit_margin) and 0 <= limit_margin <= 1):
             raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
         check_critic_fits(critic, self.arm)
@@ -187,7 +196,7 @@ class CriticResolver(Resolver):
         return super()._shape_error(q, e)
 
     def _step(self, q, e):
-        return self._kernel(q, e, self._arm, *self._params)
+        return self._kernel(q, e, self._arm, *self._params, *self._secondary)
 
 
 class PinvResolver(Resolver):
@@ -195,21 +204,22 @@ class PinvResolver(Resolver):
     _kernels = (kernels.pinv_step,)
 
     def _step(self, q, e):
-        return kernels.pinv_step(q, e, self._arm)
+        return kernels.pinv_step(q, e, self._arm, *self._secondary)
 
 
 class DLSResolver(Resolver):
     name = "dls"
     _kernels = (kernels.dls_step,)
 
-    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, damping: float = 0.01):
-        super().__init__(arm, max_step)
+    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, damping: float = 0.01,
+                 secondary: str = "none"):
+        super().__init__(arm, max_step, secondary)
         self.damping2 = _positive(damping, "damping", self.name, 10.0) ** 2
         if self.damping2 < 1e-12:
             raise ValueError(f"dls: damping must be ≥ 1e-6 (J Jᵀ + δ² I must stay invertible), got {damping!r}")
 
     def _step(self, q, e):
-        return kernels.dls_step(q, e, self._arm, self.damping2)
+        return kernels.dls_step(q, e, self._arm, self.damping2, *self._secondary)
 
 
 class LQRResolver(Resolver):
@@ -217,8 +227,8 @@ class LQRResolver(Resolver):
     _kernels = (kernels.admit, kernels.task_jacobian, kernels.finish_step)
 
     def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, q: float = 10.0,
-                 r: float = 1.0):
-        super().__init__(arm, max_step)
+                 r: float = 1.0, secondary: str = "none"):
+        super().__init__(arm, max_step, secondary)
         self.q_weight = _positive(q, "q", self.name, 1e6)
         self.r_weight = _positive(r, "r", self.name, 1e6)
 
@@ -234,7 +244,7 @@ class LQRResolver(Resolver):
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"lqr: the Riccati equation has no solution at q={q.tolist()} ({exc})") from None
         dq = np.linalg.solve(R + jac.T @ P @ jac, jac.T @ P @ e[:m])
-        return kernels.finish_step(q, dq, e, self._arm)
+        return kernels.finish_step(q, dq, e, self._arm, *self._secondary)
 
 
 def shipped_critic(path) -> Path:
@@ -330,7 +340,7 @@ def make_resolver(name: str, critic_path=None, q_weight: float | None = None, ta
     (default: the shipped one for `task`, "position" or "pose", and the arm: `default_critic_path`).
 
     `q_weight` sets the LQR reference's Q = q·I (`vservo evaluate` passes the critic's, so
-    that the two solve the same problem).
+    that the two solve the same problem).  Other keywords go to the resolver's class (`secondary`, `max_step`, …).
     """
     if name not in RESOLVERS:
         raise ValueError(f"unknown resolver {name!r}; choose one of {', '.join(RESOLVERS)}")

@@ -1,0 +1,139 @@
+"""Compiled pieces of the secondary objectives (`vservo.resolution.secondary`): z = −k ∇h(q), the exact
+null-space projector and the cap of the null-space motion.
+
+`secondary` is `vservo.resolution.secondary.pack_secondary`'s [code, k, null cap, ρ, q_home (n)]; `arm` the
+packed arm of `vservo.resolution.kernels`.  J is the kernels' 6×n_t Jacobian [J_v; J_ω] of the chain the task
+runs on (base frame, tip linear velocity), `jac` its task rows (m×n_t, m = 3 or 6).  Compiled exactly (no
+fast-math), as the kernels' checks.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from rigmodel.kinematics import _JIT as _EXACT
+from vservo.resolution.secondary import W_FLOOR
+
+LIMITS, MANIPULABILITY, POSTURE = 1, 2, 3
+
+
+@numba.njit(**_EXACT)
+def _cross(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@numba.njit(**_EXACT)
+def jacobian_derivative(J, k, m, out):
+    """out (m×n_t) ← ∂J_task/∂q_k of the geometric Jacobian, from J's own columns (revolute joints, z_i = J_ω,i):
+    ∂J_v,i/∂q_k = z_k × J_v,i for k ≤ i, z_i × J_v,k for k > i; ∂J_ω,i/∂q_k = z_k × z_i for k < i, 0 for k ≥ i."""
+    n = J.shape[1]
+    zk0, zk1, zk2 = J[3, k], J[4, k], J[5, k]
+    for i in range(n):
+        if k <= i:
+            out[0, i], out[1, i], out[2, i] = _cross(zk0, zk1, zk2, J[0, i], J[1, i], J[2, i])
+        else:
+            out[0, i], out[1, i], out[2, i] = _cross(J[3, i], J[4, i], J[5, i], J[0, k], J[1, k], J[2, k])
+        if m == 6:
+            if k < i:
+                out[3, i], out[4, i], out[5, i] = _cross(zk0, zk1, zk2, J[3, i], J[4, i], J[5, i])
+            else:
+                out[3, i], out[4, i], out[5, i] = 0.0, 0.0, 0.0
+
+
+@numba.njit(**_EXACT)
+def manipulability_gradient(J, m, u, s, vt, out):
+    """out (n_t) ← ∇w, w = √det(J Jᵀ) = Π_j σ_j of the task rows, from their thin SVD (u, s, vt):
+    ∂w/∂q_k = Σ_j (Π_{l≠j} σ_l) u_jᵀ (∂J/∂q_k) v_j (no division: finite at a singularity); returns w."""
+    n, r = J.shape[1], s.shape[0]
+    w = 1.0
+    for j in range(r):
+        w *= s[j]
+    others = np.empty(r)
+    for j in range(r):
+        acc = 1.0
+        for other in range(r):
+            if other != j:
+                acc *= s[other]
+        others[j] = acc
+    dj = np.empty((m, n))
+    for k in range(n):
+        jacobian_derivative(J, k, m, dj)
+        g = 0.0
+        for j in range(r):
+            acc = 0.0
+            for i in range(n):
+                col = 0.0
+                for row in range(m):
+                    col += u[row, j] * dj[row, i]
+                acc += col * vt[j, i]
+            g += others[j] * acc
+        out[k] = g
+    return w
+
+
+@numba.njit(**_EXACT)
+def manipulability_step(J, m, u, s, vt, k, z):
+    """z (n_t) ← k ∇w / max(w, `W_FLOOR`) = −k ∇h/|h| for h = −w (`manipulability_gradient`)."""
+    w = manipulability_gradient(J, m, u, s, vt, z)
+    scale = k / max(w, W_FLOOR)
+    for i in range(z.shape[0]):
+        z[i] *= scale
+
+
+@numba.njit(**_EXACT)
+def joint_objective_step(q, arm, secondary, z):
+    """z (n_t) ← −k ∇h(q) of the limits or posture objective (`vservo.resolution.secondary`, module doc) over
+    the task's first n_t joints."""
+    n_t, joints = z.shape[0], int(arm[0])
+    k = secondary[1]
+    if int(secondary[0]) == LIMITS:
+        rho = secondary[3]
+        for i in range(n_t):
+            lower, upper = arm[3 + i], arm[3 + joints + i]
+            band = rho * (upper - lower)
+            if q[i] < lower + band:
+                z[i] = k * (lower + band - q[i])
+            elif q[i] > upper - band:
+                z[i] = -k * (q[i] - upper + band)
+            else:
+                z[i] = 0.0
+    else:
+        for i in range(n_t):
+            z[i] = -k * (q[i] - secondary[4 + i])
+
+
+@numba.njit(**_EXACT)
+def cap_null_motion(nz, cap):
+    """nz scaled in place so that max_i |nz_i| ≤ cap (its direction kept)."""
+    peak = 0.0
+    for i in range(nz.shape[0]):
+        peak = max(peak, abs(nz[i]))
+    if peak > cap:
+        scale = cap / peak
+        for i in range(nz.shape[0]):
+            nz[i] *= scale
+
+
+@numba.njit(**_EXACT)
+def exact_null_step(q, jac, J, arm, secondary, dq):
+    """dq += N z, N = I − J⁺J the exact projector onto the null space of the task rows `jac` (thin SVD, the
+    right singular vectors of σ_j > max(m, n_t)·ε·σ_1 removed, so J N z = 0 to rounding), z = −k ∇h
+    (`manipulability_step`, `joint_objective_step`), N z capped to secondary[2] per joint (`cap_null_motion`)."""
+    m, n_t = jac.shape
+    z = np.empty(n_t)
+    u, s, vt = np.linalg.svd(jac, full_matrices=False)
+    if int(secondary[0]) == MANIPULABILITY:
+        manipulability_step(J, m, u, s, vt, secondary[1], z)
+    else:
+        joint_objective_step(q, arm, secondary, z)
+    tol = max(m, n_t) * np.finfo(np.float64).eps * s[0]
+    for j in range(s.shape[0]):
+        if s[j] > tol:
+            acc = 0.0
+            for i in range(n_t):
+                acc += vt[j, i] * z[i]
+            for i in range(n_t):
+                z[i] -= acc * vt[j, i]
+    cap_null_motion(z, secondary[2])
+    for i in range(n_t):
+        dq[i] += z[i]
