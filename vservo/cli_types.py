@@ -162,6 +162,15 @@ def vector3(bound: float = 10.0, unit: str = "m"):
 #: The names of `vservo.resolution.resolver.RESOLVERS`, here so that a parser's choices need no numpy (tests check
 #: that the two agree).
 RESOLVER_NAMES = ("critic", "pinv", "dls", "lqr")
+#: The names of `vservo.resolution.secondary.NAMES` (the null-space objectives), here for the same reason.
+SECONDARY_NAMES = ("none", "limits", "manipulability", "posture")
+SECONDARY_HELP = ("the resolver's objective in the null space of the task: none (default), limits (away from the "
+                  "joint limits), manipulability (toward a larger √det(JJᵀ)), posture (toward the arm's home)")
+
+
+def add_secondary_argument(parser) -> None:
+    """--secondary none|limits|manipulability|posture (`vservo.resolution.secondary`), default none."""
+    parser.add_argument("--secondary", choices=SECONDARY_NAMES, default="none", help=SECONDARY_HELP)
 
 #: The file types `--plot` writes: those matplotlib's savefig supports (tests check the list).
 PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".svgz", ".eps", ".ps", ".jpg", ".jpeg", ".tif", ".tiff", ".webp",

@@ -33,6 +33,9 @@ Everything that defines a servo pipeline besides the camera, s* and the desired 
     tip_link     None           the URDF link the camera is mounted on (None: the end of the only chain)
     feedforward  False          feed the target's own motion forward in the image law (an estimate of ∂e/∂t,
                                 low-pass filtered: `vservo.vision.control.FeedForward`); ibvs only
+    secondary    "none"         the resolver's objective in the null space of the task: none, limits,
+                                manipulability, posture (`vservo.resolution.secondary`; a recording that names
+                                none was made without one)
 
 `vservo servo`'s flags take their defaults (and their help's "default …") from `DEFAULTS`;
 `vservo.loop.pipeline.build_pipeline` takes a `ServoSettings` (or a dict for `from_dict`); `vservo servo
@@ -53,15 +56,17 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 
 #: The choices of the named fields.  They are the keys of the modules that implement them
-#: (`vservo.resolution.resolver.RESOLVERS`, `vservo.vision.features.POLARITIES`; tests/test_settings.py checks).
+#: (`vservo.resolution.resolver.RESOLVERS`, `vservo.vision.features.POLARITIES`, `vservo.resolution.secondary.NAMES`;
+#: tests/test_settings.py and tests/test_secondary.py check).
 FEATURE_SETS = ("moments", "paper", "points")
 INTERACTIONS = ("desired", "current", "mean")
 POLARITIES = ("dark", "light")
 RESOLVERS = ("critic", "pinv", "dls", "lqr")
 TASKS = ("pose", "position")
 LAWS = ("ibvs", "pbvs")
+SECONDARIES = ("none", "limits", "manipulability", "posture")
 CHOICES = {"interaction": INTERACTIONS, "polarity": POLARITIES, "resolver": RESOLVERS, "task": TASKS,
-           "features": FEATURE_SETS, "law": LAWS}
+           "features": FEATURE_SETS, "law": LAWS, "secondary": SECONDARIES}
 #: The target kinds that are fiducial tags (`vservo.vision.targets.TARGET_KINDS`).
 TAG_KINDS = ("apriltag", "aruco")
 #: A tag's default feature set: its 4 exact corners (a square has no moment axis, no s_x, s_y).
@@ -124,6 +129,7 @@ class ServoSettings:
     base_link: str | None = None
     tip_link: str | None = None
     feedforward: bool = False
+    secondary: str = "none"
 
     def __post_init__(self):
         self._check("ServoSettings")

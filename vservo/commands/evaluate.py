@@ -10,7 +10,15 @@ from __future__ import annotations
 import contextlib
 
 from vservo.cli import add_json_flag
-from vservo.cli_types import RESOLVER_NAMES, HelpFormatter, add_robot_arguments, bounded_int, choice_list, seed
+from vservo.cli_types import (
+    RESOLVER_NAMES,
+    HelpFormatter,
+    add_robot_arguments,
+    add_secondary_argument,
+    bounded_int,
+    choice_list,
+    seed,
+)
 from vservo.parallel import add_scaleout_flags
 
 #: `vservo.resolution.postures.FAMILIES`, here so that the parser needs no numpy (tests check the two agree).
@@ -31,6 +39,7 @@ def register(sub):
                    help="start postures: reached from home, drawn at random within limits, or both")
     p.add_argument("--resolvers", type=choice_list(RESOLVER_NAMES), default=RESOLVER_NAMES,
                    help="comma-separated subset, each once")
+    add_secondary_argument(p)
     add_robot_arguments(p)
     add_scaleout_flags(p)
     add_json_flag(p)
@@ -82,17 +91,19 @@ def run(args):
     arm = load_robot(args)
     critic_path = critic_file(args.critic, args.resolvers, arm)
     job, critic = build_job(critic_path, args.postures, args.pairs, args.steps, args.seed, args.resolvers,
-                            **arm_keyword(arm, build_job))
+                            secondary=args.secondary, **arm_keyword(arm, build_job))
     with contextlib.closing(_Bars(args.pairs)) as bars, open_executor(args.workers, args.ray) as executor:
         results = evaluate_job(job, executor, progress=bars)
     lines = []
     for family, block in results.items():
-        lines.append(f"{arm.name} ({arm.n} joints): {args.pairs} pairs, {args.steps} steps, {family} postures, seed {args.seed} "
-                     f"(critic {critic_path}, Q = {job.q_weight:g}·I, R = {float(critic.r[0]):g}·I):")
+        lines.append(f"{arm.name} ({arm.n} joints): {args.pairs} pairs, {args.steps} steps, {family} postures, seed {args.seed}, "
+                     f"secondary {args.secondary} (critic {critic_path}, Q = {job.q_weight:g}·I, "
+                     f"R = {float(critic.r[0]):g}·I):")
         lines.append(f"  {'resolver':<8}" + "".join(f"{f:>18}" for f in FIELDS))
         for name, r in block.items():
             lines.append(f"  {name:<8}" + "".join(f"{r[f]:>18.4g}" for f in FIELDS))
     args.text = "\n".join(lines)
     return {**arm_summary(arm), "seed": args.seed, "pairs": args.pairs, "steps": args.steps, "postures": args.postures,
+            "secondary": args.secondary,
             "critic": str(critic_path), "Q": critic.Q.tolist(), "R": np.diag(critic.r).tolist(),
             "results": results}

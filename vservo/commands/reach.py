@@ -10,6 +10,7 @@ from vservo.cli_types import (
     HelpFormatter,
     add_force_flag,
     add_robot_arguments,
+    add_secondary_argument,
     bounded_int,
     output_path,
     vector3,
@@ -31,6 +32,7 @@ def register(sub):
     p.add_argument("--steps", type=bounded_int(1, MAX_STEPS), default=10, help="resolver steps")
     p.add_argument("--resolver", choices=RESOLVER_NAMES, default="critic", help="joint resolver")
     p.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped position critic)")
+    add_secondary_argument(p)
     p.add_argument("--plot", type=output_path(PLOT_SUFFIXES), metavar="F.png",
                    help="write the flange path, error, Δθ and θ per step to this image (.png, .pdf, .svg, …)")
     add_robot_arguments(p)
@@ -46,7 +48,7 @@ def run(args):
     from vservo.resolution.resolver import make_resolver
 
     arm = load_robot(args)
-    resolver = make_resolver(args.resolver, args.critic, **arm_keyword(arm, make_resolver))
+    resolver = make_resolver(args.resolver, args.critic, secondary=args.secondary, **arm_keyword(arm, make_resolver))
     q0, ok = reach_from(resolver.arm, args.start[None], arm.home)  # the model the resolver steps on
     if not ok[0]:
         raise ValueError(f"start {args.start.tolist()} is not reachable from the home posture of {arm.name}")
@@ -56,9 +58,11 @@ def run(args):
     if args.plot:
         from vservo.outputs.plots import plot_reach
         plot_reach(run_, args.goal, args.plot, title=f"{args.resolver}: {args.start.tolist()} → {args.goal.tolist()}")
-    args.text = "\n".join([f"{args.resolver} on {arm.name} ({arm.n} joints): start {args.start.tolist()} → goal "
-                           f"{args.goal.tolist()}",
+    secondary = "" if args.secondary == "none" else f", secondary {args.secondary}"
+    args.text = "\n".join([f"{args.resolver}{secondary} on {arm.name} ({arm.n} joints): start {args.start.tolist()} "
+                           f"→ goal {args.goal.tolist()}",
                            *(f"  step {r['step']:2d}  error {r['error_mm']:10.4f} mm" for r in rows),
                            f"  limit violations (clamped): {run_.violations}"])
-    return {**arm_summary(arm), "resolver": args.resolver, "start": args.start, "goal": args.goal, "steps": rows,
+    return {**arm_summary(arm), "resolver": args.resolver, "secondary": args.secondary, "start": args.start,
+            "goal": args.goal, "steps": rows,
             "final_error_mm": rows[-1]["error_mm"], "limit_violations": run_.violations}

@@ -81,12 +81,22 @@ from typing import TYPE_CHECKING
 
 from rigmodel import DEFAULT_ARM
 from vservo.cli import add_json_flag
+from vservo.cli_types import SECONDARY_HELP, finite_float, output_folder, output_path, seed
 from vservo.cli_types import add_robot_arguments as add_arm_arguments
 from vservo.cli_types import add_target_arguments as _target_arguments
-from vservo.cli_types import finite_float, output_folder, output_path, seed
 from vservo.commands.rig_options import add_robot_arguments, check_robot_arguments
 from vservo.parallel import add_scaleout_flags
-from vservo.settings import DEFAULTS, FEATURE_SETS, LAWS, RESOLVERS, TAG_FEATURES, TASKS, ServoSettings, SettingsError
+from vservo.settings import (
+    DEFAULTS,
+    FEATURE_SETS,
+    LAWS,
+    RESOLVERS,
+    SECONDARIES,
+    TAG_FEATURES,
+    TASKS,
+    ServoSettings,
+    SettingsError,
+)
 
 if TYPE_CHECKING:  # the loop (numpy, the pipeline) is imported when a run starts
     from vservo.loop.servo import Servo
@@ -125,7 +135,7 @@ DEFAULT_MAX_ITER = 100
 SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "critic": "--critic", "task": "--task",
                   "features": "--features", "hand_eye": "--hand-eye", "target": "--target", "roi": "--roi",
                   "tag_size": "--tag-size", "law": "--law", "robot": "--robot", "base_link": "--base-link",
-                  "tip_link": "--tip-link", "feedforward": "--feedforward"}
+                  "tip_link": "--tip-link", "feedforward": "--feedforward", "secondary": "--secondary"}
 #: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_integration_targets_cli.py checks).
 SCENE_TARGETS = ("rectangle", "arrow")
 RENDERS_HELP = {"exact": "the target drawn at exact pixel coverage over an unsupersampled render of the rest "
@@ -198,6 +208,7 @@ def register(sub):
     s.add_argument("--resolver", choices=RESOLVERS, default=DEFAULTS.resolver,
                    help=f"joint resolver (default {DEFAULTS.resolver})")
     s.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
+    s.add_argument("--secondary", choices=SECONDARIES, default=DEFAULTS.secondary, help=SECONDARY_HELP)
     s.add_argument("--task", choices=TASKS, default=DEFAULTS.task, help=_choices_help(TASKS_HELP, DEFAULTS.task))
     s.add_argument("--features", choices=FEATURE_SETS,
                    help="visual features: " + _choices_help(FEATURES_HELP, DEFAULTS.features)
@@ -362,7 +373,7 @@ def servo_settings(args, hand_eye) -> ServoSettings:
                                        features=args.features, critic=critic, hand_eye=hand_eye,
                                        target=run_target(args), roi=args.roi, tag_size=args.tag_size, law=args.law,
                                        robot=args.robot, base_link=args.base_link, tip_link=args.tip_link,
-                                       feedforward=args.feedforward)
+                                       feedforward=args.feedforward, secondary=args.secondary)
     except SettingsError as exc:
         raise ValueError(f"{SETTINGS_FLAGS.get(exc.field, exc.field)} {exc.problem}") from None
     if settings.resolver == "critic":
@@ -437,7 +448,7 @@ def summarize(args, trials: list[dict], results: list) -> dict:
     n_iter = sum(r.iterations for r in results)
     out = {"backend": args.backend, "robot": args.robot, "camera": args.camera, "resolver": args.resolver, "task": args.task,
            "features": args.features, "target": run_target(args), "law": args.law, "scenario": args.scenario,
-           "seed": args.seed, "dry_run": args.dry_run, "feedforward": args.feedforward,
+           "seed": args.seed, "dry_run": args.dry_run, "feedforward": args.feedforward, "secondary": args.secondary,
            "trials": len(trials),
            "converged": int(sum(t["converged"] for t in trials)),
            "median_iterations": float(np.median(col("iterations"))) if trials else None,
@@ -466,7 +477,8 @@ def render_text(s: dict) -> str:
     target = "" if s.get("target") is None else f"target {s['target']}, "
     law = "" if s.get("law", "ibvs") == "ibvs" else f"law {s['law']}, "
     robot = "" if s.get("robot", DEFAULT_ARM) == DEFAULT_ARM else f" --robot {s['robot']}"
-    ff = ", feed-forward" if s.get("feedforward") else ""
+    ff = (", feed-forward" if s.get("feedforward") else "") + (
+        "" if s.get("secondary", "none") == "none" else f", secondary {s['secondary']}")
     moving = (f" at {s['target_speed']:g} m/s, {s['target_turn']:g} °/s for {s['duration_s']:g} s"
               if "duration_s" in s else "")
     head = (f"vservo servo --backend {s['backend']}{robot} --camera {s['camera']} ({target}{law}features {s['features']}, "
@@ -900,7 +912,8 @@ def run(args) -> dict:
     if args.plot and session.first_records and args.scenario == "moving":
         from vservo.outputs.servo_plots import plot_long_run
         plot_long_run(session.results[0].trace, args.plot,
-                      title=f"{args.resolver}{', feed-forward' if args.feedforward else ''}")
+                      title=f"{args.resolver}{', feed-forward' if args.feedforward else ''}"
+                            f"{'' if args.secondary == 'none' else ', secondary ' + args.secondary}")
         summary["plot"] = args.plot
     elif args.plot and session.first_records:
         from vservo.outputs.plots import plot_run

@@ -21,6 +21,7 @@ from vservo.resolution.arms import as_arm
 from vservo.resolution.critic import FuzzyCritic
 from vservo.resolution.postures import FAMILIES, operating_region, sample_pairs
 from vservo.resolution.resolver import Resolver, load_critic, make_resolver
+from vservo.resolution.secondary import check_secondary
 
 TOLERANCE = 0.5e-3  # the paper's 0.5 mm
 MAX_STEPS = 10_000
@@ -152,6 +153,7 @@ class PairsJob:
     q_weight: float      # the LQR reference's Q = q·I
     steps: int = 10
     arm: ArmModel | None = None  # the arm (None: the PowerCube)
+    secondary: str = "none"      # every resolver's null-space objective (`vservo.resolution.secondary`)
 
     def __post_init__(self):
         self._built = {}
@@ -169,7 +171,8 @@ class PairsJob:
     def resolver(self, name: str) -> Resolver:
         """The resolver `name`, built in this process on first use."""
         if name not in self._built:
-            self._built[name] = make_resolver(name, self.critic, q_weight=self.q_weight, arm=self.arm)
+            self._built[name] = make_resolver(name, self.critic, q_weight=self.q_weight, arm=self.arm,
+                                              secondary=self.secondary)
         return self._built[name]
 
     def chunks(self, size: int = CHUNK_PAIRS) -> list[tuple[str, str, int, int]]:
@@ -180,17 +183,17 @@ class PairsJob:
 
 
 def build_job(critic_path, postures: str, pairs: int, steps: int, seed: int, resolvers,
-              arm: ArmModel | None = None) -> tuple[PairsJob, FuzzyCritic]:
+              arm: ArmModel | None = None, secondary: str = "none") -> tuple[PairsJob, FuzzyCritic]:
     """The pairs of every posture family (`postures`: a family or "both") in the arm's operating region
     (`operating_region`), drawn in order from one seeded generator, and the job of evaluating `resolvers`
-    on them; also the critic (its Q and R are reported)."""
+    (each with the null-space objective `secondary`) on them; also the critic (its Q and R are reported)."""
     arm = as_arm(arm)
     critic = load_critic(critic_path, "position", arm)
     rng = np.random.default_rng(seed)
     families = FAMILIES if postures == "both" else (postures,)
     drawn = {family: sample_pairs(arm, rng, pairs, family, *operating_region(arm)) for family in families}
     return PairsJob(drawn, tuple(resolvers), str(Path(critic_path).resolve()), float(critic.Q[0, 0]), steps,
-                    arm), critic
+                    arm, check_secondary(secondary, "evaluate")), critic
 
 
 def run_chunk(job: PairsJob, chunk: tuple[str, str, int, int]) -> PairResults:

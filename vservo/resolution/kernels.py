@@ -334,11 +334,10 @@ def critic_step(q, e, arm, params, secondary=None):
             acc += mixed[m * i + k] * e[k]
         lam[i] = acc
     steered = params[3, 4 + n] != 0.0  # base-frame consequents: the sweeps without a turn
-    sweeps = int(params[3, 3 + n])
-    r_inv = _sweeps(mixed, 1.0, 0.0, e, jac, r_inv, lam, q, arm, params[3, 1], sweeps, steered, sweep)
+    r_inv = _sweeps(mixed, 1.0, 0.0, e, jac, r_inv, lam, q, arm, params[3, 1], int(params[3, 3 + n]), steered, sweep)
     _critic_direction(q, e, lam, jac, arm, r_inv, params[3, 1], params[3, 0] != 0.0, steered, dq)
     if secondary is not None:
-        _critic_null_step(q, jac, J, arm, secondary, mixed, 1.0, 0.0, r_inv, sweeps, dq, sweep)
+        _critic_null_step(q, jac, J, arm, secondary, mixed, 1.0, 0.0, r_inv, dq, sweep)
     return _finish(q, dq, T, J, position, e, arm)
 
 
@@ -424,13 +423,14 @@ def _critic_direction(q, e, lam, jac, arm, r_inv, margin, guard, steered, dq):
 
 
 @numba.njit(**_EXACT)
-def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, sweeps, dq, scratch):
+def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, scratch):
     """dq += N_c z, the critic's null-space motion: z = −k ∇h (`vservo.resolution.null_space`) and
-    N_c z = z − R⁻¹ Jᵀ λ̂_z, λ̂_z the critic's costate of the task step J z — R_z W̄ R_zᵀ J z, then `sweeps` plain
-    residual sweeps (`_sweeps`) — so N_c = I − R⁻¹ Jᵀ Λ J with products only (no pseudo-inverse; the
+    N_c z = z − R⁻¹ Jᵀ λ̂_z, λ̂_z the critic's costate of the task step J z — R_z W̄ R_zᵀ J z, then secondary[4]
+    plain residual sweeps (`_sweeps`) — so N_c = I − R⁻¹ Jᵀ Λ J with products only (no pseudo-inverse; the
     manipulability gradient alone takes the SVD of J).  J N_c z = (I − G Λ) J z, G = J R⁻¹ Jᵀ: the critic's
-    one-step error ε^(sweeps + 1) applied to J z, removed by the next step.  N_c z is capped to secondary[2]
-    per joint.  scratch ≥ 4m + n_t."""
+    one-step error ε^(sweeps + 1) applied to J z, removed by the next step.  N_c z is capped as the exact one
+    (`vservo.resolution.null_space.cap_null_motion`), then scaled so that its leak ‖J N_c z‖ is at most
+    secondary[5].  scratch ≥ 4m + n_t."""
     m, n_t = jac.shape
     z, nz = np.empty(n_t), np.empty(n_t)
     if int(secondary[0]) == MANIPULABILITY:
@@ -445,15 +445,23 @@ def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, sweeps, d
             acc += jac[r, i] * z[i]
         task[r] = acc
     _shoulder_costate(mixed, c1, s1, task, rotated, lam)
-    _sweeps(mixed, c1, s1, task, jac, r_inv, lam, q, arm, 0.0, sweeps, False, scratch)
+    _sweeps(mixed, c1, s1, task, jac, r_inv, lam, q, arm, 0.0, int(secondary[4]), False, scratch)
     for i in range(n_t):
         acc = 0.0
         for r in range(m):
             acc += jac[r, i] * lam[r]
         nz[i] = z[i] - r_inv[i] * acc
-    cap_null_motion(nz, secondary[2])
+    cap_null_motion(nz, q, arm, secondary)
+    leak = 0.0
+    for r in range(m):
+        acc = 0.0
+        for i in range(n_t):
+            acc += jac[r, i] * nz[i]
+        leak += acc * acc
+    leak = math.sqrt(leak)
+    scale = secondary[5] / leak if leak > secondary[5] else 1.0
     for i in range(n_t):
-        dq[i] += nz[i]
+        dq[i] += scale * nz[i]
 
 
 @numba.njit(**_EXACT)
@@ -493,11 +501,10 @@ def posture_critic_step(q, e, arm, head, weights, secondary=None):
     c1, s1 = math.cos(q[0]), math.sin(q[0])
     margin, steered = head[last, 1], head[last, 5] != 0.0
     _shoulder_costate(mixed, c1, s1, e, rotated, lam)
-    sweeps = int(head[last, 4])
-    r_inv = _sweeps(mixed, c1, s1, e, jac, head[last, 6:6 + n], lam, q, arm, margin, sweeps, steered, sweep)
+    r_inv = _sweeps(mixed, c1, s1, e, jac, head[last, 6:6 + n], lam, q, arm, margin, int(head[last, 4]), steered, sweep)
     _critic_direction(q, e, lam, jac, arm, r_inv, margin, head[last, 0] != 0.0, steered, dq)
     if secondary is not None:
-        _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, sweeps, dq, sweep)
+        _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, sweep)
     return _finish(q, dq, T, J, position, e, arm)
 
 

@@ -1,7 +1,8 @@
 """Compiled pieces of the secondary objectives (`vservo.resolution.secondary`): z = −k ∇h(q), the exact
 null-space projector and the cap of the null-space motion.
 
-`secondary` is `vservo.resolution.secondary.pack_secondary`'s [code, k, null cap, ρ, q_home (n)]; `arm` the
+`secondary` is `vservo.resolution.secondary.pack_secondary`'s [code, k, null cap, ρ, critic sweeps, critic
+leak, q_home (n)]; `arm` the
 packed arm of `vservo.resolution.kernels`.  J is the kernels' 6×n_t Jacobian [J_v; J_ω] of the chain the task
 runs on (base frame, tip linear velocity), `jac` its task rows (m×n_t, m = 3 or 6).  Compiled exactly (no
 fast-math), as the kernels' checks.
@@ -15,6 +16,8 @@ from rigmodel.kinematics import _JIT as _EXACT
 from vservo.resolution.secondary import W_FLOOR
 
 LIMITS, MANIPULABILITY, POSTURE = 1, 2, 3
+#: Where q_home starts in the packed parameters (`vservo.resolution.secondary.pack_secondary`).
+HOME = 6
 
 
 @numba.njit(**_EXACT)
@@ -99,26 +102,39 @@ def joint_objective_step(q, arm, secondary, z):
                 z[i] = 0.0
     else:
         for i in range(n_t):
-            z[i] = -k * (q[i] - secondary[4 + i])
+            z[i] = -k * (q[i] - secondary[HOME + i])
 
 
 @numba.njit(**_EXACT)
-def cap_null_motion(nz, cap):
-    """nz scaled in place so that max_i |nz_i| ≤ cap (its direction kept)."""
+def cap_null_motion(nz, q, arm, secondary):
+    """nz scaled in place by one factor s ∈ [0, 1] (its direction, hence its null-space property, kept): the
+    largest with max_i |s nz_i| ≤ secondary[2] (the null cap) that takes no joint into the limits band
+    (`vservo.resolution.secondary.BAND`): a joint moving toward its limit keeps s |nz_i| ≤ max(0, d_i − ρ r_i),
+    d_i the range left to that limit, r_i the joint's range.  Whatever the objective, the null-space motion
+    never carries a joint nearer a limit than the band's edge (the task's own motion may)."""
+    joints, rho = int(arm[0]), secondary[3]
     peak = 0.0
     for i in range(nz.shape[0]):
         peak = max(peak, abs(nz[i]))
-    if peak > cap:
-        scale = cap / peak
-        for i in range(nz.shape[0]):
-            nz[i] *= scale
+    scale = 1.0 if peak <= secondary[2] else secondary[2] / peak
+    for i in range(nz.shape[0]):
+        if nz[i] == 0.0:
+            continue
+        lower, upper = arm[3 + i], arm[3 + joints + i]
+        left = (upper - q[i] if nz[i] > 0.0 else q[i] - lower) - rho * (upper - lower)
+        if left <= 0.0:
+            scale = 0.0
+        elif scale * abs(nz[i]) > left:
+            scale = left / abs(nz[i])
+    for i in range(nz.shape[0]):
+        nz[i] *= scale
 
 
 @numba.njit(**_EXACT)
 def exact_null_step(q, jac, J, arm, secondary, dq):
     """dq += N z, N = I − J⁺J the exact projector onto the null space of the task rows `jac` (thin SVD, the
     right singular vectors of σ_j > max(m, n_t)·ε·σ_1 removed, so J N z = 0 to rounding), z = −k ∇h
-    (`manipulability_step`, `joint_objective_step`), N z capped to secondary[2] per joint (`cap_null_motion`)."""
+    (`manipulability_step`, `joint_objective_step`), N z capped (`cap_null_motion`)."""
     m, n_t = jac.shape
     z = np.empty(n_t)
     u, s, vt = np.linalg.svd(jac, full_matrices=False)
@@ -134,6 +150,6 @@ def exact_null_step(q, jac, J, arm, secondary, dq):
                 acc += vt[j, i] * z[i]
             for i in range(n_t):
                 z[i] -= acc * vt[j, i]
-    cap_null_motion(z, secondary[2])
+    cap_null_motion(z, q, arm, secondary)
     for i in range(n_t):
         dq[i] += z[i]
