@@ -13,7 +13,7 @@ import numba
 import numpy as np
 
 from rigmodel.kinematics import _JIT as _EXACT
-from vservo.resolution.secondary import W_FLOOR
+from vservo.resolution.secondary import BAND_CREEP, W_FLOOR
 
 LIMITS, MANIPULABILITY, POSTURE = 1, 2, 3
 #: Where q_home starts in the packed parameters (`vservo.resolution.secondary.pack_secondary`).
@@ -109,9 +109,11 @@ def joint_objective_step(q, arm, secondary, z):
 def cap_null_motion(nz, q, arm, secondary):
     """nz scaled in place by one factor s ∈ [0, 1] (its direction, hence its null-space property, kept): the
     largest with max_i |s nz_i| ≤ secondary[2] (the null cap) that takes no joint into the limits band
-    (`vservo.resolution.secondary.BAND`): a joint moving toward its limit keeps s |nz_i| ≤ max(0, d_i − ρ r_i),
-    d_i the range left to that limit, r_i the joint's range.  Whatever the objective, the null-space motion
-    never carries a joint nearer a limit than the band's edge (the task's own motion may)."""
+    (`vservo.resolution.secondary.BAND`): a joint moving toward its limit keeps s |nz_i| ≤ max(0, d_i − ρ r_i) +
+    `BAND_CREEP`, d_i the range left to that limit, r_i the joint's range (the creep lets a joint that the task's
+    Jacobian leaves out of the null space, a structural zero of N z in rounding, not stop the motion).  Whatever
+    the objective, the null-space motion never carries a joint nearer a limit than the band's edge (the task's
+    own motion may)."""
     joints, rho = int(arm[0]), secondary[3]
     peak = 0.0
     for i in range(nz.shape[0]):
@@ -121,10 +123,8 @@ def cap_null_motion(nz, q, arm, secondary):
         if nz[i] == 0.0:
             continue
         lower, upper = arm[3 + i], arm[3 + joints + i]
-        left = (upper - q[i] if nz[i] > 0.0 else q[i] - lower) - rho * (upper - lower)
-        if left <= 0.0:
-            scale = 0.0
-        elif scale * abs(nz[i]) > left:
+        left = max(0.0, (upper - q[i] if nz[i] > 0.0 else q[i] - lower) - rho * (upper - lower)) + BAND_CREEP
+        if scale * abs(nz[i]) > left:
             scale = left / abs(nz[i])
     for i in range(nz.shape[0]):
         nz[i] *= scale

@@ -48,6 +48,8 @@ NAMES = tuple(OBJECTIVES)
 GAINS = {"limits": 0.5, "manipulability": 0.5, "posture": 0.1}
 #: The activation band of the limits objective, as a fraction ρ of each joint's range.
 BAND = 0.1
+#: rad per step: how far the null-space motion may still move a joint in the band toward its limit (rounding).
+BAND_CREEP = 1e-9
 #: The largest null-space motion per joint, as a fraction of the resolver's step cap.
 NULL_FRACTION = 0.02
 #: Residual sweeps of the critic's null-space term (`CRITIC_SWEEPS` ≥ the shipped critics' one).
