@@ -110,18 +110,19 @@ def test_the_critics_projector_is_its_one_step_error_and_its_sweeps_shrink_it():
         packed[3] = 0.0  # no band
         head, weights = resolver._params
         none = kernels.posture_critic_step(q, E6, resolver._arm, head, weights)[0]
-        moved = kernels.posture_critic_step(q, E6, resolver._arm, head, weights, packed)[0]
+        moved = kernels.posture_critic_secondary_step(q, E6, resolver._arm, head, weights, packed)[0]
         z = -packed[1] * (q - ARM.home)
         leaks.append(np.linalg.norm(J @ (moved - none)) / np.linalg.norm(J @ z))
     assert leaks[1] < 0.05 and leaks[1] < leaks[0] / 5
 
 
 def test_none_is_the_kernels_path_without_the_term():
-    """secondary="none" packs nothing: the kernels are called as before (their omitted-argument specialisation)."""
+    """secondary="none" packs nothing: the kernels' plain entry points are called as before."""
     assert secondary.pack_secondary("none", ARM, 0.5) is None
     for name in ("pinv", "dls", "critic", "lqr"):
         r = make_resolver(name)
-        assert r.secondary == "none" and r._secondary == ()
+        assert r.secondary == "none" and r._secondary is None
+        assert not any("secondary" in k.__name__ for k in r._kernels)
         np.testing.assert_array_equal(r.solve(Q_BAND, E3), make_resolver(name, secondary="none").solve(Q_BAND, E3))
 
 

@@ -275,7 +275,19 @@ def _finish(q, dqn, T, J, position, e, arm):
 
 
 @numba.njit(**_EXACT)
-def critic_step(q, e, arm, params, secondary=None):
+def critic_step(q, e, arm, params):
+    """`_critic_step` without a secondary objective (its body compiled without the term)."""
+    return _critic_step(q, e, arm, params, None)
+
+
+@numba.njit(**_EXACT)
+def critic_secondary_step(q, e, arm, params, secondary):
+    """`_critic_step` with the null-space objective `secondary`."""
+    return _critic_step(q, e, arm, params, secondary)
+
+
+@numba.njit(**_EXACT)
+def _critic_step(q, e, arm, params, secondary):
     """Δθ = R⁻¹ Jᵀ λ̂, λ̂ = Σ_i μ̄_i(x) W_i e (paper eqs. 12–13); no inverse.
 
     μ̄ is the normalised product of per-axis Gaussians, which factorises:
@@ -295,8 +307,8 @@ def critic_step(q, e, arm, params, secondary=None):
     α = min(1, eᵀv/‖v‖²) with v = J Δθ, and replaced by the Jacobian-transpose
     direction R⁻¹Jᵀe if it points away from e (eᵀv ≤ 0).  Before that, the residual sweeps
     λ̂ ← λ̂ + W̄ (e − G λ̂), plain or steered (`_sweeps`), as `posture_critic_step` does.
-    With `secondary` (`vservo.resolution.secondary.pack_secondary`; omitted: none, compiled without it), the
-    critic's own null-space motion is added last (`_critic_null_step`).
+    With `secondary` (`vservo.resolution.secondary.pack_secondary`; None: compiled without the term, the
+    entry point `critic_step`), the critic's own null-space motion is added last (`_critic_null_step`).
     """
     code, e = admit(q, e, arm)
     if code != 0:
@@ -465,7 +477,19 @@ def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, scrat
 
 
 @numba.njit(**_EXACT)
-def posture_critic_step(q, e, arm, head, weights, secondary=None):
+def posture_critic_step(q, e, arm, head, weights):
+    """`_posture_critic_step` without a secondary objective (its body compiled without the term)."""
+    return _posture_critic_step(q, e, arm, head, weights, None)
+
+
+@numba.njit(**_EXACT)
+def posture_critic_secondary_step(q, e, arm, head, weights, secondary):
+    """`_posture_critic_step` with the null-space objective `secondary`."""
+    return _posture_critic_step(q, e, arm, head, weights, secondary)
+
+
+@numba.njit(**_EXACT)
+def _posture_critic_step(q, e, arm, head, weights, secondary):
     """Δθ = R⁻¹ Jᵀ λ̂ with posture premises (`vservo.resolution.critic.PostureGrid`); no inverse.
 
     λ̂ = R_z(θ1) W̄ R_z(θ1)ᵀ e,  W̄ = Σ_r μ̄_r W_r over the 2^D firing rules (`firing_rules`).
@@ -474,7 +498,7 @@ def posture_critic_step(q, e, arm, head, weights, secondary=None):
     only: if the one-step error is I − G W̄ = ε, one sweep makes it ε²), plain or steered (`_sweeps`).
     `head` rows 0..D−1: [Z_j, joint_j, stride_j, t_0 … t_{Z−1}]; row D: [guard, limit margin, m, D,
     sweeps, steered, 1/r_1, …, 1/r_n]; `weights` (n_rules, m·m) row r = W_r row-major.  Then as
-    `critic_step`: limit-aware R, guard, the critic's null-space motion with `secondary` (`_critic_null_step`),
+    `_critic_step`: limit-aware R, guard, the critic's null-space motion with `secondary` (`_critic_null_step`),
     shared tail.
     """
     code, e = admit(q, e, arm)
@@ -651,9 +675,21 @@ def _guard(dq, jac, e, r_inv):
 
 
 @numba.njit(**_EXACT)
-def pinv_step(q, e, arm, secondary=None):
+def pinv_step(q, e, arm):
+    """`_pinv_step` without a secondary objective (its body compiled without the term)."""
+    return _pinv_step(q, e, arm, None)
+
+
+@numba.njit(**_EXACT)
+def pinv_secondary_step(q, e, arm, secondary):
+    """`_pinv_step` with the null-space objective `secondary`."""
+    return _pinv_step(q, e, arm, secondary)
+
+
+@numba.njit(**_EXACT)
+def _pinv_step(q, e, arm, secondary):
     """Δθ = J⁺ e with the Moore–Penrose pseudo-inverse (SVD); with `secondary`
-    (`vservo.resolution.secondary.pack_secondary`; omitted: none, compiled without it), + (I − J⁺J) z
+    (`vservo.resolution.secondary.pack_secondary`; None: compiled without the term), + (I − J⁺J) z
     (`vservo.resolution.null_space.exact_null_step`)."""
     code, e = admit(q, e, arm)
     if code != 0:
@@ -668,7 +704,19 @@ def pinv_step(q, e, arm, secondary=None):
 
 
 @numba.njit(**_EXACT)
-def dls_step(q, e, arm, damping2, secondary=None):
+def dls_step(q, e, arm, damping2):
+    """`_dls_step` without a secondary objective (its body compiled without the term)."""
+    return _dls_step(q, e, arm, damping2, None)
+
+
+@numba.njit(**_EXACT)
+def dls_secondary_step(q, e, arm, damping2, secondary):
+    """`_dls_step` with the null-space objective `secondary`."""
+    return _dls_step(q, e, arm, damping2, secondary)
+
+
+@numba.njit(**_EXACT)
+def _dls_step(q, e, arm, damping2, secondary):
     """Δθ = Jᵀ (J Jᵀ + δ² I)⁻¹ e, damped least squares (solved, not inverted); with `secondary`, + (I − J⁺J) z as
     `pinv_step` (the exact projector: the damping acts on the task step only)."""
     code, e = admit(q, e, arm)
@@ -687,9 +735,21 @@ def dls_step(q, e, arm, damping2, secondary=None):
 
 
 @numba.njit(**_EXACT)
-def finish_step(q, dqn, e, arm, secondary=None):
+def finish_step(q, dqn, e, arm):
+    """`_finish_step` without a secondary objective."""
+    return _finish_step(q, dqn, e, arm, None)
+
+
+@numba.njit(**_EXACT)
+def finish_secondary_step(q, dqn, e, arm, secondary):
+    """`_finish_step` with the null-space objective `secondary`."""
+    return _finish_step(q, dqn, e, arm, secondary)
+
+
+@numba.njit(**_EXACT)
+def _finish_step(q, dqn, e, arm, secondary):
     """The shared tail for a Δθ computed outside (the LQR reference, which checks q and e itself); with
-    `secondary`, (I − J⁺J) z added first as `pinv_step`."""
+    `secondary`, (I − J⁺J) z added first as `_pinv_step`."""
     code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(q.shape[0]), code

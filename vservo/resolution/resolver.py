@@ -82,23 +82,24 @@ def _positive(value, name: str, what: str, high: float = np.inf) -> float:
 
 class Resolver:
     """Base: checks inputs, runs the method's compiled step, keeps limit statistics.  `secondary` names the
-    objective of the null-space motion (`vservo.resolution.secondary.NAMES`, default "none": the step of
-    old, compiled without it); `_secondary` is what the kernels take after their own arguments (empty for none)."""
+    objective of the null-space motion (`vservo.resolution.secondary.NAMES`, default "none": the kernels'
+    plain entry points, compiled without it); `_secondary` is its packed parameters for the kernels'
+    `*_secondary_step` entry points (None for none)."""
 
     name = "resolver"
     _kernels: tuple = ()                      # the compiled kernels the method calls
+    _secondary_kernels: tuple = ()            # … and those it calls with a secondary objective
 
     def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, secondary: str = "none"):
         self.arm = as_arm(arm)
         self.max_step = _positive(max_step, "max_step", self.name, MAX_STEP_CAP)
         self.secondary = check_secondary(secondary, self.name)
-        packed = pack_secondary(self.secondary, self.arm, self.max_step)
-        self._secondary = () if packed is None else (packed,)
+        self._secondary = pack_secondary(self.secondary, self.arm, self.max_step)
         self._arm = kernels.pack_arm(self.arm, self.max_step)
         self._q_shape = (self.arm.n,)
         #: The steps e it accepts: 3-D, 4-D when the arm's last joint rolls the tool (p = n − 1), 6-D.
         self._step_shapes = ((3,), (4,), (6,)) if tool_rolls(self.arm) else ((3,), (6,))
-        kernels.announce_compile(*self._kernels)
+        kernels.announce_compile(*(self._kernels if self._secondary is None else self._secondary_kernels))
         self.last_violations = 0
         self.violations = 0
 
@@ -159,8 +160,12 @@ class CriticResolver(Resolver):
     def __init__(self, critic: FuzzyCritic, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP,
                  guard: bool = True, limit_margin: float = 0.1, refine: int | None = None, step: str | None = None,
                  secondary: str = "none"):
-        self._kernel = kernels.posture_critic_step if critic.grid.premises == "posture" else kernels.critic_step
-        self._kernels = (self._kernel,)
+        posture = critic.grid.premises == "posture"
+        if secondary == "none":
+            self._kernel = kernels.posture_critic_step if posture else kernels.critic_step
+        else:
+            self._kernel = kernels.posture_critic_secondary_step if posture else kernels.critic_secondary_step
+        self._kernels = self._secondary_kernels = (self._kernel,)
         super().__init__(arm, max_step, secondary)
         if not (np.isfinite(limit_margin) and 0 <= limit_margin <= 1):
             raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
@@ -176,6 +181,8 @@ class CriticResolver(Resolver):
             raise ValueError(f"critic: refine must count 0 to {MAX_SWEEPS} residual sweeps (True: one), got {refine!r}")
         self.refine = int(refine)
         self._params = critic.kernel_params(guard, limit_margin, self.refine, steered)
+        if self._secondary is not None:
+            self._params = (*self._params, self._secondary)
         self.task_dim = critic.Q.shape[0]
         self._step_shapes = ((6,),) if self.task_dim == 6 else tuple(s for s in self._step_shapes if s != (6,))
 
@@ -196,20 +203,22 @@ class CriticResolver(Resolver):
         return super()._shape_error(q, e)
 
     def _step(self, q, e):
-        return self._kernel(q, e, self._arm, *self._params, *self._secondary)
+        return self._kernel(q, e, self._arm, *self._params)
 
 
 class PinvResolver(Resolver):
     name = "pinv"
-    _kernels = (kernels.pinv_step,)
+    _kernels, _secondary_kernels = (kernels.pinv_step,), (kernels.pinv_secondary_step,)
 
     def _step(self, q, e):
-        return kernels.pinv_step(q, e, self._arm, *self._secondary)
+        if self._secondary is None:
+            return kernels.pinv_step(q, e, self._arm)
+        return kernels.pinv_secondary_step(q, e, self._arm, self._secondary)
 
 
 class DLSResolver(Resolver):
     name = "dls"
-    _kernels = (kernels.dls_step,)
+    _kernels, _secondary_kernels = (kernels.dls_step,), (kernels.dls_secondary_step,)
 
     def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, damping: float = 0.01,
                  secondary: str = "none"):
@@ -219,12 +228,15 @@ class DLSResolver(Resolver):
             raise ValueError(f"dls: damping must be ≥ 1e-6 (J Jᵀ + δ² I must stay invertible), got {damping!r}")
 
     def _step(self, q, e):
-        return kernels.dls_step(q, e, self._arm, self.damping2, *self._secondary)
+        if self._secondary is None:
+            return kernels.dls_step(q, e, self._arm, self.damping2)
+        return kernels.dls_secondary_step(q, e, self._arm, self.damping2, self._secondary)
 
 
 class LQRResolver(Resolver):
     name = "lqr"
     _kernels = (kernels.admit, kernels.task_jacobian, kernels.finish_step)
+    _secondary_kernels = (kernels.admit, kernels.task_jacobian, kernels.finish_secondary_step)
 
     def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, q: float = 10.0,
                  r: float = 1.0, secondary: str = "none"):
@@ -244,7 +256,9 @@ class LQRResolver(Resolver):
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ValueError(f"lqr: the Riccati equation has no solution at q={q.tolist()} ({exc})") from None
         dq = np.linalg.solve(R + jac.T @ P @ jac, jac.T @ P @ e[:m])
-        return kernels.finish_step(q, dq, e, self._arm, *self._secondary)
+        if self._secondary is None:
+            return kernels.finish_step(q, dq, e, self._arm)
+        return kernels.finish_secondary_step(q, dq, e, self._arm, self._secondary)
 
 
 def shipped_critic(path) -> Path:
