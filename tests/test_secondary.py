@@ -82,6 +82,20 @@ def test_the_exact_resolvers_steps_differ_by_a_null_space_motion(resolver, name,
     assert 1e-4 < np.abs(moved - none).max() <= secondary.NULL_FRACTION * 0.5 + 1e-15
 
 
+@pytest.mark.parametrize("resolver", ["pinv", "critic"])
+def test_a_tool_roll_step_keeps_its_roll_and_position_with_an_objective(resolver):
+    """The 4-D step [Δx; Δφ_z]: the last joint's roll is formed after the null-space motion (the shared tail), so the
+    tool still turns Δφ_z about its axis and the flange's J_v Δθ is the step's (exactly for pinv)."""
+    q, e = Q_MID, np.r_[E3, 0.02]
+    J = ARM.jacobian(q)
+    for sec in ("none", "posture"):
+        dq = make_resolver(resolver, secondary=sec).solve(q, e)
+        assert J[3:, -1] @ (J[3:] @ dq) == pytest.approx(e[3], abs=1e-12)
+        if resolver == "pinv":
+            np.testing.assert_allclose(J[:3] @ dq, E3, atol=1e-12)
+    assert np.abs(make_resolver(resolver, secondary="posture").solve(q, e) - make_resolver(resolver).solve(q, e)).max() > 1e-4
+
+
 @pytest.mark.parametrize("name", ["limits", "manipulability", "posture"])
 @pytest.mark.parametrize("task", ["position", "pose"])
 def test_the_critics_null_space_motion_leaks_at_most_its_bound_into_the_task(name, task):

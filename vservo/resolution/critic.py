@@ -39,7 +39,7 @@ PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
 FORMAT_VERSION = 2               # 2 adds the posture premises; version 1 files (position premises) still load
 #: A fuzzified region lies within ±this many metres of the base (the arm reaches ~1.25 m).
 MAX_REGION = 10.0
-#: The compiled step forms g_k ∝ A^k C_k (`vservo.resolution.kernels.critic_step`); its largest exponent is
+#: The compiled step forms g_k ∝ A^k C_k (`vservo.resolution.kernels._critic_step`); its largest exponent is
 #: Z(Z − 1)/w² (Z zones, width w), kept below this so that nothing overflows (e^600 ≈ 1e260).
 MAX_MEMBERSHIP_EXPONENT = 600.0
 #: A critic file holds at most this many bytes (a 12-zone pose critic is 0.5 MB).
@@ -425,7 +425,8 @@ class FuzzyCritic:
 
     def kernel_params(self, guard: bool, limit_margin: float = 0.0, refine: int = 0, steered: bool = False) -> tuple:
         """The packed arguments of the compiled step: (params,) for `vservo.resolution.kernels.critic_step` (paper
-        grid), (head, weights) for `vservo.resolution.kernels.posture_critic_step` (layouts documented there);
+        grid), (head, weights) for `vservo.resolution.kernels.posture_critic_step` (layouts documented in their
+        bodies, `_critic_step`, `_posture_critic_step`);
         `refine` residual sweeps (True: one), plain or `steered` (`vservo.resolution.kernels._sweeps`)."""
         m, n = self.Q.shape[0], self.r.shape[0]
         if m not in (3, 6):

@@ -143,7 +143,7 @@ class CriticResolver(Resolver):
     """The paper's resolver: Δθ = R⁻¹ Jᵀ λ̂(x, e), λ̂ from the T-S fuzzy critic.
 
     `guard` (default on) shortens a step to the first-order optimum along itself
-    (see `vservo.resolution.kernels.critic_step`) so that the critic cannot overshoot at
+    (see `vservo.resolution.kernels._critic_step`) so that the critic cannot overshoot at
     postures unlike those it was trained on.  `limit_margin` (rad, default 0.1;
     0 turns it off) makes R grow as r·(margin + |Δθ_i|)/d_i for a joint moving
     toward a limit d_i away, so the critic never asks a joint for more than its
