@@ -3,7 +3,7 @@
 A redundant arm reaches a Cartesian step with a family of joint steps; a secondary objective h(q) picks
 among them by adding a joint motion that leaves the task's step unchanged:
 
-    Δθ = Δθ_task + N z,   z = −k ∇h(q)   (then `null_cap`, the shared tail: step cap, clamp, backtracking)
+    Δθ = Δθ_task + N z,   z = −k ∇h(q)   (N z capped, then the shared tail: step cap, clamp, backtracking)
 
 over the task's joints (the p position joints of a 3-D step, all n of a pose step).  The objectives:
 
@@ -14,7 +14,7 @@ over the task's joints (the p position joints of a 3-D step, all n of a pose ste
   projection operator and its tuned gain are not reproduced: the activation band is.)
 - manipulability: h = −w(q), w = √det(J Jᵀ) of the task Jacobian (Yoshikawa), its gradient analytic:
   w = Π_j σ_j, ∂σ_j/∂q_k = u_jᵀ (∂J/∂q_k) v_j (`vservo.resolution.null_space`); the step is taken along
-  −∇h/|h| = ∇ log w, so that its gain does not depend on the arm's size (w is in m³ or m³·rad³).
+  −∇h/|h| = ∇ log w, so that its gain does not depend on the arm's size (w is in m³).
 - posture: h = ½ ‖q − q_home‖² (the model's `home`), ∇h = q − q_home.
 
 N is each method's own: the exact projector I − J⁺J (SVD, rank-tolerant) for pinv, DLS and LQR, so J N z = 0;
@@ -25,8 +25,9 @@ for the shipped pose critic without a sweep, 0.13 with one, 0.013 with three).  
 J N_c z, is known exactly (products only), and the critic's null-space motion is scaled so that it stays within
 `CRITIC_LEAK` per step (where the critic is far from its training, ε ≥ 1, it then moves little).
 
-Gains (`GAINS`, k of z = −k∇h): limits 0.5 (half a joint's depth into the band per step), manipulability 0.05
-(5 % of log w per radian of ∇ log w), posture 0.1 (a tenth of the way home per step).  The null-space motion N z
+Gains (`GAINS`, k of z = −k∇h): limits 0.5 (half a joint's depth into the band per step), manipulability 0.5
+(z = 0.5 ∇ log w; at 0.05 the PowerCube's pose task, whose one null direction holds little of ∇ log w, moved
+~1e-5 rad per step), posture 0.1 (a tenth of the way home per step).  The null-space motion N z
 is then scaled to at most `NULL_FRACTION` of the resolver's step cap on any joint (0.01 rad at the default cap
 0.5 rad, 0.1 rad/s at the servo's dt = 0.1 s): far from the objective's optimum it moves at that pace, near it
 in proportion to ∇h, and its second-order effect on the tip (J N z = 0 to first order only) stays below
