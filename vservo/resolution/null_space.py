@@ -2,10 +2,9 @@
 null-space projector and the cap of the null-space motion.
 
 `secondary` is `vservo.resolution.secondary.pack_secondary`'s [code, k, null cap, ρ, critic sweeps, critic
-leak, q_home (n)]; `arm` the
-packed arm of `vservo.resolution.kernels`.  J is the kernels' 6×n_t Jacobian [J_v; J_ω] of the chain the task
-runs on (base frame, tip linear velocity), `jac` its task rows (m×n_t, m = 3 or 6).  Compiled exactly (no
-fast-math), as the kernels' checks.
+leak, q_home (n)]; `arm` the packed arm of `vservo.resolution.kernels`.  J is the kernels' 6×n_t Jacobian
+[J_v; J_ω] of the chain the task runs on (base frame, tip linear velocity), `jac` its task rows (m×n_t, m = 3
+or 6).  Compiled exactly (no fast-math), as the kernels' checks.
 """
 from __future__ import annotations
 
@@ -13,11 +12,9 @@ import numba
 import numpy as np
 
 from rigmodel.kinematics import _JIT as _EXACT
-from vservo.resolution.secondary import BAND_CREEP, W_FLOOR
+from vservo.resolution.secondary import BAND_CREEP, HOME, OBJECTIVES, W_FLOOR
 
-LIMITS, MANIPULABILITY, POSTURE = 1, 2, 3
-#: Where q_home starts in the packed parameters (`vservo.resolution.secondary.pack_secondary`).
-HOME = 6
+LIMITS, MANIPULABILITY = OBJECTIVES["limits"], OBJECTIVES["manipulability"]
 
 
 @numba.njit(**_EXACT)

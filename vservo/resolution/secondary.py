@@ -58,6 +58,8 @@ CRITIC_SWEEPS = 3
 #: The largest task-space leak ‖J N_c z‖ of the critic's null-space motion per step (m, and rad for a pose step
 #: at ρ = 1 m/rad): the exact projector's second-order term, ~25 µm.
 CRITIC_LEAK = 2.5e-5
+#: Where q_home starts in the packed parameters (`pack_secondary`).
+HOME = 6
 #: w below which ∇ log w is taken as ∇w / W_FLOOR (at a singularity of the task Jacobian).
 W_FLOOR = 1e-9
 
@@ -74,5 +76,5 @@ def pack_secondary(name: str, arm: ArmModel, max_step: float) -> np.ndarray | No
     critic leak, q_home (n)]; None for "none" (the kernels' path of today, compiled without the term)."""
     if OBJECTIVES[name] == 0:
         return None
-    return np.concatenate([[OBJECTIVES[name], GAINS[name], NULL_FRACTION * max_step, BAND, CRITIC_SWEEPS,
-                            CRITIC_LEAK], arm.home])
+    head = [OBJECTIVES[name], GAINS[name], NULL_FRACTION * max_step, BAND, CRITIC_SWEEPS, CRITIC_LEAK]  # HOME long
+    return np.concatenate([head, arm.home])
