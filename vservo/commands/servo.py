@@ -36,7 +36,8 @@ shorter run), `min_joint_margin_rad`, `min_manipulability`, `joints_clamped` and
 (`vservo.loop.servo.run_metrics`); a progress line every `PROGRESS_EVERY_S` s of the run; `--plot` draws
 the long run (joint margins, manipulability, tracking errors over time).  A tracking trial succeeds when it
 lasted its duration with the target seen in every frame.  `--feedforward` feeds the target's motion forward
-in the image law (`vservo.vision.control.FeedForward`).
+in the image law (`vservo.vision.control.FeedForward`); `--secondary limits|manipulability|posture` gives the
+resolver an objective in the null space of the task (`vservo.resolution.secondary`), recorded in the settings.
 
 With a live camera (`--camera INDEX|PATH|URL`) the run is one servo from wherever the arm
 is, towards s* from `--desired IMAGE` taken at depth `--depth`, until the features converge
