@@ -155,20 +155,20 @@ class TrainingConfig:
 
 
 def training_memory_bytes(critic: FuzzyCritic, config: TrainingConfig) -> int:
-    """Bytes the fit holds at its peak, about: the sparse regressor φ of a round (rows × firing rules
-    × m entries, value and index, held three times: the batches', stacked, transposed), the CGLS
-    vectors (a handful of n_rules·m × m arrays) and a batch's firing rules (three steps' worth).
-    φᵀφ is never formed (`vservo.resolution.sparse_fit`)."""
+    """Bytes the fit holds at its peak, about: per sample row of a round, its factors (firing rules and
+    weights, the batches' and the sorted copy), its rule incidence (`vservo.resolution.sparse_fit.FuzzyRows`)
+    and the m×m outer products of a normal product; the CG vectors (a handful of n_rules·m × m arrays) and a
+    batch's firing rules (three steps' worth).  Neither φ nor φᵀφ is formed."""
     g, m = critic.grid, critic.Q.shape[0]
     firing = g.firing
     rows = min(config.fit_samples + config.steps, config.batch * config.steps) * config.fit_batches
-    return 48 * rows * firing * m + 8 * 8 * g.n_rules * m * m + 48 * config.batch * firing
+    return rows * (56 * firing + 32 * m + 16 * m * m) + 8 * 8 * g.n_rules * m * m + 48 * config.batch * firing
 
 
 #: Arithmetic of one pass of the unrolled chain (`rigmodel.kinematics._position_chain`: ~18 per joint for
 #: its axes, the origins, 9 per Jacobian column; the pose task adds the flange frame), sines excluded.
 CHAIN_FLOPS = {3: 170, 6: 230}
-FIT_ITERATIONS = 30  # CGLS iterations of each fit (`fit_step`)
+FIT_ITERATIONS = 30  # CG iterations of each fit (`fit_step`)
 
 
 def flops_per_transition(critic: FuzzyCritic, config: TrainingConfig) -> float:
@@ -180,8 +180,9 @@ def flops_per_transition(critic: FuzzyCritic, config: TrainingConfig) -> float:
       the validation runs that safeguard a fit (at least one try per round of batch × fit_batches
       points: validation × steps; the baseline runs once per zone) repeat it;
     - fitting: the fit_samples/(batch × steps) transitions that enter a fit each cost their target
-      (G = JR⁻¹Jᵀ: 2m²n, (Q + W̄)G: 2m³, the m×m solve: ~m³, Qe: 2m²) and FIT_ITERATIONS CGLS
-      iterations over a regressor row of F·m non-zeros times m columns, φx and φᵀr: 4Fm².
+      (G = JR⁻¹Jᵀ: 2m²n, (Q + W̄)G: 2m³, the m×m solve: ~m³, Qe: 2m²) and FIT_ITERATIONS CG
+      iterations, each a product with φᵀφ over the sample's row of F·m non-zeros times m columns (its
+      prediction φx and its share of φᵀ(φx)): 4Fm².
     """
     g, m, n = critic.grid, critic.Q.shape[0], critic.r.shape[0]
     firing = g.firing

@@ -36,7 +36,7 @@ from contextvars import ContextVar
 import numba
 import numpy as np
 
-_progress: ContextVar[Callable[[int, int], None] | None] = ContextVar("ridge_step_progress", default=None)
+_progress: ContextVar[Callable[[int, int], None] | None] = ContextVar("ridge_cg_progress", default=None)
 _SERIAL = {"cache": True, "error_model": "numpy"}
 _PARALLEL = {**_SERIAL, "parallel": True}
 
