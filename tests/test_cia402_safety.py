@@ -348,6 +348,31 @@ def test_echoes_of_our_own_frames_are_not_another_master():
             robot.close()
 
 
+def test_a_stop_raised_inside_a_send_that_went_out_leaves_its_echo_ours():
+    """A SIGINT handled in the main thread once python-can has put the frame on the bus: its echo must not be
+    taken for another master's frame; a send the bus refuses excuses nothing."""
+    from hal.cia402.driver import _Traffic
+
+    class OutThenStopped:
+        def send(self, msg):
+            raise KeyboardInterrupt  # the frame is out; the signal lands before send returns
+
+    class Refusing:
+        def send(self, msg):
+            raise can.CanOperationError("bus off")
+
+    frame = can.Message(arbitration_id=0x206, data=b"\x0f\x00", is_extended_id=False)
+    network = type("Network", (), {"send_lock": threading.Lock(), "bus": OutThenStopped()})()
+    traffic = _Traffic(network, None, echo=True)
+    with pytest.raises(KeyboardInterrupt):
+        traffic.send(frame)
+    assert traffic.is_echo(frame) and not traffic.is_echo(frame)  # excused once
+    network.bus = Refusing()
+    with pytest.raises(can.CanOperationError):
+        traffic.send(frame)
+    assert not traffic.is_echo(frame)
+
+
 # ---------------------------------------------------------------- item 17: timeouts, use after close
 def test_wait_refuses_nonsense_timeouts():
     with Rig() as rig:

@@ -215,13 +215,22 @@ class _Traffic:
         self._echo_heard = threading.Event()
 
     def send(self, msg: can.Message) -> None:
+        """The frame is remembered before it is sent: a stop signal raised in the main thread once the frame
+        is out (inside python-can's send) must not leave its echo unexcused (a false `SecondMaster`); a
+        send the bus refuses forgets it again."""
         network = self.network
         with network.send_lock:
             if network.bus is None:
                 raise RuntimeError("not connected to a CAN bus")
-            network.bus.send(msg)
-            if self.echo is not False:
+            remember = self.echo is not False
+            if remember:
                 self._sent.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
+            try:
+                network.bus.send(msg)
+            except (can.CanError, OSError):
+                if remember:
+                    self._sent.pop()
+                raise
         if self.log is not None:
             msg.timestamp, msg.is_rx = time.time(), False  # logged as sent (Tx), as the PowerCube link logs
             self.record(msg)
