@@ -266,3 +266,10 @@ def test_a_critic_resolver_takes_the_step_its_file_names_and_refuses_an_unknown_
         CriticResolver(c, ARM, step="bold")
     with pytest.raises(ValueError, match="refine must count 0 to 10"):
         CriticResolver(c, ARM, refine=11)
+
+
+def test_a_critic_file_naming_an_unknown_step_is_refused_naming_the_file(tmp_path):
+    c = FuzzyCritic.from_riccati_nodes(ARM, SMALL, "position", settings={"step": "bold"})
+    c.save(tmp_path / "bold.npz")
+    with pytest.raises(ValueError, match=r"bold.npz: settings 'step' is 'bold'; expected one of plain, steered"):
+        FuzzyCritic.load(tmp_path / "bold.npz")

@@ -212,7 +212,7 @@ def run(args):
             open_executor(args.workers, args.ray) as executor:
         summary = train(critic, plant, config, _bar_progress(bar), executor)
     critic.settings["robot"] = arm.name  # what `vservo.resolution.resolver.check_critic_fits` reads
-    if args.premises == "posture":  # how the resolver forms its step (`vservo.resolution.resolver.CRITIC_STEPS`)
+    if args.premises == "posture":  # how the resolver forms its step (`vservo.resolution.critic.CRITIC_STEPS`)
         critic.settings["step"] = default_step(arm)
     critic.save(args.out)
     n_rules = critic.grid.n_rules

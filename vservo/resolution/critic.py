@@ -34,6 +34,15 @@ from vservo.outputs.safe_io import load_npz, loads_json
 from vservo.resolution.arms import as_arm
 from vservo.resolution.sparse_fit import SAMPLE_CHUNK, NormalBlocks, ridge_cg
 
+#: How a critic forms its step from λ̂ = W̄ e (`vservo.resolution.kernels._sweeps`), as its file names it
+#: (settings "step", written by `vservo train`; a file that names none is "plain"):
+#: - plain: one residual sweep for a posture critic (none for the paper's), then the limit-aware R — the
+#:   PowerCube's shipped critics;
+#: - steered: the limit-aware R (step-relative) first, then `vservo.resolution.resolver.STEERED_SWEEPS`
+#:   minimal-residual sweeps on the plant with that R, so the other joints take up what a joint near its
+#:   limit cannot do.
+CRITIC_STEPS = ("plain", "steered")
+
 #: The paper's operating region, metres (section IV).
 PAPER_REGION = ((0.2, -0.25, 0.0), (0.7, 0.25, 0.3))
 FORMAT_VERSION = 2               # 2 adds the posture premises; version 1 files (position premises) still load
@@ -507,6 +516,8 @@ class FuzzyCritic:
         if not isinstance(settings, dict):
             raise ValueError(f"{path}: field 'settings' must be a JSON object")
         settings.setdefault("robot", "powercube")
+        if settings.get("step", "plain") not in CRITIC_STEPS:
+            raise ValueError(f"{path}: settings 'step' is {settings['step']!r}; expected one of {', '.join(CRITIC_STEPS)}")
         try:
             if premises == "posture":
                 joints, knots = data["joints"], data["knots"]

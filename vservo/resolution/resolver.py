@@ -42,7 +42,7 @@ from rigmodel.arm import ArmModel
 from vservo.paths import CRITIC_DIR
 from vservo.resolution import kernels
 from vservo.resolution.arms import as_arm, is_paper_arm, robot_argument
-from vservo.resolution.critic import FuzzyCritic, check_shoulder_frame
+from vservo.resolution.critic import CRITIC_STEPS, FuzzyCritic, check_shoulder_frame
 from vservo.resolution.secondary import check_secondary, pack_secondary
 
 #: The positioning task's critic: posture premises (`vservo train`'s default, seed 0).
@@ -55,13 +55,6 @@ DEFAULT_POSE_CRITIC = CRITIC_DIR / "pose_critic.npz"
 #: The paper-premise pose critic (eq. (10) at home, every rule alike), for fidelity runs.
 PAPER_POSE_CRITIC = CRITIC_DIR / "paper_pose_critic.npz"
 DEFAULT_MAX_STEP = 0.5
-#: How a critic forms its step from λ̂ = W̄ e (`vservo.resolution.kernels._sweeps`), as its file names it
-#: (settings "step", written by `vservo train`; a file that names none is "plain"):
-#: - plain: one residual sweep for a posture critic (none for the paper's), then the limit-aware R — the
-#:   PowerCube's shipped critics;
-#: - steered: the limit-aware R (step-relative) first, then `STEERED_SWEEPS` minimal-residual sweeps on the plant
-#:   with that R, so the other joints take up what a joint near its limit cannot do.
-CRITIC_STEPS = ("plain", "steered")
 #: Residual sweeps of the steered step (measured on the Panda's position critic, 1 000 pairs per family: 96.8 %
 #: of random-posture pairs within 0.5 mm with 1 sweep, 96.9 % with 2, 97.2 % with 3, 97.1 % with 5).
 STEERED_SWEEPS = 3
