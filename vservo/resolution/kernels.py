@@ -47,6 +47,8 @@ from vservo.resolution.null_space import (
     exact_null_step,
     joint_objective_step,
     manipulability_step,
+    pinv_solve,
+    projected_null_step,
 )
 
 logger = logging.getLogger(__name__)
@@ -690,16 +692,19 @@ def pinv_secondary_step(q, e, arm, secondary):
 def _pinv_step(q, e, arm, secondary):
     """Δθ = J⁺ e with the Moore–Penrose pseudo-inverse (SVD); with `secondary`
     (`vservo.resolution.secondary.pack_secondary`; None: compiled without the term), + (I − J⁺J) z
-    (`vservo.resolution.null_space.exact_null_step`)."""
+    (`vservo.resolution.null_space.projected_null_step`, one SVD for both)."""
     code, e = admit(q, e, arm)
     if code != 0:
         return np.zeros(q.shape[0]), code
     T, J, position = _kinematics(q, arm, e.shape[0] != 3)
     m = 6 if e.shape[0] == 6 else 3
     jac = _task_jacobian(J, arm, m)
-    dq = np.linalg.pinv(jac) @ e[:m]
-    if secondary is not None:
-        exact_null_step(q, jac, J, arm, secondary, dq)
+    if secondary is None:
+        dq = np.linalg.pinv(jac) @ e[:m]
+    else:  # one SVD for the step and the projector
+        u, s, vt = np.linalg.svd(jac, full_matrices=False)
+        dq = pinv_solve(u, s, vt, e[:m])
+        projected_null_step(q, J, m, u, s, vt, arm, secondary, dq)
     return _finish(q, dq, T, J, position, e, arm)
 
 

@@ -129,12 +129,32 @@ def cap_null_motion(nz, q, arm, secondary):
 
 @numba.njit(**_EXACT)
 def exact_null_step(q, jac, J, arm, secondary, dq):
-    """dq += N z, N = I − J⁺J the exact projector onto the null space of the task rows `jac` (thin SVD, the
-    right singular vectors of σ_j > max(m, n_t)·ε·σ_1 removed, so J N z = 0 to rounding), z = −k ∇h
-    (`manipulability_step`, `joint_objective_step`), N z capped (`cap_null_motion`)."""
-    m, n_t = jac.shape
-    z = np.empty(n_t)
+    """dq += N z of `projected_null_step` from the thin SVD of the task rows `jac`."""
     u, s, vt = np.linalg.svd(jac, full_matrices=False)
+    projected_null_step(q, J, jac.shape[0], u, s, vt, arm, secondary, dq)
+
+
+@numba.njit(**_EXACT)
+def pinv_solve(u, s, vt, e):
+    """J⁺ e from the thin SVD J = U Σ Vᵀ, σ_j ≤ 1e-15·σ_1 dropped (numpy's `pinv` cut-off)."""
+    y = np.zeros(s.shape[0])
+    cut = 1e-15 * s[0]
+    for j in range(s.shape[0]):
+        if s[j] > cut:
+            acc = 0.0
+            for r in range(u.shape[0]):
+                acc += u[r, j] * e[r]
+            y[j] = acc / s[j]
+    return vt.T @ y
+
+
+@numba.njit(**_EXACT)
+def projected_null_step(q, J, m, u, s, vt, arm, secondary, dq):
+    """dq += N z, N = I − J⁺J the exact projector onto the null space of the task rows (m × n_t) whose thin SVD
+    is (u, s, vt): the right singular vectors of σ_j > max(m, n_t)·ε·σ_1 removed, so J N z = 0 to rounding;
+    z = −k ∇h (`manipulability_step`, `joint_objective_step`), N z capped (`cap_null_motion`)."""
+    n_t = vt.shape[1]
+    z = np.empty(n_t)
     if int(secondary[0]) == MANIPULABILITY:
         manipulability_step(J, m, u, s, vt, secondary[1], z)
     else:
