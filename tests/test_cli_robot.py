@@ -61,7 +61,7 @@ def no_work(monkeypatch):
     """Every command's work, which the refusals must not reach."""
     def refuse(*_a, **_k):
         raise AssertionError("the work started")
-    for target in ("vservo.commands.train.build_critic", "vservo.resolution.evaluation.build_job",
+    for target in ("vservo.commands.train.build_critic", "vservo.resolution.evaluation.sample_pairs",
                    "vservo.resolution.evaluation.run_to_goal", "vservo.commands.capture.open_rig",
                    "vservo.commands.calibrate.load_intrinsics", "vservo.commands.replay.replay",
                    "vservo.bench.resolver.run"):

@@ -49,20 +49,10 @@ def register(sub):
 def critic_file(critic, resolvers, arm):
     """The critic evaluated (and whose Q the LQR reference takes): --critic, else the arm's shipped one
     (`vservo.resolution.resolver.default_critic_path`: a ValueError naming how to train one when there is none
-    and the critic is among `resolvers`; if it is not, the PowerCube's, for its Q alone).  A critic to evaluate
-    is checked to fit the arm before any work (`check_critic_fits`)."""
-    from vservo.resolution.resolver import (
-        DEFAULT_CRITIC,
-        check_critic_fits,
-        default_critic_path,
-        load_critic,
-        shipped_critic,
-    )
+    and the critic is among `resolvers`; if it is not, the PowerCube's, for its Q alone)."""
+    from vservo.resolution.resolver import DEFAULT_CRITIC, default_critic_path, shipped_critic
     if critic:
-        path = shipped_critic(critic)
-        if "critic" in resolvers:
-            check_critic_fits(load_critic(path, "position", arm), arm)
-        return path
+        return shipped_critic(critic)
     try:
         return default_critic_path(arm)
     except ValueError:

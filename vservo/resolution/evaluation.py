@@ -20,7 +20,7 @@ from rigmodel.arm import ArmModel
 from vservo.resolution.arms import as_arm
 from vservo.resolution.critic import FuzzyCritic
 from vservo.resolution.postures import FAMILIES, operating_region, sample_pairs
-from vservo.resolution.resolver import Resolver, load_critic, make_resolver
+from vservo.resolution.resolver import Resolver, check_critic_fits, load_critic, make_resolver
 from vservo.resolution.secondary import check_secondary
 
 TOLERANCE = 0.5e-3  # the paper's 0.5 mm
@@ -186,9 +186,12 @@ def build_job(critic_path, postures: str, pairs: int, steps: int, seed: int, res
               arm: ArmModel | None = None, secondary: str = "none") -> tuple[PairsJob, FuzzyCritic]:
     """The pairs of every posture family (`postures`: a family or "both") in the arm's operating region
     (`operating_region`), drawn in order from one seeded generator, and the job of evaluating `resolvers`
-    (each with the null-space objective `secondary`) on them; also the critic (its Q and R are reported)."""
+    (each with the null-space objective `secondary`) on them; also the critic (its Q and R are reported),
+    checked to fit the arm before the pairs are drawn when it is evaluated."""
     arm = as_arm(arm)
     critic = load_critic(critic_path, "position", arm)
+    if "critic" in resolvers:
+        check_critic_fits(critic, arm)
     rng = np.random.default_rng(seed)
     families = FAMILIES if postures == "both" else (postures,)
     drawn = {family: sample_pairs(arm, rng, pairs, family, *operating_region(arm)) for family in families}
