@@ -124,7 +124,8 @@ def test_the_critics_projector_is_its_one_step_error_and_its_sweeps_shrink_it():
         packed[3] = 0.0  # no band
         head, weights = resolver._params
         none = kernels.posture_critic_step(q, E6, resolver._arm, head, weights)[0]
-        moved = kernels.posture_critic_secondary_step(q, E6, resolver._arm, head, weights, packed)[0]
+        moved = kernels.posture_critic_secondary_step(q, E6, resolver._arm, head, weights, packed,
+                                                      np.zeros((0, ARM.n * ARM.n)))[0]
         z = -packed[1] * (q - ARM.home)
         leaks.append(np.linalg.norm(J @ (moved - none)) / np.linalg.norm(J @ z))
     assert leaks[1] < 0.05 and leaks[1] < leaks[0] / 5

@@ -29,6 +29,7 @@ from vservo.cli_types import (
     add_robot_arguments,
     bounded_float,
     bounded_int,
+    choice_list,
     float_list,
     output_path,
     positive_float,
@@ -47,6 +48,9 @@ MAX_PREMISES = 16
 TRAINING_FAMILIES = ("home", "random", "mixed", "envelope")
 POSTURE_ZONES = (5, 7, 7, 7, 5)
 MAX_POINTS, MAX_STEPS, MAX_RADIUS = 10_000_000, 1_000, 5.0
+#: Copies of `vservo.resolution.critic.COSTATE_OBJECTIVES` and `vservo.resolution.costate.COSTATE_TRAINING`'s points.
+COSTATE_OBJECTIVES = ("limits", "manipulability", "posture")
+COSTATE_POINTS = 20_000
 
 #: The visual servo's pose steps are local: zones up to 10 cm (and 0.2 rad, see PosePlant).
 POSE_RADII = (0.02, 0.05, 0.1)
@@ -114,6 +118,15 @@ def register(sub):
     p.add_argument("--radii", type=float_list((1, 20), bounded_float(1e-4, MAX_RADIUS, unit="m")),
                    help="zone radii C_i, metres, comma-separated (default: 0.05,0.1,0.2,0.4,0.8 for "
                    "the position task; 0.02,0.05,0.1 for the pose task, whose steps are local)")
+    p.add_argument("--secondary", type=choice_list(COSTATE_OBJECTIVES), metavar="OBJ[,OBJ…]",
+                   help="also train the critic's costate of each secondary objective (the posture term c·h of its "
+                        f"cost: {', '.join(COSTATE_OBJECTIVES)}), Riccati start then SNAC with the task critic fixed; "
+                        "`servo/reach/evaluate --secondary OBJ` then use it (posture premises only)")
+    p.add_argument("--start", metavar="F.npz",
+                   help="begin from this critic file (a posture critic of the arm): its task critic is kept as it is "
+                        "and only the --secondary costates are trained")
+    p.add_argument("--costate-points", type=bounded_int(1, MAX_POINTS), default=COSTATE_POINTS,
+                   help="start/goal pairs each costate's SNAC runs (per pass)")
     p.add_argument("--seed", type=seed, default=0, help="random seed")
     add_robot_arguments(p)
     add_scaleout_flags(p)
@@ -190,6 +203,11 @@ def run(args):
     from vservo.resolution.snac import ArmPlant, PosePlant, TrainingConfig, announce_compile, check_resources, train
 
     arm = load_robot(args)
+    if args.secondary and args.premises == "position" and not args.start:
+        raise ValueError("--secondary: only a posture critic holds a costate (the paper's premises, the flange "
+                         "position, cannot tell the postures of one position apart): drop --premises position")
+    if args.start:
+        return _train_costates(args, arm)
     counts, axes = premise_counts(arm, args.premises)
     if args.zones and len(args.zones) not in (1, counts):
         raise ValueError(f"--zones {','.join(map(str, args.zones))}: {args.premises} premises take 1 or {counts} "
@@ -214,13 +232,66 @@ def run(args):
     critic.settings["robot"] = arm.name  # what `vservo.resolution.resolver.check_critic_fits` reads
     if args.premises == "posture":  # how the resolver forms its step (`vservo.resolution.critic.CRITIC_STEPS`)
         critic.settings["step"] = default_step(arm)
+    costates = _costates(args, arm, critic, postures)
     critic.save(args.out)
     n_rules = critic.grid.n_rules
     result = {**arm_summary(arm), "out": str(args.out), "premises": args.premises, "rules": n_rules, "task": args.task,
               "seed": args.seed,
               "q": q, **start, **{k: summary[k] for k in ("transitions", "seconds", "transitions_per_s", "rejected_fits")},
-              "passes": summary["history"]}
+              "passes": summary["history"], "costates": costates}
     args.text = (f"trained {n_rules} rules ({args.premises} premises, {arm.name}) on {summary['transitions']:,} transitions in "
                  f"{summary['seconds']:.1f} s ({summary['transitions_per_s']:,.0f}/s; "
-                 f"{summary['rejected_fits']} fits dropped by the safeguard) → {args.out}")
+                 f"{summary['rejected_fits']} fits dropped by the safeguard)" + _costate_text(costates) + f" → {args.out}")
     return result
+
+
+def _costates(args, arm, critic, family: str) -> list[dict]:
+    """Train the --secondary costates of `critic` (in place, `vservo.resolution.costate.train_costate`); their
+    summaries."""
+    if not args.secondary:
+        return []
+    import numpy as np
+    from tqdm import tqdm
+
+    from vservo.resolution.costate import COSTATE_TRAINING, train_costate
+    from vservo.resolution.snac import ArmPlant, PosePlant, TrainingConfig
+
+    if critic.grid.premises != "posture":
+        raise ValueError("--secondary: only a posture critic holds a costate (the paper's premises, the flange "
+                         "position, cannot tell the postures of one position apart)")
+    config = TrainingConfig(**{**COSTATE_TRAINING, "points": args.costate_points, "postures": family,
+                               "seed": args.seed})
+    task = "pose" if critic.Q.shape[0] == 6 else "position"
+    plant = (ArmPlant if task == "position" else PosePlant)(
+        arm, *operating_box(arm, family), family, config.pool, config.max_step, np.random.default_rng([args.seed, 7]))
+    out = []
+    for objective in args.secondary:
+        with tqdm(total=config.planned_transitions, unit="tr", unit_scale=True, desc=f"{objective} costate",
+                  disable=None) as bar:
+            out.append(train_costate(critic, plant, objective, config, _bar_progress(bar)))
+    return out
+
+
+def _costate_text(costates: list[dict]) -> str:
+    return "".join(f"; {c['objective']} costate on {c['transitions']:,} transitions in {c['seconds']:.1f} s "
+                   f"({c['rejected_fits']} fits dropped)" for c in costates)
+
+
+def _train_costates(args, arm):
+    """--start FILE: the costates of --secondary added to an existing posture critic, its task critic kept."""
+    from vservo.commands.arm_option import arm_summary
+    from vservo.resolution.critic import FuzzyCritic
+    from vservo.resolution.resolver import check_critic_fits, shipped_critic
+
+    if not args.secondary:
+        raise ValueError("--start: name the costates to train with --secondary (the task critic is kept as it is)")
+    path = shipped_critic(args.start)
+    critic = FuzzyCritic.load(path)
+    check_critic_fits(critic, arm)
+    task = "pose" if critic.Q.shape[0] == 6 else "position"
+    family = args.postures or default_family(critic.grid.premises, task)
+    costates = _costates(args, arm, critic, family)
+    critic.save(args.out)
+    args.text = f"{path}: {_costate_text(costates)[2:]} → {args.out}"
+    return {**arm_summary(arm), "out": str(args.out), "start": str(path), "task": task, "seed": args.seed,
+            "costates": costates}

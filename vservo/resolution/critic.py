@@ -54,6 +54,10 @@ MAX_MEMBERSHIP_EXPONENT = 600.0
 #: A critic file holds at most this many bytes (a 12-zone pose critic is 0.5 MB).
 MAX_CRITIC_BYTES = 16 * 1024 * 1024
 CRITIC_FILE = "a vservo critic file (.npz written by `vservo train`)"
+#: The secondary objectives a posture critic can hold a trained costate of (`vservo.resolution.costate`), each
+#: in the file's field COSTATE_FIELD + name.
+COSTATE_OBJECTIVES = ("limits", "manipulability", "posture")
+COSTATE_FIELD = "costate_"
 
 
 def riccati_weights(jac: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -325,6 +329,9 @@ class FuzzyCritic:
     Q: np.ndarray                # (m, m)
     r: np.ndarray                # (n_joints,) diagonal of R
     settings: dict = field(default_factory=dict)
+    #: The trained costates of secondary objectives, by name (`vservo.resolution.costate`): V_r (n_rules, n, n),
+    #: λ̂_θ = Σ_r μ̄_r V_r ∇h(θ) over the task's n joints; a posture critic only.
+    costates: dict = field(default_factory=dict)
 
     def __post_init__(self):
         try:
@@ -348,6 +355,26 @@ class FuzzyCritic:
         if np.linalg.eigvalsh(self.Q).min() <= 0:
             raise ValueError(f"critic: Q must be symmetric positive definite, got eigenvalues "
                              f"{np.round(np.linalg.eigvalsh(self.Q), 6).tolist()}")
+        self.costates = {name: self._checked_costate(name, v) for name, v in dict(self.costates).items()}
+
+    def _checked_costate(self, name, value) -> np.ndarray:
+        """The costate of objective `name` as an array (n_rules, n, n); ValueError naming it otherwise."""
+        if name not in COSTATE_OBJECTIVES:
+            raise ValueError(f"critic: costate {name!r}: a secondary objective has one of "
+                             f"{', '.join(COSTATE_OBJECTIVES)}")
+        if self.grid.premises != "posture":
+            raise ValueError(f"critic: costate {name!r}: only a posture critic has one (the paper's premises, the "
+                             "flange position, cannot tell the postures of one position apart)")
+        try:
+            value = np.asarray(value, float)
+        except (TypeError, ValueError):
+            raise ValueError(f"critic: costate {name!r} must be an array of numbers") from None
+        n = self.r.shape[0]
+        if value.shape != (self.grid.n_rules, n, n):
+            raise ValueError(f"critic: costate {name!r} has shape {value.shape}, expected {(self.grid.n_rules, n, n)}")
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"critic: costate {name!r} has NaN or infinite entries")
+        return value
 
     # ---------------------------------------------------------------- build
     @classmethod
@@ -471,7 +498,8 @@ class FuzzyCritic:
         g = self.grid
         common = dict(format_version=FORMAT_VERSION, kind="vservo-fuzzy-critic", premises=g.premises,
                       zones=np.array(g.zones), weights=self.weights, Q=self.Q, r=self.r,
-                      settings=json.dumps(self.settings))
+                      settings=json.dumps(self.settings),
+                      **{COSTATE_FIELD + name: v for name, v in self.costates.items()})
         if g.premises == "posture":
             knots = np.zeros((len(g.knots), max(g.zones)))
             for j, k in enumerate(g.knots):
@@ -532,6 +560,10 @@ class FuzzyCritic:
                 if data["width"].shape != ():
                     raise ValueError(f"field 'width' must be one number, has shape {data['width'].shape}")
                 grid = FuzzyGrid(data["lower"], data["upper"], tuple(zones.tolist()), float(data["width"]))
-            return cls(grid, data["weights"], data["Q"], data["r"], settings)
+            costates = {k[len(COSTATE_FIELD):]: data[k] for k in data if k.startswith(COSTATE_FIELD)}
+            for name, value in costates.items():
+                if value.dtype.kind not in "iuf":
+                    raise ValueError(f"field {COSTATE_FIELD + name!r} must hold numbers, has dtype {value.dtype}")
+            return cls(grid, data["weights"], data["Q"], data["r"], settings, costates)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: {exc}") from None

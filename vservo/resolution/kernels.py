@@ -351,7 +351,7 @@ def _critic_step(q, e, arm, params, secondary):
     r_inv = _sweeps(mixed, 1.0, 0.0, e, jac, r_inv, lam, q, arm, params[3, 1], int(params[3, 3 + n]), steered, sweep)
     _critic_direction(q, e, lam, jac, arm, r_inv, params[3, 1], params[3, 0] != 0.0, steered, dq)
     if secondary is not None:
-        _critic_null_step(q, jac, J, arm, secondary, mixed, 1.0, 0.0, r_inv, dq, sweep)
+        _critic_null_step(q, jac, J, arm, secondary, mixed, 1.0, 0.0, r_inv, dq, sweep, np.empty(0))
     return _finish(q, dq, T, J, position, e, arm)
 
 
@@ -437,8 +437,10 @@ def _critic_direction(q, e, lam, jac, arm, r_inv, margin, guard, steered, dq):
 
 
 @numba.njit(**_EXACT)
-def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, scratch):
-    """dq += N_c z, the critic's null-space motion: z = −k ∇h (`vservo.resolution.null_space`) and
+def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, scratch, vbar):
+    """dq += N_c z, the critic's null-space motion: z = −k ∇h (`vservo.resolution.null_space`), or with a trained
+    costate of the objective (`vservo.resolution.costate`; `vbar` = V̄ = Σ_r μ̄_r V_r, n_t·n_t row-major, empty
+    without one, and k = 1) z = −R⁻¹ λ̂_θ, λ̂_θ = V̄ ∇h; and
     N_c z = z − R⁻¹ Jᵀ λ̂_z, λ̂_z the critic's costate of the task step J z — R_z W̄ R_zᵀ J z, then secondary[4]
     plain residual sweeps (`_sweeps`) — so N_c = I − R⁻¹ Jᵀ Λ J with products only (no pseudo-inverse; the
     manipulability gradient alone takes the SVD of J).  J N_c z = (I − G Λ) J z, G = J R⁻¹ Jᵀ: the critic's
@@ -452,6 +454,13 @@ def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, scrat
         manipulability_step(J, m, u, s, vt, secondary[1], z)
     else:
         joint_objective_step(q, arm, secondary, z)
+    if vbar.shape[0] > 0:
+        for i in range(n_t):
+            acc = 0.0
+            for c in range(n_t):
+                acc += vbar[n_t * i + c] * z[c]
+            nz[i] = r_inv[i] * acc
+        z[:] = nz
     task, rotated, lam = np.zeros(m), np.empty(m), np.empty(m)
     for r in range(m):
         acc = 0.0
@@ -481,17 +490,18 @@ def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, scrat
 @numba.njit(**_EXACT)
 def posture_critic_step(q, e, arm, head, weights):
     """`_posture_critic_step` without a secondary objective (its body compiled without the term)."""
-    return _posture_critic_step(q, e, arm, head, weights, None)
+    return _posture_critic_step(q, e, arm, head, weights, None, None)
 
 
 @numba.njit(**_EXACT)
-def posture_critic_secondary_step(q, e, arm, head, weights, secondary):
-    """`_posture_critic_step` with the null-space objective `secondary`."""
-    return _posture_critic_step(q, e, arm, head, weights, secondary)
+def posture_critic_secondary_step(q, e, arm, head, weights, secondary, costate):
+    """`_posture_critic_step` with the null-space objective `secondary` and its trained costate (`costate`
+    (n_rules, n_t·n_t), no rows: none, the gradient law)."""
+    return _posture_critic_step(q, e, arm, head, weights, secondary, costate)
 
 
 @numba.njit(**_EXACT)
-def _posture_critic_step(q, e, arm, head, weights, secondary):
+def _posture_critic_step(q, e, arm, head, weights, secondary, costate):
     """Δθ = R⁻¹ Jᵀ λ̂ with posture premises (`vservo.resolution.critic.PostureGrid`); no inverse.
 
     λ̂ = R_z(θ1) W̄ R_z(θ1)ᵀ e,  W̄ = Σ_r μ̄_r W_r over the 2^D firing rules (`firing_rules`).
@@ -500,7 +510,8 @@ def _posture_critic_step(q, e, arm, head, weights, secondary):
     only: if the one-step error is I − G W̄ = ε, one sweep makes it ε²), plain or steered (`_sweeps`).
     `head` rows 0..D−1: [Z_j, joint_j, stride_j, t_0 … t_{Z−1}]; row D: [guard, limit margin, m, D,
     sweeps, steered, 1/r_1, …, 1/r_n]; `weights` (n_rules, m·m) row r = W_r row-major.  Then as
-    `_critic_step`: limit-aware R, guard, the critic's null-space motion with `secondary` (`_critic_null_step`),
+    `_critic_step`: limit-aware R, guard, the critic's null-space motion with `secondary` (`_critic_null_step`;
+    with a trained costate, `costate` row r = V_r row-major (n_t·n_t), mixed over the same firing rules),
     shared tail.
     """
     code, e = admit(q, e, arm)
@@ -530,7 +541,11 @@ def _posture_critic_step(q, e, arm, head, weights, secondary):
     r_inv = _sweeps(mixed, c1, s1, e, jac, head[last, 6:6 + n], lam, q, arm, margin, int(head[last, 4]), steered, sweep)
     _critic_direction(q, e, lam, jac, arm, r_inv, margin, head[last, 0] != 0.0, steered, dq)
     if secondary is not None:
-        _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, sweep)
+        vbar = np.zeros(costate.shape[1] if costate.shape[0] > 0 else 0)
+        for k in range(firing if costate.shape[0] > 0 else 0):
+            if weights_of[k] != 0.0:
+                _accumulate(vbar, costate[rules[k]], weights_of[k])
+        _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, sweep, vbar)
     return _finish(q, dq, T, J, position, e, arm)
 
 

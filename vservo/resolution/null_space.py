@@ -103,6 +103,54 @@ def joint_objective_step(q, arm, secondary, z):
 
 
 @numba.njit(**_EXACT)
+def objective_step(q, J, m, u, s, vt, arm, secondary, z):
+    """z (n_t) ← −k ∇h(q) of objective `secondary` (`manipulability_step` from the task rows' thin SVD (u, s,
+    vt), else `joint_objective_step`)."""
+    if int(secondary[0]) == MANIPULABILITY:
+        manipulability_step(J, m, u, s, vt, secondary[1], z)
+    else:
+        joint_objective_step(q, arm, secondary, z)
+
+
+@numba.njit(**_EXACT)
+def objective_value(q, s, arm, secondary):
+    """h(q) of objective `secondary` (`vservo.resolution.secondary`, module doc), s the task rows' singular
+    values: limits ½ Σ δ_i², manipulability −log max(Π σ_j, `W_FLOOR`), posture ½ ‖q − q_home‖², over the
+    task's n_t joints (n_t = len(q) here)."""
+    code, joints = int(secondary[0]), int(arm[0])
+    if code == MANIPULABILITY:
+        w = 1.0
+        for j in range(s.shape[0]):
+            w *= s[j]
+        return -np.log(max(w, W_FLOOR))
+    h = 0.0
+    for i in range(q.shape[0]):
+        if code == LIMITS:
+            lower, upper = arm[3 + i], arm[3 + joints + i]
+            band = secondary[3] * (upper - lower)
+            d = max(0.0, lower + band - q[i]) + max(0.0, q[i] - upper + band)
+        else:
+            d = q[i] - secondary[HOME + i]
+        h += 0.5 * d * d
+    return h
+
+
+@numba.njit(**_EXACT)
+def project_null(m, s, vt, z):
+    """z ← N z, N = I − J⁺J the exact projector onto the null space of task rows (m × n_t) whose thin SVD has
+    singular values s and right vectors vt: those of σ_j > max(m, n_t)·ε·σ_1 removed, so J N z = 0 to rounding."""
+    n_t = vt.shape[1]
+    tol = max(m, n_t) * np.finfo(np.float64).eps * s[0]
+    for j in range(s.shape[0]):
+        if s[j] > tol:
+            acc = 0.0
+            for i in range(n_t):
+                acc += vt[j, i] * z[i]
+            for i in range(n_t):
+                z[i] -= acc * vt[j, i]
+
+
+@numba.njit(**_EXACT)
 def cap_null_motion(nz, q, arm, secondary):
     """nz scaled in place by one factor s ∈ [0, 1] (its direction, hence its null-space property, kept): the
     largest with max_i |s nz_i| ≤ secondary[2] (the null cap) that takes no joint into the limits band
@@ -150,23 +198,12 @@ def pinv_solve(u, s, vt, e):
 
 @numba.njit(**_EXACT)
 def projected_null_step(q, J, m, u, s, vt, arm, secondary, dq):
-    """dq += N z, N = I − J⁺J the exact projector onto the null space of the task rows (m × n_t) whose thin SVD
-    is (u, s, vt): the right singular vectors of σ_j > max(m, n_t)·ε·σ_1 removed, so J N z = 0 to rounding;
-    z = −k ∇h (`manipulability_step`, `joint_objective_step`), N z capped (`cap_null_motion`)."""
+    """dq += N z, N the exact projector onto the null space of the task rows (m × n_t) whose thin SVD is
+    (u, s, vt) (`project_null`); z = −k ∇h (`objective_step`), N z capped (`cap_null_motion`)."""
     n_t = vt.shape[1]
     z = np.empty(n_t)
-    if int(secondary[0]) == MANIPULABILITY:
-        manipulability_step(J, m, u, s, vt, secondary[1], z)
-    else:
-        joint_objective_step(q, arm, secondary, z)
-    tol = max(m, n_t) * np.finfo(np.float64).eps * s[0]
-    for j in range(s.shape[0]):
-        if s[j] > tol:
-            acc = 0.0
-            for i in range(n_t):
-                acc += vt[j, i] * z[i]
-            for i in range(n_t):
-                z[i] -= acc * vt[j, i]
+    objective_step(q, J, m, u, s, vt, arm, secondary, z)
+    project_null(m, s, vt, z)
     cap_null_motion(z, q, arm, secondary)
     for i in range(n_t):
         dq[i] += z[i]

@@ -145,6 +145,9 @@ class CriticResolver(Resolver):
     the step is formed from λ̂; `refine` (default: `STEERED_SWEEPS` for a steered step, else one for a posture
     critic and none for the paper's) counts the residual sweeps of the critic on the error its own step
     leaves by the plant model (`vservo.resolution.kernels._sweeps`).
+    With a `secondary` objective the null-space motion is the critic's own (`vservo.resolution.kernels.
+    _critic_null_step`): from its trained costate of that objective when its file has one and `costate` is
+    true (`vservo.resolution.costate`: the posture term of its cost, trained by SNAC), else the gradient law.
     The critic must fit the arm (`check_critic_fits`).
     """
 
@@ -152,7 +155,7 @@ class CriticResolver(Resolver):
 
     def __init__(self, critic: FuzzyCritic, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP,
                  guard: bool = True, limit_margin: float = 0.1, refine: int | None = None, step: str | None = None,
-                 secondary: str = "none"):
+                 secondary: str = "none", costate: bool = True):
         posture = critic.grid.premises == "posture"
         if secondary == "none":
             self._kernel = kernels.posture_critic_step if posture else kernels.critic_step
@@ -174,8 +177,16 @@ class CriticResolver(Resolver):
             raise ValueError(f"critic: refine must count 0 to {MAX_SWEEPS} residual sweeps (True: one), got {refine!r}")
         self.refine = int(refine)
         self._params = critic.kernel_params(guard, limit_margin, self.refine, steered)
+        #: The critic's trained costate of the objective is used when its file has one (and `costate`).
+        self.costate = bool(costate and posture and self.secondary in critic.costates)
         if self._secondary is not None:
+            self._secondary = pack_secondary(self.secondary, self.arm, self.max_step, trained=self.costate)
             self._params = (*self._params, self._secondary)
+            if posture:
+                n_t = len(critic.r)
+                trained = critic.costates[self.secondary].reshape(-1, n_t * n_t) if self.costate else \
+                    np.zeros((0, n_t * n_t))
+                self._params = (*self._params, np.ascontiguousarray(trained))
         self.task_dim = critic.Q.shape[0]
         self._step_shapes = ((6,),) if self.task_dim == 6 else tuple(s for s in self._step_shapes if s != (6,))
 

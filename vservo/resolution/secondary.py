@@ -71,10 +71,12 @@ def check_secondary(name, what: str) -> str:
     return name
 
 
-def pack_secondary(name: str, arm: ArmModel, max_step: float) -> np.ndarray | None:
+def pack_secondary(name: str, arm: ArmModel, max_step: float, trained: bool = False) -> np.ndarray | None:
     """The kernels' parameters of objective `name` on `arm`: [code, k, null cap (rad), ρ, critic sweeps,
-    critic leak, q_home (n)]; None for "none" (the kernels' path of today, compiled without the term)."""
+    critic leak, q_home (n)]; None for "none" (the kernels' path of today, compiled without the term).
+    k is `GAINS`'s, or 1 for a critic's `trained` costate (z = −∇h, which its costate turns into the step)."""
     if OBJECTIVES[name] == 0:
         return None
-    head = [OBJECTIVES[name], GAINS[name], NULL_FRACTION * max_step, BAND, CRITIC_SWEEPS, CRITIC_LEAK]  # HOME long
+    gain = 1.0 if trained else GAINS[name]
+    head = [OBJECTIVES[name], gain, NULL_FRACTION * max_step, BAND, CRITIC_SWEEPS, CRITIC_LEAK]  # HOME long
     return np.concatenate([head, arm.home])

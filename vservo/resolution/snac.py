@@ -466,29 +466,47 @@ def _safe_update(critic, plant, config, batches, validation, baseline=None) -> t
     if validation is None:
         critic.weights = old + config.learning_rate * delta
         return config.learning_rate, None
-    rng = np.random.default_rng(0)
+
+    def run_cost(weights):
+        critic.weights = weights
+        return transitions(critic, plant, validation, config.steps, np.random.default_rng(0), 0)[1]
+
+    critic.weights, eta, cost = safeguarded_step(old, delta, config.learning_rate, run_cost, baseline)
+    return eta, cost
+
+
+def safeguarded_step(old: np.ndarray, delta: np.ndarray, learning_rate: float, run_cost, baseline=None):
+    """(weights, η, cost): old + η δ with η = learning_rate halved (up to 4 times) until the validation
+    run's cost `run_cost(weights)` is no higher than `baseline` (that of `old`, run here when None);
+    else (old, 0, baseline), the fit dropped."""
     if baseline is None:
-        baseline = transitions(critic, plant, validation, config.steps, rng, 0)[1]
-    eta = config.learning_rate
+        baseline = run_cost(old)
+    eta = learning_rate
     for _ in range(5):
-        critic.weights = old + eta * delta
-        cost = transitions(critic, plant, validation, config.steps, rng, 0)[1]
+        weights = old + eta * delta
+        cost = run_cost(weights)
         if cost <= baseline:
-            return eta, cost
+            return weights, eta, cost
         eta /= 2
-    critic.weights = old
-    return 0.0, baseline
+    return old, 0.0, baseline
 
 
 def fit_step(critic, batches, ridge: float, iterations: int = FIT_ITERATIONS) -> np.ndarray:
     """δ = W_LS − W (n_rules, m, m), W_LS the ridge-regularised joint least-squares fit over the samples
-    of every batch (stacked in batch order): δ minimises ‖φ δ − (λ̃ − φ X_old)‖² + ρ‖δ‖² with
-    X[rule, k, i] = W_rule[i, k] and sample n's row φ_n = μ̄_nᵀ ⊗ ẽ_nᵀ (`vservo.resolution.sparse_fit.ridge_cg`
-    on `FuzzyRows`: φ is kept as its factors, the samples' firing rules, weights and errors, and φᵀφ is
-    never formed).  For a posture critic a rule only meets the rules of neighbouring cells (2^D fire at a
-    sample); the paper's grid fires every rule."""
-    idx, mu, e, target = (np.concatenate([b[i] for b in batches]) for i in range(4))
-    rows = FuzzyRows(idx, mu, e, critic.grid.n_rules)
-    x_old = critic.weights.transpose(0, 2, 1)
+    of every batch (stacked in batch order) of the consequents λ̂ = Σ_i μ̄_i W_i e (`least_squares_step`).  For a
+    posture critic a rule only meets the rules of neighbouring cells (2^D fire at a sample); the paper's grid
+    fires every rule."""
+    return least_squares_step(critic.weights, batches, critic.grid.n_rules, ridge, iterations)
+
+
+def least_squares_step(weights: np.ndarray, batches, n_rules: int, ridge: float,
+                       iterations: int = FIT_ITERATIONS) -> np.ndarray:
+    """δ (n_rules, m, c) minimising ‖φ δ − (λ̃ − φ X_old)‖² + ρ‖δ‖² over the samples (idx, μ̄, ṽ, λ̃) of every
+    batch, X[rule, k, i] = weights[rule, i, k] (consequents λ̂ = Σ_i μ̄_i W_i v) and sample n's row
+    φ_n = μ̄_nᵀ ⊗ ṽ_nᵀ (`vservo.resolution.sparse_fit.ridge_cg` on `FuzzyRows`: φ is kept as its factors, the
+    samples' firing rules, weights and vectors, and φᵀφ is never formed)."""
+    idx, mu, v, target = (np.concatenate([b[i] for b in batches]) for i in range(4))
+    rows = FuzzyRows(idx, mu, v, n_rules)
+    x_old = weights.transpose(0, 2, 1)
     rhs = rows.transpose_times(target) - rows.normal(x_old)
     return ridge_cg(rows.normal, rows.diagonal(), rhs, ridge, iterations).transpose(0, 2, 1)
