@@ -201,3 +201,10 @@ def test_plot_servo_run(tmp_path, trials, desired):
     plot_servo_run(records, pipe.law.desired, SMALL, tmp_path / "twist.png")
     with pytest.raises(ValueError, match="one row"):
         plot_servo_run(records, pipe.law.desired, SMALL, path, pose_errors=[[1.0, 1.0]])
+
+
+@pytest.mark.parametrize("step", [None, "plain", "steered"])
+def test_the_critics_step_is_the_settings_or_its_files(desired, step):
+    """settings.critic_step reaches the critic (None: the PowerCube's file, plain)."""
+    pipe = build_pipeline({"critic_step": step}, SMALL, 0.10, desired_image=desired[1])
+    assert pipe.resolver.step == (step or "plain")

@@ -37,7 +37,10 @@ def test_the_choices_are_those_the_modules_implement():
     from vservo.commands.servo import START_FIELDS, TRIAL_DEFAULTS
     from vservo.resolution import resolver
     from vservo.vision import features, visual_features
+    from vservo.resolution.critic import CRITIC_STEPS
+    from vservo.settings import CRITIC_STEPS as SETTINGS_STEPS
     assert RESOLVERS == tuple(resolver.RESOLVERS) and POLARITIES == features.POLARITIES
+    assert SETTINGS_STEPS == CRITIC_STEPS
     assert visual_features.FEATURE_SETS == FEATURE_SETS and visual_features.DEFAULT_FEATURE_SET == DEFAULTS.features
     start = StartDistribution()
     assert {name: getattr(start, field) for name, field in START_FIELDS.items()} == \
@@ -56,6 +59,8 @@ def test_the_choices_are_those_the_modules_implement():
     ({"critic": ""}, "critic", "must be null or a file name"),
     ({"hand_eye": [[1, 0, 0]]}, "hand_eye", "must be a 4×4 list of numbers"),
     ({"task": "position"}, "task", "position is the paper's 4-DOF law"),  # with the default moments
+    ({"critic_step": "fast"}, "critic_step", "must be null or one of plain, steered, got 'fast'"),
+    ({"critic_step": "steered", "resolver": "pinv"}, "critic_step", "is the critic's: resolver pinv"),
 ])
 def test_each_field_is_checked_by_meaning(changes, field, words):
     with pytest.raises(SettingsError) as exc:

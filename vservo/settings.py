@@ -36,6 +36,9 @@ Everything that defines a servo pipeline besides the camera, s* and the desired 
     secondary    "none"         the resolver's objective in the null space of the task: none, limits,
                                 manipulability, posture (`vservo.resolution.secondary`; a recording that names
                                 none was made without one)
+    critic_step  None           how the critic forms its step: plain, steered
+                                (`vservo.resolution.critic.CRITIC_STEPS`; None: what its file names); the critic's
+                                only
 
 `vservo servo`'s flags take their defaults (and their help's "default …") from `DEFAULTS`;
 `vservo.loop.pipeline.build_pipeline` takes a `ServoSettings` (or a dict for `from_dict`); `vservo servo
@@ -56,8 +59,9 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 
 #: The choices of the named fields.  They are the keys of the modules that implement them
-#: (`vservo.resolution.resolver.RESOLVERS`, `vservo.vision.features.POLARITIES`, `vservo.resolution.secondary.NAMES`;
-#: tests/test_settings.py and tests/test_secondary.py check).
+#: (`vservo.resolution.resolver.RESOLVERS`, `vservo.vision.features.POLARITIES`, `vservo.resolution.secondary.NAMES`,
+#: `vservo.resolution.critic.CRITIC_STEPS`; tests/test_settings.py, tests/test_secondary.py and tests/test_costate.py
+#: check).
 FEATURE_SETS = ("moments", "paper", "points")
 INTERACTIONS = ("desired", "current", "mean")
 POLARITIES = ("dark", "light")
@@ -65,6 +69,7 @@ RESOLVERS = ("critic", "pinv", "dls", "lqr")
 TASKS = ("pose", "position")
 LAWS = ("ibvs", "pbvs")
 SECONDARIES = ("none", "limits", "manipulability", "posture")
+CRITIC_STEPS = ("plain", "steered")
 CHOICES = {"interaction": INTERACTIONS, "polarity": POLARITIES, "resolver": RESOLVERS, "task": TASKS,
            "features": FEATURE_SETS, "law": LAWS, "secondary": SECONDARIES}
 #: The target kinds that are fiducial tags (`vservo.vision.targets.TARGET_KINDS`).
@@ -130,6 +135,7 @@ class ServoSettings:
     tip_link: str | None = None
     feedforward: bool = False
     secondary: str = "none"
+    critic_step: str | None = None
 
     def __post_init__(self):
         self._check("ServoSettings")
@@ -164,6 +170,11 @@ class ServoSettings:
             refuse("law", "pbvs servoes on the target's pose: it needs a tag target (apriltag:… or aruco:…) "
                           f"and its tag_size, got target {self.target or 'region:' + str(self.polarity)}"
                           + ("" if not self.is_tag else " without tag_size"))
+        if self.critic_step is not None:
+            if not isinstance(self.critic_step, str) or self.critic_step not in CRITIC_STEPS:
+                refuse("critic_step", f"must be null or one of {', '.join(CRITIC_STEPS)}, got {_shown(self.critic_step)}")
+            if self.resolver != "critic":
+                refuse("critic_step", f"is the critic's: resolver {self.resolver} forms no critic step")
         if not isinstance(self.feedforward, bool):
             refuse("feedforward", f"must be true or false, got {_shown(self.feedforward)}")
         if self.feedforward and self.law == "pbvs":

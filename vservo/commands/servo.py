@@ -88,6 +88,7 @@ from vservo.cli_types import add_target_arguments as _target_arguments
 from vservo.commands.rig_options import add_robot_arguments, check_robot_arguments
 from vservo.parallel import add_scaleout_flags
 from vservo.settings import (
+    CRITIC_STEPS,
     DEFAULTS,
     FEATURE_SETS,
     LAWS,
@@ -136,7 +137,8 @@ DEFAULT_MAX_ITER = 100
 SETTINGS_FLAGS = {"gain": "--gain", "dt": "--dt", "resolver": "--resolver", "critic": "--critic", "task": "--task",
                   "features": "--features", "hand_eye": "--hand-eye", "target": "--target", "roi": "--roi",
                   "tag_size": "--tag-size", "law": "--law", "robot": "--robot", "base_link": "--base-link",
-                  "tip_link": "--tip-link", "feedforward": "--feedforward", "secondary": "--secondary"}
+                  "tip_link": "--tip-link", "feedforward": "--feedforward", "secondary": "--secondary",
+                  "critic_step": "--critic-step"}
 #: The simulator's target looks besides tags (`hal.sim.shapes.SHAPES`; tests/test_integration_targets_cli.py checks).
 SCENE_TARGETS = ("rectangle", "arrow")
 RENDERS_HELP = {"exact": "the target drawn at exact pixel coverage over an unsupersampled render of the rest "
@@ -210,6 +212,9 @@ def register(sub):
                    help=f"joint resolver (default {DEFAULTS.resolver})")
     s.add_argument("--critic", metavar="F.npz", help="critic file (default: the shipped one for the task)")
     s.add_argument("--secondary", choices=SECONDARIES, default=DEFAULTS.secondary, help=SECONDARY_HELP)
+    s.add_argument("--critic-step", choices=CRITIC_STEPS,
+                   help="how the critic forms its step from λ̂ (default: what its file names; the PowerCube's: plain, "
+                        "any other arm's: steered, which hands a joint nearing its limit's share to the others)")
     s.add_argument("--task", choices=TASKS, default=DEFAULTS.task, help=_choices_help(TASKS_HELP, DEFAULTS.task))
     s.add_argument("--features", choices=FEATURE_SETS,
                    help="visual features: " + _choices_help(FEATURES_HELP, DEFAULTS.features)
@@ -374,7 +379,8 @@ def servo_settings(args, hand_eye) -> ServoSettings:
                                        features=args.features, critic=critic, hand_eye=hand_eye,
                                        target=run_target(args), roi=args.roi, tag_size=args.tag_size, law=args.law,
                                        robot=args.robot, base_link=args.base_link, tip_link=args.tip_link,
-                                       feedforward=args.feedforward, secondary=args.secondary)
+                                       feedforward=args.feedforward, secondary=args.secondary,
+                                       critic_step=args.critic_step)
     except SettingsError as exc:
         raise ValueError(f"{SETTINGS_FLAGS.get(exc.field, exc.field)} {exc.problem}") from None
     if settings.resolver == "critic":
@@ -450,7 +456,7 @@ def summarize(args, trials: list[dict], results: list) -> dict:
     out = {"backend": args.backend, "robot": args.robot, "camera": args.camera, "resolver": args.resolver, "task": args.task,
            "features": args.features, "target": run_target(args), "law": args.law, "scenario": args.scenario,
            "seed": args.seed, "dry_run": args.dry_run, "feedforward": args.feedforward, "secondary": args.secondary,
-           "trials": len(trials),
+           "critic_step": args.critic_step, "trials": len(trials),
            "converged": int(sum(t["converged"] for t in trials)),
            "median_iterations": float(np.median(col("iterations"))) if trials else None,
            "median_joint_motion_rad": float(np.median(col("joint_motion_rad"))) if trials else None,

@@ -261,7 +261,8 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
     depth at the desired pose, T_cd_o[2, 3], not `depth`.  The law (`settings.law`): "ibvs", the image law
     on `settings.features` (`VisualServoLaw`); "pbvs", `PoseServoLaw.from_features(s*)` on the tag's pose.
     `settings.feedforward` gives the image law a `FeedForward` at the period dt (the target's motion fed forward);
-    `settings.secondary` the resolver's null-space objective (`vservo.resolution.secondary`).
+    `settings.secondary` the resolver's null-space objective (`vservo.resolution.secondary`), `settings.critic_step`
+    the critic's step (None: its file's).
 
     The arm is the settings' (`ServoSettings.arm()`: --robot, --base-link, --tip-link), handed to the
     resolver and the pipeline; the camera mount is `settings.hand_eye_matrix()` (the arm's unless given).
@@ -300,7 +301,9 @@ def build_pipeline(settings: ServoSettings | Mapping, intrinsics: CameraIntrinsi
     target = None if cfg.target is None else parse_target(cfg.target, roi=cfg.roi, tag_size=cfg.tag_size,
                                                           reference=desired_features)
     arm = cfg.arm()
-    resolver = make_resolver(cfg.resolver, critic_path=cfg.critic, arm=arm, task=cfg.task, secondary=cfg.secondary)
+    step = {} if cfg.critic_step is None else {"step": cfg.critic_step}
+    resolver = make_resolver(cfg.resolver, critic_path=cfg.critic, arm=arm, task=cfg.task, secondary=cfg.secondary,
+                             **step)
     pipeline = ServoPipeline(law, intrinsics, resolver, dt=cfg.dt, hand_eye=cfg.hand_eye_matrix(), arm=arm,
                              polarity=cfg.polarity, task=cfg.task, target=target)
     pipeline.desired_roi = None if desired_roi is None or cfg.target is None else tuple(desired_roi)
