@@ -249,8 +249,8 @@ def test_the_servo_takes_the_critics_step_and_records_it(capsys, tmp_path):
     from vservo.settings import DEFAULTS, ServoSettings
     assert ServoSettings.from_dict(ServoSettings(critic_step="steered").to_dict()).critic_step == "steered"
     assert DEFAULTS.critic_step is None and ServoSettings.from_recording({}).critic_step is None
-    assert main(["servo", "--json", "--kinematic", "--trials", "1", "--critic-step", "steered", "--start-offset", "0.002", "--start-roll",
-                 "1", "--record", str(tmp_path / "rec")]) == 0
+    assert main(["servo", "--json", "--kinematic", "--trials", "1", "--critic-step", "steered", "--start-offset",
+                 "0.002", "--start-roll", "1", "--record", str(tmp_path / "rec")]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["critic_step"] == "steered" and r["success"] == 1
     meta = json.loads((tmp_path / "rec" / "sequence.json").read_text())

@@ -36,9 +36,9 @@ def test_the_choices_are_those_the_modules_implement():
     from hal.sim.trials import StartDistribution
     from vservo.commands.servo import START_FIELDS, TRIAL_DEFAULTS
     from vservo.resolution import resolver
-    from vservo.vision import features, visual_features
     from vservo.resolution.critic import CRITIC_STEPS
     from vservo.settings import CRITIC_STEPS as SETTINGS_STEPS
+    from vservo.vision import features, visual_features
     assert RESOLVERS == tuple(resolver.RESOLVERS) and POLARITIES == features.POLARITIES
     assert SETTINGS_STEPS == CRITIC_STEPS
     assert visual_features.FEATURE_SETS == FEATURE_SETS and visual_features.DEFAULT_FEATURE_SET == DEFAULTS.features
