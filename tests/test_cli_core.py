@@ -77,8 +77,11 @@ def test_evaluate_both_posture_families(capsys):
 def test_bench_quick_resolver_section(capsys):
     r = run_json(capsys, "bench", "--only", "resolver", "--quick")["resolver"]
     rows = r["position"]["rows"]
-    assert set(r) == {"position", "pose", "met"}
+    assert set(r) == {"position", "pose", "met", "secondary"}
     assert set(rows) == {"pinv", "critic", "dls", "lqr"} and rows["pinv"]["ratio"] == 1.0
+    secondary = r["secondary"]  # the pose step with posture: the shipped pose critic's trained costate
+    assert secondary["trained"] and set(secondary["rows"]) == {"pinv", "critic, costate", "critic, gradient law",
+                                                               "critic, none", "dls"}
     assert all(np.isfinite(v["median_us"]) and v["median_us"] > 0 for v in rows.values())
     for task in ("position", "pose"):  # a verdict for each target (its value depends on the machine's load)
         v = r[task]

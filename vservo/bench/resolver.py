@@ -4,7 +4,9 @@ Two tables: the paper's positioning step (3-D, on the arm's position joints, the
 critic) and the visual servo's pose step (6-D, every joint, the shipped pose critic); the PowerCube's
 by default (`run(quick, arm)` for another arm with shipped critics).
 Targets, with a pass/fail verdict per task: critic ≤ 0.5 × pinv and critic < 1 × DLS
-(median µs of `solve(q, e)`, timed interleaved in the same run).
+(median µs of `solve(q, e)`, timed interleaved in the same run).  A third table times the pose step with a
+null-space objective (posture): the critic from its trained costate, by the gradient law and without one,
+beside pinv and DLS with theirs (no verdict).
 """
 from __future__ import annotations
 
@@ -51,4 +53,20 @@ def run(quick: bool, arm=None):
                      f"{'pass' if verdict['meets_half_pinv'] else 'FAIL'};  critic / dls = {per_dls:.2f} "
                      f"(target < {TARGET_PER_DLS:g}): {'pass' if verdict['meets_below_dls'] else 'FAIL'}")
     result["met"] = all(result[task]["met"] for task in ("position", "pose"))
+    result["secondary"], text = _secondary_table(arm, q, e6, quick)
+    texts.append(text)
     return result, "\n".join(texts)
+
+
+def _secondary_table(arm, q, e, quick, objective: str = "posture"):
+    """The pose step with a null-space objective: the critic from its trained costate and by the gradient law
+    (`vservo.resolution.costate`; the gradient law when the shipped file has no costate), beside pinv and DLS
+    with theirs and the critic without one."""
+    trained = CriticResolver.default_pose(arm=arm, secondary=objective)
+    resolvers = {"pinv": PinvResolver(arm, secondary=objective), "critic, costate": trained,
+                 "critic, gradient law": CriticResolver.default_pose(arm=arm, secondary=objective, costate=False),
+                 "critic, none": CriticResolver.default_pose(arm=arm), "dls": DLSResolver(arm, secondary=objective)}
+    rows = compare({n: (lambda r=r: r.solve(q, e)) for n, r in resolvers.items()}, reference="pinv",
+                   rounds=10 if quick else 40, number=200 if quick else 2000)
+    return ({"objective": objective, "trained": trained.costate, "rows": rows},
+            format_table(f"one resolver step, pose task with --secondary {objective}:", rows, "pinv"))
