@@ -22,10 +22,11 @@ projector N_c = I − R⁻¹JᵀΛJ (`vservo.resolution.kernels._critic_null_ste
 Riccati start (`riccati_costate`): with R = r·I and h's quadratic model of unit Hessian, the null-space part
 decouples from the task: in coordinates y = Zᵀθ of the null space (Z orthonormal), y(k+1) = y + u with stage
 cost c yᵀy + r uᵀu, whose DARE (A = B = I) is diagonal: p² = c (r + p), p = (c + √(c² + 4cr))/2, and the optimal
-u = −p/(r + p) y, i.e. λ_θ(k+1) = V y-costate with V = r p/(r + p) N at each rule's own posture.  The cost weight
+u = −p/(r + p) y, i.e. λ_θ(k+1) = V θ(k) with V = r p/(r + p) N (Δθ = −R⁻¹λ_θ) at each rule's own posture.  The cost weight
 c of each objective (`cost_weight`) is chosen so that p/(r + p) is the gradient law's gain k
 (`vservo.resolution.secondary.GAINS`): c = k² r/(1 − k) — the start is the classic gradient projection, and SNAC
-(`train_costate`) then trains V on the real h, the real plant (caps, clamps) and the critic's own step.
+(`train_costate`) then trains V on the real h, on the arm (the task's own motion, the clamps, the limits band) and
+with the critic's own step.
 """
 from __future__ import annotations
 
