@@ -200,7 +200,7 @@ def run(args):
     from vservo.commands.arm_option import arm_summary, load_robot
     from vservo.parallel import open_executor
     from vservo.resolution.resolver import default_step
-    from vservo.resolution.snac import ArmPlant, PosePlant, TrainingConfig, announce_compile, check_resources, train
+    from vservo.resolution.snac import TrainingConfig, announce_compile, check_resources, train
 
     arm = load_robot(args)
     if args.secondary and args.premises == "position" and not args.start:
@@ -222,9 +222,7 @@ def run(args):
         critic, start = build_critic(arm, args.premises, args.task, args.zones, q, args.r, args.fit_postures,
                                      args.seed, postures, _bar_progress(bar))
     check_resources(critic, config)
-    plant = (ArmPlant if args.task == "position" else PosePlant)(
-        arm, *operating_box(arm, config.postures), config.postures, config.pool, config.max_step,
-        np.random.default_rng(config.seed))
+    plant = build_plant(arm, args.task, config, np.random.default_rng(config.seed))
     logger.info("SNAC: %d transitions planned, %d worker(s)", config.planned_transitions, args.workers)
     with tqdm(total=config.planned_transitions, unit="tr", unit_scale=True, desc="SNAC", disable=None) as bar, \
             open_executor(args.workers, args.ray) as executor:
@@ -245,6 +243,14 @@ def run(args):
     return result
 
 
+def build_plant(arm, task: str, config, rng):
+    """SNAC's plant of `task` on `arm` (`vservo.resolution.snac.ArmPlant`, `PosePlant` for the pose task): its pool
+    of start postures drawn from `config.postures` over that family's box (`operating_box`)."""
+    from vservo.resolution.snac import ArmPlant, PosePlant
+    return (ArmPlant if task == "position" else PosePlant)(arm, *operating_box(arm, config.postures), config.postures,
+                                                           config.pool, config.max_step, rng)
+
+
 def _costates(args, arm, critic, family: str) -> list[dict]:
     """Train the --secondary costates of `critic` (in place, `vservo.resolution.costate.train_costate`); their
     summaries."""
@@ -254,16 +260,15 @@ def _costates(args, arm, critic, family: str) -> list[dict]:
     from tqdm import tqdm
 
     from vservo.resolution.costate import COSTATE_TRAINING, train_costate
-    from vservo.resolution.snac import ArmPlant, PosePlant, TrainingConfig
+    from vservo.resolution.snac import TrainingConfig
 
     if critic.grid.premises != "posture":
         raise ValueError("--secondary: only a posture critic holds a costate (the paper's premises, the flange "
                          "position, cannot tell the postures of one position apart)")
     config = TrainingConfig(**{**COSTATE_TRAINING, "points": args.costate_points, "postures": family,
                                "seed": args.seed})
-    task = "pose" if critic.Q.shape[0] == 6 else "position"
-    plant = (ArmPlant if task == "position" else PosePlant)(
-        arm, *operating_box(arm, family), family, config.pool, config.max_step, np.random.default_rng([args.seed, 7]))
+    plant = build_plant(arm, "pose" if critic.Q.shape[0] == 6 else "position", config,
+                        np.random.default_rng([args.seed, 7]))
     out = []
     for objective in args.secondary:
         with tqdm(total=config.planned_transitions, unit="tr", unit_scale=True, desc=f"{objective} costate",

@@ -135,8 +135,8 @@ def _update(critic: FuzzyCritic, arm, objective: str, samples, validation, confi
 
 
 def train_costate(critic: FuzzyCritic, plant, objective: str, config: TrainingConfig, progress=None) -> dict:
-    """Give `critic` (in place) its costate of `objective`: the Riccati start (`riccati_costate`) unless it has
-    one, then SNAC with the task critic W fixed, as `vservo.resolution.snac.train` runs it: per zone radius and
+    """Give `critic` (in place) its costate of `objective`, replacing any it has: the Riccati start
+    (`riccati_costate`), then SNAC with the task critic W fixed, as `vservo.resolution.snac.train` runs it: per zone radius and
     pass, batches of start/goal pairs from `plant` (`vservo.resolution.snac.ArmPlant`, `PosePlant`) run
     `config.steps` steps of the critic's own step (`costate_run`), their transitions make one least-squares fit
     of V (`vservo.resolution.snac.least_squares_step`, λ̃ on g̃), and V moves η of the way there, safeguarded on
@@ -153,8 +153,7 @@ def train_costate(critic: FuzzyCritic, plant, objective: str, config: TrainingCo
     if objective not in COSTATE_OBJECTIVES:
         raise ValueError(f"costate: objective {objective!r}: choose one of {', '.join(COSTATE_OBJECTIVES)}")
     arm = plant.arm
-    if objective not in critic.costates:
-        critic.costates[objective] = riccati_costate(critic, arm, objective)
+    critic.costates[objective] = riccati_costate(critic, arm, objective)
     planned = config.planned_transitions
     done, rejected, history = 0, 0, []
     t0 = time.perf_counter()

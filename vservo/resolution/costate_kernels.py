@@ -22,7 +22,7 @@ import numba
 import numpy as np
 
 from vservo.resolution.kernels import _posture_critic_step, firing_rules
-from vservo.resolution.null_space import objective_step, objective_value, project_null
+from vservo.resolution.null_space import objective_direction, objective_value, project_null
 from vservo.resolution.snac_kernels import _observe
 
 _FLAGS = {"cache": True, "error_model": "numpy", "parallel": True}
@@ -31,20 +31,16 @@ _SERIAL = {"cache": True, "error_model": "numpy"}
 
 @numba.njit(**_SERIAL)
 def _gradient(q, J, m, n_t, arm, secondary, g):
-    """g ← ∇h(θ) over the task's n_t joints (secondary packed with k = 1: z = −∇h); returns (h, vt, s) with the
-    task rows' thin SVD (vt, s) at θ."""
-    jac = np.ascontiguousarray(J[:m, :n_t])
-    u, s, vt = np.linalg.svd(jac, full_matrices=False)
-    objective_step(q[:n_t], J[:, :n_t], m, u, s, vt, arm, secondary, g)
+    """g ← ∇h(θ) over the task's n_t joints (secondary packed with k = 1: z = −∇h); returns h(θ)."""
+    s = objective_direction(q[:n_t], J[:, :n_t], J[:m, :n_t], arm, secondary, g)
     for i in range(n_t):
         g[i] = -g[i]
-    return objective_value(q[:n_t], s, arm, secondary), vt, s
+    return objective_value(q[:n_t], s, arm, secondary)
 
 
 @numba.njit(**_SERIAL)
-def _mixed_costate(q, head, d, costate, rules, mu, g, out):
-    """out ← V̄ g, V̄ = Σ_k μ̄_k V_k over the rules firing at θ (rules, mu ← them)."""
-    firing_rules(q, head, d, rules, mu)
+def _mixed_costate(rules, mu, costate, g, out):
+    """out ← V̄ g, V̄ = Σ_k μ̄_k V_k over the firing rules (rules, mu)."""
     n_t = g.shape[0]
     for i in range(n_t):
         out[i] = 0.0
@@ -77,11 +73,11 @@ def costate_transitions(q0, goal_x, goal_R, steps, slots, arm, chain, head, weig
         q, q1 = q0[i].copy(), np.empty(joints)
         T, J, Rw = np.empty((4, 4)), np.empty((6, joints)), np.empty((3, 3))
         e = np.empty(m)
-        g, g1, lam_d = np.empty(n_t), np.empty(n_t), np.empty(n_t)
+        g, g1, lam_d, projected = np.empty(n_t), np.empty(n_t), np.empty(n_t), np.empty(n_t)
         rules, mu = np.empty(firing, np.int64), np.empty(firing)
         rules1, mu1 = np.empty(firing, np.int64), np.empty(firing)
         _observe(q, chain, goal_x[i], goal_R[i], m, T, J, e, Rw)
-        h, vt, s = _gradient(q, J, m, n_t, arm, secondary, g)
+        h = _gradient(q, J, m, n_t, arm, secondary, g)
         firing_rules(q, head, d, rules, mu)
         cost = 0.0
         for k in range(steps):
@@ -97,21 +93,23 @@ def costate_transitions(q0, goal_x, goal_R, steps, slots, arm, chain, head, weig
             for j in range(joints):
                 q1[j] = q[j] + dq[j]
             _observe(q1, chain, goal_x[i], goal_R[i], m, T, J, e, Rw)
-            h, vt, s = _gradient(q1, J, m, n_t, arm, secondary, g1)
+            h = _gradient(q1, J, m, n_t, arm, secondary, g1)
+            firing_rules(q1, head, d, rules1, mu1)
             row = slots[k, i]
             if row >= 0:
                 norm = math.sqrt(np.sum(g * g))
                 out_ok[row] = norm > 1e-12
                 if norm > 1e-12:
-                    _mixed_costate(q1, head, d, costate, rules1, mu1, g1, lam_d)   # λ̂_θ(k+2) = V̄(k+1) ∇h(k+1)
-                    projected = g1.copy()
+                    _mixed_costate(rules1, mu1, costate, g1, lam_d)   # λ̂_θ(k+2) = V̄(k+1) ∇h(k+1)
+                    _, s, vt = np.linalg.svd(np.ascontiguousarray(J[:m, :n_t]), full_matrices=False)
+                    projected[:] = g1
                     project_null(m, s, vt, projected)
                     for j in range(n_t):
                         out_lam[row, j] = (cost_weight * projected[j] + lam_d[j]) / norm
                         out_g[row, j] = g[j] / norm
                     out_rules[row] = rules
                     out_mu[row] = mu
-            firing_rules(q1, head, d, rules, mu)
             q, q1 = q1, q
             g, g1 = g1, g
+            rules, rules1, mu, mu1 = rules1, rules, mu1, mu
         out_cost[i] = cost

@@ -42,11 +42,9 @@ from rigmodel.chain import chain_pose_row
 from rigmodel.kinematics import _JIT as _EXACT
 from vservo.resolution.arms import as_arm
 from vservo.resolution.null_space import (
-    MANIPULABILITY,
     cap_null_motion,
     exact_null_step,
-    joint_objective_step,
-    manipulability_step,
+    objective_direction,
     pinv_solve,
     projected_null_step,
 )
@@ -449,11 +447,7 @@ def _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, scrat
     secondary[5].  scratch ≥ 4m + n_t."""
     m, n_t = jac.shape
     z, nz = np.empty(n_t), np.empty(n_t)
-    if int(secondary[0]) == MANIPULABILITY:
-        u, s, vt = np.linalg.svd(jac, full_matrices=False)
-        manipulability_step(J, m, u, s, vt, secondary[1], z)
-    else:
-        joint_objective_step(q, arm, secondary, z)
+    objective_direction(q, J, jac, arm, secondary, z)
     if vbar.shape[0] > 0:
         for i in range(n_t):
             acc = 0.0
@@ -541,10 +535,11 @@ def _posture_critic_step(q, e, arm, head, weights, secondary, costate):
     r_inv = _sweeps(mixed, c1, s1, e, jac, head[last, 6:6 + n], lam, q, arm, margin, int(head[last, 4]), steered, sweep)
     _critic_direction(q, e, lam, jac, arm, r_inv, margin, head[last, 0] != 0.0, steered, dq)
     if secondary is not None:
-        vbar = np.zeros(costate.shape[1] if costate.shape[0] > 0 else 0)
-        for k in range(firing if costate.shape[0] > 0 else 0):
-            if weights_of[k] != 0.0:
-                _accumulate(vbar, costate[rules[k]], weights_of[k])
+        vbar = np.zeros(costate.shape[1] if costate.shape[0] > 0 else 0)  # empty: the gradient law
+        if costate.shape[0] > 0:
+            for k in range(firing):
+                if weights_of[k] != 0.0:
+                    _accumulate(vbar, costate[rules[k]], weights_of[k])
         _critic_null_step(q, jac, J, arm, secondary, mixed, c1, s1, r_inv, dq, sweep, vbar)
     return _finish(q, dq, T, J, position, e, arm)
 

@@ -113,6 +113,19 @@ def objective_step(q, J, m, u, s, vt, arm, secondary, z):
 
 
 @numba.njit(**_EXACT)
+def objective_direction(q, J, jac, arm, secondary, z):
+    """z (n_t) ← −k ∇h(q) of objective `secondary` for the task rows `jac` (m × n_t) of J (6 × n_t), taking their
+    SVD only for the manipulability objective (`manipulability_step`, else `joint_objective_step`); returns the
+    singular values it took (none for a joint objective), for `objective_value`."""
+    if int(secondary[0]) == MANIPULABILITY:
+        u, s, vt = np.linalg.svd(np.ascontiguousarray(jac), full_matrices=False)
+        manipulability_step(J, jac.shape[0], u, s, vt, secondary[1], z)
+        return s
+    joint_objective_step(q, arm, secondary, z)
+    return np.empty(0)
+
+
+@numba.njit(**_EXACT)
 def objective_value(q, s, arm, secondary):
     """h(q) of objective `secondary` (`vservo.resolution.secondary`, module doc), s the task rows' singular
     values: limits ½ Σ δ_i², manipulability −log max(Π σ_j, `W_FLOOR`), posture ½ ‖q − q_home‖², over the

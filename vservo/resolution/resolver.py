@@ -77,17 +77,18 @@ class Resolver:
     """Base: checks inputs, runs the method's compiled step, keeps limit statistics.  `secondary` names the
     objective of the null-space motion (`vservo.resolution.secondary.NAMES`, default "none": the kernels'
     plain entry points, compiled without it); `_secondary` is its packed parameters for the kernels'
-    `*_secondary_step` entry points (None for none)."""
+    `*_secondary_step` entry points (None for none), packed for a critic's `trained` costate if so."""
 
     name = "resolver"
     _kernels: tuple = ()                      # the compiled kernels the method calls
     _secondary_kernels: tuple = ()            # … and those it calls with a secondary objective
 
-    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, secondary: str = "none"):
+    def __init__(self, arm: ArmModel | None = None, max_step: float = DEFAULT_MAX_STEP, secondary: str = "none",
+                 trained: bool = False):
         self.arm = as_arm(arm)
         self.max_step = _positive(max_step, "max_step", self.name, MAX_STEP_CAP)
         self.secondary = check_secondary(secondary, self.name)
-        self._secondary = pack_secondary(self.secondary, self.arm, self.max_step)
+        self._secondary = pack_secondary(self.secondary, self.arm, self.max_step, trained)
         self._arm = kernels.pack_arm(self.arm, self.max_step)
         self._q_shape = (self.arm.n,)
         #: The steps e it accepts: 3-D, 4-D when the arm's last joint rolls the tool (p = n − 1), 6-D.
@@ -162,7 +163,9 @@ class CriticResolver(Resolver):
         else:
             self._kernel = kernels.posture_critic_secondary_step if posture else kernels.critic_secondary_step
         self._kernels = self._secondary_kernels = (self._kernel,)
-        super().__init__(arm, max_step, secondary)
+        #: The critic's trained costate of the objective is used when its file has one (and `costate`).
+        self.costate = bool(costate and posture and secondary in critic.costates)
+        super().__init__(arm, max_step, secondary, self.costate)
         if not (np.isfinite(limit_margin) and 0 <= limit_margin <= 1):
             raise ValueError(f"critic: limit_margin must be in [0, 1] rad, got {limit_margin!r}")
         check_critic_fits(critic, self.arm)
@@ -177,10 +180,7 @@ class CriticResolver(Resolver):
             raise ValueError(f"critic: refine must count 0 to {MAX_SWEEPS} residual sweeps (True: one), got {refine!r}")
         self.refine = int(refine)
         self._params = critic.kernel_params(guard, limit_margin, self.refine, steered)
-        #: The critic's trained costate of the objective is used when its file has one (and `costate`).
-        self.costate = bool(costate and posture and self.secondary in critic.costates)
         if self._secondary is not None:
-            self._secondary = pack_secondary(self.secondary, self.arm, self.max_step, trained=self.costate)
             self._params = (*self._params, self._secondary)
             if posture:
                 n_t = len(critic.r)
