@@ -179,6 +179,20 @@ def test_snac_training_of_a_costate_never_raises_its_validation_cost(pose_critic
     assert recorded["training"]["points"] == 400
 
 
+def test_training_starts_at_riccati_whatever_costate_the_critic_holds(pose_critic):
+    """A critic that already holds a costate of the objective trains to the same V as one without: the start is
+    always the Riccati solution (so `train --start` on a shipped file reproduces it)."""
+    config = TrainingConfig(**{**costate.COSTATE_TRAINING, "points": 100, "batch": 100, "steps": 5, "max_passes": 1,
+                               "validation": 0, "postures": "envelope", "pool": 100})
+    plant = PosePlant(ARM, *operating_box(ARM, "envelope"), "envelope", 100, 0.5, np.random.default_rng(2))
+    fresh = FuzzyCritic(pose_critic.grid, pose_critic.weights, pose_critic.Q, pose_critic.r, {})
+    held = _with_start(pose_critic, "limits")
+    held.costates["limits"] *= 3.0
+    for critic in (fresh, held):
+        costate.train_costate(critic, plant, "limits", config)
+    np.testing.assert_array_equal(held.costates["limits"], fresh.costates["limits"])
+
+
 def test_an_unknown_objective_is_refused(pose_critic):
     with pytest.raises(ValueError, match="objective 'reach'"):
         costate.train_costate(pose_critic, None, "reach", TrainingConfig())
